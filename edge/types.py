@@ -1,0 +1,176 @@
+"""The nouns every stage shares: Frame, Detections, RangeResult, Target, TruthObject.
+
+Conventions: pixel boxes are ``xyxy`` (x1, y1, x2, y2) in the original image; the camera frame
+is OpenCV's (x right, y down, z forward); the robot frame is ROS REP-103 (x forward, y left,
+z up). SI units everywhere. Unknown is ``None`` (or NaN inside arrays), never 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+# Wire codes of the ranging methods (binary protocol v1, field ``method``).
+METHOD_CODES: dict[str, int] = {
+    "none": 0,
+    "known_size": 1,
+    "ground_plane": 2,
+    "row_curve": 3,
+    "stereo": 4,
+    "depth_map": 5,
+    "pnp": 6,
+    "fused": 7,
+}
+
+# Target.flags bits (binary protocol v1).
+FLAG_CLAMPED = 0x01  # a coordinate was clamped to int16 millimetres
+FLAG_PREDICTED = 0x02  # predicted by a tracker, no detection in this frame
+
+
+@dataclass(frozen=True)
+class TruthObject:
+    """Ground truth of one simulated object in one frame.
+
+    ``box_xyxy`` is the tight box of the object's full projected outline (through the lens
+    distortion), in pixels, ``None`` when the object is not in view. ``visible_fraction`` is the
+    share of the outline's pixels not hidden by nearer objects. ``centre_cam_m`` is the object's
+    reference point (sphere centre, plate centre, centre of a cuboid's front face) in the camera
+    frame; ``contact_cam_m`` the floor point below it (``None`` for objects not on the floor).
+    ``shape`` is ``sphere`` (size_m = (d, d, d)), ``plate`` (a flat rectangle, size_m = (w, h, 0))
+    or ``cuboid`` (size_m = (w, h, depth)); ``normal_cam`` the outward normal of a plate or a
+    cuboid's front face.
+    """
+
+    class_name: str
+    class_id: int
+    shape: str
+    size_m: tuple[float, float, float]
+    centre_cam_m: tuple[float, float, float]
+    centre_robot_m: tuple[float, float, float]
+    box_xyxy: Optional[tuple[float, float, float, float]]
+    visible_fraction: float = 1.0
+    contact_cam_m: Optional[tuple[float, float, float]] = None
+    normal_cam: Optional[tuple[float, float, float]] = None
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One captured frame. ``image`` is BGR uint8 HxWx3; ``right`` the right view of a stereo
+    pair; ``depth_m`` float32 HxW aligned to ``image``, NaN where unknown; ``truth`` the
+    simulator's ground truth (``None`` for real cameras)."""
+
+    image: np.ndarray
+    t_mono_ns: int
+    seq: int
+    right: Optional[np.ndarray] = None
+    depth_m: Optional[np.ndarray] = None
+    truth: Optional[tuple[TruthObject, ...]] = None
+    source: str = ""
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        return int(self.image.shape[0]), int(self.image.shape[1])
+
+
+def _as_readonly(a: np.ndarray, dtype, shape_tail: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.array(a, dtype=dtype, copy=True)
+    if arr.ndim == 1 + len(shape_tail) and arr.shape[1:] == shape_tail:
+        pass
+    elif arr.size == 0:
+        arr = arr.reshape((0,) + shape_tail)
+    else:
+        raise ValueError(
+            f"Detections.{name}: expected shape (N{''.join(', ' + str(s) for s in shape_tail)}), "
+            f"got {tuple(np.shape(a))}"
+        )
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    """Parallel arrays of N detections: ``xyxy`` (N, 4) float32 pixels of the original image,
+    ``confidence`` (N,) float32, ``class_id`` (N,) int32; ``names`` maps class_id to name."""
+
+    xyxy: np.ndarray
+    confidence: np.ndarray
+    class_id: np.ndarray
+    names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        xyxy = _as_readonly(self.xyxy, np.float32, (4,), "xyxy")
+        conf = _as_readonly(self.confidence, np.float32, (), "confidence")
+        cls = _as_readonly(self.class_id, np.int32, (), "class_id")
+        n = xyxy.shape[0]
+        if conf.shape[0] != n or cls.shape[0] != n:
+            raise ValueError(
+                f"Detections: expected {n} confidences and class ids to match xyxy (N={n}), "
+                f"got {conf.shape[0]} and {cls.shape[0]}"
+            )
+        object.__setattr__(self, "xyxy", xyxy)
+        object.__setattr__(self, "confidence", conf)
+        object.__setattr__(self, "class_id", cls)
+        object.__setattr__(self, "names", tuple(self.names))
+
+    @classmethod
+    def empty(cls, names: tuple[str, ...] = ()) -> "Detections":
+        return cls(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32), names)
+
+    def __len__(self) -> int:
+        return int(self.xyxy.shape[0])
+
+    def __getitem__(self, index) -> "Detections":
+        """Boolean mask, integer array or slice; always returns Detections."""
+        if isinstance(index, (int, np.integer)):
+            index = [int(index)]
+        return Detections(self.xyxy[index], self.confidence[index], self.class_id[index], self.names)
+
+    def class_name(self, i: int) -> str:
+        cid = int(self.class_id[i])
+        return self.names[cid] if 0 <= cid < len(self.names) else str(cid)
+
+
+@dataclass(frozen=True)
+class RangeResult:
+    """What one ranging method says about one box: an XYZ in the camera frame with the 1-sigma
+    uncertainty of its range, or ``status`` naming why it could not (``xyz_cam_m`` None)."""
+
+    method: str
+    status: str = "ok"
+    xyz_cam_m: Optional[tuple[float, float, float]] = None
+    sigma_m: Optional[float] = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok" and self.xyz_cam_m is not None
+
+    @property
+    def range_m(self) -> Optional[float]:
+        if self.xyz_cam_m is None:
+            return None
+        return float(np.linalg.norm(self.xyz_cam_m))
+
+    @classmethod
+    def fail(cls, method: str, status: str) -> "RangeResult":
+        return cls(method=method, status=status)
+
+
+@dataclass(frozen=True)
+class Target:
+    """One ranged object, ready for the wire. ``range_m`` is measured from the camera's optical
+    centre; ``sigma_m`` is its 1-sigma uncertainty. Unknown values are ``None``."""
+
+    class_name: str
+    class_id: int
+    confidence: float
+    box_xyxy: tuple[float, float, float, float]
+    xyz_cam_m: Optional[tuple[float, float, float]] = None
+    xyz_robot_m: Optional[tuple[float, float, float]] = None
+    range_m: Optional[float] = None
+    sigma_m: Optional[float] = None
+    method: str = "none"
+    status: str = "ok"
+    track_id: int = 0
+    flags: int = 0
