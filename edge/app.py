@@ -1,0 +1,204 @@
+"""Assembles the loop's stages from a validated configuration.
+
+Everything heavy (onnxruntime, OpenCV capture, pyserial) is imported here, inside the builders,
+so that `edge --help` and `edge check-config` start fast.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+from edge.camera_model import CameraModel, MountPose
+from edge.errors import CalibrationError, ConfigError, ModelError
+
+log = logging.getLogger(__name__)
+
+
+def mount_from_config(config) -> MountPose:
+    m = config.camera.mount
+    return MountPose(m.x_m, m.y_m, m.z_m, m.roll_deg, m.pitch_deg, m.yaw_deg)
+
+
+def camera_from_config(config) -> Optional[CameraModel]:
+    """The calibrated camera, or None when no intrinsics are configured."""
+    path = config.camera.intrinsics
+    if path is None:
+        return None
+    camera = CameraModel.from_yaml(path)
+    w, h = config.source.width, config.source.height
+    if w and h:
+        camera = camera.scaled_to(int(w), int(h))
+    return camera
+
+
+class RangerCache:
+    """Builds the per-class rangers once per image size, scaling the calibration to it."""
+
+    def __init__(self, config, camera: Optional[CameraModel], mount: MountPose) -> None:
+        self._entries = dict(config.ranging)
+        self._camera = camera
+        self._mount = mount
+        self._cache: dict[tuple[int, int], dict] = {}
+
+    @property
+    def calibrated(self) -> bool:
+        return self._camera is not None
+
+    def __call__(self, shape_hw: tuple[int, int]) -> dict:
+        rangers = self._cache.get(shape_hw)
+        if rangers is None:
+            rangers = self._build(shape_hw)
+            self._cache[shape_hw] = rangers
+        return rangers
+
+    def _build(self, shape_hw: tuple[int, int]) -> dict:
+        from edge.ranging import build_ranger
+
+        if not self._entries:
+            return {}
+        if self._camera is None:
+            raise CalibrationError(
+                "camera.intrinsics is not set, so nothing can be ranged: give a calibration YAML "
+                "(`edge calibrate intrinsics`) or remove the ranging entries"
+            )
+        h, w = shape_hw
+        camera = self._camera.scaled_to(w, h)
+        return {name: build_ranger(entry, camera, self._mount) for name, entry in self._entries.items()}
+
+
+def build_detector(config, *, confidence: Optional[float] = None):
+    from detectors.yolo import YoloDetector, bundled_model_path
+
+    d = config.detector
+    path = Path(d.model) if d.model is not None else bundled_model_path()
+    return YoloDetector(
+        path,
+        confidence=d.confidence if confidence is None else confidence,
+        iou=d.iou,
+        class_confidence=dict(d.class_confidence) or None,
+        max_detections=d.max_detections,
+        imgsz=d.imgsz,
+        names=list(d.names) if d.names else None,
+        threads=d.threads,
+    )
+
+
+def check_ranging_names(config, detector) -> None:
+    missing = [n for n in config.ranging if n not in detector.names]
+    if missing:
+        raise ModelError(
+            f"{config.source_path}: ranging: classes {missing} are not in the model's classes "
+            f"{list(detector.names)}; rename the ranging entries or use a model trained for them"
+        )
+
+
+@dataclass
+class BinaryEncoder:
+    max_targets: int = 8
+
+    def targets(self, seq, t_ms, targets):
+        from edge.protocol.binary import encode_targets
+
+        return encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
+
+    def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
+        from edge.protocol.binary import encode_heartbeat
+
+        return encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
+
+
+@dataclass
+class TextEncoder:
+    max_targets: int = 8
+
+    def targets(self, seq, t_ms, targets):
+        from edge.protocol.text import encode_targets
+
+        return encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
+
+    def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
+        from edge.protocol.text import encode_heartbeat
+
+        return encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
+
+
+def build_encoder(config):
+    cls = BinaryEncoder if config.link.protocol == "binary" else TextEncoder
+    return cls(max_targets=config.link.max_targets)
+
+
+def build_link(config):
+    from drivers.serial_link import SerialLink
+
+    c = config.link
+    return SerialLink(c.url, baudrate=c.baudrate, queue_packets=c.queue_packets, max_age_s=c.max_age_s)
+
+
+def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None):
+    from drivers.source import open_source
+
+    s = config.source
+    if s.url.startswith("sim://") and camera is None:
+        raise ConfigError(f"{config.source_path}: camera.intrinsics: a sim:// source needs a camera calibration to render through")
+    return open_source(
+        s.url, width=s.width, height=s.height, fps=s.fps if fps_override is None else fps_override,
+        fourcc=s.fourcc, camera=camera, mount=mount,
+    )
+
+
+@dataclass
+class App:
+    """The assembled stages. ``close()`` releases the drivers (idempotent)."""
+
+    config: object
+    camera: Optional[CameraModel]
+    mount: MountPose
+    detector: object
+    rangers: RangerCache
+    source: object
+    link: object
+    encoder: object
+
+    def close(self) -> None:
+        for part in (self.source, self.link):
+            try:
+                if part is not None:
+                    part.close()
+            except Exception:  # closing must never mask the real error
+                log.debug("close failed", exc_info=True)
+
+
+def build_app(config, *, source_fps: Optional[float] = None, link_override: Optional[object] = None) -> App:
+    """Build and open every stage, failing before the loop starts on any bad input."""
+    mount = mount_from_config(config)
+    camera = camera_from_config(config)
+    detector = build_detector(config)
+    check_ranging_names(config, detector)
+    rangers = RangerCache(config, camera, mount)
+    if camera is not None and config.source.width and config.source.height:
+        rangers((int(config.source.height), int(config.source.width)))  # fail now, not on the first frame
+    link = link_override if link_override is not None else build_link(config)
+    source = None
+    try:
+        source = build_source(config, camera, mount, fps_override=source_fps)
+        source.open()
+    except BaseException:
+        link.close()
+        if source is not None:
+            source.close()
+        raise
+    return App(config, camera, mount, detector, rangers, source, link, build_encoder(config))
+
+
+def make_pipeline(app: App, on_result: Optional[Callable] = None):
+    from edge.pipeline import Pipeline
+
+    return Pipeline(
+        app.source, app.detector, app.rangers, app.mount, app.encoder, app.link,
+        heartbeat_hz=app.config.link.heartbeat_hz,
+        calibrated=app.rangers.calibrated,
+        on_result=on_result,
+    )

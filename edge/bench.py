@@ -1,0 +1,42 @@
+"""The stage table printed by `edge bench`."""
+
+from __future__ import annotations
+
+_ORDER = ["wait", "preprocess", "run", "postprocess", "detect", "range", "send", "process", "loop", "latency"]
+_LABELS = {
+    "wait": "wait for frame",
+    "preprocess": "  letterbox + blob",
+    "run": "  session.run",
+    "postprocess": "  decode + NMS",
+    "detect": "detect (all)",
+    "range": "range",
+    "send": "encode + queue",
+    "process": "frame processing",
+    "loop": "loop period",
+    "latency": "capture -> send",
+}
+
+
+def format_bench(pipeline, frames: int, wall_s: float, config) -> str:
+    times = pipeline.times
+    lines = [
+        f"edge bench: {frames} frames from {config.source.url}, model input {getattr(pipeline.detector, 'input_hw', '?')}",
+        f"{'stage':22s} {'median ms':>10s} {'p90 ms':>10s}",
+    ]
+    names = [n for n in _ORDER if n in times.names()] + [n for n in times.names() if n not in _ORDER]
+    for n in names:
+        s = times.summary(n)
+        lines.append(f"{_LABELS.get(n, n):22s} {s.median_ms:10.2f} {s.p90_ms:10.2f}")
+    run = times.summary("run").median_ms
+    proc = times.summary("process").median_ms
+    loop = times.summary("loop").median_ms
+    rate = frames / wall_s if wall_s > 0 else float("nan")
+    lines.append(f"loop rate: {rate:.1f} frames/s ({frames} frames in {wall_s:.2f} s)")
+    if run == run and run > 0:
+        lines.append(
+            f"frame processing / session.run: {proc / run:.3f} (loop adds {100 * (proc / run - 1):.1f} % to session.run)"
+        )
+        lines.append(f"loop period / session.run: {loop / run:.3f}")
+    faults = pipeline.stats.faults
+    lines.append(f"faults: {faults if faults else 'none'}")
+    return "\n".join(lines)

@@ -1,0 +1,353 @@
+"""The loop: capture -> detect -> range -> send.
+
+``Pipeline`` is given its stages (a frame source, a detector, per-class rangers, the mount pose,
+a packet encoder and a link) and runs them one frame at a time, always on the newest frame. It
+owns the packet sequence counter and the heartbeat schedule, times every stage, and never lets
+one bad frame stop the loop: a detector or ranger exception skips that frame (counted, logged
+once per kind at a limited rate) and the MCU gets no TARGETS for it rather than wrong ones.
+
+``build_pipeline(config)`` assembles the stages from a validated :class:`edge.config.Config`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Optional, Protocol
+
+import numpy as np
+
+from edge.camera_model import CameraModel, MountPose
+from edge.errors import CalibrationError
+from edge.timing import StageTimes
+from edge.types import FLAG_CLAMPED, Detections, Frame, RangeResult, Target
+
+log = logging.getLogger(__name__)
+
+STATUS_CAMERA_OK = 0x01
+STATUS_DETECTOR_OK = 0x02
+STATUS_LINK_OK = 0x04
+STATUS_RANGING_CALIBRATED = 0x08
+
+
+class Detector(Protocol):
+    names: tuple[str, ...]
+
+    def detect(self, image_bgr: np.ndarray) -> Detections: ...
+
+
+class Ranger(Protocol):
+    method: str
+
+    def estimate(self, box_xyxy: np.ndarray, frame: Frame) -> RangeResult: ...
+
+
+class Link(Protocol):
+    def send(self, packet: bytes, kind: str) -> None: ...
+
+    @property
+    def is_connected(self) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+class Encoder(Protocol):
+    """Turns targets and heartbeats into complete wire packets."""
+
+    def targets(self, seq: int, t_ms: int, targets: list[Target]) -> bytes: ...
+
+    def heartbeat(self, seq: int, t_ms: int, status: int, fps: float, latency_ms: float, dropped_frames: int) -> bytes: ...
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What the loop did with one frame: the TARGETS packet's seq and t_ms, and the targets."""
+
+    seq: int
+    t_ms: int
+    frame_seq: int
+    source: str
+    targets: tuple[Target, ...]
+    t_capture_ns: int
+    t_sent_ns: int
+
+    def to_json_dict(self) -> dict:
+        return {
+            "seq": self.seq,
+            "t_ms": self.t_ms,
+            "source": self.source,
+            "targets": [target_to_json(t) for t in self.targets],
+        }
+
+
+def _rounded(v: Optional[Iterable[float]], nd: int = 4) -> Optional[list[float]]:
+    return None if v is None else [round(float(x), nd) for x in v]
+
+
+def target_to_json(t: Target) -> dict:
+    return {
+        "track_id": t.track_id,
+        "class": t.class_name,
+        "class_id": t.class_id,
+        "confidence": round(float(t.confidence), 4),
+        "box_xyxy": _rounded(t.box_xyxy, 2),
+        "xyz_cam_m": _rounded(t.xyz_cam_m),
+        "xyz_robot_m": _rounded(t.xyz_robot_m),
+        "range_m": None if t.range_m is None else round(float(t.range_m), 4),
+        "sigma_m": None if t.sigma_m is None else round(float(t.sigma_m), 4),
+        "method": t.method,
+        "status": t.status,
+    }
+
+
+def sort_nearest_first(targets: Iterable[Target]) -> list[Target]:
+    """Nearest first, unknown range last (stable within equal keys)."""
+    return sorted(targets, key=lambda t: (t.range_m is None, t.range_m if t.range_m is not None else 0.0))
+
+
+class _RateLimitedLog:
+    """Logs each kind of fault at most once per ``interval_s``, counting the ones it held back."""
+
+    def __init__(self, interval_s: float = 10.0) -> None:
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def warn(self, kind: str, msg: str, *args) -> None:
+        now = time.monotonic()
+        last = self._last.get(kind)
+        if last is not None and now - last < self.interval_s:
+            self._held[kind] = self._held.get(kind, 0) + 1
+            return
+        held = self._held.pop(kind, 0)
+        self._last[kind] = now
+        if held:
+            log.warning(msg + " (%d more since last report)", *args, held)
+        else:
+            log.warning(msg, *args)
+
+
+@dataclass
+class LoopStats:
+    frames: int = 0
+    targets_sent: int = 0
+    heartbeats_sent: int = 0
+    faults: dict[str, int] = field(default_factory=dict)
+
+    def fault(self, kind: str) -> None:
+        self.faults[kind] = self.faults.get(kind, 0) + 1
+
+
+class Pipeline:
+    """Runs capture -> detect -> range -> send on the stages it is given."""
+
+    def __init__(
+        self,
+        source,
+        detector: Detector,
+        rangers_for: Callable[[tuple[int, int]], dict[str, Ranger]],
+        mount: MountPose,
+        encoder: Encoder,
+        link: Link,
+        *,
+        heartbeat_hz: float = 2.0,
+        calibrated: bool = True,
+        camera_timeout_s: float = 1.0,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        on_result: Optional[Callable[[FrameResult], None]] = None,
+    ) -> None:
+        self.source = source
+        self.detector = detector
+        self._rangers_for = rangers_for
+        self.mount = mount
+        self.encoder = encoder
+        self.link = link
+        self.heartbeat_period_ns = int(1e9 / heartbeat_hz) if heartbeat_hz > 0 else 0
+        self.calibrated = calibrated
+        self.camera_timeout_ns = int(camera_timeout_s * 1e9)
+        self._clock = clock_ns
+        self.on_result = on_result
+        self.times = StageTimes()
+        self.stats = LoopStats()
+        self._t0_ns = clock_ns()
+        self._seq = 0
+        self._next_heartbeat_ns = self._t0_ns
+        self._last_frame_ns: Optional[int] = None
+        self._detector_ok = True
+        self._recent: deque[tuple[int, int]] = deque()  # (t_sent_ns, latency_ns) of the last second
+        self._faultlog = _RateLimitedLog()
+        self.last_result: Optional[FrameResult] = None
+
+    # ----- clock and counters ---------------------------------------------------------------
+    def _t_ms(self, t_ns: int) -> int:
+        return ((t_ns - self._t0_ns) // 1_000_000) & 0xFFFFFFFF
+
+    def _next_seq(self) -> int:
+        s = self._seq
+        self._seq = (self._seq + 1) & 0xFFFF
+        return s
+
+    # ----- heartbeat --------------------------------------------------------------------------
+    def status_bits(self, now_ns: int) -> int:
+        bits = 0
+        if self._last_frame_ns is not None and now_ns - self._last_frame_ns <= self.camera_timeout_ns:
+            bits |= STATUS_CAMERA_OK
+        if self._detector_ok:
+            bits |= STATUS_DETECTOR_OK
+        if self.link.is_connected:
+            bits |= STATUS_LINK_OK
+        if self.calibrated:
+            bits |= STATUS_RANGING_CALIBRATED
+        return bits
+
+    def _window(self, now_ns: int) -> None:
+        while self._recent and now_ns - self._recent[0][0] > 1_000_000_000:
+            self._recent.popleft()
+
+    def fps(self, now_ns: Optional[int] = None) -> float:
+        now_ns = self._clock() if now_ns is None else now_ns
+        self._window(now_ns)
+        return float(len(self._recent))
+
+    def latency_ms(self, now_ns: Optional[int] = None) -> float:
+        now_ns = self._clock() if now_ns is None else now_ns
+        self._window(now_ns)
+        if not self._recent:
+            return float("nan")
+        return float(np.median([lat for _, lat in self._recent])) / 1e6
+
+    def dropped_frames(self) -> int:
+        stats = getattr(self.source, "stats", None)
+        return int(getattr(stats, "dropped", 0) or 0) if stats is not None else 0
+
+    def maybe_heartbeat(self, now_ns: Optional[int] = None) -> bool:
+        now_ns = self._clock() if now_ns is None else now_ns
+        if not self.heartbeat_period_ns or now_ns < self._next_heartbeat_ns:
+            return False
+        pkt = self.encoder.heartbeat(
+            self._next_seq(), self._t_ms(now_ns), self.status_bits(now_ns),
+            self.fps(now_ns), self.latency_ms(now_ns), self.dropped_frames(),
+        )
+        self.link.send(pkt, "heartbeat")
+        self.stats.heartbeats_sent += 1
+        # Keep the schedule without bursts after a stall.
+        self._next_heartbeat_ns = max(self._next_heartbeat_ns + self.heartbeat_period_ns, now_ns)
+        return True
+
+    # ----- one frame ----------------------------------------------------------------------
+    def range_detections(self, dets: Detections, frame: Frame) -> list[Target]:
+        rangers = self._rangers_for(frame.shape_hw)
+        targets: list[Target] = []
+        for i in range(len(dets)):
+            name = dets.class_name(i)
+            box = dets.xyxy[i]
+            ranger = rangers.get(name)
+            if ranger is None:
+                res = RangeResult.fail("none", "no_ranging_configured")
+            else:
+                try:
+                    res = ranger.estimate(box, frame)
+                except Exception as exc:  # one bad box never kills the loop
+                    self.stats.fault("ranging_exception")
+                    self._faultlog.warn("ranging", "ranging %s failed on frame %d: %r", name, frame.seq, exc)
+                    res = RangeResult.fail(getattr(ranger, "method", "none"), "error")
+            targets.append(self._target(name, int(dets.class_id[i]), float(dets.confidence[i]), box, res))
+        return sort_nearest_first(targets)
+
+    def _target(self, name: str, class_id: int, conf: float, box: np.ndarray, res: RangeResult) -> Target:
+        box_t = tuple(float(v) for v in box)
+        if not res.ok:
+            return Target(name, class_id, conf, box_t, method=res.method, status=res.status)
+        xyz_cam = np.asarray(res.xyz_cam_m, dtype=np.float64)
+        if not np.all(np.isfinite(xyz_cam)):
+            return Target(name, class_id, conf, box_t, method=res.method, status="non_finite")
+        xyz_robot = self.mount.cam_to_robot(xyz_cam)
+        sigma = None if res.sigma_m is None or not np.isfinite(res.sigma_m) else float(res.sigma_m)
+        return Target(
+            name, class_id, conf, box_t,
+            xyz_cam_m=tuple(float(v) for v in xyz_cam),
+            xyz_robot_m=tuple(float(v) for v in xyz_robot),
+            range_m=float(np.linalg.norm(xyz_cam)),
+            sigma_m=sigma,
+            method=res.method,
+            status="ok",
+        )
+
+    def process(self, frame: Frame) -> Optional[FrameResult]:
+        """Detect, range and send one frame. Returns None when the frame was skipped."""
+        clock = self._clock
+        t_start = clock()
+        self._last_frame_ns = t_start
+        try:
+            dets = self.detector.detect(frame.image)
+            self._detector_ok = True
+        except Exception as exc:
+            self._detector_ok = False
+            self.stats.fault("detector_exception")
+            self._faultlog.warn("detector", "detector failed on frame %d, frame skipped: %r", frame.seq, exc)
+            return None
+        t_det = clock()
+        timing = getattr(self.detector, "last_timing", None)
+        if timing is not None:
+            for k in ("preprocess_ns", "run_ns", "postprocess_ns"):
+                v = getattr(timing, k, None)
+                if v is not None:
+                    self.times.add(k[:-3], v)
+        self.times.add("detect", t_det - t_start)
+        try:
+            targets = self.range_detections(dets, frame)
+        except CalibrationError:
+            raise
+        except Exception as exc:
+            self.stats.fault("ranging_exception")
+            self._faultlog.warn("ranging", "ranging failed on frame %d, frame skipped: %r", frame.seq, exc)
+            return None
+        t_rng = clock()
+        self.times.add("range", t_rng - t_det)
+        seq = self._next_seq()
+        t_ms = self._t_ms(frame.t_mono_ns)
+        pkt = self.encoder.targets(seq, t_ms, targets)
+        self.link.send(pkt, "targets")
+        t_sent = clock()
+        self.times.add("send", t_sent - t_rng)
+        self.times.add("process", t_sent - t_start)
+        self.times.add("latency", t_sent - frame.t_mono_ns)
+        self._recent.append((t_sent, t_sent - frame.t_mono_ns))
+        self.stats.frames += 1
+        self.stats.targets_sent += 1
+        result = FrameResult(seq, t_ms, frame.seq, frame.source, tuple(targets), frame.t_mono_ns, t_sent)
+        self.last_result = result
+        if self.on_result is not None:
+            self.on_result(result)
+        return result
+
+    def run(self, stop: threading.Event, max_frames: Optional[int] = None) -> int:
+        """Run until ``stop`` is set, the source ends, or ``max_frames`` frames were processed."""
+        processed = 0
+        prev_loop_ns: Optional[int] = None
+        while not stop.is_set():
+            now = self._clock()
+            self.maybe_heartbeat(now)
+            wait_s = 0.05
+            if self.heartbeat_period_ns:
+                wait_s = min(wait_s, max(0.0, (self._next_heartbeat_ns - now) / 1e9))
+            t0 = self._clock()
+            frame = self.source.read(wait_s)
+            if frame is None:
+                if getattr(self.source, "ended", False):
+                    log.info("source %s ended", getattr(self.source, "name", "?"))
+                    break
+                continue
+            self.times.add("wait", self._clock() - t0)
+            if self.process(frame) is not None:
+                processed += 1
+                t_now = self._clock()
+                if prev_loop_ns is not None:
+                    self.times.add("loop", t_now - prev_loop_ns)
+                prev_loop_ns = t_now
+            if max_frames is not None and processed >= max_frames:
+                break
+        return processed
