@@ -1,0 +1,629 @@
+"""Detection evaluation for ``edge eval``: COCO-style AP, precision and recall, PR plots.
+
+Metrics are pure numpy (no torch, scipy or pycocotools):
+
+- **Matching** (:func:`match_detections`): per image and class, predictions are taken in order of
+  descending confidence (stable for ties); each takes the unmatched ground-truth box of its class
+  with the highest IoU, if that IoU is ``>=`` the threshold; each ground-truth box is matched at
+  most once, so duplicates are false positives. A prediction that matches no ground truth but
+  overlaps an *ignore* box (a barely visible simulated object) by ``>=`` the threshold is neither
+  a true nor a false positive; an ignore box may absorb any number of predictions (like COCO's
+  crowd regions).
+- **AP** (:func:`average_precision_101`): COCO's 101-point interpolation. Predictions of a class
+  from all images are ranked by confidence; the precision envelope (the running maximum from the
+  right) is sampled at recall 0, 0.01, ..., 1.00 (the first ranked point whose recall reaches
+  each level, 0 beyond the highest recall) and averaged. AP50 uses IoU 0.50, AP50-95 is the mean
+  over IoU 0.50, 0.55, ..., 0.95. Unlike pycocotools there is no per-image cap on detections and
+  no area ranges.
+- **Precision and recall** at a confidence threshold use IoU 0.50 and the predictions with
+  ``confidence >= threshold``. Because matching is greedy in confidence order, the matches of those
+  predictions are the same as if only they had been produced, so one low-threshold detection pass
+  gives the full PR curve and the operating point.
+
+Classes without ground truth have no AP, precision or recall (``None``, shown as ``n/a``) and are
+left out of the means; a class with ground truth and no predictions has AP 0.
+"""
+
+from __future__ import annotations
+
+import json as _json
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator, NamedTuple, Optional, Protocol, Sequence, TextIO, Union
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+from edge.errors import ConfigError, EdgeError
+from edge.types import Detections
+
+log = logging.getLogger(__name__)
+
+IOU_50: float = 0.5
+# COCO's 0.50:0.05:0.95, rounded so each threshold is the double nearest its decimal value
+# (np.linspace gives 0.8999999999999999 for 0.90).
+IOU_THRESHOLDS_50_95: tuple[float, ...] = tuple(round(0.5 + 0.05 * i, 2) for i in range(10))
+RECALL_LEVELS_101: np.ndarray = np.linspace(0.0, 1.0, 101)
+RECALL_LEVELS_101.flags.writeable = False
+# Run the detector this low for AP (full PR curve); the configured threshold is applied after.
+AP_DETECT_CONF: float = 0.001
+# Simulated objects less visible than this are not ground truth; detections on them are ignored.
+SIM_MIN_VISIBLE_FRACTION: float = 0.3
+DEFAULT_SIM_SEEDS: tuple[int, ...] = tuple(range(1_000_000, 1_000_200))
+
+
+# --------------------------------------------------------------------------------------------
+# Pure metrics
+# --------------------------------------------------------------------------------------------
+
+def _boxes(a, name: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.size == 0:
+        return np.zeros((0, 4), np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 4:
+        raise ValueError(f"{name}: expected shape (N, 4) xyxy, got {arr.shape}")
+    return arr
+
+
+def _vector(a, n: int, dtype, name: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=dtype).reshape(-1)
+    if arr.shape[0] != n:
+        raise ValueError(f"{name}: expected {n} values to match the boxes, got {arr.shape[0]}")
+    return arr
+
+
+def box_iou_xyxy(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """IoU of every box in ``a`` (N, 4) with every box in ``b`` (M, 4): (N, M) float64."""
+    a = _boxes(a_xyxy, "a_xyxy")
+    b = _boxes(b_xyxy, "b_xyxy")
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0.0, None), axis=2)
+    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0.0, None), axis=1)
+    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0.0, None), axis=1)
+    union = area_a[:, None] + area_b[None, :] - inter
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = np.where(union > 0, inter / union, 0.0)
+    return iou
+
+
+class ImageMatches(NamedTuple):
+    """Result of matching one image: ``tp`` and ``ignored`` are (N_pred, T) bool, one column
+    per IoU threshold, rows in the caller's prediction order; a row neither TP nor ignored is
+    a false positive at that threshold."""
+
+    tp: np.ndarray
+    ignored: np.ndarray
+
+
+def match_detections(
+    pred_xyxy,
+    pred_conf,
+    pred_cls,
+    gt_xyxy,
+    gt_cls,
+    iou_thresholds: Sequence[float] = IOU_THRESHOLDS_50_95,
+    *,
+    ignore_xyxy=None,
+    ignore_cls=None,
+) -> ImageMatches:
+    """Greedy matching of one image's predictions to its ground truth at each IoU threshold.
+
+    Per class, predictions in descending confidence order each take the unmatched ground-truth
+    box with the highest IoU (``>=`` threshold); each ground-truth box is matched once. Ignore
+    boxes (optional) absorb unmatched predictions of their class that overlap them by the
+    threshold. Inputs are not modified.
+    """
+    pred = _boxes(pred_xyxy, "pred_xyxy")
+    n = pred.shape[0]
+    conf = _vector(pred_conf, n, np.float64, "pred_conf")
+    pcls = _vector(pred_cls, n, np.int64, "pred_cls")
+    gt = _boxes(gt_xyxy, "gt_xyxy")
+    gcls = _vector(gt_cls, gt.shape[0], np.int64, "gt_cls")
+    ign = _boxes(ignore_xyxy if ignore_xyxy is not None else np.zeros((0, 4)), "ignore_xyxy")
+    icls = _vector(ignore_cls if ignore_cls is not None else np.zeros(0), ign.shape[0], np.int64, "ignore_cls")
+    thr = np.asarray(iou_thresholds, dtype=np.float64).reshape(-1)
+    if thr.size == 0 or np.any((thr <= 0) | (thr > 1)):
+        raise ValueError(f"iou_thresholds: expected values in (0, 1], got {thr.tolist()}")
+    n_thr = thr.shape[0]
+    tp = np.zeros((n, n_thr), dtype=bool)
+    ignored = np.zeros((n, n_thr), dtype=bool)
+    order = np.argsort(-conf, kind="stable")
+    for c in np.unique(pcls):
+        p_idx = order[pcls[order] == c]  # this class's predictions, best first
+        g_sel = gcls == c
+        i_sel = icls == c
+        iou_gt = box_iou_xyxy(pred[p_idx], gt[g_sel])  # (P, G)
+        iou_ign = box_iou_xyxy(pred[p_idx], ign[i_sel])  # (P, I)
+        best_ign = iou_ign.max(axis=1) if iou_ign.shape[1] else np.zeros(len(p_idx))
+        ign_hit = best_ign[:, None] >= thr[None, :]  # (P, T)
+        if iou_gt.shape[1] == 0:
+            ignored[p_idx] = ign_hit
+            continue
+        taken = np.zeros((n_thr, iou_gt.shape[1]), dtype=bool)  # (T, G)
+        can_match = iou_gt.max(axis=1) >= thr.min()
+        for row, i in enumerate(p_idx):
+            if not can_match[row]:
+                ignored[i] = ign_hit[row]
+                continue
+            ious = iou_gt[row]
+            cand = (ious[None, :] >= thr[:, None]) & ~taken  # (T, G)
+            scored = np.where(cand, ious[None, :], -1.0)
+            best = scored.argmax(axis=1)
+            hit = cand[np.arange(n_thr), best]
+            taken[np.arange(n_thr)[hit], best[hit]] = True
+            tp[i] = hit
+            ignored[i] = ~hit & ign_hit[row]
+    return ImageMatches(tp, ignored)
+
+
+def precision_envelope(precision: np.ndarray) -> np.ndarray:
+    """Running maximum of ``precision`` from the right (monotone non-increasing)."""
+    p = np.asarray(precision, dtype=np.float64)
+    return np.maximum.accumulate(p[::-1])[::-1] if p.size else p.copy()
+
+
+def average_precision_101(recall: np.ndarray, precision: np.ndarray) -> float:
+    """COCO 101-point interpolated AP of a ranked list.
+
+    ``recall`` (non-decreasing) and ``precision`` are the cumulative values after each ranked
+    prediction. At each recall level r in 0, 0.01, ..., 1 the interpolated precision is the
+    envelope at the first rank whose recall reaches r, or 0 if none does; AP is their mean.
+    """
+    rec = np.asarray(recall, dtype=np.float64).reshape(-1)
+    prec = np.asarray(precision, dtype=np.float64).reshape(-1)
+    if rec.shape != prec.shape:
+        raise ValueError(f"recall and precision: expected equal lengths, got {rec.size} and {prec.size}")
+    if rec.size == 0:
+        return 0.0
+    env = precision_envelope(prec)
+    idx = np.searchsorted(rec, RECALL_LEVELS_101, side="left")
+    sampled = np.where(idx < rec.size, env[np.minimum(idx, rec.size - 1)], 0.0)
+    return float(sampled.mean())
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ClassMetrics:
+    """Metrics of one class. ``n_pred`` counts predictions at the report's confidence threshold;
+    AP, precision and recall are ``None`` where undefined (no ground truth; precision also
+    without predictions)."""
+
+    class_id: int
+    name: str
+    n_gt: int
+    n_pred: int
+    ap50: Optional[float]
+    ap50_95: Optional[float]
+    precision: Optional[float]
+    recall: Optional[float]
+
+
+@dataclass(frozen=True, eq=False)
+class PRCurve:
+    """Ranked precision-recall points of one class at IoU 0.50 (raw, not interpolated);
+    ``confidence`` is the score at each rank."""
+
+    class_id: int
+    name: str
+    recall: np.ndarray
+    precision: np.ndarray
+    confidence: np.ndarray
+    ap50: Optional[float]
+
+
+def _mean(values: Iterable[Optional[float]]) -> Optional[float]:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _fmt(v: Optional[float]) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+@dataclass(frozen=True)
+class EvalReport:
+    """Per-class metrics and their means (over classes with ground truth) for a data set."""
+
+    classes: tuple[ClassMetrics, ...]
+    n_images: int
+    conf_threshold: float
+    iou_thresholds: tuple[float, ...] = IOU_THRESHOLDS_50_95
+    interpolation: str = "coco-101"
+    source: str = ""
+    curves: tuple[PRCurve, ...] = field(default=(), compare=False, repr=False)
+
+    def _evaluated(self) -> list[ClassMetrics]:
+        return [c for c in self.classes if c.n_gt > 0]
+
+    @property
+    def map50(self) -> Optional[float]:
+        return _mean(c.ap50 for c in self._evaluated())
+
+    @property
+    def map50_95(self) -> Optional[float]:
+        return _mean(c.ap50_95 for c in self._evaluated())
+
+    @property
+    def mean_precision(self) -> Optional[float]:
+        return _mean(c.precision for c in self._evaluated())
+
+    @property
+    def mean_recall(self) -> Optional[float]:
+        return _mean(c.recall for c in self._evaluated())
+
+    def by_name(self, name: str) -> ClassMetrics:
+        for c in self.classes:
+            if c.name == name:
+                return c
+        raise KeyError(f"EvalReport: no class {name!r} (have {[c.name for c in self.classes]})")
+
+    def to_dict(self) -> dict:
+        """Plain JSON-ready dict (``None`` for n/a)."""
+        return {
+            "source": self.source,
+            "n_images": self.n_images,
+            "conf_threshold": self.conf_threshold,
+            "iou_thresholds": list(self.iou_thresholds),
+            "interpolation": self.interpolation,
+            "classes": [
+                {"class_id": c.class_id, "name": c.name, "n_gt": c.n_gt, "n_pred": c.n_pred,
+                 "ap50": c.ap50, "ap50_95": c.ap50_95, "precision": c.precision, "recall": c.recall}
+                for c in self.classes
+            ],
+            "mean": {"ap50": self.map50, "ap50_95": self.map50_95,
+                     "precision": self.mean_precision, "recall": self.mean_recall},
+        }
+
+    def format_table(self) -> str:
+        """A fixed-width table for people, one row per class and a mean row."""
+        width = max([len("class"), len("mean")] + [len(c.name) for c in self.classes])
+        head = f"{'class':<{width}}  {'n_gt':>6}  {'n_pred':>6}  {'AP50':>6}  {'AP50-95':>7}  {'P':>6}  {'R':>6}"
+        lines = [
+            f"{self.source or 'data'}: {self.n_images} images, P/R at confidence >= "
+            f"{self.conf_threshold:g} and IoU 0.50, AP {self.interpolation}",
+            head,
+            "-" * len(head),
+        ]
+        for c in self.classes:
+            lines.append(f"{c.name:<{width}}  {c.n_gt:>6}  {c.n_pred:>6}  {_fmt(c.ap50):>6}  "
+                         f"{_fmt(c.ap50_95):>7}  {_fmt(c.precision):>6}  {_fmt(c.recall):>6}")
+        ev = self._evaluated()
+        lines.append("-" * len(head))
+        lines.append(f"{'mean':<{width}}  {sum(c.n_gt for c in ev):>6}  "
+                     f"{sum(c.n_pred for c in self.classes):>6}  {_fmt(self.map50):>6}  "
+                     f"{_fmt(self.map50_95):>7}  {_fmt(self.mean_precision):>6}  "
+                     f"{_fmt(self.mean_recall):>6}")
+        return "\n".join(lines)
+
+
+class DetectionEvaluator:
+    """Accumulates matched images and builds an :class:`EvalReport`.
+
+    ``names`` gives the classes to report (class id = index). ``iou_thresholds`` must contain
+    0.50 (for AP50, precision and recall).
+    """
+
+    def __init__(self, names: Sequence[str], iou_thresholds: Sequence[float] = IOU_THRESHOLDS_50_95):
+        self.names = tuple(str(n) for n in names)
+        if not self.names:
+            raise ValueError("DetectionEvaluator: names is empty; need at least one class")
+        self.iou_thresholds = tuple(float(t) for t in iou_thresholds)
+        if IOU_50 not in self.iou_thresholds:
+            raise ValueError(f"DetectionEvaluator: iou_thresholds must contain 0.5, got {self.iou_thresholds}")
+        self._i50 = self.iou_thresholds.index(IOU_50)
+        self._conf: list[np.ndarray] = []
+        self._cls: list[np.ndarray] = []
+        self._tp: list[np.ndarray] = []
+        self._ign: list[np.ndarray] = []
+        self._n_gt = np.zeros(len(self.names), dtype=np.int64)
+        self.n_images = 0
+
+    def add(self, pred_xyxy, pred_conf, pred_cls, gt_xyxy, gt_cls, *, ignore_xyxy=None, ignore_cls=None) -> ImageMatches:
+        """Match one image and keep its results; returns the matches."""
+        m = match_detections(pred_xyxy, pred_conf, pred_cls, gt_xyxy, gt_cls, self.iou_thresholds,
+                             ignore_xyxy=ignore_xyxy, ignore_cls=ignore_cls)
+        gcls = np.asarray(gt_cls, dtype=np.int64).reshape(-1)
+        valid = (gcls >= 0) & (gcls < len(self.names))
+        self._n_gt += np.bincount(gcls[valid], minlength=len(self.names))
+        self._conf.append(np.asarray(pred_conf, dtype=np.float64).reshape(-1))
+        self._cls.append(np.asarray(pred_cls, dtype=np.int64).reshape(-1))
+        self._tp.append(m.tp)
+        self._ign.append(m.ignored)
+        self.n_images += 1
+        return m
+
+    def add_detections(self, det: Detections, gt_xyxy, gt_cls, *, ignore_xyxy=None, ignore_cls=None) -> ImageMatches:
+        return self.add(det.xyxy, det.confidence, det.class_id, gt_xyxy, gt_cls,
+                        ignore_xyxy=ignore_xyxy, ignore_cls=ignore_cls)
+
+    def report(self, conf_threshold: float, source: str = "") -> EvalReport:
+        """Metrics over everything added; precision/recall at ``conf_threshold``."""
+        if not 0.0 <= conf_threshold <= 1.0:
+            raise ValueError(f"conf_threshold: {conf_threshold} is not between 0 and 1")
+        n_thr = len(self.iou_thresholds)
+        conf = np.concatenate(self._conf) if self._conf else np.zeros(0)
+        cls = np.concatenate(self._cls) if self._cls else np.zeros(0, np.int64)
+        tp = np.concatenate(self._tp) if self._tp else np.zeros((0, n_thr), bool)
+        ign = np.concatenate(self._ign) if self._ign else np.zeros((0, n_thr), bool)
+        classes, curves = [], []
+        for c, name in enumerate(self.names):
+            sel = np.flatnonzero(cls == c)
+            sel = sel[np.argsort(-conf[sel], kind="stable")]
+            n_gt = int(self._n_gt[c])
+            n_pred = int(np.count_nonzero(conf[sel] >= conf_threshold))
+            if n_gt == 0:
+                classes.append(ClassMetrics(c, name, 0, n_pred, None, None, None, None))
+                continue
+            aps = []
+            for t in range(n_thr):
+                keep = ~ign[sel, t]
+                hits = tp[sel, t][keep]
+                ctp = np.cumsum(hits)
+                cfp = np.cumsum(~hits)
+                rec = ctp / n_gt
+                prec = ctp / np.maximum(ctp + cfp, 1)
+                aps.append(average_precision_101(rec, prec))
+                if t == self._i50:
+                    cf = conf[sel][keep]
+                    curves.append(PRCurve(c, name, rec, prec, cf, aps[-1]))
+                    k = int(np.count_nonzero(cf >= conf_threshold))
+                    tp_k = int(ctp[k - 1]) if k else 0
+                    precision = tp_k / k if k else None
+                    recall = tp_k / n_gt
+            classes.append(ClassMetrics(c, name, n_gt, n_pred, aps[self._i50],
+                                        float(np.mean(aps)), precision, recall))
+        return EvalReport(tuple(classes), self.n_images, float(conf_threshold),
+                          self.iou_thresholds, source=source, curves=tuple(curves))
+
+
+# --------------------------------------------------------------------------------------------
+# Plot
+# --------------------------------------------------------------------------------------------
+
+def plot_pr(report: Union[EvalReport, Sequence[PRCurve]], path_png: Union[str, Path]) -> Path:
+    """Write precision-recall curves per class at IoU 0.50 to a PNG; returns the path.
+
+    Needs matplotlib (extras ``[dev]`` or ``[train]``); raises :class:`EdgeError` naming the
+    fix when it is missing.
+    """
+    curves = report.curves if isinstance(report, EvalReport) else tuple(report)
+    try:
+        import matplotlib
+        matplotlib.use("Agg", force=True)
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise EdgeError(
+            f"cannot write the PR plot {path_png}: matplotlib is not installed "
+            "(pip install 'edgerange[dev]' or matplotlib>=3.7)") from exc
+    path = Path(path_png)
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
+    try:
+        for cv in curves:
+            rec = np.concatenate([[0.0], cv.recall])
+            prec = np.concatenate([[1.0 if cv.recall.size else 0.0], cv.precision])
+            ax.plot(rec, prec, linewidth=1.5, label=f"{cv.name} AP50 {_fmt(cv.ap50)}")
+        ax.set_xlim(0.0, 1.0)
+        ax.set_ylim(0.0, 1.05)
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.set_title("precision-recall at IoU 0.50")
+        ax.grid(True, alpha=0.3)
+        if curves:
+            ax.legend(loc="lower left")
+        try:
+            fig.savefig(path, format="png")
+        except OSError as exc:
+            raise EdgeError(f"cannot write the PR plot {path}: {exc}") from exc
+    finally:
+        plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------
+
+class EvalSample(NamedTuple):
+    """One evaluation image: BGR uint8 image, ground truth (N, 4) float32 xyxy and (N,) int64
+    class ids, boxes to ignore (barely visible simulated objects) and where it came from."""
+
+    image_bgr: np.ndarray
+    gt_xyxy: np.ndarray
+    gt_cls: np.ndarray
+    ignore_xyxy: np.ndarray
+    ignore_cls: np.ndarray
+    source: str
+
+
+def parse_seeds(text: str, where: str = "seeds") -> tuple[int, ...]:
+    """``"5"``, ``"1,4,9"``, ``"1000000-1000199"`` (inclusive) or a mix, e.g. ``"1-3,7"``."""
+    seeds: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        lo_s, dash, hi_s = part.partition("-")
+        try:
+            lo = int(lo_s)
+            hi = int(hi_s) if dash else lo
+        except ValueError:
+            raise ConfigError(f"{where}: {part!r} is not a seed, a list 'a,b' or a range 'a-b'") from None
+        if lo < 0 or hi < lo:
+            raise ConfigError(f"{where}: {part!r} is not a range of non-negative seeds (a-b, a <= b)")
+        seeds.extend(range(lo, hi + 1))
+    if not seeds:
+        raise ConfigError(f"{where}: no seeds in {text!r}")
+    return tuple(seeds)
+
+
+def _empty_boxes() -> tuple[np.ndarray, np.ndarray]:
+    return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
+
+
+def _class_index(names: Sequence[str]) -> dict[str, int]:
+    return {str(n): i for i, n in enumerate(names)}
+
+
+def truth_to_gt(truths, names: Sequence[str], min_visible_fraction: float = SIM_MIN_VISIBLE_FRACTION):
+    """Split simulator truths into ground truth (visible enough) and ignore boxes.
+
+    Objects out of view (``box_xyxy`` None) are dropped; classes are looked up by name in
+    ``names`` and objects of other classes are dropped. Returns
+    ``(gt_xyxy, gt_cls, ignore_xyxy, ignore_cls)``.
+    """
+    index = _class_index(names)
+    gt, gc, ig, ic = [], [], [], []
+    for t in truths:
+        if t.box_xyxy is None or t.class_name not in index:
+            continue
+        cid = index[t.class_name]
+        if t.visible_fraction >= min_visible_fraction:
+            gt.append(t.box_xyxy)
+            gc.append(cid)
+        else:
+            ig.append(t.box_xyxy)
+            ic.append(cid)
+    return (np.asarray(gt, np.float32).reshape(-1, 4), np.asarray(gc, np.int64),
+            np.asarray(ig, np.float32).reshape(-1, 4), np.asarray(ic, np.int64))
+
+
+def _iter_sim(spec: str, names, camera, mount, limit) -> Iterator[EvalSample]:
+    parts = urlsplit(spec)
+    kind = parts.netloc or parts.path.strip("/")
+    if not kind:
+        raise ConfigError(f"{spec}: expected sim://KIND?seeds=A-B (KIND e.g. warehouse, greenhouse)")
+    query = parse_qs(parts.query, keep_blank_values=True)
+    unknown = sorted(set(query) - {"seeds"})
+    if unknown:
+        raise ConfigError(f"{spec}: unknown query parameter(s) {unknown}; only 'seeds' is understood")
+    seeds = parse_seeds(",".join(query["seeds"]), f"{spec}: seeds") if "seeds" in query else DEFAULT_SIM_SEEDS
+    from drivers import sim  # local: the simulator is only needed for sim:// sets
+
+    for k, seed in enumerate(seeds):
+        if limit is not None and k >= limit:
+            return
+        scene = sim.make_scene(kind, seed, camera, mount)
+        image, truths = scene.render()
+        gt, gc, ig, ic = truth_to_gt(truths, names)
+        yield EvalSample(image, gt, gc, ig, ic, f"sim://{kind}?seeds={seed}")
+
+
+def _iter_folder(spec: str, names, limit) -> Iterator[EvalSample]:
+    import cv2  # local: keeps the metrics importable without OpenCV's start-up cost
+
+    from detectors import datasets
+
+    items = datasets.load_folder(Path(spec), list(names))
+    ig, ic = _empty_boxes()
+    for k, item in enumerate(items):
+        if limit is not None and k >= limit:
+            return
+        image = cv2.imread(str(item.path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise datasets.DatasetError(f"{item.path}: cannot decode image")
+        yield EvalSample(image, np.asarray(item.xyxy, np.float32).reshape(-1, 4),
+                         np.asarray(item.class_id, np.int64).reshape(-1), ig, ic, str(item.path))
+
+
+def iter_eval_data(spec: str, names: Sequence[str], *, camera=None, mount=None,
+                   limit: Optional[int] = None) -> Iterator[EvalSample]:
+    """Yield :class:`EvalSample` s from a VOC folder (``images/`` + ``annotations/*.xml``), a
+    YOLO folder (``images/`` + ``labels/*.txt``) or a ``sim://KIND?seeds=A-B`` scene set.
+
+    ``names`` maps class names to ids (index). For ``sim://``, objects with ``visible_fraction``
+    below 0.3 become ignore boxes; ``camera`` and ``mount`` go to the simulator (``None`` = its
+    defaults); seeds default to 1000000-1000199. ``limit`` caps the number of images.
+    """
+    if limit is not None and limit < 0:
+        raise ConfigError(f"limit: {limit} is negative")
+    if spec.startswith("sim://"):
+        yield from _iter_sim(spec, names, camera, mount, limit)
+        return
+    if "://" in spec:
+        raise ConfigError(f"{spec}: unknown data set scheme; expected a folder or sim://KIND?seeds=A-B")
+    if not Path(spec).is_dir():
+        raise ConfigError(f"{spec}: data set folder not found")
+    yield from _iter_folder(spec, names, limit)
+
+
+# --------------------------------------------------------------------------------------------
+# Running a detector over a data set
+# --------------------------------------------------------------------------------------------
+
+class _Detector(Protocol):
+    names: tuple[str, ...]
+
+    def detect(self, image_bgr: np.ndarray) -> Detections: ...
+
+
+def run_eval(
+    data_spec: str,
+    detector: _Detector,
+    names: Optional[Sequence[str]] = None,
+    *,
+    conf_threshold: float,
+    out_png: Union[str, Path, None] = None,
+    limit: Optional[int] = None,
+    camera=None,
+    mount=None,
+) -> EvalReport:
+    """Run ``detector`` over a data set and measure it.
+
+    The detector should be built with a low confidence threshold (:data:`AP_DETECT_CONF`) so AP
+    sees the whole PR curve; precision, recall and ``n_pred`` use ``conf_threshold``. ``names``
+    defaults to ``detector.names``. Writes the PR plot to ``out_png`` when given (raising
+    :class:`EdgeError` if matplotlib is missing, after the metrics are computed).
+    """
+    names = tuple(names) if names is not None else tuple(detector.names)
+    det_thr = getattr(detector, "conf_threshold", None)
+    if isinstance(det_thr, (int, float)) and det_thr > 0.01:
+        log.warning("detector confidence threshold is %.3g; AP is underestimated above %.3g",
+                    det_thr, AP_DETECT_CONF)
+    ev = DetectionEvaluator(names)
+    for sample in iter_eval_data(data_spec, names, camera=camera, mount=mount, limit=limit):
+        ev.add_detections(detector.detect(sample.image_bgr), sample.gt_xyxy, sample.gt_cls,
+                          ignore_xyxy=sample.ignore_xyxy, ignore_cls=sample.ignore_cls)
+    if ev.n_images == 0:
+        raise ConfigError(f"{data_spec}: no images to evaluate")
+    report = ev.report(conf_threshold, source=data_spec)
+    if out_png is not None:
+        plot_pr(report, out_png)
+    return report
+
+
+def eval_main(
+    data_spec: str,
+    detector: _Detector,
+    names: Optional[Sequence[str]] = None,
+    *,
+    conf_threshold: float,
+    out_png: Union[str, Path, None] = None,
+    as_json: bool = False,
+    limit: Optional[int] = None,
+    camera=None,
+    mount=None,
+    stdout: Optional[TextIO] = None,
+    stderr: Optional[TextIO] = None,
+) -> int:
+    """CLI body of ``edge eval``: prints the table (or JSON), writes the plot; returns the exit
+    code. The metrics are printed even when the plot cannot be written (exit 1 then)."""
+    out = stdout if stdout is not None else sys.stdout
+    err = stderr if stderr is not None else sys.stderr
+    report = run_eval(data_spec, detector, names, conf_threshold=conf_threshold, limit=limit,
+                      camera=camera, mount=mount)
+    out.write((_json.dumps(report.to_dict(), indent=2) if as_json else report.format_table()) + "\n")
+    if out_png is None:
+        return 0
+    try:
+        plot_pr(report, out_png)
+    except EdgeError as exc:
+        err.write(f"edge eval: {exc}\n")
+        return 1
+    if not as_json:
+        out.write(f"precision-recall plot: {out_png}\n")
+    return 0
