@@ -173,7 +173,8 @@ class CameraModel:
 
     def undistort_normalized(self, uv: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) to ideal normalized coordinates (N, 2) (x/z, y/z), solved
-        iteratively to 1e-12 so that strong distortion adds no error."""
+        iteratively to 1e-12 so that strong distortion adds no error. Pixels the distortion
+        model cannot map back (beyond the radius where it folds over) come back as NaN."""
         cv2 = _cv2()
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if uv.size == 0:
@@ -197,6 +198,11 @@ class CameraModel:
             jy = (self.distort_normalized(xy + [0, eps]) - self.distort_normalized(xy - [0, eps])) / (2 * eps)
             J = np.stack([jx, jy], axis=2)  # (N, 2, 2): d(uv)/d(xy)
             xy = xy - np.linalg.solve(J, err[..., None])[..., 0]
+        # Where the lens model cannot be inverted (outside the region where it is monotonic) say
+        # unknown rather than return a wrong ray.
+        bad = np.max(np.abs(self.distort_normalized(xy) - uv), axis=1) > 1e-6
+        if np.any(bad):
+            xy[bad] = np.nan
         return xy
 
     def pixel_to_ray(self, uv: np.ndarray) -> np.ndarray:
