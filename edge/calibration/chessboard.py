@@ -1,0 +1,280 @@
+"""Chessboard boards and their detection in images: the shared first step of every calibration.
+
+A board is named by its *inner* corners, ``cols x rows`` (OpenCV's ``patternSize``), and the side
+of one square in metres (or any unit: the results come out in the same unit). Board coordinates:
+x along a row of corners, y down the columns, z = 0 on the board (z points into the board, away
+from a camera that sees its printed face).
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional, Sequence, Union
+
+import numpy as np
+
+from edge.errors import CalibrationError, ConfigError
+
+log = logging.getLogger(__name__)
+
+#: Default blur threshold: variance of the Laplacian inside the board, with the board's contrast
+#: stretched to 0..255. Sharp 640x480 photos of a 9x6 board give 400-1000; a Gaussian blur of
+#: sigma 1.5 px brings them to 60-90; sigma 2.5 px to about 20.
+DEFAULT_MIN_SHARPNESS = 50.0
+
+_SUBPIX_HALF_WIN = 5  # cornerSubPix half size: an 11x11 search window (smaller for tiny squares)
+
+
+def _cv2():
+    import cv2
+
+    return cv2
+
+
+@dataclass(frozen=True)
+class Board:
+    """A chessboard with ``cols x rows`` inner corners and squares of ``square_m``."""
+
+    cols: int
+    rows: int
+    square_m: float
+
+    def __post_init__(self) -> None:
+        if self.cols < 2 or self.rows < 2:
+            raise ConfigError(f"--board: needs at least 2x2 inner corners, got {self.cols}x{self.rows}")
+        if not (self.square_m > 0 and np.isfinite(self.square_m)):
+            raise ConfigError(f"--square: must be a positive length, got {self.square_m}")
+
+    @classmethod
+    def parse(cls, spec: str, square_m: float) -> "Board":
+        """``"9x6"`` (inner corners, columns x rows) and a square size."""
+        m = re.fullmatch(r"\s*(\d+)\s*[xX*]\s*(\d+)\s*", str(spec))
+        if not m:
+            raise ConfigError(f"--board: expected inner corners as COLSxROWS like 9x6, got {spec!r}")
+        return cls(int(m.group(1)), int(m.group(2)), float(square_m))
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        return (self.cols, self.rows)
+
+    @property
+    def n_corners(self) -> int:
+        return self.cols * self.rows
+
+    @property
+    def corner_box_m(self) -> tuple[float, float]:
+        """Width and height of the box through the outer inner corners."""
+        return ((self.cols - 1) * self.square_m, (self.rows - 1) * self.square_m)
+
+    def object_points(self) -> np.ndarray:
+        """(N, 3) float32 corner positions on the board, row by row, as OpenCV orders them."""
+        ys, xs = np.mgrid[0 : self.rows, 0 : self.cols]
+        pts = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(self.n_corners)]) * self.square_m
+        return pts.astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {"inner_corners_cols_rows": [self.cols, self.rows], "square_m": float(self.square_m)}
+
+
+@dataclass(frozen=True, eq=False)
+class BoardView:
+    """One image in which the board was found: refined corners (N, 2) in OpenCV order."""
+
+    name: str
+    corners_px: np.ndarray
+    image_size_wh: tuple[int, int]
+    sharpness: float
+
+
+@dataclass(frozen=True)
+class RejectedView:
+    """An image not used, and why."""
+
+    name: str
+    reason: str
+
+
+ImageLike = Union[str, Path, np.ndarray]
+
+
+def expand_images(pattern: Union[str, Sequence[str]], what: str = "--images") -> list[str]:
+    """A glob (or a folder, or a list of files/globs) to a sorted list of existing files."""
+    items = [pattern] if isinstance(pattern, (str, Path)) else list(pattern)
+    out: list[str] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            hits = sorted(str(f) for f in p.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"))
+        else:
+            hits = sorted(_glob.glob(str(item)))
+        out.extend(hits)
+    if not out:
+        raise ConfigError(f"{what}: no image files match {pattern!r}")
+    return out
+
+
+def load_gray(image: ImageLike, name: str = "") -> np.ndarray:
+    """An image file or array as 8-bit grayscale (a new array; the caller's is not touched)."""
+    cv2 = _cv2()
+    if isinstance(image, np.ndarray):
+        img = image
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        else:
+            img = img.copy()
+        if img.dtype != np.uint8:
+            raise CalibrationError(f"{name or 'image'}: expected 8-bit pixels, got {img.dtype}")
+        return img
+    img = cv2.imread(str(image), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise CalibrationError(f"{image}: cannot read the image file")
+    return img
+
+
+def board_sharpness(gray: np.ndarray, corners_px: np.ndarray) -> float:
+    """Variance of the Laplacian inside the board's hull, with the board's contrast (5th-95th
+    percentile) stretched to 0..255, so dim boards are not called blurred."""
+    cv2 = _cv2()
+    mask = np.zeros(gray.shape, np.uint8)
+    hull = cv2.convexHull(np.round(corners_px).astype(np.int32).reshape(-1, 1, 2))
+    cv2.fillConvexPoly(mask, hull, 1)
+    inside = mask > 0
+    if np.count_nonzero(inside) < 16:
+        return 0.0
+    lap = cv2.Laplacian(gray, cv2.CV_64F)[inside]
+    lo, hi = np.percentile(gray[inside], [5, 95])
+    contrast = max(float(hi - lo), 1.0) / 255.0
+    return float(lap.var() / contrast**2)
+
+
+def _subpix_window(corners_px: np.ndarray, board: Board) -> tuple[int, int]:
+    """cornerSubPix half window: 5 (an 11x11 window), shrunk so that the window stays inside
+    one square's neighbourhood when the squares are small in the image."""
+    grid = np.asarray(corners_px, dtype=np.float64).reshape(board.rows, board.cols, 2)
+    step = min(
+        float(np.min(np.linalg.norm(np.diff(grid, axis=1), axis=2))),
+        float(np.min(np.linalg.norm(np.diff(grid, axis=0), axis=2))),
+    )
+    half = int(max(2, min(_SUBPIX_HALF_WIN, np.floor(0.4 * step))))
+    return (half, half)
+
+
+def detect_board(
+    image: ImageLike,
+    board: Board,
+    name: str = "",
+    min_sharpness: float = DEFAULT_MIN_SHARPNESS,
+) -> Union[BoardView, RejectedView]:
+    """Find the board's inner corners and refine them (cornerSubPix, 11x11 window); a
+    :class:`RejectedView` with the reason when the board is not found, too few corners are
+    found, or the board is blurred."""
+    cv2 = _cv2()
+    name = name or (str(image) if not isinstance(image, np.ndarray) else "image")
+    gray = load_gray(image, name)
+    h, w = gray.shape[:2]
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(gray, board.pattern_size, flags=flags)
+    if not found:
+        # The sector-based detector copes better with blur and strong distortion.
+        found, corners = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=cv2.CALIB_CB_EXHAUSTIVE)
+    if not found or corners is None:
+        whole = float(cv2.Laplacian(gray, cv2.CV_64F).var())
+        n = 0 if corners is None else len(corners)
+        if 0 < n < board.n_corners:
+            return RejectedView(name, f"too few corners ({n} of {board.n_corners})")
+        if whole < min_sharpness / 10.0:
+            return RejectedView(name, f"board not found; the image looks blurred (variance of Laplacian {whole:.1f})")
+        return RejectedView(name, f"board not found ({board.cols}x{board.rows} inner corners)")
+    corners = corners.reshape(-1, 2).astype(np.float32)
+    if len(corners) != board.n_corners:
+        return RejectedView(name, f"too few corners ({len(corners)} of {board.n_corners})")
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).copy(), _subpix_window(corners, board), (-1, -1), crit)
+    refined = refined.reshape(-1, 2)
+    sharp = board_sharpness(gray, refined)
+    if sharp < min_sharpness:
+        return RejectedView(
+            name, f"blurred (variance of Laplacian on the board {sharp:.0f} < {min_sharpness:.0f}): hold still or add light"
+        )
+    return BoardView(name, refined, (w, h), sharp)
+
+
+def detect_views(
+    images: Iterable[ImageLike],
+    board: Board,
+    names: Optional[Sequence[str]] = None,
+    min_sharpness: float = DEFAULT_MIN_SHARPNESS,
+) -> tuple[list[Optional[BoardView]], list[RejectedView]]:
+    """Detect the board in each image. Returns one entry per image (``None`` where rejected) and
+    the rejections; views whose size differs from the first found view's are rejected too."""
+    views: list[Optional[BoardView]] = []
+    rejected: list[RejectedView] = []
+    size: Optional[tuple[int, int]] = None
+    for i, img in enumerate(images):
+        nm = names[i] if names is not None else (Path(img).name if not isinstance(img, np.ndarray) else f"image{i}")
+        res = detect_board(img, board, nm, min_sharpness)
+        if isinstance(res, BoardView):
+            if size is None:
+                size = res.image_size_wh
+            elif res.image_size_wh != size:
+                res = RejectedView(nm, f"different image size {res.image_size_wh[0]}x{res.image_size_wh[1]} (others are {size[0]}x{size[1]})")
+        if isinstance(res, RejectedView):
+            log.info("%s: rejected: %s", nm, res.reason)
+            rejected.append(res)
+            views.append(None)
+        else:
+            views.append(res)
+    return views, rejected
+
+
+# ----- coverage ---------------------------------------------------------------------------------
+
+_REGION_NAMES = (
+    ("top-left corner", "top edge", "top-right corner"),
+    ("left edge", "centre", "right edge"),
+    ("bottom-left corner", "bottom edge", "bottom-right corner"),
+)
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """How much of the image the corners of all views cover. ``hits`` is a (rows, cols) grid
+    of corner counts; ``fraction`` the share of cells hit; ``missing`` the 3x3 regions (names)
+    with no corner at all."""
+
+    hits: np.ndarray
+    fraction: float
+    missing: tuple[str, ...]
+
+    def advice(self) -> Optional[str]:
+        if not self.missing:
+            return None
+        return "views cover the image poorly: move the board to the " + ", the ".join(self.missing)
+
+    def to_dict(self) -> dict:
+        return {"cells_hit_fraction": round(self.fraction, 3), "grid_rows_cols": list(self.hits.shape), "missing_regions": list(self.missing)}
+
+
+def corner_coverage(
+    corner_sets: Sequence[np.ndarray], image_size_wh: tuple[int, int], grid_cols_rows: tuple[int, int] = (12, 9)
+) -> Coverage:
+    """Count corners per cell of a grid over the image, and list the 3x3 regions left empty."""
+    w, h = image_size_wh
+    gc, gr = grid_cols_rows
+    hits = np.zeros((gr, gc), np.int64)
+    region = np.zeros((3, 3), np.int64)
+    for c in corner_sets:
+        c = np.asarray(c, dtype=np.float64).reshape(-1, 2)
+        ix = np.clip((c[:, 0] + 0.5) / w * gc, 0, gc - 1).astype(int)
+        iy = np.clip((c[:, 1] + 0.5) / h * gr, 0, gr - 1).astype(int)
+        np.add.at(hits, (iy, ix), 1)
+        rx = np.clip((c[:, 0] + 0.5) / w * 3, 0, 2).astype(int)
+        ry = np.clip((c[:, 1] + 0.5) / h * 3, 0, 2).astype(int)
+        np.add.at(region, (ry, rx), 1)
+    missing = tuple(_REGION_NAMES[r][q] for r in range(3) for q in range(3) if region[r, q] == 0)
+    hits.flags.writeable = False
+    return Coverage(hits, float(np.count_nonzero(hits)) / hits.size, missing)

@@ -1,0 +1,188 @@
+"""Camera intrinsics from chessboard photos (Zhang's method, as in seed 000), pinhole or fisheye.
+
+``calibrate_intrinsics`` finds the board in each image (sub-pixel corners), rejects the views it
+cannot use with a reason, calibrates, and reports the RMS and per-view reprojection errors and
+how well the views cover the image. ``IntrinsicsResult.to_dict()`` is the calibration YAML that
+``camera.intrinsics`` reads (``image_size_wh``, ``camera_matrix``, ``dist_coeffs``, ``rms_px``)
+with the diagnostics beside it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from edge.calibration.chessboard import (
+    DEFAULT_MIN_SHARPNESS,
+    Board,
+    BoardView,
+    Coverage,
+    ImageLike,
+    RejectedView,
+    corner_coverage,
+    detect_views,
+)
+from edge.camera_model import CameraModel
+from edge.errors import CalibrationError
+
+log = logging.getLogger(__name__)
+
+MIN_VIEWS = 3
+
+
+def _cv2():
+    import cv2
+
+    return cv2
+
+
+@dataclass(frozen=True, eq=False)
+class IntrinsicsResult:
+    """A finished intrinsic calibration. ``model`` is ``pinhole`` (OpenCV's k1 k2 p1 p2 k3
+    distortion) or ``fisheye`` (OpenCV's equidistant k1..k4, held in ``dist``)."""
+
+    board: Board
+    model: str
+    K: np.ndarray
+    dist: np.ndarray
+    image_size_wh: tuple[int, int]
+    rms_px: float
+    views: tuple[BoardView, ...]
+    per_view_errors_px: tuple[float, ...]
+    rvecs: tuple[np.ndarray, ...]
+    tvecs: tuple[np.ndarray, ...]
+    rejected: tuple[RejectedView, ...]
+    coverage: Coverage
+    warnings: tuple[str, ...]
+
+    @property
+    def camera(self) -> CameraModel:
+        """The runtime camera model (pinhole with distortion only)."""
+        if self.model != "pinhole":
+            raise CalibrationError(
+                "a fisheye calibration has no pinhole CameraModel: the runtime handles only the "
+                "pinhole+distortion model for now (calibrate without --fisheye)"
+            )
+        return CameraModel(self.K, self.dist, self.image_size_wh, self.rms_px)
+
+    def to_dict(self) -> dict:
+        d: dict = {
+            "model": self.model,
+            "image_size_wh": [int(v) for v in self.image_size_wh],
+            "camera_matrix": [[float(v) for v in row] for row in self.K],
+            "dist_coeffs": [float(v) for v in self.dist],
+            "rms_px": round(float(self.rms_px), 4),
+            "source": "chessboard",
+            "board": self.board.to_dict(),
+            "views_used": len(self.views),
+            "per_view_errors_px": {v.name: round(float(e), 4) for v, e in zip(self.views, self.per_view_errors_px)},
+            "rejected": [{"view": r.name, "reason": r.reason} for r in self.rejected],
+            "coverage": self.coverage.to_dict(),
+            "warnings": list(self.warnings),
+        }
+        return d
+
+    def summary(self) -> str:
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        lines = [
+            f"{self.model} intrinsics from {len(self.views)} views ({len(self.rejected)} rejected), "
+            f"{self.image_size_wh[0]}x{self.image_size_wh[1]} px",
+            f"  fx {fx:.2f}  fy {fy:.2f}  cx {cx:.2f}  cy {cy:.2f}  RMS {self.rms_px:.3f} px",
+            "  dist " + " ".join(f"{v:+.5f}" for v in self.dist),
+            f"  corners cover {self.coverage.fraction:.0%} of the image",
+        ]
+        lines += [f"  rejected {r.name}: {r.reason}" for r in self.rejected]
+        lines += [f"  warning: {w}" for w in self.warnings]
+        return "\n".join(lines)
+
+
+def _check_enough(views: Sequence[BoardView], rejected: Sequence[RejectedView], what: str) -> None:
+    if len(views) < MIN_VIEWS:
+        why = "; ".join(f"{r.name}: {r.reason}" for r in rejected[:8]) or "no images"
+        raise CalibrationError(
+            f"{what}: the board was usable in {len(views)} image(s), at least {MIN_VIEWS} are needed ({why})"
+        )
+
+
+def calibrate_from_views(
+    views: Sequence[BoardView],
+    board: Board,
+    rejected: Sequence[RejectedView] = (),
+    fisheye: bool = False,
+    what: str = "intrinsics",
+) -> IntrinsicsResult:
+    """Calibrate from views whose corners are already found (all the same image size)."""
+    cv2 = _cv2()
+    views = list(views)
+    _check_enough(views, rejected, what)
+    size = views[0].image_size_wh
+    obj = board.object_points()
+    warnings: list[str] = []
+    try:
+        if fisheye:
+            objp = [obj.reshape(1, -1, 3).astype(np.float64) for _ in views]
+            imgp = [v.corners_px.reshape(1, -1, 2).astype(np.float64) for v in views]
+            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
+            rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(objp, imgp, size, np.eye(3), np.zeros(4), flags=flags, criteria=crit)
+            errs = []
+            for v, rv, tv in zip(views, rvecs, tvecs):
+                proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3).astype(np.float64), rv, tv, K, D)
+                errs.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - v.corners_px) ** 2, axis=1)))))
+            dist = np.asarray(D, dtype=np.float64).ravel()
+        else:
+            objp = [obj.reshape(-1, 1, 3) for _ in views]
+            imgp = [v.corners_px.reshape(-1, 1, 2).astype(np.float32) for v in views]
+            rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(objp, imgp, size, None, None)
+            errs = [float(e) for e in np.asarray(per_view).ravel()]
+            dist = np.asarray(dist, dtype=np.float64).ravel()
+    except cv2.error as exc:
+        raise CalibrationError(f"{what}: OpenCV could not calibrate from {len(views)} views: {exc.msg if hasattr(exc, 'msg') else exc}") from exc
+    K = np.asarray(K, dtype=np.float64)
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise CalibrationError(f"{what}: calibration diverged (camera matrix {K.tolist()}); take more varied views")
+    cov = corner_coverage([v.corners_px for v in views], size)
+    advice = cov.advice()
+    if advice:
+        warnings.append(advice)
+    med = float(np.median(errs))
+    for v, e in zip(views, errs):
+        if e > max(3.0 * med, 1.0):
+            warnings.append(f"{v.name}: reprojection error {e:.2f} px is far above the median {med:.2f} px; consider dropping it")
+    if rms > 1.0:
+        warnings.append(f"RMS {rms:.2f} px is high (expect under 0.5 px): check the board is flat and the square size")
+    if len(views) < 10:
+        warnings.append(f"only {len(views)} views used: 10-20 views at varied tilts give a steadier result")
+    K.flags.writeable = False
+    dist.flags.writeable = False
+    return IntrinsicsResult(
+        board=board,
+        model="fisheye" if fisheye else "pinhole",
+        K=K,
+        dist=dist,
+        image_size_wh=size,
+        rms_px=float(rms),
+        views=tuple(views),
+        per_view_errors_px=tuple(errs),
+        rvecs=tuple(np.asarray(r, dtype=np.float64).reshape(3) for r in rvecs),
+        tvecs=tuple(np.asarray(t, dtype=np.float64).reshape(3) for t in tvecs),
+        rejected=tuple(rejected),
+        coverage=cov,
+        warnings=tuple(warnings),
+    )
+
+
+def calibrate_intrinsics(
+    images: Sequence[ImageLike],
+    board: Board,
+    fisheye: bool = False,
+    names: Optional[Sequence[str]] = None,
+    min_sharpness: float = DEFAULT_MIN_SHARPNESS,
+) -> IntrinsicsResult:
+    """Find the board in each image (files or arrays) and calibrate the camera."""
+    found, rejected = detect_views(images, board, names=names, min_sharpness=min_sharpness)
+    views = [v for v in found if v is not None]
+    return calibrate_from_views(views, board, rejected, fisheye=fisheye)
