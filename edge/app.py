@@ -115,14 +115,14 @@ class TextEncoder:
     max_targets: int = 8
 
     def targets(self, seq, t_ms, targets):
-        from edge.protocol.text import encode_targets
+        from edge.protocol.text import encode_targets_line
 
-        return encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
+        return encode_targets_line(seq, t_ms, targets, max_targets=self.max_targets)
 
     def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
-        from edge.protocol.text import encode_heartbeat
+        from edge.protocol.text import encode_heartbeat_line
 
-        return encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
+        return encode_heartbeat_line(seq, t_ms, status, fps, latency_ms, dropped_frames)
 
 
 def build_encoder(config):

@@ -22,15 +22,17 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError
+from edge.protocol.packets import (
+    STATUS_CAMERA_OK,
+    STATUS_DETECTOR_OK,
+    STATUS_LINK_OK,
+    STATUS_RANGING_CALIBRATED,
+)
 from edge.timing import StageTimes
-from edge.types import FLAG_CLAMPED, Detections, Frame, RangeResult, Target
+from edge.types import Detections, Frame, RangeResult, Target
 
 log = logging.getLogger(__name__)
 
-STATUS_CAMERA_OK = 0x01
-STATUS_DETECTOR_OK = 0x02
-STATUS_LINK_OK = 0x04
-STATUS_RANGING_CALIBRATED = 0x08
 
 
 class Detector(Protocol):
@@ -227,9 +229,10 @@ class Pipeline:
         now_ns = self._clock() if now_ns is None else now_ns
         if not self.heartbeat_period_ns or now_ns < self._next_heartbeat_ns:
             return False
+        latency = self.latency_ms(now_ns)
         pkt = self.encoder.heartbeat(
             self._next_seq(), self._t_ms(now_ns), self.status_bits(now_ns),
-            self.fps(now_ns), self.latency_ms(now_ns), self.dropped_frames(),
+            self.fps(now_ns), None if latency != latency else latency, self.dropped_frames(),
         )
         self.link.send(pkt, "heartbeat")
         self.stats.heartbeats_sent += 1
@@ -307,9 +310,15 @@ class Pipeline:
             return None
         t_rng = clock()
         self.times.add("range", t_rng - t_det)
-        seq = self._next_seq()
+        seq = self._seq
         t_ms = self._t_ms(frame.t_mono_ns)
-        pkt = self.encoder.targets(seq, t_ms, targets)
+        try:
+            pkt = self.encoder.targets(seq, t_ms, targets)
+        except Exception as exc:  # a value no wire rule can carry: skip the frame, never send junk
+            self.stats.fault("encode_exception")
+            self._faultlog.warn("encode", "encoding frame %d failed, frame skipped: %r", frame.seq, exc)
+            return None
+        self._next_seq()
         self.link.send(pkt, "targets")
         t_sent = clock()
         self.times.add("send", t_sent - t_rng)

@@ -1,0 +1,198 @@
+"""The loop on fakes passed in through the constructor: one TARGETS per frame, heartbeats on
+schedule, faults skipped and counted, geometry carried into the robot frame."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from edge.app import BinaryEncoder
+from edge.camera_model import MountPose
+from edge.pipeline import Pipeline, sort_nearest_first
+from edge.protocol.binary import Packetizer
+from edge.protocol.packets import HeartbeatPacket, TargetsPacket
+from edge.types import Detections, Frame, RangeResult, Target
+
+NAMES = ("tomato", "label", "box")
+
+
+class FakeClock:
+    def __init__(self, t_ns: int = 10_000_000_000) -> None:
+        self.t_ns = t_ns
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+    def advance_ms(self, ms: float) -> None:
+        self.t_ns += int(ms * 1e6)
+
+
+class ListSource:
+    """Frames from a list, one per read; `ended` after the last."""
+
+    def __init__(self, frames, clock=None, step_ms=33.0):
+        self.frames = list(frames)
+        self.clock = clock
+        self.step_ms = step_ms
+        self.ended = False
+        self.name = "list://"
+
+    def read(self, timeout_s):
+        if self.clock is not None:
+            self.clock.advance_ms(self.step_ms)
+        if not self.frames:
+            self.ended = True
+            return None
+        return self.frames.pop(0)
+
+
+class ScriptedDetector:
+    names = NAMES
+
+    def __init__(self, per_frame):
+        self.per_frame = list(per_frame)
+
+    def detect(self, image):
+        item = self.per_frame.pop(0)
+        if isinstance(item, Exception):
+            raise item
+        return item
+
+
+class FixedRanger:
+    method = "known_size"
+
+    def __init__(self, xyz_by_x1):
+        self.xyz_by_x1 = xyz_by_x1
+
+    def estimate(self, box, frame):
+        xyz = self.xyz_by_x1.get(float(box[0]))
+        if xyz is None:
+            raise ZeroDivisionError("boom")
+        return RangeResult("known_size", "ok", xyz, 0.01)
+
+
+class RecordingLink:
+    def __init__(self):
+        self.packets: list[tuple[bytes, str]] = []
+        self.is_connected = True
+
+    def send(self, packet, kind):
+        self.packets.append((packet, kind))
+
+    def close(self):
+        pass
+
+    def decoded(self):
+        pk = Packetizer()
+        out = []
+        for data, _ in self.packets:
+            out.extend(pk.feed(data))
+        assert pk.errors == 0
+        return out
+
+
+def dets(boxes, classes, conf=0.9):
+    return Detections(np.array(boxes, np.float32).reshape(-1, 4), np.full(len(boxes), conf, np.float32),
+                      np.array(classes, np.int32), NAMES)
+
+
+def frame(seq, t_ns):
+    return Frame(np.zeros((48, 64, 3), np.uint8), t_ns, seq, source="list://")
+
+
+def make(frames_dets, rangers, clock, mount=MountPose(z_m=1.0), heartbeat_hz=2.0):
+    frames = [frame(i, clock.t_ns + (i + 1) * 33_000_000) for i in range(len(frames_dets))]
+    link = RecordingLink()
+    p = Pipeline(ListSource(frames, clock), ScriptedDetector(frames_dets), lambda shape: rangers, mount,
+                 BinaryEncoder(8), link, heartbeat_hz=heartbeat_hz, clock_ns=clock)
+    return p, link
+
+
+def test_one_targets_packet_per_frame_also_when_empty_and_seq_shared_with_heartbeats():
+    clock = FakeClock()
+    ranger = FixedRanger({10.0: (0.0, 0.0, 2.0)})
+    per_frame = [dets([[10, 10, 20, 20]], [2]), Detections.empty(NAMES), dets([[10, 10, 20, 20]], [2])] * 10
+    p, link = make(per_frame, {"box": ranger}, clock)
+    n = p.run(threading.Event())
+    assert n == 30
+    pkts = link.decoded()
+    targets = [q for q in pkts if isinstance(q, TargetsPacket)]
+    beats = [q for q in pkts if isinstance(q, HeartbeatPacket)]
+    assert len(targets) == 30
+    assert [len(t.targets) for t in targets[:3]] == [1, 0, 1]
+    # 30 frames of 33 ms, heartbeat at 2 Hz starting at t0: about 1 s of loop -> 2 or 3 beats.
+    assert 2 <= len(beats) <= 3
+    assert [q.seq for q in pkts] == list(range(len(pkts)))  # +1 for every packet of either type
+
+
+def test_targets_carry_robot_frame_geometry_and_capture_time():
+    clock = FakeClock()
+    t0 = clock.t_ns
+    mount = MountPose(x_m=0.1, z_m=0.5, pitch_deg=0)
+    ranger = FixedRanger({10.0: (0.3, 0.2, 2.0), 30.0: (0.0, 0.0, 1.0)})
+    p, link = make([dets([[10, 10, 20, 20], [30, 10, 40, 20]], [2, 2])], {"box": ranger}, clock, mount)
+    p.run(threading.Event())
+    res = p.last_result
+    # Nearest first: the target at z = 1 m comes before the one at 2.03 m.
+    assert [t.box_xyxy[0] for t in res.targets] == [30.0, 10.0]
+    far = res.targets[1]
+    # Camera (0.3 right, 0.2 down, 2.0 forward) on a level mount at (0.1, 0, 0.5):
+    # robot x = 0.1 + 2.0, y = -0.3, z = 0.5 - 0.2.
+    np.testing.assert_allclose(far.xyz_robot_m, (2.1, -0.3, 0.3), atol=1e-12)
+    assert far.range_m == pytest.approx(np.sqrt(0.3**2 + 0.2**2 + 2.0**2))
+    pkt = [q for q in link.decoded() if isinstance(q, TargetsPacket)][0]
+    assert pkt.t_ms == (t0 + 33_000_000 - p._t0_ns) // 1_000_000
+    assert (pkt.targets[1].x_mm, pkt.targets[1].y_mm, pkt.targets[1].z_mm) == (2100, -300, 300)
+    assert pkt.targets[0].range_mm == 1000
+
+
+def test_a_detector_exception_skips_the_frame_and_the_loop_goes_on():
+    clock = FakeClock()
+    per_frame = [dets([[10, 10, 20, 20]], [2]), RuntimeError("cuda?"), dets([[10, 10, 20, 20]], [2])]
+    p, link = make(per_frame, {"box": FixedRanger({10.0: (0, 0, 2.0)})}, clock)
+    assert p.run(threading.Event()) == 2
+    assert p.stats.faults == {"detector_exception": 1}
+    assert len([q for q in link.decoded() if isinstance(q, TargetsPacket)]) == 2
+
+
+def test_a_ranger_exception_sends_that_target_as_unknown():
+    clock = FakeClock()
+    p, link = make([dets([[10, 10, 20, 20], [99, 10, 120, 20]], [2, 2])], {"box": FixedRanger({10.0: (0, 0, 2.0)})}, clock)
+    p.run(threading.Event())
+    t = p.last_result.targets
+    assert t[0].range_m == pytest.approx(2.0) and t[1].range_m is None and t[1].status == "error"
+    wire = [q for q in link.decoded() if isinstance(q, TargetsPacket)][0].targets
+    assert wire[1].range_mm is None and (wire[1].x_mm, wire[1].y_mm, wire[1].z_mm) == (0, 0, 0)
+    assert p.stats.faults == {"ranging_exception": 1}
+
+
+def test_classes_without_ranging_are_sent_with_unknown_range():
+    clock = FakeClock()
+    p, link = make([dets([[10, 10, 20, 20]], [0])], {}, clock)
+    p.run(threading.Event())
+    (t,) = p.last_result.targets
+    assert t.class_name == "tomato" and t.range_m is None and t.status == "no_ranging_configured"
+
+
+def test_heartbeats_keep_flowing_without_frames_and_clear_the_camera_bit():
+    clock = FakeClock()
+    p, link = make([dets([[10, 10, 20, 20]], [2])], {"box": FixedRanger({10.0: (0, 0, 2.0)})}, clock)
+    p.run(threading.Event(), max_frames=1)
+    link.packets.clear()
+    for _ in range(10):  # 10 x 500 ms with no frame at all
+        clock.advance_ms(500)
+        p.maybe_heartbeat()
+    beats = [q for q in link.decoded() if isinstance(q, HeartbeatPacket)]
+    assert len(beats) == 10
+    assert beats[0].status & 0x1  # the frame was 500 ms ago: camera still ok
+    assert not beats[-1].status & 0x1  # seconds without frames: camera bit cleared
+    assert all(b.status & 0x4 for b in beats)
+
+
+def test_sort_nearest_first_puts_unknown_last():
+    mk = lambda r: Target("box", 2, 0.5, (0, 0, 1, 1), range_m=r)
+    out = sort_nearest_first([mk(None), mk(3.0), mk(1.0), mk(None), mk(2.0)])
+    assert [t.range_m for t in out] == [1.0, 2.0, 3.0, None, None]
