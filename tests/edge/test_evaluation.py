@@ -1,0 +1,446 @@
+"""Tests for edge.evaluation with hand-computed truth.
+
+101-point AP by hand: recall levels are k/100 for k = 0..100. With 3 GT boxes the ranked recall
+steps are 1/3, 2/3, 1; level k/100 <= 1/3 for k <= 33 (34 levels), in (1/3, 2/3] for k = 34..66
+(33 levels), in (2/3, 1] for k = 67..100 (34 levels).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.errors import ConfigError
+from edge.evaluation import (
+    IOU_THRESHOLDS_50_95,
+    DetectionEvaluator,
+    EvalReport,
+    average_precision_101,
+    box_iou_xyxy,
+    eval_main,
+    iter_eval_data,
+    match_detections,
+    parse_seeds,
+    plot_pr,
+    run_eval,
+    truth_to_gt,
+)
+from edge.types import Detections, TruthObject
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+# Three separated GT boxes and boxes far from all of them.
+GT3 = np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50]], np.float32)
+FAR = np.array([[100, 100, 110, 110], [200, 200, 210, 210], [300, 300, 310, 310]], np.float32)
+
+
+def _eval_one(pred_xyxy, conf, pred_cls, gt_xyxy, gt_cls, names=("a",), conf_threshold=0.0):
+    ev = DetectionEvaluator(names)
+    ev.add(pred_xyxy, conf, pred_cls, gt_xyxy, gt_cls)
+    return ev.report(conf_threshold)
+
+
+# ---------------------------------------------------------------------------- IoU and matching
+
+@pytest.mark.parametrize(
+    "a, b, iou",
+    [
+        ([0, 0, 10, 10], [0, 0, 10, 10], 1.0),
+        ([0, 0, 10, 10], [0, 0, 10, 20], 100 / 200),
+        ([0, 0, 10, 10], [5, 0, 15, 10], 50 / 150),
+        ([0, 0, 10, 10], [10, 0, 20, 10], 0.0),  # touching edges
+        ([0, 0, 10, 10], [2, 2, 4, 4], 4 / 100),  # contained
+    ],
+)
+def test_box_iou_by_hand(a, b, iou):
+    got = box_iou_xyxy(np.array([a], np.float32), np.array([b], np.float32))
+    assert got.shape == (1, 1)
+    assert got[0, 0] == pytest.approx(iou, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "pred_box, matched",
+    [
+        ([0, 0, 10, 20], True),  # IoU exactly 100/200 = 0.5
+        ([0, 0, 10, 20.01], False),  # IoU 100/200.1 just below 0.5
+        ([0, 0, 10, 19.99], True),  # IoU 100/199.9 just above
+    ],
+)
+def test_iou_threshold_edge(pred_box, matched):
+    m = match_detections([pred_box], [0.9], [0], [[0, 0, 10, 10]], [0], [0.5])
+    assert m.tp.tolist() == [[matched]]
+    assert m.ignored.tolist() == [[False]]
+
+
+def test_duplicates_are_false_positives_and_highest_confidence_wins():
+    gt = [[0, 0, 10, 10]]
+    pred = [[0, 0, 10, 11], [0, 0, 10, 10]]  # the exact box has the LOWER confidence
+    m = match_detections(pred, [0.9, 0.8], [0, 0], gt, [0], [0.5])
+    assert m.tp[:, 0].tolist() == [True, False]
+
+
+def test_greedy_takes_best_iou_unmatched_gt():
+    gt = [[0, 0, 10, 10], [4, 0, 14, 10]]
+    # p0 = [3,0,13,10]: IoU(p0, gt0) = 70/130 = 7/13, IoU(p0, gt1) = 90/110 = 9/11 -> takes gt1.
+    # p1 = [0,0,10,10] IoU(p1, gt0) = 1 -> takes gt0 (gt1 already taken).
+    pred = [[3, 0, 13, 10], [0, 0, 10, 10]]
+    m = match_detections(pred, [0.9, 0.5], [0, 0], gt, [0, 0], [0.5])
+    assert m.tp[:, 0].tolist() == [True, True]
+    # At 0.85 p0 (9/11 = 0.818) matches nothing, p1 still matches gt0.
+    m = match_detections(pred, [0.9, 0.5], [0, 0], gt, [0, 0], [0.85])
+    assert m.tp[:, 0].tolist() == [False, True]
+
+
+def test_matching_respects_classes():
+    m = match_detections([[0, 0, 10, 10]], [0.9], [1], [[0, 0, 10, 10]], [0], [0.5])
+    assert m.tp.tolist() == [[False]]
+    rep = _eval_one([[0, 0, 10, 10]], [0.9], [1], [[0, 0, 10, 10]], [0], names=("a", "b"))
+    assert rep.by_name("a").ap50 == 0.0 and rep.by_name("a").recall == 0.0
+    b = rep.by_name("b")
+    assert b.n_gt == 0 and b.ap50 is None and b.precision is None and b.n_pred == 1
+
+
+def test_match_does_not_mutate_inputs():
+    pred = np.array([[1, 1, 9, 9]], np.float32)
+    conf = np.array([0.5], np.float32)
+    before = pred.copy(), conf.copy()
+    match_detections(pred, conf, np.array([0]), GT3, np.zeros(3, int))
+    np.testing.assert_array_equal(pred, before[0])
+    np.testing.assert_array_equal(conf, before[1])
+
+
+def test_match_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="pred_conf"):
+        match_detections([[0, 0, 1, 1]], [0.5, 0.4], [0], GT3, [0, 0, 0])
+    with pytest.raises(ValueError, match="gt_xyxy"):
+        match_detections([[0, 0, 1, 1]], [0.5], [0], [[0, 0, 1]], [0])
+
+
+# ---------------------------------------------------------------------------- AP by hand
+
+def test_average_precision_101_two_gt_three_predictions():
+    # 2 GT, ranks TP, FP, TP: recall 1/2, 1/2, 1; precision 1, 1/2, 2/3.
+    # Envelope 1, 2/3, 2/3. Levels k <= 50 (51 levels) -> 1; k = 51..100 (50 levels) -> 2/3.
+    ap = average_precision_101(np.array([0.5, 0.5, 1.0]), np.array([1.0, 0.5, 2 / 3]))
+    assert ap == pytest.approx((51 * 1 + 50 * 2 / 3) / 101, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "ranks, expected_ap",
+    [
+        # TP, FP, TP, FP; third GT missed. Envelope 1, 2/3, 2/3, 1/2.
+        # 34 levels -> 1, 33 levels -> 2/3, 34 levels (recall > 2/3 never reached) -> 0.
+        ("TFTF", (34 + 33 * 2 / 3) / 101),
+        # FP, TP, TP, TP: precision 0, 1/2, 2/3, 3/4 -> envelope 3/4 everywhere up to recall 1.
+        ("FTTT", 101 * 0.75 / 101),
+        # TP, TP, TP: perfect.
+        ("TTT", 1.0),
+        # TP, FP, FP, TP, TP: precision 1, 1/2, 1/3, 1/2, 3/5; envelope 1, 3/5, 3/5, 3/5, 3/5.
+        ("TFFTT", (34 + 67 * 0.6) / 101),
+        # nothing right
+        ("FFF", 0.0),
+    ],
+)
+def test_ap50_by_hand_three_gt(ranks, expected_ap):
+    gt_iter = iter(GT3)
+    far_iter = iter(np.concatenate([FAR, FAR + 1000]))
+    boxes = [next(gt_iter) if r == "T" else next(far_iter) for r in ranks]
+    conf = np.linspace(0.9, 0.5, len(ranks))
+    # Shuffle the input order: ranking must come from the confidences, not the order.
+    perm = np.random.default_rng(3).permutation(len(ranks))
+    rep = _eval_one(np.array(boxes)[perm], conf[perm], np.zeros(len(ranks), int), GT3, [0, 0, 0])
+    a = rep.by_name("a")
+    assert a.ap50 == pytest.approx(expected_ap, abs=1e-12)
+    assert a.ap50_95 == pytest.approx(expected_ap, abs=1e-12)  # exact boxes: same at every IoU
+
+
+def test_ranking_spans_images():
+    # Image 1: GT0 found at conf 0.9, FP at 0.5. Image 2: GT found at 0.7. 2 GT overall.
+    # Ranked: TP(0.9), TP(0.7), FP(0.5) -> AP 1.0; ranking per image would not matter here,
+    # but a wrong global sort (by image) would give TP, FP, TP -> (51 + 50*2/3)/101.
+    ev = DetectionEvaluator(["a"])
+    ev.add([[0, 0, 10, 10], [50, 50, 60, 60]], [0.9, 0.5], [0, 0], [[0, 0, 10, 10]], [0])
+    ev.add([[0, 0, 10, 10]], [0.7], [0], [[0, 0, 10, 10]], [0])
+    assert ev.report(0.0).by_name("a").ap50 == pytest.approx(1.0)
+
+
+def test_perfect_and_all_wrong():
+    cls = np.array([0, 1, 0])
+    perfect = _eval_one(GT3, [0.9, 0.8, 0.7], cls, GT3, cls, names=("a", "b"))
+    assert perfect.map50 == 1.0 and perfect.map50_95 == 1.0
+    assert perfect.mean_precision == 1.0 and perfect.mean_recall == 1.0
+    wrong = _eval_one(FAR, [0.9, 0.8, 0.7], cls, GT3, cls, names=("a", "b"))
+    assert wrong.map50 == 0.0 and wrong.map50_95 == 0.0
+    assert wrong.mean_precision == 0.0 and wrong.mean_recall == 0.0
+
+
+@pytest.mark.parametrize(
+    "dx, n_thresholds_matched",
+    [
+        (0, 10),
+        (5, 9),  # IoU 95/105 = 0.905: matched up to 0.90
+        (10, 7),  # IoU 90/110 = 0.818: up to 0.80
+        (20, 4),  # IoU 80/120 = 0.667: up to 0.65
+        (30, 1),  # IoU 70/130 = 0.538: only 0.50
+        (40, 0),  # IoU 60/140 = 0.429
+    ],
+)
+def test_ap50_95_for_shifted_box(dx, n_thresholds_matched):
+    gt = [[0, 0, 100, 100]]
+    rep = _eval_one([[dx, 0, 100 + dx, 100]], [0.8], [0], gt, [0])
+    a = rep.by_name("a")
+    # One GT, one prediction: AP is 1 where it matches, 0 where it does not.
+    assert a.ap50_95 == pytest.approx(n_thresholds_matched / 10, abs=1e-12)
+    assert a.ap50 == (1.0 if n_thresholds_matched else 0.0)
+
+
+def test_iou_thresholds_are_coco():
+    assert IOU_THRESHOLDS_50_95 == (0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
+
+
+# ---------------------------------------------------------------------------- P/R and edge cases
+
+@pytest.mark.parametrize(
+    "conf_threshold, precision, recall, n_pred",
+    [
+        (0.5, 1 / 2, 1 / 3, 2),  # TP(0.9), FP(0.6)
+        (0.2, 2 / 3, 2 / 3, 3),  # + TP(0.3)
+        (0.95, None, 0.0, 0),  # nothing left: precision undefined
+    ],
+)
+def test_precision_recall_at_threshold(conf_threshold, precision, recall, n_pred):
+    pred = np.stack([GT3[0], FAR[0], GT3[1]])
+    rep = _eval_one(pred, [0.9, 0.6, 0.3], [0, 0, 0], GT3, [0, 0, 0], conf_threshold=conf_threshold)
+    a = rep.by_name("a")
+    assert a.n_pred == n_pred
+    assert a.recall == pytest.approx(recall)
+    assert a.precision == (None if precision is None else pytest.approx(precision))
+    # AP does not depend on the reporting threshold: TP, FP, TP over 3 GT.
+    assert a.ap50 == pytest.approx((34 + 33 * 2 / 3) / 101)
+
+
+def test_image_without_gt_adds_false_positives():
+    ev = DetectionEvaluator(["a"])
+    ev.add([[0, 0, 10, 10]], [0.5], [0], [[0, 0, 10, 10]], [0])
+    ev.add([[0, 0, 10, 10]], [0.9], [0], np.zeros((0, 4)), np.zeros(0))  # no GT here
+    rep = ev.report(0.0)
+    a = rep.by_name("a")
+    # Ranked FP(0.9), TP(0.5): precision 0, 1/2 -> envelope 1/2 at all levels.
+    assert a.ap50 == pytest.approx(0.5)
+    assert a.precision == pytest.approx(0.5) and a.recall == 1.0
+    assert rep.n_images == 2
+
+
+def test_class_without_predictions_has_ap_zero_and_counts_in_mean():
+    rep = _eval_one([[0, 0, 10, 10]], [0.9], [0], [[0, 0, 10, 10], [50, 50, 60, 60]], [0, 1],
+                    names=("a", "b", "c"))
+    assert rep.by_name("b").ap50 == 0.0 and rep.by_name("b").n_pred == 0
+    assert rep.by_name("c").ap50 is None  # no GT: excluded
+    assert rep.map50 == pytest.approx((1.0 + 0.0) / 2)
+    table = rep.format_table()
+    row_c = next(line for line in table.splitlines() if line.startswith("c "))
+    assert "n/a" in row_c
+
+
+def test_ignore_boxes_are_neither_tp_nor_fp():
+    gt = [[0, 0, 10, 10]]
+    ignore = [[50, 50, 60, 60]]
+    pred = [[50, 50, 60, 60], [0, 0, 10, 10], [100, 100, 110, 110]]
+    m = match_detections(pred, [0.9, 0.8, 0.7], [0, 0, 0], gt, [0], [0.5],
+                         ignore_xyxy=ignore, ignore_cls=[0])
+    assert m.tp[:, 0].tolist() == [False, True, False]
+    assert m.ignored[:, 0].tolist() == [True, False, False]
+    ev = DetectionEvaluator(["a"])
+    ev.add(pred, [0.9, 0.8, 0.7], [0, 0, 0], gt, [0], ignore_xyxy=ignore, ignore_cls=[0])
+    a = ev.report(0.75).by_name("a")
+    # Without the ignored one the ranking is TP, FP: AP 1; at 0.75 only the TP counts.
+    assert a.ap50 == pytest.approx(1.0)
+    assert a.precision == 1.0 and a.recall == 1.0 and a.n_gt == 1
+
+
+def test_ignore_box_absorbs_second_prediction_near_a_taken_gt():
+    # A barely visible object right behind a visible one: the second prediction overlaps the
+    # (already matched) GT and the ignore box (IoU 110/120) -> ignored, not a false positive.
+    m = match_detections([[0, 0, 10, 10], [0, 0, 10, 11]], [0.9, 0.8], [0, 0], [[0, 0, 10, 10]], [0],
+                         [0.5], ignore_xyxy=[[0, 0, 10, 12]], ignore_cls=[0])
+    assert m.tp[:, 0].tolist() == [True, False]
+    assert m.ignored[:, 0].tolist() == [False, True]
+
+
+def test_ignore_box_of_other_class_does_not_absorb():
+    m = match_detections([[50, 50, 60, 60]], [0.9], [0], np.zeros((0, 4)), [], [0.5],
+                         ignore_xyxy=[[50, 50, 60, 60]], ignore_cls=[1])
+    assert m.ignored.tolist() == [[False]] and m.tp.tolist() == [[False]]
+
+
+def test_report_to_dict_is_json_and_consistent():
+    rep = _eval_one(GT3[:2], [0.9, 0.8], [0, 0], GT3, [0, 0, 0], names=("a", "b"), conf_threshold=0.25)
+    d = json.loads(json.dumps(rep.to_dict()))
+    assert d["n_images"] == 1 and d["conf_threshold"] == 0.25
+    a, b = d["classes"]
+    assert a["name"] == "a" and a["n_gt"] == 3 and a["recall"] == pytest.approx(2 / 3)
+    assert b["ap50"] is None
+    assert d["mean"]["ap50"] == pytest.approx(a["ap50"])  # b has no GT: not in the mean
+    assert isinstance(rep, EvalReport)
+
+
+def test_evaluator_requires_iou_50():
+    with pytest.raises(ValueError, match="0.5"):
+        DetectionEvaluator(["a"], iou_thresholds=[0.75])
+
+
+@pytest.mark.parametrize(
+    "text, seeds",
+    [("5", (5,)), ("1,4,9", (1, 4, 9)), ("1000000-1000003", (1000000, 1000001, 1000002, 1000003)),
+     ("1-2,7", (1, 2, 7))],
+)
+def test_parse_seeds(text, seeds):
+    assert parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize("text", ["", "a", "5-3", "1-x"])
+def test_parse_seeds_rejects(text):
+    with pytest.raises(ConfigError):
+        parse_seeds(text)
+
+
+# ---------------------------------------------------------------------------- plot
+
+def test_plot_pr_writes_png(tmp_path):
+    pred = np.stack([GT3[0], FAR[0], GT3[1]])
+    rep = _eval_one(pred, [0.9, 0.6, 0.3], [0, 0, 0], GT3, [0, 0, 0], names=("a", "b"))
+    out = plot_pr(rep, tmp_path / "pr.png")
+    assert out.read_bytes()[:8] == PNG_MAGIC
+    assert len(rep.curves) == 1 and rep.curves[0].name == "a"
+    np.testing.assert_allclose(rep.curves[0].recall, [1 / 3, 1 / 3, 2 / 3])
+    np.testing.assert_allclose(rep.curves[0].precision, [1, 1 / 2, 2 / 3])
+
+
+# ---------------------------------------------------------------------------- data sets
+
+def _write_voc(folder: Path, items: dict[str, list[tuple[str, tuple[int, int, int, int]]]]) -> None:
+    import cv2
+
+    (folder / "images").mkdir(parents=True)
+    (folder / "annotations").mkdir()
+    for stem, objects in items.items():
+        img = np.full((60, 80, 3), 40, np.uint8)
+        cv2.imwrite(str(folder / "images" / f"{stem}.png"), img)
+        objs = "".join(
+            f"<object><name>{n}</name><bndbox><xmin>{b[0]}</xmin><ymin>{b[1]}</ymin>"
+            f"<xmax>{b[2]}</xmax><ymax>{b[3]}</ymax></bndbox></object>"
+            for n, b in objects
+        )
+        (folder / "annotations" / f"{stem}.xml").write_text(
+            f"<annotation><filename>{stem}.png</filename><size><width>80</width>"
+            f"<height>60</height><depth>3</depth></size>{objs}</annotation>")
+
+
+class _OracleDetector:
+    """A fake detector: returns the given (xyxy, conf, cls) outputs in order, one per call."""
+
+    def __init__(self, outputs, names):
+        self.names = tuple(names)
+        self._outputs = list(outputs)
+        self.calls = 0
+
+    def detect(self, image_bgr):
+        xyxy, conf, cls = self._outputs[self.calls]
+        self.calls += 1
+        return Detections(np.array(xyxy, np.float32).reshape(-1, 4), np.array(conf, np.float32),
+                          np.array(cls, np.int32), self.names)
+
+
+@pytest.fixture
+def voc_folder(tmp_path):
+    folder = tmp_path / "voc"
+    _write_voc(folder, {
+        "a0": [("tomato", (10, 10, 30, 30)), ("box", (40, 20, 70, 50))],
+        "a1": [],
+        "a2": [("tomato", (5, 5, 25, 35))],
+    })
+    return folder
+
+
+def test_iter_eval_data_voc(voc_folder):
+    names = ("tomato", "label", "box")
+    samples = list(iter_eval_data(str(voc_folder), names))
+    assert [Path(s.source).stem for s in samples] == ["a0", "a1", "a2"]
+    s0 = samples[0]
+    assert s0.image_bgr.shape == (60, 80, 3) and s0.image_bgr.dtype == np.uint8
+    np.testing.assert_array_equal(s0.gt_xyxy, [[10, 10, 30, 30], [40, 20, 70, 50]])
+    assert s0.gt_cls.tolist() == [0, 2]
+    assert samples[1].gt_xyxy.shape == (0, 4)
+    assert len(list(iter_eval_data(str(voc_folder), names, limit=2))) == 2
+
+
+def test_iter_eval_data_rejects_unknown_specs(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        list(iter_eval_data(str(tmp_path / "nope"), ("a",)))
+    with pytest.raises(ConfigError, match="scheme"):
+        list(iter_eval_data("http://x/y", ("a",)))
+    with pytest.raises(ConfigError, match="unknown query"):
+        list(iter_eval_data("sim://warehouse?seed=3", ("a",)))
+
+
+def test_run_eval_and_eval_main_on_voc(voc_folder, tmp_path):
+    names = ("tomato", "label", "box")
+    outputs = [
+        ([[10, 10, 30, 30], [40, 20, 70, 50], [0, 0, 5, 5]], [0.9, 0.8, 0.1], [0, 2, 0]),
+        ([[1, 1, 9, 9]], [0.05], [1]),
+        ([[5, 5, 25, 35]], [0.7], [0]),
+    ]
+    rep = run_eval(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25)
+    assert rep.n_images == 3
+    t = rep.by_name("tomato")
+    assert t.n_gt == 2 and t.n_pred == 2 and t.ap50 == 1.0  # FP at 0.1 ranks below both TPs
+    assert t.precision == 1.0 and t.recall == 1.0
+    assert rep.by_name("label").ap50 is None and rep.by_name("label").n_pred == 0
+    assert rep.by_name("box").ap50 == 1.0
+
+    out, err = io.StringIO(), io.StringIO()
+    png = tmp_path / "pr.png"
+    rc = eval_main(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25,
+                   out_png=png, as_json=True, stdout=out, stderr=err)
+    assert rc == 0 and err.getvalue() == ""
+    assert json.loads(out.getvalue())["mean"]["ap50"] == pytest.approx(1.0)
+    assert png.read_bytes()[:8] == PNG_MAGIC
+
+
+def _truth(name, cid, box, visible):
+    return TruthObject(class_name=name, class_id=cid, shape="plate", size_m=(0.1, 0.1, 0.0),
+                       centre_cam_m=(0.0, 0.0, 1.0), centre_robot_m=(1.0, 0.0, 0.0),
+                       box_xyxy=box, visible_fraction=visible)
+
+
+def test_truth_to_gt_splits_by_visibility_and_maps_names():
+    truths = (
+        _truth("box", 7, (0.0, 0.0, 10.0, 10.0), 0.9),
+        _truth("label", 7, (20.0, 20.0, 30.0, 30.0), 0.1),  # barely visible -> ignore
+        _truth("box", 7, None, 1.0),  # out of view
+        _truth("pallet", 3, (40.0, 40.0, 50.0, 50.0), 1.0),  # class the model does not know
+        _truth("label", 7, (60.0, 60.0, 70.0, 70.0), 0.3),  # exactly at the threshold -> GT
+    )
+    gt, gc, ig, ic = truth_to_gt(truths, ("tomato", "label", "box"))
+    np.testing.assert_array_equal(gt, [[0, 0, 10, 10], [60, 60, 70, 70]])
+    assert gc.tolist() == [2, 1]
+    np.testing.assert_array_equal(ig, [[20, 20, 30, 30]])
+    assert ic.tolist() == [1]
+
+
+def test_tomato_val_folder_loads():
+    folder = DATA / "tomato" / "val"
+    if not folder.is_dir():
+        pytest.skip(f"real data not found at {folder} (../shared/data is absent)")
+    samples = list(iter_eval_data(str(folder), ("tomato", "label", "box"), limit=3))
+    assert len(samples) == 3
+    for s in samples:
+        assert s.image_bgr.ndim == 3 and s.gt_xyxy.shape[0] == s.gt_cls.shape[0] > 0
+        assert set(s.gt_cls.tolist()) == {0}
+        h, w = s.image_bgr.shape[:2]
+        assert np.all(s.gt_xyxy[:, 2] <= w) and np.all(s.gt_xyxy[:, 3] <= h)
