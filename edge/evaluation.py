@@ -596,7 +596,7 @@ def run_eval(
     return report
 
 
-def eval_main(
+def eval_and_print(
     data_spec: str,
     detector: _Detector,
     names: Optional[Sequence[str]] = None,
@@ -610,13 +610,14 @@ def eval_main(
     stdout: Optional[TextIO] = None,
     stderr: Optional[TextIO] = None,
 ) -> int:
-    """CLI body of ``edge eval``: prints the table (or JSON), writes the plot; returns the exit
-    code. The metrics are printed even when the plot cannot be written (exit 1 then)."""
+    """Evaluate, print the table (or JSON), write the plot; returns the exit code. The metrics
+    are printed even when the plot cannot be written (exit 1 then)."""
     out = stdout if stdout is not None else sys.stdout
     err = stderr if stderr is not None else sys.stderr
     report = run_eval(data_spec, detector, names, conf_threshold=conf_threshold, limit=limit,
                       camera=camera, mount=mount)
     out.write((_json.dumps(report.to_dict(), indent=2) if as_json else report.format_table()) + "\n")
+    out.flush()
     if out_png is None:
         return 0
     try:
@@ -627,3 +628,33 @@ def eval_main(
     if not as_json:
         out.write(f"precision-recall plot: {out_png}\n")
     return 0
+
+
+def eval_main(args, *, detector: Optional[_Detector] = None, stdout: Optional[TextIO] = None,
+              stderr: Optional[TextIO] = None) -> int:
+    """``edge eval DATA [--model M] [--config C] [--json] [--plot P] [--limit N]``.
+
+    ``args`` is the argparse namespace (``data``, ``model``, ``config``, ``json``, ``plot``,
+    ``limit``). The configured ``detector.confidence`` is the operating point for precision and
+    recall; the detector itself runs at :data:`AP_DETECT_CONF` with per-class thresholds off so
+    AP sees the whole curve. The camera and mount of the config go to ``sim://`` scenes.
+    ``detector`` replaces the configured one (tests).
+    """
+    from edge.app import build_detector, camera_from_config, mount_from_config
+    from edge.config import default_config_path, load_config
+
+    config_path = getattr(args, "config", None)
+    config = load_config(Path(config_path) if config_path else default_config_path())
+    conf_threshold = float(config.detector.confidence)
+    if detector is None:
+        update: dict = {"class_confidence": {}}
+        if getattr(args, "model", None):
+            update["model"] = Path(args.model)
+        eval_config = config.model_copy(update={"detector": config.detector.model_copy(update=update)})
+        detector = build_detector(eval_config, confidence=AP_DETECT_CONF)
+    plot = getattr(args, "plot", None)
+    return eval_and_print(
+        str(args.data), detector, conf_threshold=conf_threshold, out_png=plot,
+        as_json=bool(getattr(args, "json", False)), limit=getattr(args, "limit", None),
+        camera=camera_from_config(config), mount=mount_from_config(config),
+        stdout=stdout, stderr=stderr)

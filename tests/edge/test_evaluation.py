@@ -7,6 +7,7 @@ steps are 1/3, 2/3, 1; level k/100 <= 1/3 for k <= 33 (34 levels), in (1/3, 2/3]
 
 from __future__ import annotations
 
+import argparse
 import io
 import json
 from pathlib import Path
@@ -21,6 +22,7 @@ from edge.evaluation import (
     EvalReport,
     average_precision_101,
     box_iou_xyxy,
+    eval_and_print,
     eval_main,
     iter_eval_data,
     match_detections,
@@ -405,11 +407,34 @@ def test_run_eval_and_eval_main_on_voc(voc_folder, tmp_path):
 
     out, err = io.StringIO(), io.StringIO()
     png = tmp_path / "pr.png"
-    rc = eval_main(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25,
-                   out_png=png, as_json=True, stdout=out, stderr=err)
+    rc = eval_and_print(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25,
+                        out_png=png, as_json=True, stdout=out, stderr=err)
     assert rc == 0 and err.getvalue() == ""
     assert json.loads(out.getvalue())["mean"]["ap50"] == pytest.approx(1.0)
     assert png.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_eval_main_reads_the_configured_threshold(voc_folder, tmp_path):
+    # The config's detector.confidence (0.75) is the operating point: the tomato TP at 0.7 in
+    # image a2 falls below it, so recall is 1/2 while AP50 (all confidences) stays 1.
+    names = ("tomato", "label", "box")
+    outputs = [
+        ([[10, 10, 30, 30], [40, 20, 70, 50]], [0.9, 0.8], [0, 2]),
+        (np.zeros((0, 4)), [], []),
+        ([[5, 5, 25, 35]], [0.7], [0]),
+    ]
+    config = tmp_path / "edge.yaml"
+    config.write_text("detector:\n  confidence: 0.75\n")
+    args = argparse.Namespace(data=str(voc_folder), model=None, config=str(config), json=False,
+                              plot=str(tmp_path / "pr.png"), limit=None)
+    out = io.StringIO()
+    rc = eval_main(args, detector=_OracleDetector(outputs, names), stdout=out, stderr=io.StringIO())
+    assert rc == 0
+    text = out.getvalue()
+    assert "confidence >= 0.75" in text and "pr.png" in text
+    tomato_row = next(line for line in text.splitlines() if line.startswith("tomato"))
+    assert tomato_row.split()[1:] == ["2", "1", "1.000", "1.000", "1.000", "0.500"]
+    assert (tmp_path / "pr.png").read_bytes()[:8] == PNG_MAGIC
 
 
 def _truth(name, cid, box, visible):
