@@ -1,0 +1,105 @@
+# edgerange: the embedded default configuration.
+#
+# `edge run` uses this file when no --config is given. It runs the whole loop with no hardware:
+# a simulated warehouse camera, the bundled detector model, mono ranging, and the link on an
+# in-memory loopback port. Copy it, change source.url, camera.intrinsics and link.url, and you
+# have a config for a real robot (see config/examples/ and docs/config.md for every key).
+# Check a config with `edge check-config FILE`. Relative paths are relative to this file's folder.
+# Units are SI: metres, seconds, degrees for angles.
+
+source:
+  # Where frames come from: sim://warehouse or sim://greenhouse (simulated scenes with ground
+  # truth), /dev/video0 or a camera index (0), a video file, an image folder, rtsp://..., oak://,
+  # or a GStreamer pipeline ending in appsink.
+  url: sim://warehouse
+  # Requested capture size and rate; null keeps the device's (or the scene's) own.
+  width: null
+  height: null
+  fps: null
+  # Requested pixel format as four characters (MJPG, YUYV); null keeps the device's.
+  fourcc: null
+  # The right camera of a stereo pair made of two devices (needs camera.stereo); null for mono.
+  right_url: null
+
+camera:
+  # Calibration YAML (image_size_wh, camera_matrix, dist_coeffs) from `edge calibrate intrinsics`.
+  # sim_camera.yaml describes the simulator's camera. May be null only for sim:// and oak://
+  # sources, which bring their own calibration.
+  intrinsics: sim_camera.yaml
+  # Where the camera sits on the robot, in the robot frame (REP-103: x forward, y left, z up,
+  # origin on the floor below the robot's reference point).
+  mount:
+    x_m: 0.0         # forward of the robot origin
+    y_m: 0.0         # left of the robot origin
+    z_m: 0.6         # height of the lens above the floor (ground_plane ranging needs it > 0)
+    roll_deg: 0.0    # > 0 turns the image clockwise, seen from behind the camera
+    pitch_deg: 10.0  # > 0 tilts the camera down
+    yaw_deg: 0.0     # > 0 turns the camera to the left
+  # A stereo pair (null: mono). See docs/config.md for its keys.
+  stereo: null
+
+detector:
+  # YOLO ONNX model file; null uses the bundled model (detectors/models/).
+  model: null
+  # Minimum detection confidence, 0..1.
+  confidence: 0.25
+  # IoU above which overlapping boxes of one class are merged by NMS, 0..1.
+  iou: 0.45
+  # Per-class confidence overrides, e.g. {label: 0.4}.
+  class_confidence: {}
+  # At most this many detections per frame (1..1000).
+  max_detections: 100
+  # Network input size [h, w] (or one number for square); null reads it from the model.
+  imgsz: null
+  # Class names in model order; null reads them from the model.
+  names: null
+  # onnxruntime intra-op threads; null lets onnxruntime choose.
+  threads: null
+
+# How each class is ranged: class name -> method and the object's real size.
+# Methods: known_size, ground_plane, row_curve, stereo, depth_map, pnp; a list of several is
+# fused by inverse variance. Shapes: plate (default, a flat rectangle facing the camera),
+# sphere (width_m is the diameter), cuboid (width_m x height_m front face, depth_m deep).
+ranging:
+  tomato:              # only in sim://greenhouse
+    method: known_size
+    shape: sphere
+    width_m: 0.065     # a typical round tomato, 6.5 cm across
+  label:               # a shelf label, 10 x 5 cm, on the shelf edge (not on the floor)
+    method: known_size
+    shape: plate
+    width_m: 0.10
+    height_m: 0.05
+  box:                 # boxes vary in size, but they stand on the floor
+    method: ground_plane
+
+link:
+  # Serial port or pyserial URL: /dev/ttyACM0, loop:// (in-memory, for trying things out),
+  # socket://host:port, spy:///dev/ttyACM0 (logs the traffic).
+  url: loop://
+  # Serial speed; ignored by loop:// and socket://.
+  baudrate: 115200
+  # binary (COBS + CRC-16, docs/protocol.md) or text (one line per frame, for humans and sketches).
+  protocol: binary
+  # HEARTBEAT packets per second, (0, 100].
+  heartbeat_hz: 2.0
+  # At most this many targets per TARGETS packet, nearest first (0..255).
+  max_targets: 8
+  # Packets queued for a slow link before the oldest TARGETS packet is dropped.
+  queue_packets: 8
+  # A queued TARGETS packet older than this is dropped instead of sent.
+  max_age_s: 0.5
+
+pipeline:
+  # Cap on the processing rate in frames per second; null: as fast as frames arrive.
+  max_fps: null
+
+service:
+  # Send systemd watchdog pings while the loop makes progress (under Type=notify units).
+  watchdog: true
+  # Seconds between status summaries (systemd STATUS= and an INFO log line).
+  status_interval_s: 10.0
+
+log:
+  # DEBUG, INFO, WARNING or ERROR.
+  level: INFO
