@@ -244,7 +244,7 @@ _REGION_NAMES = (
 class Coverage:
     """How much of the image the corners of all views cover. ``hits`` is a (rows, cols) grid
     of corner counts; ``fraction`` the share of cells hit; ``missing`` the 3x3 regions (names)
-    with no corner at all."""
+    in which under a third of the cells hold a corner."""
 
     hits: np.ndarray
     fraction: float
@@ -266,15 +266,19 @@ def corner_coverage(
     w, h = image_size_wh
     gc, gr = grid_cols_rows
     hits = np.zeros((gr, gc), np.int64)
-    region = np.zeros((3, 3), np.int64)
     for c in corner_sets:
         c = np.asarray(c, dtype=np.float64).reshape(-1, 2)
         ix = np.clip((c[:, 0] + 0.5) / w * gc, 0, gc - 1).astype(int)
         iy = np.clip((c[:, 1] + 0.5) / h * gr, 0, gr - 1).astype(int)
         np.add.at(hits, (iy, ix), 1)
-        rx = np.clip((c[:, 0] + 0.5) / w * 3, 0, 2).astype(int)
-        ry = np.clip((c[:, 1] + 0.5) / h * 3, 0, 2).astype(int)
-        np.add.at(region, (ry, rx), 1)
-    missing = tuple(_REGION_NAMES[r][q] for r in range(3) for q in range(3) if region[r, q] == 0)
+    # A 3x3 region is poorly covered when under a third of its grid cells hold a corner.
+    cell_r = np.minimum((np.arange(gr) + 0.5) * 3 // gr, 2).astype(int)
+    cell_c = np.minimum((np.arange(gc) + 0.5) * 3 // gc, 2).astype(int)
+    hit_share = np.zeros((3, 3))
+    for r in range(3):
+        for q in range(3):
+            block = hits[np.ix_(cell_r == r, cell_c == q)]
+            hit_share[r, q] = np.count_nonzero(block) / max(block.size, 1)
+    missing = tuple(_REGION_NAMES[r][q] for r in range(3) for q in range(3) if hit_share[r, q] < 1.0 / 3.0)
     hits.flags.writeable = False
     return Coverage(hits, float(np.count_nonzero(hits)) / hits.size, missing)
