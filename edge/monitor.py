@@ -1,0 +1,125 @@
+"""`edge monitor URL`: read a serial URL and print one human-readable line per decoded packet.
+
+A debugging aid for the wire: it opens the URL with :class:`drivers.serial_link.SerialLink`
+(so it reconnects like the loop does), splits the stream with the binary
+:class:`~edge.protocol.binary.Packetizer` or the text :class:`~edge.protocol.text.LineSplitter`,
+and counts what does not decode.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Callable, Optional, Sequence, TextIO, Union
+
+from edge.errors import ConfigError
+from edge.protocol.binary import Packetizer
+from edge.protocol.packets import HeartbeatPacket, TargetsPacket, WireTarget
+from edge.protocol.text import LineSplitter
+
+__all__ = ["format_packet", "format_target", "monitor"]
+
+PROTOCOLS = ("binary", "text")
+
+
+def _fmt_m(mm: int) -> str:
+    return f"{mm / 1000.0:.2f}"
+
+
+def format_target(t: WireTarget, class_names: Sequence[str] = ()) -> str:
+    """``#7 box conf=0.91 xyz=(1200,-300,150)mm range=1.24m±0.03 ground_plane``."""
+    name = class_names[t.class_id] if 0 <= t.class_id < len(class_names) else f"class{t.class_id}"
+    parts = [f"#{t.track_id}", name, f"conf={t.confidence:.2f}"]
+    if t.has_position:
+        parts.append(f"xyz=({t.x_mm},{t.y_mm},{t.z_mm})mm")
+        rng = f"range={_fmt_m(t.range_mm)}m"
+        if t.sigma_mm is not None:
+            rng += f"±{_fmt_m(t.sigma_mm)}"
+        parts.append(rng)
+    else:
+        parts.append("xyz=? range=?")
+    parts.append(t.method)
+    if t.clamped:
+        parts.append("CLAMPED")
+    if t.predicted:
+        parts.append("predicted")
+    return " ".join(parts)
+
+
+def format_packet(packet: Union[TargetsPacket, HeartbeatPacket], class_names: Sequence[str] = ()) -> str:
+    """One line for one packet (no newline)."""
+    if isinstance(packet, TargetsPacket):
+        head = f"TARGETS seq={packet.seq} t={packet.t_ms}ms n={len(packet.targets)}"
+        return " | ".join([head] + [format_target(t, class_names) for t in packet.targets])
+    status = ",".join(packet.status_names) or "none"
+    extra = packet.status & ~0x000F
+    if extra:
+        status += f"+{extra:#06x}"
+    latency = "?" if packet.latency_ms == 0xFFFF else f"{packet.latency_ms}ms"
+    return (f"HEARTBEAT seq={packet.seq} t={packet.t_ms}ms status={status} fps={packet.fps:.1f} "
+            f"latency={latency} dropped={packet.dropped_frames}")
+
+
+def _summary(splitter: Union[Packetizer, LineSplitter]) -> str:
+    if isinstance(splitter, Packetizer):
+        detail = (f"cobs={splitter.cobs_errors} crc={splitter.crc_errors} "
+                  f"format={splitter.format_errors} overflow={splitter.overflows}")
+    else:
+        detail = (f"checksum={splitter.checksum_errors} format={splitter.format_errors} "
+                  f"overflow={splitter.overflows}")
+    return (f"# {splitter.packets} packets, {splitter.errors} bad ({detail}), "
+            f"{splitter.bytes_discarded} bytes discarded")
+
+
+def monitor(
+    url: str,
+    out: TextIO = sys.stdout,
+    *,
+    protocol: str = "binary",
+    baudrate: int = 115200,
+    max_packets: Optional[int] = None,
+    timeout_s: Optional[float] = None,
+    class_names: Sequence[str] = (),
+    link_factory: Optional[Callable[..., object]] = None,
+) -> int:
+    """Print every packet read from ``url`` until ``max_packets`` were printed, ``timeout_s``
+    passed, or Ctrl-C; then a ``# ...`` summary line with the error counts.
+
+    Returns 0 when every frame decoded and (with a limit) at least one packet arrived, 1 when bad
+    frames were seen or nothing arrived. Raises :class:`~edge.errors.LinkError` for a bad URL.
+    ``link_factory(url, baudrate=)`` replaces :class:`~drivers.serial_link.SerialLink` (tests).
+    """
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"monitor: protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    if max_packets is not None and max_packets < 1:
+        raise ConfigError(f"monitor: max_packets must be at least 1, got {max_packets}")
+    if link_factory is None:
+        from drivers.serial_link import SerialLink
+
+        link_factory = SerialLink
+    splitter: Union[Packetizer, LineSplitter] = Packetizer() if protocol == "binary" else LineSplitter()
+    deadline = None if timeout_s is None else time.monotonic() + float(timeout_s)
+    printed = 0
+    link = link_factory(url, baudrate=baudrate)
+    try:
+        while max_packets is None or printed < max_packets:
+            wait_s = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
+            if wait_s <= 0:
+                break
+            for packet in splitter.feed(link.read(4096, wait_s)):
+                out.write(format_packet(packet, class_names) + "\n")
+                printed += 1
+                if max_packets is not None and printed >= max_packets:
+                    break
+            out.flush()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        link.close()
+    out.write(_summary(splitter) + "\n")
+    out.flush()
+    if splitter.errors:
+        return 1
+    if printed == 0 and (deadline is not None or max_packets is not None):
+        return 1
+    return 0
