@@ -1,0 +1,319 @@
+"""A YOLO ONNX detector on onnxruntime: the thin I/O shell around :mod:`detectors.yolo_ops`.
+
+Works with any Ultralytics YOLO ONNX export (v5u/v8/v11 ``[1, 4+nc, N]``, v10/YOLO26
+end-to-end ``[1, K, 6]``), YOLOv5 exports ``[1, N, 5+nc]`` and edgerange's own bundled model.
+Class names, input size and stride are read from the model's metadata and can be overridden.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Optional, Sequence, Union
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from detectors.yolo_ops import (
+    Layout,
+    Letterbox,
+    ModelMeta,
+    check_names,
+    class_thresholds,
+    detect_layout,
+    letterbox,
+    make_blob,
+    parse_metadata,
+    postprocess,
+)
+from edge.errors import ModelError
+from edge.types import Detections
+
+__all__ = [
+    "BUNDLED_MODEL",
+    "DetectTiming",
+    "YoloDetector",
+    "bundled_model_path",
+    "check_names",
+]
+
+log = logging.getLogger(__name__)
+
+#: The bundled default model, relative to the ``detectors`` package.
+BUNDLED_MODEL = "models/edgerange-n.onnx"
+
+_HOW_TO_GET_A_MODEL = (
+    "train the bundled one with `python -m detectors.training.train`, "
+    "or set detector.model to any Ultralytics YOLO ONNX export"
+)
+
+_FLOAT_TYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
+
+
+def packaged_file(package: str, relative: str) -> Path:
+    """Path of a data file shipped inside ``package`` (found with importlib.resources, so an
+    installed wheel works too); raises :class:`ModelError` when it is not there."""
+    ref = importlib.resources.files(package).joinpath(*relative.split("/"))
+    if not ref.is_file():
+        raise ModelError(
+            f"the bundled model {package}/{relative} is missing; {_HOW_TO_GET_A_MODEL}"
+        )
+    return Path(str(ref))
+
+
+def bundled_model_path() -> Path:
+    """Path of ``detectors/models/edgerange-n.onnx``; :class:`ModelError` when it is missing."""
+    return packaged_file("detectors", BUNDLED_MODEL)
+
+
+@dataclass(frozen=True)
+class DetectTiming:
+    """Where the last :meth:`YoloDetector.detect` call spent its time (monotonic ns)."""
+
+    preprocess_ns: int
+    run_ns: int
+    postprocess_ns: int
+
+    @property
+    def total_ns(self) -> int:
+        return self.preprocess_ns + self.run_ns + self.postprocess_ns
+
+
+def _dim(value) -> Optional[int]:
+    """An ONNX dim as an int, or None when it is symbolic/unknown."""
+    return int(value) if isinstance(value, (int, np.integer)) and value > 0 else None
+
+
+def _as_hw(imgsz: Union[int, Sequence[int]], where: str) -> tuple[int, int]:
+    if isinstance(imgsz, (int, np.integer)) and not isinstance(imgsz, bool):
+        hw = (int(imgsz), int(imgsz))
+    elif isinstance(imgsz, (list, tuple)) and len(imgsz) == 2:
+        hw = (int(imgsz[0]), int(imgsz[1]))
+    else:
+        raise ModelError(f"{where}: imgsz must be a size or [h, w], got {imgsz!r}")
+    if hw[0] <= 0 or hw[1] <= 0:
+        raise ModelError(f"{where}: imgsz must be positive, got {imgsz!r}")
+    return hw
+
+
+class YoloDetector:
+    """Run a YOLO ONNX model on BGR images and return :class:`edge.types.Detections` in the
+    original image's pixels.
+
+    ``confidence`` is the score threshold of every class, ``class_confidence`` overrides it per
+    class name; ``iou`` is the NMS overlap threshold; ``imgsz`` (a size or (h, w)) and ``names``
+    override the model's metadata (``imgsz`` is needed for a dynamic input without metadata);
+    ``layout`` ("v5", "v8", "end2end") settles a layout the output shape cannot; ``threads``
+    sets onnxruntime's intra-op threads (None: its default); ``providers`` its execution
+    providers (default CPU).
+    """
+
+    def __init__(
+        self,
+        model_path: Union[str, Path],
+        *,
+        confidence: float = 0.25,
+        iou: float = 0.45,
+        class_confidence: Optional[Mapping[str, float]] = None,
+        max_detections: int = 100,
+        imgsz: Union[int, Sequence[int], None] = None,
+        names: Optional[Sequence[str]] = None,
+        threads: Optional[int] = None,
+        providers: Optional[Sequence] = None,
+        layout: Union[Layout, str, None] = None,
+    ) -> None:
+        path = Path(model_path)
+        self._path = path
+        if not path.is_file():
+            raise ModelError(f"model file {path} does not exist; {_HOW_TO_GET_A_MODEL}")
+        if not 0.0 <= float(iou) <= 1.0:
+            raise ValueError(f"iou: {iou!r} is not between 0 and 1")
+        if int(max_detections) < 1:
+            raise ValueError(f"max_detections must be at least 1, got {max_detections!r}")
+        self._iou = float(iou)
+        self._max_detections = int(max_detections)
+
+        self._session = self._open_session(path, threads, providers)
+        try:
+            self._meta = parse_metadata(self._session.get_modelmeta().custom_metadata_map)
+        except ModelError as exc:
+            raise ModelError(f"{path}: {exc}") from exc
+        if self._meta.task not in (None, "detect"):
+            raise ModelError(f"{path}: task {self._meta.task!r} is not supported (only 'detect')")
+
+        self._names = tuple(str(n) for n in names) if names is not None else self._meta.names
+        if not self._names:
+            raise ModelError(
+                f"{path}: the model has no 'names' metadata; pass the class names (detector.names)"
+            )
+        self._stride = self._meta.stride or 32
+        self._setup_input(path, imgsz)
+        self._setup_output(path, layout)
+        try:
+            self._thresholds = class_thresholds(self._names, confidence, class_confidence)
+        except ModelError as exc:
+            raise ModelError(f"{path}: {exc}") from exc
+        self._last_timing = DetectTiming(0, 0, 0)
+        self._last_letterbox: Optional[Letterbox] = None
+        log.info(
+            "loaded %s: input %dx%d, layout %s, %d classes, providers %s",
+            path, self._input_hw[1], self._input_hw[0], self._layout.value, len(self._names),
+            self._session.get_providers(),
+        )
+
+    # -- start-up ---------------------------------------------------------------------------
+
+    @staticmethod
+    def _open_session(path: Path, threads: Optional[int], providers) -> ort.InferenceSession:
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads is not None:
+            if int(threads) < 1:
+                raise ValueError(f"threads must be at least 1, got {threads!r}")
+            opts.intra_op_num_threads = int(threads)
+            opts.inter_op_num_threads = 1
+        try:
+            return ort.InferenceSession(
+                str(path), sess_options=opts, providers=list(providers or ["CPUExecutionProvider"])
+            )
+        except Exception as exc:  # onnxruntime raises several unrelated types here
+            raise ModelError(f"{path}: onnxruntime cannot load the model: {exc}") from exc
+
+    def _setup_input(self, path: Path, imgsz) -> None:
+        inputs = self._session.get_inputs()
+        if len(inputs) != 1:
+            raise ModelError(f"{path}: expected one input image, the model has {len(inputs)} inputs")
+        inp = inputs[0]
+        shape = list(inp.shape)
+        dims = [_dim(d) for d in shape]
+        if len(dims) != 4 or dims[0] not in (1, None) or dims[1] not in (3, None):
+            raise ModelError(f"{path}: input {inp.name!r} has shape {shape}, expected [1, 3, H, W]")
+        if inp.type not in _FLOAT_TYPES:
+            raise ModelError(f"{path}: input {inp.name!r} is {inp.type}, expected a float tensor")
+        wanted = _as_hw(imgsz, str(path)) if imgsz is not None else None
+        if dims[2] is not None and dims[3] is not None:
+            hw = (dims[2], dims[3])
+            if wanted is not None and wanted != hw:
+                raise ModelError(
+                    f"{path}: the model's input is fixed at {hw[0]}x{hw[1]} (h x w); "
+                    f"imgsz {wanted[0]}x{wanted[1]} cannot be used"
+                )
+            if self._meta.imgsz is not None and self._meta.imgsz != hw:
+                log.warning("%s: metadata imgsz %s differs from the input %s; using the input",
+                            path, self._meta.imgsz, hw)
+        else:
+            hw = wanted or self._meta.imgsz
+            if hw is None:
+                raise ModelError(
+                    f"{path}: the input size is dynamic and the model has no 'imgsz' metadata; "
+                    "set detector.imgsz"
+                )
+            for size, fixed in zip(hw, dims[2:]):
+                if fixed is not None and fixed != size:
+                    raise ModelError(f"{path}: imgsz {hw} does not fit the input shape {shape}")
+                if fixed is None and size % self._stride:
+                    raise ModelError(
+                        f"{path}: imgsz {hw} is not a multiple of the model's stride {self._stride}"
+                    )
+        self._input_name = inp.name
+        self._input_dtype = _FLOAT_TYPES[inp.type]
+        self._input_hw = hw
+
+    def _setup_output(self, path: Path, layout) -> None:
+        out = self._session.get_outputs()[0]
+        self._output_name = out.name
+        shape = [_dim(d) for d in out.shape]
+        if len(shape) == 3 and (shape[1] is None or shape[2] is None):
+            # Dynamic output dims: learn the real shape from one run on a blank input.
+            shape = list(self._run(self._blank_blob()).shape)
+        try:
+            self._layout = detect_layout(
+                shape, len(self._names), hint=layout, end2end=self._meta.end2end,
+                input_hw=self._input_hw,
+            )
+        except ModelError as exc:
+            raise ModelError(f"{path}: output {out.name!r}: {exc}") from exc
+
+    def _blank_blob(self) -> np.ndarray:
+        h, w = self._input_hw
+        return np.zeros((1, 3, h, w), self._input_dtype)
+
+    def _run(self, blob: np.ndarray) -> np.ndarray:
+        return self._session.run([self._output_name], {self._input_name: blob})[0]
+
+    # -- the hot path -----------------------------------------------------------------------
+
+    def detect(self, image_bgr: np.ndarray) -> Detections:
+        """Detect objects in one BGR uint8 image (H, W, 3); a grey (H, W) image is accepted."""
+        t0 = time.perf_counter_ns()
+        if isinstance(image_bgr, np.ndarray) and image_bgr.ndim == 2:
+            image_bgr = cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
+        padded, box = letterbox(image_bgr, self._input_hw, self._stride)
+        blob = make_blob(padded)
+        if self._input_dtype is not np.float32:
+            blob = blob.astype(self._input_dtype)
+        t1 = time.perf_counter_ns()
+        raw = self._run(blob)
+        t2 = time.perf_counter_ns()
+        found = postprocess(raw, self._layout, self._thresholds, self._iou, self._max_detections, box)
+        dets = Detections(found.xyxy, found.score, found.class_id, self._names)
+        t3 = time.perf_counter_ns()
+        self._last_timing = DetectTiming(t1 - t0, t2 - t1, t3 - t2)
+        self._last_letterbox = box
+        return dets
+
+    __call__ = detect
+
+    # -- what it is -------------------------------------------------------------------------
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Class names, indexed by class id."""
+        return self._names
+
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        """The model's input size (h, w) in pixels."""
+        return self._input_hw
+
+    @property
+    def layout(self) -> Layout:
+        return self._layout
+
+    @property
+    def meta(self) -> ModelMeta:
+        """The model's metadata as read (before overrides)."""
+        return self._meta
+
+    @property
+    def model_path(self) -> Path:
+        return self._path
+
+    @property
+    def stride(self) -> int:
+        return self._stride
+
+    @property
+    def thresholds(self) -> np.ndarray:
+        """Per-class score thresholds (copy), indexed by class id."""
+        return self._thresholds.copy()
+
+    @property
+    def last_timing(self) -> DetectTiming:
+        """Timing of the last :meth:`detect` call (zeros before the first)."""
+        return self._last_timing
+
+    @property
+    def last_letterbox(self) -> Optional[Letterbox]:
+        """The letterbox of the last :meth:`detect` call."""
+        return self._last_letterbox
+
+    def __repr__(self) -> str:
+        return (
+            f"YoloDetector({str(self._path)!r}, input_hw={self._input_hw}, "
+            f"layout={self._layout.value!r}, names={self._names})"
+        )
