@@ -36,6 +36,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
+from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
 from edge.types import Detections
 
@@ -51,7 +52,13 @@ RECALL_LEVELS_101.flags.writeable = False
 AP_DETECT_CONF: float = 0.001
 # Simulated objects less visible than this are not ground truth; detections on them are ignored.
 SIM_MIN_VISIBLE_FRACTION: float = 0.3
+# ... and so are objects whose box is smaller than this (the synthetic training labels' rule).
+SIM_MIN_AREA_PX: float = 30.0
+SIM_MIN_SIDE_PX: float = 3.0
 DEFAULT_SIM_SEEDS: tuple[int, ...] = tuple(range(1_000_000, 1_000_200))
+# Camera for sim:// sets when none is given: 640x480, 70 degrees horizontal, no distortion.
+DEFAULT_SIM_SIZE_WH: tuple[int, int] = (640, 480)
+DEFAULT_SIM_HFOV_DEG: float = 70.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -469,46 +476,58 @@ def _class_index(names: Sequence[str]) -> dict[str, int]:
     return {str(n): i for i, n in enumerate(names)}
 
 
-def truth_to_gt(truths, names: Sequence[str], min_visible_fraction: float = SIM_MIN_VISIBLE_FRACTION):
-    """Split simulator truths into ground truth (visible enough) and ignore boxes.
+def truth_to_gt(
+    truths,
+    names: Sequence[str],
+    min_visible_fraction: float = SIM_MIN_VISIBLE_FRACTION,
+    min_area_px: float = SIM_MIN_AREA_PX,
+    min_side_px: float = SIM_MIN_SIDE_PX,
+):
+    """Split simulator truths into ground truth and ignore boxes.
 
-    Objects out of view (``box_xyxy`` None) are dropped; classes are looked up by name in
-    ``names`` and objects of other classes are dropped. Returns
-    ``(gt_xyxy, gt_cls, ignore_xyxy, ignore_cls)``.
+    An object in view is ground truth when ``visible_fraction >= min_visible_fraction`` and its
+    box has at least ``min_area_px`` and both sides at least ``min_side_px`` (the labelling rule
+    of the synthetic training data); otherwise it is an ignore box, so detecting it is neither a
+    hit nor a false positive. Objects out of view (``box_xyxy`` None) and of classes not in
+    ``names`` (looked up by name) are dropped. Returns ``(gt_xyxy, gt_cls, ignore_xyxy,
+    ignore_cls)``.
     """
     index = _class_index(names)
     gt, gc, ig, ic = [], [], [], []
     for t in truths:
         if t.box_xyxy is None or t.class_name not in index:
             continue
-        cid = index[t.class_name]
-        if t.visible_fraction >= min_visible_fraction:
-            gt.append(t.box_xyxy)
-            gc.append(cid)
-        else:
-            ig.append(t.box_xyxy)
-            ic.append(cid)
+        x1, y1, x2, y2 = t.box_xyxy
+        w, h = x2 - x1, y2 - y1
+        labelled = (t.visible_fraction >= min_visible_fraction and w * h >= min_area_px
+                    and min(w, h) >= min_side_px)
+        (gt if labelled else ig).append(t.box_xyxy)
+        (gc if labelled else ic).append(index[t.class_name])
     return (np.asarray(gt, np.float32).reshape(-1, 4), np.asarray(gc, np.int64),
             np.asarray(ig, np.float32).reshape(-1, 4), np.asarray(ic, np.int64))
 
 
 def _iter_sim(spec: str, names, camera, mount, limit) -> Iterator[EvalSample]:
+    from drivers import sim  # local: the simulator is only needed for sim:// sets
+
     parts = urlsplit(spec)
-    kind = parts.netloc or parts.path.strip("/")
-    if not kind:
-        raise ConfigError(f"{spec}: expected sim://KIND?seeds=A-B (KIND e.g. warehouse, greenhouse)")
+    kind = (parts.netloc or parts.path.strip("/")).lower()
+    if kind not in sim.SCENE_KINDS:
+        raise ConfigError(f"{spec}: unknown scene {kind!r}; expected sim://KIND?seeds=A-B with KIND "
+                          f"one of {list(sim.SCENE_KINDS)}")
     query = parse_qs(parts.query, keep_blank_values=True)
     unknown = sorted(set(query) - {"seeds"})
     if unknown:
         raise ConfigError(f"{spec}: unknown query parameter(s) {unknown}; only 'seeds' is understood")
     seeds = parse_seeds(",".join(query["seeds"]), f"{spec}: seeds") if "seeds" in query else DEFAULT_SIM_SEEDS
-    from drivers import sim  # local: the simulator is only needed for sim:// sets
-
+    if camera is None:
+        camera = CameraModel.from_fov(*DEFAULT_SIM_SIZE_WH, DEFAULT_SIM_HFOV_DEG)
+    if mount is None:
+        mount = sim.default_mount(kind)
     for k, seed in enumerate(seeds):
         if limit is not None and k >= limit:
             return
-        scene = sim.make_scene(kind, seed, camera, mount)
-        image, truths = scene.render()
+        image, truths = sim.make_scene(kind, seed, camera, mount).render()
         gt, gc, ig, ic = truth_to_gt(truths, names)
         yield EvalSample(image, gt, gc, ig, ic, f"sim://{kind}?seeds={seed}")
 
@@ -535,9 +554,10 @@ def iter_eval_data(spec: str, names: Sequence[str], *, camera=None, mount=None,
     """Yield :class:`EvalSample` s from a VOC folder (``images/`` + ``annotations/*.xml``), a
     YOLO folder (``images/`` + ``labels/*.txt``) or a ``sim://KIND?seeds=A-B`` scene set.
 
-    ``names`` maps class names to ids (index). For ``sim://``, objects with ``visible_fraction``
-    below 0.3 become ignore boxes; ``camera`` and ``mount`` go to the simulator (``None`` = its
-    defaults); seeds default to 1000000-1000199. ``limit`` caps the number of images.
+    ``names`` maps class names to ids (index). For ``sim://``, see :func:`truth_to_gt` for what
+    counts as ground truth and what is ignored; ``camera`` (``None``: 640x480, 70 degrees, no
+    distortion) and ``mount`` (``None``: the scene kind's default) go to the simulator; seeds
+    default to 1000000-1000199 (training must not use them). ``limit`` caps the number of images.
     """
     if limit is not None and limit < 0:
         raise ConfigError(f"limit: {limit} is negative")

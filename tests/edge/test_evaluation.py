@@ -387,7 +387,7 @@ def test_iter_eval_data_rejects_unknown_specs(tmp_path):
     with pytest.raises(ConfigError, match="scheme"):
         list(iter_eval_data("http://x/y", ("a",)))
     with pytest.raises(ConfigError, match="unknown query"):
-        list(iter_eval_data("sim://warehouse?seed=3", ("a",)))
+        list(iter_eval_data("sim://greenhouse?seed=3", ("a",)))
 
 
 def test_run_eval_and_eval_main_on_voc(voc_folder, tmp_path):
@@ -443,19 +443,69 @@ def _truth(name, cid, box, visible):
                        box_xyxy=box, visible_fraction=visible)
 
 
-def test_truth_to_gt_splits_by_visibility_and_maps_names():
+def test_truth_to_gt_splits_by_visibility_size_and_maps_names():
     truths = (
         _truth("box", 7, (0.0, 0.0, 10.0, 10.0), 0.9),
         _truth("label", 7, (20.0, 20.0, 30.0, 30.0), 0.1),  # barely visible -> ignore
         _truth("box", 7, None, 1.0),  # out of view
         _truth("pallet", 3, (40.0, 40.0, 50.0, 50.0), 1.0),  # class the model does not know
         _truth("label", 7, (60.0, 60.0, 70.0, 70.0), 0.3),  # exactly at the threshold -> GT
+        _truth("tomato", 7, (80.0, 80.0, 85.0, 85.0), 1.0),  # 25 px^2 < 30 -> ignore
+        _truth("tomato", 7, (90.0, 90.0, 92.0, 130.0), 1.0),  # 2 px wide < 3 -> ignore
+        _truth("tomato", 7, (0.0, 100.0, 6.0, 105.0), 1.0),  # 30 px^2, sides 6 and 5 -> GT
     )
     gt, gc, ig, ic = truth_to_gt(truths, ("tomato", "label", "box"))
-    np.testing.assert_array_equal(gt, [[0, 0, 10, 10], [60, 60, 70, 70]])
-    assert gc.tolist() == [2, 1]
-    np.testing.assert_array_equal(ig, [[20, 20, 30, 30]])
-    assert ic.tolist() == [1]
+    np.testing.assert_array_equal(gt, [[0, 0, 10, 10], [60, 60, 70, 70], [0, 100, 6, 105]])
+    assert gc.tolist() == [2, 1, 0]
+    np.testing.assert_array_equal(ig, [[20, 20, 30, 30], [80, 80, 85, 85], [90, 90, 92, 130]])
+    assert ic.tolist() == [1, 0, 0]
+
+
+SIM_SPEC = "sim://greenhouse?seeds=1000000-1000001"
+
+
+@pytest.fixture(scope="module")
+def sim_samples():
+    from edge.camera_model import CameraModel
+
+    cam = CameraModel.from_fov(160, 120, 70.0)
+    return cam, list(iter_eval_data(SIM_SPEC, ("tomato", "label", "box"), camera=cam))
+
+
+def test_iter_eval_data_sim(sim_samples):
+    from drivers import sim
+
+    cam, samples = sim_samples
+    assert [s.source for s in samples] == ["sim://greenhouse?seeds=1000000", "sim://greenhouse?seeds=1000001"]
+    # Independent of the iterator: render the first scene directly and split it here.
+    image, truths = sim.make_scene("greenhouse", 1000000, cam, sim.default_mount("greenhouse")).render()
+    np.testing.assert_array_equal(samples[0].image_bgr, image)
+    n_in_view = sum(t.box_xyxy is not None for t in truths)
+    s0 = samples[0]
+    assert s0.gt_xyxy.shape[0] + s0.ignore_xyxy.shape[0] == n_in_view
+    assert s0.gt_xyxy.shape[0] > 0
+    assert all(t.visible_fraction >= 0.3 for t in truths
+               if t.box_xyxy is not None and any(np.allclose(t.box_xyxy, g) for g in s0.gt_xyxy))
+
+
+def test_run_eval_on_sim_with_oracle_is_perfect(sim_samples):
+    # An oracle that reports every truth box, ignored ones included: AP 1, precision 1, recall 1.
+    cam, samples = sim_samples
+    names = ("tomato", "label", "box")
+    outputs = []
+    for s in samples:
+        xyxy = np.concatenate([s.gt_xyxy, s.ignore_xyxy])
+        cls = np.concatenate([s.gt_cls, s.ignore_cls])
+        outputs.append((xyxy, np.full(len(cls), 0.9), cls))
+    rep = run_eval(SIM_SPEC, _OracleDetector(outputs, names), conf_threshold=0.5, camera=cam)
+    t = rep.by_name("tomato")
+    assert t.n_gt == sum(int(np.sum(s.gt_cls == 0)) for s in samples)
+    assert t.ap50 == 1.0 and t.ap50_95 == 1.0 and t.precision == 1.0 and t.recall == 1.0
+
+
+def test_iter_eval_data_rejects_unknown_scene():
+    with pytest.raises(ConfigError, match="unknown scene"):
+        list(iter_eval_data("sim://moon?seeds=1", ("a",)))
 
 
 def test_tomato_val_folder_loads():
