@@ -396,6 +396,9 @@ class DetectionEvaluator:
 def plot_pr(report: Union[EvalReport, Sequence[PRCurve]], path_png: Union[str, Path]) -> Path:
     """Write precision-recall curves per class at IoU 0.50 to a PNG; returns the path.
 
+    Each class shows its interpolated curve (the precision envelope that AP samples) and, faint,
+    the raw ranked precision/recall points.
+
     Needs matplotlib (extras ``[dev]`` or ``[train]``); raises :class:`EdgeError` naming the
     fix when it is missing.
     """
@@ -412,9 +415,14 @@ def plot_pr(report: Union[EvalReport, Sequence[PRCurve]], path_png: Union[str, P
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
     try:
         for cv in curves:
-            rec = np.concatenate([[0.0], cv.recall])
-            prec = np.concatenate([[1.0 if cv.recall.size else 0.0], cv.precision])
-            ax.plot(rec, prec, linewidth=1.5, label=f"{cv.name} AP50 {_fmt(cv.ap50)}")
+            if cv.recall.size == 0:
+                ax.plot([], [], label=f"{cv.name} AP50 {_fmt(cv.ap50)} (no predictions)")
+                continue
+            # Solid: the interpolated (envelope) curve AP averages; faint: the raw ranked points.
+            env = precision_envelope(cv.precision)
+            (line,) = ax.step(np.concatenate([[0.0], cv.recall]), np.concatenate([[env[0]], env]),
+                              where="pre", linewidth=1.6, label=f"{cv.name} AP50 {_fmt(cv.ap50)}")
+            ax.plot(cv.recall, cv.precision, linewidth=0.8, alpha=0.35, color=line.get_color())
         ax.set_xlim(0.0, 1.0)
         ax.set_ylim(0.0, 1.05)
         ax.set_xlabel("recall")
@@ -600,10 +608,6 @@ def run_eval(
     :class:`EdgeError` if matplotlib is missing, after the metrics are computed).
     """
     names = tuple(names) if names is not None else tuple(detector.names)
-    det_thr = getattr(detector, "conf_threshold", None)
-    if isinstance(det_thr, (int, float)) and det_thr > 0.01:
-        log.warning("detector confidence threshold is %.3g; AP is underestimated above %.3g",
-                    det_thr, AP_DETECT_CONF)
     ev = DetectionEvaluator(names)
     for sample in iter_eval_data(data_spec, names, camera=camera, mount=mount, limit=limit):
         ev.add_detections(detector.detect(sample.image_bgr), sample.gt_xyxy, sample.gt_cls,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -435,6 +436,20 @@ def test_eval_main_reads_the_configured_threshold(voc_folder, tmp_path):
     tomato_row = next(line for line in text.splitlines() if line.startswith("tomato"))
     assert tomato_row.split()[1:] == ["2", "1", "1.000", "1.000", "1.000", "0.500"]
     assert (tmp_path / "pr.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_missing_matplotlib_still_prints_metrics(voc_folder, tmp_path, monkeypatch):
+    # Simulate an install without the [dev]/[train] extra: importing matplotlib fails.
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    names = ("tomato", "label", "box")
+    outputs = [([[10, 10, 30, 30]], [0.9], [0]), (np.zeros((0, 4)), [], []), ([[5, 5, 25, 35]], [0.8], [0])]
+    out, err = io.StringIO(), io.StringIO()
+    rc = eval_and_print(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25,
+                        out_png=tmp_path / "pr.png", stdout=out, stderr=err)
+    assert rc == 1
+    assert "tomato" in out.getvalue() and "AP50" in out.getvalue()
+    assert "matplotlib is not installed" in err.getvalue()
+    assert not (tmp_path / "pr.png").exists()
 
 
 def _truth(name, cid, box, visible):
