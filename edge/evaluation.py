@@ -615,6 +615,8 @@ def run_eval(
     if ev.n_images == 0:
         raise ConfigError(f"{data_spec}: no images to evaluate")
     report = ev.report(conf_threshold, source=data_spec)
+    log.info("%s: %d images, mAP50 %s, mAP50-95 %s", data_spec, report.n_images,
+             _fmt(report.map50), _fmt(report.map50_95))
     if out_png is not None:
         plot_pr(report, out_png)
     return report
