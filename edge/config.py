@@ -601,7 +601,8 @@ def _message(err: dict, root: type[BaseModel]) -> str:
         _, meta = _node_at(loc, root)
         lo = next((m.min_length for m in meta if isinstance(m, annotated_types.MinLen)), lo)
         hi = next((m.max_length for m in meta if isinstance(m, annotated_types.MaxLen)), hi)
-        unit = "characters" if kind.startswith("string") else "items"
+        unit = "character" if isinstance(value, str) else "item"
+        unit += "" if (hi if hi is not None else lo) == 1 else "s"
         want = f"{lo}" if lo == hi else (f"at least {lo}" if hi is None else f"at most {hi}" if lo in (None, 0) else f"{lo} to {hi}")
         got = len(value) if hasattr(value, "__len__") else ctx.get("actual_length")
         return f"expected {want} {unit}, got {got}: {value!r}"
