@@ -1,0 +1,55 @@
+"""Inverse-variance fusion of several rangers' results for the same box.
+
+Each ok result i with range sigma s_i gets the weight w_i = 1/s_i^2; the fused point is
+sum(w_i·xyz_i)/sum(w_i) and its sigma 1/sqrt(sum(w_i)) (the sigmas are treated as isotropic, and
+the methods' errors as independent). All methods report the same reference point of an object
+(see each method), so their points can be averaged. Results without a sigma take part only when
+no result has one. When none is ok, the status lists each method's reason.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+
+from edge.ranging.base import Ranger
+from edge.types import Frame, RangeResult
+
+METHOD = "fused"
+_MIN_SIGMA_M = 1e-9
+
+
+def fuse_results(results: Sequence[RangeResult], method: str = METHOD) -> RangeResult:
+    """One RangeResult from several: inverse-variance mean of the ok ones (module docstring)."""
+    ok = [r for r in results if r.ok]
+    if not ok:
+        reasons = {r.status for r in results}
+        if len(reasons) == 1:
+            return RangeResult.fail(method, reasons.pop())
+        return RangeResult.fail(method, ",".join(f"{r.method}:{r.status}" for r in results) or "no_method")
+    with_sigma = [r for r in ok if r.sigma_m is not None and np.isfinite(r.sigma_m)]
+    if not with_sigma:
+        xyz = np.mean([r.xyz_cam_m for r in ok], axis=0)
+        return RangeResult(method, "ok", tuple(float(v) for v in xyz), None)
+    w = np.array([1.0 / max(float(r.sigma_m), _MIN_SIGMA_M) ** 2 for r in with_sigma])
+    xyz = (w[:, None] * np.array([r.xyz_cam_m for r in with_sigma], dtype=np.float64)).sum(axis=0) / w.sum()
+    return RangeResult(method, "ok", tuple(float(v) for v in xyz), float(1.0 / np.sqrt(w.sum())))
+
+
+class FusedRanger:
+    """Runs several rangers on the same box and fuses their ok results by inverse variance."""
+
+    method = METHOD
+
+    def __init__(self, rangers: Sequence[Ranger]) -> None:
+        if not rangers:
+            raise ValueError("FusedRanger: needs at least one ranger")
+        self.rangers = tuple(rangers)
+
+    def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
+        return fuse_results([r.estimate(box_xyxy, frame) for r in self.rangers])
+
+    def estimate_each(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
+        """The members' own results (for logging and evaluation)."""
+        return [r.estimate(box_xyxy, frame) for r in self.rangers]
