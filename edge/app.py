@@ -90,7 +90,7 @@ def check_ranging_names(config, detector) -> None:
     missing = [n for n in config.ranging if n not in detector.names]
     if missing:
         raise ModelError(
-            f"{config.source_path}: ranging: classes {missing} are not in the model's classes "
+            f"{getattr(config, 'source_path', 'config')}: ranging: classes {missing} are not in the model's classes "
             f"{list(detector.names)}; rename the ranging entries or use a model trained for them"
         )
 
@@ -142,7 +142,7 @@ def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps
 
     s = config.source
     if s.url.startswith("sim://") and camera is None:
-        raise ConfigError(f"{config.source_path}: camera.intrinsics: a sim:// source needs a camera calibration to render through")
+        raise ConfigError(f"{getattr(config, 'source_path', 'config')}: camera.intrinsics: a sim:// source needs a camera calibration to render through")
     return open_source(
         s.url, width=s.width, height=s.height, fps=s.fps if fps_override is None else fps_override,
         fourcc=s.fourcc, camera=camera, mount=mount,
