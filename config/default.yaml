@@ -33,7 +33,7 @@ camera:
     y_m: 0.0         # left of the robot origin
     z_m: 0.6         # height of the lens above the floor (ground_plane ranging needs it > 0)
     roll_deg: 0.0    # > 0 turns the image clockwise, seen from behind the camera
-    pitch_deg: 10.0  # > 0 tilts the camera down
+    pitch_deg: 8.0   # > 0 tilts the camera down
     yaw_deg: 0.0     # > 0 turns the camera to the left
   # A stereo pair (null: mono). See docs/config.md for its keys.
   stereo: null

@@ -34,6 +34,7 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    PrivateAttr,
     Strict,
     ValidationError,
     ValidationInfo,
@@ -420,6 +421,17 @@ class Config(_Section):
     service: ServiceConfig = Field(default_factory=ServiceConfig)
     log: LogConfig = Field(default_factory=LogConfig)
 
+    _source_path: str = PrivateAttr(default="<config>")
+
+    @property
+    def source_path(self) -> str:
+        """The file this config was read from, as messages name it (``<config>`` when built from data)."""
+        return self._source_path
+
+    def __eq__(self, other: object) -> bool:
+        # Equal settings are equal configs, whichever file they came from.
+        return isinstance(other, Config) and self.__dict__ == other.__dict__
+
     def to_dict(self) -> dict:
         """Plain, JSON-ready data (paths as strings, tuples as lists)."""
         return self.model_dump(mode="json")
@@ -665,6 +677,7 @@ def parse_config(data: Any, *, source: str = "<config>", base_dir: Path, check_f
         cfg, problems = _load_curve_files(cfg)
         if problems:
             raise _format(source, problems, data)
+    cfg._source_path = source
     return cfg
 
 

@@ -419,8 +419,18 @@ def test_missing_file_and_folder(tmp_path):
 
 
 def test_empty_file_means_all_defaults(tmp_path):
-    cfg = load_config(write(tmp_path / "robot.yaml", "# nothing yet\n"))
+    path = write(tmp_path / "robot.yaml", "# nothing yet\n")
+    cfg = load_config(path)
     assert cfg == parse_config({}, base_dir=tmp_path)
+    assert cfg.source_path == str(path)
+
+
+def test_source_path_names_the_file_but_not_the_settings():
+    a = parse_config(base(), source="a.yaml", base_dir=BASE)
+    b = parse_config(base(), source="b.yaml", base_dir=BASE)
+    assert (a.source_path, b.source_path) == ("a.yaml", "b.yaml")
+    assert a == b and a != parse_config(with_values(base(), {"detector.iou": 0.5}), base_dir=BASE)
+    assert pickle.loads(pickle.dumps(a)).source_path == "a.yaml"
 
 
 def test_yaml_nan_is_rejected(tmp_path):
