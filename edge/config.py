@@ -51,6 +51,7 @@ __all__ = [
     "CameraConfig",
     "Config",
     "DetectorConfig",
+    "FrozenMap",
     "LinkConfig",
     "LogConfig",
     "MountConfig",
@@ -66,6 +67,7 @@ __all__ = [
     "load_config",
     "load_row_curve",
     "parse_config",
+    "url_scheme",
 ]
 
 RangingMethod = Literal["known_size", "ground_plane", "row_curve", "stereo", "depth_map", "pnp"]
