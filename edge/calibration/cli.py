@@ -180,7 +180,14 @@ def cmd_row_curve(args) -> int:
     from edge.calibration.rowcurve import fit_samples, read_samples
 
     rows, dist = read_samples(args.samples)
-    res = fit_samples(rows, dist, model=args.model)
+    size = None
+    if args.image_size:
+        try:
+            w, h = (int(v) for v in args.image_size.lower().split("x"))
+        except ValueError:
+            raise ConfigError(f"--image-size: expected WIDTHxHEIGHT like 640x480, got {args.image_size!r}") from None
+        size = (w, h)
+    res = fit_samples(rows, dist, model=args.model, image_size_wh=size)
     write_yaml(args.out, res.to_dict(), "edge calibrate row-curve: ranging.<class>.curve_file")
     print(res.summary())
     print(f"wrote {args.out}")
@@ -262,6 +269,7 @@ def add_calibrate_parser(subparsers) -> argparse.ArgumentParser:
     r = sub.add_parser("row-curve", help="fit distance against the contact pixel row (seed 002)")
     r.add_argument("--samples", required=True, help="CSV with columns row_px,distance_m")
     r.add_argument("--model", choices=["exp2", "poly3"], default="exp2", help="exp2: a*e^(b*v)+c*e^(f*v); poly3: cubic")
+    r.add_argument("--image-size", default=None, help="WIDTHxHEIGHT the rows were measured at (rows rescale for other sizes)")
     r.add_argument("--out", default="row_curve.yaml", help="curve file to write (default row_curve.yaml)")
     r.add_argument("--report", default=None, help="PNG report: samples, fit and residuals")
     r.set_defaults(func=cmd_row_curve)

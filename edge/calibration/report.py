@@ -333,7 +333,9 @@ def row_curve_report(
     fit = np.asarray(predict(grid), dtype=np.float64)
     res = dist - np.asarray(predict(rows), dtype=np.float64)
     xlim = _limits(rows)
-    top = _Axes(canvas, (70, 50, w - 20, int(h * 0.62)), xlim, _limits(list(dist) + list(fit)), "", "distance (m)", title)
+    _text(canvas, title, (70, 22), 0.5)
+    _text(canvas, "red: samples, blue: fit, green: valid rows", (70, 44), 0.42, _GREY)
+    top = _Axes(canvas, (70, 72, w - 20, int(h * 0.62)), xlim, _limits(list(dist) + list(fit)), "", "distance (m)")
     if valid_rows is not None:
         a, b = top.px(valid_rows[0], top.ylim[0])[0], top.px(valid_rows[1], top.ylim[0])[0]
         _cv2().line(canvas, (a, top.y1 - 3), (b, top.y1 - 3), _GREEN, 3)
@@ -343,5 +345,4 @@ def row_curve_report(
     bot = _Axes(canvas, (70, int(h * 0.62) + 40, w - 20, h - 50), xlim, (-rlim, rlim), "contact row v (px)", "residual (m)")
     bot.polyline([xlim[0], xlim[1]], [0.0, 0.0], _GREY, 1)
     bot.points(rows, res, _RED, 3)
-    _text(canvas, "red: samples, blue: fit, green: valid rows", (w - 340, 20), 0.42)
     return canvas
