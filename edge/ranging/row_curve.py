@@ -38,7 +38,7 @@ _MAX_EXPONENT = 700.0  # keeps np.exp finite
 @dataclass(frozen=True)
 class RowCurve:
     """A fitted row curve: ``model`` (exp2: coeffs (a, b, c, f) of a·e^(b·v) + c·e^(f·v); poly3:
-    coeffs highest power first, as np.polyval), the rows it was fitted on ``valid_rows``
+    coeffs (c0, c1, c2, c3) of c0 + c1·v + c2·v² + c3·v³, as the config), the rows it was fitted on ``valid_rows``
     (v_min, v_max), the residual ``rms_m`` (sqrt of SSE / (n - 4)), and the image size it was
     fitted at (``image_size_wh``; rows are rescaled for other resolutions; None: as the camera)."""
 
@@ -71,7 +71,7 @@ class RowCurve:
         """Floor distance at rows v (scalar or array)."""
         v = np.asarray(rows_px, dtype=np.float64)
         if self.model == "poly3":
-            return np.polyval(self.coeffs, v)
+            return np.polynomial.polynomial.polyval(v, self.coeffs)
         a, b, c, f = self.coeffs
         return a * _exp(b * v) + c * _exp(f * v)
 
@@ -79,7 +79,7 @@ class RowCurve:
         """d distance / d row at rows v."""
         v = np.asarray(rows_px, dtype=np.float64)
         if self.model == "poly3":
-            return np.polyval(np.polyder(self.coeffs), v)
+            return np.polynomial.polynomial.polyval(v, np.polynomial.polynomial.polyder(self.coeffs))
         a, b, c, f = self.coeffs
         return a * b * _exp(b * v) + c * f * _exp(f * v)
 
@@ -176,8 +176,7 @@ def fit_row_curve(
         p = np.polynomial.Polynomial.fit(s, d, 3, domain=[-1, 1], window=[-1, 1])
         # back to raw rows: compose with s = (v - centre)/scale
         raw = p(np.polynomial.Polynomial([-centre / scale, 1.0 / scale]))
-        coeffs = tuple(float(c) for c in raw.coef[::-1])
-        coeffs = (0.0,) * (4 - len(coeffs)) + coeffs
+        coeffs = tuple(float(c) for c in raw.coef) + (0.0,) * (4 - len(raw.coef))
     else:
         a, beta, c, phi = _fit_exp2_scaled(s, d)
         # a·e^(β s) = a·e^(-β centre/scale)·e^((β/scale) v)
