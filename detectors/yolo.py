@@ -21,12 +21,11 @@ import onnxruntime as ort
 from detectors.yolo_ops import (
     Layout,
     Letterbox,
+    LetterboxBlob,
     ModelMeta,
     check_names,
     class_thresholds,
     detect_layout,
-    letterbox,
-    make_blob,
     parse_metadata,
     postprocess,
 )
@@ -186,7 +185,9 @@ class YoloDetector:
     def _setup_input(self, path: Path, imgsz) -> None:
         inputs = self._session.get_inputs()
         if len(inputs) != 1:
-            raise ModelError(f"{path}: expected one input image, the model has {len(inputs)} inputs")
+            raise ModelError(
+                f"{path}: expected one input image, the model has {len(inputs)} inputs"
+            )
         inp = inputs[0]
         shape = list(inp.shape)
         dims = [_dim(d) for d in shape]
@@ -222,6 +223,7 @@ class YoloDetector:
         self._input_name = inp.name
         self._input_dtype = _FLOAT_TYPES[inp.type]
         self._input_hw = hw
+        self._prepare = LetterboxBlob(hw)
 
     def _setup_output(self, path: Path, layout) -> None:
         out = self._session.get_outputs()[0]
@@ -252,14 +254,15 @@ class YoloDetector:
         t0 = time.perf_counter_ns()
         if isinstance(image_bgr, np.ndarray) and image_bgr.ndim == 2:
             image_bgr = cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
-        padded, box = letterbox(image_bgr, self._input_hw, self._stride)
-        blob = make_blob(padded)
+        blob, box = self._prepare(image_bgr)
         if self._input_dtype is not np.float32:
             blob = blob.astype(self._input_dtype)
         t1 = time.perf_counter_ns()
         raw = self._run(blob)
         t2 = time.perf_counter_ns()
-        found = postprocess(raw, self._layout, self._thresholds, self._iou, self._max_detections, box)
+        found = postprocess(
+            raw, self._layout, self._thresholds, self._iou, self._max_detections, box
+        )
         dets = Detections(found.xyxy, found.score, found.class_id, self._names)
         t3 = time.perf_counter_ns()
         self._last_timing = DetectTiming(t1 - t0, t2 - t1, t3 - t2)

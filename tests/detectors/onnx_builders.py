@@ -21,6 +21,10 @@ OPSET = 17
 IR_VERSION = 8  # accepted by every onnxruntime >= 1.14
 
 
+def _array(value: np.ndarray, name: str) -> onnx.TensorProto:
+    return numpy_helper.from_array(value, name)
+
+
 def _meta_props(model: onnx.ModelProto, meta: Mapping[str, Optional[str]]) -> None:
     for key, value in meta.items():
         if value is not None:
@@ -61,7 +65,8 @@ def _finish(
 def _input_info(input_hw, dynamic_input: bool, name: str = "images"):
     if dynamic_input:
         return helper.make_tensor_value_info(name, TensorProto.FLOAT, [1, 3, "height", "width"])
-    return helper.make_tensor_value_info(name, TensorProto.FLOAT, [1, 3, int(input_hw[0]), int(input_hw[1])])
+    shape = [1, 3, int(input_hw[0]), int(input_hw[1])]
+    return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
 
 
 def build_constant_yolo(
@@ -86,11 +91,9 @@ def build_constant_yolo(
     if raw.ndim != 3 or raw.shape[0] != 1:
         raise ValueError(f"raw_output must be (1, A, B), got {raw.shape}")
     nodes = [
-        helper.make_node("Constant", [], ["raw"], value=numpy_helper.from_array(raw, "raw_value")),
+        helper.make_node("Constant", [], ["raw"], value=_array(raw, "raw_value")),
         helper.make_node("ReduceMax", ["images"], ["img_max"], keepdims=0),
-        helper.make_node(
-            "Constant", [], ["zero"], value=numpy_helper.from_array(np.zeros((), np.float32), "zero_value")
-        ),
+        helper.make_node("Constant", [], ["zero"], value=_array(np.zeros((), np.float32), "zero_value")),
         helper.make_node("Mul", ["img_max", "zero"], ["nothing"]),
         helper.make_node("Add", ["raw", "nothing"], ["output0"]),
     ]
@@ -115,11 +118,14 @@ def build_random_conv_yolo(
     names: Optional[Sequence[str]] = None,
     width: int = 16,
     score_bias: float = -4.0,
+    score_gain: float = 8.0,
 ) -> Path:
     """Write a tiny real conv net (three 3x3 stride-2 convs, a 1x1 head) with random weights,
     output ``[1, 4+nc, (H/8)*(W/8)]`` in the YOLOv8 layout: sigmoid boxes scaled to the input
-    (xc, yc in 0..W/H, w, h in 0..W/4, H/4) and sigmoid class scores (``score_bias`` keeps most
-    of them low). ``input_hw`` must be multiples of 8."""
+    (xc, yc in 0..W/H, w, h in 0..W/4, H/4) and sigmoid class scores whose logits are spread by
+    ``score_gain`` around ``score_bias`` (the defaults put a few percent of them above 0.25 on
+    a random image, like a busy frame). ``width`` scales the compute. ``input_hw`` must be
+    multiples of 8."""
     h, w = int(input_hw[0]), int(input_hw[1])
     if h % 8 or w % 8:
         raise ValueError(f"input_hw must be multiples of 8, got {input_hw}")
@@ -134,9 +140,9 @@ def build_random_conv_yolo(
     for i in range(3):
         wname, bname = f"conv{i}_w", f"conv{i}_b"
         fan_in = chans[i] * 9
-        inits.append(numpy_helper.from_array(
-            (rng.standard_normal((chans[i + 1], chans[i], 3, 3)) / np.sqrt(fan_in)).astype(np.float32), wname))
-        inits.append(numpy_helper.from_array(np.zeros(chans[i + 1], np.float32), bname))
+        weights = rng.standard_normal((chans[i + 1], chans[i], 3, 3)) / np.sqrt(fan_in)
+        inits.append(_array(weights.astype(np.float32), wname))
+        inits.append(_array(np.zeros(chans[i + 1], np.float32), bname))
         nodes.append(helper.make_node("Conv", [x, wname, bname], [f"c{i}"], kernel_shape=[3, 3],
                                       strides=[2, 2], pads=[1, 1, 1, 1]))
         nodes.append(helper.make_node("Relu", [f"c{i}"], [f"r{i}"]))
@@ -144,14 +150,15 @@ def build_random_conv_yolo(
     out_c = 4 + nc
     head_b = np.zeros(out_c, np.float32)
     head_b[4:] = score_bias
-    inits.append(numpy_helper.from_array(
-        (rng.standard_normal((out_c, chans[3], 1, 1)) / np.sqrt(chans[3])).astype(np.float32), "head_w"))
-    inits.append(numpy_helper.from_array(head_b, "head_b"))
+    head_w = rng.standard_normal((out_c, chans[3], 1, 1)) / np.sqrt(chans[3])
+    head_w[4:] *= score_gain  # spread the class logits like a trained head's
+    inits.append(_array(head_w.astype(np.float32), "head_w"))
+    inits.append(_array(head_b, "head_b"))
     n_anchors = (h // 8) * (w // 8)
     scale = np.ones((1, out_c, 1), np.float32)
     scale[0, :4, 0] = [w, h, w / 4.0, h / 4.0]
-    inits.append(numpy_helper.from_array(scale, "scale"))
-    inits.append(numpy_helper.from_array(np.array([1, out_c, n_anchors], np.int64), "out_shape"))
+    inits.append(_array(scale, "scale"))
+    inits.append(_array(np.array([1, out_c, n_anchors], np.int64), "out_shape"))
     nodes += [
         helper.make_node("Conv", [x, "head_w", "head_b"], ["head"], kernel_shape=[1, 1]),
         helper.make_node("Reshape", ["head", "out_shape"], ["flat"]),

@@ -10,6 +10,7 @@ from detectors.yolo_ops import (
     Candidates,
     Layout,
     Letterbox,
+    LetterboxBlob,
     check_names,
     class_thresholds,
     decode_end2end,
@@ -146,6 +147,21 @@ def test_make_blob_layout_order_and_scale():
     assert blob.shape == (1, 3, 4, 6) and blob.dtype == np.float32
     np.testing.assert_allclose(blob[0, :, 1, 2], np.array([30, 20, 10]) / 255.0, rtol=1e-6)
     assert blob[0, :, 0, 0].tolist() == [0, 0, 0]
+
+
+def test_letterbox_blob_equals_letterbox_then_make_blob_across_changing_sizes():
+    """The reusable buffers must give what the plain functions give, also when the frame size
+    changes between calls (the padding must be repainted) and the blob is reused."""
+    rng = np.random.default_rng(3)
+    prep = LetterboxBlob((256, 320))
+    for source_hw in [(480, 640), (640, 480), (256, 320), (480, 640), (100, 100), (640, 480)]:
+        image = rng.integers(0, 255, source_hw + (3,), dtype=np.uint8)
+        before = image.copy()
+        blob, box = prep(image)
+        padded, expected_box = letterbox(image, (256, 320))
+        np.testing.assert_allclose(blob, make_blob(padded), rtol=1e-6, atol=1e-7)
+        assert box == expected_box
+        np.testing.assert_array_equal(image, before)
 
 
 # --------------------------------------------------------------------------------------------
@@ -355,6 +371,17 @@ def test_nms_matches_a_plain_loop(seed):
     got = nms_xyxy(Candidates(xyxy, score, cls), 0.45, 1000)
     assert got.tolist() == _naive_nms(xyxy, score, cls, 0.45)
     assert nms_xyxy(Candidates(xyxy, score, cls), 0.45, 5).tolist() == got[:5].tolist()
+
+
+def test_nms_keeps_only_the_best_candidates_when_flooded(monkeypatch):
+    import detectors.yolo_ops as ops
+
+    monkeypatch.setattr(ops, "MAX_NMS_CANDIDATES", 4)
+    # 6 disjoint boxes: without the cap all 6 survive; with it the best 4, best first.
+    xyxy = np.array([[20 * i, 0, 20 * i + 10, 10] for i in range(6)], np.float32)
+    score = np.array([0.3, 0.9, 0.5, 0.8, 0.4, 0.7], np.float32)
+    got = nms_xyxy(Candidates(xyxy, score, np.zeros(6, np.int32)), 0.45, 100)
+    assert got.tolist() == [1, 3, 5, 2]
 
 
 def test_nms_empty():
