@@ -108,7 +108,7 @@ class YoloDetector:
     override the model's metadata (``imgsz`` is needed for a dynamic input without metadata);
     ``layout`` ("v5", "v8", "end2end") settles a layout the output shape cannot; ``threads``
     sets onnxruntime's intra-op threads (None: its default); ``providers`` its execution
-    providers (default CPU).
+    providers (default CPU). One instance serves one thread at a time (it reuses its buffers).
     """
 
     def __init__(

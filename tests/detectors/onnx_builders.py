@@ -62,11 +62,11 @@ def _finish(
     return path
 
 
-def _input_info(input_hw, dynamic_input: bool, name: str = "images"):
+def _input_info(input_hw, dynamic_input: bool, name: str = "images", elem=TensorProto.FLOAT):
     if dynamic_input:
-        return helper.make_tensor_value_info(name, TensorProto.FLOAT, [1, 3, "height", "width"])
+        return helper.make_tensor_value_info(name, elem, [1, 3, "height", "width"])
     shape = [1, 3, int(input_hw[0]), int(input_hw[1])]
-    return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+    return helper.make_tensor_value_info(name, elem, shape)
 
 
 def build_constant_yolo(
@@ -79,21 +79,25 @@ def build_constant_yolo(
     *,
     dynamic_input: bool = False,
     dynamic_output: bool = False,
+    half: bool = False,
 ) -> Path:
     """Write an ONNX model whose single output ``output0`` always equals ``raw_output``.
 
     ``layout`` ("v5", "v8", "end2end") only sets the ``end2end`` metadata (the runtime must
     find the layout from the shape). ``extra_meta`` adds or replaces metadata keys; a value of
     ``None`` removes the key. ``dynamic_input`` makes H and W symbolic, ``dynamic_output`` the
-    output's last two dims. The input is consumed (0 * max(image) is added) so onnxruntime keeps it.
+    output's last two dims; ``half`` makes the input and output float16 (a ``half=True``
+    export). The input is consumed (0 * max(image) is added) so onnxruntime keeps it.
     """
-    raw = np.ascontiguousarray(raw_output, dtype=np.float32)
+    dtype = np.float16 if half else np.float32
+    elem = TensorProto.FLOAT16 if half else TensorProto.FLOAT
+    raw = np.ascontiguousarray(raw_output, dtype=dtype)
     if raw.ndim != 3 or raw.shape[0] != 1:
         raise ValueError(f"raw_output must be (1, A, B), got {raw.shape}")
     nodes = [
         helper.make_node("Constant", [], ["raw"], value=_array(raw, "raw_value")),
         helper.make_node("ReduceMax", ["images"], ["img_max"], keepdims=0),
-        helper.make_node("Constant", [], ["zero"], value=_array(np.zeros((), np.float32), "zero_value")),
+        helper.make_node("Constant", [], ["zero"], value=_array(np.zeros((), dtype), "zero_value")),
         helper.make_node("Mul", ["img_max", "zero"], ["nothing"]),
         helper.make_node("Add", ["raw", "nothing"], ["output0"]),
     ]
@@ -101,8 +105,8 @@ def build_constant_yolo(
     graph = helper.make_graph(
         nodes,
         "constant_yolo",
-        [_input_info(input_hw, dynamic_input)],
-        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, out_shape)],
+        [_input_info(input_hw, dynamic_input, elem=elem)],
+        [helper.make_tensor_value_info("output0", elem, out_shape)],
     )
     meta: dict[str, Optional[str]] = default_meta(names, input_hw, end2end=(layout == "end2end"))
     meta.update(extra_meta or {})

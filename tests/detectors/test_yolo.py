@@ -241,6 +241,14 @@ def test_random_conv_model_runs_end_to_end(tmp_path, input_hw):
     assert isinstance(grey, Detections)
 
 
+def test_float16_model(tmp_path):
+    raw = encode("v8", [(2, 0.75, (50, 70, 150, 170))])  # all values exact in float16
+    path = build_constant_yolo(tmp_path / "h.onnx", "v8", raw, (320, 320), NAMES, half=True)
+    got = YoloDetector(path).detect(blank((480, 640)))
+    np.testing.assert_allclose(got.xyxy, [[100, 60, 300, 260]], atol=1e-3)
+    assert got.class_id.tolist() == [2] and got.confidence.tolist() == [0.75]
+
+
 def test_detect_does_not_touch_the_image(tmp_path):
     path = build_constant_yolo(tmp_path / "m.onnx", "v8", encode("v8", []), (320, 320), NAMES)
     image = np.random.default_rng(1).integers(0, 255, (320, 320, 3), dtype=np.uint8)
