@@ -173,7 +173,7 @@ def _cardboard_base() -> np.ndarray:
 
 @lru_cache(maxsize=None)
 def _floor_texture(kind: str) -> np.ndarray:
-    """A tileable-enough float32 BGR floor texture, 512 px over 4 m (greenhouse: 2 m)."""
+    """A tileable uint8 BGR floor texture (200 = albedo 1), 512 px over 4 m (greenhouse: 2 m)."""
     rng = np.random.default_rng(2002 if kind == "warehouse" else 2003)
     if kind == "warehouse":
         g = 0.55 + _noise(rng, (512, 512), [(3, 0.05), (12, 0.04), (64, 0.03), (256, 0.03)])
@@ -188,9 +188,10 @@ def _floor_texture(kind: str) -> np.ndarray:
         tex[:, 0:3] *= 0.6
         tex[0:3, :] *= 0.6
     else:
-        g = 0.8 + _noise(rng, (512, 512), [(6, 0.06), (24, 0.04), (128, 0.03)])
+        g = 0.68 + _noise(rng, (512, 512), [(6, 0.07), (24, 0.05), (128, 0.03)])
         tex = np.dstack([g * 0.97, g * 0.99, g * 1.0])  # white ground sheet
     tex = cv2.GaussianBlur(tex.astype(np.float32), (0, 0), 0.8)
+    tex = np.clip(tex * 200.0, 0, 255).astype(np.uint8)  # 8-bit: remap is several times faster
     tex.flags.writeable = False
     return tex
 
@@ -237,12 +238,20 @@ def _rand_text(rng: np.random.Generator) -> str:
 
 
 def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, ink, thickness: int = 1) -> None:
-    """cv2.putText onto a float32 image (putText itself only draws on 8-bit images)."""
-    mask = np.zeros(img.shape[:2], np.uint8)
-    cv2.putText(mask, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, 255, thickness, cv2.LINE_AA)
+    """cv2.putText onto a float32 image (putText itself only draws on 8-bit images): drawn
+    into an 8-bit coverage mask of the text's box and blended there."""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    h, w = img.shape[:2]
+    x0, y0 = max(org[0] - 2, 0), max(org[1] - th - 2, 0)
+    x1, y1 = min(org[0] + tw + 2, w), min(org[1] + base + 2, h)
+    if x1 <= x0 or y1 <= y0:
+        return
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.putText(mask, text, (org[0] - x0, org[1] - y0), cv2.FONT_HERSHEY_SIMPLEX, scale, 255, thickness, cv2.LINE_AA)
     a = (mask.astype(np.float32) / 255.0)[..., None]
-    img *= 1 - a
-    img += a * np.asarray(ink, np.float32)
+    roi = img[y0:y1, x0:x1]
+    roi *= 1 - a
+    roi += a * np.asarray(ink, np.float32)
 
 
 def _barcode(tex: np.ndarray, rng: np.random.Generator, x0: int, y0: int, x1: int, y1: int) -> None:
@@ -349,6 +358,44 @@ def _box_atlas(rng: np.random.Generator, albedo: np.ndarray, size_m: np.ndarray,
                 cv2.rectangle(t, p0, (p0[0] + int(rng.integers(20, 60)), p0[1] + int(rng.integers(10, 40))), ink, 1)
         tiles.append(t)
     return np.ascontiguousarray(np.concatenate(tiles, axis=1))
+
+
+@lru_cache(maxsize=8)
+def _vignette_map(w: int, h: int, strength: float) -> np.ndarray:
+    yy, xx = np.ogrid[:h, :w]
+    r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
+    m = (1 - strength * r2 / 2).astype(np.float32)
+    m.flags.writeable = False
+    return m
+
+
+@lru_cache(maxsize=1)
+def _noise_field() -> np.ndarray:
+    """Sensor noise, unit std, drawn once (fixed seed); frames take random crops of it. Part of
+    it is shared by the three channels (luma noise), the rest is per channel."""
+    rng = np.random.default_rng(6006)
+    luma = rng.standard_normal((1088, 1088, 1), dtype=np.float32)
+    chroma = rng.standard_normal((1088, 1088, 3), dtype=np.float32)
+    f = 0.6 * luma + 0.8 * chroma
+    f.flags.writeable = False
+    return f
+
+
+class _Lazy:
+    """A texture made on first use (objects never seen cost nothing); deterministic because
+    it is made from its own seed."""
+
+    def __init__(self, make, *args) -> None:
+        self._make, self._args, self._tex = make, args, None
+
+    def get(self) -> np.ndarray:
+        if self._tex is None:
+            self._tex = self._make(*self._args)
+        return self._tex
+
+
+def _tex_of(tex):
+    return tex.get() if isinstance(tex, _Lazy) else tex
 
 
 def _sample(tex: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, wrap: bool = False) -> np.ndarray:
@@ -483,23 +530,30 @@ class _Plate(_Prim):
         return np.where(inside & (t > 1e-4), t, np.inf)
 
     def shade(self, d, t, o, light):
+        n = self.normal
+        if n @ (self.c - o) > 0:  # two-sided: use the side facing the camera
+            n = -n
+        lam = float(n @ light.direction)
+        if self.shape == "leaf":  # thin leaves let light through from behind
+            lam = max(lam, 0.0) + 0.35 * max(-lam, 0.0)
+        gain = (light.ambient + light.diffuse * max(lam, 0.0)) * light.colour
+        if self.tex is None:
+            col = (self.albedo * gain).astype(np.float32)
+            if self.shape != "leaf":
+                return np.broadcast_to(col, (len(t), 3))
+            b = ((d @ self.v.astype(np.float32)) * t - np.float32((self.c - o) @ self.v)) / np.float32(self.half_h)
+            rib = (np.abs(b) < 0.07)[:, None]
+            return np.where(rib, col * np.float32(1.3), col)
         p = o + d * t[:, None] - self.c
         a = p @ self.u / self.half_w
         b = p @ self.v / self.half_h
-        if self.tex is None:
-            col = np.broadcast_to(self.albedo, (len(t), 3)).astype(np.float32)
-            if self.shape == "leaf":  # midrib and side veins
-                vein = (np.abs(b) < 0.06) | (np.abs(np.sin(9 * a + 6 * np.abs(b))) < 0.12)
-                col = np.where(vein[:, None], col * 1.35, col)
-        elif self.tex_scale > 0:
-            col = _sample(self.tex, (a * self.half_w) * self.tex_scale, (b * self.half_h) * self.tex_scale, wrap=True)
-            col = col * self.albedo
+        tex = _tex_of(self.tex)
+        if self.tex_scale > 0:
+            col = _sample(tex, (a * self.half_w) * self.tex_scale, (b * self.half_h) * self.tex_scale, wrap=True)
         else:
-            th, tw = self.tex.shape[:2]
-            col = _sample(self.tex, (a + 1) * 0.5 * tw - 0.5, (b + 1) * 0.5 * th - 0.5) * self.albedo
-        n = np.broadcast_to(self.normal.astype(np.float32), (len(t), 3))
-        n = np.where((np.sum(n * d, axis=1) > 0)[:, None], -n, n)  # two-sided
-        return light.shade(col, n, d, self.spec, 20.0)
+            th, tw = tex.shape[:2]
+            col = _sample(tex, (a + 1) * 0.5 * tw - 0.5, (b + 1) * 0.5 * th - 0.5)
+        return col * (self.albedo * gain).astype(np.float32)
 
 
 @dataclass
@@ -560,7 +614,7 @@ class _Cuboid(_Prim):
             tile = np.where(axis == 0, 0, np.where(axis == 1, 1, 2))
             x = (np.clip(u, -1, 1) + 1) * 0.5 * 127 + 128 * tile
             y = (np.clip(v, -1, 1) + 1) * 0.5 * 127
-            col = _sample(self.atlas, x, y)
+            col = _sample(_tex_of(self.atlas), x, y)
         elif self.tex is not None:
             pm = pl * self.half
             u = np.where(axis == 0, pm[:, 1], pm[:, 0]) * self.tex_scale
@@ -592,6 +646,7 @@ def _cube_pattern(n_per_edge: int) -> np.ndarray:
     return np.concatenate(out)
 
 
+_FLOOR, _SKY = -2, -1  # pixel owners other than primitives (index the tail of the owner table)
 _PLATE_PATTERN = _plate_pattern(4)
 _PLATE_PATTERN_FINE = _plate_pattern(24)
 _CUBE_PATTERN = _cube_pattern(5)
@@ -709,72 +764,86 @@ class SimScene:
         return [p.transformed(R, t) for p in self._prims], R, t
 
     def _raster(self, view: _View, t_s: float):
+        """Two passes: depth (nearest primitive per pixel), then shading of visible pixels only.
+        Returns (colour float32 HxWx3 in 0..1, ray distance HxW (inf: nothing), object id HxW
+        (-1: none), own silhouette pixel counts per object id)."""
         cam = view.camera
         w, h = cam.image_size_wh
         rays = camera_rays(cam)
         o = view.origin
+        o32 = o.astype(np.float32)
         prims, R_cw, t_cw = self._prims_in_cam(t_s)
         light = _Light(R_cw @ self._light_world, self._ambient, self._diffuse, self._light_colour)
-        zbuf = np.full((h, w), np.inf, np.float32)
-        ids = np.full((h, w), -1, np.int32)
-        colour = np.empty((h, w, 3), np.float32)
-        # background: bright above the horizon, darker below
-        up = (R_cw @ np.array([0, 0, 1.0])).astype(np.float32)
-        elev = np.clip(rays @ up, -1, 1)
-        colour[:] = self._sky * (0.75 + 0.35 * elev)[..., None]
-        self._raster_floor(rays, o, R_cw, t_cw, light, zbuf, colour)
+        floor_t, floor_xy = self._floor_hits(rays, o, R_cw, t_cw)
+        zbuf = floor_t.copy()
+        pid = np.where(np.isfinite(zbuf), _FLOOR, _SKY).astype(np.int32)
         rects = self._rects(cam, o, prims)
         own: dict[int, int] = {}
-        for prim, rect in zip(prims, rects):
+        for i, (prim, rect) in enumerate(zip(prims, rects)):
             if rect is None:
                 continue
             x0, y0, x1, y1 = rect
-            d = rays[y0:y1, x0:x1]
-            t = prim.intersect(d, o)
-            hit = np.isfinite(t)
-            if not hit.any():
-                continue
+            t = prim.intersect(rays[y0:y1, x0:x1], o)
             if prim.obj >= 0:
-                own[prim.obj] = own.get(prim.obj, 0) + int(np.count_nonzero(hit))
+                n_hit = int(np.count_nonzero(t < np.inf))
+                if n_hit:
+                    own[prim.obj] = own.get(prim.obj, 0) + n_hit
             zsub = zbuf[y0:y1, x0:x1]
-            win = hit & (t < zsub)
-            if not win.any():
+            win = t < zsub
+            np.copyto(zsub, t, where=win)
+            np.copyto(pid[y0:y1, x0:x1], np.int32(i), where=win)
+        colour = np.empty((h, w, 3), np.float32)
+        sky = pid == _SKY
+        if sky.any():
+            up = (R_cw @ np.array([0, 0, 1.0])).astype(np.float32)
+            elev = np.clip(rays[sky] @ up, -1, 1)
+            colour[sky] = self._sky * (0.75 + 0.35 * elev)[:, None]
+        floor = pid == _FLOOR
+        if floor.any():
+            colour[floor] = self._shade_floor(floor_t[floor], floor_xy[0][floor], floor_xy[1][floor], R_cw, light)
+        for i, (prim, rect) in enumerate(zip(prims, rects)):
+            if rect is None:
                 continue
-            zsub[win] = t[win]
-            ids[y0:y1, x0:x1][win] = prim.obj
-            colour[y0:y1, x0:x1][win] = prim.shade(d[win], t[win], o.astype(np.float32), light)
+            x0, y0, x1, y1 = rect
+            m = pid[y0:y1, x0:x1] == i
+            if not m.any():
+                continue
+            colour[y0:y1, x0:x1][m] = prim.shade(rays[y0:y1, x0:x1][m], zbuf[y0:y1, x0:x1][m], o32, light)
+        obj_of = np.array([p.obj for p in prims] + [-1, -1], np.int32)  # _FLOOR, _SKY index the tail
+        ids = obj_of[pid]
         return colour, zbuf, ids, own
 
-    def _raster_floor(self, rays, o, R_cw, t_cw, light, zbuf, colour):
+    def _floor_hits(self, rays, o, R_cw, t_cw):
+        """Ray distance to the floor (inf where the ray misses it) and the world x, y there."""
         n = R_cw @ np.array([0, 0, 1.0])
         dist = float(n @ t_cw - n @ o)  # n·p = n·t_cw for floor points
         den = rays @ n.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             t = np.float32(dist) / den
         hit = (t > 1e-4) & (t < 80.0)
-        if not hit.any():
-            return
-        t = np.where(hit, t, np.float32(0))
+        t = np.where(hit, t, np.float32(np.inf))
+        tz = np.where(hit, t, np.float32(0))
         # world x, y of the hit: p_w = R_cw^T (o + t·d - t_cw)
         off = (o - t_cw) @ R_cw
-        xw = t * (rays @ R_cw[:, 0].astype(np.float32)) + np.float32(off[0])
-        yw = t * (rays @ R_cw[:, 1].astype(np.float32)) + np.float32(off[1])
+        xw = tz * (rays @ R_cw[:, 0].astype(np.float32)) + np.float32(off[0])
+        yw = tz * (rays @ R_cw[:, 1].astype(np.float32)) + np.float32(off[1])
+        return t, (xw, yw)
+
+    def _shade_floor(self, t, xw, yw, R_cw, light) -> np.ndarray:
         tex = _floor_texture(self._floor_kind)
         px_per_m = np.float32(128.0 if self._floor_kind == "warehouse" else 256.0)
-        col = cv2.remap(tex, yw * px_per_m, xw * px_per_m, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        col = _sample(tex, yw * px_per_m, xw * px_per_m, wrap=True).astype(np.float32) * np.float32(1 / 200.0)
         if self._floor_kind == "warehouse":
             lane = np.abs(np.abs(yw) - np.float32(1.6)) < 0.05
             col[lane] = np.array([0.1, 0.75, 0.85], np.float32) * col[lane] / 0.55
         else:
             rail = np.minimum(np.abs(xw - self._rail_x), np.abs(xw - self._rail_x - 0.55)) < 0.025
             col[rail] = 0.55
-        lam = self._light_gain(light, n.astype(np.float32))
-        col *= lam
+        n = (R_cw @ np.array([0, 0, 1.0])).astype(np.float32)
+        col *= self._light_gain(light, n)
         # distance fog hides the aliasing far away
-        fog = np.clip((t - 8.0) / 30.0, 0, 0.8)[..., None]
-        col = col * (1 - fog) + (self._sky * 0.7) * fog
-        zbuf[hit] = t[hit]
-        np.copyto(colour, col, where=hit[..., None])
+        fog = np.clip((t - 8.0) / 30.0, 0, 0.8)[:, None]
+        return col * (1 - fog) + (self._sky * 0.7) * fog
 
     @staticmethod
     def _light_gain(light: "_Light", n: np.ndarray) -> np.ndarray:
@@ -864,17 +933,20 @@ class SimScene:
         return rects
 
     def _finish(self, colour: np.ndarray, noise: bool, rng: np.random.Generator) -> np.ndarray:
+        h, w = colour.shape[:2]
         img = colour * np.float32(255.0 * self.exposure)
         if self.vignette:
-            h, w = img.shape[:2]
-            yy, xx = np.ogrid[:h, :w]
-            r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-            img *= (1 - self.vignette * r2 / 2).astype(np.float32)[..., None]
+            img *= _vignette_map(w, h, round(float(self.vignette), 3))[..., None]
         if noise and self.blur_sigma > 0.05:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma)
         if noise and self.noise_sigma > 0:
-            img += rng.standard_normal(img.shape[:2], dtype=np.float32)[..., None] * np.float32(self.noise_sigma * 0.6)
-            img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.noise_sigma * 0.8)
+            field_ = _noise_field()
+            fh, fw = field_.shape[:2]
+            if fh >= h and fw >= w:
+                y0, x0 = int(rng.integers(0, fh - h + 1)), int(rng.integers(0, fw - w + 1))
+                img += field_[y0:y0 + h, x0:x0 + w] * np.float32(self.noise_sigma)
+            else:
+                img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.noise_sigma)
         out = np.clip(img, 0, 255).astype(np.uint8)
         if noise and 0 < self.jpeg_quality < 100:
             ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
@@ -889,32 +961,36 @@ class SimScene:
         R_cw, t_cw = self._world_to_cam(t_s)
         shown = np.bincount(ids[ids >= 0].ravel(), minlength=len(self._objects))
         n_floor = R_cw @ np.array([0, 0, 1.0])
-        out = []
+        pending = []  # (object index, centre, size, normal, outline points relative to o)
         for k, ob in enumerate(self._objects):
             prim = ob.prim.transformed(R_cw, t_cw)
             if isinstance(prim, _Sphere):
-                pts = prim.outline(o, 360)
-                centre = prim.c
-                size = (2 * prim.r,) * 3
-                normal = None
+                pts = prim.outline(o, 180)
+                centre, size, normal = prim.c, (2 * prim.r,) * 3, None
             elif isinstance(prim, _Plate):
-                pts = prim.outline(o, 64)
-                centre = prim.c
-                size = (2 * prim.half_w, 2 * prim.half_h, 0.0)
+                pts = prim.outline(o, 32)
+                centre, size = prim.c, (2 * prim.half_w, 2 * prim.half_h, 0.0)
                 nrm = prim.normal
                 normal = tuple(float(v) for v in (nrm if nrm @ (prim.c - o) < 0 else -nrm))
             else:
-                pts = prim.outline(o, 48)
+                pts = prim.outline(o, 24)
                 centre, normal, size = _front_face(prim, o)
             if len(pts) == 0:
                 continue
             rel = pts - o
             if np.all(rel[:, 2] <= 1e-6):
                 continue
-            box = _clip_box(project_outline(cam, rel), cam.image_size_wh)
+            pending.append((k, centre, size, normal, rel))
+        if not pending:
+            return ()
+        uv_all = project_outline(cam, np.concatenate([p[4] for p in pending]))
+        splits = np.cumsum([len(p[4]) for p in pending])[:-1]
+        out = []
+        for (k, centre, size, normal, _), uv in zip(pending, np.split(uv_all, splits)):
+            box = _clip_box(uv, cam.image_size_wh)
             if box is None:
                 continue
-            c_view = centre - o
+            ob = self._objects[k]
             contact = None
             if ob.on_floor:
                 # floor point straight below the reference point (along the floor normal)
@@ -925,7 +1001,7 @@ class SimScene:
             out.append(TruthObject(
                 class_name=ob.class_name, class_id=CLASS_IDS[ob.class_name], shape=ob.shape,
                 size_m=tuple(float(s) for s in size),
-                centre_cam_m=tuple(float(v) for v in c_view),
+                centre_cam_m=tuple(float(v) for v in centre - o),
                 centre_robot_m=tuple(float(v) for v in self.mount.cam_to_robot(centre)),
                 box_xyxy=box, visible_fraction=min(1.0, vis), contact_cam_m=contact,
                 normal_cam=normal,
@@ -973,6 +1049,15 @@ class _Builder:
         self.objects.append(_Object(class_name, shape, prim, on_floor))
         self.prims.append(prim)
 
+    def visible_z_band(self, dist_m: float) -> tuple[float, float]:
+        """Heights (robot z) the camera sees at a forward distance, with a margin."""
+        _, h = self.camera.image_size_wh
+        half_v = math.atan2(h / 2, self.camera.fy) * 1.15 + 0.05
+        pitch = math.radians(self.mount.pitch_deg)
+        lo = self.mount.z_m - dist_m * math.tan(min(half_v + pitch, 1.45)) - 0.1
+        hi = self.mount.z_m + dist_m * math.tan(min(max(half_v - pitch, -1.45), 1.45)) + 0.1
+        return lo, hi
+
     def cam_dir_world(self) -> np.ndarray:
         return self.mount.R_robot_cam @ np.array([0, 0, 1.0])
 
@@ -994,7 +1079,7 @@ class _Builder:
 def _tomato_albedo(rng: np.random.Generator) -> np.ndarray:
     r = rng.random()
     if r < 0.58:
-        c = (rng.uniform(0.04, 0.12), rng.uniform(0.05, 0.14), rng.uniform(0.55, 0.85))  # ripe red
+        c = (rng.uniform(0.05, 0.14), rng.uniform(0.05, 0.16), rng.uniform(0.65, 0.98))  # ripe red
     elif r < 0.75:
         c = (rng.uniform(0.05, 0.12), rng.uniform(0.3, 0.5), rng.uniform(0.75, 0.95))  # orange
     elif r < 0.85:
@@ -1013,23 +1098,26 @@ def _build_greenhouse(b: _Builder, opts: dict) -> dict:
     row_d = float(opts.get("row_distance_m", rng.uniform(0.45, 1.2)))
     cam_xy = b.mount.t_robot_m * np.array([1, 1, 0])
     n_tomatoes = 0
-    for row in range(3):
-        d = row_d + row * rng.uniform(0.7, 1.0)
+    d = row_d
+    for row in range(2):
         half_w = d * math.tan(b.half_hfov) + 0.4
+        z_lo, z_hi = b.visible_z_band(d)
         y = -half_w + rng.uniform(0, 0.3)
         while y < half_w:
             base = cam_xy + fwd * (d + rng.uniform(-0.12, 0.12)) + side * y
-            n_tomatoes += _add_plant(b, base, fwd, side, cam_h, fruit=(d < 1.6))
+            n_tomatoes += _add_plant(b, base, fwd, side, (z_lo, z_hi), dense=(row == 0), fruit=(d < 1.5))
             y += rng.uniform(0.35, 0.6)
-    # a foliage backdrop and the greenhouse roof (sky colour) beyond
-    far = row_d + 3.0 + rng.uniform(0, 2)
+        d += rng.uniform(0.7, 1.0)
+    # a foliage backdrop (the farther rows) and the greenhouse roof (sky colour) above it
+    far = d + rng.uniform(0.3, 1.0)
     c = cam_xy + fwd * far + np.array([0, 0, 1.6])
     b.prims.append(_Plate(-1, c, -side, np.array([0, 0, -1.0]), 40.0, 1.6, "rect",
                           np.array([1.0, 1.0, 1.0], np.float32), _foliage_texture(), 60.0))
     return {"floor_kind": "greenhouse", "sky": (0.95, 0.93, 0.88), "rail_x": float(cam_xy[0] + row_d - 0.45)}
 
 
-def _add_plant(b: _Builder, base: np.ndarray, fwd, side, cam_h: float, fruit: bool) -> int:
+def _add_plant(b: _Builder, base: np.ndarray, fwd, side, z_band: tuple[float, float], dense: bool,
+               fruit: bool) -> int:
     rng = b.rng
     green = np.array([rng.uniform(0.12, 0.25), rng.uniform(0.35, 0.55), rng.uniform(0.15, 0.3)], np.float32)
     top = 2.6
@@ -1041,21 +1129,24 @@ def _add_plant(b: _Builder, base: np.ndarray, fwd, side, cam_h: float, fruit: bo
     b.prims.append(_Plate(-1, mid, u, axis_v, rng.uniform(0.006, 0.01), top / 2, "rect", green * 0.9))
     b.prims.append(_Plate(-1, mid + np.array([0, 0, 0.2]) + u * 0.02, u, v, 0.0015, top / 2 + 0.5, "rect",
                           np.array([0.8, 0.82, 0.85], np.float32)))
-    z_lo, z_hi = max(0.15, cam_h - 0.9), cam_h + 0.8
-    n_leaves = int(rng.integers(14, 26))
+    z_lo, z_hi = max(0.15, z_band[0]), min(top - 0.1, z_band[1])
+    if z_hi <= z_lo:
+        return 0
+    span = z_hi - z_lo + 0.3
+    n_leaves = int(rng.poisson((14 if dense else 7) * span))
     for _ in range(n_leaves):
-        z = rng.uniform(max(0.1, z_lo - 0.3), min(top, z_hi + 0.4))
+        z = rng.uniform(max(0.1, z_lo - 0.15), min(top, z_hi + 0.15))
         stem_pt = base + np.array([0, 0, z]) + lean * (z / top)
         c = stem_pt + side * rng.uniform(-0.3, 0.3) + fwd * rng.uniform(-0.15, 0.12)
         n = _normalize(np.array([0, 0, 0.6]) - fwd * rng.uniform(0.2, 1.0) + rng.normal(0, 0.5, 3))
         lu, lv = _perp_basis(n)
-        length = rng.uniform(0.04, 0.09)
+        length = rng.uniform(0.045, 0.11)
         col = green * rng.uniform(0.75, 1.25)
         b.prims.append(_Plate(-1, c, lu, lv, length, length * rng.uniform(0.4, 0.6), "leaf", col))
     if not fruit:
         return 0
     count = 0
-    for _ in range(int(rng.integers(1, 4))):
+    for _ in range(int(rng.poisson(1.2 * span)) + 1):
         z = rng.uniform(z_lo, z_hi)
         stem_pt = base + np.array([0, 0, z]) + lean * (z / top)
         truss = stem_pt + side * rng.uniform(-0.12, 0.12) - fwd * rng.uniform(0.0, 0.08)
@@ -1102,7 +1193,8 @@ def _add_box(b: _Builder, centre: np.ndarray, size: np.ndarray, yaw: float, on_f
              label_p: float = 0.35) -> None:
     rng = b.rng
     R = _rot_z(yaw)
-    atlas = _box_atlas(rng, _box_colour(rng), size, tape=bool(rng.random() < 0.8))
+    atlas = _Lazy(_box_atlas, np.random.default_rng(int(rng.integers(2**31))), _box_colour(rng), size,
+                  bool(rng.random() < 0.8))
     cub = _Cuboid(-1, centre, R, size / 2, np.ones(3, np.float32), atlas)
     b.add_object("box", "cuboid", cub, on_floor)
     if rng.random() < label_p:
@@ -1114,7 +1206,7 @@ def _add_box(b: _Builder, centre: np.ndarray, size: np.ndarray, yaw: float, on_f
         v = np.array([0, 0, -1.0])
         u = _cross(v, n)
         off = u * rng.uniform(-1, 1) * (fsize[0] - lw) / 2 + v * rng.uniform(-1, 1) * (fsize[1] - lh) / 2
-        tex = _label_texture(rng, lw / lh)
+        tex = _Lazy(_label_texture, np.random.default_rng(int(rng.integers(2**31))), lw / lh)
         b.add_object("label", "plate", _Plate(-1, fc + n * 0.002 + off, u, v, lw / 2, lh / 2, "rect",
                                               np.ones(3, np.float32), tex, 0.0))
 
@@ -1176,7 +1268,7 @@ def _build_warehouse(b: _Builder, opts: dict) -> dict:
         lh = lw * rng.uniform(0.5, 1.4)
         u, v = b.billboard_axes(c)
         b.add_object("label", "plate", _Plate(-1, c, u, v, lw / 2, lh / 2, "rect", np.ones(3, np.float32),
-                                              _label_texture(rng, lw / lh), 0.0))
+                                              _Lazy(_label_texture, np.random.default_rng(int(rng.integers(2**31))), lw / lh), 0.0))
     return {"floor_kind": "warehouse", "sky": (0.55, 0.55, 0.55), "rail_x": 0.0}
 
 
@@ -1221,7 +1313,7 @@ def _add_shelf(b: _Builder, front_centre: np.ndarray, along_yaw: float, rng: np.
             if _cross(u, v) @ (-depth_dir) < 0:
                 u = -u
             b.add_object("label", "plate", _Plate(-1, c, u, v, lw / 2, lh / 2, "rect", np.ones(3, np.float32),
-                                                  _label_texture(rng, lw / lh), 0.0))
+                                                  _Lazy(_label_texture, np.random.default_rng(int(rng.integers(2**31))), lw / lh), 0.0))
         # boxes on this level
         if k < levels - 1 or rng.random() < 0.5:
             level_h = (height - 0.3) / max(levels - 1, 1)
