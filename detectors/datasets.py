@@ -1,0 +1,258 @@
+"""Torch-free loaders for labelled detection folders.
+
+Two layouts are read:
+
+- **Pascal VOC**: ``DIR/images/*.jpg`` (or .png, .jpeg, .bmp) and ``DIR/annotations/*.xml``
+  with ``<object><name>..</name><bndbox><xmin>..`` in pixels.
+- **YOLO txt**: ``DIR/images/*`` and ``DIR/labels/*.txt``; one line per object,
+  ``class_id xc yc w h`` normalised to the image size (0..1).
+
+Both return a list of :class:`LabelledImage` ``(path, xyxy, class_id)``: ``xyxy`` float32 (N, 4)
+in pixels of the original image, ``class_id`` int64 (N,). Malformed files raise
+:class:`DatasetError` naming the file and the element or line at fault.
+"""
+
+from __future__ import annotations
+
+import logging
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Optional, Sequence, Union
+
+import numpy as np
+
+from edge.errors import EdgeError
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+PathLike = Union[str, Path]
+
+
+class DatasetError(EdgeError):
+    """A data set folder or label file is missing or malformed."""
+
+    exit_code = 2
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledImage:
+    """One image and its boxes: ``xyxy`` float32 (N,4) pixels, ``class_id`` int64 (N,)."""
+
+    path: Path
+    xyxy: np.ndarray
+    class_id: np.ndarray
+
+    def __iter__(self):
+        return iter((self.path, self.xyxy, self.class_id))
+
+    def __len__(self) -> int:
+        return 3
+
+
+def _image_files(images_dir: Path) -> list[Path]:
+    if not images_dir.is_dir():
+        raise DatasetError(f"{images_dir}: images folder not found")
+    files = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise DatasetError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
+    return files
+
+
+def _class_lookup(class_names: Optional[Union[Sequence[str], Mapping[str, int]]]) -> Optional[dict]:
+    if class_names is None:
+        return None
+    if isinstance(class_names, Mapping):
+        return {str(k): int(v) for k, v in class_names.items()}
+    return {str(name): i for i, name in enumerate(class_names)}
+
+
+def _xml_number(obj: ET.Element, tag: str, where: str) -> float:
+    node = obj.find(tag)
+    if node is None or node.text is None or not node.text.strip():
+        raise DatasetError(f"{where}: missing <{tag}>")
+    try:
+        return float(node.text.strip())
+    except ValueError:
+        raise DatasetError(f"{where}: <{tag}> is {node.text.strip()!r}, not a number") from None
+
+
+def read_voc_xml(
+    xml_path: PathLike,
+    class_names: Optional[Union[Sequence[str], Mapping[str, int]]] = None,
+    image_size_wh: Optional[tuple[int, int]] = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Parse one VOC annotation file into ``(xyxy float32 (N,4), class_id int64 (N,))``.
+
+    ``class_names`` maps names to ids (a sequence: index = id); ``None`` accepts any name as id 0
+    only when all names are equal, otherwise it is required. Unknown names are errors. Boxes are
+    checked against ``image_size_wh`` (or the file's ``<size>``) with a 1-pixel tolerance and
+    clipped to the image.
+    """
+    xml_path = Path(xml_path)
+    try:
+        root = ET.parse(xml_path).getroot()
+    except ET.ParseError as exc:
+        raise DatasetError(f"{xml_path}: not valid XML ({exc})") from exc
+    except OSError as exc:
+        raise DatasetError(f"{xml_path}: cannot read ({exc})") from exc
+    lookup = _class_lookup(class_names)
+    size_wh = image_size_wh
+    size = root.find("size")
+    if size_wh is None and size is not None:
+        w = _xml_number(size, "width", f"{xml_path}: <size>")
+        h = _xml_number(size, "height", f"{xml_path}: <size>")
+        size_wh = (int(w), int(h)) if w > 0 and h > 0 else None
+    boxes, ids, seen_names = [], [], set()
+    for k, obj in enumerate(root.findall("object")):
+        where = f"{xml_path}: <object> #{k + 1}"
+        name_node = obj.find("name")
+        if name_node is None or not (name_node.text or "").strip():
+            raise DatasetError(f"{where}: missing <name>")
+        name = name_node.text.strip()
+        if lookup is None:
+            seen_names.add(name)
+            if len(seen_names) > 1:
+                raise DatasetError(
+                    f"{where}: several class names ({sorted(seen_names)}); pass class_names")
+            cid = 0
+        elif name not in lookup:
+            raise DatasetError(f"{where}: class {name!r} is not one of {sorted(lookup)}")
+        else:
+            cid = lookup[name]
+        bnd = obj.find("bndbox")
+        if bnd is None:
+            raise DatasetError(f"{where} ({name}): missing <bndbox>")
+        x1, y1, x2, y2 = (_xml_number(bnd, t, f"{where} <bndbox>")
+                          for t in ("xmin", "ymin", "xmax", "ymax"))
+        if not (x2 > x1 and y2 > y1):
+            raise DatasetError(f"{where} <bndbox>: empty box xmin={x1} ymin={y1} xmax={x2} ymax={y2}")
+        if size_wh is not None:
+            w, h = size_wh
+            if x1 < -1 or y1 < -1 or x2 > w + 1 or y2 > h + 1:
+                raise DatasetError(
+                    f"{where} <bndbox>: ({x1}, {y1}, {x2}, {y2}) is outside the {w}x{h} image")
+            x1, x2 = max(x1, 0.0), min(x2, float(w))
+            y1, y2 = max(y1, 0.0), min(y2, float(h))
+        boxes.append((x1, y1, x2, y2))
+        ids.append(cid)
+    return (np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(ids, np.int64))
+
+
+def load_voc_folder(
+    folder: PathLike,
+    class_names: Optional[Union[Sequence[str], Mapping[str, int]]] = None,
+) -> list[LabelledImage]:
+    """Read ``folder/images`` + ``folder/annotations/*.xml`` (matched by file stem).
+
+    An image without an XML file is an error (a VOC folder must annotate every image; an image
+    with no objects has an XML without ``<object>``).
+    """
+    folder = Path(folder)
+    ann_dir = folder / "annotations"
+    if not ann_dir.is_dir():
+        raise DatasetError(f"{folder}: no annotations/ folder (Pascal VOC layout expected)")
+    out = []
+    for img in _image_files(folder / "images"):
+        xml_path = ann_dir / (img.stem + ".xml")
+        if not xml_path.is_file():
+            raise DatasetError(f"{img}: no annotation file {xml_path}")
+        xyxy, cls = read_voc_xml(xml_path, class_names)
+        out.append(LabelledImage(img, xyxy, cls))
+    return out
+
+
+def read_yolo_txt(
+    txt_path: PathLike, image_size_wh: tuple[int, int], num_classes: Optional[int] = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Parse one YOLO label file (``cls xc yc w h`` normalised) into pixel ``xyxy`` and ids."""
+    txt_path = Path(txt_path)
+    w_px, h_px = image_size_wh
+    boxes, ids = [], []
+    try:
+        lines = txt_path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{txt_path}: cannot read ({exc})") from exc
+    for n, line in enumerate(lines, start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        where = f"{txt_path}:{n}"
+        if len(parts) != 5:
+            raise DatasetError(f"{where}: expected 5 fields 'class xc yc w h', got {len(parts)}: {line!r}")
+        try:
+            cid = int(parts[0])
+        except ValueError:
+            raise DatasetError(f"{where}: class id {parts[0]!r} is not an integer") from None
+        try:
+            xc, yc, bw, bh = (float(v) for v in parts[1:])
+        except ValueError:
+            raise DatasetError(f"{where}: box values {parts[1:]} are not all numbers") from None
+        if cid < 0 or (num_classes is not None and cid >= num_classes):
+            raise DatasetError(f"{where}: class id {cid} outside 0..{(num_classes or 1) - 1}")
+        if not all(np.isfinite((xc, yc, bw, bh))) or bw <= 0 or bh <= 0:
+            raise DatasetError(f"{where}: box w/h must be > 0 and finite, got {parts[1:]}")
+        if min(xc - bw / 2, yc - bh / 2) < -0.01 or max(xc + bw / 2, yc + bh / 2) > 1.01:
+            raise DatasetError(f"{where}: box {parts[1:]} is outside 0..1 (coordinates are normalised)")
+        x1 = max(xc - bw / 2, 0.0) * w_px
+        y1 = max(yc - bh / 2, 0.0) * h_px
+        x2 = min(xc + bw / 2, 1.0) * w_px
+        y2 = min(yc + bh / 2, 1.0) * h_px
+        boxes.append((x1, y1, x2, y2))
+        ids.append(cid)
+    return (np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(ids, np.int64))
+
+
+def _image_size_wh(path: Path) -> tuple[int, int]:
+    import cv2  # local: keeps this module importable for XML-only use
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetError(f"{path}: cannot decode image")
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def load_yolo_folder(
+    folder: PathLike, num_classes: Optional[int] = None, image_sizes_wh: Optional[Mapping[str, tuple[int, int]]] = None,
+) -> list[LabelledImage]:
+    """Read ``folder/images`` + ``folder/labels/*.txt``; a missing txt means no objects.
+
+    Image sizes are read from the images (or given per file stem in ``image_sizes_wh``).
+    """
+    folder = Path(folder)
+    lab_dir = folder / "labels"
+    if not lab_dir.is_dir():
+        raise DatasetError(f"{folder}: no labels/ folder (YOLO txt layout expected)")
+    out = []
+    for img in _image_files(folder / "images"):
+        txt = lab_dir / (img.stem + ".txt")
+        if not txt.is_file():
+            out.append(LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64)))
+            continue
+        size = image_sizes_wh[img.stem] if image_sizes_wh and img.stem in image_sizes_wh else _image_size_wh(img)
+        xyxy, cls = read_yolo_txt(txt, size, num_classes)
+        out.append(LabelledImage(img, xyxy, cls))
+    return out
+
+
+def load_folder(
+    folder: PathLike, class_names: Optional[Sequence[str]] = None,
+) -> list[LabelledImage]:
+    """Detect the layout (``annotations/`` = VOC, ``labels/`` = YOLO) and load the folder."""
+    folder = Path(folder)
+    if (folder / "annotations").is_dir():
+        return load_voc_folder(folder, class_names)
+    if (folder / "labels").is_dir():
+        return load_yolo_folder(folder, len(class_names) if class_names is not None else None)
+    raise DatasetError(f"{folder}: neither annotations/ (VOC) nor labels/ (YOLO) found")
+
+
+def write_yolo_txt(txt_path: PathLike, xyxy: np.ndarray, class_id: np.ndarray, image_size_wh: tuple[int, int]) -> None:
+    """Write boxes in YOLO txt format (normalised ``cls xc yc w h``)."""
+    w_px, h_px = image_size_wh
+    lines = []
+    for (x1, y1, x2, y2), c in zip(np.asarray(xyxy, np.float64), np.asarray(class_id)):
+        lines.append(f"{int(c)} {(x1 + x2) / 2 / w_px:.6f} {(y1 + y2) / 2 / h_px:.6f} "
+                     f"{(x2 - x1) / w_px:.6f} {(y2 - y1) / h_px:.6f}")
+    Path(txt_path).write_text("".join(line + "\n" for line in lines))

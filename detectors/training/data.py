@@ -1,0 +1,130 @@
+"""Training data: images cached in RAM (resized once), a weighted real/synthetic pool, batches.
+
+Every image is decoded once and stored with its longest side equal to the training size, so
+epochs cost only augmentation. A sample is a 4-image mosaic (with probability ``mosaic_p``) or
+one letterboxed image, then random scale/translate, HSV and a horizontal flip.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from detectors.datasets import DatasetError, LabelledImage
+from detectors.training import augment as A
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class CachedImage:
+    image: np.ndarray   # BGR uint8, longest side = training size
+    xyxy: np.ndarray    # float32 (N,4) pixels of ``image``
+    cls: np.ndarray     # int64 (N,)
+    source: str         # "real" or "synth"
+
+
+def cache_images(items: Sequence[LabelledImage], size: int, source: str) -> list[CachedImage]:
+    """Decode and resize every image once."""
+    out = []
+    for it in items:
+        img = cv2.imread(str(it.path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DatasetError(f"{it.path}: cannot decode image")
+        im, b = A.resize_longest(img, it.xyxy, size)
+        out.append(CachedImage(im, b, it.class_id.astype(np.int64), source))
+    return out
+
+
+class TrainPool:
+    """Real and synthetic cached images; an epoch is ``len(real) * real_repeat + synth_per_epoch``
+    primary images; mosaic partners are drawn with the same real/synthetic mix."""
+
+    def __init__(self, real: Sequence[CachedImage], synth: Sequence[CachedImage], size: int,
+                 real_repeat: int = 1, synth_per_epoch: int = 0, aug: A.AugmentConfig = A.AugmentConfig()):
+        if not real and not synth:
+            raise DatasetError("training pool is empty: no real and no synthetic images")
+        self.real, self.synth = list(real), list(synth)
+        self.size = size
+        self.real_repeat = real_repeat
+        self.synth_per_epoch = min(synth_per_epoch, len(self.synth)) if self.synth else 0
+        self.aug = aug
+
+    def epoch_indices(self, rng: np.random.Generator) -> list[tuple[str, int]]:
+        idx = [("real", i) for _ in range(self.real_repeat) for i in range(len(self.real))]
+        if self.synth_per_epoch:
+            idx += [("synth", int(i)) for i in rng.choice(len(self.synth), self.synth_per_epoch, replace=False)]
+        order = rng.permutation(len(idx))
+        return [idx[i] for i in order]
+
+    def _get(self, key: tuple[str, int]) -> CachedImage:
+        return (self.real if key[0] == "real" else self.synth)[key[1]]
+
+    def _random_partner(self, rng: np.random.Generator) -> CachedImage:
+        n_real = len(self.real) * self.real_repeat
+        p_real = n_real / max(1, n_real + self.synth_per_epoch)
+        if self.real and (not self.synth or rng.random() < p_real):
+            return self.real[int(rng.integers(len(self.real)))]
+        return self.synth[int(rng.integers(len(self.synth)))]
+
+    def sample(self, key: tuple[str, int], rng: np.random.Generator, mosaic: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One augmented ``size x size`` BGR image with its boxes and classes."""
+        s, cfg = self.size, self.aug
+        first = self._get(key)
+        if mosaic:
+            parts = [first] + [self._random_partner(rng) for _ in range(3)]
+            img, b, c = A.mosaic4([p.image for p in parts], [p.xyxy for p in parts], [p.cls for p in parts], s, rng)
+        else:
+            img, r, (px, py) = A.letterbox(first.image, (s, s))
+            b = first.xyxy * r + np.array([px, py, px, py], np.float32)
+            c = first.cls
+        img, b, c = A.random_affine(img, b, c, s, cfg, rng)
+        img = A.augment_hsv(img, cfg, rng)
+        if rng.random() < cfg.fliplr:
+            img, b = A.fliplr(img, b)
+        return img, b, c
+
+
+def to_tensor_batch(samples: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """BGR uint8 images -> float RGB 0..1 ``[B,3,H,W]``; targets ``[T,6]`` (img, cls, x1, y1, x2, y2)."""
+    imgs = np.stack([s[0][:, :, ::-1] for s in samples]).transpose(0, 3, 1, 2)
+    x = torch.from_numpy(np.ascontiguousarray(imgs)).float().div_(255.0)
+    rows = [np.concatenate([np.full((len(c), 1), i, np.float32), c[:, None].astype(np.float32), b], 1)
+            for i, (_, b, c) in enumerate(samples) if len(c)]
+    t = torch.from_numpy(np.concatenate(rows)) if rows else torch.zeros(0, 6)
+    return x, t
+
+
+def iterate_batches(pool: TrainPool, batch_size: int, rng: np.random.Generator, mosaic: bool) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """One epoch of batches (the last partial batch is dropped when it has fewer than 2 images)."""
+    keys = pool.epoch_indices(rng)
+    for start in range(0, len(keys), batch_size):
+        chunk = keys[start:start + batch_size]
+        if len(chunk) < 2:
+            break
+        yield to_tensor_batch([pool.sample(k, rng, mosaic) for k in chunk])
+
+
+def load_synth_folder(folder: Path, limit: int | None = None) -> list[LabelledImage]:
+    """Load pre-rendered synthetic images (YOLO layout written by ``render_synth``)."""
+    from detectors.datasets import load_yolo_folder
+
+    items = load_yolo_folder(folder, num_classes=3, image_sizes_wh=_sizes_file(folder))
+    return items[:limit] if limit else items
+
+
+def _sizes_file(folder: Path) -> dict[str, tuple[int, int]] | None:
+    p = Path(folder) / "sizes.txt"
+    if not p.is_file():
+        return None
+    out = {}
+    for line in p.read_text().splitlines():
+        stem, w, h = line.split()
+        out[stem] = (int(w), int(h))
+    return out

@@ -1,0 +1,123 @@
+"""Quick in-training evaluation: torch inference on letterboxed images, NMS, COCO-style AP.
+
+(The product's full evaluator is ``edge eval``; this one is here so training code stays within
+``detectors/`` and can print a cheap AP50 every few epochs.)
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from detectors.training import augment as A
+from detectors.training.model import Detector
+
+
+def nms_per_class(xyxy: np.ndarray, conf: np.ndarray, cls: np.ndarray, iou: float = 0.7, max_det: int = 300) -> np.ndarray:
+    """Indices kept by class-aware NMS (OpenCV's batched NMS on xywh)."""
+    if len(conf) == 0:
+        return np.zeros(0, np.int64)
+    xywh = np.concatenate([xyxy[:, :2], xyxy[:, 2:] - xyxy[:, :2]], 1)
+    keep = cv2.dnn.NMSBoxesBatched(xywh.tolist(), conf.tolist(), cls.astype(int).tolist(), 0.0, iou)
+    keep = np.asarray(keep, np.int64).reshape(-1)
+    return keep[np.argsort(-conf[keep])][:max_det]
+
+
+@torch.no_grad()
+def predict(model: Detector, images_bgr: Sequence[np.ndarray], size: int, conf_thres: float = 0.001,
+            iou: float = 0.7, batch_size: int = 8,
+            max_candidates: int = 3000) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Detections per image in original pixels: (xyxy float32, conf float32, cls int64)."""
+    model.eval()
+    out = []
+    for start in range(0, len(images_bgr), batch_size):
+        chunk = images_bgr[start:start + batch_size]
+        lbs = [A.letterbox(im, (size, size)) for im in chunk]
+        x = np.stack([lb[0][:, :, ::-1] for lb in lbs]).transpose(0, 3, 1, 2)
+        pred = model.decode(model(torch.from_numpy(np.ascontiguousarray(x)).float() / 255.0)).numpy()
+        for p, (_, r, (px, py)), im in zip(pred, lbs, chunk):
+            scores = p[4:].T
+            cls = scores.argmax(1)
+            conf = scores[np.arange(len(cls)), cls]
+            m = conf > conf_thres
+            if m.sum() > max_candidates:
+                m = np.zeros_like(m)
+                m[np.argsort(-conf)[:max_candidates]] = True
+            xc, yc, w, h = p[:4, m]
+            xyxy = np.stack([xc - w / 2, yc - h / 2, xc + w / 2, yc + h / 2], 1)
+            xyxy = (xyxy - np.array([px, py, px, py])) / r
+            hh, ww = im.shape[:2]
+            xyxy[:, [0, 2]] = xyxy[:, [0, 2]].clip(0, ww)
+            xyxy[:, [1, 3]] = xyxy[:, [1, 3]].clip(0, hh)
+            keep = nms_per_class(xyxy, conf[m], cls[m], iou)
+            out.append((xyxy[keep].astype(np.float32), conf[m][keep].astype(np.float32), cls[m][keep].astype(np.int64)))
+    return out
+
+
+def _iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod((rb - lt).clip(0), -1)
+    area_a = np.prod(a[:, 2:] - a[:, :2], -1)
+    area_b = np.prod(b[:, 2:] - b[:, :2], -1)
+    return inter / (area_a[:, None] + area_b[None] - inter + 1e-9)
+
+
+def average_precision(preds, gts, class_id: int, iou_thresholds: Sequence[float] = (0.5,)) -> list[float]:
+    """COCO 101-point AP for one class. ``preds``/``gts`` per image: (xyxy, conf, cls) / (xyxy, cls)."""
+    n_gt = sum(int((g[1] == class_id).sum()) for g in gts)
+    if n_gt == 0:
+        return [float("nan")] * len(iou_thresholds)
+    confs, tps = [], []
+    for (pb, pc, pk), (gb, gk) in zip(preds, gts):
+        pm, gm = pk == class_id, gk == class_id
+        pb, pc, gb = pb[pm], pc[pm], gb[gm]
+        order = np.argsort(-pc)
+        pb, pc = pb[order], pc[order]
+        ious = _iou_matrix(pb, gb) if len(pb) and len(gb) else np.zeros((len(pb), len(gb)))
+        tp = np.zeros((len(pb), len(iou_thresholds)), bool)
+        for t, thr in enumerate(iou_thresholds):
+            taken = np.zeros(len(gb), bool)
+            for i in range(len(pb)):
+                if not len(gb):
+                    break
+                cand = np.where(~taken & (ious[i] >= thr))[0]
+                if len(cand):
+                    j = cand[np.argmax(ious[i, cand])]
+                    taken[j] = True
+                    tp[i, t] = True
+        confs.append(pc)
+        tps.append(tp)
+    conf = np.concatenate(confs) if confs else np.zeros(0)
+    tp = np.concatenate(tps) if tps else np.zeros((0, len(iou_thresholds)), bool)
+    order = np.argsort(-conf, kind="stable")
+    tp = tp[order]
+    aps = []
+    for t in range(len(iou_thresholds)):
+        ctp = np.cumsum(tp[:, t])
+        recall = ctp / n_gt
+        precision = ctp / np.arange(1, len(ctp) + 1)
+        # precision envelope, sampled at 101 recall points
+        env = np.maximum.accumulate(precision[::-1])[::-1] if len(precision) else precision
+        pts = np.linspace(0, 1, 101)
+        idx = np.searchsorted(recall, pts, side="left")
+        vals = np.array([env[i] if i < len(env) else 0.0 for i in idx])
+        aps.append(float(vals.mean()))
+    return aps
+
+
+COCO_IOUS = tuple(np.round(np.arange(0.5, 0.96, 0.05), 2))
+
+
+def evaluate(model: Detector, images_bgr, gts, size: int, names: Sequence[str]) -> dict:
+    """Per-class AP50 and AP50-95 (``gts`` per image: (xyxy, cls))."""
+    preds = predict(model, images_bgr, size)
+    out = {}
+    for c, name in enumerate(names):
+        aps = average_precision(preds, gts, c, COCO_IOUS)
+        if not np.isnan(aps[0]):
+            out[name] = {"ap50": aps[0], "ap50_95": float(np.mean(aps))}
+    return out

@@ -1,0 +1,219 @@
+"""A compact anchor-free YOLO-style detector, written for edgerange.
+
+Architecture (the published YOLOv8 design described in words, re-implemented here): a CSP backbone
+of strided 3x3 convs and C2f blocks ending in SPPF, a PAN/FPN neck, and decoupled heads at strides
+8/16/32 predicting per grid cell a distribution over ``reg_max`` bins for each of the four
+distances (left, top, right, bottom; DFL) and ``nc`` class logits.
+
+``Detector.forward`` in training mode returns the raw per-level maps; ``Detector.decode`` (and
+``ExportWrapper``) turn them into the YOLOv8 export layout ``[B, 4 + nc, N]``: ``xc, yc, w, h`` in
+input pixels followed by sigmoid class scores.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Sequence
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+STRIDES = (8, 16, 32)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Widths of the five backbone stages, C2f repeats per stage, classes, DFL bins."""
+
+    nc: int = 3
+    widths: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+    depths: tuple[int, int, int, int] = (1, 2, 2, 1)
+    reg_max: int = 16
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        return cls(nc=int(d["nc"]), widths=tuple(d["widths"]), depths=tuple(d["depths"]),
+                   reg_max=int(d["reg_max"]))
+
+
+# YOLOv8n-sized reference (80 classes), for the inference-cost comparison only.
+YOLOV8N_REFERENCE = ModelConfig(nc=80, widths=(16, 32, 64, 128, 256), depths=(1, 2, 2, 1), reg_max=16)
+
+
+class ConvBNAct(nn.Module):
+    """Conv2d (no bias) + BatchNorm + SiLU."""
+
+    def __init__(self, c_in: int, c_out: int, k: int = 1, s: int = 1, groups: int = 1):
+        super().__init__()
+        self.conv = nn.Conv2d(c_in, c_out, k, s, k // 2, groups=groups, bias=False)
+        self.bn = nn.BatchNorm2d(c_out, eps=1e-3, momentum=0.03)
+        self.act = nn.SiLU(inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.bn(self.conv(x)))
+
+
+class Bottleneck(nn.Module):
+    """Two 3x3 convs with an optional residual."""
+
+    def __init__(self, c: int, shortcut: bool):
+        super().__init__()
+        self.cv1 = ConvBNAct(c, c, 3)
+        self.cv2 = ConvBNAct(c, c, 3)
+        self.add = shortcut
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.cv2(self.cv1(x))
+        return x + y if self.add else y
+
+
+class C2f(nn.Module):
+    """CSP block: split in two, run n bottlenecks on one half keeping every output, fuse."""
+
+    def __init__(self, c_in: int, c_out: int, n: int = 1, shortcut: bool = True):
+        super().__init__()
+        self.c = c_out // 2
+        self.cv1 = ConvBNAct(c_in, 2 * self.c, 1)
+        self.cv2 = ConvBNAct((2 + n) * self.c, c_out, 1)
+        self.m = nn.ModuleList(Bottleneck(self.c, shortcut) for _ in range(n))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a, b = self.cv1(x).chunk(2, 1)
+        ys = [a, b]
+        for m in self.m:
+            ys.append(m(ys[-1]))
+        return self.cv2(torch.cat(ys, 1))
+
+
+class SPPF(nn.Module):
+    """Spatial pyramid pooling, fast: three chained 5x5 max-pools, concatenated."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        c_mid = c_in // 2
+        self.cv1 = ConvBNAct(c_in, c_mid, 1)
+        self.cv2 = ConvBNAct(c_mid * 4, c_out, 1)
+        self.pool = nn.MaxPool2d(5, 1, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.cv1(x)
+        p1 = self.pool(x)
+        p2 = self.pool(p1)
+        return self.cv2(torch.cat((x, p1, p2, self.pool(p2)), 1))
+
+
+class Head(nn.Module):
+    """Decoupled box (4*reg_max) and class (nc) branches per level."""
+
+    def __init__(self, nc: int, chs: Sequence[int], reg_max: int):
+        super().__init__()
+        self.nc, self.reg_max = nc, reg_max
+        c_box = max(16, chs[0] // 4, reg_max * 4)
+        c_cls = max(chs[0], min(nc, 100))
+        self.box = nn.ModuleList(
+            nn.Sequential(ConvBNAct(c, c_box, 3), ConvBNAct(c_box, c_box, 3), nn.Conv2d(c_box, 4 * reg_max, 1))
+            for c in chs)
+        self.cls = nn.ModuleList(
+            nn.Sequential(ConvBNAct(c, c_cls, 3), ConvBNAct(c_cls, c_cls, 3), nn.Conv2d(c_cls, nc, 1))
+            for c in chs)
+
+    def init_bias(self, imgsz: int = 320) -> None:
+        """Box logits start flat; class logits start at a low prior (~5 objects per image)."""
+        for b, c, s in zip(self.box, self.cls, STRIDES):
+            nn.init.constant_(b[-1].bias, 1.0)
+            nn.init.constant_(c[-1].bias, math.log(5 / self.nc / (imgsz / s) ** 2))
+
+    def forward(self, feats: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        return [torch.cat((b(f), c(f)), 1) for f, b, c in zip(feats, self.box, self.cls)]
+
+
+class Detector(nn.Module):
+    """Backbone + PAN neck + head. ``forward`` returns per-level maps ``[B, 4*reg_max+nc, H, W]``."""
+
+    def __init__(self, cfg: ModelConfig = ModelConfig()):
+        super().__init__()
+        self.cfg = cfg
+        w0, w1, w2, w3, w4 = cfg.widths
+        d1, d2, d3, d4 = cfg.depths
+        self.stem = ConvBNAct(3, w0, 3, 2)
+        self.s2 = nn.Sequential(ConvBNAct(w0, w1, 3, 2), C2f(w1, w1, d1))
+        self.s3 = nn.Sequential(ConvBNAct(w1, w2, 3, 2), C2f(w2, w2, d2))
+        self.s4 = nn.Sequential(ConvBNAct(w2, w3, 3, 2), C2f(w3, w3, d3))
+        self.s5 = nn.Sequential(ConvBNAct(w3, w4, 3, 2), C2f(w4, w4, d4), SPPF(w4, w4))
+        n = max(1, d4)
+        self.up4 = C2f(w4 + w3, w3, n, shortcut=False)
+        self.up3 = C2f(w3 + w2, w2, n, shortcut=False)
+        self.down3 = ConvBNAct(w2, w2, 3, 2)
+        self.out4 = C2f(w2 + w3, w3, n, shortcut=False)
+        self.down4 = ConvBNAct(w3, w3, 3, 2)
+        self.out5 = C2f(w3 + w4, w4, n, shortcut=False)
+        self.head = Head(cfg.nc, (w2, w3, w4), cfg.reg_max)
+        self.head.init_bias()
+        self.register_buffer("dfl_bins", torch.arange(cfg.reg_max, dtype=torch.float32), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        p3 = self.s3(self.s2(self.stem(x)))
+        p4 = self.s4(p3)
+        p5 = self.s5(p4)
+        u4 = self.up4(torch.cat((F.interpolate(p5, scale_factor=2.0, mode="nearest"), p4), 1))
+        n3 = self.up3(torch.cat((F.interpolate(u4, scale_factor=2.0, mode="nearest"), p3), 1))
+        n4 = self.out4(torch.cat((self.down3(n3), u4), 1))
+        n5 = self.out5(torch.cat((self.down4(n4), p5), 1))
+        return self.head((n3, n4, n5))
+
+    def flatten(self, maps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-level maps -> (box logits [B,N,4,reg_max], class logits [B,N,nc], anchor xy [N,2]
+        in input pixels (cell centres), stride [N,1])."""
+        b = maps[0].shape[0]
+        rm, nc = self.cfg.reg_max, self.cfg.nc
+        cat = torch.cat([m.flatten(2) for m in maps], 2)  # B, C, N
+        box = cat[:, : 4 * rm].view(b, 4, rm, -1).permute(0, 3, 1, 2)
+        cls = cat[:, 4 * rm:].permute(0, 2, 1)
+        anchors, strides = make_anchors(maps)
+        return box, cls, anchors, strides
+
+    def dfl_distances(self, box_logits: torch.Tensor) -> torch.Tensor:
+        """[B,N,4,reg_max] logits -> [B,N,4] expected distances in stride units."""
+        return (box_logits.softmax(-1) * self.dfl_bins).sum(-1)
+
+    def decode(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Per-level maps -> ``[B, 4+nc, N]``: xcycwh in input pixels, sigmoid class scores."""
+        box, cls, anchors, strides = self.flatten(maps)
+        d = self.dfl_distances(box) * strides  # B,N,4 ltrb pixels
+        lt, rb = d[..., :2], d[..., 2:]
+        xy = anchors + (rb - lt) / 2
+        wh = lt + rb
+        return torch.cat((xy, wh, cls.sigmoid()), -1).permute(0, 2, 1)
+
+
+def make_anchors(maps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cell centres in input pixels ``[N,2]`` and the stride of each ``[N,1]``."""
+    pts, strs = [], []
+    for m, s in zip(maps, STRIDES):
+        h, w = m.shape[-2:]
+        ys = (torch.arange(h, dtype=torch.float32) + 0.5) * s
+        xs = (torch.arange(w, dtype=torch.float32) + 0.5) * s
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        pts.append(torch.stack((gx, gy), -1).view(-1, 2))
+        strs.append(torch.full((h * w, 1), float(s)))
+    return torch.cat(pts), torch.cat(strs)
+
+
+class ExportWrapper(nn.Module):
+    """Graph for ONNX: image ``[1,3,H,W]`` float 0..1 RGB -> ``[1, 4+nc, N]``."""
+
+    def __init__(self, model: Detector):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model.decode(self.model(x))
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,333 @@
+"""Train edgerange-n from scratch on a CPU, on a wall-clock budget, with resumable checkpoints.
+
+    python -m detectors.training.train --run-dir /work/cache/runs/edgerange-n --time-budget-min 115
+    python -m detectors.training.train --run-dir /work/cache/runs/edgerange-n --resume
+
+The learning-rate schedule (linear warm-up, cosine decay to ``lrf * lr``) and the closing of
+mosaic run on the fraction of the time budget spent, so a run on shared cores still finishes on
+time. Every epoch writes ``last.pt`` (model, EMA, optimizer, epoch, elapsed time, RNG states);
+every ``--eval-every`` epochs the EMA model is scored on the validation folder (measuring only).
+At the end the EMA weights are exported to ONNX and the metrics written to ``final_metrics.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from copy import deepcopy
+from pathlib import Path
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from detectors.datasets import load_folder, load_yolo_folder
+from detectors.training import augment as A
+from detectors.training.data import TrainPool, _sizes_file, cache_images, iterate_batches
+from detectors.training.evaluate import evaluate
+from detectors.training.export import DEFAULT_NAMES, export_onnx
+from detectors.training.loss import DetectionLoss
+from detectors.training.model import Detector, ModelConfig, count_parameters
+
+log = logging.getLogger("edgerange.train")
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DATA_ROOT = REPO_ROOT.parent / "shared" / "data"
+
+
+class ModelEMA:
+    """Exponential moving average of weights; decay ramps up as ``d * (1 - exp(-updates / tau))``."""
+
+    def __init__(self, model: nn.Module, decay: float = 0.9999, tau: float = 1000.0, updates: int = 0):
+        self.ema = deepcopy(model).eval()
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+        self.decay, self.tau, self.updates = decay, tau, updates
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.updates += 1
+        d = self.decay * (1 - math.exp(-self.updates / self.tau))
+        msd = model.state_dict()
+        for k, v in self.ema.state_dict().items():
+            if v.dtype.is_floating_point:
+                v.mul_(d).add_(msd[k].detach(), alpha=1 - d)
+            else:
+                v.copy_(msd[k])
+
+
+def build_optimizer(model: nn.Module, lr: float, weight_decay: float) -> torch.optim.Optimizer:
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (decay if p.ndim > 1 else no_decay).append(p)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=(0.9, 0.999))
+
+
+def lr_factor(progress: float, lrf: float) -> float:
+    """Cosine from 1 to ``lrf`` over progress 0..1."""
+    p = min(max(progress, 0.0), 1.0)
+    return lrf + (1 - lrf) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+def load_val(folder: Optional[Path], names: Sequence[str], limit: int = 0):
+    if folder is None or not Path(folder).is_dir():
+        return [], []
+    items = load_folder(folder, names)
+    if limit:
+        items = items[:limit]
+    images = [cv2.imread(str(it.path), cv2.IMREAD_COLOR) for it in items]
+    return images, [(it.xyxy, it.class_id) for it in items]
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description="train edgerange-n (CPU, time-budgeted)")
+    ap.add_argument("--run-dir", type=Path, default=Path("/work/cache/runs/edgerange-n"))
+    ap.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with its saved arguments")
+    ap.add_argument("--real", type=Path, default=DATA_ROOT / "tomato" / "train")
+    ap.add_argument("--val", type=Path, default=DATA_ROOT / "tomato" / "val", help="measuring only")
+    ap.add_argument("--synth", type=Path, default=Path("/work/cache/synth"))
+    ap.add_argument("--synth-heldout", type=Path, default=Path("/work/cache/synth_heldout"))
+    ap.add_argument("--synth-per-epoch", type=int, default=300)
+    ap.add_argument("--real-repeat", type=int, default=1)
+    ap.add_argument("--imgsz", type=int, default=320)
+    ap.add_argument("--widths", type=int, nargs=5, default=[16, 32, 64, 112, 160])
+    ap.add_argument("--depths", type=int, nargs=4, default=[1, 2, 2, 1])
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=0.002)
+    ap.add_argument("--lrf", type=float, default=0.01)
+    ap.add_argument("--weight-decay", type=float, default=0.025)
+    ap.add_argument("--warmup-iters", type=int, default=150)
+    ap.add_argument("--time-budget-min", type=float, default=115.0)
+    ap.add_argument("--max-epochs", type=int, default=1000)
+    ap.add_argument("--close-mosaic-frac", type=float, default=0.1)
+    ap.add_argument("--eval-every", type=int, default=5)
+    ap.add_argument("--early-export-min", type=float, default=20.0)
+    ap.add_argument("--early-export-ap50", type=float, default=0.3)
+    ap.add_argument("--export-out", type=Path, default=REPO_ROOT / "detectors" / "models" / "edgerange-n.onnx")
+    ap.add_argument("--threads", default="auto",
+                    help="torch threads, or 'auto': 1 or 2 per epoch, whichever ran faster lately "
+                         "(2 threads stall badly when other processes share the 2 cores)")
+    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
+                    help="bfloat16 autocast for the forward pass (about 1.8x faster on AVX512-BF16 CPUs)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-iters", type=int, default=0, help="stop after this many iterations (smoke tests)")
+    return ap.parse_args(argv)
+
+
+def _jsonable(args: argparse.Namespace) -> dict:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+
+
+def _from_saved(saved: dict, cli: argparse.Namespace) -> argparse.Namespace:
+    merged = vars(parse_args([])).copy()
+    for k, v in saved.items():
+        if k in merged:
+            merged[k] = Path(v) if isinstance(merged[k], Path) else v
+    merged["resume"] = True
+    merged["run_dir"] = cli.run_dir
+    return argparse.Namespace(**merged)
+
+
+class SynthCache:
+    """Synthetic images, re-scanned each epoch so images rendered during training join the pool."""
+
+    def __init__(self, folder: Path, size: int):
+        self.folder, self.size = folder, size
+        self.items: list = []
+        self.stems: set[str] = set()
+
+    def refresh(self) -> int:
+        sizes = _sizes_file(self.folder) if self.folder.is_dir() else None
+        if not sizes:
+            return 0
+        new = {s: wh for s, wh in sizes.items() if s not in self.stems
+               and (self.folder / "labels" / f"{s}.txt").is_file()}
+        if not new:
+            return 0
+        items = [it for it in load_yolo_folder(self.folder, num_classes=3, image_sizes_wh=sizes)
+                 if it.path.stem in new]
+        self.items += cache_images(items, self.size, "synth")
+        self.stems.update(it.path.stem for it in items)
+        return len(items)
+
+
+class ThreadChooser:
+    """Pick torch's thread count per epoch: the one with the lower recent time per iteration,
+    trying the other one every ``explore_every`` epochs."""
+
+    def __init__(self, setting: str, explore_every: int = 5):
+        self.fixed = None if str(setting) == "auto" else int(setting)
+        self.explore_every = explore_every
+        self.s_per_iter: dict[int, float] = {}
+
+    def choose(self, epoch: int) -> int:
+        if self.fixed is not None:
+            return self.fixed
+        for n in (2, 1):
+            if n not in self.s_per_iter:
+                return n
+        best = min(self.s_per_iter, key=self.s_per_iter.get)
+        return (3 - best) if epoch % self.explore_every == self.explore_every - 1 else best
+
+    def record(self, n: int, s_per_iter: float) -> None:
+        old = self.s_per_iter.get(n)
+        self.s_per_iter[n] = s_per_iter if old is None else 0.5 * old + 0.5 * s_per_iter
+
+
+def train(args: argparse.Namespace) -> dict:
+    threads = ThreadChooser(args.threads)
+    torch.set_num_threads(threads.choose(0))
+    run_dir: Path = args.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    names = list(DEFAULT_NAMES)
+    cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths))
+    torch.manual_seed(args.seed)
+    model = Detector(cfg)
+    ema = ModelEMA(model)
+    opt = build_optimizer(model, args.lr, args.weight_decay)
+    rng = np.random.default_rng(args.seed)
+    start_epoch, elapsed_s, it_total, history = 0, 0.0, 0, []
+    early_exported = False
+    last_pt = run_dir / "last.pt"
+    if args.resume and last_pt.is_file():
+        ck = torch.load(str(last_pt), map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        ema.ema.load_state_dict(ck["ema"])
+        ema.updates = ck["ema_updates"]
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, elapsed_s, it_total = ck["epoch"] + 1, ck["elapsed_s"], ck["iters"]
+        history, early_exported = ck.get("history", []), ck.get("early_exported", False)
+        rng.bit_generator.state = ck["np_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        log.info("resumed from %s: epoch %d, %.1f min spent", last_pt, start_epoch, elapsed_s / 60)
+    with open(run_dir / "args.json", "w") as f:
+        json.dump(_jsonable(args), f, indent=1)
+
+    real_items = load_folder(args.real, names) if args.real and Path(args.real).is_dir() else []
+    real = cache_images(real_items, args.imgsz, "real")
+    synth = SynthCache(Path(args.synth), args.imgsz)
+    synth.refresh()
+    val_images, val_gts = load_val(args.val, names)
+    log.info("model %s: %d parameters; %d real, %d synthetic images; %d val images",
+             cfg.widths, count_parameters(model), len(real), len(synth.items), len(val_images))
+    loss_fn = DetectionLoss(model)
+    budget_s = args.time_budget_min * 60
+    last_epoch_s = 0.0
+    epoch = start_epoch
+    for epoch in range(start_epoch, args.max_epochs):
+        if elapsed_s + 0.5 * last_epoch_s > budget_s:
+            break
+        n_new = synth.refresh()
+        if n_new:
+            log.info("added %d synthetic images (now %d)", n_new, len(synth.items))
+        pool = TrainPool(real, synth.items, args.imgsz, args.real_repeat, args.synth_per_epoch)
+        progress0 = elapsed_s / budget_s
+        mosaic = progress0 < 1 - args.close_mosaic_frac
+        model.train()
+        n_threads = threads.choose(epoch)
+        torch.set_num_threads(n_threads)
+        t0 = time.monotonic()
+        sums, n_b = torch.zeros(3), 0
+        for x, targets in iterate_batches(pool, args.batch, rng, mosaic):
+            progress = (elapsed_s + time.monotonic() - t0) / budget_s
+            f = lr_factor(progress, args.lrf) * min(1.0, (it_total + 1) / args.warmup_iters)
+            for g in opt.param_groups:
+                g["lr"] = args.lr * f
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+                maps = model(x)
+            loss, parts = loss_fn([m.float() for m in maps], targets)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            ema.update(model)
+            sums += parts
+            n_b += 1
+            it_total += 1
+            if args.max_iters and it_total >= args.max_iters:
+                break
+        last_epoch_s = time.monotonic() - t0
+        threads.record(n_threads, last_epoch_s / max(n_b, 1))
+        elapsed_s += last_epoch_s
+        mean = (sums / max(n_b, 1)).tolist()
+        rec = {"epoch": epoch, "iters": it_total, "elapsed_min": round(elapsed_s / 60, 2),
+               "epoch_s": round(last_epoch_s, 1), "lr": opt.param_groups[0]["lr"], "mosaic": mosaic,
+               "loss_box": round(mean[0], 4), "loss_cls": round(mean[1], 4), "loss_dfl": round(mean[2], 4),
+               "n_synth": len(synth.items), "threads": n_threads}
+        done = (args.max_iters and it_total >= args.max_iters) or elapsed_s + 0.5 * last_epoch_s > budget_s
+        if val_images and ((epoch + 1) % args.eval_every == 0 or done):
+            t1 = time.monotonic()
+            m = evaluate(ema.ema, val_images, val_gts, args.imgsz, names)
+            rec["val"] = m
+            eval_s = time.monotonic() - t1
+            elapsed_s += eval_s
+            ap50 = m.get("tomato", {}).get("ap50", 0.0)
+            if (not early_exported and elapsed_s / 60 >= args.early_export_min
+                    and ap50 >= args.early_export_ap50 and args.export_out):
+                export_onnx(ema.ema, args.export_out, (args.imgsz, args.imgsz), names,
+                            extra_metadata={"epochs": epoch + 1, "note": "early checkpoint"})
+                early_exported = True
+                rec["early_export"] = str(args.export_out)
+        history.append(rec)
+        log.info("%s", json.dumps(rec))
+        ck = {"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
+              "optimizer": opt.state_dict(), "epoch": epoch, "elapsed_s": elapsed_s, "iters": it_total,
+              "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": history,
+              "model_cfg": cfg.to_dict(), "names": names, "args": _jsonable(args),
+              "early_exported": early_exported, "train_images": f"{len(real)} real + {len(synth.items)} synthetic"}
+        tmp = run_dir / "last.pt.tmp"
+        torch.save(ck, str(tmp))
+        os.replace(tmp, last_pt)
+        if done:
+            break
+    return finish(args, ema.ema, names, history, elapsed_s, epoch)
+
+
+def finish(args: argparse.Namespace, model: Detector, names: list[str], history: list, elapsed_s: float, epoch: int) -> dict:
+    """Export the EMA model, score it on val and on held-out synthetic scenes, write the JSON."""
+    run_dir: Path = args.run_dir
+    onnx_path = export_onnx(model, run_dir / "edgerange-n.onnx", (args.imgsz, args.imgsz), names,
+                            extra_metadata={"epochs": epoch + 1})
+    shutil.copy(run_dir / "last.pt", run_dir / "final.pt")
+    metrics = {"epochs": epoch + 1, "elapsed_min": round(elapsed_s / 60, 1), "imgsz": args.imgsz,
+               "onnx": str(onnx_path), "onnx_bytes": onnx_path.stat().st_size}
+    val_images, val_gts = load_val(args.val, names)
+    if val_images:
+        metrics["val_tomato"] = evaluate(model, val_images, val_gts, args.imgsz, names)
+    held = Path(args.synth_heldout)
+    if held.is_dir() and (held / "labels").is_dir():
+        items = load_yolo_folder(held, num_classes=3, image_sizes_wh=_sizes_file(held))
+        imgs = [cv2.imread(str(it.path), cv2.IMREAD_COLOR) for it in items]
+        metrics["synth_heldout"] = evaluate(model, imgs, [(it.xyxy, it.class_id) for it in items],
+                                            args.imgsz, names)
+        metrics["synth_heldout_images"] = len(items)
+    if args.export_out and not args.max_iters:
+        args.export_out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(onnx_path, args.export_out)
+        metrics["exported_to"] = str(args.export_out)
+    with open(run_dir / "final_metrics.json", "w") as f:
+        json.dump({"metrics": metrics, "history": history}, f, indent=1)
+    log.info("final: %s", json.dumps(metrics))
+    return metrics
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.resume and (args.run_dir / "last.pt").is_file():
+        saved = torch.load(str(args.run_dir / "last.pt"), map_location="cpu", weights_only=False)["args"]
+        args = _from_saved(saved, args)
+    train(args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
