@@ -55,6 +55,9 @@ detector:
   names: null
   # onnxruntime intra-op threads; null lets onnxruntime choose.
   threads: null
+  # Output layout (v5, v8, end2end); null detects it from the output shape and metadata.
+  # Only a one-class model whose output is [1, N, 6] may need it.
+  layout: null
 
 # How each class is ranged: class name -> method and the object's real size.
 # Methods: known_size, ground_plane, row_curve, stereo, depth_map, pnp; a list of several is

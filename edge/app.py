@@ -83,6 +83,7 @@ def build_detector(config, *, confidence: Optional[float] = None):
         imgsz=d.imgsz,
         names=list(d.names) if d.names else None,
         threads=d.threads,
+        layout=d.layout,
     )
 
 

@@ -312,6 +312,7 @@ class DetectorConfig(_Section):
     ] = None
     names: Optional[Annotated[tuple[ClassName, ...], Strict(False), Field(min_length=1), AfterValidator(_unique)]] = None
     threads: Optional[Annotated[int, Field(ge=1)]] = None
+    layout: Optional[Literal["v5", "v8", "end2end"]] = None
 
 
 _CURVE_COEFFS = {"exp2": ("a", "b", "c", "f"), "poly3": ("c0", "c1", "c2", "c3")}
