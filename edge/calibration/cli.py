@@ -77,8 +77,9 @@ def cmd_intrinsics(args) -> int:
     from edge.calibration.chessboard import expand_images, load_gray
     from edge.calibration.intrinsics import calibrate_intrinsics
 
+    board = _board(args)
     files = expand_images(args.images, "--images")
-    res = calibrate_intrinsics(files, _board(args), fisheye=args.fisheye, min_sharpness=args.min_sharpness)
+    res = calibrate_intrinsics(files, board, fisheye=args.fisheye, min_sharpness=args.min_sharpness)
     header = "edge calibrate intrinsics: the camera.intrinsics file"
     if res.model == "fisheye":
         header += "\nmodel: fisheye (k1..k4 in dist_coeffs): the runtime ranging handles only the pinhole model for now"
@@ -88,7 +89,7 @@ def cmd_intrinsics(args) -> int:
     if args.report:
         from edge.calibration.report import intrinsics_report
 
-        bg = load_gray(res.views[0].name if Path(res.views[0].name).is_file() else files[0])
+        bg = load_gray(next(f for f in files if Path(f).name == res.views[0].name))
         _report(args.report, intrinsics_report(res, bg))
     return 0
 
@@ -105,10 +106,11 @@ def cmd_stereo(args) -> int:
     from edge.calibration.chessboard import expand_images, load_gray
     from edge.calibration.stereo import calibrate_stereo
 
+    board = _board(args)
     left = expand_images(args.left, "--left")
     right = expand_images(args.right, "--right")
     res = calibrate_stereo(
-        left, right, _board(args),
+        left, right, board,
         left_camera=_fixed_camera(args.left_intrinsics),
         right_camera=_fixed_camera(args.right_intrinsics),
         min_sharpness=args.min_sharpness,

@@ -1,0 +1,145 @@
+"""`edge calibrate ...` end to end: files written, loadable, exit code 2 with a reason on bad input."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from edge.camera_model import CameraModel, MountPose
+from edge.cli import main
+from tests.edge.calibration.sim_boards import TRUE_CAMERA, floor_board_pose, render_views
+
+
+def run(argv, capsys):
+    rc = main(argv)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_intrinsics_and_stereo_on_the_real_sample(opencv_sample, tmp_path, capsys):
+    out, rep = tmp_path / "left.yaml", tmp_path / "left.png"
+    rc, text, _ = run(["calibrate", "intrinsics", "--images", str(opencv_sample / "left*.jpg"), "--square", "1",
+                       "--out", str(out), "--report", str(rep)], capsys)
+    assert rc == 0 and "RMS" in text and "fx" in text
+    cam = CameraModel.from_yaml(out)
+    assert cam.fx == pytest.approx(536.07, rel=0.01)
+    assert cv2.imread(str(rep)) is not None
+    right = tmp_path / "right.yaml"
+    assert main(["calibrate", "intrinsics", "--images", str(opencv_sample / "right*.jpg"), "--square", "1", "--out", str(right)]) == 0
+    st, srep = tmp_path / "stereo.yaml", tmp_path / "stereo.png"
+    rc, text, _ = run(["calibrate", "stereo", "--left", str(opencv_sample / "left*.jpg"), "--right", str(opencv_sample / "right*.jpg"),
+                       "--square", "1", "--left-intrinsics", str(out), "--right-intrinsics", str(right),
+                       "--out", str(st), "--report", str(srep)], capsys)
+    assert rc == 0 and "epipolar" in text
+    d = yaml.safe_load(st.read_text())
+    np.testing.assert_allclose(d["left"]["camera_matrix"], cam.K)  # fixed intrinsics kept
+    assert d["baseline_m"] == pytest.approx(3.345, rel=0.01)
+    img = cv2.imread(str(srep))
+    assert img.shape[1] == 2 * 640
+
+
+@pytest.mark.parametrize(
+    "argv, reason",
+    [
+        (["calibrate", "intrinsics", "--images", "/nonexistent/*.png", "--square", "0.025"], "no image files"),
+        (["calibrate", "intrinsics", "--images", "/nonexistent/*.png", "--square", "0.025", "--board", "9by6"], "COLSxROWS"),
+        (["calibrate", "focal", "--image", "/nonexistent.png", "--distance-m", "1", "--width-m", "0.2", "--box", "1,2,3,4"], "cannot read"),
+        (["calibrate", "row-curve", "--samples", "/nonexistent.csv"], "not found"),
+        (["calibrate", "ground", "--image", "/nonexistent.png", "--square", "0.05", "--intrinsics", "/nonexistent.yaml"], "not found"),
+    ],
+)
+def test_bad_input_exits_2_with_a_reason(argv, reason, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = run(argv, capsys)
+    assert rc == 2 and reason in err
+
+
+def test_blank_images_exit_2_naming_the_rejections(tmp_path, capsys):
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"v{i}.png"), np.full((240, 320), 128, np.uint8))
+    rc, _, err = run(["calibrate", "intrinsics", "--images", str(tmp_path / "*.png"), "--square", "0.025",
+                      "--out", str(tmp_path / "x.yaml")], capsys)
+    assert rc == 2 and "v0.png: board not found" in err
+    assert not (tmp_path / "x.yaml").exists()
+
+
+def test_focal_command(tmp_path, capsys):
+    img = tmp_path / "shot.png"
+    cv2.imwrite(str(img), np.zeros((480, 640, 3), np.uint8))
+    out = tmp_path / "f.yaml"
+    rc, text, _ = run(["calibrate", "focal", "--image", str(img), "--distance-m", "2", "--width-m", "0.5",
+                       "--box", "220,200,420,260", "--out", str(out), "--report", str(tmp_path / "f.png")], capsys)
+    assert rc == 0 and "ignores lens distortion" in text
+    cam = CameraModel.from_yaml(out)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx((800.0, 800.0, 319.5, 239.5))
+    assert yaml.safe_load(out.read_text())["source"] == "one_shot_focal"
+
+
+def test_ground_command_writes_the_mount(tmp_path, capsys):
+    mount = MountPose(0.0, 0.0, 0.7, 1.5, 32.0, 0.0)
+    R, t = floor_board_pose(mount, (9, 6), 0.05, 0.8)
+    imgs, _ = render_views(TRUE_CAMERA, [(R, t)], (9, 6), 0.05)
+    cv2.imwrite(str(tmp_path / "floor.png"), imgs[0])
+    (tmp_path / "cam.yaml").write_text(yaml.safe_dump(TRUE_CAMERA.to_dict()))
+    out = tmp_path / "mount.yaml"
+    rc, text, _ = run(["calibrate", "ground", "--image", str(tmp_path / "floor.png"), "--square", "0.05",
+                       "--intrinsics", str(tmp_path / "cam.yaml"), "--out", str(out), "--report", str(tmp_path / "g.png")], capsys)
+    assert rc == 0 and "height" in text
+    m = yaml.safe_load(out.read_text())["camera"]["mount"]
+    assert m["z_m"] == pytest.approx(0.7, abs=0.01) and m["pitch_deg"] == pytest.approx(32.0, abs=0.3)
+    assert m["roll_deg"] == pytest.approx(1.5, abs=0.3)
+    assert set(m) == {"x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg"}
+    # the written values are what the config's camera.mount accepts
+    from edge.config import MountConfig
+
+    assert MountConfig.model_validate(m).to_pose().z_m == pytest.approx(m["z_m"])
+
+
+def test_row_curve_command(tmp_path, capsys):
+    csv = tmp_path / "s.csv"
+    rows = np.linspace(250, 470, 10)
+    dist = 900.0 * np.exp(-0.025 * rows) + 5.0 * np.exp(-0.004 * rows)
+    csv.write_text("row_px,distance_m\n" + "".join(f"{r},{d}\n" for r, d in zip(rows, dist)))
+    out = tmp_path / "curve.yaml"
+    rc, text, _ = run(["calibrate", "row-curve", "--samples", str(csv), "--out", str(out), "--report", str(tmp_path / "c.png"),
+                       "--image-size", "640x480"], capsys)
+    assert rc == 0 and "valid rows 250..470" in text
+    from edge.config import load_row_curve
+
+    curve = load_row_curve(out)
+    assert curve.model == "exp2" and tuple(curve.valid_rows) == (250.0, 470.0)
+    assert cv2.imread(str(tmp_path / "c.png")) is not None
+
+
+def test_check_command_ranges_the_board(tmp_path, capsys):
+    """A board upright facing a level camera at a known distance, ranged by known_size."""
+    from edge.calibration.chessboard import Board
+
+    board = Board(9, 6, 0.04)
+    w, h = board.corner_box_m
+    centre = np.array([0.05, -0.03, 1.1])
+    R, t = np.eye(3), centre - np.array([w / 2, h / 2, 0.0])
+    imgs, _ = render_views(TRUE_CAMERA, [(R, t)], board.pattern_size, board.square_m)
+    cv2.imwrite(str(tmp_path / "board.png"), imgs[0])
+    (tmp_path / "cam.yaml").write_text(yaml.safe_dump(TRUE_CAMERA.to_dict()))
+    (tmp_path / "robot.yaml").write_text(
+        "camera:\n  intrinsics: cam.yaml\n  mount: {z_m: 0.6}\n"
+        "ranging:\n  label: {method: known_size, width_m: 0.1, height_m: 0.05}\n"
+        "  box: {method: [known_size, ground_plane], width_m: 0.3, height_m: 0.2}\n"
+    )
+    true_range = float(np.linalg.norm(centre))
+    rc, text, err = run(["calibrate", "check", "--config", str(tmp_path / "robot.yaml"), "--image", str(tmp_path / "board.png"),
+                         "--square", "0.04", "--distance-m", f"{true_range:.4f}"], capsys)
+    assert rc == 0, err
+    from edge.calibration.check import check_board
+    from edge.config import load_config
+
+    cfg = load_config(tmp_path / "robot.yaml")
+    rows, pnp, _ = check_board(dict(cfg.ranging.items()), TRUE_CAMERA, cfg.camera.mount.to_pose(), imgs[0], board, true_range)
+    assert pnp == pytest.approx(true_range, rel=0.005)
+    known = [r for r in rows if r.method == "known_size"]
+    assert len(known) == 2 and all(abs(r.error_m) < 0.01 * true_range for r in known)
+    assert {r.method for r in rows} == {"known_size", "ground_plane", "known_size+ground_plane"}
+    assert text.count("known_size") >= 3
