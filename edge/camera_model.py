@@ -65,6 +65,12 @@ class CameraModel:
     # ----- construction -------------------------------------------------------------------
     @classmethod
     def from_dict(cls, data: dict, where: str = "calibration") -> "CameraModel":
+        model = data.get("model", "pinhole") if isinstance(data, dict) else "pinhole"
+        if model != "pinhole":
+            raise CalibrationError(
+                f"{where}: model: {model!r} is not supported at run time (only the pinhole model with "
+                "OpenCV distortion); calibrate without --fisheye"
+            )
         try:
             size = data["image_size_wh"]
             K = np.array(data["camera_matrix"], dtype=np.float64)

@@ -89,3 +89,13 @@ def test_floor_pose_recovered(mount, square_m, ahead_m):
     # The recovered mount puts the floor through the board: every corner at robot z = 0.
     corners_cam = (board.object_points().astype(float) @ R.T) + t
     assert np.abs(res.mount.cam_to_robot(corners_cam)[:, 2]).max() < 0.01
+
+
+def test_fisheye_files_are_refused_at_run_time(sim_views):
+    from edge.camera_model import CameraModel
+    from edge.errors import CalibrationError
+
+    images, _ = sim_views
+    d = calibrate_intrinsics(images[:5], BOARD, fisheye=True).to_dict()
+    with pytest.raises(CalibrationError, match="fisheye"):
+        CameraModel.from_dict(d)
