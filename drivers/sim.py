@@ -22,7 +22,6 @@ from __future__ import annotations
 import logging
 import math
 import threading
-import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -34,7 +33,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
-from edge.types import Frame, TruthObject
+from edge.types import TruthObject
 from drivers.source import Pacer, ThreadedSource
 
 log = logging.getLogger(__name__)
@@ -1547,12 +1546,12 @@ class SimSource(ThreadedSource):
         self.scene: Optional[SimScene] = None
         self._pacer: Optional[Pacer] = None
         self._n = 0
-        self._sync_seq = 0
 
     def _open_device(self) -> None:
         self.scene = make_scene(self.kind, self.seed, self.camera, self.mount)
         self._pacer = Pacer(self.fps, self._stop)
         self._n = 0
+        self.synchronous = self.fps <= 0  # rendered on demand in read(): nothing dropped
         log.info("%s: %dx%d, %s fps, %d objects", self.name, *self.camera.image_size_wh,
                  self.fps or "max", len(self.scene._objects))
 
@@ -1575,37 +1574,6 @@ class SimSource(ThreadedSource):
         if self._stop.is_set():
             return None
         return self._frame_extras()
-
-    def open(self) -> None:
-        if self.fps > 0:
-            super().open()
-            return
-        # fps = 0: rendered on demand in read(), no thread, nothing dropped
-        if self._state == "closed":
-            raise CameraError(f"{self.name}: source was closed; make a new one")
-        try:
-            self._open_device()
-        except Exception as exc:  # noqa: BLE001
-            self._state = "failed"
-            raise CameraError(f"{self.name}: cannot build the scene: {exc}") from exc
-        self._state = "running"
-
-    def read(self, timeout_s: float) -> Optional[Frame]:
-        if self.fps > 0:
-            return super().read(timeout_s)
-        if self._state != "running":
-            if self._state == "new":
-                raise CameraError(f"{self.name}: read() before open()")
-            return None
-        got = self._frame_extras()
-        if got is None:
-            self._state = "ended"
-            return None
-        image, extras = got
-        frame = Frame(image=image, t_mono_ns=time.monotonic_ns(), seq=self._sync_seq, source=self.name, **extras)
-        self._sync_seq += 1
-        self._grabber.put(frame)
-        return self._grabber.get(0.0)
 
     def _close_device(self) -> None:
         self.scene = None

@@ -119,7 +119,13 @@ class ThreadedSource:
     Subclasses implement ``_open_device()``, ``_grab() -> (image, extras) | None`` (``None`` at
     the end of the stream) and ``_close_device()``. Exceptions inside the thread never escape:
     the source turns ``failed`` and the error is kept in ``error``.
+
+    With ``synchronous = True`` (set before ``open``) there is no thread: each ``read`` grabs
+    the next frame itself, so nothing is dropped (files and simulations read as fast as the
+    consumer goes).
     """
+
+    synchronous: bool = False
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -156,6 +162,8 @@ class ThreadedSource:
             raise CameraError(f"{self.name}: cannot open: {exc}") from exc
         self._state = "running"
         self._stop.clear()
+        if self.synchronous:
+            return
         self._thread = threading.Thread(target=self._run, name=f"capture:{self.name}", daemon=True)
         self._thread.start()
 
@@ -168,11 +176,7 @@ class ThreadedSource:
                         log.info("%s: end of stream after %d frames", self.name, self._seq)
                         self._state = "ended"
                     break
-                image, extras = got
-                frame = Frame(image=image, t_mono_ns=time.monotonic_ns(), seq=self._seq,
-                              source=self.name, **extras)
-                self._seq += 1
-                self._grabber.put(frame)
+                self._grabber.put(self._make_frame(*got))
         except Exception as exc:  # noqa: BLE001 - nothing may escape the capture thread
             self.error = exc
             self._state = "failed"
@@ -180,10 +184,31 @@ class ThreadedSource:
         finally:
             self._grabber.finish()
 
+    def _make_frame(self, image: np.ndarray, extras: dict) -> Frame:
+        frame = Frame(image=image, t_mono_ns=time.monotonic_ns(), seq=self._seq, source=self.name, **extras)
+        self._seq += 1
+        return frame
+
     def read(self, timeout_s: float) -> Optional[Frame]:
         if self._state == "new":
             raise CameraError(f"{self.name}: read() before open()")
-        return self._grabber.get(timeout_s)
+        if not self.synchronous:
+            return self._grabber.get(timeout_s)
+        if self._state != "running":
+            return None
+        try:
+            got = self._grab()
+        except Exception as exc:  # noqa: BLE001 - same contract as the capture thread
+            self.error = exc
+            self._state = "failed"
+            log.error("%s: capture failed: %s", self.name, exc)
+            return None
+        if got is None:
+            log.info("%s: end of stream after %d frames", self.name, self._seq)
+            self._state = "ended"
+            return None
+        self._grabber.put(self._make_frame(*got))
+        return self._grabber.get(0.0)
 
     def close(self) -> None:
         if self._state == "closed":
