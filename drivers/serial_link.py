@@ -1,8 +1,8 @@
 """A serial link by URL (pyserial ``serial_for_url``) whose writes never block the caller.
 
 ``/dev/ttyACM0``, ``COM3``, ``loop://``, ``socket://host:port``, ``rfc2217://host:port`` and
-``spy://<url>`` all work. :meth:`SerialLink.send` puts a packet on a bounded queue and returns at
-once; a writer thread owns the port:
+``spy:///dev/ttyACM0`` (logs the traffic of a device) all work. :meth:`SerialLink.send` puts a
+packet on a bounded queue and returns at once; a writer thread owns the port:
 
 * **Queue full**: the oldest TARGETS packet in the queue is dropped (``dropped_full``); only when
   the queue holds nothing but heartbeats is the oldest heartbeat dropped. Heartbeats keep flowing.
@@ -23,6 +23,7 @@ the constructor; runtime failures are counted in :attr:`SerialLink.stats` and lo
 from __future__ import annotations
 
 import collections
+import io
 import logging
 import re
 import threading
@@ -52,7 +53,7 @@ SerialFactory = Callable[..., Any]
 @dataclass(frozen=True)
 class LinkUrl:
     """A checked link URL: ``scheme`` is ``"device"`` for a device path (``/dev/ttyACM0``,
-    ``COM3``); ``target`` is the path, ``host:port``, or the wrapped URL of ``spy://``."""
+    ``COM3``); ``target`` is the path, ``host:port``, or the wrapped device of ``spy://``."""
 
     url: str
     scheme: str
@@ -62,7 +63,7 @@ class LinkUrl:
 def _bad(url: str, why: str) -> LinkError:
     return LinkError(
         f"link URL {url!r}: {why}; expected a device path (/dev/ttyACM0, COM3) or one of "
-        "loop://, socket://HOST:PORT, rfc2217://HOST:PORT, spy://URL, alt://URL, hwgrep://REGEX"
+        "loop://, socket://HOST:PORT, rfc2217://HOST:PORT, spy:///dev/DEVICE, alt:///dev/DEVICE, hwgrep://REGEX"
     )
 
 
@@ -88,9 +89,8 @@ def parse_link_url(url: str) -> LinkUrl:
     if scheme in _WRAPPER_SCHEMES:
         parts = urllib.parse.urlsplit(url)
         inner = parts.netloc + parts.path
-        if not inner:
-            raise _bad(url, f"{scheme}:// needs the URL or device it wraps")
-        parse_link_url(inner)
+        if not inner or parse_link_url(inner).scheme != "device":
+            raise _bad(url, f"{scheme}:// wraps a device path (e.g. {scheme}:///dev/ttyACM0), got {inner!r}")
         return LinkUrl(url, scheme, inner)
     if scheme in _OTHER_SCHEMES:
         if scheme != "loop" and not rest:
@@ -258,7 +258,7 @@ class SerialLink:
                 port = self._port
             try:
                 data = port.read(n)
-            except (*_PORT_ERRORS, TypeError, ValueError) as exc:
+            except Exception as exc:  # noqa: BLE001 - pyserial raises odd types on a port closed under it
                 self._report_broken(port, exc)
                 data = b""
             if data:
@@ -332,10 +332,22 @@ class SerialLink:
 
     @staticmethod
     def _close_port(port: Any) -> None:
+        # pyserial's socket:// close() leaks the socket when shutdown() fails on a reset
+        # connection; keep a reference and close it ourselves (closing twice is harmless).
+        sock = getattr(port, "_socket", None)
         try:
             port.close()
         except Exception as exc:  # noqa: BLE001 - closing a dead port must not kill the writer
             logger.debug("closing a dead port failed: %s", exc)
+        if sock is not None and hasattr(sock, "close"):
+            try:
+                sock.close()
+            except OSError as exc:
+                logger.debug("closing a dead socket failed: %s", exc)
+        # spy://...?file=PATH opens PATH in the port and never closes it.
+        output = getattr(getattr(port, "formatter", None), "output", None)
+        if isinstance(output, io.TextIOWrapper) and not str(getattr(output, "name", "<")).startswith("<"):
+            output.close()
 
     def _lose(self, port: Any, why: str, exc: BaseException) -> None:
         with self._cond:
