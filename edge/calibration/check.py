@@ -152,4 +152,7 @@ def check_main(args) -> int:
     )
     for row in rows:
         print(row.line(args.distance_m))
+    if any(m in row.method for row in rows for m in ("ground_plane", "row_curve")):
+        print("  note: ground_plane and row_curve take the box's bottom edge as the floor contact; "
+              "they are only meaningful with the board's lowest corner row at floor level")
     return 0

@@ -24,7 +24,8 @@ def write_yaml(path: str | Path, data: dict, header: str = "") -> Path:
     import yaml
 
     class _Dumper(yaml.SafeDumper):
-        pass
+        def ignore_aliases(self, data) -> bool:  # no &id001 anchors: files are read by people
+            return True
 
     def _list(dumper, value):
         flat = all(not isinstance(v, (dict, list, tuple)) for v in value)

@@ -261,27 +261,36 @@ def ground_report(result, image: np.ndarray, camera) -> np.ndarray:
     o = tuple(int(round(v)) for v in uv[0])
     for p, col in zip(uv[1:], (_RED, _GREEN, _BLUE)):
         cv2.arrowedLine(img, o, tuple(int(round(v)) for v in p), col, 2, 16, tipLength=0.15)
-    # Horizon: floor directions at infinity, sampled across the view.
+    # Horizon: floor directions at infinity, kept to the field of view the lens model is valid
+    # for (beyond it a distortion polynomial folds back into the image).
     m = result.mount
     level = type(m)(0.0, 0.0, m.z_m, m.roll_deg, m.pitch_deg, 0.0)
+    w, h = cam.image_size_wh
+    edge_xy = cam.undistort_normalized(np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w / 2, 0], [0, h / 2], [w - 1, h / 2], [w / 2, h - 1]], float))
+    lim = np.nanmax(np.abs(edge_xy), axis=0) * 1.02 if np.isfinite(edge_xy).any() else np.zeros(2)
     dirs = []
-    for az in np.radians(np.linspace(-80, 80, 161)):
-        d_robot = np.array([math.cos(az), math.sin(az), 0.0])
-        d_cam = level.R_robot_cam.T @ d_robot
-        if d_cam[2] > 1e-3:
-            dirs.append(d_cam / d_cam[2])
+    for az in np.radians(np.linspace(-85, 85, 341)):
+        d_cam = level.R_robot_cam.T @ np.array([math.cos(az), math.sin(az), 0.0])
+        if d_cam[2] > 1e-6:
+            xy = d_cam[:2] / d_cam[2]
+            if abs(xy[0]) <= lim[0] and abs(xy[1]) <= lim[1]:
+                dirs.append([xy[0], xy[1], 1.0])
+    horizon = "orange: the floor's horizon"
+    pts = np.zeros((0, 2), np.int32)
     if dirs:
         hz = cam.project(np.array(dirs))
-        ok = np.isfinite(hz).all(axis=1) & cam.in_image(hz, -200)
+        ok = np.isfinite(hz).all(axis=1) & cam.in_image(hz)
         pts = np.round(hz[ok]).astype(np.int32)
-        if len(pts) > 1:
-            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, _ORANGE, 2, 16)
+    if len(pts) > 1:
+        cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, _ORANGE, 2, 16)
+    else:
+        horizon = "the floor's horizon is " + ("above" if m.pitch_deg > 0 else "below") + " the image"
     _text_box(
         img,
         [
             f"height {m.z_m:.3f}  pitch {m.pitch_deg:+.2f} deg  roll {m.roll_deg:+.2f} deg",
             f"board yaw {result.board_yaw_deg:+.1f} deg, distance {result.board_distance_m:.3f}, RMS {result.rms_px:.2f} px",
-            "orange: the floor's horizon",
+            horizon,
         ],
         (4, 4),
         0.45,
