@@ -13,6 +13,7 @@ from typing import Optional, Sequence, Union
 
 from edge.errors import ProtocolError
 from edge.protocol.cobs import CobsError, cobs_decode, cobs_encode, crc16_ccitt_false
+from edge.protocol.framing import StreamDecoder
 from edge.protocol.packets import (
     UNKNOWN_U16,
     HeartbeatPacket,
@@ -150,7 +151,7 @@ def decode_packet(frame: bytes) -> Union[TargetsPacket, HeartbeatPacket]:
     return decode_body(cobs_decode(frame))
 
 
-class Packetizer:
+class Packetizer(StreamDecoder):
     """A pure stream splitter: bytes in, decoded packets out.
 
     Frames end at ``0x00``. Empty frames (consecutive zeros, used as a resync preamble) are
@@ -159,18 +160,13 @@ class Packetizer:
     delimiter is discarded up to the next ``0x00`` and counted as an overflow.
     """
 
+    delimiter = 0x00
+
     def __init__(self, max_frame_bytes: int = MAX_FRAME_BYTES) -> None:
-        if max_frame_bytes < 1:
-            raise ValueError(f"max_frame_bytes must be positive, got {max_frame_bytes}")
-        self.max_frame_bytes = int(max_frame_bytes)
-        self._buf = bytearray()
-        self._overflowing = False
-        self.packets = 0
+        super().__init__(max_frame_bytes)
         self.cobs_errors = 0
         self.crc_errors = 0
         self.format_errors = 0
-        self.overflows = 0
-        self.bytes_discarded = 0
 
     @property
     def errors(self) -> int:
@@ -178,57 +174,18 @@ class Packetizer:
         return self.cobs_errors + self.crc_errors + self.format_errors + self.overflows
 
     def feed(self, data: bytes) -> list[Union[TargetsPacket, HeartbeatPacket]]:
-        out: list[Union[TargetsPacket, HeartbeatPacket]] = []
-        start = 0
-        data = bytes(data)
-        while True:
-            end = data.find(0, start)
-            if end < 0:
-                self._append(data[start:])
-                return out
-            if self._overflowing:
-                self.bytes_discarded += end - start
-                self._overflowing = False
-                start = end + 1
-                continue
-            if self._buf:
-                self._buf += data[start:end]
-                frame = bytes(self._buf)
-                self._buf.clear()
-            else:
-                frame = data[start:end]
-            start = end + 1
-            if len(frame) > self.max_frame_bytes:
-                self.overflows += 1
-                self.bytes_discarded += len(frame)
-                continue
-            if frame:
-                packet = self._decode(frame)
-                if packet is not None:
-                    out.append(packet)
+        return super().feed(data)
 
-    def _append(self, chunk: bytes) -> None:
-        if self._overflowing:
-            self.bytes_discarded += len(chunk)
-            return
-        self._buf += chunk
-        if len(self._buf) > self.max_frame_bytes:
-            self.overflows += 1
-            self.bytes_discarded += len(self._buf)
-            self._buf.clear()
-            self._overflowing = True
-
-    def _decode(self, frame: bytes) -> Optional[Union[TargetsPacket, HeartbeatPacket]]:
+    def _decode_frame(self, frame: bytes) -> Optional[Union[TargetsPacket, HeartbeatPacket]]:
+        if not frame:
+            return None
         try:
-            packet = decode_packet(frame)
+            return decode_packet(frame)
         except CobsError:
             self.cobs_errors += 1
         except CrcError:
             self.crc_errors += 1
         except ProtocolError:
             self.format_errors += 1
-        else:
-            self.packets += 1
-            return packet
-        self.bytes_discarded += len(frame)
+        self._bad_bytes += len(frame)
         return None

@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import Optional, Sequence, Union
 
 from edge.errors import ProtocolError
+from edge.protocol.framing import StreamDecoder
 from edge.protocol.packets import (
     HeartbeatPacket,
     TargetsPacket,
@@ -186,7 +187,7 @@ def parse_line(line: Union[str, bytes]) -> Packet:
     raise ProtocolError(f"unknown sentence {talker!r}")
 
 
-class LineSplitter:
+class LineSplitter(StreamDecoder):
     """A pure stream splitter for the text format: bytes in, decoded packets out.
 
     Bytes before a ``$`` are discarded (counted in ``bytes_discarded``); a line ends at ``\\n``.
@@ -194,70 +195,31 @@ class LineSplitter:
     ``max_line_bytes`` is dropped up to the next ``\\n`` and counted as an overflow.
     """
 
+    delimiter = 0x0A
+
     def __init__(self, max_line_bytes: int = MAX_LINE_BYTES) -> None:
-        if max_line_bytes < 1:
-            raise ValueError(f"max_line_bytes must be positive, got {max_line_bytes}")
-        self.max_line_bytes = int(max_line_bytes)
-        self._buf = bytearray()
-        self._overflowing = False
-        self.packets = 0
+        super().__init__(max_line_bytes)
         self.checksum_errors = 0
         self.format_errors = 0
-        self.overflows = 0
-        self.bytes_discarded = 0
 
     @property
     def errors(self) -> int:
         return self.checksum_errors + self.format_errors + self.overflows
 
     def feed(self, data: bytes) -> list[Packet]:
-        out: list[Packet] = []
-        for b in self._lines(bytes(data)):
-            dollar = b.find(b"$")
-            if dollar < 0:
-                self.bytes_discarded += len(b)
-                continue
-            self.bytes_discarded += dollar
-            try:
-                packet = parse_line(b[dollar:])
-            except ChecksumError:
-                self.checksum_errors += 1
-            except ProtocolError:
-                self.format_errors += 1
-            else:
-                self.packets += 1
-                out.append(packet)
-                continue
-            self.bytes_discarded += len(b) - dollar
-        return out
+        return super().feed(data)
 
-    def _lines(self, data: bytes) -> list[bytes]:
-        lines = []
-        start = 0
-        while True:
-            end = data.find(b"\n", start)
-            if end < 0:
-                chunk = data[start:]
-                if self._overflowing:
-                    self.bytes_discarded += len(chunk)
-                else:
-                    self._buf += chunk
-                    if len(self._buf) > self.max_line_bytes:
-                        self.overflows += 1
-                        self.bytes_discarded += len(self._buf)
-                        self._buf.clear()
-                        self._overflowing = True
-                return lines
-            piece = data[start:end]
-            start = end + 1
-            if self._overflowing:
-                self.bytes_discarded += len(piece) + 1
-                self._overflowing = False
-                continue
-            line = bytes(self._buf) + piece
-            self._buf.clear()
-            if len(line) > self.max_line_bytes:
-                self.overflows += 1
-                self.bytes_discarded += len(line)
-                continue
-            lines.append(line)
+    def _decode_frame(self, frame: bytes) -> Optional[Packet]:
+        dollar = frame.find(b"$")
+        if dollar < 0:
+            self._bad_bytes += len(frame)
+            return None
+        self._bad_bytes += dollar
+        try:
+            return parse_line(frame[dollar:])
+        except ChecksumError:
+            self.checksum_errors += 1
+        except ProtocolError:
+            self.format_errors += 1
+        self._bad_bytes += len(frame) - dollar
+        return None
