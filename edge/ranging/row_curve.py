@@ -38,9 +38,10 @@ _MAX_EXPONENT = 700.0  # keeps np.exp finite
 @dataclass(frozen=True)
 class RowCurve:
     """A fitted row curve: ``model`` (exp2: coeffs (a, b, c, f) of a·e^(b·v) + c·e^(f·v); poly3:
-    coeffs (c0, c1, c2, c3) of c0 + c1·v + c2·v² + c3·v³, as the config), the rows it was fitted on ``valid_rows``
-    (v_min, v_max), the residual ``rms_m`` (sqrt of SSE / (n - 4)), and the image size it was
-    fitted at (``image_size_wh``; rows are rescaled for other resolutions; None: as the camera)."""
+    coeffs (c0, c1, c2, c3) of c0 + c1·v + c2·v² + c3·v³, as in the config), the rows it was
+    fitted on ``valid_rows`` (v_min, v_max), the residual ``rms_m`` (sqrt of SSE / (n - 4)), and
+    the image size it was fitted at (``image_size_wh``; rows are rescaled for other resolutions;
+    None: the camera's)."""
 
     model: str
     coeffs: tuple[float, ...]

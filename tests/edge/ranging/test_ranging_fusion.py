@@ -121,3 +121,17 @@ def test_build_ranger_from_the_config_entry():
     ks, rc = ranger.rangers
     assert (ks.shape.shape, ks.shape.depth_m, ks.sigma_px) == ("cuboid", 0.3, 1.5)
     assert rc.curve.coeffs == (3.0, -0.005, 0.0, 0.0) and rc.centre_height_m == 0.15
+
+
+@pytest.mark.parametrize("entry", [
+    rt.Entry(method="known_size", width_m=0.3),
+    rt.Entry(method="ground_plane"),
+    rt.Entry(method="row_curve", row_curve=CURVE),
+    rt.Entry(method=("known_size", "ground_plane"), width_m=0.3),
+])
+def test_every_built_ranger_is_a_ranger(entry):
+    from edge.ranging import Ranger
+
+    ranger = build_ranger(entry, rt.pinhole(), MOUNT)
+    assert isinstance(ranger, Ranger)
+    assert ranger.method in ("known_size", "ground_plane", "row_curve", "fused")
