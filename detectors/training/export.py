@@ -14,6 +14,7 @@ import argparse
 import datetime as _dt
 import io
 import logging
+import warnings
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -49,7 +50,11 @@ def export_onnx(
     wrapper = ExportWrapper(model).eval()
     dummy = torch.zeros(1, 3, h, w)
     buf = io.BytesIO()
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # the TorchScript exporter (and helpers inside it) warn that they are deprecated in
+        # favour of the dynamo exporter, which needs onnxscript (not a dependency); the legacy
+        # path is stable for this plain conv graph, so silence only DeprecationWarnings here
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(wrapper, (dummy,), buf, input_names=["images"], output_names=["output0"],
                           opset_version=opset, do_constant_folding=True, dynamo=False)
     proto = onnx.load_from_string(buf.getvalue())

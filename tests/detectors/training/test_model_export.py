@@ -1,0 +1,82 @@
+"""The detector graph, its decode and the ONNX export (layout, metadata, numbers)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+pytest.importorskip("onnx")
+
+from detectors.training.export import export_onnx  # noqa: E402
+from detectors.training.model import Detector, ModelConfig  # noqa: E402
+
+TINY = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8)
+
+
+def _force_box_bins(model: Detector, bins_ltrb: tuple[int, int, int, int]) -> None:
+    """Make every cell predict exactly ``bins_ltrb`` (in stride units) and class logits 0, 2, -2."""
+    rm = model.cfg.reg_max
+    with torch.no_grad():
+        for box, cls in zip(model.head.box, model.head.cls):
+            box[-1].weight.zero_()
+            bias = torch.full((4, rm), -50.0)
+            for side, b in enumerate(bins_ltrb):
+                bias[side, b] = 50.0
+            box[-1].bias.copy_(bias.view(-1))
+            cls[-1].weight.zero_()
+            cls[-1].bias.copy_(torch.tensor([0.0, 2.0, -2.0]))
+
+
+@pytest.mark.parametrize("size_hw", [(64, 64), (64, 96)])
+def test_decode_known_distances(size_hw: tuple[int, int]) -> None:
+    torch.manual_seed(0)
+    model = Detector(TINY).eval()
+    _force_box_bins(model, (2, 3, 4, 5))
+    with torch.no_grad():
+        out = model.decode(model(torch.rand(1, 3, *size_hw)))[0].numpy()  # 4+nc, N
+    h, w = size_hw
+    cells = [(s, h // s, w // s) for s in (8, 16, 32)]
+    assert out.shape == (7, sum(gh * gw for _, gh, gw in cells))
+    # independent expectation: cell centres, l=2s t=3s r=4s b=5s
+    exp = []
+    for s, gh, gw in cells:
+        for iy in range(gh):
+            for ix in range(gw):
+                ax, ay = (ix + 0.5) * s, (iy + 0.5) * s
+                exp.append((ax + (4 - 2) * s / 2, ay + (5 - 3) * s / 2, 6 * s, 8 * s))
+    np.testing.assert_allclose(out[:4].T, np.array(exp), rtol=1e-5, atol=1e-3)
+    sig = 1 / (1 + np.exp(-np.array([0.0, 2.0, -2.0])))
+    np.testing.assert_allclose(out[4:].T, np.broadcast_to(sig, (out.shape[1], 3)), rtol=1e-5)
+
+
+def test_export_layout_and_metadata(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    model = Detector(TINY)
+    path = export_onnx(model, tmp_path / "m.onnx", (64, 96), names=("tomato", "label", "box"))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert sess.get_inputs()[0].shape == [1, 3, 64, 96]
+    x = np.random.default_rng(0).random((1, 3, 64, 96), dtype=np.float32)
+    (y,) = sess.run(None, {sess.get_inputs()[0].name: x})
+    n = sum((64 // s) * (96 // s) for s in (8, 16, 32))
+    assert y.shape == (1, 7, n)
+    with torch.no_grad():
+        ref = model.eval().decode(model(torch.from_numpy(x))).numpy()
+    np.testing.assert_allclose(y, ref, rtol=1e-4, atol=1e-3)
+    assert ((y[0, 4:] >= 0) & (y[0, 4:] <= 1)).all()
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert ast.literal_eval(meta["names"]) == {0: "tomato", 1: "label", 2: "box"}
+    assert ast.literal_eval(meta["imgsz"]) == [64, 96]
+    assert ast.literal_eval(meta["stride"]) == 32
+    assert meta["task"] == "detect"
+    for key in ("version", "license", "description", "date"):
+        assert meta[key]
+
+
+def test_export_rejects_bad_size(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="multiples of 32"):
+        export_onnx(Detector(TINY), tmp_path / "m.onnx", (60, 64), names=("a", "b", "c"))

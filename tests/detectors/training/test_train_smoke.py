@@ -1,0 +1,118 @@
+"""Assignment, loss, augmentation and a one-step training run with checkpoint and resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnx")
+
+from detectors.training import augment as A  # noqa: E402
+from detectors.training.assign import TaskAlignedAssigner, box_iou_xyxy  # noqa: E402
+from detectors.training.evaluate import average_precision  # noqa: E402
+from detectors.training.loss import pad_targets  # noqa: E402
+from detectors.training.train import parse_args, train  # noqa: E402
+
+
+def test_iou_hand_values() -> None:
+    a = torch.tensor([[0.0, 0, 10, 10]])
+    b = torch.tensor([[5.0, 0, 15, 10]])  # overlap 50, union 150
+    assert box_iou_xyxy(a, b).item() == pytest.approx(1 / 3, rel=1e-6)
+    # CIoU of equal-shape boxes: IoU - centre distance^2 / enclosing diagonal^2 = 1/3 - 25/325
+    assert box_iou_xyxy(a, b, ciou=True).item() == pytest.approx(1 / 3 - 25 / 325, rel=1e-5)
+
+
+def test_assigner_positives_inside_the_box() -> None:
+    ys, xs = torch.meshgrid(torch.arange(8) * 8 + 4.0, torch.arange(8) * 8 + 4.0, indexing="ij")
+    anchors = torch.stack((xs, ys), -1).view(-1, 2)  # 64 anchors on a 64x64 image
+    gt = torch.tensor([[[10.0, 10, 40, 30]]])
+    pred = torch.cat((anchors - 8, anchors + 8), -1)[None]
+    scores = torch.full((1, 64, 2), 0.5)
+    t_xyxy, t_scores, fg = TaskAlignedAssigner(topk=4)(scores, pred, anchors, torch.tensor([[1]]), gt,
+                                                       torch.tensor([[True]]))
+    pos = anchors[fg[0]]
+    assert 1 <= len(pos) <= 4
+    assert ((pos[:, 0] > 10) & (pos[:, 0] < 40) & (pos[:, 1] > 10) & (pos[:, 1] < 30)).all()
+    assert (t_scores[0, fg[0], 0] == 0).all() and (t_scores[0, fg[0], 1] > 0).all()
+    assert t_scores[0, fg[0], 1].max() <= 1.0 and (t_scores[0, ~fg[0]] == 0).all()
+    torch.testing.assert_close(t_xyxy[0, fg[0]], gt[0].expand(len(pos), 4))
+
+
+def test_pad_targets() -> None:
+    t = torch.tensor([[1, 2, 0, 0, 4, 4], [0, 1, 1, 1, 2, 2], [1, 0, 5, 5, 6, 6]], dtype=torch.float32)
+    cls, xyxy, mask = pad_targets(t, 3)
+    assert cls.shape == (3, 2) and mask.tolist() == [[True, False], [True, True], [False, False]]
+    assert cls[1].tolist() == [2, 0] and xyxy[1, 1].tolist() == [5, 5, 6, 6]
+
+
+def _stripe_image(size_wh=(120, 90)) -> tuple[np.ndarray, np.ndarray]:
+    img = np.zeros((size_wh[1], size_wh[0], 3), np.uint8)
+    img[20:60, 30:90] = (255, 255, 255)
+    return img, np.array([[30, 20, 90, 60]], np.float32)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mosaic_affine_boxes_follow_pixels(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    img, box = _stripe_image()
+    cls = np.array([0])
+    m, b, c = A.mosaic4([img] * 4, [box] * 4, [cls] * 4, 128, rng)
+    out, b2, c2 = A.random_affine(m, b, c, 128, A.AugmentConfig(), rng)
+    assert out.shape == (128, 128, 3) and len(b2) == len(c2)
+    for x1, y1, x2, y2 in b2:
+        inner = out[int(np.ceil(y1)) + 1:int(y2) - 1, int(np.ceil(x1)) + 1:int(x2) - 1]
+        if inner.size:
+            assert inner.min() > 200  # the white rectangle is where the box says
+
+
+def test_letterbox_inverse() -> None:
+    img = np.zeros((100, 200, 3), np.uint8)
+    out, r, (px, py) = A.letterbox(img, (64, 64))
+    assert out.shape == (64, 64, 3) and r == pytest.approx(0.32)
+    assert (px, py) == (0.0, 16.0)
+
+
+def test_average_precision_hand_case() -> None:
+    gts = [(np.array([[0, 0, 10, 10], [20, 20, 30, 30]], np.float32), np.array([0, 0]))]
+    # ranked: TP (0.9), FP (0.8), TP (0.7): precision at recall 0.5 = 1, at recall 1 = 2/3
+    preds = [(np.array([[0, 0, 10, 10], [50, 50, 60, 60], [20, 20, 30, 30]], np.float32),
+              np.array([0.9, 0.8, 0.7], np.float32), np.array([0, 0, 0]))]
+    (ap,) = average_precision(preds, gts, 0, (0.5,))
+    expected = (51 * 1.0 + 50 * (2 / 3)) / 101  # 101 recall points 0..0.5 and 0.51..1
+    assert ap == pytest.approx(expected, rel=1e-6)
+
+
+def _tiny_voc(folder: Path) -> None:
+    (folder / "images").mkdir(parents=True)
+    (folder / "annotations").mkdir()
+    for i in range(2):
+        img, box = _stripe_image((80, 60))
+        cv2.imwrite(str(folder / "images" / f"t{i}.jpg"), img)
+        (folder / "annotations" / f"t{i}.xml").write_text(
+            "<annotation><size><width>80</width><height>60</height></size><object><name>tomato</name>"
+            "<bndbox><xmin>30</xmin><ymin>20</ymin><xmax>80</xmax><ymax>60</ymax></bndbox></object></annotation>")
+
+
+def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
+    _tiny_voc(tmp_path / "data")
+    run = tmp_path / "run"
+    common = ["--run-dir", str(run), "--real", str(tmp_path / "data"), "--val", str(tmp_path / "data"),
+              "--synth", str(tmp_path / "none"), "--synth-heldout", str(tmp_path / "none"),
+              "--imgsz", "64", "--batch", "2", "--widths", "8", "8", "16", "16", "32",
+              "--depths", "1", "1", "1", "1", "--export-out", "", "--threads", "1", "--no-bf16"]
+    metrics = train(parse_args(common + ["--max-iters", "1"]))
+    ck = torch.load(str(run / "last.pt"), map_location="cpu", weights_only=False)
+    assert ck["iters"] == 1 and ck["epoch"] == 0
+    assert all(np.isfinite(v) for k, v in ck["history"][0].items() if k.startswith("loss_"))
+    assert (run / "edgerange-n.onnx").is_file() and (run / "final_metrics.json").is_file()
+    assert "tomato" in metrics["val_tomato"]
+    train(parse_args(common + ["--max-iters", "2", "--resume"]))
+    ck2 = torch.load(str(run / "last.pt"), map_location="cpu", weights_only=False)
+    assert ck2["iters"] == 2 and ck2["epoch"] == 1
+    changed = any(not torch.equal(ck["model"][k], ck2["model"][k]) for k in ck["model"]
+                  if ck["model"][k].dtype.is_floating_point)
+    assert changed
