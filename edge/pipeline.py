@@ -181,7 +181,18 @@ class Pipeline:
         self._detector_ok = True
         self._recent: deque[tuple[int, int]] = deque()  # (t_sent_ns, latency_ns) of the last second
         self._faultlog = _RateLimitedLog()
+        self._link_drops_reported = self.link_drops()
         self.last_result: Optional[FrameResult] = None
+
+    def replace_stages(self, source, detector: Detector, rangers_for: Callable[[tuple[int, int]], dict[str, Ranger]],
+                       mount: MountPose, encoder: Encoder, link: Link, *, heartbeat_hz: float, calibrated: bool) -> None:
+        """Swap in the stages of a reloaded config, keeping the packet seq, clock and counters."""
+        self.source, self.detector, self._rangers_for = source, detector, rangers_for
+        self.mount, self.encoder, self.link = mount, encoder, link
+        self.heartbeat_period_ns = int(1e9 / heartbeat_hz) if heartbeat_hz > 0 else 0
+        self.calibrated = calibrated
+        self._detector_ok = True
+        self._link_drops_reported = self.link_drops()
 
     # ----- clock and counters ---------------------------------------------------------------
     def _t_ms(self, t_ns: int) -> int:
@@ -199,8 +210,8 @@ class Pipeline:
             bits |= STATUS_CAMERA_OK
         if self._detector_ok:
             bits |= STATUS_DETECTOR_OK
-        if self.link.is_connected:
-            bits |= STATUS_LINK_OK
+        if self.link.is_connected and self.link_drops() == self._link_drops_reported:
+            bits |= STATUS_LINK_OK  # connected and keeping up: nothing dropped since the last heartbeat
         if self.calibrated:
             bits |= STATUS_RANGING_CALIBRATED
         return bits
@@ -221,6 +232,11 @@ class Pipeline:
             return float("nan")
         return float(np.median([lat for _, lat in self._recent])) / 1e6
 
+    def link_drops(self) -> int:
+        """Packets the link dropped (queue full or stale) since it was opened; 0 without stats."""
+        stats = getattr(self.link, "stats", None)
+        return int(getattr(stats, "dropped_full", 0) or 0) + int(getattr(stats, "dropped_stale", 0) or 0)
+
     def dropped_frames(self) -> int:
         stats = getattr(self.source, "stats", None)
         return int(getattr(stats, "dropped", 0) or 0) if stats is not None else 0
@@ -234,6 +250,7 @@ class Pipeline:
             self._next_seq(), self._t_ms(now_ns), self.status_bits(now_ns),
             self.fps(now_ns), None if latency != latency else latency, self.dropped_frames(),
         )
+        self._link_drops_reported = self.link_drops()
         self.link.send(pkt, "heartbeat")
         self.stats.heartbeats_sent += 1
         # Keep the schedule without bursts after a stall.
@@ -333,13 +350,17 @@ class Pipeline:
             self.on_result(result)
         return result
 
-    def run(self, stop: threading.Event, max_frames: Optional[int] = None) -> int:
-        """Run until ``stop`` is set, the source ends, or ``max_frames`` frames were processed."""
+    def run(self, stop: threading.Event, max_frames: Optional[int] = None,
+            on_tick: Optional[Callable[[int], None]] = None) -> int:
+        """Run until ``stop`` is set, the source ends, or ``max_frames`` frames were processed.
+        ``on_tick(now_ns)`` is called from the loop at least every 50 ms (the service's watchdog)."""
         processed = 0
         prev_loop_ns: Optional[int] = None
         while not stop.is_set():
             now = self._clock()
             self.maybe_heartbeat(now)
+            if on_tick is not None:
+                on_tick(now)
             wait_s = 0.05
             if self.heartbeat_period_ns:
                 wait_s = min(wait_s, max(0.0, (self._next_heartbeat_ns - now) / 1e9))
