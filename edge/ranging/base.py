@@ -84,7 +84,7 @@ def gauss_newton(
     steps: Callable[[np.ndarray], np.ndarray],
     valid: Callable[[np.ndarray], bool] = lambda p: True,
     max_iter: int = 12,
-    tol: float = 1e-10,
+    step_px: float = 1e-6,
     exact_px: float = 1e-7,
 ) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Minimise |predict(p) - observed|^2 by Gauss-Newton with forward-difference Jacobians.
@@ -93,13 +93,14 @@ def gauss_newton(
     candidate is invalid); each iteration sends the point and its finite-difference neighbours
     through it in one call. ``steps(p)`` gives the (P,) difference steps; ``valid(p)`` says
     whether a parameter vector is admissible. A step that raises the cost is halved. It stops
-    when the step is below ``tol`` (relative) or the residual below ``exact_px``. Returns
-    (p, J (R, P), residual (R,)) at the solution, or ``None`` when no finite fit is found."""
+    when a step would move the prediction by less than ``step_px`` or the residual is below
+    ``exact_px``. Returns (p, J (R, P), residual (R,)) at the solution, or ``None`` when no
+    finite fit is found."""
     p = np.array(p0, dtype=np.float64)
     best: Optional[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = None
     dp = np.zeros_like(p)
     halvings = 0
-    for _ in range(4 * max_iter):
+    for _ in range(3 * max_iter):
         h = steps(p)
         pred = predict(np.vstack([p, p + np.diag(h)]))
         finite = bool(np.all(np.isfinite(pred)))
@@ -108,10 +109,11 @@ def gauss_newton(
             J = ((pred[1:] - pred[0]) / h[:, None]).T  # (R, P)
             cost = float(r @ r)
         if best is not None and (not finite or cost > best[3]):
-            halvings += 1
-            if halvings > 8:
-                break
+            # reject: halve the step, unless it is already below what matters
             dp = dp * 0.5
+            halvings += 1
+            if halvings > 8 or np.max(np.abs(best[1] @ dp)) < step_px:
+                break
             p = best[0] + dp
             continue
         if not finite:
@@ -119,8 +121,6 @@ def gauss_newton(
         best = (p, J, r, cost)
         if cost <= exact_px**2 * r.size:
             break  # the prediction matches the observation to numerical precision
-        if halvings == 0 and np.all(np.abs(dp) <= tol * np.maximum(np.abs(p), 1.0)) and np.any(dp):
-            break
         max_iter -= 1
         if max_iter < 0:
             break
@@ -132,8 +132,8 @@ def gauss_newton(
             if valid(p + dp):
                 break
             dp = dp * 0.5
-        if not np.any(dp):
-            break
+        if np.max(np.abs(J @ dp)) < step_px:
+            break  # the next step would move the prediction by less than step_px: converged
         p = p + dp
     if best is None:
         return None
