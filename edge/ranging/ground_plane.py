@@ -96,7 +96,9 @@ class GroundPlaneRanger:
         self.min_box_px = float(min_box_px)
         self._n, self._d = mount.floor_in_cam()
         self._centre_height = shape.centre_height_m if shape is not None else None
-        self._outline = OutlineModel(camera, shape, mount) if shape is not None and shape.fully_known else None
+        # an object resting on the floor stands upright: its faces are modelled facing the robot
+        upright = dataclasses.replace(shape, facing="robot") if shape is not None else None
+        self._outline = OutlineModel(camera, upright, mount) if upright is not None and upright.fully_known else None
         # Floors of slightly different mounts, for the pitch and height terms of sigma.
         self._perturbed = []
         for name, step, sigma in (("pitch_deg", _PITCH_STEP_DEG, pitch_sigma_deg), ("z_m", _HEIGHT_STEP_M, height_sigma_m)):
