@@ -135,7 +135,12 @@ def build_link(config):
     from drivers.serial_link import SerialLink
 
     c = config.link
-    return SerialLink(c.url, baudrate=c.baudrate, queue_packets=c.queue_packets, max_age_s=c.max_age_s)
+    # The preamble, written after every (re)open, ends any frame the MCU had half-received when
+    # the port went away. The loop never reads the link, so incoming bytes are discarded (on
+    # loop:// they would otherwise fill pyserial's buffer and stall every write).
+    preamble = b"\x00" if c.protocol == "binary" else b"\r\n"
+    return SerialLink(c.url, baudrate=c.baudrate, queue_packets=c.queue_packets, max_age_s=c.max_age_s,
+                      preamble=preamble, discard_input=True)
 
 
 def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None):
