@@ -1446,7 +1446,7 @@ def training_sample(seed: int, size_wh: tuple[int, int] = (640, 480)) -> tuple[n
 # ================================================================================================
 def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[int, int] = (9, 6),
                       square_m: float = 0.025, background=110, supersample: int = 4,
-                      margin_squares: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                      margin_squares: float = 1.0, blur_sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """A flat chessboard seen through the distorted ``camera``: (BGR uint8 image, true inner
     corner pixels (N, 2) float64).
 
@@ -1455,7 +1455,9 @@ def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[
     ``inner_corners``; ``corners_px`` lists them row by row (index j·nx + i). The board has
     (nx+1) x (ny+1) squares and a white margin of ``margin_squares``; ``background`` is a grey
     level or a BGR image of the camera's size. Each pixel is antialiased by ``supersample``²
-    samples, placed through the local Jacobian of the exact pixel-to-board mapping.
+    samples, placed through the local Jacobian of the exact pixel-to-board mapping, then blurred
+    by a Gaussian lens PSF of ``blur_sigma`` px (a symmetric PSF moves no corner; without it,
+    perfectly sharp 1-px edges make cornerSubPix lock to pixels by up to ~0.15 px).
     """
     R = np.asarray(board_pose_cam[0], dtype=np.float64).reshape(3, 3)
     t = np.asarray(board_pose_cam[1], dtype=np.float64).reshape(3)
@@ -1500,6 +1502,8 @@ def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[
     else:
         bg = np.full((h, w, 3), float(background))
     img = acc[..., None] + (1 - cover)[..., None] * bg
+    if blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), float(blur_sigma))
     img = np.clip(np.round(img), 0, 255).astype(np.uint8)
     ij = np.array([[i, j] for j in range(ny) for i in range(nx)], dtype=np.float64) * square_m
     obj = np.column_stack([ij, np.zeros(len(ij))]) @ R.T + t

@@ -1,0 +1,338 @@
+"""The simulator: determinism, ground truth checked against independent geometry, stereo,
+training samples, the chessboard renderer and the sim:// source."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from edge.camera_model import CameraModel, MountPose
+from edge.errors import CameraError
+from drivers import sim
+
+ROOT = Path(__file__).resolve().parents[2]
+W, H = 320, 240
+
+
+@pytest.fixture(scope="module")
+def cam() -> CameraModel:
+    # the default sim camera at half resolution: same field of view and distortion, 4x fewer rays
+    return CameraModel.from_yaml(ROOT / "config" / "sim_camera.yaml").scaled_to(W, H)
+
+
+@pytest.fixture(scope="module")
+def pinhole(cam) -> CameraModel:
+    return CameraModel(cam.K, np.zeros(5), cam.image_size_wh)
+
+
+MOUNTS = {"greenhouse": MountPose(z_m=0.9, pitch_deg=5.0), "warehouse": MountPose(z_m=0.7, pitch_deg=10.0)}
+
+
+@pytest.fixture(scope="module")
+def renders(cam):
+    out = {}
+    for kind in sim.SCENE_KINDS:
+        for seed in (1, 2):
+            scene = sim.make_scene(kind, seed, cam, MOUNTS[kind])
+            out[kind, seed] = (scene, *scene.render(0.0, noise=False))
+    return out
+
+
+def _up_cam(mount: MountPose) -> np.ndarray:
+    return mount.R_robot_cam.T @ np.array([0.0, 0.0, 1.0])
+
+
+def _corners(t, mount: MountPose) -> np.ndarray:
+    """Corners of a plate or cuboid rebuilt from its truth alone (vertical faces)."""
+    c = np.array(t.centre_cam_m)
+    n = np.array(t.normal_cam)
+    up = _up_cam(mount)
+    a = np.cross(up, n)
+    a /= np.linalg.norm(a)
+    w, h, depth = t.size_m
+    face = [c + sa * w / 2 * a + sb * h / 2 * up for sa in (-1, 1) for sb in (-1, 1)]
+    if t.shape == "plate":
+        return np.array(face)
+    return np.array(face + [p - n * depth for p in face])
+
+
+def test_same_seed_same_frame_other_seed_differs(cam, renders):
+    scene, img, truths = renders["warehouse", 1]
+    again = sim.make_scene("warehouse", 1, cam, MOUNTS["warehouse"])
+    img2, truths2 = again.render(0.0, noise=False)
+    assert np.array_equal(img, img2)
+    assert truths == truths2
+    noisy_a, _ = scene.render(0.5, noise=True)
+    noisy_b, _ = again.render(0.5, noise=True)
+    assert np.array_equal(noisy_a, noisy_b)
+    other, _ = sim.make_scene("warehouse", 2, cam, MOUNTS["warehouse"]).render(0.0, noise=False)
+    assert np.mean(np.abs(other.astype(int) - img.astype(int))) > 5
+
+
+@pytest.mark.parametrize("kind,classes", [("greenhouse", {"tomato"}), ("warehouse", {"box", "label"})])
+def test_scene_has_its_objects(renders, kind, classes):
+    seen = set()
+    for seed in (1, 2):
+        _, img, truths = renders[kind, seed]
+        assert img.dtype == np.uint8 and img.shape == (H, W, 3)
+        seen |= {t.class_name for t in truths if t.visible_fraction >= 0.3}
+        for t in truths:
+            assert t.class_id == sim.CLASS_IDS[t.class_name]
+            assert 0.0 <= t.visible_fraction <= 1.0
+    assert seen == classes
+
+
+def test_tomatoes_are_in_range_and_some_are_hidden(renders):
+    truths = [t for s in (1, 2) for t in renders["greenhouse", s][2]]
+    ranges = [np.linalg.norm(t.centre_cam_m) for t in truths]
+    assert min(ranges) >= 0.25 and max(ranges) <= 1.9
+    assert all(0.06 <= t.size_m[0] <= 0.09 for t in truths)
+    vis = np.array([t.visible_fraction for t in truths])
+    assert np.any(vis < 0.9) and np.any(vis > 0.95)
+
+
+@pytest.mark.parametrize("kind", sim.SCENE_KINDS)
+def test_projected_centre_lies_in_box_and_robot_frame_matches(renders, cam, kind):
+    for seed in (1, 2):
+        scene, _, truths = renders[kind, seed]
+        for t in truths:
+            c = np.array(t.centre_cam_m)
+            np.testing.assert_allclose(scene.mount.cam_to_robot(c), t.centre_robot_m, atol=1e-9)
+            uv = cam.project(c[None])[0]
+            if c[2] > 0.05 and cam.in_image(uv[None])[0]:
+                x1, y1, x2, y2 = t.box_xyxy
+                assert x1 - 1e-6 <= uv[0] <= x2 + 1e-6 and y1 - 1e-6 <= uv[1] <= y2 + 1e-6, t
+
+
+def _sphere_raster_box(cam: CameraModel, centre: np.ndarray, r: float, box) -> tuple:
+    """Pixel-centre bounding box of the rays (from pixel_to_ray) that hit the sphere."""
+    x1, y1, x2, y2 = box
+    us = np.arange(max(0, int(x1) - 3), min(W, int(x2) + 4))
+    vs = np.arange(max(0, int(y1) - 3), min(H, int(y2) + 4))
+    uu, vv = np.meshgrid(us, vs)
+    rays = cam.pixel_to_ray(np.column_stack([uu.ravel(), vv.ravel()]).astype(float))
+    along = rays @ centre
+    miss2 = centre @ centre - along**2  # squared distance of the centre from each ray
+    hit = (miss2 <= r * r) & (along > 0)
+    if not hit.any():
+        return None
+    hu, hv = uu.ravel()[hit], vv.ravel()[hit]
+    return hu.min(), hv.min(), hu.max(), hv.max()
+
+
+def test_sphere_box_matches_independent_raster(renders, cam):
+    checked = 0
+    for seed in (1, 2):
+        _, _, truths = renders["greenhouse", seed]
+        for t in truths:
+            x1, y1, x2, y2 = t.box_xyxy
+            if not (x1 > 1 and y1 > 1 and x2 < W - 2 and y2 < H - 2):
+                continue  # cut by the border: the clipped box is tested elsewhere
+            got = _sphere_raster_box(cam, np.array(t.centre_cam_m), t.size_m[0] / 2, t.box_xyxy)
+            assert got is not None
+            u0, v0, u1, v1 = got
+            # pixel centres inside the silhouette lie at most one pixel inside the analytic box
+            # (plus the sagitta of a half-pixel row offset, 0.125 / radius_px)
+            tol = 1.0 + 0.25 / max(1.0, x2 - x1) + 0.02
+            assert x1 - 0.01 <= u0 <= x1 + tol and y1 - 0.01 <= v0 <= y1 + tol, (t.box_xyxy, got)
+            assert x2 - tol <= u1 <= x2 + 0.01 and y2 - tol <= v1 <= y2 + 0.01, (t.box_xyxy, got)
+            checked += 1
+    assert checked >= 5
+
+
+def test_cuboid_and_plate_boxes_are_exact_on_a_pinhole_camera(pinhole):
+    scene = sim.make_scene("warehouse", 3, pinhole, MOUNTS["warehouse"])
+    _, truths = scene.render(0.0, noise=False)
+    checked = 0
+    for t in truths:
+        corners = _corners(t, scene.mount)
+        if np.any(corners[:, 2] < 0.05):
+            continue
+        uv = pinhole.project(corners)
+        if not np.all(pinhole.in_image(uv)):
+            continue
+        np.testing.assert_allclose(t.box_xyxy, [*uv.min(axis=0), *uv.max(axis=0)], atol=1e-6)
+        checked += 1
+    assert checked >= 5
+
+
+def test_distorted_boxes_contain_corners_and_bulge_beyond_them(renders, cam):
+    bulge = 0.0
+    for seed in (1, 2):
+        scene, _, truths = renders["warehouse", seed]
+        for t in truths:
+            corners = _corners(t, scene.mount)
+            if np.any(corners[:, 2] < 0.05):
+                continue
+            uv = cam.project(corners)
+            if not np.all(cam.in_image(uv)):
+                continue
+            x1, y1, x2, y2 = t.box_xyxy
+            assert np.all(uv[:, 0] >= x1 - 1e-6) and np.all(uv[:, 0] <= x2 + 1e-6)
+            assert np.all(uv[:, 1] >= y1 - 1e-6) and np.all(uv[:, 1] <= y2 + 1e-6)
+            bulge = max(bulge, (x2 - x1) - np.ptp(uv[:, 0]), (y2 - y1) - np.ptp(uv[:, 1]))
+    assert bulge > 0.05  # barrel distortion bends the edges outward of the corners' box
+
+
+def test_contact_point_is_on_the_floor_below_the_front_face(renders):
+    n = 0
+    for seed in (1, 2):
+        scene, _, truths = renders["warehouse", seed]
+        for t in truths:
+            if t.contact_cam_m is None:
+                continue
+            c_r = scene.mount.cam_to_robot(np.array(t.centre_cam_m))
+            p_r = scene.mount.cam_to_robot(np.array(t.contact_cam_m))
+            assert abs(p_r[2]) < 1e-9
+            np.testing.assert_allclose(p_r[:2], c_r[:2], atol=1e-9)
+            assert c_r[2] == pytest.approx(t.size_m[1] / 2, abs=1e-9)  # box standing on the floor
+            n += 1
+    assert n >= 2
+
+
+def test_objects_move_closer_as_the_robot_drives(cam):
+    scene = sim.make_scene("warehouse", 1, cam, MOUNTS["warehouse"], speed_mps=0.5)
+    _, t0 = scene.render(0.0, noise=False)
+    _, t1 = scene.render(1.0, noise=False)
+    r0 = {t.centre_robot_m[1:]: t.centre_robot_m[0] for t in t0}
+    moved = [r0[t.centre_robot_m[1:]] - t.centre_robot_m[0] for t in t1 if t.centre_robot_m[1:] in r0]
+    assert moved and np.allclose(moved, 0.5, atol=1e-9)
+
+
+def test_stereo_disparity_matches_depth_and_views(cam):
+    scene = sim.make_scene("warehouse", 1, cam, MOUNTS["warehouse"])
+    B = 0.08
+    left, right, disp, truths = scene.render_stereo(B, noise=False)
+    assert left.shape == right.shape == (H, W, 3) and disp.dtype == np.float32
+    assert np.isfinite(disp).mean() > 0.5
+    # a box's front-face centre: disparity there is f·B/Z of that point
+    pin = CameraModel(cam.K, np.zeros(5), cam.image_size_wh)
+    checked = 0
+    for t in truths:
+        if t.class_name != "box" or t.visible_fraction < 0.99:
+            continue
+        c = np.array(t.centre_cam_m)
+        u, v = pin.project(c[None])[0]
+        if not (2 < u < W - 3 and 2 < v < H - 3):
+            continue
+        assert disp[int(round(v)), int(round(u))] == pytest.approx(pin.fx * B / c[2], rel=0.05)
+        checked += 1
+    assert checked >= 1
+    # left(u, v) is seen in the right view at u - d
+    vv, uu = np.nonzero(np.isfinite(disp) & (disp > 1))
+    ur = uu - disp[vv, uu]
+    ok = ur >= 1
+    vv, uu, ur = vv[ok], uu[ok], ur[ok]
+    u0 = np.floor(ur).astype(int)
+    frac = (ur - u0)[:, None]
+    mapped = right[vv, u0] * (1 - frac) + right[vv, np.minimum(u0 + 1, W - 1)] * frac
+    err = np.abs(mapped.astype(float) - left[vv, uu].astype(float)).mean()
+    shuffled = np.abs(mapped.astype(float) - left[vv, np.clip(uu + 7, 0, W - 1)].astype(float)).mean()
+    assert err < 0.5 * shuffled
+    with pytest.raises(ValueError):
+        scene.render_stereo(0.0)
+
+
+def test_training_sample_follows_its_rule_and_is_deterministic():
+    img, xyxy, cls = sim.training_sample(5, size_wh=(W, H))
+    img2, xyxy2, cls2 = sim.training_sample(5, size_wh=(W, H))
+    assert np.array_equal(img, img2) and np.array_equal(xyxy, xyxy2) and np.array_equal(cls, cls2)
+    assert img.shape == (H, W, 3) and img.dtype == np.uint8
+    assert xyxy.dtype == np.float32 and xyxy.shape == (len(cls), 4)
+    assert len(cls) > 0 and set(cls.tolist()) <= {0, 1, 2}
+    area = (xyxy[:, 2] - xyxy[:, 0]) * (xyxy[:, 3] - xyxy[:, 1])
+    assert np.all(area >= 30)
+    assert np.all(xyxy[:, :2] >= -0.5) and np.all(xyxy[:, 2] <= W - 0.5) and np.all(xyxy[:, 3] <= H - 0.5)
+    other, _, _ = sim.training_sample(6, size_wh=(W, H))
+    assert not np.array_equal(img, other)
+
+
+def _board_pose(tilt_deg: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    a = math.radians(tilt_deg)
+    R = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    t = np.array([-0.1, -0.06, z])
+    return R, t
+
+
+@pytest.mark.parametrize("tilt_deg,z", [(0.0, 0.45), (30.0, 0.5), (-25.0, 0.5)])
+def test_chessboard_corners_are_where_detection_finds_them(cam, tilt_deg, z):
+    img, truth = sim.render_chessboard(cam, _board_pose(tilt_deg, z), (9, 6), 0.025)
+    assert truth.shape == (54, 2)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    found, corners = cv2.findChessboardCorners(gray, (9, 6))
+    assert found
+    corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)).reshape(-1, 2)
+    d = np.linalg.norm(corners[:, None] - truth[None], axis=2)
+    err = d.min(axis=1)
+    # cornerSubPix itself is biased by up to ~0.05-0.09 px on ideal X-junctions (pixel locking),
+    # so the mean is the meaningful figure; the renderer is checked exactly below
+    assert err.mean() < 0.1 and err.max() < 0.25, (err.mean(), err.max())
+    assert len(set(d.argmin(axis=1).tolist())) == 54
+
+
+def test_chessboard_raster_matches_brute_force_area_sampling(cam):
+    R, t = _board_pose(30.0, 0.5)
+    img, truth = sim.render_chessboard(cam, (R, t), (9, 6), 0.025, supersample=8, blur_sigma=0.0)
+    ss = 8
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    for k in (0, 22, 53):
+        u0, v0 = np.round(truth[k]).astype(int)
+        U, V = np.meshgrid(np.arange(u0 - 4, u0 + 5), np.arange(v0 - 4, v0 + 5))
+        acc = np.zeros(U.shape)
+        for du in offs:
+            for dv in offs:
+                rays = cam.pixel_to_ray(np.column_stack([(U + du).ravel(), (V + dv).ravel()]).astype(float))
+                s = (R[:, 2] @ t) / (rays @ R[:, 2])
+                P = rays * s[:, None] - t
+                X, Y = P @ R[:, 0] / 0.025, P @ R[:, 1] / 0.025
+                acc += np.where((np.floor(X) + np.floor(Y)) % 2 == 1, 25.0, 235.0).reshape(U.shape)
+        acc /= ss * ss
+        assert np.abs(acc - img[v0 - 4:v0 + 5, u0 - 4:u0 + 5, 0]).max() <= 6.0
+
+
+def test_project_outline_keeps_folded_points_outside(cam):
+    # a point far off-axis (beyond where the distortion polynomial folds back) must not land
+    # inside the image, and neither may a point behind the camera
+    k = cam.dist
+    r = np.linspace(0, 4, 4001)
+    rd = r * (1 + k[0] * r**2 + k[1] * r**4 + k[4] * r**6)
+    beyond = r > r[np.argmax(rd)]
+    r_fold = r[beyond][np.argmin(np.abs(rd[beyond] - 0.4))]  # folds back to 0.4 of the image
+    far = np.array([[r_fold, 0.0, 1.0], [0.0, -r_fold, 1.0], [0.2, 0.1, -1.0]])
+    folded = cam.project(far[:2])
+    assert np.any(cam.in_image(folded))  # what plain projection would do
+    assert not np.any(cam.in_image(sim.project_outline(cam, far)))
+
+
+@pytest.mark.parametrize("url,err", [
+    ("sim://garden", "unknown scene"),
+    ("sim://warehouse?colour=3", "unknown option"),
+    ("sim://warehouse?fps=abc", "bad option"),
+])
+def test_sim_url_errors(cam, url, err):
+    with pytest.raises(CameraError, match=err):
+        sim.SimSource(url, cam)
+
+
+def test_sim_source_frames(cam):
+    with sim.SimSource("sim://greenhouse?seed=4&fps=0&stereo=0.06&loop=0&period=0.2", cam) as src:
+        frames = []
+        while (f := src.read(1.0)) is not None:
+            frames.append(f)
+        assert src.state == "ended"
+    assert len(frames) == 3  # t = 0, 1/15, 2/15 s of a 0.2 s drive
+    assert [f.seq for f in frames] == [0, 1, 2]
+    assert all(f.right is not None and f.truth for f in frames)
+    assert frames[0].t_mono_ns < frames[1].t_mono_ns < frames[2].t_mono_ns
+    assert src.stats.dropped == 0
+    src.close()  # idempotent
+
+
+def test_make_scene_rejects_unknown_kind(cam):
+    with pytest.raises(ValueError, match="unknown scene kind"):
+        sim.make_scene("moon", 0, cam, MountPose())
