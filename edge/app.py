@@ -177,8 +177,10 @@ class App:
                 log.debug("close failed", exc_info=True)
 
 
-def build_app(config, *, source_fps: Optional[float] = None, link_override: Optional[object] = None) -> App:
-    """Build and open every stage, failing before the loop starts on any bad input."""
+def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, RangerCache]:
+    """The stages that need no device: ``(mount, camera, detector, rangers)``. Raises on a bad
+    model, calibration or class names (a reload checks a new config with this before it touches
+    the camera or the link)."""
     mount = mount_from_config(config)
     camera = camera_from_config(config)
     detector = build_detector(config)
@@ -186,6 +188,12 @@ def build_app(config, *, source_fps: Optional[float] = None, link_override: Opti
     rangers = RangerCache(config, camera, mount)
     if camera is not None and config.source.width and config.source.height:
         rangers((int(config.source.height), int(config.source.width)))  # fail now, not on the first frame
+    return mount, camera, detector, rangers
+
+
+def build_app(config, *, source_fps: Optional[float] = None, link_override: Optional[object] = None) -> App:
+    """Build and open every stage, failing before the loop starts on any bad input."""
+    mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)
     source = None
     try:
