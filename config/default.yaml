@@ -102,6 +102,13 @@ service:
   watchdog: true
   # Seconds between status summaries (systemd STATUS= and an INFO log line).
   status_interval_s: 10.0
+  # Watchdog pings stop when no frame has been processed end to end for this long while the
+  # camera is up (a stuck inference, a detector failing on every frame): systemd restarts us.
+  stall_s: 5.0
+  # The camera is declared lost after this long without a frame (or at once on a read error or
+  # end of file) and reopened with back-off from 0.2 s up to reconnect_max_s.
+  camera_stall_s: 2.0
+  reconnect_max_s: 5.0
 
 log:
   # DEBUG, INFO, WARNING or ERROR.

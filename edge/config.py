@@ -403,6 +403,9 @@ class ServiceConfig(_Section):
 
     watchdog: bool = True
     status_interval_s: PositiveFloat = 10.0
+    stall_s: PositiveFloat = 5.0
+    camera_stall_s: PositiveFloat = 2.0
+    reconnect_max_s: PositiveFloat = 5.0
 
 
 class LogConfig(_Section):
