@@ -1,0 +1,151 @@
+"""OpenCV capture drivers on files written here, and open_source's dispatch and errors."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from edge.camera_model import CameraModel
+from edge.errors import CameraError
+from drivers.camera import ImageFolderSource, VideoCaptureSource, open_source
+from drivers.sim import SimSource
+
+
+def _pattern(i: int, w: int = 64, h: int = 48) -> np.ndarray:
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:] = (20 * i % 256, 255 - 20 * i % 256, 100)
+    cv2.putText(img, str(i), (5, 40), cv2.FONT_HERSHEY_SIMPLEX, 1.2, (255, 255, 255), 2)
+    return img
+
+
+def _read_all(src, timeout_s: float = 2.0) -> list:
+    frames = []
+    while True:
+        f = src.read(timeout_s)
+        if f is None:
+            if src.state != "running":
+                return frames
+            continue
+        frames.append(f)
+
+
+@pytest.fixture
+def folder(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    for i in (2, 0, 1):  # written out of order: the source sorts by name
+        cv2.imwrite(str(d / f"frame_{i:03d}.png"), _pattern(i))
+    (d / "notes.txt").write_text("not an image")
+    return d
+
+
+def test_image_folder_in_order_then_ended(folder):
+    with ImageFolderSource(folder) as src:
+        frames = _read_all(src)
+        assert src.state == "ended"
+    assert [f.seq for f in frames] == [0, 1, 2]
+    for i, f in enumerate(frames):
+        assert np.array_equal(f.image, _pattern(i))  # PNG is lossless
+    assert src.stats.dropped == 0
+
+
+def test_image_folder_loops(folder):
+    with ImageFolderSource(folder, loop=True) as src:
+        frames = [src.read(1.0) for _ in range(7)]
+    assert [int(f.image[0, 0, 0]) for f in frames] == [20 * (k % 3) for k in range(7)]
+
+
+def test_image_folder_paced_runs_in_a_thread(folder):
+    with ImageFolderSource(folder, fps=200) as src:
+        frames = _read_all(src)
+    st = src.stats
+    assert st.captured == 3 and st.delivered == len(frames) and st.dropped == 3 - len(frames)
+
+
+def test_open_source_folder_with_loop_option(folder):
+    src = open_source(f"{folder}?loop=1")
+    assert isinstance(src, ImageFolderSource) and src.loop
+    with pytest.raises(CameraError, match="unknown option"):
+        open_source(f"{folder}?shuffle=1")
+
+
+def test_empty_folder_is_an_error(tmp_path):
+    with pytest.raises(CameraError, match="no image files"):
+        ImageFolderSource(tmp_path).open()
+
+
+@pytest.fixture
+def video(tmp_path):
+    path = tmp_path / "clip.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG .avi")
+    for i in range(10):
+        vw.write(_pattern(i))
+    vw.release()
+    return path
+
+
+def test_video_file_plays_to_the_end(video):
+    src = open_source(str(video), fps=500)
+    assert isinstance(src, VideoCaptureSource)
+    with src:
+        frames = _read_all(src)
+        assert src.state == "ended"
+        assert src.actual["width"] == 64 and src.actual["height"] == 48
+    st = src.stats
+    assert st.captured == 10 and st.delivered + st.dropped == 10
+    # the newest frame arrives last; MJPG is lossy, so compare loosely
+    last = frames[-1]
+    assert last.seq == 9
+    assert np.abs(last.image.astype(int) - _pattern(9).astype(int)).mean() < 8
+    src.close()  # idempotent
+
+
+def test_missing_video_file(tmp_path):
+    with pytest.raises(CameraError, match="nothing.avi"):
+        open_source(str(tmp_path / "nothing.avi"))
+
+
+@pytest.mark.parametrize("url,match", [
+    ("foo://bar", "unknown scheme 'foo'"),
+    ("oak://", "not supported yet"),
+    ("/dev/video99", "no such video device"),
+    ("", "empty"),
+    ("/no/such/path", "no such file, folder or device"),
+    ("sim://warehouse", "needs the camera model"),
+])
+def test_open_source_errors_name_the_url(url, match):
+    with pytest.raises(CameraError, match=match) as info:
+        open_source(url)
+    if url:
+        assert url in str(info.value)
+
+
+def test_open_source_rejects_single_images(folder):
+    with pytest.raises(CameraError, match="single image"):
+        open_source(str(folder / "frame_000.png"))
+
+
+def test_bad_fourcc():
+    with pytest.raises(CameraError, match="fourcc"):
+        VideoCaptureSource("0", fourcc="MJPEG")
+
+
+@pytest.mark.parametrize("url,kind", [("0", "device"), ("/dev/video3", "device"),
+                                      ("rtsp://10.0.0.2/stream", "stream"),
+                                      ("videotestsrc ! appsink", "gstreamer")])
+def test_capture_kinds(url, kind):
+    src = VideoCaptureSource(url)
+    assert src._target()[2] == kind
+
+
+def test_open_source_sim_scales_the_camera():
+    cam = CameraModel.from_fov(640, 480, 70)
+    src = open_source("sim://greenhouse?seed=1", camera=cam, width=320, height=240, fps=0)
+    assert isinstance(src, SimSource)
+    assert src.camera.image_size_wh == (320, 240) and src.fps == 0
+    with src:
+        f = src.read(1.0)
+    assert f.image.shape == (240, 320, 3) and f.truth is not None
