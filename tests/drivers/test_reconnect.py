@@ -1,0 +1,196 @@
+"""ReconnectingSource on a camera rig that fails on demand: losses of each kind are detected,
+the read side never blocks past its timeout, reopening backs off and resumes by itself."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.reconnect import ReconnectingSource
+from drivers.source import SourceStats
+from edge.errors import CameraError
+from edge.types import Frame
+
+
+class Rig:
+    """The physical camera: plugged or not; counts open attempts."""
+
+    def __init__(self) -> None:
+        self.plugged = True
+        self.opens = 0
+        self.open_attempts = 0
+        self.closes = 0
+        self.lock = threading.Lock()
+        self.made: list["RigSource"] = []
+
+    def factory(self) -> "RigSource":
+        src = RigSource(self)
+        self.made.append(src)
+        return src
+
+
+class RigSource:
+    """A FrameSource over the rig: frames while plugged and ``mode == "ok"``; ``mode`` can be
+    ``fail`` (state failed), ``end`` (state ended), ``raise`` (read raises) or ``silent``."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.rig = rig
+        self.name = "rig://cam"
+        self.state = "new"
+        self.mode = "ok"
+        self.seq = 0
+        self.error = None
+
+    def open(self) -> None:
+        with self.rig.lock:
+            self.rig.open_attempts += 1
+            if not self.rig.plugged:
+                raise CameraError("rig://cam: no such device")
+            self.rig.opens += 1
+        self.state = "running"
+
+    def read(self, timeout_s: float):
+        if self.mode == "raise":
+            raise OSError("VIDIOC_DQBUF: No such device")
+        if self.mode == "fail" or not self.rig.plugged:
+            self.state, self.error = "failed", OSError("gone")
+            return None
+        if self.mode == "end":
+            self.state = "ended"
+            return None
+        if self.mode == "silent":
+            time.sleep(min(timeout_s, 0.01))
+            return None
+        time.sleep(0.002)
+        self.seq += 1
+        return Frame(image=np.zeros((4, 4, 3), np.uint8), t_mono_ns=time.monotonic_ns(), seq=self.seq, source=self.name)
+
+    def close(self) -> None:
+        self.rig.closes += 1
+        self.state = "closed"
+
+    @property
+    def stats(self) -> SourceStats:
+        return SourceStats(self.seq, 1, self.seq)
+
+
+def read_until(src, cond, timeout_s: float = 3.0):
+    """Read (as the loop does) until cond(frame) holds; returns (frames read, elapsed s)."""
+    t0 = time.monotonic()
+    frames = []
+    while time.monotonic() - t0 < timeout_s:
+        f = src.read(0.05)
+        frames.append(f)
+        if cond(f):
+            break
+    return frames, time.monotonic() - t0
+
+
+@pytest.mark.parametrize("mode,kind", [("fail", "failed"), ("end", "ended"), ("raise", "read_error"), ("silent", "stalled")])
+def test_each_kind_of_loss_is_detected_and_the_source_reopened(mode, kind):
+    rig = Rig()
+    src = ReconnectingSource(rig.factory, stall_s=0.2, backoff_min_s=0.02, backoff_max_s=0.05)
+    src.open()
+    try:
+        assert src.read(0.1) is not None
+        rig.made[0].mode = mode
+        frames, _ = read_until(src, lambda f: src.state == "reconnecting" or src.reconnect_stats.reconnects, 2.0)
+        assert all(f is None for f in frames)
+        frames, _ = read_until(src, lambda f: f is not None, 2.0)
+        assert frames[-1] is not None and frames[-1].source == "rig://cam"
+        rs = src.reconnect_stats
+        assert rs.losses == 1 and rs.reconnects == 1 and dict(rs.loss_kinds) == {kind: 1}
+        assert rig.opens == 2 and rig.made[0].state == "closed"
+        assert src.state == "running" and src.is_up and src.ended is False
+    finally:
+        src.close()
+
+
+def test_unplugged_camera_is_retried_with_backoff_and_resumes_when_plugged():
+    rig = Rig()
+    src = ReconnectingSource(rig.factory, stall_s=0.5, backoff_min_s=0.02, backoff_max_s=0.08)
+    src.open()
+    try:
+        assert src.read(0.1) is not None
+        rig.plugged = False
+        frames, _ = read_until(src, lambda f: rig.open_attempts >= 5, 3.0)
+        assert all(f is None for f in frames)
+        assert not src.is_up
+        attempts_while_down = rig.open_attempts - 1
+        # Back-off: 0.02, 0.04, 0.08, 0.08, ... -> at least 0.14 s for the first 4 failures.
+        assert src.reconnect_stats.open_failures == attempts_while_down >= 4
+        t_plug = time.monotonic()
+        rig.plugged = True
+        frames, _ = read_until(src, lambda f: f is not None, 2.0)
+        back_s = time.monotonic() - t_plug
+        assert frames[-1] is not None
+        assert back_s < 0.08 + 0.5, f"camera back {back_s:.2f} s after it was plugged in"
+        rs = src.reconnect_stats
+        assert rs.reconnects == 1 and rs.last_down_s > 0.1
+    finally:
+        src.close()
+
+
+def test_read_while_down_returns_within_its_timeout():
+    rig = Rig()
+    rig.plugged = False
+    src = ReconnectingSource(rig.factory, backoff_min_s=0.5, backoff_max_s=0.5)
+    src.start_reconnecting("not there at start")
+    try:
+        t0 = time.monotonic()
+        for _ in range(5):
+            assert src.read(0.02) is None
+        assert time.monotonic() - t0 < 0.5
+        assert src.state == "reconnecting"
+    finally:
+        src.close()
+
+
+def test_first_open_raises_for_bad_input_before_the_loop():
+    rig = Rig()
+    rig.plugged = False
+    src = ReconnectingSource(rig.factory)
+    with pytest.raises(CameraError, match="rig://cam"):
+        src.open()
+    with pytest.raises(CameraError, match="before open"):
+        src.read(0.01)
+
+
+def test_stats_add_up_over_reopened_sources_and_close_is_idempotent():
+    rig = Rig()
+    src = ReconnectingSource(rig.factory, stall_s=0.2, backoff_min_s=0.02, backoff_max_s=0.02)
+    src.open()
+    for _ in range(3):
+        src.read(0.1)
+    rig.made[0].mode = "end"
+    read_until(src, lambda f: f is not None and len(rig.made) == 2, 2.0)
+    first = rig.made[0].stats
+    second = rig.made[1].stats
+    st = src.stats
+    assert st.delivered == first.delivered + second.delivered and st.dropped == 2
+    src.close()
+    src.close()
+    assert src.state == "closed" and rig.made[1].state == "closed"
+    with pytest.raises(CameraError, match="closed"):
+        src.open()
+
+
+def test_close_while_reconnecting_stops_the_helper():
+    rig = Rig()
+    rig.plugged = False
+    src = ReconnectingSource(rig.factory, backoff_min_s=0.05, backoff_max_s=0.05)
+    src.start_reconnecting()
+    time.sleep(0.12)
+    src.close()
+    attempts = rig.open_attempts
+    time.sleep(0.15)
+    assert rig.open_attempts == attempts  # no more tries after close
+
+
+@pytest.mark.parametrize("kw", [{"stall_s": 0}, {"backoff_min_s": 0}, {"backoff_min_s": 2.0, "backoff_max_s": 1.0}])
+def test_bad_settings(kw):
+    with pytest.raises(ValueError):
+        ReconnectingSource(Rig().factory, **kw)
