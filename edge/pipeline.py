@@ -190,6 +190,7 @@ class Pipeline:
         self.source, self.detector, self._rangers_for = source, detector, rangers_for
         self.mount, self.encoder, self.link = mount, encoder, link
         self.heartbeat_period_ns = int(1e9 / heartbeat_hz) if heartbeat_hz > 0 else 0
+        self._next_heartbeat_ns = min(self._next_heartbeat_ns, self._clock() + self.heartbeat_period_ns)
         self.calibrated = calibrated
         self._detector_ok = True
         self._link_drops_reported = self.link_drops()
