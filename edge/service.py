@@ -1,0 +1,518 @@
+"""Running as a systemd service: sd_notify, the watchdog, signals, reloads and the status line.
+
+:func:`run_service` is what ``edge run`` does. It loads the config, builds the app (every bad
+input raises an :class:`~edge.errors.EdgeError` before the loop starts, so the CLI exits 2),
+wraps the camera in a :class:`~drivers.reconnect.ReconnectingSource` and runs the loop until
+SIGTERM/SIGINT, reloading the config on SIGHUP.
+
+systemd protocol (``Type=notify``, no dependency: one datagram per message to
+``$NOTIFY_SOCKET``, ``@`` meaning the abstract namespace):
+
+* ``READY=1`` once the first frame has been processed end to end (and again after a reload);
+* ``WATCHDOG=1`` from the loop thread, at most every ``WATCHDOG_USEC/2``, and only while the
+  loop makes progress: a frame was processed in the last ``service.stall_s`` seconds, or the
+  camera is known to be down and being reopened (HEARTBEATs still flow). A hung inference stops
+  the loop and with it the pings; a detector that fails on every frame stops them after
+  ``stall_s``. systemd then kills and restarts the service;
+* ``STATUS=`` with fps, target count and the camera/link state, every ``status_interval_s``
+  (with the same summary logged at INFO);
+* ``RELOADING=1`` while a SIGHUP reload runs, ``STOPPING=1`` on stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, Optional, Union
+
+from edge.errors import EdgeError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Notifier", "Service", "run_service", "watchdog_interval_s"]
+
+
+# ----- sd_notify ---------------------------------------------------------------------------------
+def _socket_address(address: str) -> str:
+    """``@name`` is a socket in the abstract namespace (a leading NUL byte on the wire)."""
+    return "\0" + address[1:] if address.startswith("@") else address
+
+
+class Notifier:
+    """Sends sd_notify messages to ``address`` (``$NOTIFY_SOCKET``); a no-op without one.
+
+    Send errors are logged once and never raised: the service must keep running when the
+    manager's socket goes away.
+    """
+
+    def __init__(self, address: Optional[str] = None) -> None:
+        self.address = address or None
+        self._sock: Optional[socket.socket] = None
+        self._warned = False
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str] = os.environ) -> "Notifier":
+        return cls(env.get("NOTIFY_SOCKET"))
+
+    @property
+    def enabled(self) -> bool:
+        return self.address is not None
+
+    def send(self, message: str) -> bool:
+        """Send one message (``KEY=value`` lines); True when it went out."""
+        if self.address is None:
+            return False
+        with self._lock:
+            try:
+                if self._sock is None:
+                    self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                self._sock.sendto(message.encode("utf-8"), _socket_address(self.address))
+                return True
+            except OSError as exc:
+                if not self._warned:
+                    self._warned = True
+                    log.warning("sd_notify to %s failed: %s", self.address, exc)
+                return False
+
+    def ready(self, status: Optional[str] = None) -> bool:
+        return self.send("READY=1" + (f"\nSTATUS={status}" if status else ""))
+
+    def watchdog(self) -> bool:
+        return self.send("WATCHDOG=1")
+
+    def status(self, text: str) -> bool:
+        return self.send(f"STATUS={text}")
+
+    def reloading(self) -> bool:
+        return self.send(f"RELOADING=1\nMONOTONIC_USEC={time.monotonic_ns() // 1000}")
+
+    def stopping(self) -> bool:
+        return self.send("STOPPING=1")
+
+    def close(self) -> None:
+        with self._lock:
+            if self._sock is not None:
+                self._sock.close()
+                self._sock = None
+
+
+def watchdog_interval_s(env: Mapping[str, str] = os.environ, pid: Optional[int] = None) -> Optional[float]:
+    """Half of ``$WATCHDOG_USEC`` in seconds (systemd's advice), or None when the watchdog is off
+    or meant for another process (``$WATCHDOG_PID``)."""
+    usec = env.get("WATCHDOG_USEC")
+    if not usec:
+        return None
+    wpid = env.get("WATCHDOG_PID")
+    if wpid and wpid.strip() != str(os.getpid() if pid is None else pid):
+        return None
+    try:
+        value = int(usec)
+    except ValueError:
+        log.warning("WATCHDOG_USEC=%r is not an integer; no watchdog pings", usec)
+        return None
+    return value / 2e6 if value > 0 else None
+
+
+# ----- the service -------------------------------------------------------------------------------
+ResultCallback = Callable[[object, object], None]  # (pipeline, FrameResult)
+
+
+@dataclass
+class _Ticker:
+    """When things last happened on the loop thread (time.monotonic seconds)."""
+
+    loop_start_s: float = 0.0
+    last_frame_s: Optional[float] = None
+    last_ping_s: Optional[float] = None
+    last_status_s: float = 0.0
+    stalled: bool = False
+
+
+class Service:
+    """The loop under systemd. Make one, then :meth:`run` it from the main thread.
+
+    ``loader(path) -> Config`` and ``builder(config) -> App`` default to
+    :func:`edge.config.load_config` and :func:`edge.app.build_app`; tests pass fakes. ``notifier``
+    defaults to ``$NOTIFY_SOCKET``, ``watchdog_s`` to ``$WATCHDOG_USEC/2`` (None: no pings).
+    """
+
+    def __init__(
+        self,
+        config_path: Union[str, Path, None] = None,
+        *,
+        notifier: Optional[Notifier] = None,
+        watchdog_s: Union[float, None, str] = "env",
+        loader: Optional[Callable] = None,
+        builder: Optional[Callable] = None,
+        on_result: Optional[ResultCallback] = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        from edge.config import default_config_path
+
+        self.config_path = Path(config_path) if config_path is not None else default_config_path()
+        self.notifier = notifier if notifier is not None else Notifier.from_env()
+        self._watchdog_env = watchdog_interval_s() if watchdog_s == "env" else watchdog_s
+        self._loader = loader
+        self._builder = builder
+        self.on_result = on_result
+        self._clock = clock
+        self._stop = threading.Event()
+        self._reload = threading.Event()
+        self._interrupt = threading.Event()  # set by either: makes Pipeline.run return
+        self._t = _Ticker()
+        self.config = None
+        self.app = None
+        self.pipeline = None
+        self.ready = False
+        self.reloads_ok = 0
+        self.reloads_rejected = 0
+        self.watchdog_pings = 0
+        self.exit_reason = ""
+
+    # ----- building ------------------------------------------------------------------------------
+    def _load(self, path: Path):
+        if self._loader is not None:
+            return self._loader(path)
+        from edge.config import load_config
+
+        return load_config(path)
+
+    def _build(self, config):
+        if self._builder is not None:
+            return self._builder(config)
+        from edge.app import build_app
+
+        return build_app(config)
+
+    def _wrap_source(self, app) -> None:
+        """Put the opened source inside a ReconnectingSource that rebuilds it from the config."""
+        from drivers.reconnect import ReconnectingSource
+
+        if isinstance(app.source, ReconnectingSource):
+            return
+        cfg = app.config
+        factory = getattr(app, "source_factory", None) or _config_source_factory(app)
+        svc = cfg.service
+        app.source = ReconnectingSource(
+            factory, initial=app.source, stall_s=svc.camera_stall_s,
+            backoff_min_s=min(0.2, svc.reconnect_max_s), backoff_max_s=svc.reconnect_max_s, close_timeout_s=0.5,
+        )
+
+    def start(self, configure_logging: Optional[Callable[[str], None]] = None, log_level: Optional[str] = None) -> None:
+        """Load the config and build everything; raises EdgeError on bad input.
+        ``configure_logging(level)`` runs once the config is read (``log_level`` overrides
+        the config's ``log.level``)."""
+        from edge.app import make_pipeline
+
+        try:
+            self.config = self._load(self.config_path)
+        finally:
+            if configure_logging is not None:
+                configure_logging(log_level or (self.config.log.level if self.config is not None else "INFO"))
+        app = self._build(self.config)
+        try:
+            self._wrap_source(app)
+            self.pipeline = make_pipeline(app, on_result=self._on_result)
+        except BaseException:
+            _close_app(app)
+            raise
+        self.app = app
+
+    @property
+    def watchdog_s(self) -> Optional[float]:
+        if self.config is not None and not self.config.service.watchdog:
+            return None
+        return self._watchdog_env
+
+    # ----- control (signal handlers and other threads) -------------------------------------
+    def request_stop(self) -> None:
+        self._stop.set()
+        self._interrupt.set()
+
+    def request_reload(self) -> None:
+        self._reload.set()
+        self._interrupt.set()
+
+    def install_signal_handlers(self) -> Callable[[], None]:
+        """SIGTERM/SIGINT stop, SIGHUP reloads; returns a function restoring the old handlers."""
+        def on_stop(signum, _frame):
+            log.info("signal %s: stopping", signal.Signals(signum).name)
+            self.request_stop()
+
+        def on_hup(_signum, _frame):
+            log.info("signal SIGHUP: reloading %s", self.config_path)
+            self.request_reload()
+
+        old = {sig: signal.signal(sig, h) for sig, h in
+               ((signal.SIGTERM, on_stop), (signal.SIGINT, on_stop), (signal.SIGHUP, on_hup))}
+
+        def restore() -> None:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+
+        return restore
+
+    # ----- the loop ------------------------------------------------------------------------------
+    def run(self, max_frames: Optional[int] = None) -> int:
+        """Run until stopped (or ``max_frames`` processed); returns the frames processed.
+        A CalibrationError found on the first frame (image size vs calibration) is re-raised."""
+        if self.app is None:
+            self.start()
+        processed = 0
+        self._t = _Ticker(loop_start_s=self._clock(), last_status_s=self._clock())
+        log.info("running %s -> %s (%s)%s", self.config.source.url, self.config.link.url, self.config.link.protocol,
+                 f", watchdog every {self.watchdog_s:.2f} s" if self.watchdog_s else "")
+        try:
+            while not self._stop.is_set():
+                left = None if max_frames is None else max_frames - processed
+                if left is not None and left <= 0:
+                    self.exit_reason = "frames"
+                    break
+                processed += self.pipeline.run(self._interrupt, max_frames=left, on_tick=self._tick)
+                if self._stop.is_set():
+                    self.exit_reason = "signal"
+                    break
+                if self._reload.is_set():
+                    self._reload.clear()
+                    self._interrupt.clear()
+                    if self._stop.is_set() or self._reload.is_set():
+                        self._interrupt.set()
+                    self.reload()
+                    continue
+                self.exit_reason = "frames" if max_frames is not None else "source ended"
+                break
+        finally:
+            self.notifier.stopping()
+            self.close()
+        self._log_summary(final=True)
+        return processed
+
+    def close(self) -> None:
+        """Release the camera and the link quickly (the link drains for at most 0.2 s)."""
+        app, self.app = self.app, None
+        if app is not None:
+            _close_app(app)
+
+    def _on_result(self, result) -> None:
+        self._t.last_frame_s = self._clock()
+        if self._t.stalled:
+            self._t.stalled = False
+            log.info("loop processing frames again; watchdog pings resume")
+        if not self.ready:
+            self.ready = True
+            self.notifier.ready(self.status_text())
+            log.info("first frame processed end to end: ready")
+        if self.on_result is not None:
+            self.on_result(self.pipeline, result)
+
+    def healthy(self, now_s: float) -> bool:
+        """Progress: a frame processed within ``stall_s`` (counted from the loop's start before
+        the first one), or a camera known to be down and being reopened."""
+        last = self._t.last_frame_s if self._t.last_frame_s is not None else self._t.loop_start_s
+        if now_s - last <= self.config.service.stall_s:
+            return True
+        source = self.pipeline.source
+        return getattr(source, "is_up", True) is False
+
+    def _tick(self, _now_ns: int) -> None:
+        now = self._clock()
+        wd = self.watchdog_s
+        if wd is not None and (self._t.last_ping_s is None or now - self._t.last_ping_s >= wd):
+            if self.healthy(now):
+                self.notifier.watchdog()
+                self.watchdog_pings += 1
+                self._t.last_ping_s = now
+            elif not self._t.stalled:
+                self._t.stalled = True
+                log.error("no frame processed for %.1f s while the camera is up: watchdog pings stop (systemd will restart)",
+                          now - (self._t.last_frame_s or self._t.loop_start_s))
+        if now - self._t.last_status_s >= self.config.service.status_interval_s:
+            self._t.last_status_s = now
+            self._log_summary()
+
+    # ----- status ----------------------------------------------------------------------------
+    def _camera_up(self) -> bool:
+        return getattr(self.pipeline.source, "is_up", True) is not False
+
+    def status_text(self) -> str:
+        p = self.pipeline
+        n_targets = len(p.last_result.targets) if p.last_result is not None else 0
+        link = "up" if p.link.is_connected else "down"
+        return (f"{p.fps():.1f} fps, {n_targets} targets, camera {'up' if self._camera_up() else 'down'}, "
+                f"link {link}, {p.stats.frames} frames")
+
+    def summary(self) -> str:
+        p = self.pipeline
+        lat = p.latency_ms()
+        ls = getattr(p.link, "stats", None)
+        link = "link " + ("up" if p.link.is_connected else "down")
+        if ls is not None:
+            link += f" (sent {ls.sent}, dropped {ls.dropped_full} full + {ls.dropped_stale} stale, reconnects {ls.reconnects})"
+        rs = getattr(p.source, "reconnect_stats", None)
+        cam = "camera " + ("up" if self._camera_up() else "down")
+        if rs is not None:
+            cam += f" (lost {rs.losses}, reopened {rs.reconnects})"
+        faults = ", ".join(f"{k} {v}" for k, v in sorted(p.stats.faults.items())) or "none"
+        return (f"{p.fps():.1f} fps, latency {'-' if lat != lat else f'{lat:.1f} ms'}, frames {p.stats.frames}, "
+                f"camera drops {p.dropped_frames()}, {cam}, {link}, faults: {faults}")
+
+    def _log_summary(self, final: bool = False) -> None:
+        if self.pipeline is None:
+            return
+        log.info("%s: %s", "stopped" if final else "status", self.summary())
+        if not final:
+            self.notifier.status(self.status_text())
+
+    # ----- reload ----------------------------------------------------------------------------
+    def reload(self) -> bool:
+        """Re-read the config. A bad one is rejected (errors logged, the running app kept); a good
+        one is checked without devices first, then the camera (and the link, if its settings
+        changed) are reopened and swapped into the running pipeline."""
+        self.notifier.reloading()
+        try:
+            ok = self._reload_now()
+        finally:
+            self.notifier.ready(self.status_text())
+        if ok:
+            self.reloads_ok += 1
+        else:
+            self.reloads_rejected += 1
+        return ok
+
+    def _reject(self, exc: BaseException) -> bool:
+        lines = str(exc).splitlines() or [repr(exc)]
+        for line in lines:
+            log.error("reload rejected: %s", line)
+        log.error("reload rejected: keeping the running config")
+        return False
+
+    def _reload_now(self) -> bool:
+        from edge.app import App, build_encoder, build_link, build_source, prepare_stages
+
+        try:
+            new_cfg = self._load(self.config_path)
+        except EdgeError as exc:
+            return self._reject(exc)
+        if new_cfg == self.config:
+            log.info("reload: %s unchanged", self.config_path)
+            return True
+        if self._builder is not None:  # tests: a fake builder does it all
+            try:
+                new_app = self._builder(new_cfg)
+            except EdgeError as exc:
+                return self._reject(exc)
+            self._swap(new_cfg, new_app)
+            return True
+        try:
+            mount, camera, detector, rangers = prepare_stages(new_cfg)
+            new_source = build_source(new_cfg, camera, mount)
+        except EdgeError as exc:
+            return self._reject(exc)
+        old = self.app
+        keep_link = new_cfg.link == self.config.link
+        old.source.close()
+        try:
+            new_source.open()
+        except EdgeError as exc:
+            log.error("reload: the new source cannot be opened; reopening the old one")
+            self._reopen_old_source(old)
+            return self._reject(exc)
+        if keep_link:
+            link = old.link
+        else:
+            _close_link(old.link)
+            link = build_link(new_cfg)
+        self._swap(new_cfg, App(new_cfg, camera, mount, detector, rangers, new_source, link, build_encoder(new_cfg)))
+        return True
+
+    def _reopen_old_source(self, old) -> None:
+        from drivers.reconnect import ReconnectingSource
+
+        rs = old.source
+        factory = rs._factory if isinstance(rs, ReconnectingSource) else _config_source_factory(old)
+        old.source = ReconnectingSource(factory, stall_s=self.config.service.camera_stall_s,
+                                        backoff_max_s=self.config.service.reconnect_max_s, close_timeout_s=0.5)
+        try:
+            old.source.open()
+        except EdgeError as exc:
+            log.error("the old source cannot be reopened either (%s); it will be retried", exc)
+            old.source.start_reconnecting(str(exc))
+        self.pipeline.source = old.source
+
+    def _swap(self, new_cfg, new_app) -> None:
+        old = self.app
+        self._wrap_source(new_app)
+        self.pipeline.replace_stages(
+            new_app.source, new_app.detector, new_app.rangers, new_app.mount, new_app.encoder, new_app.link,
+            heartbeat_hz=new_cfg.link.heartbeat_hz, calibrated=new_app.rangers.calibrated,
+        )
+        if old is not None and old is not new_app:
+            if old.link is not new_app.link:
+                _close_link(old.link)
+            if old.source is not new_app.source:
+                old.source.close()
+        self.app, self.config = new_app, new_cfg
+        self._t.last_frame_s = None
+        self._t.loop_start_s = self._clock()
+        log.info("reload: now running %s -> %s", new_cfg.source.url, new_cfg.link.url)
+
+
+def _config_source_factory(app) -> Callable[[], object]:
+    from edge.app import build_source
+
+    cfg, camera, mount = app.config, app.camera, app.mount
+    return lambda: build_source(cfg, camera, mount)
+
+
+def _close_link(link) -> None:
+    try:
+        link.close(drain_s=0.2)
+    except TypeError:  # a link without drain_s
+        link.close()
+    except Exception:  # noqa: BLE001 - closing must never mask the real error
+        log.debug("link close failed", exc_info=True)
+
+
+def _close_app(app) -> None:
+    if app.link is not None:
+        _close_link(app.link)
+    app.close()
+
+
+# ----- entry point -------------------------------------------------------------------------------
+def run_service(
+    config_path: Union[str, Path, None] = None,
+    *,
+    notifier: Optional[Notifier] = None,
+    max_frames: Optional[int] = None,
+    on_result: Optional[ResultCallback] = None,
+    configure_logging: Optional[Callable[[str], None]] = None,
+    log_level: Optional[str] = None,
+    install_signals: bool = True,
+    builder: Optional[Callable] = None,
+) -> int:
+    """``edge run``: build, run until SIGTERM/SIGINT (or ``max_frames``), return 0.
+
+    Bad input (config, model, calibration, camera, link URL) raises EdgeError before the loop
+    starts, and a calibration that does not fit the first frame raises it after; the CLI prints
+    it and exits with its code (2). ``configure_logging(level)`` is called once the config is
+    read (the config's ``log.level`` unless ``log_level`` overrides it). ``builder(config) -> App``
+    replaces :func:`edge.app.build_app` (tests, benchmarks).
+    """
+    service = Service(config_path, notifier=notifier, on_result=on_result, builder=builder)
+    service.start(configure_logging, log_level)
+    restore = service.install_signal_handlers() if install_signals else None
+    try:
+        service.run(max_frames=max_frames)
+    finally:
+        if restore is not None:
+            restore()
+        service.notifier.close()
+    return 0
