@@ -144,7 +144,7 @@ def build_link(config):
 
 
 def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None):
-    from drivers.source import open_source
+    from drivers.camera import open_source
 
     s = config.source
     if s.url.startswith("sim://") and camera is None:
