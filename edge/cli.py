@@ -81,31 +81,22 @@ def _install_stop_handlers(stop: threading.Event) -> None:
 
 
 def cmd_run(args) -> int:
-    from edge.app import build_app, make_pipeline
+    from edge.service import run_service
 
-    config = _load(args.config)
-    setup_logging(args.log_level or config.log.level)
-    app = build_app(config)
     status = _StatusLine(sys.stderr)
     out = sys.stdout
 
-    def on_result(result) -> None:
+    def on_result(pipeline, result) -> None:
         if args.json:
             out.write(json.dumps(result.to_json_dict()) + "\n")
             out.flush()
         status.update(pipeline, result)
 
-    pipeline = make_pipeline(app, on_result=on_result)
-    stop = threading.Event()
-    _install_stop_handlers(stop)
-    log.info("running %s -> %s (%s)", config.source.url, config.link.url, config.link.protocol)
     try:
-        n = pipeline.run(stop, max_frames=args.frames)
+        return run_service(args.config, max_frames=args.frames, on_result=on_result,
+                           configure_logging=setup_logging, log_level=args.log_level)
     finally:
         status.close()
-        app.close()
-    log.info("processed %d frames, faults %s", n, pipeline.stats.faults or "none")
-    return 0
 
 
 # ----- measure -----------------------------------------------------------------------------
