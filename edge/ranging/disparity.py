@@ -79,6 +79,7 @@ class MatchParams:
     p1: int = 8
     p2: int = 32
     pre_filter_cap: int = 31
+    colour: bool = False
 
     def __post_init__(self) -> None:
         if self.block_size < 1 or self.block_size % 2 == 0:
@@ -93,10 +94,10 @@ class BandMatcher:
 
     def __init__(self, params: MatchParams = MatchParams()) -> None:
         self.params = params
-        self._matchers: dict[tuple[int, int, bool], object] = {}
+        self._matchers: dict[tuple[int, int, bool, int], object] = {}
 
-    def _matcher(self, n_disp: int, block_size: int, sgbm_lr: bool):
-        key = (n_disp, block_size, sgbm_lr)
+    def _matcher(self, n_disp: int, block_size: int, sgbm_lr: bool, channels: int = 1):
+        key = (n_disp, block_size, sgbm_lr, channels)
         m = self._matchers.get(key)
         if m is None:
             cv2 = _cv2()
@@ -107,7 +108,7 @@ class BandMatcher:
                 "hh": cv2.STEREO_SGBM_MODE_HH,
                 "hh4": cv2.STEREO_SGBM_MODE_HH4,
             }[p.mode]
-            area = block_size * block_size
+            area = block_size * block_size * channels
             m = cv2.StereoSGBM_create(
                 minDisparity=0, numDisparities=n_disp, blockSize=block_size,
                 P1=p.p1 * area, P2=p.p2 * area, disp12MaxDiff=1 if sgbm_lr else -1,
@@ -117,11 +118,18 @@ class BandMatcher:
             self._matchers[key] = m
         return m
 
+    def _prepare(self, crop: np.ndarray) -> np.ndarray:
+        """The crop as the matcher takes it: BGR when ``params.colour`` (and the image is BGR), else grey."""
+        if self.params.colour and crop.ndim == 3 and crop.shape[2] == 3:
+            return np.ascontiguousarray(crop)
+        return to_gray(crop)
+
     def compute(self, left: np.ndarray, right: np.ndarray, n_disp: int, block_size: Optional[int] = None,
                 sgbm_lr: bool = False) -> np.ndarray:
         """SGBM disparity (float32 px, NaN invalid) of two equal-size grey crops, search [0, n_disp)."""
         bs = self.params.block_size if block_size is None else block_size
-        raw = self._matcher(n_disp, bs, sgbm_lr).compute(left, right)
+        cn = 1 if left.ndim == 2 else left.shape[2]
+        raw = self._matcher(n_disp, bs, sgbm_lr, cn).compute(left, right)
         d = raw.astype(np.float32) * (1.0 / 16.0)
         d[raw < 0] = np.nan
         return d
@@ -158,8 +166,9 @@ class BandMatcher:
         cy0, cy1 = y0 - context_px, y1 + context_px
         pad_right = n_disp if lr_check == "cross" else 0
         cx0, cx1 = x0 - n_disp - bs // 2 - 1, x1 + pad_right + bs // 2 + 1
-        lc = to_gray(crop_padded(left, cy0, cy1, cx0, cx1))
-        rc = to_gray(crop_padded(right, cy0, cy1, cx0 - d_lo, cx1 - d_lo))
+        prep = self._prepare
+        lc = prep(crop_padded(left, cy0, cy1, cx0, cx1))
+        rc = prep(crop_padded(right, cy0, cy1, cx0 - d_lo, cx1 - d_lo))
         d = self.compute(lc, rc, n_disp, bs, sgbm_lr=(lr_check == "sgbm"))
         if lr_check == "cross":
             dr = self.compute(np.ascontiguousarray(rc[:, ::-1]), np.ascontiguousarray(lc[:, ::-1]), n_disp, bs)[:, ::-1]

@@ -1,0 +1,425 @@
+"""``stereo`` (seed 001, done properly): range a box from a rectified stereo pair by matching
+only the band of the image the box needs.
+
+Per box:
+
+1. **Search window.** A coarse pass finds the object's disparity cheaply: the box's band (its
+   rows plus a margin, the columns the full disparity range can reach) is downscaled by 4 (2 for
+   small boxes) and matched over the whole range ``[0, max_disparity_px)``; the near cluster of
+   the box's inner region gives the object's disparity span. A known-size ``prior`` ranger, when
+   given, replaces the coarse pass (its range ± 3 sigma). Boxes too small for a coarse look are
+   matched over the full range directly (they are cheap).
+2. **Fine pass.** SGBM at full resolution on the band only, with the search shifted to the
+   object's window ``[d_lo, d_lo + n)`` (n a multiple of 16, usually 16 or 32, instead of 128):
+   the right crop starts ``d_lo`` columns further left. A left-right consistency check matches
+   again with the right view as reference (both crops mirrored) and keeps pixels whose two
+   disparities agree within 1 px; SGBM's speckle filter and uniqueness test drop the rest.
+   Values at the ends of the window (a match that wanted to go further) are dropped.
+3. **Statistic on the object.** The dominant near cluster of the histogram of the inner region's
+   disparities (``disparity.near_cluster``): objects stand in front of their background, so of
+   the clusters holding a fair share of the pixels the nearest one wins; its median (of SGBM's
+   1/16-px sub-pixel values) is the object's disparity d.
+4. **Geometry.** Z = f·B/(d - doffs) (doffs: the rectified principal-point offset, 0 with
+   CALIB_ZERO_DISPARITY), X = Z(u-cx)/fx, Y = Z(v-cy)/fy from the box centre,
+   sigma_Z = Z²·sigma_d/(f·B) with sigma_d = max(floor, 1.4826·MAD·block/sqrt(n)) (n pixels,
+   correlated over a block). For a **sphere of known diameter** (``shape``), every cluster pixel
+   votes for the centre: the point P on the surface and the centre's ray c give the centre range
+   t = P·c + sqrt(r² - |P - (P·c)c|²); the median vote is reported, so the stereo ranger reports
+   the sphere's CENTRE like ``known_size`` does. Without a known shape it reports the surface.
+
+Reasons for failing: ``no_stereo_pair`` (the frame has no right image), ``degenerate`` (no box
+inside the image), ``box_at_border`` (the object's match would lie outside the right image),
+``no_valid_disparity`` (too few pixels passed the checks).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Optional
+
+import numpy as np
+
+from edge.camera_model import CameraModel
+from edge.errors import CalibrationError, ConfigError
+from edge.ranging.base import Ranger, check_frame, cut_edges, parse_box
+from edge.ranging.disparity import LR_CHECKS, BandMatcher, MatchParams, near_cluster, round_up16, to_gray
+from edge.ranging.outline import ObjectShape
+from edge.types import Frame, RangeResult
+
+log = logging.getLogger(__name__)
+
+COARSE_MIN_CELLS = 12  # a coarse look needs the box to span at least this many coarse pixels
+
+
+class StereoRanger:
+    """Ranges boxes on rectified stereo frames (``Frame(image=left, right=right)``); see the
+    module docstring. ``camera_left`` is the rectified left camera (no distortion)."""
+
+    method = "stereo"
+
+    def __init__(
+        self,
+        camera_left: CameraModel,
+        baseline_m: float,
+        *,
+        max_disparity_px: int = 128,
+        block_size: int = 5,
+        mode: str = "sgbm_3way",
+        min_valid_fraction: float = 0.1,
+        min_valid_px: int = 12,
+        prior: Optional[Ranger] = None,
+        shape: Optional[ObjectShape] = None,
+        lr_check: str = "cross",
+        coarse: bool = True,
+        inner_fraction: float = 0.8,
+        margin_px: int = 6,
+        sigma_floor_px: float = 0.1,
+        disparity_offset_px: float = 0.0,
+        params: Optional[MatchParams] = None,
+        colour: bool = False,
+        refine: bool = True,
+        disc_fraction: float = 1.0,
+    ) -> None:
+        if not baseline_m > 0:
+            raise ValueError(f"stereo: baseline_m must be > 0, got {baseline_m!r}")
+        if max_disparity_px < 16 or max_disparity_px % 16:
+            raise ValueError(f"stereo: max_disparity_px must be a multiple of 16 >= 16, got {max_disparity_px!r}")
+        if not 0 < inner_fraction <= 1:
+            raise ValueError(f"stereo: inner_fraction must be in (0, 1], got {inner_fraction!r}")
+        if not 0 <= min_valid_fraction <= 1:
+            raise ValueError(f"stereo: min_valid_fraction must be in [0, 1], got {min_valid_fraction!r}")
+        if lr_check not in LR_CHECKS:
+            raise ValueError(f"stereo: lr_check {lr_check!r}: choose from {LR_CHECKS}")
+        if not sigma_floor_px > 0:
+            raise ValueError(f"stereo: sigma_floor_px must be > 0, got {sigma_floor_px!r}")
+        if camera_left.has_distortion:
+            raise CalibrationError("stereo: camera_left must be the rectified (distortion-free) left camera; rectify the pair first")
+        self.camera = camera_left
+        self.baseline_m = float(baseline_m)
+        self.max_disparity_px = int(max_disparity_px)
+        self.min_valid_fraction = float(min_valid_fraction)
+        self.min_valid_px = int(min_valid_px)
+        self.prior = prior
+        self.shape = shape
+        self.lr_check = lr_check
+        self.coarse = bool(coarse)
+        self.inner_fraction = float(inner_fraction)
+        self.margin_px = int(margin_px)
+        self.sigma_floor_px = float(sigma_floor_px)
+        self.disparity_offset_px = float(disparity_offset_px)
+        self.params = params if params is not None else MatchParams(block_size=int(block_size), mode=mode, colour=bool(colour))
+        self._matcher = BandMatcher(self.params)
+        self.fb_px_m = camera_left.fx * self.baseline_m
+        self.refine = bool(refine)
+        self.disc_fraction = float(disc_fraction)
+
+    # ----- public ---------------------------------------------------------------------------------
+    def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame]) -> RangeResult:
+        if frame is None or frame.right is None:
+            return RangeResult.fail(self.method, "no_stereo_pair")
+        check_frame(self.camera, frame)
+        if frame.right.shape[:2] != frame.image.shape[:2]:
+            raise CalibrationError(
+                f"stereo: left image is {frame.image.shape[1]}x{frame.image.shape[0]} but the right one is "
+                f"{frame.right.shape[1]}x{frame.right.shape[0]}"
+            )
+        box = parse_box(box_xyxy)
+        if box is None:
+            return RangeResult.fail(self.method, "degenerate")
+        px = self._pixel_box(box)
+        if px is None:
+            return RangeResult.fail(self.method, "degenerate")
+        disp, window = self.box_disparity(px, frame)
+        inner = self._inner(px)
+        vals = disp[inner[1] - px[1]:inner[3] - px[1], inner[0] - px[0]:inner[2] - px[0]]
+        area = vals.size
+        n_valid = int(np.count_nonzero(np.isfinite(vals)))
+        needed = max(self.min_valid_px, int(math.ceil(self.min_valid_fraction * area)))
+        d_expect = window[0] + window[1] / 2.0
+        if n_valid < needed:
+            return RangeResult.fail(self.method, self._why_invalid(px, d_expect))
+        cl = near_cluster(vals, bin_px=0.5, min_fraction=0.2, min_count=self.min_valid_px)
+        if cl is None:
+            return RangeResult.fail(self.method, "no_valid_disparity")
+        d = cl.median_px - self.disparity_offset_px
+        if not d > 0:
+            return RangeResult.fail(self.method, "no_valid_disparity")
+        sigma_d = max(self.sigma_floor_px, cl.spread_px * self.params.block_size / math.sqrt(cl.count))
+        u = 0.5 * (box[0] + box[2])
+        v = 0.5 * (box[1] + box[3])
+        ray = np.array([(u - self.camera.cx) / self.camera.fx, (v - self.camera.cy) / self.camera.fy, 1.0])
+        z = self.fb_px_m / d
+        if self.shape is not None and self.shape.shape == "sphere":
+            centre = self._sphere_centre(box, vals, cl, inner)
+            if centre is not None:
+                ray, z = centre
+                geo = self._sphere_direction(box)
+                if geo is not None and self.refine:
+                    t0 = z * float(np.linalg.norm(ray))
+                    t = self._align_sphere(frame, px, disp, geo[0], geo[1], t0)
+                    if t is not None:
+                        z = t / float(np.linalg.norm(ray))
+        sigma_z = z * z * sigma_d / self.fb_px_m
+        xyz = ray * z
+        sigma_range = sigma_z * float(np.linalg.norm(ray))
+        return RangeResult(self.method, "ok", (float(xyz[0]), float(xyz[1]), float(xyz[2])), float(sigma_range))
+
+    def box_disparity(self, px: tuple[int, int, int, int], frame: Frame) -> tuple[np.ndarray, tuple[int, int]]:
+        """Disparities (float32 px, NaN unknown) of the pixel box ``px`` = (x0, y0, x1, y1)
+        (half-open) and the search window (d_lo, n) it was matched over."""
+        d_lo, n = self._window(px, frame)
+        disp = self._matcher.match_band(
+            frame.image, frame.right, (px[1], px[3]), (px[0], px[2]), d_lo, n,
+            lr_check=self.lr_check, context_px=self.margin_px,
+        )
+        # values at the window's ends wanted to go further: not trustworthy
+        with np.errstate(invalid="ignore"):
+            edge = (disp < d_lo + 0.5) & (d_lo > 0) | (disp > d_lo + n - 1.5)
+        disp[edge] = np.nan
+        return disp, (d_lo, n)
+
+    # ----- search window --------------------------------------------------------------------------
+    def _window(self, px, frame: Frame) -> tuple[int, int]:
+        full = (0, self.max_disparity_px)
+        span = self._prior_span(px, frame)
+        if span is None and self.coarse:
+            span = self._coarse_span(px, frame)
+        if span is None:
+            return full
+        lo, hi = span
+        lo = max(0, int(math.floor(lo)))
+        hi = min(self.max_disparity_px + 16, int(math.ceil(hi)))
+        if hi <= lo:
+            return full
+        n = round_up16(hi - lo + 1)
+        if n >= self.max_disparity_px:
+            return full
+        return lo, n
+
+    def _prior_span(self, px, frame: Frame) -> Optional[tuple[float, float]]:
+        if self.prior is None:
+            return None
+        box = np.array([px[0] - 0.5, px[1] - 0.5, px[2] - 0.5, px[3] - 0.5], dtype=np.float64)
+        res = self.prior.estimate(box, frame)
+        if not res.ok or res.sigma_m is None:
+            return None
+        z = float(res.xyz_cam_m[2])
+        dz = 3.0 * float(res.sigma_m) * z / max(float(res.range_m), 1e-9)
+        z_far, z_near = z + dz, max(z - dz, 1e-6)
+        return self.fb_px_m / z_far + self.disparity_offset_px - 1.0, self.fb_px_m / z_near + self.disparity_offset_px + 1.0
+
+    def _coarse_span(self, px, frame: Frame) -> Optional[tuple[float, float]]:
+        w, h = px[2] - px[0], px[3] - px[1]
+        scale = 4 if min(w, h) >= 4 * COARSE_MIN_CELLS else 2 if min(w, h) >= 2 * COARSE_MIN_CELLS else 0
+        if not scale:
+            return None
+        cd = self._matcher.match_coarse(
+            frame.image, frame.right, (px[1], px[3]), (px[0], px[2]), self.max_disparity_px, scale,
+            context_px=self.margin_px * scale,
+        )
+        inner = self._inner(px)
+        i0, i1 = (inner[1] - px[1]) // scale, -(-(inner[3] - px[1]) // scale)
+        j0, j1 = (inner[0] - px[0]) // scale, -(-(inner[2] - px[0]) // scale)
+        vals = cd[i0:i1, j0:j1]
+        cl = near_cluster(vals, bin_px=scale * 0.5, min_fraction=0.2, min_count=4)
+        if cl is None:
+            return None
+        pad = 1.5 * scale + 1.0
+        return cl.lo_px - pad, cl.hi_px + pad
+
+    # ----- helpers --------------------------------------------------------------------------------
+    def _pixel_box(self, box: np.ndarray) -> Optional[tuple[int, int, int, int]]:
+        """The pixels whose centres lie inside the box, clipped to the image: (x0, y0, x1, y1)."""
+        w, h = self.camera.image_size_wh
+        x0 = max(0, int(math.ceil(box[0])))
+        y0 = max(0, int(math.ceil(box[1])))
+        x1 = min(w, int(math.floor(box[2])) + 1)
+        y1 = min(h, int(math.floor(box[3])) + 1)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return None
+        return x0, y0, x1, y1
+
+    def _inner(self, px) -> tuple[int, int, int, int]:
+        x0, y0, x1, y1 = px
+        k = (1.0 - self.inner_fraction) / 2.0
+        dx, dy = int(round((x1 - x0) * k)), int(round((y1 - y0) * k))
+        return x0 + dx, y0 + dy, max(x0 + dx + 1, x1 - dx), max(y0 + dy + 1, y1 - dy)
+
+    def _why_invalid(self, px, d_expect: float) -> str:
+        """``box_at_border`` when the box's centre would match outside the right image."""
+        if (px[0] + px[2]) / 2.0 - d_expect - self.params.block_size // 2 < 0:
+            return "box_at_border"
+        return "no_valid_disparity"
+
+    def _sphere_direction(self, box: np.ndarray) -> Optional[tuple[np.ndarray, float]]:
+        """The sphere centre's unit direction c and the ratio k = |C|/r from the box alone: each
+        uncut box edge is a plane through the optical centre tangent to the sphere (n·C = r), so
+        three or four of them fix (C, r) up to scale. ``None`` with fewer than three edges."""
+        cam = self.camera
+        cut = cut_edges(box, cam.image_size_wh)
+        x1n, x2n = (box[0] - cam.cx) / cam.fx, (box[2] - cam.cx) / cam.fx
+        y1n, y2n = (box[1] - cam.cy) / cam.fy, (box[3] - cam.cy) / cam.fy
+        planes = [(1.0, 0.0, -x1n), (0.0, 1.0, -y1n), (-1.0, 0.0, x2n), (0.0, -1.0, y2n)]  # order x1 y1 x2 y2
+        rows = [np.append(np.array(n) / np.linalg.norm(n), -1.0) for n, c in zip(planes, cut) if not c]
+        if len(rows) < 3:
+            return None
+        _, _, vt = np.linalg.svd(np.array(rows))
+        sol = vt[-1]
+        if sol[3] < 0:
+            sol = -sol
+        C, r = sol[:3], sol[3]
+        if not (r > 0 and C[2] > 0):
+            return None
+        k = float(np.linalg.norm(C) / r)
+        return C / np.linalg.norm(C), k
+
+    def _sphere_centre(self, box, vals, cl, inner) -> Optional[tuple[np.ndarray, float]]:
+        """(ray to the centre with z = 1, centre depth Z) of a sphere whose visible surface the
+        cluster's pixels sample: the box gives the direction and |C|/r, each surface pixel P then
+        votes for the centre range t solving |P - t·c| = t/k (the far root: P is on the front);
+        the median vote wins. With a cut box the configured diameter and the box centre are
+        used instead."""
+        cam = self.camera
+        with np.errstate(invalid="ignore"):
+            member = np.isfinite(vals) & (vals >= cl.lo_px) & (vals < cl.hi_px)
+        iy, ix = np.nonzero(member)
+        if iy.size < self.min_valid_px:
+            return None
+        zs = self.fb_px_m / (vals[iy, ix].astype(np.float64) - self.disparity_offset_px)
+        u, v = ix + inner[0], iy + inner[1]
+        P = np.column_stack([zs * (u - cam.cx) / cam.fx, zs * (v - cam.cy) / cam.fy, zs])
+        geo = self._sphere_direction(box)
+        if geo is not None:
+            c, k = geo
+            along = P @ c
+            a = 1.0 - 1.0 / (k * k)
+            pp = np.einsum("ij,ij->i", P, P)
+            disc = along * along - a * pp
+            r0 = float(np.median(along)) / (k - 1.0)  # the radius if the median pixel were the front point
+            ok = (disc >= 0) & (pp - along * along < (0.9 * r0) ** 2)
+            t = (along[ok] + np.sqrt(disc[ok])) / a
+        else:
+            d = self.shape.width_m if self.shape.width_m is not None else self.shape.height_m
+            if d is None:
+                return None
+            radius = 0.5 * float(d)
+            uc, vc = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
+            c = np.array([(uc - cam.cx) / cam.fx, (vc - cam.cy) / cam.fy, 1.0])
+            c /= np.linalg.norm(c)
+            along = P @ c
+            perp2 = np.einsum("ij,ij->i", P, P) - along * along
+            ok = perp2 < (0.9 * radius) ** 2
+            t = along[ok] + np.sqrt(radius * radius - perp2[ok])
+        if t.size < self.min_valid_px:
+            return None
+        t_med = float(np.median(t))
+        return c / c[2], t_med * float(c[2])
+
+
+    @staticmethod
+    def _glints(grey: np.ndarray, region: np.ndarray) -> np.ndarray:
+        """Pixels of ``region`` much brighter than the region's typical (specular highlights)."""
+        vals = grey[region].astype(np.float32)
+        if vals.size == 0:
+            return np.zeros(grey.shape, bool)
+        med = float(np.median(vals))
+        mad = float(np.median(np.abs(vals - med))) * 1.4826
+        return region & (grey.astype(np.float32) > med + max(25.0, 4.0 * mad))
+
+    def _align_sphere(self, frame: Frame, px, disp: np.ndarray, c: np.ndarray, k: float, t0: float,
+                      rel_span: float = 0.08, steps: int = 33) -> Optional[float]:
+        """Refine the centre range t of a sphere (direction c, |C|/r = k) by aligning the two
+        views over its disc: the sphere's disparity field is (f·B/t)·w(u, v) with w fixed by c
+        and k, so one scale is searched (around t0, ±rel_span) for the best zero-mean normalized
+        correlation between the left disc and the right image sampled at u - d; a parabola
+        through the best three gives the sub-step minimum. Pixels whose own disparity says a
+        nearer surface hides the sphere there are left out. ``None`` when the disc is too small
+        or the best scale lies at the end of the span."""
+        cv2 = __import__("cv2")
+        cam = self.camera
+        x0, y0, x1, y1 = px
+        uu, vv = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+        e = np.stack([(uu - cam.cx) / cam.fx, (vv - cam.cy) / cam.fy, np.ones_like(uu)], axis=-1)
+        e /= np.linalg.norm(e, axis=-1, keepdims=True)
+        ec = e @ c
+        a = 1.0 - 1.0 / (k * k)
+        disc = ec * ec - a
+        inside = disc > 0
+        g = np.where(inside, ec - np.sqrt(np.where(inside, disc, 0.0)), np.nan)  # range along the ray / t
+        w = 1.0 / (g * e[..., 2])  # disparity = (f·B/t)·w
+        d0 = self.fb_px_m / t0
+        with np.errstate(invalid="ignore"):
+            hidden = np.isfinite(disp) & (disp - self.disparity_offset_px > d0 * w + 1.5)
+        left = frame.image[y0:y1, x0:x1]
+        # specular highlights move with the viewpoint (their image lies behind the surface):
+        # leave out the left view's and, mapped at t0, the right view's, with a rim around them
+        glint = self._glints(to_gray(left), inside)
+        m0x = (uu - d0 * np.where(inside, w, 0.0) - self.disparity_offset_px).astype(np.float32)
+        right_grey = to_gray(frame.right)
+        rg = cv2.remap(right_grey, m0x, vv.astype(np.float32), cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        glint |= self._glints(rg, inside)
+        if glint.any():
+            glint = cv2.dilate(glint.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        core = ec * ec > 1.0 - (self.disc_fraction / k) ** 2  # within disc_fraction of the disc's angular radius
+        mask = core & ~hidden & ~glint
+        if np.count_nonzero(mask) < max(self.min_valid_px, 16):
+            return None
+        lv = _chroma(left[mask].astype(np.float32).reshape(-1, left.shape[2] if left.ndim == 3 else 1))
+        lv = lv - lv.mean(axis=0)
+        ln = float(np.sqrt((lv * lv).sum()))
+        if ln <= 0:
+            return None
+        my = vv[mask].astype(np.float32)
+        scales = np.linspace(1.0 - rel_span, 1.0 + rel_span, steps)
+        costs = np.empty(steps)
+        for i, sc in enumerate(scales):
+            mx = (uu[mask] - (d0 / sc) * w[mask] - self.disparity_offset_px).astype(np.float32)
+            rv = cv2.remap(frame.right, mx.reshape(1, -1), my.reshape(1, -1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            rv = _chroma(rv.reshape(-1, frame.right.shape[2] if frame.right.ndim == 3 else 1).astype(np.float32))
+            rv = rv - rv.mean(axis=0)
+            rn = float(np.sqrt((rv * rv).sum()))
+            costs[i] = 1.0 - float((lv * rv).sum()) / (ln * rn) if rn > 0 else 2.0
+        i = int(np.argmin(costs))
+        if i == 0 or i == steps - 1:
+            return None
+        c_m, c_0, c_p = costs[i - 1], costs[i], costs[i + 1]
+        den = c_m - 2 * c_0 + c_p
+        off = 0.5 * (c_m - c_p) / den if den > 0 else 0.0
+        step = scales[1] - scales[0]
+        return float(t0 * (scales[i] + off * step))
+
+
+def _chroma(bgr: np.ndarray) -> np.ndarray:
+    """Per-pixel features (N, 2) that a white additive highlight leaves unchanged: G - B and
+    R - G of BGR rows (N, 3); grey rows (N, 1) are returned as they are."""
+    if bgr.shape[1] != 3:
+        return bgr
+    return np.column_stack([bgr[:, 1] - bgr[:, 0], bgr[:, 2] - bgr[:, 1]])
+
+
+def build_stereo_ranger(entry, camera: CameraModel, mount, stereo_cfg, *, baseline_m: Optional[float] = None,
+                        disparity_offset_px: float = 0.0, prior: Optional[Ranger] = None) -> StereoRanger:
+    """The stereo ranger for one per-class config entry. ``camera`` is the rectified left camera
+    at the source resolution; ``stereo_cfg`` is ``camera.stereo`` (max_disparity_px, block_size,
+    mode, baseline_m); ``baseline_m`` overrides it (a ``Rectifier``'s). A sphere of known
+    diameter (entry.shape, entry.width_m) makes the ranger report the sphere's centre.
+    ``mount`` is unused (ranges are in the camera frame) and kept for the builders' signature."""
+    if stereo_cfg is None:
+        raise ConfigError("ranging: method stereo needs camera.stereo (a calibration, or rectified: true with baseline_m)")
+    b = baseline_m if baseline_m is not None else getattr(stereo_cfg, "baseline_m", None)
+    if b is None:
+        raise ConfigError("ranging: method stereo needs the baseline: camera.stereo.baseline_m or a stereo calibration")
+    shape = None
+    if getattr(entry, "shape", None) == "sphere" and (getattr(entry, "width_m", None) or getattr(entry, "height_m", None)):
+        try:
+            shape = ObjectShape(shape="sphere", width_m=getattr(entry, "width_m", None), height_m=getattr(entry, "height_m", None))
+        except ValueError as exc:
+            raise ConfigError(f"ranging: {exc}") from exc
+    try:
+        return StereoRanger(
+            camera, float(b), max_disparity_px=int(stereo_cfg.max_disparity_px), block_size=int(stereo_cfg.block_size),
+            mode=str(stereo_cfg.mode), shape=shape, prior=prior, disparity_offset_px=disparity_offset_px,
+        )
+    except (ValueError, CalibrationError) as exc:
+        raise ConfigError(f"ranging: stereo: {exc}") from exc
