@@ -30,8 +30,19 @@ def camera_from_config(config) -> Optional[CameraModel]:
     camera = CameraModel.from_yaml(path)
     w, h = config.source.width, config.source.height
     if w and h:
-        camera = camera.scaled_to(int(w), int(h))
+        camera = scaled_camera(camera, int(w), int(h), config, "source.width/height")
     return camera
+
+
+def scaled_camera(camera: CameraModel, w: int, h: int, config, what: str) -> CameraModel:
+    """``camera.scaled_to(w, h)``, a CalibrationError naming the calibration file and the config."""
+    try:
+        return camera.scaled_to(w, h)
+    except CalibrationError as exc:
+        raise CalibrationError(
+            f"{getattr(config, 'source_path', 'config')}: camera.intrinsics {config.camera.intrinsics} does not fit "
+            f"the {what} {w}x{h}: {exc}"
+        ) from exc
 
 
 class RangerCache:
@@ -39,6 +50,7 @@ class RangerCache:
 
     def __init__(self, config, camera: Optional[CameraModel], mount: MountPose) -> None:
         self._entries = dict(config.ranging)
+        self._config = config
         self._camera = camera
         self._mount = mount
         self._cache: dict[tuple[int, int], dict] = {}
@@ -65,7 +77,7 @@ class RangerCache:
                 "(`edge calibrate intrinsics`) or remove the ranging entries"
             )
         h, w = shape_hw
-        camera = self._camera.scaled_to(w, h)
+        camera = scaled_camera(self._camera, w, h, self._config, "frames")
         return {name: build_ranger(entry, camera, self._mount) for name, entry in self._entries.items()}
 
 
