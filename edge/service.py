@@ -290,8 +290,8 @@ class Service:
                 break
         finally:
             self.notifier.stopping()
+            self._log_summary(final=True)
             self.close()
-        self._log_summary(final=True)
         return processed
 
     def close(self) -> None:
