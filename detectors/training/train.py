@@ -113,7 +113,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--early-export-ap50", type=float, default=0.3)
     ap.add_argument("--export-out", type=Path, default=REPO_ROOT / "detectors" / "models" / "edgerange-n.onnx")
     ap.add_argument("--threads", default="auto",
-                    help="torch threads, or 'auto': 1 or 2 per epoch, whichever ran faster lately "
+                    help="torch threads, or 'auto': 1 or 2, whichever runs an iteration faster (probed) "
                          "(2 threads stall badly when other processes share the 2 cores)")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
                     help="bfloat16 autocast for the forward pass (about 1.8x faster on AVX512-BF16 CPUs)")
@@ -160,31 +160,46 @@ class SynthCache:
 
 
 class ThreadChooser:
-    """Pick torch's thread count per epoch: the one with the lower recent time per iteration,
-    trying the other one every ``explore_every`` epochs."""
+    """Pick torch's thread count (1 or 2) by measured time per iteration.
 
-    def __init__(self, setting: str, explore_every: int = 5):
+    Two threads are twice as fast on idle cores but stall badly when other processes share
+    them, so every ``probe_every`` iterations the other count is tried for ``probe_len``
+    iterations (the first of them not timed) and the faster one is kept.
+    """
+
+    def __init__(self, setting: str, probe_every: int = 60, probe_len: int = 4):
         self.fixed = None if str(setting) == "auto" else int(setting)
-        self.explore_every = explore_every
+        self.probe_every, self.probe_len = probe_every, probe_len
         self.s_per_iter: dict[int, float] = {}
+        self.current = self.fixed or 2
+        self.best = self.current
+        self.i = 0
 
-    def choose(self, epoch: int) -> int:
+    def next(self) -> int:
+        """Thread count for the next iteration."""
         if self.fixed is not None:
             return self.fixed
-        for n in (2, 1):
-            if n not in self.s_per_iter:
-                return n
-        best = min(self.s_per_iter, key=self.s_per_iter.get)
-        return (3 - best) if epoch % self.explore_every == self.explore_every - 1 else best
+        phase = self.i % self.probe_every
+        if len(self.s_per_iter) < 2 and self.i < 2 * self.probe_len:
+            n = 2 if self.i < self.probe_len else 1
+        elif phase < self.probe_len:
+            n = 3 - self.best
+        else:
+            n = self.best
+        self.i += 1
+        return n
 
-    def record(self, n: int, s_per_iter: float) -> None:
+    def record(self, n: int, seconds: float, warm: bool) -> None:
+        if not warm:
+            return
         old = self.s_per_iter.get(n)
-        self.s_per_iter[n] = s_per_iter if old is None else 0.5 * old + 0.5 * s_per_iter
+        self.s_per_iter[n] = seconds if old is None else 0.7 * old + 0.3 * seconds
+        if len(self.s_per_iter) == 2:
+            self.best = min(self.s_per_iter, key=self.s_per_iter.get)
 
 
 def train(args: argparse.Namespace) -> dict:
     threads = ThreadChooser(args.threads)
-    torch.set_num_threads(threads.choose(0))
     run_dir: Path = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     names = list(DEFAULT_NAMES)
@@ -232,15 +247,20 @@ def train(args: argparse.Namespace) -> dict:
         progress0 = elapsed_s / budget_s
         mosaic = progress0 < 1 - args.close_mosaic_frac
         model.train()
-        n_threads = threads.choose(epoch)
-        torch.set_num_threads(n_threads)
         t0 = time.monotonic()
+        used_threads: dict[int, int] = {}
+        prev_threads = -1
         sums, n_b = torch.zeros(3), 0
         for x, targets in iterate_batches(pool, args.batch, rng, mosaic):
             progress = (elapsed_s + time.monotonic() - t0) / budget_s
             f = lr_factor(progress, args.lrf) * min(1.0, (it_total + 1) / args.warmup_iters)
             for g in opt.param_groups:
                 g["lr"] = args.lr * f
+            n_threads = threads.next()
+            if n_threads != torch.get_num_threads():
+                torch.set_num_threads(n_threads)
+            used_threads[n_threads] = used_threads.get(n_threads, 0) + 1
+            t_it = time.monotonic()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
                 maps = model(x)
             loss, parts = loss_fn([m.float() for m in maps], targets)
@@ -249,19 +269,21 @@ def train(args: argparse.Namespace) -> dict:
             nn.utils.clip_grad_norm_(model.parameters(), 10.0)
             opt.step()
             ema.update(model)
+            threads.record(n_threads, time.monotonic() - t_it, warm=n_threads == prev_threads)
+            prev_threads = n_threads
             sums += parts
             n_b += 1
             it_total += 1
             if args.max_iters and it_total >= args.max_iters:
                 break
         last_epoch_s = time.monotonic() - t0
-        threads.record(n_threads, last_epoch_s / max(n_b, 1))
         elapsed_s += last_epoch_s
         mean = (sums / max(n_b, 1)).tolist()
         rec = {"epoch": epoch, "iters": it_total, "elapsed_min": round(elapsed_s / 60, 2),
                "epoch_s": round(last_epoch_s, 1), "lr": opt.param_groups[0]["lr"], "mosaic": mosaic,
                "loss_box": round(mean[0], 4), "loss_cls": round(mean[1], 4), "loss_dfl": round(mean[2], 4),
-               "n_synth": len(synth.items), "threads": n_threads}
+               "n_synth": len(synth.items), "threads": used_threads,
+               "s_per_iter": {k: round(v, 3) for k, v in threads.s_per_iter.items()}}
         done = (args.max_iters and it_total >= args.max_iters) or elapsed_s + 0.5 * last_epoch_s > budget_s
         if val_images and ((epoch + 1) % args.eval_every == 0 or done):
             t1 = time.monotonic()

@@ -1,0 +1,78 @@
+"""session.run time of the shipped detector vs a YOLOv8n-sized reference, in one run.
+
+    python benchmarks/model_speed.py [--model detectors/models/edgerange-n.onnx] [--runs 200]
+
+The reference is built by our own torch code (detectors/training/model.py) from the published
+YOLOv8n architecture (widths 16-256, C2f depths 1/2/2/1, SPPF, PAN neck, decoupled DFL heads,
+80 classes: 3,157,184 parameters, the same count as the Ultralytics model), random weights,
+exported at 320x320. Both run with onnxruntime on 2 intra-op threads, interleaved, after warm-up;
+the medians are printed. Needs torch (the [train] extra) for the reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def session(path: Path, threads: int) -> ort.InferenceSession:
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, default=REPO / "detectors" / "models" / "edgerange-n.onnx")
+    ap.add_argument("--runs", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    sys.path.insert(0, str(REPO))
+    import torch
+
+    from detectors.training.export import export_onnx
+    from detectors.training.model import YOLOV8N_REFERENCE, Detector, count_parameters
+
+    torch.manual_seed(0)
+    ref_model = Detector(YOLOV8N_REFERENCE)
+    with tempfile.TemporaryDirectory() as tmp:
+        ref_path = export_onnx(ref_model, Path(tmp) / "yolov8n_ref.onnx", (320, 320),
+                               names=[f"c{i}" for i in range(80)])
+        sessions = {"yolov8n-sized reference 320x320": session(ref_path, args.threads)}
+        ours = session(args.model, args.threads)
+        hw = ast.literal_eval(ours.get_modelmeta().custom_metadata_map["imgsz"])
+        sessions[f"{args.model.name} {hw[0]}x{hw[1]}"] = ours
+        inputs = {}
+        rng = np.random.default_rng(0)
+        for name, s in sessions.items():
+            shape = s.get_inputs()[0].shape
+            inputs[name] = {s.get_inputs()[0].name: rng.random(shape, dtype=np.float32)}
+            for _ in range(20):
+                s.run(None, inputs[name])
+        times = {name: [] for name in sessions}
+        for _ in range(args.runs):
+            for name, s in sessions.items():
+                t0 = time.perf_counter()
+                s.run(None, inputs[name])
+                times[name].append(time.perf_counter() - t0)
+    print(f"onnxruntime {ort.__version__}, {args.threads} threads, {args.runs} runs each, interleaved")
+    print(f"reference parameters: {count_parameters(ref_model):,}")
+    for name, t in times.items():
+        ms = np.array(t) * 1e3
+        print(f"{name:40s} median {np.median(ms):6.2f} ms   p90 {np.percentile(ms, 90):6.2f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
