@@ -115,11 +115,11 @@ def load_synth_folder(folder: Path, limit: int | None = None) -> list[LabelledIm
     """Load pre-rendered synthetic images (YOLO layout written by ``render_synth``)."""
     from detectors.datasets import load_yolo_folder
 
-    items = load_yolo_folder(folder, num_classes=3, image_sizes_wh=_sizes_file(folder))
+    items = load_yolo_folder(folder, num_classes=3, image_sizes_wh=read_sizes_file(folder))
     return items[:limit] if limit else items
 
 
-def _sizes_file(folder: Path) -> dict[str, tuple[int, int]] | None:
+def read_sizes_file(folder: Path) -> dict[str, tuple[int, int]] | None:
     p = Path(folder) / "sizes.txt"
     if not p.is_file():
         return None

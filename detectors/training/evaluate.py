@@ -121,3 +121,40 @@ def evaluate(model: Detector, images_bgr, gts, size: int, names: Sequence[str]) 
         if not np.isnan(aps[0]):
             out[name] = {"ap50": aps[0], "ap50_95": float(np.mean(aps))}
     return out
+
+
+def main(argv=None) -> int:
+    """``python -m detectors.training.evaluate --weights RUN/last.pt --data DIR [DIR...] [--imgsz N]``:
+    per-class AP50 / AP50-95 of the checkpoint's EMA weights (torch, no ONNX needed)."""
+    import argparse
+    import json
+    from pathlib import Path
+
+    from detectors.datasets import load_folder, load_yolo_folder
+    from detectors.training.data import read_sizes_file
+    from detectors.training.export import load_checkpoint_model
+
+    ap = argparse.ArgumentParser(description="score a training checkpoint on VOC/YOLO folders")
+    ap.add_argument("--weights", type=Path, required=True)
+    ap.add_argument("--data", type=Path, nargs="+", required=True)
+    ap.add_argument("--imgsz", type=int, default=None, help="square inference size (default: training size)")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model, ckpt = load_checkpoint_model(args.weights)
+    names = list(ckpt.get("names", ("tomato", "label", "box")))
+    size = args.imgsz or int(ckpt.get("args", {}).get("imgsz", 320))
+    report = {"weights": str(args.weights), "imgsz": size, "epoch": ckpt.get("epoch")}
+    for folder in args.data:
+        if (folder / "annotations").is_dir():
+            items = load_folder(folder, names)
+        else:
+            items = load_yolo_folder(folder, num_classes=len(names), image_sizes_wh=read_sizes_file(folder))
+        imgs = [cv2.imread(str(it.path), cv2.IMREAD_COLOR) for it in items]
+        report[str(folder)] = evaluate(model, imgs, [(it.xyxy, it.class_id) for it in items], size, names)
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

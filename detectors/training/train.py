@@ -29,8 +29,7 @@ import torch
 from torch import nn
 
 from detectors.datasets import load_folder, load_yolo_folder
-from detectors.training import augment as A
-from detectors.training.data import TrainPool, _sizes_file, cache_images, iterate_batches
+from detectors.training.data import TrainPool, read_sizes_file, cache_images, iterate_batches
 from detectors.training.evaluate import evaluate
 from detectors.training.export import DEFAULT_NAMES, export_onnx
 from detectors.training.loss import DetectionLoss
@@ -145,7 +144,7 @@ class SynthCache:
         self.stems: set[str] = set()
 
     def refresh(self) -> int:
-        sizes = _sizes_file(self.folder) if self.folder.is_dir() else None
+        sizes = read_sizes_file(self.folder) if self.folder.is_dir() else None
         if not sizes:
             return 0
         new = {s: wh for s, wh in sizes.items() if s not in self.stems
@@ -326,7 +325,7 @@ def finish(args: argparse.Namespace, model: Detector, names: list[str], history:
         metrics["val_tomato"] = evaluate(model, val_images, val_gts, args.imgsz, names)
     held = Path(args.synth_heldout)
     if held.is_dir() and (held / "labels").is_dir():
-        items = load_yolo_folder(held, num_classes=3, image_sizes_wh=_sizes_file(held))
+        items = load_yolo_folder(held, num_classes=3, image_sizes_wh=read_sizes_file(held))
         imgs = [cv2.imread(str(it.path), cv2.IMREAD_COLOR) for it in items]
         metrics["synth_heldout"] = evaluate(model, imgs, [(it.xyxy, it.class_id) for it in items],
                                             args.imgsz, names)
