@@ -262,7 +262,7 @@ class SkewMeter:
         return int(np.median(np.fromiter(self._recent, np.int64))) if self._recent else None
 
 
-class _StampedSource(ThreadedSource):
+class StampedSource(ThreadedSource):
     """A ThreadedSource whose frames carry the grab time the driver measured (``t_mono_ns`` in the
     extras) instead of the time the frame was handed over."""
 
@@ -273,7 +273,7 @@ class _StampedSource(ThreadedSource):
         return frame if t_ns is None else dataclasses.replace(frame, t_mono_ns=int(t_ns))
 
 
-class StereoPairSource(_StampedSource):
+class StereoPairSource(StampedSource):
     """Two devices (or two video files) captured as one synchronized pair; see the module
     docstring. ``capture_factory(url)`` makes the captures (default ``cv2.VideoCapture``); pass
     fakes in tests. A device that stops delivering for ``max_failures`` grabs in a row fails the
@@ -397,7 +397,7 @@ def parse_sbs_url(url: str) -> Optional[tuple[str, bool]]:
     raise CameraError(f"{url}: sbs={q['sbs']!r}; use sbs=1 (left view in the left half) or sbs=swap")
 
 
-class SideBySideSource(_StampedSource):
+class SideBySideSource(StampedSource):
     """One device whose frames hold both views side by side (many USB stereo cameras); each frame
     is split in the middle. ``width`` is the full frame's (both views). The two views are exposed
     together by the device, so there is no skew to measure."""
@@ -494,7 +494,7 @@ def open_stereo_source(url: str, right_url: Optional[str] = None, *, width: Opti
 
 
 __all__: Sequence[str] = (
-    "CaptureFactory", "ImagePairSource", "SideBySideSource", "SkewMeter", "StereoPairSource", "StereoSourceStats",
+    "CaptureFactory", "ImagePairSource", "SideBySideSource", "StampedSource", "SkewMeter", "StereoPairSource", "StereoSourceStats",
     "VideoCaptureLike", "default_capture_factory", "is_image_spec", "load_image", "load_pair", "open_capture",
     "open_stereo_source", "pair_image_files", "parse_sbs_url", "split_side_by_side",
 )
