@@ -594,21 +594,26 @@ class _Cuboid(_Prim):
             inv = 1.0 / dl
             t1 = (-h - ol) * inv
             t2 = (h - ol) * inv
-        tmin = np.max(np.minimum(t1, t2), axis=-1)
-        tmax = np.min(np.maximum(t1, t2), axis=-1)
+        lo = np.minimum(t1, t2)
+        hi = np.maximum(t1, t2)
+        # elementwise over the three slabs (a reduce over a length-3 last axis is slow)
+        tmin = np.maximum(np.maximum(lo[..., 0], lo[..., 1]), lo[..., 2])
+        tmax = np.minimum(np.minimum(hi[..., 0], hi[..., 1]), hi[..., 2])
         hit = (tmax >= tmin) & (tmin > 1e-4)
         return np.where(hit, tmin, np.inf)
 
     def shade(self, d, t, o, light):
         pl = (o + d * t[:, None] - self.c) @ self.R / self.half  # local, in [-1, 1]
-        axis = np.argmax(np.abs(pl), axis=1)
+        ap = np.abs(pl)
+        axis = np.where(ap[:, 0] >= ap[:, 1], np.where(ap[:, 0] >= ap[:, 2], 0, 2), np.where(ap[:, 1] >= ap[:, 2], 1, 2))
         sign = np.sign(pl[np.arange(len(t)), axis])
         nl = np.zeros((len(t), 3), np.float32)
         nl[np.arange(len(t)), axis] = sign
         n = nl @ self.R.T.astype(np.float32)
         if self.atlas is not None:
-            # face ±x: (u=y, v=z), face ±y: (u=x, v=z), top: (u=x, v=y)
-            u = np.where(axis == 0, pl[:, 1], pl[:, 0])
+            # face ±x: u = ±y, face ±y: u = ∓x (so print reads left to right seen from outside),
+            # v = down the face; top/bottom: (u=x, v=y)
+            u = np.where(axis == 0, pl[:, 1] * sign, np.where(axis == 1, -pl[:, 0] * sign, pl[:, 0]))
             v = np.where(axis == 2, pl[:, 1], -pl[:, 2])
             tile = np.where(axis == 0, 0, np.where(axis == 1, 1, 2))
             x = (np.clip(u, -1, 1) + 1) * 0.5 * 127 + 128 * tile
@@ -731,9 +736,9 @@ class SimScene:
     def render(self, t_s: float = 0.0, noise: bool = True) -> tuple[np.ndarray, tuple[TruthObject, ...]]:
         """The BGR uint8 image at time ``t_s`` and the ground truth of the objects in view."""
         view = _View(self.camera, np.zeros(3))
-        colour, depth, ids, own = self._raster(view, t_s)
+        colour, _, ids, own, near = self._raster(view, t_s)
         img = self._finish(colour, noise, np.random.default_rng([self.seed, int(round(t_s * 1e3)), 0]))
-        return img, self._truths(view, t_s, ids, own)
+        return img, self._truths(view, t_s, ids, own, near)
 
     def render_stereo(self, baseline_m: float, t_s: float = 0.0, noise: bool = True):
         """A rectified stereo pair: both views through the undistorted pinhole camera with this
@@ -746,8 +751,8 @@ class SimScene:
         pin = CameraModel(self.camera.K, np.zeros(5), (w, h))
         left_v = _View(pin, np.zeros(3))
         right_v = _View(pin, np.array([baseline_m, 0.0, 0.0]))
-        cl, depth_l, ids, own = self._raster(left_v, t_s)
-        cr, _, _, _ = self._raster(right_v, t_s)
+        cl, depth_l, ids, own, near = self._raster(left_v, t_s)
+        cr = self._raster(right_v, t_s)[0]
         rng_key = int(round(t_s * 1e3))
         left = self._finish(cl, noise, np.random.default_rng([self.seed, rng_key, 1]))
         right = self._finish(cr, noise, np.random.default_rng([self.seed, rng_key, 2]))
@@ -755,7 +760,7 @@ class SimScene:
         z = depth_l * rays[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             disp = np.where(np.isfinite(z) & (z > 0), pin.fx * baseline_m / z, np.nan).astype(np.float32)
-        return left, right, disp, self._truths(left_v, t_s, ids, own)
+        return left, right, disp, self._truths(left_v, t_s, ids, own, near)
 
     # ----- raster ---------------------------------------------------------------------------------
     def _prims_in_cam(self, t_s: float):
@@ -765,7 +770,8 @@ class SimScene:
     def _raster(self, view: _View, t_s: float):
         """Two passes: depth (nearest primitive per pixel), then shading of visible pixels only.
         Returns (colour float32 HxWx3 in 0..1, ray distance HxW (inf: nothing), object id HxW
-        (-1: none), own silhouette pixel counts per object id)."""
+        (-1: none), own silhouette pixel counts per object id, ids of the objects whose sparse
+        outline reaches the image)."""
         cam = view.camera
         w, h = cam.image_size_wh
         rays = camera_rays(cam)
@@ -791,15 +797,16 @@ class SimScene:
             win = t < zsub
             np.copyto(zsub, t, where=win)
             np.copyto(pid[y0:y1, x0:x1], np.int32(i), where=win)
-        colour = np.empty((h, w, 3), np.float32)
-        sky = pid == _SKY
-        if sky.any():
-            up = (R_cw @ np.array([0, 0, 1.0])).astype(np.float32)
-            elev = np.clip(rays[sky] @ up, -1, 1)
-            colour[sky] = self._sky * (0.75 + 0.35 * elev)[:, None]
         floor = pid == _FLOOR
         if floor.any():
-            colour[floor] = self._shade_floor(floor_t[floor], floor_xy[0][floor], floor_xy[1][floor], R_cw, light)
+            colour = self._shade_floor(floor_t, floor_xy[0], floor_xy[1], R_cw, light)
+        else:
+            colour = np.empty((h, w, 3), np.float32)
+        sky = pid == _SKY
+        if sky.any():  # bright above the horizon, darker below
+            up = (R_cw @ np.array([0, 0, 1.0])).astype(np.float32)
+            gain = rays @ (np.float32(0.35) * up) + np.float32(0.75)
+            np.copyto(colour, gain[..., None] * self._sky, where=sky[..., None])
         for i, (prim, rect) in enumerate(zip(prims, rects)):
             if rect is None:
                 continue
@@ -810,7 +817,8 @@ class SimScene:
             colour[y0:y1, x0:x1][m] = prim.shade(rays[y0:y1, x0:x1][m], zbuf[y0:y1, x0:x1][m], o32, light)
         obj_of = np.array([p.obj for p in prims] + [-1, -1], np.int32)  # _FLOOR, _SKY index the tail
         ids = obj_of[pid]
-        return colour, zbuf, ids, own
+        near = {p.obj for p, r in zip(prims, rects) if r is not None and p.obj >= 0}
+        return colour, zbuf, ids, own, near
 
     def _floor_hits(self, rays, o, R_cw, t_cw):
         """Ray distance to the floor (inf where the ray misses it) and the world x, y there."""
@@ -829,20 +837,26 @@ class SimScene:
         return t, (xw, yw)
 
     def _shade_floor(self, t, xw, yw, R_cw, light) -> np.ndarray:
+        """Floor colour over the whole frame (HxWx3; the caller keeps the floor pixels)."""
         tex = _floor_texture(self._floor_kind)
         px_per_m = np.float32(128.0 if self._floor_kind == "warehouse" else 256.0)
-        col = _sample(tex, yw * px_per_m, xw * px_per_m, wrap=True).astype(np.float32) * np.float32(1 / 200.0)
+        col8 = cv2.remap(tex, yw * px_per_m, xw * px_per_m, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        n = (R_cw @ np.array([0, 0, 1.0])).astype(np.float32)
+        gain = self._light_gain(light, n).astype(np.float32) / np.float32(200.0)
+        col = col8.astype(np.float32)
+        col *= gain
         if self._floor_kind == "warehouse":
             lane = np.abs(np.abs(yw) - np.float32(1.6)) < 0.05
-            col[lane] = np.array([0.1, 0.75, 0.85], np.float32) * col[lane] / 0.55
+            col[lane] *= np.array([0.1, 0.75, 0.85], np.float32) / 0.55
         else:
             rail = np.minimum(np.abs(xw - self._rail_x), np.abs(xw - self._rail_x - 0.55)) < 0.025
-            col[rail] = 0.55
-        n = (R_cw @ np.array([0, 0, 1.0])).astype(np.float32)
-        col *= self._light_gain(light, n)
+            col[rail] = 0.55 * gain * 200.0
         # distance fog hides the aliasing far away
-        fog = np.clip((t - 8.0) / 30.0, 0, 0.8)[:, None]
-        return col * (1 - fog) + (self._sky * 0.7) * fog
+        far = t > 8.0
+        if far.any():
+            fog = np.clip((t[far] - 8.0) / 30.0, 0, 0.8)[:, None]
+            col[far] = col[far] * (1 - fog) + (self._sky * 0.7) * fog
+        return col
 
     @staticmethod
     def _light_gain(light: "_Light", n: np.ndarray) -> np.ndarray:
@@ -954,7 +968,7 @@ class SimScene:
         return out
 
     # ----- truth ----------------------------------------------------------------------------------
-    def _truths(self, view: _View, t_s: float, ids: np.ndarray, own: dict) -> tuple[TruthObject, ...]:
+    def _truths(self, view: _View, t_s: float, ids: np.ndarray, own: dict, near: set) -> tuple[TruthObject, ...]:
         cam = view.camera
         o = view.origin
         R_cw, t_cw = self._world_to_cam(t_s)
@@ -962,6 +976,8 @@ class SimScene:
         n_floor = R_cw @ np.array([0, 0, 1.0])
         pending = []  # (object index, centre, size, normal, outline points relative to o)
         for k, ob in enumerate(self._objects):
+            if k not in near:
+                continue  # its outline (with a margin) misses the image
             prim = ob.prim.transformed(R_cw, t_cw)
             if isinstance(prim, _Sphere):
                 pts = prim.outline(o, 180)
@@ -1132,7 +1148,7 @@ def _add_plant(b: _Builder, base: np.ndarray, fwd, side, z_band: tuple[float, fl
     if z_hi <= z_lo:
         return 0
     span = z_hi - z_lo + 0.3
-    n_leaves = int(rng.poisson((14 if dense else 7) * span))
+    n_leaves = int(rng.poisson((13 if dense else 4) * span))
     for _ in range(n_leaves):
         z = rng.uniform(max(0.1, z_lo - 0.15), min(top, z_hi + 0.15))
         stem_pt = base + np.array([0, 0, z]) + lean * (z / top)
