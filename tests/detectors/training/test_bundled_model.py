@@ -1,0 +1,93 @@
+"""The shipped default model: file, metadata, output layout, and recall on held-out data.
+
+Skips when the model file is absent (before the first training run has exported it)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ort = pytest.importorskip("onnxruntime")
+
+REPO = Path(__file__).resolve().parents[3]
+MODEL = REPO / "detectors" / "models" / "edgerange-n.onnx"
+REAL_VAL = REPO.parent / "shared" / "data" / "tomato" / "val"
+HELDOUT_SEEDS = range(1_000_000, 1_000_006)  # never used in training (see MODEL.md)
+
+
+@pytest.fixture(scope="module")
+def session():
+    if not MODEL.is_file():
+        pytest.skip(f"{MODEL} not exported yet (python -m detectors.training.export ...)")
+    return ort.InferenceSession(str(MODEL), providers=["CPUExecutionProvider"])
+
+
+def test_file_size_and_metadata(session) -> None:
+    assert MODEL.stat().st_size < 8_000_000
+    meta = session.get_modelmeta().custom_metadata_map
+    assert ast.literal_eval(meta["names"]) == {0: "tomato", 1: "label", 2: "box"}
+    h, w = ast.literal_eval(meta["imgsz"])
+    assert ast.literal_eval(meta["stride"]) == 32 and h % 32 == 0 and w % 32 == 0
+    assert meta["task"] == "detect"
+    for key in ("version", "license", "description", "date"):
+        assert meta.get(key)
+
+
+def test_layout_v8(session) -> None:
+    h, w = ast.literal_eval(session.get_modelmeta().custom_metadata_map["imgsz"])
+    inp = session.get_inputs()[0]
+    assert inp.shape == [1, 3, h, w]
+    n = sum((h // s) * (w // s) for s in (8, 16, 32))
+    x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
+    (y,) = session.run(None, {inp.name: x})
+    assert y.shape == (1, 7, n)
+    assert (y[0, 2:4] >= 0).all() and ((y[0, 4:] >= 0) & (y[0, 4:] <= 1)).all()
+
+
+def _recall(dets, gt_xyxy: np.ndarray, gt_cls: np.ndarray) -> tuple[int, int]:
+    """(matched, total) ground truths at IoU >= 0.5 with a same-class detection."""
+    hit = 0
+    for box, c in zip(gt_xyxy, gt_cls):
+        m = dets.class_id == c
+        if not m.any():
+            continue
+        d = dets.xyxy[m]
+        iw = (np.minimum(d[:, 2], box[2]) - np.maximum(d[:, 0], box[0])).clip(0)
+        ih = (np.minimum(d[:, 3], box[3]) - np.maximum(d[:, 1], box[1])).clip(0)
+        inter = iw * ih
+        union = np.prod(d[:, 2:] - d[:, :2], 1) + np.prod(box[2:] - box[:2]) - inter
+        hit += bool((inter / union >= 0.5).any())
+    return hit, len(gt_cls)
+
+
+def test_recall_on_heldout_sim_scenes(session) -> None:
+    sim = pytest.importorskip("drivers.sim")
+    from detectors.yolo import YoloDetector
+
+    det = YoloDetector(MODEL, confidence=0.25)
+    hit = total = 0
+    for seed in HELDOUT_SEEDS:
+        image, xyxy, cls = sim.training_sample(seed)
+        h, t = _recall(det.detect(image), np.asarray(xyxy), np.asarray(cls))
+        hit, total = hit + h, total + t
+    assert total > 0
+    assert hit / total >= 0.8, f"recall {hit}/{total} on held-out sim seeds"
+
+
+def test_recall_on_real_tomato_val(session) -> None:
+    if not REAL_VAL.is_dir():
+        pytest.skip(f"real data not present at {REAL_VAL}")
+    import cv2
+
+    from detectors.datasets import load_voc_folder
+    from detectors.yolo import YoloDetector
+
+    det = YoloDetector(MODEL, confidence=0.25)
+    hit = total = 0
+    for it in load_voc_folder(REAL_VAL, ["tomato", "label", "box"])[:20]:
+        h, t = _recall(det.detect(cv2.imread(str(it.path))), it.xyxy, it.class_id)
+        hit, total = hit + h, total + t
+    assert hit / total >= 0.7, f"tomato recall {hit}/{total} on 20 val images"
