@@ -368,3 +368,19 @@ def add_service_parser(subparsers) -> argparse.ArgumentParser:
     v.add_argument("--skip-missing", action="store_true", help="exit 0 when systemd-analyze is not installed")
     v.set_defaults(func=_cmd_verify)
     return sp
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``python -m edge.install install|verify ...``: the same as ``edge service ...``."""
+    p = argparse.ArgumentParser(prog="python -m edge.install")
+    add_service_parser(p.add_subparsers(dest="command", required=True))
+    args = p.parse_args(["service", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return int(args.func(args) or 0)
+    except EdgeError as exc:
+        print(f"edge: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
