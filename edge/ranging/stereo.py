@@ -365,21 +365,23 @@ class StereoRanger:
         mask = core & ~hidden & ~glint
         if np.count_nonzero(mask) < max(self.min_valid_px, 16):
             return None
-        lv = _chroma(left[mask].astype(np.float32).reshape(-1, left.shape[2] if left.ndim == 3 else 1))
-        lv = lv - lv.mean(axis=0)
-        ln = float(np.sqrt((lv * lv).sum()))
-        if ln <= 0:
-            return None
-        my = vv[mask].astype(np.float32)
+        # Both views are sampled half-way (left at u + d/2, right at u - d/2), so that both
+        # carry the same interpolation phase: sampling only one of them biases the match
+        # towards the phases where interpolation smooths its noise most.
+        nch = frame.image.shape[2] if frame.image.ndim == 3 else 1
+        my = vv[mask].astype(np.float32).reshape(1, -1)
+        wm = w[mask]
+        # a whole-pixel "cyclopean" grid: left and right samples then have mirrored phases
+        um = uu[mask] - np.rint(0.5 * (d0 * wm + self.disparity_offset_px))
         scales = np.linspace(1.0 - rel_span, 1.0 + rel_span, steps)
         costs = np.empty(steps)
         for i, sc in enumerate(scales):
-            mx = (uu[mask] - (d0 / sc) * w[mask] - self.disparity_offset_px).astype(np.float32)
-            rv = cv2.remap(frame.right, mx.reshape(1, -1), my.reshape(1, -1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            rv = _chroma(rv.reshape(-1, frame.right.shape[2] if frame.right.ndim == 3 else 1).astype(np.float32))
-            rv = rv - rv.mean(axis=0)
+            half = 0.5 * ((d0 / sc) * wm + self.disparity_offset_px)
+            lv = _sample(frame.image, (um + half).astype(np.float32).reshape(1, -1), my, nch)
+            rv = _sample(frame.right, (um - half).astype(np.float32).reshape(1, -1), my, nch)
+            ln = float(np.sqrt((lv * lv).sum()))
             rn = float(np.sqrt((rv * rv).sum()))
-            costs[i] = 1.0 - float((lv * rv).sum()) / (ln * rn) if rn > 0 else 2.0
+            costs[i] = 1.0 - float((lv * rv).sum()) / (ln * rn) if ln > 0 and rn > 0 else 2.0
         i = int(np.argmin(costs))
         if i == 0 or i == steps - 1:
             return None
@@ -396,6 +398,15 @@ def _chroma(bgr: np.ndarray) -> np.ndarray:
     if bgr.shape[1] != 3:
         return bgr
     return np.column_stack([bgr[:, 1] - bgr[:, 0], bgr[:, 2] - bgr[:, 1]])
+
+
+def _sample(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, channels: int) -> np.ndarray:
+    """Bilinear samples of ``image`` at the (1, N) maps as zero-mean highlight-free features (N, 2)."""
+    import cv2
+
+    v = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    f = _chroma(v.reshape(-1, channels).astype(np.float32))
+    return f - f.mean(axis=0)
 
 
 def build_stereo_ranger(entry, camera: CameraModel, mount, stereo_cfg, *, baseline_m: Optional[float] = None,
