@@ -60,8 +60,8 @@ detector:
   layout: null
 
 # How each class is ranged: class name -> method and the object's real size.
-# Methods: known_size, ground_plane, row_curve, stereo, depth_map, pnp; a list of several is
-# fused by inverse variance. Shapes: plate (default, a flat rectangle facing the camera),
+# Methods: known_size, ground_plane, row_curve, stereo, depth_map; a list of several is
+# fused by inverse variance. Shapes: plate (default, a flat upright rectangle facing the robot),
 # sphere (width_m is the diameter), cuboid (width_m x height_m front face, depth_m deep).
 ranging:
   tomato:              # only in sim://greenhouse

@@ -70,7 +70,7 @@ __all__ = [
     "url_scheme",
 ]
 
-RangingMethod = Literal["known_size", "ground_plane", "row_curve", "stereo", "depth_map", "pnp"]
+RangingMethod = Literal["known_size", "ground_plane", "row_curve", "stereo", "depth_map"]
 RANGING_METHODS: tuple[str, ...] = get_args(RangingMethod)
 
 #: URL schemes a frame source may use; anything without ``://`` is a device, index, file or folder.
@@ -339,6 +339,26 @@ class RowCurve(_Section):
         return self
 
 
+class DepthMapSettings(_Section):
+    """depthai SpatialLocationCalculator settings of the ``depth_map`` method: the box scaled
+    about its centre by ``scale_factor``, depths strictly between ``lower_mm`` and ``upper_mm``,
+    reduced by ``algorithm``."""
+
+    scale_factor: Annotated[float, Field(gt=0, le=1)] = 0.5
+    lower_mm: Annotated[float, Field(ge=0)] = 100.0
+    upper_mm: PositiveFloat = 10000.0
+    algorithm: Literal["median", "average", "mean", "min", "max", "mode"] = "median"
+    step_px: Optional[Annotated[int, Field(ge=1)]] = None
+    sigma_floor_rel: Annotated[float, Field(ge=0)] = 0.01
+    min_valid_px: Annotated[int, Field(ge=1)] = 1
+
+    @model_validator(mode="after")
+    def _order(self) -> "DepthMapSettings":
+        if not self.upper_mm > self.lower_mm:
+            raise PydanticCustomError("depth", "upper_mm {u} must be above lower_mm {l}", {"u": self.upper_mm, "l": self.lower_mm})
+        return self
+
+
 class RangingEntry(_Section):
     """How one class is ranged. ``method`` is always a tuple; several methods are fused by
     inverse variance. Sizes are the object's real extent: for a ``sphere`` its diameter, for a
@@ -354,6 +374,8 @@ class RangingEntry(_Section):
     row_curve: Optional[RowCurve] = None
     curve_file: Optional[ConfigPath] = None
     sigma_px: PositiveFloat = 1.0
+    facing: Literal["robot", "camera"] = "robot"
+    depth_map: DepthMapSettings = Field(default_factory=DepthMapSettings)
 
     @property
     def fused(self) -> bool:

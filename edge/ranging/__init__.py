@@ -86,12 +86,18 @@ def _row_curve(entry, camera: CameraModel, mount: MountPose, shape: ObjectShape)
         raise ConfigError(f"ranging: row_curve: {exc}") from exc
 
 
-# Method name -> builder(entry, camera, mount, shape). Other methods (stereo, depth_map, pnp) add
-# themselves here.
+def _depth_map(entry, camera: CameraModel, mount: MountPose, shape: ObjectShape) -> Ranger:
+    from edge.ranging.depth_map import build_depth_map_ranger
+
+    return build_depth_map_ranger(entry, camera)
+
+
+# Method name -> builder(entry, camera, mount, shape).
 METHOD_BUILDERS: dict[str, Callable[..., Ranger]] = {
     "known_size": _known_size,
     "ground_plane": _ground_plane,
     "row_curve": _row_curve,
+    "depth_map": _depth_map,
 }
 
 

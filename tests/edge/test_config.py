@@ -111,8 +111,8 @@ BAD = [
     ({"ranging": ["tomato"]}, "ranging: expected a mapping, got list ['tomato']"),
     ({"ranging.tomato": "known_size"}, "ranging.tomato: expected a mapping, got string 'known_size'"),
     ({"ranging.tomato.method": "knwon_size"}, "ranging.tomato.method: 'knwon_size' is not one of known_size, "
-     "ground_plane, row_curve, stereo, depth_map, pnp (did you mean known_size?)"),
-    ({"ranging.tomato.method": ["known_size", "pnpp"]}, "ranging.tomato.method[1]: 'pnpp' is not one of"),
+     "ground_plane, row_curve, stereo, depth_map (did you mean known_size?)"),
+    ({"ranging.tomato.method": ["known_size", "stereoo"]}, "ranging.tomato.method[1]: 'stereoo' is not one of"),
     ({"ranging.tomato.method": []}, "ranging.tomato.method: expected at least 1 item, got 0: []"),
     ({"ranging.tomato.method": ["known_size", "known_size"]}, "ranging.tomato.method: lists 'known_size' more than once"),
     ({"ranging.tomato": {"shape": "sphere", "width_m": 0.065}}, "ranging.tomato.method: required key is missing"),
@@ -494,7 +494,8 @@ def test_mount_becomes_the_geometry_pose():
 
 
 def test_ranging_methods_have_wire_codes():
-    assert set(RANGING_METHODS) == set(METHOD_CODES) - {"none", "fused"}
+    # pnp has a wire code reserved but no ranger yet, so the config does not offer it.
+    assert set(RANGING_METHODS) == set(METHOD_CODES) - {"none", "fused", "pnp"}
 
 
 # ----- shipped configs ----------------------------------------------------------------------------
