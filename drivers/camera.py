@@ -175,7 +175,8 @@ class ImageFolderSource(ThreadedSource):
 
 def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] = None,
                 fps: Optional[float] = None, fourcc: Optional[str] = None,
-                camera: Optional[CameraModel] = None, mount: Optional[MountPose] = None) -> FrameSource:
+                camera: Optional[CameraModel] = None, mount: Optional[MountPose] = None,
+                right_url: Optional[str] = None) -> FrameSource:
     """The frame source for ``url`` (not opened yet):
 
     - ``sim://greenhouse``, ``sim://warehouse`` (needs ``camera``; ``mount`` defaults to the
@@ -185,8 +186,11 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
     - digits or ``/dev/videoN``: a V4L2 device; ``rtsp://``, ``http(s)://``: a stream;
       anything containing ``!``: a GStreamer pipeline.
 
-    ``oak://`` is not supported yet. Anything else raises :class:`CameraError` naming the URL
-    and the accepted forms.
+    - ``oak://[device]?...``: a Luxonis OAK with depth aligned to RGB (:mod:`drivers.oak`);
+    - ``URL?sbs=1`` (one side-by-side stereo device) or ``right_url`` given (two devices, two
+      folders or two files): a stereo pair (:mod:`drivers.stereo`).
+
+    Anything else raises :class:`CameraError` naming the URL and the accepted forms.
     """
     if not isinstance(url, str) or not url.strip():
         raise CameraError(f"source url {url!r}: empty; accepted: {ACCEPTED_FORMS}")
@@ -204,7 +208,13 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
             src.fps = float(fps)
         return src
     if url.startswith("oak://"):
-        raise CameraError(f"{url}: OAK devices are not supported yet (coming with stereo support)")
+        from drivers.oak import open_oak_source  # depthai itself is imported only on open()
+
+        return open_oak_source(url, width=width, height=height, fps=fps)
+    if right_url is not None or re.search(r"[?&]sbs=", url):
+        from drivers.stereo import open_stereo_source
+
+        return open_stereo_source(url, right_url, width=width, height=height, fps=fps, fourcc=fourcc)
     if "!" in url:
         return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
     if re.match(r"^(rtsp|rtsps|http|https)://", url):

@@ -163,7 +163,7 @@ def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps
         raise ConfigError(f"{getattr(config, 'source_path', 'config')}: camera.intrinsics: a sim:// source needs a camera calibration to render through")
     return open_source(
         s.url, width=s.width, height=s.height, fps=s.fps if fps_override is None else fps_override,
-        fourcc=s.fourcc, camera=camera, mount=mount,
+        fourcc=s.fourcc, camera=camera, mount=mount, right_url=s.right_url,
     )
 
 

@@ -110,7 +110,7 @@ def test_missing_video_file(tmp_path):
 
 @pytest.mark.parametrize("url,match", [
     ("foo://bar", "unknown scheme 'foo'"),
-    ("oak://", "not supported yet"),
+    ("oak://?fps=abc", "fps"),
     ("/dev/video99", "no such video device"),
     ("", "empty"),
     ("/no/such/path", "no such file, folder or device"),
@@ -121,6 +121,14 @@ def test_open_source_errors_name_the_url(url, match):
         open_source(url)
     if url:
         assert url in str(info.value)
+
+
+def test_open_source_dispatches_oak_and_stereo(folder):
+    from drivers.oak import OakSource
+    from drivers.stereo import ImagePairSource
+
+    assert isinstance(open_source("oak://"), OakSource)  # depthai is only needed on open()
+    assert isinstance(open_source(str(folder), right_url=str(folder)), ImagePairSource)
 
 
 def test_open_source_rejects_single_images(folder):

@@ -503,8 +503,10 @@ def test_default_config_path_is_the_checkout_file():
     assert default_config_path() == REPO / "config" / "default.yaml"
 
 
-def test_packaged_default_is_identical_to_the_checkout_default():
-    assert (REPO / "edge" / "data" / "default.yaml").read_bytes() == (REPO / "config" / "default.yaml").read_bytes()
+@pytest.mark.parametrize("name", ["default.yaml", "sim_camera.yaml"])
+def test_packaged_default_is_identical_to_the_checkout_default(name):
+    # An installed wheel runs the embedded default from edge/data/: it must be the same files.
+    assert (REPO / "edge" / "data" / name).read_bytes() == (REPO / "config" / name).read_bytes()
 
 
 def test_default_config_validates_and_is_the_documented_embedded_default():
