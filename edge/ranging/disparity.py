@@ -271,16 +271,16 @@ def near_cluster(
     counts = np.bincount(np.clip(((v - edges[0]) / bin_px).astype(np.intp), 0, n_bins - 1), minlength=n_bins)
     smooth = np.convolve(np.pad(counts.astype(np.float64), 1), [0.25, 0.5, 0.25], mode="valid")
     bounds = _split_at_valleys(smooth, valley_ratio)
-    best: Optional[Cluster] = None
-    for b0, b1 in bounds:  # ascending disparity; the last qualifying one is the nearest
+    for b0, b1 in reversed(bounds):  # nearest (largest disparity) first; the first that qualifies wins
         lo_px, hi_px = float(edges[b0]), float(edges[b1 + 1])
+        n_in = int(counts[b0:b1 + 1].sum())
+        if n_in < max(1, min_count) or n_in < min_fraction * v.size:
+            continue
         members = v[(v >= lo_px) & (v < hi_px)]
-        frac = members.size / v.size
-        if members.size >= min_count and frac >= min_fraction:
-            med = float(np.median(members))
-            mad = float(np.median(np.abs(members - med))) * 1.4826
-            best = Cluster(lo_px, hi_px, med, mad, int(members.size), float(frac))
-    return best
+        med = float(np.median(members))
+        mad = float(np.median(np.abs(members - med))) * 1.4826
+        return Cluster(lo_px, hi_px, med, mad, int(members.size), float(members.size / v.size))
+    return None
 
 
 def _split_at_valleys(h: np.ndarray, valley_ratio: float) -> list[tuple[int, int]]:

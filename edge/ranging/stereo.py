@@ -50,6 +50,7 @@ from edge.types import Frame, RangeResult
 log = logging.getLogger(__name__)
 
 COARSE_MIN_CELLS = 12  # a coarse look needs the box to span at least this many coarse pixels
+ALIGN_MAX_PX = 1200  # pixels of a sphere's disc used to align the two views
 
 
 class StereoRanger:
@@ -70,7 +71,7 @@ class StereoRanger:
         min_valid_px: int = 12,
         prior: Optional[Ranger] = None,
         shape: Optional[ObjectShape] = None,
-        lr_check: str = "cross",
+        lr_check: str = "auto",
         coarse: bool = True,
         inner_fraction: float = 0.8,
         margin_px: int = 6,
@@ -89,8 +90,8 @@ class StereoRanger:
             raise ValueError(f"stereo: inner_fraction must be in (0, 1], got {inner_fraction!r}")
         if not 0 <= min_valid_fraction <= 1:
             raise ValueError(f"stereo: min_valid_fraction must be in [0, 1], got {min_valid_fraction!r}")
-        if lr_check not in LR_CHECKS:
-            raise ValueError(f"stereo: lr_check {lr_check!r}: choose from {LR_CHECKS}")
+        if lr_check not in LR_CHECKS + ("auto",):
+            raise ValueError(f"stereo: lr_check {lr_check!r}: choose from {LR_CHECKS + ('auto',)}")
         if not sigma_floor_px > 0:
             raise ValueError(f"stereo: sigma_floor_px must be > 0, got {sigma_floor_px!r}")
         if camera_left.has_distortion:
@@ -169,9 +170,12 @@ class StereoRanger:
         """Disparities (float32 px, NaN unknown) of the pixel box ``px`` = (x0, y0, x1, y1)
         (half-open) and the search window (d_lo, n) it was matched over."""
         d_lo, n = self._window(px, frame)
+        lr = self.lr_check
+        if lr == "auto":  # the full cross check where the search runs off the right image's left edge
+            lr = "cross" if px[0] - (d_lo + n) - self.params.block_size // 2 < 0 else "sgbm"
         disp = self._matcher.match_band(
             frame.image, frame.right, (px[1], px[3]), (px[0], px[2]), d_lo, n,
-            lr_check=self.lr_check, context_px=self.margin_px,
+            lr_check=lr, context_px=self.margin_px,
         )
         # values at the window's ends wanted to go further: not trustworthy
         with np.errstate(invalid="ignore"):
@@ -282,7 +286,7 @@ class StereoRanger:
         used instead."""
         cam = self.camera
         with np.errstate(invalid="ignore"):
-            member = np.isfinite(vals) & (vals >= cl.lo_px) & (vals < cl.hi_px)
+            member = np.isfinite(vals) & (vals >= cl.lo_px) & (vals < cl.hi_px) & (vals > self.disparity_offset_px)
         iy, ix = np.nonzero(member)
         if iy.size < self.min_valid_px:
             return None
@@ -328,7 +332,7 @@ class StereoRanger:
         return region & (grey.astype(np.float32) > med + max(25.0, 4.0 * mad))
 
     def _align_sphere(self, frame: Frame, px, disp: np.ndarray, c: np.ndarray, k: float, t0: float,
-                      rel_span: float = 0.08, steps: int = 33) -> Optional[float]:
+                      rel_span: float = 0.08, steps: int = 13) -> Optional[float]:
         """Refine the centre range t of a sphere (direction c, |C|/r = k) by aligning the two
         views over its disc: the sphere's disparity field is (f·B/t)·w(u, v) with w fixed by c
         and k, so one scale is searched (around t0, ±rel_span) for the best zero-mean normalized
@@ -356,8 +360,7 @@ class StereoRanger:
         # leave out the left view's and, mapped at t0, the right view's, with a rim around them
         glint = self._glints(to_gray(left), inside)
         m0x = (uu - d0 * np.where(inside, w, 0.0) - self.disparity_offset_px).astype(np.float32)
-        right_grey = to_gray(frame.right)
-        rg = cv2.remap(right_grey, m0x, vv.astype(np.float32), cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        rg = to_gray(cv2.remap(frame.right, m0x, vv.astype(np.float32), cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE))
         glint |= self._glints(rg, inside)
         if glint.any():
             glint = cv2.dilate(glint.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
@@ -365,48 +368,53 @@ class StereoRanger:
         mask = core & ~hidden & ~glint
         if np.count_nonzero(mask) < max(self.min_valid_px, 16):
             return None
-        # Both views are sampled half-way (left at u + d/2, right at u - d/2), so that both
-        # carry the same interpolation phase: sampling only one of them biases the match
-        # towards the phases where interpolation smooths its noise most.
-        nch = frame.image.shape[2] if frame.image.ndim == 3 else 1
-        my = vv[mask].astype(np.float32).reshape(1, -1)
-        wm = w[mask]
-        # a whole-pixel "cyclopean" grid: left and right samples then have mirrored phases
-        um = uu[mask] - np.rint(0.5 * (d0 * wm + self.disparity_offset_px))
-        scales = np.linspace(1.0 - rel_span, 1.0 + rel_span, steps)
-        costs = np.empty(steps)
-        for i, sc in enumerate(scales):
-            half = 0.5 * ((d0 / sc) * wm + self.disparity_offset_px)
-            lv = _sample(frame.image, (um + half).astype(np.float32).reshape(1, -1), my, nch)
-            rv = _sample(frame.right, (um - half).astype(np.float32).reshape(1, -1), my, nch)
-            ln = float(np.sqrt((lv * lv).sum()))
-            rn = float(np.sqrt((rv * rv).sum()))
-            costs[i] = 1.0 - float((lv * rv).sum()) / (ln * rn) if ln > 0 and rn > 0 else 2.0
-        i = int(np.argmin(costs))
+        # Both views are sampled half-way (left at u + d/2, right at u - d/2) from a whole-pixel
+        # "cyclopean" grid, so their interpolation phases mirror each other: sampling only one
+        # view biases the match towards the phases where interpolation smooths its noise most.
+        iy, ix = np.nonzero(mask)
+        if iy.size > ALIGN_MAX_PX:  # an even subsample keeps the cost bounded on big discs
+            keep = np.linspace(0, iy.size - 1, ALIGN_MAX_PX).astype(np.intp)
+            iy, ix = iy[keep], ix[keep]
+        wm = w[iy, ix]
+        um = uu[iy, ix] - np.rint(0.5 * (d0 * wm + self.disparity_offset_px))
+        vm = vv[iy, ix]
+        img_l, img_r = frame.image, frame.right
+
+        def costs_at(scales: np.ndarray) -> np.ndarray:
+            half = 0.5 * ((d0 / scales[:, None]) * wm[None, :] + self.disparity_offset_px)
+            my = np.broadcast_to(vm, half.shape).astype(np.float32)
+            lv = _features(cv2.remap(img_l, (um + half).astype(np.float32), my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+            rv = _features(cv2.remap(img_r, (um - half).astype(np.float32), my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+            num = np.einsum("snc,snc->s", lv, rv)
+            den = np.sqrt(np.einsum("snc,snc->s", lv, lv) * np.einsum("snc,snc->s", rv, rv))
+            return np.where(den > 0, 1.0 - num / np.where(den > 0, den, 1.0), 2.0)
+
+        # coarse steps over the whole span, then fine steps around the best coarse one
+        coarse = np.linspace(1.0 - rel_span, 1.0 + rel_span, steps)
+        c_coarse = costs_at(coarse)
+        i = int(np.argmin(c_coarse))
         if i == 0 or i == steps - 1:
             return None
-        c_m, c_0, c_p = costs[i - 1], costs[i], costs[i + 1]
+        step = coarse[1] - coarse[0]
+        fine = coarse[i] + np.linspace(-step, step, 7)
+        c_fine = costs_at(fine)
+        j = int(np.argmin(c_fine))
+        if j == 0 or j == fine.size - 1:
+            return float(t0 * fine[j])
+        c_m, c_0, c_p = c_fine[j - 1], c_fine[j], c_fine[j + 1]
         den = c_m - 2 * c_0 + c_p
         off = 0.5 * (c_m - c_p) / den if den > 0 else 0.0
-        step = scales[1] - scales[0]
-        return float(t0 * (scales[i] + off * step))
+        return float(t0 * (fine[j] + off * (fine[1] - fine[0])))
 
 
-def _chroma(bgr: np.ndarray) -> np.ndarray:
-    """Per-pixel features (N, 2) that a white additive highlight leaves unchanged: G - B and
-    R - G of BGR rows (N, 3); grey rows (N, 1) are returned as they are."""
-    if bgr.shape[1] != 3:
-        return bgr
-    return np.column_stack([bgr[:, 1] - bgr[:, 0], bgr[:, 2] - bgr[:, 1]])
-
-
-def _sample(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, channels: int) -> np.ndarray:
-    """Bilinear samples of ``image`` at the (1, N) maps as zero-mean highlight-free features (N, 2)."""
-    import cv2
-
-    v = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    f = _chroma(v.reshape(-1, channels).astype(np.float32))
-    return f - f.mean(axis=0)
+def _features(bgr: np.ndarray) -> np.ndarray:
+    """Zero-mean highlight-free features (S, N, 2) of remapped samples (S, N, 3) or grey (S, N)."""
+    f = bgr.astype(np.float32)
+    if f.ndim == 3 and f.shape[2] == 3:
+        f = np.stack([f[..., 1] - f[..., 0], f[..., 2] - f[..., 1]], axis=-1)
+    elif f.ndim == 2:
+        f = f[..., None]
+    return f - f.mean(axis=1, keepdims=True)
 
 
 def build_stereo_ranger(entry, camera: CameraModel, mount, stereo_cfg, *, baseline_m: Optional[float] = None,
