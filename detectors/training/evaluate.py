@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Sequence, Union
 
 import cv2
 import numpy as np
@@ -27,15 +27,16 @@ def nms_per_class(xyxy: np.ndarray, conf: np.ndarray, cls: np.ndarray, iou: floa
 
 
 @torch.no_grad()
-def predict(model: Detector, images_bgr: Sequence[np.ndarray], size: int, conf_thres: float = 0.001,
+def predict(model: Detector, images_bgr: Sequence[np.ndarray], size: Union[int, Sequence[int]], conf_thres: float = 0.001,
             iou: float = 0.7, batch_size: int = 8,
             max_candidates: int = 3000) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Detections per image in original pixels: (xyxy float32, conf float32, cls int64)."""
     model.eval()
+    size_hw = (size, size) if isinstance(size, int) else (int(size[0]), int(size[-1]))
     out = []
     for start in range(0, len(images_bgr), batch_size):
         chunk = images_bgr[start:start + batch_size]
-        lbs = [A.letterbox(im, (size, size)) for im in chunk]
+        lbs = [A.letterbox(im, size_hw) for im in chunk]
         x = np.stack([lb[0][:, :, ::-1] for lb in lbs]).transpose(0, 3, 1, 2)
         pred = model.decode(model(torch.from_numpy(np.ascontiguousarray(x)).float() / 255.0)).numpy()
         for p, (_, r, (px, py)), im in zip(pred, lbs, chunk):
@@ -112,8 +113,8 @@ def average_precision(preds, gts, class_id: int, iou_thresholds: Sequence[float]
 COCO_IOUS = tuple(np.round(np.arange(0.5, 0.96, 0.05), 2))
 
 
-def evaluate(model: Detector, images_bgr, gts, size: int, names: Sequence[str]) -> dict:
-    """Per-class AP50 and AP50-95 (``gts`` per image: (xyxy, cls))."""
+def evaluate(model: Detector, images_bgr, gts, size: Union[int, Sequence[int]], names: Sequence[str]) -> dict:
+    """Per-class AP50 and AP50-95 (``gts`` per image: (xyxy, cls)); ``size`` N or (H, W)."""
     preds = predict(model, images_bgr, size)
     out = {}
     for c, name in enumerate(names):
@@ -137,13 +138,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="score a training checkpoint on VOC/YOLO folders")
     ap.add_argument("--weights", type=Path, required=True)
     ap.add_argument("--data", type=Path, nargs="+", required=True)
-    ap.add_argument("--imgsz", type=int, default=None, help="square inference size (default: training size)")
+    ap.add_argument("--imgsz", type=int, nargs="+", default=None, help="inference size N or H W (default: training size)")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     model, ckpt = load_checkpoint_model(args.weights)
     names = list(ckpt.get("names", ("tomato", "label", "box")))
-    size = args.imgsz or int(ckpt.get("args", {}).get("imgsz", 320))
+    size = tuple(args.imgsz) if args.imgsz else int(ckpt.get("args", {}).get("imgsz", 320))
     report = {"weights": str(args.weights), "imgsz": size, "epoch": ckpt.get("epoch")}
     for folder in args.data:
         if (folder / "annotations").is_dir():
