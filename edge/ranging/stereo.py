@@ -50,7 +50,7 @@ from edge.types import Frame, RangeResult
 log = logging.getLogger(__name__)
 
 COARSE_MIN_CELLS = 12  # a coarse look needs the box to span at least this many coarse pixels
-ALIGN_MAX_PX = 1200  # pixels of a sphere's disc used to align the two views
+ALIGN_MAX_PX = 600  # pixels of a sphere's disc used to align the two views
 
 
 class StereoRanger:
@@ -332,7 +332,7 @@ class StereoRanger:
         return region & (grey.astype(np.float32) > med + max(25.0, 4.0 * mad))
 
     def _align_sphere(self, frame: Frame, px, disp: np.ndarray, c: np.ndarray, k: float, t0: float,
-                      rel_span: float = 0.08, steps: int = 13) -> Optional[float]:
+                      rel_span: float = 0.06, steps: int = 9) -> Optional[float]:
         """Refine the centre range t of a sphere (direction c, |C|/r = k) by aligning the two
         views over its disc: the sphere's disparity field is (f·B/t)·w(u, v) with w fixed by c
         and k, so one scale is searched (around t0, ±rel_span) for the best zero-mean normalized
@@ -396,7 +396,7 @@ class StereoRanger:
         if i == 0 or i == steps - 1:
             return None
         step = coarse[1] - coarse[0]
-        fine = coarse[i] + np.linspace(-step, step, 7)
+        fine = coarse[i] + np.linspace(-step, step, 5)
         c_fine = costs_at(fine)
         j = int(np.argmin(c_fine))
         if j == 0 or j == fine.size - 1:
