@@ -394,3 +394,29 @@ def test_good_input_runs_through_the_cli(tmp_path, capsys):
     assert main(["run", "--config", str(cfg), "--frames", "3", "--json"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 3 and all("targets" in json.loads(line) for line in lines)
+
+
+def test_reload_through_the_real_builder_swaps_or_rejects(tmp_path, caplog):
+    import logging
+
+    cfg = _config(tmp_path)
+    notifier = RecordingNotifier([])
+    svc = Service(cfg, notifier=notifier, watchdog_s=None)
+    with ServiceThread(svc):
+        assert wait_for(lambda: svc.pipeline.stats.frames >= 3, timeout_s=5.0)
+        good = cfg.read_text().replace("link: {url: 'loop://'}", "link: {url: 'loop://', heartbeat_hz: 25.0}")
+        assert good != cfg.read_text()
+        cfg.write_text(good)
+        svc.request_reload()
+        assert wait_for(lambda: svc.reloads_ok == 1, timeout_s=5.0)
+        assert svc.config.link.heartbeat_hz == 25.0
+        n = svc.pipeline.stats.frames
+        assert wait_for(lambda: svc.pipeline.stats.frames > n + 3, timeout_s=5.0)
+        cfg.write_text(good.replace(str(tmp_path / "model.onnx"), str(tmp_path / "gone.onnx")))
+        with caplog.at_level(logging.ERROR, logger="edge.service"):
+            svc.request_reload()
+            assert wait_for(lambda: svc.reloads_rejected == 1, timeout_s=5.0)
+        n = svc.pipeline.stats.frames
+        assert wait_for(lambda: svc.pipeline.stats.frames > n + 3, timeout_s=5.0)  # the old one runs on
+    assert any("gone.onnx" in r.getMessage() for r in caplog.records)
+    assert svc.config.link.heartbeat_hz == 25.0
