@@ -340,7 +340,7 @@ class StereoRanger:
         through the best three gives the sub-step minimum. Pixels whose own disparity says a
         nearer surface hides the sphere there are left out. ``None`` when the disc is too small
         or the best scale lies at the end of the span."""
-        cv2 = __import__("cv2")
+        import cv2
         cam = self.camera
         x0, y0, x1, y1 = px
         uu, vv = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
