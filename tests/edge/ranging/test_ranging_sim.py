@@ -27,7 +27,7 @@ def _truths(kind: str, mount: MountPose, seeds):
 
 @pytest.fixture(scope="module")
 def greenhouse():
-    return _truths("greenhouse", GREENHOUSE_MOUNT, seeds=(0, 1))
+    return _truths("greenhouse", GREENHOUSE_MOUNT, seeds=(0, 1, 2, 3))
 
 
 @pytest.fixture(scope="module")
