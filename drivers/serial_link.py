@@ -378,9 +378,15 @@ class SerialLink:
             if port is None:
                 port = self._open()
                 if port is None:
+                    # Sleep the whole back-off: send() notifies on every packet, which must not
+                    # turn the back-off into a retry per frame. Only close() cuts it short.
+                    deadline = time.monotonic() + backoff
                     with self._cond:
-                        if not self._closing:
-                            self._cond.wait(backoff)
+                        while not self._closing:
+                            left = deadline - time.monotonic()
+                            if left <= 0:
+                                break
+                            self._cond.wait(left)
                     backoff = min(backoff * 2.0, self.reconnect_max_s)
                     continue
                 backoff = self.reconnect_min_s

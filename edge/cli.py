@@ -22,14 +22,25 @@ from edge.errors import ConfigError, EdgeError
 log = logging.getLogger("edge")
 
 
+class _JournalFormatter(logging.Formatter):
+    """Prefixes each line with its syslog priority (``<3>`` error ... ``<7>`` debug), which
+    journald reads from a service's stderr, so ``journalctl -p warning`` works."""
+
+    _PRIORITY = {logging.CRITICAL: 2, logging.ERROR: 3, logging.WARNING: 4, logging.INFO: 6, logging.DEBUG: 7}
+
+    def format(self, record: logging.LogRecord) -> str:
+        prio = self._PRIORITY.get(record.levelno, 6 if record.levelno < logging.WARNING else 3)
+        return f"<{prio}>" + super().format(record)
+
+
 def setup_logging(level: str = "INFO") -> None:
-    """Plain lines for journald (no timestamps or colour under systemd), timestamps on a terminal."""
+    """Plain lines with a priority prefix under systemd (journald adds the time), timestamps on a
+    terminal or in a file; never colour."""
     handler = logging.StreamHandler(sys.stderr)
     if os.environ.get("JOURNAL_STREAM") or os.environ.get("INVOCATION_ID"):
-        fmt = "%(levelname)s %(name)s: %(message)s"
+        handler.setFormatter(_JournalFormatter("%(levelname)s %(name)s: %(message)s"))
     else:
-        fmt = "%(asctime)s %(levelname)s %(name)s: %(message)s"
-    handler.setFormatter(logging.Formatter(fmt))
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper(), logging.INFO))
@@ -296,6 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         add_calibrate_parser(sub)
+    from edge.install import add_service_parser
+
+    add_service_parser(sub)
     return p
 
 
@@ -309,6 +323,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # The reader of stdout went away (`edge run --json | head`): stop quietly.
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,65 @@
+"""CLI plumbing: logging fit for journald, usage errors, quiet exit on a closed pipe."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+
+import pytest
+
+from edge import cli
+
+
+@pytest.fixture
+def restore_logging():
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
+
+
+def _emit(capsys, env_on: bool, monkeypatch) -> str:
+    if env_on:
+        monkeypatch.setenv("JOURNAL_STREAM", "8:12345")
+    else:
+        monkeypatch.delenv("JOURNAL_STREAM", raising=False)
+        monkeypatch.delenv("INVOCATION_ID", raising=False)
+    cli.setup_logging("DEBUG")
+    log = logging.getLogger("edge.test")
+    log.warning("camera %s lost", "/dev/video0")
+    log.debug("detail")
+    return capsys.readouterr().err
+
+
+def test_journald_lines_carry_syslog_priorities_and_no_colour(capsys, monkeypatch, restore_logging):
+    err = _emit(capsys, True, monkeypatch)
+    lines = err.splitlines()
+    assert lines == ["<4>WARNING edge.test: camera /dev/video0 lost", "<7>DEBUG edge.test: detail"]
+    assert "\x1b[" not in err
+
+
+def test_terminal_lines_have_timestamps(capsys, monkeypatch, restore_logging):
+    err = _emit(capsys, False, monkeypatch)
+    first = err.splitlines()[0]
+    assert first.endswith("WARNING edge.test: camera /dev/video0 lost") and first[:4].isdigit()
+
+
+def test_unknown_command_is_a_usage_error():
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["frobnicate"])
+    assert exc.value.code == 2
+
+
+def test_check_config_bad_file_exits_2(tmp_path, capsys):
+    p = tmp_path / "robot.yaml"
+    p.write_text("detector:\n  confidence: 1.7\n")
+    assert cli.main(["check-config", str(p)]) == 2
+    assert "robot.yaml: detector.confidence: 1.7 is not between 0 and 1" in capsys.readouterr().err
+
+
+def test_help_lists_every_command():
+    out = subprocess.run([sys.executable, "-m", "edge", "--help"], capture_output=True, text=True, check=True).stdout
+    for command in ("run", "measure", "monitor", "bench", "eval", "check-config", "calibrate", "service"):
+        assert command in out
