@@ -470,3 +470,35 @@ def test_close_while_the_port_is_down_returns():
     link.close()
     assert not link._thread.is_alive()
     assert isinstance(link.stats, LinkStats) and link.stats.sent == 0
+
+
+def test_reopen_backs_off_even_while_the_loop_keeps_sending():
+    """send() wakes the writer thread; that must not turn the back-off into a retry per packet."""
+    import serial as _serial
+
+    class NeverOpens:
+        def __init__(self):
+            self.is_open = False
+
+        def open(self):
+            raise _serial.SerialException("no such port")
+
+        def close(self):
+            pass
+
+    attempts = []
+
+    def factory(url, **settings):
+        attempts.append(time.monotonic())
+        return NeverOpens()
+
+    link = SerialLink("/dev/ttyNOPE", serial_factory=factory, reconnect_min_s=0.1, reconnect_max_s=0.4)
+    try:
+        t_end = time.monotonic() + 1.2
+        while time.monotonic() < t_end:  # a 100 Hz loop sending all the time
+            link.send(b"\x01\x00", "targets")
+            time.sleep(0.01)
+    finally:
+        link.close()
+    # Back-off 0.1, 0.2, 0.4, 0.4 ... s: at most about 5 tries in 1.2 s, never one per send.
+    assert 2 <= len(attempts) <= 6, attempts
