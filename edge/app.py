@@ -45,15 +45,90 @@ def scaled_camera(camera: CameraModel, w: int, h: int, config, what: str) -> Cam
         ) from exc
 
 
+@dataclass(frozen=True)
+class StereoSetup:
+    """How stereo frames are prepared and ranged: the ranging context (settings, baseline) and
+    the rectifier that turns raw pairs into rectified ones (None when they come rectified)."""
+
+    context: object  # edge.ranging.StereoContext
+    rectifier: Optional[object] = None  # edge.ranging.rectify.Rectifier
+
+    def prepare(self, frame):
+        """The rectified frame (left and right remapped with the cached maps)."""
+        if self.rectifier is None or frame.right is None:
+            return frame
+        from dataclasses import replace
+
+        left, right = self.rectifier.rectify(frame.image, frame.right)
+        return replace(frame, image=left, right=right)
+
+
+def _sim_stereo_baseline_m(url: str) -> Optional[float]:
+    from urllib.parse import parse_qs, urlsplit
+
+    if not url.startswith("sim://"):
+        return None
+    values = parse_qs(urlsplit(url).query).get("stereo")
+    try:
+        b = float(values[-1]) if values else 0.0
+    except ValueError:
+        return None
+    return b if b > 0 else None
+
+
+def stereo_from_config(config) -> Optional[StereoSetup]:
+    """The stereo set-up of a config: from ``camera.stereo`` (a calibration to rectify with, or
+    rectified input with its baseline), or a ``sim://...?stereo=B`` source; None for mono."""
+    from edge.config import StereoConfig
+    from edge.ranging import StereoContext
+
+    st = config.camera.stereo
+    if st is None:
+        b = _sim_stereo_baseline_m(config.source.url)
+        if b is None:
+            return None
+        return StereoSetup(StereoContext(StereoConfig(rectified=True, baseline_m=b), b))
+    if st.rectified:
+        return StereoSetup(StereoContext(st, float(st.baseline_m)))
+    from edge.ranging.rectify import Rectifier
+
+    rect = Rectifier.from_calibration_yaml(st.calibration)
+    return StereoSetup(StereoContext(st, rect.baseline_m, rect.disparity_offset_px), rect)
+
+
+def ranging_camera(camera: Optional[CameraModel], stereo: Optional[StereoSetup]) -> Optional[CameraModel]:
+    """The camera the rangers see. Rectified stereo frames have no lens distortion left: the
+    rectifier's left camera, or the configured intrinsics with the distortion dropped."""
+    if stereo is None or camera is None:
+        return camera
+    if stereo.rectifier is not None:
+        return stereo.rectifier.camera_left
+    return CameraModel(camera.K, [], camera.image_size_wh, camera.rms_px)
+
+
 class RangerCache:
     """Builds the per-class rangers once per image size, scaling the calibration to it."""
 
-    def __init__(self, config, camera: Optional[CameraModel], mount: MountPose) -> None:
+    def __init__(self, config, camera: Optional[CameraModel], mount: MountPose,
+                 stereo: Optional[StereoSetup] = None) -> None:
         self._entries = dict(config.ranging)
         self._config = config
         self._camera = camera
         self._mount = mount
+        self._stereo = stereo
         self._cache: dict[tuple[int, int], dict] = {}
+
+    @property
+    def prepare(self) -> Optional[Callable]:
+        """The per-frame preparation the rangers need (stereo rectification), or None."""
+        if self._stereo is None or self._stereo.rectifier is None:
+            return None
+        return self._stereo.prepare
+
+    def set_camera(self, camera: CameraModel) -> None:
+        """Use a camera known only once the source is open (an OAK's own calibration)."""
+        self._camera = camera
+        self._cache.clear()
 
     @property
     def calibrated(self) -> bool:
@@ -78,7 +153,8 @@ class RangerCache:
             )
         h, w = shape_hw
         camera = scaled_camera(self._camera, w, h, self._config, "frames")
-        return {name: build_ranger(entry, camera, self._mount) for name, entry in self._entries.items()}
+        context = self._stereo.context if self._stereo is not None else None
+        return {name: build_ranger(entry, camera, self._mount, stereo=context) for name, entry in self._entries.items()}
 
 
 def build_detector(config, *, confidence: Optional[float] = None):
@@ -179,6 +255,7 @@ class App:
     source: object
     link: object
     encoder: object
+    stereo: Optional[StereoSetup] = None
 
     def close(self) -> None:
         for part in (self.source, self.link):
@@ -197,7 +274,8 @@ def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, Ra
     camera = camera_from_config(config)
     detector = build_detector(config)
     check_ranging_names(config, detector)
-    rangers = RangerCache(config, camera, mount)
+    stereo = stereo_from_config(config)
+    rangers = RangerCache(config, ranging_camera(camera, stereo), mount, stereo)
     if camera is not None and config.source.width and config.source.height:
         rangers((int(config.source.height), int(config.source.width)))  # fail now, not on the first frame
     return mount, camera, detector, rangers
@@ -211,6 +289,10 @@ def build_app(config, *, source_fps: Optional[float] = None, link_override: Opti
     try:
         source = build_source(config, camera, mount, fps_override=source_fps)
         source.open()
+        if camera is None and getattr(source, "camera", None) is not None:
+            # An OAK brings its own calibration, known once the device is open.
+            camera = source.camera
+            rangers.set_camera(camera)
     except BaseException:
         link.close()
         if source is not None:
@@ -227,4 +309,5 @@ def make_pipeline(app: App, on_result: Optional[Callable] = None):
         heartbeat_hz=app.config.link.heartbeat_hz,
         calibrated=app.rangers.calibrated,
         on_result=on_result,
+        prepare=app.rangers.prepare,
     )

@@ -160,6 +160,7 @@ class Pipeline:
         camera_timeout_s: float = 1.0,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         on_result: Optional[Callable[[FrameResult], None]] = None,
+        prepare: Optional[Callable[[Frame], Frame]] = None,
     ) -> None:
         self.source = source
         self.detector = detector
@@ -172,6 +173,7 @@ class Pipeline:
         self.camera_timeout_ns = int(camera_timeout_s * 1e9)
         self._clock = clock_ns
         self.on_result = on_result
+        self.prepare = prepare
         self.times = StageTimes()
         self.stats = LoopStats()
         self._t0_ns = clock_ns()
@@ -185,9 +187,11 @@ class Pipeline:
         self.last_result: Optional[FrameResult] = None
 
     def replace_stages(self, source, detector: Detector, rangers_for: Callable[[tuple[int, int]], dict[str, Ranger]],
-                       mount: MountPose, encoder: Encoder, link: Link, *, heartbeat_hz: float, calibrated: bool) -> None:
+                       mount: MountPose, encoder: Encoder, link: Link, *, heartbeat_hz: float, calibrated: bool,
+                       prepare: Optional[Callable[[Frame], Frame]] = None) -> None:
         """Swap in the stages of a reloaded config, keeping the packet seq, clock and counters."""
         self.source, self.detector, self._rangers_for = source, detector, rangers_for
+        self.prepare = prepare
         self.mount, self.encoder, self.link = mount, encoder, link
         self.heartbeat_period_ns = int(1e9 / heartbeat_hz) if heartbeat_hz > 0 else 0
         self._next_heartbeat_ns = min(self._next_heartbeat_ns, self._clock() + self.heartbeat_period_ns)
@@ -302,6 +306,14 @@ class Pipeline:
         clock = self._clock
         t_start = clock()
         self._last_frame_ns = t_start
+        if self.prepare is not None:
+            try:
+                frame = self.prepare(frame)  # e.g. rectify a stereo pair with the cached maps
+            except Exception as exc:
+                self.stats.fault("prepare_exception")
+                self._faultlog.warn("prepare", "preparing frame %d failed, frame skipped: %r", frame.seq, exc)
+                return None
+            self.times.add("prepare", clock() - t_start)
         try:
             dets = self.detector.detect(frame.image)
             self._detector_ok = True

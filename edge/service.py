@@ -452,6 +452,7 @@ class Service:
         self.pipeline.replace_stages(
             new_app.source, new_app.detector, new_app.rangers, new_app.mount, new_app.encoder, new_app.link,
             heartbeat_hz=new_cfg.link.heartbeat_hz, calibrated=new_app.rangers.calibrated,
+            prepare=getattr(new_app.rangers, "prepare", None),
         )
         if old is not None and old is not new_app:
             if old.link is not new_app.link:
