@@ -159,17 +159,18 @@ def _load_boxes(path: str, names: Sequence[str]):
 
 
 def cmd_measure(args) -> int:
-    import cv2
-
-    from edge.app import RangerCache, build_detector, camera_from_config, check_ranging_names, mount_from_config
+    from edge.app import (
+        RangerCache, build_detector, camera_from_config, check_ranging_names, mount_from_config,
+        ranging_camera, stereo_from_config,
+    )
     from edge.pipeline import FrameResult, Pipeline
-    from edge.types import Frame
 
     config = _load(args.config)
     setup_logging(args.log_level or config.log.level)
     mount = mount_from_config(config)
     camera = camera_from_config(config)
-    rangers = RangerCache(config, camera, mount)
+    stereo = stereo_from_config(config)
+    rangers = RangerCache(config, ranging_camera(camera, stereo), mount, stereo)
     detector = None
     if args.boxes is None:
         detector = build_detector(config)
@@ -180,14 +181,12 @@ def cmd_measure(args) -> int:
         boxes = _load_boxes(args.boxes, names)
     ranger_pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
     results = []
-    for i, path in enumerate(_image_paths(args.images)):
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ConfigError(f"{path}: cannot be read as an image")
-        frame = Frame(image=image, t_mono_ns=0, seq=i, source=str(path))
-        dets = boxes if detector is None else detector.detect(image)
+    for i, frame in enumerate(_measure_frames(args)):
+        if rangers.prepare is not None:
+            frame = rangers.prepare(frame)  # rectify a raw stereo pair
+        dets = boxes if detector is None else detector.detect(frame.image)
         targets = ranger_pipe.range_detections(dets, frame)
-        results.append(FrameResult(i, 0, i, str(path), tuple(targets), 0, 0))
+        results.append(FrameResult(i, 0, i, frame.source, tuple(targets), 0, 0))
     for r in results:
         if args.json:
             print(json.dumps(r.to_json_dict()))
@@ -199,6 +198,31 @@ def cmd_measure(args) -> int:
                 xyz = "" if t.xyz_robot_m is None else " robot xyz (%.3f, %.3f, %.3f) m" % t.xyz_robot_m
                 print(f"  {t.class_name:8s} conf {t.confidence:.2f} range {rng}{sig}{xyz} [{t.method}: {t.status}]")
     return 0
+
+
+def _measure_frames(args):
+    """The frames `edge measure` ranges: each image, or with --right the stereo pair(s)."""
+    from dataclasses import replace
+
+    from edge.types import Frame
+
+    lefts = _image_paths(args.images)
+    if args.right:
+        from drivers.stereo import load_pair
+
+        rights = _image_paths(args.right)
+        if len(rights) != len(lefts):
+            raise ConfigError(f"--right: {len(rights)} right images for {len(lefts)} left images; give one right image per left image")
+        for i, (lp, rp) in enumerate(zip(lefts, rights)):
+            yield replace(load_pair(lp, rp, seq=i), source=f"{lp} + {rp}")
+        return
+    import cv2
+
+    for i, path in enumerate(lefts):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ConfigError(f"{path}: cannot be read as an image")
+        yield Frame(image=image, t_mono_ns=0, seq=i, source=str(path))
 
 
 def _model_names_or_ranging(config) -> tuple[str, ...]:
@@ -271,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("images", nargs="+", help="image files or folders")
     m.add_argument("--config")
     m.add_argument("--boxes", help='JSON [{"class": "label", "box_xyxy": [x1, y1, x2, y2]}, ...] instead of the detector')
+    m.add_argument("--right", nargs="+", default=None, metavar="RIGHT",
+                   help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")
     m.add_argument("--json", action="store_true")
     m.set_defaults(func=cmd_measure)
 

@@ -1,0 +1,102 @@
+"""`edge measure` end to end through the CLI: simulated photos written to disk, boxes from the
+simulator's truth, ranges compared with the truth's 3D positions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from drivers.sim import make_scene
+from edge import cli
+from edge.camera_model import CameraModel, MountPose
+
+REPO = Path(__file__).resolve().parents[2]
+MOUNT = MountPose(z_m=0.9, pitch_deg=5.0)
+
+
+@pytest.fixture(scope="module")
+def camera():
+    return CameraModel.from_yaml(REPO / "config" / "sim_camera.yaml")
+
+
+def _write_config(tmp_path, ranging, extra_camera=None, names=("tomato", "label", "box")):
+    cam = {"intrinsics": str(REPO / "config" / "sim_camera.yaml"),
+           "mount": {"z_m": MOUNT.z_m, "pitch_deg": MOUNT.pitch_deg}}
+    cam.update(extra_camera or {})
+    cfg = {"source": {"url": "sim://greenhouse"}, "camera": cam, "detector": {"names": list(names)}, "ranging": ranging}
+    p = tmp_path / "robot.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def _whole_tomatoes(truths, lo=0.3, hi=1.5):
+    return [t for t in truths if t.class_name == "tomato" and t.box_xyxy is not None and t.visible_fraction > 0.99
+            and lo < np.linalg.norm(t.centre_cam_m) < hi]
+
+
+def _run(argv, capsys):
+    rc = cli.main(argv)
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    return [json.loads(line) for line in out.splitlines()]
+
+
+def test_measure_known_size_with_given_boxes_matches_the_truth(tmp_path, capsys, camera):
+    image, truths = make_scene("greenhouse", 5, camera, MOUNT).render()
+    tomato = _whole_tomatoes(truths)[0]
+    img = tmp_path / "photo.png"
+    cv2.imwrite(str(img), image)
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": list(tomato.box_xyxy)}]))
+    cfg = _write_config(tmp_path, {"tomato": {"method": "known_size", "shape": "sphere", "width_m": tomato.size_m[0]}})
+    (result,) = _run(["measure", str(img), "--boxes", str(boxes), "--config", str(cfg), "--json"], capsys)
+    (t,) = result["targets"]
+    assert t["status"] == "ok" and t["method"] == "known_size"
+    np.testing.assert_allclose(t["xyz_cam_m"], tomato.centre_cam_m, atol=2e-3)
+    np.testing.assert_allclose(t["xyz_robot_m"], tomato.centre_robot_m, atol=2e-3)
+
+
+def test_measure_stereo_pair_with_right(tmp_path, capsys, camera):
+    left, right, _disp, truths = make_scene("greenhouse", 6, camera, MOUNT).render_stereo(0.06)
+    tomatoes = _whole_tomatoes(truths)[:4]
+    assert tomatoes
+    lp, rp = tmp_path / "left.png", tmp_path / "right.png"
+    cv2.imwrite(str(lp), left)
+    cv2.imwrite(str(rp), right)
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": list(t.box_xyxy)} for t in tomatoes]))
+    cfg = _write_config(tmp_path, {"tomato": {"method": "stereo", "shape": "sphere", "width_m": 0.07}},
+                        {"stereo": {"rectified": True, "baseline_m": 0.06}})
+    (result,) = _run(["measure", str(lp), "--right", str(rp), "--boxes", str(boxes), "--config", str(cfg), "--json"], capsys)
+    ok = [t for t in result["targets"] if t["status"] == "ok"]
+    assert len(ok) >= max(1, len(tomatoes) - 1)
+    for t in ok:
+        truth = min(tomatoes, key=lambda u: abs(u.box_xyxy[0] - t["box_xyxy"][0]))
+        true_range = float(np.linalg.norm(truth.centre_cam_m))
+        assert abs(t["range_m"] - true_range) < 0.03 * true_range
+
+
+def test_measure_rejects_a_box_of_an_unknown_class(tmp_path, capsys):
+    img = tmp_path / "photo.png"
+    cv2.imwrite(str(img), np.zeros((480, 640, 3), np.uint8))
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "pallet", "box_xyxy": [1, 2, 30, 40]}]))
+    cfg = _write_config(tmp_path, {})
+    assert cli.main(["measure", str(img), "--boxes", str(boxes), "--config", str(cfg)]) == 2
+    assert "'pallet' is not one of" in capsys.readouterr().err
+
+
+def test_measure_right_count_must_match(tmp_path, capsys):
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    for p in (a, b):
+        cv2.imwrite(str(p), np.zeros((48, 64, 3), np.uint8))
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text("[]")
+    cfg = _write_config(tmp_path, {}, {"stereo": {"rectified": True, "baseline_m": 0.06}})
+    assert cli.main(["measure", str(a), str(b), "--right", str(a), "--boxes", str(boxes), "--config", str(cfg)]) == 2
+    assert "one right image per left image" in capsys.readouterr().err
