@@ -64,6 +64,7 @@ class ReconnectingSource:
         backoff_min_s: float = 0.2,
         backoff_max_s: float = 5.0,
         close_timeout_s: float = 5.0,
+        first_frame_s: float = 10.0,
     ) -> None:
         if stall_s <= 0 or not 0 < backoff_min_s <= backoff_max_s:
             raise ValueError(
@@ -74,6 +75,10 @@ class ReconnectingSource:
         self.backoff_min_s = float(backoff_min_s)
         self.backoff_max_s = float(backoff_max_s)
         self.close_timeout_s = float(close_timeout_s)
+        # A freshly opened source may take a while to deliver its first frame (a camera starting
+        # its stream, the simulator building its scene): it gets this long before it is stalled.
+        self.first_frame_s = max(float(first_frame_s), self.stall_s)
+        self._had_frame = False
         self._lock = threading.Condition()
         self._inner = initial
         self.name = name or getattr(initial, "name", None) or "camera"
@@ -131,6 +136,7 @@ class ReconnectingSource:
         now = time.monotonic()
         if frame is not None:
             self._last_frame_s = now
+            self._had_frame = True
             return frame
         state = getattr(inner, "state", "running")
         if state == "ended":
@@ -138,7 +144,7 @@ class ReconnectingSource:
         elif state == "failed":
             err = getattr(inner, "error", None)
             self._lose(inner, "failed", f"capture failed: {err!r}" if err is not None else "capture failed")
-        elif now - self._last_frame_s > self.stall_s:
+        elif now - self._last_frame_s > (self.stall_s if self._had_frame else self.first_frame_s):
             self._lose(inner, "stalled", f"no frame for {now - self._last_frame_s:.1f} s")
         return None
 
@@ -251,6 +257,7 @@ class ReconnectingSource:
                 self._inner = src
                 self._state = "running"
                 self._last_frame_s = now
+                self._had_frame = False
                 self._reconnects += 1
                 self._lock.notify_all()
             log.info("%s: camera back after %.2f s (%d attempts)", self.name, self._last_down_s, attempt)

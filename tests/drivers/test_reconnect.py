@@ -194,3 +194,20 @@ def test_close_while_reconnecting_stops_the_helper():
 def test_bad_settings(kw):
     with pytest.raises(ValueError):
         ReconnectingSource(Rig().factory, **kw)
+
+
+def test_a_slow_first_frame_is_not_a_stall_but_a_source_that_never_starts_is():
+    """A camera starting its stream (or the simulator building its scene) may take longer than
+    stall_s for its first frame; it gets first_frame_s, and only then is declared stalled."""
+    rig = Rig()
+    rig.factory()  # made[0] is replaced below by the source the wrapper opens
+    src = ReconnectingSource(rig.factory, stall_s=0.1, first_frame_s=0.6, backoff_min_s=0.02, backoff_max_s=0.05)
+    src.open()
+    try:
+        rig.made[-1].mode = "silent"
+        frames, elapsed = read_until(src, lambda f: src.reconnect_stats.losses > 0, 0.4)
+        assert src.reconnect_stats.losses == 0 and elapsed >= 0.35  # well past stall_s, still waiting
+        frames, _ = read_until(src, lambda f: src.reconnect_stats.losses > 0, 2.0)
+        assert dict(src.reconnect_stats.loss_kinds) == {"stalled": 1}
+    finally:
+        src.close()
