@@ -1533,8 +1533,10 @@ class SimSource(ThreadedSource):
     """``sim://greenhouse`` or ``sim://warehouse`` with query options ``seed`` (0), ``fps`` (15;
     0 = as fast as the consumer reads, no frames dropped), ``stereo`` (baseline in metres: frames
     carry ``right``), ``loop`` (1: the drive restarts every ``period`` seconds, 0: the source ends
-    after one period), ``period`` (10 s), ``noise`` (1). Frame time on the scene's clock is
-    seq / fps (seq / 15 when fps = 0)."""
+    after one period), ``period`` (10 s), ``noise`` (1), ``cache`` (0; 1 keeps the frames of the
+    first period and replays them on later loops, so a long run costs the CPU no rendering after
+    the first period: about 0.9 MB per 640x480 frame, fps·period frames). Frame time on the
+    scene's clock is seq / fps (seq / 15 when fps = 0)."""
 
     def __init__(self, url: str, camera: CameraModel, mount: Optional[MountPose] = None) -> None:
         super().__init__(url)
@@ -1545,7 +1547,7 @@ class SimSource(ThreadedSource):
         if kind not in SCENE_KINDS:
             raise CameraError(f"{url}: unknown scene {kind!r}; expected sim://greenhouse or sim://warehouse")
         q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
-        known = {"seed", "fps", "stereo", "loop", "period", "noise"}
+        known = {"seed", "fps", "stereo", "loop", "period", "noise", "cache"}
         unknown = sorted(set(q) - known)
         if unknown:
             raise CameraError(f"{url}: unknown option(s) {unknown}; accepted: {sorted(known)}")
@@ -1556,6 +1558,7 @@ class SimSource(ThreadedSource):
             self.loop = bool(int(q.get("loop", 1)))
             self.period_s = float(q.get("period", 10))
             self.noise = bool(int(q.get("noise", 1)))
+            self.cache = bool(int(q.get("cache", 0)))
         except ValueError as exc:
             raise CameraError(f"{url}: bad option value: {exc}") from exc
         if self.fps < 0 or self.baseline_m < 0 or self.period_s <= 0:
@@ -1566,6 +1569,7 @@ class SimSource(ThreadedSource):
         self.scene: Optional[SimScene] = None
         self._pacer: Optional[Pacer] = None
         self._n = 0
+        self._cached: dict[int, tuple[np.ndarray, dict]] = {}
 
     def _open_device(self) -> None:
         self.scene = make_scene(self.kind, self.seed, self.camera, self.mount)
@@ -1582,12 +1586,23 @@ class SimSource(ThreadedSource):
             if not self.loop:
                 return None
             t_s = t_s % self.period_s
+        index = int(round(t_s * clock_fps))
         self._n += 1
+        hit = self._cached.get(index) if self.cache else None
+        if hit is not None:
+            return hit
         if self.baseline_m > 0:
             left, right, _, truths = self.scene.render_stereo(self.baseline_m, t_s, self.noise)
-            return left, {"right": right, "truth": truths}
-        img, truths = self.scene.render(t_s, self.noise)
-        return img, {"truth": truths}
+            out = (left, {"right": right, "truth": truths})
+        else:
+            img, truths = self.scene.render(t_s, self.noise)
+            out = (img, {"truth": truths})
+        if self.cache:
+            out[0].flags.writeable = False  # replayed frames are shared: nobody may draw on them
+            if "right" in out[1]:
+                out[1]["right"].flags.writeable = False
+            self._cached[index] = out
+        return out
 
     def _grab(self) -> Optional[tuple[np.ndarray, dict]]:
         self._pacer.wait()

@@ -10,8 +10,9 @@
 source:
   # Where frames come from: sim://warehouse or sim://greenhouse (simulated scenes with ground
   # truth), /dev/video0 or a camera index (0), a video file, an image folder, rtsp://..., oak://,
-  # or a GStreamer pipeline ending in appsink.
-  url: sim://warehouse
+  # or a GStreamer pipeline ending in appsink. Here: a 4 s drive through the warehouse at 15 fps,
+  # rendered once and then replayed (cache=1), so the CPU goes to detection, not to rendering.
+  url: sim://warehouse?period=4&cache=1
   # Requested capture size and rate; null keeps the device's (or the scene's) own.
   width: null
   height: null
