@@ -11,6 +11,13 @@ form. So a perfect box gives the true centre whatever the distortion and the pos
 image. A dimension that is not configured (or whose two edges are both cut by the border) is
 fitted as a nuisance parameter; edges cut by the border are left out of the fit.
 
+``estimate_many`` ranges all boxes of a frame at once: boxes with the same cut edges share one
+batched Gauss-Newton fit (``base.gauss_newton_many``), whose every iteration projects all their
+candidate outlines in one numpy call. The fit starts from a closed form that is exact for a pinhole camera (tangent planes
+through the box edges, ``_initial``) and stops when a step
+would move the box by less than 1e-3 px (taking that step): a perfect box gives the centre to
+~1e-8 relative, the outline sampling's limit.
+
 The range's 1-sigma comes from the box edges' pixel noise through the fit's Jacobian
 (sigma_px, raised to the fit's residual RMS when the box does not match the shape), plus an
 optional relative size uncertainty (real objects vary: ``size_sigma_rel``).
@@ -19,6 +26,7 @@ optional relative size uncertainty (real objects vary: ``size_sigma_rel``).
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -28,10 +36,12 @@ from edge.ranging.base import (
     BORDER_MARGIN_PX,
     DEFAULT_SIGMA_PX,
     MIN_BOX_PX,
+    Lens,
     check_frame,
     cut_edges,
-    gauss_newton,
-    parse_box,
+    fail_all,
+    gauss_newton_many,
+    parse_boxes,
     range_sigma_from_jacobian,
 )
 from edge.ranging.outline import ObjectShape, OutlineModel
@@ -40,6 +50,18 @@ from edge.types import Frame, RangeResult
 log = logging.getLogger(__name__)
 
 _FD_REL = 1e-6
+_EDGE_BITS = np.array([1, 2, 4, 8])  # x1, y1, x2, y2 -> a code of the cut edges
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How boxes with one set of cut edges are fitted: the sizes held fixed (None: fitted as a
+    nuisance parameter), the box edges that enter the fit, and the dimension that gives the
+    closed-form start."""
+
+    fixed_wh: tuple[Optional[float], Optional[float]]
+    use: np.ndarray
+    scale_from: str  # "width" or "height"
 
 
 class KnownSizeRanger:
@@ -67,55 +89,47 @@ class KnownSizeRanger:
         self.size_sigma_rel = float(size_sigma_rel)
         self.border_margin_px = float(border_margin_px)
         self.min_box_px = float(min_box_px)
-        self._outline = OutlineModel(camera, shape, mount)
+        self._lens = Lens(camera)
+        self._outline = OutlineModel(camera, shape, mount, self._lens)
+        # the fit plan for each of the 16 combinations of cut edges (None: box_at_border)
+        self._plans = [self._plan(((code & _EDGE_BITS) > 0)) for code in range(16)]
 
     def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
+        box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
+        if box.shape != (4,):
+            check_frame(self.camera, frame)
+            return RangeResult.fail(self.method, "degenerate")
+        return self.estimate_many(box[None, :], frame)[0]
+
+    def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
+        """Results for all boxes (N, 4) of a frame, the same as ``estimate`` box by box."""
         check_frame(self.camera, frame)
-        box = parse_box(box_xyxy)
-        if box is None:
-            return RangeResult.fail(self.method, "degenerate")
+        boxes, good = parse_boxes(boxes_xyxy)
+        n = len(boxes)
         if not self.shape.has_size:
-            return RangeResult.fail(self.method, "no_size")
-        if box[2] - box[0] < self.min_box_px or box[3] - box[1] < self.min_box_px:
-            return RangeResult.fail(self.method, "box_too_small")
-        cut = cut_edges(box, self.camera.image_size_wh, self.border_margin_px)
-        plan = self._plan(cut)
-        if plan is None:
-            return RangeResult.fail(self.method, "box_at_border")
-        fixed_wh, use = plan
-        p0 = self._initial(box, fixed_wh, cut)
-        if p0 is None:
-            return RangeResult.fail(self.method, "degenerate")
-        fit = gauss_newton(
-            lambda P: self._predict(P, fixed_wh)[:, use],
-            p0,
-            box[use],
-            steps=lambda p: _FD_REL * np.r_[1.0, 1.0, p[2:]],
-            valid=lambda p: bool(p[2] > 0 and np.all(p[3:] > 0)),
-        )
-        if fit is None:
-            return RangeResult.fail(self.method, "degenerate")
-        p, J, r = fit
-        centre = p[2] * np.array([p[0], p[1], 1.0])
-        range_m = float(np.linalg.norm(centre))
-        dof = r.size - p.size
-        sigma_eff = self.sigma_px
-        if dof > 0:
-            sigma_eff = max(sigma_eff, float(np.sqrt(r @ r / dof)))
-        grad = np.zeros(p.size)
-        grad[0] = p[2] ** 2 * p[0] / range_m
-        grad[1] = p[2] ** 2 * p[1] / range_m
-        grad[2] = range_m / p[2]
-        sigma = range_sigma_from_jacobian(J, sigma_eff, grad)
-        if sigma is None:
-            return RangeResult.fail(self.method, "degenerate")
-        sigma = float(np.hypot(sigma, self.size_sigma_rel * range_m))
-        return RangeResult(self.method, "ok", tuple(float(v) for v in centre), sigma)
+            return [RangeResult.fail(self.method, "no_size" if g else "degenerate") for g in good]
+        results: list[Optional[RangeResult]] = [None] * n
+        with np.errstate(invalid="ignore"):
+            small = (boxes[:, 2] - boxes[:, 0] < self.min_box_px) | (boxes[:, 3] - boxes[:, 1] < self.min_box_px)
+        codes = cut_edges(boxes, self.camera.image_size_wh, self.border_margin_px) @ _EDGE_BITS
+        for i in range(n):
+            if not good[i]:
+                results[i] = RangeResult.fail(self.method, "degenerate")
+            elif small[i]:
+                results[i] = RangeResult.fail(self.method, "box_too_small")
+            elif self._plans[codes[i]] is None:
+                results[i] = RangeResult.fail(self.method, "box_at_border")
+        pending = np.array([r is None for r in results], dtype=bool)
+        for code in np.unique(codes[pending]):
+            sel = np.nonzero(pending & (codes == code))[0]
+            for i, res in zip(sel, self._fit(boxes[sel], self._plans[code])):
+                results[i] = res
+        return results
 
     # ----- pieces -------------------------------------------------------------------------
-    def _plan(self, cut: np.ndarray) -> Optional[tuple[tuple[Optional[float], Optional[float]], np.ndarray]]:
-        """Which sizes are held fixed (None: fitted) and which box edges enter the fit, or None
-        when no configured dimension is seen whole."""
+    def _plan(self, cut: np.ndarray) -> Optional[_Plan]:
+        """Which sizes are held fixed and which box edges enter the fit, for boxes with the cut
+        edges ``cut`` (4,), or None when no configured dimension is seen whole."""
         w, h = self.shape.size_wh_m
         usable_w = w is not None and not (cut[0] or cut[2])
         usable_h = h is not None and not (cut[1] or cut[3])
@@ -137,33 +151,96 @@ class KnownSizeRanger:
         n_params = 3 + sum(v is None for v in fixed)
         if int(use.sum()) < n_params:
             return None
-        return fixed, use
+        return _Plan(fixed, use, "width" if usable_w else "height")
 
-    def _initial(self, box: np.ndarray, fixed_wh, cut: np.ndarray) -> Optional[np.ndarray]:
-        """Pinhole closed form on undistorted edge midpoints: the centre's ray and Z = W/Δx_n."""
-        x1, y1, x2, y2 = box
+    def _fit(self, boxes: np.ndarray, plan: _Plan) -> list[RangeResult]:
+        """Fit boxes (K, 4) that share one plan; one result per box."""
+        p0 = self._initial(boxes, plan)
+        start_ok = np.isfinite(p0).all(axis=1)
+        if not np.any(start_ok):
+            return fail_all(self.method, len(boxes), "degenerate")
+        p, J, r, ok = gauss_newton_many(
+            lambda P: self._predict(P, plan.fixed_wh)[:, plan.use],
+            p0[start_ok],
+            boxes[start_ok][:, plan.use],
+            steps=lambda P: _FD_REL * np.column_stack([np.ones(len(P)), np.ones(len(P)), P[:, 2:]]),
+            valid=lambda P: (P[:, 2:] > 0).all(axis=1),
+        )
+        centres = p[:, 2:3] * np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
+        range_m = np.sqrt(np.einsum("ij,ij->i", centres, centres))
+        n_res, n_par = J.shape[1], J.shape[2]
+        sigma_eff = np.full(len(p), self.sigma_px)
+        if n_res > n_par:
+            sigma_eff = np.maximum(sigma_eff, np.sqrt(np.einsum("ij,ij->i", r, r) / (n_res - n_par)))
+        # d range / d (x_n, y_n, Z): range = Z·sqrt(x_n² + y_n² + 1); nuisance sizes do not enter
+        grad = np.zeros((len(p), n_par))
+        grad[:, 0] = p[:, 2] ** 2 * p[:, 0] / range_m
+        grad[:, 1] = p[:, 2] ** 2 * p[:, 1] / range_m
+        grad[:, 2] = range_m / p[:, 2]
+        with np.errstate(invalid="ignore"):
+            sigma = range_sigma_from_jacobian(J, sigma_eff, grad)
+            sigma = np.hypot(sigma, self.size_sigma_rel * range_m)
+        fitted = iter(range(len(p)))
+        out = []
+        for started in start_ok:
+            k = next(fitted) if started else None
+            if k is None or not (ok[k] and np.isfinite(sigma[k]) and np.all(np.isfinite(centres[k]))):
+                out.append(RangeResult.fail(self.method, "degenerate"))
+            else:
+                out.append(RangeResult(self.method, "ok", tuple(float(v) for v in centres[k]), float(sigma[k])))
+        return out
+
+    def _initial(self, boxes: np.ndarray, plan: _Plan) -> np.ndarray:
+        """The start of the fit, per box (K, 4): the tangent-plane closed form, exact for a
+        pinhole camera (NaN rows where it cannot be formed).
+
+        Each box edge with the optical centre spans a plane that touches the object (the plane
+        through the undistorted rays of the edge's two box corners; with distortion that is a
+        chord of the curved undistorted edge, so only the start is approximate). With n the
+        plane's unit normal pointing into the object, the object lies on one side of it:
+        n·C = h(n), the support function of the shape about its reference point C: r for a
+        sphere; (|n·e_w|·W + |n·e_h|·H)/2 for a plate, plus D·max(n·e_n, 0) for a cuboid (its
+        extreme corner is fixed by the signs alone). That is linear in C and in the sizes, so
+        the edges used give C (and a fitted width or height) by linear least squares."""
+        x1, y1, x2, y2 = boxes.T
         uc, vc = (x1 + x2) / 2.0, (y1 + y2) / 2.0
-        xy = self.camera.undistort_normalized(np.array([[uc, vc], [x1, vc], [x2, vc], [uc, y1], [uc, y2]]))
-        if not np.all(np.isfinite(xy)):
-            return None
-        dx = abs(xy[2, 0] - xy[1, 0])
-        dy = abs(xy[4, 1] - xy[3, 1])
-        if not (dx > 0 and dy > 0):
-            return None
-        fw, fh = fixed_wh
-        if fw is not None and not (cut[0] or cut[2]):
-            z = fw / dx
-        elif fh is not None and not (cut[1] or cut[3]):
-            z = fh / dy
-        else:
-            return None
-        p = [xy[0, 0], xy[0, 1], z]
-        if self.shape.shape != "sphere":
-            if fw is None:
-                p.append(z * dx)
-            if fh is None:
-                p.append(z * dy)
-        return np.array(p, dtype=np.float64)
+        xn, yn = self._lens.undistort(np.stack([x1, x2, x2, x1, uc], axis=1), np.stack([y1, y1, y2, y2, vc], axis=1),
+                                      tol=1e-10)
+        rays = np.stack([xn, yn, np.ones_like(xn)], axis=2)  # (K, 5, 3): TL, TR, BR, BL, centre
+        # edge planes in the order x1 (TL-BL), y1 (TL-TR), x2 (TR-BR), y2 (BL-BR)
+        n = np.cross(rays[:, [0, 0, 1, 3]], rays[:, [3, 1, 2, 2]])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            n /= np.sqrt(np.einsum("kij,kij->ki", n, n))[..., None]
+            n *= np.sign(np.einsum("kij,kj->ki", n, rays[:, 4]))[..., None]
+            n = n[:, plan.use]  # (K, R, 3)
+            fw, fh = plan.fixed_wh
+            if self.shape.shape == "sphere":
+                cols, rhs = [n], np.full(n.shape[:2], fw / 2.0)
+            else:
+                axes = self._outline.face_axes(rays[:, 4])  # (K, 3, 3) rows e_w, e_h, e_n
+                a, b = (np.abs(np.einsum("kri,ki->kr", n, axes[:, i])) for i in range(2))
+                c = np.einsum("kri,ki->kr", n, axes[:, 2])
+                rhs = float(self.shape.depth_m or 0.0) * np.maximum(c, 0.0) if self.shape.shape == "cuboid" else np.zeros_like(a)
+                cols = [n]
+                if fw is None:
+                    cols.append(-a[..., None] / 2.0)
+                else:
+                    rhs = rhs + a * fw / 2.0
+                if fh is None:
+                    cols.append(-b[..., None] / 2.0)
+                else:
+                    rhs = rhs + b * fh / 2.0
+            A = np.concatenate(cols, axis=2)  # (K, R, U)
+            sol = np.full((len(boxes), A.shape[2]), np.nan)
+            AtA = np.swapaxes(A, 1, 2) @ A
+            ok = np.isfinite(AtA).all(axis=(1, 2)) & np.isfinite(rhs).all(axis=1)
+            ok[ok] = np.abs(np.linalg.det(AtA[ok])) > 1e-12
+            if np.any(ok):
+                sol[ok] = np.linalg.solve(AtA[ok], np.einsum("kru,kr->ku", A[ok], rhs[ok])[..., None])[..., 0]
+            z = sol[:, 2]
+            p = np.column_stack([sol[:, 0] / z, sol[:, 1] / z, z, sol[:, 3:]])
+        p[~((z > 0) & (p[:, 3:] > 0).all(axis=1))] = np.nan
+        return p
 
     def _predict(self, P: np.ndarray, fixed_wh) -> np.ndarray:
         """Boxes (K, 4) for parameter rows (K, 3 + nuisance)."""

@@ -19,8 +19,12 @@ Plate and cuboid orientation (``facing``):
   the camera frame.
 
 The box of a projected outline is the box of its projected boundary curves: each curve is sampled
-densely, projected with ``CameraModel.project`` (so the lens model is applied exactly), and the
-extreme sample on each side is refined by a parabola through it and its two neighbours.
+densely (tables of the samples are made once per model), projected through the lens
+(``base.Lens``: OpenCV's distortion model in numpy, exact to rounding), and the extreme sample on
+each side is refined by a parabola through it and its two neighbours. What that leaves is the
+parabola's error near a smooth maximum, O(h⁴) in the sample spacing h: below 1e-7 px for boxes
+of a few to a few hundred pixels (tested against outlines sampled 200x more densely). All
+candidate outlines of a fit, and of all boxes of a frame, go through numpy in one call.
 """
 
 from __future__ import annotations
@@ -31,12 +35,13 @@ from typing import Optional
 import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
+from edge.ranging.base import Lens
 
 SHAPES = ("sphere", "plate", "cuboid")
 FACINGS = ("robot", "camera")
 
-_SPHERE_SAMPLES = 96
-_EDGE_SAMPLES = 24
+_SPHERE_SAMPLES = 48
+_EDGE_SAMPLES = 12
 _MIN_Z_M = 1e-6
 
 
@@ -107,106 +112,172 @@ def face_axes_robot(mount: Optional[MountPose]) -> np.ndarray:
     return np.stack([e_w, e_h, e_n])
 
 
-def _face_axes_camera(centres: np.ndarray) -> np.ndarray:
-    """(M, 3, 3) rows e_w, e_h, e_n per centre for a face perpendicular to the ray to it."""
-    a = centres / np.linalg.norm(centres, axis=1, keepdims=True)
-    e_w = np.cross(np.array([0.0, 1.0, 0.0]), a)
-    n = np.linalg.norm(e_w, axis=1, keepdims=True)
-    e_w = np.where(n > 1e-9, e_w / np.maximum(n, 1e-300), np.array([1.0, 0.0, 0.0]))
+def face_axes_camera(centres: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) rows e_w, e_h, e_n per centre (M, 3) for a face perpendicular to the ray to it:
+    e_n = -a (a the unit ray), e_w = y_cam x a normalised (horizontal), e_h = a x e_w."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    a = c / np.sqrt(np.einsum("ij,ij->i", c, c))[:, None]
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    n = np.hypot(ax, az)
+    ok = n > 1e-9
+    n = np.where(ok, n, 1.0)
+    e_w = np.where(ok[:, None], np.column_stack([az / n, np.zeros_like(n), -ax / n]), np.array([1.0, 0.0, 0.0]))
     e_h = np.cross(a, e_w)
     return np.stack([e_w, e_h, -a], axis=1)
 
 
-def sphere_silhouette(centres: np.ndarray, radius_m: np.ndarray, samples: int = _SPHERE_SAMPLES) -> np.ndarray:
-    """Tangent points (M, 1, samples, 3) of the cone from the optical centre around spheres of
-    the given centres (M, 3) and radii (M,); NaN where the optical centre is inside a sphere."""
-    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-    r = np.broadcast_to(np.asarray(radius_m, dtype=np.float64), (len(c),))
-    dist = np.linalg.norm(c, axis=1)
-    a = c / dist[:, None]
-    helper = np.where(np.abs(a[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    e1 = np.cross(a, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(a, e1)
-    with np.errstate(invalid="ignore"):
-        sin_t = r / dist
-        cos_t = np.sqrt(1.0 - sin_t**2)
-        tangent_len = np.sqrt(dist**2 - r**2)
-    phi = np.linspace(0.0, 2.0 * np.pi, samples, endpoint=False)
-    ring = np.cos(phi)[None, :, None] * e1[:, None, :] + np.sin(phi)[None, :, None] * e2[:, None, :]
-    dirs = cos_t[:, None, None] * a[:, None, :] + sin_t[:, None, None] * ring
-    return (tangent_len[:, None, None] * dirs)[:, None, :, :]
+class SphereRings:
+    """The silhouettes of spheres of centres C (M, 3) and radii r (M,) seen from the optical
+    centre: the circles of tangent points of the tangent cones, in the planes normal to the lines
+    of sight a = C/D at distance L²/D (D = |C|, L = sqrt(D² - r²)), of radius r·L/D. One closed
+    curve per sphere, parametrised by the angle phi about a: P(phi) = c0 + cos(phi)·e1 +
+    sin(phi)·e2, with e1 ∝ a x x_cam and e2 ∝ a x e1 (scaled to the radius; degenerate only for a
+    centre on the camera's x axis, at z = 0, which cannot be projected anyway). NaN where the
+    optical centre is inside a sphere."""
+
+    closed = True
+
+    def __init__(self, centres: np.ndarray, radius_m) -> None:
+        c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+        r = np.broadcast_to(np.asarray(radius_m, dtype=np.float64), (len(c),))
+        d2 = np.einsum("ij,ij->i", c, c)
+        d = np.sqrt(d2)
+        ax, ay, az = (c / d[:, None]).T
+        with np.errstate(invalid="ignore"):
+            L2 = d2 - r * r
+            along = L2 / d  # distance of the circle's plane
+            rho = r * np.sqrt(L2) / d  # the circle's radius
+        n = np.hypot(ay, az)
+        k = rho / n
+        self.c0 = along[:, None] * np.column_stack([ax, ay, az])  # (M, 3)
+        self.e1 = k[:, None] * np.column_stack([np.zeros_like(n), az, -ay])
+        self.e2 = k[:, None] * np.column_stack([-(ay * ay + az * az), ax * ay, ax * az])
+
+    def point(self, curve: np.ndarray, phi: np.ndarray):
+        """Coordinate arrays X, Y, Z of the points at angles ``phi`` (..., M, K) on the rings
+        (``curve`` is unused: one curve per sphere)."""
+        cos_p, sin_p = np.cos(phi), np.sin(phi)
+        return tuple(self.c0[:, i, None] + cos_p * self.e1[:, i, None] + sin_p * self.e2[:, i, None] for i in range(3))
+
+    def samples(self, cos_sin: np.ndarray):
+        """X, Y, Z (M, 1, S) at the ring angles whose (cos, sin) are the rows of ``cos_sin``."""
+        cos_p, sin_p = cos_sin
+        return tuple((self.c0[:, i, None] + cos_p * self.e1[:, i, None] + sin_p * self.e2[:, i, None])[:, None, :]
+                     for i in range(3))
 
 
-def _segments(starts: np.ndarray, ends: np.ndarray, samples: int) -> np.ndarray:
-    """Points along segments: starts, ends (M, C, 3) -> (M, C, samples, 3), ends included."""
-    t = np.linspace(0.0, 1.0, samples)[None, None, :, None]
-    return starts[:, :, None, :] * (1.0 - t) + ends[:, :, None, :] * t
+# corners clockwise in the image from the top-left: (-w,-h) (+w,-h) (+w,+h) (-w,+h)
+_CORNER_SW = np.array([-1.0, 1.0, 1.0, -1.0])
+_CORNER_SH = np.array([-1.0, -1.0, 1.0, 1.0])
+_RING = (np.arange(4), np.roll(np.arange(4), -1))
+# plate: the front ring; cuboid: front ring, back ring (corners 4..7), and the 4 edges joining them
+_PLATE_EDGES = _RING
+_CUBOID_EDGES = (np.r_[_RING[0], _RING[0] + 4, np.arange(4)], np.r_[_RING[1], _RING[1] + 4, np.arange(4) + 4])
 
 
-def plate_edges(centres: np.ndarray, axes: np.ndarray, width_m: np.ndarray, height_m: np.ndarray,
-                samples: int = _EDGE_SAMPLES) -> np.ndarray:
-    """The 4 edges (M, 4, samples, 3) of W x H rectangles; ``axes`` (3, 3) or (M, 3, 3) rows
-    e_w, e_h, e_n."""
-    return _box_edges(centres, axes, width_m, height_m, None, samples)
-
-
-def cuboid_edges(centres: np.ndarray, axes: np.ndarray, width_m: np.ndarray, height_m: np.ndarray,
-                 depth_m: float, samples: int = _EDGE_SAMPLES) -> np.ndarray:
-    """The 12 edges (M, 12, samples, 3) of cuboids whose front face is centred on ``centres``
-    and which extend ``depth_m`` behind it (against the face's outward normal e_n)."""
-    return _box_edges(centres, axes, width_m, height_m, depth_m, samples)
-
-
-def _box_edges(centres, axes, width_m, height_m, depth_m, samples) -> np.ndarray:
+def box_corners(centres: np.ndarray, axes: np.ndarray, width_m, height_m, depth_m: Optional[float]) -> np.ndarray:
+    """Corners (M, 4, 3) of W x H faces centred on ``centres`` (M, 3), ``axes`` (3, 3) or
+    (M, 3, 3) rows e_w, e_h, e_n; with ``depth_m`` also the 4 corners ``depth_m`` behind them
+    (against e_n): (M, 8, 3)."""
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     m = len(c)
-    ax = np.broadcast_to(np.asarray(axes, dtype=np.float64), (m, 3, 3))
-    hw = np.broadcast_to(np.asarray(width_m, dtype=np.float64), (m,))[:, None] / 2.0
-    hh = np.broadcast_to(np.asarray(height_m, dtype=np.float64), (m,))[:, None] / 2.0
-    e_w, e_h, e_n = ax[:, 0], ax[:, 1], ax[:, 2]
-    # corners clockwise in the image from the top-left: (-w,-h) (+w,-h) (+w,+h) (-w,+h)
-    sw = np.array([-1.0, 1.0, 1.0, -1.0])
-    sh = np.array([-1.0, -1.0, 1.0, 1.0])
-    front = c[:, None, :] + (sw[None, :, None] * hw[:, :, None]) * e_w[:, None, :] \
-        + (sh[None, :, None] * hh[:, :, None]) * e_h[:, None, :]
-    nxt = np.roll(front, -1, axis=1)
+    ax = np.asarray(axes, dtype=np.float64).reshape(-1, 3, 3)
+    hw = np.broadcast_to(np.asarray(width_m, dtype=np.float64), (m,))[:, None, None] / 2.0
+    hh = np.broadcast_to(np.asarray(height_m, dtype=np.float64), (m,))[:, None, None] / 2.0
+    e_w, e_h = ax[:, None, 0], ax[:, None, 1]
+    front = c[:, None, :] + (hw * _CORNER_SW[None, :, None]) * e_w + (hh * _CORNER_SH[None, :, None]) * e_h
     if depth_m is None:
-        return _segments(front, nxt, samples)
-    back = front - float(depth_m) * e_n[:, None, :]
-    starts = np.concatenate([front, back, front], axis=1)
-    ends = np.concatenate([nxt, np.roll(back, -1, axis=1), back], axis=1)
-    return _segments(starts, ends, samples)
+        return front
+    return np.concatenate([front, front - float(depth_m) * ax[:, None, 2]], axis=1)
 
 
-def box_of_curves(camera: CameraModel, points: np.ndarray, closed: bool) -> np.ndarray:
-    """Tight pixel boxes (M, 4) xyxy of the projections of M sets of curves (M, C, S, 3);
-    ``closed`` curves wrap around. NaN for a set with a point behind (or at) the camera."""
-    pts = np.asarray(points, dtype=np.float64)
-    m, c, s, _ = pts.shape
-    flat = pts.reshape(m, c * s, 3)
-    ok = flat[..., 2] > _MIN_Z_M  # also False for NaN
-    bad = ~np.all(ok, axis=1)
-    if np.any(bad):
-        flat = np.where(ok[..., None], flat, np.array([0.0, 0.0, 1.0]))
-    uv = camera.project(flat.reshape(-1, 3)).reshape(m, c * s, 2)
-    # the four sides as maxima of -u (x1), -v (y1), u (x2), v (y2): (m, 4, c*s)
-    vals = np.concatenate([-uv, uv], axis=2).transpose(0, 2, 1)
-    idx = np.argmax(vals, axis=2)  # (m, 4)
-    si = idx % s
-    if closed:
-        im, ip = idx - si + (si - 1) % s, idx - si + (si + 1) % s
-        interior = np.ones(si.shape, dtype=bool)
-    else:
-        interior = (si > 0) & (si < s - 1)
-        im, ip = np.where(interior, idx - 1, idx), np.where(interior, idx + 1, idx)
-    rows = np.arange(m)[:, None]
-    sides = np.arange(4)[None, :]
-    y0, y1, y2 = vals[rows, sides, im], vals[rows, sides, idx], vals[rows, sides, ip]
+class EdgeSets:
+    """Straight edges between corners (M, C, 3): edge e of set m runs from corner start[e] to
+    corner end[e], P(t) = A + t·(B - A) for t in [0, 1]. Open curves."""
+
+    closed = False
+
+    def __init__(self, corners: np.ndarray, edges: tuple[np.ndarray, np.ndarray]) -> None:
+        self.a = corners[:, edges[0]]  # (M, E, 3)
+        self.d = corners[:, edges[1]] - self.a
+
+    def point(self, curve: np.ndarray, t: np.ndarray):
+        """X, Y, Z of the points at fractions ``t`` (S, M, K) along edges ``curve`` (S, M)."""
+        rows = np.arange(self.a.shape[0])[None, :]
+        a, d = self.a[rows, curve], self.d[rows, curve]  # (S, M, 3)
+        return tuple(a[..., i, None] + t * d[..., i, None] for i in range(3))
+
+    def samples(self, t: np.ndarray):
+        """X, Y, Z (M, E, S) at the fractions ``t`` (S,), ends included."""
+        return tuple(self.a[..., i, None] + self.d[..., i, None] * t for i in range(3))
+
+
+_SIDE_SIGN = np.array([-1.0, -1.0, 1.0, 1.0])
+_TRIPLE = np.array([-1.0, 0.0, 1.0])
+
+
+def _side_values(lens: Lens, X, Y, Z) -> np.ndarray:
+    """The four sides' values -u (x1), -v (y1), u (x2), v (y2) of projected points with a
+    leading axis of 4 sides (each side its own points): (4, ...)."""
+    u, v = lens.project(X, Y, Z)
+    return np.stack([-u[0], -v[1], u[2], v[3]])
+
+
+def _vertex(y0, y1, y2):
+    """Offset in [-1, 1] of the maximum over [-1, 1] of the parabola through (-1, y0), (0, y1),
+    (1, y2): its vertex, clipped; where it has no maximum (not concave) the best sample's."""
     curv = y0 - 2.0 * y1 + y2
-    use = interior & (curv < 0)
-    delta = np.clip(0.5 * (y0 - y2) / np.where(use, curv, -1.0), -1.0, 1.0) * use
-    box = (y1 - 0.25 * (y0 - y2) * delta) * np.array([-1.0, -1.0, 1.0, 1.0])
+    has_max = curv < 0
+    best_sample = np.where(y0 > np.maximum(y1, y2), -1.0, np.where(y2 > y1, 1.0, 0.0))
+    return np.where(has_max, np.clip(0.5 * (y0 - y2) / np.where(has_max, curv, -1.0), -1.0, 1.0), best_sample)
+
+
+def _parabola(y0, y1, y2, off):
+    return y1 + 0.5 * (y2 - y0) * off + 0.5 * (y0 - 2.0 * y1 + y2) * off * off
+
+
+def box_of_curves(lens: Lens, curves, table: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Tight pixel boxes (M, 4) xyxy of the projections of M sets of curves (``SphereRings`` or
+    ``EdgeSets``), NaN for a set with a point behind (or at) the camera.
+
+    1. Every curve is sampled at the parameters ``t`` (S,) (``table``: what ``curves.samples``
+       takes for them) and projected; on each curve the extreme sample of each side and the
+       parabola through it and its neighbours (the three nearest samples at an open curve's end)
+       give a first estimate of the curve's extreme, whose best over the curves is kept.
+    2. The kept curve is evaluated at that estimate and 1/8 of a sample spacing either side, and
+       the vertex of the parabola through these three (clipped to an open curve's ends, so a
+       corner gives the corner itself) is the side's value. Near a smooth maximum the parabola is
+       exact to third order in its spacing, so this is exact to ~1e-9 px, and smooth in the
+       curves' parameters (which the fits' finite differences need)."""
+    X, Y, Z = curves.samples(table)
+    m, c, s = X.shape
+    bad = ~(Z > _MIN_Z_M).reshape(m, -1).all(axis=1)  # also for NaN
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u, v = lens.project(X, Y, Z)
+        vals = np.stack([-u, -v, u, v])  # (4, M, C, S)
+        j = np.argmax(vals, axis=3)  # (4, M, C)
+        if curves.closed:
+            idx = (j[..., None] + _TRIPLE.astype(int)) % s
+        else:
+            idx = np.clip(j, 1, s - 2)[..., None] + _TRIPLE.astype(int)
+        y0, y1, y2 = np.moveaxis(np.take_along_axis(vals, idx, axis=3), 3, 0)
+        off = _vertex(y0, y1, y2)
+        h = t[1] - t[0]
+        t_hat = t[idx[..., 1]] + off * h
+        if not curves.closed:
+            t_hat = np.clip(t_hat, 0.0, 1.0)
+            off = (t_hat - t[idx[..., 1]]) / h
+        best = np.argmax(_parabola(y0, y1, y2, off), axis=2)  # (4, M): the curve of each side
+        t_hat = np.take_along_axis(t_hat, best[..., None], axis=2)[..., 0]
+        eps = h / 8.0
+        if not curves.closed:
+            t_hat = np.clip(t_hat, eps, 1.0 - eps)
+        T = t_hat[..., None] + eps * _TRIPLE  # (4, M, 3)
+        y0, y1, y2 = np.moveaxis(_side_values(lens, *curves.point(best, T)), 2, 0)
+        off = _vertex(y0, y1, y2)
+        if not curves.closed:
+            off = np.clip(off, -t_hat / eps, (1.0 - t_hat) / eps)
+        box = (_parabola(y0, y1, y2, off) * _SIDE_SIGN[:, None]).T
     box[bad] = np.nan
     return box
 
@@ -215,23 +286,38 @@ class OutlineModel:
     """Boxes of an object class's projected outline for candidate reference points.
 
     ``boxes(centres, width_m, height_m)`` takes (M, 3) reference points in the camera frame and
-    per-candidate sizes (so an unknown dimension can be fitted) and returns (M, 4) xyxy boxes."""
+    per-candidate sizes (so an unknown dimension can be fitted) and returns (M, 4) xyxy boxes.
+    The sample tables (ring angles, edge fractions) and the face axes of a robot-facing plate
+    are made once here."""
 
-    def __init__(self, camera: CameraModel, shape: ObjectShape, mount: Optional[MountPose] = None) -> None:
+    def __init__(self, camera: CameraModel, shape: ObjectShape, mount: Optional[MountPose] = None,
+                 lens: Optional[Lens] = None) -> None:
         self.camera = camera
         self.shape = shape
+        self.lens = lens if lens is not None else Lens(camera)
         self._robot_axes = face_axes_robot(mount)
+        self._phi = np.linspace(0.0, 2.0 * np.pi, _SPHERE_SAMPLES, endpoint=False)
+        self._cos_sin = np.stack([np.cos(self._phi), np.sin(self._phi)])
+        self._t = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
+        self._depth = float(shape.depth_m or 0.0) if shape.shape == "cuboid" else None
+        self._edges = _CUBOID_EDGES if shape.shape == "cuboid" else _PLATE_EDGES
 
-    def points(self, centres: np.ndarray, width_m: np.ndarray, height_m: np.ndarray) -> tuple[np.ndarray, bool]:
-        """The outline's curves (M, C, S, 3) and whether they are closed."""
+    def face_axes(self, centres: np.ndarray) -> np.ndarray:
+        """(M, 3, 3) rows e_w, e_h, e_n of the plate or cuboid face for reference points (M, 3)."""
+        c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+        if self.shape.facing == "robot":
+            return np.broadcast_to(self._robot_axes, (len(c), 3, 3))
+        return face_axes_camera(c)
+
+    def curves(self, centres: np.ndarray, width_m, height_m):
+        """The outline's curves: ``SphereRings`` or ``EdgeSets`` for M candidates."""
         c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
         if self.shape.shape == "sphere":
-            return sphere_silhouette(c, np.asarray(width_m, dtype=np.float64) / 2.0), True
-        axes = self._robot_axes if self.shape.facing == "robot" else _face_axes_camera(c)
-        if self.shape.shape == "cuboid":
-            return cuboid_edges(c, axes, width_m, height_m, float(self.shape.depth_m or 0.0)), False
-        return plate_edges(c, axes, width_m, height_m), False
+            return SphereRings(c, np.asarray(width_m, dtype=np.float64) / 2.0)
+        axes = self._robot_axes if self.shape.facing == "robot" else face_axes_camera(c)
+        return EdgeSets(box_corners(c, axes, width_m, height_m, self._depth), self._edges)
 
-    def boxes(self, centres: np.ndarray, width_m: np.ndarray, height_m: np.ndarray) -> np.ndarray:
-        pts, closed = self.points(centres, width_m, height_m)
-        return box_of_curves(self.camera, pts, closed)
+    def boxes(self, centres: np.ndarray, width_m, height_m) -> np.ndarray:
+        if self.shape.shape == "sphere":
+            return box_of_curves(self.lens, self.curves(centres, width_m, height_m), self._cos_sin, self._phi)
+        return box_of_curves(self.lens, self.curves(centres, width_m, height_m), self._t, self._t)
