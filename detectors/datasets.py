@@ -60,6 +60,14 @@ def _image_files(images_dir: Path) -> list[Path]:
     return files
 
 
+def _paired_files(folder: PathLike, sub: str, suffix: str, layout: str) -> list[tuple[Path, Path]]:
+    """(image, label file) pairs by file stem; the label file may not exist."""
+    folder = Path(folder)
+    if not (folder / sub).is_dir():
+        raise DatasetError(f"{folder}: no {sub}/ folder ({layout} layout expected)")
+    return [(img, folder / sub / (img.stem + suffix)) for img in _image_files(folder / "images")]
+
+
 def _class_lookup(class_names: Optional[Union[Sequence[str], Mapping[str, int]]]) -> Optional[dict]:
     if class_names is None:
         return None
@@ -149,13 +157,8 @@ def load_voc_folder(
     An image without an XML file is an error (a VOC folder must annotate every image; an image
     with no objects has an XML without ``<object>``).
     """
-    folder = Path(folder)
-    ann_dir = folder / "annotations"
-    if not ann_dir.is_dir():
-        raise DatasetError(f"{folder}: no annotations/ folder (Pascal VOC layout expected)")
     out = []
-    for img in _image_files(folder / "images"):
-        xml_path = ann_dir / (img.stem + ".xml")
+    for img, xml_path in _paired_files(folder, "annotations", ".xml", "Pascal VOC"):
         if not xml_path.is_file():
             raise DatasetError(f"{img}: no annotation file {xml_path}")
         xyxy, cls = read_voc_xml(xml_path, class_names)
@@ -220,13 +223,8 @@ def load_yolo_folder(
 
     Image sizes are read from the images (or given per file stem in ``image_sizes_wh``).
     """
-    folder = Path(folder)
-    lab_dir = folder / "labels"
-    if not lab_dir.is_dir():
-        raise DatasetError(f"{folder}: no labels/ folder (YOLO txt layout expected)")
     out = []
-    for img in _image_files(folder / "images"):
-        txt = lab_dir / (img.stem + ".txt")
+    for img, txt in _paired_files(folder, "labels", ".txt", "YOLO txt"):
         if not txt.is_file():
             out.append(LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64)))
             continue
