@@ -4,7 +4,8 @@ Each ok result i with range sigma s_i gets the weight w_i = 1/s_i^2; the fused p
 sum(w_i·xyz_i)/sum(w_i) and its sigma 1/sqrt(sum(w_i)) (the sigmas are treated as isotropic, and
 the methods' errors as independent). All methods report the same reference point of an object
 (see each method), so their points can be averaged. Results without a sigma take part only when
-no result has one. When none is ok, the status lists each method's reason.
+no result has one. When none is ok, the status lists each method's reason. ``estimate_many``
+hands all boxes of a frame to each member at once (``base.estimate_boxes``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from edge.ranging.base import Ranger
+from edge.ranging.base import Ranger, estimate_boxes
 from edge.types import Frame, RangeResult
 
 METHOD = "fused"
@@ -53,3 +54,8 @@ class FusedRanger:
     def estimate_each(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """The members' own results (for logging and evaluation)."""
         return [r.estimate(box_xyxy, frame) for r in self.rangers]
+
+    def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
+        """Fused results for all boxes (N, 4) of a frame; each member ranges them all at once."""
+        each = [estimate_boxes(r, boxes_xyxy, frame) for r in self.rangers]
+        return [fuse_results(list(results)) for results in zip(*each)]

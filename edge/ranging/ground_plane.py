@@ -18,6 +18,9 @@ bottom-centre ray is used as is; for a sphere of radius r seen from height h at 
 distance D that under-ranges the contact point: the grazing ray of the silhouette's bottom meets
 the floor at h/tan(atan2(h-r, D) + asin(r/|C|)) instead of D (see docs/ranging.md).
 
+``estimate_many`` ranges all boxes of a frame in one pass of numpy (undistortion by
+``base.Lens``, the shape fits batched by ``base.gauss_newton_many``); ``estimate`` is one box of it.
+
 1-sigma of the range: the contact pixel's noise (sigma_px on the bottom edge, sigma_px/sqrt(2)
 on the horizontal centre) through the geometry, plus the pitch uncertainty ``pitch_sigma_deg``
 and the height uncertainty ``height_sigma_m``, in quadrature.
@@ -36,10 +39,11 @@ from edge.ranging.base import (
     BORDER_MARGIN_PX,
     DEFAULT_SIGMA_PX,
     MIN_BOX_PX,
+    Lens,
     check_frame,
     cut_edges,
-    gauss_newton,
-    parse_box,
+    gauss_newton_many,
+    parse_boxes,
 )
 from edge.ranging.outline import ObjectShape, OutlineModel
 from edge.types import Frame, RangeResult
@@ -95,10 +99,12 @@ class GroundPlaneRanger:
         self.border_margin_px = float(border_margin_px)
         self.min_box_px = float(min_box_px)
         self._n, self._d = mount.floor_in_cam()
-        self._centre_height = shape.centre_height_m if shape is not None else None
+        self._centre_height = (shape.centre_height_m if shape is not None else None) or 0.0
+        self._lens = Lens(camera)
         # an object resting on the floor stands upright: its faces are modelled facing the robot
         upright = dataclasses.replace(shape, facing="robot") if shape is not None else None
-        self._outline = OutlineModel(camera, upright, mount) if upright is not None and upright.fully_known else None
+        self._outline = (OutlineModel(camera, upright, mount, self._lens)
+                         if upright is not None and upright.fully_known else None)
         # Floors of slightly different mounts, for the pitch and height terms of sigma.
         self._perturbed = []
         for name, step, sigma in (("pitch_deg", _PITCH_STEP_DEG, pitch_sigma_deg), ("z_m", _HEIGHT_STEP_M, height_sigma_m)):
@@ -107,89 +113,125 @@ class GroundPlaneRanger:
                 self._perturbed.append((planes, step, sigma))
 
     def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
+        box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
+        if box.shape != (4,):
+            check_frame(self.camera, frame)
+            return RangeResult.fail(self.method, "degenerate")
+        return self.estimate_many(box[None, :], frame)[0]
+
+    def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
+        """Results for all boxes (N, 4) of a frame, the same as ``estimate`` box by box."""
         check_frame(self.camera, frame)
-        box = parse_box(box_xyxy)
-        if box is None:
-            return RangeResult.fail(self.method, "degenerate")
-        if box[2] - box[0] < self.min_box_px or box[3] - box[1] < self.min_box_px:
-            return RangeResult.fail(self.method, "box_too_small")
-        cut = cut_edges(box, self.camera.image_size_wh, self.border_margin_px)
-        if cut[3]:
-            return RangeResult.fail(self.method, "box_at_border")
-        x1, _, x2, y2 = box
-        uc = (x1 + x2) / 2.0
-        # q: normalized coordinates of the contact ray; dq_dobs: its sensitivity to (u, v)
-        xy = self.camera.undistort_normalized(np.array([[uc, y2], [uc + 0.5, y2], [uc, y2 + 0.5]]))
-        if not np.all(np.isfinite(xy)):
-            return RangeResult.fail(self.method, "degenerate")
-        q = xy[0]
-        if not np.all(np.isfinite(floor_hit(np.r_[q, 1.0], self._n, self._d))):
-            return RangeResult.fail(self.method, "above_horizon")
-        obs_var = np.array([self.sigma_px**2 / 2.0, self.sigma_px**2])  # centre column, bottom row
-        if self._outline is not None:
-            fitted = self._fit_contact(box, cut, q)
-            if fitted is None:
-                return RangeResult.fail(self.method, "degenerate")
-            q, J, x_is_edge = fitted
-            dq_dobs = np.linalg.inv(J)
-            if x_is_edge:
-                obs_var[0] = self.sigma_px**2
-        else:
-            dq_dobs = ((xy[1:] - xy[0]) / 0.5).T  # columns: d q / d u, d q / d v
-        point = self._point(q[None, :], self._n, self._d)[0]
-        if not np.all(np.isfinite(point)):
-            return RangeResult.fail(self.method, "above_horizon")
-        contact = point - (self._centre_height or 0.0) * self._n
-        if np.linalg.norm(contact - (contact @ self._n) * self._n) > self.max_range_m:
-            return RangeResult.fail(self.method, "above_horizon")
-        range_m = float(np.linalg.norm(point))
-        var = self._pixel_variance(q, dq_dobs, obs_var)
-        for planes, step, sigma in self._perturbed:
-            r_pm = [float(np.linalg.norm(self._point(q[None, :], n, d)[0])) for n, d in planes]
-            slope = (r_pm[0] - r_pm[1]) / (2.0 * step)
-            var += (slope * sigma) ** 2 if np.isfinite(slope) else range_m**2
-        return RangeResult(self.method, "ok", tuple(float(v) for v in point), float(np.sqrt(var)))
+        boxes, good = parse_boxes(boxes_xyxy)
+        reason = np.full(len(boxes), "", dtype=object)
+        with np.errstate(invalid="ignore"):
+            small = (boxes[:, 2] - boxes[:, 0] < self.min_box_px) | (boxes[:, 3] - boxes[:, 1] < self.min_box_px)
+        cut = cut_edges(boxes, self.camera.image_size_wh, self.border_margin_px)
+        reason[cut[:, 3]] = "box_at_border"
+        reason[small] = "box_too_small"
+        reason[~good] = "degenerate"
+        xyz = np.full((len(boxes), 3), np.nan)
+        sigma = np.full(len(boxes), np.nan)
+        todo = np.nonzero(reason == "")[0]
+        if todo.size:
+            self._range(boxes[todo], cut[todo], reason, xyz, sigma, todo)
+        return [RangeResult(self.method, "ok", tuple(float(v) for v in xyz[i]), float(sigma[i])) if not reason[i]
+                else RangeResult.fail(self.method, reason[i]) for i in range(len(boxes))]
 
     # ----- pieces -------------------------------------------------------------------------
+    def _range(self, boxes, cut, reason, xyz, sigma, rows) -> None:
+        """Range boxes (K, 4) whose contact is visible; write into the caller's ``reason``,
+        ``xyz`` and ``sigma`` at ``rows``."""
+        x1, _, x2, y2 = boxes.T
+        uc = (x1 + x2) / 2.0
+        qx, qy = self._lens.undistort(uc, y2)
+        q = np.column_stack([qx, qy])
+        fail = np.full(len(boxes), "", dtype=object)
+        fail[~np.isfinite(q).all(axis=1)] = "degenerate"
+        with np.errstate(invalid="ignore"):
+            fail[(fail == "") & ~(np.column_stack([q, np.ones(len(q))]) @ self._n < -_MIN_DOWN)] = "above_horizon"
+        # noise of the observations: the centre column, the bottom row
+        obs_var = np.tile([self.sigma_px**2 / 2.0, self.sigma_px**2], (len(boxes), 1))
+        ok = fail == ""
+        if self._outline is not None:
+            dq_dobs = np.full((len(boxes), 2, 2), np.nan)
+            for x_col in (None, 0, 2):
+                sel = ok & self._x_plan(cut, x_col)
+                if not np.any(sel):
+                    continue
+                fitted = self._fit_contact(boxes[sel], q[sel], x_col)
+                q[sel], dq_dobs[sel], fit_ok = fitted
+                fail[np.nonzero(sel)[0][~fit_ok]] = "degenerate"
+                if x_col is not None:
+                    obs_var[sel, 0] = self.sigma_px**2
+        else:
+            _, _, a, b, c, d = self._lens.distort(qx, qy, jacobian=True)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                dq_dobs = np.linalg.inv(np.stack([np.stack([a, b], -1), np.stack([c, d], -1)], -2))
+        ok = fail == ""
+        with np.errstate(invalid="ignore"):
+            point = self._point(q, self._n, self._d)
+            fail[ok & ~np.isfinite(point).all(axis=1)] = "above_horizon"
+            contact = point - self._centre_height * self._n
+            horizontal = contact - (contact @ self._n)[:, None] * self._n
+            fail[(fail == "") & (np.sqrt(np.einsum("ij,ij->i", horizontal, horizontal)) > self.max_range_m)] = "above_horizon"
+            range_m = np.sqrt(np.einsum("ij,ij->i", point, point))
+            grad_obs = np.einsum("kq,kqo->ko", self._range_gradient(q, point), dq_dobs)
+            var = np.sum(grad_obs**2 * obs_var, axis=1)
+            for planes, step, sig in self._perturbed:
+                r_pm = [np.linalg.norm(self._point(q, n, d), axis=1) for n, d in planes]
+                slope = (r_pm[0] - r_pm[1]) / (2.0 * step)
+                var = var + np.where(np.isfinite(slope), (slope * sig) ** 2, range_m**2)
+        done = fail == ""
+        reason[rows[~done]] = fail[~done]
+        xyz[rows[done]] = point[done]
+        sigma[rows[done]] = np.sqrt(var[done])
+
     def _point(self, q: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
         """Reported points (K, 3) for contact rays with normalized coordinates q (K, 2)."""
         contact = floor_hit(np.column_stack([q, np.ones(len(q))]), n, d)
-        return contact + (self._centre_height or 0.0) * n
+        return contact + self._centre_height * n
 
-    def _pixel_variance(self, q: np.ndarray, dq_dobs: np.ndarray, obs_var: np.ndarray) -> float:
-        eps = 1e-7
-        cand = q[None, :] + np.array([[eps, 0.0], [-eps, 0.0], [0.0, eps], [0.0, -eps]])
-        r = np.linalg.norm(self._point(cand, self._n, self._d), axis=1)
-        grad_q = np.array([r[0] - r[1], r[2] - r[3]]) / (2 * eps)
-        grad_obs = grad_q @ dq_dobs
-        return float(np.sum(grad_obs**2 * obs_var))
+    def _range_gradient(self, q: np.ndarray, point: np.ndarray) -> np.ndarray:
+        """d range / d q (K, 2) of the reported point P(q) = r·d/(n·r) + h_c·n, r = (q, 1):
+        dP/dq_j = t·(e_j - (n_j/(n·r))·r) with t = d/(n·r), and d|P| = P·dP/|P|."""
+        r = np.column_stack([q, np.ones(len(q))])
+        nr = r @ self._n
+        t = self._d / nr
+        P_dot_r = np.einsum("ij,ij->i", point, r)
+        grad = t[:, None] * (point[:, :2] - (self._n[:2][None, :] / nr[:, None]) * P_dot_r[:, None])
+        return grad / np.linalg.norm(point, axis=1)[:, None]
 
-    def _fit_contact(self, box: np.ndarray, cut: np.ndarray, q0: np.ndarray):
-        """Fit the contact ray q so the outline resting on the floor there has the observed
-        horizontal position and bottom edge. Returns (q, J (2x2) d(obs)/d(q), x_is_edge)."""
-        x1, _, x2, y2 = box
-        if cut[0] != cut[2]:
-            x_col = 2 if cut[0] else 0  # the side that is seen
-            obs = np.array([box[x_col], y2])
-        else:
-            x_col = None
-            obs = np.array([(x1 + x2) / 2.0, y2])
+    @staticmethod
+    def _x_plan(cut: np.ndarray, x_col: Optional[int]) -> np.ndarray:
+        """Boxes whose horizontal observation is the centre (x_col None: both sides seen or both
+        cut) or the one side seen (x_col 0 or 2)."""
+        if x_col is None:
+            return cut[:, 0] == cut[:, 2]
+        return (cut[:, 0] != cut[:, 2]) & ~cut[:, x_col]
+
+    def _fit_contact(self, boxes: np.ndarray, q0: np.ndarray, x_col: Optional[int]):
+        """Fit the contact rays q (K, 2) so the outline resting on the floor there has the
+        observed horizontal position (the centre, or side ``x_col``) and bottom edge. Returns
+        (q, dq/d(obs) (K, 2, 2), ok (K,))."""
+        x_obs = (boxes[:, 0] + boxes[:, 2]) / 2.0 if x_col is None else boxes[:, x_col]
+        obs = np.column_stack([x_obs, boxes[:, 3]])
         w, h = self.shape.size_wh_m
 
         def predict(Q: np.ndarray) -> np.ndarray:
-            centres = self._point(Q, self._n, self._d)
-            centres[~np.isfinite(centres)] = np.nan
-            bx = self._outline.boxes(centres, np.full(len(Q), w), np.full(len(Q), h))
+            with np.errstate(invalid="ignore"):
+                bx = self._outline.boxes(self._point(Q, self._n, self._d), np.full(len(Q), w), np.full(len(Q), h))
             x = bx[:, x_col] if x_col is not None else (bx[:, 0] + bx[:, 2]) / 2.0
             return np.column_stack([x, bx[:, 3]])
 
-        def valid(q: np.ndarray) -> bool:
-            return bool(np.r_[q, 1.0] @ self._n < -_MIN_DOWN)
+        def valid(Q: np.ndarray) -> np.ndarray:
+            return np.column_stack([Q, np.ones(len(Q))]) @ self._n < -_MIN_DOWN
 
-        fit = gauss_newton(predict, q0, obs, steps=lambda q: np.full(2, 1e-7), valid=valid)
-        if fit is None:
-            return None
-        q, J, _ = fit
-        if abs(np.linalg.det(J)) < 1e-12:
-            return None
-        return q, J, x_col is not None
+        q, J, _, ok = gauss_newton_many(predict, q0, obs, steps=lambda Q: np.full(Q.shape, 1e-7), valid=valid)
+        with np.errstate(invalid="ignore"):
+            det = np.linalg.det(J)
+        ok &= np.abs(det) >= 1e-12
+        inv = np.full_like(J, np.nan)
+        if np.any(ok):
+            inv[ok] = np.linalg.inv(J[ok])
+        return q, inv, ok

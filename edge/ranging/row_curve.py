@@ -12,6 +12,8 @@ centre height is known, else the contact point.
 
 1-sigma: the curve's residual ``rms_m`` and the bottom edge's pixel noise through the curve's
 slope, in quadrature, carried from forward distance to range along the ray.
+
+``estimate_many`` ranges all boxes of a frame in one pass of numpy; ``estimate`` is one box of it.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError
-from edge.ranging.base import BORDER_MARGIN_PX, DEFAULT_SIGMA_PX, check_frame, cut_edges, parse_box
+from edge.ranging.base import BORDER_MARGIN_PX, DEFAULT_SIGMA_PX, Lens, check_frame, cut_edges, parse_boxes
 from edge.types import Frame, RangeResult
 
 log = logging.getLogger(__name__)
@@ -276,6 +278,7 @@ class RowCurveRanger:
         self.centre_height_m = centre_height_m
         self.sigma_px = float(sigma_px)
         self.border_margin_px = float(border_margin_px)
+        self._lens = Lens(camera)
         R = mount.R_robot_cam
         self._up_cam = R.T @ np.array([0.0, 0.0, 1.0])
         heading = R[:, 2] * np.array([1.0, 1.0, 0.0])  # optical axis in the robot frame, on the floor
@@ -291,27 +294,42 @@ class RowCurveRanger:
             )
 
     def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
+        box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
+        if box.shape != (4,):
+            check_frame(self.camera, frame)
+            return RangeResult.fail(self.method, "degenerate")
+        return self.estimate_many(box[None, :], frame)[0]
+
+    def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
+        """Results for all boxes (N, 4) of a frame, the same as ``estimate`` box by box."""
         check_frame(self.camera, frame)
-        box = parse_box(box_xyxy)
-        if box is None:
-            return RangeResult.fail(self.method, "degenerate")
-        if cut_edges(box, self.camera.image_size_wh, self.border_margin_px)[3]:
-            return RangeResult.fail(self.method, "box_at_border")
-        v_cal = (box[3] + 0.5) * self._row_scale - 0.5
+        boxes, good = parse_boxes(boxes_xyxy)
+        reason = np.full(len(boxes), "", dtype=object)
+        v_cal = (boxes[:, 3] + 0.5) * self._row_scale - 0.5
         lo, hi = self.curve.valid_rows
-        if not lo <= v_cal <= hi:
-            return RangeResult.fail(self.method, "outside_curve_range")
-        dist = float(self.curve.distance_m(v_cal))
-        if not dist > 0:
-            return RangeResult.fail(self.method, "outside_curve_range")
-        ray = self.camera.pixel_to_ray(np.array([[(box[0] + box[2]) / 2.0, box[3]]]))[0]
-        forward = float(ray @ self._heading_cam)  # forward distance per metre along the ray
-        if not np.isfinite(forward) or forward <= 1e-6:
-            return RangeResult.fail(self.method, "degenerate")
-        t = dist / forward
-        point = t * ray + (self.centre_height_m or 0.0) * self._up_cam
-        sigma_d = float(np.hypot(self.curve.rms_m, self.curve.slope_m_per_px(v_cal) * self._row_scale * self.sigma_px))
-        # the range of the reported point moves with t along the ray
-        dr_dt = float(point @ ray) / max(float(np.linalg.norm(point)), 1e-12)
-        sigma = abs(dr_dt) * sigma_d / forward
-        return RangeResult(self.method, "ok", tuple(float(v) for v in point), sigma)
+        with np.errstate(invalid="ignore", over="ignore"):
+            dist = self.curve.distance_m(v_cal)
+            reason[~((v_cal >= lo) & (v_cal <= hi) & (dist > 0))] = "outside_curve_range"
+            reason[cut_edges(boxes, self.camera.image_size_wh, self.border_margin_px)[:, 3]] = "box_at_border"
+        reason[~good] = "degenerate"
+        todo = reason == ""
+        xyz = np.full((len(boxes), 3), np.nan)
+        sigma = np.full(len(boxes), np.nan)
+        if np.any(todo):
+            b, d, v = boxes[todo], dist[todo], v_cal[todo]
+            qx, qy = self._lens.undistort((b[:, 0] + b[:, 2]) / 2.0, b[:, 3])
+            ray = np.column_stack([qx, qy, np.ones(len(b))])
+            ray /= np.linalg.norm(ray, axis=1)[:, None]
+            forward = ray @ self._heading_cam  # forward distance per metre along the ray
+            with np.errstate(invalid="ignore"):
+                bad = ~(forward > 1e-6)
+                point = (d / forward)[:, None] * ray + (self.centre_height_m or 0.0) * self._up_cam
+                sigma_d = np.hypot(self.curve.rms_m, self.curve.slope_m_per_px(v) * self._row_scale * self.sigma_px)
+                # the range of the reported point moves with t along the ray
+                dr_dt = np.einsum("ij,ij->i", point, ray) / np.maximum(np.linalg.norm(point, axis=1), 1e-12)
+                sig = np.abs(dr_dt) * sigma_d / forward
+            idx = np.nonzero(todo)[0]
+            reason[idx[bad]] = "degenerate"
+            xyz[idx[~bad]], sigma[idx[~bad]] = point[~bad], sig[~bad]
+        return [RangeResult(self.method, "ok", tuple(float(v) for v in xyz[i]), float(sigma[i])) if not reason[i]
+                else RangeResult.fail(self.method, reason[i]) for i in range(len(boxes))]
