@@ -98,6 +98,13 @@ def fail_all(method: str, n: int, reason: str) -> list[RangeResult]:
 
 # ----- the lens ------------------------------------------------------------------------------------
 _FOLD_SEARCH_R = 20.0  # normalized radius up to which the lens is searched for a fold (87 deg)
+_OPENCV_CRITERIA = (3, 200, 1e-14)  # cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps
+
+
+def _cv2():
+    import cv2  # local import: only undistortion needs it
+
+    return cv2
 
 
 class Lens:
@@ -108,7 +115,7 @@ class Lens:
     fy, cx, cy of K), so it agrees with ``cv2.projectPoints`` to rounding (~1e-13 px) and has an
     analytic Jacobian. A model with a tilted sensor (14 coefficients with tau_x or tau_y != 0)
     goes through ``CameraModel`` itself. ``undistort`` is Newton's method on that forward model
-    from the pinhole guess, to 1e-13 in normalized coordinates; a pixel where it does not converge
+    from OpenCV's own undistortion, to 1e-13 in normalized coordinates; a pixel where it does not converge
     inside the lens's monotonic radius goes to ``CameraModel.undistort_normalized`` (which gives
     NaN where the model cannot be inverted), so both always agree."""
 
@@ -187,12 +194,11 @@ class Lens:
         ``CameraModel.undistort_normalized``)."""
         u = np.asarray(u, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
-        x = (u - self._cx) / self._fx
-        y = (v - self._cy) / self._fy
-        if not self._distorted:
-            return x, y
+        if not self._distorted or u.size == 0:
+            return (u - self._cx) / self._fx, (v - self._cy) / self._fy
         if self._tilted:
             return self._undistort_by_camera(u, v)
+        x, y = self._opencv_guess(u, v)
         converged = np.zeros(x.shape, dtype=bool)
         with np.errstate(all="ignore"):
             for _ in range(30):
@@ -216,6 +222,17 @@ class Lens:
             x, y = np.array(x, copy=True), np.array(y, copy=True)
             x[bad], y[bad] = xb, yb
         return x, y
+
+    def _opencv_guess(self, u, v):
+        """OpenCV's fixed-point undistortion (C++, fast for few points), the start for Newton."""
+        cv2 = _cv2()
+        src = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+        if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
+            xy = cv2.undistortPointsIter(src, self.camera.K, self.camera.dist, None, None, _OPENCV_CRITERIA)
+        else:  # OpenCV 5: undistortPoints takes the criteria itself
+            xy = cv2.undistortPoints(src, self.camera.K, self.camera.dist, R=None, P=None, criteria=_OPENCV_CRITERIA)
+        xy = xy.reshape(*np.shape(u), 2)
+        return xy[..., 0], xy[..., 1]
 
     def _undistort_by_camera(self, u, v):
         uv = np.stack([u, v], axis=-1)
