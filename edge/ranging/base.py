@@ -18,7 +18,7 @@ frame at once (the same results as ``estimate`` box by box, computed in one pass
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Protocol, Sequence, runtime_checkable
+from typing import Callable, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -381,23 +381,3 @@ def _gauss_newton_steps(J: np.ndarray, r: np.ndarray) -> np.ndarray:
             except np.linalg.LinAlgError:
                 pass
     return x / scale
-
-
-def gauss_newton(
-    predict: Callable[[np.ndarray], np.ndarray],
-    p0: np.ndarray,
-    observed: np.ndarray,
-    steps: Callable[[np.ndarray], np.ndarray],
-    valid: Callable[[np.ndarray], bool] = lambda p: True,
-    max_iter: int = 12,
-) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """One problem of ``gauss_newton_many``: ``steps(p)`` (P,) and ``valid(p)`` bool take one
-    parameter vector. Returns (p, J (R, P), residual (R,)) or ``None`` when no finite fit is
-    found."""
-    p, J, r, ok = gauss_newton_many(
-        predict, np.asarray(p0, dtype=np.float64)[None, :], np.asarray(observed, dtype=np.float64)[None, :],
-        steps=lambda P: np.array([steps(q) for q in P]),
-        valid=lambda P: np.array([bool(valid(q)) for q in P]),
-        max_iter=max_iter,
-    )
-    return (p[0], J[0], r[0]) if ok[0] else None
