@@ -18,6 +18,7 @@ import logging
 import math
 import os
 import shutil
+import sys
 import time
 from copy import deepcopy
 from pathlib import Path
@@ -79,7 +80,10 @@ def lr_factor(progress: float, lrf: float) -> float:
 def load_val(folder: Optional[Path], names: Sequence[str], limit: int = 0):
     if folder is None or not Path(folder).is_dir():
         return [], []
-    items = load_folder(folder, names)
+    if (Path(folder) / "labels").is_dir():
+        items = load_yolo_folder(folder, num_classes=len(names), image_sizes_wh=read_sizes_file(folder))
+    else:
+        items = load_folder(folder, names)
     if limit:
         items = items[:limit]
     images = [cv2.imread(str(it.path), cv2.IMREAD_COLOR) for it in items]
@@ -95,6 +99,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--synth", type=Path, default=Path("/work/cache/synth"))
     ap.add_argument("--synth-heldout", type=Path, default=Path("/work/cache/synth_heldout"))
     ap.add_argument("--synth-per-epoch", type=int, default=300)
+    ap.add_argument("--heldout-eval-images", type=int, default=60,
+                    help="held-out synthetic images scored at every evaluation (monitoring only)")
     ap.add_argument("--real-repeat", type=int, default=1)
     ap.add_argument("--imgsz", type=int, default=320)
     ap.add_argument("--widths", type=int, nargs=5, default=[16, 32, 64, 112, 160])
@@ -125,11 +131,17 @@ def _jsonable(args: argparse.Namespace) -> dict:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
 
 
-def _from_saved(saved: dict, cli: argparse.Namespace) -> argparse.Namespace:
+def _from_saved(saved: dict, cli: argparse.Namespace, argv: Sequence[str]) -> argparse.Namespace:
+    """Saved arguments of the run, except options given explicitly on this command line
+    (e.g. ``--resume --synth-per-epoch 600`` changes the data mix from here on)."""
     merged = vars(parse_args([])).copy()
     for k, v in saved.items():
         if k in merged:
             merged[k] = Path(v) if isinstance(merged[k], Path) else v
+    given = {a.split("=")[0][2:].replace("-", "_") for a in argv if a.startswith("--")}
+    for k in given:
+        if k in merged:
+            merged[k] = getattr(cli, k)
     merged["resume"] = True
     merged["run_dir"] = cli.run_dir
     return argparse.Namespace(**merged)
@@ -230,6 +242,7 @@ def train(args: argparse.Namespace) -> dict:
     synth = SynthCache(Path(args.synth), args.imgsz)
     synth.refresh()
     val_images, val_gts = load_val(args.val, names)
+    held_images, held_gts = load_val(args.synth_heldout, names, limit=args.heldout_eval_images)
     log.info("model %s: %d parameters; %d real, %d synthetic images; %d val images",
              cfg.widths, count_parameters(model), len(real), len(synth.items), len(val_images))
     loss_fn = DetectionLoss(model)
@@ -288,6 +301,9 @@ def train(args: argparse.Namespace) -> dict:
             t1 = time.monotonic()
             m = evaluate(ema.ema, val_images, val_gts, args.imgsz, names)
             rec["val"] = m
+            if held_images:  # monitoring only: never used to pick weights
+                rec["heldout_synth"] = {k: round(v["ap50"], 4) for k, v in
+                                        evaluate(ema.ema, held_images, held_gts, args.imgsz, names).items()}
             eval_s = time.monotonic() - t1
             elapsed_s += eval_s
             ap50 = m.get("tomato", {}).get("ap50", 0.0)
@@ -341,11 +357,13 @@ def finish(args: argparse.Namespace, model: Detector, names: list[str], history:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.resume and (args.run_dir / "last.pt").is_file():
         saved = torch.load(str(args.run_dir / "last.pt"), map_location="cpu", weights_only=False)["args"]
-        args = _from_saved(saved, args)
+        args = _from_saved(saved, args, argv)
+        log.info("resuming with %s", json.dumps(_jsonable(args)))
     train(args)
     return 0
 
