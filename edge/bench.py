@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-_ORDER = ["wait", "preprocess", "run", "postprocess", "detect", "range", "send", "process", "loop", "latency"]
+_ORDER = ["wait", "prepare", "preprocess", "run", "postprocess", "detect", "range", "encode", "send", "process", "loop", "latency"]
 _LABELS = {
     "wait": "wait for frame",
     "preprocess": "  letterbox + blob",
@@ -10,7 +10,9 @@ _LABELS = {
     "postprocess": "  decode + NMS",
     "detect": "detect (all)",
     "range": "range",
-    "send": "encode + queue",
+    "prepare": "rectify",
+    "encode": "encode",
+    "send": "queue on the link",
     "process": "frame processing",
     "loop": "loop period",
     "latency": "capture -> send",

@@ -264,23 +264,45 @@ class Pipeline:
 
     # ----- one frame ----------------------------------------------------------------------
     def range_detections(self, dets: Detections, frame: Frame) -> list[Target]:
+        """Range every detection, all boxes of a class in one batched call where the ranger
+        has ``estimate_many``; a failing ranger marks its boxes ``error`` and nothing else."""
         rangers = self._rangers_for(frame.shape_hw)
-        targets: list[Target] = []
-        for i in range(len(dets)):
-            name = dets.class_name(i)
-            box = dets.xyxy[i]
+        results: list[Optional[RangeResult]] = [None] * len(dets)
+        for cid in np.unique(dets.class_id):
+            idx = np.flatnonzero(dets.class_id == cid)
+            name = dets.class_name(int(idx[0]))
             ranger = rangers.get(name)
             if ranger is None:
-                res = RangeResult.fail("none", "no_ranging_configured")
-            else:
+                for i in idx:
+                    results[i] = RangeResult.fail("none", "no_ranging_configured")
+                continue
+            got = None
+            many = getattr(ranger, "estimate_many", None)
+            if many is not None:
                 try:
-                    res = ranger.estimate(box, frame)
-                except Exception as exc:  # one bad box never kills the loop
-                    self.stats.fault("ranging_exception")
-                    self._faultlog.warn("ranging", "ranging %s failed on frame %d: %r", name, frame.seq, exc)
-                    res = RangeResult.fail(getattr(ranger, "method", "none"), "error")
-            targets.append(self._target(name, int(dets.class_id[i]), float(dets.confidence[i]), box, res))
+                    got = list(many(dets.xyxy[idx], frame))
+                    if len(got) != len(idx):
+                        raise ValueError(f"{len(got)} results for {len(idx)} boxes")
+                except Exception as exc:  # retried box by box below, so one bad box stays alone
+                    self._faultlog.warn("ranging_batch", "batched ranging of %s failed on frame %d: %r", name, frame.seq, exc)
+                    got = None
+            if got is None:
+                got = [self._estimate_one(ranger, name, dets.xyxy[i], frame) for i in idx]
+            for i, res in zip(idx, got):
+                results[i] = res
+        targets = [
+            self._target(dets.class_name(i), int(dets.class_id[i]), float(dets.confidence[i]), dets.xyxy[i], results[i])
+            for i in range(len(dets))
+        ]
         return sort_nearest_first(targets)
+
+    def _estimate_one(self, ranger: Ranger, name: str, box: np.ndarray, frame: Frame) -> RangeResult:
+        try:
+            return ranger.estimate(box, frame)
+        except Exception as exc:  # one bad box never kills the loop
+            self.stats.fault("ranging_exception")
+            self._faultlog.warn("ranging", "ranging %s failed on frame %d: %r", name, frame.seq, exc)
+            return RangeResult.fail(getattr(ranger, "method", "none"), "error")
 
     def _target(self, name: str, class_id: int, conf: float, box: np.ndarray, res: RangeResult) -> Target:
         box_t = tuple(float(v) for v in box)
@@ -348,10 +370,12 @@ class Pipeline:
             self.stats.fault("encode_exception")
             self._faultlog.warn("encode", "encoding frame %d failed, frame skipped: %r", frame.seq, exc)
             return None
+        t_enc = clock()
+        self.times.add("encode", t_enc - t_rng)
         self._next_seq()
         self.link.send(pkt, "targets")
         t_sent = clock()
-        self.times.add("send", t_sent - t_rng)
+        self.times.add("send", t_sent - t_enc)
         self.times.add("process", t_sent - t_start)
         self.times.add("latency", t_sent - frame.t_mono_ns)
         self._recent.append((t_sent, t_sent - frame.t_mono_ns))

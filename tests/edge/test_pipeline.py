@@ -196,3 +196,36 @@ def test_sort_nearest_first_puts_unknown_last():
     mk = lambda r: Target("box", 2, 0.5, (0, 0, 1, 1), range_m=r)
     out = sort_nearest_first([mk(None), mk(3.0), mk(1.0), mk(None), mk(2.0)])
     assert [t.range_m for t in out] == [1.0, 2.0, 3.0, None, None]
+
+
+class BatchRanger(FixedRanger):
+    """Has estimate_many; counts calls; raises for the whole batch when asked to."""
+
+    def __init__(self, xyz_by_x1, fail_batch=False):
+        super().__init__(xyz_by_x1)
+        self.batches = []
+        self.fail_batch = fail_batch
+
+    def estimate_many(self, boxes, frame):
+        self.batches.append(len(boxes))
+        if self.fail_batch:
+            raise RuntimeError("batch boom")
+        return [self.estimate(b, frame) for b in boxes]
+
+
+def test_boxes_of_a_class_are_ranged_in_one_batch():
+    clock = FakeClock()
+    ranger = BatchRanger({10.0: (0, 0, 2.0), 30.0: (0, 0, 1.0), 50.0: (0, 0, 3.0)})
+    p, _ = make([dets([[10, 10, 20, 20], [30, 10, 40, 20], [50, 10, 60, 20]], [2, 2, 2])], {"box": ranger}, clock)
+    p.run(threading.Event())
+    assert ranger.batches == [3]
+    assert [t.range_m for t in p.last_result.targets] == pytest.approx([1.0, 2.0, 3.0])
+
+
+def test_a_failing_batch_is_retried_box_by_box():
+    clock = FakeClock()
+    ranger = BatchRanger({10.0: (0, 0, 2.0)}, fail_batch=True)
+    p, _ = make([dets([[10, 10, 20, 20], [99, 10, 120, 20]], [2, 2])], {"box": ranger}, clock)
+    p.run(threading.Event())
+    t = p.last_result.targets
+    assert t[0].range_m == pytest.approx(2.0) and t[1].status == "error"
