@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-_ORDER = ["wait", "prepare", "preprocess", "run", "postprocess", "detect", "range", "encode", "send", "process", "loop", "latency"]
+_ORDER = ["wait", "prepare", "preprocess", "run", "postprocess", "detect", "range", "encode", "send", "process", "overhead", "loop", "latency"]
 _LABELS = {
     "wait": "wait for frame",
     "preprocess": "  letterbox + blob",
@@ -14,6 +14,7 @@ _LABELS = {
     "encode": "encode",
     "send": "queue on the link",
     "process": "frame processing",
+    "overhead": "  of which not session.run",
     "loop": "loop period",
     "latency": "capture -> send",
 }
@@ -35,8 +36,10 @@ def format_bench(pipeline, frames: int, wall_s: float, config) -> str:
     rate = frames / wall_s if wall_s > 0 else float("nan")
     lines.append(f"loop rate: {rate:.1f} frames/s ({frames} frames in {wall_s:.2f} s)")
     if run == run and run > 0:
+        over = times.summary("overhead").median_ms
         lines.append(
-            f"frame processing / session.run: {proc / run:.3f} (loop adds {100 * (proc / run - 1):.1f} % to session.run)"
+            f"loop overhead: median {over:.2f} ms per frame = {100 * over / run:.1f} % of the median session.run "
+            f"(frame processing / session.run, medians: {proc / run:.3f})"
         )
         lines.append(f"loop period / session.run: {loop / run:.3f}")
     faults = pipeline.stats.faults

@@ -377,6 +377,10 @@ class Pipeline:
         t_sent = clock()
         self.times.add("send", t_sent - t_enc)
         self.times.add("process", t_sent - t_start)
+        run_ns = getattr(timing, "run_ns", None) if timing is not None else None
+        if run_ns is not None:
+            # What the loop adds to the detector's session.run on this very frame.
+            self.times.add("overhead", t_sent - t_start - run_ns)
         self.times.add("latency", t_sent - frame.t_mono_ns)
         self._recent.append((t_sent, t_sent - frame.t_mono_ns))
         self.stats.frames += 1
