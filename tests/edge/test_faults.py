@@ -282,7 +282,8 @@ def test_exceptions_on_single_frames_skip_them_count_and_log_once(tmp_path, capl
     assert statuses.count(0xFFFF) == ranger.calls // 3  # a box that failed goes without a range
     messages = [r.getMessage() for r in caplog.records]
     assert sum("detector failed" in m for m in messages) == 1
-    assert sum("ranging box failed" in m for m in messages) == 1
+    # logged once per kind of fault, whichever class hit it first
+    assert sum(m.startswith("ranging ") and " failed on frame " in m for m in messages) == 1
 
 
 # ----- slow link ---------------------------------------------------------------------------------
