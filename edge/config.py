@@ -320,12 +320,15 @@ _CURVE_COEFFS = {"exp2": ("a", "b", "c", "f"), "poly3": ("c0", "c1", "c2", "c3")
 
 class RowCurve(_Section):
     """Distance from the contact row v: ``exp2``: d = a·e^(b·v) + c·e^(f·v); ``poly3``:
-    d = c0 + c1·v + c2·v² + c3·v³. Valid for rows in ``valid_rows``; ``rms_m`` is the fit residual."""
+    d = c0 + c1·v + c2·v² + c3·v³. Valid for rows in ``valid_rows``; ``rms_m`` is the fit residual;
+    ``image_size_wh`` the resolution the rows were measured at (rows are rescaled when the source
+    runs at another resolution of the same aspect; None: the camera's own)."""
 
     model: Literal["exp2", "poly3"] = "exp2"
     coeffs: Annotated[tuple[float, ...], Strict(False)]
     valid_rows: Annotated[tuple[Annotated[float, Field(ge=0)], ...], Strict(False), Field(min_length=2, max_length=2), AfterValidator(_pair_ascending)]
     rms_m: Annotated[float, Field(ge=0)]
+    image_size_wh: Optional[Annotated[tuple[PositiveInt, ...], Strict(False), Field(min_length=2, max_length=2)]] = None
 
     @model_validator(mode="after")
     def _coeff_count(self) -> "RowCurve":
@@ -761,7 +764,8 @@ def load_config(path: str | Path, *, check_files: bool = True) -> Config:
 
 def load_row_curve(path: str | Path) -> RowCurve:
     """Read a row-curve file: a YAML mapping with the keys of an inline ``row_curve``
-    (``model``, ``coeffs``, ``valid_rows``, ``rms_m``); other keys (fit samples, notes) are ignored."""
+    (``model``, ``coeffs``, ``valid_rows``, ``rms_m``, optional ``image_size_wh``); other keys
+    (fit samples, notes) are ignored."""
     p = Path(path)
     source = str(path)
     data = _read_yaml(p, source)

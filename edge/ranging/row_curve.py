@@ -118,7 +118,7 @@ class RowCurve:
 
         p = Path(path)
         if not p.is_file():
-            raise CalibrationError(f"{p}: row curve file not found (make one with `edge calibrate ground-curve`)")
+            raise CalibrationError(f"{p}: row curve file not found (make one with `edge calibrate row-curve`)")
         try:
             data = yaml.safe_load(p.read_text())
         except yaml.YAMLError as exc:
