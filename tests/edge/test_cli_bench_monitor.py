@@ -1,0 +1,68 @@
+"""`edge bench` prints its stage table; `edge monitor` prints the packets a peer sends."""
+
+from __future__ import annotations
+
+import re
+import socket
+import threading
+from pathlib import Path
+
+import yaml
+
+from edge import cli
+from edge.protocol.binary import encode_heartbeat, encode_targets
+from edge.types import Target
+from tests.detectors.onnx_builders import build_random_conv_yolo
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_bench_prints_every_stage_and_the_overhead_ratio(tmp_path, capsys):
+    model = tmp_path / "m.onnx"
+    build_random_conv_yolo(model, input_hw=(256, 320), nc=3, seed=2, names=["tomato", "label", "box"], score_bias=0.0)
+    cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
+    cfg["camera"]["intrinsics"] = str(REPO / "config" / "sim_camera.yaml")
+    cfg["detector"]["model"] = str(model)
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    assert cli.main(["bench", "--config", str(path), "--frames", "8", "--warmup", "2"]) == 0
+    out = capsys.readouterr().out
+    for stage in ("session.run", "letterbox + blob", "decode + NMS", "range", "encode", "frame processing"):
+        row = next(line for line in out.splitlines() if line.strip().startswith(stage))
+        median, p90 = (float(v) for v in row.split()[-2:])
+        assert 0 <= median <= p90
+    assert "model input (256, 320)" in out
+    m = re.search(r"loop rate: ([\d.]+) frames/s \((\d+) frames", out)
+    assert m and int(m.group(2)) == 8 and float(m.group(1)) > 0
+    assert re.search(r"loop overhead: median [\d.]+ ms per frame = [\d.]+ % of the median session.run", out)
+
+
+def test_monitor_prints_decoded_packets_from_a_socket_peer(capsys):
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+    packets = [
+        encode_targets(7, 1234, [Target("box", 2, 0.5, (0, 0, 1, 1), (0, 0, 2), (2.0, -0.25, 0.3), 2.0, 0.05, "ground_plane")]),
+        encode_heartbeat(8, 1500, 0b1111, 14.9, 42, 3),
+    ]
+
+    def serve():
+        conn, _ = srv.accept()
+        with conn:
+            # pyserial's socket:// discards what is waiting when it opens: send once it is open.
+            threading.Event().wait(0.5)
+            conn.sendall(b"".join(packets))
+            threading.Event().wait(0.5)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        rc = cli.main(["monitor", f"socket://127.0.0.1:{port}", "--count", "2", "--timeout", "5"])
+    finally:
+        t.join(5)
+        srv.close()
+    out = capsys.readouterr().out.splitlines()
+    assert rc == 0
+    assert out[0].startswith("TARGETS seq=7 t=1234ms n=1") and "xyz=(2000,-250,300)mm" in out[0] and "range=2.00m" in out[0]
+    assert out[1] == "HEARTBEAT seq=8 t=1500ms status=camera,detector,link,calibrated fps=14.9 latency=42ms dropped=3"
