@@ -4,6 +4,11 @@ A board is named by its *inner* corners, ``cols x rows`` (OpenCV's ``patternSize
 of one square in metres (or any unit: the results come out in the same unit). Board coordinates:
 x along a row of corners, y down the columns, z = 0 on the board (z points into the board, away
 from a camera that sees its printed face).
+
+A ChArUco board (``edge.calibration.charuco.CharucoBoard``) has the same interface (``detect``,
+``object_points``, ``to_dict``, ``kind``); its views carry the ids of the corners found, since a
+partial view sees only some of them. ``view_object_points`` and ``matched_corners`` hide the
+difference from the calibration code.
 """
 
 from __future__ import annotations
@@ -43,6 +48,8 @@ class Board:
     rows: int
     square_m: float
 
+    kind = "chessboard"
+
     def __post_init__(self) -> None:
         if self.cols < 2 or self.rows < 2:
             raise ConfigError(f"--board: needs at least 2x2 inner corners, got {self.cols}x{self.rows}")
@@ -79,15 +86,23 @@ class Board:
     def to_dict(self) -> dict:
         return {"inner_corners_cols_rows": [self.cols, self.rows], "square_m": float(self.square_m)}
 
+    def detect(
+        self, image: "ImageLike", name: str = "", min_sharpness: float = DEFAULT_MIN_SHARPNESS
+    ) -> Union["BoardView", "RejectedView"]:
+        """:func:`detect_board` on this board."""
+        return detect_board(image, self, name, min_sharpness)
+
 
 @dataclass(frozen=True, eq=False)
 class BoardView:
-    """One image in which the board was found: refined corners (N, 2) in OpenCV order."""
+    """One image in which the board was found: refined corners (N, 2) in OpenCV order, or, for a
+    board whose corners carry ids (ChArUco), the corners found and their ``ids`` (N,), ascending."""
 
     name: str
     corners_px: np.ndarray
     image_size_wh: tuple[int, int]
     sharpness: float
+    ids: Optional[np.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -216,7 +231,7 @@ def detect_views(
     size: Optional[tuple[int, int]] = None
     for i, img in enumerate(images):
         nm = names[i] if names is not None else (Path(img).name if not isinstance(img, np.ndarray) else f"image{i}")
-        res = detect_board(img, board, nm, min_sharpness)
+        res = board.detect(img, nm, min_sharpness)
         if isinstance(res, BoardView):
             if size is None:
                 size = res.image_size_wh
@@ -229,6 +244,23 @@ def detect_views(
         else:
             views.append(res)
     return views, rejected
+
+
+def view_object_points(board, view: BoardView) -> np.ndarray:
+    """(N, 3) float32 board positions of the corners of ``view``, in its order."""
+    obj = board.object_points()
+    return obj if view.ids is None else obj[view.ids]
+
+
+def matched_corners(board, a: BoardView, b: BoardView) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The corners two views (a stereo pair) both see: board points (N, 3) and their pixels in
+    ``a`` and in ``b`` (N, 2), by corner id (all corners, in order, for a plain chessboard)."""
+    if a.ids is None and b.ids is None:
+        return board.object_points(), a.corners_px, b.corners_px
+    ids_a = np.arange(len(a.corners_px)) if a.ids is None else a.ids
+    ids_b = np.arange(len(b.corners_px)) if b.ids is None else b.ids
+    common, ia, ib = np.intersect1d(ids_a, ids_b, assume_unique=True, return_indices=True)
+    return board.object_points()[common], a.corners_px[ia], b.corners_px[ib]
 
 
 # ----- coverage ---------------------------------------------------------------------------------

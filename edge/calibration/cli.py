@@ -45,9 +45,22 @@ def write_yaml(path: str | Path, data: dict, header: str = "") -> Path:
 
 
 def _board(args):
+    """The chessboard of ``--board``, or the ChArUco board of ``--charuco`` (intrinsics, stereo)."""
     from edge.calibration.chessboard import Board
 
-    return Board.parse(args.board, args.square)
+    charuco = getattr(args, "charuco", None)
+    if not charuco:
+        for flag, value in (("--marker", getattr(args, "marker", None)), ("--dict", getattr(args, "dict", None))):
+            if value is not None:
+                raise ConfigError(f"{flag}: only for a ChArUco board; give its squares with --charuco SQUARES_XxSQUARES_Y")
+        return Board.parse(args.board or "9x6", args.square)
+    from edge.calibration.charuco import DEFAULT_DICTIONARY, CharucoBoard
+
+    if args.board is not None:
+        raise ConfigError("--board and --charuco: give one (--board is a chessboard's inner corners, --charuco a ChArUco board's squares)")
+    if args.marker is None:
+        raise ConfigError("--charuco: give the side of one marker with --marker (in the unit of --square)")
+    return CharucoBoard.parse(charuco, args.square, args.marker, args.dict or DEFAULT_DICTIONARY, args.legacy_pattern)
 
 
 def _positive(name: str):
@@ -210,9 +223,15 @@ def cmd_check(args) -> int:
 # ----- parser -------------------------------------------------------------------------------
 
 
-def _board_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
+def _board_args(p: argparse.ArgumentParser, charuco: bool = False) -> None:
+    p.add_argument("--board", default=None if charuco else "9x6", help="chessboard inner corners COLSxROWS (default 9x6)")
     p.add_argument("--square", type=_positive("--square"), required=True, help="side of one square in metres (or any unit)")
+    if charuco:
+        p.add_argument("--charuco", default=None, metavar="SQUARES_XxSQUARES_Y",
+                       help="a ChArUco board instead of a chessboard: its squares (not inner corners), e.g. 10x7")
+        p.add_argument("--marker", type=_positive("--marker"), default=None, help="ChArUco: side of one marker, in the unit of --square")
+        p.add_argument("--dict", default=None, help="ChArUco: ArUco dictionary (default DICT_4X4_50)")
+        p.add_argument("--legacy-pattern", action="store_true", help="ChArUco: a board made by OpenCV before 4.6 (even rows)")
     from edge.calibration.chessboard import DEFAULT_MIN_SHARPNESS
 
     p.add_argument(
@@ -226,9 +245,9 @@ def add_calibrate_parser(subparsers) -> argparse.ArgumentParser:
     cal = subparsers.add_parser("calibrate", help="turn photos into calibration files (intrinsics, stereo, focal, ground, row-curve, check)")
     sub = cal.add_subparsers(dest="calibrate_command", required=True, metavar="WHAT")
 
-    i = sub.add_parser("intrinsics", help="camera matrix and distortion from chessboard photos")
+    i = sub.add_parser("intrinsics", help="camera matrix and distortion from chessboard or ChArUco photos")
     i.add_argument("--images", required=True, nargs="+", help="image files, a glob (quote it) or a folder")
-    _board_args(i)
+    _board_args(i, charuco=True)
     i.add_argument("--fisheye", action="store_true", help="fisheye (equidistant) model for wide lenses")
     i.add_argument("--out", default="intrinsics.yaml", help="calibration YAML to write (default intrinsics.yaml)")
     i.add_argument("--report", default=None, help="PNG report: corner coverage and per-view errors")
@@ -237,7 +256,7 @@ def add_calibrate_parser(subparsers) -> argparse.ArgumentParser:
     s = sub.add_parser("stereo", help="stereo pair: both intrinsics, R, T, rectification")
     s.add_argument("--left", required=True, nargs="+", help="left images (glob or files), paired in sorted order")
     s.add_argument("--right", required=True, nargs="+", help="right images, as many as left")
-    _board_args(s)
+    _board_args(s, charuco=True)
     s.add_argument("--left-intrinsics", default=None, help="fix the left intrinsics from this calibration YAML")
     s.add_argument("--right-intrinsics", default=None, help="fix the right intrinsics from this calibration YAML")
     s.add_argument("--alpha", type=float, default=0.0, help="rectification scaling: 0 valid pixels only, 1 all pixels")

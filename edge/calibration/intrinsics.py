@@ -1,4 +1,6 @@
-"""Camera intrinsics from chessboard photos (Zhang's method, as in seed 000), pinhole or fisheye.
+"""Camera intrinsics from chessboard or ChArUco photos (Zhang's method, as in seed 000), pinhole
+or fisheye. A ChArUco view may show only part of the board: its object points are the corners
+found, by id.
 
 ``calibrate_intrinsics`` finds the board in each image (sub-pixel corners), rejects the views it
 cannot use with a reason, calibrates, and reports the RMS and per-view reprojection errors and
@@ -11,7 +13,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
 
@@ -24,9 +26,13 @@ from edge.calibration.chessboard import (
     RejectedView,
     corner_coverage,
     detect_views,
+    view_object_points,
 )
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError
+
+if TYPE_CHECKING:
+    from edge.calibration.charuco import CharucoBoard
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +48,10 @@ def _cv2():
 @dataclass(frozen=True, eq=False)
 class IntrinsicsResult:
     """A finished intrinsic calibration. ``model`` is ``pinhole`` (OpenCV's k1 k2 p1 p2 k3
-    distortion) or ``fisheye`` (OpenCV's equidistant k1..k4, held in ``dist``)."""
+    distortion) or ``fisheye`` (OpenCV's equidistant k1..k4, held in ``dist``). ``board`` is a
+    chessboard ``Board`` or a ``CharucoBoard``."""
 
-    board: Board
+    board: "Board | CharucoBoard"
     model: str
     K: np.ndarray
     dist: np.ndarray
@@ -75,7 +82,7 @@ class IntrinsicsResult:
             "camera_matrix": [[float(v) for v in row] for row in self.K],
             "dist_coeffs": [float(v) for v in self.dist],
             "rms_px": round(float(self.rms_px), 4),
-            "source": "chessboard",
+            "source": self.board.kind,
             "board": self.board.to_dict(),
             "views_used": len(self.views),
             "per_view_errors_px": {v.name: round(float(e), 4) for v, e in zip(self.views, self.per_view_errors_px)},
@@ -109,7 +116,7 @@ def _check_enough(views: Sequence[BoardView], rejected: Sequence[RejectedView], 
 
 def calibrate_from_views(
     views: Sequence[BoardView],
-    board: Board,
+    board: "Board | CharucoBoard",
     rejected: Sequence[RejectedView] = (),
     fisheye: bool = False,
     what: str = "intrinsics",
@@ -119,22 +126,22 @@ def calibrate_from_views(
     views = list(views)
     _check_enough(views, rejected, what)
     size = views[0].image_size_wh
-    obj = board.object_points()
+    objs = [view_object_points(board, v) for v in views]
     warnings: list[str] = []
     try:
         if fisheye:
-            objp = [obj.reshape(1, -1, 3).astype(np.float64) for _ in views]
+            objp = [o.reshape(1, -1, 3).astype(np.float64) for o in objs]
             imgp = [v.corners_px.reshape(1, -1, 2).astype(np.float64) for v in views]
             flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
             rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(objp, imgp, size, np.eye(3), np.zeros(4), flags=flags, criteria=crit)
             errs = []
-            for v, rv, tv in zip(views, rvecs, tvecs):
-                proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3).astype(np.float64), rv, tv, K, D)
+            for o, v, rv, tv in zip(objp, views, rvecs, tvecs):
+                proj, _ = cv2.fisheye.projectPoints(o.reshape(-1, 1, 3), rv, tv, K, D)
                 errs.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - v.corners_px) ** 2, axis=1)))))
             dist = np.asarray(D, dtype=np.float64).ravel()
         else:
-            objp = [obj.reshape(-1, 1, 3) for _ in views]
+            objp = [o.reshape(-1, 1, 3) for o in objs]
             imgp = [v.corners_px.reshape(-1, 1, 2).astype(np.float32) for v in views]
             rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(objp, imgp, size, None, None)
             errs = [float(e) for e in np.asarray(per_view).ravel()]
@@ -177,12 +184,13 @@ def calibrate_from_views(
 
 def calibrate_intrinsics(
     images: Sequence[ImageLike],
-    board: Board,
+    board: "Board | CharucoBoard",
     fisheye: bool = False,
     names: Optional[Sequence[str]] = None,
     min_sharpness: float = DEFAULT_MIN_SHARPNESS,
 ) -> IntrinsicsResult:
-    """Find the board in each image (files or arrays) and calibrate the camera."""
+    """Find the board (a chessboard ``Board`` or a ``CharucoBoard``) in each image (files or
+    arrays) and calibrate the camera."""
     found, rejected = detect_views(images, board, names=names, min_sharpness=min_sharpness)
     views = [v for v in found if v is not None]
     return calibrate_from_views(views, board, rejected, fisheye=fisheye)

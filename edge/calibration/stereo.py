@@ -4,15 +4,16 @@ rectification that makes the rows of the two images line up (seed 001's set-up).
 Pairs are matched by their sorted order (``left01.jpg`` with ``right01.jpg``). Each camera's
 intrinsics are calibrated from every view in which that camera sees the board (or fixed from
 files), then ``cv2.stereoCalibrate`` with ``CALIB_FIX_INTRINSIC`` uses the pairs in which both
-see it. The epipolar error is the mean ``|y_left - y_right|`` of matched corners after
-rectification: it should be well under 1 px.
+see it. With a ChArUco board a pair counts when both views share at least ``min_corners``
+corner ids, and only the shared corners are used. The epipolar error is the mean
+``|y_left - y_right|`` of matched corners after rectification: it should be well under 1 px.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
 
@@ -23,10 +24,14 @@ from edge.calibration.chessboard import (
     ImageLike,
     RejectedView,
     detect_views,
+    matched_corners,
 )
 from edge.calibration.intrinsics import MIN_VIEWS, IntrinsicsResult, calibrate_from_views
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError, ConfigError
+
+if TYPE_CHECKING:
+    from edge.calibration.charuco import CharucoBoard
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +53,7 @@ class StereoResult:
     camera's frame (x_r = R·x_l + T); ``T`` is in the board's unit (metres when ``--square``
     is in metres). ``R1 R2 P1 P2 Q`` are ``cv2.stereoRectify``'s outputs."""
 
-    board: Board
+    board: "Board | CharucoBoard"
     left: CameraModel
     right: CameraModel
     image_size_wh: tuple[int, int]
@@ -89,7 +94,7 @@ class StereoResult:
             "camera_matrix": left["camera_matrix"],
             "dist_coeffs": left["dist_coeffs"],
             "rms_px": round(float(self.rms_px), 4),
-            "source": "chessboard_stereo",
+            "source": f"{self.board.kind}_stereo",
             "board": self.board.to_dict(),
             "left": left,
             "right": right,
@@ -169,7 +174,7 @@ def _intrinsics_for(
 def calibrate_stereo(
     left_images: Sequence[ImageLike],
     right_images: Sequence[ImageLike],
-    board: Board,
+    board: "Board | CharucoBoard",
     left_camera: Optional[CameraModel] = None,
     right_camera: Optional[CameraModel] = None,
     left_names: Optional[Sequence[str]] = None,
@@ -203,15 +208,24 @@ def calibrate_stereo(
                 left = cam_scaled
             else:
                 right = cam_scaled
-    pairs = [(a, b) for a, b in zip(lv, rv) if a is not None and b is not None]
+    min_common = getattr(board, "min_corners", board.n_corners)
+    pairs, matches = [], []
+    for a, b in zip(lv, rv):
+        if a is None or b is None:
+            continue
+        m = matched_corners(board, a, b)
+        if len(m[0]) < min_common:
+            log.info("%s / %s: only %d corners seen in both, skipped", a.name, b.name, len(m[0]))
+            continue
+        pairs.append((a, b))
+        matches.append(m)
     if len(pairs) < MIN_VIEWS:
         raise CalibrationError(
             f"stereo: the board was found in both images of only {len(pairs)} pair(s), at least {MIN_VIEWS} are needed"
         )
-    obj = board.object_points()
-    objp = [obj.reshape(-1, 1, 3) for _ in pairs]
-    ipl = [a.corners_px.reshape(-1, 1, 2) for a, _ in pairs]
-    ipr = [b.corners_px.reshape(-1, 1, 2) for _, b in pairs]
+    objp = [o.reshape(-1, 1, 3) for o, _, _ in matches]
+    ipl = [pl.reshape(-1, 1, 2) for _, pl, _ in matches]
+    ipr = [pr.reshape(-1, 1, 2) for _, _, pr in matches]
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-6)
     try:
         out = cv2.stereoCalibrate(
@@ -225,7 +239,7 @@ def calibrate_stereo(
     except cv2.error as exc:
         raise CalibrationError(f"stereo: OpenCV could not calibrate from {len(pairs)} pairs: {exc}") from exc
     T = np.asarray(T, dtype=np.float64).ravel()
-    errs = epipolar_errors(left, right, R1, R2, P1, P2, [(a.corners_px, b.corners_px) for a, b in pairs])
+    errs = epipolar_errors(left, right, R1, R2, P1, P2, [(pl, pr) for _, pl, pr in matches])
     warnings: list[str] = []
     for res in (lres, rres):
         if res is not None:
