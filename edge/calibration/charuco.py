@@ -43,11 +43,15 @@ def _cv2():
     return cv2
 
 
+def _dictionary_key(name: str) -> str:
+    """``"4x4_50"`` or ``"dict_4x4_50"`` to OpenCV's ``"DICT_4X4_50"``."""
+    key = str(name).strip().upper()
+    return key if key.startswith("DICT_") else "DICT_" + key
+
+
 def _dictionary_id(name: str) -> int:
     cv2 = _cv2()
-    key = str(name).strip().upper()
-    if not key.startswith("DICT_"):
-        key = "DICT_" + key
+    key = _dictionary_key(name)
     value = getattr(cv2.aruco, key, None)
     if not isinstance(value, int):
         known = sorted(k for k in dir(cv2.aruco) if k.startswith("DICT_"))
@@ -90,7 +94,8 @@ class CharucoBoard:
             )
         if self.min_corners < 4:
             raise ConfigError(f"charuco: min_corners must be at least 4, got {self.min_corners}")
-        object.__setattr__(self, "dictionary", self._canonical_dictionary())
+        _dictionary_id(self.dictionary)
+        object.__setattr__(self, "dictionary", _dictionary_key(self.dictionary))
         n_markers = (self.squares_x * self.squares_y) // 2
         available = int(self.cv_board().getDictionary().bytesList.shape[0])
         if n_markers > available:
@@ -98,12 +103,6 @@ class CharucoBoard:
                 f"--dict: a {self.squares_x}x{self.squares_y} board needs {n_markers} markers but "
                 f"{self.dictionary} has only {available}; take a larger dictionary (e.g. DICT_4X4_100)"
             )
-
-    def _canonical_dictionary(self) -> str:
-        key = str(self.dictionary).strip().upper()
-        key = key if key.startswith("DICT_") else "DICT_" + key
-        _dictionary_id(key)
-        return key
 
     @classmethod
     def parse(
