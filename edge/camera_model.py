@@ -91,20 +91,10 @@ class CameraModel:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "CameraModel":
-        import yaml
-
-        p = Path(path)
-        if not p.is_file():
-            raise CalibrationError(
-                f"{p}: calibration file not found (make one with `edge calibrate intrinsics`)"
-            )
-        try:
-            data = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as exc:
-            raise CalibrationError(f"{p}: not valid YAML: {exc}") from exc
+        data = read_calibration_yaml(path, "calibration file", "edge calibrate intrinsics")
         if not isinstance(data, dict):
-            raise CalibrationError(f"{p}: expected a mapping with image_size_wh, camera_matrix, dist_coeffs")
-        return cls.from_dict(data, where=str(p))
+            raise CalibrationError(f"{path}: expected a mapping with image_size_wh, camera_matrix, dist_coeffs")
+        return cls.from_dict(data, where=str(path))
 
     @classmethod
     def from_fov(cls, width: int, height: int, hfov_deg: float, dist: Sequence[float] = ()) -> "CameraModel":
@@ -224,6 +214,20 @@ class CameraModel:
             (uv[:, 0] >= -0.5 + margin_px) & (uv[:, 0] <= w - 0.5 - margin_px)
             & (uv[:, 1] >= -0.5 + margin_px) & (uv[:, 1] <= h - 0.5 - margin_px)
         )
+
+
+def read_calibration_yaml(path: str | Path, what: str, command: str):
+    """The parsed YAML of a calibration-like file; CalibrationError naming the file when it is
+    missing (with the ``command`` that makes one) or not valid YAML."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError(f"{p}: {what} not found (make one with `{command}`)")
+    try:
+        return yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        raise CalibrationError(f"{p}: not valid YAML: {exc}") from exc
 
 
 def _rot_x(a: float) -> np.ndarray:

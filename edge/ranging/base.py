@@ -40,6 +40,24 @@ class Ranger(Protocol):
     def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame]) -> RangeResult: ...
 
 
+class BatchedRanger:
+    """Base of the rangers whose real work is ``estimate_many`` (all boxes of a frame at once):
+    ``estimate`` is that on one box. Subclasses set ``method`` and ``camera``."""
+
+    method: str
+    camera: CameraModel
+
+    def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
+        box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
+        if box.shape != (4,):
+            check_frame(self.camera, frame)
+            return RangeResult.fail(self.method, "degenerate")
+        return self.estimate_many(box[None, :], frame)[0]
+
+    def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
+        raise NotImplementedError
+
+
 def estimate_boxes(ranger: Ranger, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
     """Results for all boxes (N, 4) of a frame: the ranger's ``estimate_many`` where it has one,
     else ``estimate`` box by box."""

@@ -36,6 +36,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.ranging.base import (
+    BatchedRanger,
     BORDER_MARGIN_PX,
     DEFAULT_SIGMA_PX,
     MIN_BOX_PX,
@@ -65,7 +66,7 @@ def floor_hit(rays: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
     return rays * t[:, None]
 
 
-class GroundPlaneRanger:
+class GroundPlaneRanger(BatchedRanger):
     """Ranges boxes of objects resting on a flat floor (see the module docstring)."""
 
     method = "ground_plane"
@@ -111,13 +112,6 @@ class GroundPlaneRanger:
             if sigma > 0:
                 planes = [dataclasses.replace(mount, **{name: getattr(mount, name) + s * step}).floor_in_cam() for s in (1, -1)]
                 self._perturbed.append((planes, step, sigma))
-
-    def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
-        box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
-        if box.shape != (4,):
-            check_frame(self.camera, frame)
-            return RangeResult.fail(self.method, "degenerate")
-        return self.estimate_many(box[None, :], frame)[0]
 
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """Results for all boxes (N, 4) of a frame, the same as ``estimate`` box by box."""

@@ -33,6 +33,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.ranging.base import (
+    BatchedRanger,
     BORDER_MARGIN_PX,
     DEFAULT_SIGMA_PX,
     MIN_BOX_PX,
@@ -64,7 +65,7 @@ class _Plan:
     scale_from: str  # "width" or "height"
 
 
-class KnownSizeRanger:
+class KnownSizeRanger(BatchedRanger):
     """Ranges boxes of one object class of known size and shape (see the module docstring)."""
 
     method = "known_size"
@@ -93,13 +94,6 @@ class KnownSizeRanger:
         self._outline = OutlineModel(camera, shape, mount, self._lens)
         # the fit plan for each of the 16 combinations of cut edges (None: box_at_border)
         self._plans = [self._plan(((code & _EDGE_BITS) > 0)) for code in range(16)]
-
-    def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
-        box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
-        if box.shape != (4,):
-            check_frame(self.camera, frame)
-            return RangeResult.fail(self.method, "degenerate")
-        return self.estimate_many(box[None, :], frame)[0]
 
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """Results for all boxes (N, 4) of a frame, the same as ``estimate`` box by box."""

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.camera_model import CameraModel
+from edge.camera_model import CameraModel, read_calibration_yaml
 from edge.errors import CalibrationError
 
 log = logging.getLogger(__name__)
@@ -53,16 +53,8 @@ class Rectifier:
 
     @classmethod
     def from_calibration_yaml(cls, path: str | Path) -> "Rectifier":
-        import yaml
-
-        p = Path(path)
-        if not p.is_file():
-            raise CalibrationError(f"{p}: stereo calibration not found (make one with `edge calibrate stereo`)")
-        try:
-            data = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as exc:
-            raise CalibrationError(f"{p}: not valid YAML: {exc}") from exc
-        return cls.from_dict(data, where=str(p))
+        data = read_calibration_yaml(path, "stereo calibration", "edge calibrate stereo")
+        return cls.from_dict(data, where=str(path))
 
     @classmethod
     def from_dict(cls, data, where: str = "stereo calibration") -> "Rectifier":

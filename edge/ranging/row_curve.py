@@ -27,7 +27,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError
-from edge.ranging.base import BORDER_MARGIN_PX, DEFAULT_SIGMA_PX, Lens, check_frame, cut_edges, parse_boxes
+from edge.ranging.base import BatchedRanger, BORDER_MARGIN_PX, DEFAULT_SIGMA_PX, Lens, check_frame, cut_edges, parse_boxes
 from edge.types import Frame, RangeResult
 
 log = logging.getLogger(__name__)
@@ -114,16 +114,10 @@ class RowCurve:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "RowCurve":
-        import yaml
+        from edge.camera_model import read_calibration_yaml
 
-        p = Path(path)
-        if not p.is_file():
-            raise CalibrationError(f"{p}: row curve file not found (make one with `edge calibrate row-curve`)")
-        try:
-            data = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as exc:
-            raise CalibrationError(f"{p}: not valid YAML: {exc}") from exc
-        return cls.from_dict(data, where=str(p))
+        data = read_calibration_yaml(path, "row curve file", "edge calibrate row-curve")
+        return cls.from_dict(data, where=str(path))
 
     @classmethod
     def coerce(cls, obj) -> "RowCurve":
@@ -256,7 +250,7 @@ def _levenberg_marquardt_exp2(s: np.ndarray, d: np.ndarray, p: np.ndarray, iters
 
 
 # ----- the ranger --------------------------------------------------------------------------------
-class RowCurveRanger:
+class RowCurveRanger(BatchedRanger):
     """Ranges boxes from their bottom row through a fitted ``RowCurve`` (module docstring)."""
 
     method = "row_curve"
@@ -292,13 +286,6 @@ class RowCurveRanger:
             raise CalibrationError(
                 f"row_curve: fitted at {size[0]}x{size[1]} but the camera runs at {w}x{h}: not the same aspect"
             )
-
-    def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
-        box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
-        if box.shape != (4,):
-            check_frame(self.camera, frame)
-            return RangeResult.fail(self.method, "degenerate")
-        return self.estimate_many(box[None, :], frame)[0]
 
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """Results for all boxes (N, 4) of a frame, the same as ``estimate`` box by box."""
