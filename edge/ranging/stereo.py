@@ -51,6 +51,9 @@ log = logging.getLogger(__name__)
 
 COARSE_MIN_CELLS = 12  # a coarse look needs the box to span at least this many coarse pixels
 ALIGN_MAX_PX = 600  # pixels of a sphere's disc used to align the two views
+RIM_MARGIN_PX = 2.0  # interior samples of a sphere lie at least this far inside both views' outlines
+SPAN_MOVES = 2  # times the alignment's search span may move on when its best step is at an end
+EDGE_HALF_PX = 3  # silhouette profiles of a sphere reach this far either side of the outline
 
 
 class StereoRanger:
@@ -334,15 +337,30 @@ class StereoRanger:
     def _align_sphere(self, frame: Frame, px, disp: np.ndarray, c: np.ndarray, k: float, t0: float,
                       rel_span: float = 0.06, steps: int = 9) -> Optional[float]:
         """Refine the centre range t of a sphere (direction c, |C|/r = k) by aligning the two
-        views over its disc: the sphere's disparity field is (f·B/t)·w(u, v) with w fixed by c
-        and k, so one scale is searched (around t0, ±rel_span) for the best zero-mean normalized
-        correlation between the left disc and the right image sampled at u - d; a parabola
-        through the best three gives the sub-step minimum. Pixels whose own disparity says a
-        nearer surface hides the sphere there are left out. ``None`` when the disc is too small
-        or the best scale lies at the end of the span."""
+        views: a sphere of that direction and angular size at range t fixes, in both views, its
+        disparity field (f·B/t)·w(u, v) and its silhouette, so one scale is searched (around t0,
+        ±rel_span) for the best zero-mean normalized correlation of two sets of sample pairs:
+
+        * **interior**: left pixels of the disc against the right image at u - d(u, v), only
+          where both samples (with their interpolation footprints) lie at least
+          ``RIM_MARGIN_PX`` inside their own view's silhouette, away from nearer surfaces and
+          specular glints;
+        * **silhouette profiles**: on the rows where the outline is steep, ``±EDGE_HALF_PX``
+          across the left view's left and right silhouette crossings against the same offsets
+          across the right view's crossings predicted for the scale.
+
+        Near the outline the two views do not foreshorten alike (each camera sees the far-side
+        limb more obliquely), so the same surface points lie nearer the silhouette in one view
+        than in the other; whatever blurs the outline (optics, demosaicing, JPEG chroma) blends
+        background into one view's samples more than the other's, and a disc-only match is
+        pulled towards far. The profiles instead compare the two blurred outlines with each
+        other, which blur alike. A parabola through the best three steps gives the sub-step
+        minimum. ``None`` when there is too little to match or the best scale lies at the end of
+        the span."""
         import cv2
         cam = self.camera
         x0, y0, x1, y1 = px
+        doffs = self.disparity_offset_px
         uu, vv = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
         e = np.stack([(uu - cam.cx) / cam.fx, (vv - cam.cy) / cam.fy, np.ones_like(uu)], axis=-1)
         e /= np.linalg.norm(e, axis=-1, keepdims=True)
@@ -351,49 +369,69 @@ class StereoRanger:
         disc = ec * ec - a
         inside = disc > 0
         g = np.where(inside, ec - np.sqrt(np.where(inside, disc, 0.0)), np.nan)  # range along the ray / t
-        w = 1.0 / (g * e[..., 2])  # disparity = (f·B/t)·w
+        w = np.where(inside, 1.0 / (g * e[..., 2]), 0.0)  # disparity = (f·B/t)·w
         d0 = self.fb_px_m / t0
         with np.errstate(invalid="ignore"):
-            hidden = np.isfinite(disp) & (disp - self.disparity_offset_px > d0 * w + 1.5)
-        left = frame.image[y0:y1, x0:x1]
+            hidden = np.isfinite(disp) & (disp - doffs > d0 * w + 1.5)
+        xr0 = uu - d0 * w - doffs
         # specular highlights move with the viewpoint (their image lies behind the surface):
         # leave out the left view's and, mapped at t0, the right view's, with a rim around them
-        glint = self._glints(to_gray(left), inside)
-        m0x = (uu - d0 * np.where(inside, w, 0.0) - self.disparity_offset_px).astype(np.float32)
-        rg = to_gray(cv2.remap(frame.right, m0x, vv.astype(np.float32), cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE))
+        glint = self._glints(to_gray(frame.image[y0:y1, x0:x1]), inside)
+        rg = to_gray(cv2.remap(frame.right, xr0.astype(np.float32), vv.astype(np.float32), cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_REPLICATE))
         glint |= self._glints(rg, inside)
         if glint.any():
             glint = cv2.dilate(glint.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         core = ec * ec > 1.0 - (self.disc_fraction / k) ** 2  # within disc_fraction of the disc's angular radius
-        mask = core & ~hidden & ~glint
-        if np.count_nonzero(mask) < max(self.min_valid_px, 16):
-            return None
-        # Both views are sampled half-way (left at u + d/2, right at u - d/2) from a whole-pixel
-        # "cyclopean" grid, so their interpolation phases mirror each other: sampling only one
-        # view biases the match towards the phases where interpolation smooths its noise most.
-        iy, ix = np.nonzero(mask)
+        c_right = t0 * c - np.array([self.baseline_m, 0.0, 0.0])
+        k_right = float(np.linalg.norm(c_right)) * k / t0
+        c_right /= np.linalg.norm(c_right)
+        iy, ix = np.nonzero(core & ~hidden & ~glint)
+        pure = (_footprint_depth_px(uu[iy, ix], vv[iy, ix], cam, c, k, 0.0) >= RIM_MARGIN_PX) & \
+            (_footprint_depth_px(xr0[iy, ix], vv[iy, ix], cam, c_right, k_right, doffs) >= RIM_MARGIN_PX)
+        iy, ix = iy[pure], ix[pure]
         if iy.size > ALIGN_MAX_PX:  # an even subsample keeps the cost bounded on big discs
             keep = np.linspace(0, iy.size - 1, ALIGN_MAX_PX).astype(np.intp)
             iy, ix = iy[keep], ix[keep]
-        wm = w[iy, ix]
-        um = uu[iy, ix] - np.rint(0.5 * (d0 * wm + self.disparity_offset_px))
-        vm = vv[iy, ix]
+        wm, um, vm = w[iy, ix], uu[iy, ix], vv[iy, ix]
+        prof = self._silhouette_profiles(disp, w, px, c, k, t0, d0)
+        if iy.size + (0 if prof is None else prof[1].size) < max(self.min_valid_px, 16):
+            return None
         img_l, img_r = frame.image, frame.right
 
         def costs_at(scales: np.ndarray) -> np.ndarray:
-            half = 0.5 * ((d0 / scales[:, None]) * wm[None, :] + self.disparity_offset_px)
-            my = np.broadcast_to(vm, half.shape).astype(np.float32)
-            lv = _features(cv2.remap(img_l, (um + half).astype(np.float32), my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
-            rv = _features(cv2.remap(img_r, (um - half).astype(np.float32), my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+            xl = [np.broadcast_to(um, (scales.size, um.size))]
+            xr = [um - ((d0 / scales[:, None]) * wm[None, :] + doffs)]
+            yy = [np.broadcast_to(vm, xl[0].shape)]
+            if prof is not None:
+                rows, xl_e, offs = prof
+                lo_r, hi_r = _silhouette_x(cam, scales[:, None] * (t0 * c) - np.array([self.baseline_m, 0.0, 0.0]),
+                                           scales * (t0 / k), rows, doffs)
+                xr_e = np.concatenate([lo_r, hi_r], axis=1)
+                xr.append((xr_e[:, :, None] + offs[None, None, :]).reshape(scales.size, -1))
+                xl.append(np.broadcast_to(xl_e, xr[-1].shape))
+                yy.append(np.broadcast_to(np.repeat(np.concatenate([rows, rows]), offs.size), xr[-1].shape))
+            my = np.concatenate(yy, axis=1).astype(np.float32)
+            lv = _features(cv2.remap(img_l, np.concatenate(xl, axis=1).astype(np.float32), my, cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE))
+            rv = _features(cv2.remap(img_r, np.concatenate(xr, axis=1).astype(np.float32), my, cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE))
             num = np.einsum("snc,snc->s", lv, rv)
             den = np.sqrt(np.einsum("snc,snc->s", lv, lv) * np.einsum("snc,snc->s", rv, rv))
             return np.where(den > 0, 1.0 - num / np.where(den > 0, den, 1.0), 2.0)
 
-        # coarse steps over the whole span, then fine steps around the best coarse one
-        coarse = np.linspace(1.0 - rel_span, 1.0 + rel_span, steps)
-        c_coarse = costs_at(coarse)
-        i = int(np.argmin(c_coarse))
-        if i == 0 or i == steps - 1:
+        # coarse steps over the span, then fine steps around the best coarse one; the seed can
+        # be off by more than the span (the votes overshoot by up to a radius on near fruit), so
+        # a best step at an end moves the span on (a few times, then gives up)
+        centre = 1.0
+        for _ in range(SPAN_MOVES + 1):
+            coarse = np.linspace(centre - rel_span, centre + rel_span, steps)
+            c_coarse = costs_at(coarse)
+            i = int(np.argmin(c_coarse))
+            if 0 < i < steps - 1:
+                break
+            centre = float(coarse[i])
+        else:
             return None
         step = coarse[1] - coarse[0]
         fine = coarse[i] + np.linspace(-step, step, 5)
@@ -405,6 +443,88 @@ class StereoRanger:
         den = c_m - 2 * c_0 + c_p
         off = 0.5 * (c_m - c_p) / den if den > 0 else 0.0
         return float(t0 * (fine[j] + off * (fine[1] - fine[0])))
+
+    def _silhouette_profiles(self, disp: np.ndarray, w: np.ndarray, px, c: np.ndarray, k: float, t0: float,
+                             d0: float) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The left view's silhouette samples for :meth:`_align_sphere`: (rows, left x of every
+        sample, offsets) with the samples ordered [left crossings, right crossings] x rows x
+        offsets. Rows are those where the outline is steep (the chord at least 60 % of the
+        diameter) and where no nearer surface covers either profile: no band disparity there
+        exceeds by 1.5 px what the sphere (``d0·w`` on its disc, its rim's value outside) would
+        give. ``None`` when no row qualifies."""
+        x0, y0, x1, y1 = px
+        rows = np.arange(y0, y1, dtype=np.float64)
+        lo, hi = _silhouette_x(self.camera, t0 * c, t0 / k, rows, 0.0)
+        finite = np.isfinite(lo) & np.isfinite(hi)
+        if not finite.any():
+            return None
+        half = np.where(finite, 0.5 * (hi - lo), 0.0)
+        steep = finite & (half > 0.6 * float(half.max()))
+        offs = np.arange(-EDGE_HALF_PX, EDGE_HALF_PX + 1, dtype=np.float64)
+        rim_d = d0 * k / math.sqrt(k * k - 1.0)  # about the outline's disparity
+        expect = np.where(w > 0, d0 * w, rim_d) + self.disparity_offset_px
+        ri = np.repeat((rows - y0).astype(np.intp)[:, None], offs.size, axis=1)
+        ok = steep.copy()
+        xs = []
+        for crossing in (lo, hi):
+            xe = np.where(finite, crossing, 0.0)[:, None] + offs[None, :]
+            ci = np.rint(xe).astype(np.intp) - x0
+            inb = (ci >= 0) & (ci < x1 - x0)
+            cc = np.clip(ci, 0, x1 - x0 - 1)
+            with np.errstate(invalid="ignore"):
+                covered = inb & (disp[ri, cc] > np.where(inb, expect[ri, cc], rim_d) + 1.5)
+            ok &= ~covered.any(axis=1)
+            xs.append(xe)
+        if not ok.any():
+            return None
+        return rows[ok], np.concatenate([xs[0][ok], xs[1][ok]], axis=0).ravel(), offs
+
+
+def _silhouette_x(cam: CameraModel, centre: np.ndarray, radius, rows: np.ndarray,
+                  cx_offset_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right x (px) where the rows ``rows`` (R,) cross the outline of spheres (camera-
+    frame centres (..., 3), radii (...)) seen by a camera like ``cam`` at the origin whose
+    principal point is ``cx_offset_px`` further left: two (..., R) arrays, NaN where a row misses
+    it. A ray p = (x, y, 1) touches a sphere where (p·C)² = (|C|² - r²)|p|², a quadratic in x."""
+    centre = np.asarray(centre, dtype=np.float64)
+    cx_, cy_, cz_ = (centre[..., i, None] for i in range(3))
+    q = np.sum(centre * centre, axis=-1)[..., None] - np.square(np.asarray(radius, dtype=np.float64))[..., None]
+    yn = (rows - cam.cy) / cam.fy
+    lin = yn * cy_ + cz_
+    qa = cx_ * cx_ - q
+    qb = 2.0 * cx_ * lin
+    qc = lin * lin - q * (yn * yn + 1.0)
+    disc = qb * qb - 4.0 * qa * qc
+    with np.errstate(invalid="ignore"):
+        sq = np.sqrt(np.where(disc > 0, disc, np.nan))
+    r1, r2 = (-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)
+    cx = cam.cx - cx_offset_px
+    return np.minimum(r1, r2) * cam.fx + cx, np.maximum(r1, r2) * cam.fx + cx
+
+
+def _footprint_depth_px(x: np.ndarray, y: np.ndarray, cam: CameraModel, c: np.ndarray, k: float,
+                        cx_offset_px: float) -> np.ndarray:
+    """How far (px, first order; negative outside) the linear-interpolation footprint of the
+    samples at (x, y) (the pixels floor(x) and ceil(x) of row y) lies inside the silhouette of a
+    sphere with centre direction c and |C|/r = k, seen by a camera like ``cam`` whose principal
+    point is ``cx_offset_px`` further left."""
+    return np.minimum(_disc_depth_px(np.floor(x), y, cam, c, k, cx_offset_px),
+                      _disc_depth_px(np.ceil(x), y, cam, c, k, cx_offset_px))
+
+
+def _disc_depth_px(x: np.ndarray, y: np.ndarray, cam: CameraModel, c: np.ndarray, k: float, cx_offset_px: float) -> np.ndarray:
+    """F/|grad F| with F = (e·c)² - (1 - 1/k²) for the unit ray e of pixel (x, y): the signed
+    image distance (px) inside the silhouette of the sphere, to first order."""
+    a = 1.0 - 1.0 / (k * k)
+    cx = cam.cx - cx_offset_px
+
+    def f(xx, yy):
+        ex, ey = (xx - cx) / cam.fx, (yy - cam.cy) / cam.fy
+        return (ex * c[0] + ey * c[1] + c[2]) ** 2 / (ex * ex + ey * ey + 1.0) - a
+
+    gx = f(x + 0.5, y) - f(x - 0.5, y)
+    gy = f(x, y + 0.5) - f(x, y - 0.5)
+    return f(x, y) / np.maximum(np.hypot(gx, gy), 1e-12)
 
 
 def _features(bgr: np.ndarray) -> np.ndarray:
