@@ -14,7 +14,11 @@ packet on a bounded queue and returns at once; a writer thread owns the port:
   keeps queueing and dropping. A write timeout (the far end not reading) drops that packet
   (``write_timeouts``) but keeps the port.
 * After every (re)open the ``preamble`` bytes are written first (binary v1: ``b"\\x00"`` ends any
-  frame the receiver had half-read when the link broke).
+  frame the receiver had half-read when the link broke; text: ``b"\\r\\n"``).
+* A write that timed out or returned short may have put part of the packet on the wire; that
+  packet is lost (``write_timeouts``) and the ``preamble`` is written again before the next packet
+  (``resyncs``), so the receiver drops the fragment alone instead of merging it with the next good
+  packet.
 
 pyserial exceptions never escape: bad URLs and settings raise :class:`~edge.errors.LinkError` in
 the constructor; runtime failures are counted in :attr:`SerialLink.stats` and logged.
@@ -109,6 +113,7 @@ class LinkStats:
     dropped_stale: int = 0
     write_errors: int = 0
     write_timeouts: int = 0
+    resyncs: int = 0
     open_failures: int = 0
     reconnects: int = 0
     read_errors: int = 0
@@ -177,9 +182,10 @@ class SerialLink:
         self._closing = False
         self._closed = False
         self._drain_until = 0.0
+        self._need_resync = False  # the last write may have left a fragment on the wire
         self._counts = dict.fromkeys(
             ("sent", "bytes_sent", "dropped_full", "dropped_stale", "write_errors",
-             "write_timeouts", "open_failures", "reconnects", "read_errors"), 0)
+             "write_timeouts", "resyncs", "open_failures", "reconnects", "read_errors"), 0)
         # Build the first port object now, so bad settings fail here, in the caller's thread.
         self._next_port = self._make_port()
         self._thread = threading.Thread(target=self._run, name=f"serial-link {self.url}", daemon=True)
@@ -318,6 +324,7 @@ class SerialLink:
             port.open()
             if self.preamble:
                 port.write(self.preamble)
+            self._need_resync = False  # a new port starts clean; the preamble ended any fragment
             return port
         except (*_PORT_ERRORS, LinkError, ValueError) as exc:
             if port is not None:
@@ -419,10 +426,21 @@ class SerialLink:
 
     def _write(self, port: Any, data: bytes) -> None:
         try:
-            port.write(data)
+            if self._need_resync and self.preamble:
+                # End the fragment a timed-out write left behind, or the receiver would merge
+                # it with this packet and drop both.
+                if not self._write_all(port, self.preamble):
+                    raise serial.SerialTimeoutException("short write of the resync delimiter")
+                self._need_resync = False
+                with self._cond:
+                    self._counts["resyncs"] += 1
+            if not self._write_all(port, data):
+                raise serial.SerialTimeoutException(f"short write of a {len(data)}-byte packet")
             if self.discard_input:
                 port.reset_input_buffer()
         except serial.SerialTimeoutException as exc:
+            # pyserial may have written part of the packet before timing out: it is lost.
+            self._need_resync = True
             with self._cond:
                 self._counts["write_timeouts"] += 1
             logger.debug("link %s: write timed out: %s", self.url, exc)
@@ -443,3 +461,10 @@ class SerialLink:
             with self._cond:
                 self._inflight = False
                 self._cond.notify_all()
+
+    @staticmethod
+    def _write_all(port: Any, data: bytes) -> bool:
+        """Write ``data``; False when the port reports fewer bytes written (a non-blocking or
+        timed-out write). A port whose ``write`` returns ``None`` is taken at its word."""
+        n = port.write(data)
+        return n is None or int(n) >= len(data)

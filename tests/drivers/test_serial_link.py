@@ -502,3 +502,58 @@ def test_reopen_backs_off_even_while_the_loop_keeps_sending():
         link.close()
     # Back-off 0.1, 0.2, 0.4, 0.4 ... s: at most about 5 tries in 1.2 s, never one per send.
     assert 2 <= len(attempts) <= 6, attempts
+
+
+class PartialWritePort(FakePort):
+    """Writes the first ``keep`` bytes of the packet with seq ``cut_seq``, then times out, the way
+    pyserial's posix write() does when the far end stops reading mid-packet."""
+
+    def __init__(self, owner: FakePorts, settings: dict, cut_seq: int, keep: int) -> None:
+        super().__init__(owner, settings)
+        self.cut_seq, self.keep = cut_seq, keep
+
+    def write(self, data: bytes) -> int:
+        frames = wire_spec.split_frames(data)
+        if len(frames) == 1 and wire_spec.decode(frames[0] + b"\x00")["seq"] == self.cut_seq:
+            self.cut_seq = -1
+            with self.owner.lock:
+                self.writes.append(bytes(data[: self.keep]))
+            raise serial.SerialTimeoutException("Write timeout")
+        return super().write(data)
+
+
+@pytest.mark.parametrize("keep", [1, 6, 11])  # of 13 bytes: never the whole frame
+def test_write_timeout_mid_packet_does_not_corrupt_the_next(keep):
+    from edge.protocol.binary import Packetizer
+
+    fake = FakePorts()
+    factory = lambda url, **settings: fake.ports.append(  # noqa: E731
+        PartialWritePort(fake, settings, cut_seq=2, keep=keep)) or fake.ports[-1]
+    with SerialLink("/dev/ttyFAKE0", serial_factory=factory, preamble=b"\x00") as link:
+        for s in range(1, 6):
+            link.send(tp(s))
+            assert link.flush(2.0)
+        stream = b"".join(fake.written())
+        rx = Packetizer()
+        got = [p.seq for p in rx.feed(stream)]
+        s = link.stats
+    assert got == [1, 3, 4, 5]
+    assert rx.errors == 1  # the fragment of packet 2, alone
+    assert (s.sent, s.write_timeouts, s.resyncs, s.write_errors) == (4, 1, 1, 0)
+    assert s.sent + s.write_timeouts == 5  # every packet handed to send() is accounted for
+
+
+def test_short_write_counts_as_a_timeout_and_resyncs():
+    class ShortPort(FakePort):
+        def write(self, data: bytes) -> int:
+            n = super().write(data)
+            return n - 1 if data == tp(2) else n
+
+    fake = FakePorts()
+    factory = lambda url, **settings: fake.ports.append(ShortPort(fake, settings)) or fake.ports[-1]  # noqa: E731
+    with SerialLink("/dev/ttyFAKE0", serial_factory=factory, preamble=b"\x00") as link:
+        for s in (1, 2, 3):
+            link.send(tp(s))
+            assert link.flush(2.0)
+        assert fake.written() == [b"\x00", tp(1), tp(2), b"\x00", tp(3)]
+        assert (link.stats.sent, link.stats.write_timeouts, link.stats.resyncs) == (2, 1, 1)
