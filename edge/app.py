@@ -22,12 +22,23 @@ def mount_from_config(config) -> MountPose:
     return MountPose(m.x_m, m.y_m, m.z_m, m.roll_deg, m.pitch_deg, m.yaw_deg)
 
 
+def _packaged_sim_camera() -> CameraModel:
+    from importlib.resources import as_file, files
+
+    with as_file(files("edge") / "data" / "sim_camera.yaml") as path:
+        return CameraModel.from_yaml(path)
+
+
 def camera_from_config(config) -> Optional[CameraModel]:
-    """The calibrated camera, or None when no intrinsics are configured."""
+    """The calibrated camera; for a sim:// source without intrinsics the simulator's own camera
+    (edge/data/sim_camera.yaml); None when nothing is configured (an OAK brings its own)."""
     path = config.camera.intrinsics
     if path is None:
-        return None
-    camera = CameraModel.from_yaml(path)
+        if not config.source.url.startswith("sim://"):
+            return None
+        camera = _packaged_sim_camera()
+    else:
+        camera = CameraModel.from_yaml(path)
     w, h = config.source.width, config.source.height
     if w and h:
         camera = scaled_camera(camera, int(w), int(h), config, "source.width/height")
@@ -154,7 +165,24 @@ class RangerCache:
         h, w = shape_hw
         camera = scaled_camera(self._camera, w, h, self._config, "frames")
         context = self._stereo.context if self._stereo is not None else None
-        return {name: build_ranger(entry, camera, self._mount, stereo=context) for name, entry in self._entries.items()}
+        where = getattr(self._config, "source_path", "config")
+        rangers = {}
+        for name, entry in self._entries.items():
+            try:
+                rangers[name] = build_ranger(entry, camera, self._mount, stereo=context)
+            except (ConfigError, ValueError) as exc:
+                msg = str(exc)
+                msg = msg[len("ranging: "):] if msg.startswith("ranging: ") else msg
+                raise ConfigError(f"{where}: ranging.{name}: {msg}") from exc
+        return rangers
+
+    def build_now(self, source_size_wh: Optional[tuple[int, int]] = None) -> None:
+        """Build the rangers before the loop starts, at the source size when known, else at the
+        calibration's own size, so a ranging set-up that cannot work fails now (exit 2)."""
+        if self._camera is None or not self._entries:
+            return
+        w, h = source_size_wh or self._camera.image_size_wh
+        self((int(h), int(w)))
 
 
 def build_detector(config, *, confidence: Optional[float] = None):
@@ -235,8 +263,6 @@ def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps
     from drivers.camera import open_source
 
     s = config.source
-    if s.url.startswith("sim://") and camera is None:
-        raise ConfigError(f"{getattr(config, 'source_path', 'config')}: camera.intrinsics: a sim:// source needs a camera calibration to render through")
     return open_source(
         s.url, width=s.width, height=s.height, fps=s.fps if fps_override is None else fps_override,
         fourcc=s.fourcc, camera=camera, mount=mount, right_url=s.right_url,
@@ -255,7 +281,6 @@ class App:
     source: object
     link: object
     encoder: object
-    stereo: Optional[StereoSetup] = None
 
     def close(self) -> None:
         for part in (self.source, self.link):
@@ -276,9 +301,20 @@ def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, Ra
     check_ranging_names(config, detector)
     stereo = stereo_from_config(config)
     rangers = RangerCache(config, ranging_camera(camera, stereo), mount, stereo)
-    if camera is not None and config.source.width and config.source.height:
-        rangers((int(config.source.height), int(config.source.width)))  # fail now, not on the first frame
+    size = (config.source.width, config.source.height)
+    rangers.build_now(size if all(size) else None)  # fail now, not on the first frame
     return mount, camera, detector, rangers
+
+
+def open_source_for(config, source, rangers: RangerCache, camera: Optional[CameraModel]) -> Optional[CameraModel]:
+    """Open ``source``; a source that brings its own calibration (an OAK) gives the camera when
+    none is configured. Returns the camera in use."""
+    source.open()
+    if camera is None and getattr(source, "camera", None) is not None:
+        camera = source.camera
+        rangers.set_camera(camera)
+        rangers.build_now(camera.image_size_wh)
+    return camera
 
 
 def build_app(config, *, source_fps: Optional[float] = None, link_override: Optional[object] = None) -> App:
@@ -288,11 +324,7 @@ def build_app(config, *, source_fps: Optional[float] = None, link_override: Opti
     source = None
     try:
         source = build_source(config, camera, mount, fps_override=source_fps)
-        source.open()
-        if camera is None and getattr(source, "camera", None) is not None:
-            # An OAK brings its own calibration, known once the device is open.
-            camera = source.camera
-            rangers.set_camera(camera)
+        camera = open_source_for(config, source, rangers, camera)
     except BaseException:
         link.close()
         if source is not None:
@@ -310,4 +342,5 @@ def make_pipeline(app: App, on_result: Optional[Callable] = None):
         calibrated=app.rangers.calibrated,
         on_result=on_result,
         prepare=app.rangers.prepare,
+        max_fps=app.config.pipeline.max_fps,
     )

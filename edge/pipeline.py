@@ -161,6 +161,7 @@ class Pipeline:
         clock_ns: Callable[[], int] = time.monotonic_ns,
         on_result: Optional[Callable[[FrameResult], None]] = None,
         prepare: Optional[Callable[[Frame], Frame]] = None,
+        max_fps: Optional[float] = None,
     ) -> None:
         self.source = source
         self.detector = detector
@@ -174,6 +175,8 @@ class Pipeline:
         self._clock = clock_ns
         self.on_result = on_result
         self.prepare = prepare
+        self.min_period_ns = int(1e9 / max_fps) if max_fps else 0
+        self._next_frame_ns = 0
         self.times = StageTimes()
         self.stats = LoopStats()
         self._t0_ns = clock_ns()
@@ -201,7 +204,9 @@ class Pipeline:
 
     # ----- clock and counters ---------------------------------------------------------------
     def _t_ms(self, t_ns: int) -> int:
-        return ((t_ns - self._t0_ns) // 1_000_000) & 0xFFFFFFFF
+        # A frame stamped before the loop started (a device clock, an early grab) is time 0,
+        # never a wrapped-around 4.29e9 ms.
+        return (max(0, t_ns - self._t0_ns) // 1_000_000) & 0xFFFFFFFF
 
     def _next_seq(self) -> int:
         s = self._seq
@@ -284,6 +289,7 @@ class Pipeline:
                     if len(got) != len(idx):
                         raise ValueError(f"{len(got)} results for {len(idx)} boxes")
                 except Exception as exc:  # retried box by box below, so one bad box stays alone
+                    self.stats.fault("ranging_batch_exception")
                     self._faultlog.warn("ranging_batch", "batched ranging of %s failed on frame %d: %r", name, frame.seq, exc)
                     got = None
             if got is None:
@@ -354,8 +360,13 @@ class Pipeline:
         self.times.add("detect", t_det - t_start)
         try:
             targets = self.range_detections(dets, frame)
-        except CalibrationError:
-            raise
+        except CalibrationError as exc:
+            if self.stats.frames == 0:
+                raise  # the very first frame does not fit the calibration: a set-up error, exit 2
+            # The camera came back in another mode (or a folder holds an odd image): skip it.
+            self.stats.fault("frame_size")
+            self._faultlog.warn("frame_size", "frame %d skipped: %s", frame.seq, exc)
+            return None
         except Exception as exc:
             self.stats.fault("ranging_exception")
             self._faultlog.warn("ranging", "ranging failed on frame %d, frame skipped: %r", frame.seq, exc)
@@ -405,6 +416,9 @@ class Pipeline:
             wait_s = 0.05
             if self.heartbeat_period_ns:
                 wait_s = min(wait_s, max(0.0, (self._next_heartbeat_ns - now) / 1e9))
+            if now < self._next_frame_ns:  # pipeline.max_fps: rest, then take the newest frame
+                stop.wait(min(wait_s, (self._next_frame_ns - now) / 1e9))
+                continue
             t0 = self._clock()
             frame = self.source.read(wait_s)
             if frame is None:
@@ -413,6 +427,8 @@ class Pipeline:
                     break
                 continue
             self.times.add("wait", self._clock() - t0)
+            if self.min_period_ns:
+                self._next_frame_ns = self._clock() + self.min_period_ns
             if self.process(frame) is not None:
                 processed += 1
                 t_now = self._clock()

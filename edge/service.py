@@ -394,7 +394,7 @@ class Service:
         return False
 
     def _reload_now(self) -> bool:
-        from edge.app import App, build_encoder, build_link, build_source, prepare_stages
+        from edge.app import App, build_encoder, build_link, build_source, open_source_for, prepare_stages
 
         try:
             new_cfg = self._load(self.config_path)
@@ -419,7 +419,7 @@ class Service:
         keep_link = new_cfg.link == self.config.link
         old.source.close()
         try:
-            new_source.open()
+            camera = open_source_for(new_cfg, new_source, rangers, camera)
         except EdgeError as exc:
             log.error("reload: the new source cannot be opened; reopening the old one")
             self._reopen_old_source(old)

@@ -63,3 +63,18 @@ def test_help_lists_every_command():
     out = subprocess.run([sys.executable, "-m", "edge", "--help"], capture_output=True, text=True, check=True).stdout
     for command in ("run", "measure", "monitor", "bench", "eval", "check-config", "calibrate", "service"):
         assert command in out
+
+
+def test_a_ranging_setup_that_cannot_work_fails_before_the_loop(tmp_path, capsys):
+    # Valid YAML and schema, but a camera looking straight down has no heading on the floor for
+    # the row curve: `edge run` must say so and exit 2, not skip every frame forever.
+    p = tmp_path / "robot.yaml"
+    p.write_text(
+        "source: {url: 'sim://warehouse?fps=0'}\n"
+        "camera: {mount: {z_m: 1.0, pitch_deg: 90}}\n"
+        "ranging:\n"
+        "  box: {method: row_curve, row_curve: {model: poly3, coeffs: [1, 0.01, 0, 0], valid_rows: [100, 400], rms_m: 0.01}}\n"
+    )
+    assert cli.main(["run", "--config", str(p), "--frames", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "robot.yaml: ranging.box: row_curve" in err and "straight down" in err

@@ -229,3 +229,75 @@ def test_a_failing_batch_is_retried_box_by_box():
     p.run(threading.Event())
     t = p.last_result.targets
     assert t[0].range_m == pytest.approx(2.0) and t[1].status == "error"
+
+
+class SizeCheckingRangers:
+    """rangers_for that, like RangerCache, refuses frame sizes the calibration cannot fit."""
+
+    def __init__(self, ranger, ok_shape=(48, 64)):
+        self.ranger, self.ok_shape = ranger, ok_shape
+
+    def __call__(self, shape_hw):
+        from edge.errors import CalibrationError
+
+        if shape_hw != self.ok_shape:
+            raise CalibrationError(f"calibration is for {self.ok_shape} but the frame is {shape_hw}")
+        return {"box": self.ranger}
+
+
+def _sized_frame(seq, t_ns, hw):
+    return Frame(np.zeros(hw + (3,), np.uint8), t_ns, seq, source="list://")
+
+
+def test_a_frame_size_change_after_start_skips_those_frames():
+    clock = FakeClock()
+    shapes = [(48, 64), (36, 64), (48, 64)]
+    frames = [_sized_frame(i, clock.t_ns + (i + 1) * 33_000_000, hw) for i, hw in enumerate(shapes)]
+    p = Pipeline(ListSource(frames, clock), ScriptedDetector([dets([[10, 10, 20, 20]], [2])] * 3),
+                 SizeCheckingRangers(FixedRanger({10.0: (0, 0, 2.0)})), MountPose(z_m=1.0), BinaryEncoder(8),
+                 RecordingLink(), heartbeat_hz=0, clock_ns=clock)
+    assert p.run(threading.Event()) == 2
+    assert p.stats.faults == {"frame_size": 1}
+
+
+def test_a_first_frame_that_does_not_fit_the_calibration_is_a_setup_error():
+    from edge.errors import CalibrationError
+
+    clock = FakeClock()
+    frames = [_sized_frame(0, clock.t_ns + 1, (36, 64))]
+    p = Pipeline(ListSource(frames, clock), ScriptedDetector([dets([[10, 10, 20, 20]], [2])]),
+                 SizeCheckingRangers(FixedRanger({10.0: (0, 0, 2.0)})), MountPose(z_m=1.0), BinaryEncoder(8),
+                 RecordingLink(), heartbeat_hz=0, clock_ns=clock)
+    with pytest.raises(CalibrationError):
+        p.run(threading.Event())
+
+
+def test_a_frame_stamped_before_the_start_has_time_zero_not_a_wrapped_one():
+    clock = FakeClock()
+    early = frame(0, clock.t_ns - 5_000_000)  # grabbed 5 ms before the pipeline existed
+    p = Pipeline(ListSource([early]), ScriptedDetector([Detections.empty(NAMES)]), lambda s: {}, MountPose(),
+                 BinaryEncoder(8), RecordingLink(), heartbeat_hz=0, clock_ns=clock)
+    p.run(threading.Event())
+    assert p.last_result.t_ms == 0
+
+
+def test_max_fps_paces_the_loop():
+    import time
+
+    class Instant:
+        ended = False
+
+        def __init__(self):
+            self.n = 0
+
+        def read(self, timeout_s):
+            self.n += 1
+            return frame(self.n, time.monotonic_ns())
+
+    src = Instant()
+    p = Pipeline(src, ScriptedDetector([Detections.empty(NAMES)] * 10), lambda s: {}, MountPose(), BinaryEncoder(8),
+                 RecordingLink(), heartbeat_hz=0, max_fps=20.0)
+    t0 = time.monotonic()
+    assert p.run(threading.Event(), max_frames=5) == 5
+    assert time.monotonic() - t0 >= 4 * 0.05 * 0.9  # four 50 ms rests between five frames
+    assert src.n == 5  # it rested instead of reading and throwing frames away
