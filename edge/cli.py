@@ -177,7 +177,7 @@ def cmd_measure(args) -> int:
         check_ranging_names(config, detector)
         names = detector.names
     else:
-        names = tuple(config.detector.names) if config.detector.names else _model_names_or_ranging(config)
+        names = tuple(config.detector.names) if config.detector.names else _model_names(config)
         boxes = _load_boxes(args.boxes, names)
     ranger_pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
     results = []
@@ -225,13 +225,18 @@ def _measure_frames(args):
         yield Frame(image=image, t_mono_ns=0, seq=i, source=str(path))
 
 
-def _model_names_or_ranging(config) -> tuple[str, ...]:
-    try:
-        from edge.app import build_detector
+def _model_names(config) -> tuple[str, ...]:
+    """The class names (in class-id order) for --boxes: detector.names, else the model's. Class
+    ids go on the wire, so they are never guessed."""
+    from edge.app import build_detector
 
+    try:
         return tuple(build_detector(config).names)
-    except EdgeError:
-        return tuple(config.ranging)
+    except EdgeError as exc:
+        raise ConfigError(
+            f"--boxes needs the class names in model order: set detector.names in the config, "
+            f"or make the model loadable ({exc})"
+        ) from exc
 
 
 # ----- monitor -----------------------------------------------------------------------------
