@@ -12,7 +12,7 @@ import logging
 import os
 import re
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Optional
 from urllib.parse import parse_qs
 
 import cv2
@@ -40,11 +40,15 @@ class VideoCaptureSource(ThreadedSource):
     ``height``, ``fps`` and ``fourcc`` are applied before the first frame and the values the
     device actually took are read back and logged (``actual``). Files are paced at ``fps`` when
     it is given (else at the file's own rate when ``pace_files``), so a file plays like a camera.
+    ``capture_factory(target, api)`` makes the capture (default ``cv2.VideoCapture``); tests pass
+    fakes.
     """
 
     def __init__(self, url: str, *, width: Optional[int] = None, height: Optional[int] = None,
-                 fps: Optional[float] = None, fourcc: Optional[str] = None, pace_files: bool = True) -> None:
+                 fps: Optional[float] = None, fourcc: Optional[str] = None, pace_files: bool = True,
+                 capture_factory: Optional[Callable[..., Any]] = None) -> None:
         super().__init__(url)
+        self._new_capture = capture_factory or cv2.VideoCapture
         self.url = url
         self.width, self.height, self.fps, self.fourcc = width, height, fps, fourcc
         self.pace_files = pace_files
@@ -71,12 +75,12 @@ class VideoCaptureSource(ThreadedSource):
         if self.kind == "file" and not Path(self.url).is_file():
             raise CameraError(f"{self.url}: no such video file")
         try:
-            cap = cv2.VideoCapture(target, api)
+            cap = self._new_capture(target, api)
         except cv2.error as exc:
             raise CameraError(f"{self.url}: OpenCV cannot open it: {exc}") from exc
         if not cap.isOpened() and api not in (cv2.CAP_ANY, cv2.CAP_GSTREAMER):
             cap.release()
-            cap = cv2.VideoCapture(target, cv2.CAP_ANY)
+            cap = self._new_capture(target, cv2.CAP_ANY)
         if not cap.isOpened():
             cap.release()
             raise CameraError(f"{self.url}: cannot open ({self.kind}; is it connected, readable and "

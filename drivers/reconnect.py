@@ -10,7 +10,10 @@ the closing and opening because either may block (a driver stuck in a read, a de
 seconds to enumerate); the loop thread only ever waits on an event with its own timeout.
 
 The first :meth:`open` is done in the caller's thread and raises :class:`CameraError` as the
-wrapped source does, so that bad input fails before the loop starts.
+wrapped source does, so that bad input fails before the loop starts. :meth:`close` never blocks
+longer than ``close_timeout_s`` (so SIGTERM stops the service within a second): the current source
+is closed in a thread of its own, and a source still stuck in its close after that is left to
+finish in the background (its threads are daemons).
 """
 
 from __future__ import annotations
@@ -63,9 +66,11 @@ class ReconnectingSource:
         stall_s: float = 2.0,
         backoff_min_s: float = 0.2,
         backoff_max_s: float = 5.0,
-        close_timeout_s: float = 5.0,
+        close_timeout_s: float = 0.5,
         first_frame_s: float = 10.0,
     ) -> None:
+        if close_timeout_s < 0:
+            raise ValueError(f"need close_timeout_s >= 0, got {close_timeout_s}")
         if stall_s <= 0 or not 0 < backoff_min_s <= backoff_max_s:
             raise ValueError(
                 f"need stall_s > 0 and 0 < backoff_min_s <= backoff_max_s, got {stall_s}, {backoff_min_s}, {backoff_max_s}"
@@ -157,10 +162,19 @@ class ReconnectingSource:
             worker = self._worker
             self._closing.set()
             self._lock.notify_all()
-        if worker is not None:
-            worker.join(timeout=self.close_timeout_s)
+        deadline = time.monotonic() + self.close_timeout_s
+        closer = None
         if inner is not None:
-            _close_quietly(inner, self.name)
+            # Off the caller's thread: a driver stuck in a read may take long to close.
+            closer = threading.Thread(target=_close_quietly, args=(inner, self.name),
+                                      name=f"close:{self.name}", daemon=True)
+            closer.start()
+        for th in (closer, worker):
+            if th is not None:
+                th.join(timeout=max(0.0, deadline - time.monotonic()))
+        if (closer is not None and closer.is_alive()) or (worker is not None and worker.is_alive()):
+            log.warning("%s: closing the camera takes longer than %.1f s; it finishes in the background",
+                        self.name, self.close_timeout_s)
 
     @property
     def ended(self) -> bool:

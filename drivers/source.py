@@ -123,9 +123,16 @@ class ThreadedSource:
     With ``synchronous = True`` (set before ``open``) there is no thread: each ``read`` grabs
     the next frame itself, so nothing is dropped (files and simulations read as fast as the
     consumer goes).
+
+    :meth:`close` is bounded: it waits at most ``close_wait_s`` for the capture to leave
+    ``_grab``. A device hung inside a read is never released under it (releasing a
+    ``VideoCapture`` while another thread is in ``read()`` can crash the process): ``close``
+    returns, the source is ``closed``, and the thread that is inside ``_grab`` releases the device
+    itself when the read returns.
     """
 
     synchronous: bool = False
+    close_wait_s: float = 0.5
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -135,6 +142,12 @@ class ThreadedSource:
         self._state = "new"
         self._seq = 0
         self.error: Optional[BaseException] = None
+        # Who releases the device: _dev_cond guards _in_grab (a thread is inside _grab),
+        # _release_pending (close() gave up waiting; the grabbing thread releases) and _released.
+        self._dev_cond = threading.Condition()
+        self._in_grab = False
+        self._release_pending = False
+        self._released = False
 
     # --- to implement -----------------------------------------------------------------------
     def _open_device(self) -> None:
@@ -162,6 +175,9 @@ class ThreadedSource:
             raise CameraError(f"{self.name}: cannot open: {exc}") from exc
         self._state = "running"
         self._stop.clear()
+        with self._dev_cond:
+            self._released = False
+            self._release_pending = False
         if self.synchronous:
             return
         self._thread = threading.Thread(target=self._run, name=f"capture:{self.name}", daemon=True)
@@ -170,7 +186,7 @@ class ThreadedSource:
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
-                got = self._grab()
+                got = self._guarded_grab()
                 if got is None:
                     if not self._stop.is_set():
                         log.info("%s: end of stream after %d frames", self.name, self._seq)
@@ -179,10 +195,43 @@ class ThreadedSource:
                 self._grabber.put(self._make_frame(*got))
         except Exception as exc:  # noqa: BLE001 - nothing may escape the capture thread
             self.error = exc
-            self._state = "failed"
-            log.error("%s: capture failed: %s", self.name, exc)
+            if self._stop.is_set():  # a hung read that failed after close(): stay "closed"
+                log.debug("%s: capture failed after close: %s", self.name, exc)
+            else:
+                self._state = "failed"
+                log.error("%s: capture failed: %s", self.name, exc)
         finally:
             self._grabber.finish()
+
+    def _guarded_grab(self) -> Optional[tuple[np.ndarray, dict]]:
+        """``_grab`` marked as in progress; ``None`` once the device is released. If ``close``
+        gave up waiting meanwhile, this thread releases the device when ``_grab`` returns."""
+        with self._dev_cond:
+            if self._released or self._release_pending:
+                return None
+            self._in_grab = True
+        try:
+            return self._grab()
+        finally:
+            with self._dev_cond:
+                self._in_grab = False
+                release = self._release_pending
+                self._release_pending = False
+                self._dev_cond.notify_all()
+            if release:
+                log.info("%s: the hung read returned after close(); releasing the device now", self.name)
+                self._release_device()
+
+    def _release_device(self) -> None:
+        """``_close_device`` once per open; never raises."""
+        with self._dev_cond:
+            if self._released:
+                return
+            self._released = True
+        try:
+            self._close_device()
+        except Exception as exc:  # noqa: BLE001 - closing must not raise
+            log.warning("%s: error while closing: %s", self.name, exc)
 
     def _make_frame(self, image: np.ndarray, extras: dict) -> Frame:
         frame = Frame(image=image, t_mono_ns=time.monotonic_ns(), seq=self._seq, source=self.name, **extras)
@@ -197,7 +246,7 @@ class ThreadedSource:
         if self._state != "running":
             return None
         try:
-            got = self._grab()
+            got = self._guarded_grab()
         except Exception as exc:  # noqa: BLE001 - same contract as the capture thread
             self.error = exc
             self._state = "failed"
@@ -211,19 +260,29 @@ class ThreadedSource:
         return self._grabber.get(0.0)
 
     def close(self) -> None:
+        """Stop capturing and release the device, waiting at most ``close_wait_s`` for a read
+        in progress (see the class docstring); idempotent."""
         if self._state == "closed":
             return
+        was_open = self._state != "new"
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            if self._thread.is_alive():
-                log.warning("%s: capture thread did not stop within 5 s", self.name)
-        self._thread = None
-        if self._state != "new":
-            try:
-                self._close_device()
-            except Exception as exc:  # noqa: BLE001 - closing must not raise
-                log.warning("%s: error while closing: %s", self.name, exc)
+        deadline = time.monotonic() + max(0.0, self.close_wait_s)
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+        if was_open:
+            with self._dev_cond:
+                while self._in_grab:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._dev_cond.wait(left)
+                deferred = self._release_pending = self._in_grab
+            if deferred:
+                log.warning("%s: capture is stuck in a read; closed without waiting, the device is "
+                            "released when the read returns", self.name)
+            else:
+                self._release_device()
         self._grabber.finish()
         self._state = "closed"
 

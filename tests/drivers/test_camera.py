@@ -157,3 +157,62 @@ def test_open_source_sim_scales_the_camera():
     with src:
         f = src.read(1.0)
     assert f.image.shape == (240, 320, 3) and f.truth is not None
+
+
+class HungCapture:
+    """A cv2.VideoCapture-like device: the first read() delivers, the second hangs until
+    ``unblock`` is set (or 5 s pass), like a USB camera that stopped mid-transfer."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.unblock = threading.Event()
+        self.in_hung_read = threading.Event()
+        self.released = threading.Event()
+        self.reads = 0
+        self.reading = False
+        self.released_during_read = False
+        self.hang_timed_out = False
+
+    def isOpened(self) -> bool:
+        return True
+
+    def set(self, prop, value) -> bool:
+        return True
+
+    def get(self, prop) -> float:
+        return 0.0
+
+    def read(self):
+        self.reads += 1
+        if self.reads >= 2:
+            self.reading = True
+            self.in_hung_read.set()
+            self.hang_timed_out = not self.unblock.wait(5.0)
+            self.reading = False
+        return True, np.zeros((6, 8, 3), np.uint8)
+
+    def release(self) -> None:
+        if self.reading:
+            self.released_during_read = True
+        self.released.set()
+
+
+def test_close_does_not_wait_for_a_hung_read_and_the_device_is_released_after_it():
+    import time
+
+    cap = HungCapture()
+    src = VideoCaptureSource("0", capture_factory=lambda target, api: cap)
+    src.open()
+    assert cap.in_hung_read.wait(2.0)
+    t0 = time.monotonic()
+    src.close()
+    close_s = time.monotonic() - t0
+    # close() came back while read() was still stuck, and did not release the device under it
+    assert not cap.hang_timed_out and cap.reading and not cap.released.is_set()
+    assert close_s < 1.0  # issue 6: SIGTERM stops within 1 s
+    assert src.state == "closed"
+    cap.unblock.set()
+    assert cap.released.wait(2.0)  # released by the capture thread once read() returned
+    assert not cap.released_during_read and src.state == "closed"
+    src.close()  # idempotent, still released once

@@ -211,3 +211,42 @@ def test_a_slow_first_frame_is_not_a_stall_but_a_source_that_never_starts_is():
         assert dict(src.reconnect_stats.loss_kinds) == {"stalled": 1}
     finally:
         src.close()
+
+
+def test_close_returns_while_the_inner_source_is_stuck_closing():
+    """SIGTERM must stop within 1 s even when the camera's own close() hangs (a driver stuck in
+    a read): the wrapper closes it off the caller's thread and does not wait past its bound."""
+    rig = Rig()
+    unblock = threading.Event()
+    closing = threading.Event()
+    outcome = {}
+
+    class StuckClose(RigSource):
+        def close(self) -> None:
+            closing.set()
+            outcome["timed_out"] = not unblock.wait(5.0)
+            super().close()
+
+    src = ReconnectingSource(lambda: StuckClose(rig), close_timeout_s=0.2)
+    src.open()
+    assert src.read(1.0) is not None
+    t0 = time.monotonic()
+    src.close()
+    close_s = time.monotonic() - t0
+    assert closing.wait(2.0)  # the inner close was started ...
+    assert "timed_out" not in outcome and rig.closes == 0  # ... and close() did not wait for it
+    assert close_s < 1.0 and src.state == "closed"
+    unblock.set()
+    assert wait_closed(rig, 1) and outcome == {"timed_out": False}
+
+
+def wait_closed(rig: Rig, n: int, timeout_s: float = 2.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and rig.closes < n:
+        time.sleep(0.01)
+    return rig.closes >= n
+
+
+def test_close_timeout_must_not_be_negative():
+    with pytest.raises(ValueError, match="close_timeout_s"):
+        ReconnectingSource(Rig().factory, close_timeout_s=-1)
