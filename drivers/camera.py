@@ -134,7 +134,9 @@ class VideoCaptureSource(ThreadedSource):
 
 class ImageFolderSource(ThreadedSource):
     """The image files of a folder (jpg, jpeg, png, bmp; sorted by name), at ``fps`` (0 = as fast
-    as the consumer reads: nothing is dropped), once or in a ``loop``."""
+    as the consumer reads: nothing is dropped), once or in a ``loop``. A file that cannot be
+    decoded is skipped with a warning and counted in ``skipped`` (the folder goes on with the next
+    file); only a whole pass without one decodable image fails the source."""
 
     def __init__(self, folder: str | Path, *, fps: Optional[float] = None, loop: bool = False) -> None:
         super().__init__(str(folder))
@@ -142,6 +144,7 @@ class ImageFolderSource(ThreadedSource):
         self.fps = float(fps or 0.0)
         self.loop = loop
         self.files: list[Path] = []
+        self.skipped = 0
         self._i = 0
         self._pacer: Optional[Pacer] = None
 
@@ -157,16 +160,21 @@ class ImageFolderSource(ThreadedSource):
         log.info("%s: %d images, fps=%s, loop=%s", self.folder, len(self.files), self.fps or "max", self.loop)
 
     def _next_image(self) -> Optional[np.ndarray]:
-        if self._i >= len(self.files):
-            if not self.loop:
-                return None
-            self._i = 0
-        path = self.files[self._i]
-        self._i += 1
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise CameraError(f"{path}: cannot decode the image")
-        return image
+        for _ in range(len(self.files)):  # at most one pass over the folder per frame
+            if self._i >= len(self.files):
+                if not self.loop:
+                    return None
+                self._i = 0
+            path = self.files[self._i]
+            self._i += 1
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if image is not None:
+                return image
+            self.skipped += 1
+            log.warning("%s: cannot decode the image; skipped (%d skipped so far)", path, self.skipped)
+        if self._i >= len(self.files) and not self.loop:
+            return None
+        raise CameraError(f"{self.folder}: none of its {len(self.files)} image files can be decoded")
 
     def _grab(self):
         self._pacer.wait()

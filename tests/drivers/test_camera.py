@@ -216,3 +216,53 @@ def test_close_does_not_wait_for_a_hung_read_and_the_device_is_released_after_it
     assert cap.released.wait(2.0)  # released by the capture thread once read() returned
     assert not cap.released_during_read and src.state == "closed"
     src.close()  # idempotent, still released once
+
+
+@pytest.fixture
+def folder_with_bad_files(tmp_path):
+    d = tmp_path / "mixed"
+    d.mkdir()
+    cv2.imwrite(str(d / "frame_000.png"), _pattern(0))
+    (d / "frame_001.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")  # a PNG header, then junk
+    cv2.imwrite(str(d / "frame_002.png"), _pattern(2))
+    (d / "frame_003.jpg").write_bytes(b"")
+    cv2.imwrite(str(d / "frame_004.png"), _pattern(4))
+    return d
+
+
+@pytest.mark.parametrize("fps", [0.0, 200.0])  # synchronous and threaded
+def test_undecodable_images_are_skipped_and_the_folder_goes_on(folder_with_bad_files, fps, caplog):
+    with ImageFolderSource(folder_with_bad_files, fps=fps) as src:
+        frames = _read_all(src)
+        assert src.state == "ended"
+    assert len(frames) == 3
+    for f, i in zip(frames, (0, 2, 4)):
+        assert np.array_equal(f.image, _pattern(i))
+    assert src.skipped == 2
+    bad = [r for r in caplog.records if r.levelname == "WARNING" and "cannot decode" in r.getMessage()]
+    assert {r.getMessage().split(":")[0].rsplit("/", 1)[-1] for r in bad} == {"frame_001.png", "frame_003.jpg"}
+
+
+def test_looping_folder_skips_bad_files_every_pass(folder_with_bad_files):
+    src = ImageFolderSource(folder_with_bad_files, loop=True)
+    src.open()
+    try:
+        frames = [src.read(1.0) for _ in range(7)]
+    finally:
+        src.close()
+    got = [next(i for i in (0, 2, 4) if np.array_equal(f.image, _pattern(i))) for f in frames]
+    assert got == [0, 2, 4, 0, 2, 4, 0] and src.skipped == 4
+
+
+def test_a_folder_of_only_undecodable_images_fails_instead_of_spinning(tmp_path):
+    d = tmp_path / "bad"
+    d.mkdir()
+    for name in ("a.png", "b.jpg"):
+        (d / name).write_bytes(b"junk")
+    src = ImageFolderSource(d, loop=True)
+    src.open()
+    try:
+        assert src.read(1.0) is None
+        assert src.state == "failed" and "none of its 2 image files" in str(src.error)
+    finally:
+        src.close()
