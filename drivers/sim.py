@@ -695,6 +695,13 @@ class _View:
     origin: np.ndarray
 
 
+def _z_of(ray_dist: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """Depth along the optical axis (float32, NaN where nothing is hit) from the distance along
+    each pixel's unit ray."""
+    z = ray_dist * rays[..., 2]
+    return np.where(np.isfinite(z) & (z > 0), z, np.nan).astype(np.float32)
+
+
 # ================================================================================================
 # the scene
 # ================================================================================================
@@ -735,16 +742,33 @@ class SimScene:
 
     def render(self, t_s: float = 0.0, noise: bool = True) -> tuple[np.ndarray, tuple[TruthObject, ...]]:
         """The BGR uint8 image at time ``t_s`` and the ground truth of the objects in view."""
+        img, _, truths = self._render_mono(t_s, noise)
+        return img, truths
+
+    def render_depth(self, t_s: float = 0.0, noise: bool = True) -> tuple[np.ndarray, np.ndarray, tuple[TruthObject, ...]]:
+        """Like :meth:`render`, plus the depth image: Z along the optical axis in metres (float32
+        HxW, NaN where the ray meets nothing), from the same depth pass, so it is aligned pixel for
+        pixel to the rendered (distorted) image, as an RGB-aligned depth camera delivers it."""
+        img, ray_dist, truths = self._render_mono(t_s, noise)
+        return img, _z_of(ray_dist, camera_rays(self.camera)), truths
+
+    def _render_mono(self, t_s: float, noise: bool):
         view = _View(self.camera, np.zeros(3))
-        colour, _, ids, own, near = self._raster(view, t_s)
+        colour, ray_dist, ids, own, near = self._raster(view, t_s)
         img = self._finish(colour, noise, np.random.default_rng([self.seed, int(round(t_s * 1e3)), 0]))
-        return img, self._truths(view, t_s, ids, own, near)
+        return img, ray_dist, self._truths(view, t_s, ids, own, near)
 
     def render_stereo(self, baseline_m: float, t_s: float = 0.0, noise: bool = True):
         """A rectified stereo pair: both views through the undistorted pinhole camera with this
         camera's K (what rectification produces), the right one displaced by +baseline along
         camera x. Returns (left, right, disparity_left_px float32 with NaN where no surface,
         truths of the left view)."""
+        left, right, _, disp, truths = self.render_stereo_depth(baseline_m, t_s, noise)
+        return left, right, disp, truths
+
+    def render_stereo_depth(self, baseline_m: float, t_s: float = 0.0, noise: bool = True):
+        """:meth:`render_stereo` plus the left view's depth: (left, right, depth_left_m Z float32,
+        disparity_left_px, truths); both NaN where no surface."""
         if not baseline_m > 0:
             raise ValueError(f"render_stereo: baseline_m must be > 0, got {baseline_m}")
         w, h = self.camera.image_size_wh
@@ -756,11 +780,10 @@ class SimScene:
         rng_key = int(round(t_s * 1e3))
         left = self._finish(cl, noise, np.random.default_rng([self.seed, rng_key, 1]))
         right = self._finish(cr, noise, np.random.default_rng([self.seed, rng_key, 2]))
-        rays = camera_rays(pin)
-        z = depth_l * rays[..., 2]
+        z = _z_of(depth_l, camera_rays(pin))
         with np.errstate(divide="ignore", invalid="ignore"):
-            disp = np.where(np.isfinite(z) & (z > 0), pin.fx * baseline_m / z, np.nan).astype(np.float32)
-        return left, right, disp, self._truths(left_v, t_s, ids, own, near)
+            disp = (pin.fx * baseline_m / z).astype(np.float32)  # NaN stays NaN
+        return left, right, z, disp, self._truths(left_v, t_s, ids, own, near)
 
     # ----- raster ---------------------------------------------------------------------------------
     def _prims_in_cam(self, t_s: float):
@@ -1532,7 +1555,8 @@ def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[
 class SimSource(ThreadedSource):
     """``sim://greenhouse`` or ``sim://warehouse`` with query options ``seed`` (0), ``fps`` (15;
     0 = as fast as the consumer reads, no frames dropped), ``stereo`` (baseline in metres: frames
-    carry ``right``), ``loop`` (1: the drive restarts every ``period`` seconds, 0: the source ends
+    carry ``right``), ``depth`` (1: frames carry ``depth_m``, Z in metres aligned to the image,
+    NaN where nothing is hit; for stereo, the left view's), ``loop`` (1: the drive restarts every ``period`` seconds, 0: the source ends
     after one period), ``period`` (10 s), ``noise`` (1), ``cache`` (0; 1 keeps the frames of the
     first period and replays them on later loops, so a long run costs the CPU no rendering after
     the first period: about 0.9 MB per 640x480 frame, fps·period frames). Frame time on the
@@ -1547,7 +1571,7 @@ class SimSource(ThreadedSource):
         if kind not in SCENE_KINDS:
             raise CameraError(f"{url}: unknown scene {kind!r}; expected sim://greenhouse or sim://warehouse")
         q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
-        known = {"seed", "fps", "stereo", "loop", "period", "noise", "cache"}
+        known = {"seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache"}
         unknown = sorted(set(q) - known)
         if unknown:
             raise CameraError(f"{url}: unknown option(s) {unknown}; accepted: {sorted(known)}")
@@ -1555,6 +1579,7 @@ class SimSource(ThreadedSource):
             self.seed = int(q.get("seed", 0))
             self.fps = float(q.get("fps", 15))
             self.baseline_m = float(q.get("stereo", 0) or 0)
+            self.depth = bool(int(q.get("depth", 0) or 0))
             self.loop = bool(int(q.get("loop", 1)))
             self.period_s = float(q.get("period", 10))
             self.noise = bool(int(q.get("noise", 1)))
@@ -1592,15 +1617,21 @@ class SimSource(ThreadedSource):
         if hit is not None:
             return hit
         if self.baseline_m > 0:
-            left, right, _, truths = self.scene.render_stereo(self.baseline_m, t_s, self.noise)
+            left, right, z, _, truths = self.scene.render_stereo_depth(self.baseline_m, t_s, self.noise)
             out = (left, {"right": right, "truth": truths})
+            if self.depth:
+                out[1]["depth_m"] = z
+        elif self.depth:
+            img, depth_m, truths = self.scene.render_depth(t_s, self.noise)
+            out = (img, {"depth_m": depth_m, "truth": truths})
         else:
             img, truths = self.scene.render(t_s, self.noise)
             out = (img, {"truth": truths})
         if self.cache:
             out[0].flags.writeable = False  # replayed frames are shared: nobody may draw on them
-            if "right" in out[1]:
-                out[1]["right"].flags.writeable = False
+            for key in ("right", "depth_m"):
+                if key in out[1]:
+                    out[1][key].flags.writeable = False
             self._cached[index] = out
         return out
 

@@ -25,6 +25,7 @@ import sys
 from collections.abc import Mapping as AbcMapping
 from pathlib import Path
 from typing import Annotated, Any, Iterable, Literal, Mapping, Optional, Union, get_args, get_origin
+from urllib.parse import parse_qs, urlsplit
 
 import annotated_types
 import yaml
@@ -217,16 +218,33 @@ def _check_source_url(url: str, info: ValidationInfo) -> str:
 
 
 def _check_link_url(url: str) -> str:
+    """The link driver's own URL check (what ``edge run`` applies), so that a URL the config
+    accepts is one the link opens; an unknown scheme gets a did-you-mean hint first."""
     scheme = url_scheme(url)
-    if scheme is None:
-        return url  # a port: /dev/ttyACM0, /dev/serial/by-id/..., COM3
-    if scheme not in LINK_SCHEMES:
+    if scheme is not None and scheme not in LINK_SCHEMES:
         raise _scheme_error(scheme, LINK_SCHEMES, "use a port (/dev/ttyACM0) or " + ", ".join(s + "://" for s in LINK_SCHEMES))
-    if scheme == "socket":
-        m = re.match(r"^socket://([^:/?]+):(\d+)", url)
-        if not m or not 0 < int(m.group(2)) < 65536:
-            raise PydanticCustomError("url", "socket:// needs host:port, e.g. socket://127.0.0.1:5760", {})
+    from drivers.serial_link import parse_link_url  # pyserial is imported only when a config is checked
+    from edge.errors import LinkError
+
+    try:
+        parse_link_url(url)
+    except LinkError as exc:
+        raise PydanticCustomError("url", "{why}", {"why": str(exc)}) from None
     return url
+
+
+def sim_url_options(url: str) -> dict[str, str]:
+    """The query options of a ``sim://`` URL (the last value of each), ``{}`` for other URLs."""
+    if url_scheme(url) != "sim":
+        return {}
+    return {k: v[-1] for k, v in parse_qs(urlsplit(url).query, keep_blank_values=True).items()}
+
+
+def _positive_option(options: Mapping[str, str], key: str) -> bool:
+    try:
+        return float(options.get(key, "0") or 0) > 0
+    except ValueError:
+        return False
 
 
 SourceUrl = Annotated[str, BeforeValidator(_index_to_str), Field(min_length=1), AfterValidator(_check_source_url)]
@@ -235,7 +253,8 @@ SourceUrl = Annotated[str, BeforeValidator(_index_to_str), Field(min_length=1), 
 # ----- sections ----------------------------------------------------------------------------------
 class SourceConfig(_Section):
     """Where frames come from. ``width``/``height``/``fps``/``fourcc`` are requests to the device
-    (None: the device's default)."""
+    (None: the device's default); ``width`` and ``height`` go together. For a stereo source they
+    are the size of ONE view (a side-by-side device is asked for 2·width x height)."""
 
     url: SourceUrl = "sim://warehouse"
     width: Optional[PositiveInt] = None
@@ -248,6 +267,16 @@ class SourceConfig(_Section):
     def scheme(self) -> Optional[str]:
         """``sim``, ``oak``, ``rtsp``, ... or None for a device, index, file, folder or pipeline."""
         return url_scheme(self.url)
+
+    @model_validator(mode="after")
+    def _size_pair(self) -> "SourceConfig":
+        if (self.width is None) != (self.height is None):
+            given, missing = ("width", "height") if self.height is None else ("height", "width")
+            raise PydanticCustomError(
+                "size", "{given} is set but {missing} is not: give both (the size of one view for stereo) or neither",
+                {"given": given, "missing": missing},
+            )
+        return self
 
 
 class MountConfig(_Section):
@@ -348,8 +377,9 @@ class DepthMapSettings(_Section):
     reduced by ``algorithm``."""
 
     scale_factor: Annotated[float, Field(gt=0, le=1)] = 0.5
-    lower_mm: Annotated[float, Field(ge=0)] = 100.0
-    upper_mm: PositiveFloat = 10000.0
+    # whole millimetres, as the device's thresholds (and the ranger) take them
+    lower_mm: Annotated[int, Field(ge=0)] = 100
+    upper_mm: PositiveInt = 10000
     algorithm: Literal["median", "average", "mean", "min", "max", "mode"] = "median"
     step_px: Optional[Annotated[int, Field(ge=1)]] = None
     sigma_floor_rel: Annotated[float, Field(ge=0)] = 0.01
@@ -411,7 +441,7 @@ class LinkConfig(_Section):
     url: Annotated[str, Field(min_length=1), AfterValidator(_check_link_url)] = "loop://"
     baudrate: PositiveInt = 115200
     protocol: Literal["binary", "text"] = "binary"
-    heartbeat_hz: Annotated[float, Field(gt=0, le=100)] = 2.0
+    heartbeat_hz: Annotated[float, Field(ge=0.1, le=100)] = 2.0
     max_targets: Annotated[int, Field(ge=0, le=255)] = 8
     queue_packets: Annotated[int, Field(ge=1)] = 8
     max_age_s: PositiveFloat = 0.5
@@ -475,6 +505,7 @@ Problem = tuple[tuple[Union[str, int], ...], str]
 def _cross_checks(cfg: Config) -> list[Problem]:
     problems: list[Problem] = []
     scheme = cfg.source.scheme
+    sim_opts = sim_url_options(cfg.source.url)
     if cfg.camera.intrinsics is None and scheme not in SELF_CALIBRATED_SCHEMES:
         problems.append(
             (("camera", "intrinsics"),
@@ -489,13 +520,25 @@ def _cross_checks(cfg: Config) -> list[Problem]:
                 (("camera", "mount", "z_m"),
                  f"ranging.{name} uses ground_plane, which needs the camera height above the floor (> 0), got {cfg.camera.mount.z_m}")
             )
-        if "stereo" in entry.method and cfg.camera.stereo is None and scheme != "sim":
-            problems.append((("ranging", name, "method"), "stereo needs camera.stereo (and source.right_url for two cameras)"))
-        if "depth_map" in entry.method and scheme not in DEPTH_SCHEMES:
-            problems.append(
-                (("ranging", name, "method"),
-                 f"depth_map needs a depth source (oak:// or sim://), source.url is {cfg.source.url}")
-            )
+        if "stereo" in entry.method:
+            if cfg.camera.stereo is not None:
+                pass  # the pair's geometry is configured (`edge measure --right` needs nothing more)
+            elif scheme == "sim" and not _positive_option(sim_opts, "stereo"):
+                # the simulator renders a right view only when asked for one
+                problems.append((("ranging", name, "method"),
+                                 f"stereo on {cfg.source.url} needs a rendered pair: add ?stereo=0.06 (the baseline "
+                                 "in metres) to source.url or configure camera.stereo"))
+            elif scheme != "sim":
+                problems.append((("ranging", name, "method"), "stereo needs camera.stereo (and source.right_url for two cameras)"))
+        if "depth_map" in entry.method:
+            if scheme not in DEPTH_SCHEMES:
+                problems.append(
+                    (("ranging", name, "method"),
+                     f"depth_map needs a depth source (oak:// or sim://...?depth=1), source.url is {cfg.source.url}")
+                )
+            elif scheme == "sim" and not _positive_option(sim_opts, "depth"):
+                problems.append((("ranging", name, "method"),
+                                 f"depth_map on {cfg.source.url} needs its depth image: add ?depth=1 to source.url"))
     names = cfg.detector.names
     if names is not None:
         for section, keys in (("ranging", cfg.ranging), ("detector.class_confidence", cfg.detector.class_confidence)):

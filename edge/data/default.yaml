@@ -13,7 +13,8 @@ source:
   # or a GStreamer pipeline ending in appsink. Here: a 4 s drive through the warehouse at 15 fps,
   # rendered once and then replayed (cache=1), so the CPU goes to detection, not to rendering.
   url: sim://warehouse?period=4&cache=1
-  # Requested capture size and rate; null keeps the device's (or the scene's) own.
+  # Requested capture size (width and height together; one view's size for stereo) and rate;
+  # null keeps the device's (or the scene's) own.
   width: null
   height: null
   fps: null
@@ -85,7 +86,7 @@ link:
   baudrate: 115200
   # binary (COBS + CRC-16, docs/protocol.md) or text (one line per frame, for humans and sketches).
   protocol: binary
-  # HEARTBEAT packets per second, (0, 100].
+  # HEARTBEAT packets per second, 0.1 to 100.
   heartbeat_hz: 2.0
   # At most this many targets per TARGETS packet, nearest first (0..255).
   max_targets: 8

@@ -336,3 +336,69 @@ def test_sim_source_frames(cam):
 def test_make_scene_rejects_unknown_kind(cam):
     with pytest.raises(ValueError, match="unknown scene kind"):
         sim.make_scene("moon", 0, cam, MountPose())
+
+
+def _sphere_front_z(camera: CameraModel, u: int, v: int, centre, radius: float) -> float:
+    """Z of the first hit of pixel (u, v)'s ray on a sphere, solved by hand: |t·d - c| = r."""
+    d = camera.pixel_to_ray(np.array([[float(u), float(v)]]))[0]
+    d = d / np.linalg.norm(d)
+    c = np.asarray(centre, float)
+    b = float(d @ c)
+    disc = b * b - float(c @ c) + radius * radius
+    assert disc > 0, "the ray through the silhouette centre must hit the sphere"
+    return (b - math.sqrt(disc)) * float(d[2])
+
+
+@pytest.mark.parametrize("kind", sim.SCENE_KINDS)
+def test_sim_depth_at_sphere_centres_is_the_front_surface_z(cam, kind):
+    with sim.SimSource(f"sim://{kind}?seed=1&fps=0&depth=1&loop=0&period=0.07&noise=0", cam) as src:
+        frame = src.read(5.0)
+    assert frame.depth_m is not None
+    assert frame.depth_m.dtype == np.float32 and frame.depth_m.shape == (H, W)
+    checked = 0
+    for t in frame.truth:
+        if t.shape != "sphere" or t.visible_fraction < 0.99 or t.box_xyxy is None:
+            continue
+        x0, y0, x1, y1 = t.box_xyxy
+        if x0 < 1 or y0 < 1 or x1 > W - 2 or y1 > H - 2:
+            continue  # cut by the image border: the box centre is not the silhouette centre
+        u, v = int(round((x0 + x1) / 2)), int(round((y0 + y1) / 2))
+        want = _sphere_front_z(cam, u, v, t.centre_cam_m, t.size_m[0] / 2)
+        assert float(frame.depth_m[v, u]) == pytest.approx(want, rel=1e-4)
+        assert want < t.centre_cam_m[2]  # the front surface, not the centre
+        checked += 1
+    if kind == "greenhouse":
+        assert checked >= 1  # tomatoes are spheres
+    # the depth image is the image's: the same frame without depth is the same picture
+    with sim.SimSource(f"sim://{kind}?seed=1&fps=0&loop=0&period=0.07&noise=0", cam) as plain:
+        assert np.array_equal(plain.read(5.0).image, frame.image)
+
+
+def test_sim_depth_is_nan_where_nothing_is_hit_and_the_floor_z_is_its_plane(cam):
+    mount = MountPose(z_m=1.0, pitch_deg=0.0)  # level: the top half sees over the floor
+    scene = sim.make_scene("warehouse", 3, cam, mount)
+    _, depth, _ = scene.render_depth(0.0, noise=False)
+    rays = sim.camera_rays(cam)
+    assert np.isnan(depth[0]).mean() > 0.5  # the top row looks over everything
+    assert np.all(rays[np.isnan(depth)][:, 1] < 0)  # only rays above the horizon miss
+    assert np.isfinite(depth[H // 2 + 2:]).all()  # every ray below it meets the floor or an object
+    # floor pixels of the bottom row: the level camera 1 m up sees the floor at Z = h·fy/(v - cy)
+    # on a pinhole camera; with distortion, use the pixel's own ray: Z = h / (ray_y / ray_z)
+    v = H - 1
+    for u in (W // 4, W // 2, 3 * W // 4):
+        d = cam.pixel_to_ray(np.array([[float(u), float(v)]]))[0]
+        z_floor = 1.0 / (d[1] / d[2])
+        got = float(depth[v, u])
+        assert got <= z_floor * (1 + 1e-4)  # the floor, or something standing on it in front
+        if got > 0.98 * z_floor:
+            assert got == pytest.approx(z_floor, rel=1e-4)
+
+
+def test_sim_stereo_depth_is_the_left_views_z(cam):
+    with sim.SimSource("sim://warehouse?seed=2&fps=0&stereo=0.06&depth=1&loop=0&period=0.07&noise=0", cam) as src:
+        f = src.read(5.0)
+    scene = sim.make_scene("warehouse", 2, cam, sim.default_mount("warehouse"))
+    _, _, disp, _ = scene.render_stereo(0.06, 0.0, noise=False)
+    ok = np.isfinite(disp)
+    assert ok.mean() > 0.5 and np.array_equal(ok, np.isfinite(f.depth_m))
+    np.testing.assert_allclose(f.depth_m[ok], cam.fx * 0.06 / disp[ok], rtol=1e-5)

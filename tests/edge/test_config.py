@@ -96,14 +96,24 @@ BAD = [
     ({"link.baudrate": 0}, "link.baudrate: 0 is not > 0"),
     ({"link.baudrate": True}, "link.baudrate: expected an integer, got boolean True"),
     ({"link.protocol": "mavlnk"}, "link.protocol: 'mavlnk' is not one of binary, text"),
-    ({"link.heartbeat_hz": 0}, "link.heartbeat_hz: 0 is not in (0, 100]"),
-    ({"link.heartbeat_hz": 101}, "link.heartbeat_hz: 101 is not in (0, 100]"),
+    ({"link.heartbeat_hz": 0}, "link.heartbeat_hz: 0 is not between 0.1 and 100"),
+    ({"link.heartbeat_hz": 0.05}, "link.heartbeat_hz: 0.05 is not between 0.1 and 100"),
+    ({"link.heartbeat_hz": 101}, "link.heartbeat_hz: 101 is not between 0.1 and 100"),
     ({"link.max_targets": 256}, "link.max_targets: 256 is not between 0 and 255"),
     ({"link.queue_packets": 0}, "link.queue_packets: 0 is not >= 1"),
     ({"link.max_age_s": 0}, "link.max_age_s: 0 is not > 0"),
     ({"link.url": "lop://"}, "link.url: unknown scheme lop:// (did you mean loop://?)"),
-    ({"link.url": "socket://localhost"}, "link.url: socket:// needs host:port"),
-    ({"link.url": "socket://localhost:70000"}, "link.url: socket:// needs host:port"),
+    ({"link.url": "socket://localhost"}, "link.url: link URL 'socket://localhost': socket:// needs HOST:PORT"),
+    ({"link.url": "socket://localhost:70000"}, "link.url: link URL 'socket://localhost:70000': bad port"),
+    ({"link.url": "ttyACM0"}, "link.url: link URL 'ttyACM0': not an absolute device path and no scheme"),
+    ({"link.url": "spy://loop://"}, "link.url: link URL 'spy://loop://': spy:// wraps a device path"),
+    ({"link.url": "hwgrep://"}, "link.url: link URL 'hwgrep://': hwgrep:// needs an argument"),
+    ({"source.width": 640}, "source: width is set but height is not: give both (the size of one view for stereo) or neither"),
+    ({"source.height": 480}, "source: height is set but width is not"),
+    ({"ranging.tomato.depth_map": {"lower_mm": 100.5}},
+     "ranging.tomato.depth_map.lower_mm: expected an integer, got number 100.5"),
+    ({"ranging.tomato.depth_map": {"upper_mm": 5000.0}},
+     "ranging.tomato.depth_map.upper_mm: expected an integer, got number 5000.0"),
     ({"pipeline.max_fps": -5}, "pipeline.max_fps: -5 is not > 0"),
     ({"service.watchdog": "yes"}, "service.watchdog: expected true or false, got string 'yes'"),
     ({"service.status_interval_s": 0}, "service.status_interval_s: 0 is not > 0"),
@@ -159,7 +169,17 @@ BAD = [
     ),
     ({"source.right_url": "sim://warehouse"}, "camera.stereo: source.right_url is set, so camera.stereo is needed"),
     ({**DEV, "ranging.tomato.method": ["known_size", "stereo"]}, "ranging.tomato.method: stereo needs camera.stereo"),
-    ({**DEV, "ranging.tomato.method": ["depth_map"]}, "ranging.tomato.method: depth_map needs a depth source (oak:// or sim://)"),
+    ({**DEV, "ranging.tomato.method": ["depth_map"]},
+     "ranging.tomato.method: depth_map needs a depth source (oak:// or sim://...?depth=1), source.url is /dev/video0"),
+    ({"source.url": "sim://greenhouse?seed=2", "ranging.tomato.method": ["depth_map"]},
+     "ranging.tomato.method: depth_map on sim://greenhouse?seed=2 needs its depth image: add ?depth=1 to source.url"),
+    ({"source.url": "sim://greenhouse?depth=0", "ranging.tomato.method": ["depth_map"]},
+     "ranging.tomato.method: depth_map on sim://greenhouse?depth=0 needs its depth image"),
+    ({"source.url": "sim://greenhouse", "ranging.tomato.method": ["known_size", "stereo"]},
+     "ranging.tomato.method: stereo on sim://greenhouse needs a rendered pair: add ?stereo=0.06 (the baseline in metres) "
+     "to source.url or configure camera.stereo"),
+    ({"source.url": "sim://greenhouse?stereo=0", "ranging.tomato.method": "stereo"},
+     "ranging.tomato.method: stereo on sim://greenhouse?stereo=0 needs a rendered pair: add ?stereo=0.06"),
     ({"detector.names": ["tomatoe"]}, "ranging.tomato: not a class of detector.names (did you mean tomatoe?)"),
     (
         {"detector.names": ["tomato", "label"], "detector.class_confidence": {"lable": 0.4}},
@@ -182,6 +202,17 @@ GOOD = [
     ({"detector.imgsz": [256, 320]}, lambda c: c.detector.imgsz == (256, 320)),
     ({"detector.names": ["tomato", "box"]}, lambda c: c.detector.names == ("tomato", "box")),
     ({"link.heartbeat_hz": 100}, lambda c: c.link.heartbeat_hz == 100.0),
+    ({"link.heartbeat_hz": 0.1}, lambda c: c.link.heartbeat_hz == 0.1),
+    ({"link.url": "/dev/serial/by-id/usb-MCU-if00"}, lambda c: c.link.url == "/dev/serial/by-id/usb-MCU-if00"),
+    ({"link.url": "COM3"}, lambda c: c.link.url == "COM3"),
+    ({"source.width": 640, "source.height": 480}, lambda c: (c.source.width, c.source.height) == (640, 480)),
+    (
+        {"source.url": "sim://greenhouse?depth=1", "ranging.tomato.method": "depth_map",
+         "ranging.tomato.depth_map": {"lower_mm": 150, "upper_mm": 4000}},
+        lambda c: (c.ranging["tomato"].depth_map.lower_mm, c.ranging["tomato"].depth_map.upper_mm) == (150, 4000)
+        and isinstance(c.ranging["tomato"].depth_map.lower_mm, int),
+    ),
+    ({"source.url": "oak://", "ranging.tomato.method": "depth_map"}, lambda c: c.ranging["tomato"].method == ("depth_map",)),
     ({"link.max_targets": 0}, lambda c: c.link.max_targets == 0),
     ({"link.max_targets": 255}, lambda c: c.link.max_targets == 255),
     ({"link.url": "socket://127.0.0.1:5760"}, lambda c: c.link.url == "socket://127.0.0.1:5760"),
@@ -198,7 +229,7 @@ GOOD = [
     ({"source.url": "rtsp://10.0.0.5:554/stream", "camera.intrinsics": "c.yaml"}, lambda c: c.source.scheme == "rtsp"),
     ({"ranging.tomato.method": "known_size"}, lambda c: c.ranging["tomato"].method == ("known_size",)),
     (
-        {"ranging.tomato.method": ["known_size", "stereo"], "source.url": "sim://greenhouse"},
+        {"ranging.tomato.method": ["known_size", "stereo"], "source.url": "sim://greenhouse?stereo=0.06"},
         lambda c: c.ranging["tomato"].method == ("known_size", "stereo") and c.ranging["tomato"].fused,
     ),
     ({"ranging.tomato.height_m": 0.065}, lambda c: c.ranging["tomato"].height_m == 0.065),
@@ -572,3 +603,25 @@ def test_check_config_main_errors(tmp_path, capsys):
         f"{p}: detector.confidence: 1.7 is not between 0 and 1",
         f"{p}: link.baudrat: unknown key (did you mean baudrate?)",
     ]
+
+
+@pytest.mark.parametrize("url", [
+    "/dev/ttyACM0", "COM3", "loop://", "socket://127.0.0.1:5760", "spy:///dev/ttyUSB0", "hwgrep://0483:5740",
+    "ttyACM0", "dev/ttyACM0", "socket://h", "socket://h:0", "socket://:1", "spy://", "alt://loop://", "serial://x",
+])
+def test_check_config_accepts_exactly_the_link_urls_edge_run_opens(url):
+    """The config check and the link driver agree: a URL passes one iff it passes the other."""
+    from drivers.serial_link import parse_link_url
+    from edge.errors import LinkError
+
+    try:
+        parse_link_url(url)
+        runs = True
+    except LinkError:
+        runs = False
+    data = with_values(base(), {"link.url": url})
+    if runs:
+        assert parse_config(data, source="robot.yaml", base_dir=BASE, check_files=False).link.url == url
+    else:
+        lines = errors_of(data)
+        assert len(lines) == 1 and lines[0].startswith("robot.yaml: link.url: "), lines
