@@ -14,6 +14,9 @@ URL forms (:func:`open_stereo_source`):
 
 ``sim://...?stereo=B`` scenes are rendered as pairs by :class:`drivers.sim.SimSource`.
 
+``width`` and ``height`` are always the size of ONE view (what the intrinsics are scaled to): each
+of two devices is asked for it, a side-by-side device for ``2·width`` x ``height``.
+
 Synchronization of two devices: one capture thread calls ``grab()`` on both (which only latches
 the newest frame of each, quickly, so the two exposures are as close as the devices allow) and then
 ``retrieve()`` on both (the slow decode). The pair's skew is the difference of the two grab
@@ -399,8 +402,9 @@ def parse_sbs_url(url: str) -> Optional[tuple[str, bool]]:
 
 class SideBySideSource(StampedSource):
     """One device whose frames hold both views side by side (many USB stereo cameras); each frame
-    is split in the middle. ``width`` is the full frame's (both views). The two views are exposed
-    together by the device, so there is no skew to measure."""
+    is split in the middle. ``width`` and ``height`` are the size of ONE view, as for every stereo
+    source (the size the intrinsics are scaled to): the device is asked for ``2·width`` x
+    ``height``. The two views are exposed together by the device, so there is no skew to measure."""
 
     def __init__(self, url: str, *, width: Optional[int] = None, height: Optional[int] = None,
                  fps: Optional[float] = None, fourcc: Optional[str] = None, swap: bool = False,
@@ -416,10 +420,12 @@ class SideBySideSource(StampedSource):
         self._file = False
         self._failures = 0
         self._pacer: Optional[Pacer] = None
+        self._size_checked = False
 
     def _open_device(self) -> None:
-        self._cap = open_capture(self.url, self._factory, width=self.width, height=self.height,
-                                 fps=self.fps, fourcc=self.fourcc)
+        self._cap = open_capture(self.url, self._factory, width=2 * int(self.width) if self.width else None,
+                                 height=self.height, fps=self.fps, fourcc=self.fourcc)
+        self._size_checked = False
         self._file = _is_file(self.url)
         self._failures = 0
         self._pacer = Pacer(float(self.fps or 0.0) if self._file else 0.0, self._stop)
@@ -443,6 +449,13 @@ class SideBySideSource(StampedSource):
                 return None
         self._failures = 0
         left, right = split_side_by_side(_as_bgr(image), self.swap)
+        if not self._size_checked:
+            self._size_checked = True
+            got_wh = (left.shape[1], left.shape[0])
+            want_wh = (self.width or got_wh[0], self.height or got_wh[1])
+            if got_wh != want_wh:
+                log.warning("%s: asked for %dx%d per view (%dx%d side by side), the device gives %dx%d per view",
+                            self.url, want_wh[0], want_wh[1], 2 * want_wh[0], want_wh[1], *got_wh)
         return left, {"right": right, "t_mono_ns": t_ns}
 
     def _close_device(self) -> None:

@@ -393,3 +393,30 @@ def test_sim_stereo_frames_carry_the_right_view():
     assert f is not None and f.right is not None
     assert f.right.shape == f.image.shape == (120, 160, 3)
     assert not np.array_equal(f.image, f.right)
+
+
+@pytest.mark.parametrize("width, height, asked", [(W, H, (2 * W, H)), (None, None, (None, None))])
+def test_side_by_side_width_is_per_view_and_the_device_is_asked_for_both(width, height, asked, caplog):
+    """source.width/height mean one view's size for every stereo source (the size the intrinsics
+    are scaled to); a side-by-side device delivers both views in one frame twice as wide."""
+    cap = FakeCapture("S", [sbs_frame(i, 100 + i) for i in range(3)], [])
+    src = open_stereo_source("S?sbs=1", width=width, height=height, capture_factory=lambda url: cap)
+    src.max_failures = 1
+    src.open()
+    frames = drain(src)
+    src.close()
+    props = dict(cap.props)
+    assert (props.get(cv2.CAP_PROP_FRAME_WIDTH), props.get(cv2.CAP_PROP_FRAME_HEIGHT)) == asked
+    assert frames and all(f.image.shape == f.right.shape == (H, W, 3) for f in frames)
+    assert not [r for r in caplog.records if "per view" in r.getMessage()]
+
+
+def test_side_by_side_device_that_ignores_the_size_is_reported(caplog):
+    cap = FakeCapture("S", [sbs_frame(i, 100 + i) for i in range(2)], [])
+    src = SideBySideSource("S", width=2 * W, height=H, capture_factory=lambda url: cap, max_failures=1)
+    src.open()
+    frames = drain(src)
+    src.close()
+    assert frames and frames[0].image.shape == (H, W, 3)
+    (warn,) = [r for r in caplog.records if "per view" in r.getMessage()]
+    assert f"asked for {2 * W}x{H} per view" in warn.getMessage() and f"gives {W}x{H} per view" in warn.getMessage()
