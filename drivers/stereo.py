@@ -123,7 +123,9 @@ def pair_image_files(left: str, right: str) -> list[tuple[Path, Path]]:
 
 class ImagePairSource(ThreadedSource):
     """Stereo pairs from two image folders, two globs or two files (see :func:`pair_image_files`),
-    at ``fps`` (0: as fast as the consumer reads, nothing dropped), once or in a ``loop``."""
+    at ``fps`` (0: as fast as the consumer reads, nothing dropped), once or in a ``loop``. A pair
+    that cannot be loaded (a file that does not decode, two sizes) is skipped with a warning and
+    counted in ``skipped``; only a whole pass without one good pair fails the source."""
 
     def __init__(self, left: Union[str, Path], right: Union[str, Path], *, fps: Optional[float] = None,
                  loop: bool = False) -> None:
@@ -132,6 +134,7 @@ class ImagePairSource(ThreadedSource):
         self.fps = float(fps or 0.0)
         self.loop = loop
         self.pairs: list[tuple[Path, Path]] = []
+        self.skipped = 0
         self._i = 0
         self._pacer: Optional[Pacer] = None
 
@@ -144,14 +147,23 @@ class ImagePairSource(ThreadedSource):
 
     def _grab(self):
         self._pacer.wait()
-        if self._i >= len(self.pairs):
-            if not self.loop:
-                return None
-            self._i = 0
-        lp, rp = self.pairs[self._i]
-        self._i += 1
-        frame = load_pair(lp, rp)
-        return frame.image, {"right": frame.right}
+        for _ in range(len(self.pairs)):  # at most one pass per frame
+            if self._i >= len(self.pairs):
+                if not self.loop:
+                    return None
+                self._i = 0
+            lp, rp = self.pairs[self._i]
+            self._i += 1
+            try:
+                frame = load_pair(lp, rp)
+            except CameraError as exc:
+                self.skipped += 1
+                log.warning("%s; pair skipped (%d skipped so far)", exc, self.skipped)
+                continue
+            return frame.image, {"right": frame.right}
+        if self._i >= len(self.pairs) and not self.loop:
+            return None
+        raise CameraError(f"{self.name}: none of its {len(self.pairs)} stereo pairs can be loaded")
 
     def _close_device(self) -> None:
         pass

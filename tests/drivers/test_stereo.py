@@ -420,3 +420,17 @@ def test_side_by_side_device_that_ignores_the_size_is_reported(caplog):
     assert frames and frames[0].image.shape == (H, W, 3)
     (warn,) = [r for r in caplog.records if "per view" in r.getMessage()]
     assert f"asked for {2 * W}x{H} per view" in warn.getMessage() and f"gives {W}x{H} per view" in warn.getMessage()
+
+
+def test_image_pair_source_skips_a_bad_pair_and_goes_on(tmp_path, caplog):
+    for i in range(4):
+        write(tmp_path / "left" / f"{i:03d}.png", 10 * i)
+        write(tmp_path / "right" / f"{i:03d}.png", 10 * i + 5)
+    (tmp_path / "right" / "001.png").write_bytes(b"\x89PNG\r\n\x1a\n junk")  # does not decode
+    cv2.imwrite(str(tmp_path / "left" / "002.png"), img(20, (H + 2, W, 3)))  # another size than its right
+    with open_stereo_source(str(tmp_path / "left"), str(tmp_path / "right")) as src:
+        frames = drain(src)
+        assert src.state == "ended"
+    assert [int(f.image[0, 0, 0]) for f in frames] == [0, 30]
+    assert [int(f.right[0, 0, 0]) for f in frames] == [5, 35]
+    assert src.skipped == 2 and len([r for r in caplog.records if "pair skipped" in r.getMessage()]) == 2
