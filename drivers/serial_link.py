@@ -88,7 +88,7 @@ def parse_link_url(url: str) -> LinkUrl:
         except ValueError as exc:
             raise _bad(url, f"bad port ({exc})") from exc
         if not parts.hostname or port is None or not 1 <= port <= 65535:
-            raise _bad(url, f"{scheme}:// needs HOST:PORT with a port in 1..65535")
+            raise _bad(url, f"{scheme}:// needs HOST:PORT with a port in 1..65535, e.g. {scheme}://127.0.0.1:5760")
         return LinkUrl(url, scheme, f"{parts.hostname}:{port}")
     if scheme in _WRAPPER_SCHEMES:
         parts = urllib.parse.urlsplit(url)
