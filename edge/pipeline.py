@@ -243,9 +243,10 @@ class Pipeline:
         return float(np.median([lat for _, lat in self._recent])) / 1e6
 
     def link_drops(self) -> int:
-        """Packets the link dropped (queue full or stale) since it was opened; 0 without stats."""
+        """Packets the link lost (queue full, stale, or lost in a failed or timed-out write)
+        since it was opened; 0 without stats."""
         stats = getattr(self.link, "stats", None)
-        return int(getattr(stats, "dropped_full", 0) or 0) + int(getattr(stats, "dropped_stale", 0) or 0)
+        return sum(int(getattr(stats, k, 0) or 0) for k in ("dropped_full", "dropped_stale", "write_timeouts", "write_errors"))
 
     def dropped_frames(self) -> int:
         stats = getattr(self.source, "stats", None)

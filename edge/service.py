@@ -482,9 +482,20 @@ def _close_link(link) -> None:
 
 
 def _close_app(app) -> None:
+    """Source and link close side by side, so a stuck camera and a stuck port together still
+    stop within a second."""
+    def close_source() -> None:
+        try:
+            if app.source is not None:
+                app.source.close()
+        except Exception:  # noqa: BLE001 - closing must never mask the real error
+            log.debug("source close failed", exc_info=True)
+
+    t = threading.Thread(target=close_source, name="edge-close-source", daemon=True)
+    t.start()
     if app.link is not None:
         _close_link(app.link)
-    app.close()
+    t.join(0.6)
 
 
 # ----- entry point -------------------------------------------------------------------------------

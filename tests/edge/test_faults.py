@@ -329,7 +329,8 @@ def test_slow_link_bounded_queue_drops_counted_and_heartbeat_link_bit_cleared(tm
     assert max(queued) <= 4
     assert hbs and sum(1 for d in hbs[1:] if not d["status"] & LINK_OK) >= len(hbs[1:]) // 2
     st = link.stats
-    assert svc.pipeline.stats.targets_sent + svc.pipeline.stats.heartbeats_sent == st.sent + st.dropped_full + st.dropped_stale + st.queued
+    assert svc.pipeline.stats.targets_sent + svc.pipeline.stats.heartbeats_sent == (
+        st.sent + st.dropped_full + st.dropped_stale + st.write_timeouts + st.write_errors + st.queued)
 
 
 # ----- bad input: exit 2 before the loop, the file named ------------------------------------
