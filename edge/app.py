@@ -343,4 +343,12 @@ def make_pipeline(app: App, on_result: Optional[Callable] = None):
         on_result=on_result,
         prepare=app.rangers.prepare,
         max_fps=app.config.pipeline.max_fps,
+        tracker=build_tracker(app.config),
     )
+
+
+def build_tracker(config):
+    from edge.tracking import Tracker
+
+    t = config.pipeline.tracking
+    return Tracker(iou_min=t.iou_min, max_missed=t.max_missed) if t.enabled else None

@@ -447,10 +447,21 @@ class LinkConfig(_Section):
     max_age_s: PositiveFloat = 0.5
 
 
+class TrackingConfig(_Section):
+    """Track ids: a target keeps its id from frame to frame while its box overlaps its last
+    one (same class, IoU >= ``iou_min``); a track unseen for more than ``max_missed`` frames ends.
+    Ids only: no prediction and no smoothing of what was measured."""
+
+    enabled: bool = True
+    iou_min: Annotated[float, Field(gt=0, le=1)] = 0.3
+    max_missed: Annotated[int, Field(ge=0, le=1000)] = 3
+
+
 class PipelineConfig(_Section):
     """The loop. ``max_fps`` caps the processing rate (None: as fast as frames arrive)."""
 
     max_fps: Optional[PositiveFloat] = None
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
 
 class ServiceConfig(_Section):

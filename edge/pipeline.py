@@ -162,6 +162,7 @@ class Pipeline:
         on_result: Optional[Callable[[FrameResult], None]] = None,
         prepare: Optional[Callable[[Frame], Frame]] = None,
         max_fps: Optional[float] = None,
+        tracker=None,
     ) -> None:
         self.source = source
         self.detector = detector
@@ -175,6 +176,7 @@ class Pipeline:
         self._clock = clock_ns
         self.on_result = on_result
         self.prepare = prepare
+        self.tracker = tracker  # edge.tracking.Tracker or None (track_id 0)
         self.min_period_ns = int(1e9 / max_fps) if max_fps else 0
         self._next_frame_ns = 0
         self.times = StageTimes()
@@ -195,6 +197,8 @@ class Pipeline:
         """Swap in the stages of a reloaded config, keeping the packet seq, clock and counters."""
         self.source, self.detector, self._rangers_for = source, detector, rangers_for
         self.prepare = prepare
+        if self.tracker is not None:
+            self.tracker.reset()  # a new source: yesterday's boxes mean nothing
         self.mount, self.encoder, self.link = mount, encoder, link
         self.heartbeat_period_ns = int(1e9 / heartbeat_hz) if heartbeat_hz > 0 else 0
         self._next_heartbeat_ns = min(self._next_heartbeat_ns, self._clock() + self.heartbeat_period_ns)
@@ -372,6 +376,8 @@ class Pipeline:
             self.stats.fault("ranging_exception")
             self._faultlog.warn("ranging", "ranging failed on frame %d, frame skipped: %r", frame.seq, exc)
             return None
+        if self.tracker is not None:
+            targets = self.tracker.update(targets, frame.t_mono_ns)
         t_rng = clock()
         self.times.add("range", t_rng - t_det)
         seq = self._seq

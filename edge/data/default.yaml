@@ -98,6 +98,13 @@ link:
 pipeline:
   # Cap on the processing rate in frames per second; null: as fast as frames arrive.
   max_fps: null
+  # Track ids on the wire: a target keeps its id while its box overlaps its last one (same
+  # class, IoU >= iou_min); a track unseen for more than max_missed frames ends. Ids only:
+  # nothing is predicted or smoothed. enabled: false sends track_id 0 (untracked).
+  tracking:
+    enabled: true
+    iou_min: 0.3
+    max_missed: 3
 
 service:
   # Send systemd watchdog pings while the loop makes progress (under Type=notify units).

@@ -301,3 +301,18 @@ def test_max_fps_paces_the_loop():
     assert p.run(threading.Event(), max_frames=5) == 5
     assert time.monotonic() - t0 >= 4 * 0.05 * 0.9  # four 50 ms rests between five frames
     assert src.n == 5  # it rested instead of reading and throwing frames away
+
+
+def test_the_tracker_gives_a_moving_target_one_id_on_the_wire():
+    from edge.tracking import Tracker
+
+    clock = FakeClock()
+    per_frame = [dets([[10 + k, 10, 20 + k, 20]], [2]) for k in range(4)]
+    ranger = FixedRanger({10.0 + k: (0, 0, 2.0) for k in range(4)})
+    frames = [frame(i, clock.t_ns + (i + 1) * 33_000_000) for i in range(4)]
+    link = RecordingLink()
+    p = Pipeline(ListSource(frames, clock), ScriptedDetector(per_frame), lambda s: {"box": ranger}, MountPose(z_m=1.0),
+                 BinaryEncoder(8), link, heartbeat_hz=0, clock_ns=clock, tracker=Tracker())
+    p.run(threading.Event())
+    ids = [q.targets[0].track_id for q in link.decoded() if isinstance(q, TargetsPacket)]
+    assert len(ids) == 4 and len(set(ids)) == 1 and ids[0] != 0
