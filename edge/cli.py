@@ -285,9 +285,23 @@ def cmd_eval(args) -> int:
     return eval_main(args)
 
 
+_LEVELS = ["DEBUG", "INFO", "WARNING", "ERROR"]
+
+
+def _with_log_level(sub) -> None:
+    """Let --log-level also follow the command (`edge run --log-level DEBUG`)."""
+    for action in sub._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                if not any("--log-level" in a.option_strings for a in child._actions):
+                    child.add_argument("--log-level", default=argparse.SUPPRESS, choices=_LEVELS,
+                                       help="overrides log.level")
+                _with_log_level(child)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edge", description="edgerange: capture, detect, range and send targets to an MCU")
-    p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="overrides log.level")
+    p.add_argument("--log-level", default=None, choices=_LEVELS, help="overrides log.level")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="run the loop (default: the embedded default config)")
@@ -341,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     from edge.install import add_service_parser
 
     add_service_parser(sub)
+    _with_log_level(p)
     return p
 
 

@@ -78,3 +78,10 @@ def test_a_ranging_setup_that_cannot_work_fails_before_the_loop(tmp_path, capsys
     assert cli.main(["run", "--config", str(p), "--frames", "1"]) == 2
     err = capsys.readouterr().err
     assert "robot.yaml: ranging.box: row_curve" in err and "straight down" in err
+
+
+def test_log_level_may_follow_the_command():
+    args = cli.build_parser().parse_args(["run", "--frames", "3", "--log-level", "DEBUG"])
+    assert args.log_level == "DEBUG" and args.frames == 3
+    assert cli.build_parser().parse_args(["--log-level", "ERROR", "run"]).log_level == "ERROR"
+    assert cli.build_parser().parse_args(["run"]).log_level is None
