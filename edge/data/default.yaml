@@ -10,9 +10,10 @@
 source:
   # Where frames come from: sim://warehouse or sim://greenhouse (simulated scenes with ground
   # truth), /dev/video0 or a camera index (0), a video file, an image folder, rtsp://..., oak://,
-  # or a GStreamer pipeline ending in appsink. Here: a 4 s drive through the warehouse at 15 fps,
-  # rendered once and then replayed (cache=1), so the CPU goes to detection, not to rendering.
-  url: sim://warehouse?period=4&cache=1
+  # or a GStreamer pipeline ending in appsink. Here: a 4 s drive along a simulated tomato row at
+  # 15 fps, rendered once and then replayed (cache=1), so the CPU goes to detection, not to
+  # rendering. sim://warehouse?period=4&cache=1 shows boxes and shelf labels instead.
+  url: sim://greenhouse?period=4&cache=1
   # Requested capture size (width and height together; one view's size for stereo) and rate;
   # null keeps the device's (or the scene's) own.
   width: null
@@ -66,7 +67,7 @@ detector:
 # fused by inverse variance. Shapes: plate (default, a flat upright rectangle facing the robot),
 # sphere (width_m is the diameter), cuboid (width_m x height_m front face, depth_m deep).
 ranging:
-  tomato:              # only in sim://greenhouse
+  tomato:              # sim://greenhouse
     method: known_size
     shape: sphere
     width_m: 0.065     # a typical round tomato, 6.5 cm across
