@@ -13,6 +13,7 @@ from typing import Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError, ConfigError, ModelError
+from edge.protocol import binary, text
 
 log = logging.getLogger(__name__)
 
@@ -75,13 +76,10 @@ class StereoSetup:
 
 
 def _sim_stereo_baseline_m(url: str) -> Optional[float]:
-    from urllib.parse import parse_qs, urlsplit
+    from edge.config import sim_url_options
 
-    if not url.startswith("sim://"):
-        return None
-    values = parse_qs(urlsplit(url).query).get("stereo")
     try:
-        b = float(values[-1]) if values else 0.0
+        b = float(sim_url_options(url).get("stereo", 0) or 0)
     except ValueError:
         return None
     return b if b > 0 else None
@@ -212,34 +210,31 @@ def check_ranging_names(config, detector) -> None:
         )
 
 
-@dataclass
-class BinaryEncoder:
-    max_targets: int = 8
+class _Encoder:
+    """Turns targets and heartbeats into complete packets of one wire format (see Encoder in
+    edge.pipeline); subclasses name the format's two encode functions."""
+
+    _encode_targets: Callable
+    _encode_heartbeat: Callable
+
+    def __init__(self, max_targets: int = 8) -> None:
+        self.max_targets = max_targets
 
     def targets(self, seq, t_ms, targets):
-        from edge.protocol.binary import encode_targets
-
-        return encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
+        return type(self)._encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
 
     def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
-        from edge.protocol.binary import encode_heartbeat
-
-        return encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
+        return type(self)._encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
 
 
-@dataclass
-class TextEncoder:
-    max_targets: int = 8
+class BinaryEncoder(_Encoder):
+    _encode_targets = staticmethod(binary.encode_targets)
+    _encode_heartbeat = staticmethod(binary.encode_heartbeat)
 
-    def targets(self, seq, t_ms, targets):
-        from edge.protocol.text import encode_targets_line
 
-        return encode_targets_line(seq, t_ms, targets, max_targets=self.max_targets)
-
-    def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
-        from edge.protocol.text import encode_heartbeat_line
-
-        return encode_heartbeat_line(seq, t_ms, status, fps, latency_ms, dropped_frames)
+class TextEncoder(_Encoder):
+    _encode_targets = staticmethod(text.encode_targets_line)
+    _encode_heartbeat = staticmethod(text.encode_heartbeat_line)
 
 
 def build_encoder(config):

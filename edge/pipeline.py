@@ -110,6 +110,11 @@ def sort_nearest_first(targets: Iterable[Target]) -> list[Target]:
     return sorted(targets, key=lambda t: (t.range_m is None, t.range_m if t.range_m is not None else 0.0))
 
 
+def _period_ns(rate_hz: Optional[float]) -> int:
+    """The period of a rate in ns; 0 (no schedule) for a missing or non-positive rate."""
+    return int(1e9 / rate_hz) if rate_hz and rate_hz > 0 else 0
+
+
 class _RateLimitedLog:
     """Logs each kind of fault at most once per ``interval_s``, counting the ones it held back."""
 
@@ -170,14 +175,14 @@ class Pipeline:
         self.mount = mount
         self.encoder = encoder
         self.link = link
-        self.heartbeat_period_ns = int(1e9 / heartbeat_hz) if heartbeat_hz > 0 else 0
+        self.heartbeat_period_ns = _period_ns(heartbeat_hz)
         self.calibrated = calibrated
         self.camera_timeout_ns = int(camera_timeout_s * 1e9)
         self._clock = clock_ns
         self.on_result = on_result
         self.prepare = prepare
         self.tracker = tracker  # edge.tracking.Tracker or None (track_id 0)
-        self.min_period_ns = int(1e9 / max_fps) if max_fps else 0
+        self.min_period_ns = _period_ns(max_fps)
         self._next_frame_ns = 0
         self.times = StageTimes()
         self.stats = LoopStats()
@@ -200,7 +205,7 @@ class Pipeline:
         if self.tracker is not None:
             self.tracker.reset()  # a new source: yesterday's boxes mean nothing
         self.mount, self.encoder, self.link = mount, encoder, link
-        self.heartbeat_period_ns = int(1e9 / heartbeat_hz) if heartbeat_hz > 0 else 0
+        self.heartbeat_period_ns = _period_ns(heartbeat_hz)
         self._next_heartbeat_ns = min(self._next_heartbeat_ns, self._clock() + self.heartbeat_period_ns)
         self.calibrated = calibrated
         self._detector_ok = True
