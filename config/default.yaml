@@ -56,7 +56,8 @@ detector:
   imgsz: null
   # Class names in model order; null reads them from the model.
   names: null
-  # onnxruntime intra-op threads; null lets onnxruntime choose.
+  # onnxruntime intra-op threads; null: all cores but one with pipeline.overlap (the
+  # ranging thread has the last one), else onnxruntime's choice.
   threads: null
   # Output layout (v5, v8, end2end); null detects it from the output shape and metadata.
   # Only a one-class model whose output is [1, N, 6] may need it.
@@ -99,6 +100,9 @@ link:
 pipeline:
   # Cap on the processing rate in frames per second; null: as fast as frames arrive.
   max_fps: null
+  # Detect the next frame in a second thread while this one is ranged and sent (true), or
+  # one frame at a time (false).
+  overlap: true
   # Track ids on the wire: a target keeps its id while its box overlaps its last one (same
   # class, IoU >= iou_min); a track unseen for more than max_missed frames ends. Ids only:
   # nothing is predicted or smoothed. enabled: false sends track_id 0 (untracked).

@@ -7,6 +7,7 @@ so that `edge --help` and `edge check-config` start fast.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -183,7 +184,28 @@ class RangerCache:
         self((int(h), int(w)))
 
 
-def build_detector(config, *, confidence: Optional[float] = None):
+def usable_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def detector_threads(config, *, loop: bool) -> Optional[int]:
+    """onnxruntime intra-op threads: ``detector.threads`` when set; for the overlapped loop all
+    cores but one (the ranging thread runs on the last: two inference threads on two cores
+    stall each other against it, measured); otherwise None (onnxruntime's own choice)."""
+    if config.detector.threads is not None:
+        return config.detector.threads
+    if loop and config.pipeline.overlap:
+        return max(1, usable_cores() - 1)
+    return None
+
+
+def build_detector(config, *, confidence: Optional[float] = None, loop: bool = False):
+    """The detector of ``config``; ``loop``: it will run in the live loop (threads by
+    :func:`detector_threads`)."""
     from detectors.yolo import YoloDetector, bundled_model_path
 
     d = config.detector
@@ -196,7 +218,7 @@ def build_detector(config, *, confidence: Optional[float] = None):
         max_detections=d.max_detections,
         imgsz=d.imgsz,
         names=list(d.names) if d.names else None,
-        threads=d.threads,
+        threads=detector_threads(config, loop=loop),
         layout=d.layout,
     )
 
@@ -292,7 +314,7 @@ def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, Ra
     the camera or the link)."""
     mount = mount_from_config(config)
     camera = camera_from_config(config)
-    detector = build_detector(config)
+    detector = build_detector(config, loop=True)
     check_ranging_names(config, detector)
     stereo = stereo_from_config(config)
     rangers = RangerCache(config, ranging_camera(camera, stereo), mount, stereo)
@@ -339,6 +361,7 @@ def make_pipeline(app: App, on_result: Optional[Callable] = None):
         prepare=app.rangers.prepare,
         max_fps=app.config.pipeline.max_fps,
         tracker=build_tracker(app.config),
+        overlap=app.config.pipeline.overlap,
     )
 
 

@@ -458,9 +458,12 @@ class TrackingConfig(_Section):
 
 
 class PipelineConfig(_Section):
-    """The loop. ``max_fps`` caps the processing rate (None: as fast as frames arrive)."""
+    """The loop. ``max_fps`` caps the processing rate (None: as fast as frames arrive).
+    ``overlap`` detects the next frame in a second thread while the current one is ranged and
+    sent, so the loop runs at the detector's pace (False: one frame at a time, one thread)."""
 
     max_fps: Optional[PositiveFloat] = None
+    overlap: bool = True
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
 

@@ -12,6 +12,8 @@ once per kind at a limited rate) and the MCU gets no TARGETS for it rather than 
 from __future__ import annotations
 
 import logging
+import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -143,9 +145,26 @@ class LoopStats:
     targets_sent: int = 0
     heartbeats_sent: int = 0
     faults: dict[str, int] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def fault(self, kind: str) -> None:
-        self.faults[kind] = self.faults.get(kind, 0) + 1
+        with self._lock:  # the detection thread counts its faults too
+            self.faults[kind] = self.faults.get(kind, 0) + 1
+
+
+@dataclass
+class _Detected:
+    """One frame through the detection half: what the ranging half needs, and its timings."""
+
+    frame: Frame
+    dets: Detections
+    t_start_ns: int
+    t_det_ns: int
+    stage_ns: dict[str, int]
+
+
+OVERLAP_SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval while two loop threads run
+_END = object()  # the detection thread's "the source ended" marker
 
 
 class Pipeline:
@@ -168,6 +187,7 @@ class Pipeline:
         prepare: Optional[Callable[[Frame], Frame]] = None,
         max_fps: Optional[float] = None,
         tracker=None,
+        overlap: bool = False,
     ) -> None:
         self.source = source
         self.detector = detector
@@ -183,6 +203,7 @@ class Pipeline:
         self.prepare = prepare
         self.tracker = tracker  # edge.tracking.Tracker or None (track_id 0)
         self.min_period_ns = _period_ns(max_fps)
+        self.overlap = bool(overlap)  # detect the next frame in a second thread while this one ranges
         self._next_frame_ns = 0
         self.times = StageTimes()
         self.stats = LoopStats()
@@ -198,12 +219,20 @@ class Pipeline:
 
     def replace_stages(self, source, detector: Detector, rangers_for: Callable[[tuple[int, int]], dict[str, Ranger]],
                        mount: MountPose, encoder: Encoder, link: Link, *, heartbeat_hz: float, calibrated: bool,
-                       prepare: Optional[Callable[[Frame], Frame]] = None) -> None:
-        """Swap in the stages of a reloaded config, keeping the packet seq, clock and counters."""
+                       prepare: Optional[Callable[[Frame], Frame]] = None,
+                       max_fps: Optional[float] = None, tracker=None, overlap: Optional[bool] = None) -> None:
+        """Swap in the stages of a reloaded config, keeping the packet seq, clock and counters.
+        ``tracker`` is the new config's (None: no track ids); ``overlap`` None keeps the mode.
+        Call it between two :meth:`run` calls, never while one runs."""
         self.source, self.detector, self._rangers_for = source, detector, rangers_for
         self.prepare = prepare
-        if self.tracker is not None:
-            self.tracker.reset()  # a new source: yesterday's boxes mean nothing
+        self.tracker = tracker  # a new source: yesterday's boxes mean nothing
+        if tracker is not None:
+            tracker.reset()
+        self.min_period_ns = _period_ns(max_fps)
+        self._next_frame_ns = 0
+        if overlap is not None:
+            self.overlap = bool(overlap)
         self.mount, self.encoder, self.link = mount, encoder, link
         self.heartbeat_period_ns = _period_ns(heartbeat_hz)
         self._next_heartbeat_ns = min(self._next_heartbeat_ns, self._clock() + self.heartbeat_period_ns)
@@ -341,9 +370,15 @@ class Pipeline:
 
     def process(self, frame: Frame) -> Optional[FrameResult]:
         """Detect, range and send one frame. Returns None when the frame was skipped."""
+        got = self._detect_half(frame)
+        return None if got is None else self._range_half(got)
+
+    def _detect_half(self, frame: Frame) -> Optional[_Detected]:
+        """Prepare and detect one frame; None when it was skipped (fault counted and logged)."""
         clock = self._clock
         t_start = clock()
         self._last_frame_ns = t_start
+        stage_ns: dict[str, int] = {}
         if self.prepare is not None:
             try:
                 frame = self.prepare(frame)  # e.g. rectify a stereo pair with the cached maps
@@ -351,7 +386,7 @@ class Pipeline:
                 self.stats.fault("prepare_exception")
                 self._faultlog.warn("prepare", "preparing frame %d failed, frame skipped: %r", frame.seq, exc)
                 return None
-            self.times.add("prepare", clock() - t_start)
+            stage_ns["prepare"] = clock() - t_start
         try:
             dets = self.detector.detect(frame.image)
             self._detector_ok = True
@@ -366,8 +401,17 @@ class Pipeline:
             for k in ("preprocess_ns", "run_ns", "postprocess_ns"):
                 v = getattr(timing, k, None)
                 if v is not None:
-                    self.times.add(k[:-3], v)
-        self.times.add("detect", t_det - t_start)
+                    stage_ns[k[:-3]] = int(v)
+        stage_ns["detect"] = t_det - t_start
+        return _Detected(frame, dets, t_start, t_det, stage_ns)
+
+    def _range_half(self, got: _Detected) -> Optional[FrameResult]:
+        """Range, track, encode and send one detected frame; None when it was skipped."""
+        clock = self._clock
+        frame, dets, t_det = got.frame, got.dets, got.t_det_ns
+        for k, v in got.stage_ns.items():
+            self.times.add(k, v)
+        t_rng0 = clock()
         try:
             targets = self.range_detections(dets, frame)
         except CalibrationError as exc:
@@ -384,7 +428,7 @@ class Pipeline:
         if self.tracker is not None:
             targets = self.tracker.update(targets, frame.t_mono_ns)
         t_rng = clock()
-        self.times.add("range", t_rng - t_det)
+        self.times.add("range", t_rng - t_rng0)
         seq = self._seq
         t_ms = self._t_ms(frame.t_mono_ns)
         try:
@@ -399,11 +443,14 @@ class Pipeline:
         self.link.send(pkt, "targets")
         t_sent = clock()
         self.times.add("send", t_sent - t_enc)
-        self.times.add("process", t_sent - t_start)
-        run_ns = getattr(timing, "run_ns", None) if timing is not None else None
+        # Work done on this frame: the detection half, then the ranging half (in the overlapped
+        # loop the two halves run in different threads, so a wait between them is not counted).
+        work_ns = (t_det - got.t_start_ns) + (t_sent - t_rng0)
+        self.times.add("process", work_ns)
+        run_ns = got.stage_ns.get("run")
         if run_ns is not None:
-            # What the loop adds to the detector's session.run on this very frame.
-            self.times.add("overhead", t_sent - t_start - run_ns)
+            # What the loop's own work adds to the detector's session.run on this very frame.
+            self.times.add("overhead", work_ns - run_ns)
         self.times.add("latency", t_sent - frame.t_mono_ns)
         self._recent.append((t_sent, t_sent - frame.t_mono_ns))
         self.stats.frames += 1
@@ -414,20 +461,37 @@ class Pipeline:
             self.on_result(result)
         return result
 
+    def _tick(self, on_tick: Optional[Callable[[int], None]]) -> float:
+        """Heartbeat and watchdog tick; returns how long the loop may wait for its next input."""
+        now = self._clock()
+        self.maybe_heartbeat(now)
+        if on_tick is not None:
+            on_tick(now)
+        wait_s = 0.05
+        if self.heartbeat_period_ns:
+            wait_s = min(wait_s, max(0.0, (self._next_heartbeat_ns - now) / 1e9))
+        return wait_s
+
+    def _count_loop(self, prev_loop_ns: Optional[int]) -> int:
+        t_now = self._clock()
+        if prev_loop_ns is not None:
+            self.times.add("loop", t_now - prev_loop_ns)
+        return t_now
+
     def run(self, stop: threading.Event, max_frames: Optional[int] = None,
             on_tick: Optional[Callable[[int], None]] = None) -> int:
         """Run until ``stop`` is set, the source ends, or ``max_frames`` frames were processed.
-        ``on_tick(now_ns)`` is called from the loop at least every 50 ms (the service's watchdog)."""
+        ``on_tick(now_ns)`` is called from the loop at least every 50 ms (the service's watchdog).
+
+        With ``overlap`` the next frame is detected in a second thread while this one ranges and
+        sends (see :meth:`_run_overlapped`); packets, seq and heartbeats stay on this thread."""
+        if self.overlap:
+            return self._run_overlapped(stop, max_frames, on_tick)
         processed = 0
         prev_loop_ns: Optional[int] = None
         while not stop.is_set():
+            wait_s = self._tick(on_tick)
             now = self._clock()
-            self.maybe_heartbeat(now)
-            if on_tick is not None:
-                on_tick(now)
-            wait_s = 0.05
-            if self.heartbeat_period_ns:
-                wait_s = min(wait_s, max(0.0, (self._next_heartbeat_ns - now) / 1e9))
             if now < self._next_frame_ns:  # pipeline.max_fps: rest, then take the newest frame
                 stop.wait(min(wait_s, (self._next_frame_ns - now) / 1e9))
                 continue
@@ -443,10 +507,87 @@ class Pipeline:
                 self._next_frame_ns = self._clock() + self.min_period_ns
             if self.process(frame) is not None:
                 processed += 1
-                t_now = self._clock()
-                if prev_loop_ns is not None:
-                    self.times.add("loop", t_now - prev_loop_ns)
-                prev_loop_ns = t_now
+                prev_loop_ns = self._count_loop(prev_loop_ns)
             if max_frames is not None and processed >= max_frames:
                 break
+        return processed
+
+    def _run_overlapped(self, stop: threading.Event, max_frames: Optional[int],
+                        on_tick: Optional[Callable[[int], None]]) -> int:
+        """Two threads: a detection thread takes the newest frame, prepares and detects it and
+        hands it over (one slot: it waits while the previous frame is still being ranged, so
+        frames are never queued up, and the camera's newest-frame policy drops the rest); this
+        thread ranges, tracks, encodes and sends in frame order and keeps the heartbeats."""
+        slot: "queue.Queue[object]" = queue.Queue(maxsize=1)
+        halt = threading.Event()  # this thread tells the detection thread to stop
+        failure: list[BaseException] = []
+
+        def hand_over(item) -> bool:
+            while not (halt.is_set() or stop.is_set()):
+                try:
+                    slot.put(item, timeout=0.05)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def detect_loop() -> None:
+            try:
+                while not (halt.is_set() or stop.is_set()):
+                    now = self._clock()
+                    if now < self._next_frame_ns:  # pipeline.max_fps
+                        halt.wait(min(0.05, (self._next_frame_ns - now) / 1e9))
+                        continue
+                    t0 = self._clock()
+                    frame = self.source.read(0.05)
+                    if frame is None:
+                        if getattr(self.source, "ended", False):
+                            log.info("source %s ended", getattr(self.source, "name", "?"))
+                            hand_over(_END)
+                            return
+                        continue
+                    wait_ns = self._clock() - t0
+                    if self.min_period_ns:
+                        self._next_frame_ns = self._clock() + self.min_period_ns
+                    got = self._detect_half(frame)
+                    if got is not None:
+                        got.stage_ns["wait"] = wait_ns
+                        if not hand_over(got):
+                            return
+            except BaseException as exc:  # handed to the loop thread, which raises it
+                failure.append(exc)
+                hand_over(_END)
+
+        worker = threading.Thread(target=detect_loop, name="edge-detect", daemon=True)
+        # The ranging half holds the GIL in many short numpy calls; with the default 5 ms switch
+        # interval the detection thread, back from session.run, could wait that long for it.
+        switch_s = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_s, OVERLAP_SWITCH_INTERVAL_S))
+        worker.start()
+        processed = 0
+        prev_loop_ns: Optional[int] = None
+        try:
+            while not stop.is_set():
+                wait_s = self._tick(on_tick)
+                try:
+                    item = slot.get(timeout=max(wait_s, 0.001))
+                except queue.Empty:
+                    if not worker.is_alive() and slot.empty():
+                        break
+                    continue
+                if item is _END:
+                    break
+                if self._range_half(item) is not None:
+                    processed += 1
+                    prev_loop_ns = self._count_loop(prev_loop_ns)
+                if max_frames is not None and processed >= max_frames:
+                    break
+        finally:
+            halt.set()
+            worker.join(timeout=5.0)
+            if worker.is_alive():
+                log.warning("the detection thread did not stop within 5 s")
+            sys.setswitchinterval(switch_s)
+        if failure:
+            raise failure[0]
         return processed

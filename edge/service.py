@@ -11,9 +11,10 @@ systemd protocol (``Type=notify``, no dependency: one datagram per message to
 * ``READY=1`` once the first frame has been processed end to end (and again after a reload);
 * ``WATCHDOG=1`` from the loop thread, at most every ``WATCHDOG_USEC/2``, and only while the
   loop makes progress: a frame was processed in the last ``service.stall_s`` seconds, or the
-  camera is known to be down and being reopened (HEARTBEATs still flow). A hung inference stops
-  the loop and with it the pings; a detector that fails on every frame stops them after
-  ``stall_s``. systemd then kills and restarts the service;
+  camera is known to be down and being reopened (HEARTBEATs still flow). A hung inference (in
+  the overlapped loop's detection thread, or in the one-thread loop itself) or a detector that
+  fails on every frame stops them after at most ``stall_s``. systemd then kills and restarts the
+  service;
 * ``STATUS=`` with fps, target count and the camera/link state, every ``status_interval_s``
   (with the same summary logged at INFO);
 * ``RELOADING=1`` while a SIGHUP reload runs, ``STOPPING=1`` on stop.
@@ -447,12 +448,16 @@ class Service:
         self.pipeline.source = old.source
 
     def _swap(self, new_cfg, new_app) -> None:
+        from edge.app import build_tracker
+
         old = self.app
         self._wrap_source(new_app)
         self.pipeline.replace_stages(
             new_app.source, new_app.detector, new_app.rangers, new_app.mount, new_app.encoder, new_app.link,
             heartbeat_hz=new_cfg.link.heartbeat_hz, calibrated=new_app.rangers.calibrated,
             prepare=getattr(new_app.rangers, "prepare", None),
+            max_fps=new_cfg.pipeline.max_fps, tracker=build_tracker(new_cfg),
+            overlap=new_cfg.pipeline.overlap,
         )
         if old is not None and old is not new_app:
             if old.link is not new_app.link:

@@ -94,6 +94,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description="train edgerange-n (CPU, time-budgeted)")
     ap.add_argument("--run-dir", type=Path, default=Path("/work/cache/runs/edgerange-n"))
     ap.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with its saved arguments")
+    ap.add_argument("--init-weights", type=Path, default=None,
+                    help="fine-tune: start model and EMA from this checkpoint (fresh optimizer and schedule)")
     ap.add_argument("--real", type=Path, default=DATA_ROOT / "tomato" / "train")
     ap.add_argument("--val", type=Path, default=DATA_ROOT / "tomato" / "val", help="measuring only")
     ap.add_argument("--synth", type=Path, default=Path("/work/cache/synth"))
@@ -234,6 +236,12 @@ def train(args: argparse.Namespace) -> dict:
         rng.bit_generator.state = ck["np_rng"]
         torch.set_rng_state(ck["torch_rng"])
         log.info("resumed from %s: epoch %d, %.1f min spent", last_pt, start_epoch, elapsed_s / 60)
+    elif args.init_weights is not None:
+        ck = torch.load(str(args.init_weights), map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["ema"])
+        ema.ema.load_state_dict(ck["ema"])
+        ema.updates = ck["ema_updates"]
+        log.info("fine-tuning from %s (EMA weights, %d updates)", args.init_weights, ema.updates)
     with open(run_dir / "args.json", "w") as f:
         json.dump(_jsonable(args), f, indent=1)
 

@@ -38,11 +38,12 @@ source: {{url: "sim://warehouse"}}
 ranging: {{}}
 link: {{url: "loop://", heartbeat_hz: {hz}}}
 service: {{status_interval_s: 0.2, stall_s: {stall}, camera_stall_s: 0.3, reconnect_max_s: 0.1}}
+pipeline: {{overlap: {overlap}}}
 """
 
 
-def write_config(path: Path, hz: float = 20.0, stall: float = 0.4) -> Path:
-    path.write_text(CONFIG.format(hz=hz, stall=stall))
+def write_config(path: Path, hz: float = 20.0, stall: float = 0.4, overlap: bool = True) -> Path:
+    path.write_text(CONFIG.format(hz=hz, stall=stall, overlap=str(overlap).lower()))
     return path
 
 
@@ -337,13 +338,17 @@ def test_watchdog_pings_are_rate_limited_to_the_interval(tmp_path, stages):
     assert 2 <= pings <= 6  # about one per 0.1 s, never one per frame (100 fps)
 
 
-def test_hung_inference_stops_the_pings_and_they_resume_after(tmp_path, stages):
+@pytest.mark.parametrize("overlap", [True, False])
+def test_hung_inference_stops_the_pings_and_they_resume_after(tmp_path, stages, overlap):
     notifier = RecordingNotifier(stages.events)
-    svc = make_service(tmp_path, stages, notifier=notifier)
+    svc = make_service(tmp_path, stages, notifier=notifier, stall=0.3, overlap=overlap)
     with ServiceThread(svc):
         assert wait_for(lambda: notifier.count("WATCHDOG=1") >= 2)
         stages.detector.mode = "hang"
         assert wait_for(lambda: stages.detector.calls > 0 and svc.pipeline.stats.frames > 0)
+        # The one-thread loop is stuck in detect() itself; the overlapped loop keeps ticking
+        # but processes nothing, so the stall timer stops the pings.
+        assert wait_for(lambda: svc._t.stalled if overlap else True, timeout_s=2.0)
         time.sleep(0.1)
         t_hung = time.monotonic()
         time.sleep(0.4)

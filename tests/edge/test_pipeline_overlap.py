@@ -1,0 +1,229 @@
+"""The overlapped loop (``pipeline.overlap``): the next frame is detected in a second thread while
+the current one is ranged and sent. It must send exactly what the one-thread loop sends, in frame
+order, really run the two halves at the same time, and stop, fail and hand over errors cleanly."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+import threading
+
+import numpy as np
+import pytest
+
+from edge.app import BinaryEncoder
+from edge.camera_model import MountPose
+from edge.errors import CalibrationError
+from edge.pipeline import Pipeline
+from edge.protocol.packets import TargetsPacket
+from edge.types import Detections, Frame, RangeResult
+
+from test_pipeline import NAMES, FakeClock, FixedRanger, ListSource, RecordingLink, ScriptedDetector, dets, frame
+
+
+def _script():
+    """Frames with targets, an empty frame, a detector failure and a box whose ranger fails."""
+    per_frame = []
+    for i in range(12):
+        if i == 4:
+            per_frame.append(RuntimeError("inference failed"))
+        elif i % 5 == 2:
+            per_frame.append(Detections.empty(NAMES))
+        else:
+            per_frame.append(dets([[10, 10, 20, 20], [30, 5, 40, 25], [99, 1, 100, 2]], [2, 2, 2], conf=0.5 + i / 50))
+    ranger = FixedRanger({10.0: (0.5, 0.1, 2.0), 30.0: (-0.2, 0.0, 1.2)})  # x1 = 99 raises: sent as unknown
+    return per_frame, ranger
+
+
+def _run(overlap: bool):
+    clock = FakeClock()
+    per_frame, ranger = _script()
+    frames = [frame(i, clock.t_ns + (i + 1) * 33_000_000) for i in range(len(per_frame))]
+    link = RecordingLink()
+    p = Pipeline(ListSource(frames), ScriptedDetector(per_frame), lambda shape: {"box": ranger}, MountPose(z_m=1.0),
+                 BinaryEncoder(8), link, heartbeat_hz=0, clock_ns=clock, overlap=overlap)
+    n = p.run(threading.Event())
+    return n, p, link
+
+
+def test_the_overlapped_loop_sends_exactly_what_the_one_thread_loop_sends():
+    n_seq, p_seq, link_seq = _run(overlap=False)
+    n_ovl, p_ovl, link_ovl = _run(overlap=True)
+    assert n_seq == n_ovl == 11  # one frame lost to the detector failure
+    assert [d for d, _ in link_ovl.packets] == [d for d, _ in link_seq.packets]
+    pkts = [p for p in link_ovl.decoded() if isinstance(p, TargetsPacket)]
+    assert [p.seq for p in pkts] == list(range(11))
+    # frame order kept: capture times rise by one frame period (33 ms), skipping frame 4
+    t_ms = [p.t_ms for p in pkts]
+    assert t_ms == [33 * (i + 1) for i in range(12) if i != 4]
+    assert p_ovl.stats.faults == p_seq.stats.faults == {"detector_exception": 1, "ranging_exception": 9}
+
+
+class _HandshakeDetector:
+    """Detecting frame 1 sets ``second_started``; the ranger of frame 0 waits for it. Only a loop
+    that detects frame 1 while frame 0 is being ranged gets through without the wait timing out."""
+
+    names = NAMES
+
+    def __init__(self, n):
+        self.n, self.calls = n, 0
+        self.second_started = threading.Event()
+
+    def detect(self, image):
+        self.calls += 1
+        if self.calls == 2:
+            self.second_started.set()
+        return dets([[10, 10, 20, 20]], [2])
+
+
+class _WaitingRanger:
+    method = "known_size"
+
+    def __init__(self, event, timeout_s):
+        self.event, self.timeout_s = event, timeout_s
+        self.saw_overlap: list[bool] = []
+
+    def estimate(self, box, frame):
+        if not self.saw_overlap:
+            self.saw_overlap.append(self.event.wait(self.timeout_s))
+        return RangeResult("known_size", "ok", (0.0, 0.0, 1.0), 0.01)
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_the_next_frame_is_detected_while_this_one_is_ranged(overlap):
+    clock = FakeClock()
+    det = _HandshakeDetector(4)
+    ranger = _WaitingRanger(det.second_started, timeout_s=5.0 if overlap else 0.2)
+    frames = [frame(i, clock.t_ns + i) for i in range(4)]
+    p = Pipeline(ListSource(frames), det, lambda s: {"box": ranger}, MountPose(), BinaryEncoder(8), RecordingLink(),
+                 heartbeat_hz=0, clock_ns=clock, overlap=overlap)
+    assert p.run(threading.Event()) == 4
+    assert ranger.saw_overlap == [overlap]  # the one-thread loop cannot overlap: its wait times out
+
+
+class _CountingSource(ListSource):
+    def __init__(self, frames):
+        super().__init__(frames)
+        self.reads = 0
+
+    def read(self, timeout_s):
+        self.reads += 1
+        return super().read(timeout_s)
+
+
+class _SlowRanger:
+    """Ranging that waits until the test lets each frame through: shows how far detection runs ahead."""
+
+    method = "known_size"
+
+    def __init__(self, source):
+        self.source = source
+        self.ahead: list[int] = []
+        self.go = threading.Semaphore(0)
+        self.ranged = 0
+
+    def estimate(self, box, frame):
+        assert self.go.acquire(timeout=5.0)
+        self.ahead.append(self.source.reads - self.ranged)
+        self.ranged += 1
+        return RangeResult("known_size", "ok", (0.0, 0.0, 1.0), 0.01)
+
+
+def test_detection_runs_at_most_one_frame_ahead_frames_are_not_queued_up():
+    clock = FakeClock()
+    frames = [frame(i, clock.t_ns + i) for i in range(6)]
+    src = _CountingSource(frames)
+    ranger = _SlowRanger(src)
+    p = Pipeline(src, ScriptedDetector([dets([[10, 10, 20, 20]], [2])] * 6), lambda s: {"box": ranger}, MountPose(),
+                 BinaryEncoder(8), RecordingLink(), heartbeat_hz=0, clock_ns=clock, overlap=True)
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("n", p.run(threading.Event())))
+    t.start()
+    for _ in range(6):
+        # let the detection thread get as far as it can before the next frame is ranged
+        threading.Event().wait(0.05)
+        ranger.go.release()
+    t.join(10.0)
+    assert result["n"] == 6
+    # read (and detected) when frame k is ranged: frame k itself, the one in the slot, the one
+    # the detection thread holds while it waits for the slot -- never more
+    assert max(ranger.ahead) <= 3
+    assert ranger.ahead[0] >= 2  # it did run ahead
+
+
+def test_a_first_frame_that_does_not_fit_the_calibration_stops_the_overlapped_loop():
+    def rangers_for(shape_hw):  # what RangerCache does with a frame of the wrong size
+        raise CalibrationError(f"frame {shape_hw} does not fit the calibration (480, 640)")
+
+    clock = FakeClock()
+    frames = [frame(i, clock.t_ns + i) for i in range(5)]
+    p = Pipeline(ListSource(frames), ScriptedDetector([dets([[10, 10, 20, 20]], [2])] * 5), rangers_for,
+                 MountPose(), BinaryEncoder(8), RecordingLink(), heartbeat_hz=0, clock_ns=clock, overlap=True)
+    with pytest.raises(CalibrationError):
+        p.run(threading.Event())
+    assert not any(t.name == "edge-detect" for t in threading.enumerate())
+
+
+def test_a_source_error_in_the_detection_thread_is_raised_by_run():
+    class Broken(ListSource):
+        def read(self, timeout_s):
+            raise OSError("the camera driver fell over")
+
+    p = Pipeline(Broken([]), ScriptedDetector([]), lambda s: {}, MountPose(), BinaryEncoder(8), RecordingLink(),
+                 heartbeat_hz=0, overlap=True)
+    with pytest.raises(OSError, match="fell over"):
+        p.run(threading.Event())
+    assert not any(t.name == "edge-detect" for t in threading.enumerate())
+
+
+def test_stop_and_max_frames_end_both_threads_and_restore_the_switch_interval():
+    before = sys.getswitchinterval()
+
+    class Endless:
+        name, ended = "endless://", False
+
+        def __init__(self):
+            self.seq = 0
+
+        def read(self, timeout_s):
+            self.seq += 1
+            return Frame(np.zeros((48, 64, 3), np.uint8), self.seq, self.seq, source="endless://")
+
+    class Empty:
+        names = NAMES
+
+        def detect(self, image):
+            return Detections.empty(NAMES)
+
+    link = RecordingLink()
+    p = Pipeline(Endless(), Empty(), lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=0, overlap=True)
+    assert p.run(threading.Event(), max_frames=7) == 7
+    assert len(link.packets) == 7
+    assert sys.getswitchinterval() == before
+    assert not any(t.name == "edge-detect" for t in threading.enumerate())
+
+    stop = threading.Event()
+    t = threading.Thread(target=p.run, args=(stop,))
+    t.start()
+    threading.Event().wait(0.1)
+    stop.set()
+    t.join(5.0)
+    assert not t.is_alive()
+    assert not any(th.name == "edge-detect" for th in threading.enumerate())
+    assert p.stats.frames > 7
+
+
+def test_inference_threads_leave_one_core_to_the_ranging_thread_unless_configured(monkeypatch):
+    import edge.app as app
+    from edge.config import parse_config
+
+    def cfg(**sections):
+        return parse_config({"source": {"url": "sim://greenhouse"}, **sections}, source="robot.yaml", base_dir=Path("."))
+
+    monkeypatch.setattr(app, "usable_cores", lambda: 4)
+    assert app.detector_threads(cfg(), loop=True) == 3
+    assert app.detector_threads(cfg(), loop=False) is None  # edge measure / eval: onnxruntime's choice
+    assert app.detector_threads(cfg(pipeline={"overlap": False}), loop=True) is None
+    assert app.detector_threads(cfg(detector={"threads": 2}), loop=True) == 2
+    monkeypatch.setattr(app, "usable_cores", lambda: 1)
+    assert app.detector_threads(cfg(), loop=True) == 1
