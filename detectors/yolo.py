@@ -69,6 +69,9 @@ def bundled_model_path() -> Path:
     return packaged_file("detectors", BUNDLED_MODEL)
 
 
+INPUT_POOL = 3  # rotating input buffers of prepare_input
+
+
 @dataclass(frozen=True)
 class DetectTiming:
     """Where the last :meth:`YoloDetector.detect` call spent its time (monotonic ns)."""
@@ -137,6 +140,7 @@ class YoloDetector:
         self._max_detections = int(max_detections)
 
         self._session = self._open_session(path, threads, providers)
+        self.threads: Optional[int] = None if threads is None else int(threads)  # None: onnxruntime's default
         try:
             self._meta = parse_metadata(self._session.get_modelmeta().custom_metadata_map)
         except ModelError as exc:
@@ -224,6 +228,10 @@ class YoloDetector:
         self._input_dtype = _FLOAT_TYPES[inp.type]
         self._input_hw = hw
         self._prepare = LetterboxBlob(hw)
+        # Buffers for prepare_input: the loop has at most two inputs in flight (one in
+        # session.run, one queued) while it prepares a third.
+        self._pool = [LetterboxBlob(hw) for _ in range(INPUT_POOL)]
+        self._pool_next = 0
 
     def _setup_output(self, path: Path, layout) -> None:
         out = self._session.get_outputs()[0]
@@ -270,6 +278,30 @@ class YoloDetector:
         return dets
 
     __call__ = detect
+
+    # -- the same in three steps, for a loop that runs session.run in its own thread -----------
+
+    def prepare_input(self, image_bgr: np.ndarray) -> tuple[np.ndarray, Letterbox]:
+        """Letterbox and blob one image for :meth:`infer`. The blob lives in one of
+        ``INPUT_POOL`` rotating buffers: it is overwritten ``INPUT_POOL`` calls later, so at most
+        ``INPUT_POOL - 1`` prepared inputs may wait for or be in :meth:`infer` at a time."""
+        if isinstance(image_bgr, np.ndarray) and image_bgr.ndim == 2:
+            image_bgr = cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
+        prep = self._pool[self._pool_next]
+        self._pool_next = (self._pool_next + 1) % len(self._pool)
+        blob, box = prep(image_bgr)
+        if self._input_dtype is not np.float32:
+            blob = blob.astype(self._input_dtype)
+        return blob, box
+
+    def infer(self, blob: np.ndarray) -> np.ndarray:
+        """``session.run`` on a prepared input: the raw output (safe to call from another thread)."""
+        return self._run(blob)
+
+    def decode(self, raw: np.ndarray, box: Letterbox) -> Detections:
+        """Raw output of :meth:`infer` -> detections in the source image's pixels."""
+        found = postprocess(raw, self._layout, self._thresholds, self._iou, self._max_detections, box)
+        return Detections(found.xyxy, found.score, found.class_id, self._names)
 
     # -- what it is -------------------------------------------------------------------------
 

@@ -31,17 +31,25 @@ def format_bench(pipeline, frames: int, wall_s: float, config) -> str:
         s = times.summary(n)
         lines.append(f"{_LABELS.get(n, n):22s} {s.median_ms:10.2f} {s.p90_ms:10.2f}")
     run = times.summary("run").median_ms
-    proc = times.summary("process").median_ms
     loop = times.summary("loop").median_ms
     rate = frames / wall_s if wall_s > 0 else float("nan")
+    overlap = bool(getattr(pipeline, "overlap", False))
+    threads = getattr(pipeline.detector, "threads", None)
     lines.append(f"loop rate: {rate:.1f} frames/s ({frames} frames in {wall_s:.2f} s)")
+    mode = ("overlapped: session.run in its own thread, the rest of the loop alongside it"
+            if overlap else "one thread: every stage in series")
+    lines.append(f"loop mode: {mode}; onnxruntime intra-op threads: {threads if threads else 'its default'}")
     if run == run and run > 0:
         over = times.summary("overhead").median_ms
         lines.append(
-            f"loop overhead: median {over:.2f} ms per frame = {100 * over / run:.1f} % of the median session.run "
-            f"(frame processing / session.run, medians: {proc / run:.3f})"
+            f"loop period: median {loop:.2f} ms = session.run + {100 * (loop / run - 1):.1f} % "
+            f"(loop period / session.run: {loop / run:.3f})"
         )
-        lines.append(f"loop period / session.run: {loop / run:.3f}")
+        where = "while the next frame's session.run runs" if overlap else "in series with session.run"
+        lines.append(
+            f"work outside session.run: median {over:.2f} ms per frame = {100 * over / run:.1f} % of the median "
+            f"session.run ({where})"
+        )
     faults = pipeline.stats.faults
     lines.append(f"faults: {faults if faults else 'none'}")
     return "\n".join(lines)

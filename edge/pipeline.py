@@ -154,13 +154,27 @@ class LoopStats:
 
 @dataclass
 class _Detected:
-    """One frame through the detection half: what the ranging half needs, and its timings."""
+    """One frame through the detection half: what the ranging half needs, and its timings.
+    ``work_ns``: time spent on it so far (waits between threads not counted)."""
 
     frame: Frame
     dets: Detections
-    t_start_ns: int
-    t_det_ns: int
+    work_ns: int
     stage_ns: dict[str, int]
+
+
+@dataclass
+class _InFlight:
+    """A frame between the overlapped loop's threads: prepared here, inferred by the inference
+    thread (``out``, or the ``error`` it raised), decoded and ranged here again."""
+
+    frame: Frame
+    inp: object  # what the inference thread is given: a blob, or the image for detect()
+    box: object  # the letterbox that maps boxes back (None with detect())
+    work_ns: int
+    stage_ns: dict[str, int]
+    out: object = None
+    error: Optional[BaseException] = None
 
 
 OVERLAP_SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval while two loop threads run
@@ -335,11 +349,7 @@ class Pipeline:
                 got = [self._estimate_one(ranger, name, dets.xyxy[i], frame) for i in idx]
             for i, res in zip(idx, got):
                 results[i] = res
-        targets = [
-            self._target(dets.class_name(i), int(dets.class_id[i]), float(dets.confidence[i]), dets.xyxy[i], results[i])
-            for i in range(len(dets))
-        ]
-        return sort_nearest_first(targets)
+        return sort_nearest_first(self._targets(dets, results))
 
     def _estimate_one(self, ranger: Ranger, name: str, box: np.ndarray, frame: Frame) -> RangeResult:
         try:
@@ -349,24 +359,38 @@ class Pipeline:
             self._faultlog.warn("ranging", "ranging %s failed on frame %d: %r", name, frame.seq, exc)
             return RangeResult.fail(getattr(ranger, "method", "none"), "error")
 
-    def _target(self, name: str, class_id: int, conf: float, box: np.ndarray, res: RangeResult) -> Target:
-        box_t = tuple(float(v) for v in box)
-        if not res.ok:
-            return Target(name, class_id, conf, box_t, method=res.method, status=res.status)
-        xyz_cam = np.asarray(res.xyz_cam_m, dtype=np.float64)
-        if not np.all(np.isfinite(xyz_cam)):
-            return Target(name, class_id, conf, box_t, method=res.method, status="non_finite")
-        xyz_robot = self.mount.cam_to_robot(xyz_cam)
-        sigma = None if res.sigma_m is None or not np.isfinite(res.sigma_m) else float(res.sigma_m)
-        return Target(
-            name, class_id, conf, box_t,
-            xyz_cam_m=tuple(float(v) for v in xyz_cam),
-            xyz_robot_m=tuple(float(v) for v in xyz_robot),
-            range_m=float(np.linalg.norm(xyz_cam)),
-            sigma_m=sigma,
-            method=res.method,
-            status="ok",
-        )
+    def _targets(self, dets: Detections, results: list[RangeResult]) -> list[Target]:
+        """Targets of one frame: the robot-frame position and range of every ranged box in one
+        vectorised step; a non-finite position is sent as unknown (``non_finite``)."""
+        n = len(dets)
+        boxes = np.asarray(dets.xyxy, dtype=np.float64).reshape(n, 4).tolist()
+        confs = np.asarray(dets.confidence, dtype=np.float64).tolist()
+        cids = np.asarray(dets.class_id).astype(int).tolist()
+        ok = [i for i in range(n) if results[i].ok]
+        geo: dict[int, tuple] = {}
+        if ok:
+            xyz_cam = np.array([results[i].xyz_cam_m for i in ok], dtype=np.float64).reshape(len(ok), 3)
+            finite = np.isfinite(xyz_cam).all(axis=1)
+            xyz_robot = self.mount.cam_to_robot(xyz_cam)
+            range_m = np.sqrt(np.einsum("ij,ij->i", xyz_cam, xyz_cam))
+            for i, cam, rob, r, fin in zip(ok, xyz_cam.tolist(), xyz_robot.tolist(),
+                                        range_m.tolist(), finite.tolist()):
+                geo[i] = (cam, rob, r) if fin else None
+        out = []
+        for i in range(n):
+            res = results[i]
+            name, box = dets.class_name(i), tuple(boxes[i])
+            if i not in geo:
+                out.append(Target(name, cids[i], confs[i], box, method=res.method, status=res.status))
+                continue
+            g = geo[i]
+            if g is None:
+                out.append(Target(name, cids[i], confs[i], box, method=res.method, status="non_finite"))
+                continue
+            sigma = None if res.sigma_m is None or not np.isfinite(res.sigma_m) else float(res.sigma_m)
+            out.append(Target(name, cids[i], confs[i], box, xyz_cam_m=tuple(g[0]), xyz_robot_m=tuple(g[1]),
+                              range_m=g[2], sigma_m=sigma, method=res.method, status="ok"))
+        return out
 
     def process(self, frame: Frame) -> Optional[FrameResult]:
         """Detect, range and send one frame. Returns None when the frame was skipped."""
@@ -375,40 +399,49 @@ class Pipeline:
 
     def _detect_half(self, frame: Frame) -> Optional[_Detected]:
         """Prepare and detect one frame; None when it was skipped (fault counted and logged)."""
-        clock = self._clock
-        t_start = clock()
-        self._last_frame_ns = t_start
+        t_start = self._clock()
         stage_ns: dict[str, int] = {}
-        if self.prepare is not None:
-            try:
-                frame = self.prepare(frame)  # e.g. rectify a stereo pair with the cached maps
-            except Exception as exc:
-                self.stats.fault("prepare_exception")
-                self._faultlog.warn("prepare", "preparing frame %d failed, frame skipped: %r", frame.seq, exc)
-                return None
-            stage_ns["prepare"] = clock() - t_start
+        frame = self._rectify(frame, t_start, stage_ns)
+        if frame is None:
+            return None
         try:
             dets = self.detector.detect(frame.image)
             self._detector_ok = True
         except Exception as exc:
-            self._detector_ok = False
-            self.stats.fault("detector_exception")
-            self._faultlog.warn("detector", "detector failed on frame %d, frame skipped: %r", frame.seq, exc)
+            self._detector_fault(frame, exc)
             return None
-        t_det = clock()
-        timing = getattr(self.detector, "last_timing", None)
-        if timing is not None:
-            for k in ("preprocess_ns", "run_ns", "postprocess_ns"):
-                v = getattr(timing, k, None)
-                if v is not None:
-                    stage_ns[k[:-3]] = int(v)
+        t_det = self._clock()
+        self._detector_timing(stage_ns)
         stage_ns["detect"] = t_det - t_start
-        return _Detected(frame, dets, t_start, t_det, stage_ns)
+        return _Detected(frame, dets, t_det - t_start, stage_ns)
+
+    def _rectify(self, frame: Frame, t_start: int, stage_ns: dict[str, int]) -> Optional[Frame]:
+        """Mark the frame as seen and run ``prepare`` (e.g. rectify a stereo pair with the cached
+        maps); None when that fails (the frame is skipped)."""
+        self._last_frame_ns = t_start
+        if self.prepare is None:
+            return frame
+        try:
+            frame = self.prepare(frame)
+        except Exception as exc:
+            self.stats.fault("prepare_exception")
+            self._faultlog.warn("prepare", "preparing frame %d failed, frame skipped: %r", frame.seq, exc)
+            return None
+        stage_ns["prepare"] = self._clock() - t_start
+        return frame
+
+    def _detector_timing(self, stage_ns: dict[str, int]) -> None:
+        """The detector's own split of its last detect() call, where it keeps one."""
+        timing = getattr(self.detector, "last_timing", None)
+        for k in ("preprocess_ns", "run_ns", "postprocess_ns"):
+            v = getattr(timing, k, None) if timing is not None else None
+            if v is not None:
+                stage_ns[k[:-3]] = int(v)
 
     def _range_half(self, got: _Detected) -> Optional[FrameResult]:
         """Range, track, encode and send one detected frame; None when it was skipped."""
         clock = self._clock
-        frame, dets, t_det = got.frame, got.dets, got.t_det_ns
+        frame, dets = got.frame, got.dets
         for k, v in got.stage_ns.items():
             self.times.add(k, v)
         t_rng0 = clock()
@@ -445,7 +478,7 @@ class Pipeline:
         self.times.add("send", t_sent - t_enc)
         # Work done on this frame: the detection half, then the ranging half (in the overlapped
         # loop the two halves run in different threads, so a wait between them is not counted).
-        work_ns = (t_det - got.t_start_ns) + (t_sent - t_rng0)
+        work_ns = got.work_ns + (t_sent - t_rng0)
         self.times.add("process", work_ns)
         run_ns = got.stage_ns.get("run")
         if run_ns is not None:
@@ -512,81 +545,187 @@ class Pipeline:
                 break
         return processed
 
+    # ----- the overlapped loop ----------------------------------------------------------------
+    def _split_detector(self):
+        """(prepare_input, infer, decode) of a detector that offers the three steps, else None
+        (then the inference thread runs the whole ``detect``)."""
+        d = self.detector
+        steps = tuple(getattr(d, a, None) for a in ("prepare_input", "infer", "decode"))
+        return steps if all(callable(f) for f in steps) else None
+
+    def _prepare_frame(self, frame: Frame, split) -> Optional[_InFlight]:
+        """This thread's part before inference: rectify (``prepare``), letterbox and blob."""
+        clock = self._clock
+        t_start = clock()
+        stage_ns: dict[str, int] = {}
+        frame = self._rectify(frame, t_start, stage_ns)
+        if frame is None:
+            return None
+        inp, box = frame.image, None
+        if split is not None:
+            t1 = clock()
+            try:
+                inp, box = split[0](frame.image)
+            except Exception as exc:
+                self._detector_fault(frame, exc)
+                return None
+            stage_ns["preprocess"] = clock() - t1
+        return _InFlight(frame, inp, box, clock() - t_start, stage_ns)
+
+    def _detector_fault(self, frame: Frame, exc: BaseException) -> None:
+        self._detector_ok = False
+        self.stats.fault("detector_exception")
+        self._faultlog.warn("detector", "detector failed on frame %d, frame skipped: %r", frame.seq, exc)
+
+    def _infer(self, item: _InFlight, split) -> None:
+        """The inference thread's part: session.run (or the whole detect())."""
+        t0 = self._clock()
+        try:
+            if split is not None:
+                item.out = split[1](item.inp)
+            else:
+                item.out = self.detector.detect(item.inp)
+                self._detector_timing(item.stage_ns)
+        except Exception as exc:
+            item.error = exc
+        dt = self._clock() - t0
+        item.work_ns += dt
+        if split is not None:
+            item.stage_ns["run"] = dt
+
+    def _decode(self, item: _InFlight, split) -> Optional[_Detected]:
+        """Back on this thread: decode + NMS, then the frame goes on as in the one-thread loop."""
+        if item.error is not None:
+            self._detector_fault(item.frame, item.error)
+            return None
+        dets = item.out
+        if split is not None:
+            t0 = self._clock()
+            try:
+                dets = split[2](item.out, item.box)
+            except Exception as exc:
+                self._detector_fault(item.frame, exc)
+                return None
+            dt = self._clock() - t0
+            item.stage_ns["postprocess"] = dt
+            item.work_ns += dt
+        self._detector_ok = True
+        item.stage_ns["detect"] = item.work_ns - item.stage_ns.get("prepare", 0)
+        return _Detected(item.frame, dets, item.work_ns, item.stage_ns)
+
     def _run_overlapped(self, stop: threading.Event, max_frames: Optional[int],
                         on_tick: Optional[Callable[[int], None]]) -> int:
-        """Two threads: a detection thread takes the newest frame, prepares and detects it and
-        hands it over (one slot: it waits while the previous frame is still being ranged, so
-        frames are never queued up, and the camera's newest-frame policy drops the rest); this
-        thread ranges, tracks, encodes and sends in frame order and keeps the heartbeats."""
-        slot: "queue.Queue[object]" = queue.Queue(maxsize=1)
-        halt = threading.Event()  # this thread tells the detection thread to stop
+        """session.run in an inference thread; everything else on this thread, while it runs.
+
+        This thread takes the newest frame, letterboxes it and queues it for the inference
+        thread (at most one queued, one in inference: frames are never queued up, the camera's
+        newest-frame policy drops the rest), then decodes, ranges, tracks, encodes and sends the
+        frame inferred before, in frame order, and keeps the heartbeats. The next frame is taken
+        just in time: when the running inference is expected to end (its median duration) minus
+        the time taking and preparing a frame takes, so the frame is as fresh as it can be
+        without the inference thread waiting for it."""
+        split = self._split_detector()
+        to_infer: "queue.Queue[object]" = queue.Queue()
+        inferred: "queue.Queue[object]" = queue.Queue()
+        halt = threading.Event()
         failure: list[BaseException] = []
+        busy_since: list[Optional[int]] = [None]  # when the running inference started
 
-        def hand_over(item) -> bool:
-            while not (halt.is_set() or stop.is_set()):
-                try:
-                    slot.put(item, timeout=0.05)
-                    return True
-                except queue.Full:
-                    continue
-            return False
-
-        def detect_loop() -> None:
+        def infer_loop() -> None:
             try:
-                while not (halt.is_set() or stop.is_set()):
-                    now = self._clock()
-                    if now < self._next_frame_ns:  # pipeline.max_fps
-                        halt.wait(min(0.05, (self._next_frame_ns - now) / 1e9))
+                while not halt.is_set():
+                    try:
+                        item = to_infer.get(timeout=0.05)
+                    except queue.Empty:
                         continue
-                    t0 = self._clock()
-                    frame = self.source.read(0.05)
-                    if frame is None:
-                        if getattr(self.source, "ended", False):
-                            log.info("source %s ended", getattr(self.source, "name", "?"))
-                            hand_over(_END)
-                            return
-                        continue
-                    wait_ns = self._clock() - t0
-                    if self.min_period_ns:
-                        self._next_frame_ns = self._clock() + self.min_period_ns
-                    got = self._detect_half(frame)
-                    if got is not None:
-                        got.stage_ns["wait"] = wait_ns
-                        if not hand_over(got):
-                            return
-            except BaseException as exc:  # handed to the loop thread, which raises it
+                    if item is _END:
+                        return
+                    busy_since[0] = self._clock()
+                    self._infer(item, split)
+                    busy_since[0] = None
+                    inferred.put(item)
+            except BaseException as exc:  # handed to this thread, which raises it
                 failure.append(exc)
-                hand_over(_END)
+                inferred.put(_END)
 
-        worker = threading.Thread(target=detect_loop, name="edge-detect", daemon=True)
-        # The ranging half holds the GIL in many short numpy calls; with the default 5 ms switch
-        # interval the detection thread, back from session.run, could wait that long for it.
+        worker = threading.Thread(target=infer_loop, name="edge-detect", daemon=True)
+        # The ranging work holds the GIL in many short numpy calls; with the default 5 ms switch
+        # interval the inference thread, back from session.run, could wait that long for it.
         switch_s = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_s, OVERLAP_SWITCH_INTERVAL_S))
         worker.start()
-        processed = 0
+        processed, in_flight, ended = 0, 0, False
         prev_loop_ns: Optional[int] = None
+        est_run_ns: Optional[float] = None  # running estimates (exponential averages)
+        est_take_ns = 0.0
         try:
             while not stop.is_set():
                 wait_s = self._tick(on_tick)
+                now = self._clock()
+                feeding = not ended and (max_frames is None or processed + in_flight < max_frames)
+                collect_s = wait_s
+                if feeding and in_flight < 2:
+                    delay_ns = 0.0
+                    started = busy_since[0]
+                    if in_flight == 1 and started is not None and est_run_ns is not None:
+                        margin_ns = 0.5e6 + 0.05 * est_run_ns
+                        delay_ns = started + est_run_ns - est_take_ns - margin_ns - now
+                    delay_ns = max(delay_ns, self._next_frame_ns - now)  # pipeline.max_fps
+                    if delay_ns <= 0:
+                        t0 = self._clock()
+                        frame = self.source.read(wait_s if in_flight == 0 else min(wait_s, 0.002))
+                        if frame is None:
+                            if getattr(self.source, "ended", False):
+                                log.info("source %s ended", getattr(self.source, "name", "?"))
+                                ended = True
+                            if in_flight == 0:
+                                if ended:
+                                    break
+                                continue
+                        else:
+                            t1 = self._clock()
+                            if self.min_period_ns:
+                                self._next_frame_ns = t1 + self.min_period_ns
+                            item = self._prepare_frame(frame, split)
+                            if item is not None:
+                                item.stage_ns["wait"] = t1 - t0
+                                est_take_ns += 0.2 * ((self._clock() - t1) - est_take_ns)
+                                to_infer.put(item)
+                                in_flight += 1
+                            continue
+                    else:
+                        collect_s = min(wait_s, delay_ns / 1e9)
+                if in_flight == 0:
+                    if not feeding:
+                        break
+                    if collect_s > 0:
+                        stop.wait(collect_s)  # max_fps rest
+                    continue
                 try:
-                    item = slot.get(timeout=max(wait_s, 0.001))
+                    item = inferred.get(timeout=max(collect_s, 0.0005))
                 except queue.Empty:
-                    if not worker.is_alive() and slot.empty():
+                    if not worker.is_alive():
                         break
                     continue
                 if item is _END:
                     break
-                if self._range_half(item) is not None:
+                in_flight -= 1
+                run_ns = item.stage_ns.get("run", item.stage_ns.get("detect"))
+                if run_ns is None:
+                    run_ns = item.work_ns
+                est_run_ns = float(run_ns) if est_run_ns is None else est_run_ns + 0.2 * (run_ns - est_run_ns)
+                got = self._decode(item, split)
+                if got is not None and self._range_half(got) is not None:
                     processed += 1
                     prev_loop_ns = self._count_loop(prev_loop_ns)
                 if max_frames is not None and processed >= max_frames:
                     break
         finally:
             halt.set()
+            to_infer.put(_END)
             worker.join(timeout=5.0)
             if worker.is_alive():
-                log.warning("the detection thread did not stop within 5 s")
+                log.warning("the inference thread did not stop within 5 s")
             sys.setswitchinterval(switch_s)
         if failure:
             raise failure[0]

@@ -291,6 +291,7 @@ def gauss_newton_many(
     max_iter: int = 12,
     tol_px: float = 1e-3,
     exact_px: float = 1e-7,
+    weights: Optional[np.ndarray] = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Minimise |predict(p_i) - observed_i|² for N independent problems at once, by Gauss-Newton
     with forward-difference Jacobians.
@@ -304,12 +305,18 @@ def gauss_newton_many(
     then taken without another evaluation (the error left after it is second order in the step,
     ~1e-7 px for boxes of 20 px and more; its residual is updated to first order), which saves an iteration.
 
+    ``weights`` (N, R), 0 or 1, leaves residuals out of problem i's fit (problems with different
+    sets of usable residuals share one call); the returned J and residual are weighted (zero rows
+    where left out).
+
     Returns (p (N, P), J (N, R, P), residual (N, R), ok (N,)): the solution, the Jacobian and
     residual there, and whether a finite fit was found (rows with ok False are NaN)."""
     p = np.array(p0, dtype=np.float64).reshape(len(p0), -1)
     obs = np.asarray(observed, dtype=np.float64)
     n, n_par = p.shape
     n_res = obs.shape[1]
+    w = None if weights is None else np.asarray(weights, dtype=np.float64).reshape(n, n_res)
+    used = np.full(n, float(n_res)) if w is None else np.count_nonzero(w, axis=1).astype(np.float64)
     eye = np.eye(n_par)
     best_p = np.full_like(p, np.nan)
     best_J = np.full((n, n_res, n_par), np.nan)
@@ -330,6 +337,10 @@ def gauss_newton_many(
         finite = np.isfinite(pred).all(axis=(1, 2))
         r = pred[:, 0] - obs[idx]
         J = np.swapaxes((pred[:, 1:] - pred[:, :1]) / h[:, :, None], 1, 2)  # (k, R, P)
+        if w is not None:
+            wi = w[idx]
+            r = r * wi
+            J = J * wi[:, :, None]
         cost = np.where(finite, np.einsum("ij,ij->i", r, r), np.inf)
         # rejected: no better than the best point so far -> halve the step from there
         rej = cost > best_cost[idx]
@@ -350,7 +361,7 @@ def gauss_newton_many(
         best_p[ai], best_J[ai], best_r[ai], best_cost[ai] = pa[acc], J[acc], r[acc], cost[acc]
         iters[ai] += 1
         halvings[ai] = 0
-        exact = cost[acc] <= exact_px**2 * n_res
+        exact = cost[acc] <= exact_px**2 * used[ai]
         out = iters[ai] > max_iter
         active[ai[exact | out]] = False
         si = ai[~(exact | out)]

@@ -114,9 +114,13 @@ class KnownSizeRanger(BatchedRanger):
             elif self._plans[codes[i]] is None:
                 results[i] = RangeResult.fail(self.method, "box_at_border")
         pending = np.array([r is None for r in results], dtype=bool)
-        for code in np.unique(codes[pending]):
-            sel = np.nonzero(pending & (codes == code))[0]
-            for i, res in zip(sel, self._fit(boxes[sel], self._plans[code])):
+        # Boxes whose plans hold the same sizes fixed share one fit, each with its own edges.
+        groups: dict[tuple, list[int]] = {}
+        for i in np.nonzero(pending)[0]:
+            groups.setdefault(self._plans[codes[i]].fixed_wh, []).append(int(i))
+        for fixed_wh, sel in groups.items():
+            use = np.array([self._plans[codes[i]].use for i in sel], dtype=bool)
+            for i, res in zip(sel, self._fit(boxes[sel], fixed_wh, use)):
                 results[i] = res
         return results
 
@@ -147,25 +151,31 @@ class KnownSizeRanger(BatchedRanger):
             return None
         return _Plan(fixed, use, "width" if usable_w else "height")
 
-    def _fit(self, boxes: np.ndarray, plan: _Plan) -> list[RangeResult]:
-        """Fit boxes (K, 4) that share one plan; one result per box."""
-        p0 = self._initial(boxes, plan)
+    def _fit(self, boxes: np.ndarray, fixed_wh, use: np.ndarray) -> list[RangeResult]:
+        """Fit boxes (K, 4) whose plans hold the sizes ``fixed_wh`` fixed, box k fitted on its
+        edges ``use[k]`` (K, 4) bool; one result per box."""
+        p0 = self._initial(boxes, fixed_wh, use)
         start_ok = np.isfinite(p0).all(axis=1)
         if not np.any(start_ok):
             return fail_all(self.method, len(boxes), "degenerate")
+        use_ok = use[start_ok]
         p, J, r, ok = gauss_newton_many(
-            lambda P: self._predict(P, plan.fixed_wh)[:, plan.use],
+            lambda P: self._predict(P, fixed_wh),
             p0[start_ok],
-            boxes[start_ok][:, plan.use],
+            np.where(use_ok, boxes[start_ok], 0.0),
             steps=lambda P: _FD_REL * np.column_stack([np.ones(len(P)), np.ones(len(P)), P[:, 2:]]),
             valid=lambda P: (P[:, 2:] > 0).all(axis=1),
+            weights=use_ok,
         )
         centres = p[:, 2:3] * np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
         range_m = np.sqrt(np.einsum("ij,ij->i", centres, centres))
-        n_res, n_par = J.shape[1], J.shape[2]
+        n_par = J.shape[2]
+        n_res = use_ok.sum(axis=1)
         sigma_eff = np.full(len(p), self.sigma_px)
-        if n_res > n_par:
-            sigma_eff = np.maximum(sigma_eff, np.sqrt(np.einsum("ij,ij->i", r, r) / (n_res - n_par)))
+        dof = n_res > n_par
+        if np.any(dof):
+            rms = np.sqrt(np.einsum("ij,ij->i", r, r) / np.maximum(n_res - n_par, 1))
+            sigma_eff = np.where(dof, np.maximum(sigma_eff, rms), sigma_eff)
         # d range / d (x_n, y_n, Z): range = Z·sqrt(x_n² + y_n² + 1); nuisance sizes do not enter
         grad = np.zeros((len(p), n_par))
         grad[:, 0] = p[:, 2] ** 2 * p[:, 0] / range_m
@@ -184,7 +194,7 @@ class KnownSizeRanger(BatchedRanger):
                 out.append(RangeResult(self.method, "ok", tuple(float(v) for v in centres[k]), float(sigma[k])))
         return out
 
-    def _initial(self, boxes: np.ndarray, plan: _Plan) -> np.ndarray:
+    def _initial(self, boxes: np.ndarray, fixed_wh, use: np.ndarray) -> np.ndarray:
         """The start of the fit, per box (K, 4): the tangent-plane closed form, exact for a
         pinhole camera (NaN rows where it cannot be formed).
 
@@ -195,7 +205,8 @@ class KnownSizeRanger(BatchedRanger):
         n·C = h(n), the support function of the shape about its reference point C: r for a
         sphere; (|n·e_w|·W + |n·e_h|·H)/2 for a plate, plus D·max(n·e_n, 0) for a cuboid (its
         extreme corner is fixed by the signs alone). That is linear in C and in the sizes, so
-        the edges used give C (and a fitted width or height) by linear least squares."""
+        the edges used give C (and a fitted width or height) by linear least squares (the
+        edges box k does not use, ``use[k]`` False, get weight 0)."""
         x1, y1, x2, y2 = boxes.T
         uc, vc = (x1 + x2) / 2.0, (y1 + y2) / 2.0
         xn, yn = self._lens.undistort(np.stack([x1, x2, x2, x1, uc], axis=1), np.stack([y1, y1, y2, y2, vc], axis=1),
@@ -206,8 +217,7 @@ class KnownSizeRanger(BatchedRanger):
         with np.errstate(invalid="ignore", divide="ignore"):
             n /= np.sqrt(np.einsum("kij,kij->ki", n, n))[..., None]
             n *= np.sign(np.einsum("kij,kj->ki", n, rays[:, 4]))[..., None]
-            n = n[:, plan.use]  # (K, R, 3)
-            fw, fh = plan.fixed_wh
+            fw, fh = fixed_wh
             if self.shape.shape == "sphere":
                 cols, rhs = [n], np.full(n.shape[:2], fw / 2.0)
             else:
@@ -224,7 +234,9 @@ class KnownSizeRanger(BatchedRanger):
                     cols.append(-b[..., None] / 2.0)
                 else:
                     rhs = rhs + b * fh / 2.0
-            A = np.concatenate(cols, axis=2)  # (K, R, U)
+            A = np.concatenate(cols, axis=2)  # (K, 4, U)
+            A = np.where(use[..., None], A, 0.0)
+            rhs = np.where(use, rhs, 0.0)
             sol = np.full((len(boxes), A.shape[2]), np.nan)
             AtA = np.swapaxes(A, 1, 2) @ A
             ok = np.isfinite(AtA).all(axis=(1, 2)) & np.isfinite(rhs).all(axis=1)

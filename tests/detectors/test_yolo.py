@@ -255,3 +255,23 @@ def test_detect_does_not_touch_the_image(tmp_path):
     before = image.copy()
     YoloDetector(path).detect(image)
     np.testing.assert_array_equal(image, before)
+
+
+def test_the_three_step_api_gives_what_detect_gives_and_keeps_inputs_in_flight(tmp_path):
+    """prepare_input -> infer -> decode (the overlapped loop's split) equals detect(), and a
+    prepared blob stays intact while INPUT_POOL - 1 more frames are prepared."""
+    from detectors.yolo import INPUT_POOL
+
+    path = build_random_conv_yolo(tmp_path / "r.onnx", input_hw=(256, 320), nc=3, seed=1, score_bias=0.0)
+    det = YoloDetector(path, threads=1, max_detections=30)
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for _ in range(INPUT_POOL)]
+    prepared = [det.prepare_input(im) for im in images]  # all prepared before any is inferred
+    for im, (blob, box) in zip(images, prepared):
+        want = det.detect(im)
+        got = det.decode(det.infer(blob), box)
+        np.testing.assert_array_equal(got.xyxy, want.xyxy)
+        np.testing.assert_array_equal(got.confidence, want.confidence)
+        np.testing.assert_array_equal(got.class_id, want.class_id)
+        assert len(got) > 0
+    assert len({id(b) for b, _ in prepared}) == INPUT_POOL  # distinct buffers

@@ -34,7 +34,14 @@ def test_bench_prints_every_stage_and_the_overhead_ratio(tmp_path, capsys):
     assert "model input (256, 320)" in out
     m = re.search(r"loop rate: ([\d.]+) frames/s \((\d+) frames", out)
     assert m and int(m.group(2)) == 8 and float(m.group(1)) > 0
-    assert re.search(r"loop overhead: median [\d.]+ ms per frame = [\d.]+ % of the median session.run", out)
+    m = re.search(r"loop period: median ([\d.]+) ms = session.run \+ (-?[\d.]+) % \(loop period / session.run: ([\d.]+)\)", out)
+    assert m, out
+    run = float(next(line for line in out.splitlines() if line.strip().startswith("session.run")).split()[-2])
+    period, ratio = float(m.group(1)), float(m.group(3))
+    assert abs(period / run - ratio) <= 0.01 * ratio + 0.002  # printed values are rounded
+    assert abs(100 * (ratio - 1) - float(m.group(2))) < 0.2
+    assert re.search(r"work outside session.run: median [\d.]+ ms per frame = [\d.]+ % of the median session.run", out)
+    assert "loop mode: overlapped" in out  # the default config
 
 
 def test_monitor_prints_decoded_packets_from_a_socket_peer(capsys):

@@ -35,20 +35,48 @@ def _script():
     return per_frame, ranger
 
 
-def _run(overlap: bool):
+class SplitScriptedDetector(ScriptedDetector):
+    """The three-step API (prepare_input, infer, decode) of YoloDetector, scripted: the script's
+    exceptions are raised by infer, as session.run would."""
+
+    def __init__(self, per_frame):
+        super().__init__(per_frame)
+        self.steps: list[str] = []
+
+    def prepare_input(self, image):
+        self.steps.append("prepare")
+        return ("blob", image.shape), ("letterbox", image.shape)
+
+    def infer(self, blob):
+        assert blob[0] == "blob"
+        self.steps.append("infer")
+        return self.detect(None)
+
+    def decode(self, raw, box):
+        assert box[0] == "letterbox"
+        self.steps.append("decode")
+        return raw
+
+
+def _run(overlap: bool, split: bool = False):
     clock = FakeClock()
     per_frame, ranger = _script()
     frames = [frame(i, clock.t_ns + (i + 1) * 33_000_000) for i in range(len(per_frame))]
     link = RecordingLink()
-    p = Pipeline(ListSource(frames), ScriptedDetector(per_frame), lambda shape: {"box": ranger}, MountPose(z_m=1.0),
+    detector = (SplitScriptedDetector if split else ScriptedDetector)(per_frame)
+    p = Pipeline(ListSource(frames), detector, lambda shape: {"box": ranger}, MountPose(z_m=1.0),
                  BinaryEncoder(8), link, heartbeat_hz=0, clock_ns=clock, overlap=overlap)
     n = p.run(threading.Event())
     return n, p, link
 
 
-def test_the_overlapped_loop_sends_exactly_what_the_one_thread_loop_sends():
+@pytest.mark.parametrize("split", [False, True], ids=["detect", "prepare-infer-decode"])
+def test_the_overlapped_loop_sends_exactly_what_the_one_thread_loop_sends(split):
     n_seq, p_seq, link_seq = _run(overlap=False)
-    n_ovl, p_ovl, link_ovl = _run(overlap=True)
+    n_ovl, p_ovl, link_ovl = _run(overlap=True, split=split)
+    if split:
+        steps = p_ovl.detector.steps
+        assert steps.count("prepare") == steps.count("infer") == 12 and steps.count("decode") == 11
     assert n_seq == n_ovl == 11  # one frame lost to the detector failure
     assert [d for d, _ in link_ovl.packets] == [d for d, _ in link_seq.packets]
     pkts = [p for p in link_ovl.decoded() if isinstance(p, TargetsPacket)]
