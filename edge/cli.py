@@ -249,6 +249,21 @@ def cmd_monitor(args) -> int:
 
 
 # ----- bench -------------------------------------------------------------------------------
+def _bench_warmup(warmup: Optional[int], url: str) -> int:
+    if warmup is not None:
+        return max(0, warmup)
+    from edge.config import sim_url_options
+
+    opts = sim_url_options(url)
+    try:
+        if opts and opts.get("cache", "0") not in ("", "0"):
+            fps = float(opts.get("fps", 15) or 15)  # the scene's clock runs at 15 fps when fps = 0
+            return int(float(opts.get("period", 10)) * (fps if fps > 0 else 15.0)) + 10
+    except ValueError:
+        pass  # the source itself reports a bad option
+    return 10
+
+
 def cmd_bench(args) -> int:
     from edge.app import build_app, make_pipeline
     from edge.bench import format_bench
@@ -260,7 +275,7 @@ def cmd_bench(args) -> int:
     stop = threading.Event()
     _install_stop_handlers(stop)
     try:
-        pipeline.run(stop, max_frames=args.warmup)
+        pipeline.run(stop, max_frames=_bench_warmup(args.warmup, config.source.url))
         pipeline.times.clear()
         t0 = time.monotonic()
         n = pipeline.run(stop, max_frames=args.frames)
@@ -330,7 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="time each stage of the loop on the configured source")
     b.add_argument("--config")
     b.add_argument("--frames", type=int, default=200)
-    b.add_argument("--warmup", type=int, default=10)
+    b.add_argument("--warmup", type=int, default=None,
+                   help="frames run before timing starts (default 10; for a cached sim:// scene, its whole "
+                        "first period, which is rendered while later ones are replayed)")
     b.set_defaults(func=cmd_bench)
 
     e = sub.add_parser("eval", help="per-class AP of a model on a VOC folder, a YOLO folder or sim:// scenes")

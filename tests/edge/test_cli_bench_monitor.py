@@ -73,3 +73,12 @@ def test_monitor_prints_decoded_packets_from_a_socket_peer(capsys):
     assert rc == 0
     assert out[0].startswith("TARGETS seq=7 t=1234ms n=1") and "xyz=(2000,-250,300)mm" in out[0] and "range=2.00m" in out[0]
     assert out[1] == "HEARTBEAT seq=8 t=1500ms status=camera,detector,link,calibrated fps=14.9 latency=42ms dropped=3"
+
+
+def test_bench_warms_up_through_a_cached_sim_scenes_first_period():
+    # a cached scene renders its first period (period x 15 frames at fps=0) and replays it after
+    assert cli._bench_warmup(None, "sim://greenhouse?period=4&cache=1") == 4 * 15 + 10
+    assert cli._bench_warmup(None, "sim://warehouse?period=2&fps=30&cache=1") == 2 * 30 + 10
+    assert cli._bench_warmup(None, "sim://warehouse") == 10  # not cached: every frame costs the same
+    assert cli._bench_warmup(None, "/dev/video0") == 10
+    assert cli._bench_warmup(3, "sim://greenhouse?period=4&cache=1") == 3  # given: kept
