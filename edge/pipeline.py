@@ -226,6 +226,7 @@ class Pipeline:
         self._next_heartbeat_ns = self._t0_ns
         self._last_frame_ns: Optional[int] = None
         self._detector_ok = True
+        self._infer_busy_since_ns: Optional[int] = None  # set while the inference thread runs one
         self._recent: deque[tuple[int, int]] = deque()  # (t_sent_ns, latency_ns) of the last second
         self._faultlog = _RateLimitedLog()
         self._link_drops_reported = self.link_drops()
@@ -270,7 +271,9 @@ class Pipeline:
         bits = 0
         if self._last_frame_ns is not None and now_ns - self._last_frame_ns <= self.camera_timeout_ns:
             bits |= STATUS_CAMERA_OK
-        if self._detector_ok:
+        busy = self._infer_busy_since_ns  # the overlapped loop's running inference
+        hung = busy is not None and now_ns - busy > self.camera_timeout_ns
+        if self._detector_ok and not hung:
             bits |= STATUS_DETECTOR_OK
         if self.link.is_connected and self.link_drops() == self._link_drops_reported:
             bits |= STATUS_LINK_OK  # connected and keeping up: nothing dropped since the last heartbeat
@@ -629,7 +632,6 @@ class Pipeline:
         inferred: "queue.Queue[object]" = queue.Queue()
         halt = threading.Event()
         failure: list[BaseException] = []
-        busy_since: list[Optional[int]] = [None]  # when the running inference started
 
         def infer_loop() -> None:
             try:
@@ -640,9 +642,9 @@ class Pipeline:
                         continue
                     if item is _END:
                         return
-                    busy_since[0] = self._clock()
+                    self._infer_busy_since_ns = self._clock()
                     self._infer(item, split)
-                    busy_since[0] = None
+                    self._infer_busy_since_ns = None
                     inferred.put(item)
             except BaseException as exc:  # handed to this thread, which raises it
                 failure.append(exc)
@@ -666,7 +668,7 @@ class Pipeline:
                 collect_s = wait_s
                 if feeding and in_flight < 2:
                     delay_ns = 0.0
-                    started = busy_since[0]
+                    started = self._infer_busy_since_ns
                     if in_flight == 1 and started is not None and est_run_ns is not None:
                         margin_ns = 0.5e6 + 0.05 * est_run_ns
                         delay_ns = started + est_run_ns - est_take_ns - margin_ns - now
@@ -726,6 +728,8 @@ class Pipeline:
             worker.join(timeout=5.0)
             if worker.is_alive():
                 log.warning("the inference thread did not stop within 5 s")
+            else:
+                self._infer_busy_since_ns = None
             sys.setswitchinterval(switch_s)
         if failure:
             raise failure[0]

@@ -255,3 +255,61 @@ def test_inference_threads_leave_one_core_to_the_ranging_thread_unless_configure
     assert app.detector_threads(cfg(detector={"threads": 2}), loop=True) == 2
     monkeypatch.setattr(app, "usable_cores", lambda: 1)
     assert app.detector_threads(cfg(), loop=True) == 1
+
+
+def test_heartbeats_go_on_during_a_hung_inference_and_say_the_detector_is_not_ok():
+    from edge.protocol.packets import STATUS_DETECTOR_OK, HeartbeatPacket
+
+    release = threading.Event()
+
+    class Hanging:
+        names = NAMES
+
+        def __init__(self):
+            self.calls = 0
+
+        def detect(self, image):
+            self.calls += 1
+            if self.calls == 3:
+                assert release.wait(10.0)
+            return Detections.empty(NAMES)
+
+    class Endless:
+        name, ended = "endless://", False
+
+        def read(self, timeout_s):
+            threading.Event().wait(0.01)
+            return Frame(np.zeros((48, 64, 3), np.uint8), 0, 0, source="endless://")
+
+    link = RecordingLink()
+    det = Hanging()
+    p = Pipeline(Endless(), det, lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=50,
+                 camera_timeout_s=0.2, overlap=True)
+    stop = threading.Event()
+    t = threading.Thread(target=p.run, args=(stop,))
+    t.start()
+
+    def heartbeats():
+        return [pk for pk in link.decoded() if isinstance(pk, HeartbeatPacket)]
+
+    def wait_until(cond):
+        for _ in range(500):
+            if cond():
+                return True
+            threading.Event().wait(0.01)
+        return False
+
+    try:
+        assert wait_until(lambda: det.calls >= 3)
+        n0 = len(heartbeats())
+        # the loop thread keeps sending heartbeats; once the inference has run past the
+        # timeout they clear the detector bit
+        assert wait_until(lambda: any(not hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n0:]))
+        release.set()
+        n1 = len(heartbeats())
+        assert wait_until(lambda: any(hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n1:]))
+    finally:
+        release.set()
+        stop.set()
+        t.join(5.0)
+    assert heartbeats()[0].status & STATUS_DETECTOR_OK
