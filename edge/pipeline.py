@@ -12,6 +12,7 @@ once per kind at a limited rate) and the MCU gets no TARGETS for it rather than 
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import sys
 import threading
@@ -175,6 +176,7 @@ class _InFlight:
     stage_ns: dict[str, int]
     out: object = None
     error: Optional[BaseException] = None
+    infer_ns: int = 0  # the inference thread's time on it
 
 
 OVERLAP_SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval while two loop threads run
@@ -226,7 +228,10 @@ class Pipeline:
         self._next_heartbeat_ns = self._t0_ns
         self._last_frame_ns: Optional[int] = None
         self._detector_ok = True
-        self._infer_busy_since_ns: Optional[int] = None  # set while the inference thread runs one
+        self._infer_busy: Optional[tuple[object, int]] = None  # (thread token, start ns) of a running inference
+        self._busy_lock = threading.Lock()
+        self._lingering: Optional[threading.Thread] = None  # an inference thread that outlived its run
+        self._frames_since_setup = 0  # frames sent since the stages were (re)placed
         self._recent: deque[tuple[int, int]] = deque()  # (t_sent_ns, latency_ns) of the last second
         self._faultlog = _RateLimitedLog()
         self._link_drops_reported = self.link_drops()
@@ -253,6 +258,7 @@ class Pipeline:
         self._next_heartbeat_ns = min(self._next_heartbeat_ns, self._clock() + self.heartbeat_period_ns)
         self.calibrated = calibrated
         self._detector_ok = True
+        self._frames_since_setup = 0
         self._link_drops_reported = self.link_drops()
 
     # ----- clock and counters ---------------------------------------------------------------
@@ -271,8 +277,8 @@ class Pipeline:
         bits = 0
         if self._last_frame_ns is not None and now_ns - self._last_frame_ns <= self.camera_timeout_ns:
             bits |= STATUS_CAMERA_OK
-        busy = self._infer_busy_since_ns  # the overlapped loop's running inference
-        hung = busy is not None and now_ns - busy > self.camera_timeout_ns
+        busy = self._infer_busy  # the overlapped loop's running inference
+        hung = busy is not None and now_ns - busy[1] > self.camera_timeout_ns
         if self._detector_ok and not hung:
             bits |= STATUS_DETECTOR_OK
         if self.link.is_connected and self.link_drops() == self._link_drops_reported:
@@ -415,7 +421,7 @@ class Pipeline:
             return None
         t_det = self._clock()
         self._detector_timing(stage_ns)
-        stage_ns["detect"] = t_det - t_start
+        stage_ns["detect"] = t_det - t_start - stage_ns.get("prepare", 0)
         return _Detected(frame, dets, t_det - t_start, stage_ns)
 
     def _rectify(self, frame: Frame, t_start: int, stage_ns: dict[str, int]) -> Optional[Frame]:
@@ -451,8 +457,10 @@ class Pipeline:
         try:
             targets = self.range_detections(dets, frame)
         except CalibrationError as exc:
-            if self.stats.frames == 0:
-                raise  # the very first frame does not fit the calibration: a set-up error, exit 2
+            if self._frames_since_setup == 0:
+                # the first frame of these stages does not fit the calibration: a set-up error
+                # (exit 2 at start; a reload to such a set-up fails and the old one is restored)
+                raise
             # The camera came back in another mode (or a folder holds an odd image): skip it.
             self.stats.fault("frame_size")
             self._faultlog.warn("frame_size", "frame %d skipped: %s", frame.seq, exc)
@@ -462,7 +470,11 @@ class Pipeline:
             self._faultlog.warn("ranging", "ranging failed on frame %d, frame skipped: %r", frame.seq, exc)
             return None
         if self.tracker is not None:
-            targets = self.tracker.update(targets, frame.t_mono_ns)
+            try:
+                targets = self.tracker.update(targets, frame.t_mono_ns)
+            except Exception as exc:  # the targets go out untracked (track_id 0), as measured
+                self.stats.fault("tracking_exception")
+                self._faultlog.warn("tracking", "tracking failed on frame %d, targets sent untracked: %r", frame.seq, exc)
         t_rng = clock()
         self.times.add("range", t_rng - t_rng0)
         seq = self._seq
@@ -490,11 +502,12 @@ class Pipeline:
         self.times.add("latency", t_sent - frame.t_mono_ns)
         self._recent.append((t_sent, t_sent - frame.t_mono_ns))
         self.stats.frames += 1
+        self._frames_since_setup += 1
         self.stats.targets_sent += 1
         result = FrameResult(seq, t_ms, frame.seq, frame.source, tuple(targets), frame.t_mono_ns, t_sent)
         self.last_result = result
         if self.on_result is not None:
-            self.on_result(result)
+            self.on_result(result)  # its errors end the loop (e.g. `edge run --json | head`: a closed pipe)
         return result
 
     def _tick(self, on_tick: Optional[Callable[[int], None]]) -> float:
@@ -593,6 +606,7 @@ class Pipeline:
             item.error = exc
         dt = self._clock() - t0
         item.work_ns += dt
+        item.infer_ns = dt
         if split is not None:
             item.stage_ns["run"] = dt
 
@@ -624,14 +638,18 @@ class Pipeline:
         thread (at most one queued, one in inference: frames are never queued up, the camera's
         newest-frame policy drops the rest), then decodes, ranges, tracks, encodes and sends the
         frame inferred before, in frame order, and keeps the heartbeats. The next frame is taken
-        just in time: when the running inference is expected to end (its median duration) minus
-        the time taking and preparing a frame takes, so the frame is as fresh as it can be
-        without the inference thread waiting for it."""
+        just in time: when the running inference is expected to end (its running average)
+        minus what taking and preparing a frame takes, so the frame is as fresh as it can be
+        without the inference thread waiting for it; when that thread is idle, a frame is taken
+        at once, before the frame just inferred is ranged."""
+        clock = self._clock
         split = self._split_detector()
         to_infer: "queue.Queue[object]" = queue.Queue()
         inferred: "queue.Queue[object]" = queue.Queue()
         halt = threading.Event()
         failure: list[BaseException] = []
+        token = object()  # this run's inference thread, in the busy stamp
+        picked = [0]  # frames the inference thread has taken from the queue
 
         def infer_loop() -> None:
             try:
@@ -642,63 +660,90 @@ class Pipeline:
                         continue
                     if item is _END:
                         return
-                    self._infer_busy_since_ns = self._clock()
+                    picked[0] += 1
+                    self._set_busy(token, clock())
                     self._infer(item, split)
-                    self._infer_busy_since_ns = None
+                    self._set_busy(token, None)
                     inferred.put(item)
             except BaseException as exc:  # handed to this thread, which raises it
                 failure.append(exc)
                 inferred.put(_END)
 
+        if not self._await_lingering(stop, on_tick):
+            return 0
         worker = threading.Thread(target=infer_loop, name="edge-detect", daemon=True)
         # The ranging work holds the GIL in many short numpy calls; with the default 5 ms switch
         # interval the inference thread, back from session.run, could wait that long for it.
         switch_s = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_s, OVERLAP_SWITCH_INTERVAL_S))
         worker.start()
-        processed, in_flight, ended = 0, 0, False
+        processed = in_flight = queued = 0
+        ended = False
         prev_loop_ns: Optional[int] = None
-        est_run_ns: Optional[float] = None  # running estimates (exponential averages)
+        est_run_ns: Optional[float] = None  # running averages of an inference and of a take
         est_take_ns = 0.0
+        synchronous = bool(getattr(self.source, "synchronous", False))  # read() renders or decodes
+
+        def feeding() -> bool:
+            return not ended and (max_frames is None or processed + in_flight < max_frames)
+
+        def take(timeout_s: float) -> bool:
+            """Read the newest frame, prepare it, queue it; False when no frame came."""
+            nonlocal in_flight, queued, ended, est_take_ns
+            t0 = clock()
+            frame = self.source.read(timeout_s)
+            if frame is None:
+                if not ended and getattr(self.source, "ended", False):
+                    log.info("source %s ended", getattr(self.source, "name", "?"))
+                    ended = True
+                return False
+            t1 = clock()
+            if self.min_period_ns:
+                self._next_frame_ns = t1 + self.min_period_ns
+            item = self._prepare_frame(frame, split)
+            if item is not None:
+                item.stage_ns["wait"] = t1 - t0
+                est_take_ns += 0.2 * ((clock() - (t0 if synchronous else t1)) - est_take_ns)
+                to_infer.put(item)
+                in_flight += 1
+                queued += 1
+            return True
+
+        def delay_ns(now: int) -> float:
+            """How long to wait before taking the next frame (0: now)."""
+            d = float(self._next_frame_ns - now)  # pipeline.max_fps
+            if in_flight == 1 and est_run_ns is None:
+                return math.inf  # no inference timed yet: wait for the first one to end
+            if in_flight == 1:
+                busy = self._infer_busy
+                if picked[0] < queued:
+                    start = now  # queued: it starts as soon as the thread takes it
+                elif busy is not None and busy[0] is token:
+                    start = busy[1]
+                else:
+                    return d  # done already: the inference thread is idle
+                margin_ns = 0.5e6 + 0.05 * est_run_ns
+                d = max(d, start + est_run_ns - est_take_ns - margin_ns - now)
+            return d
+
         try:
             while not stop.is_set():
                 wait_s = self._tick(on_tick)
-                now = self._clock()
-                feeding = not ended and (max_frames is None or processed + in_flight < max_frames)
                 collect_s = wait_s
-                if feeding and in_flight < 2:
-                    delay_ns = 0.0
-                    started = self._infer_busy_since_ns
-                    if in_flight == 1 and started is not None and est_run_ns is not None:
-                        margin_ns = 0.5e6 + 0.05 * est_run_ns
-                        delay_ns = started + est_run_ns - est_take_ns - margin_ns - now
-                    delay_ns = max(delay_ns, self._next_frame_ns - now)  # pipeline.max_fps
-                    if delay_ns <= 0:
-                        t0 = self._clock()
-                        frame = self.source.read(wait_s if in_flight == 0 else min(wait_s, 0.002))
-                        if frame is None:
-                            if getattr(self.source, "ended", False):
-                                log.info("source %s ended", getattr(self.source, "name", "?"))
-                                ended = True
-                            if in_flight == 0:
-                                if ended:
-                                    break
-                                continue
-                        else:
-                            t1 = self._clock()
-                            if self.min_period_ns:
-                                self._next_frame_ns = t1 + self.min_period_ns
-                            item = self._prepare_frame(frame, split)
-                            if item is not None:
-                                item.stage_ns["wait"] = t1 - t0
-                                est_take_ns += 0.2 * ((self._clock() - t1) - est_take_ns)
-                                to_infer.put(item)
-                                in_flight += 1
+                if feeding() and in_flight < 2:
+                    d = delay_ns(clock())
+                    if d <= 0:
+                        if take(wait_s if in_flight == 0 else 0.002):
                             continue
+                        if in_flight == 0:
+                            if ended:
+                                break
+                            continue
+                        collect_s = 0.002  # no new frame yet: look for a result, then read again
                     else:
-                        collect_s = min(wait_s, delay_ns / 1e9)
+                        collect_s = min(wait_s, d / 1e9)  # (inf: wait_s)
                 if in_flight == 0:
-                    if not feeding:
+                    if not feeding():
                         break
                     if collect_s > 0:
                         stop.wait(collect_s)  # max_fps rest
@@ -712,10 +757,10 @@ class Pipeline:
                 if item is _END:
                     break
                 in_flight -= 1
-                run_ns = item.stage_ns.get("run", item.stage_ns.get("detect"))
-                if run_ns is None:
-                    run_ns = item.work_ns
-                est_run_ns = float(run_ns) if est_run_ns is None else est_run_ns + 0.2 * (run_ns - est_run_ns)
+                if item.error is None:
+                    est_run_ns = float(item.infer_ns) if est_run_ns is None else est_run_ns + 0.2 * (item.infer_ns - est_run_ns)
+                if in_flight == 0 and feeding() and self._next_frame_ns <= clock():
+                    take(0.0)  # the inference thread is idle: give it the next frame first
                 got = self._decode(item, split)
                 if got is not None and self._range_half(got) is not None:
                     processed += 1
@@ -725,12 +770,33 @@ class Pipeline:
         finally:
             halt.set()
             to_infer.put(_END)
-            worker.join(timeout=5.0)
-            if worker.is_alive():
-                log.warning("the inference thread did not stop within 5 s")
-            else:
-                self._infer_busy_since_ns = None
+            worker.join(timeout=0.5)
+            if worker.is_alive():  # stuck in session.run: the next run waits for it
+                log.warning("the inference thread is still busy after the loop stopped")
+                self._lingering = worker
             sys.setswitchinterval(switch_s)
         if failure:
             raise failure[0]
         return processed
+
+    def _set_busy(self, token: object, t_ns: Optional[int]) -> None:
+        """Stamp (``t_ns``) or clear (None) the inference thread ``token``'s running inference;
+        a thread clears only its own stamp."""
+        with self._busy_lock:
+            if t_ns is not None:
+                self._infer_busy = (token, t_ns)
+            elif self._infer_busy is not None and self._infer_busy[0] is token:
+                self._infer_busy = None
+
+    def _await_lingering(self, stop: threading.Event, on_tick) -> bool:
+        """Wait (ticking, heartbeats going on) for an inference thread of an earlier run that
+        was still in session.run when that run stopped: it may be using an input buffer this
+        run would prepare into. False when stopped meanwhile."""
+        t = self._lingering
+        while t is not None and t.is_alive():
+            if stop.is_set():
+                return False
+            self._tick(on_tick)
+            t.join(0.05)
+        self._lingering = None
+        return True

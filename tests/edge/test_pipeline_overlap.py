@@ -313,3 +313,136 @@ def test_heartbeats_go_on_during_a_hung_inference_and_say_the_detector_is_not_ok
         stop.set()
         t.join(5.0)
     assert heartbeats()[0].status & STATUS_DETECTOR_OK
+
+
+class _GatedSplitDetector:
+    """Three-step detector whose infer blocks on frame ``gate_at`` until ``release`` is set."""
+
+    names = NAMES
+
+    def __init__(self, gate_at):
+        self.gate_at = gate_at
+        self.release = threading.Event()
+        self.prepared = 0
+        self.inferred = 0
+
+    def prepare_input(self, image):
+        self.prepared += 1
+        return image, None
+
+    def infer(self, blob):
+        self.inferred += 1
+        if self.inferred == self.gate_at:
+            assert self.release.wait(10.0)
+        return Detections.empty(NAMES)
+
+    def decode(self, raw, box):
+        return raw
+
+
+class _Endless:
+    name, ended = "endless://", False
+
+    def __init__(self):
+        self.reads = 0
+
+    def read(self, timeout_s):
+        self.reads += 1
+        threading.Event().wait(0.002)
+        return Frame(np.zeros((48, 64, 3), np.uint8), self.reads, self.reads, source="endless://")
+
+
+def _wait_until(cond, timeout_s=5.0):
+    for _ in range(int(timeout_s / 0.01)):
+        if cond():
+            return True
+        threading.Event().wait(0.01)
+    return False
+
+
+def test_before_any_inference_is_timed_a_second_frame_is_not_taken_to_wait_in_the_queue():
+    det = _GatedSplitDetector(gate_at=1)
+    src = _Endless()
+    p = Pipeline(src, det, lambda s: {}, MountPose(), BinaryEncoder(8), RecordingLink(), heartbeat_hz=10, overlap=True)
+    stop = threading.Event()
+    t = threading.Thread(target=p.run, args=(stop,))
+    t.start()
+    try:
+        assert _wait_until(lambda: det.inferred == 1)
+        threading.Event().wait(0.2)  # the first inference hangs meanwhile
+        assert src.reads == 1  # a frame taken now would only grow stale behind it
+        det.release.set()
+        assert _wait_until(lambda: p.stats.frames >= 5)
+    finally:
+        det.release.set()
+        stop.set()
+        t.join(5.0)
+    assert not t.is_alive()
+
+
+def test_a_run_stopped_during_a_hung_inference_returns_and_the_next_run_waits_for_that_thread():
+    det = _GatedSplitDetector(gate_at=4)
+    src = _Endless()
+    link = RecordingLink()
+    p = Pipeline(src, det, lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=20, overlap=True)
+    stop = threading.Event()
+    t = threading.Thread(target=p.run, args=(stop,))
+    t.start()
+    assert _wait_until(lambda: det.inferred == 4)  # stuck in its 4th session.run
+    stop.set()
+    t.join(3.0)
+    assert not t.is_alive()  # the stop did not wait for the hung inference
+    prepared = det.prepared
+    # A reload runs the loop again: it must not prepare into the buffers the stuck thread may
+    # still read, so it waits for that thread (with heartbeats going on) ...
+    stop2 = threading.Event()
+    t2 = threading.Thread(target=p.run, args=(stop2,))
+    t2.start()
+    sent = len(link.packets)
+    assert _wait_until(lambda: len(link.packets) > sent + 2)  # heartbeats while it waits
+    assert det.prepared == prepared
+    # ... and goes on once it is back
+    det.release.set()
+    assert _wait_until(lambda: det.prepared > prepared + 3)
+    stop2.set()
+    t2.join(5.0)
+    assert not t2.is_alive()
+    assert not any(th.name == "edge-detect" for th in threading.enumerate())
+
+
+def test_a_tracker_failure_sends_the_targets_untracked():
+    class BrokenTracker:
+        def update(self, targets, t_ns):
+            raise OverflowError("all track ids are alive")
+
+        def reset(self):
+            pass
+
+    clock = FakeClock()
+    frames = [frame(i, clock.t_ns + i) for i in range(3)]
+    link = RecordingLink()
+    p = Pipeline(ListSource(frames), ScriptedDetector([dets([[10, 10, 20, 20]], [2])] * 3),
+                 lambda s: {"box": FixedRanger({10.0: (0.0, 0.0, 2.0)})}, MountPose(), BinaryEncoder(8), link,
+                 heartbeat_hz=0, clock_ns=clock, tracker=BrokenTracker(), overlap=True)
+    assert p.run(threading.Event()) == 3
+    pkts = [pk for pk in link.decoded() if isinstance(pk, TargetsPacket)]
+    assert [t.track_id for pk in pkts for t in pk.targets] == [0, 0, 0]
+    assert [t.range_mm for pk in pkts for t in pk.targets] == [2000, 2000, 2000]
+    assert p.stats.faults == {"tracking_exception": 3}
+
+
+def test_after_a_reload_the_first_frame_not_fitting_the_calibration_is_again_a_setup_error():
+    clock = FakeClock()
+    good = [frame(i, clock.t_ns + i) for i in range(2)]
+    p = Pipeline(ListSource(good), ScriptedDetector([dets([[10, 10, 20, 20]], [2])] * 2),
+                 lambda s: {"box": FixedRanger({10.0: (0.0, 0.0, 2.0)})}, MountPose(), BinaryEncoder(8), RecordingLink(),
+                 heartbeat_hz=0, clock_ns=clock, overlap=True)
+    assert p.run(threading.Event()) == 2
+
+    def misfit(shape_hw):
+        raise CalibrationError(f"frame {shape_hw} does not fit the new calibration (480, 640)")
+
+    p.replace_stages(ListSource([frame(5, clock.t_ns + 5)]), ScriptedDetector([dets([[10, 10, 20, 20]], [2])]), misfit,
+                     MountPose(), BinaryEncoder(8), RecordingLink(), heartbeat_hz=0, calibrated=True)
+    with pytest.raises(CalibrationError):
+        p.run(threading.Event())
