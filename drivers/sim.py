@@ -11,7 +11,8 @@ tomatoes, UV textures on plates and cuboids). Blur, noise and JPEG artefacts are
 Ground truth (``edge.types.TruthObject``) is computed analytically: a box is the tight box of the
 object's full outline (the tangent-cone silhouette circle of a sphere, the edges of a plate or a
 cuboid) projected through the distortion, clipped to the image; ``visible_fraction`` comes from the
-raster (own silhouette pixels that are not hidden by nearer surfaces).
+raster (own silhouette pixels that are not hidden by nearer surfaces); ``in_frame_fraction`` is the
+share of the projected outline's convex hull inside the image.
 
 Public API: :func:`make_scene`, :class:`SimScene` (``render``, ``render_stereo``),
 :func:`training_sample`, :func:`render_chessboard`, :class:`SimSource` (``sim://`` URLs).
@@ -122,6 +123,19 @@ def _clip_box(uv: np.ndarray, size_wh: tuple[int, int]) -> Optional[tuple[float,
     if x2 <= x1 or y2 <= y1:
         return None
     return (float(x1), float(y1), float(x2), float(y2))
+
+
+def _in_frame_fraction(uv: np.ndarray, size_wh: tuple[int, int]) -> float:
+    """Share of the convex hull of projected outline points ``uv`` (N, 2) inside the image
+    (pixel edges at -0.5 and size - 0.5); 1.0 for a degenerate hull inside it."""
+    w, h = size_wh
+    hull = cv2.convexHull(np.ascontiguousarray(uv, dtype=np.float32))
+    area = float(cv2.contourArea(hull))
+    if area <= 1e-9:
+        return 1.0 if (uv.min(axis=0) >= -0.5).all() and (uv.max(axis=0) <= (w - 0.5, h - 0.5)).all() else 0.0
+    frame = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float32)
+    inside, _ = cv2.intersectConvexConvex(hull, frame)
+    return float(min(1.0, max(0.0, inside / area)))
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -1028,6 +1042,7 @@ class SimScene:
             box = _clip_box(uv, cam.image_size_wh)
             if box is None:
                 continue
+            in_frame = _in_frame_fraction(uv, cam.image_size_wh)
             ob = self._objects[k]
             contact = None
             if ob.on_floor:
@@ -1042,7 +1057,7 @@ class SimScene:
                 centre_cam_m=tuple(float(v) for v in centre - o),
                 centre_robot_m=tuple(float(v) for v in self.mount.cam_to_robot(centre)),
                 box_xyxy=box, visible_fraction=min(1.0, vis), contact_cam_m=contact,
-                normal_cam=normal,
+                normal_cam=normal, in_frame_fraction=in_frame,
             ))
         return tuple(out)
 
@@ -1455,8 +1470,9 @@ def training_sample(seed: int, size_wh: tuple[int, int] = (640, 480)) -> tuple[n
     The scene kind, the camera (one of 16 cameras per image size: 55-90 deg horizontal field of
     view, k1 from -0.02 to -0.4, small tangential terms, principal point jitter), the mount
     (height, pitch, yaw), light, blur, noise and JPEG quality are all drawn from ``seed``.
-    Labelling rule: an object is labelled when ``visible_fraction >= 0.3`` and its box, clipped to
-    the image, has an area of at least 30 px² and both sides at least 3 px.
+    Labelling rule (``TruthObject.is_labelled``): an object is labelled when at least 30 % of
+    it is seen (``seen_fraction``: not hidden by nearer objects, not outside the image) and its
+    box, clipped to the image, has an area of at least 30 px² and both sides at least 3 px.
     """
     rng = np.random.default_rng([int(seed), 99])
     kind = SCENE_KINDS[int(rng.integers(0, 2))]
@@ -1472,9 +1488,7 @@ def training_sample(seed: int, size_wh: tuple[int, int] = (640, 480)) -> tuple[n
             "jpeg_quality": int(rng.choice([0, int(rng.integers(35, 96))]))}
     scene = make_scene(kind, int(rng.integers(0, 2**31)), cam, mount, **opts)
     image, truths = scene.render(t_s=float(rng.uniform(0, 5)), noise=True)
-    keep = [t for t in truths if t.box_xyxy is not None and t.visible_fraction >= 0.3
-            and (t.box_xyxy[2] - t.box_xyxy[0]) * (t.box_xyxy[3] - t.box_xyxy[1]) >= 30.0
-            and min(t.box_xyxy[2] - t.box_xyxy[0], t.box_xyxy[3] - t.box_xyxy[1]) >= 3.0]
+    keep = [t for t in truths if t.is_labelled()]
     xyxy = np.array([t.box_xyxy for t in keep], np.float32).reshape(-1, 4)
     cls = np.array([t.class_id for t in keep], np.int64)
     return image, xyxy, cls

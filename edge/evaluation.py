@@ -493,8 +493,9 @@ def truth_to_gt(
 ):
     """Split simulator truths into ground truth and ignore boxes.
 
-    An object in view is ground truth when ``visible_fraction >= min_visible_fraction`` and its
-    box has at least ``min_area_px`` and both sides at least ``min_side_px`` (the labelling rule
+    An object in view is ground truth when at least ``min_visible_fraction`` of it is seen
+    (``seen_fraction``: neither hidden by nearer objects nor outside the image, so a sliver of
+    an object at the border is not one) and its box has at least ``min_area_px`` and both sides at least ``min_side_px`` (the labelling rule
     of the synthetic training data); otherwise it is an ignore box, so detecting it is neither a
     hit nor a false positive. Objects out of view (``box_xyxy`` None) and of classes not in
     ``names`` (looked up by name) are dropped. Returns ``(gt_xyxy, gt_cls, ignore_xyxy,
@@ -505,10 +506,7 @@ def truth_to_gt(
     for t in truths:
         if t.box_xyxy is None or t.class_name not in index:
             continue
-        x1, y1, x2, y2 = t.box_xyxy
-        w, h = x2 - x1, y2 - y1
-        labelled = (t.visible_fraction >= min_visible_fraction and w * h >= min_area_px
-                    and min(w, h) >= min_side_px)
+        labelled = t.is_labelled(min_visible_fraction, min_area_px, min_side_px)
         (gt if labelled else ig).append(t.box_xyxy)
         (gc if labelled else ic).append(index[t.class_name])
     return (np.asarray(gt, np.float32).reshape(-1, 4), np.asarray(gc, np.int64),

@@ -35,7 +35,9 @@ class TruthObject:
 
     ``box_xyxy`` is the tight box of the object's full projected outline (through the lens
     distortion), in pixels, ``None`` when the object is not in view. ``visible_fraction`` is the
-    share of the outline's pixels not hidden by nearer objects. ``centre_cam_m`` is the object's
+    share of the outline's pixels in the image not hidden by nearer objects; ``in_frame_fraction``
+    the share of the projected outline's area inside the image (1 unless the image border cuts
+    it), so their product is the share of the object seen. ``centre_cam_m`` is the object's
     reference point (sphere centre, plate centre, centre of a cuboid's front face) in the camera
     frame; ``contact_cam_m`` the floor point below it (``None`` for objects not on the floor).
     ``shape`` is ``sphere`` (size_m = (d, d, d)), ``plate`` (a flat rectangle, size_m = (w, h, 0))
@@ -53,6 +55,22 @@ class TruthObject:
     visible_fraction: float = 1.0
     contact_cam_m: Optional[tuple[float, float, float]] = None
     normal_cam: Optional[tuple[float, float, float]] = None
+    in_frame_fraction: float = 1.0
+
+    @property
+    def seen_fraction(self) -> float:
+        """Share of the object seen in the image: not hidden by nearer objects, not outside it."""
+        return self.visible_fraction * self.in_frame_fraction
+
+    def is_labelled(self, min_seen_fraction: float = 0.3, min_area_px: float = 30.0, min_side_px: float = 3.0) -> bool:
+        """The synthetic labelling rule: in view, at least ``min_seen_fraction`` of it seen, and
+        its (clipped) box at least ``min_area_px`` with both sides at least ``min_side_px``.
+        Objects in view that fail it are "ignore" objects (neither to be found nor wrong)."""
+        if self.box_xyxy is None:
+            return False
+        x1, y1, x2, y2 = self.box_xyxy
+        w, h = x2 - x1, y2 - y1
+        return self.seen_fraction >= min_seen_fraction and w * h >= min_area_px and min(w, h) >= min_side_px
 
 
 @dataclass(frozen=True, eq=False)

@@ -2,8 +2,9 @@
 
 Issue 3 asks for a recall of at least 0.9 at IoU 0.5 against the simulator's ground-truth boxes
 on the scene `edge run` runs by default. Ground truth follows the synthetic labelling rule
-(visible fraction >= 0.3, area >= 30 px², sides >= 3 px; smaller or hidden objects are ignored:
-finding them is neither a hit nor a miss)."""
+(`TruthObject.is_labelled`: at least 30 % of the object seen -- not hidden by nearer objects, not
+outside the image --, box area >= 30 px², sides >= 3 px; smaller, hidden or mostly out-of-frame
+objects are ignored: finding them is neither a hit nor a miss)."""
 
 from __future__ import annotations
 
@@ -54,14 +55,7 @@ def default_recall():
     return hit / total, f"recall {hit}/{total} on {url}: {per}"
 
 
-def test_the_bundled_model_finds_most_of_the_embedded_default_scene(default_recall):
-    # What the shipped model reaches (0.86 measured when it was committed), with a margin: a
-    # model or a scene change that loses objects fails here.
-    recall, what = default_recall
-    assert recall >= 0.8, what
-
-
-@pytest.mark.xfail(strict=True, reason="issue 3 target (recall 0.9) not reached yet: the shipped model finds 0.86")
-def test_the_bundled_model_meets_the_issue_3_recall_target(default_recall):
+def test_the_bundled_model_finds_the_embedded_default_scenes_objects(default_recall):
+    # issue 3's target; the shipped model measured 0.926 (214/231) when it was committed
     recall, what = default_recall
     assert recall >= 0.9, what

@@ -402,3 +402,39 @@ def test_sim_stereo_depth_is_the_left_views_z(cam):
     ok = np.isfinite(disp)
     assert ok.mean() > 0.5 and np.array_equal(ok, np.isfinite(f.depth_m))
     np.testing.assert_allclose(f.depth_m[ok], cam.fx * 0.06 / disp[ok], rtol=1e-5)
+
+
+def test_in_frame_fraction_of_outlines_cut_by_the_border():
+    w, h = 640, 480
+    phi = np.linspace(0, 2 * np.pi, 721)[:-1]
+    circle = np.column_stack([np.cos(phi), np.sin(phi)]) * 20.0
+    # centred on the right pixel edge (x = w - 0.5): half of the disc is inside
+    assert sim._in_frame_fraction(circle + (w - 0.5, 240), (w, h)) == pytest.approx(0.5, abs=1e-3)
+    assert sim._in_frame_fraction(circle + (320, 240), (w, h)) == pytest.approx(1.0, abs=1e-9)
+    # a 10 x 10 square with 3 px of its width inside the left edge (x = -0.5)
+    sq = np.array([[-7.5, 100], [2.5, 100], [2.5, 110], [-7.5, 110]], float)
+    assert sim._in_frame_fraction(sq, (w, h)) == pytest.approx(0.3, abs=1e-6)
+    # the corner: a quarter of the disc
+    assert sim._in_frame_fraction(circle + (-0.5, -0.5), (w, h)) == pytest.approx(0.25, abs=1e-3)
+
+
+def test_objects_cut_by_the_border_report_it_and_slivers_are_not_labelled(renders, cam):
+    w, h = cam.image_size_wh
+    inside = cut = 0
+    for (scene, _img, truths) in renders.values():
+        for t in truths:
+            x1, y1, x2, y2 = t.box_xyxy
+            at_border = x1 <= -0.49 or y1 <= -0.49 or x2 >= w - 0.51 or y2 >= h - 0.51
+            if at_border:
+                cut += 1
+                assert t.in_frame_fraction < 1.0
+            else:
+                inside += 1
+                assert t.in_frame_fraction == pytest.approx(1.0, abs=1e-6)
+            assert t.is_labelled() == (t.visible_fraction * t.in_frame_fraction >= 0.3
+                                       and (x2 - x1) * (y2 - y1) >= 30 and min(x2 - x1, y2 - y1) >= 3)
+    assert inside > 10 and cut > 3
+    # a tomato of which a 4 px sliver shows is no label, however unoccluded it is
+    sliver = sim.TruthObject("tomato", 0, "sphere", (0.065,) * 3, (0, 0, 1.0), (1.0, 0, 0), (w - 4.5, 40.0, w - 0.5, 66.0),
+                             visible_fraction=1.0, in_frame_fraction=0.1)
+    assert not sliver.is_labelled()
