@@ -6,6 +6,12 @@ the methods' errors as independent). All methods report the same reference point
 (see each method), so their points can be averaged. Results without a sigma take part only when
 no result has one. When none is ok, the status lists each method's reason. ``estimate_many``
 hands all boxes of a frame to each member at once (``base.estimate_boxes``).
+
+Before averaging, the results are checked against each other: when two of them lie more than
+``DISAGREE_SIGMAS`` combined sigmas apart (|p_i - p_j| > k·sqrt(s_i² + s_j²)), one of them is
+wrong (a box on a shelf that ``ground_plane`` ranges as if it stood on the floor, a row curve
+used outside the row it was fitted on), and their mean would be wrong too: the box is sent as
+unknown, status ``methods_disagree``, rather than as a confident wrong point.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from edge.ranging.base import Ranger, estimate_boxes
 from edge.types import Frame, RangeResult
 
 METHOD = "fused"
+DISAGREE_SIGMAS = 4.0
 _MIN_SIGMA_M = 1e-9
 
 
@@ -33,8 +40,15 @@ def fuse_results(results: Sequence[RangeResult], method: str = METHOD) -> RangeR
     if not with_sigma:
         xyz = np.mean([r.xyz_cam_m for r in ok], axis=0)
         return RangeResult(method, "ok", tuple(float(v) for v in xyz), None)
-    w = np.array([1.0 / max(float(r.sigma_m), _MIN_SIGMA_M) ** 2 for r in with_sigma])
-    xyz = (w[:, None] * np.array([r.xyz_cam_m for r in with_sigma], dtype=np.float64)).sum(axis=0) / w.sum()
+    pts = np.array([r.xyz_cam_m for r in with_sigma], dtype=np.float64)
+    sig = np.array([max(float(r.sigma_m), _MIN_SIGMA_M) for r in with_sigma])
+    if len(with_sigma) > 1:
+        dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        allowed = DISAGREE_SIGMAS * np.sqrt(sig[:, None] ** 2 + sig[None] ** 2)
+        if np.any(dist > allowed):
+            return RangeResult.fail(method, "methods_disagree")
+    w = 1.0 / sig**2
+    xyz = (w[:, None] * pts).sum(axis=0) / w.sum()
     return RangeResult(method, "ok", tuple(float(v) for v in xyz), float(1.0 / np.sqrt(w.sum())))
 
 

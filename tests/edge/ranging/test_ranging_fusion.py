@@ -136,3 +136,19 @@ def test_every_built_ranger_is_a_ranger(entry):
     ranger = build_ranger(entry, rt.pinhole(), MOUNT)
     assert isinstance(ranger, Ranger)
     assert ranger.method in ("known_size", "ground_plane", "row_curve", "fused")
+
+
+def test_results_that_disagree_beyond_their_sigmas_are_sent_as_unknown():
+    # known_size: 2.0 m +- 0.05; ground_plane on a shelf box: 4.0 m +- 0.3 -> 2.0 m apart, the
+    # combined sigma is sqrt(0.05² + 0.3²) = 0.304 m: 6.6 sigmas, more than the 4 allowed
+    a = RangeResult("known_size", "ok", (0.0, 0.0, 2.0), 0.05)
+    b = RangeResult("ground_plane", "ok", (0.0, 0.0, 4.0), 0.3)
+    fused = fuse_results([a, b])
+    assert (fused.ok, fused.status, fused.xyz_cam_m) == (False, "methods_disagree", None)
+    # 1.2 m apart with the same sigmas: 3.9 sigmas, still consistent -> averaged
+    c = RangeResult("ground_plane", "ok", (0.0, 0.0, 3.2), 0.3)
+    w1, w2 = 1 / 0.05**2, 1 / 0.3**2
+    got = fuse_results([a, c])
+    assert got.ok and got.xyz_cam_m[2] == pytest.approx((w1 * 2.0 + w2 * 3.2) / (w1 + w2))
+    # one outlier among three is enough to refuse
+    assert fuse_results([a, RangeResult("row_curve", "ok", (0.0, 0.0, 2.01), 0.05), b]).status == "methods_disagree"
