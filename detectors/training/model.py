@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 from torch import nn
@@ -31,6 +31,11 @@ class ModelConfig:
     widths: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
     depths: tuple[int, int, int, int] = (1, 2, 2, 1)
     reg_max: int = 16
+    p2: bool = False  # an extra stride-4 head (for objects of a few pixels, e.g. shelf labels)
+
+    @property
+    def strides(self) -> tuple[int, ...]:
+        return ((4,) if self.p2 else ()) + STRIDES
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -38,7 +43,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         return cls(nc=int(d["nc"]), widths=tuple(d["widths"]), depths=tuple(d["depths"]),
-                   reg_max=int(d["reg_max"]))
+                   reg_max=int(d["reg_max"]), p2=bool(d.get("p2", False)))
 
 
 # YOLOv8n-sized reference (80 classes), for the inference-cost comparison only.
@@ -110,11 +115,12 @@ class SPPF(nn.Module):
 class Head(nn.Module):
     """Decoupled box (4*reg_max) and class (nc) branches per level."""
 
-    def __init__(self, nc: int, chs: Sequence[int], reg_max: int):
+    def __init__(self, nc: int, chs: Sequence[int], reg_max: int, strides: Sequence[int] = STRIDES,
+                 widths: Optional[tuple[int, int]] = None):
         super().__init__()
-        self.nc, self.reg_max = nc, reg_max
-        c_box = max(16, chs[0] // 4, reg_max * 4)
-        c_cls = max(chs[0], min(nc, 100))
+        self.nc, self.reg_max, self.strides = nc, reg_max, tuple(strides)
+        # branch widths (box, class): YOLOv8's rule, unless given (the thin stride-4 head)
+        c_box, c_cls = widths or (max(16, chs[0] // 4, reg_max * 4), max(chs[0], min(nc, 100)))
         self.box = nn.ModuleList(
             nn.Sequential(ConvBNAct(c, c_box, 3), ConvBNAct(c_box, c_box, 3), nn.Conv2d(c_box, 4 * reg_max, 1))
             for c in chs)
@@ -124,7 +130,7 @@ class Head(nn.Module):
 
     def init_bias(self, imgsz: int = 320) -> None:
         """Box logits start flat; class logits start at a low prior (~5 objects per image)."""
-        for b, c, s in zip(self.box, self.cls, STRIDES):
+        for b, c, s in zip(self.box, self.cls, self.strides):
             nn.init.constant_(b[-1].bias, 1.0)
             nn.init.constant_(c[-1].bias, math.log(5 / self.nc / (imgsz / s) ** 2))
 
@@ -154,17 +160,29 @@ class Detector(nn.Module):
         self.out5 = C2f(w3 + w4, w4, n, shortcut=False)
         self.head = Head(cfg.nc, (w2, w3, w4), cfg.reg_max)
         self.head.init_bias()
+        if cfg.p2:
+            # Stride-4 branch, top-down only (FPN): P3's fused features upsampled onto stage 2's.
+            # Every other output stays what it was, so a model trained without it warm-starts
+            # (load_state_dict(strict=False): only these modules are new).
+            self.up2 = C2f(w2 + w1, w1, n, shortcut=False)
+            self.head2 = Head(cfg.nc, (w1,), cfg.reg_max, strides=(4,), widths=(w1, w1))
+            self.head2.init_bias()
         self.register_buffer("dfl_bins", torch.arange(cfg.reg_max, dtype=torch.float32), persistent=False)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        p3 = self.s3(self.s2(self.stem(x)))
+        p2 = self.s2(self.stem(x))
+        p3 = self.s3(p2)
         p4 = self.s4(p3)
         p5 = self.s5(p4)
         u4 = self.up4(torch.cat((F.interpolate(p5, scale_factor=2.0, mode="nearest"), p4), 1))
         n3 = self.up3(torch.cat((F.interpolate(u4, scale_factor=2.0, mode="nearest"), p3), 1))
         n4 = self.out4(torch.cat((self.down3(n3), u4), 1))
         n5 = self.out5(torch.cat((self.down4(n4), p5), 1))
-        return self.head((n3, n4, n5))
+        maps = self.head((n3, n4, n5))
+        if self.cfg.p2:
+            n2 = self.up2(torch.cat((F.interpolate(n3, scale_factor=2.0, mode="nearest"), p2), 1))
+            maps = self.head2((n2,)) + maps
+        return maps
 
     def flatten(self, maps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-level maps -> (box logits [B,N,4,reg_max], class logits [B,N,nc], anchor xy [N,2]
@@ -174,7 +192,7 @@ class Detector(nn.Module):
         cat = torch.cat([m.flatten(2) for m in maps], 2)  # B, C, N
         box = cat[:, : 4 * rm].view(b, 4, rm, -1).permute(0, 3, 1, 2)
         cls = cat[:, 4 * rm:].permute(0, 2, 1)
-        anchors, strides = make_anchors(maps)
+        anchors, strides = make_anchors(maps, self.cfg.strides)
         return box, cls, anchors, strides
 
     def dfl_distances(self, box_logits: torch.Tensor) -> torch.Tensor:
@@ -191,10 +209,12 @@ class Detector(nn.Module):
         return torch.cat((xy, wh, cls.sigmoid()), -1).permute(0, 2, 1)
 
 
-def make_anchors(maps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+def make_anchors(maps: Sequence[torch.Tensor], strides: Sequence[int] = STRIDES) -> tuple[torch.Tensor, torch.Tensor]:
     """Cell centres in input pixels ``[N,2]`` and the stride of each ``[N,1]``."""
+    if len(maps) != len(strides):
+        raise ValueError(f"make_anchors: {len(maps)} maps for strides {tuple(strides)}")
     pts, strs = [], []
-    for m, s in zip(maps, STRIDES):
+    for m, s in zip(maps, strides):
         h, w = m.shape[-2:]
         ys = (torch.arange(h, dtype=torch.float32) + 0.5) * s
         xs = (torch.arange(w, dtype=torch.float32) + 0.5) * s

@@ -63,6 +63,23 @@ class ModelEMA:
                 v.copy_(msd[k])
 
 
+def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
+    """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
+    the checkpoint lacks (``up2``, ``head2``) keeps its fresh initialisation. Returns the names
+    of the modules that start fresh; exits when the checkpoint is another network."""
+    ck = torch.load(str(path), map_location="cpu", weights_only=False)
+    try:
+        missing, unexpected = model.load_state_dict(ck["ema"], strict=False)
+    except RuntimeError as exc:  # a layer of another size
+        raise SystemExit(f"--init-weights {path}: not the same network ({str(exc).splitlines()[1].strip()})") from None
+    if unexpected or any(not k.startswith(("up2.", "head2.")) for k in missing):
+        raise SystemExit(f"--init-weights {path}: not the same network "
+                         f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
+    ema.ema.load_state_dict(model.state_dict())
+    ema.updates = ck["ema_updates"]
+    return sorted({k.split(".")[0] for k in missing})
+
+
 def build_optimizer(model: nn.Module, lr: float, weight_decay: float) -> torch.optim.Optimizer:
     decay, no_decay = [], []
     for name, p in model.named_parameters():
@@ -107,6 +124,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--imgsz", type=int, default=320)
     ap.add_argument("--widths", type=int, nargs=5, default=[16, 32, 64, 112, 160])
     ap.add_argument("--depths", type=int, nargs=4, default=[1, 2, 2, 1])
+    ap.add_argument("--p2", action="store_true", help="add a stride-4 head (tiny objects: shelf labels); "
+                    "with --init-weights from a model without one, only the new branch starts from scratch")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=0.002)
     ap.add_argument("--lrf", type=float, default=0.01)
@@ -216,7 +235,7 @@ def train(args: argparse.Namespace) -> dict:
     run_dir: Path = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     names = list(DEFAULT_NAMES)
-    cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths))
+    cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=bool(getattr(args, "p2", False)))
     torch.manual_seed(args.seed)
     model = Detector(cfg)
     ema = ModelEMA(model)
@@ -237,11 +256,9 @@ def train(args: argparse.Namespace) -> dict:
         torch.set_rng_state(ck["torch_rng"])
         log.info("resumed from %s: epoch %d, %.1f min spent", last_pt, start_epoch, elapsed_s / 60)
     elif args.init_weights is not None:
-        ck = torch.load(str(args.init_weights), map_location="cpu", weights_only=False)
-        model.load_state_dict(ck["ema"])
-        ema.ema.load_state_dict(ck["ema"])
-        ema.updates = ck["ema_updates"]
-        log.info("fine-tuning from %s (EMA weights, %d updates)", args.init_weights, ema.updates)
+        new = init_from(model, ema, args.init_weights)
+        log.info("fine-tuning from %s (EMA weights, %d updates)%s", args.init_weights, ema.updates,
+                 f"; new: {new}" if new else "")
     with open(run_dir / "args.json", "w") as f:
         json.dump(_jsonable(args), f, indent=1)
 

@@ -21,8 +21,9 @@ TINY = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max
 def _force_box_bins(model: Detector, bins_ltrb: tuple[int, int, int, int]) -> None:
     """Make every cell predict exactly ``bins_ltrb`` (in stride units) and class logits 0, 2, -2."""
     rm = model.cfg.reg_max
+    heads = [model.head] + ([model.head2] if model.cfg.p2 else [])
     with torch.no_grad():
-        for box, cls in zip(model.head.box, model.head.cls):
+        for box, cls in ((b, c) for h in heads for b, c in zip(h.box, h.cls)):
             box[-1].weight.zero_()
             bias = torch.full((4, rm), -50.0)
             for side, b in enumerate(bins_ltrb):
@@ -32,15 +33,16 @@ def _force_box_bins(model: Detector, bins_ltrb: tuple[int, int, int, int]) -> No
             cls[-1].bias.copy_(torch.tensor([0.0, 2.0, -2.0]))
 
 
+@pytest.mark.parametrize("p2", [False, True], ids=["p3-p5", "p2-p5"])
 @pytest.mark.parametrize("size_hw", [(64, 64), (64, 96)])
-def test_decode_known_distances(size_hw: tuple[int, int]) -> None:
+def test_decode_known_distances(size_hw: tuple[int, int], p2: bool) -> None:
     torch.manual_seed(0)
-    model = Detector(TINY).eval()
+    model = Detector(ModelConfig(**{**TINY.to_dict(), "p2": p2})).eval()
     _force_box_bins(model, (2, 3, 4, 5))
     with torch.no_grad():
         out = model.decode(model(torch.rand(1, 3, *size_hw)))[0].numpy()  # 4+nc, N
     h, w = size_hw
-    cells = [(s, h // s, w // s) for s in (8, 16, 32)]
+    cells = [(s, h // s, w // s) for s in ((4, 8, 16, 32) if p2 else (8, 16, 32))]
     assert out.shape == (7, sum(gh * gw for _, gh, gw in cells))
     # independent expectation: cell centres, l=2s t=3s r=4s b=5s
     exp = []
@@ -80,3 +82,28 @@ def test_export_layout_and_metadata(tmp_path: Path) -> None:
 def test_export_rejects_bad_size(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="multiples of 32"):
         export_onnx(Detector(TINY), tmp_path / "m.onnx", (60, 64), names=("a", "b", "c"))
+
+
+def test_a_p2_model_warm_starts_from_one_without_and_the_runtime_reads_its_export(tmp_path: Path) -> None:
+    from detectors.yolo import YoloDetector
+
+    torch.manual_seed(3)
+    old = Detector(TINY).eval()
+    new = Detector(ModelConfig(**{**TINY.to_dict(), "p2": True})).eval()
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert not unexpected
+    assert missing and all(k.startswith(("up2.", "head2.")) for k in missing)
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        old_maps, new_maps = old(x), new(x)
+    assert len(new_maps) == 4 and new_maps[0].shape[-2:] == (16, 24)  # stride 4
+    for a, b in zip(old_maps, new_maps[1:]):  # strides 8-32 unchanged by the new branch
+        torch.testing.assert_close(a, b)
+    path = export_onnx(new, tmp_path / "p2.onnx", (64, 96), names=("tomato", "label", "box"))
+    det = YoloDetector(path, threads=1, confidence=0.0001, max_detections=5000)
+    n = sum((64 // s) * (96 // s) for s in (4, 8, 16, 32))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert sess.get_outputs()[0].shape == [1, 7, n]
+    assert det.input_hw == (64, 96) and det.layout.value == "v8"
+    got = det.detect(np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8))
+    assert len(got) > 0

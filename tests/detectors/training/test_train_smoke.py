@@ -116,3 +116,26 @@ def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
     changed = any(not torch.equal(ck["model"][k], ck2["model"][k]) for k in ck["model"]
                   if ck["model"][k].dtype.is_floating_point)
     assert changed
+
+    # fine-tune that run into a stride-4 (P2) model: the old layers start from its weights
+    run2 = tmp_path / "run_p2"
+    common2 = [a if a != str(run) else str(run2) for a in common]
+    train(parse_args(common2 + ["--max-iters", "1", "--p2", "--init-weights", str(run / "last.pt")]))
+    ck3 = torch.load(str(run2 / "last.pt"), map_location="cpu", weights_only=False)
+    assert ck3["model_cfg"]["p2"] is True
+    assert any(k.startswith("head2.") for k in ck3["model"])
+    # the warm start itself: every old weight exactly the checkpoint's EMA, the branch fresh
+    from detectors.training.model import Detector, ModelConfig
+    from detectors.training.train import ModelEMA, init_from
+
+    model = Detector(ModelConfig(**{**ck2["model_cfg"], "widths": tuple(ck2["model_cfg"]["widths"]),
+                                    "depths": tuple(ck2["model_cfg"]["depths"]), "p2": True}))
+    ema = ModelEMA(model)
+    assert init_from(model, ema, run / "last.pt") == ["head2", "up2"]
+    sd = model.state_dict()
+    for k, v in ck2["ema"].items():
+        assert torch.equal(sd[k], v), k
+    assert ema.updates == ck2["ema_updates"]
+    other = Detector(ModelConfig(nc=3, widths=(8, 8, 16, 16, 64), depths=(1, 1, 1, 1)))
+    with pytest.raises(SystemExit, match="not the same network"):
+        init_from(other, ModelEMA(other), run / "last.pt")
