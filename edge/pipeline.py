@@ -660,8 +660,8 @@ class Pipeline:
                         continue
                     if item is _END:
                         return
+                    self._set_busy(token, clock())  # before the count: never "taken, not busy"
                     picked[0] += 1
-                    self._set_busy(token, clock())
                     self._infer(item, split)
                     self._set_busy(token, None)
                     inferred.put(item)
