@@ -7,7 +7,6 @@ from __future__ import annotations
 import importlib.util
 import os
 import select
-import socket
 import sys
 import threading
 import time
@@ -18,6 +17,7 @@ import serial
 
 from drivers.serial_link import LinkStats, SerialLink, parse_link_url
 from edge.errors import LinkError
+from tests.tcp_peer import TcpPeer
 
 _SPEC_PATH = Path(__file__).resolve().parents[1] / "edge" / "protocol" / "wire_spec.py"
 _spec = importlib.util.spec_from_file_location("wire_spec_for_link_tests", _SPEC_PATH)
@@ -116,54 +116,8 @@ def test_loop_write_then_read_back():
         assert link.stats.sent == 5 and link.stats.connected
 
 
-class TcpServer:
-    """Accepts one connection at a time on a fixed port and collects what arrives."""
-
-    def __init__(self, port: int = 0) -> None:
-        self.sock = socket.create_server(("127.0.0.1", port))
-        self.port = self.sock.getsockname()[1]
-        self.data = bytearray()
-        self.first_data_t: float | None = None
-        self.conns: list[socket.socket] = []
-        self.lock = threading.Lock()
-        self.thread = threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    def _serve(self) -> None:
-        try:
-            conn, _ = self.sock.accept()
-        except OSError:
-            return
-        self.conns.append(conn)
-        while True:
-            try:
-                chunk = conn.recv(65536)
-            except OSError:
-                return
-            if not chunk:
-                return
-            with self.lock:
-                if self.first_data_t is None:
-                    self.first_data_t = time.monotonic()
-                self.data += chunk
-
-    def received(self) -> bytes:
-        with self.lock:
-            return bytes(self.data)
-
-    def stop(self) -> None:
-        for c in self.conns:
-            try:
-                c.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            c.close()
-        self.sock.close()
-        self.thread.join(2.0)
-
-
 def test_socket_round_trip_to_a_test_server():
-    server = TcpServer()
+    server = TcpPeer()
     try:
         with SerialLink(f"socket://127.0.0.1:{server.port}") as link:
             assert link.wait_connected(2.0)
@@ -181,7 +135,7 @@ def test_socket_round_trip_to_a_test_server():
 
 
 def test_socket_server_restart_reconnects_quickly():
-    server = TcpServer()
+    server = TcpPeer()
     port = server.port
     stop = threading.Event()
     sent = [0]
@@ -204,7 +158,7 @@ def test_socket_server_restart_reconnects_quickly():
             assert wait_for(lambda: link.stats.open_failures >= 1)  # refused while it is down
             seq_at_restart = sent[0]
             t_restart = time.monotonic()
-            server = TcpServer(port)
+            server = TcpPeer(port)
             assert wait_for(lambda: len(seqs(server.received())) >= 3, timeout_s=5.0)
             reconnect_s = server.first_data_t - t_restart
         finally:

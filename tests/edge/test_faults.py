@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import select
-import socket
 import sys
 import threading
 import time
@@ -26,6 +25,7 @@ from drivers.serial_link import SerialLink
 from edge.app import App, BinaryEncoder, RangerCache, mount_from_config
 from edge.cli import main
 from edge.service import Service
+from tests.tcp_peer import TcpPeer
 from tests.edge.test_service import (
     CAMERA_OK, LINK_OK, NAMES, RecordingNotifier, ServiceThread, Stages, wait_for, wire_spec, write_config,
 )
@@ -95,46 +95,12 @@ def test_a_file_source_that_ends_is_reopened_from_the_start(tmp_path):
 
 
 # ----- serial peer gone and back ------------------------------------------------------------
-class McuServer:
+class McuServer(TcpPeer):
     """A TCP 'MCU' on 127.0.0.1 that decodes what arrives with the independent wire spec."""
 
     def __init__(self, port: int = 0) -> None:
-        self.sock = socket.create_server(("127.0.0.1", port))
-        self.port = self.sock.getsockname()[1]
-        self.buf = bytearray()
         self.arrivals: list[tuple[float, dict]] = []
-        self.conns: list[socket.socket] = []
-        self.thread = threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    def _serve(self) -> None:
-        try:
-            conn, _ = self.sock.accept()
-        except OSError:
-            return
-        self.conns.append(conn)
-        while True:
-            try:
-                chunk = conn.recv(65536)
-            except OSError:
-                return
-            if not chunk:
-                return
-            self.buf += chunk
-            *frames, rest = bytes(self.buf).split(b"\x00")
-            self.buf = bytearray(rest)
-            now = time.monotonic()
-            self.arrivals += [(now, wire_spec.decode(f + b"\x00")) for f in frames if f]
-
-    def stop(self) -> None:
-        for c in self.conns:
-            try:
-                c.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            c.close()
-        self.sock.close()
-        self.thread.join(2.0)
+        super().__init__(port, on_frame=lambda t, f: self.arrivals.append((t, wire_spec.decode(f + b"\x00"))))
 
 
 def _service_with_link(tmp_path, link) -> tuple[Service, Stages]:

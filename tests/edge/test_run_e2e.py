@@ -5,8 +5,6 @@ written from the wire table; the --json lines must describe the same packets."""
 from __future__ import annotations
 
 import json
-import socket
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -16,45 +14,10 @@ import yaml
 from edge import cli
 from tests.detectors.onnx_builders import build_random_conv_yolo
 from tests.edge.protocol import wire_spec
+from tests.tcp_peer import TcpPeer
 
 REPO = Path(__file__).resolve().parents[2]
 METHODS = {"none": 0, "known_size": 1, "ground_plane": 2, "row_curve": 3, "stereo": 4, "depth_map": 5, "pnp": 6, "fused": 7}
-
-
-class Peer:
-    """A TCP server on 127.0.0.1 that keeps every byte it receives (the MCU's end)."""
-
-    def __init__(self) -> None:
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.listen(1)
-        self.sock.settimeout(10)
-        self.port = self.sock.getsockname()[1]
-        self.data = bytearray()
-        self.thread = threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    def _serve(self) -> None:
-        try:
-            conn, _ = self.sock.accept()
-        except OSError:
-            return
-        conn.settimeout(0.5)
-        with conn:
-            idle = 0
-            while idle < 6:
-                try:
-                    chunk = conn.recv(65536)
-                except socket.timeout:
-                    idle += 1
-                    continue
-                if not chunk:
-                    break
-                self.data.extend(chunk)
-
-    def close(self) -> None:
-        self.sock.close()
-        self.thread.join(5)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +28,7 @@ def model(tmp_path_factory):
 
 
 def test_edge_run_sends_what_it_prints(tmp_path, capsys, model):
-    peer = Peer()
+    peer = TcpPeer()
     cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
     cfg["source"]["url"] = "sim://warehouse?fps=0&seed=4"
     cfg["camera"]["intrinsics"] = str(REPO / "config" / "sim_camera.yaml")
@@ -77,11 +40,12 @@ def test_edge_run_sends_what_it_prints(tmp_path, capsys, model):
     try:
         rc = cli.main(["run", "--config", str(path), "--frames", "6", "--json"])
     finally:
-        peer.close()
+        peer.wait_closed(5.0)  # edge closed the link on its way out: everything sent has arrived
+        peer.stop()
     assert rc == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert len(lines) == 6
-    packets = [wire_spec.decode(f + b"\x00") for f in wire_spec.split_frames(bytes(peer.data))]
+    packets = [wire_spec.decode(f + b"\x00") for f in wire_spec.split_frames(peer.received())]
     targets = {p["seq"]: p for p in packets if p["type"] == 1}
     assert any(p["type"] == 2 for p in packets)  # heartbeats too
     seqs = [p["seq"] for p in packets]
