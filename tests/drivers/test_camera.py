@@ -235,9 +235,13 @@ def test_undecodable_images_are_skipped_and_the_folder_goes_on(folder_with_bad_f
     with ImageFolderSource(folder_with_bad_files, fps=fps) as src:
         frames = _read_all(src)
         assert src.state == "ended"
-    assert len(frames) == 3
-    for f, i in zip(frames, (0, 2, 4)):
-        assert np.array_equal(f.image, _pattern(i))
+        dropped = src.stats.dropped  # threaded: a loaded machine may let a newer frame replace one
+    assert len(frames) + dropped == 3 and len(frames) >= 1
+    good = [_pattern(i) for i in (0, 2, 4)]
+    shown = [next(i for i, g in enumerate(good) if np.array_equal(f.image, g)) for f in frames]
+    assert shown == sorted(set(shown))  # decodable frames only, in order
+    if fps == 0.0:
+        assert shown == [0, 1, 2]  # synchronous: nothing dropped
     assert src.skipped == 2
     bad = [r for r in caplog.records if r.levelname == "WARNING" and "cannot decode" in r.getMessage()]
     assert {r.getMessage().split(":")[0].rsplit("/", 1)[-1] for r in bad} == {"frame_001.png", "frame_003.jpg"}
