@@ -373,7 +373,8 @@ def finish(args: argparse.Namespace, model: Detector, names: list[str], history:
         metrics["synth_heldout_images"] = len(items)
     if args.export_out and not args.max_iters:
         args.export_out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(onnx_path, args.export_out)
+        if Path(args.export_out).resolve() != Path(onnx_path).resolve():  # --export-out into the run folder
+            shutil.copy(onnx_path, args.export_out)
         metrics["exported_to"] = str(args.export_out)
     with open(run_dir / "final_metrics.json", "w") as f:
         json.dump({"metrics": metrics, "history": history}, f, indent=1)
