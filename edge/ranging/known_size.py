@@ -11,8 +11,9 @@ form. So a perfect box gives the true centre whatever the distortion and the pos
 image. A dimension that is not configured (or whose two edges are both cut by the border) is
 fitted as a nuisance parameter; edges cut by the border are left out of the fit.
 
-``estimate_many`` ranges all boxes of a frame at once: boxes with the same cut edges share one
-batched Gauss-Newton fit (``base.gauss_newton_many``), whose every iteration projects all their
+``estimate_many`` ranges all boxes of a frame at once: boxes whose plans hold the same sizes
+fixed (for a sphere: all of them) share one batched Gauss-Newton fit (``base.gauss_newton_many``),
+each on its own usable edges (the others weighted out), and every iteration projects all their
 candidate outlines in one numpy call. The fit starts from a closed form that is exact for a pinhole camera (tangent planes
 through the box edges, ``_initial``) and stops when a step
 would move the box by less than 1e-3 px (taking that step): a perfect box gives the centre to
