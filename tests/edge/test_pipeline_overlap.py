@@ -21,6 +21,30 @@ from edge.types import Detections, Frame, RangeResult
 from test_pipeline import NAMES, FakeClock, FixedRanger, ListSource, RecordingLink, ScriptedDetector, dets, frame
 
 
+class _Endless:
+    """A source that always has a new frame, ``delay_s`` after the last read."""
+
+    name, ended = "endless://", False
+
+    def __init__(self, delay_s: float = 0.002):
+        self.delay_s = delay_s
+        self.reads = 0
+
+    def read(self, timeout_s):
+        self.reads += 1
+        if self.delay_s:
+            threading.Event().wait(self.delay_s)
+        return Frame(np.zeros((48, 64, 3), np.uint8), self.reads, self.reads, source="endless://")
+
+
+def _wait_until(cond, timeout_s=5.0):
+    for _ in range(int(timeout_s / 0.01)):
+        if cond():
+            return True
+        threading.Event().wait(0.01)
+    return False
+
+
 def _script():
     """Frames with targets, an empty frame, a detector failure and a box whose ranger fails."""
     per_frame = []
@@ -207,16 +231,6 @@ def test_a_source_error_in_the_detection_thread_is_raised_by_run():
 def test_stop_and_max_frames_end_both_threads_and_restore_the_switch_interval():
     before = sys.getswitchinterval()
 
-    class Endless:
-        name, ended = "endless://", False
-
-        def __init__(self):
-            self.seq = 0
-
-        def read(self, timeout_s):
-            self.seq += 1
-            return Frame(np.zeros((48, 64, 3), np.uint8), self.seq, self.seq, source="endless://")
-
     class Empty:
         names = NAMES
 
@@ -224,7 +238,7 @@ def test_stop_and_max_frames_end_both_threads_and_restore_the_switch_interval():
             return Detections.empty(NAMES)
 
     link = RecordingLink()
-    p = Pipeline(Endless(), Empty(), lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=0, overlap=True)
+    p = Pipeline(_Endless(delay_s=0.0), Empty(), lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=0, overlap=True)
     assert p.run(threading.Event(), max_frames=7) == 7
     assert len(link.packets) == 7
     assert sys.getswitchinterval() == before
@@ -274,16 +288,9 @@ def test_heartbeats_go_on_during_a_hung_inference_and_say_the_detector_is_not_ok
                 assert release.wait(10.0)
             return Detections.empty(NAMES)
 
-    class Endless:
-        name, ended = "endless://", False
-
-        def read(self, timeout_s):
-            threading.Event().wait(0.01)
-            return Frame(np.zeros((48, 64, 3), np.uint8), 0, 0, source="endless://")
-
     link = RecordingLink()
     det = Hanging()
-    p = Pipeline(Endless(), det, lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=50,
+    p = Pipeline(_Endless(delay_s=0.01), det, lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=50,
                  camera_timeout_s=0.2, overlap=True)
     stop = threading.Event()
     t = threading.Thread(target=p.run, args=(stop,))
@@ -292,22 +299,15 @@ def test_heartbeats_go_on_during_a_hung_inference_and_say_the_detector_is_not_ok
     def heartbeats():
         return [pk for pk in link.decoded() if isinstance(pk, HeartbeatPacket)]
 
-    def wait_until(cond):
-        for _ in range(500):
-            if cond():
-                return True
-            threading.Event().wait(0.01)
-        return False
-
     try:
-        assert wait_until(lambda: det.calls >= 3)
+        assert _wait_until(lambda: det.calls >= 3)
         n0 = len(heartbeats())
         # the loop thread keeps sending heartbeats; once the inference has run past the
         # timeout they clear the detector bit
-        assert wait_until(lambda: any(not hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n0:]))
+        assert _wait_until(lambda: any(not hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n0:]))
         release.set()
         n1 = len(heartbeats())
-        assert wait_until(lambda: any(hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n1:]))
+        assert _wait_until(lambda: any(hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n1:]))
     finally:
         release.set()
         stop.set()
@@ -338,26 +338,6 @@ class _GatedSplitDetector:
 
     def decode(self, raw, box):
         return raw
-
-
-class _Endless:
-    name, ended = "endless://", False
-
-    def __init__(self):
-        self.reads = 0
-
-    def read(self, timeout_s):
-        self.reads += 1
-        threading.Event().wait(0.002)
-        return Frame(np.zeros((48, 64, 3), np.uint8), self.reads, self.reads, source="endless://")
-
-
-def _wait_until(cond, timeout_s=5.0):
-    for _ in range(int(timeout_s / 0.01)):
-        if cond():
-            return True
-        threading.Event().wait(0.01)
-    return False
 
 
 def test_before_any_inference_is_timed_a_second_frame_is_not_taken_to_wait_in_the_queue():
