@@ -146,11 +146,9 @@ class LoopStats:
     targets_sent: int = 0
     heartbeats_sent: int = 0
     faults: dict[str, int] = field(default_factory=dict)
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def fault(self, kind: str) -> None:
-        with self._lock:  # the detection thread counts its faults too
-            self.faults[kind] = self.faults.get(kind, 0) + 1
+        self.faults[kind] = self.faults.get(kind, 0) + 1  # always from the loop thread
 
 
 @dataclass
@@ -180,7 +178,7 @@ class _InFlight:
 
 
 OVERLAP_SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval while two loop threads run
-_END = object()  # the detection thread's "the source ended" marker
+_END = object()  # end marker on the overlapped loop's queues
 
 
 class Pipeline:
@@ -219,7 +217,7 @@ class Pipeline:
         self.prepare = prepare
         self.tracker = tracker  # edge.tracking.Tracker or None (track_id 0)
         self.min_period_ns = _period_ns(max_fps)
-        self.overlap = bool(overlap)  # detect the next frame in a second thread while this one ranges
+        self.overlap = bool(overlap)  # session.run in its own thread while the last frame is ranged
         self._next_frame_ns = 0
         self.times = StageTimes()
         self.stats = LoopStats()
@@ -459,7 +457,7 @@ class Pipeline:
         except CalibrationError as exc:
             if self._frames_since_setup == 0:
                 # the first frame of these stages does not fit the calibration: a set-up error
-                # (exit 2 at start; a reload to such a set-up fails and the old one is restored)
+                # (exit 2, at start and after a reload alike)
                 raise
             # The camera came back in another mode (or a folder holds an odd image): skip it.
             self.stats.fault("frame_size")
@@ -532,8 +530,9 @@ class Pipeline:
         """Run until ``stop`` is set, the source ends, or ``max_frames`` frames were processed.
         ``on_tick(now_ns)`` is called from the loop at least every 50 ms (the service's watchdog).
 
-        With ``overlap`` the next frame is detected in a second thread while this one ranges and
-        sends (see :meth:`_run_overlapped`); packets, seq and heartbeats stay on this thread."""
+        With ``overlap`` session.run runs in a second thread while this one takes, prepares,
+        ranges and sends frames (see :meth:`_run_overlapped`); packets, seq and heartbeats stay
+        on this thread."""
         if self.overlap:
             return self._run_overlapped(stop, max_frames, on_tick)
         processed = 0

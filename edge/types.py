@@ -29,6 +29,12 @@ FLAG_CLAMPED = 0x01  # a coordinate was clamped to int16 millimetres
 FLAG_PREDICTED = 0x02  # predicted by a tracker, no detection in this frame
 
 
+# The synthetic labelling rule (TruthObject.is_labelled): training labels and evaluation share it.
+LABEL_MIN_SEEN_FRACTION: float = 0.3
+LABEL_MIN_AREA_PX: float = 30.0
+LABEL_MIN_SIDE_PX: float = 3.0
+
+
 @dataclass(frozen=True)
 class TruthObject:
     """Ground truth of one simulated object in one frame.
@@ -62,7 +68,8 @@ class TruthObject:
         """Share of the object seen in the image: not hidden by nearer objects, not outside it."""
         return self.visible_fraction * self.in_frame_fraction
 
-    def is_labelled(self, min_seen_fraction: float = 0.3, min_area_px: float = 30.0, min_side_px: float = 3.0) -> bool:
+    def is_labelled(self, min_seen_fraction: float = LABEL_MIN_SEEN_FRACTION, min_area_px: float = LABEL_MIN_AREA_PX,
+                    min_side_px: float = LABEL_MIN_SIDE_PX) -> bool:
         """The synthetic labelling rule: in view, at least ``min_seen_fraction`` of it seen, and
         its (clipped) box at least ``min_area_px`` with both sides at least ``min_side_px``.
         Objects in view that fail it are "ignore" objects (neither to be found nor wrong)."""
