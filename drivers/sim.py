@@ -8,11 +8,13 @@ primitive is only intersected inside the pixel rectangle its projected outline c
 colour is shaded where it is the nearest surface (Lambert + ambient, a specular highlight on
 tomatoes, UV textures on plates and cuboids). Blur, noise and JPEG artefacts are optional.
 
-Ground truth (``edge.types.TruthObject``) is computed analytically: a box is the tight box of the
+Ground truth (``edge.types.TruthObject``) is computed analytically: ``box_xyxy`` is the tight box of the
 object's full outline (the tangent-cone silhouette circle of a sphere, the edges of a plate or a
 cuboid) projected through the distortion, clipped to the image; ``visible_fraction`` comes from the
 raster (own silhouette pixels that are not hidden by nearer surfaces); ``in_frame_fraction`` is the
-share of the projected outline's convex hull inside the image.
+share of the projected outline's convex hull inside the image; ``seen_box_xyxy`` (what detectors
+are trained on and scored against) is ``box_xyxy`` cut back, on each side hidden by a nearer
+object or the image border, to the object's pixels in the raster.
 
 Public API: :func:`make_scene`, :class:`SimScene` (``render``, ``render_stereo``),
 :func:`training_sample`, :func:`render_chessboard`, :class:`SimSource` (``sim://`` URLs).
@@ -123,6 +125,39 @@ def _clip_box(uv: np.ndarray, size_wh: tuple[int, int]) -> Optional[tuple[float,
     if x2 <= x1 or y2 <= y1:
         return None
     return (float(x1), float(y1), float(x2), float(y2))
+
+
+_SEEN_BOX_SLACK_PX = 0.25
+
+
+def _seen_box(box: tuple[float, float, float, float], ids: np.ndarray,
+              k: int) -> Optional[tuple[float, float, float, float]]:
+    """Tight box of the part of object ``k`` that is seen: its pixels in the id raster ``ids``
+    (HxW), with the analytic ``box`` (full outline, clipped) kept on every side the object's own
+    outline bounds. Pixel centres sample the scene, so an outline edge lies within one pixel
+    beyond the outermost pixel it covers: a side of ``box`` no more than 1 px (plus
+    ``_SEEN_BOX_SLACK_PX`` for a pixel centre that the sampled outline and the ray tracer place
+    on different sides of the edge) beyond the seen pixels is that edge (exact); a side further
+    out is hidden there (by a nearer object or the border), and the seen part ends half way to
+    the next pixel (+-0.5 px). ``None`` when no pixel is seen."""
+    h, w = ids.shape
+    x0, y0 = max(0, int(math.floor(box[0] + 0.5))), max(0, int(math.floor(box[1] + 0.5)))
+    x1, y1 = min(w, int(math.ceil(box[2] + 0.5))), min(h, int(math.ceil(box[3] + 0.5)))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    mine = ids[y0:y1, x0:x1] == k
+    cols = np.flatnonzero(mine.any(axis=0))
+    if cols.size == 0:
+        return None
+    rows = np.flatnonzero(mine.any(axis=1))
+    lo_x, hi_x = x0 + cols[0], x0 + cols[-1]
+    lo_y, hi_y = y0 + rows[0], y0 + rows[-1]
+    tol = 1.0 + _SEEN_BOX_SLACK_PX
+    bx1 = box[0] if box[0] >= lo_x - tol else lo_x - 0.5
+    by1 = box[1] if box[1] >= lo_y - tol else lo_y - 0.5
+    bx2 = box[2] if box[2] <= hi_x + tol else hi_x + 0.5
+    by2 = box[3] if box[3] <= hi_y + tol else hi_y + 0.5
+    return (float(bx1), float(by1), float(bx2), float(by2))
 
 
 def _in_frame_fraction(uv: np.ndarray, size_wh: tuple[int, int]) -> float:
@@ -1043,6 +1078,7 @@ class SimScene:
             if box is None:
                 continue
             in_frame = _in_frame_fraction(uv, cam.image_size_wh)
+            seen_box = _seen_box(box, ids, k)
             ob = self._objects[k]
             contact = None
             if ob.on_floor:
@@ -1057,7 +1093,7 @@ class SimScene:
                 centre_cam_m=tuple(float(v) for v in centre - o),
                 centre_robot_m=tuple(float(v) for v in self.mount.cam_to_robot(centre)),
                 box_xyxy=box, visible_fraction=min(1.0, vis), contact_cam_m=contact,
-                normal_cam=normal, in_frame_fraction=in_frame,
+                normal_cam=normal, in_frame_fraction=in_frame, seen_box_xyxy=seen_box,
             ))
         return tuple(out)
 
@@ -1489,7 +1525,7 @@ def training_sample(seed: int, size_wh: tuple[int, int] = (640, 480)) -> tuple[n
     scene = make_scene(kind, int(rng.integers(0, 2**31)), cam, mount, **opts)
     image, truths = scene.render(t_s=float(rng.uniform(0, 5)), noise=True)
     keep = [t for t in truths if t.is_labelled()]
-    xyxy = np.array([t.box_xyxy for t in keep], np.float32).reshape(-1, 4)
+    xyxy = np.array([t.label_box_xyxy for t in keep], np.float32).reshape(-1, 4)
     cls = np.array([t.class_id for t in keep], np.int64)
     return image, xyxy, cls
 

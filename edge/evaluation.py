@@ -497,7 +497,8 @@ def truth_to_gt(
     (``seen_fraction``: neither hidden by nearer objects nor outside the image, so a sliver of
     an object at the border is not one) and its box has at least ``min_area_px`` and both sides at least ``min_side_px`` (the labelling rule
     of the synthetic training data); otherwise it is an ignore box, so detecting it is neither a
-    hit nor a false positive. Objects out of view (``box_xyxy`` None) and of classes not in
+    hit nor a false positive. The boxes are ``label_box_xyxy``: the tight box of the part seen,
+    as photos are annotated. Objects out of view (``box_xyxy`` None) and of classes not in
     ``names`` (looked up by name) are dropped. Returns ``(gt_xyxy, gt_cls, ignore_xyxy,
     ignore_cls)``.
     """
@@ -507,7 +508,7 @@ def truth_to_gt(
         if t.box_xyxy is None or t.class_name not in index:
             continue
         labelled = t.is_labelled(min_visible_fraction, min_area_px, min_side_px)
-        (gt if labelled else ig).append(t.box_xyxy)
+        (gt if labelled else ig).append(t.label_box_xyxy)
         (gc if labelled else ic).append(index[t.class_name])
     return (np.asarray(gt, np.float32).reshape(-1, 4), np.asarray(gc, np.int64),
             np.asarray(ig, np.float32).reshape(-1, 4), np.asarray(ic, np.int64))

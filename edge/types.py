@@ -48,7 +48,9 @@ class TruthObject:
     frame; ``contact_cam_m`` the floor point below it (``None`` for objects not on the floor).
     ``shape`` is ``sphere`` (size_m = (d, d, d)), ``plate`` (a flat rectangle, size_m = (w, h, 0))
     or ``cuboid`` (size_m = (w, h, depth)); ``normal_cam`` the outward normal of a plate or a
-    cuboid's front face.
+    cuboid's front face. ``seen_box_xyxy`` is the tight box of the part of the object that is
+    seen (not hidden by nearer objects, inside the image): what a detector is trained to find
+    and scored against, as photos are annotated; ``None`` when no pixel of it is seen.
     """
 
     class_name: str
@@ -62,6 +64,13 @@ class TruthObject:
     contact_cam_m: Optional[tuple[float, float, float]] = None
     normal_cam: Optional[tuple[float, float, float]] = None
     in_frame_fraction: float = 1.0
+    seen_box_xyxy: Optional[tuple[float, float, float, float]] = None
+
+    @property
+    def label_box_xyxy(self) -> Optional[tuple[float, float, float, float]]:
+        """The box a detector is to find: the tight box of the part seen (``seen_box_xyxy``), as
+        photos are annotated; ``box_xyxy`` where no seen box was computed."""
+        return self.seen_box_xyxy if self.seen_box_xyxy is not None else self.box_xyxy
 
     @property
     def seen_fraction(self) -> float:
@@ -73,9 +82,10 @@ class TruthObject:
         """The synthetic labelling rule: in view, at least ``min_seen_fraction`` of it seen, and
         its (clipped) box at least ``min_area_px`` with both sides at least ``min_side_px``.
         Objects in view that fail it are "ignore" objects (neither to be found nor wrong)."""
-        if self.box_xyxy is None:
+        box = self.label_box_xyxy
+        if self.box_xyxy is None or box is None:
             return False
-        x1, y1, x2, y2 = self.box_xyxy
+        x1, y1, x2, y2 = box
         w, h = x2 - x1, y2 - y1
         return self.seen_fraction >= min_seen_fraction and w * h >= min_area_px and min(w, h) >= min_side_px
 

@@ -1,7 +1,14 @@
 """Task-aligned label assignment (TAL, from the TOOD paper) and box IoU helpers.
 
-For every ground-truth box the ``topk`` anchors whose centre lies inside it and whose alignment
-metric ``score**alpha * iou**beta`` is largest become positives; an anchor claimed by several
+For every ground-truth box the ``topk`` candidate anchors whose alignment metric
+``score**alpha * iou**beta`` is largest become positives. Candidates are the anchors whose centre
+lies inside the box; with anchor strides given, on the finest level the box is first widened
+about its centre to at least ``min_extent`` strides, so a box smaller than a cell (a shelf label
+of 5 px at stride 8) still has a candidate there instead of none (with centres strictly inside,
+such a box has no anchor about half of the time and is never learnt). Boxes are regressed as
+distances from the anchor centre, so a box not holding its anchor's centre is predicted
+stretched to it: with one stride of widening the centre is at most half a stride off, which
+keeps a 5 px box's best reachable IoU above 0.5; coarser levels keep the strict rule. an anchor claimed by several
 boxes keeps the one it overlaps most. Soft class targets are the alignment metric normalised so
 that each box's best anchor gets that anchor's IoU.
 """
@@ -41,14 +48,16 @@ def box_iou_xyxy(a: torch.Tensor, b: torch.Tensor, ciou: bool = False) -> torch.
 class TaskAlignedAssigner:
     """TAL assigner. Inputs per batch of B images, N anchors, M (padded) ground truths."""
 
-    def __init__(self, topk: int = 10, alpha: float = 0.5, beta: float = 6.0):
-        self.topk, self.alpha, self.beta = topk, alpha, beta
+    def __init__(self, topk: int = 10, alpha: float = 0.5, beta: float = 6.0, min_extent: float = 1.0):
+        self.topk, self.alpha, self.beta, self.min_extent = topk, alpha, beta, min_extent
 
     @torch.no_grad()
     def __call__(self, scores: torch.Tensor, pred_xyxy: torch.Tensor, anchors: torch.Tensor,
-                 gt_cls: torch.Tensor, gt_xyxy: torch.Tensor, gt_mask: torch.Tensor):
+                 gt_cls: torch.Tensor, gt_xyxy: torch.Tensor, gt_mask: torch.Tensor,
+                 strides: "torch.Tensor | None" = None):
         """scores [B,N,nc] (sigmoid), pred_xyxy [B,N,4], anchors [N,2], gt_cls [B,M] long,
-        gt_xyxy [B,M,4], gt_mask [B,M] bool.
+        gt_xyxy [B,M,4], gt_mask [B,M] bool, strides [N] or [N,1] (each anchor's stride; None:
+        candidates strictly inside the box only).
 
         Returns target_xyxy [B,N,4], target_scores [B,N,nc], fg [B,N] bool.
         """
@@ -57,10 +66,20 @@ class TaskAlignedAssigner:
         if m == 0:
             return (torch.zeros_like(pred_xyxy), torch.zeros_like(scores),
                     torch.zeros(b, n, dtype=torch.bool))
-        # anchor centre strictly inside the gt box: [B,M,N]
+        # candidates, [B,M,N]: anchor centre strictly inside the gt box; on the finest level
+        # inside the box widened to at least min_extent strides about its centre
         ax, ay = anchors[:, 0], anchors[:, 1]
         gx1, gy1, gx2, gy2 = (gt_xyxy[..., i:i + 1] for i in range(4))
         inside = torch.minimum(torch.minimum(ax - gx1, ay - gy1), torch.minimum(gx2 - ax, gy2 - ay)) > 1e-9
+        if strides is not None and self.min_extent > 0:
+            st = strides.reshape(-1).to(anchors.dtype)  # N
+            fine = st == st.min()
+            half = 0.5 * self.min_extent * st
+            hw = torch.maximum((gx2 - gx1) * 0.5, half)
+            hh = torch.maximum((gy2 - gy1) * 0.5, half)
+            near = (((ax - (gx1 + gx2) * 0.5).abs() < hw - 1e-9)
+                    & ((ay - (gy1 + gy2) * 0.5).abs() < hh - 1e-9))
+            inside = inside | (near & fine)
         inside = inside & gt_mask[..., None]
         # alignment metric
         cls_idx = gt_cls.clamp(min=0)
@@ -72,7 +91,6 @@ class TaskAlignedAssigner:
         top_val, top_idx = metric.topk(k, dim=-1)
         topk_mask = torch.zeros_like(metric, dtype=torch.bool)
         topk_mask.scatter_(-1, top_idx, top_val > EPS)
-        # a gt whose alignment is all zero still gets its inside anchors via IoU ranking fallback
         pos = topk_mask & inside
         # resolve anchors claimed by several gts: keep the highest IoU
         multi = pos.sum(1) > 1  # B,N

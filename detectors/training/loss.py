@@ -57,7 +57,7 @@ class DetectionLoss:
         pred_xyxy_px = pred_xyxy_s * strides
         gt_cls, gt_xyxy, gt_mask = pad_targets(targets, b)
         t_xyxy, t_scores, fg = self.assigner(
-            cls_logits.detach().sigmoid(), pred_xyxy_px.detach(), anchors, gt_cls, gt_xyxy, gt_mask)
+            cls_logits.detach().sigmoid(), pred_xyxy_px.detach(), anchors, gt_cls, gt_xyxy, gt_mask, strides)
         score_sum = t_scores.sum().clamp(min=1.0)
         loss_cls = F.binary_cross_entropy_with_logits(cls_logits, t_scores, reduction="sum") / score_sum
         if fg.any():

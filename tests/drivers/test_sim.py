@@ -431,10 +431,41 @@ def test_objects_cut_by_the_border_report_it_and_slivers_are_not_labelled(render
             else:
                 inside += 1
                 assert t.in_frame_fraction == pytest.approx(1.0, abs=1e-6)
+            sx1, sy1, sx2, sy2 = t.label_box_xyxy
             assert t.is_labelled() == (t.visible_fraction * t.in_frame_fraction >= 0.3
-                                       and (x2 - x1) * (y2 - y1) >= 30 and min(x2 - x1, y2 - y1) >= 3)
+                                       and (sx2 - sx1) * (sy2 - sy1) >= 30 and min(sx2 - sx1, sy2 - sy1) >= 3)
     assert inside > 10 and cut > 3
     # a tomato of which a 4 px sliver shows is no label, however unoccluded it is
     sliver = sim.TruthObject("tomato", 0, "sphere", (0.065,) * 3, (0, 0, 1.0), (1.0, 0, 0), (w - 4.5, 40.0, w - 0.5, 66.0),
                              visible_fraction=1.0, in_frame_fraction=0.1)
     assert not sliver.is_labelled()
+
+
+def test_seen_box_keeps_the_outline_where_seen_and_cuts_where_hidden():
+    ids = np.full((60, 80), -1, np.int32)
+    box = (10.3, 20.6, 30.2, 40.4)  # pixel centres 11..30 x 21..40 lie inside
+    ids[21:41, 11:31] = 3
+    assert sim._seen_box(box, ids, 3) == box  # unoccluded: the analytic outline, exact
+    ids[21:41, 24:31] = 7  # a nearer object hides columns 24..30
+    ids[21:26, 11:24] = 7  # and rows 21..25
+    assert sim._seen_box(box, ids, 3) == pytest.approx((10.3, 25.5, 23.5, 40.4))
+    ids[ids == 3] = 7
+    assert sim._seen_box(box, ids, 3) is None  # nothing of it seen
+
+
+def test_seen_boxes_of_scenes_lie_in_the_outline_box_and_equal_it_when_all_is_seen(renders, cam):
+    w, h = cam.image_size_wh
+    cut = 0
+    for (scene, _img, truths) in renders.values():
+        for t in truths:
+            if t.seen_box_xyxy is None:
+                assert t.visible_fraction == 0.0
+                continue
+            b, s = np.array(t.box_xyxy), np.array(t.seen_box_xyxy)
+            assert (s[:2] >= b[:2] - 1e-9).all() and (s[2:] <= b[2:] + 1e-9).all()
+            assert (s[2:] > s[:2]).all()
+            if t.visible_fraction == 1.0 and t.in_frame_fraction == 1.0:
+                np.testing.assert_allclose(s, b, atol=1e-9)
+            elif t.visible_fraction < 0.7 and t.shape != "sphere":
+                cut += int(np.abs(s - b).max() > 2.0)
+    assert cut >= 3  # half-hidden boxes and plates get a smaller box

@@ -139,3 +139,25 @@ def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
     other = Detector(ModelConfig(nc=3, widths=(8, 8, 16, 16, 64), depths=(1, 1, 1, 1)))
     with pytest.raises(SystemExit, match="not the same network"):
         init_from(other, ModelEMA(other), run / "last.pt")
+
+
+def test_assigner_gives_a_box_smaller_than_a_cell_an_anchor() -> None:
+    """A 5x5 px box lying between stride-8 anchor centres has no anchor strictly inside it; with
+    the strides given it gets the nearest fine-level anchor (centre at most half a stride off),
+    and no coarse-level anchor."""
+    fine_y, fine_x = torch.meshgrid(torch.arange(8) * 8 + 4.0, torch.arange(8) * 8 + 4.0, indexing="ij")
+    coarse_y, coarse_x = torch.meshgrid(torch.arange(4) * 16 + 8.0, torch.arange(4) * 16 + 8.0, indexing="ij")
+    anchors = torch.cat((torch.stack((fine_x, fine_y), -1).view(-1, 2),
+                         torch.stack((coarse_x, coarse_y), -1).view(-1, 2)))
+    strides = torch.cat((torch.full((64, 1), 8.0), torch.full((16, 1), 16.0)))
+    gt = torch.tensor([[[13.0, 28.5, 18.0, 33.5]]])  # centre (15.5, 31), no anchor centre inside
+    pred = torch.cat((anchors - 3, anchors + 3), -1)[None]
+    scores = torch.full((1, 80, 2), 0.5)
+    args = (scores, pred, anchors, torch.tensor([[0]]), gt, torch.tensor([[True]]))
+    _, _, fg_strict = TaskAlignedAssigner(topk=10)(*args)
+    assert not fg_strict.any()
+    t_xyxy, _, fg = TaskAlignedAssigner(topk=10)(*args, strides)
+    pos = anchors[fg[0]]
+    assert len(pos) >= 1 and (strides[fg[0]] == 8).all()
+    assert ((pos - torch.tensor([15.5, 31.0])).abs() <= 4.0).all()
+    torch.testing.assert_close(t_xyxy[0, fg[0]], gt[0].expand(len(pos), 4))
