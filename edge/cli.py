@@ -357,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.add_argument("--plot", default="pr_curve.png", help="precision-recall plot to write (PNG)")
     e.add_argument("--limit", type=int, default=None, help="evaluate at most N images")
+    e.add_argument("--min-size", type=float, default=None, metavar="PX",
+                   help="leave out objects smaller than PX (square root of the box area, image pixels): "
+                        "such ground truth is ignored, and so are unmatched detections that small")
     e.set_defaults(func=cmd_eval)
 
     c = sub.add_parser("check-config", help="validate a config file (exit 0, or 2 with the errors)")

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json as _json
 import logging
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,6 +80,12 @@ def _vector(a, n: int, dtype, name: str) -> np.ndarray:
     if arr.shape[0] != n:
         raise ValueError(f"{name}: expected {n} values to match the boxes, got {arr.shape[0]}")
     return arr
+
+
+def _box_size(xyxy: np.ndarray) -> np.ndarray:
+    """Square root of the area of (N, 4) xyxy boxes (0 for empty ones)."""
+    wh = np.clip(xyxy[:, 2:] - xyxy[:, :2], 0.0, None)
+    return np.sqrt(wh[:, 0] * wh[:, 1])
 
 
 def box_iou_xyxy(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
@@ -244,6 +251,7 @@ class EvalReport:
     interpolation: str = "coco-101"
     source: str = ""
     curves: tuple[PRCurve, ...] = field(default=(), compare=False, repr=False)
+    min_size_px: float = 0.0
 
     def _evaluated(self) -> list[ClassMetrics]:
         return [c for c in self.classes if c.n_gt > 0]
@@ -278,6 +286,7 @@ class EvalReport:
             "conf_threshold": self.conf_threshold,
             "iou_thresholds": list(self.iou_thresholds),
             "interpolation": self.interpolation,
+            "min_size_px": self.min_size_px,
             "classes": [
                 {"class_id": c.class_id, "name": c.name, "n_gt": c.n_gt, "n_pred": c.n_pred,
                  "ap50": c.ap50, "ap50_95": c.ap50_95, "precision": c.precision, "recall": c.recall}
@@ -293,7 +302,8 @@ class EvalReport:
         head = f"{'class':<{width}}  {'n_gt':>6}  {'n_pred':>6}  {'AP50':>6}  {'AP50-95':>7}  {'P':>6}  {'R':>6}"
         lines = [
             f"{self.source or 'data'}: {self.n_images} images, P/R at confidence >= "
-            f"{self.conf_threshold:g} and IoU 0.50, AP {self.interpolation}",
+            f"{self.conf_threshold:g} and IoU 0.50, AP {self.interpolation}"
+            + (f", objects under {self.min_size_px:g} px left out" if self.min_size_px > 0 else ""),
             head,
             "-" * len(head),
         ]
@@ -316,8 +326,12 @@ class DetectionEvaluator:
     0.50 (for AP50, precision and recall).
     """
 
-    def __init__(self, names: Sequence[str], iou_thresholds: Sequence[float] = IOU_THRESHOLDS_50_95):
+    def __init__(self, names: Sequence[str], iou_thresholds: Sequence[float] = IOU_THRESHOLDS_50_95,
+                 min_size_px: float = 0.0):
         self.names = tuple(str(n) for n in names)
+        if not (math.isfinite(min_size_px) and min_size_px >= 0):
+            raise ValueError(f"DetectionEvaluator: min_size_px must be >= 0, got {min_size_px}")
+        self.min_size_px = float(min_size_px)
         if not self.names:
             raise ValueError("DetectionEvaluator: names is empty; need at least one class")
         self.iou_thresholds = tuple(float(t) for t in iou_thresholds)
@@ -332,9 +346,18 @@ class DetectionEvaluator:
         self.n_images = 0
 
     def add(self, pred_xyxy, pred_conf, pred_cls, gt_xyxy, gt_cls, *, ignore_xyxy=None, ignore_cls=None) -> ImageMatches:
-        """Match one image and keep its results; returns the matches."""
+        """Match one image and keep its results; returns the matches.
+
+        With ``min_size_px`` set (COCO's area ranges), ground truth whose size (square root of
+        the box area, image pixels) is below it becomes an ignore box, and a prediction that
+        small which matches nothing is ignored too, not a false positive."""
+        if self.min_size_px > 0:
+            gt_xyxy, gt_cls, ignore_xyxy, ignore_cls = self._split_small(gt_xyxy, gt_cls, ignore_xyxy, ignore_cls)
         m = match_detections(pred_xyxy, pred_conf, pred_cls, gt_xyxy, gt_cls, self.iou_thresholds,
                              ignore_xyxy=ignore_xyxy, ignore_cls=ignore_cls)
+        if self.min_size_px > 0 and len(m.tp):
+            small = _box_size(_boxes(pred_xyxy, "pred_xyxy")) < self.min_size_px
+            m = ImageMatches(m.tp, m.ignored | (small[:, None] & ~m.tp))
         gcls = np.asarray(gt_cls, dtype=np.int64).reshape(-1)
         valid = (gcls >= 0) & (gcls < len(self.names))
         self._n_gt += np.bincount(gcls[valid], minlength=len(self.names))
@@ -344,6 +367,14 @@ class DetectionEvaluator:
         self._ign.append(m.ignored)
         self.n_images += 1
         return m
+
+    def _split_small(self, gt_xyxy, gt_cls, ignore_xyxy, ignore_cls):
+        gt = _boxes(gt_xyxy, "gt_xyxy")
+        gc = _vector(gt_cls, gt.shape[0], np.int64, "gt_cls")
+        ig = _boxes(ignore_xyxy if ignore_xyxy is not None else np.zeros((0, 4)), "ignore_xyxy")
+        ic = _vector(ignore_cls if ignore_cls is not None else np.zeros(0), ig.shape[0], np.int64, "ignore_cls")
+        small = _box_size(gt) < self.min_size_px
+        return gt[~small], gc[~small], np.concatenate([ig, gt[small]]), np.concatenate([ic, gc[small]])
 
     def add_detections(self, det: Detections, gt_xyxy, gt_cls, *, ignore_xyxy=None, ignore_cls=None) -> ImageMatches:
         return self.add(det.xyxy, det.confidence, det.class_id, gt_xyxy, gt_cls,
@@ -386,7 +417,8 @@ class DetectionEvaluator:
             classes.append(ClassMetrics(c, name, n_gt, n_pred, aps[self._i50],
                                         float(np.mean(aps)), precision, recall))
         return EvalReport(tuple(classes), self.n_images, float(conf_threshold),
-                          self.iou_thresholds, source=source, curves=tuple(curves))
+                          self.iou_thresholds, source=source, curves=tuple(curves),
+                          min_size_px=self.min_size_px)
 
 
 # --------------------------------------------------------------------------------------------
@@ -598,16 +630,18 @@ def run_eval(
     limit: Optional[int] = None,
     camera=None,
     mount=None,
+    min_size_px: float = 0.0,
 ) -> EvalReport:
     """Run ``detector`` over a data set and measure it.
 
     The detector should be built with a low confidence threshold (:data:`AP_DETECT_CONF`) so AP
     sees the whole PR curve; precision, recall and ``n_pred`` use ``conf_threshold``. ``names``
-    defaults to ``detector.names``. Writes the PR plot to ``out_png`` when given (raising
+    defaults to ``detector.names``. ``min_size_px`` leaves objects smaller than that out (see
+    :meth:`DetectionEvaluator.add`). Writes the PR plot to ``out_png`` when given (raising
     :class:`EdgeError` if matplotlib is missing, after the metrics are computed).
     """
     names = tuple(names) if names is not None else tuple(detector.names)
-    ev = DetectionEvaluator(names)
+    ev = DetectionEvaluator(names, min_size_px=min_size_px)
     for sample in iter_eval_data(data_spec, names, camera=camera, mount=mount, limit=limit):
         ev.add_detections(detector.detect(sample.image_bgr), sample.gt_xyxy, sample.gt_cls,
                           ignore_xyxy=sample.ignore_xyxy, ignore_cls=sample.ignore_cls)
@@ -632,6 +666,7 @@ def eval_and_print(
     limit: Optional[int] = None,
     camera=None,
     mount=None,
+    min_size_px: float = 0.0,
     stdout: Optional[TextIO] = None,
     stderr: Optional[TextIO] = None,
 ) -> int:
@@ -640,7 +675,7 @@ def eval_and_print(
     out = stdout if stdout is not None else sys.stdout
     err = stderr if stderr is not None else sys.stderr
     report = run_eval(data_spec, detector, names, conf_threshold=conf_threshold, limit=limit,
-                      camera=camera, mount=mount)
+                      camera=camera, mount=mount, min_size_px=min_size_px)
     out.write((_json.dumps(report.to_dict(), indent=2) if as_json else report.format_table()) + "\n")
     out.flush()
     if out_png is None:
@@ -657,10 +692,10 @@ def eval_and_print(
 
 def eval_main(args, *, detector: Optional[_Detector] = None, stdout: Optional[TextIO] = None,
               stderr: Optional[TextIO] = None) -> int:
-    """``edge eval DATA [--model M] [--config C] [--json] [--plot P] [--limit N]``.
+    """``edge eval DATA [--model M] [--config C] [--json] [--plot P] [--limit N] [--min-size PX]``.
 
     ``args`` is the argparse namespace (``data``, ``model``, ``config``, ``json``, ``plot``,
-    ``limit``). The configured ``detector.confidence`` is the operating point for precision and
+    ``limit``, ``min_size``). The configured ``detector.confidence`` is the operating point for precision and
     recall; the detector itself runs at :data:`AP_DETECT_CONF` with per-class thresholds off so
     AP sees the whole curve. The camera and mount of the config go to ``sim://`` scenes.
     ``detector`` replaces the configured one (tests).
@@ -678,8 +713,12 @@ def eval_main(args, *, detector: Optional[_Detector] = None, stdout: Optional[Te
         eval_config = config.model_copy(update={"detector": config.detector.model_copy(update=update)})
         detector = build_detector(eval_config, confidence=AP_DETECT_CONF)
     plot = getattr(args, "plot", None)
+    min_size = getattr(args, "min_size", None)
+    min_size = 0.0 if min_size is None else float(min_size)
+    if not (math.isfinite(min_size) and min_size >= 0):
+        raise ConfigError(f"--min-size: {min_size} must be a size in pixels >= 0")
     return eval_and_print(
         str(args.data), detector, conf_threshold=conf_threshold, out_png=plot,
         as_json=bool(getattr(args, "json", False)), limit=getattr(args, "limit", None),
         camera=camera_from_config(config), mount=mount_from_config(config),
-        stdout=stdout, stderr=stderr)
+        min_size_px=min_size, stdout=stdout, stderr=stderr)

@@ -534,3 +534,46 @@ def test_tomato_val_folder_loads():
         assert set(s.gt_cls.tolist()) == {0}
         h, w = s.image_bgr.shape[:2]
         assert np.all(s.gt_xyxy[:, 2] <= w) and np.all(s.gt_xyxy[:, 3] <= h)
+
+
+def test_min_size_leaves_small_objects_out_as_coco_area_ranges_do():
+    # gt: one 20x20 (size 20) and one 6x6 (size 6); predictions: a hit on each, a 5x5 FP far
+    # away and a 30x30 FP. With min_size 10 the small gt is ignored (its hit neither TP nor FP),
+    # the small FP is ignored, the large FP stays.
+    gt = [[0, 0, 20, 20], [100, 100, 106, 106]]
+    pred = [[0, 0, 20, 20], [100, 100, 106, 106], [200, 200, 205, 205], [300, 300, 330, 330]]
+    conf = [0.9, 0.8, 0.7, 0.6]
+    ev = DetectionEvaluator(["a"], min_size_px=10)
+    m = ev.add(pred, conf, [0] * 4, gt, [0, 0])
+    assert m.tp[:, 0].tolist() == [True, False, False, False]
+    assert m.ignored[:, 0].tolist() == [False, True, True, False]
+    a = ev.report(0.65).by_name("a")
+    assert a.n_gt == 1 and a.recall == 1.0 and a.precision == 1.0 and a.ap50 == pytest.approx(1.0)
+    assert ev.report(0.5).by_name("a").precision == 0.5  # the 30x30 FP counts
+    assert ev.report(0.5).to_dict()["min_size_px"] == 10
+    # without the size rule both gt count and the two FPs count
+    full = DetectionEvaluator(["a"])
+    full.add(pred, conf, [0] * 4, gt, [0, 0])
+    f = full.report(0.5).by_name("a")
+    assert f.n_gt == 2 and f.precision == 0.5 and f.recall == 1.0
+    with pytest.raises(ValueError, match="min_size_px"):
+        DetectionEvaluator(["a"], min_size_px=-1)
+
+
+def test_eval_main_min_size_option(voc_folder, tmp_path):
+    # --min-size 25: the 20x20 tomato (size 20) of a0 is left out, the 20x30 one of a2 (24.5)
+    # too, so only the 30x30 box counts; a bad value is a usage error.
+    names = ("tomato", "label", "box")
+    outputs = [([[10, 10, 30, 30], [40, 20, 70, 50]], [0.9, 0.8], [0, 2]), (np.zeros((0, 4)), [], []),
+               ([[5, 5, 25, 35]], [0.7], [0])]
+    args = argparse.Namespace(data=str(voc_folder), model=None, config=None, json=True, plot=None,
+                              limit=None, min_size=25.0)
+    out = io.StringIO()
+    assert eval_main(args, detector=_OracleDetector(outputs, names), stdout=out, stderr=io.StringIO()) == 0
+    d = json.loads(out.getvalue())
+    by = {c["name"]: c for c in d["classes"]}
+    assert d["min_size_px"] == 25.0 and by["tomato"]["n_gt"] == 0 and by["tomato"]["ap50"] is None
+    assert by["box"]["n_gt"] == 1 and by["box"]["ap50"] == 1.0
+    args.min_size = -3.0
+    with pytest.raises(ConfigError, match="--min-size"):
+        eval_main(args, detector=_OracleDetector(outputs, names), stdout=io.StringIO(), stderr=io.StringIO())
