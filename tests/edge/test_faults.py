@@ -278,13 +278,13 @@ class SlowPort:
 
 
 def test_slow_link_bounded_queue_drops_counted_and_heartbeat_link_bit_cleared(tmp_path):
-    port = SlowPort(0.03)  # about 33 packets/s for a loop at 100 fps + 20 Hz heartbeats
+    port = SlowPort(0.06)  # about 16 packets/s: congested even for a loop slowed to 15 fps + 20 Hz heartbeats
     link = SerialLink("loop://", queue_packets=4, serial_factory=lambda *a, **k: port)
     svc, _ = _service_with_link(tmp_path, link)
     queued = []
     try:
         with ServiceThread(svc):
-            assert wait_for(lambda: link.stats.dropped_full > 50, timeout_s=5.0)
+            assert wait_for(lambda: link.stats.dropped_full > 50, timeout_s=10.0)
             for _ in range(20):
                 queued.append(link.stats.queued)
                 time.sleep(0.01)
