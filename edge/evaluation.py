@@ -527,8 +527,8 @@ def truth_to_gt(
 
     An object in view is ground truth when at least ``min_visible_fraction`` of it is seen
     (``seen_fraction``: neither hidden by nearer objects nor outside the image, so a sliver of
-    an object at the border is not one) and its box has at least ``min_area_px`` and both sides at least ``min_side_px`` (the labelling rule
-    of the synthetic training data); otherwise it is an ignore box, so detecting it is neither a
+    an object at the border is not one) and its box has at least ``min_area_px`` and both sides
+    at least ``min_side_px`` (the labelling rule of the synthetic training data); otherwise it is an ignore box, so detecting it is neither a
     hit nor a false positive. The boxes are ``label_box_xyxy``: the tight box of the part seen,
     as photos are annotated. Objects out of view (``box_xyxy`` None) and of classes not in
     ``names`` (looked up by name) are dropped. Returns ``(gt_xyxy, gt_cls, ignore_xyxy,

@@ -8,9 +8,9 @@ of 5 px at stride 8) still has a candidate there instead of none (with centres s
 such a box has no anchor about half of the time and is never learnt). Boxes are regressed as
 distances from the anchor centre, so a box not holding its anchor's centre is predicted
 stretched to it: with one stride of widening the centre is at most half a stride off, which
-keeps a 5 px box's best reachable IoU above 0.5; coarser levels keep the strict rule. an anchor claimed by several
-boxes keeps the one it overlaps most. Soft class targets are the alignment metric normalised so
-that each box's best anchor gets that anchor's IoU.
+keeps a 5 px box's best reachable IoU above 0.5; coarser levels keep the strict rule. An anchor
+claimed by several boxes keeps the one it overlaps most. Soft class targets are the alignment
+metric normalised so that each box's best anchor gets that anchor's IoU.
 """
 
 from __future__ import annotations
