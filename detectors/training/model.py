@@ -32,6 +32,7 @@ class ModelConfig:
     depths: tuple[int, int, int, int] = (1, 2, 2, 1)
     reg_max: int = 16
     p2: bool = False  # an extra stride-4 head (for objects of a few pixels, e.g. shelf labels)
+    act: str = "silu"  # "silu" or "relu" (ReLU folds into an int8 convolution; SiLU costs two int8 ops)
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -43,7 +44,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         return cls(nc=int(d["nc"]), widths=tuple(d["widths"]), depths=tuple(d["depths"]),
-                   reg_max=int(d["reg_max"]), p2=bool(d.get("p2", False)))
+                   reg_max=int(d["reg_max"]), p2=bool(d.get("p2", False)), act=str(d.get("act", "silu")))
 
 
 # YOLOv8n-sized reference (80 classes), for the inference-cost comparison only.
@@ -51,7 +52,7 @@ YOLOV8N_REFERENCE = ModelConfig(nc=80, widths=(16, 32, 64, 128, 256), depths=(1,
 
 
 class ConvBNAct(nn.Module):
-    """Conv2d (no bias) + BatchNorm + SiLU."""
+    """Conv2d (no bias) + BatchNorm + SiLU (ReLU in a model built with ``act="relu"``)."""
 
     def __init__(self, c_in: int, c_out: int, k: int = 1, s: int = 1, groups: int = 1):
         super().__init__()
@@ -167,6 +168,12 @@ class Detector(nn.Module):
             self.up2 = C2f(w2 + w1, w1, n, shortcut=False)
             self.head2 = Head(cfg.nc, (w1,), cfg.reg_max, strides=(4,), widths=(w1, w1))
             self.head2.init_bias()
+        if cfg.act not in ("silu", "relu"):
+            raise ValueError(f"model: act {cfg.act!r} is not 'silu' or 'relu'")
+        if cfg.act == "relu":
+            for mod in self.modules():
+                if isinstance(mod, ConvBNAct):
+                    mod.act = nn.ReLU(inplace=True)
         self.register_buffer("dfl_bins", torch.arange(cfg.reg_max, dtype=torch.float32), persistent=False)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:

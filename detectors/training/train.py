@@ -66,7 +66,8 @@ class ModelEMA:
 def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
     the checkpoint lacks (``up2``, ``head2``) keeps its fresh initialisation. Returns the names
-    of the modules that start fresh; exits when the checkpoint is another network."""
+    of the modules that start fresh; exits when the checkpoint is another network. When the
+    activation changes (SiLU weights into a ReLU model), the EMA restarts its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
     try:
         missing, unexpected = model.load_state_dict(ck["ema"], strict=False)
@@ -77,6 +78,9 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     ema.ema.load_state_dict(model.state_dict())
     ema.updates = ck["ema_updates"]
+    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act:
+        # Another activation: the carried weights are a start, not an average worth keeping.
+        ema.updates = 0
     return sorted({k.split(".")[0] for k in missing})
 
 
@@ -124,6 +128,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--imgsz", type=int, default=320)
     ap.add_argument("--widths", type=int, nargs=5, default=[16, 32, 64, 112, 160])
     ap.add_argument("--depths", type=int, nargs=4, default=[1, 2, 2, 1])
+    ap.add_argument("--act", choices=("silu", "relu"), default="silu",
+                    help="activation; relu folds into int8 convolutions (see detectors.training.quantize); "
+                         "with --init-weights from a SiLU model the weights carry over and adapt")
     ap.add_argument("--p2", action="store_true", help="add a stride-4 head (tiny objects: shelf labels); "
                     "with --init-weights from a model without one, only the new branch starts from scratch")
     ap.add_argument("--batch", type=int, default=16)
@@ -235,7 +242,8 @@ def train(args: argparse.Namespace) -> dict:
     run_dir: Path = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     names = list(DEFAULT_NAMES)
-    cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=bool(getattr(args, "p2", False)))
+    cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=bool(getattr(args, "p2", False)),
+                      act=str(getattr(args, "act", "silu")))
     torch.manual_seed(args.seed)
     model = Detector(cfg)
     ema = ModelEMA(model)

@@ -1,0 +1,155 @@
+"""Static int8 quantization of an exported detector (onnxruntime's QDQ format).
+
+    python -m detectors.training.quantize --model /work/cache/runs/relu1/edgerange-n_416x544.onnx \
+        --out detectors/models/edgerange-n.onnx \
+        --calib /work/cache/synth_v3 ../shared/data/tomato/train
+
+Weights become int8 per output channel, activations uint8 with ranges measured (min/max) on
+calibration images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``).
+Only the network is quantized: the box decoding after the head (DFL softmax, anchor offsets,
+concatenating pixel coordinates with 0..1 scores) stays float, as one shared uint8 scale would
+crush the scores. The result is a plain ONNX file with the same input, output layout and
+metadata (plus ``quantization``), so the runtime reads it like the float model; onnxruntime fuses
+each DequantizeLinear -> Conv -> QuantizeLinear into one int8 convolution (and a following ReLU
+into its output range). Calibration images must come from training data, never from the data
+a figure is measured on.
+
+Needs ``onnx`` (the ``[train]`` extra); the quantized model itself needs only onnxruntime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import tempfile
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+# Our exporter names the network's nodes "/model/..."; the decoding after the head is top-level.
+NETWORK_PREFIX = "/model/"
+
+
+class QuantizeError(ValueError):
+    """A model or calibration set that cannot be quantized; the message names which and why."""
+
+
+def calibration_images(folders: Iterable[Path], n: int, seed: int = 0) -> list[Path]:
+    """``n`` image paths drawn (seeded) from ``folders``, in equal shares as far as each allows.
+    A folder may hold the images or an ``images/`` sub-folder (VOC and YOLO layouts)."""
+    if n < 1:
+        raise QuantizeError(f"calibration: n must be at least 1, got {n}")
+    pools = []
+    for folder in folders:
+        folder = Path(folder)
+        root = folder / "images" if (folder / "images").is_dir() else folder
+        if not root.is_dir():
+            raise QuantizeError(f"calibration: {folder} is not a folder")
+        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise QuantizeError(f"calibration: {root} holds no images ({', '.join(IMAGE_SUFFIXES)})")
+        pools.append(files)
+    if not pools:
+        raise QuantizeError("calibration: no folders given")
+    rng = np.random.default_rng(seed)
+    picked: list[Path] = []
+    share = [n // len(pools) + (i < n % len(pools)) for i in range(len(pools))]
+    for files, k in zip(pools, share):
+        idx = rng.choice(len(files), size=min(k, len(files)), replace=False)
+        picked += [files[i] for i in sorted(idx)]
+    return picked
+
+
+def network_nodes(model_path: Path) -> tuple[list[str], list[str]]:
+    """(names of the network's nodes, names of the others: the box decoding after the head)."""
+    import onnx
+
+    graph = onnx.load(str(model_path)).graph
+    inside = [n.name for n in graph.node if n.name.startswith(NETWORK_PREFIX)]
+    outside = [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
+    if not any(n.op_type == "Conv" and n.name.startswith(NETWORK_PREFIX) for n in graph.node):
+        raise QuantizeError(f"{model_path}: no convolution named {NETWORK_PREFIX}...: "
+                            "not a model exported by detectors.training.export")
+    return inside, outside
+
+
+def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> dict:
+    """Quantize ``model_path`` into ``out_path`` with ``images`` as calibration data. Returns the
+    metadata written (the float model's, plus ``quantization``)."""
+    import onnx
+    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
+                                          QuantType, quantize_static)
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from detectors.yolo import YoloDetector
+
+    model_path, out_path = Path(model_path), Path(out_path)
+    if not images:
+        raise QuantizeError("calibration: no images")
+    det = YoloDetector(model_path, threads=1)
+    input_name = det._session.get_inputs()[0].name  # noqa: SLF001 -- our own runtime
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._paths = iter(images)
+
+        def get_next(self):
+            for p in self._paths:
+                img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise QuantizeError(f"calibration: {p} cannot be read as an image")
+                blob, _ = det.prepare_input(img)
+                return {input_name: np.array(blob, dtype=np.float32, copy=True)}
+            return None
+
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(model_path), str(pre), skip_symbolic_shape=True)
+        _, decode = network_nodes(pre)
+        quantize_static(
+            str(pre), str(out_path), Reader(),
+            quant_format=QuantFormat.QDQ, per_channel=True,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=decode,
+        )
+    src = onnx.load(str(model_path))
+    meta = {p.key: p.value for p in src.metadata_props}
+    meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
+                            f"min/max over {len(images)} calibration images; box decoding float")
+    out = onnx.load(str(out_path))
+    del out.metadata_props[:]
+    for k, v in meta.items():
+        out.metadata_props.add(key=k, value=v)
+    out.doc_string = src.doc_string
+    onnx.save(out, str(out_path))
+    log.info("quantized %s -> %s (%d -> %d bytes)", model_path, out_path,
+             model_path.stat().st_size, out_path.stat().st_size)
+    return meta
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, required=True, help="float ONNX from detectors.training.export")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--calib", type=Path, nargs="+", required=True,
+                    help="training image folders (never the measuring sets)")
+    ap.add_argument("--n", type=int, default=64, help="calibration images, shared among the folders")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        images = calibration_images(args.calib, args.n, args.seed)
+        quantize_model(args.model, args.out, images)
+    except QuantizeError as exc:
+        ap.exit(2, f"quantize: {exc}\n")
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

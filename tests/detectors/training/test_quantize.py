@@ -1,0 +1,159 @@
+"""int8 static quantization of an exported detector, and the ReLU variant it is meant for."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+onnx = pytest.importorskip("onnx")
+
+from detectors.training.export import export_onnx  # noqa: E402
+from detectors.training.model import Detector, ModelConfig  # noqa: E402
+from detectors.training.quantize import (QuantizeError, calibration_images, main,  # noqa: E402
+                                         quantize_model)
+from detectors.training.train import ModelEMA, init_from  # noqa: E402
+
+TINY = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8, act="relu")
+
+
+def _scene(rng: np.random.Generator, hw=(120, 160)) -> np.ndarray:
+    """Noise with a few filled rectangles and discs: varied activations for calibration."""
+    img = rng.integers(40, 200, (*hw, 3), dtype=np.uint8)
+    for _ in range(6):
+        c = tuple(int(v) for v in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, hw[1] - 20)), int(rng.integers(0, hw[0] - 20))
+        if rng.random() < 0.5:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(8, 40)), y + int(rng.integers(8, 40))), c, -1)
+        else:
+            cv2.circle(img, (x + 10, y + 10), int(rng.integers(4, 16)), c, -1)
+    return img
+
+
+def _image_folder(root: Path, n: int, seed: int, sub: str = "images") -> Path:
+    rng = np.random.default_rng(seed)
+    d = root / sub if sub else root
+    d.mkdir(parents=True)
+    for i in range(n):
+        cv2.imwrite(str(d / f"{i:03d}.png"), _scene(rng))
+    return root
+
+
+def _varied_model(seed: int) -> Detector:
+    """TINY with random BatchNorm statistics and zero class bias: outputs that vary over the image."""
+    torch.manual_seed(seed)
+    model = Detector(TINY)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.3, 0.3)
+        for cls in model.head.cls:
+            cls[-1].weight.mul_(20.0)
+            cls[-1].bias.zero_()
+    return model.eval()
+
+
+def _run(path: Path, blob: np.ndarray) -> np.ndarray:
+    s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return s.run(None, {s.get_inputs()[0].name: blob})[0]
+
+
+def test_relu_model_has_relu_only() -> None:
+    acts = {type(m).__name__ for m in Detector(TINY).modules() if isinstance(m, (torch.nn.ReLU, torch.nn.SiLU))}
+    assert acts == {"ReLU"}
+    silu = ModelConfig(**{**TINY.to_dict(), "act": "silu"})
+    assert {type(m).__name__ for m in Detector(silu).modules() if isinstance(m, (torch.nn.ReLU, torch.nn.SiLU))} == {"SiLU"}
+    assert ModelConfig.from_dict(TINY.to_dict()).act == "relu"
+    assert ModelConfig.from_dict({k: v for k, v in silu.to_dict().items() if k != "act"}).act == "silu"
+    with pytest.raises(ValueError, match="act 'gelu'"):
+        Detector(ModelConfig(**{**TINY.to_dict(), "act": "gelu"}))
+
+
+def test_init_from_silu_checkpoint_restarts_ema(tmp_path: Path) -> None:
+    silu_cfg = ModelConfig(**{**TINY.to_dict(), "act": "silu"})
+    src = Detector(silu_cfg)
+    for cfg, expected_updates in ((silu_cfg, 5000), (TINY, 0)):
+        ck = tmp_path / f"{cfg.act}.pt"
+        torch.save({"ema": src.state_dict(), "ema_updates": 5000, "model_cfg": silu_cfg.to_dict()}, ck)
+        model = Detector(cfg)
+        ema = ModelEMA(model)
+        init_from(model, ema, ck)
+        assert ema.updates == expected_updates
+        for k, v in src.state_dict().items():  # the weights carry over either way
+            assert torch.equal(model.state_dict()[k], v), k
+
+
+def test_calibration_images_shares_and_errors(tmp_path: Path) -> None:
+    a = _image_folder(tmp_path / "a", 10, 0)
+    b = _image_folder(tmp_path / "b", 3, 1, sub="")
+    picked = calibration_images([a, b], 8, seed=0)
+    assert len(picked) == 7  # 4 + 4 asked; b holds only 3
+    assert sum(p.parent == a / "images" for p in picked) == 4
+    assert sum(p.parent == b for p in picked) == 3
+    assert picked == calibration_images([a, b], 8, seed=0)
+    assert calibration_images([a], 5, seed=0) != calibration_images([a], 5, seed=1)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(QuantizeError, match="empty holds no images"):
+        calibration_images([tmp_path / "empty"], 4)
+    with pytest.raises(QuantizeError, match="nowhere is not a folder"):
+        calibration_images([tmp_path / "nowhere"], 4)
+    with pytest.raises(QuantizeError, match="at least 1"):
+        calibration_images([a], 0)
+
+
+def test_quantized_model_matches_float(tmp_path: Path) -> None:
+    model = _varied_model(0)
+    fp = export_onnx(model, tmp_path / "fp.onnx", (64, 96), names=["tomato", "label", "box"],
+                     extra_metadata={"epochs": 7})
+    calib = calibration_images([_image_folder(tmp_path / "calib", 24, 2)], 24)
+    q = tmp_path / "int8.onnx"
+    meta = quantize_model(fp, q, calib)
+
+    # the same metadata, plus what was done
+    m_fp, m_q = onnx.load(str(fp)), onnx.load(str(q))
+    fp_meta = {p.key: p.value for p in m_fp.metadata_props}
+    q_meta = {p.key: p.value for p in m_q.metadata_props}
+    assert q_meta == meta and {k: v for k, v in q_meta.items() if k != "quantization"} == fp_meta
+    assert "24 calibration images" in q_meta["quantization"]
+    # every network convolution reads int8 weights; the decoding after the head stays float
+    producers = {o: n for n in m_q.graph.node for o in n.output}
+    init = {i.name for i in m_q.graph.initializer}
+    convs = [n for n in m_q.graph.node if n.op_type == "Conv"]
+    assert len(convs) == sum(n.op_type == "Conv" for n in m_fp.graph.node)
+    for n in convs:
+        w = producers.get(n.input[1])
+        assert w is not None and w.op_type == "DequantizeLinear" and w.input[0] in init, n.name
+    softmax = [n for n in m_q.graph.node if n.op_type == "Softmax"]
+    assert len(softmax) == 1 and producers[softmax[0].input[0]].op_type != "DequantizeLinear"
+
+    # outputs of an unseen image agree with the float model's
+    from detectors.yolo import YoloDetector
+
+    det = YoloDetector(q)
+    assert det.input_hw == (64, 96) and det.names == ("tomato", "label", "box")
+    blob, _ = det.prepare_input(_scene(np.random.default_rng(99)))
+    blob = np.array(blob, dtype=np.float32, copy=True)
+    out_fp, out_q = _run(fp, blob)[0], _run(q, blob)[0]
+    assert out_q.shape == out_fp.shape
+    scores_fp, scores_q = out_fp[4:], out_q[4:]
+    assert scores_fp.std() > 0.1  # the check below compares varied numbers, not a constant
+    assert np.abs(scores_q - scores_fp).mean() < 0.01
+    assert np.corrcoef(scores_q.ravel(), scores_fp.ravel())[0, 1] > 0.995
+    assert np.median(np.abs(out_q[:4] - out_fp[:4])) < 0.25  # pixels of the 64x96 input
+
+
+def test_cli_bad_calibration_folder_exits_2(tmp_path: Path, capsys) -> None:
+    fp = export_onnx(_varied_model(1), tmp_path / "fp.onnx", (64, 64), names=["tomato", "label", "box"])
+    (tmp_path / "none").mkdir()
+    with pytest.raises(SystemExit) as exc:
+        main(["--model", str(fp), "--out", str(tmp_path / "q.onnx"), "--calib", str(tmp_path / "none")])
+    assert exc.value.code == 2
+    assert "none holds no images" in capsys.readouterr().err
+    assert not (tmp_path / "q.onnx").exists()
