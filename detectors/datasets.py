@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Optional, Sequence, Union
 
@@ -38,11 +38,16 @@ class DatasetError(EdgeError):
 
 @dataclass(frozen=True, eq=False)
 class LabelledImage:
-    """One image and its boxes: ``xyxy`` float32 (N,4) pixels, ``class_id`` int64 (N,)."""
+    """One image and its boxes: ``xyxy`` float32 (N,4) pixels, ``class_id`` int64 (N,).
+    ``ignore_xyxy`` / ``ignore_class_id``: objects present but not labelled (a YOLO folder's
+    ``ignore/*.txt``, written for simulator images: barely seen or tiny objects), which an
+    evaluation counts neither as missed nor, when detected, as false positives."""
 
     path: Path
     xyxy: np.ndarray
     class_id: np.ndarray
+    ignore_xyxy: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))
+    ignore_class_id: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __iter__(self):
         return iter((self.path, self.xyxy, self.class_id))
@@ -220,17 +225,29 @@ def load_yolo_folder(
     folder: PathLike, num_classes: Optional[int] = None, image_sizes_wh: Optional[Mapping[str, tuple[int, int]]] = None,
 ) -> list[LabelledImage]:
     """Read ``folder/images`` + ``folder/labels/*.txt``; a missing txt means no objects.
+    When ``folder/ignore/`` exists, its ``*.txt`` (same format; missing: none) are the images'
+    ignore boxes.
 
     Image sizes are read from the images (or given per file stem in ``image_sizes_wh``).
     """
     out = []
+    ignore_dir = Path(folder) / "ignore"
     for img, txt in _paired_files(folder, "labels", ".txt", "YOLO txt"):
-        if not txt.is_file():
+        ign_txt = ignore_dir / f"{img.stem}.txt"
+        has_ignore = ignore_dir.is_dir() and ign_txt.is_file()
+        if not txt.is_file() and not has_ignore:
             out.append(LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64)))
             continue
         size = image_sizes_wh[img.stem] if image_sizes_wh and img.stem in image_sizes_wh else _image_size_wh(img)
-        xyxy, cls = read_yolo_txt(txt, size, num_classes)
-        out.append(LabelledImage(img, xyxy, cls))
+        if txt.is_file():
+            xyxy, cls = read_yolo_txt(txt, size, num_classes)
+        else:
+            xyxy, cls = np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
+        if has_ignore:
+            ig_xyxy, ig_cls = read_yolo_txt(ign_txt, size, num_classes)
+            out.append(LabelledImage(img, xyxy, cls, ig_xyxy, ig_cls))
+        else:
+            out.append(LabelledImage(img, xyxy, cls))
     return out
 
 

@@ -1501,7 +1501,18 @@ def _training_camera(index: int, size_wh: tuple[int, int]) -> CameraModel:
 
 def training_sample(seed: int, size_wh: tuple[int, int] = (640, 480)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One random synthetic training image with its boxes: (BGR uint8 image, xyxy (N, 4) float32,
-    class_id (N,) int64; tomato 0, label 1, box 2).
+    class_id (N,) int64; tomato 0, label 1, box 2). See :func:`training_sample_with_ignore`."""
+    image, xyxy, cls, _, _ = training_sample_with_ignore(seed, size_wh)
+    return image, xyxy, cls
+
+
+def training_sample_with_ignore(
+    seed: int, size_wh: tuple[int, int] = (640, 480),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One random synthetic training image: (BGR uint8 image, xyxy (N, 4) float32, class_id (N,)
+    int64, ignore_xyxy (M, 4) float32, ignore_class_id (M,) int64); tomato 0, label 1, box 2.
+    Ignore boxes are the objects in view that the labelling rule leaves out (``label_box_xyxy``):
+    present in the image, but neither to be found nor a false positive when found.
 
     The scene kind, the camera (one of 16 cameras per image size: 55-90 deg horizontal field of
     view, k1 from -0.02 to -0.4, small tangential terms, principal point jitter), the mount
@@ -1525,9 +1536,12 @@ def training_sample(seed: int, size_wh: tuple[int, int] = (640, 480)) -> tuple[n
     scene = make_scene(kind, int(rng.integers(0, 2**31)), cam, mount, **opts)
     image, truths = scene.render(t_s=float(rng.uniform(0, 5)), noise=True)
     keep = [t for t in truths if t.is_labelled()]
+    left = [t for t in truths if t.box_xyxy is not None and not t.is_labelled()]
     xyxy = np.array([t.label_box_xyxy for t in keep], np.float32).reshape(-1, 4)
     cls = np.array([t.class_id for t in keep], np.int64)
-    return image, xyxy, cls
+    ig_xyxy = np.array([t.label_box_xyxy for t in left], np.float32).reshape(-1, 4)
+    ig_cls = np.array([t.class_id for t in left], np.int64)
+    return image, xyxy, cls, ig_xyxy, ig_cls
 
 
 # ================================================================================================

@@ -508,10 +508,6 @@ def parse_seeds(text: str, where: str = "seeds") -> tuple[int, ...]:
     return tuple(seeds)
 
 
-def _empty_boxes() -> tuple[np.ndarray, np.ndarray]:
-    return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
-
-
 def _class_index(names: Sequence[str]) -> dict[str, int]:
     return {str(n): i for i, n in enumerate(names)}
 
@@ -577,7 +573,6 @@ def _iter_folder(spec: str, names, limit) -> Iterator[EvalSample]:
     from detectors import datasets
 
     items = datasets.load_folder(Path(spec), list(names))
-    ig, ic = _empty_boxes()
     for k, item in enumerate(items):
         if limit is not None and k >= limit:
             return
@@ -585,13 +580,16 @@ def _iter_folder(spec: str, names, limit) -> Iterator[EvalSample]:
         if image is None:
             raise datasets.DatasetError(f"{item.path}: cannot decode image")
         yield EvalSample(image, np.asarray(item.xyxy, np.float32).reshape(-1, 4),
-                         np.asarray(item.class_id, np.int64).reshape(-1), ig, ic, str(item.path))
+                         np.asarray(item.class_id, np.int64).reshape(-1),
+                         np.asarray(item.ignore_xyxy, np.float32).reshape(-1, 4),
+                         np.asarray(item.ignore_class_id, np.int64).reshape(-1), str(item.path))
 
 
 def iter_eval_data(spec: str, names: Sequence[str], *, camera=None, mount=None,
                    limit: Optional[int] = None) -> Iterator[EvalSample]:
     """Yield :class:`EvalSample` s from a VOC folder (``images/`` + ``annotations/*.xml``), a
-    YOLO folder (``images/`` + ``labels/*.txt``) or a ``sim://KIND?seeds=A-B`` scene set.
+    YOLO folder (``images/`` + ``labels/*.txt``, and ignore boxes from ``ignore/*.txt`` where
+    the folder has them: ``render_synth`` writes them) or a ``sim://KIND?seeds=A-B`` scene set.
 
     ``names`` maps class names to ids (index). For ``sim://``, see :func:`truth_to_gt` for what
     counts as ground truth and what is ignored; ``camera`` (``None``: 640x480, 70 degrees, no

@@ -4,8 +4,10 @@
     python -m detectors.training.render_synth --out /work/cache/synth_heldout --seeds 1000000 1000300
 
 Seeds ``>= 1_000_000`` are reserved for held-out evaluation and never used in training.
-Images are written as JPEG (quality 90) at the simulator's size, boxes as YOLO txt, and image
-sizes in ``sizes.txt`` so loading needs no decode.
+Images are written as JPEG (quality 90) at the simulator's size, boxes as YOLO txt
+(``labels/``), the objects in view that the labelling rule leaves out as YOLO txt too
+(``ignore/``: evaluation neither misses nor penalises them), and image sizes in ``sizes.txt`` so
+loading needs no decode.
 """
 
 from __future__ import annotations
@@ -28,12 +30,13 @@ HELDOUT_SEED_START = 1_000_000
 def render(out: Path, seed_from: int, seed_to: int, size_wh: tuple[int, int] = (640, 480),
            allow_heldout: bool = False) -> int:
     """Render seeds ``[seed_from, seed_to)``; existing files are kept (resumable). Returns count."""
-    from drivers.sim import training_sample
+    from drivers.sim import training_sample_with_ignore
 
     if not allow_heldout and seed_to > HELDOUT_SEED_START:
         raise ValueError(f"seeds >= {HELDOUT_SEED_START} are held out for evaluation; pass --heldout")
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
+    (out / "ignore").mkdir(parents=True, exist_ok=True)
     sizes_path = out / "sizes.txt"
     done = {}
     if sizes_path.is_file():
@@ -44,14 +47,18 @@ def render(out: Path, seed_from: int, seed_to: int, size_wh: tuple[int, int] = (
     with sizes_path.open("a") as sizes:
         for seed in range(seed_from, seed_to):
             stem = f"{seed:07d}"
-            if stem in done and (out / "images" / f"{stem}.jpg").is_file():
+            if (stem in done and (out / "images" / f"{stem}.jpg").is_file()
+                    and (out / "ignore" / f"{stem}.txt").is_file()):
                 continue
-            image, xyxy, cls = training_sample(seed, size_wh=size_wh)
+            image, xyxy, cls, ig_xyxy, ig_cls = training_sample_with_ignore(seed, size_wh=size_wh)
             h, w = image.shape[:2]
             cv2.imwrite(str(out / "images" / f"{stem}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 90])
             write_yolo_txt(out / "labels" / f"{stem}.txt", np.asarray(xyxy, np.float32),
                            np.asarray(cls), (w, h))
-            sizes.write(f"{stem} {w} {h}\n")
+            write_yolo_txt(out / "ignore" / f"{stem}.txt", np.asarray(ig_xyxy, np.float32),
+                           np.asarray(ig_cls), (w, h))
+            if stem not in done:
+                sizes.write(f"{stem} {w} {h}\n")
             sizes.flush()
             n += 1
             if n % 100 == 0:

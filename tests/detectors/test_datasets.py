@@ -89,6 +89,30 @@ def test_yolo_folder_values(tmp_path: Path) -> None:
     assert [it.path.name for it in load_folder(tmp_path, ["a", "b", "c"])] == ["a.jpg", "b.jpg"]
 
 
+def test_yolo_folder_ignore_boxes(tmp_path: Path) -> None:
+    for stem in "abc":
+        _image(tmp_path / "images" / f"{stem}.jpg", (200, 100))
+    (tmp_path / "labels").mkdir()
+    (tmp_path / "labels" / "a.txt").write_text("1 0.5 0.5 0.2 0.2\n")
+    items = load_yolo_folder(tmp_path, num_classes=3)
+    assert all(it.ignore_xyxy.shape == (0, 4) and it.ignore_class_id.shape == (0,) for it in items)
+    (tmp_path / "ignore").mkdir()
+    (tmp_path / "ignore" / "a.txt").write_text("2 0.05 0.1 0.1 0.2\n")
+    (tmp_path / "ignore" / "c.txt").write_text("0 0.5 0.5 0.1 0.1\n")  # c: nothing labelled, one ignored
+    a, b, c = load_yolo_folder(tmp_path, num_classes=3)
+    np.testing.assert_allclose(a.xyxy, [[80, 40, 120, 60]], atol=1e-4)
+    np.testing.assert_allclose(a.ignore_xyxy, [[0, 0, 20, 20]], atol=1e-4)
+    assert a.ignore_class_id.tolist() == [2]
+    assert b.xyxy.shape == (0, 4) and b.ignore_xyxy.shape == (0, 4)
+    assert c.xyxy.shape == (0, 4)
+    np.testing.assert_allclose(c.ignore_xyxy, [[90, 45, 110, 55]], atol=1e-4)
+    path, xyxy, cls = a  # still unpacks as (path, boxes, classes)
+    assert path.name == "a.jpg" and len(cls) == 1
+    (tmp_path / "ignore" / "c.txt").write_text("0 0.5 0.5 0.1\n")
+    with pytest.raises(DatasetError, match=r"ignore[/\\]c.txt:1: .*expected 5 fields"):
+        load_yolo_folder(tmp_path, num_classes=3)
+
+
 @pytest.mark.parametrize("lines, line_no, message", [
     ("0 0.5 0.5 0.1\n", 1, "expected 5 fields"),
     ("0 0.5 0.5 0.1 0.1\nx 0.5 0.5 0.1 0.1\n", 2, "class id 'x' is not an integer"),

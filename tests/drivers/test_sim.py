@@ -251,6 +251,35 @@ def test_training_sample_follows_its_rule_and_is_deterministic():
     assert not np.array_equal(img, other)
 
 
+def test_training_sample_ignore_boxes_are_the_objects_left_out(monkeypatch):
+    seen = {}
+    render = sim.SimScene.render
+
+    def spy(self, *a, **k):
+        out = render(self, *a, **k)
+        seen["truths"] = out[1]
+        return out
+
+    monkeypatch.setattr(sim.SimScene, "render", spy)
+    n_ignored = 0
+    for seed in range(8):
+        img, xyxy, cls, ig_xyxy, ig_cls = sim.training_sample_with_ignore(seed, size_wh=(W, H))
+        img2, xyxy2, cls2 = sim.training_sample(seed, size_wh=(W, H))
+        assert np.array_equal(img, img2) and np.array_equal(xyxy, xyxy2) and np.array_equal(cls, cls2)
+        in_view = [t for t in seen["truths"] if t.box_xyxy is not None]
+        left = [t for t in in_view if not t.is_labelled()]
+        assert len(xyxy) + len(ig_xyxy) == len(in_view)
+        assert ig_xyxy.dtype == np.float32 and ig_xyxy.shape == (len(left), 4)
+        np.testing.assert_array_equal(ig_xyxy, np.array([t.label_box_xyxy for t in left], np.float32).reshape(-1, 4))
+        assert ig_cls.tolist() == [t.class_id for t in left]
+        # each one fails the rule: barely seen, or too small
+        for t, b in zip(left, ig_xyxy):
+            w, h = b[2] - b[0], b[3] - b[1]
+            assert t.seen_fraction < 0.3 or w * h < 30 or min(w, h) < 3
+        n_ignored += len(left)
+    assert n_ignored > 0
+
+
 def _board_pose(tilt_deg: float, z: float) -> tuple[np.ndarray, np.ndarray]:
     a = math.radians(tilt_deg)
     R = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])

@@ -577,3 +577,30 @@ def test_eval_main_min_size_option(voc_folder, tmp_path):
     args.min_size = -3.0
     with pytest.raises(ConfigError, match="--min-size"):
         eval_main(args, detector=_OracleDetector(outputs, names), stdout=io.StringIO(), stderr=io.StringIO())
+
+
+def test_yolo_folder_ignore_boxes_are_neither_missed_nor_false(tmp_path):
+    import cv2
+
+    from detectors.datasets import write_yolo_txt
+
+    folder = tmp_path / "yolo"
+    for sub in ("images", "labels", "ignore"):
+        (folder / sub).mkdir(parents=True)
+    cv2.imwrite(str(folder / "images" / "s0.png"), np.full((60, 80, 3), 40, np.uint8))
+    write_yolo_txt(folder / "labels" / "s0.txt", np.array([[10, 10, 30, 30]], np.float32), np.array([2]), (80, 60))
+    # a barely seen box, and a tiny label: present, not labelled
+    write_yolo_txt(folder / "ignore" / "s0.txt", np.array([[40, 20, 70, 50], [2, 40, 6, 44]], np.float32),
+                   np.array([2, 1]), (80, 60))
+    names = ("tomato", "label", "box")
+    (sample,) = iter_eval_data(str(folder), names)
+    np.testing.assert_allclose(sample.ignore_xyxy, [[40, 20, 70, 50], [2, 40, 6, 44]], atol=1e-3)
+    assert sample.ignore_cls.tolist() == [2, 1]
+    # the detector finds the labelled box and the barely seen one (above the labelled one's score)
+    outputs = [([[41, 20, 70, 50], [10, 10, 30, 30]], [0.9, 0.8], [2, 2])]
+    box = run_eval(str(folder), _OracleDetector(outputs, names), conf_threshold=0.25).by_name("box")
+    assert box.n_gt == 1 and box.ap50 == 1.0 and box.precision == 1.0 and box.recall == 1.0
+    # without the ignore file the same detection is a false positive ranked first
+    (folder / "ignore" / "s0.txt").unlink()
+    box = run_eval(str(folder), _OracleDetector(outputs, names), conf_threshold=0.25).by_name("box")
+    assert box.precision == 0.5 and box.ap50 < 1.0
