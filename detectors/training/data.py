@@ -26,19 +26,31 @@ log = logging.getLogger(__name__)
 class CachedImage:
     image: np.ndarray   # BGR uint8, longest side = training size
     xyxy: np.ndarray    # float32 (N,4) pixels of ``image``
-    cls: np.ndarray     # int64 (N,)
+    cls: np.ndarray     # int64 (N,); negative: an ignore box (see ignore_class)
     source: str         # "real" or "synth"
 
 
-def cache_images(items: Sequence[LabelledImage], size: int, source: str) -> list[CachedImage]:
-    """Decode and resize every image once."""
+def ignore_class(cls: np.ndarray) -> np.ndarray:
+    """Class ids of ignore boxes as they ride along with the labelled ones: ``-1 - class``
+    (tomato -1, label -2, box -3), so every augmentation moves, crops and drops them alike."""
+    return -1 - np.asarray(cls, np.int64)
+
+
+def cache_images(items: Sequence[LabelledImage], size: int, source: str,
+                 with_ignore: bool = True) -> list[CachedImage]:
+    """Decode and resize every image once. With ``with_ignore``, an item's ignore boxes are
+    appended to its boxes with :func:`ignore_class` ids (the loss asks nothing of them)."""
     out = []
     for it in items:
         img = cv2.imread(str(it.path), cv2.IMREAD_COLOR)
         if img is None:
             raise DatasetError(f"{it.path}: cannot decode image")
-        im, b = A.resize_longest(img, it.xyxy, size)
-        out.append(CachedImage(im, b, it.class_id.astype(np.int64), source))
+        xyxy, cls = np.asarray(it.xyxy, np.float32).reshape(-1, 4), np.asarray(it.class_id, np.int64)
+        if with_ignore and len(it.ignore_xyxy):
+            xyxy = np.concatenate([xyxy, np.asarray(it.ignore_xyxy, np.float32).reshape(-1, 4)])
+            cls = np.concatenate([cls, ignore_class(it.ignore_class_id)])
+        im, b = A.resize_longest(img, xyxy, size)
+        out.append(CachedImage(im, b, cls, source))
     return out
 
 

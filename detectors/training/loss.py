@@ -49,6 +49,12 @@ class DetectionLoss:
         self.assigner = TaskAlignedAssigner(topk=topk)
 
     def __call__(self, maps: list[torch.Tensor], targets: torch.Tensor):
+        """``targets`` rows ``(image_idx, cls, x1, y1, x2, y2)``; a negative ``cls`` marks an
+        ignore box (an object present but not labelled: barely seen, or tiny): anchors whose
+        centre lies in one and that no object claims get no class loss, so neither finding nor
+        missing it is taught."""
+        ignore = targets[:, 1] < 0
+        ign_targets, targets = targets[ignore], targets[~ignore]
         box_logits, cls_logits, anchors, strides = self.model.flatten(maps)
         b = cls_logits.shape[0]
         dist = self.model.dfl_distances(box_logits)  # B,N,4 stride units
@@ -59,7 +65,14 @@ class DetectionLoss:
         t_xyxy, t_scores, fg = self.assigner(
             cls_logits.detach().sigmoid(), pred_xyxy_px.detach(), anchors, gt_cls, gt_xyxy, gt_mask, strides)
         score_sum = t_scores.sum().clamp(min=1.0)
-        loss_cls = F.binary_cross_entropy_with_logits(cls_logits, t_scores, reduction="sum") / score_sum
+        bce = F.binary_cross_entropy_with_logits(cls_logits, t_scores, reduction="none")
+        if len(ign_targets):
+            _, ig_xyxy, ig_mask = pad_targets(ign_targets, b)  # B,M,4 / B,M
+            xy = anchors.view(1, 1, -1, 2)
+            inside = ((xy > ig_xyxy[:, :, None, :2]) & (xy < ig_xyxy[:, :, None, 2:])).all(-1)  # B,M,N
+            quiet = (inside & ig_mask[:, :, None]).any(1) & ~fg  # B,N
+            bce = bce * (~quiet).unsqueeze(-1)
+        loss_cls = bce.sum() / score_sum
         if fg.any():
             weight = t_scores.sum(-1)[fg]
             ciou = box_iou_xyxy(pred_xyxy_px[fg], t_xyxy[fg], ciou=True)

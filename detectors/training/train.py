@@ -128,6 +128,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--imgsz", type=int, default=320)
     ap.add_argument("--widths", type=int, nargs=5, default=[16, 32, 64, 112, 160])
     ap.add_argument("--depths", type=int, nargs=4, default=[1, 2, 2, 1])
+    ap.add_argument("--no-ignore-boxes", action="store_true",
+                    help="treat the synthetic folder's ignore boxes (ignore/*.txt: barely seen or tiny "
+                         "objects) as background, as runs before session 4 did")
     ap.add_argument("--act", choices=("silu", "relu"), default="silu",
                     help="activation; relu folds into int8 convolutions (see detectors.training.quantize); "
                          "with --init-weights from a SiLU model the weights carry over and adapt")
@@ -178,8 +181,8 @@ def _from_saved(saved: dict, cli: argparse.Namespace, argv: Sequence[str]) -> ar
 class SynthCache:
     """Synthetic images, re-scanned each epoch so images rendered during training join the pool."""
 
-    def __init__(self, folder: Path, size: int):
-        self.folder, self.size = folder, size
+    def __init__(self, folder: Path, size: int, with_ignore: bool = True):
+        self.folder, self.size, self.with_ignore = folder, size, with_ignore
         self.items: list = []
         self.stems: set[str] = set()
 
@@ -193,7 +196,7 @@ class SynthCache:
             return 0
         items = [it for it in load_yolo_folder(self.folder, num_classes=3, image_sizes_wh=sizes)
                  if it.path.stem in new]
-        self.items += cache_images(items, self.size, "synth")
+        self.items += cache_images(items, self.size, "synth", with_ignore=self.with_ignore)
         self.stems.update(it.path.stem for it in items)
         return len(items)
 
@@ -272,7 +275,7 @@ def train(args: argparse.Namespace) -> dict:
 
     real_items = load_folder(args.real, names) if args.real and Path(args.real).is_dir() else []
     real = cache_images(real_items, args.imgsz, "real")
-    synth = SynthCache(Path(args.synth), args.imgsz)
+    synth = SynthCache(Path(args.synth), args.imgsz, with_ignore=not getattr(args, "no_ignore_boxes", False))
     synth.refresh()
     val_images, val_gts = load_val(args.val, names)
     held_images, held_gts = load_val(args.synth_heldout, names, limit=args.heldout_eval_images)

@@ -161,3 +161,58 @@ def test_assigner_gives_a_box_smaller_than_a_cell_an_anchor() -> None:
     assert len(pos) >= 1 and (strides[fg[0]] == 8).all()
     assert ((pos - torch.tensor([15.5, 31.0])).abs() <= 4.0).all()
     torch.testing.assert_close(t_xyxy[0, fg[0]], gt[0].expand(len(pos), 4))
+
+
+def _loss_parts(model, targets):
+    from detectors.training.loss import DetectionLoss
+
+    torch.manual_seed(0)
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        maps = model(x)
+    total, parts = DetectionLoss(model)(maps, torch.tensor(targets, dtype=torch.float32).reshape(-1, 6))
+    return total, parts
+
+
+def test_ignore_boxes_silence_the_class_loss_of_the_anchors_inside() -> None:
+    from detectors.training.model import Detector, ModelConfig
+
+    torch.manual_seed(0)
+    model = Detector(ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8)).eval()
+    with torch.no_grad():  # every anchor scores about 0.5: a real negative loss everywhere
+        for cls in model.head.cls:
+            cls[-1].bias.zero_()
+    obj = [0, 2, 8, 8, 30, 30]                     # image 0: a labelled box
+    _, only_obj = _loss_parts(model, [obj])
+    _, none = _loss_parts(model, [])
+    # image 1 entirely covered by an ignore box (class -3: a box): its anchors are all quiet
+    _, ign_all = _loss_parts(model, [obj, [1, -3, 0, 0, 64, 64]])
+    # a quarter of image 1 ignored
+    _, ign_part = _loss_parts(model, [obj, [1, -3, 0, 0, 32, 32]])
+    cls_obj, cls_all, cls_part = only_obj[1].item(), ign_all[1].item(), ign_part[1].item()
+    assert cls_all < cls_part < cls_obj
+    # image 1's share of the negative loss is about half of the total here: all of it goes
+    assert cls_all == pytest.approx(cls_obj / 2, rel=0.1)
+    # the labelled box is still learnt: its box and DFL losses do not change
+    assert ign_all[0].item() == pytest.approx(only_obj[0].item()) and ign_all[2].item() == pytest.approx(only_obj[2].item())
+    # an ignore box over the labelled one silences only the anchors no object claims
+    _, over = _loss_parts(model, [obj, [0, -3, 0, 0, 64, 64]])
+    assert over[0].item() == pytest.approx(only_obj[0].item())
+    assert 0 < over[1].item() < cls_obj
+    assert none[1].item() > 0
+
+
+def test_cache_images_carries_ignore_boxes_as_negative_classes(tmp_path: Path) -> None:
+    from detectors.datasets import LabelledImage
+    from detectors.training.data import cache_images, ignore_class, to_tensor_batch
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((100, 200, 3), 90, np.uint8))
+    item = LabelledImage(tmp_path / "a.png", np.array([[10, 10, 50, 50]], np.float32), np.array([1]),
+                         np.array([[100, 20, 140, 60], [0, 0, 4, 4]], np.float32), np.array([2, 0]))
+    (c,) = cache_images([item], 100, "synth")  # longest side 200 -> 100: boxes halve
+    np.testing.assert_allclose(c.xyxy, [[5, 5, 25, 25], [50, 10, 70, 30], [0, 0, 2, 2]])
+    assert c.cls.tolist() == [1, -3, -1] and ignore_class(np.array([0, 1, 2])).tolist() == [-1, -2, -3]
+    (plain,) = cache_images([item], 100, "synth", with_ignore=False)
+    assert plain.cls.tolist() == [1]
+    _, t = to_tensor_batch([(c.image, c.xyxy, c.cls)])
+    assert t[:, 1].tolist() == [1, -3, -1]
