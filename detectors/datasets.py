@@ -232,22 +232,18 @@ def load_yolo_folder(
     """
     out = []
     ignore_dir = Path(folder) / "ignore"
+    ignore_dir = ignore_dir if ignore_dir.is_dir() else None
     for img, txt in _paired_files(folder, "labels", ".txt", "YOLO txt"):
-        ign_txt = ignore_dir / f"{img.stem}.txt"
-        has_ignore = ignore_dir.is_dir() and ign_txt.is_file()
+        ign_txt = ignore_dir / f"{img.stem}.txt" if ignore_dir is not None else None
+        has_ignore = ign_txt is not None and ign_txt.is_file()
         if not txt.is_file() and not has_ignore:
             out.append(LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64)))
             continue
         size = image_sizes_wh[img.stem] if image_sizes_wh and img.stem in image_sizes_wh else _image_size_wh(img)
-        if txt.is_file():
-            xyxy, cls = read_yolo_txt(txt, size, num_classes)
-        else:
-            xyxy, cls = np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
-        if has_ignore:
-            ig_xyxy, ig_cls = read_yolo_txt(ign_txt, size, num_classes)
-            out.append(LabelledImage(img, xyxy, cls, ig_xyxy, ig_cls))
-        else:
-            out.append(LabelledImage(img, xyxy, cls))
+        empty = (np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
+        boxes = read_yolo_txt(txt, size, num_classes) if txt.is_file() else empty
+        ignored = read_yolo_txt(ign_txt, size, num_classes) if has_ignore else empty
+        out.append(LabelledImage(img, *boxes, *ignored))
     return out
 
 
