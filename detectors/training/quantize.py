@@ -65,17 +65,15 @@ def calibration_images(folders: Iterable[Path], n: int, seed: int = 0) -> list[P
     return picked
 
 
-def network_nodes(model_path: Path) -> tuple[list[str], list[str]]:
-    """(names of the network's nodes, names of the others: the box decoding after the head)."""
+def decode_nodes(model_path: Path) -> list[str]:
+    """Names of the nodes after the network (the box decoding), which stay float."""
     import onnx
 
     graph = onnx.load(str(model_path)).graph
-    inside = [n.name for n in graph.node if n.name.startswith(NETWORK_PREFIX)]
-    outside = [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
     if not any(n.op_type == "Conv" and n.name.startswith(NETWORK_PREFIX) for n in graph.node):
         raise QuantizeError(f"{model_path}: no convolution named {NETWORK_PREFIX}...: "
                             "not a model exported by detectors.training.export")
-    return inside, outside
+    return [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
 
 
 def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> dict:
@@ -110,7 +108,7 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model_path), str(pre), skip_symbolic_shape=True)
-        _, decode = network_nodes(pre)
+        decode = decode_nodes(pre)
         quantize_static(
             str(pre), str(out_path), Reader(),
             quant_format=QuantFormat.QDQ, per_channel=True,
