@@ -120,6 +120,13 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
                             f"min/max over {len(images)} calibration images; box decoding float")
     out = onnx.load(str(out_path))
+    # The pre-processing pass stamps every domain onnxruntime knows (ai.onnx.ml 5, com.microsoft,
+    # ...) on the model; older onnxruntime releases refuse a file that imports an opset newer
+    # than they know even when no node uses it. Keep the domains the nodes use.
+    used = {n.domain for n in out.graph.node} | {""}
+    keep = [o for o in out.opset_import if o.domain in used]
+    del out.opset_import[:]
+    out.opset_import.extend(keep)
     del out.metadata_props[:]
     for k, v in meta.items():
         out.metadata_props.add(key=k, value=v)

@@ -36,6 +36,16 @@ def test_file_size_and_metadata(session) -> None:
         assert meta.get(key)
 
 
+def test_imports_only_the_opsets_it_uses(session) -> None:
+    """Older onnxruntime releases (1.16 is the oldest we support) refuse a file importing an
+    opset they do not know, even one no node uses; the default domain stays at opset 17."""
+    onnx = pytest.importorskip("onnx")
+    m = onnx.load(str(MODEL))
+    used = {n.domain for n in m.graph.node} | {""}
+    assert {o.domain for o in m.opset_import} <= used
+    assert {o.domain: o.version for o in m.opset_import}[""] <= 17
+
+
 def test_layout_v8(session) -> None:
     h, w = ast.literal_eval(session.get_modelmeta().custom_metadata_map["imgsz"])
     inp = session.get_inputs()[0]

@@ -122,6 +122,8 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     q_meta = {p.key: p.value for p in m_q.metadata_props}
     assert q_meta == meta and {k: v for k, v in q_meta.items() if k != "quantization"} == fp_meta
     assert "24 calibration images" in q_meta["quantization"]
+    # only the opsets the nodes use (older onnxruntime refuses unknown ones, e.g. ai.onnx.ml 5)
+    assert {(o.domain, o.version) for o in m_q.opset_import} == {(o.domain, o.version) for o in m_fp.opset_import}
     # every network convolution reads int8 weights; the decoding after the head stays float
     producers = {o: n for n in m_q.graph.node for o in n.output}
     init = {i.name for i in m_q.graph.initializer}
