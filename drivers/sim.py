@@ -1535,13 +1535,10 @@ def training_sample_with_ignore(
             "jpeg_quality": int(rng.choice([0, int(rng.integers(35, 96))]))}
     scene = make_scene(kind, int(rng.integers(0, 2**31)), cam, mount, **opts)
     image, truths = scene.render(t_s=float(rng.uniform(0, 5)), noise=True)
-    keep = [t for t in truths if t.is_labelled()]
-    left = [t for t in truths if t.box_xyxy is not None and not t.is_labelled()]
-    xyxy = np.array([t.label_box_xyxy for t in keep], np.float32).reshape(-1, 4)
-    cls = np.array([t.class_id for t in keep], np.int64)
-    ig_xyxy = np.array([t.label_box_xyxy for t in left], np.float32).reshape(-1, 4)
-    ig_cls = np.array([t.class_id for t in left], np.int64)
-    return image, xyxy, cls, ig_xyxy, ig_cls
+    from edge.evaluation import truth_to_gt  # local: edge.evaluation imports this module lazily
+
+    names = sorted(CLASS_IDS, key=CLASS_IDS.__getitem__)
+    return (image, *truth_to_gt(truths, names))
 
 
 # ================================================================================================

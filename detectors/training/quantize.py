@@ -90,20 +90,22 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     if not images:
         raise QuantizeError("calibration: no images")
     det = YoloDetector(model_path, threads=1)
-    input_name = det._session.get_inputs()[0].name  # noqa: SLF001 -- our own runtime
+    src = onnx.load(str(model_path))
+    input_name = src.graph.input[0].name
 
     class Reader(CalibrationDataReader):
         def __init__(self) -> None:
             self._paths = iter(images)
 
         def get_next(self):
-            for p in self._paths:
-                img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-                if img is None:
-                    raise QuantizeError(f"calibration: {p} cannot be read as an image")
-                blob, _ = det.prepare_input(img)
-                return {input_name: np.array(blob, dtype=np.float32, copy=True)}
-            return None
+            p = next(self._paths, None)
+            if p is None:
+                return None
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is None:
+                raise QuantizeError(f"calibration: {p} cannot be read as an image")
+            blob, _ = det.prepare_input(img)
+            return {input_name: np.array(blob, dtype=np.float32, copy=True)}
 
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
@@ -115,7 +117,6 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=decode,
         )
-    src = onnx.load(str(model_path))
     meta = {p.key: p.value for p in src.metadata_props}
     meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
                             f"min/max over {len(images)} calibration images; box decoding float")
