@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from detectors.datasets import load_folder, load_yolo_folder
+from detectors.training.augment import AugmentConfig
 from detectors.training.data import TrainPool, read_sizes_file, cache_images, iterate_batches
 from detectors.training.evaluate import evaluate
 from detectors.training.export import DEFAULT_NAMES, export_onnx
@@ -136,6 +137,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                          "with --init-weights from a SiLU model the weights carry over and adapt")
     ap.add_argument("--p2", action="store_true", help="add a stride-4 head (tiny objects: shelf labels); "
                     "with --init-weights from a model without one, only the new branch starts from scratch")
+    ap.add_argument("--scale", type=float, default=AugmentConfig.scale,
+                    help="random scale of every training image in [1-SCALE, 1+SCALE] (after mosaic or letterbox)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=0.002)
     ap.add_argument("--lrf", type=float, default=0.01)
@@ -155,7 +158,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                     help="bfloat16 autocast for the forward pass (about 1.8x faster on AVX512-BF16 CPUs)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-iters", type=int, default=0, help="stop after this many iterations (smoke tests)")
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if not 0.0 <= args.scale < 1.0:
+        ap.error(f"--scale {args.scale} is not in [0, 1)")
+    return args
 
 
 def _jsonable(args: argparse.Namespace) -> dict:
@@ -284,6 +290,7 @@ def train(args: argparse.Namespace) -> dict:
     loss_fn = DetectionLoss(model)
     budget_s = args.time_budget_min * 60
     last_epoch_s = 0.0
+    aug = AugmentConfig(scale=float(getattr(args, "scale", AugmentConfig.scale)))
     epoch = start_epoch
     for epoch in range(start_epoch, args.max_epochs):
         if elapsed_s + 0.5 * last_epoch_s > budget_s:
@@ -291,7 +298,7 @@ def train(args: argparse.Namespace) -> dict:
         n_new = synth.refresh()
         if n_new:
             log.info("added %d synthetic images (now %d)", n_new, len(synth.items))
-        pool = TrainPool(real, synth.items, args.imgsz, args.real_repeat, args.synth_per_epoch)
+        pool = TrainPool(real, synth.items, args.imgsz, args.real_repeat, args.synth_per_epoch, aug)
         progress0 = elapsed_s / budget_s
         mosaic = progress0 < 1 - args.close_mosaic_frac
         model.train()

@@ -216,3 +216,25 @@ def test_cache_images_carries_ignore_boxes_as_negative_classes(tmp_path: Path) -
     assert plain.cls.tolist() == [1]
     _, t = to_tensor_batch([(c.image, c.xyxy, c.cls)])
     assert t[:, 1].tolist() == [1, -3, -1]
+
+
+def test_scale_option_bounds_the_random_scale_of_a_sample() -> None:
+    from detectors.training.data import CachedImage, TrainPool
+
+    with pytest.raises(SystemExit) as e:
+        parse_args(["--scale", "1.2"])
+    assert e.value.code == 2
+    assert parse_args(["--scale", "0.2"]).scale == 0.2
+    img, box = _stripe_image()  # a 60 px wide box in a 120x90 image
+    letterboxed_w = 60 * 128 / 120  # its width in a 128x128 letterbox, before the random scale
+    cached = CachedImage(img, box, np.array([0]), "synth")
+    for scale in (0.0, 0.2):
+        pool = TrainPool([], [cached], 128, synth_per_epoch=1, aug=A.AugmentConfig(scale=scale, translate=0.0))
+        rng = np.random.default_rng(0)
+        ratio = []
+        for _ in range(40):
+            _, b, _ = pool.sample(("synth", 0), rng, mosaic=False)
+            ratio.append((b[0, 2] - b[0, 0]) / letterboxed_w)
+        assert min(ratio) >= 1 - scale - 1e-3 and max(ratio) <= 1 + scale + 1e-3
+        if scale:
+            assert max(ratio) - min(ratio) > scale  # drawn across the range, not fixed
