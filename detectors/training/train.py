@@ -251,8 +251,8 @@ def train(args: argparse.Namespace) -> dict:
     run_dir: Path = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     names = list(DEFAULT_NAMES)
-    cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=bool(getattr(args, "p2", False)),
-                      act=str(getattr(args, "act", "silu")))
+    cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=args.p2,
+                      act=args.act)
     torch.manual_seed(args.seed)
     model = Detector(cfg)
     ema = ModelEMA(model)
@@ -281,7 +281,7 @@ def train(args: argparse.Namespace) -> dict:
 
     real_items = load_folder(args.real, names) if args.real and Path(args.real).is_dir() else []
     real = cache_images(real_items, args.imgsz, "real")
-    synth = SynthCache(Path(args.synth), args.imgsz, with_ignore=not getattr(args, "no_ignore_boxes", False))
+    synth = SynthCache(Path(args.synth), args.imgsz, with_ignore=not args.no_ignore_boxes)
     synth.refresh()
     val_images, val_gts = load_val(args.val, names)
     held_images, held_gts = load_val(args.synth_heldout, names, limit=args.heldout_eval_images)
@@ -290,7 +290,7 @@ def train(args: argparse.Namespace) -> dict:
     loss_fn = DetectionLoss(model)
     budget_s = args.time_budget_min * 60
     last_epoch_s = 0.0
-    aug = AugmentConfig(scale=float(getattr(args, "scale", AugmentConfig.scale)))
+    aug = AugmentConfig(scale=args.scale)
     epoch = start_epoch
     for epoch in range(start_epoch, args.max_epochs):
         if elapsed_s + 0.5 * last_epoch_s > budget_s:
