@@ -112,6 +112,11 @@ def load_val(folder: Optional[Path], names: Sequence[str], limit: int = 0):
     return images, [(it.xyxy, it.class_id) for it in items]
 
 
+def _optional_path(text: str) -> Optional[Path]:
+    """A path option where an empty string means none."""
+    return Path(text) if text else None
+
+
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description="train edgerange-n (CPU, time-budgeted)")
     ap.add_argument("--run-dir", type=Path, default=Path("/work/cache/runs/edgerange-n"))
@@ -150,7 +155,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--eval-every", type=int, default=5)
     ap.add_argument("--early-export-min", type=float, default=20.0)
     ap.add_argument("--early-export-ap50", type=float, default=0.3)
-    ap.add_argument("--export-out", type=Path, default=REPO_ROOT / "detectors" / "models" / "edgerange-n.onnx")
+    ap.add_argument("--export-out", type=_optional_path, default=None,
+                    help="also copy the run's ONNX here (the early and the final export); default: "
+                         "the run folder only, so a training run never replaces the bundled model "
+                         "unless asked to (detectors/models/edgerange-n.onnx)")
     ap.add_argument("--threads", default="auto",
                     help="torch threads, or 'auto': 1 or 2, whichever runs an iteration faster (probed) "
                          "(2 threads stall badly when other processes share the 2 cores)")
@@ -244,6 +252,17 @@ class ThreadChooser:
         self.s_per_iter[n] = seconds if old is None else 0.7 * old + 0.3 * seconds
         if len(self.s_per_iter) == 2:
             self.best = min(self.s_per_iter, key=self.s_per_iter.get)
+
+
+def _copy_export(onnx_path: Path, args: argparse.Namespace) -> Optional[Path]:
+    """Copy the run's ONNX to ``--export-out`` when one is given; returns where (None: not copied)."""
+    if not args.export_out:
+        return None
+    export_out = Path(args.export_out)  # a resumed run's saved value is a str
+    export_out.parent.mkdir(parents=True, exist_ok=True)
+    if export_out.resolve() != Path(onnx_path).resolve():  # --export-out into the run folder
+        shutil.copy(onnx_path, export_out)
+    return export_out
 
 
 def train(args: argparse.Namespace) -> dict:
@@ -351,11 +370,11 @@ def train(args: argparse.Namespace) -> dict:
             elapsed_s += eval_s
             ap50 = m.get("tomato", {}).get("ap50", 0.0)
             if (not early_exported and elapsed_s / 60 >= args.early_export_min
-                    and ap50 >= args.early_export_ap50 and args.export_out):
-                export_onnx(ema.ema, args.export_out, (args.imgsz, args.imgsz), names,
-                            extra_metadata={"epochs": epoch + 1, "note": "early checkpoint"})
+                    and ap50 >= args.early_export_ap50):
+                early = export_onnx(ema.ema, run_dir / "edgerange-n.onnx", (args.imgsz, args.imgsz),
+                                    names, extra_metadata={"epochs": epoch + 1, "note": "early checkpoint"})
                 early_exported = True
-                rec["early_export"] = str(args.export_out)
+                rec["early_export"] = str(_copy_export(early, args) or early)
         history.append(rec)
         log.info("%s", json.dumps(rec))
         ck = {"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
@@ -389,11 +408,9 @@ def finish(args: argparse.Namespace, model: Detector, names: list[str], history:
         metrics["synth_heldout"] = evaluate(model, imgs, [(it.xyxy, it.class_id) for it in items],
                                             args.imgsz, names)
         metrics["synth_heldout_images"] = len(items)
-    if args.export_out and not args.max_iters:
-        args.export_out.parent.mkdir(parents=True, exist_ok=True)
-        if Path(args.export_out).resolve() != Path(onnx_path).resolve():  # --export-out into the run folder
-            shutil.copy(onnx_path, args.export_out)
-        metrics["exported_to"] = str(args.export_out)
+    copied = _copy_export(onnx_path, args)
+    if copied is not None:
+        metrics["exported_to"] = str(copied)
     with open(run_dir / "final_metrics.json", "w") as f:
         json.dump({"metrics": metrics, "history": history}, f, indent=1)
     log.info("final: %s", json.dumps(metrics))

@@ -141,6 +141,33 @@ def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
         init_from(other, ModelEMA(other), run / "last.pt")
 
 
+def test_a_training_run_leaves_the_bundled_model_alone_unless_told_to_copy(tmp_path: Path) -> None:
+    """The run's ONNX goes into its run folder; only ``--export-out`` copies it elsewhere (a
+    fine-tune with the old default silently replaced the shipped int8 file with a float one)."""
+    import hashlib
+
+    from detectors.training.train import REPO_ROOT
+
+    bundled = REPO_ROOT / "detectors" / "models" / "edgerange-n.onnx"
+    digest = hashlib.sha256(bundled.read_bytes()).hexdigest() if bundled.is_file() else None
+    _tiny_voc(tmp_path / "data")
+    common = ["--real", str(tmp_path / "data"), "--val", str(tmp_path / "data"),
+              "--synth", str(tmp_path / "none"), "--synth-heldout", str(tmp_path / "none"),
+              "--imgsz", "64", "--batch", "2", "--widths", "8", "8", "16", "16", "32",
+              "--depths", "1", "1", "1", "1", "--threads", "1", "--no-bf16", "--max-iters", "1"]
+    args = parse_args(["--run-dir", str(tmp_path / "a")] + common)
+    assert args.export_out is None
+    metrics = train(args)
+    assert (tmp_path / "a" / "edgerange-n.onnx").is_file() and "exported_to" not in metrics
+    if digest is not None:
+        assert hashlib.sha256(bundled.read_bytes()).hexdigest() == digest
+    copy = tmp_path / "out" / "model.onnx"
+    metrics = train(parse_args(["--run-dir", str(tmp_path / "b"), "--export-out", str(copy)] + common))
+    assert metrics["exported_to"] == str(copy)
+    assert copy.read_bytes() == (tmp_path / "b" / "edgerange-n.onnx").read_bytes()
+    assert parse_args(["--export-out", ""]).export_out is None
+
+
 def test_assigner_gives_a_box_smaller_than_a_cell_an_anchor() -> None:
     """A 5x5 px box lying between stride-8 anchor centres has no anchor strictly inside it; with
     the strides given it gets the nearest fine-level anchor (centre at most half a stride off),
