@@ -80,7 +80,9 @@ class DetectionLoss:
             t_s = t_xyxy / strides  # stride units
             a_s = anchor_s.expand_as(pred_xyxy_s[..., :2])
             t_ltrb = torch.cat((a_s - t_s[..., :2], t_s[..., 2:] - a_s), -1)[fg]
-            t_ltrb = t_ltrb.clamp(0, self.reg_max - 1 - 0.01)
+            # at most the last bin of the anchor's level (a stride-4 level may have fewer bins)
+            top = self.model.anchor_bins(maps).to(t_ltrb).expand(b, -1, -1)[fg] - 1 - 0.01  # P,1
+            t_ltrb = torch.minimum(t_ltrb.clamp(min=0), top)
             logits = box_logits[fg]  # P,4,reg_max
             left = t_ltrb.floor().long()
             w_left = left.float() + 1 - t_ltrb

@@ -33,6 +33,12 @@ class ModelConfig:
     reg_max: int = 16
     p2: bool = False  # an extra stride-4 head (for objects of a few pixels, e.g. shelf labels)
     act: str = "silu"  # "silu" or "relu" (ReLU folds into an int8 convolution; SiLU costs two int8 ops)
+    # Thin stride-4 branch: 0 = the 32-channel C2f branch; c > 0 = stage-2 and P3 features cut to
+    # c channels (1x1), added, one 3x3 conv, c-channel head branches.
+    p2_width: int = 0
+    # DFL bins of the stride-4 level (0 = reg_max): fewer bins (at most 4 px * bins per side) make
+    # its box decoding, which runs on 4x as many anchors as the stride-8 level, cheap.
+    p2_bins: int = 0
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -44,7 +50,13 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         return cls(nc=int(d["nc"]), widths=tuple(d["widths"]), depths=tuple(d["depths"]),
-                   reg_max=int(d["reg_max"]), p2=bool(d.get("p2", False)), act=str(d.get("act", "silu")))
+                   reg_max=int(d["reg_max"]), p2=bool(d.get("p2", False)), act=str(d.get("act", "silu")),
+                   p2_width=int(d.get("p2_width", 0)), p2_bins=int(d.get("p2_bins", 0)))
+
+    @property
+    def level_bins(self) -> tuple[int, ...]:
+        """DFL bins of each output level, in the order of :attr:`strides`."""
+        return ((self.p2_bins or self.reg_max,) if self.p2 else ()) + (self.reg_max,) * len(STRIDES)
 
 
 # YOLOv8n-sized reference (80 classes), for the inference-cost comparison only.
@@ -161,12 +173,24 @@ class Detector(nn.Module):
         self.out5 = C2f(w3 + w4, w4, n, shortcut=False)
         self.head = Head(cfg.nc, (w2, w3, w4), cfg.reg_max)
         self.head.init_bias()
-        if cfg.p2:
+        if not 0 <= cfg.p2_bins <= cfg.reg_max or cfg.p2_bins == 1 or cfg.p2_width < 0:
+            raise ValueError(f"model: p2_bins {cfg.p2_bins} must be 0 or 2..reg_max ({cfg.reg_max}), "
+                             f"p2_width {cfg.p2_width} at least 0")
+        if cfg.p2 and cfg.p2_width:
+            # Thin stride-4 branch: both inputs cut to p2_width channels first, so the work at
+            # stride 4 stays a few 16-channel convolutions.
+            c = cfg.p2_width
+            self.lat2 = ConvBNAct(w1, c, 1)
+            self.red3 = ConvBNAct(w2, c, 1)
+            self.fuse2 = ConvBNAct(c, c, 3)
+            self.head2 = Head(cfg.nc, (c,), cfg.level_bins[0], strides=(4,), widths=(c, c))
+            self.head2.init_bias()
+        elif cfg.p2:
             # Stride-4 branch, top-down only (FPN): P3's fused features upsampled onto stage 2's.
             # Every other output stays what it was, so a model trained without it warm-starts
             # (load_state_dict(strict=False): only these modules are new).
             self.up2 = C2f(w2 + w1, w1, n, shortcut=False)
-            self.head2 = Head(cfg.nc, (w1,), cfg.reg_max, strides=(4,), widths=(w1, w1))
+            self.head2 = Head(cfg.nc, (w1,), cfg.level_bins[0], strides=(4,), widths=(w1, w1))
             self.head2.init_bias()
         if cfg.act not in ("silu", "relu"):
             raise ValueError(f"model: act {cfg.act!r} is not 'silu' or 'relu'")
@@ -186,7 +210,10 @@ class Detector(nn.Module):
         n4 = self.out4(torch.cat((self.down3(n3), u4), 1))
         n5 = self.out5(torch.cat((self.down4(n4), p5), 1))
         maps = self.head((n3, n4, n5))
-        if self.cfg.p2:
+        if self.cfg.p2 and self.cfg.p2_width:
+            n2 = self.fuse2(self.lat2(p2) + F.interpolate(self.red3(n3), scale_factor=2.0, mode="nearest"))
+            maps = self.head2((n2,)) + maps
+        elif self.cfg.p2:
             n2 = self.up2(torch.cat((F.interpolate(n3, scale_factor=2.0, mode="nearest"), p2), 1))
             maps = self.head2((n2,)) + maps
         return maps
@@ -196,20 +223,63 @@ class Detector(nn.Module):
         in input pixels (cell centres), stride [N,1])."""
         b = maps[0].shape[0]
         rm, nc = self.cfg.reg_max, self.cfg.nc
-        cat = torch.cat([m.flatten(2) for m in maps], 2)  # B, C, N
-        box = cat[:, : 4 * rm].view(b, 4, rm, -1).permute(0, 3, 1, 2)
-        cls = cat[:, 4 * rm:].permute(0, 2, 1)
+        boxes, clss = [], []
+        for m, k in zip(maps, self.cfg.level_bins):
+            f = m.flatten(2)  # B, C, n
+            box = f[:, : 4 * k].view(b, 4, k, -1).permute(0, 3, 1, 2)
+            if k < rm:  # a level with fewer bins: the missing ones get no probability
+                box = F.pad(box, (0, rm - k), value=NO_BIN_LOGIT)
+            boxes.append(box)
+            clss.append(f[:, 4 * k:].permute(0, 2, 1))
         anchors, strides = make_anchors(maps, self.cfg.strides)
-        return box, cls, anchors, strides
+        return torch.cat(boxes, 1), torch.cat(clss, 1), anchors, strides
+
+    def anchor_bins(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
+        """DFL bins of each anchor ``[N,1]`` (float), in :meth:`flatten`'s order."""
+        return torch.cat([torch.full((m.shape[-2] * m.shape[-1], 1), float(k))
+                          for m, k in zip(maps, self.cfg.level_bins)])
 
     def dfl_distances(self, box_logits: torch.Tensor) -> torch.Tensor:
         """[B,N,4,reg_max] logits -> [B,N,4] expected distances in stride units."""
         return (box_logits.softmax(-1) * self.dfl_bins).sum(-1)
 
     def decode(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
-        """Per-level maps -> ``[B, 4+nc, N]``: xcycwh in input pixels, sigmoid class scores."""
-        box, cls, anchors, strides = self.flatten(maps)
-        d = self.dfl_distances(box) * strides  # B,N,4 ltrb pixels
+        """Per-level maps -> ``[B, 4+nc, N]``: xcycwh in input pixels, sigmoid class scores.
+        Levels with fewer DFL bins are decoded on their own (the same numbers as :meth:`flatten`'s
+        padded bins, without a softmax over bins that are never used)."""
+        bins = self.cfg.level_bins
+        if len(set(bins)) > 1:
+            k0 = bins[0]
+            first = [i for i, k in enumerate(bins) if k == k0]
+            if first != list(range(len(first))):
+                raise ValueError(f"decode: levels with {k0} bins must come first, got {bins}")
+            n = len(first)
+            head = _DecodeView(self, self.cfg.strides[:n], k0).decode(maps[:n])
+            return torch.cat((head, self.decode_levels(maps[n:], self.cfg.strides[n:])), 2)
+        return self.decode_levels(maps, self.cfg.strides)
+
+    def decode_levels(self, maps: Sequence[torch.Tensor], strides: Sequence[int]) -> torch.Tensor:
+        """:meth:`decode` for levels that all have ``reg_max`` bins."""
+        return _DecodeView(self, strides, self.cfg.reg_max).decode(maps)
+
+
+# Logit of a DFL bin a level does not have (softmax weight exp(-1e4) = 0; finite, so no NaN).
+NO_BIN_LOGIT = -1.0e4
+
+
+class _DecodeView:
+    """Box decoding of a group of levels that share one number of DFL bins."""
+
+    def __init__(self, model: "Detector", strides: Sequence[int], bins: int):
+        self.model, self.strides, self.bins = model, tuple(strides), int(bins)
+
+    def decode(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
+        b, k = maps[0].shape[0], self.bins
+        cat = torch.cat([m.flatten(2) for m in maps], 2)  # B, C, N
+        box = cat[:, : 4 * k].view(b, 4, k, -1).permute(0, 3, 1, 2)
+        cls = cat[:, 4 * k:].permute(0, 2, 1)
+        anchors, strides = make_anchors(maps, self.strides)
+        d = (box.softmax(-1) * self.model.dfl_bins[:k]).sum(-1) * strides  # B,N,4 ltrb pixels
         lt, rb = d[..., :2], d[..., 2:]
         xy = anchors + (rb - lt) / 2
         wh = lt + rb

@@ -64,9 +64,13 @@ class ModelEMA:
                 v.copy_(msd[k])
 
 
+# The stride-4 branch's modules (ModelConfig.p2): the ones a warm start may lack.
+P2_MODULES = ("up2.", "lat2.", "red3.", "fuse2.", "head2.")
+
+
 def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
-    the checkpoint lacks (``up2``, ``head2``) keeps its fresh initialisation. Returns the names
+    the checkpoint lacks (``up2``, ``head2``; thin: ``lat2``, ``red3``, ``fuse2``, ``head2``) keeps its fresh initialisation. Returns the names
     of the modules that start fresh; exits when the checkpoint is another network. When the
     activation changes (SiLU weights into a ReLU model), the EMA restarts its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
@@ -74,7 +78,7 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
         missing, unexpected = model.load_state_dict(ck["ema"], strict=False)
     except RuntimeError as exc:  # a layer of another size
         raise SystemExit(f"--init-weights {path}: not the same network ({str(exc).splitlines()[1].strip()})") from None
-    if unexpected or any(not k.startswith(("up2.", "head2.")) for k in missing):
+    if unexpected or any(not k.startswith(P2_MODULES) for k in missing):
         raise SystemExit(f"--init-weights {path}: not the same network "
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     ema.ema.load_state_dict(model.state_dict())
@@ -142,6 +146,11 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                          "with --init-weights from a SiLU model the weights carry over and adapt")
     ap.add_argument("--p2", action="store_true", help="add a stride-4 head (tiny objects: shelf labels); "
                     "with --init-weights from a model without one, only the new branch starts from scratch")
+    ap.add_argument("--p2-width", type=int, default=0,
+                    help="with --p2: a thin stride-4 branch of this many channels (0: the 32-channel one)")
+    ap.add_argument("--p2-bins", type=int, default=0,
+                    help="with --p2: DFL bins of the stride-4 level, 2..16 (0: 16); 4 bins reach 16 px "
+                         "per side and make that level's decoding about 4x cheaper")
     ap.add_argument("--scale", type=float, default=AugmentConfig.scale,
                     help="random scale of every training image in [1-SCALE, 1+SCALE] (after mosaic or letterbox)")
     ap.add_argument("--batch", type=int, default=16)
@@ -169,6 +178,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     if not 0.0 <= args.scale < 1.0:
         ap.error(f"--scale {args.scale} is not in [0, 1)")
+    if (args.p2_width or args.p2_bins) and not args.p2:
+        ap.error("--p2-width and --p2-bins need --p2")
+    if args.p2_width < 0 or args.p2_bins < 0 or args.p2_bins == 1 or args.p2_bins > 16:
+        ap.error(f"--p2-width {args.p2_width} must be >= 0 and --p2-bins {args.p2_bins} 0 or 2..16")
     return args
 
 
@@ -271,7 +284,7 @@ def train(args: argparse.Namespace) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     names = list(DEFAULT_NAMES)
     cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=args.p2,
-                      act=args.act)
+                      act=args.act, p2_width=args.p2_width, p2_bins=args.p2_bins)
     torch.manual_seed(args.seed)
     model = Detector(cfg)
     ema = ModelEMA(model)

@@ -141,6 +141,58 @@ def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
         init_from(other, ModelEMA(other), run / "last.pt")
 
 
+def test_thin_stride4_branch_with_fewer_bins_trains_and_exports_what_it_decodes(tmp_path: Path) -> None:
+    """``--p2 --p2-width 8 --p2-bins 4``: a fine-tune from a model without the branch starts only
+    the branch fresh; the ONNX export decodes the 4-bin level on its own and gives the torch
+    decoding of the padded bins; the DFL targets of that level stop at its last bin."""
+    import onnxruntime as ort
+
+    from detectors.training.export import export_onnx, load_checkpoint_model
+    from detectors.training.loss import DetectionLoss
+    from detectors.training.model import Detector, ModelConfig
+
+    _tiny_voc(tmp_path / "data")
+    common = ["--real", str(tmp_path / "data"), "--val", str(tmp_path / "data"),
+              "--synth", str(tmp_path / "none"), "--synth-heldout", str(tmp_path / "none"),
+              "--imgsz", "64", "--batch", "2", "--widths", "8", "8", "16", "16", "32",
+              "--depths", "1", "1", "1", "1", "--threads", "1", "--no-bf16", "--max-iters", "1"]
+    train(parse_args(["--run-dir", str(tmp_path / "a")] + common))
+    train(parse_args(["--run-dir", str(tmp_path / "b"), "--p2", "--p2-width", "8", "--p2-bins", "4",
+                      "--init-weights", str(tmp_path / "a" / "last.pt")] + common))
+    model, ck = load_checkpoint_model(tmp_path / "b" / "last.pt")
+    assert model.cfg.level_bins == (4, 16, 16, 16) and model.cfg.p2_width == 8
+    assert model.head2.box[0][-1].out_channels == 4 * 4
+
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        maps = model(x)
+        box, cls, anchors, strides = model.flatten(maps)
+        assert torch.all(box[0, : 16 * 24, :, 4:] <= -1e3)  # the stride-4 cells: bins 4.. unused
+        d = model.dfl_distances(box) * strides
+        ref = torch.cat((anchors + (d[..., 2:] - d[..., :2]) / 2, d[..., :2] + d[..., 2:], cls.sigmoid()),
+                        -1).permute(0, 2, 1).numpy()
+    onnx_path = export_onnx(model, tmp_path / "p2.onnx", (64, 96))
+    out = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
+        None, {"images": x.numpy()})[0]
+    assert out.shape == (1, 7, 16 * 24 + 8 * 12 + 4 * 6 + 2 * 3)
+    np.testing.assert_allclose(out, ref, atol=1e-3)
+    # a stride-4 level of 4 bins reaches 4 cells (16 px) per side at most
+    assert float(d[0, : 16 * 24].max()) <= 4 * 3 + 1e-4
+
+    # a 24 px box: the assigner gives it stride-4 anchors (their fresh 4-bin boxes overlap it
+    # best), some further than 4 cells from a side; their DFL targets stop at the last bin
+    loss = DetectionLoss(model.train())
+    total, parts = loss(model(torch.rand(1, 3, 64, 96)), torch.tensor([[0, 1, 20.0, 20.0, 44.0, 44.0]]))
+    assert torch.isfinite(total) and torch.all(torch.isfinite(parts))
+    assert float(parts[2]) < 20  # a target past a level's last bin would cost ~1e4 (NO_BIN_LOGIT)
+    total.backward()
+    assert model.head2.box[0][-1].weight.grad is not None
+    with pytest.raises(ValueError, match="p2_bins"):
+        Detector(ModelConfig(p2=True, p2_bins=17))
+    with pytest.raises(SystemExit):
+        parse_args(["--p2-bins", "4"])  # needs --p2
+
+
 def test_a_training_run_leaves_the_bundled_model_alone_unless_told_to_copy(tmp_path: Path) -> None:
     """The run's ONNX goes into its run folder; only ``--export-out`` copies it elsewhere (a
     fine-tune with the old default silently replaced the shipped int8 file with a float one)."""
