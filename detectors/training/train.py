@@ -72,7 +72,8 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
     the checkpoint lacks (``up2``, ``head2``; thin: ``lat2``, ``red3``, ``fuse2``, ``head2``) keeps its fresh initialisation. Returns the names
     of the modules that start fresh; exits when the checkpoint is another network. When the
-    activation changes (SiLU weights into a ReLU model), the EMA restarts its warm-up."""
+    activation changes (SiLU weights into a ReLU model) or a branch starts fresh, the EMA restarts
+    its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
     try:
         missing, unexpected = model.load_state_dict(ck["ema"], strict=False)
@@ -83,8 +84,10 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     ema.ema.load_state_dict(model.state_dict())
     ema.updates = ck["ema_updates"]
-    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act:
-        # Another activation: the carried weights are a start, not an average worth keeping.
+    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing:
+        # Another activation, or a new branch: the carried weights are a start, not an average
+        # worth keeping (with the checkpoint's update count the EMA's decay is ~0.9995 at once,
+        # and the fresh branch's EMA would trail its training by thousands of iterations).
         ema.updates = 0
     return sorted({k.split(".")[0] for k in missing})
 

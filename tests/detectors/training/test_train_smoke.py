@@ -135,7 +135,12 @@ def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
     sd = model.state_dict()
     for k, v in ck2["ema"].items():
         assert torch.equal(sd[k], v), k
-    assert ema.updates == ck2["ema_updates"]
+    assert ema.updates == 0  # a new branch: the EMA restarts its warm-up
+    plain = Detector(ModelConfig(**{**ck2["model_cfg"], "widths": tuple(ck2["model_cfg"]["widths"]),
+                                    "depths": tuple(ck2["model_cfg"]["depths"])}))
+    ema_plain = ModelEMA(plain)
+    assert init_from(plain, ema_plain, run / "last.pt") == []
+    assert ema_plain.updates == ck2["ema_updates"]  # the same network: the EMA goes on
     other = Detector(ModelConfig(nc=3, widths=(8, 8, 16, 16, 64), depths=(1, 1, 1, 1)))
     with pytest.raises(SystemExit, match="not the same network"):
         init_from(other, ModelEMA(other), run / "last.pt")
