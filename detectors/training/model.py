@@ -245,45 +245,37 @@ class Detector(nn.Module):
 
     def decode(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
         """Per-level maps -> ``[B, 4+nc, N]``: xcycwh in input pixels, sigmoid class scores.
-        Levels with fewer DFL bins are decoded on their own (the same numbers as :meth:`flatten`'s
-        padded bins, without a softmax over bins that are never used)."""
-        bins = self.cfg.level_bins
-        if len(set(bins)) > 1:
-            k0 = bins[0]
-            first = [i for i, k in enumerate(bins) if k == k0]
-            if first != list(range(len(first))):
-                raise ValueError(f"decode: levels with {k0} bins must come first, got {bins}")
-            n = len(first)
-            head = _DecodeView(self, self.cfg.strides[:n], k0).decode(maps[:n])
-            return torch.cat((head, self.decode_levels(maps[n:], self.cfg.strides[n:])), 2)
-        return self.decode_levels(maps, self.cfg.strides)
-
-    def decode_levels(self, maps: Sequence[torch.Tensor], strides: Sequence[int]) -> torch.Tensor:
-        """:meth:`decode` for levels that all have ``reg_max`` bins."""
-        return _DecodeView(self, strides, self.cfg.reg_max).decode(maps)
+        Consecutive levels with the same number of DFL bins are decoded together; a level with
+        fewer bins on its own (the numbers of :meth:`flatten`'s padded bins, without a softmax
+        over bins it does not have)."""
+        bins, strides = self.cfg.level_bins, self.cfg.strides
+        out, i = [], 0
+        while i < len(maps):
+            j = i + 1
+            while j < len(maps) and bins[j] == bins[i]:
+                j += 1
+            out.append(_decode_levels(maps[i:j], strides[i:j], bins[i], self.dfl_bins))
+            i = j
+        return out[0] if len(out) == 1 else torch.cat(out, 2)
 
 
 # Logit of a DFL bin a level does not have (softmax weight exp(-1e4) = 0; finite, so no NaN).
 NO_BIN_LOGIT = -1.0e4
 
 
-class _DecodeView:
-    """Box decoding of a group of levels that share one number of DFL bins."""
-
-    def __init__(self, model: "Detector", strides: Sequence[int], bins: int):
-        self.model, self.strides, self.bins = model, tuple(strides), int(bins)
-
-    def decode(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
-        b, k = maps[0].shape[0], self.bins
-        cat = torch.cat([m.flatten(2) for m in maps], 2)  # B, C, N
-        box = cat[:, : 4 * k].view(b, 4, k, -1).permute(0, 3, 1, 2)
-        cls = cat[:, 4 * k:].permute(0, 2, 1)
-        anchors, strides = make_anchors(maps, self.strides)
-        d = (box.softmax(-1) * self.model.dfl_bins[:k]).sum(-1) * strides  # B,N,4 ltrb pixels
-        lt, rb = d[..., :2], d[..., 2:]
-        xy = anchors + (rb - lt) / 2
-        wh = lt + rb
-        return torch.cat((xy, wh, cls.sigmoid()), -1).permute(0, 2, 1)
+def _decode_levels(maps: Sequence[torch.Tensor], strides: Sequence[int], k: int,
+                   dfl_bins: torch.Tensor) -> torch.Tensor:
+    """Box decoding of levels that share one number ``k`` of DFL bins (``dfl_bins``: 0, 1, ...)."""
+    b = maps[0].shape[0]
+    cat = torch.cat([m.flatten(2) for m in maps], 2)  # B, C, N
+    box = cat[:, : 4 * k].view(b, 4, k, -1).permute(0, 3, 1, 2)
+    cls = cat[:, 4 * k:].permute(0, 2, 1)
+    anchors, stride = make_anchors(maps, strides)
+    d = (box.softmax(-1) * dfl_bins[:k]).sum(-1) * stride  # B,N,4 ltrb pixels
+    lt, rb = d[..., :2], d[..., 2:]
+    xy = anchors + (rb - lt) / 2
+    wh = lt + rb
+    return torch.cat((xy, wh, cls.sigmoid()), -1).permute(0, 2, 1)
 
 
 def make_anchors(maps: Sequence[torch.Tensor], strides: Sequence[int] = STRIDES) -> tuple[torch.Tensor, torch.Tensor]:
