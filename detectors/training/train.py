@@ -70,8 +70,8 @@ P2_MODULES = ("up2.", "lat2.", "red3.", "fuse2.", "head2.")
 
 def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
-    the checkpoint lacks (``up2``, ``head2``; thin: ``lat2``, ``red3``, ``fuse2``, ``head2``) keeps its fresh initialisation. Returns the names
-    of the modules that start fresh; exits when the checkpoint is another network. When the
+    the checkpoint lacks (:data:`P2_MODULES`) keeps its fresh initialisation. Returns the names of
+    the modules that start fresh; exits when the checkpoint is another network. When the
     activation changes (SiLU weights into a ReLU model) or a branch starts fresh, the EMA restarts
     its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
