@@ -11,6 +11,10 @@ stretched to it: with one stride of widening the centre is at most half a stride
 keeps a 5 px box's best reachable IoU above 0.5; coarser levels keep the strict rule. An anchor
 claimed by several boxes keeps the one it overlaps most. Soft class targets are the alignment
 metric normalised so that each box's best anchor gets that anchor's IoU.
+
+The assignment is computed on candidate pairs only (an object and an anchor whose centre lies in
+it), never on dense ``objects x anchors`` tensors: with a stride-4 level and 80 objects per image
+the dense form spent ten times the forward pass on IoUs of pairs that could never match.
 """
 
 from __future__ import annotations
@@ -59,58 +63,120 @@ class TaskAlignedAssigner:
         gt_xyxy [B,M,4], gt_mask [B,M] bool, strides [N] or [N,1] (each anchor's stride; None:
         candidates strictly inside the box only).
 
-        Returns target_xyxy [B,N,4], target_scores [B,N,nc], fg [B,N] bool.
+        Returns target_xyxy [B,N,4] (zeros off the positives), target_scores [B,N,nc], fg [B,N] bool.
         """
         b, n, nc = scores.shape
-        m = gt_xyxy.shape[1]
-        if m == 0:
-            return (torch.zeros_like(pred_xyxy), torch.zeros_like(scores),
-                    torch.zeros(b, n, dtype=torch.bool))
-        # candidates, [B,M,N]: anchor centre strictly inside the gt box; on the finest level
-        # inside the box widened to at least min_extent strides about its centre
-        ax, ay = anchors[:, 0], anchors[:, 1]
-        gx1, gy1, gx2, gy2 = (gt_xyxy[..., i:i + 1] for i in range(4))
-        inside = torch.minimum(torch.minimum(ax - gx1, ay - gy1), torch.minimum(gx2 - ax, gy2 - ay)) > 1e-9
-        if strides is not None and self.min_extent > 0:
-            st = strides.reshape(-1).to(anchors.dtype)  # N
-            fine = st == st.min()
-            half = 0.5 * self.min_extent * st
-            hw = torch.maximum((gx2 - gx1) * 0.5, half)
-            hh = torch.maximum((gy2 - gy1) * 0.5, half)
-            near = (((ax - (gx1 + gx2) * 0.5).abs() < hw - 1e-9)
-                    & ((ay - (gy1 + gy2) * 0.5).abs() < hh - 1e-9))
-            inside = inside | (near & fine)
-        inside = inside & gt_mask[..., None]
-        # alignment metric
-        cls_idx = gt_cls.clamp(min=0)
-        s = scores.gather(2, cls_idx[:, None, :].expand(b, n, m)).permute(0, 2, 1)  # B,M,N
-        iou = box_iou_xyxy(gt_xyxy[:, :, None, :], pred_xyxy[:, None, :, :]).clamp(min=0)
-        iou = torch.where(inside, iou, torch.zeros_like(iou))
-        metric = torch.where(inside, s.pow(self.alpha) * iou.pow(self.beta), torch.zeros_like(iou))
-        k = min(self.topk, n)
-        top_val, top_idx = metric.topk(k, dim=-1)
-        topk_mask = torch.zeros_like(metric, dtype=torch.bool)
-        topk_mask.scatter_(-1, top_idx, top_val > EPS)
-        pos = topk_mask & inside
-        # resolve anchors claimed by several gts: keep the highest IoU
-        multi = pos.sum(1) > 1  # B,N
-        if multi.any():
-            best = iou.argmax(1)  # B,N
-            one_hot = torch.zeros_like(pos)
-            one_hot.scatter_(1, best[:, None, :], True)
-            pos = torch.where(multi[:, None, :], one_hot & inside, pos)
-        fg = pos.any(1)  # B,N
-        gt_idx = pos.float().argmax(1)  # B,N
-        bidx = torch.arange(b)[:, None]
-        target_xyxy = gt_xyxy[bidx, gt_idx]  # B,N,4
-        target_cls = cls_idx[bidx, gt_idx]  # B,N
-        # normalised alignment: per gt, scale so max over its positives equals max IoU there
-        metric = metric * pos
-        iou_pos = iou * pos
-        max_metric = metric.amax(-1, keepdim=True)
-        max_iou = iou_pos.amax(-1, keepdim=True)
-        norm = (metric * max_iou / (max_metric + EPS)).amax(1)  # B,N
+        target_xyxy = torch.zeros_like(pred_xyxy)
         target_scores = torch.zeros_like(scores)
-        target_scores.scatter_(2, target_cls[..., None], 1.0)
-        target_scores = target_scores * (norm * fg)[..., None]
+        fg = torch.zeros(b, n, dtype=torch.bool, device=scores.device)
+        gb, gm = gt_mask.nonzero(as_tuple=True)  # the G real objects: image, slot
+        if len(gb) == 0:
+            return target_xyxy, target_scores, fg
+        box = gt_xyxy[gb, gm]  # G,4
+        cls = gt_cls[gb, gm].clamp(min=0)  # G
+        pg, pn = self._candidates(box, anchors, strides)  # P pairs: object, anchor
+        pb = gb[pg]
+        iou = box_iou_xyxy(box[pg], pred_xyxy[pb, pn]).clamp(min=0)
+        metric = scores[pb, pn, cls[pg]].pow(self.alpha) * iou.pow(self.beta)
+        # each object's topk pairs by metric (and metric > 0): sort by metric, then stably by object
+        order = metric.argsort(descending=True, stable=True)
+        order = order[pg[order].argsort(stable=True)]
+        g_sorted = pg[order]
+        counts = torch.bincount(pg, minlength=len(gb))
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(len(order), device=order.device) - starts[g_sorted]
+        pos = (rank < min(self.topk, n)) & (metric > EPS)
+        # an anchor that several objects take goes to the object it overlaps most (of all the
+        # objects holding its centre; on a tie the first)
+        key = pb * n + pn
+        n_pos = torch.bincount(key[pos], minlength=b * n)
+        multi = n_pos[key] > 1
+        if multi.any():
+            best_iou = torch.zeros(b * n, dtype=iou.dtype, device=iou.device)
+            best_iou.scatter_reduce_(0, key, iou, "amax")
+            is_best = iou == best_iou[key]
+            first = torch.full((b * n,), len(gb), dtype=pg.dtype, device=pg.device)
+            first.scatter_reduce_(0, key[is_best], pg[is_best], "amin")
+            pos = torch.where(multi, is_best & (pg == first[key]), pos)
+        pg, pn, pb, iou, metric = pg[pos], pn[pos], pb[pos], iou[pos], metric[pos]
+        # soft targets: per object, its metric scaled so its best positive gets its best IoU
+        g = len(gb)
+        max_metric = torch.zeros(g, dtype=metric.dtype, device=metric.device).scatter_reduce_(
+            0, pg, metric, "amax")
+        max_iou = torch.zeros(g, dtype=iou.dtype, device=iou.device).scatter_reduce_(0, pg, iou, "amax")
+        norm = metric * max_iou[pg] / (max_metric[pg] + EPS)
+        fg[pb, pn] = True
+        target_xyxy[pb, pn] = box[pg]
+        target_scores[pb, pn, cls[pg]] = norm
         return target_xyxy, target_scores, fg
+
+    def _candidates(self, box: torch.Tensor, anchors: torch.Tensor, strides: "torch.Tensor | None"):
+        """(object, anchor) index pairs: anchor centre strictly inside the box; on the finest level
+        also inside the box widened to at least ``min_extent`` strides about its centre."""
+        return centres_inside(box, anchors, strides, self.min_extent if strides is not None else 0.0)
+
+
+def centres_inside(box: torch.Tensor, anchors: torch.Tensor, strides: "torch.Tensor | None" = None,
+                   min_extent: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Index pairs ``(box, anchor)`` of the anchor centres strictly inside each of ``box`` [G,4]
+    xyxy; with ``min_extent`` > 0 (and ``strides`` [N] or [N,1]), on the finest level also those
+    inside the box widened to at least ``min_extent`` strides about its centre.
+
+    Anchors laid out as :func:`~detectors.training.model.make_anchors` makes them (each level a
+    row-major grid) are tested per level as rows x columns, so the cost grows with boxes x (rows +
+    columns) plus the pairs found; any other layout is tested anchor by anchor."""
+    if strides is None:
+        st = torch.ones(len(anchors), dtype=anchors.dtype, device=anchors.device)
+    else:
+        st = strides.reshape(-1).to(anchors.dtype)
+    gx1, gy1, gx2, gy2 = (box[:, i:i + 1] for i in range(4))
+    widen = strides is not None and min_extent > 0
+    if widen:
+        half = 0.5 * min_extent * st.min()
+        hw = torch.maximum((gx2 - gx1) * 0.5, half)
+        hh = torch.maximum((gy2 - gy1) * 0.5, half)
+        cx, cy = (gx1 + gx2) * 0.5, (gy1 + gy2) * 0.5
+    grids = _grid_levels(anchors, st)
+    if grids is None:
+        ax, ay = anchors[:, 0], anchors[:, 1]
+        inside = ((ax - gx1 > 1e-9) & (gx2 - ax > 1e-9)) & ((ay - gy1 > 1e-9) & (gy2 - ay > 1e-9))
+        if widen:
+            fine = st == st.min()
+            near = ((ax - cx).abs() < hw - 1e-9) & ((ay - cy).abs() < hh - 1e-9)
+            inside |= near & fine
+        pg, pn = inside.nonzero(as_tuple=True)
+        return pg, pn
+    out_g, out_n = [], []
+    for offset, xs, ys, fine in grids:
+        in_x = (xs - gx1 > 1e-9) & (gx2 - xs > 1e-9)  # G,W
+        in_y = (ys - gy1 > 1e-9) & (gy2 - ys > 1e-9)  # G,H
+        cand = in_y[:, :, None] & in_x[:, None, :]  # G,H,W
+        if widen and fine:
+            near_x = (xs - cx).abs() < hw - 1e-9
+            near_y = (ys - cy).abs() < hh - 1e-9
+            cand |= near_y[:, :, None] & near_x[:, None, :]
+        g, iy, ix = cand.nonzero(as_tuple=True)
+        out_g.append(g)
+        out_n.append(offset + iy * len(xs) + ix)
+    return torch.cat(out_g), torch.cat(out_n)
+
+
+def _grid_levels(anchors: torch.Tensor, st: torch.Tensor):
+    """``[(offset, xs [W], ys [H], finest)]`` when each run of equal strides is a row-major grid of
+    anchor centres, else None."""
+    change = (st[1:] != st[:-1]).nonzero().reshape(-1) + 1
+    bounds = [0, *change.tolist(), len(st)]
+    levels = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        a = anchors[lo:hi]
+        w = int((a[:, 1] == a[0, 1]).sum())
+        if w == 0 or (hi - lo) % w:
+            return None
+        grid = a.view(-1, w, 2)
+        xs, ys = grid[0, :, 0], grid[:, 0, 1]
+        if not (torch.equal(grid[..., 0], xs.expand_as(grid[..., 0]))
+                and torch.equal(grid[..., 1], ys[:, None].expand_as(grid[..., 1]))):
+            return None
+        levels.append((lo, xs, ys, bool(st[lo] == st.min())))
+    return levels

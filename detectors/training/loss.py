@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from detectors.training.assign import TaskAlignedAssigner, box_iou_xyxy
+from detectors.training.assign import TaskAlignedAssigner, box_iou_xyxy, centres_inside
 from detectors.training.model import Detector
 
 
@@ -67,10 +67,10 @@ class DetectionLoss:
         score_sum = t_scores.sum().clamp(min=1.0)
         bce = F.binary_cross_entropy_with_logits(cls_logits, t_scores, reduction="none")
         if len(ign_targets):
-            _, ig_xyxy, ig_mask = pad_targets(ign_targets, b)  # B,M,4 / B,M
-            xy = anchors.view(1, 1, -1, 2)
-            inside = ((xy > ig_xyxy[:, :, None, :2]) & (xy < ig_xyxy[:, :, None, 2:])).all(-1)  # B,M,N
-            quiet = (inside & ig_mask[:, :, None]).any(1) & ~fg  # B,N
+            ig, ia = centres_inside(ign_targets[:, 2:6], anchors, strides)  # pairs: ignore box, anchor
+            quiet = torch.zeros_like(fg)
+            quiet[ign_targets[ig, 0].long(), ia] = True
+            quiet &= ~fg  # B,N
             bce = bce * (~quiet).unsqueeze(-1)
         loss_cls = bce.sum() / score_sum
         if fg.any():

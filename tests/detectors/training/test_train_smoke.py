@@ -322,3 +322,48 @@ def test_scale_option_bounds_the_random_scale_of_a_sample() -> None:
         assert min(ratio) >= 1 - scale - 1e-3 and max(ratio) <= 1 + scale + 1e-3
         if scale:
             assert max(ratio) - min(ratio) > scale  # drawn across the range, not fixed
+
+
+def _random_assignment_case(seed: int, b: int = 3, m: int = 40, size: int = 160, nc: int = 3):
+    from detectors.training.model import make_anchors
+
+    g = torch.Generator().manual_seed(seed)
+    strides_px = (4, 8, 16, 32)
+    anchors, strides = make_anchors([torch.zeros(1, 1, size // s, size // s) for s in strides_px], strides_px)
+    n = len(anchors)
+    scores = torch.rand(b, n, nc, generator=g)
+    half = torch.rand(b, n, 2, generator=g) * 30 + 1
+    jitter = torch.randn(b, n, 2, generator=g) * 3
+    pred = torch.cat((anchors + jitter - half, anchors + jitter + half), -1)
+    centre = torch.rand(b, m, 2, generator=g) * size
+    gwh = torch.exp(torch.rand(b, m, 2, generator=g) * 4) + 1  # 2 to 56 px: many overlap, some < a cell
+    gt = torch.cat((centre - gwh / 2, centre + gwh / 2), -1)
+    cls = torch.randint(0, nc, (b, m), generator=g)
+    mask = torch.rand(b, m, generator=g) < 0.8
+    return scores, pred, anchors, cls, gt, mask, strides
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pairwise_assigner_matches_the_dense_reference(seed: int) -> None:
+    """The assigner works on (object, anchor) pairs; on crowded random scenes over four levels
+    (overlapping objects, boxes smaller than a cell, padding slots) it gives the positives, soft
+    scores and box targets of the dense objects x anchors form, with and without strides, and
+    with the anchors shuffled (no grid layout: tested anchor by anchor)."""
+    from tests.detectors.training.dense_tal import DenseTaskAlignedAssigner
+
+    scores, pred, anchors, cls, gt, mask, strides = _random_assignment_case(seed)
+    for with_strides in (True, False):
+        st = strides if with_strides else None
+        want = DenseTaskAlignedAssigner()(scores, pred, anchors, cls, gt, mask, st)
+        got = TaskAlignedAssigner()(scores, pred, anchors, cls, gt, mask, st)
+        fg = want[2]
+        assert fg.sum() > 100 and torch.equal(got[2], fg)
+        torch.testing.assert_close(got[1], want[1], atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(got[0][fg], want[0][fg])
+    perm = torch.randperm(len(anchors), generator=torch.Generator().manual_seed(seed))
+    for st in (strides, None):
+        want = DenseTaskAlignedAssigner()(scores, pred, anchors, cls, gt, mask, st)
+        got = TaskAlignedAssigner()(scores[:, perm], pred[:, perm], anchors[perm], cls, gt, mask,
+                                    None if st is None else st[perm])
+        assert torch.equal(got[2], want[2][:, perm])
+        torch.testing.assert_close(got[1], want[1][:, perm], atol=1e-6, rtol=1e-5)
