@@ -5,7 +5,8 @@
 
 The graph takes ``images`` ``[1,3,H,W]`` (RGB, 0..1, letterboxed) and returns ``output0``
 ``[1, 4+nc, N]`` (xc, yc, w, h in input pixels, then sigmoid class scores). Metadata:
-``names``, ``imgsz``, ``stride``, ``task``, ``version``, ``license``, ``description``, ``date``.
+``names``, ``imgsz``, ``stride``, ``task``, ``version``, ``license``, ``description``, ``date``,
+and ours: ``strides`` (the output levels, finest first).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ def export_onnx(
         "names": repr({i: n for i, n in enumerate(names)}),
         "imgsz": repr([h, w]),
         "stride": "32",
+        "strides": repr(list(model.cfg.strides)),  # the output levels, finest first
         "task": "detect",
         "batch": "1",
         "version": version,

@@ -50,7 +50,9 @@ def test_layout_v8(session) -> None:
     h, w = ast.literal_eval(session.get_modelmeta().custom_metadata_map["imgsz"])
     inp = session.get_inputs()[0]
     assert inp.shape == [1, 3, h, w]
-    n = sum((h // s) * (w // s) for s in (8, 16, 32))
+    strides = ast.literal_eval(session.get_modelmeta().custom_metadata_map.get("strides", "[8, 16, 32]"))
+    assert strides[-3:] == [8, 16, 32] and set(strides) <= {4, 8, 16, 32}
+    n = sum((h // s) * (w // s) for s in strides)
     x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
     (y,) = session.run(None, {inp.name: x})
     assert y.shape == (1, 7, n)

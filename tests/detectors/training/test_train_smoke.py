@@ -177,8 +177,9 @@ def test_thin_stride4_branch_with_fewer_bins_trains_and_exports_what_it_decodes(
         ref = torch.cat((anchors + (d[..., 2:] - d[..., :2]) / 2, d[..., :2] + d[..., 2:], cls.sigmoid()),
                         -1).permute(0, 2, 1).numpy()
     onnx_path = export_onnx(model, tmp_path / "p2.onnx", (64, 96))
-    out = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
-        None, {"images": x.numpy()})[0]
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    assert sess.get_modelmeta().custom_metadata_map["strides"] == "[4, 8, 16, 32]"
+    out = sess.run(None, {"images": x.numpy()})[0]
     assert out.shape == (1, 7, 16 * 24 + 8 * 12 + 4 * 6 + 2 * 3)
     np.testing.assert_allclose(out, ref, atol=1e-3)
     # a stride-4 level of 4 bins reaches 4 cells (16 px) per side at most
