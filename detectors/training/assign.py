@@ -12,9 +12,11 @@ keeps a 5 px box's best reachable IoU above 0.5; coarser levels keep the strict 
 claimed by several boxes keeps the one it overlaps most. Soft class targets are the alignment
 metric normalised so that each box's best anchor gets that anchor's IoU.
 
-The assignment is computed on candidate pairs only (an object and an anchor whose centre lies in
-it), never on dense ``objects x anchors`` tensors: with a stride-4 level and 80 objects per image
-the dense form spent ten times the forward pass on IoUs of pairs that could never match.
+The candidates are found as a boolean ``objects x anchors`` mask from per-row and per-column
+tests; IoU, metric, top-k, conflicts and soft scores are then computed on the candidate pairs
+only (an object and an anchor whose centre lies in it): with a stride-4 level and 80 objects per
+image the dense float form spent ten times the forward pass on pairs that could never match.
+Ties in the metric at the top-k cut keep the lowest anchor index.
 """
 
 from __future__ import annotations
@@ -124,8 +126,10 @@ def centres_inside(box: torch.Tensor, anchors: torch.Tensor, strides: "torch.Ten
     inside the box widened to at least ``min_extent`` strides about its centre.
 
     Anchors laid out as :func:`~detectors.training.model.make_anchors` makes them (each level a
-    row-major grid) are tested per level as rows x columns, so the cost grows with boxes x (rows +
-    columns) plus the pairs found; any other layout is tested anchor by anchor."""
+    row-major grid) are tested per level as rows and columns (float comparisons on boxes x (rows +
+    columns)), combined into one boolean boxes x cells mask per level; any other layout (and
+    ``strides=None``, one run of equal strides over all levels) compares every box with every
+    anchor centre in float."""
     if strides is None:
         st = torch.ones(len(anchors), dtype=anchors.dtype, device=anchors.device)
     else:
@@ -170,6 +174,8 @@ def _grid_levels(anchors: torch.Tensor, st: torch.Tensor):
     levels = []
     for lo, hi in zip(bounds[:-1], bounds[1:]):
         a = anchors[lo:hi]
+        if len(a) == 0 or not a.is_contiguous():
+            return None
         w = int((a[:, 1] == a[0, 1]).sum())
         if w == 0 or (hi - lo) % w:
             return None

@@ -368,3 +368,25 @@ def test_pairwise_assigner_matches_the_dense_reference(seed: int) -> None:
                                     None if st is None else st[perm])
         assert torch.equal(got[2], want[2][:, perm])
         torch.testing.assert_close(got[1], want[1][:, perm], atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(got[0][got[2]], want[0][:, perm][got[2]])
+
+
+def test_pairwise_assigner_edge_cases_match_the_dense_reference() -> None:
+    """Two objects with the same box and different classes (an anchor both claim overlaps both
+    equally and goes to the first), an object off the image (no candidates), an image with only
+    padding slots, and a batch with no objects at all."""
+    from tests.detectors.training.dense_tal import DenseTaskAlignedAssigner
+
+    scores, pred, anchors, cls, gt, mask, strides = _random_assignment_case(0, b=2, m=4)
+    gt[0, 1] = gt[0, 0]
+    cls[0, 1] = (cls[0, 0] + 1) % 3
+    gt[0, 2] = torch.tensor([500.0, 500, 520, 520])
+    mask[0, :3] = True
+    mask[1] = False
+    want = DenseTaskAlignedAssigner()(scores, pred, anchors, cls, gt, mask, strides)
+    got = TaskAlignedAssigner()(scores, pred, anchors, cls, gt, mask, strides)
+    assert want[2][0].any() and not want[2][1].any() and torch.equal(got[2], want[2])
+    torch.testing.assert_close(got[1], want[1], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(got[0][got[2]], want[0][want[2]])
+    empty = TaskAlignedAssigner()(scores, pred, anchors, cls[:, :0], gt[:, :0], mask[:, :0], strides)
+    assert not empty[2].any() and not empty[1].any()
