@@ -71,12 +71,14 @@ class TaskAlignedAssigner:
         target_xyxy = torch.zeros_like(pred_xyxy)
         target_scores = torch.zeros_like(scores)
         fg = torch.zeros(b, n, dtype=torch.bool, device=scores.device)
-        gb, gm = gt_mask.nonzero(as_tuple=True)  # the G real objects: image, slot
-        if len(gb) == 0:
+        gb, gm = gt_mask.nonzero(as_tuple=True)  # the g real objects: image, slot
+        g = len(gb)
+        if g == 0:
             return target_xyxy, target_scores, fg
-        box = gt_xyxy[gb, gm]  # G,4
-        cls = gt_cls[gb, gm].clamp(min=0)  # G
-        pg, pn = self._candidates(box, anchors, strides)  # P pairs: object, anchor
+        box = gt_xyxy[gb, gm]  # g,4
+        cls = gt_cls[gb, gm].clamp(min=0)  # g
+        # P candidate pairs (object, anchor); the widening needs the strides
+        pg, pn = centres_inside(box, anchors, strides, self.min_extent if strides is not None else 0.0)
         pb = gb[pg]
         iou = box_iou_xyxy(box[pg], pred_xyxy[pb, pn]).clamp(min=0)
         metric = scores[pb, pn, cls[pg]].pow(self.alpha) * iou.pow(self.beta)
@@ -84,7 +86,7 @@ class TaskAlignedAssigner:
         order = metric.argsort(descending=True, stable=True)
         order = order[pg[order].argsort(stable=True)]
         g_sorted = pg[order]
-        counts = torch.bincount(pg, minlength=len(gb))
+        counts = torch.bincount(pg, minlength=g)
         starts = torch.cumsum(counts, 0) - counts
         rank = torch.empty_like(order)
         rank[order] = torch.arange(len(order), device=order.device) - starts[g_sorted]
@@ -98,12 +100,11 @@ class TaskAlignedAssigner:
             best_iou = torch.zeros(b * n, dtype=iou.dtype, device=iou.device)
             best_iou.scatter_reduce_(0, key, iou, "amax")
             is_best = iou == best_iou[key]
-            first = torch.full((b * n,), len(gb), dtype=pg.dtype, device=pg.device)
+            first = torch.full((b * n,), g, dtype=pg.dtype, device=pg.device)
             first.scatter_reduce_(0, key[is_best], pg[is_best], "amin")
             pos = torch.where(multi, is_best & (pg == first[key]), pos)
         pg, pn, pb, iou, metric = pg[pos], pn[pos], pb[pos], iou[pos], metric[pos]
         # soft targets: per object, its metric scaled so its best positive gets its best IoU
-        g = len(gb)
         max_metric = torch.zeros(g, dtype=metric.dtype, device=metric.device).scatter_reduce_(
             0, pg, metric, "amax")
         max_iou = torch.zeros(g, dtype=iou.dtype, device=iou.device).scatter_reduce_(0, pg, iou, "amax")
@@ -112,11 +113,6 @@ class TaskAlignedAssigner:
         target_xyxy[pb, pn] = box[pg]
         target_scores[pb, pn, cls[pg]] = norm
         return target_xyxy, target_scores, fg
-
-    def _candidates(self, box: torch.Tensor, anchors: torch.Tensor, strides: "torch.Tensor | None"):
-        """(object, anchor) index pairs: anchor centre strictly inside the box; on the finest level
-        also inside the box widened to at least ``min_extent`` strides about its centre."""
-        return centres_inside(box, anchors, strides, self.min_extent if strides is not None else 0.0)
 
 
 def centres_inside(box: torch.Tensor, anchors: torch.Tensor, strides: "torch.Tensor | None" = None,
