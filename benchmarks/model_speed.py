@@ -5,7 +5,9 @@
 The reference is built by our own torch code (detectors/training/model.py) from the published
 YOLOv8n architecture (widths 16-256, C2f depths 1/2/2/1, SPPF, PAN neck, decoupled DFL heads,
 80 classes: 3,157,184 parameters, the same count as the Ultralytics model), random weights,
-exported at 320x320. Both run with onnxruntime, interleaved, after warm-up, on 2 intra-op
+exported at 320x320 with the decoding in the form an Ultralytics export has (the DFL bins
+moved to their own axis, a softmax over them: ``export_onnx(reference_decode=True)``; ours is
+exported channels-first, the same numbers with no transposes). Both run with onnxruntime, interleaved, after warm-up, on 2 intra-op
 threads (what the issue compares) and on 1 (what the overlapped loop gives the detector on a
 2-core machine); the medians and ratios are printed. Intra-op threads do not spin-wait between
 runs (``--spin`` lets them): with two sessions interleaved, one session's spinning threads steal the
@@ -60,7 +62,7 @@ def main() -> int:
           f"spin-wait {'on' if args.spin else 'off'}; reference parameters: {count_parameters(ref_model):,}")
     with tempfile.TemporaryDirectory() as tmp:
         ref_path = export_onnx(ref_model, Path(tmp) / "yolov8n_ref.onnx", (320, 320),
-                               names=[f"c{i}" for i in range(80)])
+                               names=[f"c{i}" for i in range(80)], reference_decode=True)
         for threads in args.threads:
             sessions = {ref_name: session(ref_path, threads, args.spin)}
             for path in args.model:

@@ -21,7 +21,7 @@ from typing import Optional, Sequence
 
 import torch
 
-from detectors.training.model import Detector, ExportWrapper, ModelConfig
+from detectors.training.model import Detector, ExportWrapper, ModelConfig, ReferenceExportWrapper
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +38,12 @@ def export_onnx(
     version: str = "0.1.0",
     extra_metadata: Optional[dict] = None,
     opset: int = 17,
+    reference_decode: bool = False,
 ) -> Path:
-    """Write ``model`` as ONNX to ``out_path`` and attach the metadata; returns the path."""
+    """Write ``model`` as ONNX to ``out_path`` and attach the metadata; returns the path.
+    ``reference_decode``: the decoding in :meth:`Detector.decode`'s form (softmax over the bins
+    moved last), as the speed benchmark's stand-in for an Ultralytics export; default the
+    channels-first form of :func:`~detectors.training.model.decode_branches` (same numbers)."""
     import onnx
 
     if len(names) != model.cfg.nc:
@@ -48,7 +52,7 @@ def export_onnx(
     if h % 32 or w % 32:
         raise ValueError(f"export: imgsz {imgsz_hw} must be multiples of 32")
     model = model.eval()
-    wrapper = ExportWrapper(model).eval()
+    wrapper = (ReferenceExportWrapper if reference_decode else ExportWrapper)(model).eval()
     dummy = torch.zeros(1, 3, h, w)
     buf = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():

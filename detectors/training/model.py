@@ -148,7 +148,11 @@ class Head(nn.Module):
             nn.init.constant_(c[-1].bias, math.log(5 / self.nc / (imgsz / s) ** 2))
 
     def forward(self, feats: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        return [torch.cat((b(f), c(f)), 1) for f, b, c in zip(feats, self.box, self.cls)]
+        return [torch.cat(bc, 1) for bc in self.branches(feats)]
+
+    def branches(self, feats: Sequence[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per level (box logits ``[B,4*bins,H,W]``, class logits ``[B,nc,H,W]``), not joined."""
+        return [(b(f), c(f)) for f, b, c in zip(feats, self.box, self.cls)]
 
 
 class Detector(nn.Module):
@@ -200,7 +204,14 @@ class Detector(nn.Module):
                     mod.act = nn.ReLU(inplace=True)
         self.register_buffer("dfl_bins", torch.arange(cfg.reg_max, dtype=torch.float32), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, x: torch.Tensor, joined: bool = True) -> list:
+        """Per-level maps (``joined``), or per level (box logits, class logits): :meth:`branches`."""
+        levels = self.branches(x)
+        return [torch.cat(bc, 1) for bc in levels] if joined else levels
+
+    def branches(self, x: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per output level, finest first: (box logits, class logits), as :meth:`forward`
+        returns them joined along the channels."""
         p2 = self.s2(self.stem(x))
         p3 = self.s3(p2)
         p4 = self.s4(p3)
@@ -209,13 +220,13 @@ class Detector(nn.Module):
         n3 = self.up3(torch.cat((F.interpolate(u4, scale_factor=2.0, mode="nearest"), p3), 1))
         n4 = self.out4(torch.cat((self.down3(n3), u4), 1))
         n5 = self.out5(torch.cat((self.down4(n4), p5), 1))
-        maps = self.head((n3, n4, n5))
+        maps = self.head.branches((n3, n4, n5))
         if self.cfg.p2 and self.cfg.p2_width:
             n2 = self.fuse2(self.lat2(p2) + F.interpolate(self.red3(n3), scale_factor=2.0, mode="nearest"))
-            maps = self.head2((n2,)) + maps
+            maps = self.head2.branches((n2,)) + maps
         elif self.cfg.p2:
             n2 = self.up2(torch.cat((F.interpolate(n3, scale_factor=2.0, mode="nearest"), p2), 1))
-            maps = self.head2((n2,)) + maps
+            maps = self.head2.branches((n2,)) + maps
         return maps
 
     def flatten(self, maps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -293,8 +304,70 @@ def make_anchors(maps: Sequence[torch.Tensor], strides: Sequence[int] = STRIDES)
     return torch.cat(pts), torch.cat(strs)
 
 
+def dfl_weights(k: int) -> torch.Tensor:
+    """Fixed 1x1 convolution ``[8, 4k, 1, 1]`` over one cell's box probabilities (unnormalised):
+    outputs 0..3 sum ``j * p_j`` over each side's bins, outputs 4..7 sum ``p_j``."""
+    w = torch.zeros(8, 4 * k, 1, 1)
+    for side in range(4):
+        w[side, side * k:(side + 1) * k, 0, 0] = torch.arange(k, dtype=torch.float32)
+        w[4 + side, side * k:(side + 1) * k, 0, 0] = 1.0
+    return w
+
+
+def ltrb_to_xywh_weights(stride: float) -> torch.Tensor:
+    """Fixed 1x1 convolution ``[4, 4, 1, 1]``: distances (l, t, r, b) in cells -> box centre
+    offset from the cell centre and size, in pixels: ``(r - l)/2, (b - t)/2, l + r, t + b``."""
+    a = torch.zeros(4, 4, 1, 1)
+    a[0, 0], a[0, 2] = -0.5 * stride, 0.5 * stride  # xc: (r - l) / 2
+    a[1, 1], a[1, 3] = -0.5 * stride, 0.5 * stride  # yc: (b - t) / 2
+    a[2, 0], a[2, 2] = stride, stride  # w: l + r
+    a[3, 1], a[3, 3] = stride, stride  # h: t + b
+    return a
+
+
+def decode_branches(branches: Sequence[tuple[torch.Tensor, torch.Tensor]], strides: Sequence[int],
+                    bins: Sequence[int]) -> torch.Tensor:
+    """The export's box decoding: per-level (box, class) logits -> ``[B, 4+nc, N]``, the same
+    numbers as :meth:`Detector.decode` but computed on the maps as they are (channels first), with
+    no transposes: the DFL softmax expectation as exp (each side's logits less their largest, so
+    every exp is at most 1 and each side's sum at least 1), one fixed 1x1 convolution (numerator
+    and denominator per side) and a division; the box as a second fixed 1x1 convolution plus the
+    cell centres."""
+    if not len(branches) == len(strides) == len(bins):
+        raise ValueError(f"decode_branches: {len(branches)} levels, strides {tuple(strides)}, bins {tuple(bins)}")
+    outs = []
+    for (box, cls), s, k in zip(branches, strides, bins):
+        b, _, h, w = box.shape
+        sides = box.view(b, 4, k, h, w)
+        e = torch.exp(sides - sides.amax(2, keepdim=True)).view(b, 4 * k, h, w)
+        nd = F.conv2d(e, dfl_weights(k).to(box.dtype))
+        d = nd[:, :4] / nd[:, 4:]  # l, t, r, b in cells
+        ys = (torch.arange(h, dtype=box.dtype) + 0.5) * s
+        xs = (torch.arange(w, dtype=box.dtype) + 0.5) * s
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        centre = torch.stack((gx, gy, torch.zeros_like(gx), torch.zeros_like(gy)))[None]
+        xywh = F.conv2d(d, ltrb_to_xywh_weights(s).to(box.dtype)) + centre
+        outs.append(torch.cat((xywh, cls.sigmoid()), 1).flatten(2))
+    return outs[0] if len(outs) == 1 else torch.cat(outs, 2)
+
+
 class ExportWrapper(nn.Module):
-    """Graph for ONNX: image ``[1,3,H,W]`` float 0..1 RGB -> ``[1, 4+nc, N]``."""
+    """Graph for ONNX: image ``[1,3,H,W]`` float 0..1 RGB -> ``[1, 4+nc, N]`` (the decoding of
+    :func:`decode_branches`)."""
+
+    def __init__(self, model: Detector):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        cfg = self.model.cfg
+        return decode_branches(self.model(x, joined=False), cfg.strides, cfg.level_bins)
+
+
+class ReferenceExportWrapper(nn.Module):
+    """Graph for ONNX with :meth:`Detector.decode`'s form of the decoding (the bins moved last,
+    a softmax over them, then back), the form an Ultralytics export also
+    takes; the speed benchmark's reference is exported with it."""
 
     def __init__(self, model: Detector):
         super().__init__()

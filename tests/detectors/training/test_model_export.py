@@ -13,17 +13,17 @@ ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
 
 from detectors.training.export import export_onnx  # noqa: E402
-from detectors.training.model import Detector, ModelConfig  # noqa: E402
+from detectors.training.model import Detector, ExportWrapper, ModelConfig, decode_branches  # noqa: E402
 
 TINY = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8)
 
 
 def _force_box_bins(model: Detector, bins_ltrb: tuple[int, int, int, int]) -> None:
     """Make every cell predict exactly ``bins_ltrb`` (in stride units) and class logits 0, 2, -2."""
-    rm = model.cfg.reg_max
     heads = [model.head] + ([model.head2] if model.cfg.p2 else [])
     with torch.no_grad():
         for box, cls in ((b, c) for h in heads for b, c in zip(h.box, h.cls)):
+            rm = box[-1].out_channels // 4  # the level's bins
             box[-1].weight.zero_()
             bias = torch.full((4, rm), -50.0)
             for side, b in enumerate(bins_ltrb):
@@ -33,14 +33,18 @@ def _force_box_bins(model: Detector, bins_ltrb: tuple[int, int, int, int]) -> No
             cls[-1].bias.copy_(torch.tensor([0.0, 2.0, -2.0]))
 
 
-@pytest.mark.parametrize("p2", [False, True], ids=["p3-p5", "p2-p5"])
+@pytest.mark.parametrize("form", ["decode", "export"])
+@pytest.mark.parametrize("p2", [False, True, "thin"], ids=["p3-p5", "p2-p5", "thin-p2-6-bins"])
 @pytest.mark.parametrize("size_hw", [(64, 64), (64, 96)])
-def test_decode_known_distances(size_hw: tuple[int, int], p2: bool) -> None:
+def test_decode_known_distances(size_hw: tuple[int, int], p2, form: str) -> None:
     torch.manual_seed(0)
-    model = Detector(ModelConfig(**{**TINY.to_dict(), "p2": p2})).eval()
+    extra = {"p2": True, "p2_width": 8, "p2_bins": 6} if p2 == "thin" else {"p2": p2}
+    model = Detector(ModelConfig(**{**TINY.to_dict(), **extra})).eval()
     _force_box_bins(model, (2, 3, 4, 5))
+    x = torch.rand(1, 3, *size_hw)
     with torch.no_grad():
-        out = model.decode(model(torch.rand(1, 3, *size_hw)))[0].numpy()  # 4+nc, N
+        raw = model.decode(model(x)) if form == "decode" else ExportWrapper(model)(x)
+        out = raw[0].numpy()  # 4+nc, N
     h, w = size_hw
     cells = [(s, h // s, w // s) for s in ((4, 8, 16, 32) if p2 else (8, 16, 32))]
     assert out.shape == (7, sum(gh * gw for _, gh, gw in cells))
@@ -54,6 +58,27 @@ def test_decode_known_distances(size_hw: tuple[int, int], p2: bool) -> None:
     np.testing.assert_allclose(out[:4].T, np.array(exp), rtol=1e-5, atol=1e-3)
     sig = 1 / (1 + np.exp(-np.array([0.0, 2.0, -2.0])))
     np.testing.assert_allclose(out[4:].T, np.broadcast_to(sig, (out.shape[1], 3)), rtol=1e-5)
+
+
+def test_export_decoding_matches_the_reference_form_on_wild_logits() -> None:
+    """The export's channels-first decoding gives :meth:`Detector.decode`'s numbers, also where
+    softmax needs its shift: logits in the hundreds, one side far below another, ties."""
+    cfg = ModelConfig(**{**TINY.to_dict(), "p2": True, "p2_width": 8, "p2_bins": 4})
+    model = Detector(cfg).eval()
+    g = torch.Generator().manual_seed(7)
+    maps = []
+    for k, (h, w) in zip(cfg.level_bins, ((16, 24), (8, 12), (4, 6), (2, 3))):
+        box = torch.randn(1, 4 * k, h, w, generator=g) * 30.0
+        box[:, :k] += 400.0  # left side far above the others: a shared shift would flush them
+        box[:, 2 * k:3 * k, 0, 0] = -300.0  # right side all equal at one cell: its middle bin
+        maps.append(torch.cat((box, torch.randn(1, cfg.nc, h, w, generator=g) * 5.0), 1))
+    ref = model.decode(maps)
+    got = decode_branches([(m[:, :-cfg.nc], m[:, -cfg.nc:]) for m in maps], cfg.strides, cfg.level_bins)
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-4)
+    # the tied cell: r = (k-1)/2 cells at stride 4, so xc - anchor = (r - l)/2 * 4
+    l0 = float((maps[0][0, :4, 0, 0].softmax(0) * torch.arange(4.0)).sum())
+    assert float(got[0, 0, 0]) == pytest.approx(2.0 + ((4 - 1) / 2 - l0) / 2 * 4, abs=1e-4)
 
 
 def test_export_layout_and_metadata(tmp_path: Path) -> None:

@@ -129,11 +129,16 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     init = {i.name for i in m_q.graph.initializer}
     convs = [n for n in m_q.graph.node if n.op_type == "Conv"]
     assert len(convs) == sum(n.op_type == "Conv" for n in m_fp.graph.node)
-    for n in convs:
+    network = [n for n in convs if n.name.startswith("/model/")]
+    decoding = [n for n in convs if not n.name.startswith("/model/")]
+    assert network and len(decoding) == 2 * 3  # two fixed 1x1 convolutions per level
+    for n in network:
         w = producers.get(n.input[1])
         assert w is not None and w.op_type == "DequantizeLinear" and w.input[0] in init, n.name
-    softmax = [n for n in m_q.graph.node if n.op_type == "Softmax"]
-    assert len(softmax) == 1 and producers[softmax[0].input[0]].op_type != "DequantizeLinear"
+    for n in decoding:
+        assert n.input[1] in init, n.name
+    exps = [n for n in m_q.graph.node if n.op_type == "Exp"]
+    assert len(exps) == 3 and all(producers[n.input[0]].op_type != "DequantizeLinear" for n in exps)
 
     # outputs of an unseen image agree with the float model's
     from detectors.yolo import YoloDetector
