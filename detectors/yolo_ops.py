@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from edge.errors import ModelError
+from edge.types import centres_to_edges, edges_to_centres
 
 log = logging.getLogger(__name__)
 
@@ -77,17 +78,21 @@ class Letterbox:
         return rw / self.source_hw[1], rh / self.source_hw[0]
 
     def to_input(self, xyxy: np.ndarray) -> np.ndarray:
-        """Boxes (N, 4) xyxy in source pixels -> input pixels (new float32 array)."""
+        """Boxes (N, 4) xyxy in source pixels (pixel-centre convention, as Detections) -> input
+        pixels (pixel-edge convention, as the network's training labels) (new float32 array)."""
         sx, sy = self.scale_xy
         px, py = self.pad_xy
-        out = np.array(xyxy, dtype=np.float32, copy=True).reshape(-1, 4)
+        out = centres_to_edges(xyxy)
         out *= np.array([sx, sy, sx, sy], np.float32)
         out += np.array([px, py, px, py], np.float32)
         return out
 
     def to_source(self, xyxy: np.ndarray) -> np.ndarray:
-        """Boxes (N, 4) xyxy in input pixels -> source pixels, clipped to the source image
-        (new float32 array)."""
+        """Boxes (N, 4) xyxy in input pixels (pixel-edge convention: a network predicts boxes
+        the way its annotation files draw them) -> source pixels in the pixel-centre convention
+        of :class:`~edge.types.Detections`, clipped to the source image ([-0.5, w - 0.5]) (new
+        float32 array). The resize is a pure scale in edge coordinates (OpenCV aligns pixel
+        centres, so edges map to edges), hence the conversion after it."""
         sx, sy = self.scale_xy
         px, py = self.pad_xy
         out = np.array(xyxy, dtype=np.float32, copy=True).reshape(-1, 4)
@@ -96,7 +101,7 @@ class Letterbox:
         h, w = self.source_hw
         np.clip(out[:, 0::2], 0.0, float(w), out=out[:, 0::2])
         np.clip(out[:, 1::2], 0.0, float(h), out=out[:, 1::2])
-        return out
+        return edges_to_centres(out)
 
 
 def _check_bgr(image_bgr: np.ndarray) -> None:

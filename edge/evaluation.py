@@ -39,7 +39,8 @@ import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
-from edge.types import LABEL_MIN_AREA_PX, LABEL_MIN_SEEN_FRACTION, LABEL_MIN_SIDE_PX, Detections
+from edge.types import (LABEL_MIN_AREA_PX, LABEL_MIN_SEEN_FRACTION, LABEL_MIN_SIDE_PX, Detections,
+                        edges_to_centres)
 
 log = logging.getLogger(__name__)
 
@@ -579,9 +580,10 @@ def _iter_folder(spec: str, names, limit) -> Iterator[EvalSample]:
         image = cv2.imread(str(item.path), cv2.IMREAD_COLOR)
         if image is None:
             raise datasets.DatasetError(f"{item.path}: cannot decode image")
-        yield EvalSample(image, np.asarray(item.xyxy, np.float32).reshape(-1, 4),
+        # annotation files draw boxes in pixel edges; detections are in pixel centres
+        yield EvalSample(image, edges_to_centres(item.xyxy),
                          np.asarray(item.class_id, np.int64).reshape(-1),
-                         np.asarray(item.ignore_xyxy, np.float32).reshape(-1, 4),
+                         edges_to_centres(item.ignore_xyxy),
                          np.asarray(item.ignore_class_id, np.int64).reshape(-1), str(item.path))
 
 

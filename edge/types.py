@@ -1,8 +1,15 @@
 """The nouns every stage shares: Frame, Detections, RangeResult, Target, TruthObject.
 
-Conventions: pixel boxes are ``xyxy`` (x1, y1, x2, y2) in the original image; the camera frame
+Conventions: pixel boxes are ``xyxy`` (x1, y1, x2, y2) in the original image, in the
+pixel-centre convention of :mod:`edge.camera_model` (integer coordinates are pixel centres, so
+pixel i spans [i - 0.5, i + 0.5] and a whole W-pixel row spans [-0.5, W - 0.5]); the camera frame
 is OpenCV's (x right, y down, z forward); the robot frame is ROS REP-103 (x forward, y left,
 z up). SI units everywhere. Unknown is ``None`` (or NaN inside arrays), never 0.
+
+Annotation files (VOC, YOLO txt) and a detector network's input use the pixel-edge convention
+instead (0 is the left edge of the first pixel; a row spans [0, W]): :func:`edges_to_centres`
+and :func:`centres_to_edges` convert, at the one place each crossing happens (the detector's
+letterbox mapping, the evaluator's file reader, the synthetic data writer).
 """
 
 from __future__ import annotations
@@ -11,6 +18,21 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
+
+#: pixel-centre coordinate = pixel-edge coordinate - this
+EDGE_TO_CENTRE_PX = 0.5
+
+
+def edges_to_centres(xyxy: np.ndarray) -> np.ndarray:
+    """Boxes (N, 4) in the pixel-edge convention (annotation files, network input) -> the
+    pixel-centre convention of Detections and the camera model (new float32 array)."""
+    return np.asarray(xyxy, np.float32).reshape(-1, 4) - np.float32(EDGE_TO_CENTRE_PX)
+
+
+def centres_to_edges(xyxy: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`edges_to_centres` (new float32 array)."""
+    return np.asarray(xyxy, np.float32).reshape(-1, 4) + np.float32(EDGE_TO_CENTRE_PX)
+
 
 # Wire codes of the ranging methods (binary protocol v1, field ``method``).
 METHOD_CODES: dict[str, int] = {
@@ -126,8 +148,9 @@ def _as_readonly(a: np.ndarray, dtype, shape_tail: tuple[int, ...], name: str) -
 
 @dataclass(frozen=True, eq=False)
 class Detections:
-    """Parallel arrays of N detections: ``xyxy`` (N, 4) float32 pixels of the original image,
-    ``confidence`` (N,) float32, ``class_id`` (N,) int32; ``names`` maps class_id to name."""
+    """Parallel arrays of N detections: ``xyxy`` (N, 4) float32 pixels of the original image
+    (pixel-centre convention, see the module docstring), ``confidence`` (N,) float32,
+    ``class_id`` (N,) int32; ``names`` maps class_id to name."""
 
     xyxy: np.ndarray
     confidence: np.ndarray

@@ -7,7 +7,10 @@ Seeds ``>= 1_000_000`` are reserved for held-out evaluation and never used in tr
 Images are written as JPEG (quality 90) at the simulator's size, boxes as YOLO txt
 (``labels/``), the objects in view that the labelling rule leaves out as YOLO txt too
 (``ignore/``: evaluation neither misses nor penalises them), and image sizes in ``sizes.txt`` so
-loading needs no decode.
+loading needs no decode. The simulator's boxes are in pixel centres (``edge.camera_model``); the
+files get them in pixel edges, as every YOLO/VOC annotation (``edge.types.centres_to_edges``).
+Folders rendered before that conversion (``synth_v3``, ``synth_heldout_v4``) hold boxes half a
+pixel up and left of their objects.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import cv2
 import numpy as np
 
 from detectors.datasets import write_yolo_txt
+from edge.types import centres_to_edges
 
 log = logging.getLogger(__name__)
 
@@ -53,9 +57,9 @@ def render(out: Path, seed_from: int, seed_to: int, size_wh: tuple[int, int] = (
             image, xyxy, cls, ig_xyxy, ig_cls = training_sample_with_ignore(seed, size_wh=size_wh)
             h, w = image.shape[:2]
             cv2.imwrite(str(out / "images" / f"{stem}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 90])
-            write_yolo_txt(out / "labels" / f"{stem}.txt", np.asarray(xyxy, np.float32),
+            write_yolo_txt(out / "labels" / f"{stem}.txt", centres_to_edges(xyxy),
                            np.asarray(cls), (w, h))
-            write_yolo_txt(out / "ignore" / f"{stem}.txt", np.asarray(ig_xyxy, np.float32),
+            write_yolo_txt(out / "ignore" / f"{stem}.txt", centres_to_edges(ig_xyxy),
                            np.asarray(ig_cls), (w, h))
             if stem not in done:
                 sizes.write(f"{stem} {w} {h}\n")

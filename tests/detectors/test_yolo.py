@@ -16,7 +16,8 @@ from tests.detectors.onnx_builders import build_constant_yolo, build_random_conv
 NAMES = ("tomato", "label", "box")
 
 # Letterbox worked out by hand: source_hw, input_hw, then two objects as
-# (class id, score, box in input pixels, the same box in source pixels).
+# (class id, score, box in input pixels, the same box in source pixels). Both in pixel edges, as
+# a network predicts them; Detections come in pixel centres, half a pixel less (:func:`centres`).
 #   (480, 640) -> (320, 320): ratio 0.5, pad (0, 40)
 #   (640, 480) -> (320, 320): ratio 0.5, pad (40, 0)
 #   (480, 640) -> (256, 320): ratio 0.5, pad (0, 8)
@@ -39,6 +40,12 @@ GEOMETRY = [
         (2, 0.8, (72, 160, 248, 248), (20, 400, 460, 620)),
     ]),
 ]
+
+
+def centres(edges_xyxy) -> np.ndarray:
+    """Source boxes worked out in pixel edges -> the pixel-centre convention of Detections
+    (edge.types: pixel i spans [i - 0.5, i + 0.5])."""
+    return np.asarray(edges_xyxy, np.float64) - 0.5
 
 
 def encode(layout: str, objects, nc: int = len(NAMES), n: int = 40) -> np.ndarray:
@@ -75,7 +82,7 @@ def test_boxes_come_back_in_source_pixels(tmp_path, layout, source_hw, input_hw,
     assert det.input_hw == input_hw and det.layout is Layout(layout) and det.names == NAMES
     got = det.detect(blank(source_hw))
     assert isinstance(got, Detections) and got.names == NAMES
-    np.testing.assert_allclose(got.xyxy, [src for *_, src in objects], atol=1e-3)
+    np.testing.assert_allclose(got.xyxy, centres([src for *_, src in objects]), atol=1e-3)
     np.testing.assert_allclose(got.confidence, [s for _, s, *_ in objects], rtol=1e-6)
     assert got.class_id.tolist() == [c for c, *_ in objects]
     assert det.last_letterbox.source_hw == source_hw
@@ -89,7 +96,7 @@ def test_nms_removes_same_class_overlap_and_keeps_other_class(tmp_path, layout):
     got = YoloDetector(path).detect(blank((480, 640)))
     assert got.class_id.tolist() == [0, 1]
     np.testing.assert_allclose(got.confidence, [0.9, 0.6], rtol=1e-6)
-    np.testing.assert_allclose(got.xyxy, [[100, 60, 300, 260], [110, 60, 310, 260]], atol=1e-3)
+    np.testing.assert_allclose(got.xyxy, centres([[100, 60, 300, 260], [110, 60, 310, 260]]), atol=1e-3)
     # a loose IoU threshold keeps the overlapping pair
     assert len(YoloDetector(path, iou=0.95).detect(blank((480, 640)))) == 3
 
@@ -135,12 +142,12 @@ def test_dynamic_input_uses_imgsz_from_metadata_or_argument(tmp_path):
                                dynamic_input=True, dynamic_output=True)
     det = YoloDetector(path)  # imgsz [256, 320] from metadata; output shape learnt from a run
     assert det.input_hw == (256, 320) and det.layout is Layout.V8
-    np.testing.assert_allclose(det.detect(blank((480, 640))).xyxy, [[100, 60, 300, 260]], atol=1e-3)
+    np.testing.assert_allclose(det.detect(blank((480, 640))).xyxy, centres([[100, 60, 300, 260]]), atol=1e-3)
     # an override changes the letterbox: at 320x320 the pad is (0, 40), so the same raw box
     # (y 38..138 in input pixels) maps to y (38-40)/0.5 .. (138-40)/0.5, clipped at 0
     det = YoloDetector(path, imgsz=320)
     assert det.input_hw == (320, 320)
-    np.testing.assert_allclose(det.detect(blank((480, 640))).xyxy, [[100, 0, 300, 196]], atol=1e-3)
+    np.testing.assert_allclose(det.detect(blank((480, 640))).xyxy, centres([[100, 0, 300, 196]]), atol=1e-3)
     with pytest.raises(ModelError, match="multiple of the model's stride 32"):
         YoloDetector(path, imgsz=(250, 320))
     no_size = build_constant_yolo(tmp_path / "n.onnx", "v8", raw, (256, 320), NAMES, {"imgsz": None},
@@ -163,7 +170,7 @@ def test_one_class_end2end_vs_v5_needs_metadata_or_config(tmp_path):
     with pytest.raises(ModelError, match="detector.layout"):
         YoloDetector(ambiguous)
     det = YoloDetector(ambiguous, layout="end2end")
-    np.testing.assert_allclose(det.detect(blank((480, 640))).xyxy, [[100, 60, 300, 260]], atol=1e-3)
+    np.testing.assert_allclose(det.detect(blank((480, 640))).xyxy, centres([[100, 60, 300, 260]]), atol=1e-3)
     tagged = build_constant_yolo(tmp_path / "t.onnx", "end2end", raw, (320, 320), names)
     assert YoloDetector(tagged).layout is Layout.END2END
 
@@ -232,8 +239,8 @@ def test_random_conv_model_runs_end_to_end(tmp_path, input_hw):
     image = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
     got = det.detect(image)
     assert 0 < len(got) <= 20  # scores near sigmoid(0) = 0.5 pass 0.25
-    assert (got.xyxy[:, [0, 2]] >= 0).all() and (got.xyxy[:, [0, 2]] <= 640).all()
-    assert (got.xyxy[:, [1, 3]] >= 0).all() and (got.xyxy[:, [1, 3]] <= 480).all()
+    assert (got.xyxy[:, [0, 2]] >= -0.5).all() and (got.xyxy[:, [0, 2]] <= 639.5).all()
+    assert (got.xyxy[:, [1, 3]] >= -0.5).all() and (got.xyxy[:, [1, 3]] <= 479.5).all()
     assert (np.diff(got.confidence) <= 0).all()
     t = det.last_timing
     assert t.preprocess_ns > 0 and t.run_ns > 0 and t.postprocess_ns > 0
@@ -245,7 +252,7 @@ def test_float16_model(tmp_path):
     raw = encode("v8", [(2, 0.75, (50, 70, 150, 170))])  # all values exact in float16
     path = build_constant_yolo(tmp_path / "h.onnx", "v8", raw, (320, 320), NAMES, half=True)
     got = YoloDetector(path).detect(blank((480, 640)))
-    np.testing.assert_allclose(got.xyxy, [[100, 60, 300, 260]], atol=1e-3)
+    np.testing.assert_allclose(got.xyxy, centres([[100, 60, 300, 260]]), atol=1e-3)
     assert got.class_id.tolist() == [2] and got.confidence.tolist() == [0.75]
 
 

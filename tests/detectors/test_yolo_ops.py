@@ -98,13 +98,14 @@ def test_letterbox_rejects_non_bgr(bad):
 
 def test_to_input_by_hand_and_round_trip():
     box = Letterbox(ratio=0.4, pad_xy=(64.0, 0.0), input_hw=(256, 320), source_hw=(640, 480))
-    # 480 * 0.4 = 192 and 640 * 0.4 = 256 exactly, so the scale is 0.4 on both axes.
-    np.testing.assert_allclose(box.to_input(np.array([[100, 50, 300, 250]])), [[104, 20, 184, 100]])
+    # 480 * 0.4 = 192 and 640 * 0.4 = 256 exactly, so the scale is 0.4 on both axes. Source
+    # boxes are in pixel centres (x = 99.5 is pixel 100's left edge), input ones in pixel edges.
+    np.testing.assert_allclose(box.to_input(np.array([[99.5, 49.5, 299.5, 249.5]])), [[104, 20, 184, 100]])
     rng = np.random.default_rng(0)
     for source_hw, input_hw, *_ in LETTERBOX_CASES:
         _, lb = letterbox(np.zeros(source_hw + (3,), np.uint8), input_hw)
         h, w = source_hw
-        pts = rng.uniform(0, 1, (50, 4)) * [w, h, w, h]
+        pts = rng.uniform(0, 1, (50, 4)) * [w, h, w, h] - 0.5  # the image: -0.5 .. size - 0.5
         xyxy = np.concatenate([np.minimum(pts[:, :2], pts[:, 2:]), np.maximum(pts[:, :2], pts[:, 2:])], 1)
         np.testing.assert_allclose(lb.to_source(lb.to_input(xyxy)), xyxy, atol=2e-3)
 
@@ -112,7 +113,8 @@ def test_to_input_by_hand_and_round_trip():
 def test_to_source_clips_to_the_image():
     box = Letterbox(ratio=0.5, pad_xy=(0.0, 40.0), input_hw=(320, 320), source_hw=(480, 640))
     got = box.to_source(np.array([[-10, 0, 330, 100]], np.float32))
-    np.testing.assert_allclose(got, [[0, 0, 640, 120]])
+    # edges 0..640 x 0..120 of the source, in pixel centres
+    np.testing.assert_allclose(got, [[-0.5, -0.5, 639.5, 119.5]])
 
 
 @pytest.mark.parametrize(
@@ -121,7 +123,8 @@ def test_to_source_clips_to_the_image():
 )
 def test_to_source_recovers_a_drawn_rectangle(source_hw, input_hw, atol_px):
     """Independent truth: draw a box, letterbox the image, measure the box in the letterboxed
-    image and map it back; it must land on the drawn box (0.3 px where the scale is inexact)."""
+    image and map it back; it must land on the drawn box (0.3 px where the scale is inexact),
+    in the pixel-centre convention: the white pixels x1..x2-1 span x1 - 0.5 .. x2 - 0.5."""
     image = np.zeros(source_hw + (3,), np.uint8)
     x1, y1, x2, y2 = 101, 57, 301, 203  # pixels x1..x2-1, y1..y2-1 are white
     image[y1:y2, x1:x2] = 255
@@ -137,7 +140,7 @@ def test_to_source_recovers_a_drawn_rectangle(source_hw, input_hw, atol_px):
     cy_in = top + (rows * (np.arange(rows.size) + 0.5)).sum() / area
     measured = np.array([[cx_in - width_in / 2, cy_in - height_in / 2,
                           cx_in + width_in / 2, cy_in + height_in / 2]])
-    np.testing.assert_allclose(box.to_source(measured), [[x1, y1, x2, y2]], atol=atol_px)
+    np.testing.assert_allclose(box.to_source(measured), [[x1 - 0.5, y1 - 0.5, x2 - 0.5, y2 - 0.5]], atol=atol_px)
 
 
 def test_make_blob_layout_order_and_scale():
@@ -400,7 +403,7 @@ def test_postprocess_end2end_sorts_caps_and_drops_padding_boxes():
     assert got.score.tolist() == pytest.approx([0.7, 0.6])  # the best two that are in the image
     got = postprocess(raw, Layout.END2END, np.array([0.25, 0.25]), 0.45, 10, box)
     assert got.score.tolist() == pytest.approx([0.7, 0.6, 0.5])
-    np.testing.assert_allclose(got.xyxy[0], [200, 120, 280, 160])
+    np.testing.assert_allclose(got.xyxy[0], [199.5, 119.5, 279.5, 159.5])  # (edges - pad) / 0.5 - 0.5
 
 
 # --------------------------------------------------------------------------------------------

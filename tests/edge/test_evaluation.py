@@ -345,17 +345,21 @@ def _write_voc(folder: Path, items: dict[str, list[tuple[str, tuple[int, int, in
 
 
 class _OracleDetector:
-    """A fake detector: returns the given (xyxy, conf, cls) outputs in order, one per call."""
+    """A fake detector: returns the given (xyxy, conf, cls) outputs in order, one per call. The
+    boxes are given as the annotation files draw them (pixel edges) and come back as a detector
+    gives them (pixel centres, half a pixel less), so a box equal to a file's is a perfect hit;
+    ``edges=False``: given in pixel centres already (simulator truth), returned as they are."""
 
-    def __init__(self, outputs, names):
+    def __init__(self, outputs, names, edges: bool = True):
         self.names = tuple(names)
+        self._shift = 0.5 if edges else 0.0
         self._outputs = list(outputs)
         self.calls = 0
 
     def detect(self, image_bgr):
         xyxy, conf, cls = self._outputs[self.calls]
         self.calls += 1
-        return Detections(np.array(xyxy, np.float32).reshape(-1, 4), np.array(conf, np.float32),
+        return Detections(np.array(xyxy, np.float32).reshape(-1, 4) - self._shift, np.array(conf, np.float32),
                           np.array(cls, np.int32), self.names)
 
 
@@ -376,7 +380,8 @@ def test_iter_eval_data_voc(voc_folder):
     assert [Path(s.source).stem for s in samples] == ["a0", "a1", "a2"]
     s0 = samples[0]
     assert s0.image_bgr.shape == (60, 80, 3) and s0.image_bgr.dtype == np.uint8
-    np.testing.assert_array_equal(s0.gt_xyxy, [[10, 10, 30, 30], [40, 20, 70, 50]])
+    # the file's pixel edges, in the pixel centres of Detections
+    np.testing.assert_array_equal(s0.gt_xyxy, [[9.5, 9.5, 29.5, 29.5], [39.5, 19.5, 69.5, 49.5]])
     assert s0.gt_cls.tolist() == [0, 2]
     assert samples[1].gt_xyxy.shape == (0, 4)
     assert len(list(iter_eval_data(str(voc_folder), names, limit=2))) == 2
@@ -512,7 +517,7 @@ def test_run_eval_on_sim_with_oracle_is_perfect(sim_samples):
         xyxy = np.concatenate([s.gt_xyxy, s.ignore_xyxy])
         cls = np.concatenate([s.gt_cls, s.ignore_cls])
         outputs.append((xyxy, np.full(len(cls), 0.9), cls))
-    rep = run_eval(SIM_SPEC, _OracleDetector(outputs, names), conf_threshold=0.5, camera=cam)
+    rep = run_eval(SIM_SPEC, _OracleDetector(outputs, names, edges=False), conf_threshold=0.5, camera=cam)
     t = rep.by_name("tomato")
     assert t.n_gt == sum(int(np.sum(s.gt_cls == 0)) for s in samples)
     assert t.ap50 == 1.0 and t.ap50_95 == 1.0 and t.precision == 1.0 and t.recall == 1.0
@@ -594,7 +599,7 @@ def test_yolo_folder_ignore_boxes_are_neither_missed_nor_false(tmp_path):
                    np.array([2, 1]), (80, 60))
     names = ("tomato", "label", "box")
     (sample,) = iter_eval_data(str(folder), names)
-    np.testing.assert_allclose(sample.ignore_xyxy, [[40, 20, 70, 50], [2, 40, 6, 44]], atol=1e-3)
+    np.testing.assert_allclose(sample.ignore_xyxy, np.array([[40, 20, 70, 50], [2, 40, 6, 44]]) - 0.5, atol=1e-3)
     assert sample.ignore_cls.tolist() == [2, 1]
     # the detector finds the labelled box and the barely seen one (above the labelled one's score)
     outputs = [([[41, 20, 70, 50], [10, 10, 30, 30]], [0.9, 0.8], [2, 2])]

@@ -20,10 +20,12 @@ def test_render_writes_what_training_sample_gives(tmp_path: Path) -> None:
     items = load_yolo_folder(out, num_classes=3)
     assert [it.path.name for it in items] == ["0000003.jpg", "0000004.jpg"]
     assert (out / "sizes.txt").read_text().split() == ["0000003", "320", "240", "0000004", "320", "240"]
-    lim = np.array([SIZE_WH * 2], np.float32)  # the reader clips to the image: -0.5 px edges become 0
     for seed, it in zip((3, 4), items):
         _, xyxy, cls, ig_xyxy, ig_cls = sim.training_sample_with_ignore(seed, size_wh=SIZE_WH)
-        xyxy, ig_xyxy = np.clip(xyxy, 0, lim), np.clip(ig_xyxy, 0, lim)
+        # the simulator's boxes are in pixel centres (clipped to -0.5 .. size - 0.5), the file's
+        # in pixel edges: half a pixel more, inside 0 .. size
+        xyxy, ig_xyxy = xyxy + 0.5, ig_xyxy + 0.5
+        assert (xyxy >= 0).all() and (xyxy <= np.array(SIZE_WH * 2)).all()
         np.testing.assert_allclose(it.xyxy, xyxy, atol=1e-3)  # 6 decimals of a normalised coordinate
         assert it.class_id.tolist() == cls.tolist()
         np.testing.assert_allclose(it.ignore_xyxy, ig_xyxy, atol=1e-3)
