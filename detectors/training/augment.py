@@ -33,8 +33,10 @@ def resize_longest(image: np.ndarray, xyxy: np.ndarray, size: int) -> tuple[np.n
     if r == 1.0:
         return image.copy(), xyxy.astype(np.float32, copy=True)
     interp = cv2.INTER_AREA if r < 1 else cv2.INTER_LINEAR
-    out = cv2.resize(image, (max(1, round(w * r)), max(1, round(h * r))), interpolation=interp)
-    return out, (xyxy * r).astype(np.float32)
+    nw, nh = max(1, round(w * r)), max(1, round(h * r))
+    out = cv2.resize(image, (nw, nh), interpolation=interp)
+    # the exact scale of each axis (the rounded size over the old one), edges map to edges
+    return out, (xyxy * np.array([nw / w, nh / h] * 2)).astype(np.float32)
 
 
 def letterbox(image: np.ndarray, size_hw: tuple[int, int]) -> tuple[np.ndarray, float, tuple[float, float]]:
@@ -94,7 +96,10 @@ def random_affine(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, out_size
                          borderValue=(PAD_VALUE,) * 3)
     if len(xyxy) == 0:
         return out, xyxy.reshape(0, 4).astype(np.float32), cls.copy()
-    b = xyxy.astype(np.float64) * scale + np.array([m[0, 2], m[1, 2]] * 2)
+    # warpAffine maps pixel indices (centres); boxes are in pixel edges (index + 0.5), so an edge
+    # e goes to scale * e + t + 0.5 * (1 - scale)
+    shift = 0.5 * (1.0 - scale)
+    b = xyxy.astype(np.float64) * scale + np.array([m[0, 2] + shift, m[1, 2] + shift] * 2)
     return (out, *filter_boxes(b, xyxy.astype(np.float64) * scale, cls, out_size, out_size, cfg))
 
 

@@ -12,10 +12,12 @@ input pixels followed by sigmoid class scores.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 from typing import Optional, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 import torch.nn.functional as F
@@ -304,25 +306,29 @@ def make_anchors(maps: Sequence[torch.Tensor], strides: Sequence[int] = STRIDES)
     return torch.cat(pts), torch.cat(strs)
 
 
+@functools.lru_cache(maxsize=None)
 def dfl_weights(k: int) -> torch.Tensor:
     """Fixed 1x1 convolution ``[8, 4k, 1, 1]`` over one cell's box probabilities (unnormalised):
-    outputs 0..3 sum ``j * p_j`` over each side's bins, outputs 4..7 sum ``p_j``."""
-    w = torch.zeros(8, 4 * k, 1, 1)
+    outputs 0..3 sum ``j * p_j`` over each side's bins, outputs 4..7 sum ``p_j``. Built in numpy
+    (in-place torch writes would trace as chains of scatter ops) and cached: :class:`ExportWrapper`
+    makes them before the trace, which then takes them as constants. Not to be written to."""
+    w = np.zeros((8, 4 * k, 1, 1), np.float32)
     for side in range(4):
-        w[side, side * k:(side + 1) * k, 0, 0] = torch.arange(k, dtype=torch.float32)
+        w[side, side * k:(side + 1) * k, 0, 0] = np.arange(k)
         w[4 + side, side * k:(side + 1) * k, 0, 0] = 1.0
-    return w
+    return torch.from_numpy(w)
 
 
+@functools.lru_cache(maxsize=None)
 def ltrb_to_xywh_weights(stride: float) -> torch.Tensor:
     """Fixed 1x1 convolution ``[4, 4, 1, 1]``: distances (l, t, r, b) in cells -> box centre
     offset from the cell centre and size, in pixels: ``(r - l)/2, (b - t)/2, l + r, t + b``."""
-    a = torch.zeros(4, 4, 1, 1)
-    a[0, 0], a[0, 2] = -0.5 * stride, 0.5 * stride  # xc: (r - l) / 2
-    a[1, 1], a[1, 3] = -0.5 * stride, 0.5 * stride  # yc: (b - t) / 2
-    a[2, 0], a[2, 2] = stride, stride  # w: l + r
-    a[3, 1], a[3, 3] = stride, stride  # h: t + b
-    return a
+    a = np.array([[-0.5, 0.0, 0.5, 0.0],   # xc: (r - l) / 2
+                  [0.0, -0.5, 0.0, 0.5],   # yc: (b - t) / 2
+                  [1.0, 0.0, 1.0, 0.0],    # w: l + r
+                  [0.0, 1.0, 0.0, 1.0]],   # h: t + b
+                 np.float32) * np.float32(stride)
+    return torch.from_numpy(a.reshape(4, 4, 1, 1))
 
 
 def decode_branches(branches: Sequence[tuple[torch.Tensor, torch.Tensor]], strides: Sequence[int],
@@ -358,6 +364,8 @@ class ExportWrapper(nn.Module):
     def __init__(self, model: Detector):
         super().__init__()
         self.model = model
+        for k, s in zip(model.cfg.level_bins, model.cfg.strides):  # made outside the trace
+            dfl_weights(k), ltrb_to_xywh_weights(s)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         cfg = self.model.cfg

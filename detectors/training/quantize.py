@@ -6,7 +6,7 @@
 
 Weights become int8 per output channel, activations uint8 with ranges measured (min/max) on
 calibration images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``).
-Only the network is quantized: the box decoding after the head (DFL softmax, anchor offsets,
+Only the network is quantized: the box decoding after the head (DFL expectation, anchor offsets,
 concatenating pixel coordinates with 0..1 scores) stays float, as one shared uint8 scale would
 crush the scores. The result is a plain ONNX file with the same input, output layout and
 metadata (plus ``quantization``), so the runtime reads it like the float model; onnxruntime fuses

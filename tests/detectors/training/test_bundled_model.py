@@ -96,10 +96,12 @@ def test_recall_on_real_tomato_val(session) -> None:
 
     from detectors.datasets import load_voc_folder
     from detectors.yolo import YoloDetector
+    from edge.types import edges_to_centres
 
     det = YoloDetector(MODEL, confidence=0.25)
     hit = total = 0
     for it in load_voc_folder(REAL_VAL, ["tomato", "label", "box"])[:20]:
-        h, t = _recall(det.detect(cv2.imread(str(it.path))), it.xyxy, it.class_id)
+        # the file's boxes are pixel edges, detections pixel centres
+        h, t = _recall(det.detect(cv2.imread(str(it.path))), edges_to_centres(it.xyxy), it.class_id)
         hit, total = hit + h, total + t
     assert hit / total >= 0.7, f"tomato recall {hit}/{total} on 20 val images"

@@ -10,7 +10,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
-pytest.importorskip("onnx")
+onnx = pytest.importorskip("onnx")
 
 from detectors.training.export import export_onnx  # noqa: E402
 from detectors.training.model import Detector, ExportWrapper, ModelConfig, decode_branches  # noqa: E402
@@ -102,6 +102,25 @@ def test_export_layout_and_metadata(tmp_path: Path) -> None:
     assert meta["task"] == "detect"
     for key in ("version", "license", "description", "date"):
         assert meta[key]
+
+
+@pytest.mark.parametrize("reference_decode", [False, True], ids=["channels-first", "reference-form"])
+def test_both_export_forms_of_a_stride4_4bin_model_give_the_decode_numbers(tmp_path: Path,
+                                                                            reference_decode: bool) -> None:
+    torch.manual_seed(5)
+    model = Detector(ModelConfig(**{**TINY.to_dict(), "p2": True, "p2_width": 8, "p2_bins": 4})).eval()
+    path = export_onnx(model, tmp_path / "m.onnx", (64, 96), reference_decode=reference_decode)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(1).random((1, 3, 64, 96), dtype=np.float32)
+    (y,) = sess.run(None, {"images": x})
+    with torch.no_grad():
+        ref = model.decode(model(torch.from_numpy(x))).numpy()
+    assert y.shape == ref.shape == (1, 7, sum((64 // s) * (96 // s) for s in (4, 8, 16, 32)))
+    np.testing.assert_allclose(y, ref, rtol=1e-4, atol=1e-3)
+    # the benchmark's reference keeps the bins-last softmax; ours has none and no transposes
+    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    assert ({"Softmax", "Transpose"} <= ops) == reference_decode
+    assert reference_decode or not ops & {"Softmax", "Transpose"}
 
 
 def test_export_rejects_bad_size(tmp_path: Path) -> None:

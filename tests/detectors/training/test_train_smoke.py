@@ -69,6 +69,44 @@ def test_mosaic_affine_boxes_follow_pixels(seed: int) -> None:
             assert inner.min() > 200  # the white rectangle is where the box says
 
 
+def _white_extent(img: np.ndarray) -> np.ndarray:
+    """Sub-pixel x1, y1, x2, y2 (pixel edges) of a white rectangle on the pad grey: its area
+    over its fullest column / row gives the size, the brightness centroid the centre."""
+    v = (img[:, :, 0].astype(np.float64) - A.PAD_VALUE) / (255.0 - A.PAD_VALUE)
+    cols, rows = v.sum(0), v.sum(1)
+    area = v.sum()
+    w, h = area / cols.max(), area / rows.max()
+    cx = (cols * (np.arange(cols.size) + 0.5)).sum() / area
+    cy = (rows * (np.arange(rows.size) + 0.5)).sum() / area
+    return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+
+
+@pytest.mark.parametrize("seed", [3, 4, 11])  # scales 0.71, 1.31, 0.74
+def test_affine_and_resize_move_boxes_with_their_pixels_to_a_hundredth(seed: int) -> None:
+    """Independent truth: a drawn rectangle, measured in the warped / resized image."""
+    img = np.full((120, 160, 3), A.PAD_VALUE, np.uint8)
+    x1, y1, x2, y2 = 41, 33, 101, 77  # pixels 41..100 x 33..76: edges 41..101 x 33..77
+    img[y1:y2, x1:x2] = 255
+    box = np.array([[x1, y1, x2, y2]], np.float32)
+    rng = np.random.default_rng(seed)
+    cfg = A.AugmentConfig(scale=0.35, translate=0.0)
+    out, b, _ = A.random_affine(img, box, np.array([0]), 192, cfg, rng)
+    scale = np.random.default_rng(seed).uniform(1 - cfg.scale, 1 + cfg.scale)
+    assert abs(1 - scale) > 0.25  # the half-pixel term 0.5 * (1 - scale) is > 0.12 px here
+    _same_box(b[0], _white_extent(out))
+    for size in (200, 97):  # 160 -> 200 (x1.25), 160 -> 97 (120 * 97/160 = 72.75 -> 73 rows)
+        out, b = A.resize_longest(img, box, size)
+        _same_box(b[0], _white_extent(out))
+
+
+def _same_box(got: np.ndarray, measured: np.ndarray) -> None:
+    """Centres to 0.06 px (the brightness centroid of the uint8 interpolated image; without the
+    affine's half-pixel term the centres were 0.10-0.17 px off at these seeds), sizes to 0.2 px
+    (the area / fullest-row estimate blurs at interpolated edges)."""
+    np.testing.assert_allclose((got[:2] + got[2:]) / 2, (measured[:2] + measured[2:]) / 2, atol=0.06)
+    np.testing.assert_allclose(got[2:] - got[:2], measured[2:] - measured[:2], atol=0.2)
+
+
 def test_letterbox_inverse() -> None:
     img = np.zeros((100, 200, 3), np.uint8)
     out, r, (px, py) = A.letterbox(img, (64, 64))
