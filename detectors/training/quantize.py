@@ -8,7 +8,10 @@ Weights become int8 per output channel, activations uint8 with ranges measured (
 calibration images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``).
 Only the network is quantized: the box decoding after the head (DFL expectation, anchor offsets,
 concatenating pixel coordinates with 0..1 scores) stays float, as one shared uint8 scale would
-crush the scores. The result is a plain ONNX file with the same input, output layout and
+crush the scores. The first convolution (the stem, 3 input channels, reading the image) stays
+float too: onnxruntime's int8 kernel is slow at 3 input channels (measured: the int8 stem took
+9 % of ``session.run`` at 480x640; float, the whole run is about 4 % faster), and the image then
+needs no quantizing. The result is a plain ONNX file with the same input, output layout and
 metadata (plus ``quantization``), so the runtime reads it like the float model; onnxruntime fuses
 each DequantizeLinear -> Conv -> QuantizeLinear into one int8 convolution (and a following ReLU
 into its output range). Calibration images must come from training data, never from the data
@@ -76,6 +79,21 @@ def decode_nodes(model_path: Path) -> list[str]:
     return [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
 
 
+def stem_nodes(model_path: Path) -> list[str]:
+    """Names of the first convolution (the one reading the graph input) and of the activation
+    right after it, which stay float."""
+    import onnx
+
+    graph = onnx.load(str(model_path)).graph
+    inputs = {i.name for i in graph.input}
+    first = [n for n in graph.node if n.op_type == "Conv" and n.input[0] in inputs]
+    names = [n.name for n in first]
+    outs = {o for n in first for o in n.output}
+    names += [n.name for n in graph.node if n.op_type in ("Relu", "Sigmoid", "Mul") and n.input[0] in outs
+              and n.name.startswith(NETWORK_PREFIX)]
+    return names
+
+
 def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> dict:
     """Quantize ``model_path`` into ``out_path`` with ``images`` as calibration data. Returns the
     metadata written (the float model's, plus ``quantization``)."""
@@ -110,16 +128,16 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model_path), str(pre), skip_symbolic_shape=True)
-        decode = decode_nodes(pre)
+        keep_float = decode_nodes(pre) + stem_nodes(pre)
         quantize_static(
             str(pre), str(out_path), Reader(),
             quant_format=QuantFormat.QDQ, per_channel=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=decode,
+            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_float,
         )
     meta = {p.key: p.value for p in src.metadata_props}
     meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
-                            f"min/max over {len(images)} calibration images; box decoding float")
+                            f"min/max over {len(images)} calibration images; stem convolution and box decoding float")
     out = onnx.load(str(out_path))
     # The pre-processing pass stamps every domain onnxruntime knows (ai.onnx.ml 5, com.microsoft,
     # ...) on the model; older onnxruntime releases refuse a file that imports an opset newer

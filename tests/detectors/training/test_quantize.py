@@ -132,9 +132,17 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     network = [n for n in convs if n.name.startswith("/model/")]
     decoding = [n for n in convs if not n.name.startswith("/model/")]
     assert network and len(decoding) == 2 * 3  # two fixed 1x1 convolutions per level
-    for n in network:
+    # the stem (reading the image, 3 channels) stays float: float weights, the image unquantized
+    stem = [n for n in network if n.input[0] == m_q.graph.input[0].name]
+    assert [n.name for n in stem] == ["/model/stem/conv/Conv"]
+    assert stem[0].input[1] in init
+    for n in (n for n in network if n is not stem[0]):
         w = producers.get(n.input[1])
         assert w is not None and w.op_type == "DequantizeLinear" and w.input[0] in init, n.name
+    stem_act = [n for n in m_q.graph.node if n.input and n.input[0] == stem[0].output[0]]
+    assert [n.op_type for n in stem_act] == ["Relu"]
+    assert [n.op_type for n in m_q.graph.node if n.input and n.input[0] == stem_act[0].output[0]] == ["QuantizeLinear"]
+    assert "stem convolution and box decoding float" in q_meta["quantization"]
     for n in decoding:
         assert n.input[1] in init, n.name
     exps = [n for n in m_q.graph.node if n.op_type == "Exp"]
