@@ -77,6 +77,13 @@ class ConvBNAct(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.act(self.bn(self.conv(x)))
 
+    def folded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(weight, bias) of the convolution with the BatchNorm's running statistics folded in:
+        what ``forward`` computes before the activation, in eval mode."""
+        bn = self.bn
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        return self.conv.weight * scale[:, None, None, None], bn.bias - bn.running_mean * scale
+
 
 class Bottleneck(nn.Module):
     """Two 3x3 convs with an optional residual."""
@@ -103,11 +110,26 @@ class C2f(nn.Module):
         self.m = nn.ModuleList(Bottleneck(self.c, shortcut) for _ in range(n))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a, b = self.cv1(x).chunk(2, 1)
+        return self._rest(self.cv1(x))
+
+    def _rest(self, y: torch.Tensor) -> torch.Tensor:
+        a, b = y.chunk(2, 1)
         ys = [a, b]
         for m in self.m:
             ys.append(m(ys[-1]))
         return self.cv2(torch.cat(ys, 1))
+
+    def forward_upsampled(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+        """``self(cat(upsample2x(low), high))`` in eval mode, with the part of the first 1x1
+        convolution that reads ``low`` computed before the (nearest) upsampling: the same numbers,
+        the upsampling moves cv1's output channels instead of ``low``'s and the convolution runs
+        on a quarter of the cells (exact, as a 1x1 convolution commutes with nearest upsampling)."""
+        if self.training:
+            raise RuntimeError("C2f.forward_upsampled folds BatchNorm statistics: eval mode only")
+        w, b = self.cv1.folded()
+        c = low.shape[1]
+        y = F.interpolate(F.conv2d(low, w[:, :c]), scale_factor=2.0, mode="nearest") + F.conv2d(high, w[:, c:], b)
+        return self._rest(self.cv1.act(y))
 
 
 class SPPF(nn.Module):
@@ -206,20 +228,26 @@ class Detector(nn.Module):
                     mod.act = nn.ReLU(inplace=True)
         self.register_buffer("dfl_bins", torch.arange(cfg.reg_max, dtype=torch.float32), persistent=False)
 
-    def forward(self, x: torch.Tensor, joined: bool = True) -> list:
+    def forward(self, x: torch.Tensor, joined: bool = True, upsample_late: bool = False) -> list:
         """Per-level maps (``joined``), or per level (box logits, class logits): :meth:`branches`."""
-        levels = self.branches(x)
+        levels = self.branches(x, upsample_late)
         return [torch.cat(bc, 1) for bc in levels] if joined else levels
 
-    def branches(self, x: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def branches(self, x: torch.Tensor, upsample_late: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per output level, finest first: (box logits, class logits), as :meth:`forward`
-        returns them joined along the channels."""
+        returns them joined along the channels. ``upsample_late`` (eval mode; the export): the
+        neck's upsampling after the first 1x1 convolution of the block it feeds
+        (:meth:`C2f.forward_upsampled`), the same numbers for less work."""
         p2 = self.s2(self.stem(x))
         p3 = self.s3(p2)
         p4 = self.s4(p3)
         p5 = self.s5(p4)
-        u4 = self.up4(torch.cat((F.interpolate(p5, scale_factor=2.0, mode="nearest"), p4), 1))
-        n3 = self.up3(torch.cat((F.interpolate(u4, scale_factor=2.0, mode="nearest"), p3), 1))
+        if upsample_late:
+            u4 = self.up4.forward_upsampled(p5, p4)
+            n3 = self.up3.forward_upsampled(u4, p3)
+        else:
+            u4 = self.up4(torch.cat((F.interpolate(p5, scale_factor=2.0, mode="nearest"), p4), 1))
+            n3 = self.up3(torch.cat((F.interpolate(u4, scale_factor=2.0, mode="nearest"), p3), 1))
         n4 = self.out4(torch.cat((self.down3(n3), u4), 1))
         n5 = self.out5(torch.cat((self.down4(n4), p5), 1))
         maps = self.head.branches((n3, n4, n5))
@@ -227,7 +255,8 @@ class Detector(nn.Module):
             n2 = self.fuse2(self.lat2(p2) + F.interpolate(self.red3(n3), scale_factor=2.0, mode="nearest"))
             maps = self.head2.branches((n2,)) + maps
         elif self.cfg.p2:
-            n2 = self.up2(torch.cat((F.interpolate(n3, scale_factor=2.0, mode="nearest"), p2), 1))
+            n2 = (self.up2.forward_upsampled(n3, p2) if upsample_late else
+                  self.up2(torch.cat((F.interpolate(n3, scale_factor=2.0, mode="nearest"), p2), 1)))
             maps = self.head2.branches((n2,)) + maps
         return maps
 
@@ -359,7 +388,7 @@ def decode_branches(branches: Sequence[tuple[torch.Tensor, torch.Tensor]], strid
 
 class ExportWrapper(nn.Module):
     """Graph for ONNX: image ``[1,3,H,W]`` float 0..1 RGB -> ``[1, 4+nc, N]`` (the decoding of
-    :func:`decode_branches`)."""
+    :func:`decode_branches`; the neck's upsampling late, ``Detector.branches(upsample_late=True)``)."""
 
     def __init__(self, model: Detector):
         super().__init__()
@@ -369,7 +398,8 @@ class ExportWrapper(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         cfg = self.model.cfg
-        return decode_branches(self.model(x, joined=False), cfg.strides, cfg.level_bins)
+        # called as the module (not .branches) so the exported nodes are named /model/...
+        return decode_branches(self.model(x, joined=False, upsample_late=True), cfg.strides, cfg.level_bins)
 
 
 class ReferenceExportWrapper(nn.Module):

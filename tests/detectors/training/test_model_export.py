@@ -81,6 +81,41 @@ def test_export_decoding_matches_the_reference_form_on_wild_logits() -> None:
     assert float(got[0, 0, 0]) == pytest.approx(2.0 + ((4 - 1) / 2 - l0) / 2 * 4, abs=1e-4)
 
 
+def _random_batchnorm(model: Detector, seed: int) -> Detector:
+    """Running statistics and affine terms far from identity, so folding them is tested."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                n = m.num_features
+                m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
+                m.running_var.copy_(torch.rand(n, generator=g) * 2.0 + 0.2)
+                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
+                m.bias.copy_(torch.rand(n, generator=g) * 0.6 - 0.3)
+    return model.eval()
+
+
+@pytest.mark.parametrize("p2", [False, True, "thin"], ids=["p3-p5", "p2-p5", "thin-p2"])
+def test_late_upsampling_gives_the_same_maps(p2) -> None:
+    """The export's neck (a C2f's first 1x1 convolution split, its upsampled input's part run at
+    low resolution before the nearest upsampling) computes what the training graph does."""
+    torch.manual_seed(3)
+    extra = {"p2": True, "p2_width": 8, "p2_bins": 4} if p2 == "thin" else {"p2": p2}
+    model = _random_batchnorm(Detector(ModelConfig(**{**TINY.to_dict(), **extra, "act": "relu"})), 4)
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        ref, late = model.branches(x), model.branches(x, upsample_late=True)
+        assert len(ref) == len(late) == (4 if p2 else 3)
+        for (rb, rc), (lb, lc) in zip(ref, late):
+            assert rb.std() > 0.01 and rc.std() > 0.01  # varied numbers, not constants
+            torch.testing.assert_close(lb, rb, rtol=1e-4, atol=1e-4)
+            torch.testing.assert_close(lc, rc, rtol=1e-4, atol=1e-4)
+        # folding uses the running statistics: training mode is refused, not silently wrong
+        model.train()
+        with pytest.raises(RuntimeError, match="eval mode only"):
+            model.branches(x, upsample_late=True)
+
+
 def test_export_layout_and_metadata(tmp_path: Path) -> None:
     torch.manual_seed(1)
     model = Detector(TINY)
