@@ -236,12 +236,15 @@ class ThreadChooser:
 
     Two threads are twice as fast on idle cores but stall badly when other processes share
     them, so every ``probe_every`` iterations the other count is tried for ``probe_len``
-    iterations (the first of them not timed) and the faster one is kept.
+    iterations (the first of them not timed) and the faster one is kept. One iteration counts
+    at most ``max_jump`` times the running estimate: a single stall (the process paused, a burst
+    of other work) does not flip the choice, while a lasting slowdown still raises the estimate
+    by ~30 % per iteration.
     """
 
-    def __init__(self, setting: str, probe_every: int = 60, probe_len: int = 4):
+    def __init__(self, setting: str, probe_every: int = 60, probe_len: int = 4, max_jump: float = 2.0):
         self.fixed = None if str(setting) == "auto" else int(setting)
-        self.probe_every, self.probe_len = probe_every, probe_len
+        self.probe_every, self.probe_len, self.max_jump = probe_every, probe_len, max_jump
         self.s_per_iter: dict[int, float] = {}
         self.current = self.fixed or 2
         self.best = self.current
@@ -265,7 +268,7 @@ class ThreadChooser:
         if not warm:
             return
         old = self.s_per_iter.get(n)
-        self.s_per_iter[n] = seconds if old is None else 0.7 * old + 0.3 * seconds
+        self.s_per_iter[n] = seconds if old is None else 0.7 * old + 0.3 * min(seconds, self.max_jump * old)
         if len(self.s_per_iter) == 2:
             self.best = min(self.s_per_iter, key=self.s_per_iter.get)
 

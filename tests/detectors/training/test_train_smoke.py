@@ -15,7 +15,7 @@ from detectors.training import augment as A  # noqa: E402
 from detectors.training.assign import TaskAlignedAssigner, box_iou_xyxy  # noqa: E402
 from detectors.training.evaluate import average_precision  # noqa: E402
 from detectors.training.loss import pad_targets  # noqa: E402
-from detectors.training.train import parse_args, train  # noqa: E402
+from detectors.training.train import ThreadChooser, parse_args, train  # noqa: E402
 
 
 def test_iou_hand_values() -> None:
@@ -428,3 +428,35 @@ def test_pairwise_assigner_edge_cases_match_the_dense_reference() -> None:
     torch.testing.assert_close(got[0][got[2]], want[0][want[2]])
     empty = TaskAlignedAssigner()(scores, pred, anchors, cls[:, :0], gt[:, :0], mask[:, :0], strides)
     assert not empty[2].any() and not empty[1].any()
+
+
+def _drive(chooser: ThreadChooser, seconds_for, iters: int) -> list[int]:
+    """Run ``iters`` iterations whose time is ``seconds_for(i, threads)``; the thread counts used."""
+    used, prev = [], -1
+    for i in range(iters):
+        n = chooser.next()
+        chooser.record(n, seconds_for(i, n), warm=n == prev)
+        used.append(n)
+        prev = n
+    return used
+
+
+def test_thread_chooser_keeps_the_faster_count_through_one_stall_but_follows_a_lasting_change() -> None:
+    idle = {2: 0.9, 1: 1.9}  # two threads twice as fast on idle cores
+
+    # one iteration of 60 s (the process was paused) at 2 threads: the choice stays 2
+    c = ThreadChooser("auto")
+    used = _drive(c, lambda i, n: 60.0 if (i, n) == (30, 2) else idle[n], 240)
+    assert used[30] == 2
+    assert c.best == 2 and used[180:240].count(2) == 60 - c.probe_len  # only the probes use 1
+    assert c.s_per_iter[2] < 1.2
+
+    # the cores become shared for good at iteration 100: 2 threads stall (4 s), 1 does not
+    c = ThreadChooser("auto")
+    used = _drive(c, lambda i, n: (4.0 if n == 2 else 2.0) if i >= 100 else idle[n], 400)
+    assert used[:100].count(2) > 90 and c.best == 1
+    assert used[340:400].count(1) == 60 - c.probe_len
+
+    # a fixed setting is never probed
+    c = ThreadChooser("1")
+    assert set(_drive(c, lambda i, n: idle[n], 100)) == {1}
