@@ -12,6 +12,7 @@ input pixels followed by sigmoid class scores.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from dataclasses import asdict, dataclass
@@ -41,6 +42,9 @@ class ModelConfig:
     # DFL bins of the stride-4 level (0 = reg_max): fewer bins (at most 4 px * bins per side) make
     # its box decoding, which runs on 4x as many anchors as the stride-8 level, cheap.
     p2_bins: int = 0
+    # Head branch widths (box, class) per level at strides 8, 16, 32, flattened: (b8, c8, b16,
+    # c16, b32, c32); () = YOLOv8's rule (box max(16, c/4, 4*reg_max), class max(c, nc)).
+    head_widths: tuple[int, ...] = ()
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -53,7 +57,8 @@ class ModelConfig:
     def from_dict(cls, d: dict) -> "ModelConfig":
         return cls(nc=int(d["nc"]), widths=tuple(d["widths"]), depths=tuple(d["depths"]),
                    reg_max=int(d["reg_max"]), p2=bool(d.get("p2", False)), act=str(d.get("act", "silu")),
-                   p2_width=int(d.get("p2_width", 0)), p2_bins=int(d.get("p2_bins", 0)))
+                   p2_width=int(d.get("p2_width", 0)), p2_bins=int(d.get("p2_bins", 0)),
+                   head_widths=tuple(int(v) for v in d.get("head_widths", ())))
 
     @property
     def level_bins(self) -> tuple[int, ...]:
@@ -109,15 +114,33 @@ class C2f(nn.Module):
         self.cv2 = ConvBNAct((2 + n) * self.c, c_out, 1)
         self.m = nn.ModuleList(Bottleneck(self.c, shortcut) for _ in range(n))
 
+    # Set (eval mode, by :func:`export_form`) for the export's form of the last convolution.
+    export_form = False
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self._rest(self.cv1(x))
 
     def _rest(self, y: torch.Tensor) -> torch.Tensor:
+        if self.export_form:
+            return self._rest_summed(y)
         a, b = y.chunk(2, 1)
         ys = [a, b]
         for m in self.m:
             ys.append(m(ys[-1]))
         return self.cv2(torch.cat(ys, 1))
+
+    def _rest_summed(self, y: torch.Tensor) -> torch.Tensor:
+        """The export's form of :meth:`_rest`: cv2 (BatchNorm folded) over ``cat(y, m1, m2, ..)``
+        as the sum of one 1x1 convolution per part, so the graph has no Concat (onnxruntime's
+        int8 Concat re-scales every input; an int8 Add is cheaper). The same numbers."""
+        w, bias = self.cv2.folded()
+        c = self.c
+        t = y[:, c:]
+        out = F.conv2d(y, w[:, :2 * c], bias)
+        for i, m in enumerate(self.m):
+            t = m(t)
+            out = out + F.conv2d(t, w[:, (2 + i) * c:(3 + i) * c])
+        return self.cv2.act(out)
 
     def forward_upsampled(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
         """``self(cat(upsample2x(low), high))`` in eval mode, with the part of the first 1x1
@@ -153,17 +176,24 @@ class Head(nn.Module):
     """Decoupled box (4*reg_max) and class (nc) branches per level."""
 
     def __init__(self, nc: int, chs: Sequence[int], reg_max: int, strides: Sequence[int] = STRIDES,
-                 widths: Optional[tuple[int, int]] = None):
+                 widths: Optional[Sequence[int]] = None):
         super().__init__()
         self.nc, self.reg_max, self.strides = nc, reg_max, tuple(strides)
-        # branch widths (box, class): YOLOv8's rule, unless given (the thin stride-4 head)
-        c_box, c_cls = widths or (max(16, chs[0] // 4, reg_max * 4), max(chs[0], min(nc, 100)))
+        # branch widths (box, class) of each level: YOLOv8's rule from the first level's input,
+        # unless given, either one pair for every level (the thin stride-4 head) or one per level
+        if not widths:
+            widths = (max(16, chs[0] // 4, reg_max * 4), max(chs[0], min(nc, 100))) * len(chs)
+        elif len(widths) == 2:
+            widths = tuple(widths) * len(chs)
+        if len(widths) != 2 * len(chs) or min(widths) < 1:
+            raise ValueError(f"model: head widths {tuple(widths)}: need a positive (box, class) pair "
+                             f"for each of the {len(chs)} levels")
         self.box = nn.ModuleList(
-            nn.Sequential(ConvBNAct(c, c_box, 3), ConvBNAct(c_box, c_box, 3), nn.Conv2d(c_box, 4 * reg_max, 1))
-            for c in chs)
+            nn.Sequential(ConvBNAct(c, cb, 3), ConvBNAct(cb, cb, 3), nn.Conv2d(cb, 4 * reg_max, 1))
+            for c, cb in zip(chs, widths[0::2]))
         self.cls = nn.ModuleList(
-            nn.Sequential(ConvBNAct(c, c_cls, 3), ConvBNAct(c_cls, c_cls, 3), nn.Conv2d(c_cls, nc, 1))
-            for c in chs)
+            nn.Sequential(ConvBNAct(c, cc, 3), ConvBNAct(cc, cc, 3), nn.Conv2d(cc, nc, 1))
+            for c, cc in zip(chs, widths[1::2]))
 
     def init_bias(self, imgsz: int = 320) -> None:
         """Box logits start flat; class logits start at a low prior (~5 objects per image)."""
@@ -199,7 +229,7 @@ class Detector(nn.Module):
         self.out4 = C2f(w2 + w3, w3, n, shortcut=False)
         self.down4 = ConvBNAct(w3, w3, 3, 2)
         self.out5 = C2f(w3 + w4, w4, n, shortcut=False)
-        self.head = Head(cfg.nc, (w2, w3, w4), cfg.reg_max)
+        self.head = Head(cfg.nc, (w2, w3, w4), cfg.reg_max, widths=cfg.head_widths or None)
         self.head.init_bias()
         if not 0 <= cfg.p2_bins <= cfg.reg_max or cfg.p2_bins == 1 or cfg.p2_width < 0:
             raise ValueError(f"model: p2_bins {cfg.p2_bins} must be 0 or 2..reg_max ({cfg.reg_max}), "
@@ -228,16 +258,18 @@ class Detector(nn.Module):
                     mod.act = nn.ReLU(inplace=True)
         self.register_buffer("dfl_bins", torch.arange(cfg.reg_max, dtype=torch.float32), persistent=False)
 
-    def forward(self, x: torch.Tensor, joined: bool = True, upsample_late: bool = False) -> list:
+    def forward(self, x: torch.Tensor, joined: bool = True) -> list:
         """Per-level maps (``joined``), or per level (box logits, class logits): :meth:`branches`."""
-        levels = self.branches(x, upsample_late)
+        levels = self.branches(x)
         return [torch.cat(bc, 1) for bc in levels] if joined else levels
 
-    def branches(self, x: torch.Tensor, upsample_late: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def branches(self, x: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per output level, finest first: (box logits, class logits), as :meth:`forward`
-        returns them joined along the channels. ``upsample_late`` (eval mode; the export): the
-        neck's upsampling after the first 1x1 convolution of the block it feeds
-        (:meth:`C2f.forward_upsampled`), the same numbers for less work."""
+        returns them joined along the channels. Inside :func:`export_form` (eval mode; the
+        export): the neck's upsampling after the first 1x1 convolution of the block it feeds
+        (:meth:`C2f.forward_upsampled`) and every C2f's last convolution as a sum
+        (:meth:`C2f._rest_summed`), the same numbers for less work."""
+        upsample_late = self.up4.export_form
         p2 = self.s2(self.stem(x))
         p3 = self.s3(p2)
         p4 = self.s4(p3)
@@ -386,9 +418,25 @@ def decode_branches(branches: Sequence[tuple[torch.Tensor, torch.Tensor]], strid
     return outs[0] if len(outs) == 1 else torch.cat(outs, 2)
 
 
+@contextlib.contextmanager
+def export_form(model: nn.Module):
+    """Within: ``model``'s C2f blocks compute in the export's form (BatchNorm folded: the neck's
+    upsampling late, no Concat before the last convolution); the same numbers. Eval mode only."""
+    blocks = [m for m in model.modules() if isinstance(m, C2f)]
+    if model.training:
+        raise RuntimeError("export_form folds BatchNorm statistics: eval mode only")
+    for b in blocks:
+        b.export_form = True
+    try:
+        yield model
+    finally:
+        for b in blocks:
+            b.export_form = False
+
+
 class ExportWrapper(nn.Module):
     """Graph for ONNX: image ``[1,3,H,W]`` float 0..1 RGB -> ``[1, 4+nc, N]`` (the decoding of
-    :func:`decode_branches`; the neck's upsampling late, ``Detector.branches(upsample_late=True)``)."""
+    :func:`decode_branches`; the network in :func:`export_form`)."""
 
     def __init__(self, model: Detector):
         super().__init__()
@@ -399,7 +447,9 @@ class ExportWrapper(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         cfg = self.model.cfg
         # called as the module (not .branches) so the exported nodes are named /model/...
-        return decode_branches(self.model(x, joined=False, upsample_late=True), cfg.strides, cfg.level_bins)
+        with export_form(self.model):
+            maps = self.model(x, joined=False)
+        return decode_branches(maps, cfg.strides, cfg.level_bins)
 
 
 class ReferenceExportWrapper(nn.Module):

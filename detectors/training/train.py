@@ -68,6 +68,37 @@ class ModelEMA:
 P2_MODULES = ("up2.", "lat2.", "red3.", "fuse2.", "head2.")
 
 
+def prune_head_state(state: dict, model: nn.Module) -> tuple[dict, list[str]]:
+    """``state`` (a checkpoint's weights) with each head branch that is wider than ``model``'s cut
+    to the model's width: the 3x3 convolutions keep the channels whose BatchNorm scale is largest
+    in magnitude (a channel with scale and shift 0 adds nothing after the ReLU, so pruning such
+    channels leaves the outputs unchanged), the next layer keeps the matching inputs. Returns the
+    new state and the branches cut (``head.cls.0`` ...)."""
+    state, cut = dict(state), []
+    for name, mod in model.named_modules():
+        if not (name.startswith(("head.box.", "head.cls.", "head2.box.", "head2.cls.")) and name.count(".") == 2):
+            continue
+        w0 = state.get(f"{name}.0.conv.weight")
+        if w0 is None or (w0.shape[0] == mod[0].conv.out_channels and
+                          state[f"{name}.1.conv.weight"].shape[0] == mod[1].conv.out_channels):
+            continue
+        keep = []
+        for j in (0, 1):
+            k = mod[j].conv.out_channels
+            gamma = state[f"{name}.{j}.bn.weight"]
+            if k > gamma.numel():
+                raise SystemExit(f"--init-weights: {name} is {gamma.numel()} wide, the model's {k}: only narrower can start from it")
+            keep.append(torch.sort(torch.topk(gamma.abs(), k).indices).values)
+        for j, idx in enumerate(keep):
+            w = state[f"{name}.{j}.conv.weight"][idx]
+            state[f"{name}.{j}.conv.weight"] = w[:, keep[0]] if j == 1 else w
+            for t in ("weight", "bias", "running_mean", "running_var"):
+                state[f"{name}.{j}.bn.{t}"] = state[f"{name}.{j}.bn.{t}"][idx]
+        state[f"{name}.2.weight"] = state[f"{name}.2.weight"][:, keep[1]]
+        cut.append(name)
+    return state, cut
+
+
 def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
     the checkpoint lacks (:data:`P2_MODULES`) keeps its fresh initialisation. Returns the names of
@@ -75,8 +106,11 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     activation changes (SiLU weights into a ReLU model) or a branch starts fresh, the EMA restarts
     its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
+    state, cut = prune_head_state(ck["ema"], model)
+    if cut:
+        log.info("--init-weights: head branches cut to the model's widths: %s", ", ".join(cut))
     try:
-        missing, unexpected = model.load_state_dict(ck["ema"], strict=False)
+        missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # a layer of another size
         raise SystemExit(f"--init-weights {path}: not the same network ({str(exc).splitlines()[1].strip()})") from None
     if unexpected or any(not k.startswith(P2_MODULES) for k in missing):
@@ -84,7 +118,7 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     ema.ema.load_state_dict(model.state_dict())
     ema.updates = ck["ema_updates"]
-    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing:
+    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing or cut:
         # Another activation, or a new branch: the carried weights are a start, not an average
         # worth keeping (with the checkpoint's update count the EMA's decay is ~0.9995 at once,
         # and the fresh branch's EMA would trail its training by thousands of iterations).
@@ -154,6 +188,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--p2-bins", type=int, default=0,
                     help="with --p2: DFL bins of the stride-4 level, 2..16 (0: 16); 4 bins reach 16 px "
                          "per side and make that level's decoding about 4x cheaper")
+    ap.add_argument("--head-widths", type=int, nargs=6, default=None, metavar="W",
+                    help="box and class branch widths at strides 8, 16, 32 (b8 c8 b16 c16 b32 c32); "
+                         "default YOLOv8's rule; with --init-weights from a wider head, each branch "
+                         "keeps its channels of largest BatchNorm scale")
     ap.add_argument("--scale", type=float, default=AugmentConfig.scale,
                     help="random scale of every training image in [1-SCALE, 1+SCALE] (after mosaic or letterbox)")
     ap.add_argument("--batch", type=int, default=16)
@@ -183,6 +221,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
         ap.error(f"--scale {args.scale} is not in [0, 1)")
     if (args.p2_width or args.p2_bins) and not args.p2:
         ap.error("--p2-width and --p2-bins need --p2")
+    if args.head_widths and min(args.head_widths) < 1:
+        ap.error(f"--head-widths {' '.join(map(str, args.head_widths))}: every width must be at least 1")
     if args.p2_width < 0 or args.p2_bins < 0 or args.p2_bins == 1 or args.p2_bins > 16:
         ap.error(f"--p2-width {args.p2_width} must be >= 0 and --p2-bins {args.p2_bins} 0 or 2..16")
     return args
@@ -290,7 +330,8 @@ def train(args: argparse.Namespace) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     names = list(DEFAULT_NAMES)
     cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=args.p2,
-                      act=args.act, p2_width=args.p2_width, p2_bins=args.p2_bins)
+                      act=args.act, p2_width=args.p2_width, p2_bins=args.p2_bins,
+                      head_widths=tuple(args.head_widths or ()))
     torch.manual_seed(args.seed)
     model = Detector(cfg)
     ema = ModelEMA(model)

@@ -13,7 +13,8 @@ ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
 from detectors.training.export import export_onnx  # noqa: E402
-from detectors.training.model import Detector, ExportWrapper, ModelConfig, decode_branches  # noqa: E402
+from detectors.training.model import (C2f, Detector, ExportWrapper, ModelConfig, decode_branches,  # noqa: E402
+                                      export_form)
 
 TINY = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8)
 
@@ -96,15 +97,20 @@ def _random_batchnorm(model: Detector, seed: int) -> Detector:
 
 
 @pytest.mark.parametrize("p2", [False, True, "thin"], ids=["p3-p5", "p2-p5", "thin-p2"])
-def test_late_upsampling_gives_the_same_maps(p2) -> None:
-    """The export's neck (a C2f's first 1x1 convolution split, its upsampled input's part run at
-    low resolution before the nearest upsampling) computes what the training graph does."""
+def test_the_export_form_gives_the_same_maps(p2) -> None:
+    """The export's form of the network (BatchNorm folded; a C2f's first 1x1 convolution split,
+    its upsampled input's part run at low resolution before the nearest upsampling; every C2f's
+    last convolution as a sum over its parts instead of over a Concat) computes what the
+    training graph does."""
     torch.manual_seed(3)
     extra = {"p2": True, "p2_width": 8, "p2_bins": 4} if p2 == "thin" else {"p2": p2}
     model = _random_batchnorm(Detector(ModelConfig(**{**TINY.to_dict(), **extra, "act": "relu"})), 4)
     x = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
-        ref, late = model.branches(x), model.branches(x, upsample_late=True)
+        ref = model.branches(x)
+        with export_form(model):
+            late = model.branches(x)
+        assert not any(m.export_form for m in model.modules() if isinstance(m, C2f))  # restored
         assert len(ref) == len(late) == (4 if p2 else 3)
         for (rb, rc), (lb, lc) in zip(ref, late):
             assert rb.std() > 0.01 and rc.std() > 0.01  # varied numbers, not constants
@@ -113,7 +119,8 @@ def test_late_upsampling_gives_the_same_maps(p2) -> None:
         # folding uses the running statistics: training mode is refused, not silently wrong
         model.train()
         with pytest.raises(RuntimeError, match="eval mode only"):
-            model.branches(x, upsample_late=True)
+            with export_form(model):
+                pass
 
 
 def test_export_layout_and_metadata(tmp_path: Path) -> None:
@@ -153,7 +160,15 @@ def test_both_export_forms_of_a_stride4_4bin_model_give_the_decode_numbers(tmp_p
     assert y.shape == ref.shape == (1, 7, sum((64 // s) * (96 // s) for s in (4, 8, 16, 32)))
     np.testing.assert_allclose(y, ref, rtol=1e-4, atol=1e-3)
     # the benchmark's reference keeps the bins-last softmax; ours has none and no transposes
-    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    graph = onnx.load(str(path)).graph
+    ops = {n.op_type for n in graph.node}
+    # ours: no Concat inside a C2f block (its last convolution is a sum over the parts), the
+    # neck's two joins and SPPF's remain; the reference keeps the training graph's Concats
+    concats = sorted(n.name for n in graph.node if n.op_type == "Concat" and n.name.startswith("/model/"))
+    if reference_decode:
+        assert "/model/s2/s2.1/Concat" in concats and len(concats) > 3
+    else:
+        assert concats == ["/model/Concat", "/model/Concat_1", "/model/s5/s5.2/Concat"]
     assert ({"Softmax", "Transpose"} <= ops) == reference_decode
     assert reference_decode or not ops & {"Softmax", "Transpose"}
 
@@ -186,3 +201,14 @@ def test_a_p2_model_warm_starts_from_one_without_and_the_runtime_reads_its_expor
     assert det.input_hw == (64, 96) and det.layout.value == "v8"
     got = det.detect(np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8))
     assert len(got) > 0
+
+
+def test_head_widths_per_level_and_their_errors() -> None:
+    m = Detector(ModelConfig(**{**TINY.to_dict(), "head_widths": (12, 6, 16, 8, 20, 10)}))
+    assert [(b[0].conv.out_channels, c[0].conv.out_channels) for b, c in zip(m.head.box, m.head.cls)] == \
+        [(12, 6), (16, 8), (20, 10)]
+    assert ModelConfig.from_dict(m.cfg.to_dict()).head_widths == (12, 6, 16, 8, 20, 10)
+    assert ModelConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "head_widths"}).head_widths == ()
+    for bad in ((12, 6, 16), (12, 0, 16, 8, 20, 10)):
+        with pytest.raises(ValueError, match="positive \\(box, class\\) pair for each of the 3 levels"):
+            Detector(ModelConfig(**{**TINY.to_dict(), "head_widths": bad}))
