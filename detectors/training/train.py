@@ -101,10 +101,11 @@ def prune_head_state(state: dict, model: nn.Module) -> tuple[dict, list[str]]:
 
 def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
-    the checkpoint lacks (:data:`P2_MODULES`) keeps its fresh initialisation. Returns the names of
-    the modules that start fresh; exits when the checkpoint is another network. When the
-    activation changes (SiLU weights into a ReLU model) or a branch starts fresh, the EMA restarts
-    its warm-up."""
+    the checkpoint lacks (:data:`P2_MODULES`) keeps its fresh initialisation, and head branches
+    narrower than the checkpoint's start from its strongest channels (:func:`prune_head_state`).
+    Returns the names of the modules that start fresh; exits when the checkpoint is another
+    network. When the activation changes (SiLU weights into a ReLU model), a branch starts fresh
+    or a head branch is cut, the EMA restarts its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
     state, cut = prune_head_state(ck["ema"], model)
     if cut:
@@ -119,7 +120,7 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     ema.ema.load_state_dict(model.state_dict())
     ema.updates = ck["ema_updates"]
     if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing or cut:
-        # Another activation, or a new branch: the carried weights are a start, not an average
+        # Another activation, a new branch or a cut head: the carried weights are a start, not an average
         # worth keeping (with the checkpoint's update count the EMA's decay is ~0.9995 at once,
         # and the fresh branch's EMA would trail its training by thousands of iterations).
         ema.updates = 0
