@@ -8,8 +8,8 @@ YOLOv8n architecture (widths 16-256, C2f depths 1/2/2/1, SPPF, PAN neck, decoupl
 exported at 320x320 with the decoding in the form an Ultralytics export has (the DFL bins
 moved to their own axis, a softmax over them: ``export_onnx(reference_decode=True)``; ours is
 exported channels-first, the same numbers with no transposes). Both run with onnxruntime,
-interleaved, after warm-up, on 2 intra-op threads (what the issue compares) and on 1 (what the overlapped loop gives the detector on a
-2-core machine); the medians and ratios are printed. Intra-op threads do not spin-wait between
+interleaved, after warm-up, on 2 intra-op threads (what the issue compares) and on 1 (what the
+overlapped loop gives the detector on a 2-core machine); the medians and ratios are printed. Intra-op threads do not spin-wait between
 runs (``--spin`` lets them): with two sessions interleaved, one session's spinning threads steal the
 cores the other is about to run on, which measures the contention rather than the models (on
 this machine it nearly doubled both medians). Needs torch (the [train] extra) for the reference.

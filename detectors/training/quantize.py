@@ -68,23 +68,25 @@ def calibration_images(folders: Iterable[Path], n: int, seed: int = 0) -> list[P
     return picked
 
 
-def decode_nodes(model_path: Path) -> list[str]:
-    """Names of the nodes after the network (the box decoding), which stay float."""
+def float_nodes(model_path: Path) -> list[str]:
+    """Names of the nodes that stay float: the box decoding after the network and the stem."""
     import onnx
 
     graph = onnx.load(str(model_path)).graph
+    return decode_nodes(graph, model_path) + stem_nodes(graph)
+
+
+def decode_nodes(graph, model_path: Path) -> list[str]:
+    """Names of the nodes after the network (the box decoding) in ``graph`` (of ``model_path``)."""
     if not any(n.op_type == "Conv" and n.name.startswith(NETWORK_PREFIX) for n in graph.node):
         raise QuantizeError(f"{model_path}: no convolution named {NETWORK_PREFIX}...: "
                             "not a model exported by detectors.training.export")
     return [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
 
 
-def stem_nodes(model_path: Path) -> list[str]:
-    """Names of the first convolution (the one reading the graph input) and of the activation
-    right after it, which stay float."""
-    import onnx
-
-    graph = onnx.load(str(model_path)).graph
+def stem_nodes(graph) -> list[str]:
+    """Names of the first convolution in ``graph`` (the one reading the graph input) and of the
+    activation right after it."""
     inputs = {i.name for i in graph.input}
     first = [n for n in graph.node if n.op_type == "Conv" and n.input[0] in inputs]
     names = [n.name for n in first]
@@ -128,7 +130,7 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model_path), str(pre), skip_symbolic_shape=True)
-        keep_float = decode_nodes(pre) + stem_nodes(pre)
+        keep_float = float_nodes(pre)
         quantize_static(
             str(pre), str(out_path), Reader(),
             quant_format=QuantFormat.QDQ, per_channel=True,

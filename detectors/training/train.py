@@ -76,7 +76,7 @@ def prune_head_state(state: dict, model: nn.Module) -> tuple[dict, list[str]]:
     new state and the branches cut (``head.cls.0`` ...)."""
     state, cut = dict(state), []
     for name, mod in model.named_modules():
-        if not (name.startswith(("head.box.", "head.cls.", "head2.box.", "head2.cls.")) and name.count(".") == 2):
+        if not (name.startswith(("head.box.", "head.cls.")) and name.count(".") == 2):
             continue
         w0 = state.get(f"{name}.0.conv.weight")
         if w0 is None or (w0.shape[0] == mod[0].conv.out_channels and
