@@ -1,0 +1,149 @@
+"""A trainable model recovered from an export (float and int8): the same network, and BatchNorm
+statistics under which training mode starts where eval mode is."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+onnx = pytest.importorskip("onnx")
+
+from detectors.training.export import export_onnx  # noqa: E402
+from detectors.training.from_onnx import (RecoverError, calibrate_batchnorm, main,  # noqa: E402
+                                          recover_weights)
+from detectors.training.model import Detector, ModelConfig  # noqa: E402
+from detectors.training.quantize import quantize_model  # noqa: E402
+
+from tests.detectors.training.test_quantize import _image_folder  # noqa: E402
+
+# The shipped network's structure (stride-4 level, thin branch, 4 bins, ReLU, cut head) at toy widths
+CFG = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 2, 1, 1), reg_max=8, act="relu",
+                  p2=True, p2_width=8, p2_bins=4, head_widths=(16, 8, 16, 16, 16, 16))
+HW = (64, 96)
+
+
+def _random_model(seed: int) -> Detector:
+    torch.manual_seed(seed)
+    model = Detector(CFG)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.3, 0.3)
+                m.running_var.uniform_(0.3, 3.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.3, 0.3)
+    return model.eval()
+
+
+def _images(seed: int, n: int = 6) -> torch.Tensor:
+    return torch.rand(n, 3, *HW, generator=torch.Generator().manual_seed(seed))
+
+
+def _run_onnx(path: Path, x: torch.Tensor) -> np.ndarray:
+    s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return np.concatenate([s.run(None, {"images": x[i:i + 1].numpy()})[0] for i in range(len(x))])
+
+
+def test_float_export_recovers_the_network_exactly(tmp_path):
+    model = _random_model(0)
+    path = export_onnx(model, tmp_path / "m.onnx", HW)
+    rec, meta = recover_weights(path, CFG)
+    assert meta["imgsz"] == repr(list(HW))
+    x = _images(1)
+    with torch.no_grad():
+        want = [m.numpy() for m in model(x)]
+        got = [m.numpy() for m in rec(x)]
+    for w, g in zip(want, got):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=2e-4)
+    # and through its own export: the same file's numbers
+    np.testing.assert_allclose(_run_onnx(export_onnx(rec, tmp_path / "r.onnx", HW), x),
+                               _run_onnx(path, x), rtol=1e-4, atol=2e-3)
+
+
+def test_batchnorm_calibration_keeps_eval_and_matches_training_mode(tmp_path):
+    rec, _ = recover_weights(export_onnx(_random_model(2), tmp_path / "m.onnx", HW), CFG)
+    x = _images(3, 8)
+    with torch.no_grad():
+        before = [m.numpy() for m in rec.eval()(x)]
+    calibrate_batchnorm(rec, x, batch=4)
+    bns = [m for m in rec.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert all(not torch.allclose(b.running_var, torch.ones_like(b.running_var), atol=1e-2) for b in bns[:3])
+    with torch.no_grad():
+        after = [m.numpy() for m in rec.eval()(x)]
+        # training mode normalises by the batch's own statistics: on the calibration batch
+        # itself they are the running ones, so the output is the same network's
+        momentum = [b.momentum for b in bns]
+        for b in bns:
+            b.momentum = 0.0  # leave the running statistics as they are
+        train_out = [m.numpy() for m in rec.train()(x)]
+        for b, mo in zip(bns, momentum):
+            b.momentum = mo
+    for a, b in zip(before, after):
+        np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-3)
+    for a, t in zip(before, train_out):
+        np.testing.assert_allclose(t, a, rtol=1e-2, atol=2e-2)
+    # without calibration, training mode is another network (what the calibration is for)
+    rec2, _ = recover_weights(tmp_path / "m.onnx", CFG)
+    with torch.no_grad():
+        raw_train = [m.numpy() for m in rec2.train()(x)]
+    assert max(np.abs(r - a).max() for r, a in zip(raw_train, before)) > 0.5
+
+
+def test_int8_file_recovers_close_to_the_float_network(tmp_path):
+    model = _random_model(4)
+    fp = export_onnx(model, tmp_path / "m.onnx", HW)
+    calib = _image_folder(tmp_path / "calib", 12, seed=5)
+    from detectors.training.quantize import calibration_images
+
+    q = tmp_path / "q.onnx"
+    quantize_model(fp, q, calibration_images([calib], 12))
+    rec, _ = recover_weights(q, CFG)
+    # weights: each layer within int8 rounding of the float network's (folded)
+    from detectors.training.from_onnx import _effective, _layers
+
+    want, got = _layers(model), _layers(rec)
+    for name, m in want.items():
+        w0 = _effective(m)[0].detach().numpy()
+        w1 = _effective(got[name])[0].detach().numpy()
+        step = np.abs(w0).reshape(len(w0), -1).max(1) / 127  # per output channel
+        assert np.all(np.abs(w1 - w0) <= step[:, None, None, None] * 0.51 + 1e-6), name
+        b0 = _effective(m)[1].detach().numpy()
+        b1 = _effective(got[name])[1].detach().numpy()
+        np.testing.assert_allclose(b1, b0, rtol=1e-2, atol=1e-3 if "stem" in name else 2e-2)
+
+
+def test_another_network_is_refused(tmp_path):
+    path = export_onnx(_random_model(6), tmp_path / "m.onnx", HW)
+    other = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 2, 1, 1), reg_max=8, act="relu",
+                        p2=True, p2_width=8, p2_bins=4)  # the default (wider) head
+    with pytest.raises(RecoverError, match="not an export of this network|matches no layer|has weights"):
+        recover_weights(path, other)
+
+
+def test_cli_writes_a_checkpoint_init_weights_takes(tmp_path, capsys):
+    from detectors.training.train import ModelEMA, init_from
+
+    model = _random_model(7)
+    path = export_onnx(model, tmp_path / "m.onnx", HW)
+    calib = _image_folder(tmp_path / "calib", 6, seed=8)
+    cfg_json = ('{"nc": 3, "widths": [8, 8, 16, 16, 32], "depths": [1, 2, 1, 1], "reg_max": 8, "act": "relu", '
+                '"p2": true, "p2_width": 8, "p2_bins": 4, "head_widths": [16, 8, 16, 16, 16, 16]}')
+    out = tmp_path / "rec.pt"
+    assert main(["--onnx", str(path), "--config", cfg_json, "--calib", str(calib), "--calib-images", "6",
+                 "--calib-size", "96", "--out", str(out)]) == 0
+    fresh = Detector(CFG)
+    ema = ModelEMA(fresh)
+    assert init_from(fresh, ema, out) == []
+    assert ema.updates == 0  # a recovered start is not an average worth keeping
+    x = _images(9, 2)
+    with torch.no_grad():
+        for a, b in zip(model(x), fresh.eval()(x)):
+            np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-3, atol=2e-3)
+    assert main(["--onnx", str(path), "--config", "{not json", "--calib", str(calib), "--out", str(out)]) == 2
+    assert main(["--onnx", str(path), "--config", '{"widths": [8, 8, 16, 16, 64]}', "--calib", str(calib),
+                 "--out", str(out)]) == 2
+    assert "from_onnx:" in capsys.readouterr().out
