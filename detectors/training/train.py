@@ -154,6 +154,25 @@ def load_val(folder: Optional[Path], names: Sequence[str], limit: int = 0):
     return images, [(it.xyxy, it.class_id) for it in items]
 
 
+# CPU flags of native bfloat16 arithmetic: x86 AVX512-BF16 and AMX (/proc/cpuinfo "flags"),
+# Arm BF16 ("Features"). Without them torch emulates bfloat16, far slower than float32.
+BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
+
+
+def cpu_has_native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
+    """Whether the CPU computes bfloat16 natively (see :data:`BF16_FLAGS`); False where unknown."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return False
+    flags: set[str] = set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip().lower() in ("flags", "features"):
+            flags.update(value.split())
+    return bool(flags & BF16_FLAGS)
+
+
 def _optional_path(text: str) -> Optional[Path]:
     """A path option where an empty string means none."""
     return Path(text) if text else None
@@ -213,8 +232,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--threads", default="auto",
                     help="torch threads, or 'auto': 1 or 2, whichever runs an iteration faster (probed) "
                          "(2 threads stall badly when other processes share the 2 cores)")
-    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
-                    help="bfloat16 autocast for the forward pass (about 1.8x faster on AVX512-BF16 CPUs)")
+    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                    help="bfloat16 autocast for the forward pass; default: on where the CPU computes "
+                         "bfloat16 natively (AVX512-BF16, AMX, Arm BF16: about 1.8x faster than float32), "
+                         "off elsewhere (emulated on AVX2 it measured 12x slower)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-iters", type=int, default=0, help="stop after this many iterations (smoke tests)")
     args = ap.parse_args(argv)
@@ -327,6 +348,8 @@ def _copy_export(onnx_path: Path, args: argparse.Namespace) -> Optional[Path]:
 
 def train(args: argparse.Namespace) -> dict:
     threads = ThreadChooser(args.threads)
+    use_bf16 = cpu_has_native_bf16() if args.bf16 is None else bool(args.bf16)
+    log.info("bfloat16 autocast %s%s", "on" if use_bf16 else "off", " (CPU flags)" if args.bf16 is None else "")
     run_dir: Path = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     names = list(DEFAULT_NAMES)
@@ -396,7 +419,7 @@ def train(args: argparse.Namespace) -> dict:
                 torch.set_num_threads(n_threads)
             used_threads[n_threads] = used_threads.get(n_threads, 0) + 1
             t_it = time.monotonic()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
                 maps = model(x)
             loss, parts = loss_fn([m.float() for m in maps], targets)
             opt.zero_grad(set_to_none=True)

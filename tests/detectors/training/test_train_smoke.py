@@ -504,3 +504,24 @@ def test_a_narrower_head_starts_from_a_wider_one_keeping_its_strongest_channels(
     too_wide = Detector(ModelConfig(**base, head_widths=(40, 16, 32, 16, 32, 16)))
     with pytest.raises(SystemExit, match="only narrower"):
         init_from(too_wide, ModelEMA(too_wide), ck)
+
+
+def test_bf16_autocast_defaults_to_the_cpus_native_support(tmp_path: Path) -> None:
+    from detectors.training.train import cpu_has_native_bf16, parse_args
+
+    zen2 = tmp_path / "zen2"  # AVX2 only: bfloat16 is emulated (12x slower than float32 here)
+    zen2.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 avx avx2 fma f16c\n\n"
+                    "processor\t: 1\nflags\t\t: fpu sse sse2 avx avx2 fma f16c\n")
+    zen4 = tmp_path / "zen4"
+    zen4.write_text("processor\t: 0\nflags\t\t: avx2 avx512f avx512_vnni avx512_bf16\n")
+    arm = tmp_path / "arm"  # aarch64 lists "Features"
+    arm.write_text("processor\t: 0\nFeatures\t: fp asimd asimddp sve bf16 i8mm\n")
+    pi4 = tmp_path / "pi4"
+    pi4.write_text("processor\t: 0\nFeatures\t: fp asimd evtstrm crc32 cpuid\n")
+    assert not cpu_has_native_bf16(zen2)
+    assert cpu_has_native_bf16(zen4)
+    assert cpu_has_native_bf16(arm)
+    assert not cpu_has_native_bf16(pi4)
+    assert not cpu_has_native_bf16(tmp_path / "missing")
+    assert parse_args([]).bf16 is None  # decided by the CPU at training time
+    assert parse_args(["--bf16"]).bf16 is True and parse_args(["--no-bf16"]).bf16 is False
