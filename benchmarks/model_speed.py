@@ -58,6 +58,9 @@ def main() -> int:
     torch.manual_seed(0)
     ref_model = Detector(YOLOV8N_REFERENCE)
     ref_name = "yolov8n-sized reference 320x320"
+    from edge.bench import cpu_summary
+
+    print(cpu_summary())
     print(f"onnxruntime {ort.__version__}, {args.runs} runs each, interleaved, "
           f"spin-wait {'on' if args.spin else 'off'}; reference parameters: {count_parameters(ref_model):,}")
     with tempfile.TemporaryDirectory() as tmp:

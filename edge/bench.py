@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import platform
+from pathlib import Path
+
 _ORDER = ["wait", "prepare", "preprocess", "run", "postprocess", "detect", "range", "encode", "send", "process", "overhead", "loop", "latency"]
 _LABELS = {
     "wait": "wait for frame",
@@ -20,10 +24,43 @@ _LABELS = {
 }
 
 
+# CPU features that decide how fast an int8 model runs relative to a float one: with an int8
+# dot-product instruction onnxruntime's int8 convolutions ran about twice the float speed per
+# multiply-add (AVX512-VNNI); with AVX2 alone about the same as float (measured on both).
+_INT8_DOT = (("avx512_vnni", "AVX512-VNNI"), ("avx_vnni", "AVX-VNNI"), ("amx_int8", "AMX-INT8"),
+             ("i8mm", "Arm I8MM"), ("asimddp", "Arm dot product"))
+_SIMD = (("avx512f", "AVX512"), ("avx2", "AVX2"), ("asimd", "NEON"), ("neon", "NEON"))
+
+
+def cpu_summary(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """One line on the CPU for benchmark output: model, logical CPUs, widest SIMD and int8
+    dot-product support (speed figures are only comparable on like CPUs)."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return f"CPU: {platform.machine() or 'unknown'}, {os.cpu_count()} logical CPUs (no {cpuinfo} to read features from)"
+    flags: set[str] = set()
+    model, n = "", 0
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip().lower()
+        if key in ("flags", "features"):
+            flags.update(value.split())
+        elif key in ("model name", "hardware", "cpu model") and not model:
+            model = value.strip()
+        elif key == "processor":
+            n += 1
+    simd = next((name for flag, name in _SIMD if flag in flags), "no AVX2/NEON")
+    dots = [name for flag, name in _INT8_DOT if flag in flags]
+    dot = ", ".join(dots) if dots else "none (int8 runs at about float speed)"
+    return f"CPU: {model or platform.machine() or 'unknown'}, {n or os.cpu_count()} logical CPUs, {simd}; int8 dot product: {dot}"
+
+
 def format_bench(pipeline, frames: int, wall_s: float, config) -> str:
     times = pipeline.times
     lines = [
         f"edge bench: {frames} frames from {config.source.url}, model input {getattr(pipeline.detector, 'input_hw', '?')}",
+        cpu_summary(),
         f"{'stage':22s} {'median ms':>10s} {'p90 ms':>10s}",
     ]
     names = [n for n in _ORDER if n in times.names()] + [n for n in times.names() if n not in _ORDER]

@@ -82,3 +82,20 @@ def test_bench_warms_up_through_a_cached_sim_scenes_first_period():
     assert cli._bench_warmup(None, "sim://warehouse") == 10  # not cached: every frame costs the same
     assert cli._bench_warmup(None, "/dev/video0") == 10
     assert cli._bench_warmup(3, "sim://greenhouse?period=4&cache=1") == 3  # given: kept
+
+
+def test_cpu_summary_names_the_simd_and_int8_dot_product_support(tmp_path):
+    from edge.bench import cpu_summary
+
+    zen2 = tmp_path / "zen2"
+    zen2.write_text("processor\t: 0\nmodel name\t: AMD EPYC 7B12\nflags\t\t: sse2 avx avx2 fma\n\n"
+                    "processor\t: 1\nmodel name\t: AMD EPYC 7B12\nflags\t\t: sse2 avx avx2 fma\n")
+    line = cpu_summary(zen2)
+    assert line.startswith("CPU: AMD EPYC 7B12, 2 logical CPUs, AVX2; int8 dot product: none")
+    zen4 = tmp_path / "zen4"
+    zen4.write_text("processor\t: 0\nmodel name\t: AMD EPYC 9B14\nflags\t\t: avx2 avx512f avx512_vnni avx512_bf16\n")
+    assert cpu_summary(zen4) == "CPU: AMD EPYC 9B14, 1 logical CPUs, AVX512; int8 dot product: AVX512-VNNI"
+    pi5 = tmp_path / "pi5"
+    pi5.write_text("processor\t: 0\nFeatures\t: fp asimd asimddp\nprocessor\t: 1\nFeatures\t: fp asimd asimddp\n")
+    assert cpu_summary(pi5).endswith("2 logical CPUs, NEON; int8 dot product: Arm dot product")
+    assert "no " in cpu_summary(tmp_path / "missing")
