@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import io
+import json
 import logging
 import warnings
 from pathlib import Path
@@ -75,6 +76,8 @@ def export_onnx(
         "description": DESCRIPTION,
         "author": "edgerange",
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        # the network's configuration (JSON), so that `from_onnx` can rebuild it for fine-tuning
+        "model_cfg": json.dumps(model.cfg.to_dict(), separators=(",", ":")),
     }
     meta.update({k: str(v) for k, v in (extra_metadata or {}).items()})
     del proto.metadata_props[:]

@@ -2,8 +2,12 @@
 bundled model when its training checkpoint is not at hand.
 
     python -m detectors.training.from_onnx --onnx detectors/models/edgerange-n.onnx \
-        --config '{"p2": true, "p2_width": 16, "p2_bins": 4, "act": "relu", "widths": [16, 32, 64, 112, 160]}' \
         --calib /work/cache/synth_v5 ../shared/data/tomato/train --out /tmp/recovered.pt
+
+The network's configuration comes from the file's ``model_cfg`` metadata (exports since session
+10 carry it) or ``--config`` (JSON of ``ModelConfig`` fields; the rest default), e.g. for the
+session-9 file ``'{"p2": true, "p2_width": 16, "p2_bins": 4, "act": "relu", "widths": [16, 32,
+64, 112, 160]}'``.
 
 The export folds every BatchNorm into its convolution and rewrites some convolutions (the neck's
 late upsampling splits a C2f's first convolution in two, the C2f's last one becomes one
@@ -275,10 +279,22 @@ def load_calibration(folders: Sequence[Path], n: int, size: int, seed: int = 0) 
     return torch.stack(out)
 
 
+def file_model_cfg(onnx_path: Path) -> Optional[str]:
+    """The ``model_cfg`` metadata (JSON) of an ONNX file, or None (absent, or no such file)."""
+    import onnx
+
+    try:
+        proto = onnx.load(str(onnx_path), load_external_data=False)
+    except Exception:  # noqa: BLE001 - not a readable ONNX file: the caller says so
+        return None
+    return next((p.value for p in proto.metadata_props if p.key == "model_cfg"), None)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--onnx", type=Path, required=True)
-    ap.add_argument("--config", required=True, help="ModelConfig fields as JSON (the rest default)")
+    ap.add_argument("--config", default=None,
+                    help="ModelConfig fields as JSON (the rest default); default: the file's model_cfg metadata")
     ap.add_argument("--calib", type=Path, nargs="+", required=True, help="image folders for the BatchNorm statistics")
     ap.add_argument("--calib-images", type=int, default=64)
     ap.add_argument("--calib-size", type=int, default=640)
@@ -287,13 +303,27 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from detectors.training.quantize import QuantizeError
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if not args.onnx.is_file():
+        print(f"from_onnx: --onnx {args.onnx}: no such file")
+        return 2
+    where = "--config"
+    text = args.config
+    if text is None:
+        where = f"{args.onnx}: model_cfg metadata"
+        text = file_model_cfg(args.onnx)
+        if text is None:
+            print(f"from_onnx: {args.onnx} has no model_cfg metadata (exported before session 10, or "
+                  f"not a file); give the network with --config")
+            return 2
     try:
-        fields = json.loads(args.config)
+        fields = json.loads(text)
+        if not isinstance(fields, dict):
+            raise ValueError(f"{fields!r} is not an object of ModelConfig fields")
         base = ModelConfig().to_dict()
         base.update(fields)
         cfg = ModelConfig.from_dict(base)
     except (ValueError, TypeError, KeyError) as exc:
-        print(f"from_onnx: --config: {exc}")
+        print(f"from_onnx: {where}: {exc}")
         return 2
     try:
         model, meta = recover_weights(args.onnx, cfg)

@@ -147,3 +147,21 @@ def test_cli_writes_a_checkpoint_init_weights_takes(tmp_path, capsys):
     assert main(["--onnx", str(path), "--config", '{"widths": [8, 8, 16, 16, 64]}', "--calib", str(calib),
                  "--out", str(out)]) == 2
     assert "from_onnx:" in capsys.readouterr().out
+    # exports carry their network's configuration: no --config needed
+    out2 = tmp_path / "rec2.pt"
+    assert main(["--onnx", str(path), "--calib", str(calib), "--calib-images", "6", "--calib-size", "96",
+                 "--out", str(out2)]) == 0
+    assert torch.load(str(out2), weights_only=False)["model_cfg"] == CFG.to_dict()
+    # a file without it (as exported before session 10), and no file at all
+    import onnx as _onnx
+
+    proto = _onnx.load(str(path))
+    keep = [p for p in proto.metadata_props if p.key != "model_cfg"]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(keep)
+    old = tmp_path / "old.onnx"
+    _onnx.save(proto, str(old))
+    assert main(["--onnx", str(old), "--calib", str(calib), "--out", str(out2)]) == 2
+    assert "no model_cfg metadata" in capsys.readouterr().out
+    assert main(["--onnx", str(tmp_path / "none.onnx"), "--config", "{}", "--calib", str(calib), "--out", str(out2)]) == 2
+    assert "no such file" in capsys.readouterr().out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import json
 from pathlib import Path
 
 import numpy as np
@@ -144,6 +145,7 @@ def test_export_layout_and_metadata(tmp_path: Path) -> None:
     assert meta["task"] == "detect"
     for key in ("version", "license", "description", "date"):
         assert meta[key]
+    assert ModelConfig.from_dict(json.loads(meta["model_cfg"])) == TINY  # what from_onnx rebuilds
 
 
 @pytest.mark.parametrize("reference_decode", [False, True], ids=["channels-first", "reference-form"])
