@@ -490,15 +490,17 @@ def test_sighup_with_a_good_config_swaps_it_keeping_seq_and_counters(tmp_path, s
         os.kill(os.getpid(), signal.SIGHUP)
         if wait_for(lambda: len(stages.configs) == 2 and notifier.count("READY=1") == 2):
             t = time.monotonic()
-            time.sleep(0.4)
+            time.sleep(1.0)
             seen["hb"] = sum(1 for ts, k, _ in stages.link.packets if k == "heartbeat" and ts >= t)
         os.kill(os.getpid(), signal.SIGTERM)
 
     helper = _in_thread_after(lambda: stages.detector.calls > 10, change_and_hup)
     assert run_service(cfg, notifier=notifier, builder=stages) == 0
-    helper.join(2.0)
+    helper.join(3.0)
     assert len(stages.configs) == 2 and stages.configs[1].link.heartbeat_hz == 50.0
-    assert seen["hb"] >= 10  # 50 Hz now (2 Hz before would give about 1)
+    # 50 Hz now: about 50 in the second (2 Hz before would give at most 3); the margin is for a
+    # loaded machine, where the sending thread gets the CPU late (8 in 0.4 s was seen)
+    assert seen["hb"] >= 12
     seqs = [d["seq"] for d in stages.link.decoded()]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # one unbroken packet sequence
     assert len(stages.rig.made) >= 2 and stages.rig.made[0].state == "closed"
