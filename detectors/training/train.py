@@ -101,13 +101,26 @@ def prune_head_state(state: dict, model: nn.Module) -> tuple[dict, list[str]]:
 
 def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
-    the checkpoint lacks (:data:`P2_MODULES`) keeps its fresh initialisation, and head branches
-    narrower than the checkpoint's start from its strongest channels (:func:`prune_head_state`).
+    the checkpoint lacks (:data:`P2_MODULES`) keeps its fresh initialisation, a network narrower
+    or shallower than the checkpoint's starts from its strongest channels and first bottlenecks
+    (:func:`~detectors.training.prune.prune_state`), and head branches narrower than the
+    checkpoint's likewise (:func:`prune_head_state`).
     Returns the names of the modules that start fresh; exits when the checkpoint is another
     network. When the activation changes (SiLU weights into a ReLU model), a branch starts fresh
-    or a head branch is cut, the EMA restarts its warm-up."""
+    or the network is cut, the EMA restarts its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
-    state, cut = prune_head_state(ck["ema"], model)
+    state, pruned = ck["ema"], []
+    old_cfg = ModelConfig.from_dict(ck["model_cfg"]) if "model_cfg" in ck else None
+    if old_cfg is not None and (old_cfg.widths != model.cfg.widths or old_cfg.depths != model.cfg.depths):
+        from detectors.training.prune import prune_state
+
+        try:
+            state, pruned = prune_state(state, old_cfg, model)
+        except ValueError as exc:
+            raise SystemExit(f"--init-weights {path}: {exc}") from None
+        log.info("--init-weights: widths %s depths %s cut to %s %s (%d channel spaces narrowed)",
+                 old_cfg.widths, old_cfg.depths, model.cfg.widths, model.cfg.depths, len(pruned))
+    state, cut = prune_head_state(state, model)
     if cut:
         log.info("--init-weights: head branches cut to the model's widths: %s", ", ".join(cut))
     try:
@@ -119,7 +132,7 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     ema.ema.load_state_dict(model.state_dict())
     ema.updates = ck["ema_updates"]
-    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing or cut:
+    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing or cut or pruned:
         # Another activation, a new branch or a cut head: the carried weights are a start, not an average
         # worth keeping (with the checkpoint's update count the EMA's decay is ~0.9995 at once,
         # and the fresh branch's EMA would trail its training by thousands of iterations).
