@@ -117,7 +117,7 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
         try:
             state, pruned = prune_state(state, old_cfg, model)
         except ValueError as exc:
-            raise SystemExit(f"--init-weights {path}: {exc}") from None
+            raise SystemExit(f"--init-weights {path}: not the same network ({exc})") from None
         log.info("--init-weights: widths %s depths %s cut to %s %s (%d channel spaces narrowed)",
                  old_cfg.widths, old_cfg.depths, model.cfg.widths, model.cfg.depths, len(pruned))
     state, cut = prune_head_state(state, model)
