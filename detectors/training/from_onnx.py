@@ -105,24 +105,15 @@ def _effective(m: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _export(model: Detector, imgsz_hw: tuple[int, int]):
+    import tempfile
+
     import onnx
 
     from detectors.training.export import export_onnx
 
-    buf = Path(_tmpdir()) / "probe.onnx"
-    export_onnx(model, buf, imgsz_hw)
-    return onnx.load(str(buf))
-
-
-def _tmpdir() -> str:
-    import tempfile
-
-    global _TMP
-    try:
-        return _TMP.name
-    except NameError:
-        _TMP = tempfile.TemporaryDirectory(prefix="edgerange-from-onnx-")
-        return _TMP.name
+    with tempfile.TemporaryDirectory(prefix="edgerange-from-onnx-") as tmp:
+        path = export_onnx(model, Path(tmp) / "probe.onnx", imgsz_hw)
+        return onnx.load(str(path))
 
 
 def node_map(cfg: ModelConfig, imgsz_hw: tuple[int, int], seed: int = 0) -> dict[str, tuple[str, int, bool]]:
@@ -200,8 +191,8 @@ def recover_weights(onnx_path: Path, cfg: ModelConfig) -> tuple[Detector, dict]:
             new_b[name] = torch.from_numpy(np.array(bt, np.float32))
             biased[name] = True
     for name, m in layers.items():
-        if not filled[name].all():
-            raise RecoverError(f"{onnx_path}: {name}'s input channels are not all in the file")
+        if not filled[name].all() or not biased[name]:
+            raise RecoverError(f"{onnx_path}: {name}'s weights or bias are not all in the file")
         with torch.no_grad():
             if isinstance(m, ConvBNAct):
                 m.conv.weight.copy_(new_w[name])
