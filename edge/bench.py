@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 from pathlib import Path
+from typing import Optional
 
 _ORDER = ["wait", "prepare", "preprocess", "run", "postprocess", "detect", "range", "encode", "send", "process", "overhead", "loop", "latency"]
 _LABELS = {
@@ -32,13 +33,13 @@ _INT8_DOT = (("avx512_vnni", "AVX512-VNNI"), ("avx_vnni", "AVX-VNNI"), ("amx_int
 _SIMD = (("avx512f", "AVX512"), ("avx2", "AVX2"), ("asimd", "NEON"), ("neon", "NEON"))
 
 
-def cpu_summary(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """One line on the CPU for benchmark output: model, logical CPUs, widest SIMD and int8
-    dot-product support (speed figures are only comparable on like CPUs)."""
+def read_cpuinfo(cpuinfo: Path = Path("/proc/cpuinfo")) -> Optional[tuple[str, int, frozenset[str]]]:
+    """(model name, logical CPUs, feature flags) from a Linux cpuinfo file (x86 ``flags``, Arm
+    ``Features``); None where there is none to read."""
     try:
         text = cpuinfo.read_text()
     except OSError:
-        return f"CPU: {platform.machine() or 'unknown'}, {os.cpu_count()} logical CPUs (no {cpuinfo} to read features from)"
+        return None
     flags: set[str] = set()
     model, n = "", 0
     for line in text.splitlines():
@@ -50,6 +51,16 @@ def cpu_summary(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
             model = value.strip()
         elif key == "processor":
             n += 1
+    return model, n, frozenset(flags)
+
+
+def cpu_summary(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """One line on the CPU for benchmark output: model, logical CPUs, widest SIMD and int8
+    dot-product support (speed figures are only comparable on like CPUs)."""
+    info = read_cpuinfo(cpuinfo)
+    if info is None:
+        return f"CPU: {platform.machine() or 'unknown'}, {os.cpu_count()} logical CPUs (no {cpuinfo} to read features from)"
+    model, n, flags = info
     simd = next((name for flag, name in _SIMD if flag in flags), "no AVX2/NEON")
     dots = [name for flag, name in _INT8_DOT if flag in flags]
     dot = ", ".join(dots) if dots else "none (int8 runs at about float speed)"

@@ -174,16 +174,10 @@ BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
 
 def cpu_has_native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """Whether the CPU computes bfloat16 natively (see :data:`BF16_FLAGS`); False where unknown."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return False
-    flags: set[str] = set()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip().lower() in ("flags", "features"):
-            flags.update(value.split())
-    return bool(flags & BF16_FLAGS)
+    from edge.bench import read_cpuinfo
+
+    info = read_cpuinfo(cpuinfo)
+    return info is not None and bool(info[2] & BF16_FLAGS)
 
 
 def _optional_path(text: str) -> Optional[Path]:
