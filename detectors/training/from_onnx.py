@@ -26,7 +26,7 @@ to it. The result is a checkpoint ``--init-weights`` accepts (EMA = weights, EMA
 from __future__ import annotations
 
 import argparse
-import io
+import ast
 import json
 import logging
 from pathlib import Path
@@ -38,7 +38,6 @@ from torch import nn
 
 from detectors.training.model import ConvBNAct, Detector, ModelConfig
 
-log = logging.getLogger(__name__)
 
 
 class RecoverError(ValueError):
@@ -155,8 +154,6 @@ def recover_weights(onnx_path: Path, cfg: ModelConfig) -> tuple[Detector, dict]:
     """``cfg``'s network with every convolution set to the (dequantized, folded) weights of
     ``onnx_path``; BatchNorms are identities (mean 0, variance 1 - eps, scale 1, shift = the
     folded bias), so eval mode computes the file's network. Returns (model, metadata)."""
-    import ast
-
     import onnx
 
     proto = onnx.load(str(onnx_path))
@@ -324,11 +321,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     calibrate_batchnorm(model, images)
     state = model.state_dict()
-    names = tuple(v for _, v in sorted(__import__("ast").literal_eval(meta.get("names", "{}")).items())) or None
+    names = [v for _, v in sorted(ast.literal_eval(meta.get("names", "{}")).items())]
     ckpt = {"model_cfg": cfg.to_dict(), "model": state, "ema": state, "ema_updates": 0, "epoch": -1,
             "source_onnx": str(args.onnx), "source_metadata": meta}
     if names:
-        ckpt["names"] = list(names)
+        ckpt["names"] = names
     args.out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(ckpt, str(args.out))
     print(args.out)
