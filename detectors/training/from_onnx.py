@@ -39,7 +39,6 @@ from torch import nn
 from detectors.training.model import ConvBNAct, Detector, ModelConfig
 
 
-
 class RecoverError(ValueError):
     """The ONNX file is not an export of the given network."""
 
