@@ -45,6 +45,9 @@ class ModelConfig:
     # Head branch widths (box, class) per level at strides 8, 16, 32, flattened: (b8, c8, b16,
     # c16, b32, c32); () = YOLOv8's rule (box max(16, c/4, 4*reg_max), class max(c, nc)).
     head_widths: tuple[int, ...] = ()
+    # Separable head: each 3x3 convolution of every head branch as a depthwise 3x3 followed by a
+    # 1x1 (as YOLOv11's class branch), about a seventh of the multiply-adds at 64 channels.
+    head_sep: bool = False
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -58,7 +61,8 @@ class ModelConfig:
         return cls(nc=int(d["nc"]), widths=tuple(d["widths"]), depths=tuple(d["depths"]),
                    reg_max=int(d["reg_max"]), p2=bool(d.get("p2", False)), act=str(d.get("act", "silu")),
                    p2_width=int(d.get("p2_width", 0)), p2_bins=int(d.get("p2_bins", 0)),
-                   head_widths=tuple(int(v) for v in d.get("head_widths", ())))
+                   head_widths=tuple(int(v) for v in d.get("head_widths", ())),
+                   head_sep=bool(d.get("head_sep", False)))
 
     @property
     def level_bins(self) -> tuple[int, ...]:
@@ -176,7 +180,7 @@ class Head(nn.Module):
     """Decoupled box (4*reg_max) and class (nc) branches per level."""
 
     def __init__(self, nc: int, chs: Sequence[int], reg_max: int, strides: Sequence[int] = STRIDES,
-                 widths: Optional[Sequence[int]] = None):
+                 widths: Optional[Sequence[int]] = None, sep: bool = False):
         super().__init__()
         self.nc, self.reg_max, self.strides = nc, reg_max, tuple(strides)
         # branch widths (box, class) of each level: YOLOv8's rule from the first level's input,
@@ -188,12 +192,17 @@ class Head(nn.Module):
         if len(widths) != 2 * len(chs) or min(widths) < 1:
             raise ValueError(f"model: head widths {tuple(widths)}: need a positive (box, class) pair "
                              f"for each of the {len(chs)} levels")
-        self.box = nn.ModuleList(
-            nn.Sequential(ConvBNAct(c, cb, 3), ConvBNAct(cb, cb, 3), nn.Conv2d(cb, 4 * reg_max, 1))
-            for c, cb in zip(chs, widths[0::2]))
-        self.cls = nn.ModuleList(
-            nn.Sequential(ConvBNAct(c, cc, 3), ConvBNAct(cc, cc, 3), nn.Conv2d(cc, nc, 1))
-            for c, cc in zip(chs, widths[1::2]))
+        self.sep = sep
+        self.box = nn.ModuleList(self._branch(c, cb, 4 * reg_max) for c, cb in zip(chs, widths[0::2]))
+        self.cls = nn.ModuleList(self._branch(c, cc, nc) for c, cc in zip(chs, widths[1::2]))
+
+    def _branch(self, c_in: int, c: int, c_out: int) -> nn.Sequential:
+        """Two 3x3 convolutions to ``c`` channels (each depthwise 3x3 + 1x1 when separable),
+        then the 1x1 output layer (with bias)."""
+        if self.sep:
+            return nn.Sequential(ConvBNAct(c_in, c_in, 3, groups=c_in), ConvBNAct(c_in, c, 1),
+                                 ConvBNAct(c, c, 3, groups=c), ConvBNAct(c, c, 1), nn.Conv2d(c, c_out, 1))
+        return nn.Sequential(ConvBNAct(c_in, c, 3), ConvBNAct(c, c, 3), nn.Conv2d(c, c_out, 1))
 
     def init_bias(self, imgsz: int = 320) -> None:
         """Box logits start flat; class logits start at a low prior (~5 objects per image)."""
@@ -229,7 +238,7 @@ class Detector(nn.Module):
         self.out4 = C2f(w2 + w3, w3, n, shortcut=False)
         self.down4 = ConvBNAct(w3, w3, 3, 2)
         self.out5 = C2f(w3 + w4, w4, n, shortcut=False)
-        self.head = Head(cfg.nc, (w2, w3, w4), cfg.reg_max, widths=cfg.head_widths or None)
+        self.head = Head(cfg.nc, (w2, w3, w4), cfg.reg_max, widths=cfg.head_widths or None, sep=cfg.head_sep)
         self.head.init_bias()
         if not 0 <= cfg.p2_bins <= cfg.reg_max or cfg.p2_bins == 1 or cfg.p2_width < 0:
             raise ValueError(f"model: p2_bins {cfg.p2_bins} must be 0 or 2..reg_max ({cfg.reg_max}), "
@@ -241,14 +250,14 @@ class Detector(nn.Module):
             self.lat2 = ConvBNAct(w1, c, 1)
             self.red3 = ConvBNAct(w2, c, 1)
             self.fuse2 = ConvBNAct(c, c, 3)
-            self.head2 = Head(cfg.nc, (c,), cfg.level_bins[0], strides=(4,), widths=(c, c))
+            self.head2 = Head(cfg.nc, (c,), cfg.level_bins[0], strides=(4,), widths=(c, c), sep=cfg.head_sep)
             self.head2.init_bias()
         elif cfg.p2:
             # Stride-4 branch, top-down only (FPN): P3's fused features upsampled onto stage 2's.
             # Every other output stays what it was, so a model trained without it warm-starts
             # (load_state_dict(strict=False): only these modules are new).
             self.up2 = C2f(w2 + w1, w1, n, shortcut=False)
-            self.head2 = Head(cfg.nc, (w1,), cfg.level_bins[0], strides=(4,), widths=(w1, w1))
+            self.head2 = Head(cfg.nc, (w1,), cfg.level_bins[0], strides=(4,), widths=(w1, w1), sep=cfg.head_sep)
             self.head2.init_bias()
         if cfg.act not in ("silu", "relu"):
             raise ValueError(f"model: act {cfg.act!r} is not 'silu' or 'relu'")
@@ -269,6 +278,10 @@ class Detector(nn.Module):
         export): the neck's upsampling after the first 1x1 convolution of the block it feeds
         (:meth:`C2f.forward_upsampled`) and every C2f's last convolution as a sum
         (:meth:`C2f._rest_summed`), the same numbers for less work."""
+        return self.head_branches(self.features(x))
+
+    def features(self, x: torch.Tensor) -> tuple:
+        """The head's inputs: (stride-4 features or None, P3, P4, P5 of the neck)."""
         upsample_late = self.up4.export_form
         p2 = self.s2(self.stem(x))
         p3 = self.s3(p2)
@@ -282,15 +295,19 @@ class Detector(nn.Module):
             n3 = self.up3(torch.cat((F.interpolate(u4, scale_factor=2.0, mode="nearest"), p3), 1))
         n4 = self.out4(torch.cat((self.down3(n3), u4), 1))
         n5 = self.out5(torch.cat((self.down4(n4), p5), 1))
-        maps = self.head.branches((n3, n4, n5))
+        n2 = None
         if self.cfg.p2 and self.cfg.p2_width:
             n2 = self.fuse2(self.lat2(p2) + F.interpolate(self.red3(n3), scale_factor=2.0, mode="nearest"))
-            maps = self.head2.branches((n2,)) + maps
         elif self.cfg.p2:
             n2 = (self.up2.forward_upsampled(n3, p2) if upsample_late else
                   self.up2(torch.cat((F.interpolate(n3, scale_factor=2.0, mode="nearest"), p2), 1)))
-            maps = self.head2.branches((n2,)) + maps
-        return maps
+        return n2, n3, n4, n5
+
+    def head_branches(self, feats: tuple) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """:meth:`branches` from the head's inputs (:meth:`features`)."""
+        n2, n3, n4, n5 = feats
+        maps = self.head.branches((n3, n4, n5))
+        return (self.head2.branches((n2,)) + maps) if n2 is not None else maps
 
     def flatten(self, maps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-level maps -> (box logits [B,N,4,reg_max], class logits [B,N,nc], anchor xy [N,2]

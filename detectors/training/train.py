@@ -75,6 +75,8 @@ def prune_head_state(state: dict, model: nn.Module) -> tuple[dict, list[str]]:
     channels leaves the outputs unchanged), the next layer keeps the matching inputs. Returns the
     new state and the branches cut (``head.cls.0`` ...)."""
     state, cut = dict(state), []
+    if getattr(getattr(model, "cfg", None), "head_sep", False):
+        return state, cut  # a separable head is not cut (a checkpoint of other widths is refused)
     for name, mod in model.named_modules():
         if not (name.startswith(("head.box.", "head.cls.")) and name.count(".") == 2):
             continue
@@ -219,6 +221,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                     help="box and class branch widths at strides 8, 16, 32 (b8 c8 b16 c16 b32 c32); "
                          "default YOLOv8's rule; with --init-weights from a wider head, each branch "
                          "keeps its channels of largest BatchNorm scale")
+    ap.add_argument("--head-sep", action="store_true",
+                    help="separable head: each 3x3 of the head branches as a depthwise 3x3 + 1x1")
     ap.add_argument("--scale", type=float, default=AugmentConfig.scale,
                     help="random scale of every training image in [1-SCALE, 1+SCALE] (after mosaic or letterbox)")
     ap.add_argument("--batch", type=int, default=16)
@@ -362,7 +366,7 @@ def train(args: argparse.Namespace) -> dict:
     names = list(DEFAULT_NAMES)
     cfg = ModelConfig(nc=len(names), widths=tuple(args.widths), depths=tuple(args.depths), p2=args.p2,
                       act=args.act, p2_width=args.p2_width, p2_bins=args.p2_bins,
-                      head_widths=tuple(args.head_widths or ()))
+                      head_widths=tuple(args.head_widths or ()), head_sep=args.head_sep)
     torch.manual_seed(args.seed)
     model = Detector(cfg)
     ema = ModelEMA(model)
