@@ -28,6 +28,7 @@ class Layer:
     out: tuple[Part, ...]
     ins: tuple[Part, ...]
     bn: bool = True      # ConvBNAct (False: a plain output convolution with a bias)
+    depthwise: bool = False  # one input channel per output (ins = out): the weight's rows only
 
 
 def layer_spec(model: Detector) -> list[Layer]:
@@ -38,8 +39,8 @@ def layer_spec(model: Detector) -> list[Layer]:
     n = max(1, d4)
     spec: list[Layer] = []
 
-    def conv(name, out, ins, bn=True):
-        spec.append(Layer(name, tuple(out), tuple(ins), bn))
+    def conv(name, out, ins, bn=True, depthwise=False):
+        spec.append(Layer(name, tuple(out), tuple(ins), bn, depthwise))
 
     def c2f(prefix, ins, out, c_out, reps, shortcut):
         c = c_out // 2
@@ -78,11 +79,19 @@ def layer_spec(model: Detector) -> list[Layer]:
         for k, feat in enumerate(feats):
             for branch, fixed in (("box", 4 * bins[k]), ("cls", cfg.nc)):
                 seq = getattr(getattr(model, prefix), branch)[k]
-                cw = seq[0].conv.out_channels
+                name = f"{prefix}.{branch}.{k}"
+                cw = seq[-2].conv.out_channels
                 s0, s1 = (f"{prefix}.{branch}{k}.0", cw), (f"{prefix}.{branch}{k}.1", cw)
-                conv(f"{prefix}.{branch}.{k}.0", [s0], [feat])
-                conv(f"{prefix}.{branch}.{k}.1", [s1], [s0])
-                conv(f"{prefix}.{branch}.{k}.2", [(f"{prefix}.{branch}{k}.out", fixed)], [s1], bn=False)
+                if cfg.head_sep:  # depthwise 3x3 (channel for channel), 1x1, twice
+                    conv(f"{name}.0", [feat], [feat], depthwise=True)
+                    conv(f"{name}.1", [s0], [feat])
+                    conv(f"{name}.2", [s0], [s0], depthwise=True)
+                    conv(f"{name}.3", [s1], [s0])
+                    conv(f"{name}.4", [(f"{prefix}.{branch}{k}.out", fixed)], [s1], bn=False)
+                else:
+                    conv(f"{name}.0", [s0], [feat])
+                    conv(f"{name}.1", [s1], [s0])
+                    conv(f"{name}.2", [(f"{prefix}.{branch}{k}.out", fixed)], [s1], bn=False)
 
     head("head", [("n3", w2), ("n4", w3), ("n5", w4)], cfg.level_bins[-3:])
     if cfg.p2 and cfg.p2_width:
@@ -122,7 +131,8 @@ def prune_state(state: dict, old_cfg: ModelConfig, model: Detector) -> tuple[dic
     # summed |BatchNorm scale| of every space's channels, over the layers writing it
     importance: dict[str, torch.Tensor] = {}
     for ly in old_spec.values():
-        g = state.get(f"{ly.name}.bn.weight") if ly.bn else None
+        # (a depthwise layer passes its input's channels on: the writers of that space rank them)
+        g = state.get(f"{ly.name}.bn.weight") if ly.bn and not ly.depthwise else None
         if g is None:
             continue
         for (space, w), o in zip(ly.out, _offsets(ly.out)):
@@ -154,7 +164,7 @@ def prune_state(state: dict, old_cfg: ModelConfig, model: Detector) -> tuple[dic
                              f"{[s for s, _ in src.ins]}")
         rows = torch.cat([o + keep[s] for (s, _), o in zip(src.out, _offsets(src.out))])
         cols = torch.cat([o + keep[s] for (s, _), o in zip(src.ins[:len(ly.ins)], _offsets(src.ins))])
-        out_state[key_w] = state[key_w][rows][:, cols].clone()
+        out_state[key_w] = (state[key_w][rows] if ly.depthwise else state[key_w][rows][:, cols]).clone()
         if ly.bn:
             for t in ("weight", "bias", "running_mean", "running_var"):
                 out_state[f"{ly.name}.bn.{t}"] = state[f"{ly.name}.bn.{t}"][rows].clone()
@@ -171,7 +181,7 @@ def _with_head_widths(cfg: ModelConfig, state: dict) -> ModelConfig:
     widths = []
     for k in range(3):
         for branch in ("box", "cls"):
-            w = state.get(f"head.{branch}.{k}.0.conv.weight")
+            w = state.get(f"head.{branch}.{k}.{1 if cfg.head_sep else 0}.conv.weight")
             if w is None:
                 return cfg
             widths.append(int(w.shape[0]))

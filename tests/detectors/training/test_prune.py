@@ -18,12 +18,13 @@ NEW = ModelConfig(nc=3, widths=(8, 12, 24, 32, 48), depths=(1, 2, 2, 1), reg_max
                   p2=True, p2_width=6, p2_bins=4, head_widths=(16, 8, 16, 12, 16, 8))
 
 
-def _old_model_with_dead_channels(seed: int) -> tuple[Detector, dict[str, torch.Tensor]]:
+def _old_model_with_dead_channels(seed: int, old_cfg: ModelConfig = OLD,
+                                  new_cfg: ModelConfig = NEW) -> tuple[Detector, dict[str, torch.Tensor]]:
     """OLD with random BatchNorms, and in every space NEW narrows exactly as many channels dead
     (scale and shift 0 in every layer writing it) as NEW drops: the live ones are what NEW keeps."""
     torch.manual_seed(seed)
-    old = Detector(OLD).eval()
-    new = Detector(NEW)
+    old = Detector(old_cfg).eval()
+    new = Detector(new_cfg)
     with torch.no_grad():
         bns = [m for m in old.modules() if isinstance(m, torch.nn.BatchNorm2d)]
         for m in bns:
@@ -56,10 +57,12 @@ def _old_model_with_dead_channels(seed: int) -> tuple[Detector, dict[str, torch.
     return old, live
 
 
-def test_cutting_dead_channels_leaves_every_output_the_same():
-    old, live = _old_model_with_dead_channels(0)
-    new = Detector(NEW)
-    state, cut = prune_state(old.state_dict(), OLD, new)
+@pytest.mark.parametrize("sep", [False, True], ids=["full-head", "separable-head"])
+def test_cutting_dead_channels_leaves_every_output_the_same(sep):
+    old_cfg, new_cfg = (ModelConfig(**{**c.to_dict(), "head_sep": sep}) for c in (OLD, NEW))
+    old, live = _old_model_with_dead_channels(0, old_cfg, new_cfg)
+    new = Detector(new_cfg)
+    state, cut = prune_state(old.state_dict(), old_cfg, new)
     assert set(cut) == set(live)
     assert {"p2", "p3", "p4", "p5", "s2.1.b", "sppf", "p2.sum", "head.cls1.0"} <= set(cut)
     missing, unexpected = new.load_state_dict(state, strict=True), None
