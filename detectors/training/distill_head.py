@@ -7,9 +7,10 @@ against the teacher (the checkpoint's EMA weights) on augmented training images,
 trunk (backbone, neck, stride-4 fusion) the teacher's own and frozen: per level, the class
 logits are fitted to the teacher's class probabilities (binary cross-entropy) and each side's
 DFL bins to the teacher's distribution (cross-entropy), where the teacher sees an object. Only
-the head trains, so an epoch costs about a third of a training epoch, and the result is a
-checkpoint that ``train.py --init-weights`` fine-tunes end to end (same ``--head-sep`` and
-``--head-widths``)::
+the head learns, but the teacher's head runs too: a step costs about what a training step does
+(3.1-3.3 s for 16 images at 640 on 2 AVX2 cores); what it buys is a dense target on every cell
+instead of the assigned anchors only. The result is a checkpoint that ``train.py --init-weights``
+fine-tunes end to end (same ``--head-sep`` and ``--head-widths``)::
 
     python -m detectors.training.distill_head --teacher RUN/final.pt --head-sep \\
         --synth /work/cache/synth_v5 --out /work/cache/runs/sep/distilled.pt --time-budget-min 20
