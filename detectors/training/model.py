@@ -46,7 +46,7 @@ class ModelConfig:
     # c16, b32, c32); () = YOLOv8's rule (box max(16, c/4, 4*reg_max), class max(c, nc)).
     head_widths: tuple[int, ...] = ()
     # Separable head: each 3x3 convolution of every head branch as a depthwise 3x3 followed by a
-    # 1x1 (as YOLOv11's class branch), about a seventh of the multiply-adds at 64 channels.
+    # 1x1 (as YOLOv11's class branch), about an eighth of the multiply-adds at 64 channels.
     head_sep: bool = False
 
     @property
