@@ -31,12 +31,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from detectors.datasets import load_folder
 from detectors.training.augment import AugmentConfig
 from detectors.training.data import TrainPool, cache_images, iterate_batches
-from detectors.datasets import load_folder
-from detectors.training.export import load_checkpoint_model
+from detectors.training.export import DEFAULT_NAMES, load_checkpoint_model
 from detectors.training.model import Detector
-from detectors.training.export import DEFAULT_NAMES
 from detectors.training.train import DATA_ROOT, SynthCache
 
 log = logging.getLogger("edgerange.distill_head")
