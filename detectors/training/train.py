@@ -68,63 +68,28 @@ class ModelEMA:
 P2_MODULES = ("up2.", "lat2.", "red3.", "fuse2.", "head2.")
 
 
-def prune_head_state(state: dict, model: nn.Module) -> tuple[dict, list[str]]:
-    """``state`` (a checkpoint's weights) with each head branch that is wider than ``model``'s cut
-    to the model's width: the 3x3 convolutions keep the channels whose BatchNorm scale is largest
-    in magnitude (a channel with scale and shift 0 adds nothing after the ReLU, so pruning such
-    channels leaves the outputs unchanged), the next layer keeps the matching inputs. Returns the
-    new state and the branches cut (``head.cls.0`` ...)."""
-    state, cut = dict(state), []
-    if getattr(getattr(model, "cfg", None), "head_sep", False):
-        return state, cut  # a separable head is not cut (a checkpoint of other widths is refused)
-    for name, mod in model.named_modules():
-        if not (name.startswith(("head.box.", "head.cls.")) and name.count(".") == 2):
-            continue
-        w0 = state.get(f"{name}.0.conv.weight")
-        if w0 is None or (w0.shape[0] == mod[0].conv.out_channels and
-                          state[f"{name}.1.conv.weight"].shape[0] == mod[1].conv.out_channels):
-            continue
-        keep = []
-        for j in (0, 1):
-            k = mod[j].conv.out_channels
-            gamma = state[f"{name}.{j}.bn.weight"]
-            if k > gamma.numel():
-                raise SystemExit(f"--init-weights: {name} is {gamma.numel()} wide, the model's {k}: only narrower can start from it")
-            keep.append(torch.sort(torch.topk(gamma.abs(), k).indices).values)
-        for j, idx in enumerate(keep):
-            w = state[f"{name}.{j}.conv.weight"][idx]
-            state[f"{name}.{j}.conv.weight"] = w[:, keep[0]] if j == 1 else w
-            for t in ("weight", "bias", "running_mean", "running_var"):
-                state[f"{name}.{j}.bn.{t}"] = state[f"{name}.{j}.bn.{t}"][idx]
-        state[f"{name}.2.weight"] = state[f"{name}.2.weight"][:, keep[1]]
-        cut.append(name)
-    return state, cut
-
-
 def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
     """Start ``model`` and its EMA from the EMA weights of checkpoint ``path``; a stride-4 branch
     the checkpoint lacks (:data:`P2_MODULES`) keeps its fresh initialisation, a network narrower
-    or shallower than the checkpoint's starts from its strongest channels and first bottlenecks
-    (:func:`~detectors.training.prune.prune_state`), and head branches narrower than the
-    checkpoint's likewise (:func:`prune_head_state`).
+    or shallower than the checkpoint's, head branches included, starts from its strongest channels
+    and first bottlenecks (:func:`~detectors.training.prune.prune_state`; a checkpoint without
+    ``model_cfg`` loads as it is).
     Returns the names of the modules that start fresh; exits when the checkpoint is another
     network. When the activation changes (SiLU weights into a ReLU model), a branch starts fresh
     or the network is cut, the EMA restarts its warm-up."""
     ck = torch.load(str(path), map_location="cpu", weights_only=False)
     state, pruned = ck["ema"], []
     old_cfg = ModelConfig.from_dict(ck["model_cfg"]) if "model_cfg" in ck else None
-    if old_cfg is not None and (old_cfg.widths != model.cfg.widths or old_cfg.depths != model.cfg.depths):
+    if old_cfg is not None:  # every layer the two networks share, cut where the model is narrower
         from detectors.training.prune import prune_state
 
         try:
             state, pruned = prune_state(state, old_cfg, model)
         except ValueError as exc:
             raise SystemExit(f"--init-weights {path}: not the same network ({exc})") from None
-        log.info("--init-weights: widths %s depths %s cut to %s %s (%d channel spaces narrowed)",
-                 old_cfg.widths, old_cfg.depths, model.cfg.widths, model.cfg.depths, len(pruned))
-    state, cut = prune_head_state(state, model)
-    if cut:
-        log.info("--init-weights: head branches cut to the model's widths: %s", ", ".join(cut))
+        if pruned:
+            log.info("--init-weights: widths %s depths %s cut to %s %s; channel spaces narrowed: %s",
+                     old_cfg.widths, old_cfg.depths, model.cfg.widths, model.cfg.depths, ", ".join(pruned))
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # a layer of another size
@@ -134,8 +99,8 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     ema.ema.load_state_dict(model.state_dict())
     ema.updates = ck["ema_updates"]
-    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing or cut or pruned:
-        # Another activation, a new branch or a cut head: the carried weights are a start, not an average
+    if ck.get("model_cfg", {}).get("act", "silu") != model.cfg.act or missing or pruned:
+        # Another activation, a new branch or a cut network: the carried weights are a start, not an average
         # worth keeping (with the checkpoint's update count the EMA's decay is ~0.9995 at once,
         # and the fresh branch's EMA would trail its training by thousands of iterations).
         ema.updates = 0

@@ -96,13 +96,17 @@ def test_fewer_bottlenecks_keep_the_first_ones_and_every_shape_fits():
     assert old.state_dict()["s3.1.cv2.conv.weight"].shape == (32, 64, 1, 1)
 
 
-def test_a_wider_network_is_refused_and_init_from_prunes_a_checkpoint(tmp_path: Path):
-    old, _ = _old_model_with_dead_channels(3)
+@pytest.mark.parametrize("sep", [False, True], ids=["full-head", "separable-head"])
+def test_a_wider_network_is_refused_and_init_from_prunes_a_checkpoint(tmp_path: Path, sep):
+    """init_from cuts every narrower space, head branches of either form included (the separable
+    head's narrower branches used to be refused)."""
+    old_cfg, new_cfg = (ModelConfig(**{**c.to_dict(), "head_sep": sep}) for c in (OLD, NEW))
+    old, _ = _old_model_with_dead_channels(3, old_cfg, new_cfg)
     with pytest.raises(ValueError, match="can only be narrower"):
-        prune_state(Detector(NEW).state_dict(), NEW, Detector(OLD))
+        prune_state(Detector(new_cfg).state_dict(), new_cfg, Detector(old_cfg))
     ck = tmp_path / "old.pt"
-    torch.save({"model_cfg": OLD.to_dict(), "ema": old.state_dict(), "ema_updates": 5000}, str(ck))
-    new = Detector(NEW)
+    torch.save({"model_cfg": old_cfg.to_dict(), "ema": old.state_dict(), "ema_updates": 5000}, str(ck))
+    new = Detector(new_cfg)
     ema = ModelEMA(new)
     assert init_from(new, ema, ck) == []
     assert ema.updates == 0  # a cut network's EMA restarts its warm-up
@@ -111,6 +115,26 @@ def test_a_wider_network_is_refused_and_init_from_prunes_a_checkpoint(tmp_path: 
         for w, g in zip(old(x), new.eval()(x)):
             torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
     # the other way round: the narrow checkpoint cannot start the wide network
-    torch.save({"model_cfg": NEW.to_dict(), "ema": new.state_dict(), "ema_updates": 0}, str(ck))
+    torch.save({"model_cfg": new_cfg.to_dict(), "ema": new.state_dict(), "ema_updates": 0}, str(ck))
     with pytest.raises(SystemExit, match="can only be narrower"):
-        init_from(Detector(OLD), ModelEMA(Detector(OLD)), ck)
+        init_from(Detector(old_cfg), ModelEMA(Detector(old_cfg)), ck)
+
+
+@pytest.mark.parametrize("sep", [False, True], ids=["full-head", "separable-head"])
+def test_init_from_cuts_a_narrower_head_on_the_same_trunk(tmp_path: Path, sep):
+    """Only the head branches narrower, trunk widths and depths the checkpoint's: still cut to
+    the strongest channels (the same outputs when the dropped ones are dead)."""
+    old_cfg = ModelConfig(**{**OLD.to_dict(), "head_sep": sep})
+    new_cfg = ModelConfig(**{**old_cfg.to_dict(), "head_widths": (16, 8, 16, 12, 16, 8)})
+    old, live = _old_model_with_dead_channels(5, old_cfg, new_cfg)
+    assert live and all(s.startswith("head.") for s in live)
+    ck = tmp_path / "old.pt"
+    torch.save({"model_cfg": old_cfg.to_dict(), "ema": old.state_dict(), "ema_updates": 5000}, str(ck))
+    new = Detector(new_cfg)
+    ema = ModelEMA(new)
+    assert init_from(new, ema, ck) == []
+    assert ema.updates == 0
+    x = torch.rand(1, 3, 64, 96, generator=torch.Generator().manual_seed(6))
+    with torch.no_grad():
+        for w, g in zip(old(x), new.eval()(x)):
+            torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)

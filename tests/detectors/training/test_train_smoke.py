@@ -462,50 +462,6 @@ def test_thread_chooser_keeps_the_faster_count_through_one_stall_but_follows_a_l
     assert set(_drive(c, lambda i, n: idle[n], 100)) == {1}
 
 
-def test_a_narrower_head_starts_from_a_wider_one_keeping_its_strongest_channels(tmp_path: Path) -> None:
-    """Channels whose BatchNorm scale and shift are 0 add nothing after the ReLU: cutting exactly
-    those (the weakest) leaves every output as it was; the rest of the network carries over."""
-    from detectors.training.model import Detector, ModelConfig
-
-    base = dict(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8, act="relu",
-                p2=True, p2_width=8, p2_bins=4)
-    torch.manual_seed(0)
-    wide = Detector(ModelConfig(**base)).eval()  # head branches 32 wide (4 * reg_max), class 16
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for m in wide.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.copy_(torch.rand(m.num_features, generator=g) - 0.5)
-                m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
-                m.weight.copy_(torch.rand(m.num_features, generator=g) + 0.5)
-                m.bias.copy_(torch.rand(m.num_features, generator=g) * 0.4)
-        for branch, k in ((wide.head.box[0], 20), (wide.head.cls[0], 10)):  # stride 8 only
-            for j in (0, 1):
-                bn = branch[j].bn
-                idx = torch.randperm(bn.num_features, generator=g)[: bn.num_features - k]
-                bn.weight[idx] = 0.0
-                bn.bias[idx] = 0.0
-    ck = tmp_path / "wide.pt"
-    torch.save({"ema": wide.state_dict(), "ema_updates": 3000, "model_cfg": wide.cfg.to_dict()}, ck)
-
-    narrow = Detector(ModelConfig(**base, head_widths=(20, 10, 32, 16, 32, 16)))
-    ema = ModelEMA(narrow)
-    assert init_from(narrow, ema, ck) == []
-    assert ema.updates == 0  # cut weights are a start, not an average worth keeping
-    narrow.eval()
-    assert narrow.head.box[0][1].conv.weight.shape == (20, 20, 3, 3)
-    assert narrow.head.cls[0][2].weight.shape == (3, 10, 1, 1)
-    x = torch.rand(1, 3, 64, 96)
-    with torch.no_grad():
-        for (wb, wc), (nb, ncl) in zip(wide.branches(x), narrow.branches(x)):
-            torch.testing.assert_close(nb, wb, rtol=1e-5, atol=1e-5)
-            torch.testing.assert_close(ncl, wc, rtol=1e-5, atol=1e-5)
-    # a head wider than the checkpoint's cannot start from it
-    too_wide = Detector(ModelConfig(**base, head_widths=(40, 16, 32, 16, 32, 16)))
-    with pytest.raises(SystemExit, match="only narrower"):
-        init_from(too_wide, ModelEMA(too_wide), ck)
-
-
 def test_bf16_autocast_defaults_to_the_cpus_native_support(tmp_path: Path) -> None:
     from detectors.training.train import cpu_has_native_bf16, parse_args
 
