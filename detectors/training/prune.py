@@ -124,7 +124,10 @@ def _offsets(parts: tuple[Part, ...]) -> list[int]:
 def prune_state(state: dict, old_cfg: ModelConfig, model: Detector) -> tuple[dict, list[str]]:
     """``state`` (weights of a ``Detector(old_cfg)``, head widths as in the state) cut to
     ``model``'s widths and depths. Returns the new state (only the layers both networks have;
-    the stride-4 branch's, when the checkpoint has none, are left out) and the spaces cut."""
+    the stride-4 branch's, when the checkpoint has none, are left out) and the spaces cut.
+    Raises ValueError for what no cut can bridge: other classes or bins, another head form, a
+    stride-4 level the model lacks or has in the other form."""
+    _check_cuttable(old_cfg, model.cfg)
     old = Detector(_with_head_widths(old_cfg, state))
     old_spec = {ly.name: ly for ly in layer_spec(old)}
     new_spec = layer_spec(model)
@@ -174,6 +177,24 @@ def prune_state(state: dict, old_cfg: ModelConfig, model: Detector) -> tuple[dic
         else:
             out_state[f"{ly.name}.bias"] = state[f"{ly.name}.bias"][rows].clone()
     return out_state, cut
+
+
+def _check_cuttable(old: ModelConfig, new: ModelConfig) -> None:
+    """ValueError when ``old``'s weights cannot be cut into ``new`` whatever the widths."""
+    for field in ("nc", "reg_max", "head_sep"):
+        a, b = getattr(old, field), getattr(new, field)
+        if a != b:
+            hint = " (distill_head gives a checkpoint a separable head)" if field == "head_sep" and b else ""
+            raise ValueError(f"{field} is {a} in the checkpoint, {b} in the model{hint}")
+    if old.p2 and not new.p2:
+        raise ValueError("the checkpoint has a stride-4 level (p2) the model lacks")
+    if old.p2 and new.p2 and bool(old.p2_width) != bool(new.p2_width):
+        form = {True: "thin (p2_width {})", False: "full (p2_width 0)"}
+        raise ValueError(f"the stride-4 level is {form[bool(old.p2_width)].format(old.p2_width)} in the "
+                         f"checkpoint, {form[bool(new.p2_width)].format(new.p2_width)} in the model")
+    if old.p2 and new.p2 and old.level_bins[0] != new.level_bins[0]:
+        raise ValueError(f"the stride-4 level has {old.level_bins[0]} DFL bins in the checkpoint, "
+                         f"{new.level_bins[0]} in the model")
 
 
 def _with_head_widths(cfg: ModelConfig, state: dict) -> ModelConfig:

@@ -87,9 +87,14 @@ def init_from(model: nn.Module, ema: ModelEMA, path: Path) -> list[str]:
             state, pruned = prune_state(state, old_cfg, model)
         except ValueError as exc:
             raise SystemExit(f"--init-weights {path}: not the same network ({exc})") from None
+        except (IndexError, KeyError, RuntimeError) as exc:  # model_cfg does not describe the weights
+            raise SystemExit(f"--init-weights {path}: its model_cfg does not match its weights "
+                             f"({type(exc).__name__}: {exc})") from None
+        if old_cfg.depths != model.cfg.depths:
+            pruned.append("depths")  # fewer bottlenecks: a cut network too
         if pruned:
-            log.info("--init-weights: widths %s depths %s cut to %s %s; channel spaces narrowed: %s",
-                     old_cfg.widths, old_cfg.depths, model.cfg.widths, model.cfg.depths, ", ".join(pruned))
+            log.info("--init-weights: widths %s depths %s cut to %s %s (narrowed: %s)", old_cfg.widths,
+                     old_cfg.depths, model.cfg.widths, model.cfg.depths, ", ".join(pruned))
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # a layer of another size

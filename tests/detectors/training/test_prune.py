@@ -138,3 +138,46 @@ def test_init_from_cuts_a_narrower_head_on_the_same_trunk(tmp_path: Path, sep):
     with torch.no_grad():
         for w, g in zip(old(x), new.eval()(x)):
             torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"head_sep": True}, "head_sep is False in the checkpoint, True in the model .distill_head"),
+    ({"nc": 5}, "nc is 3 in the checkpoint, 5 in the model"),
+    ({"reg_max": 16}, "reg_max is 8 in the checkpoint, 16 in the model"),
+    ({"p2": False}, "stride-4 level .p2. the model lacks"),
+    ({"p2_bins": 8}, "4 DFL bins in the checkpoint, 8 in the model"),
+    ({"p2_width": 0}, "thin .p2_width 8. in the checkpoint, full .p2_width 0. in the model"),
+])
+def test_init_from_names_what_no_cut_can_bridge(tmp_path: Path, change, message):
+    ck = tmp_path / "old.pt"
+    torch.save({"model_cfg": OLD.to_dict(), "ema": Detector(OLD).state_dict(), "ema_updates": 5}, str(ck))
+    model = Detector(ModelConfig(**{**OLD.to_dict(), **change}))
+    with pytest.raises(SystemExit, match=f"old.pt: not the same network \\(.*{message}"):
+        init_from(model, ModelEMA(model), ck)
+
+
+def test_a_separable_checkpoint_is_refused_for_a_full_head_and_a_shallower_model_restarts_the_ema(tmp_path: Path):
+    sep = ModelConfig(**{**OLD.to_dict(), "head_sep": True})
+    ck = tmp_path / "sep.pt"
+    torch.save({"model_cfg": sep.to_dict(), "ema": Detector(sep).state_dict(), "ema_updates": 5}, str(ck))
+    with pytest.raises(SystemExit, match="head_sep is True in the checkpoint, False in the model"):
+        init_from(Detector(OLD), ModelEMA(Detector(OLD)), ck)
+    # model_cfg that does not describe the weights (a full head claimed, the weights separable)
+    bad = tmp_path / "bad.pt"
+    torch.save({"model_cfg": OLD.to_dict(), "ema": Detector(sep).state_dict(), "ema_updates": 5}, str(bad))
+    with pytest.raises(SystemExit, match="bad.pt: its model_cfg does not match its weights"):
+        init_from(Detector(OLD), ModelEMA(Detector(OLD)), bad)
+    # fewer bottlenecks at the same widths: a cut network, whose EMA starts over
+    deep = Detector(ModelConfig(**{**OLD.to_dict(), "depths": (1, 2, 2, 2)}))
+    torch.save({"model_cfg": deep.cfg.to_dict(), "ema": deep.state_dict(), "ema_updates": 5000}, str(ck))
+    shallow = Detector(OLD)
+    ema = ModelEMA(shallow)
+    assert init_from(shallow, ema, ck) == []
+    assert ema.updates == 0
+    # the same network: every weight as it was, the EMA's count kept
+    torch.save({"model_cfg": OLD.to_dict(), "ema": shallow.state_dict(), "ema_updates": 777}, str(ck))
+    again = Detector(OLD)
+    ema = ModelEMA(again)
+    assert init_from(again, ema, ck) == [] and ema.updates == 777
+    for k, v in shallow.state_dict().items():
+        torch.testing.assert_close(again.state_dict()[k], v, rtol=0, atol=0)
