@@ -16,6 +16,9 @@ class LossGains:
     box: float = 7.5
     cls: float = 0.5
     dfl: float = 1.5
+    # Per-class weights (one per class, () = all 1): class c's BCE terms, and the box and DFL
+    # terms of the anchors assigned to a class-c object, are scaled by class_weights[c].
+    class_weights: tuple[float, ...] = ()
 
 
 def pad_targets(targets: torch.Tensor, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -47,6 +50,12 @@ class DetectionLoss:
         self.gains = gains
         self.reg_max = model.cfg.reg_max
         self.assigner = TaskAlignedAssigner(topk=topk)
+        nc = model.cfg.nc
+        if gains.class_weights and len(gains.class_weights) != nc:
+            raise ValueError(f"class_weights: {len(gains.class_weights)} weights for {nc} classes")
+        if any(not (w > 0) for w in gains.class_weights):
+            raise ValueError(f"class_weights: {gains.class_weights} must all be > 0")
+        self.class_weights = torch.tensor(gains.class_weights or (1.0,) * nc)
 
     def __call__(self, maps: list[torch.Tensor], targets: torch.Tensor):
         """``targets`` rows ``(image_idx, cls, x1, y1, x2, y2)``; a negative ``cls`` marks an
@@ -66,6 +75,8 @@ class DetectionLoss:
             cls_logits.detach().sigmoid(), pred_xyxy_px.detach(), anchors, gt_cls, gt_xyxy, gt_mask, strides)
         score_sum = t_scores.sum().clamp(min=1.0)
         bce = F.binary_cross_entropy_with_logits(cls_logits, t_scores, reduction="none")
+        cw = self.class_weights.to(bce)
+        bce = bce * cw
         if len(ign_targets):
             ig, ia = centres_inside(ign_targets[:, 2:6], anchors, strides)  # pairs: ignore box, anchor
             quiet = torch.zeros_like(fg)
@@ -74,7 +85,7 @@ class DetectionLoss:
             bce = bce * (~quiet).unsqueeze(-1)
         loss_cls = bce.sum() / score_sum
         if fg.any():
-            weight = t_scores.sum(-1)[fg]
+            weight = (t_scores[fg] * cw).sum(-1)  # t_scores is zero but for the assigned class
             ciou = box_iou_xyxy(pred_xyxy_px[fg], t_xyxy[fg], ciou=True)
             loss_box = ((1.0 - ciou) * weight).sum() / score_sum
             t_s = t_xyxy / strides  # stride units

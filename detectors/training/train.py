@@ -34,7 +34,7 @@ from detectors.training.augment import AugmentConfig
 from detectors.training.data import TrainPool, read_sizes_file, cache_images, iterate_batches
 from detectors.training.evaluate import evaluate
 from detectors.training.export import DEFAULT_NAMES, export_onnx
-from detectors.training.loss import DetectionLoss
+from detectors.training.loss import DetectionLoss, LossGains
 from detectors.training.model import Detector, ModelConfig, count_parameters
 
 log = logging.getLogger("edgerange.train")
@@ -195,6 +195,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                     help="separable head: each 3x3 of the head branches as a depthwise 3x3 + 1x1")
     ap.add_argument("--scale", type=float, default=AugmentConfig.scale,
                     help="random scale of every training image in [1-SCALE, 1+SCALE] (after mosaic or letterbox)")
+    ap.add_argument("--class-weights", type=float, nargs="+", default=None, metavar="W",
+                    help="one weight per class (tomato label box) on its class, box and DFL loss "
+                         "terms, e.g. 1 2 1 to weigh labels twice; default all 1")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=0.002)
     ap.add_argument("--lrf", type=float, default=0.01)
@@ -222,6 +225,13 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     if not 0.0 <= args.scale < 1.0:
         ap.error(f"--scale {args.scale} is not in [0, 1)")
+    if args.class_weights is not None:
+        if len(args.class_weights) != len(DEFAULT_NAMES):
+            ap.error(f"--class-weights: {len(args.class_weights)} weights for {len(DEFAULT_NAMES)} "
+                     f"classes ({' '.join(DEFAULT_NAMES)})")
+        bad = [w for w in args.class_weights if not (math.isfinite(w) and w > 0)]
+        if bad:
+            ap.error(f"--class-weights: {bad[0]} is not a positive number")
     if (args.p2_width or args.p2_bins) and not args.p2:
         ap.error("--p2-width and --p2-bins need --p2")
     if args.head_widths and min(args.head_widths) < 1:
@@ -371,7 +381,7 @@ def train(args: argparse.Namespace) -> dict:
     held_images, held_gts = load_val(args.synth_heldout, names, limit=args.heldout_eval_images)
     log.info("model %s: %d parameters; %d real, %d synthetic images; %d val images",
              cfg.widths, count_parameters(model), len(real), len(synth.items), len(val_images))
-    loss_fn = DetectionLoss(model)
+    loss_fn = DetectionLoss(model, LossGains(class_weights=tuple(getattr(args, "class_weights", None) or ())))
     budget_s = args.time_budget_min * 60
     last_epoch_s = 0.0
     aug = AugmentConfig(scale=args.scale)

@@ -286,15 +286,55 @@ def test_assigner_gives_a_box_smaller_than_a_cell_an_anchor() -> None:
     torch.testing.assert_close(t_xyxy[0, fg[0]], gt[0].expand(len(pos), 4))
 
 
-def _loss_parts(model, targets):
-    from detectors.training.loss import DetectionLoss
+def _loss_parts(model, targets, class_weights=()):
+    from detectors.training.loss import DetectionLoss, LossGains
 
     torch.manual_seed(0)
     x = torch.rand(2, 3, 64, 64)
     with torch.no_grad():
         maps = model(x)
-    total, parts = DetectionLoss(model)(maps, torch.tensor(targets, dtype=torch.float32).reshape(-1, 6))
+    loss = DetectionLoss(model, LossGains(class_weights=tuple(class_weights)))
+    total, parts = loss(maps, torch.tensor(targets, dtype=torch.float32).reshape(-1, 6))
     return total, parts
+
+
+def test_class_weights_scale_their_class_terms_only() -> None:
+    from detectors.training.model import Detector, ModelConfig
+
+    torch.manual_seed(0)
+    model = Detector(ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8)).eval()
+    label = [[0, 1, 8, 8, 30, 30], [1, 1, 20, 4, 60, 40]]  # two class-1 objects
+    _, plain = _loss_parts(model, label)
+    _, ones = _loss_parts(model, label, (1.0, 1.0, 1.0))
+    _, twice = _loss_parts(model, label, (2.0, 2.0, 2.0))
+    _, lab2 = _loss_parts(model, label, (1.0, 2.0, 1.0))
+    _, box2 = _loss_parts(model, label, (1.0, 1.0, 2.0))
+    torch.testing.assert_close(ones, plain)
+    torch.testing.assert_close(twice, 2 * plain)  # every term scaled, normaliser unchanged
+    # only class-1 objects: their box and DFL terms double with class 1's weight, not with class 2's
+    torch.testing.assert_close(lab2[[0, 2]], 2 * plain[[0, 2]])
+    torch.testing.assert_close(box2[[0, 2]], plain[[0, 2]])
+    # the class term: class 1's BCE (its positives and negatives) doubles, the others' stay
+    assert plain[1] < lab2[1] < 2 * plain[1] and plain[1] < box2[1] < 2 * plain[1]
+    # each class's share of the class term is what doubling its weight adds; the shares sum to it
+    _, tom2 = _loss_parts(model, label, (2.0, 1.0, 1.0))
+    shares = [w2[1] - plain[1] for w2 in (tom2, lab2, box2)]
+    assert all(sh > 0 for sh in shares)
+    assert sum(shares).item() == pytest.approx(plain[1].item(), rel=1e-5)
+    for bad in [(1.0, 2.0), (1.0, 0.0, 1.0), (1.0, -1.0, 1.0)]:
+        with pytest.raises(ValueError, match="class_weights"):
+            _loss_parts(model, label, bad)
+
+
+def test_class_weights_option_needs_one_positive_weight_per_class(capsys) -> None:
+    assert parse_args(["--class-weights", "1", "2", "1"]).class_weights == [1.0, 2.0, 1.0]
+    assert parse_args([]).class_weights is None
+    for bad, msg in [(["1", "2"], "2 weights for 3 classes"), (["1", "0", "1"], "0.0 is not a positive"),
+                     (["1", "nan", "1"], "nan is not a positive")]:
+        with pytest.raises(SystemExit) as e:
+            parse_args(["--class-weights", *bad])
+        assert e.value.code == 2
+        assert msg in capsys.readouterr().err
 
 
 def test_ignore_boxes_silence_the_class_loss_of_the_anchors_inside() -> None:
