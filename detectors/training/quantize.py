@@ -17,6 +17,14 @@ each DequantizeLinear -> Conv -> QuantizeLinear into one int8 convolution (and a
 into its output range). Calibration images must come from training data, never from the data
 a figure is measured on.
 
+After quantizing, each DFL softmax's stabilising shift (the bins' largest logit, a ReduceMax and a
+Sub per level) becomes a constant folded into the zero point of the box logits' DequantizeLinear
+(:func:`fold_softmax_shift`): a uint8 tensor's values are at most ``scale * (255 - zero_point)``,
+so with the zero point set to 255 every logit comes out shifted by that bound, at most 0, and
+the softmax is the same (it does not change when all of a side's logits move together). Two nodes
+per level fewer, and the logits dequantized once instead of once per reader (about 4 % of
+``session.run`` at 480x640).
+
 Needs ``onnx`` (the ``[train]`` extra); the quantized model itself needs only onnxruntime.
 """
 
@@ -96,6 +104,68 @@ def stem_nodes(graph) -> list[str]:
     return names
 
 
+# exp(-x) stays a normal float32 (> 1.2e-38) for x up to 87; a shifted logit is at least
+# -scale * 255, so the shift is folded only where that range is at most this (measured: 15-34).
+MAX_SHIFTED_RANGE = 80.0
+
+
+def fold_softmax_shift(model) -> int:
+    """Rewrite, in ``model`` (an ``onnx.ModelProto``, in place), every ``Sub(x, ReduceMax(x))``
+    whose ``x`` is a per-tensor uint8 DequantizeLinear's output (directly or through one Reshape
+    that only the two read) as that DequantizeLinear with zero point 255: the same softmax
+    afterwards, no ReduceMax nor Sub. Skipped where ``scale * 255`` exceeds
+    :data:`MAX_SHIFTED_RANGE` (exp could underflow) or the pattern is shared. Returns how many
+    were folded."""
+    from onnx import numpy_helper
+
+    g = model.graph
+    init = {i.name: i for i in g.initializer}
+    producer = {o: n for n in g.node for o in n.output}
+    readers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            readers.setdefault(i, []).append(n)
+    outputs = {o.name for o in g.output}
+    drop, old_zps, folded = [], set(), 0
+    for rmax in [n for n in g.node if n.op_type == "ReduceMax"]:
+        x = rmax.input[0]
+        subs = readers.get(rmax.output[0], [])
+        if len(subs) != 1 or subs[0].op_type != "Sub" or list(subs[0].input) != [x, rmax.output[0]]:
+            continue
+        sub = subs[0]
+        if {id(n) for n in readers.get(x, [])} != {id(rmax), id(sub)} or x in outputs or sub.output[0] in outputs:
+            continue
+        src = producer.get(x)
+        if src is not None and src.op_type == "Reshape":
+            if len(readers.get(src.input[0], [])) != 1:
+                continue
+            src = producer.get(src.input[0])
+        if src is None or src.op_type != "DequantizeLinear" or len(src.input) < 3:
+            continue
+        if len(readers.get(src.output[0], [])) != 1 or src.input[1] not in init or src.input[2] not in init:
+            continue
+        scale = numpy_helper.to_array(init[src.input[1]])
+        zp = numpy_helper.to_array(init[src.input[2]])
+        if scale.size != 1 or zp.dtype != np.uint8 or zp.size != 1 or not float(scale) * 255 <= MAX_SHIFTED_RANGE:
+            continue
+        name = f"{src.output[0]}_shifted_zero_point"
+        g.initializer.append(numpy_helper.from_array(np.full(zp.shape, 255, np.uint8), name))
+        old_zps.add(src.input[2])
+        src.input[2] = name
+        for n in readers.get(sub.output[0], []):  # the Sub's readers read x instead
+            for j, i in enumerate(n.input):
+                if i == sub.output[0]:
+                    n.input[j] = x
+        drop += [rmax, sub]
+        folded += 1
+    for n in drop:
+        g.node.remove(n)
+    used = {i for n in g.node for i in n.input}
+    for i in [i for i in g.initializer if i.name in old_zps and i.name not in used]:  # no longer read
+        g.initializer.remove(i)
+    return folded
+
+
 def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> dict:
     """Quantize ``model_path`` into ``out_path`` with ``images`` as calibration data. Returns the
     metadata written (the float model's, plus ``quantization``)."""
@@ -141,6 +211,9 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
                             f"min/max over {len(images)} calibration images; stem convolution and box decoding float")
     out = onnx.load(str(out_path))
+    folded = fold_softmax_shift(out)
+    if folded:
+        meta["quantization"] += f"; softmax shift folded into {folded} zero points"
     # The pre-processing pass stamps every domain onnxruntime knows (ai.onnx.ml 5, com.microsoft,
     # ...) on the model; older onnxruntime releases refuse a file that imports an opset newer
     # than they know even when no node uses it. Keep the domains the nodes use.

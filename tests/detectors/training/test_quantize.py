@@ -14,7 +14,8 @@ onnx = pytest.importorskip("onnx")
 
 from detectors.training.export import export_onnx  # noqa: E402
 from detectors.training.model import Detector, ModelConfig  # noqa: E402
-from detectors.training.quantize import (QuantizeError, calibration_images, main,  # noqa: E402
+from detectors.training.quantize import (MAX_SHIFTED_RANGE, QuantizeError,  # noqa: E402
+                                         calibration_images, fold_softmax_shift, main,
                                          quantize_model)
 from detectors.training.train import ModelEMA, init_from  # noqa: E402
 
@@ -146,7 +147,10 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     for n in decoding:
         assert n.input[1] in init, n.name
     exps = [n for n in m_q.graph.node if n.op_type == "Exp"]
-    assert len(exps) == 3 and all(producers[n.input[0]].op_type != "DequantizeLinear" for n in exps)
+    assert len(exps) == 3 and all(producers[n.input[0]].op_type == "Reshape" for n in exps)
+    # each level's softmax shift went into its box logits' zero point (checked exactly below)
+    assert not [n for n in m_q.graph.node if n.op_type == "ReduceMax"]
+    assert "softmax shift folded into 3 zero points" in q_meta["quantization"]
 
     # outputs of an unseen image agree with the float model's
     from detectors.yolo import YoloDetector
@@ -162,6 +166,60 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     assert np.abs(scores_q - scores_fp).mean() < 0.01
     assert np.corrcoef(scores_q.ravel(), scores_fp.ravel())[0, 1] > 0.995
     assert np.median(np.abs(out_q[:4] - out_fp[:4])) < 0.25  # pixels of the 64x96 input
+
+
+def _dfl_graph(scale: float, zero_point: int, k: int = 4):
+    """uint8 box logits [1, 4k, 5, 7] -> DequantizeLinear -> Reshape [1, 4, k, 5, 7] -> the
+    export's stabilised exp (ReduceMax over the bins, Sub, Exp), as the quantized file has it."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    inits = [numpy_helper.from_array(np.array(scale, np.float32), "s"),
+             numpy_helper.from_array(np.array(zero_point, np.uint8), "zp"),
+             numpy_helper.from_array(np.array([1, 4, k, 5, 7], np.int64), "shape")]
+    nodes = [helper.make_node("DequantizeLinear", ["q", "s", "zp"], ["x"], name="dq"),
+             helper.make_node("Reshape", ["x", "shape"], ["r"], name="reshape"),
+             helper.make_node("ReduceMax", ["r"], ["m"], axes=[2], keepdims=1, name="max"),
+             helper.make_node("Sub", ["r", "m"], ["d"], name="sub"),
+             helper.make_node("Exp", ["d"], ["e"], name="exp")]
+    g = helper.make_graph(nodes, "dfl", [helper.make_tensor_value_info("q", TensorProto.UINT8, [1, 4 * k, 5, 7])],
+                          [helper.make_tensor_value_info("e", TensorProto.FLOAT, [1, 4, k, 5, 7])], inits)
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def _softmax_of(model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    s = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    e = s.run(None, {"q": q})[0]
+    return e, e / e.sum(2, keepdims=True)
+
+
+def test_softmax_shift_folds_into_the_zero_point() -> None:
+    rng = np.random.default_rng(5)
+    q = rng.integers(0, 256, (1, 16, 5, 7), dtype=np.uint8)
+    q[0, :4, 0, 0] = [0, 0, 0, 0]  # one side at the lowest value the tensor can hold
+    q[0, 4:8, 0, 0] = [255, 255, 0, 3]
+    scale, zp = 0.132, 167  # as the shipped file's stride-8 box logits
+    x = scale * (q.astype(np.float64) - zp)
+    sides = x.reshape(1, 4, 4, 5, 7)
+    truth = np.exp(sides - sides.max(2, keepdims=True))
+    truth /= truth.sum(2, keepdims=True)
+
+    model = _dfl_graph(scale, zp)
+    e0, p0 = _softmax_of(model, q)
+    assert fold_softmax_shift(model) == 1
+    assert [n.op_type for n in model.graph.node] == ["DequantizeLinear", "Reshape", "Exp"]
+    assert "zp" not in {i.name for i in model.graph.initializer}
+    onnx.checker.check_model(model)
+    e1, p1 = _softmax_of(model, q)
+    assert np.abs(p0 - truth).max() < 1e-6 and np.abs(p1 - truth).max() < 1e-6
+    assert e1.max() <= 1.0 and e1.min() > 0  # every exp shifted below 1, none underflowed
+    assert not np.allclose(e0, e1)  # the exps themselves moved: the shift is another one
+
+    # a range where the shifted logits could underflow, or a Sub that is not x - max(x): kept
+    wide = _dfl_graph(1.01 * MAX_SHIFTED_RANGE / 255, 100)
+    assert fold_softmax_shift(wide) == 0 and len(wide.graph.node) == 5
+    other = _dfl_graph(scale, zp)
+    other.graph.node[3].input[:] = ["m", "r"]
+    assert fold_softmax_shift(other) == 0 and len(other.graph.node) == 5
 
 
 def test_cli_bad_calibration_folder_exits_2(tmp_path: Path, capsys) -> None:
