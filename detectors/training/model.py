@@ -386,52 +386,54 @@ def make_anchors(maps: Sequence[torch.Tensor], strides: Sequence[int] = STRIDES)
 
 @functools.lru_cache(maxsize=None)
 def dfl_weights(k: int) -> torch.Tensor:
-    """Fixed 1x1 convolution ``[8, 4k, 1, 1]`` over one cell's box probabilities (unnormalised):
+    """Fixed matrix ``[8, 4k]`` over one cell's box probabilities (unnormalised):
     outputs 0..3 sum ``j * p_j`` over each side's bins, outputs 4..7 sum ``p_j``. Built in numpy
     (in-place torch writes would trace as chains of scatter ops) and cached: :class:`ExportWrapper`
     makes them before the trace, which then takes them as constants. Not to be written to."""
-    w = np.zeros((8, 4 * k, 1, 1), np.float32)
+    w = np.zeros((8, 4 * k), np.float32)
     for side in range(4):
-        w[side, side * k:(side + 1) * k, 0, 0] = np.arange(k)
-        w[4 + side, side * k:(side + 1) * k, 0, 0] = 1.0
+        w[side, side * k:(side + 1) * k] = np.arange(k)
+        w[4 + side, side * k:(side + 1) * k] = 1.0
     return torch.from_numpy(w)
 
 
 @functools.lru_cache(maxsize=None)
 def ltrb_to_xywh_weights(stride: float) -> torch.Tensor:
-    """Fixed 1x1 convolution ``[4, 4, 1, 1]``: distances (l, t, r, b) in cells -> box centre
+    """Fixed matrix ``[4, 4]``: distances (l, t, r, b) in cells -> box centre
     offset from the cell centre and size, in pixels: ``(r - l)/2, (b - t)/2, l + r, t + b``."""
     a = np.array([[-0.5, 0.0, 0.5, 0.0],   # xc: (r - l) / 2
                   [0.0, -0.5, 0.0, 0.5],   # yc: (b - t) / 2
                   [1.0, 0.0, 1.0, 0.0],    # w: l + r
                   [0.0, 1.0, 0.0, 1.0]],   # h: t + b
                  np.float32) * np.float32(stride)
-    return torch.from_numpy(a.reshape(4, 4, 1, 1))
+    return torch.from_numpy(a)
 
 
 def decode_branches(branches: Sequence[tuple[torch.Tensor, torch.Tensor]], strides: Sequence[int],
                     bins: Sequence[int]) -> torch.Tensor:
     """The export's box decoding: per-level (box, class) logits -> ``[B, 4+nc, N]``, the same
-    numbers as :meth:`Detector.decode` but computed on the maps as they are (channels first), with
-    no transposes: the DFL softmax expectation as exp (each side's logits less their largest, so
-    every exp is at most 1 and each side's sum at least 1), one fixed 1x1 convolution (numerator
-    and denominator per side) and a division; the box as a second fixed 1x1 convolution plus the
-    cell centres."""
+    numbers as :meth:`Detector.decode` but computed on the maps as they are (channels first, each
+    flattened to ``[B, C, cells]``), with no transposes: the DFL softmax expectation as exp (each
+    side's logits less their largest, so every exp is at most 1 and each side's sum at least 1),
+    one fixed matrix product (numerator and denominator per side) and a division; the box as a
+    second fixed matrix product plus the cell centres. Matrix products rather than 1x1
+    convolutions: onnxruntime reorders a convolution's input and output into its blocked layout
+    and back, which cost more than the products (measured: 0.51 vs 0.91 ms for a 120x160 level)."""
     if not len(branches) == len(strides) == len(bins):
         raise ValueError(f"decode_branches: {len(branches)} levels, strides {tuple(strides)}, bins {tuple(bins)}")
     outs = []
     for (box, cls), s, k in zip(branches, strides, bins):
         b, _, h, w = box.shape
         sides = box.view(b, 4, k, h, w)
-        e = torch.exp(sides - sides.amax(2, keepdim=True)).view(b, 4 * k, h, w)
-        nd = F.conv2d(e, dfl_weights(k).to(box.dtype))
+        e = torch.exp(sides - sides.amax(2, keepdim=True)).view(b, 4 * k, h * w)
+        nd = torch.matmul(dfl_weights(k).to(box.dtype), e)
         d = nd[:, :4] / nd[:, 4:]  # l, t, r, b in cells
         ys = (torch.arange(h, dtype=box.dtype) + 0.5) * s
         xs = (torch.arange(w, dtype=box.dtype) + 0.5) * s
         gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-        centre = torch.stack((gx, gy, torch.zeros_like(gx), torch.zeros_like(gy)))[None]
-        xywh = F.conv2d(d, ltrb_to_xywh_weights(s).to(box.dtype)) + centre
-        outs.append(torch.cat((xywh, cls.sigmoid()), 1).flatten(2))
+        centre = torch.stack((gx, gy, torch.zeros_like(gx), torch.zeros_like(gy))).view(1, 4, h * w)
+        xywh = torch.matmul(ltrb_to_xywh_weights(s).to(box.dtype), d) + centre
+        outs.append(torch.cat((xywh, cls.flatten(2).sigmoid()), 1))
     return outs[0] if len(outs) == 1 else torch.cat(outs, 2)
 
 

@@ -131,8 +131,9 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     convs = [n for n in m_q.graph.node if n.op_type == "Conv"]
     assert len(convs) == sum(n.op_type == "Conv" for n in m_fp.graph.node)
     network = [n for n in convs if n.name.startswith("/model/")]
-    decoding = [n for n in convs if not n.name.startswith("/model/")]
-    assert network and len(decoding) == 2 * 3  # two fixed 1x1 convolutions per level
+    assert len(network) == len(convs)
+    decoding = [n for n in m_q.graph.node if n.op_type == "MatMul"]
+    assert len(decoding) == 2 * 3  # two fixed matrix products per level, float
     # the stem (reading the image, 3 channels) stays float: float weights, the image unquantized
     stem = [n for n in network if n.input[0] == m_q.graph.input[0].name]
     assert [n.name for n in stem] == ["/model/stem/conv/Conv"]
@@ -145,7 +146,7 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     assert [n.op_type for n in m_q.graph.node if n.input and n.input[0] == stem_act[0].output[0]] == ["QuantizeLinear"]
     assert "stem convolution and box decoding float" in q_meta["quantization"]
     for n in decoding:
-        assert n.input[1] in init, n.name
+        assert n.input[0] in init, n.name  # a float constant, not dequantized
     exps = [n for n in m_q.graph.node if n.op_type == "Exp"]
     assert len(exps) == 3 and all(producers[n.input[0]].op_type == "Reshape" for n in exps)
     # each level's softmax shift went into its box logits' zero point (checked exactly below)
