@@ -119,6 +119,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         s = ckpt.get("args", {}).get("imgsz", 320)
         imgsz = (s, s)
     extra = {"epochs": ckpt.get("epoch", -1) + 1, "train_images": ckpt.get("train_images", "")}
+    source = ckpt.get("source_metadata")
+    if ckpt.get("epoch", -1) < 0 and source:
+        # weights recovered from an export (from_onnx) and not trained since: their training is
+        # the source file's, so its record carries over, with where the weights came from
+        extra = {"epochs": source.get("epochs", ""), "train_images": source.get("train_images", ""),
+                 "weights": f"recovered by from_onnx from a file of {source.get('date', 'unknown date')}"}
     export_onnx(model, args.out, imgsz, names=ckpt.get("names", DEFAULT_NAMES), extra_metadata=extra)
     print(args.out)
     return 0

@@ -128,7 +128,7 @@ def test_cli_writes_a_checkpoint_init_weights_takes(tmp_path, capsys):
     from detectors.training.train import ModelEMA, init_from
 
     model = _random_model(7)
-    path = export_onnx(model, tmp_path / "m.onnx", HW)
+    path = export_onnx(model, tmp_path / "m.onnx", HW, extra_metadata={"epochs": 20, "train_images": "5 real"})
     calib = _image_folder(tmp_path / "calib", 6, seed=8)
     cfg_json = ('{"nc": 3, "widths": [8, 8, 16, 16, 32], "depths": [1, 2, 1, 1], "reg_max": 8, "act": "relu", '
                 '"p2": true, "p2_width": 8, "p2_bins": 4, "head_widths": [16, 8, 16, 16, 16, 16]}')
@@ -152,6 +152,15 @@ def test_cli_writes_a_checkpoint_init_weights_takes(tmp_path, capsys):
     assert main(["--onnx", str(path), "--calib", str(calib), "--calib-images", "6", "--calib-size", "96",
                  "--out", str(out2)]) == 0
     assert torch.load(str(out2), weights_only=False)["model_cfg"] == CFG.to_dict()
+    # exported again, the recovered weights keep the source file's training record
+    from detectors.training.export import main as export_main
+
+    again = tmp_path / "again.onnx"
+    src_meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert export_main(["--weights", str(out2), "--imgsz", "64", "96", "--out", str(again)]) == 0
+    meta = {p.key: p.value for p in onnx.load(str(again)).metadata_props}
+    assert (meta["epochs"], meta["train_images"]) == ("20", "5 real")
+    assert meta["weights"] == f"recovered by from_onnx from a file of {src_meta['date']}"
     # a file without it (as exported before session 10), and no file at all
     import onnx as _onnx
 
