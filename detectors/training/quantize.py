@@ -142,7 +142,8 @@ def fold_softmax_shift(model) -> int:
             src = producer.get(src.input[0])
         if src is None or src.op_type != "DequantizeLinear" or len(src.input) < 3:
             continue
-        if len(readers.get(src.output[0], [])) != 1 or src.input[1] not in init or src.input[2] not in init:
+        # (x's readers are the two; through a Reshape, the Reshape is the DequantizeLinear's only one)
+        if src.output[0] in outputs or src.input[1] not in init or src.input[2] not in init:
             continue
         scale = numpy_helper.to_array(init[src.input[1]])
         zp = numpy_helper.to_array(init[src.input[2]])

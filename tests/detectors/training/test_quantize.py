@@ -169,20 +169,25 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     assert np.median(np.abs(out_q[:4] - out_fp[:4])) < 0.25  # pixels of the 64x96 input
 
 
-def _dfl_graph(scale: float, zero_point: int, k: int = 4):
+def _dfl_graph(scale: float, zero_point: int, k: int = 4, reshape: bool = True):
     """uint8 box logits [1, 4k, 5, 7] -> DequantizeLinear -> Reshape [1, 4, k, 5, 7] -> the
-    export's stabilised exp (ReduceMax over the bins, Sub, Exp), as the quantized file has it."""
+    export's stabilised exp (ReduceMax over the bins, Sub, Exp), as the quantized file has it;
+    without ``reshape`` the logits come as [1, 4, k, 5, 7] and the DequantizeLinear feeds both."""
     from onnx import TensorProto, helper, numpy_helper
 
     inits = [numpy_helper.from_array(np.array(scale, np.float32), "s"),
              numpy_helper.from_array(np.array(zero_point, np.uint8), "zp"),
              numpy_helper.from_array(np.array([1, 4, k, 5, 7], np.int64), "shape")]
-    nodes = [helper.make_node("DequantizeLinear", ["q", "s", "zp"], ["x"], name="dq"),
+    nodes = [helper.make_node("DequantizeLinear", ["q", "s", "zp"], ["x" if reshape else "r"], name="dq"),
              helper.make_node("Reshape", ["x", "shape"], ["r"], name="reshape"),
              helper.make_node("ReduceMax", ["r"], ["m"], axes=[2], keepdims=1, name="max"),
              helper.make_node("Sub", ["r", "m"], ["d"], name="sub"),
              helper.make_node("Exp", ["d"], ["e"], name="exp")]
-    g = helper.make_graph(nodes, "dfl", [helper.make_tensor_value_info("q", TensorProto.UINT8, [1, 4 * k, 5, 7])],
+    if not reshape:
+        del nodes[1]
+        del inits[2]
+    q_shape = [1, 4 * k, 5, 7] if reshape else [1, 4, k, 5, 7]
+    g = helper.make_graph(nodes, "dfl", [helper.make_tensor_value_info("q", TensorProto.UINT8, q_shape)],
                           [helper.make_tensor_value_info("e", TensorProto.FLOAT, [1, 4, k, 5, 7])], inits)
     return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
 
@@ -214,6 +219,13 @@ def test_softmax_shift_folds_into_the_zero_point() -> None:
     assert np.abs(p0 - truth).max() < 1e-6 and np.abs(p1 - truth).max() < 1e-6
     assert e1.max() <= 1.0 and e1.min() > 0  # every exp shifted below 1, none underflowed
     assert not np.allclose(e0, e1)  # the exps themselves moved: the shift is another one
+
+    # the DequantizeLinear read by the ReduceMax and the Sub themselves, with no Reshape between
+    direct = _dfl_graph(scale, zp, reshape=False)
+    q5 = q.reshape(1, 4, 4, 5, 7)
+    assert fold_softmax_shift(direct) == 1
+    assert [n.op_type for n in direct.graph.node] == ["DequantizeLinear", "Exp"]
+    assert np.abs(_softmax_of(direct, q5)[1] - truth).max() < 1e-6
 
     # a range where the shifted logits could underflow, or a Sub that is not x - max(x): kept
     wide = _dfl_graph(1.01 * MAX_SHIFTED_RANGE / 255, 100)
