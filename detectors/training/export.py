@@ -124,7 +124,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         # weights recovered from an export (from_onnx) and not trained since: their training is
         # the source file's, so its record carries over, with where the weights came from
         extra = {"epochs": source.get("epochs", ""), "train_images": source.get("train_images", ""),
-                 "weights": f"recovered by from_onnx from a file of {source.get('date', 'unknown date')}"}
+                 "weights": f"recovered by from_onnx from a file of {source.get('date', 'unknown date')}"
+                            + (f" ({source['weights']})" if source.get("weights") else "")}
     export_onnx(model, args.out, imgsz, names=ckpt.get("names", DEFAULT_NAMES), extra_metadata=extra)
     print(args.out)
     return 0

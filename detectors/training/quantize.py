@@ -22,8 +22,8 @@ Sub per level) becomes a constant folded into the zero point of the box logits' 
 (:func:`fold_softmax_shift`): a uint8 tensor's values are at most ``scale * (255 - zero_point)``,
 so with the zero point set to 255 every logit comes out shifted by that bound, at most 0, and
 the softmax is the same (it does not change when all of a side's logits move together). Two nodes
-per level fewer, and the logits dequantized once instead of once per reader (about 4 % of
-``session.run`` at 480x640).
+per level fewer, and one DequantizeLinear fewer in onnxruntime's optimised graph (it moves the
+DequantizeLinear past the Reshape, one copy per reader): about 3 % of ``session.run`` at 480x640.
 
 Needs ``onnx`` (the ``[train]`` extra); the quantized model itself needs only onnxruntime.
 """
@@ -110,12 +110,14 @@ MAX_SHIFTED_RANGE = 80.0
 
 
 def fold_softmax_shift(model) -> int:
-    """Rewrite, in ``model`` (an ``onnx.ModelProto``, in place), every ``Sub(x, ReduceMax(x))``
-    whose ``x`` is a per-tensor uint8 DequantizeLinear's output (directly or through one Reshape
-    that only the two read) as that DequantizeLinear with zero point 255: the same softmax
-    afterwards, no ReduceMax nor Sub. Skipped where ``scale * 255`` exceeds
-    :data:`MAX_SHIFTED_RANGE` (exp could underflow) or the pattern is shared. Returns how many
-    were folded."""
+    """Rewrite, in ``model`` (an ``onnx.ModelProto``, in place), every ``Exp(Sub(x,
+    ReduceMax(x, keepdims=1)))`` whose ``x`` is a per-tensor uint8 DequantizeLinear's output
+    (directly or through one Reshape that only the two read) as ``Exp`` of that DequantizeLinear
+    with zero point 255: no ReduceMax nor Sub, and every exp multiplied by one constant, so a
+    softmax made from them (exp over its sum, as the export's decoding does) is the same. Skipped
+    where ``scale * 255`` exceeds :data:`MAX_SHIFTED_RANGE` (exp could underflow), where anything
+    but an Exp reads the Sub, or where a tensor of the pattern is read elsewhere or is a graph
+    output. Returns how many were folded."""
     from onnx import numpy_helper
 
     g = model.graph
@@ -133,7 +135,12 @@ def fold_softmax_shift(model) -> int:
         if len(subs) != 1 or subs[0].op_type != "Sub" or list(subs[0].input) != [x, rmax.output[0]]:
             continue
         sub = subs[0]
-        if {id(n) for n in readers.get(x, [])} != {id(rmax), id(sub)} or x in outputs or sub.output[0] in outputs:
+        keepdims = next((a.i for a in rmax.attribute if a.name == "keepdims"), 1)
+        exps = readers.get(sub.output[0], [])
+        if keepdims != 1 or not exps or any(n.op_type != "Exp" for n in exps):
+            continue
+        if {id(n) for n in readers.get(x, [])} != {id(rmax), id(sub)} or \
+                {x, rmax.output[0], sub.output[0]} & outputs:
             continue
         src = producer.get(x)
         if src is not None and src.op_type == "Reshape":
@@ -152,6 +159,7 @@ def fold_softmax_shift(model) -> int:
         name = f"{src.output[0]}_shifted_zero_point"
         g.initializer.append(numpy_helper.from_array(np.full(zp.shape, 255, np.uint8), name))
         old_zps.add(src.input[2])
+        old_zps.update(rmax.input[1:])  # ReduceMax's axes, an input since opset 18
         src.input[2] = name
         for n in readers.get(sub.output[0], []):  # the Sub's readers read x instead
             for j, i in enumerate(n.input):
@@ -164,6 +172,9 @@ def fold_softmax_shift(model) -> int:
     used = {i for n in g.node for i in n.input}
     for i in [i for i in g.initializer if i.name in old_zps and i.name not in used]:  # no longer read
         g.initializer.remove(i)
+    gone = {o for n in drop for o in n.output}
+    for v in [v for v in g.value_info if v.name in gone]:
+        g.value_info.remove(v)
     return folded
 
 

@@ -161,6 +161,14 @@ def test_cli_writes_a_checkpoint_init_weights_takes(tmp_path, capsys):
     meta = {p.key: p.value for p in onnx.load(str(again)).metadata_props}
     assert (meta["epochs"], meta["train_images"]) == ("20", "5 real")
     assert meta["weights"] == f"recovered by from_onnx from a file of {src_meta['date']}"
+    # recovered again from that file: the chain is kept
+    out3 = tmp_path / "rec3.pt"
+    assert main(["--onnx", str(again), "--calib", str(calib), "--calib-images", "6", "--calib-size", "96",
+                 "--out", str(out3)]) == 0
+    assert export_main(["--weights", str(out3), "--imgsz", "64", "96", "--out", str(again)]) == 0
+    meta3 = {p.key: p.value for p in onnx.load(str(again)).metadata_props}
+    assert meta3["weights"] == f"recovered by from_onnx from a file of {meta['date']} ({meta['weights']})"
+    assert meta3["epochs"] == "20"
     # a file without it (as exported before session 10), and no file at all
     import onnx as _onnx
 

@@ -233,6 +233,23 @@ def test_softmax_shift_folds_into_the_zero_point() -> None:
     other = _dfl_graph(scale, zp)
     other.graph.node[3].input[:] = ["m", "r"]
     assert fold_softmax_shift(other) == 0 and len(other.graph.node) == 5
+    # the shifted values read by anything but an Exp, a ReduceMax without keepdims, or a tensor
+    # of the pattern that the graph returns: kept (each would change what is computed or returned)
+    from onnx import TensorProto, helper
+
+    not_exp = _dfl_graph(scale, zp)
+    not_exp.graph.node[4].op_type = "Identity"
+    no_keep = _dfl_graph(scale, zp)
+    no_keep.graph.node[2].attribute[1].i = 0  # keepdims
+    assert no_keep.graph.node[2].attribute[1].name == "keepdims"
+    kept = [not_exp, no_keep]
+    for name in ("m", "x"):
+        returned = _dfl_graph(scale, zp)
+        returned.graph.output.append(helper.make_tensor_value_info(name, TensorProto.FLOAT, None))
+        kept.append(returned)
+    for model in kept:
+        assert fold_softmax_shift(model) == 0 and len(model.graph.node) == 5
+        assert "zp" in {i.name for i in model.graph.initializer}
 
 
 def test_cli_bad_calibration_folder_exits_2(tmp_path: Path, capsys) -> None:
