@@ -415,9 +415,8 @@ def decode_branches(branches: Sequence[tuple[torch.Tensor, torch.Tensor]], strid
     numbers as :meth:`Detector.decode` but computed on the maps as they are (channels first, each
     flattened to ``[B, C, cells]``), with no transposes: the DFL softmax expectation as exp (each
     side's logits less their largest, so every exp is at most 1 and each side's sum at least 1;
-in the int8 file :func:`~detectors.training.quantize.fold_softmax_shift` replaces the largest
-by a bound, so a sum there is at least ``exp(-80)``),
-    one fixed matrix product (numerator and denominator per side) and a division; the box as a
+    in the int8 file :func:`~detectors.training.quantize.fold_softmax_shift` replaces the largest
+    by a bound, so a sum there is at least ``exp(-80)``), one fixed matrix product (numerator and denominator per side) and a division; the box as a
     second fixed matrix product plus the cell centres. Matrix products rather than 1x1
     convolutions: onnxruntime reorders a convolution's input and output into its blocked layout
     and back, which cost more than the products (measured: 0.51 vs 0.91 ms for a 120x160 level)."""

@@ -128,7 +128,7 @@ def fold_softmax_shift(model) -> int:
         for i in n.input:
             readers.setdefault(i, []).append(n)
     outputs = {o.name for o in g.output}
-    drop, old_zps, folded = [], set(), 0
+    drop, unread, folded = [], set(), 0
     for rmax in [n for n in g.node if n.op_type == "ReduceMax"]:
         x = rmax.input[0]
         subs = readers.get(rmax.output[0], [])
@@ -158,8 +158,8 @@ def fold_softmax_shift(model) -> int:
             continue
         name = f"{src.output[0]}_shifted_zero_point"
         g.initializer.append(numpy_helper.from_array(np.full(zp.shape, 255, np.uint8), name))
-        old_zps.add(src.input[2])
-        old_zps.update(rmax.input[1:])  # ReduceMax's axes, an input since opset 18
+        unread.add(src.input[2])
+        unread.update(rmax.input[1:])  # ReduceMax's axes, an input since opset 18
         src.input[2] = name
         for n in readers.get(sub.output[0], []):  # the Sub's readers read x instead
             for j, i in enumerate(n.input):
@@ -170,7 +170,7 @@ def fold_softmax_shift(model) -> int:
     for n in drop:
         g.node.remove(n)
     used = {i for n in g.node for i in n.input}
-    for i in [i for i in g.initializer if i.name in old_zps and i.name not in used]:  # no longer read
+    for i in [i for i in g.initializer if i.name in unread and i.name not in used]:  # no longer read
         g.initializer.remove(i)
     gone = {o for n in drop for o in n.output}
     for v in [v for v in g.value_info if v.name in gone]:
