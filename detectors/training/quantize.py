@@ -161,7 +161,7 @@ def fold_softmax_shift(model) -> int:
         unread.add(src.input[2])
         unread.update(rmax.input[1:])  # ReduceMax's axes, an input since opset 18
         src.input[2] = name
-        for n in readers.get(sub.output[0], []):  # the Sub's readers read x instead
+        for n in exps:  # the Sub's readers read x instead
             for j, i in enumerate(n.input):
                 if i == sub.output[0]:
                     n.input[j] = x

@@ -381,7 +381,7 @@ def train(args: argparse.Namespace) -> dict:
     held_images, held_gts = load_val(args.synth_heldout, names, limit=args.heldout_eval_images)
     log.info("model %s: %d parameters; %d real, %d synthetic images; %d val images",
              cfg.widths, count_parameters(model), len(real), len(synth.items), len(val_images))
-    loss_fn = DetectionLoss(model, LossGains(class_weights=tuple(getattr(args, "class_weights", None) or ())))
+    loss_fn = DetectionLoss(model, LossGains(class_weights=tuple(args.class_weights or ())))
     budget_s = args.time_budget_min * 60
     last_epoch_s = 0.0
     aug = AugmentConfig(scale=args.scale)
