@@ -41,13 +41,19 @@ class LabelledImage:
     """One image and its boxes: ``xyxy`` float32 (N,4) pixels, ``class_id`` int64 (N,).
     ``ignore_xyxy`` / ``ignore_class_id``: objects present but not labelled (a YOLO folder's
     ``ignore/*.txt``, written for simulator images: barely seen or tiny objects), which an
-    evaluation counts neither as missed nor, when detected, as false positives."""
+    evaluation counts neither as missed nor, when detected, as false positives.
+    ``annotated``: the class ids the image's source annotates (a folder's ``sources.json``);
+    ``None``: every class. A class the source does not annotate may be in the image unlabelled,
+    so training asks nothing of it there and evaluation ignores its detections there.
+    ``source``: the ``sources.json`` prefix the image's file name starts with ("" without one)."""
 
     path: Path
     xyxy: np.ndarray
     class_id: np.ndarray
     ignore_xyxy: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))
     ignore_class_id: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    annotated: Optional[frozenset] = None
+    source: str = ""
 
     def __iter__(self):
         return iter((self.path, self.xyxy, self.class_id))
@@ -221,29 +227,87 @@ def _image_size_wh(path: Path) -> tuple[int, int]:
     return int(img.shape[1]), int(img.shape[0])
 
 
+SOURCES_FILE = "sources.json"
+DEFAULT_CLASS_NAMES = ("tomato", "label", "box")
+
+
+def read_sources_json(
+    path: PathLike, class_names: Optional[Sequence[str]] = None,
+) -> dict[str, frozenset]:
+    """Read a ``sources.json``: ``{file-name prefix: [class names the source annotates]}`` ->
+    ``{prefix: frozenset of class ids}`` (ids by position in ``class_names``, default
+    tomato, label, box). Errors name the file and the entry."""
+    import json
+
+    path = Path(path)
+    names = list(class_names) if class_names is not None else list(DEFAULT_CLASS_NAMES)
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise DatasetError(f"{path}: cannot read as JSON ({str(exc)[:200]})") from None
+    if not isinstance(raw, dict) or not raw:
+        raise DatasetError(f"{path}: expected an object {{prefix: [class names]}}")
+    out = {}
+    for prefix, classes in raw.items():
+        where = f"{path}: {prefix!r}"
+        if not prefix:
+            raise DatasetError(f"{where}: an empty prefix would match every image")
+        if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+            raise DatasetError(f"{where}: expected a list of class names, got {str(classes)[:100]}")
+        unknown = [c for c in classes if c not in names]
+        if unknown:
+            raise DatasetError(f"{where}: class {unknown[0]!r} is not one of {names}")
+        out[prefix] = frozenset(names.index(c) for c in classes)
+    return out
+
+
+def source_of(stem: str, sources: Mapping[str, frozenset]) -> Optional[str]:
+    """The longest ``sources`` prefix ``stem`` starts with (None: no match)."""
+    hits = [p for p in sources if stem.startswith(p)]
+    return max(hits, key=len) if hits else None
+
+
 def load_yolo_folder(
     folder: PathLike, num_classes: Optional[int] = None, image_sizes_wh: Optional[Mapping[str, tuple[int, int]]] = None,
+    class_names: Optional[Sequence[str]] = None,
 ) -> list[LabelledImage]:
     """Read ``folder/images`` + ``folder/labels/*.txt``; a missing txt means no objects.
     When ``folder/ignore/`` exists, its ``*.txt`` (same format; missing: none) are the images'
-    ignore boxes.
+    ignore boxes. When ``folder/sources.json`` exists (:func:`read_sources_json`), every image
+    gets the classes its source annotates (``annotated``; an image whose name matches no prefix
+    is an error) and a label of a class its source does not annotate is an error too.
 
     Image sizes are read from the images (or given per file stem in ``image_sizes_wh``).
     """
     out = []
-    ignore_dir = Path(folder) / "ignore"
+    folder = Path(folder)
+    ignore_dir = folder / "ignore"
     ignore_dir = ignore_dir if ignore_dir.is_dir() else None
+    sources = read_sources_json(folder / SOURCES_FILE, class_names) if (folder / SOURCES_FILE).is_file() else None
     for img, txt in _paired_files(folder, "labels", ".txt", "YOLO txt"):
+        annotated, source = None, ""
+        if sources is not None:
+            source = source_of(img.stem, sources)
+            if source is None:
+                raise DatasetError(f"{img}: its name starts with none of the prefixes in "
+                                   f"{folder / SOURCES_FILE} ({', '.join(sorted(sources))})")
+            annotated = sources[source]
         ign_txt = ignore_dir / f"{img.stem}.txt" if ignore_dir is not None else None
         has_ignore = ign_txt is not None and ign_txt.is_file()
         if not txt.is_file() and not has_ignore:
-            out.append(LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64)))
+            out.append(LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64),
+                                     annotated=annotated, source=source))
             continue
         size = image_sizes_wh[img.stem] if image_sizes_wh and img.stem in image_sizes_wh else _image_size_wh(img)
         empty = (np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
         boxes = read_yolo_txt(txt, size, num_classes) if txt.is_file() else empty
         ignored = read_yolo_txt(ign_txt, size, num_classes) if has_ignore else empty
-        out.append(LabelledImage(img, *boxes, *ignored))
+        if annotated is not None:
+            stray = sorted(set(boxes[1].tolist()) - annotated)
+            if stray:
+                raise DatasetError(f"{txt}: class id {stray[0]} is not one that source {source!r} "
+                                   f"annotates in {folder / SOURCES_FILE}")
+        out.append(LabelledImage(img, *boxes, *ignored, annotated=annotated, source=source))
     return out
 
 
@@ -255,7 +319,8 @@ def load_folder(
     if (folder / "annotations").is_dir():
         return load_voc_folder(folder, class_names)
     if (folder / "labels").is_dir():
-        return load_yolo_folder(folder, len(class_names) if class_names is not None else None)
+        return load_yolo_folder(folder, len(class_names) if class_names is not None else None,
+                                class_names=class_names)
     raise DatasetError(f"{folder}: neither annotations/ (VOC) nor labels/ (YOLO) found")
 
 

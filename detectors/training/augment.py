@@ -24,6 +24,14 @@ class AugmentConfig:
     fliplr: float = 0.5
     min_side_px: float = 2.0    # drop boxes smaller than this after augmentation
     min_area_kept: float = 0.2  # drop boxes that lost more than 80 % of their area to cropping
+    # geometry of a camera not square to the scene (0: off): rotation in degrees, shear in
+    # degrees, perspective as the homography's bottom-row terms (per pixel of the output)
+    degrees: float = 0.0
+    shear: float = 0.0
+    perspective: float = 0.0
+    # what real cameras do to a picture (:func:`camera_effects`): each effect is applied with
+    # this probability (0: off)
+    camera_p: float = 0.0
 
 
 def resize_longest(image: np.ndarray, xyxy: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -91,6 +99,8 @@ def random_affine(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, out_size
     scale = rng.uniform(1 - cfg.scale, 1 + cfg.scale)
     tx = (0.5 + rng.uniform(-cfg.translate, cfg.translate)) * out_size
     ty = (0.5 + rng.uniform(-cfg.translate, cfg.translate)) * out_size
+    if cfg.degrees or cfg.shear or cfg.perspective:
+        return _random_homography(image, xyxy, cls, out_size, cfg, rng, scale, tx, ty)
     m = np.array([[scale, 0, tx - scale * w / 2], [0, scale, ty - scale * h / 2]], np.float64)
     out = cv2.warpAffine(image, m, (out_size, out_size), flags=cv2.INTER_LINEAR,
                          borderValue=(PAD_VALUE,) * 3)
@@ -103,15 +113,91 @@ def random_affine(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, out_size
     return (out, *filter_boxes(b, xyxy.astype(np.float64) * scale, cls, out_size, out_size, cfg))
 
 
+def _random_homography(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, out_size: int,
+                       cfg: AugmentConfig, rng: np.random.Generator, scale: float, tx: float,
+                       ty: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`random_affine` with rotation, shear and perspective: the image centre goes to the
+    origin, then perspective, rotation + scale, shear, and the translation to ``(tx, ty)``. A box
+    becomes the axis-aligned box of its four corners mapped (in pixel edges)."""
+    h, w = image.shape[:2]
+    c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1]], np.float64)
+    p = np.eye(3)
+    p[2, 0], p[2, 1] = rng.uniform(-cfg.perspective, cfg.perspective, 2)
+    a = np.deg2rad(rng.uniform(-cfg.degrees, cfg.degrees))
+    r = np.array([[np.cos(a) * scale, -np.sin(a) * scale, 0], [np.sin(a) * scale, np.cos(a) * scale, 0],
+                  [0, 0, 1]])
+    sh = np.eye(3)
+    sh[0, 1], sh[1, 0] = np.tan(np.deg2rad(rng.uniform(-cfg.shear, cfg.shear, 2)))
+    t = np.array([[1, 0, tx], [0, 1, ty], [0, 0, 1]], np.float64)
+    m = t @ sh @ r @ p @ c  # maps pixel-edge coordinates of the input to those of the output
+    # warpPerspective works on pixel centres (index): conjugate by the half-pixel shift
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+    m_idx = np.linalg.inv(half) @ m @ half
+    out = cv2.warpPerspective(image, m_idx, (out_size, out_size), flags=cv2.INTER_LINEAR,
+                              borderValue=(PAD_VALUE,) * 3)
+    if len(xyxy) == 0:
+        return out, xyxy.reshape(0, 4).astype(np.float32), cls.copy()
+    x1, y1, x2, y2 = (xyxy[:, k].astype(np.float64) for k in range(4))
+    corners = np.stack([np.stack([x1, y1]), np.stack([x2, y1]), np.stack([x2, y2]), np.stack([x1, y2])])  # 4,2,N
+    pts = np.concatenate([corners, np.ones((4, 1, len(x1)))], 1)  # 4,3,N
+    mapped = np.einsum("ij,kjn->kin", m, pts)
+    wz = mapped[:, 2]
+    ok = (wz > 1e-6).all(0)  # a corner behind the virtual camera: drop the box
+    xy = mapped[:, :2] / np.where(wz > 1e-6, wz, 1.0)[:, None]
+    b = np.stack([xy[:, 0].min(0), xy[:, 1].min(0), xy[:, 0].max(0), xy[:, 1].max(0)], 1)
+    before = xyxy.astype(np.float64) * scale
+    b, before, kept_cls = b[ok], before[ok], np.asarray(cls)[ok]
+    return (out, *filter_boxes(b, before, kept_cls, out_size, out_size, cfg))
+
+
+def camera_effects(image: np.ndarray, p: float, rng: np.random.Generator) -> np.ndarray:
+    """What real cameras and light do to a picture, each effect with probability ``p``: white
+    balance (per-channel gains 0.75-1.25), exposure and gamma (dim light down to a quarter of the
+    brightness), defocus or motion blur, sensor noise (read noise plus shot noise that grows with
+    brightness), and JPEG compression at quality 25-90. BGR uint8 in and out."""
+    if p <= 0:
+        return image
+    img = image.astype(np.float32)
+    if rng.random() < p:  # white balance / colour cast
+        img *= rng.uniform(0.75, 1.25, 3).astype(np.float32)
+    if rng.random() < p:  # exposure and gamma; low light most of the time
+        gain = rng.uniform(0.25, 1.3)
+        gamma = rng.uniform(0.7, 1.5)
+        img = 255.0 * np.power(np.clip(img * gain / 255.0, 0, 1), gamma)
+    if rng.random() < p:
+        if rng.random() < 0.5:  # defocus
+            k = int(rng.integers(1, 3)) * 2 + 1
+            img = cv2.GaussianBlur(img, (k, k), 0)
+        else:  # motion blur along a random direction
+            k = int(rng.integers(3, 10))
+            kernel = np.zeros((k, k), np.float32)
+            kernel[k // 2, :] = 1.0 / k
+            rot = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+            kernel = cv2.warpAffine(kernel, rot, (k, k))
+            img = cv2.filter2D(img, -1, kernel / max(kernel.sum(), 1e-6))
+    if rng.random() < p:  # read noise + shot noise
+        sigma = rng.uniform(2, 10) + rng.uniform(0, 0.06) * img
+        img = img + rng.standard_normal(img.shape).astype(np.float32) * sigma
+    out = np.clip(img, 0, 255).astype(np.uint8)
+    if rng.random() < p:
+        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(25, 91))])
+        if ok:
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return out
+
+
 def filter_boxes(b: np.ndarray, before: np.ndarray, cls: np.ndarray, w: int, h: int,
                  cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Clip to the image and drop boxes that became too small or lost most of their area."""
+    """Clip to the image and drop boxes that became too small or lost most of their area.
+    An ignore box (negative class) is kept while any of it is left: it marks where the loss must
+    stay quiet, and a region cropped to a corner of it is still that region."""
     clipped = b.copy()
     clipped[:, [0, 2]] = clipped[:, [0, 2]].clip(0, w)
     clipped[:, [1, 3]] = clipped[:, [1, 3]].clip(0, h)
     bw, bh = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]
     area0 = (before[:, 2] - before[:, 0]) * (before[:, 3] - before[:, 1])
-    keep = (bw > cfg.min_side_px) & (bh > cfg.min_side_px) & (bw * bh > cfg.min_area_kept * area0)
+    kept_enough = (bw * bh > cfg.min_area_kept * area0) | (np.asarray(cls) < 0)
+    keep = (bw > cfg.min_side_px) & (bh > cfg.min_side_px) & kept_enough
     return clipped[keep].astype(np.float32), cls[keep].copy()
 
 

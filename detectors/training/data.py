@@ -36,10 +36,20 @@ def ignore_class(cls: np.ndarray) -> np.ndarray:
     return -1 - np.asarray(cls, np.int64)
 
 
+def unannotated_classes(item: LabelledImage, num_classes: int) -> list[int]:
+    """Class ids the item's source does not annotate (``LabelledImage.annotated``), in order."""
+    if item.annotated is None:
+        return []
+    return [c for c in range(num_classes) if c not in item.annotated]
+
+
 def cache_images(items: Sequence[LabelledImage], size: int, source: str,
-                 with_ignore: bool = True) -> list[CachedImage]:
+                 with_ignore: bool = True, num_classes: int = 3) -> list[CachedImage]:
     """Decode and resize every image once. With ``with_ignore``, an item's ignore boxes are
-    appended to its boxes with :func:`ignore_class` ids (the loss asks nothing of them)."""
+    appended to its boxes with :func:`ignore_class` ids (the loss asks nothing of them).
+    Every class the item's source does not annotate (:func:`unannotated_classes`) gets one ignore
+    box over the whole image, whatever ``with_ignore`` says: such a class may be in the photo
+    unlabelled (a shipping label on a parcel photo), so it must not be learnt as background."""
     out = []
     for it in items:
         img = cv2.imread(str(it.path), cv2.IMREAD_COLOR)
@@ -49,6 +59,11 @@ def cache_images(items: Sequence[LabelledImage], size: int, source: str,
         if with_ignore and len(it.ignore_xyxy):
             xyxy = np.concatenate([xyxy, np.asarray(it.ignore_xyxy, np.float32).reshape(-1, 4)])
             cls = np.concatenate([cls, ignore_class(it.ignore_class_id)])
+        missing = unannotated_classes(it, num_classes)
+        if missing:
+            h, w = img.shape[:2]
+            xyxy = np.concatenate([xyxy, np.tile(np.array([[0, 0, w, h]], np.float32), (len(missing), 1))])
+            cls = np.concatenate([cls, ignore_class(np.array(missing))])
         im, b = A.resize_longest(img, xyxy, size)
         out.append(CachedImage(im, b, cls, source))
     return out
@@ -98,6 +113,7 @@ class TrainPool:
             c = first.cls
         img, b, c = A.random_affine(img, b, c, s, cfg, rng)
         img = A.augment_hsv(img, cfg, rng)
+        img = A.camera_effects(img, cfg.camera_p, rng)
         if rng.random() < cfg.fliplr:
             img, b = A.fliplr(img, b)
         return img, b, c

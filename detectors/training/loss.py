@@ -58,10 +58,11 @@ class DetectionLoss:
         self.class_weights = torch.tensor(gains.class_weights or (1.0,) * nc)
 
     def __call__(self, maps: list[torch.Tensor], targets: torch.Tensor):
-        """``targets`` rows ``(image_idx, cls, x1, y1, x2, y2)``; a negative ``cls`` marks an
-        ignore box (an object present but not labelled: barely seen, or tiny): anchors whose
-        centre lies in one and that no object claims get no class loss, so neither finding nor
-        missing it is taught."""
+        """``targets`` rows ``(image_idx, cls, x1, y1, x2, y2)``; a negative ``cls`` ``-1 - c``
+        marks an ignore box of class ``c`` (an object present but not labelled: barely seen, or
+        tiny; or a whole image whose source does not annotate ``c``): anchors whose centre lies
+        in one and that no object claims get no class-``c`` loss, so neither finding nor missing
+        it is taught; the other classes' losses stay (a barely seen tomato is still no box)."""
         ignore = targets[:, 1] < 0
         ign_targets, targets = targets[ignore], targets[~ignore]
         box_logits, cls_logits, anchors, strides = self.model.flatten(maps)
@@ -79,10 +80,10 @@ class DetectionLoss:
         bce = bce * cw
         if len(ign_targets):
             ig, ia = centres_inside(ign_targets[:, 2:6], anchors, strides)  # pairs: ignore box, anchor
-            quiet = torch.zeros_like(fg)
-            quiet[ign_targets[ig, 0].long(), ia] = True
-            quiet &= ~fg  # B,N
-            bce = bce * (~quiet).unsqueeze(-1)
+            quiet = torch.zeros_like(bce, dtype=torch.bool)  # B,N,C
+            quiet[ign_targets[ig, 0].long(), ia, (-1 - ign_targets[ig, 1]).long()] = True
+            quiet &= ~fg.unsqueeze(-1)
+            bce = bce * (~quiet)
         loss_cls = bce.sum() / score_sum
         if fg.any():
             weight = (t_scores[fg] * cw).sum(-1)  # t_scores is zero but for the assigned class

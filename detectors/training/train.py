@@ -21,6 +21,7 @@ import shutil
 import sys
 import time
 from copy import deepcopy
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -171,6 +172,23 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--heldout-eval-images", type=int, default=60,
                     help="held-out synthetic images scored at every evaluation (monitoring only)")
     ap.add_argument("--real-repeat", type=int, default=1)
+    ap.add_argument("--real-objects", type=_optional_path, default=None,
+                    help="real photos of labels and boxes: a YOLO folder whose sources.json says which "
+                         "classes each source annotates (the others are ignored in the loss there), "
+                         "e.g. the train side of detectors.training.split_real")
+    ap.add_argument("--objects-repeat", type=int, nargs=2, default=[1, 1], metavar=("LABEL", "BOX"),
+                    help="class balance: each --real-objects image of a label source LABEL times per "
+                         "epoch, of a box source BOX times")
+    ap.add_argument("--objects-absent", nargs="*", default=["tomato"], metavar="CLASS",
+                    help="classes known to be in none of the --real-objects photos: learnt as background "
+                         "there although no source annotates them (default: tomato)")
+    ap.add_argument("--degrees", type=float, default=AugmentConfig.degrees, help="random rotation, degrees")
+    ap.add_argument("--shear", type=float, default=AugmentConfig.shear, help="random shear, degrees")
+    ap.add_argument("--perspective", type=float, default=AugmentConfig.perspective,
+                    help="random perspective (homography bottom-row terms per pixel, e.g. 0.0003)")
+    ap.add_argument("--camera-p", type=float, default=AugmentConfig.camera_p,
+                    help="probability of each camera effect (white balance, low light, blur, noise, "
+                         "JPEG; detectors.training.augment.camera_effects); 0: off")
     ap.add_argument("--imgsz", type=int, default=320)
     ap.add_argument("--widths", type=int, nargs=5, default=[16, 32, 64, 112, 160])
     ap.add_argument("--depths", type=int, nargs=4, default=[1, 2, 2, 1])
@@ -225,6 +243,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     if not 0.0 <= args.scale < 1.0:
         ap.error(f"--scale {args.scale} is not in [0, 1)")
+    if not 0.0 <= args.camera_p <= 1.0:
+        ap.error(f"--camera-p {args.camera_p} is not in [0, 1]")
+    if min(args.objects_repeat) < 0:
+        ap.error(f"--objects-repeat {args.objects_repeat}: repeats must be >= 0")
     if args.class_weights is not None:
         if len(args.class_weights) != len(DEFAULT_NAMES):
             ap.error(f"--class-weights: {len(args.class_weights)} weights for {len(DEFAULT_NAMES)} "
@@ -259,6 +281,28 @@ def _from_saved(saved: dict, cli: argparse.Namespace, argv: Sequence[str]) -> ar
     merged["resume"] = True
     merged["run_dir"] = cli.run_dir
     return argparse.Namespace(**merged)
+
+
+def real_object_images(folder: Path, names: Sequence[str], size: int,
+                       repeat_label_box: Sequence[int], absent: Sequence[str] = ()) -> list:
+    """The cached photos of a YOLO folder with ``sources.json``, each listed as often as its
+    source's class asks (``repeat_label_box``: per epoch, an image of a label source and of a box
+    source); a class its source does not annotate rides along as a whole-image ignore box,
+    except the ``absent`` classes (known to be in none of the photos: learnt as background)."""
+    unknown = [a for a in absent if a not in names]
+    if unknown:
+        raise SystemExit(f"--objects-absent: {unknown[0]!r} is not one of {list(names)}")
+    absent_ids = frozenset(names.index(a) for a in absent)
+    items = [replace(it, annotated=it.annotated | absent_ids) if it.annotated is not None else it
+             for it in load_yolo_folder(folder, num_classes=len(names), class_names=names)]
+    cached = cache_images(items, size, "real", num_classes=len(names))
+    label_id, box_id = names.index("label"), names.index("box")
+    out = []
+    for it, c in zip(items, cached):
+        ann = it.annotated if it.annotated is not None else frozenset(range(len(names)))
+        reps = max(repeat_label_box[0] if label_id in ann else 0, repeat_label_box[1] if box_id in ann else 0)
+        out += [c] * reps
+    return out
 
 
 class SynthCache:
@@ -375,16 +419,22 @@ def train(args: argparse.Namespace) -> dict:
 
     real_items = load_folder(args.real, names) if args.real and Path(args.real).is_dir() else []
     real = cache_images(real_items, args.imgsz, "real")
+    n_tomato_photos = len(real)
+    if args.real_objects is not None:
+        real += real_object_images(Path(args.real_objects), names, args.imgsz, args.objects_repeat,
+                                   absent=args.objects_absent)
     synth = SynthCache(Path(args.synth), args.imgsz, with_ignore=not args.no_ignore_boxes)
     synth.refresh()
     val_images, val_gts = load_val(args.val, names)
     held_images, held_gts = load_val(args.synth_heldout, names, limit=args.heldout_eval_images)
-    log.info("model %s: %d parameters; %d real, %d synthetic images; %d val images",
-             cfg.widths, count_parameters(model), len(real), len(synth.items), len(val_images))
+    log.info("model %s: %d parameters; %d real (%d tomato photos, %d label/box photo draws), "
+             "%d synthetic images; %d val images", cfg.widths, count_parameters(model), len(real),
+             n_tomato_photos, len(real) - n_tomato_photos, len(synth.items), len(val_images))
     loss_fn = DetectionLoss(model, LossGains(class_weights=tuple(args.class_weights or ())))
     budget_s = args.time_budget_min * 60
     last_epoch_s = 0.0
-    aug = AugmentConfig(scale=args.scale)
+    aug = AugmentConfig(scale=args.scale, degrees=args.degrees, shear=args.shear,
+                        perspective=args.perspective, camera_p=args.camera_p)
     epoch = start_epoch
     for epoch in range(start_epoch, args.max_epochs):
         if elapsed_s + 0.5 * last_epoch_s > budget_s:

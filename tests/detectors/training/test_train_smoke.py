@@ -348,18 +348,25 @@ def test_ignore_boxes_silence_the_class_loss_of_the_anchors_inside() -> None:
     obj = [0, 2, 8, 8, 30, 30]                     # image 0: a labelled box
     _, only_obj = _loss_parts(model, [obj])
     _, none = _loss_parts(model, [])
-    # image 1 entirely covered by an ignore box (class -3: a box): its anchors are all quiet
-    _, ign_all = _loss_parts(model, [obj, [1, -3, 0, 0, 64, 64]])
+    # image 1 entirely covered by ignore boxes of all three classes: its anchors are all quiet
+    whole = [[1, c, 0, 0, 64, 64] for c in (-1, -2, -3)]
+    _, ign_all = _loss_parts(model, [obj, *whole])
     # a quarter of image 1 ignored
-    _, ign_part = _loss_parts(model, [obj, [1, -3, 0, 0, 32, 32]])
+    _, ign_part = _loss_parts(model, [obj] + [[1, c, 0, 0, 32, 32] for c in (-1, -2, -3)])
     cls_obj, cls_all, cls_part = only_obj[1].item(), ign_all[1].item(), ign_part[1].item()
     assert cls_all < cls_part < cls_obj
     # image 1's share of the negative loss is about half of the total here: all of it goes
     assert cls_all == pytest.approx(cls_obj / 2, rel=0.1)
+    # an ignore box silences its own class only (every anchor scores about 0.5 for every class,
+    # so each class is about a third of image 1's share): one class over image 1 takes a sixth
+    _, ign_box = _loss_parts(model, [obj, [1, -3, 0, 0, 64, 64]])
+    assert ign_box[1].item() == pytest.approx(cls_obj * 5 / 6, rel=0.03)
+    _, ign_two = _loss_parts(model, [obj, [1, -3, 0, 0, 64, 64], [1, -2, 0, 0, 64, 64]])
+    assert ign_two[1].item() == pytest.approx(cls_obj * 4 / 6, rel=0.03)
     # the labelled box is still learnt: its box and DFL losses do not change
     assert ign_all[0].item() == pytest.approx(only_obj[0].item()) and ign_all[2].item() == pytest.approx(only_obj[2].item())
     # an ignore box over the labelled one silences only the anchors no object claims
-    _, over = _loss_parts(model, [obj, [0, -3, 0, 0, 64, 64]])
+    _, over = _loss_parts(model, [obj, [0, -3, 0, 0, 64, 64], [0, -2, 0, 0, 64, 64], [0, -1, 0, 0, 64, 64]])
     assert over[0].item() == pytest.approx(only_obj[0].item())
     assert 0 < over[1].item() < cls_obj
     assert none[1].item() > 0
