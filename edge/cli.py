@@ -362,6 +362,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--min-size", type=float, default=None, metavar="PX",
                    help="leave out objects smaller than PX (square root of the box area, image pixels): "
                         "such ground truth is ignored, and so are unmatched detections that small")
+    e.add_argument("--ap", choices=("coco", "voc"), default="coco",
+                   help="AP interpolation: COCO's 101 recall points (default) or VOC's all-point area")
+    e.add_argument("--nms-iou", type=float, default=None, metavar="IOU",
+                   help="NMS IoU of the detector for this evaluation (default: the config's detector.iou)")
+    e.add_argument("--absent", nargs="+", default=None, metavar="CLASS",
+                   help="classes known to be in none of the images: with a sources.json, count them as "
+                        "annotated everywhere (every detection of them is a false positive)")
     e.set_defaults(func=cmd_eval)
 
     c = sub.add_parser("check-config", help="validate a config file (exit 0, or 2 with the errors)")

@@ -15,6 +15,16 @@ Metrics are pure numpy (no torch, scipy or pycocotools):
   each level, 0 beyond the highest recall) and averaged. AP50 uses IoU 0.50, AP50-95 is the mean
   over IoU 0.50, 0.55, ..., 0.95. Unlike pycocotools there is no per-image cap on detections and
   no area ranges.
+  With ``voc`` interpolation (:func:`average_precision_voc`) AP is VOC's all-point area under
+  the precision envelope instead.
+- **Annotated classes**: a YOLO folder's ``sources.json`` says which classes each source (file
+  name prefix) annotates; in an image, detections of a class its source does not annotate are
+  neither true nor false positives (the object may be there unlabelled), and AP is also
+  reported per source. Classes named *absent* (known to be in none of the images) count as
+  annotated everywhere.
+- **False positives on empty images**: per class, the detections at the confidence threshold
+  per image that annotates the class and holds no object (nor ignore box) of it: a tomato
+  detector's detections per warehouse photo, say.
 - **Precision and recall** at a confidence threshold use IoU 0.50 and the predictions with
   ``confidence >= threshold``. Because matching is greedy in confidence order, the matches of those
   predictions are the same as if only they had been produced, so one low-threshold detection pass
@@ -30,7 +40,7 @@ import json as _json
 import logging
 import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple, Optional, Protocol, Sequence, TextIO, Union
 from urllib.parse import parse_qs, urlsplit
@@ -199,6 +209,21 @@ def average_precision_101(recall: np.ndarray, precision: np.ndarray) -> float:
     return float(sampled.mean())
 
 
+def average_precision_voc(recall: np.ndarray, precision: np.ndarray) -> float:
+    """VOC's all-point AP (VOC 2010 on): the area under the precision envelope, summed over
+    every rank where recall rises. ``recall``/``precision`` are the ranked cumulative values."""
+    rec = np.asarray(recall, dtype=np.float64).reshape(-1)
+    prec = np.asarray(precision, dtype=np.float64).reshape(-1)
+    if rec.size == 0:
+        return 0.0
+    env = precision_envelope(prec)
+    d_rec = np.diff(np.concatenate([[0.0], rec]))
+    return float(np.sum(d_rec * env))
+
+
+AP_INTERPOLATIONS = {"coco-101": average_precision_101, "voc": average_precision_voc}
+
+
 # --------------------------------------------------------------------------------------------
 # Report
 # --------------------------------------------------------------------------------------------
@@ -242,6 +267,21 @@ def _fmt(v: Optional[float]) -> str:
 
 
 @dataclass(frozen=True)
+class EmptyImageFP:
+    """Detections of one class (at the report's confidence threshold) on the images that
+    annotate the class but hold no object of it: every one a false positive."""
+
+    class_id: int
+    name: str
+    n_images: int
+    n_det: int
+
+    @property
+    def per_image(self) -> Optional[float]:
+        return self.n_det / self.n_images if self.n_images else None
+
+
+@dataclass(frozen=True)
 class EvalReport:
     """Per-class metrics and their means (over classes with ground truth) for a data set."""
 
@@ -253,6 +293,11 @@ class EvalReport:
     source: str = ""
     curves: tuple[PRCurve, ...] = field(default=(), compare=False, repr=False)
     min_size_px: float = 0.0
+    # (source prefix, its report) per source of a folder with sources.json
+    per_source: tuple[tuple[str, "EvalReport"], ...] = ()
+    # per class: images that annotate it and hold none of it, and its detections on them at the
+    # confidence threshold
+    empty_fp: tuple[EmptyImageFP, ...] = ()
 
     def _evaluated(self) -> list[ClassMetrics]:
         return [c for c in self.classes if c.n_gt > 0]
@@ -295,6 +340,12 @@ class EvalReport:
             ],
             "mean": {"ap50": self.map50, "ap50_95": self.map50_95,
                      "precision": self.mean_precision, "recall": self.mean_recall},
+            "per_source": {name: {"n_images": r.n_images,
+                                  "classes": {c.name: {"n_gt": c.n_gt, "ap50": c.ap50, "ap50_95": c.ap50_95}
+                                              for c in r.classes if c.n_gt > 0}}
+                           for name, r in self.per_source},
+            "fp_on_empty_images": [{"class_id": e.class_id, "name": e.name, "n_images": e.n_images,
+                                    "n_det": e.n_det, "per_image": e.per_image} for e in self.empty_fp],
         }
 
     def format_table(self) -> str:
@@ -317,6 +368,21 @@ class EvalReport:
                      f"{sum(c.n_pred for c in self.classes):>6}  {_fmt(self.map50):>6}  "
                      f"{_fmt(self.map50_95):>7}  {_fmt(self.mean_precision):>6}  "
                      f"{_fmt(self.mean_recall):>6}")
+        if self.per_source:
+            lines.append("")
+            lines.append("per source (AP50-95 in brackets; classes each source annotates):")
+            w = max(len(n) for n, _ in self.per_source)
+            for name, r in self.per_source:
+                parts = [f"{c.name} {_fmt(c.ap50)} ({_fmt(c.ap50_95)}) of {c.n_gt}" for c in r.classes if c.n_gt > 0]
+                fps = [f"{e.name} {e.per_image:.3f}" for e in r.empty_fp if e.n_images]
+                lines.append(f"  {name:<{w}}  {r.n_images:>5} images  " + ("; ".join(parts) or "no objects")
+                             + (f"; false positives per image without the class: {', '.join(fps)}" if fps else ""))
+        if self.empty_fp:
+            lines.append("")
+            lines.append(f"false positives on images without the class (confidence >= {self.conf_threshold:g}):")
+            for e in self.empty_fp:
+                per = "n/a" if e.per_image is None else f"{e.per_image:.3f}"
+                lines.append(f"  {e.name:<{width}}  {e.n_det:>5} detections on {e.n_images:>5} images: {per} per image")
         return "\n".join(lines)
 
 
@@ -328,7 +394,11 @@ class DetectionEvaluator:
     """
 
     def __init__(self, names: Sequence[str], iou_thresholds: Sequence[float] = IOU_THRESHOLDS_50_95,
-                 min_size_px: float = 0.0):
+                 min_size_px: float = 0.0, interpolation: str = "coco-101"):
+        if interpolation not in AP_INTERPOLATIONS:
+            raise ValueError(f"DetectionEvaluator: interpolation {interpolation!r} is not one of "
+                             f"{sorted(AP_INTERPOLATIONS)}")
+        self.interpolation = interpolation
         self.names = tuple(str(n) for n in names)
         if not (math.isfinite(min_size_px) and min_size_px >= 0):
             raise ValueError(f"DetectionEvaluator: min_size_px must be >= 0, got {min_size_px}")
@@ -345,13 +415,27 @@ class DetectionEvaluator:
         self._ign: list[np.ndarray] = []
         self._n_gt = np.zeros(len(self.names), dtype=np.int64)
         self.n_images = 0
+        self._empty_images = np.zeros(len(self.names), dtype=np.int64)
+        self._empty_conf: list[list[np.ndarray]] = [[] for _ in self.names]
 
-    def add(self, pred_xyxy, pred_conf, pred_cls, gt_xyxy, gt_cls, *, ignore_xyxy=None, ignore_cls=None) -> ImageMatches:
+    def add(self, pred_xyxy, pred_conf, pred_cls, gt_xyxy, gt_cls, *, ignore_xyxy=None, ignore_cls=None,
+            annotated: Optional[Iterable[int]] = None) -> ImageMatches:
         """Match one image and keep its results; returns the matches.
 
         With ``min_size_px`` set (COCO's area ranges), ground truth whose size (square root of
         the box area, image pixels) is below it becomes an ignore box, and a prediction that
-        small which matches nothing is ignored too, not a false positive."""
+        small which matches nothing is ignored too, not a false positive. ``annotated``: the
+        class ids the image's annotation covers (``None``: all); predictions of other classes
+        are ignored (neither true nor false positives)."""
+        ann = None if annotated is None else frozenset(int(c) for c in annotated)
+        pcls_all = np.asarray(pred_cls, dtype=np.int64).reshape(-1)
+        gcls_all = np.asarray(gt_cls, dtype=np.int64).reshape(-1)
+        icls_all = np.asarray(ignore_cls if ignore_cls is not None else np.zeros(0), np.int64).reshape(-1)
+        pconf_all = np.asarray(pred_conf, dtype=np.float64).reshape(-1)
+        for c in range(len(self.names)):
+            if (ann is None or c in ann) and not np.any(gcls_all == c) and not np.any(icls_all == c):
+                self._empty_images[c] += 1
+                self._empty_conf[c].append(pconf_all[pcls_all == c])
         if self.min_size_px > 0:
             gt_xyxy, gt_cls, ignore_xyxy, ignore_cls = self._split_small(gt_xyxy, gt_cls, ignore_xyxy, ignore_cls)
         m = match_detections(pred_xyxy, pred_conf, pred_cls, gt_xyxy, gt_cls, self.iou_thresholds,
@@ -359,6 +443,9 @@ class DetectionEvaluator:
         if self.min_size_px > 0 and len(m.tp):
             small = _box_size(_boxes(pred_xyxy, "pred_xyxy")) < self.min_size_px
             m = ImageMatches(m.tp, m.ignored | (small[:, None] & ~m.tp))
+        if ann is not None and len(m.tp):
+            other = ~np.isin(pcls_all, list(ann))
+            m = ImageMatches(m.tp & ~other[:, None], m.ignored | other[:, None])
         gcls = np.asarray(gt_cls, dtype=np.int64).reshape(-1)
         valid = (gcls >= 0) & (gcls < len(self.names))
         self._n_gt += np.bincount(gcls[valid], minlength=len(self.names))
@@ -407,7 +494,7 @@ class DetectionEvaluator:
                 cfp = np.cumsum(~hits)
                 rec = ctp / n_gt
                 prec = ctp / np.maximum(ctp + cfp, 1)
-                aps.append(average_precision_101(rec, prec))
+                aps.append(AP_INTERPOLATIONS[self.interpolation](rec, prec))
                 if t == self._i50:
                     cf = conf[sel][keep]
                     curves.append(PRCurve(c, name, rec, prec, cf, aps[-1]))
@@ -417,9 +504,13 @@ class DetectionEvaluator:
                     recall = tp_k / n_gt
             classes.append(ClassMetrics(c, name, n_gt, n_pred, aps[self._i50],
                                         float(np.mean(aps)), precision, recall))
+        empty = tuple(
+            EmptyImageFP(c, name, int(self._empty_images[c]),
+                         int(sum(np.count_nonzero(v >= conf_threshold) for v in self._empty_conf[c])))
+            for c, name in enumerate(self.names))
         return EvalReport(tuple(classes), self.n_images, float(conf_threshold),
-                          self.iou_thresholds, source=source, curves=tuple(curves),
-                          min_size_px=self.min_size_px)
+                          self.iou_thresholds, interpolation=self.interpolation, source=source,
+                          curves=tuple(curves), min_size_px=self.min_size_px, empty_fp=empty)
 
 
 # --------------------------------------------------------------------------------------------
@@ -487,6 +578,9 @@ class EvalSample(NamedTuple):
     ignore_xyxy: np.ndarray
     ignore_cls: np.ndarray
     source: str
+    # class ids the annotation covers (None: all) and the sources.json prefix ("" without one)
+    annotated: Optional[frozenset] = None
+    group: str = ""
 
 
 def parse_seeds(text: str, where: str = "seeds") -> tuple[int, ...]:
@@ -584,7 +678,8 @@ def _iter_folder(spec: str, names, limit) -> Iterator[EvalSample]:
         yield EvalSample(image, edges_to_centres(item.xyxy),
                          np.asarray(item.class_id, np.int64).reshape(-1),
                          edges_to_centres(item.ignore_xyxy),
-                         np.asarray(item.ignore_class_id, np.int64).reshape(-1), str(item.path))
+                         np.asarray(item.ignore_class_id, np.int64).reshape(-1), str(item.path),
+                         item.annotated, item.source)
 
 
 def iter_eval_data(spec: str, names: Sequence[str], *, camera=None, mount=None,
@@ -631,6 +726,8 @@ def run_eval(
     camera=None,
     mount=None,
     min_size_px: float = 0.0,
+    interpolation: str = "coco-101",
+    absent: Sequence[str] = (),
 ) -> EvalReport:
     """Run ``detector`` over a data set and measure it.
 
@@ -641,13 +738,27 @@ def run_eval(
     :class:`EdgeError` if matplotlib is missing, after the metrics are computed).
     """
     names = tuple(names) if names is not None else tuple(detector.names)
-    ev = DetectionEvaluator(names, min_size_px=min_size_px)
+    unknown = [a for a in absent if a not in names]
+    if unknown:
+        raise ConfigError(f"--absent: {unknown[0]!r} is not one of the classes {list(names)}")
+    absent_ids = frozenset(names.index(a) for a in absent)
+    ev = DetectionEvaluator(names, min_size_px=min_size_px, interpolation=interpolation)
+    per_source: dict[str, DetectionEvaluator] = {}
     for sample in iter_eval_data(data_spec, names, camera=camera, mount=mount, limit=limit):
-        ev.add_detections(detector.detect(sample.image_bgr), sample.gt_xyxy, sample.gt_cls,
-                          ignore_xyxy=sample.ignore_xyxy, ignore_cls=sample.ignore_cls)
+        det = detector.detect(sample.image_bgr)
+        ann = None if sample.annotated is None else sample.annotated | absent_ids
+        kw = dict(ignore_xyxy=sample.ignore_xyxy, ignore_cls=sample.ignore_cls, annotated=ann)
+        ev.add(det.xyxy, det.confidence, det.class_id, sample.gt_xyxy, sample.gt_cls, **kw)
+        if sample.group:
+            sub = per_source.setdefault(sample.group, DetectionEvaluator(
+                names, min_size_px=min_size_px, interpolation=interpolation))
+            sub.add(det.xyxy, det.confidence, det.class_id, sample.gt_xyxy, sample.gt_cls, **kw)
     if ev.n_images == 0:
         raise ConfigError(f"{data_spec}: no images to evaluate")
     report = ev.report(conf_threshold, source=data_spec)
+    if per_source:
+        report = replace(report, per_source=tuple(
+            (name, sub.report(conf_threshold, source=name)) for name, sub in sorted(per_source.items())))
     log.info("%s: %d images, mAP50 %s, mAP50-95 %s", data_spec, report.n_images,
              _fmt(report.map50), _fmt(report.map50_95))
     if out_png is not None:
@@ -667,6 +778,8 @@ def eval_and_print(
     camera=None,
     mount=None,
     min_size_px: float = 0.0,
+    interpolation: str = "coco-101",
+    absent: Sequence[str] = (),
     stdout: Optional[TextIO] = None,
     stderr: Optional[TextIO] = None,
 ) -> int:
@@ -675,7 +788,8 @@ def eval_and_print(
     out = stdout if stdout is not None else sys.stdout
     err = stderr if stderr is not None else sys.stderr
     report = run_eval(data_spec, detector, names, conf_threshold=conf_threshold, limit=limit,
-                      camera=camera, mount=mount, min_size_px=min_size_px)
+                      camera=camera, mount=mount, min_size_px=min_size_px,
+                      interpolation=interpolation, absent=absent)
     out.write((_json.dumps(report.to_dict(), indent=2) if as_json else report.format_table()) + "\n")
     out.flush()
     if out_png is None:
@@ -710,6 +824,11 @@ def eval_main(args, *, detector: Optional[_Detector] = None, stdout: Optional[Te
         update: dict = {"class_confidence": {}}
         if getattr(args, "model", None):
             update["model"] = Path(args.model)
+        nms_iou = getattr(args, "nms_iou", None)
+        if nms_iou is not None:
+            if not (math.isfinite(nms_iou) and 0 < nms_iou <= 1):
+                raise ConfigError(f"--nms-iou: {nms_iou} must be in (0, 1]")
+            update["iou"] = float(nms_iou)
         eval_config = config.model_copy(update={"detector": config.detector.model_copy(update=update)})
         detector = build_detector(eval_config, confidence=AP_DETECT_CONF)
     plot = getattr(args, "plot", None)
@@ -721,4 +840,5 @@ def eval_main(args, *, detector: Optional[_Detector] = None, stdout: Optional[Te
         str(args.data), detector, conf_threshold=conf_threshold, out_png=plot,
         as_json=bool(getattr(args, "json", False)), limit=getattr(args, "limit", None),
         camera=camera_from_config(config), mount=mount_from_config(config),
-        min_size_px=min_size, stdout=stdout, stderr=stderr)
+        min_size_px=min_size, interpolation="voc" if getattr(args, "ap", "coco") == "voc" else "coco-101",
+        absent=tuple(getattr(args, "absent", None) or ()), stdout=stdout, stderr=stderr)
