@@ -313,6 +313,87 @@ def _barcode(tex: np.ndarray, rng: np.random.Generator, x0: int, y0: int, x1: in
         black = not black
 
 
+# EAN-13's digit patterns (L and R codes; G is R reversed): seven modules per digit, 1 = bar
+_EAN_L = ("0001101", "0011001", "0010011", "0111101", "0100011", "0110001", "0101111", "0111011",
+          "0110111", "0001011")
+_EAN_PARITY = ("LLLLLL", "LLGLGG", "LLGGLG", "LLGGGL", "LGLLGG", "LGGLLG", "LGGGLL", "LGLGLG",
+               "LGLGGL", "LGGLGL")
+
+
+def ean13_modules(digits: str) -> str:
+    """The 95 modules (1 = bar) of an EAN-13 symbol for 13 digits (the check digit as given):
+    start guard 101, six left digits in L/G codes chosen by the first digit, centre 01010, six
+    right digits in R codes, end guard 101."""
+    if len(digits) != 13 or not digits.isdigit():
+        raise ValueError(f"ean13_modules: expected 13 digits, got {digits!r}")
+    r_code = ["".join("1" if c == "0" else "0" for c in code) for code in _EAN_L]
+    left = "".join(_EAN_L[int(d)] if par == "L" else r_code[int(d)][::-1]
+                   for d, par in zip(digits[1:7], _EAN_PARITY[int(digits[0])]))
+    right = "".join(r_code[int(d)] for d in digits[7:])
+    return "101" + left + "01010" + right + "101"
+
+
+def ean13_check_digit(first12: str) -> str:
+    total = sum(int(d) * (3 if i % 2 else 1) for i, d in enumerate(first12))
+    return str((10 - total % 10) % 10)
+
+
+def _barcode_texture(rng: np.random.Generator) -> np.ndarray:
+    """A printed EAN-13 code region as real labels are annotated: the bars (guards longer) and
+    the digits under them, on the paper's own shade, with a little ink spread."""
+    first12 = "".join(str(int(d)) for d in rng.integers(0, 10, 12))
+    digits = first12 + ean13_check_digit(first12)
+    mods = ean13_modules(digits)
+    m = 3  # texture pixels per module
+    w = len(mods) * m
+    bar_h = int(w * rng.uniform(0.45, 0.75))
+    digits_h = int(w * 0.11)
+    paper = float(rng.uniform(0.82, 0.97))
+    ink = float(rng.uniform(0.03, 0.15))
+    tex = np.full((bar_h + digits_h, w, 3), paper, np.float32)
+    guards = {0, 1, 2, 45, 46, 47, 48, 49, 92, 93, 94}
+    for k, bit in enumerate(mods):
+        if bit == "1":
+            h = bar_h + digits_h // 2 if k in guards else bar_h
+            tex[:h, k * m:(k + 1) * m] = ink
+    _text(tex, digits[0], (0, bar_h + digits_h - 2), 0.3, (ink,) * 3)
+    _text(tex, digits[1:7], (int(w * 0.1), bar_h + digits_h - 2), 0.42, (ink,) * 3)
+    _text(tex, digits[7:], (int(w * 0.54), bar_h + digits_h - 2), 0.42, (ink,) * 3)
+    if rng.random() < 0.5:  # ink spread / print blur
+        tex = cv2.GaussianBlur(tex, (3, 3), 0)
+    return tex
+
+
+def _qr_texture(rng: np.random.Generator) -> np.ndarray:
+    """A QR-code-like symbol (the code region only): three finder patterns (7x7 squares in
+    three corners), timing rows, random data modules; 21 to 41 modules a side."""
+    n = int(rng.choice([21, 25, 29, 33, 41]))
+    mods = (rng.random((n, n)) < 0.5).astype(np.float32)
+    for r0, c0 in ((0, 0), (0, n - 7), (n - 7, 0)):
+        f = np.zeros((7, 7), np.float32)
+        f[0, :] = f[-1, :] = f[:, 0] = f[:, -1] = 1
+        f[2:5, 2:5] = 1
+        # the light separator around each finder, then the finder
+        mods[max(r0 - 1, 0):min(r0 + 8, n), max(c0 - 1, 0):min(c0 + 8, n)] = 0
+        mods[r0:r0 + 7, c0:c0 + 7] = f
+    mods[6, 8:n - 8] = np.arange(n - 16) % 2 == 0
+    mods[8:n - 8, 6] = np.arange(n - 16) % 2 == 0
+    px = max(4, 160 // n)
+    paper = float(rng.uniform(0.82, 0.97))
+    ink = float(rng.uniform(0.03, 0.15))
+    img = cv2.resize(mods, (n * px, n * px), interpolation=cv2.INTER_NEAREST)
+    tex = (paper * (1 - img) + ink * img)[..., None].repeat(3, axis=2).astype(np.float32)
+    if rng.random() < 0.4:
+        tex = cv2.GaussianBlur(tex, (3, 3), 0)
+    return tex
+
+
+def code_texture(rng: np.random.Generator, qr_p: float = 0.5) -> np.ndarray:
+    """The printed code region of a label (what the ``label`` class boxes): an EAN-13 barcode
+    with its digits or a QR code."""
+    return _qr_texture(rng) if rng.random() < qr_p else _barcode_texture(rng)
+
+
 def chessboard_texture(squares_xy: tuple[int, int], px_per_square: int = 16, margin_sq: float = 0.5) -> np.ndarray:
     """A float32 grey chessboard texture with a white margin (used for labels)."""
     nx, ny = squares_xy
@@ -325,9 +406,13 @@ def chessboard_texture(squares_xy: tuple[int, int], px_per_square: int = 16, mar
     return tex
 
 
-def _label_texture(rng: np.random.Generator, aspect_wh: float) -> np.ndarray:
-    """A printed label: white with barcodes, text blocks, a coloured band or a chessboard."""
+def _label_texture(rng: np.random.Generator, aspect_wh: float, codes: bool = True) -> np.ndarray:
+    """A printed sticker or sign: white with barcodes, text blocks, a coloured band or a
+    chessboard; ``codes=False``: text, bands and frames only (the code region, the ``label``
+    class, is then drawn as a plate of its own by :func:`_add_label`)."""
     kind = rng.choice(["barcode", "text", "mixed", "chess"], p=[0.3, 0.25, 0.35, 0.1])
+    if not codes:
+        kind = "text" if kind != "chess" else "chess"
     if kind == "chess":
         nx = int(rng.integers(4, 9))
         ny = max(3, int(round(nx / max(aspect_wh, 0.3))))
@@ -358,7 +443,7 @@ def _label_texture(rng: np.random.Generator, aspect_wh: float) -> np.ndarray:
         _text(tex, _rand_text(rng), (int(rng.integers(4, 20)), y + int(22 * scale)), scale, ink, thick)
         y += int(30 * scale) + 4
         lines += 1
-    if rng.random() < 0.3:  # a QR-like block
+    if codes and rng.random() < 0.3:  # a QR-like block
         s = min(H, W) // 3
         cells = (rng.random((8, 8)) < 0.5).astype(np.float32)
         blk = cv2.resize(cells, (s, s), interpolation=cv2.INTER_NEAREST)
@@ -1278,6 +1363,36 @@ def _box_colour(rng: np.random.Generator) -> np.ndarray:
     return np.clip(base, 0.05, 1.0).astype(np.float32)
 
 
+def _add_label(b: _Builder, centre: np.ndarray, u: np.ndarray, v: np.ndarray, lw: float, lh: float,
+               code_p: float = 0.8) -> None:
+    """A sticker of ``lw`` x ``lh`` metres at ``centre`` (plane spanned by ``u`` right and ``v``
+    down, its normal ``u x v`` toward the camera), and on it, with probability ``code_p``, its
+    printed code region as the ``label`` object: real barcode and QR labels are annotated that
+    way (bars and digits, or the QR code; not the paper around them). A sticker without a code
+    is text that is no label, which the detector must learn to leave alone."""
+    # one draw from the scene's generator (as a single texture seed would take), so the rest of
+    # the scene is laid out the same whatever the label holds
+    rng = np.random.default_rng(int(b.rng.integers(2**31)))
+    n = _cross(u, v)
+    sticker_rng = np.random.default_rng(int(rng.integers(2**31)))
+    b.prims.append(_Plate(-1, centre, u, v, lw / 2, lh / 2, "rect", np.ones(3, np.float32),
+                          _Lazy(_label_texture, sticker_rng, lw / lh, False), 0.0))
+    if rng.random() >= code_p:
+        return
+    code_rng = np.random.default_rng(int(rng.integers(2**31)))
+    qr = rng.random() < 0.45
+    if qr:
+        side = min(lw, lh) * rng.uniform(0.45, 0.85)
+        cw, ch = side, side
+    else:
+        cw = lw * rng.uniform(0.5, 0.9)
+        ch = min(lh * 0.85, cw * rng.uniform(0.45, 0.85))
+    off = u * rng.uniform(-1, 1) * (lw - cw) / 2 + v * rng.uniform(-1, 1) * (lh - ch) / 2
+    b.add_object("label", "plate", _Plate(-1, centre + n * 0.0008 + off, u, v, cw / 2, ch / 2, "rect",
+                                          np.ones(3, np.float32),
+                                          _Lazy(code_texture, code_rng, 1.0 if qr else 0.0), 0.0))
+
+
 def _add_box(b: _Builder, centre: np.ndarray, size: np.ndarray, yaw: float, on_floor: bool,
              label_p: float = 0.35) -> None:
     rng = b.rng
@@ -1295,9 +1410,7 @@ def _add_box(b: _Builder, centre: np.ndarray, size: np.ndarray, yaw: float, on_f
         v = np.array([0, 0, -1.0])
         u = _cross(v, n)
         off = u * rng.uniform(-1, 1) * (fsize[0] - lw) / 2 + v * rng.uniform(-1, 1) * (fsize[1] - lh) / 2
-        tex = _Lazy(_label_texture, np.random.default_rng(int(rng.integers(2**31))), lw / lh)
-        b.add_object("label", "plate", _Plate(-1, fc + n * 0.002 + off, u, v, lw / 2, lh / 2, "rect",
-                                              np.ones(3, np.float32), tex, 0.0))
+        _add_label(b, fc + n * 0.002 + off, u, v, lw, lh)
 
 
 def _build_warehouse(b: _Builder, opts: dict) -> dict:
@@ -1356,8 +1469,7 @@ def _build_warehouse(b: _Builder, opts: dict) -> dict:
         lw = rng.uniform(0.15, 0.35)
         lh = lw * rng.uniform(0.5, 1.4)
         u, v = b.billboard_axes(c)
-        b.add_object("label", "plate", _Plate(-1, c, u, v, lw / 2, lh / 2, "rect", np.ones(3, np.float32),
-                                              _Lazy(_label_texture, np.random.default_rng(int(rng.integers(2**31))), lw / lh), 0.0))
+        _add_label(b, c, u, v, lw, lh, code_p=0.6)
     return {"floor_kind": "warehouse", "sky": (0.55, 0.55, 0.55), "rail_x": 0.0}
 
 
@@ -1401,8 +1513,7 @@ def _add_shelf(b: _Builder, front_centre: np.ndarray, along_yaw: float, rng: np.
             u, v = ax, np.array([0, 0, -1.0])
             if _cross(u, v) @ (-depth_dir) < 0:
                 u = -u
-            b.add_object("label", "plate", _Plate(-1, c, u, v, lw / 2, lh / 2, "rect", np.ones(3, np.float32),
-                                                  _Lazy(_label_texture, np.random.default_rng(int(rng.integers(2**31))), lw / lh), 0.0))
+            _add_label(b, c, u, v, lw, lh, code_p=0.9)
         # boxes on this level
         if k < levels - 1 or rng.random() < 0.5:
             level_h = (height - 0.3) / max(levels - 1, 1)

@@ -498,3 +498,42 @@ def test_seen_boxes_of_scenes_lie_in_the_outline_box_and_equal_it_when_all_is_se
             elif t.visible_fraction < 0.7 and t.shape != "sphere":
                 cut += int(np.abs(s - b).max() > 2.0)
     assert cut >= 3  # half-hidden boxes and plates get a smaller box
+
+
+def test_ean13_symbol_follows_the_standard() -> None:
+    # GS1's worked example 400638133393 -> check digit 1; first digit 4 -> parity LGLLGG
+    assert sim.ean13_check_digit("400638133393") == "1"
+    mods = sim.ean13_modules("4006381333931")
+    assert len(mods) == 95 and mods[:3] == "101" and mods[45:50] == "01010" and mods[-3:] == "101"
+    digit = [mods[3 + 7 * i:10 + 7 * i] for i in range(6)] + [mods[50 + 7 * i:57 + 7 * i] for i in range(6)]
+    assert digit[0] == "0001101"    # 0 in L code
+    assert digit[1] == "0100111"    # 0 in G code (parity G at the second place)
+    assert digit[6] == "1000010"    # 3 in R code
+    assert digit[11] == "1100110"   # 1 in R code
+    with pytest.raises(ValueError):
+        sim.ean13_modules("123")
+
+
+def test_warehouse_labels_are_the_printed_code_region(cam) -> None:
+    """Real barcode and QR labels are annotated as the code (bars and digits, or the QR), not the
+    sticker around it: each clearly seen label's box holds dark ink and light paper in about
+    equal shares, and every sticker is larger than the code on it."""
+    checked = 0
+    full = CameraModel.from_yaml(ROOT / "config" / "sim_camera.yaml")  # labels are small: full size
+    for seed in range(1, 9):
+        scene = sim.make_scene("warehouse", seed, full, sim.default_mount("warehouse"))
+        image, truths = scene.render()
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float64)
+        for t in truths:
+            if t.class_name != "label" or not t.is_labelled() or t.box_xyxy is None:
+                continue
+            x1, y1, x2, y2 = t.label_box_xyxy
+            if min(x2 - x1, y2 - y1) < 10 or t.visible_fraction < 0.95:
+                continue
+            inner = grey[int(y1) + 2:int(y2) - 1, int(x1) + 2:int(x2) - 1]
+            lo, hi = np.percentile(inner, [10, 90])
+            assert hi - lo > 40, f"seed {seed}: a label box without printed contrast"
+            dark = np.mean(inner < (lo + hi) / 2)
+            assert 0.2 < dark < 0.8, f"seed {seed}: ink share {dark:.2f} is not a code's"
+            checked += 1
+    assert checked >= 3
