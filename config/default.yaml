@@ -72,7 +72,7 @@ ranging:
     method: known_size
     shape: sphere
     width_m: 0.065     # a typical round tomato, 6.5 cm across
-  label:               # a shelf label, 10 x 5 cm, on the shelf edge (not on the floor)
+  label:               # the printed code (barcode or QR) of a shelf label, 10 x 5 cm: set your code size
     method: known_size
     shape: plate
     width_m: 0.10
