@@ -105,3 +105,52 @@ def test_recall_on_real_tomato_val(session) -> None:
         h, t = _recall(det.detect(cv2.imread(str(it.path))), edges_to_centres(it.xyxy), it.class_id)
         hit, total = hit + h, total + t
     assert hit / total >= 0.7, f"tomato recall {hit}/{total} on 20 val images"
+
+
+REAL_OBJECTS = REPO.parent / "shared" / "data" / "realobjects" / "train"
+# VOC AP50 floors on the held-out real photos (MODEL.md has the measured figures)
+LABEL_AP50_MIN = 0.84
+BOX_AP50_MIN = 0.50
+TOMATO_AP50_MIN = 0.86
+
+
+@pytest.fixture(scope="module")
+def real_objects_val(tmp_path_factory) -> Path:
+    if not (REAL_OBJECTS / "sources.json").is_file():
+        pytest.skip(f"real photos of labels and boxes not present at {REAL_OBJECTS}")
+    from detectors.training.split_real import split
+
+    out = tmp_path_factory.mktemp("realobjects_split")
+    split(REAL_OBJECTS, out)
+    return out / "val"
+
+
+def test_labels_and_boxes_on_held_out_real_photos(session, real_objects_val) -> None:
+    """VOC AP50 on the capture runs and sources the training never saw (split_real), with the
+    classes each source does not annotate ignored; tomatoes are in none of these photos."""
+    from detectors.yolo import YoloDetector
+    from edge.evaluation import AP_DETECT_CONF, run_eval
+
+    det = YoloDetector(MODEL, confidence=AP_DETECT_CONF, iou=0.6)
+    rep = run_eval(str(real_objects_val), det, conf_threshold=0.25, interpolation="voc", absent=("tomato",))
+    label, box = rep.by_name("label"), rep.by_name("box")
+    assert label.n_gt > 50 and box.n_gt > 500
+    assert label.ap50 >= LABEL_AP50_MIN and box.ap50 >= BOX_AP50_MIN, rep.format_table()
+    tomato_fp = {e.name: e for e in rep.empty_fp}["tomato"]
+    assert tomato_fp.n_images == rep.n_images and tomato_fp.per_image <= 0.12, rep.format_table()
+
+
+def test_tomato_photos_give_no_labels_or_boxes(session) -> None:
+    """The greenhouse photos hold no labels and no boxes: at the operating threshold the model
+    reports at most one in twenty photos of either, and tomato AP50 holds."""
+    if not REAL_VAL.is_dir():
+        pytest.skip(f"real data not present at {REAL_VAL}")
+    from detectors.yolo import YoloDetector
+    from edge.evaluation import AP_DETECT_CONF, run_eval
+
+    rep = run_eval(str(REAL_VAL), YoloDetector(MODEL, confidence=AP_DETECT_CONF), conf_threshold=0.25,
+                   interpolation="voc")
+    fp = {e.name: e for e in rep.empty_fp}
+    assert fp["label"].n_images == fp["box"].n_images == rep.n_images == 134
+    assert fp["label"].per_image <= 0.05 and fp["box"].per_image <= 0.05, rep.format_table()
+    assert rep.by_name("tomato").ap50 >= TOMATO_AP50_MIN, rep.format_table()
