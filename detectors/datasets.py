@@ -245,8 +245,10 @@ def read_sources_json(
         raw = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise DatasetError(f"{path}: cannot read as JSON ({str(exc)[:200]})") from None
-    if not isinstance(raw, dict) or not raw:
+    if not isinstance(raw, dict):
         raise DatasetError(f"{path}: expected an object {{prefix: [class names]}}")
+    if not raw:
+        raise DatasetError(f"{path}: no prefixes; expected {{prefix: [class names]}}")
     out = {}
     for prefix, classes in raw.items():
         where = f"{path}: {prefix!r}"
@@ -254,6 +256,8 @@ def read_sources_json(
             raise DatasetError(f"{where}: an empty prefix would match every image")
         if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
             raise DatasetError(f"{where}: expected a list of class names, got {str(classes)[:100]}")
+        if not classes:
+            raise DatasetError(f"{where}: lists no classes (a source annotates at least one)")
         unknown = [c for c in classes if c not in names]
         if unknown:
             raise DatasetError(f"{where}: class {unknown[0]!r} is not one of {names}")
@@ -262,7 +266,8 @@ def read_sources_json(
 
 
 def source_of(stem: str, sources: Mapping[str, frozenset]) -> Optional[str]:
-    """The longest ``sources`` prefix ``stem`` starts with (None: no match)."""
+    """The longest ``sources`` prefix ``stem`` starts with (None: no match): with ``b`` and
+    ``bc_`` both listed, ``bc_1`` is ``bc_``'s."""
     hits = [p for p in sources if stem.startswith(p)]
     return max(hits, key=len) if hits else None
 
@@ -283,7 +288,7 @@ def load_yolo_folder(
     folder = Path(folder)
     ignore_dir = folder / "ignore"
     ignore_dir = ignore_dir if ignore_dir.is_dir() else None
-    sources = read_sources_json(folder / SOURCES_FILE, class_names) if (folder / SOURCES_FILE).is_file() else None
+    sources = read_sources_json(folder / SOURCES_FILE, class_names) if (folder / SOURCES_FILE).exists() else None
     for img, txt in _paired_files(folder, "labels", ".txt", "YOLO txt"):
         annotated, source = None, ""
         if sources is not None:

@@ -353,12 +353,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     e = sub.add_parser("eval", help="per-class AP of a model on a VOC folder, a YOLO folder or sim:// scenes")
-    e.add_argument("data")
+    e.add_argument("data", help="a VOC folder (images/, annotations/), a YOLO folder (images/, labels/, "
+                   "optional ignore/ and sources.json) or sim://KIND?seeds=A-B")
     e.add_argument("--model", default=None, help="ONNX model (default: the configured or bundled one)")
-    e.add_argument("--config")
-    e.add_argument("--json", action="store_true")
-    e.add_argument("--plot", default="pr_curve.png", help="precision-recall plot to write (PNG)")
-    e.add_argument("--limit", type=int, default=None, help="evaluate at most N images")
+    e.add_argument("--config", help="config whose detector settings and camera are used (default: the embedded one)")
+    e.add_argument("--json", action="store_true", help="print the report as JSON")
+    e.add_argument("--plot", default="pr_curve.png", help="precision-recall plot to write (PNG; default pr_curve.png)")
+    e.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate at most N images")
     e.add_argument("--min-size", type=float, default=None, metavar="PX",
                    help="leave out objects smaller than PX (square root of the box area, image pixels): "
                         "such ground truth is ignored, and so are unmatched detections that small")
@@ -368,7 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="NMS IoU of the detector for this evaluation (default: the config's detector.iou)")
     e.add_argument("--absent", nargs="+", default=None, metavar="CLASS",
                    help="classes known to be in none of the images: with a sources.json, count them as "
-                        "annotated everywhere (every detection of them is a false positive)")
+                        "annotated everywhere (every detection of them is a false positive); without "
+                        "one every class already counts as annotated (put DATA first)")
     e.set_defaults(func=cmd_eval)
 
     c = sub.add_parser("check-config", help="validate a config file (exit 0, or 2 with the errors)")

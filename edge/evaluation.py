@@ -342,7 +342,10 @@ class EvalReport:
                      "precision": self.mean_precision, "recall": self.mean_recall},
             "per_source": {name: {"n_images": r.n_images,
                                   "classes": {c.name: {"n_gt": c.n_gt, "ap50": c.ap50, "ap50_95": c.ap50_95}
-                                              for c in r.classes if c.n_gt > 0}}
+                                              for c in r.classes if c.n_gt > 0},
+                                  "fp_on_empty_images": {e.name: {"n_images": e.n_images, "n_det": e.n_det,
+                                                                  "per_image": e.per_image}
+                                                         for e in r.empty_fp if e.n_images}}
                            for name, r in self.per_source},
             "fp_on_empty_images": [{"class_id": e.class_id, "name": e.name, "n_images": e.n_images,
                                     "n_det": e.n_det, "per_image": e.per_image} for e in self.empty_fp],
@@ -745,6 +748,10 @@ def run_eval(
     ev = DetectionEvaluator(names, min_size_px=min_size_px, interpolation=interpolation)
     per_source: dict[str, DetectionEvaluator] = {}
     for sample in iter_eval_data(data_spec, names, camera=camera, mount=mount, limit=limit):
+        if sample.annotated is not None and sample.annotated & absent_ids:
+            both = names[min(sample.annotated & absent_ids)]
+            raise ConfigError(f"--absent {both}: source {sample.group!r} of {data_spec} annotates {both!r}, "
+                              f"so it is not absent from these images")
         det = detector.detect(sample.image_bgr)
         ann = None if sample.annotated is None else sample.annotated | absent_ids
         kw = dict(ignore_xyxy=sample.ignore_xyxy, ignore_cls=sample.ignore_cls, annotated=ann)

@@ -123,11 +123,15 @@ def test_run_eval_honours_sources_json_reports_per_source_and_absent_classes(tmp
     assert d["per_source"]["bc_"]["classes"]["label"]["ap50"] == pytest.approx(1.0)
     with pytest.raises(ConfigError, match="pear"):
         run_eval(str(folder), _Fixed(outputs), conf_threshold=0.25, absent=("pear",))
+    with pytest.raises(ConfigError, match="source 'bc_' .* annotates 'label'"):
+        run_eval(str(folder), _Fixed(outputs), conf_threshold=0.25, absent=("label",))
+    assert d["per_source"]["wh_"]["fp_on_empty_images"]["tomato"]["per_image"] == pytest.approx(1.0)
 
 
 def test_sources_json_errors_name_the_file_and_the_entry(tmp_path: Path) -> None:
     p = tmp_path / "sources.json"
     for text, msg in [("[1]", "expected an object"), ('{"a_": ["pear"]}', "'pear' is not one of"),
+                      ("{}", "no prefixes"), ('{"a_": []}', "lists no classes"),
                       ('{"": ["box"]}', "empty prefix"), ('{"a_": "box"}', "expected a list"),
                       ("{", "cannot read as JSON")]:
         p.write_text(text)
@@ -141,6 +145,10 @@ def test_sources_json_errors_name_the_file_and_the_entry(tmp_path: Path) -> None
         load_yolo_folder(folder, 3)
     folder = _yolo_folder(tmp_path / "e", {"bc_": ["label"]}, {"bc_1": [(2, 20, 20, 60, 40)]})
     with pytest.raises(DatasetError, match="class id 2 is not one that source 'bc_' annotates"):
+        load_yolo_folder(folder, 3)
+    (folder / "sources.json").unlink()
+    (folder / "sources.json").mkdir()  # a folder where the file should be: said, not skipped
+    with pytest.raises(DatasetError, match="cannot read as JSON"):
         load_yolo_folder(folder, 3)
 
 
