@@ -302,17 +302,6 @@ def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, ink, t
     roi += a * np.asarray(ink, np.float32)
 
 
-def _barcode(tex: np.ndarray, rng: np.random.Generator, x0: int, y0: int, x1: int, y1: int) -> None:
-    x = x0
-    black = True
-    while x < x1:
-        wbar = int(rng.integers(1, 5))
-        if black:
-            tex[y0:y1, x:min(x + wbar, x1)] = 0.05
-        x += wbar
-        black = not black
-
-
 # EAN-13's digit patterns (L and R codes; G is R reversed): seven modules per digit, 1 = bar
 _EAN_L = ("0001101", "0011001", "0010011", "0111101", "0100011", "0110001", "0101111", "0111011",
           "0110111", "0001011")
@@ -406,14 +395,11 @@ def chessboard_texture(squares_xy: tuple[int, int], px_per_square: int = 16, mar
     return tex
 
 
-def _label_texture(rng: np.random.Generator, aspect_wh: float, codes: bool = True) -> np.ndarray:
-    """A printed sticker or sign: white with barcodes, text blocks, a coloured band or a
-    chessboard; ``codes=False``: text, bands and frames only (the code region, the ``label``
-    class, is then drawn as a plate of its own by :func:`_add_label`)."""
-    kind = rng.choice(["barcode", "text", "mixed", "chess"], p=[0.3, 0.25, 0.35, 0.1])
-    if not codes:
-        kind = "text" if kind != "chess" else "chess"
-    if kind == "chess":
+def _sticker_texture(rng: np.random.Generator, aspect_wh: float) -> np.ndarray:
+    """A printed sticker or sign without a code: white with text lines, a coloured header band
+    and a frame, or (one time in ten) a chessboard. The code region a sticker may carry, the
+    ``label`` class, is a plate of its own (:func:`_add_label`)."""
+    if rng.choice(2, p=[0.9, 0.1]) == 1:  # a chessboard
         nx = int(rng.integers(4, 9))
         ny = max(3, int(round(nx / max(aspect_wh, 0.3))))
         return chessboard_texture((nx, ny), 16, 0.6)
@@ -427,27 +413,13 @@ def _label_texture(rng: np.random.Generator, aspect_wh: float, codes: bool = Tru
         tex[: H // 5] = band
     ink = (0.05, 0.05, 0.05)
     y = H // 5 + 6 if rng.random() < 0.5 else 8
-    if kind in ("barcode", "mixed"):
-        bh = int(H * rng.uniform(0.3, 0.5))
-        x0 = int(W * rng.uniform(0.05, 0.15))
-        _barcode(tex, rng, x0, y, int(W * rng.uniform(0.7, 0.95)), min(H - 4, y + bh))
-        y += bh + 4
-        if y + 12 < H:
-            digits = "".join(str(int(d)) for d in rng.integers(0, 10, 12))
-            _text(tex, digits, (x0, min(H - 4, y + 14)), 0.5, ink)
-            y += 20
     lines = 0
-    while y + 16 < H and lines < 6 and (kind != "barcode" or lines < 1):
+    while y + 16 < H and lines < 6:
         scale = float(rng.uniform(0.45, 0.9)) if lines == 0 else float(rng.uniform(0.35, 0.6))
         thick = 2 if lines == 0 and rng.random() < 0.6 else 1
         _text(tex, _rand_text(rng), (int(rng.integers(4, 20)), y + int(22 * scale)), scale, ink, thick)
         y += int(30 * scale) + 4
         lines += 1
-    if codes and rng.random() < 0.3:  # a QR-like block
-        s = min(H, W) // 3
-        cells = (rng.random((8, 8)) < 0.5).astype(np.float32)
-        blk = cv2.resize(cells, (s, s), interpolation=cv2.INTER_NEAREST)
-        tex[H - s - 4:H - 4, W - s - 4:W - 4] = (paper * (1 - blk) + 0.05 * blk)[..., None]
     if rng.random() < 0.5:
         cv2.rectangle(tex, (1, 1), (W - 2, H - 2), ink, 1)
     return tex
@@ -1376,7 +1348,7 @@ def _add_label(b: _Builder, centre: np.ndarray, u: np.ndarray, v: np.ndarray, lw
     n = _cross(u, v)
     sticker_rng = np.random.default_rng(int(rng.integers(2**31)))
     b.prims.append(_Plate(-1, centre, u, v, lw / 2, lh / 2, "rect", np.ones(3, np.float32),
-                          _Lazy(_label_texture, sticker_rng, lw / lh, False), 0.0))
+                          _Lazy(_sticker_texture, sticker_rng, lw / lh), 0.0))
     if rng.random() >= code_p:
         return
     code_rng = np.random.default_rng(int(rng.integers(2**31)))

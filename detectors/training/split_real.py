@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from detectors.datasets import IMAGE_SUFFIXES, SOURCES_FILE, DatasetError, read_sources_json, source_of
+from detectors.datasets import SOURCES_FILE, DatasetError, _image_files, read_sources_json, source_of
 
 # source prefix -> the capture groups held out for validation ("*": the whole source)
 VAL_GROUPS: dict[str, tuple[str, ...]] = {
@@ -89,10 +89,7 @@ def split(src: Path, out: Path) -> dict[str, dict[str, int]]:
                 if old.is_symlink():
                     old.unlink()
         (out / side / SOURCES_FILE).write_text((src / SOURCES_FILE).read_text())
-    images = sorted(p for p in (src / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    if not images:
-        raise DatasetError(f"{src / 'images'}: no images")
-    for img in images:
+    for img in _image_files(src / "images"):
         prefix = source_of(img.stem, sources)
         if prefix is None:
             raise DatasetError(f"{img}: its name starts with none of the prefixes in {src / SOURCES_FILE}")
