@@ -21,11 +21,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.sim import default_mount, make_scene  # noqa: E402
 from edge.camera_model import CameraModel  # noqa: E402
 from edge.ranging.outline import ObjectShape  # noqa: E402
 from edge.ranging.stereo import StereoRanger  # noqa: E402
 from edge.types import Frame  # noqa: E402
+from sim import default_mount, make_scene  # noqa: E402
 
 BASELINE_M = 0.06
 BOX_COUNTS = (1, 2, 4, 8, 16)

@@ -50,7 +50,7 @@ import numpy as np
 from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
 from edge.types import (LABEL_MIN_AREA_PX, LABEL_MIN_SEEN_FRACTION, LABEL_MIN_SIDE_PX, Detections,
-                        edges_to_centres)
+                        edges_to_centres, truth_to_gt)
 
 log = logging.getLogger(__name__)
 
@@ -606,42 +606,8 @@ def parse_seeds(text: str, where: str = "seeds") -> tuple[int, ...]:
     return tuple(seeds)
 
 
-def _class_index(names: Sequence[str]) -> dict[str, int]:
-    return {str(n): i for i, n in enumerate(names)}
-
-
-def truth_to_gt(
-    truths,
-    names: Sequence[str],
-    min_visible_fraction: float = SIM_MIN_VISIBLE_FRACTION,
-    min_area_px: float = SIM_MIN_AREA_PX,
-    min_side_px: float = SIM_MIN_SIDE_PX,
-):
-    """Split simulator truths into ground truth and ignore boxes.
-
-    An object in view is ground truth when at least ``min_visible_fraction`` of it is seen
-    (``seen_fraction``: neither hidden by nearer objects nor outside the image, so a sliver of
-    an object at the border is not one) and its box has at least ``min_area_px`` and both sides
-    at least ``min_side_px`` (the labelling rule of the synthetic training data); otherwise it is an ignore box, so detecting it is neither a
-    hit nor a false positive. The boxes are ``label_box_xyxy``: the tight box of the part seen,
-    as photos are annotated. Objects out of view (``box_xyxy`` None) and of classes not in
-    ``names`` (looked up by name) are dropped. Returns ``(gt_xyxy, gt_cls, ignore_xyxy,
-    ignore_cls)``.
-    """
-    index = _class_index(names)
-    gt, gc, ig, ic = [], [], [], []
-    for t in truths:
-        if t.box_xyxy is None or t.class_name not in index:
-            continue
-        labelled = t.is_labelled(min_visible_fraction, min_area_px, min_side_px)
-        (gt if labelled else ig).append(t.label_box_xyxy)
-        (gc if labelled else ic).append(index[t.class_name])
-    return (np.asarray(gt, np.float32).reshape(-1, 4), np.asarray(gc, np.int64),
-            np.asarray(ig, np.float32).reshape(-1, 4), np.asarray(ic, np.int64))
-
-
 def _iter_sim(spec: str, names, camera, mount, limit) -> Iterator[EvalSample]:
-    from drivers import sim  # local: the simulator is only needed for sim:// sets
+    import sim  # local: the simulator is only needed for sim:// sets
 
     parts = urlsplit(spec)
     kind = (parts.netloc or parts.path.strip("/")).lower()

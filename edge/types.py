@@ -15,7 +15,7 @@ letterbox mapping, the evaluator's file reader, the synthetic data writer).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
@@ -110,6 +110,37 @@ class TruthObject:
         x1, y1, x2, y2 = box
         w, h = x2 - x1, y2 - y1
         return self.seen_fraction >= min_seen_fraction and w * h >= min_area_px and min(w, h) >= min_side_px
+
+
+def truth_to_gt(
+    truths: Iterable[TruthObject],
+    names: Sequence[str],
+    min_visible_fraction: float = LABEL_MIN_SEEN_FRACTION,
+    min_area_px: float = LABEL_MIN_AREA_PX,
+    min_side_px: float = LABEL_MIN_SIDE_PX,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Split simulator truths into ground truth and ignore boxes.
+
+    An object in view is ground truth when it passes :meth:`TruthObject.is_labelled` (the
+    labelling rule of the synthetic training data): at least ``min_visible_fraction`` of it seen
+    (``seen_fraction``: neither hidden by nearer objects nor outside the image, so a sliver of
+    an object at the border is not one), its box at least ``min_area_px`` with both sides at
+    least ``min_side_px``; otherwise it is an ignore box, so detecting it is neither a hit nor a
+    false positive. The boxes are ``label_box_xyxy``: the tight box of the part seen, as photos
+    are annotated. Objects out of view (``box_xyxy`` None) and of classes not in
+    ``names`` (looked up by name) are dropped. Returns ``(gt_xyxy, gt_cls, ignore_xyxy,
+    ignore_cls)``.
+    """
+    index = {str(n): i for i, n in enumerate(names)}
+    gt, gc, ig, ic = [], [], [], []
+    for t in truths:
+        if t.box_xyxy is None or t.class_name not in index:
+            continue
+        labelled = t.is_labelled(min_visible_fraction, min_area_px, min_side_px)
+        (gt if labelled else ig).append(t.label_box_xyxy)
+        (gc if labelled else ic).append(index[t.class_name])
+    return (np.asarray(gt, np.float32).reshape(-1, 4), np.asarray(gc, np.int64),
+            np.asarray(ig, np.float32).reshape(-1, 4), np.asarray(ic, np.int64))
 
 
 @dataclass(frozen=True, eq=False)

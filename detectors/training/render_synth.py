@@ -34,7 +34,7 @@ HELDOUT_SEED_START = 1_000_000
 def render(out: Path, seed_from: int, seed_to: int, size_wh: tuple[int, int] = (640, 480),
            allow_heldout: bool = False) -> int:
     """Render seeds ``[seed_from, seed_to)``; existing files are kept (resumable). Returns count."""
-    from drivers.sim import training_sample_with_ignore
+    from sim import training_sample_with_ignore
 
     if not allow_heldout and seed_to > HELDOUT_SEED_START:
         raise ValueError(f"seeds >= {HELDOUT_SEED_START} are held out for evaluation; pass --heldout")

@@ -1,5 +1,5 @@
-# Calibration of the default simulated camera (drivers/sim.py renders through exactly this model,
-# so it is the ground truth: rms_px 0). 640x480, about 70 deg horizontal field of view
+# Calibration of the default simulated camera (the simulator, sim/, renders through exactly this
+# model, so it is the ground truth: rms_px 0). 640x480, about 70 deg horizontal field of view
 # (fx = 320 / tan(35 deg)), barrel distortion in OpenCV order k1 k2 p1 p2 k3.
 image_size_wh: [640, 480]
 camera_matrix:

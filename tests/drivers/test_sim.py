@@ -10,9 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
+import sim
+from drivers.sim import SimSource
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
-from drivers import sim
+from edge.types import TruthObject
+from sim.truth import _in_frame_fraction, _seen_box
 
 ROOT = Path(__file__).resolve().parents[2]
 W, H = 320, 240
@@ -345,11 +348,11 @@ def test_project_outline_keeps_folded_points_outside(cam):
 ])
 def test_sim_url_errors(cam, url, err):
     with pytest.raises(CameraError, match=err):
-        sim.SimSource(url, cam)
+        SimSource(url, cam)
 
 
 def test_sim_source_frames(cam):
-    with sim.SimSource("sim://greenhouse?seed=4&fps=0&stereo=0.06&loop=0&period=0.2", cam) as src:
+    with SimSource("sim://greenhouse?seed=4&fps=0&stereo=0.06&loop=0&period=0.2", cam) as src:
         frames = []
         while (f := src.read(1.0)) is not None:
             frames.append(f)
@@ -380,7 +383,7 @@ def _sphere_front_z(camera: CameraModel, u: int, v: int, centre, radius: float) 
 
 @pytest.mark.parametrize("kind", sim.SCENE_KINDS)
 def test_sim_depth_at_sphere_centres_is_the_front_surface_z(cam, kind):
-    with sim.SimSource(f"sim://{kind}?seed=1&fps=0&depth=1&loop=0&period=0.07&noise=0", cam) as src:
+    with SimSource(f"sim://{kind}?seed=1&fps=0&depth=1&loop=0&period=0.07&noise=0", cam) as src:
         frame = src.read(5.0)
     assert frame.depth_m is not None
     assert frame.depth_m.dtype == np.float32 and frame.depth_m.shape == (H, W)
@@ -399,7 +402,7 @@ def test_sim_depth_at_sphere_centres_is_the_front_surface_z(cam, kind):
     if kind == "greenhouse":
         assert checked >= 1  # tomatoes are spheres
     # the depth image is the image's: the same frame without depth is the same picture
-    with sim.SimSource(f"sim://{kind}?seed=1&fps=0&loop=0&period=0.07&noise=0", cam) as plain:
+    with SimSource(f"sim://{kind}?seed=1&fps=0&loop=0&period=0.07&noise=0", cam) as plain:
         assert np.array_equal(plain.read(5.0).image, frame.image)
 
 
@@ -424,7 +427,7 @@ def test_sim_depth_is_nan_where_nothing_is_hit_and_the_floor_z_is_its_plane(cam)
 
 
 def test_sim_stereo_depth_is_the_left_views_z(cam):
-    with sim.SimSource("sim://warehouse?seed=2&fps=0&stereo=0.06&depth=1&loop=0&period=0.07&noise=0", cam) as src:
+    with SimSource("sim://warehouse?seed=2&fps=0&stereo=0.06&depth=1&loop=0&period=0.07&noise=0", cam) as src:
         f = src.read(5.0)
     scene = sim.make_scene("warehouse", 2, cam, sim.default_mount("warehouse"))
     _, _, disp, _ = scene.render_stereo(0.06, 0.0, noise=False)
@@ -438,13 +441,13 @@ def test_in_frame_fraction_of_outlines_cut_by_the_border():
     phi = np.linspace(0, 2 * np.pi, 721)[:-1]
     circle = np.column_stack([np.cos(phi), np.sin(phi)]) * 20.0
     # centred on the right pixel edge (x = w - 0.5): half of the disc is inside
-    assert sim._in_frame_fraction(circle + (w - 0.5, 240), (w, h)) == pytest.approx(0.5, abs=1e-3)
-    assert sim._in_frame_fraction(circle + (320, 240), (w, h)) == pytest.approx(1.0, abs=1e-9)
+    assert _in_frame_fraction(circle + (w - 0.5, 240), (w, h)) == pytest.approx(0.5, abs=1e-3)
+    assert _in_frame_fraction(circle + (320, 240), (w, h)) == pytest.approx(1.0, abs=1e-9)
     # a 10 x 10 square with 3 px of its width inside the left edge (x = -0.5)
     sq = np.array([[-7.5, 100], [2.5, 100], [2.5, 110], [-7.5, 110]], float)
-    assert sim._in_frame_fraction(sq, (w, h)) == pytest.approx(0.3, abs=1e-6)
+    assert _in_frame_fraction(sq, (w, h)) == pytest.approx(0.3, abs=1e-6)
     # the corner: a quarter of the disc
-    assert sim._in_frame_fraction(circle + (-0.5, -0.5), (w, h)) == pytest.approx(0.25, abs=1e-3)
+    assert _in_frame_fraction(circle + (-0.5, -0.5), (w, h)) == pytest.approx(0.25, abs=1e-3)
 
 
 def test_objects_cut_by_the_border_report_it_and_slivers_are_not_labelled(renders, cam):
@@ -465,7 +468,7 @@ def test_objects_cut_by_the_border_report_it_and_slivers_are_not_labelled(render
                                        and (sx2 - sx1) * (sy2 - sy1) >= 30 and min(sx2 - sx1, sy2 - sy1) >= 3)
     assert inside > 10 and cut > 3
     # a tomato of which a 4 px sliver shows is no label, however unoccluded it is
-    sliver = sim.TruthObject("tomato", 0, "sphere", (0.065,) * 3, (0, 0, 1.0), (1.0, 0, 0), (w - 4.5, 40.0, w - 0.5, 66.0),
+    sliver = TruthObject("tomato", 0, "sphere", (0.065,) * 3, (0, 0, 1.0), (1.0, 0, 0), (w - 4.5, 40.0, w - 0.5, 66.0),
                              visible_fraction=1.0, in_frame_fraction=0.1)
     assert not sliver.is_labelled()
 
@@ -474,12 +477,12 @@ def test_seen_box_keeps_the_outline_where_seen_and_cuts_where_hidden():
     ids = np.full((60, 80), -1, np.int32)
     box = (10.3, 20.6, 30.2, 40.4)  # pixel centres 11..30 x 21..40 lie inside
     ids[21:41, 11:31] = 3
-    assert sim._seen_box(box, ids, 3) == box  # unoccluded: the analytic outline, exact
+    assert _seen_box(box, ids, 3) == box  # unoccluded: the analytic outline, exact
     ids[21:41, 24:31] = 7  # a nearer object hides columns 24..30
     ids[21:26, 11:24] = 7  # and rows 21..25
-    assert sim._seen_box(box, ids, 3) == pytest.approx((10.3, 25.5, 23.5, 40.4))
+    assert _seen_box(box, ids, 3) == pytest.approx((10.3, 25.5, 23.5, 40.4))
     ids[ids == 3] = 7
-    assert sim._seen_box(box, ids, 3) is None  # nothing of it seen
+    assert _seen_box(box, ids, 3) is None  # nothing of it seen
 
 
 def test_seen_boxes_of_scenes_lie_in_the_outline_box_and_equal_it_when_all_is_seen(renders, cam):

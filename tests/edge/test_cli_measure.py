@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import yaml
 
-from drivers.sim import make_scene
 from edge import cli
 from edge.camera_model import CameraModel, MountPose
+from sim import make_scene
 
 REPO = Path(__file__).resolve().parents[2]
 MOUNT = MountPose(z_m=0.9, pitch_deg=5.0)

@@ -30,9 +30,8 @@ from edge.evaluation import (
     parse_seeds,
     plot_pr,
     run_eval,
-    truth_to_gt,
 )
-from edge.types import Detections, TruthObject
+from edge.types import Detections, TruthObject, truth_to_gt
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -493,7 +492,7 @@ def sim_samples():
 
 
 def test_iter_eval_data_sim(sim_samples):
-    from drivers import sim
+    import sim
 
     cam, samples = sim_samples
     assert [s.source for s in samples] == ["sim://greenhouse?seeds=1000000", "sim://greenhouse?seeds=1000001"]

@@ -76,7 +76,7 @@ def _recall(dets, gt_xyxy: np.ndarray, gt_cls: np.ndarray) -> tuple[int, int]:
 
 
 def test_recall_on_heldout_sim_scenes(session) -> None:
-    sim = pytest.importorskip("drivers.sim")
+    sim = pytest.importorskip("sim")
     from detectors.yolo import YoloDetector
 
     det = YoloDetector(MODEL, confidence=0.25)

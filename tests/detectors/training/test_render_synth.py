@@ -9,7 +9,7 @@ import pytest
 
 from detectors.datasets import load_yolo_folder
 from detectors.training.render_synth import HELDOUT_SEED_START, main, render
-from drivers import sim
+from sim import training_sample_with_ignore
 
 SIZE_WH = (320, 240)
 
@@ -21,7 +21,7 @@ def test_render_writes_what_training_sample_gives(tmp_path: Path) -> None:
     assert [it.path.name for it in items] == ["0000003.jpg", "0000004.jpg"]
     assert (out / "sizes.txt").read_text().split() == ["0000003", "320", "240", "0000004", "320", "240"]
     for seed, it in zip((3, 4), items):
-        _, xyxy, cls, ig_xyxy, ig_cls = sim.training_sample_with_ignore(seed, size_wh=SIZE_WH)
+        _, xyxy, cls, ig_xyxy, ig_cls = training_sample_with_ignore(seed, size_wh=SIZE_WH)
         # the simulator's boxes are in pixel centres (clipped to -0.5 .. size - 0.5), the file's
         # in pixel edges: half a pixel more, inside 0 .. size
         xyxy, ig_xyxy = xyxy + 0.5, ig_xyxy + 0.5

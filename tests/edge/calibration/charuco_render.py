@@ -1,11 +1,11 @@
 """ChArUco boards rendered through a distorted camera, for the calibration tests.
 
 The board's printed image (OpenCV's ``generateImage``) is the texture of a plane; every output
-pixel is traced backwards: its undistorted ray (``drivers.sim.camera_rays``, exact per pixel
+pixel is traced backwards: its undistorted ray (``sim.camera_rays``, exact per pixel
 centre, spread to ``supersample``² sub-pixel positions through the ray field's local Jacobian)
 meets the board plane, and the texture is read there with bilinear sampling. The samples are
 averaged per pixel (a box filter) and blurred by a small Gaussian lens PSF, as
-``drivers.sim.render_chessboard`` does. A homography warp would ignore the lens distortion the
+``sim.render_chessboard`` does. A homography warp would ignore the lens distortion the
 calibration has to recover; this does not.
 """
 
@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from drivers.sim import camera_rays
+from sim import camera_rays
 from edge.camera_model import CameraModel
 
 _FIELDS: dict[tuple, np.ndarray] = {}

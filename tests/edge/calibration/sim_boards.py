@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from drivers.sim import render_chessboard
 from edge.camera_model import CameraModel, MountPose
+from sim import render_chessboard
 
 # A wide-ish 640x480 camera with strong barrel distortion, principal point off centre.
 TRUE_CAMERA = CameraModel(

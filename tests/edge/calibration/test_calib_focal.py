@@ -82,7 +82,7 @@ def test_border_and_off_centre_boxes_are_warned_about():
 def test_recovers_the_focal_of_a_rendered_pinhole_camera():
     """A board facing the camera at a known depth: the tight box of its corner rectangle gives
     the true fx (no distortion, so the formula is exact up to corner detection)."""
-    from drivers.sim import render_chessboard
+    from sim import render_chessboard
     from edge.calibration.chessboard import Board, detect_board
 
     cam = CameraModel(np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]), np.zeros(5), (640, 480))

@@ -260,7 +260,7 @@ def test_simulated_tomatoes_range_to_their_front_surface():
     """Depth from the simulator's ground-truth disparity (Z = f·B/d): the median depth of the
     inner half of an unhidden tomato's box lies on its front cap, between the centre's depth
     minus the radius and the centre's depth."""
-    from drivers import sim
+    import sim
 
     cam = CameraModel.from_fov(W, H, 70)
     baseline_m = 0.06

@@ -1,4 +1,4 @@
-"""The mono methods against the simulator's ground truth (drivers/sim.py), on its exact boxes
+"""The mono methods against the simulator's ground truth (the sim package), on its exact boxes
 through a strongly distorted lens."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import ranging_truth as rt
 from edge.camera_model import MountPose
 from edge.ranging import GroundPlaneRanger, KnownSizeRanger, ObjectShape
 
-sim = pytest.importorskip("drivers.sim", reason="drivers/sim.py is not importable")
+sim = pytest.importorskip("sim", reason="the sim package is not importable")
 
 GREENHOUSE_MOUNT = MountPose(z_m=0.9, pitch_deg=5.0)
 WAREHOUSE_MOUNT = MountPose(z_m=1.0, pitch_deg=15.0)

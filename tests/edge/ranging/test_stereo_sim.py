@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.sim import default_mount, make_scene
 from edge.camera_model import CameraModel
 from edge.ranging.outline import ObjectShape
 from edge.ranging.stereo import StereoRanger
 from edge.types import Frame
+from sim import default_mount, make_scene
 
 BASELINE_M = 0.06
 SEEDS = (0, 1, 2, 3, 4, 5)
