@@ -26,6 +26,9 @@ def _rot_z(a: float) -> np.ndarray:
 
 
 class _Builder:
+    """What a scene builder lays out: the primitives (clutter included) and the objects with
+    ground truth, and the camera's view (field of view, visible heights) to place them in."""
+
     def __init__(self, rng: np.random.Generator, camera: CameraModel, mount: MountPose):
         self.rng = rng
         self.camera = camera
@@ -48,13 +51,6 @@ class _Builder:
         lo = self.mount.z_m - dist_m * math.tan(min(half_v + pitch, 1.45)) - 0.1
         hi = self.mount.z_m + dist_m * math.tan(min(max(half_v - pitch, -1.45), 1.45)) + 0.1
         return lo, hi
-
-    def cam_dir_world(self) -> np.ndarray:
-        return self.mount.R_robot_cam @ np.array([0, 0, 1.0])
-
-    def point_along_pixel(self, u: float, v: float, range_m: float) -> np.ndarray:
-        ray = self.camera.pixel_to_ray(np.array([[u, v]]))[0]
-        return self.mount.cam_to_robot(ray * range_m)
 
     def billboard_axes(self, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Horizontal u (to the right as seen from the camera) and downward v for a vertical
