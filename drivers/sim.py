@@ -68,7 +68,7 @@ class SimSource(ThreadedSource):
         self._n = 0
         self.synchronous = self.fps <= 0  # rendered on demand in read(): nothing dropped
         log.info("%s: %dx%d, %s fps, %d objects", self.name, *self.camera.image_size_wh,
-                 self.fps or "max", len(self.scene._objects))
+                 self.fps or "max", self.scene.n_objects)
 
     def _frame_extras(self) -> Optional[tuple[np.ndarray, dict]]:
         clock_fps = self.fps if self.fps > 0 else 15.0

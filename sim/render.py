@@ -74,7 +74,7 @@ class SimScene:
                  speed_mps: float, prims: list, objects: list, light_world: np.ndarray,
                  ambient: float, diffuse: float, light_colour: np.ndarray,
                  floor_kind: str, sky_bgr: tuple, blur_sigma: float, noise_sigma: float,
-                 jpeg_quality: int, vignette: float, exposure: float) -> None:
+                 jpeg_quality: int, vignette: float, exposure: float, rail_x: float = 10.0) -> None:
         self.kind = kind
         self.seed = seed
         self.camera = camera
@@ -93,6 +93,12 @@ class SimScene:
         self.jpeg_quality = jpeg_quality
         self.vignette = vignette
         self.exposure = exposure
+        self._rail_x = rail_x  # greenhouse heating pipes: world x of the first pipe
+
+    @property
+    def n_objects(self) -> int:
+        """How many objects with ground truth the scene holds (in view or not)."""
+        return len(self._objects)
 
     # ----- frames -------------------------------------------------------------------------------
     def _world_to_cam(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -246,8 +252,6 @@ class SimScene:
     def _light_gain(light: "Light", n: np.ndarray) -> np.ndarray:
         lam = max(0.0, float(n @ light.direction))
         return (light.ambient + light.diffuse * lam) * light.colour
-
-    _rail_x = 10.0  # greenhouse heating pipes (world x of the first pipe), set by the builder
 
     @staticmethod
     def _rects(cam: CameraModel, o: np.ndarray, prims) -> list:

@@ -389,6 +389,6 @@ def make_scene(kind: str, seed: int, camera: CameraModel, mount: MountPose, **op
         jpeg_quality=int(opts.get("jpeg_quality", rng.integers(60, 96))),
         vignette=float(opts.get("vignette", rng.uniform(0.0, 0.3))),
         exposure=float(opts.get("exposure", rng.uniform(0.85, 1.15))),
+        rail_x=env["rail_x"],
     )
-    scene._rail_x = env["rail_x"]
     return scene
