@@ -49,8 +49,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
-from edge.types import (LABEL_MIN_AREA_PX, LABEL_MIN_SEEN_FRACTION, LABEL_MIN_SIDE_PX, Detections,
-                        edges_to_centres, truth_to_gt)
+from edge.types import Detections, edges_to_centres, truth_to_gt
 
 log = logging.getLogger(__name__)
 
@@ -62,11 +61,6 @@ RECALL_LEVELS_101: np.ndarray = np.linspace(0.0, 1.0, 101)
 RECALL_LEVELS_101.flags.writeable = False
 # Run the detector this low for AP (full PR curve); the configured threshold is applied after.
 AP_DETECT_CONF: float = 0.001
-# Simulated objects seen less than this are not ground truth; detections on them are ignored;
-# so are objects whose box is smaller (the synthetic training labels' rule, edge.types).
-SIM_MIN_VISIBLE_FRACTION: float = LABEL_MIN_SEEN_FRACTION
-SIM_MIN_AREA_PX: float = LABEL_MIN_AREA_PX
-SIM_MIN_SIDE_PX: float = LABEL_MIN_SIDE_PX
 DEFAULT_SIM_SEEDS: tuple[int, ...] = tuple(range(1_000_000, 1_000_200))
 # Camera for sim:// sets when none is given: 640x480, 70 degrees horizontal, no distortion.
 DEFAULT_SIM_SIZE_WH: tuple[int, int] = (640, 480)
