@@ -13,13 +13,14 @@ import os
 import re
 from pathlib import Path
 from typing import Any, Callable, Optional
-from urllib.parse import parse_qs
 
 import cv2
 import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
+from edge.urls import parse_url, split_query, url_scheme
+from drivers.schemes import LOCAL_FORMS, SCHEMES
 from drivers.source import FrameSource, Pacer, ThreadedSource
 
 log = logging.getLogger(__name__)
@@ -27,11 +28,7 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mjpg", ".mjpeg", ".h264", ".ts")
 
-ACCEPTED_FORMS = (
-    "sim://greenhouse | sim://warehouse (with ?seed=&fps=&stereo=&loop=), "
-    "a camera index (0), /dev/videoN, a video file, an image folder, rtsp://... or http(s)://..., "
-    "a GStreamer pipeline (contains '!')"
-)
+ACCEPTED_FORMS = ", ".join(f"{name}://" for name in SCHEMES) + ", " + LOCAL_FORMS
 
 
 class VideoCaptureSource(ThreadedSource):
@@ -66,7 +63,7 @@ class VideoCaptureSource(ThreadedSource):
             return int(url), (cv2.CAP_V4L2 if os.name == "posix" and Path("/dev").is_dir() else cv2.CAP_ANY), "device"
         if re.fullmatch(r"/dev/video\d+", url):
             return url, cv2.CAP_V4L2, "device"
-        if re.match(r"^(rtsp|rtsps|http|https)://", url):
+        if url_scheme(url) in SCHEMES:
             return url, cv2.CAP_FFMPEG, "stream"
         return url, cv2.CAP_ANY, "file"
 
@@ -191,45 +188,30 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
                 right_url: Optional[str] = None) -> FrameSource:
     """The frame source for ``url`` (not opened yet):
 
-    - ``sim://greenhouse``, ``sim://warehouse`` (needs ``camera``; ``mount`` defaults to the
-      scene's own): simulated scenes, see :class:`drivers.sim.SimSource`;
+    - ``scheme://...``: the opener of that scheme in :data:`drivers.schemes.SCHEMES` (the
+      simulator, an OAK, network streams);
+    - ``URL?sbs=1`` (one side-by-side stereo device) or ``right_url`` given (two devices, two
+      folders or two files): a stereo pair (:mod:`drivers.stereo`);
     - an existing folder: :class:`ImageFolderSource` (``fps``; ``FOLDER?loop=1`` loops it);
     - an existing file: a video file through :class:`VideoCaptureSource`;
-    - digits or ``/dev/videoN``: a V4L2 device; ``rtsp://``, ``http(s)://``: a stream;
-      anything containing ``!``: a GStreamer pipeline.
-
-    - ``oak://[device]?...``: a Luxonis OAK with depth aligned to RGB (:mod:`drivers.oak`);
-    - ``URL?sbs=1`` (one side-by-side stereo device) or ``right_url`` given (two devices, two
-      folders or two files): a stereo pair (:mod:`drivers.stereo`).
+    - digits or ``/dev/videoN``: a V4L2 device; anything containing ``!``: a GStreamer pipeline.
 
     Anything else raises :class:`CameraError` naming the URL and the accepted forms.
     """
     if not isinstance(url, str) or not url.strip():
         raise CameraError(f"source url {url!r}: empty; accepted: {ACCEPTED_FORMS}")
     url = url.strip()
-    if url.startswith("sim://"):
-        if camera is None:
-            raise CameraError(f"{url}: a sim:// source needs the camera model (camera.intrinsics)")
-        from drivers.sim import SimSource  # the simulator is only imported when asked for
-
-        if width or height:
-            w, h = camera.image_size_wh
-            camera = camera.scaled_to(int(width or w * (height or h) // h), int(height or h * (width or w) // w))
-        src = SimSource(url, camera, mount)
-        if fps is not None and "fps=" not in url:
-            src.fps = float(fps)
-        return src
-    if url.startswith("oak://"):
-        from drivers.oak import open_oak_source  # depthai itself is imported only on open()
-
-        return open_oak_source(url, width=width, height=height, fps=fps)
-    if right_url is not None or re.search(r"[?&]sbs=", url):
+    scheme = SCHEMES.get(url_scheme(url) or "")
+    request = dict(width=width, height=height, fps=fps, fourcc=fourcc, camera=camera, mount=mount)
+    if scheme is not None and scheme.pairs_itself:
+        return scheme.open(url, **request)
+    if right_url is not None or "sbs" in parse_url(url).options:
         from drivers.stereo import open_stereo_source
 
         return open_stereo_source(url, right_url, width=width, height=height, fps=fps, fourcc=fourcc)
+    if scheme is not None:
+        return scheme.open(url, **request)
     if "!" in url:
-        return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
-    if re.match(r"^(rtsp|rtsps|http|https)://", url):
         return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
     if url.isdigit() or re.fullmatch(r"/dev/video\d+", url):
         if url.startswith("/dev/") and not Path(url).exists():
@@ -240,16 +222,11 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
     p = Path(url)
     if p.is_dir():
         return ImageFolderSource(p, fps=fps)
-    if "?" in url and Path(url.split("?", 1)[0]).is_dir():
-        folder, query = url.split("?", 1)
-        q = {k: v[-1] for k, v in parse_qs(query).items()}
-        unknown = sorted(set(q) - {"loop", "fps"})
-        if unknown:
-            raise CameraError(f"{url}: unknown option(s) {unknown} for an image folder; accepted: loop, fps")
-        try:
-            return ImageFolderSource(folder, fps=float(q.get("fps", fps or 0)), loop=bool(int(q.get("loop", 0))))
-        except ValueError as exc:
-            raise CameraError(f"{url}: bad option value: {exc}") from exc
+    folder, query = split_query(url)
+    if query and Path(folder).is_dir():
+        q = parse_url(url, error=CameraError).options.check(("loop", "fps"), "an image folder")
+        return ImageFolderSource(folder, fps=q.number("fps", fps or 0, empty=fps or 0),
+                                 loop=q.flag("loop", False, empty=False))
     if p.is_file():
         if p.suffix.lower() in IMAGE_SUFFIXES:
             raise CameraError(f"{url}: a single image is not a frame source; give its folder "

@@ -47,13 +47,13 @@ from collections import deque
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any, Callable, Optional
-from urllib.parse import parse_qs, urlsplit
 
 import cv2
 import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import CameraError
+from edge.urls import parse_url
 from drivers.source import SourceStats
 from drivers.stereo import StampedSource
 
@@ -125,14 +125,11 @@ class OakOptions:
 
 def parse_oak_url(url: str) -> OakOptions:
     """:class:`OakOptions` of ``oak://[id][?options]``; CameraError naming the URL otherwise."""
-    parts = urlsplit(url)
-    if parts.scheme.lower() != "oak":
+    parsed = parse_url(url, error=CameraError)
+    if parsed.scheme != "oak":
         raise CameraError(f"{url}: not an oak:// URL")
-    device_id = (parts.netloc + parts.path).strip("/") or None
-    q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
-    unknown = sorted(set(q) - set(_OPTIONS))
-    if unknown:
-        raise CameraError(f"{url}: unknown option(s) {unknown}; accepted: {', '.join(_OPTIONS)}")
+    device_id = parsed.target.strip("/") or None
+    q = parsed.options.check(_OPTIONS)
 
     def flag(key: str, default: bool) -> bool:
         if key not in q:
@@ -141,12 +138,9 @@ def parse_oak_url(url: str) -> OakOptions:
             raise CameraError(f"{url}: {key}={q[key]!r}; use 0 or 1")
         return q[key] == "1"
 
-    try:
-        fps = float(q["fps"]) if "fps" in q else None
-        confidence = int(q["confidence"]) if "confidence" in q else None
-        median = int(q["median"]) if "median" in q else None
-    except ValueError as exc:
-        raise CameraError(f"{url}: bad option value: {exc}") from exc
+    fps = q.number("fps")
+    confidence = q.integer("confidence")
+    median = q.integer("median")
     if fps is not None and not fps > 0:
         raise CameraError(f"{url}: fps must be > 0, got {fps:g}")
     if confidence is not None and not 0 <= confidence <= 255:

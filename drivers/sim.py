@@ -29,7 +29,6 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Optional, Sequence
-from urllib.parse import parse_qs, urlsplit
 
 import cv2
 import numpy as np
@@ -37,6 +36,7 @@ import numpy as np
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
 from edge.types import TruthObject
+from edge.urls import parse_url
 from drivers.source import Pacer, ThreadedSource
 
 log = logging.getLogger(__name__)
@@ -1696,6 +1696,10 @@ def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[
 # ================================================================================================
 # the sim:// frame source
 # ================================================================================================
+#: The query options of a sim:// source URL (see :class:`SimSource`).
+SIM_OPTIONS = ("seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache")
+
+
 class SimSource(ThreadedSource):
     """``sim://greenhouse`` or ``sim://warehouse`` with query options ``seed`` (0), ``fps`` (15;
     0 = as fast as the consumer reads, no frames dropped), ``stereo`` (baseline in metres: frames
@@ -1708,28 +1712,21 @@ class SimSource(ThreadedSource):
 
     def __init__(self, url: str, camera: CameraModel, mount: Optional[MountPose] = None) -> None:
         super().__init__(url)
-        parts = urlsplit(url)
-        if parts.scheme != "sim":
+        parsed = parse_url(url, error=CameraError)
+        if parsed.scheme != "sim":
             raise CameraError(f"{url}: not a sim:// URL")
-        kind = (parts.netloc or parts.path.strip("/")).lower()
+        kind = parsed.target.strip("/").lower()
         if kind not in SCENE_KINDS:
             raise CameraError(f"{url}: unknown scene {kind!r}; expected sim://greenhouse or sim://warehouse")
-        q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
-        known = {"seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache"}
-        unknown = sorted(set(q) - known)
-        if unknown:
-            raise CameraError(f"{url}: unknown option(s) {unknown}; accepted: {sorted(known)}")
-        try:
-            self.seed = int(q.get("seed", 0))
-            self.fps = float(q.get("fps", 15))
-            self.baseline_m = float(q.get("stereo", 0) or 0)
-            self.depth = bool(int(q.get("depth", 0) or 0))
-            self.loop = bool(int(q.get("loop", 1)))
-            self.period_s = float(q.get("period", 10))
-            self.noise = bool(int(q.get("noise", 1)))
-            self.cache = bool(int(q.get("cache", 0)))
-        except ValueError as exc:
-            raise CameraError(f"{url}: bad option value: {exc}") from exc
+        q = parsed.options.check(SIM_OPTIONS)
+        self.seed = q.integer("seed", 0)
+        self.fps = q.number("fps", 15.0)
+        self.baseline_m = q.number("stereo", 0.0, empty=0.0)
+        self.depth = q.flag("depth", False, empty=False)
+        self.loop = q.flag("loop", True)
+        self.period_s = q.number("period", 10.0)
+        self.noise = q.flag("noise", True)
+        self.cache = q.flag("cache", False)
         if self.fps < 0 or self.baseline_m < 0 or self.period_s <= 0:
             raise CameraError(f"{url}: fps and stereo must be >= 0 and period > 0")
         self.kind = kind

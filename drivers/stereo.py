@@ -37,13 +37,13 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Protocol, Sequence, Union
-from urllib.parse import parse_qs
 
 import cv2
 import numpy as np
 
 from edge.errors import CameraError
 from edge.types import Frame
+from edge.urls import parse_url, split_query
 from drivers.source import Pacer, SourceStats, ThreadedSource
 
 log = logging.getLogger(__name__)
@@ -395,15 +395,13 @@ def split_side_by_side(image: np.ndarray, swap: bool = False) -> tuple[np.ndarra
 def parse_sbs_url(url: str) -> Optional[tuple[str, bool]]:
     """``(device, swap)`` for ``DEVICE?sbs=1`` / ``DEVICE?sbs=swap``, None when the URL has no
     ``sbs`` option; CameraError for a bad value or other options."""
-    if "?" not in url or "!" in url:
+    base, query = split_query(url)
+    if not query:
         return None
-    base, query = url.rsplit("?", 1)
-    q = {k: v[-1] for k, v in parse_qs(query, keep_blank_values=True).items()}
+    q = parse_url(url, error=CameraError).options
     if "sbs" not in q:
         return None
-    unknown = sorted(set(q) - {"sbs"})
-    if unknown:
-        raise CameraError(f"{url}: unknown option(s) {unknown} for a side-by-side device; accepted: sbs")
+    q.check(("sbs",), "a side-by-side device")
     value = q["sbs"].strip().lower()
     if value in ("1", "true", "yes", "lr"):
         return base, False

@@ -43,7 +43,6 @@ import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple, Optional, Protocol, Sequence, TextIO, Union
-from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
@@ -51,6 +50,7 @@ from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
 from edge.types import (LABEL_MIN_AREA_PX, LABEL_MIN_SEEN_FRACTION, LABEL_MIN_SIDE_PX, Detections,
                         edges_to_centres)
+from edge.urls import parse_url
 
 log = logging.getLogger(__name__)
 
@@ -643,16 +643,13 @@ def truth_to_gt(
 def _iter_sim(spec: str, names, camera, mount, limit) -> Iterator[EvalSample]:
     from drivers import sim  # local: the simulator is only needed for sim:// sets
 
-    parts = urlsplit(spec)
-    kind = (parts.netloc or parts.path.strip("/")).lower()
+    parsed = parse_url(spec, error=ConfigError)
+    kind = parsed.target.strip("/").lower()
     if kind not in sim.SCENE_KINDS:
         raise ConfigError(f"{spec}: unknown scene {kind!r}; expected sim://KIND?seeds=A-B with KIND "
                           f"one of {list(sim.SCENE_KINDS)}")
-    query = parse_qs(parts.query, keep_blank_values=True)
-    unknown = sorted(set(query) - {"seeds"})
-    if unknown:
-        raise ConfigError(f"{spec}: unknown query parameter(s) {unknown}; only 'seeds' is understood")
-    seeds = parse_seeds(",".join(query["seeds"]), f"{spec}: seeds") if "seeds" in query else DEFAULT_SIM_SEEDS
+    query = parsed.options.check(("seeds",), "an evaluation set")
+    seeds = parse_seeds(",".join(query.all("seeds")), f"{spec}: seeds") if "seeds" in query else DEFAULT_SIM_SEEDS
     if camera is None:
         camera = CameraModel.from_fov(*DEFAULT_SIM_SIZE_WH, DEFAULT_SIM_HFOV_DEG)
     if mount is None:

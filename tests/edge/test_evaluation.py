@@ -392,7 +392,7 @@ def test_iter_eval_data_rejects_unknown_specs(tmp_path):
         list(iter_eval_data(str(tmp_path / "nope"), ("a",)))
     with pytest.raises(ConfigError, match="scheme"):
         list(iter_eval_data("http://x/y", ("a",)))
-    with pytest.raises(ConfigError, match="unknown query"):
+    with pytest.raises(ConfigError, match="unknown option"):
         list(iter_eval_data("sim://greenhouse?seed=3", ("a",)))
 
 
