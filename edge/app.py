@@ -20,8 +20,8 @@ log = logging.getLogger(__name__)
 
 
 def mount_from_config(config) -> MountPose:
-    m = config.camera.mount
-    return MountPose(m.x_m, m.y_m, m.z_m, m.roll_deg, m.pitch_deg, m.yaw_deg)
+    """The camera's mount pose (``camera.mount``) as the geometry code takes it."""
+    return config.camera.mount.to_pose()
 
 
 def _packaged_sim_camera() -> CameraModel:
@@ -32,11 +32,12 @@ def _packaged_sim_camera() -> CameraModel:
 
 
 def camera_from_config(config) -> Optional[CameraModel]:
-    """The calibrated camera; for a sim:// source without intrinsics the simulator's own camera
-    (edge/data/sim_camera.yaml); None when nothing is configured (an OAK brings its own)."""
+    """The calibrated camera; for a source whose scheme uses the packaged camera (sim://) without
+    intrinsics, edge/data/sim_camera.yaml; None when nothing is configured (an OAK brings its own)."""
     path = config.camera.intrinsics
     if path is None:
-        if not config.source.url.startswith("sim://"):
+        scheme = _source_scheme(config)
+        if scheme is None or scheme.intrinsics != "packaged":
             return None
         camera = _packaged_sim_camera()
     else:
@@ -76,25 +77,24 @@ class StereoSetup:
         return replace(frame, image=left, right=right)
 
 
-def _sim_stereo_baseline_m(url: str) -> Optional[float]:
-    from edge.config import sim_url_options
+def _source_scheme(config):
+    """The registry entry of the config's source URL scheme (None for devices, files, folders)."""
+    from drivers.schemes import SCHEMES
 
-    try:
-        b = float(sim_url_options(url).get("stereo", 0) or 0)
-    except ValueError:
-        return None
-    return b if b > 0 else None
+    return SCHEMES.get(config.source.scheme or "")
 
 
 def stereo_from_config(config) -> Optional[StereoSetup]:
     """The stereo set-up of a config: from ``camera.stereo`` (a calibration to rectify with, or
-    rectified input with its baseline), or a ``sim://...?stereo=B`` source; None for mono."""
+    rectified input with its baseline), or a source that renders its own pair (``sim://...?stereo=B``);
+    None for mono."""
     from edge.config import StereoConfig
     from edge.ranging import StereoContext
 
     st = config.camera.stereo
     if st is None:
-        b = _sim_stereo_baseline_m(config.source.url)
+        scheme = _source_scheme(config)
+        b = scheme.baseline_m(config.source.url) if scheme is not None else None
         if b is None:
             return None
         return StereoSetup(StereoContext(StereoConfig(rectified=True, baseline_m=b), b))

@@ -252,9 +252,10 @@ def cmd_monitor(args) -> int:
 def _bench_warmup(warmup: Optional[int], url: str) -> int:
     if warmup is not None:
         return max(0, warmup)
-    from edge.config import sim_url_options
+    from edge.urls import parse_url
 
-    opts = sim_url_options(url)
+    parsed = parse_url(url)
+    opts = parsed.options if parsed.scheme == "sim" else {}
     try:
         if opts and opts.get("cache", "0") not in ("", "0"):
             fps = float(opts.get("fps", 15) or 15)  # the scene's clock runs at 15 fps when fps = 0
@@ -270,7 +271,10 @@ def cmd_bench(args) -> int:
 
     config = _load(args.config)
     setup_logging(args.log_level or "WARNING")
-    app = build_app(config, source_fps=0 if config.source.url.startswith("sim://") else None)
+    from drivers.schemes import SCHEMES
+
+    scheme = SCHEMES.get(config.source.scheme or "")
+    app = build_app(config, source_fps=0 if scheme is not None and scheme.renders else None)
     pipeline = make_pipeline(app)
     stop = threading.Event()
     _install_stop_handlers(stop)

@@ -20,12 +20,10 @@ from __future__ import annotations
 
 import difflib
 import os
-import re
 import sys
 from collections.abc import Mapping as AbcMapping
 from pathlib import Path
 from typing import Annotated, Any, Iterable, Literal, Mapping, Optional, Union, get_args, get_origin
-from urllib.parse import parse_qs, urlsplit
 
 import annotated_types
 import yaml
@@ -45,8 +43,11 @@ from pydantic import (
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticCustomError
 
+from drivers.schemes import LOCAL_FORMS, SCHEMES
 from edge.camera_model import MountPose
 from edge.errors import ConfigError
+from edge.ranging.registry import METHODS
+from edge.urls import url_scheme
 
 __all__ = [
     "CameraConfig",
@@ -71,19 +72,14 @@ __all__ = [
     "url_scheme",
 ]
 
-RangingMethod = Literal["known_size", "ground_plane", "row_curve", "stereo", "depth_map"]
+#: The ranging methods a config entry may name: the keys of the method registry.
+RangingMethod = Literal[tuple(METHODS)]  # type: ignore[valid-type]
 RANGING_METHODS: tuple[str, ...] = get_args(RangingMethod)
 
 #: URL schemes a frame source may use; anything without ``://`` is a device, index, file or folder.
-SOURCE_SCHEMES = ("sim", "oak", "rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt")
-#: Sources that bring their own intrinsics (the simulator's camera, an OAK's factory calibration).
-SELF_CALIBRATED_SCHEMES = ("sim", "oak")
-#: Sources that deliver an aligned depth image (``Frame.depth_m``).
-DEPTH_SCHEMES = ("sim", "oak")
+SOURCE_SCHEMES: tuple[str, ...] = tuple(SCHEMES)
 #: pyserial ``serial_for_url`` schemes.
 LINK_SCHEMES = ("loop", "socket", "rfc2217", "spy", "alt", "hwgrep", "cp2110")
-
-_SCHEME_RE = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
 
 
 # ----- building blocks ---------------------------------------------------------------------------
@@ -180,15 +176,6 @@ def _index_to_str(v: Any) -> Any:
     return str(v) if isinstance(v, int) and not isinstance(v, bool) else v
 
 
-def url_scheme(url: str) -> Optional[str]:
-    """The lower-case scheme of ``url`` (``sim``, ``rtsp``, ...), or None for a device, an index,
-    a file, a folder or a GStreamer pipeline."""
-    if "!" in url:  # GStreamer pipelines may contain URLs of their own
-        return None
-    m = _SCHEME_RE.match(url)
-    return m.group(1).lower() if m else None
-
-
 def _scheme_error(scheme: str, known: Iterable[str], what: str) -> PydanticCustomError:
     known = tuple(known)
     close = difflib.get_close_matches(scheme, known, n=1)
@@ -207,8 +194,7 @@ def _check_source_url(url: str, info: ValidationInfo) -> str:
             raise _scheme_error(
                 scheme,
                 SOURCE_SCHEMES,
-                "use " + ", ".join(s + "://" for s in SOURCE_SCHEMES)
-                + ", a device (/dev/video0), a camera index, a video file, an image folder or a GStreamer pipeline",
+                "use " + ", ".join(s + "://" for s in SOURCE_SCHEMES) + ", " + LOCAL_FORMS,
             )
         return url
     if "!" in url or url.isdigit() or url.startswith("/dev/"):
@@ -231,20 +217,6 @@ def _check_link_url(url: str) -> str:
     except LinkError as exc:
         raise PydanticCustomError("url", "{why}", {"why": str(exc)}) from None
     return url
-
-
-def sim_url_options(url: str) -> dict[str, str]:
-    """The query options of a ``sim://`` URL (the last value of each), ``{}`` for other URLs."""
-    if url_scheme(url) != "sim":
-        return {}
-    return {k: v[-1] for k, v in parse_qs(urlsplit(url).query, keep_blank_values=True).items()}
-
-
-def _positive_option(options: Mapping[str, str], key: str) -> bool:
-    try:
-        return float(options.get(key, "0") or 0) > 0
-    except ValueError:
-        return False
 
 
 SourceUrl = Annotated[str, BeforeValidator(_index_to_str), Field(min_length=1), AfterValidator(_check_source_url)]
@@ -418,10 +390,8 @@ class RangingEntry(_Section):
     @model_validator(mode="after")
     def _needs(self) -> "RangingEntry":
         problems = []
-        if "known_size" in self.method and self.width_m is None and self.height_m is None:
-            problems.append("known_size needs width_m and/or height_m (the object's real size)")
-        if "row_curve" in self.method and self.row_curve is None and self.curve_file is None:
-            problems.append("row_curve needs row_curve (inline) or curve_file (from `edge calibrate`)")
+        for name in self.method:
+            problems += METHODS[name].needs(self)
         if self.row_curve is not None and self.curve_file is not None:
             problems.append("give row_curve or curve_file, not both")
         if self.shape == "sphere" and None not in (self.width_m, self.height_m) and self.width_m != self.height_m:
@@ -518,41 +488,19 @@ Problem = tuple[tuple[Union[str, int], ...], str]
 
 def _cross_checks(cfg: Config) -> list[Problem]:
     problems: list[Problem] = []
-    scheme = cfg.source.scheme
-    sim_opts = sim_url_options(cfg.source.url)
-    if cfg.camera.intrinsics is None and scheme not in SELF_CALIBRATED_SCHEMES:
+    scheme = SCHEMES.get(cfg.source.scheme or "")
+    if cfg.camera.intrinsics is None and (scheme is None or scheme.intrinsics is None):
+        own = " and ".join(f"{s.name}://" for s in SCHEMES.values() if s.intrinsics is not None)
         problems.append(
             (("camera", "intrinsics"),
-             f"required for source {cfg.source.url} (only sim:// and oak:// sources may omit it; "
+             f"required for source {cfg.source.url} (only {own} sources may omit it; "
              "make one with `edge calibrate intrinsics`)")
         )
     if cfg.source.right_url is not None and cfg.camera.stereo is None:
         problems.append((("camera", "stereo"), "source.right_url is set, so camera.stereo is needed (calibration or rectified + baseline_m)"))
     for name, entry in cfg.ranging.items():
-        if "ground_plane" in entry.method and cfg.camera.mount.z_m <= 0:
-            problems.append(
-                (("camera", "mount", "z_m"),
-                 f"ranging.{name} uses ground_plane, which needs the camera height above the floor (> 0), got {cfg.camera.mount.z_m}")
-            )
-        if "stereo" in entry.method:
-            if cfg.camera.stereo is not None:
-                pass  # the pair's geometry is configured (`edge measure --right` needs nothing more)
-            elif scheme == "sim" and not _positive_option(sim_opts, "stereo"):
-                # the simulator renders a right view only when asked for one
-                problems.append((("ranging", name, "method"),
-                                 f"stereo on {cfg.source.url} needs a rendered pair: add ?stereo=0.06 (the baseline "
-                                 "in metres) to source.url or configure camera.stereo"))
-            elif scheme != "sim":
-                problems.append((("ranging", name, "method"), "stereo needs camera.stereo (and source.right_url for two cameras)"))
-        if "depth_map" in entry.method:
-            if scheme not in DEPTH_SCHEMES:
-                problems.append(
-                    (("ranging", name, "method"),
-                     f"depth_map needs a depth source (oak:// or sim://...?depth=1), source.url is {cfg.source.url}")
-                )
-            elif scheme == "sim" and not _positive_option(sim_opts, "depth"):
-                problems.append((("ranging", name, "method"),
-                                 f"depth_map on {cfg.source.url} needs its depth image: add ?depth=1 to source.url"))
+        for method in entry.method:
+            problems += METHODS[method].check(cfg, name, entry)
     names = cfg.detector.names
     if names is not None:
         for section, keys in (("ranging", cfg.ranging), ("detector.class_confidence", cfg.detector.class_confidence)):

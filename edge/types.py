@@ -34,18 +34,6 @@ def centres_to_edges(xyxy: np.ndarray) -> np.ndarray:
     return np.asarray(xyxy, np.float32).reshape(-1, 4) + np.float32(EDGE_TO_CENTRE_PX)
 
 
-# Wire codes of the ranging methods (binary protocol v1, field ``method``).
-METHOD_CODES: dict[str, int] = {
-    "none": 0,
-    "known_size": 1,
-    "ground_plane": 2,
-    "row_curve": 3,
-    "stereo": 4,
-    "depth_map": 5,
-    "pnp": 6,
-    "fused": 7,
-}
-
 # Target.flags bits (binary protocol v1).
 FLAG_CLAMPED = 0x01  # a coordinate was clamped to int16 millimetres
 FLAG_PREDICTED = 0x02  # predicted by a tracker, no detection in this frame

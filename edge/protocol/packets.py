@@ -26,7 +26,8 @@ import math
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
-from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, METHOD_CODES, Target
+from edge.ranging.registry import METHOD_CODES
+from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, Target
 
 __all__ = [
     "UNKNOWN_U16",

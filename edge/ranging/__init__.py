@@ -1,7 +1,9 @@
 """Ranging: from a detection box to an XYZ in the camera frame with a 1-sigma range uncertainty.
 
-One module per method (``known_size``, ``ground_plane``, ``row_curve``), the shared ``Ranger``
-protocol and solver in ``base``, object outlines in ``outline``, inverse-variance ``fusion``.
+One module per method (``known_size``, ``ground_plane``, ``row_curve``, ``stereo``,
+``depth_map``), registered with its wire code, config needs and builder in ``registry``; the
+shared ``Ranger`` protocol and solver in ``base``, object outlines in ``outline``,
+inverse-variance ``fusion``.
 ``build_ranger(entry, camera, mount)`` builds the ranger a per-class config entry asks for.
 """
 
@@ -12,11 +14,12 @@ from typing import Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import ConfigError
-from edge.ranging.base import DEFAULT_SIGMA_PX, Ranger
+from edge.ranging.base import Ranger
 from edge.ranging.fusion import FusedRanger, fuse_results
 from edge.ranging.ground_plane import GroundPlaneRanger
 from edge.ranging.known_size import KnownSizeRanger
 from edge.ranging.outline import ObjectShape
+from edge.ranging.registry import METHODS
 from edge.ranging.row_curve import RowCurve, RowCurveRanger, fit_row_curve
 
 __all__ = [
@@ -51,67 +54,8 @@ def object_shape(entry) -> ObjectShape:
         raise ConfigError(f"ranging: {exc}") from exc
 
 
-def _sigma_px(entry) -> float:
-    v = getattr(entry, "sigma_px", None)
-    return DEFAULT_SIGMA_PX if v is None else float(v)
-
-
-def _known_size(entry, camera: CameraModel, mount: MountPose, shape: ObjectShape, **_context) -> Ranger:
-    if not shape.has_size:
-        raise ConfigError("ranging: method known_size needs the object's width_m and/or height_m")
-    return KnownSizeRanger(
-        camera, shape, mount, sigma_px=_sigma_px(entry),
-        size_sigma_rel=float(getattr(entry, "size_sigma_rel", None) or 0.0),
-    )
-
-
-def _ground_plane(entry, camera: CameraModel, mount: MountPose, shape: ObjectShape, **_context) -> Ranger:
-    if not mount.z_m > 0:
-        raise ConfigError(f"ranging: method ground_plane needs the camera's height above the floor (camera.mount.z_m > 0), got {mount.z_m}")
-    kwargs = {k: float(getattr(entry, k)) for k in ("pitch_sigma_deg", "height_sigma_m", "max_range_m")
-              if getattr(entry, k, None) is not None}
-    return GroundPlaneRanger(camera, mount, shape if shape.has_size else None, sigma_px=_sigma_px(entry), **kwargs)
-
-
-def _row_curve(entry, camera: CameraModel, mount: MountPose, shape: ObjectShape, **_context) -> Ranger:
-    curve = getattr(entry, "row_curve", None)
-    path = getattr(entry, "curve_file", None)
-    try:
-        if curve is not None:
-            curve = RowCurve.coerce(curve)
-        elif path:
-            curve = RowCurve.from_yaml(path)
-        else:
-            raise ConfigError("ranging: method row_curve needs row_curve (model, coeffs, valid_rows, rms_m) or curve_file")
-        return RowCurveRanger(camera, mount, curve, centre_height_m=shape.centre_height_m, sigma_px=_sigma_px(entry))
-    except ValueError as exc:
-        raise ConfigError(f"ranging: row_curve: {exc}") from exc
-
-
-def _depth_map(entry, camera: CameraModel, mount: MountPose, shape: ObjectShape, **_context) -> Ranger:
-    from edge.ranging.depth_map import build_depth_map_ranger
-
-    return build_depth_map_ranger(entry, camera)
-
-
-def _stereo(entry, camera: CameraModel, mount: MountPose, shape: ObjectShape, *, stereo=None, **_context) -> Ranger:
-    from edge.ranging.stereo import build_stereo_ranger
-
-    if stereo is None:
-        raise ConfigError("ranging: method stereo needs camera.stereo (a calibration, or rectified: true with baseline_m)")
-    return build_stereo_ranger(entry, camera, mount, stereo.config, baseline_m=stereo.baseline_m,
-                               disparity_offset_px=stereo.disparity_offset_px)
-
-
-# Method name -> builder(entry, camera, mount, shape, **context); context: ``stereo`` (a
-# StereoContext) for the stereo method.
-METHOD_BUILDERS: dict[str, Callable[..., Ranger]] = {
-    "known_size": _known_size,
-    "ground_plane": _ground_plane,
-    "row_curve": _row_curve,
-    "depth_map": _depth_map,
-    "stereo": _stereo,
-}
+#: Method name -> builder(entry, camera, mount, shape, **context), from the method registry.
+METHOD_BUILDERS: dict[str, Callable[..., Ranger]] = {name: spec.build for name, spec in METHODS.items()}
 
 
 @dataclass(frozen=True)
@@ -137,8 +81,8 @@ def build_ranger(entry, camera: CameraModel, mount: MountPose, *, stereo: Option
     shape = object_shape(entry)
     rangers = []
     for name in names:
-        builder = METHOD_BUILDERS.get(name)
-        if builder is None:
-            raise ConfigError(f"ranging: method {name!r} is not available; choose from {sorted(METHOD_BUILDERS)}")
-        rangers.append(builder(entry, camera, mount, shape, stereo=stereo))
+        spec = METHODS.get(name)
+        if spec is None:
+            raise ConfigError(f"ranging: method {name!r} is not available; choose from {sorted(METHODS)}")
+        rangers.append(spec.build(entry, camera, mount, shape, stereo=stereo))
     return rangers[0] if len(rangers) == 1 else FusedRanger(rangers)

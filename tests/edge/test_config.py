@@ -23,7 +23,7 @@ from edge.config import (
     parse_config,
 )
 from edge.errors import ConfigError
-from edge.types import METHOD_CODES
+from edge.ranging.registry import METHOD_CODES
 
 REPO = Path(__file__).resolve().parents[2]
 BASE = Path("/robot/cfg")

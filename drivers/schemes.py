@@ -1,0 +1,141 @@
+"""The registry of frame-source URL schemes: ``SCHEMES[name]`` says how a ``name://...`` source
+is opened, what its frames carry and how the configuration checks it.
+
+A URL without ``://`` (a device, a camera index, a video file, an image folder, a GStreamer
+pipeline) is not a scheme: :func:`drivers.camera.open_source` opens those itself. Adding a source
+kind is one driver module plus one :class:`SourceScheme` entry here; the configuration's accepted
+schemes, its help text and its cross-checks (intrinsics, depth, a rendered stereo pair) are read
+from this table.
+
+This module is imported when a configuration is checked, so it imports no driver at module level:
+each opener imports its driver when called.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Optional
+
+from edge.errors import CameraError
+from edge.urls import UrlOptions, parse_url
+
+__all__ = ["SCHEMES", "SourceScheme", "LOCAL_FORMS", "scheme_help"]
+
+#: What a source's frames may carry beyond the image: ``depth`` (``Frame.depth_m``), ``right``
+#: (the right view of a rectified pair).
+Capability = Literal["depth", "right"]
+
+
+def _nothing(_url: str) -> frozenset:
+    return frozenset()
+
+
+@dataclass(frozen=True)
+class SourceScheme:
+    """One URL scheme of frame sources.
+
+    ``open(url, **request)`` makes the (unopened) source; ``request`` holds ``width``, ``height``,
+    ``fps``, ``fourcc``, ``camera`` and ``mount``. ``help`` is its line in the configuration
+    help. ``intrinsics``: ``"packaged"`` when the application supplies a camera model for it
+    (the simulator's), ``"device"`` when the source brings its own once open (an OAK), None
+    when ``camera.intrinsics`` is required. ``provides(url)`` is what frames of this URL carry
+    (a subset of ``may_provide``); ``hints`` holds the URL option that asks for a capability
+    the scheme delivers only on request (``{"depth": "?depth=1"}``). ``pairs_itself``: the scheme makes its own stereo pair (``?sbs=`` and
+    ``right_url`` do not apply). ``renders``: frames are made on demand (``edge bench`` reads
+    them unpaced). ``baseline_m(url)``: the baseline of a pair the source renders, or None."""
+
+    name: str
+    help: str
+    open: Callable[..., Any]
+    intrinsics: Optional[Literal["packaged", "device"]] = None
+    may_provide: frozenset = frozenset()
+    provides: Callable[[str], frozenset] = _nothing
+    hints: dict = field(default_factory=dict)
+    pairs_itself: bool = False
+    renders: bool = False
+    baseline_m: Callable[[str], Optional[float]] = lambda _url: None
+
+
+def _options(url: str) -> UrlOptions:
+    return parse_url(url).options
+
+
+def _positive(url: str, key: str) -> Optional[float]:
+    try:
+        value = _options(url).number(key, 0.0, empty=0.0) or 0.0
+    except ValueError:
+        return None
+    return value if value > 0 else None
+
+
+# ----- sim:// ------------------------------------------------------------------------------------
+def _open_sim(url: str, *, width=None, height=None, fps=None, camera=None, mount=None, **_request):
+    if camera is None:
+        raise CameraError(f"{url}: a sim:// source needs the camera model (camera.intrinsics)")
+    from drivers.sim import SimSource  # the simulator is only imported when asked for
+
+    if width or height:
+        w, h = camera.image_size_wh
+        camera = camera.scaled_to(int(width or w * (height or h) // h), int(height or h * (width or w) // w))
+    src = SimSource(url, camera, mount)
+    if fps is not None and "fps" not in _options(url):
+        src.fps = float(fps)
+    return src
+
+
+def _sim_provides(url: str) -> frozenset:
+    return frozenset(name for name, key in (("depth", "depth"), ("right", "stereo")) if _positive(url, key))
+
+
+# ----- oak:// ------------------------------------------------------------------------------------
+def _open_oak(url: str, *, width=None, height=None, fps=None, **_request):
+    from drivers.oak import open_oak_source  # depthai itself is imported only on open()
+
+    return open_oak_source(url, width=width, height=height, fps=fps)
+
+
+# ----- streams -----------------------------------------------------------------------------------
+def _open_stream(url: str, *, width=None, height=None, fps=None, fourcc=None, **_request):
+    from drivers.camera import VideoCaptureSource
+
+    return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
+
+
+def _stream(name: str, what: str) -> SourceScheme:
+    return SourceScheme(name, f"{name}://...: {what} (OpenCV's FFmpeg back end)", _open_stream)
+
+
+SCHEMES: dict[str, SourceScheme] = {
+    s.name: s
+    for s in (
+        SourceScheme(
+            "sim",
+            "sim://greenhouse, sim://warehouse: simulated scenes with ground truth (options seed, fps, "
+            "stereo=B a rectified pair with baseline B metres, depth=1 the depth image, loop, period, noise, cache)",
+            _open_sim, intrinsics="packaged", may_provide=frozenset({"depth", "right"}), provides=_sim_provides,
+            hints={"depth": "?depth=1", "right": "?stereo=0.06 (the baseline in metres)"},
+            pairs_itself=True, renders=True, baseline_m=lambda url: _positive(url, "stereo"),
+        ),
+        SourceScheme(
+            "oak", "oak://[device id]: a Luxonis OAK, depth aligned to the colour image, the device's calibration",
+            _open_oak, intrinsics="device", may_provide=frozenset({"depth"}),
+            provides=lambda _url: frozenset({"depth"}), pairs_itself=True,
+        ),
+        _stream("rtsp", "an RTSP stream"),
+        _stream("rtsps", "an RTSP stream over TLS"),
+        _stream("rtmp", "an RTMP stream"),
+        _stream("http", "an HTTP stream (MJPEG, HLS, a video file)"),
+        _stream("https", "an HTTPS stream"),
+        _stream("udp", "a UDP stream (MPEG-TS)"),
+        _stream("tcp", "a TCP stream"),
+        _stream("srt", "an SRT stream"),
+    )
+}
+
+#: The sources that are not schemes, for help texts.
+LOCAL_FORMS = "a device (/dev/video0), a camera index, a video file, an image folder or a GStreamer pipeline"
+
+
+def scheme_help() -> str:
+    """One line per scheme, then the local forms: the help text of ``source.url``."""
+    return "\n".join([s.help for s in SCHEMES.values()] + [LOCAL_FORMS])
