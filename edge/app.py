@@ -14,7 +14,7 @@ from typing import Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError, ConfigError, ModelError
-from edge.protocol import binary, text
+from edge.protocol.registry import WIRE_FORMATS, PacketEncoder
 
 log = logging.getLogger(__name__)
 
@@ -232,36 +232,16 @@ def check_ranging_names(config, detector) -> None:
         )
 
 
-class _Encoder:
-    """Turns targets and heartbeats into complete packets of one wire format (see Encoder in
-    edge.pipeline); subclasses name the format's two encode functions."""
-
-    _encode_targets: Callable
-    _encode_heartbeat: Callable
+class BinaryEncoder(PacketEncoder):
+    """The binary v1 encoder (the default wire format)."""
 
     def __init__(self, max_targets: int = 8) -> None:
-        self.max_targets = max_targets
-
-    def targets(self, seq, t_ms, targets):
-        return type(self)._encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
-
-    def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
-        return type(self)._encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
+        super().__init__(WIRE_FORMATS["binary"], max_targets)
 
 
-class BinaryEncoder(_Encoder):
-    _encode_targets = staticmethod(binary.encode_targets)
-    _encode_heartbeat = staticmethod(binary.encode_heartbeat)
-
-
-class TextEncoder(_Encoder):
-    _encode_targets = staticmethod(text.encode_targets_line)
-    _encode_heartbeat = staticmethod(text.encode_heartbeat_line)
-
-
-def build_encoder(config):
-    cls = BinaryEncoder if config.link.protocol == "binary" else TextEncoder
-    return cls(max_targets=config.link.max_targets)
+def build_encoder(config) -> PacketEncoder:
+    """The encoder of ``link.protocol`` (a name of :data:`edge.protocol.registry.WIRE_FORMATS`)."""
+    return PacketEncoder(WIRE_FORMATS[config.link.protocol], max_targets=config.link.max_targets)
 
 
 def build_link(config):
@@ -271,9 +251,8 @@ def build_link(config):
     # The preamble, written after every (re)open, ends any frame the MCU had half-received when
     # the port went away. The loop never reads the link, so incoming bytes are discarded (on
     # loop:// they would otherwise fill pyserial's buffer and stall every write).
-    preamble = b"\x00" if c.protocol == "binary" else b"\r\n"
     return SerialLink(c.url, baudrate=c.baudrate, queue_packets=c.queue_packets, max_age_s=c.max_age_s,
-                      preamble=preamble, discard_input=True)
+                      preamble=WIRE_FORMATS[c.protocol].preamble, discard_input=True)
 
 
 def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None):

@@ -319,6 +319,8 @@ def _with_log_level(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from edge.protocol.registry import WIRE_FORMATS
+
     p = argparse.ArgumentParser(prog="edge", description="edgerange: capture, detect, range and send targets to an MCU")
     p.add_argument("--log-level", default=None, choices=_LEVELS, help="overrides log.level")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -342,7 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL")
     mo.add_argument("url")
-    mo.add_argument("--protocol", choices=["binary", "text"], default="binary")
+    mo.add_argument("--protocol", choices=list(WIRE_FORMATS), default="binary",
+                    help="; ".join(f"{f.name}: {f.help}" for f in WIRE_FORMATS.values()))
     mo.add_argument("--baudrate", type=int, default=115200)
     mo.add_argument("--count", type=int, default=None, help="stop after N packets")
     mo.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")

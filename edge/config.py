@@ -46,6 +46,7 @@ from pydantic_core import PydanticCustomError
 from drivers.schemes import LOCAL_FORMS, SCHEMES
 from edge.camera_model import MountPose
 from edge.errors import ConfigError
+from edge.protocol.registry import WIRE_FORMATS
 from edge.ranging.registry import METHODS
 from edge.urls import url_scheme
 
@@ -410,7 +411,7 @@ class LinkConfig(_Section):
 
     url: Annotated[str, Field(min_length=1), AfterValidator(_check_link_url)] = "loop://"
     baudrate: PositiveInt = 115200
-    protocol: Literal["binary", "text"] = "binary"
+    protocol: Literal[tuple(WIRE_FORMATS)] = "binary"  # type: ignore[valid-type]
     heartbeat_hz: Annotated[float, Field(ge=0.1, le=100)] = 2.0
     max_targets: Annotated[int, Field(ge=0, le=255)] = 8
     queue_packets: Annotated[int, Field(ge=1)] = 8

@@ -1,9 +1,8 @@
 """`edge monitor URL`: read a serial URL and print one human-readable line per decoded packet.
 
 A debugging aid for the wire: it opens the URL with :class:`drivers.serial_link.SerialLink`
-(so it reconnects like the loop does), splits the stream with the binary
-:class:`~edge.protocol.binary.Packetizer` or the text :class:`~edge.protocol.text.LineSplitter`,
-and counts what does not decode.
+(so it reconnects like the loop does), splits the stream with the stream decoder of the wire
+format (:data:`edge.protocol.registry.WIRE_FORMATS`), and counts what does not decode.
 """
 
 from __future__ import annotations
@@ -13,13 +12,14 @@ import time
 from typing import Callable, Optional, Sequence, TextIO, Union
 
 from edge.errors import ConfigError
-from edge.protocol.binary import Packetizer
+from edge.protocol.framing import StreamDecoder
 from edge.protocol.packets import HeartbeatPacket, TargetsPacket, WireTarget
-from edge.protocol.text import LineSplitter
+from edge.protocol.registry import WIRE_FORMATS, WireFormat
 
 __all__ = ["format_packet", "format_target", "monitor"]
 
-PROTOCOLS = ("binary", "text")
+#: The wire formats the monitor reads: every registered one.
+PROTOCOLS = tuple(WIRE_FORMATS)
 
 
 def _fmt_m(mm: int) -> str:
@@ -60,13 +60,8 @@ def format_packet(packet: Union[TargetsPacket, HeartbeatPacket], class_names: Se
             f"latency={latency} dropped={packet.dropped_frames}")
 
 
-def _summary(splitter: Union[Packetizer, LineSplitter]) -> str:
-    if isinstance(splitter, Packetizer):
-        detail = (f"cobs={splitter.cobs_errors} crc={splitter.crc_errors} "
-                  f"format={splitter.format_errors} overflow={splitter.overflows}")
-    else:
-        detail = (f"checksum={splitter.checksum_errors} format={splitter.format_errors} "
-                  f"overflow={splitter.overflows}")
+def _summary(wire: WireFormat, splitter: StreamDecoder) -> str:
+    detail = " ".join(f"{label}={getattr(splitter, attr)}" for label, attr in wire.counters)
     return (f"# {splitter.packets} packets, {splitter.errors} bad ({detail}), "
             f"{splitter.bytes_discarded} bytes discarded")
 
@@ -97,7 +92,8 @@ def monitor(
         from drivers.serial_link import SerialLink
 
         link_factory = SerialLink
-    splitter: Union[Packetizer, LineSplitter] = Packetizer() if protocol == "binary" else LineSplitter()
+    wire = WIRE_FORMATS[protocol]
+    splitter = wire.decoder()
     deadline = None if timeout_s is None else time.monotonic() + float(timeout_s)
     printed = 0
     link = link_factory(url, baudrate=baudrate)
@@ -116,7 +112,7 @@ def monitor(
         pass
     finally:
         link.close()
-    out.write(_summary(splitter) + "\n")
+    out.write(_summary(wire, splitter) + "\n")
     out.flush()
     if splitter.errors:
         return 1

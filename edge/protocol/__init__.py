@@ -1,33 +1,40 @@
 """Wire formats: binary v1 (COBS + CRC-16, :mod:`edge.protocol.binary`) and text lines
-(NMEA-style ``*HH``, :mod:`edge.protocol.text`). Both carry the records of
-:mod:`edge.protocol.packets`; docs/protocol.md is the reference."""
+(NMEA-style ``*HH``, :mod:`edge.protocol.text`), registered in :mod:`edge.protocol.registry`.
+Both carry the records of :mod:`edge.protocol.packets`; docs/protocol.md is the reference.
 
-from edge.protocol.binary import Packetizer, decode_packet, encode_heartbeat, encode_targets
-from edge.protocol.packets import (
-    STATUS_CAMERA_OK,
-    STATUS_DETECTOR_OK,
-    STATUS_LINK_OK,
-    STATUS_RANGING_CALIBRATED,
-    HeartbeatPacket,
-    TargetsPacket,
-    WireTarget,
-)
-from edge.protocol.text import LineSplitter, encode_heartbeat_line, encode_targets_line, parse_line
+The package imports its modules when a name is first used (``from edge.protocol import
+Packetizer``), so that listing the formats (``edge --help``) loads none of them."""
 
-__all__ = [
-    "Packetizer",
-    "decode_packet",
-    "encode_heartbeat",
-    "encode_targets",
-    "LineSplitter",
-    "encode_heartbeat_line",
-    "encode_targets_line",
-    "parse_line",
-    "STATUS_CAMERA_OK",
-    "STATUS_DETECTOR_OK",
-    "STATUS_LINK_OK",
-    "STATUS_RANGING_CALIBRATED",
-    "HeartbeatPacket",
-    "TargetsPacket",
-    "WireTarget",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "Packetizer": "binary",
+    "decode_packet": "binary",
+    "encode_heartbeat": "binary",
+    "encode_targets": "binary",
+    "LineSplitter": "text",
+    "encode_heartbeat_line": "text",
+    "encode_targets_line": "text",
+    "parse_line": "text",
+    "STATUS_CAMERA_OK": "packets",
+    "STATUS_DETECTOR_OK": "packets",
+    "STATUS_LINK_OK": "packets",
+    "STATUS_RANGING_CALIBRATED": "packets",
+    "HeartbeatPacket": "packets",
+    "TargetsPacket": "packets",
+    "WireTarget": "packets",
+    "WIRE_FORMATS": "registry",
+    "WireFormat": "registry",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'edge.protocol' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"edge.protocol.{module}"), name)
