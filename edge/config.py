@@ -23,36 +23,40 @@ import os
 import sys
 from collections.abc import Mapping as AbcMapping
 from pathlib import Path
-from typing import Annotated, Any, Iterable, Literal, Mapping, Optional, Union, get_args, get_origin
+from typing import Annotated, Any, Iterable, Literal, Optional, Union, get_args, get_origin
 
 import annotated_types
 import yaml
-from pydantic import (
-    AfterValidator,
-    BaseModel,
-    BeforeValidator,
-    ConfigDict,
-    Field,
-    PrivateAttr,
-    Strict,
-    ValidationError,
-    ValidationInfo,
-    WrapSerializer,
-    model_validator,
-)
+from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
-from pydantic_core import PydanticCustomError
 
-from drivers.schemes import LOCAL_FORMS, SCHEMES
-from edge.camera_model import MountPose
+from drivers.schemes import SCHEMES
+from edge.config_sections import (
+    RANGING_METHODS,
+    CameraConfig,
+    Config,
+    DepthMapSettings,
+    DetectorConfig,
+    FrozenMap,
+    LinkConfig,
+    LogConfig,
+    MountConfig,
+    PipelineConfig,
+    RangingEntry,
+    RowCurve,
+    ServiceConfig,
+    SourceConfig,
+    StereoConfig,
+    TrackingConfig,
+)
 from edge.errors import ConfigError
-from edge.protocol.registry import WIRE_FORMATS
 from edge.ranging.registry import METHODS
 from edge.urls import url_scheme
 
 __all__ = [
     "CameraConfig",
     "Config",
+    "DepthMapSettings",
     "DetectorConfig",
     "FrozenMap",
     "LinkConfig",
@@ -65,6 +69,7 @@ __all__ = [
     "ServiceConfig",
     "SourceConfig",
     "StereoConfig",
+    "TrackingConfig",
     "check_config_main",
     "default_config_path",
     "load_config",
@@ -72,416 +77,6 @@ __all__ = [
     "parse_config",
     "url_scheme",
 ]
-
-#: The ranging methods a config entry may name: the keys of the method registry.
-RangingMethod = Literal[tuple(METHODS)]  # type: ignore[valid-type]
-RANGING_METHODS: tuple[str, ...] = get_args(RangingMethod)
-
-#: URL schemes a frame source may use; anything without ``://`` is a device, index, file or folder.
-SOURCE_SCHEMES: tuple[str, ...] = tuple(SCHEMES)
-#: pyserial ``serial_for_url`` schemes.
-LINK_SCHEMES = ("loop", "socket", "rfc2217", "spy", "alt", "hwgrep", "cp2110")
-
-
-# ----- building blocks ---------------------------------------------------------------------------
-class _Section(BaseModel):
-    """Base of every section: frozen, unknown keys rejected, no type coercion, no NaN/inf."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
-
-    @model_validator(mode="before")
-    @classmethod
-    def _empty_subsections(cls, data: Any) -> Any:
-        # `camera:` or `mount:` written with nothing under it is YAML null: take the defaults.
-        if isinstance(data, dict):
-            return {
-                k: v
-                for k, v in data.items()
-                if not (v is None and k in cls.model_fields and _is_container(cls.model_fields[k]))
-            }
-        return data
-
-
-def _is_container(field: FieldInfo) -> bool:
-    tp = field.annotation
-    return (isinstance(tp, type) and issubclass(tp, BaseModel)) or get_origin(tp) in (AbcMapping, dict)
-
-
-def _resolve_path(p: Path, info: ValidationInfo) -> Path:
-    base = Path((info.context or {}).get("base_dir") or os.getcwd())
-    return Path(os.path.normpath(base / p.expanduser()))
-
-
-class FrozenMap(AbcMapping):
-    """A read-only mapping (picklable and copyable, unlike ``MappingProxyType``)."""
-
-    __slots__ = ("_items",)
-
-    def __init__(self, items: Any = ()) -> None:
-        self._items = dict(items)
-
-    def __getitem__(self, key: Any) -> Any:
-        return self._items[key]
-
-    def __iter__(self):
-        return iter(self._items)
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def __repr__(self) -> str:
-        return f"FrozenMap({self._items!r})"
-
-
-def _unique(v: tuple) -> tuple:
-    dups = sorted({repr(x) for x in v if v.count(x) > 1})
-    if dups:
-        raise PydanticCustomError("duplicate", "lists {dups} more than once", {"dups": ", ".join(dups)})
-    return v
-
-
-def _pair_ascending(v: tuple) -> tuple:
-    if v[0] >= v[1]:
-        raise PydanticCustomError("order", "[{a}, {b}]: the first value must be below the second", {"a": v[0], "b": v[1]})
-    return v
-
-
-#: A file path; relative paths resolve against the config file's folder.
-ConfigPath = Annotated[Path, Strict(False), AfterValidator(_resolve_path)]
-PositiveFloat = Annotated[float, Field(gt=0)]
-PositiveInt = Annotated[int, Field(gt=0)]
-Fraction = Annotated[float, Field(ge=0, le=1)]
-Angle = Annotated[float, Field(ge=-180, le=180)]
-ClassName = Annotated[str, Field(min_length=1)]
-
-
-def _frozen_mapping(value_type: Any) -> Any:
-    """A read-only ``{class_name: value}`` mapping, serialised as a plain dict."""
-    return Annotated[
-        Mapping[ClassName, value_type],
-        AfterValidator(FrozenMap),
-        WrapSerializer(lambda v, nxt: nxt(dict(v))),
-    ]
-
-
-def _as_list(v: Any) -> Any:
-    return [v] if isinstance(v, str) else v
-
-
-def _int_square(v: Any) -> Any:
-    return [v, v] if isinstance(v, int) and not isinstance(v, bool) else v
-
-
-def _index_to_str(v: Any) -> Any:
-    # `url: 0` (a camera index) arrives from YAML as an int.
-    return str(v) if isinstance(v, int) and not isinstance(v, bool) else v
-
-
-def _scheme_error(scheme: str, known: Iterable[str], what: str) -> PydanticCustomError:
-    known = tuple(known)
-    close = difflib.get_close_matches(scheme, known, n=1)
-    hint = f" (did you mean {close[0]}://?)" if close else ""
-    return PydanticCustomError(
-        "url_scheme",
-        "unknown scheme {scheme}://{hint}; {what}",
-        {"scheme": scheme, "hint": hint, "what": what},
-    )
-
-
-def _check_source_url(url: str, info: ValidationInfo) -> str:
-    scheme = url_scheme(url)
-    if scheme is not None:
-        if scheme not in SOURCE_SCHEMES:
-            raise _scheme_error(
-                scheme,
-                SOURCE_SCHEMES,
-                "use " + ", ".join(s + "://" for s in SOURCE_SCHEMES) + ", " + LOCAL_FORMS,
-            )
-        return url
-    if "!" in url or url.isdigit() or url.startswith("/dev/"):
-        return url
-    resolved = str(_resolve_path(Path(url), info))  # a video file or an image folder
-    return resolved + os.sep if url.endswith(("/", os.sep)) else resolved
-
-
-def _check_link_url(url: str) -> str:
-    """The link driver's own URL check (what ``edge run`` applies), so that a URL the config
-    accepts is one the link opens; an unknown scheme gets a did-you-mean hint first."""
-    scheme = url_scheme(url)
-    if scheme is not None and scheme not in LINK_SCHEMES:
-        raise _scheme_error(scheme, LINK_SCHEMES, "use a port (/dev/ttyACM0) or " + ", ".join(s + "://" for s in LINK_SCHEMES))
-    from drivers.serial_link import parse_link_url  # pyserial is imported only when a config is checked
-    from edge.errors import LinkError
-
-    try:
-        parse_link_url(url)
-    except LinkError as exc:
-        raise PydanticCustomError("url", "{why}", {"why": str(exc)}) from None
-    return url
-
-
-SourceUrl = Annotated[str, BeforeValidator(_index_to_str), Field(min_length=1), AfterValidator(_check_source_url)]
-
-
-# ----- sections ----------------------------------------------------------------------------------
-class SourceConfig(_Section):
-    """Where frames come from. ``width``/``height``/``fps``/``fourcc`` are requests to the device
-    (None: the device's default); ``width`` and ``height`` go together. For a stereo source they
-    are the size of ONE view (a side-by-side device is asked for 2·width x height)."""
-
-    url: SourceUrl = "sim://warehouse"
-    width: Optional[PositiveInt] = None
-    height: Optional[PositiveInt] = None
-    fps: Optional[PositiveFloat] = None
-    fourcc: Optional[Annotated[str, Field(min_length=4, max_length=4)]] = None
-    right_url: Optional[SourceUrl] = None
-
-    @property
-    def scheme(self) -> Optional[str]:
-        """``sim``, ``oak``, ``rtsp``, ... or None for a device, index, file, folder or pipeline."""
-        return url_scheme(self.url)
-
-    @model_validator(mode="after")
-    def _size_pair(self) -> "SourceConfig":
-        if (self.width is None) != (self.height is None):
-            given, missing = ("width", "height") if self.height is None else ("height", "width")
-            raise PydanticCustomError(
-                "size", "{given} is set but {missing} is not: give both (the size of one view for stereo) or neither",
-                {"given": given, "missing": missing},
-            )
-        return self
-
-
-class MountConfig(_Section):
-    """The camera's pose in the robot frame (REP-103, origin on the floor); pitch_deg > 0 tilts
-    the camera down."""
-
-    x_m: float = 0.0
-    y_m: float = 0.0
-    z_m: Annotated[float, Field(ge=0)] = 0.0
-    roll_deg: Angle = 0.0
-    pitch_deg: Angle = 0.0
-    yaw_deg: Angle = 0.0
-
-    def to_pose(self) -> MountPose:
-        """The :class:`~edge.camera_model.MountPose` the geometry code uses."""
-        return MountPose(**self.model_dump())
-
-
-class StereoConfig(_Section):
-    """A stereo pair: either raw images with a stereo calibration (rectified at start), or images
-    already rectified (OAK, many stereo cameras, data sets) with their baseline."""
-
-    calibration: Optional[ConfigPath] = None
-    rectified: bool = False
-    baseline_m: Optional[PositiveFloat] = None
-    max_disparity_px: Annotated[int, Field(ge=16, le=1024, multiple_of=16)] = 128
-    block_size: Annotated[int, Field(ge=1, le=15)] = 5
-    mode: Literal["sgbm", "sgbm_3way", "hh", "hh4"] = "sgbm_3way"
-
-    @model_validator(mode="after")
-    def _consistent(self) -> "StereoConfig":
-        if self.rectified and self.baseline_m is None:
-            raise PydanticCustomError("stereo", "rectified: true needs baseline_m (the distance between the two optical centres)", {})
-        if not self.rectified and self.calibration is None:
-            raise PydanticCustomError(
-                "stereo", "rectified: false needs calibration (from `edge calibrate stereo`), or set rectified: true with baseline_m", {}
-            )
-        if self.block_size % 2 == 0:
-            raise PydanticCustomError("stereo", "block_size: {n} must be odd", {"n": self.block_size})
-        return self
-
-
-class CameraConfig(_Section):
-    """Intrinsics (a calibration YAML), the mount pose and, optionally, the stereo pair."""
-
-    intrinsics: Optional[ConfigPath] = None
-    mount: MountConfig = Field(default_factory=MountConfig)
-    stereo: Optional[StereoConfig] = None
-
-
-class DetectorConfig(_Section):
-    """The YOLO ONNX detector. ``imgsz`` is (h, w) (an int n means (n, n)); ``imgsz`` and ``names``
-    override the model's metadata; ``class_confidence`` overrides ``confidence`` per class."""
-
-    model: Optional[ConfigPath] = None
-    confidence: Fraction = 0.25
-    iou: Fraction = 0.45
-    class_confidence: _frozen_mapping(Fraction) = Field(default_factory=FrozenMap)
-    max_detections: Annotated[int, Field(ge=1, le=1000)] = 100
-    imgsz: Optional[
-        Annotated[tuple[PositiveInt, ...], Strict(False), BeforeValidator(_int_square), Field(min_length=2, max_length=2)]
-    ] = None
-    names: Optional[Annotated[tuple[ClassName, ...], Strict(False), Field(min_length=1), AfterValidator(_unique)]] = None
-    threads: Optional[Annotated[int, Field(ge=1)]] = None
-    layout: Optional[Literal["v5", "v8", "end2end"]] = None
-
-
-_CURVE_COEFFS = {"exp2": ("a", "b", "c", "f"), "poly3": ("c0", "c1", "c2", "c3")}
-
-
-class RowCurve(_Section):
-    """Distance from the contact row v: ``exp2``: d = a·e^(b·v) + c·e^(f·v); ``poly3``:
-    d = c0 + c1·v + c2·v² + c3·v³. Valid for rows in ``valid_rows``; ``rms_m`` is the fit residual;
-    ``image_size_wh`` the resolution the rows were measured at (rows are rescaled when the source
-    runs at another resolution of the same aspect; None: the camera's own)."""
-
-    model: Literal["exp2", "poly3"] = "exp2"
-    coeffs: Annotated[tuple[float, ...], Strict(False)]
-    valid_rows: Annotated[tuple[Annotated[float, Field(ge=0)], ...], Strict(False), Field(min_length=2, max_length=2), AfterValidator(_pair_ascending)]
-    rms_m: Annotated[float, Field(ge=0)]
-    image_size_wh: Optional[Annotated[tuple[PositiveInt, ...], Strict(False), Field(min_length=2, max_length=2)]] = None
-
-    @model_validator(mode="after")
-    def _coeff_count(self) -> "RowCurve":
-        names = _CURVE_COEFFS[self.model]
-        if len(self.coeffs) != len(names):
-            raise PydanticCustomError(
-                "curve",
-                "coeffs: model {model} needs {n} coefficients ({names}), got {got}",
-                {"model": self.model, "n": len(names), "names": ", ".join(names), "got": len(self.coeffs)},
-            )
-        return self
-
-
-class DepthMapSettings(_Section):
-    """depthai SpatialLocationCalculator settings of the ``depth_map`` method: the box scaled
-    about its centre by ``scale_factor``, depths strictly between ``lower_mm`` and ``upper_mm``,
-    reduced by ``algorithm``."""
-
-    scale_factor: Annotated[float, Field(gt=0, le=1)] = 0.5
-    # whole millimetres, as the device's thresholds (and the ranger) take them
-    lower_mm: Annotated[int, Field(ge=0)] = 100
-    upper_mm: PositiveInt = 10000
-    algorithm: Literal["median", "average", "mean", "min", "max", "mode"] = "median"
-    step_px: Optional[Annotated[int, Field(ge=1)]] = None
-    sigma_floor_rel: Annotated[float, Field(ge=0)] = 0.01
-    min_valid_px: Annotated[int, Field(ge=1)] = 1
-
-    @model_validator(mode="after")
-    def _order(self) -> "DepthMapSettings":
-        if not self.upper_mm > self.lower_mm:
-            raise PydanticCustomError("depth", "upper_mm {u} must be above lower_mm {l}", {"u": self.upper_mm, "l": self.lower_mm})
-        return self
-
-
-class RangingEntry(_Section):
-    """How one class is ranged. ``method`` is always a tuple; several methods are fused by
-    inverse variance. Sizes are the object's real extent: for a ``sphere`` its diameter, for a
-    ``plate`` its width and height, for a ``cuboid`` its front face plus ``depth_m``."""
-
-    method: Annotated[
-        tuple[RangingMethod, ...], Strict(False), BeforeValidator(_as_list), Field(min_length=1), AfterValidator(_unique)
-    ]
-    width_m: Optional[PositiveFloat] = None
-    height_m: Optional[PositiveFloat] = None
-    shape: Literal["sphere", "plate", "cuboid"] = "plate"
-    depth_m: Optional[PositiveFloat] = None
-    row_curve: Optional[RowCurve] = None
-    curve_file: Optional[ConfigPath] = None
-    sigma_px: PositiveFloat = 1.0
-    facing: Literal["robot", "camera"] = "robot"
-    depth_map: DepthMapSettings = Field(default_factory=DepthMapSettings)
-
-    @property
-    def fused(self) -> bool:
-        """True when several methods are combined."""
-        return len(self.method) > 1
-
-    @model_validator(mode="after")
-    def _needs(self) -> "RangingEntry":
-        problems = []
-        for name in self.method:
-            problems += METHODS[name].needs(self)
-        if self.row_curve is not None and self.curve_file is not None:
-            problems.append("give row_curve or curve_file, not both")
-        if self.shape == "sphere" and None not in (self.width_m, self.height_m) and self.width_m != self.height_m:
-            problems.append(
-                f"a sphere has one diameter, but width_m {self.width_m} and height_m {self.height_m} differ"
-            )
-        if self.depth_m is not None and self.shape != "cuboid":
-            problems.append(f"depth_m is only used with shape: cuboid (shape is {self.shape})")
-        if problems:
-            raise PydanticCustomError("ranging", "; ".join(problems), {})
-        return self
-
-
-class LinkConfig(_Section):
-    """The serial link to the robot's controller (a pyserial URL)."""
-
-    url: Annotated[str, Field(min_length=1), AfterValidator(_check_link_url)] = "loop://"
-    baudrate: PositiveInt = 115200
-    protocol: Literal[tuple(WIRE_FORMATS)] = "binary"  # type: ignore[valid-type]
-    heartbeat_hz: Annotated[float, Field(ge=0.1, le=100)] = 2.0
-    max_targets: Annotated[int, Field(ge=0, le=255)] = 8
-    queue_packets: Annotated[int, Field(ge=1)] = 8
-    max_age_s: PositiveFloat = 0.5
-
-
-class TrackingConfig(_Section):
-    """Track ids: a target keeps its id from frame to frame while its box overlaps its last
-    one (same class, IoU >= ``iou_min``); a track unseen for more than ``max_missed`` frames ends.
-    Ids only: no prediction and no smoothing of what was measured."""
-
-    enabled: bool = True
-    iou_min: Annotated[float, Field(gt=0, le=1)] = 0.3
-    max_missed: Annotated[int, Field(ge=0, le=1000)] = 3
-
-
-class PipelineConfig(_Section):
-    """The loop. ``max_fps`` caps the processing rate (None: as fast as frames arrive).
-    ``overlap`` detects the next frame in a second thread while the current one is ranged and
-    sent, so the loop runs at the detector's pace (False: one frame at a time, one thread)."""
-
-    max_fps: Optional[PositiveFloat] = None
-    overlap: bool = True
-    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
-
-
-class ServiceConfig(_Section):
-    """Running under systemd: watchdog pings and the periodic status line."""
-
-    watchdog: bool = True
-    status_interval_s: PositiveFloat = 10.0
-    stall_s: PositiveFloat = 5.0
-    camera_stall_s: PositiveFloat = 2.0
-    reconnect_max_s: PositiveFloat = 5.0
-
-
-class LogConfig(_Section):
-    level: Annotated[
-        Literal["DEBUG", "INFO", "WARNING", "ERROR"], BeforeValidator(lambda v: v.upper() if isinstance(v, str) else v)
-    ] = "INFO"
-
-
-class Config(_Section):
-    """The whole configuration. Make it with :func:`load_config` or :func:`parse_config` (they
-    also run the checks that span sections)."""
-
-    source: SourceConfig = Field(default_factory=SourceConfig)
-    camera: CameraConfig = Field(default_factory=CameraConfig)
-    detector: DetectorConfig = Field(default_factory=DetectorConfig)
-    ranging: _frozen_mapping(RangingEntry) = Field(default_factory=FrozenMap)
-    link: LinkConfig = Field(default_factory=LinkConfig)
-    pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
-    service: ServiceConfig = Field(default_factory=ServiceConfig)
-    log: LogConfig = Field(default_factory=LogConfig)
-
-    _source_path: str = PrivateAttr(default="<config>")
-
-    @property
-    def source_path(self) -> str:
-        """The file this config was read from, as messages name it (``<config>`` when built from data)."""
-        return self._source_path
-
-    def __eq__(self, other: object) -> bool:
-        # Equal settings are equal configs, whichever file they came from.
-        return isinstance(other, Config) and self.__dict__ == other.__dict__
-
-    def to_dict(self) -> dict:
-        """Plain, JSON-ready data (paths as strings, tuples as lists)."""
-        return self.model_dump(mode="json")
-
 
 # ----- checks across sections --------------------------------------------------------------------
 Problem = tuple[tuple[Union[str, int], ...], str]

@@ -20,6 +20,15 @@
 #define ER_TYPE_TARGETS 1
 #define ER_TYPE_HEARTBEAT 2
 #define ER_UNKNOWN 0xFFFFu
+/* the record's method field: the ranging method that produced the position */
+#define ER_METHOD_NONE 0
+#define ER_METHOD_KNOWN_SIZE 1
+#define ER_METHOD_GROUND_PLANE 2
+#define ER_METHOD_ROW_CURVE 3
+#define ER_METHOD_STEREO 4
+#define ER_METHOD_DEPTH_MAP 5
+#define ER_METHOD_PNP 6
+#define ER_METHOD_FUSED 7
 #define ER_FLAG_CLAMPED 0x01
 #define ER_FLAG_PREDICTED 0x02
 #define ER_STATUS_CAMERA_OK 0x0001

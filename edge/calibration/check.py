@@ -23,10 +23,12 @@ import numpy as np
 from edge.calibration.chessboard import Board, BoardView, RejectedView, detect_board
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError, ConfigError, EdgeError
+from edge.ranging.registry import METHODS
 
 log = logging.getLogger(__name__)
 
-_ENTRY_KEYS = ("method", "shape", "width_m", "height_m", "depth_m", "row_curve", "curve_file", "sigma_px", "facing", "size_sigma_rel")
+_ENTRY_KEYS = ("method", "shape", "width_m", "height_m", "depth_m", "row_curve", "curve_file", "sigma_px", "facing",
+               "size_sigma_rel", "pitch_sigma_deg", "height_sigma_m", "max_range_m")
 
 
 def _cv2():
@@ -152,7 +154,8 @@ def check_main(args) -> int:
     )
     for row in rows:
         print(row.line(args.distance_m))
-    if any(m in row.method for row in rows for m in ("ground_plane", "row_curve")):
-        print("  note: ground_plane and row_curve take the box's bottom edge as the floor contact; "
+    floor = [m.name for m in METHODS.values() if m.floor_contact]
+    if any(m in row.method for row in rows for m in floor):
+        print(f"  note: {' and '.join(floor)} take the box's bottom edge as the floor contact; "
               "they are only meaningful with the board's lowest corner row at floor level")
     return 0

@@ -59,13 +59,9 @@ def _sigma_px(entry) -> float:
     return DEFAULT_SIGMA_PX if v is None else float(v)
 
 
-def _knobs(entry, defaults: dict[str, float]) -> dict[str, float]:
-    """The entry's values of ``defaults``' keys (the default where the entry has none)."""
-    out = {}
-    for key, default in defaults.items():
-        v = getattr(entry, key, None)
-        out[key] = float(default if v is None else v)
-    return out
+def _knobs(entry, keys: tuple[str, ...]) -> dict[str, float]:
+    """The entry's values of ``keys`` that are set (the ranger's own defaults stand for the rest)."""
+    return {k: float(getattr(entry, k)) for k in keys if getattr(entry, k, None) is not None}
 
 
 # ----- known_size --------------------------------------------------------------------------------
@@ -81,13 +77,10 @@ def _build_known_size(entry, camera, mount, shape, **_context):
 
     if not shape.has_size:
         raise ConfigError("ranging: method known_size needs the object's width_m and/or height_m")
-    return KnownSizeRanger(camera, shape, mount, sigma_px=_sigma_px(entry), **_knobs(entry, {"size_sigma_rel": 0.0}))
+    return KnownSizeRanger(camera, shape, mount, sigma_px=_sigma_px(entry), **_knobs(entry, ("size_sigma_rel",)))
 
 
 # ----- ground_plane ------------------------------------------------------------------------------
-GROUND_PLANE_DEFAULTS = {"pitch_sigma_deg": 0.2, "height_sigma_m": 0.0, "max_range_m": 50.0}
-
-
 def _ground_plane_check(config, name: str, _entry) -> list[Problem]:
     z = config.camera.mount.z_m
     if z > 0:
@@ -103,7 +96,7 @@ def _build_ground_plane(entry, camera, mount, shape, **_context):
     if not mount.z_m > 0:
         raise ConfigError(f"ranging: method ground_plane needs the camera's height above the floor (camera.mount.z_m > 0), got {mount.z_m}")
     return GroundPlaneRanger(camera, mount, shape if shape.has_size else None, sigma_px=_sigma_px(entry),
-                             **_knobs(entry, GROUND_PLANE_DEFAULTS))
+                             **_knobs(entry, ("pitch_sigma_deg", "height_sigma_m", "max_range_m")))
 
 
 # ----- row_curve ---------------------------------------------------------------------------------

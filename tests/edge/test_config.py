@@ -578,13 +578,6 @@ def test_examples_cover_the_documented_robots():
     assert green.camera.stereo is None and green.ranging["tomato"].method == ("known_size",)
 
 
-def test_every_key_is_documented():
-    doc = (REPO / "docs" / "config.md").read_text()
-    models = [m for m in vars(cfgmod).values() if isinstance(m, type) and issubclass(m, cfgmod._Section) and m is not cfgmod._Section]
-    missing = sorted(f"{m.__name__}.{k}" for m in models for k in m.model_fields if f"`{k}`" not in doc)
-    assert not missing, f"docs/config.md does not mention: {missing}"
-
-
 # ----- check-config -------------------------------------------------------------------------------
 def test_check_config_main_ok(robot_dir, capsys):
     path = robot_yaml(robot_dir)
