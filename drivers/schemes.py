@@ -42,7 +42,9 @@ class SourceScheme:
     (a subset of ``may_provide``); ``hints`` holds the URL option that asks for a capability
     the scheme delivers only on request (``{"depth": "?depth=1"}``). ``pairs_itself``: the scheme makes its own stereo pair (``?sbs=`` and
     ``right_url`` do not apply). ``renders``: frames are made on demand (``edge bench`` reads
-    them unpaced). ``baseline_m(url)``: the baseline of a pair the source renders, or None."""
+    them unpaced). ``baseline_m(url)``: the baseline of a pair the source renders, or None.
+    ``warmup_frames(url)``: frames ``edge bench`` runs before timing starts beyond its usual 10
+    (a source that fills a cache first), or None."""
 
     name: str
     help: str
@@ -54,6 +56,7 @@ class SourceScheme:
     pairs_itself: bool = False
     renders: bool = False
     baseline_m: Callable[[str], Optional[float]] = lambda _url: None
+    warmup_frames: Callable[[str], Optional[int]] = lambda _url: None
 
 
 def _options(url: str) -> UrlOptions:
@@ -81,6 +84,18 @@ def _open_sim(url: str, *, width=None, height=None, fps=None, camera=None, mount
     if fps is not None and "fps" not in _options(url):
         src.fps = float(fps)
     return src
+
+
+def _sim_warmup(url: str) -> Optional[int]:
+    """A cached scene renders its whole first period before it replays: time after it."""
+    try:
+        opts = _options(url)
+        if not opts.flag("cache", False, empty=False):
+            return None
+        fps = opts.number("fps", 15.0, empty=15.0) or 15.0  # the scene's clock runs at 15 fps when fps = 0
+        return int(opts.number("period", 10.0) * (fps if fps > 0 else 15.0))
+    except ValueError:
+        return None  # the source itself reports a bad option
 
 
 def _sim_provides(url: str) -> frozenset:
@@ -114,7 +129,7 @@ SCHEMES: dict[str, SourceScheme] = {
             "stereo=B a rectified pair with baseline B metres, depth=1 the depth image, loop, period, noise, cache)",
             _open_sim, intrinsics="packaged", may_provide=frozenset({"depth", "right"}), provides=_sim_provides,
             hints={"depth": "?depth=1", "right": "?stereo=0.06 (the baseline in metres)"},
-            pairs_itself=True, renders=True, baseline_m=lambda url: _positive(url, "stereo"),
+            pairs_itself=True, renders=True, baseline_m=lambda url: _positive(url, "stereo"), warmup_frames=_sim_warmup,
         ),
         SourceScheme(
             "oak", "oak://[device id]: a Luxonis OAK, depth aligned to the colour image, the device's calibration",

@@ -252,17 +252,12 @@ def cmd_monitor(args) -> int:
 def _bench_warmup(warmup: Optional[int], url: str) -> int:
     if warmup is not None:
         return max(0, warmup)
-    from edge.urls import parse_url
+    from drivers.schemes import SCHEMES
+    from edge.urls import url_scheme
 
-    parsed = parse_url(url)
-    opts = parsed.options if parsed.scheme == "sim" else {}
-    try:
-        if opts and opts.get("cache", "0") not in ("", "0"):
-            fps = float(opts.get("fps", 15) or 15)  # the scene's clock runs at 15 fps when fps = 0
-            return int(float(opts.get("period", 10)) * (fps if fps > 0 else 15.0)) + 10
-    except ValueError:
-        pass  # the source itself reports a bad option
-    return 10
+    scheme = SCHEMES.get(url_scheme(url) or "")
+    frames = scheme.warmup_frames(url) if scheme is not None else None
+    return 10 if frames is None else frames + 10
 
 
 def cmd_bench(args) -> int:
