@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Literal, Optional
 
 from edge.errors import CameraError
-from edge.urls import UrlOptions, parse_url
+from edge.urls import parse_url
+from drivers.sim_url import SimUrl, parse_sim_url
 
-__all__ = ["SCHEMES", "SourceScheme", "LOCAL_FORMS", "scheme_help"]
+__all__ = ["LOCAL_FORMS", "SCHEMES", "SourceScheme", "scheme_help"]
 
 #: What a source's frames may carry beyond the image: ``depth`` (``Frame.depth_m``), ``right``
 #: (the right view of a rectified pair).
@@ -43,7 +44,8 @@ class SourceScheme:
     the scheme delivers only on request (``{"depth": "?depth=1"}``). ``pairs_itself``: the scheme makes its own stereo pair (``?sbs=`` and
     ``right_url`` do not apply). ``renders``: frames are made on demand (``edge bench`` reads
     them unpaced). ``baseline_m(url)``: the baseline of a pair the source renders, or None.
-    ``warmup_frames(url)``: frames ``edge bench`` runs before timing starts beyond its usual 10
+    ``check(url)``: what is wrong with the URL, found without opening it (the configuration
+    reports it), or None. ``warmup_frames(url)``: frames ``edge bench`` runs before timing starts beyond its usual 10
     (a source that fills a cache first), or None."""
 
     name: str
@@ -57,21 +59,25 @@ class SourceScheme:
     renders: bool = False
     baseline_m: Callable[[str], Optional[float]] = lambda _url: None
     warmup_frames: Callable[[str], Optional[int]] = lambda _url: None
-
-
-def _options(url: str) -> UrlOptions:
-    return parse_url(url).options
-
-
-def _positive(url: str, key: str) -> Optional[float]:
-    try:
-        value = _options(url).number(key, 0.0, empty=0.0) or 0.0
-    except ValueError:
-        return None
-    return value if value > 0 else None
+    check: Callable[[str], Optional[str]] = lambda _url: None
 
 
 # ----- sim:// ------------------------------------------------------------------------------------
+def _sim(url: str) -> Optional[SimUrl]:
+    try:
+        return parse_sim_url(url)
+    except ValueError:
+        return None  # check() reports it
+
+
+def _sim_check(url: str) -> Optional[str]:
+    try:
+        parse_sim_url(url)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def _open_sim(url: str, *, width=None, height=None, fps=None, camera=None, mount=None, **_request):
     if camera is None:
         raise CameraError(f"{url}: a sim:// source needs the camera model (camera.intrinsics)")
@@ -81,25 +87,27 @@ def _open_sim(url: str, *, width=None, height=None, fps=None, camera=None, mount
         w, h = camera.image_size_wh
         camera = camera.scaled_to(int(width or w * (height or h) // h), int(height or h * (width or w) // w))
     src = SimSource(url, camera, mount)
-    if fps is not None and "fps" not in _options(url):
+    if fps is not None and "fps" not in parse_url(url).options:
         src.fps = float(fps)
     return src
 
 
 def _sim_warmup(url: str) -> Optional[int]:
     """A cached scene renders its whole first period before it replays: time after it."""
-    try:
-        opts = _options(url)
-        if not opts.flag("cache", False, empty=False):
-            return None
-        fps = opts.number("fps", 15.0, empty=15.0) or 15.0  # the scene's clock runs at 15 fps when fps = 0
-        return int(opts.number("period", 10.0) * (fps if fps > 0 else 15.0))
-    except ValueError:
-        return None  # the source itself reports a bad option
+    sim = _sim(url)
+    return int(sim.period_s * sim.clock_fps) if sim is not None and sim.cache else None
 
 
 def _sim_provides(url: str) -> frozenset:
-    return frozenset(name for name, key in (("depth", "depth"), ("right", "stereo")) if _positive(url, key))
+    sim = _sim(url)
+    if sim is None:
+        return frozenset()
+    return frozenset(name for name, on in (("depth", sim.depth), ("right", sim.baseline_m > 0)) if on)
+
+
+def _sim_baseline_m(url: str) -> Optional[float]:
+    sim = _sim(url)
+    return sim.baseline_m if sim is not None and sim.baseline_m > 0 else None
 
 
 # ----- oak:// ------------------------------------------------------------------------------------
@@ -111,7 +119,7 @@ def _open_oak(url: str, *, width=None, height=None, fps=None, **_request):
 
 # ----- streams -----------------------------------------------------------------------------------
 def _open_stream(url: str, *, width=None, height=None, fps=None, fourcc=None, **_request):
-    from drivers.camera import VideoCaptureSource
+    from drivers.capture import VideoCaptureSource
 
     return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
 
@@ -129,7 +137,8 @@ SCHEMES: dict[str, SourceScheme] = {
             "stereo=B a rectified pair with baseline B metres, depth=1 the depth image, loop, period, noise, cache)",
             _open_sim, intrinsics="packaged", may_provide=frozenset({"depth", "right"}), provides=_sim_provides,
             hints={"depth": "?depth=1", "right": "?stereo=0.06 (the baseline in metres)"},
-            pairs_itself=True, renders=True, baseline_m=lambda url: _positive(url, "stereo"), warmup_frames=_sim_warmup,
+            pairs_itself=True, renders=True, baseline_m=_sim_baseline_m, warmup_frames=_sim_warmup,
+            check=_sim_check,
         ),
         SourceScheme(
             "oak", "oak://[device id]: a Luxonis OAK, depth aligned to the colour image, the device's calibration",

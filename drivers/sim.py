@@ -36,7 +36,7 @@ import numpy as np
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
 from edge.types import TruthObject
-from edge.urls import parse_url
+from drivers.sim_url import parse_sim_url
 from drivers.source import Pacer, ThreadedSource
 
 log = logging.getLogger(__name__)
@@ -1696,10 +1696,6 @@ def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[
 # ================================================================================================
 # the sim:// frame source
 # ================================================================================================
-#: The query options of a sim:// source URL (see :class:`SimSource`).
-SIM_OPTIONS = ("seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache")
-
-
 class SimSource(ThreadedSource):
     """``sim://greenhouse`` or ``sim://warehouse`` with query options ``seed`` (0), ``fps`` (15;
     0 = as fast as the consumer reads, no frames dropped), ``stereo`` (baseline in metres: frames
@@ -1712,23 +1708,12 @@ class SimSource(ThreadedSource):
 
     def __init__(self, url: str, camera: CameraModel, mount: Optional[MountPose] = None) -> None:
         super().__init__(url)
-        parsed = parse_url(url, error=CameraError)
-        if parsed.scheme != "sim":
-            raise CameraError(f"{url}: not a sim:// URL")
-        kind = parsed.target.strip("/").lower()
+        options = parse_sim_url(url, CameraError)
+        kind = options.kind
         if kind not in SCENE_KINDS:
             raise CameraError(f"{url}: unknown scene {kind!r}; expected sim://greenhouse or sim://warehouse")
-        q = parsed.options.check(SIM_OPTIONS)
-        self.seed = q.integer("seed", 0)
-        self.fps = q.number("fps", 15.0)
-        self.baseline_m = q.number("stereo", 0.0, empty=0.0)
-        self.depth = q.flag("depth", False, empty=False)
-        self.loop = q.flag("loop", True)
-        self.period_s = q.number("period", 10.0)
-        self.noise = q.flag("noise", True)
-        self.cache = q.flag("cache", False)
-        if self.fps < 0 or self.baseline_m < 0 or self.period_s <= 0:
-            raise CameraError(f"{url}: fps and stereo must be >= 0 and period > 0")
+        self.seed, self.fps, self.baseline_m, self.depth = options.seed, options.fps, options.baseline_m, options.depth
+        self.loop, self.period_s, self.noise, self.cache = options.loop, options.period_s, options.noise, options.cache
         self.kind = kind
         self.camera = camera
         self.mount = mount if mount is not None else default_mount(kind)

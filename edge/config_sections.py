@@ -158,6 +158,9 @@ def _check_source_url(url: str, info: ValidationInfo) -> str:
                 SOURCE_SCHEMES,
                 "use " + ", ".join(s + "://" for s in SOURCE_SCHEMES) + ", " + LOCAL_FORMS,
             )
+        problem = SCHEMES[scheme].check(url)
+        if problem is not None:
+            raise PydanticCustomError("url", "{why}", {"why": problem})
         return url
     if "!" in url or url.isdigit() or url.startswith("/dev/"):
         return url

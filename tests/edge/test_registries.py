@@ -143,3 +143,9 @@ def test_every_source_scheme_has_an_opener_a_help_line_and_is_accepted(name):
     data = {"source": {"url": f"{name}://robot/cam"}, "camera": {"intrinsics": "/robot/cam.yaml"}}
     assert _parse(data).source.scheme == name
     assert f"`{name}://" in (REPO / "docs" / "config.md").read_text()
+
+
+def test_a_source_url_the_scheme_rejects_fails_the_config():
+    assert all(callable(s.check) for s in SCHEMES.values())
+    with pytest.raises(ConfigError, match=r"^robot.yaml: source.url: sim://warehouse\?colour=3: unknown option"):
+        _parse({"source": {"url": "sim://warehouse?colour=3"}})

@@ -1,0 +1,57 @@
+"""The options of a ``sim://KIND?...`` source URL, parsed without importing the simulator (the
+configuration checks them, :class:`drivers.sim.SimSource` runs them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from edge.urls import parse_url
+
+__all__ = ["SIM_OPTIONS", "SimUrl", "parse_sim_url"]
+
+SIM_OPTIONS = ("seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache")
+
+
+@dataclass(frozen=True)
+class SimUrl:
+    """``kind`` (the scene's name, lower case, not checked here), ``seed``, ``fps`` (0: as fast as
+    the consumer reads), ``baseline_m`` (``stereo``; 0: mono), ``depth``, ``loop``, ``period_s``,
+    ``noise``, ``cache``; see :class:`drivers.sim.SimSource`."""
+
+    kind: str
+    seed: int = 0
+    fps: float = 15.0
+    baseline_m: float = 0.0
+    depth: bool = False
+    loop: bool = True
+    period_s: float = 10.0
+    noise: bool = True
+    cache: bool = False
+
+    @property
+    def clock_fps(self) -> float:
+        """The scene clock's rate: ``fps``, or 15 when frames come as fast as they are read."""
+        return self.fps if self.fps > 0 else 15.0
+
+
+def parse_sim_url(url: str, error: type[Exception] = ValueError) -> SimUrl:
+    """The options of ``url``; ``error`` (naming the URL and the option) for a URL that is not
+    ``sim://``, an unknown option or a bad value."""
+    parsed = parse_url(url, error=error)
+    if parsed.scheme != "sim":
+        raise error(f"{url}: not a sim:// URL")
+    q = parsed.options.check(SIM_OPTIONS)
+    sim = SimUrl(
+        kind=parsed.target.strip("/").lower(),
+        seed=q.integer("seed", 0),
+        fps=q.number("fps", 15.0),
+        baseline_m=q.number("stereo", 0.0, empty=0.0),
+        depth=q.flag("depth", False, empty=False),
+        loop=q.flag("loop", True),
+        period_s=q.number("period", 10.0),
+        noise=q.flag("noise", True),
+        cache=q.flag("cache", False),
+    )
+    if sim.fps < 0 or sim.baseline_m < 0 or sim.period_s <= 0:
+        raise error(f"{url}: fps and stereo must be >= 0 and period > 0")
+    return sim
