@@ -10,7 +10,9 @@ file and the key path::
     robot.yaml: link.baudrat: unknown key (did you mean baudrate?)
 
 Validation is declarative (field constraints, ``Literal`` choices, a few model validators per
-section); rules that span sections (a camera calibration is needed for real cameras,
+section; the section models are in :mod:`edge.config_sections`, the ranging methods, wire formats
+and source schemes they accept come from the registries :mod:`edge.ranging.registry`,
+:mod:`edge.protocol.registry` and :mod:`drivers.schemes`); rules that span sections (a camera calibration is needed for real cameras,
 ``ground_plane`` needs the camera height, files must exist, ...) run after the sections
 validate. Relative paths resolve against the config file's folder and are absolute in the result.
 The full reference is docs/config.md.
