@@ -4,11 +4,11 @@ is opened, what its frames carry and how the configuration checks it.
 A URL without ``://`` (a device, a camera index, a video file, an image folder, a GStreamer
 pipeline) is not a scheme: :func:`drivers.camera.open_source` opens those itself. Adding a source
 kind is one driver module plus one :class:`SourceScheme` entry here; the configuration's accepted
-schemes, its help text and its cross-checks (intrinsics, depth, a rendered stereo pair) are read
+schemes, its error messages and its cross-checks (intrinsics, depth, a rendered stereo pair) are read
 from this table.
 
-This module is imported when a configuration is checked, so it imports no driver at module level:
-each opener imports its driver when called.
+This module is imported when a configuration is checked, so it imports no OpenCV, depthai or
+simulator at module level: each opener imports its driver when called.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from edge.errors import CameraError
 from edge.urls import parse_url
 from drivers.sim_url import SimUrl, parse_sim_url
 
-__all__ = ["LOCAL_FORMS", "SCHEMES", "SourceScheme", "scheme_help"]
+__all__ = ["LOCAL_FORMS", "SCHEMES", "Capability", "SourceScheme"]
 
 #: What a source's frames may carry beyond the image: ``depth`` (``Frame.depth_m``), ``right``
 #: (the right view of a rectified pair).
@@ -35,26 +35,26 @@ def _nothing(_url: str) -> frozenset:
 class SourceScheme:
     """One URL scheme of frame sources.
 
-    ``open(url, **request)`` makes the (unopened) source; ``request`` holds ``width``, ``height``,
-    ``fps``, ``fourcc``, ``camera`` and ``mount``. ``help`` is its line in the configuration
-    help. ``intrinsics``: ``"packaged"`` when the application supplies a camera model for it
-    (the simulator's), ``"device"`` when the source brings its own once open (an OAK), None
-    when ``camera.intrinsics`` is required. ``provides(url)`` is what frames of this URL carry
-    (a subset of ``may_provide``); ``hints`` holds the URL option that asks for a capability
-    the scheme delivers only on request (``{"depth": "?depth=1"}``). ``pairs_itself``: the scheme makes its own stereo pair (``?sbs=`` and
-    ``right_url`` do not apply). ``renders``: frames are made on demand (``edge bench`` reads
-    them unpaced). ``baseline_m(url)``: the baseline of a pair the source renders, or None.
-    ``check(url)``: what is wrong with the URL, found without opening it (the configuration
-    reports it), or None. ``warmup_frames(url)``: frames ``edge bench`` runs before timing starts beyond its usual 10
-    (a source that fills a cache first), or None."""
+    ``open(url, **request)`` makes the (unopened) source; ``request`` holds ``width``,
+    ``height``, ``fps``, ``fourcc``, ``camera`` and ``mount``. ``help``: its one-line description.
+    ``intrinsics``: ``"packaged"`` when the application supplies a camera model for it (the
+    simulator's), ``"device"`` when the source brings its own once open (an OAK), None when
+    ``camera.intrinsics`` is required. ``provides(url)``: what frames of this URL carry (a subset
+    of ``may_provide``); ``hints``: the URL option that asks for a capability the scheme delivers
+    only on request (``{"depth": "?depth=1"}``). ``pairs_itself``: the scheme makes its own
+    stereo pair (``?sbs=`` and ``right_url`` do not apply). ``renders``: frames are made on
+    demand (``edge bench`` reads them unpaced). ``baseline_m(url)``: the baseline of a pair the
+    source renders, or None. ``warmup_frames(url)``: frames ``edge bench`` runs before timing
+    beyond its usual 10 (a source that fills a cache first), or None. ``check(url)``: what is
+    wrong with the URL, found without opening it (the configuration reports it), or None."""
 
     name: str
     help: str
     open: Callable[..., Any]
     intrinsics: Optional[Literal["packaged", "device"]] = None
-    may_provide: frozenset = frozenset()
-    provides: Callable[[str], frozenset] = _nothing
-    hints: dict = field(default_factory=dict)
+    may_provide: frozenset[Capability] = frozenset()
+    provides: Callable[[str], frozenset[Capability]] = _nothing
+    hints: dict[Capability, str] = field(default_factory=dict)
     pairs_itself: bool = False
     renders: bool = False
     baseline_m: Callable[[str], Optional[float]] = lambda _url: None
@@ -156,10 +156,6 @@ SCHEMES: dict[str, SourceScheme] = {
     )
 }
 
-#: The sources that are not schemes, for help texts.
+#: The sources that are not schemes, as error messages list them.
 LOCAL_FORMS = "a device (/dev/video0), a camera index, a video file, an image folder or a GStreamer pipeline"
 
-
-def scheme_help() -> str:
-    """One line per scheme, then the local forms: the help text of ``source.url``."""
-    return "\n".join([s.help for s in SCHEMES.values()] + [LOCAL_FORMS])

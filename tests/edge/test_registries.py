@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.schemes import SCHEMES, scheme_help
+from drivers.schemes import SCHEMES
 from edge.camera_model import CameraModel
 from edge.config import RANGING_METHODS, parse_config
 from edge.config_sections import SOURCE_SCHEMES, LinkConfig
@@ -137,8 +137,7 @@ def test_config_and_cli_offer_every_wire_format():
 @pytest.mark.parametrize("name", sorted(SCHEMES))
 def test_every_source_scheme_has_an_opener_a_help_line_and_is_accepted(name):
     scheme = SCHEMES[name]
-    assert callable(scheme.open) and scheme.help.startswith(f"{name}://")
-    assert scheme.help in scheme_help().splitlines()
+    assert callable(scheme.open) and scheme.help.startswith(f"{name}://") and "\n" not in scheme.help
     assert name in SOURCE_SCHEMES
     data = {"source": {"url": f"{name}://robot/cam"}, "camera": {"intrinsics": "/robot/cam.yaml"}}
     assert _parse(data).source.scheme == name
