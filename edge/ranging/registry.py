@@ -10,13 +10,18 @@ every entry has a wire code, a config check and a line in the docs.
 
 The needs and checks take the config objects duck-typed (``entry.width_m``,
 ``config.camera.mount.z_m``) so that this module does not import :mod:`edge.config`, which
-imports it; the builders import their ranger modules when called.
+imports it; what a method needs from the source is asked of the source-scheme registry
+(:mod:`drivers.schemes`); the builders import their ranger modules when called.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Callable, Optional, Union
+
+from drivers.schemes import SCHEMES
+from edge.errors import ConfigError
+from edge.urls import url_scheme
 
 __all__ = ["METHODS", "METHOD_CODES", "MethodSpec", "WIRE_ONLY_CODES"]
 
@@ -72,7 +77,6 @@ def _known_size_needs(entry) -> list[str]:
 
 
 def _build_known_size(entry, camera, mount, shape, **_context):
-    from edge.errors import ConfigError
     from edge.ranging.known_size import KnownSizeRanger
 
     if not shape.has_size:
@@ -90,7 +94,6 @@ def _ground_plane_check(config, name: str, _entry) -> list[Problem]:
 
 
 def _build_ground_plane(entry, camera, mount, shape, **_context):
-    from edge.errors import ConfigError
     from edge.ranging.ground_plane import GroundPlaneRanger
 
     if not mount.z_m > 0:
@@ -107,7 +110,6 @@ def _row_curve_needs(entry) -> list[str]:
 
 
 def _build_row_curve(entry, camera, mount, shape, **_context):
-    from edge.errors import ConfigError
     from edge.ranging.row_curve import RowCurve, RowCurveRanger
 
     curve = getattr(entry, "row_curve", None)
@@ -126,9 +128,6 @@ def _build_row_curve(entry, camera, mount, shape, **_context):
 
 # ----- stereo and depth_map: what the source must deliver ----------------------------------------
 def _source(config):
-    from drivers.schemes import SCHEMES
-    from edge.urls import url_scheme
-
     url = config.source.url
     return url, SCHEMES.get(url_scheme(url) or "")
 
@@ -148,7 +147,6 @@ def _stereo_check(config, name: str, _entry) -> list[Problem]:
 
 
 def _build_stereo(entry, camera, mount, shape, *, stereo=None, **_context):
-    from edge.errors import ConfigError
     from edge.ranging.stereo import build_stereo_ranger
 
     if stereo is None:
@@ -158,8 +156,6 @@ def _build_stereo(entry, camera, mount, shape, *, stereo=None, **_context):
 
 
 def _depth_map_check(config, name: str, _entry) -> list[Problem]:
-    from drivers.schemes import SCHEMES
-
     url, scheme = _source(config)
     where = ("ranging", name, "method")
     if scheme is None or "depth" not in scheme.may_provide:
