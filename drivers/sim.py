@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import logging
 from typing import Optional
-from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
+from drivers.sim_url import parse_sim_url
 from drivers.source import Pacer, ThreadedSource
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
@@ -30,30 +30,12 @@ class SimSource(ThreadedSource):
 
     def __init__(self, url: str, camera: CameraModel, mount: Optional[MountPose] = None) -> None:
         super().__init__(url)
-        parts = urlsplit(url)
-        if parts.scheme != "sim":
-            raise CameraError(f"{url}: not a sim:// URL")
-        kind = (parts.netloc or parts.path.strip("/")).lower()
+        options = parse_sim_url(url, CameraError)
+        kind = options.kind
         if kind not in SCENE_KINDS:
             raise CameraError(f"{url}: unknown scene {kind!r}; expected sim://greenhouse or sim://warehouse")
-        q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
-        known = {"seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache"}
-        unknown = sorted(set(q) - known)
-        if unknown:
-            raise CameraError(f"{url}: unknown option(s) {unknown}; accepted: {sorted(known)}")
-        try:
-            self.seed = int(q.get("seed", 0))
-            self.fps = float(q.get("fps", 15))
-            self.baseline_m = float(q.get("stereo", 0) or 0)
-            self.depth = bool(int(q.get("depth", 0) or 0))
-            self.loop = bool(int(q.get("loop", 1)))
-            self.period_s = float(q.get("period", 10))
-            self.noise = bool(int(q.get("noise", 1)))
-            self.cache = bool(int(q.get("cache", 0)))
-        except ValueError as exc:
-            raise CameraError(f"{url}: bad option value: {exc}") from exc
-        if self.fps < 0 or self.baseline_m < 0 or self.period_s <= 0:
-            raise CameraError(f"{url}: fps and stereo must be >= 0 and period > 0")
+        self.seed, self.fps, self.baseline_m, self.depth = options.seed, options.fps, options.baseline_m, options.depth
+        self.loop, self.period_s, self.noise, self.cache = options.loop, options.period_s, options.noise, options.cache
         self.kind = kind
         self.camera = camera
         self.mount = mount if mount is not None else default_mount(kind)

@@ -14,14 +14,14 @@ from typing import Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError, ConfigError, ModelError
-from edge.protocol import binary, text
+from edge.protocol.registry import WIRE_FORMATS, PacketEncoder
 
 log = logging.getLogger(__name__)
 
 
 def mount_from_config(config) -> MountPose:
-    m = config.camera.mount
-    return MountPose(m.x_m, m.y_m, m.z_m, m.roll_deg, m.pitch_deg, m.yaw_deg)
+    """The camera's mount pose (``camera.mount``) as the geometry code takes it."""
+    return config.camera.mount.to_pose()
 
 
 def _packaged_sim_camera() -> CameraModel:
@@ -32,11 +32,12 @@ def _packaged_sim_camera() -> CameraModel:
 
 
 def camera_from_config(config) -> Optional[CameraModel]:
-    """The calibrated camera; for a sim:// source without intrinsics the simulator's own camera
-    (edge/data/sim_camera.yaml); None when nothing is configured (an OAK brings its own)."""
+    """The calibrated camera; for a source whose scheme uses the packaged camera (sim://) without
+    intrinsics, edge/data/sim_camera.yaml; None when nothing is configured (an OAK brings its own)."""
     path = config.camera.intrinsics
     if path is None:
-        if not config.source.url.startswith("sim://"):
+        scheme = _source_scheme(config)
+        if scheme is None or scheme.intrinsics != "packaged":
             return None
         camera = _packaged_sim_camera()
     else:
@@ -76,25 +77,24 @@ class StereoSetup:
         return replace(frame, image=left, right=right)
 
 
-def _sim_stereo_baseline_m(url: str) -> Optional[float]:
-    from edge.config import sim_url_options
+def _source_scheme(config):
+    """The registry entry of the config's source URL scheme (None for devices, files, folders)."""
+    from drivers.schemes import SCHEMES
 
-    try:
-        b = float(sim_url_options(url).get("stereo", 0) or 0)
-    except ValueError:
-        return None
-    return b if b > 0 else None
+    return SCHEMES.get(config.source.scheme or "")
 
 
 def stereo_from_config(config) -> Optional[StereoSetup]:
     """The stereo set-up of a config: from ``camera.stereo`` (a calibration to rectify with, or
-    rectified input with its baseline), or a ``sim://...?stereo=B`` source; None for mono."""
+    rectified input with its baseline), or a source that renders its own pair (``sim://...?stereo=B``);
+    None for mono."""
     from edge.config import StereoConfig
     from edge.ranging import StereoContext
 
     st = config.camera.stereo
     if st is None:
-        b = _sim_stereo_baseline_m(config.source.url)
+        scheme = _source_scheme(config)
+        b = scheme.baseline_m(config.source.url) if scheme is not None else None
         if b is None:
             return None
         return StereoSetup(StereoContext(StereoConfig(rectified=True, baseline_m=b), b))
@@ -232,36 +232,16 @@ def check_ranging_names(config, detector) -> None:
         )
 
 
-class _Encoder:
-    """Turns targets and heartbeats into complete packets of one wire format (see Encoder in
-    edge.pipeline); subclasses name the format's two encode functions."""
-
-    _encode_targets: Callable
-    _encode_heartbeat: Callable
+class BinaryEncoder(PacketEncoder):
+    """The binary v1 encoder (the default wire format)."""
 
     def __init__(self, max_targets: int = 8) -> None:
-        self.max_targets = max_targets
-
-    def targets(self, seq, t_ms, targets):
-        return type(self)._encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
-
-    def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
-        return type(self)._encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
+        super().__init__(WIRE_FORMATS["binary"], max_targets)
 
 
-class BinaryEncoder(_Encoder):
-    _encode_targets = staticmethod(binary.encode_targets)
-    _encode_heartbeat = staticmethod(binary.encode_heartbeat)
-
-
-class TextEncoder(_Encoder):
-    _encode_targets = staticmethod(text.encode_targets_line)
-    _encode_heartbeat = staticmethod(text.encode_heartbeat_line)
-
-
-def build_encoder(config):
-    cls = BinaryEncoder if config.link.protocol == "binary" else TextEncoder
-    return cls(max_targets=config.link.max_targets)
+def build_encoder(config) -> PacketEncoder:
+    """The encoder of ``link.protocol`` (a name of :data:`edge.protocol.registry.WIRE_FORMATS`)."""
+    return PacketEncoder(WIRE_FORMATS[config.link.protocol], max_targets=config.link.max_targets)
 
 
 def build_link(config):
@@ -271,9 +251,8 @@ def build_link(config):
     # The preamble, written after every (re)open, ends any frame the MCU had half-received when
     # the port went away. The loop never reads the link, so incoming bytes are discarded (on
     # loop:// they would otherwise fill pyserial's buffer and stall every write).
-    preamble = b"\x00" if c.protocol == "binary" else b"\r\n"
     return SerialLink(c.url, baudrate=c.baudrate, queue_packets=c.queue_packets, max_age_s=c.max_age_s,
-                      preamble=preamble, discard_input=True)
+                      preamble=WIRE_FORMATS[c.protocol].preamble, discard_input=True)
 
 
 def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None):

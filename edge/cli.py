@@ -252,16 +252,12 @@ def cmd_monitor(args) -> int:
 def _bench_warmup(warmup: Optional[int], url: str) -> int:
     if warmup is not None:
         return max(0, warmup)
-    from edge.config import sim_url_options
+    from drivers.schemes import SCHEMES
+    from edge.urls import url_scheme
 
-    opts = sim_url_options(url)
-    try:
-        if opts and opts.get("cache", "0") not in ("", "0"):
-            fps = float(opts.get("fps", 15) or 15)  # the scene's clock runs at 15 fps when fps = 0
-            return int(float(opts.get("period", 10)) * (fps if fps > 0 else 15.0)) + 10
-    except ValueError:
-        pass  # the source itself reports a bad option
-    return 10
+    scheme = SCHEMES.get(url_scheme(url) or "")
+    frames = scheme.warmup_frames(url) if scheme is not None else None
+    return 10 if frames is None else frames + 10
 
 
 def cmd_bench(args) -> int:
@@ -270,7 +266,10 @@ def cmd_bench(args) -> int:
 
     config = _load(args.config)
     setup_logging(args.log_level or "WARNING")
-    app = build_app(config, source_fps=0 if config.source.url.startswith("sim://") else None)
+    from drivers.schemes import SCHEMES
+
+    scheme = SCHEMES.get(config.source.scheme or "")
+    app = build_app(config, source_fps=0 if scheme is not None and scheme.renders else None)
     pipeline = make_pipeline(app)
     stop = threading.Event()
     _install_stop_handlers(stop)
@@ -315,6 +314,8 @@ def _with_log_level(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from edge.protocol.registry import WIRE_FORMATS
+
     p = argparse.ArgumentParser(prog="edge", description="edgerange: capture, detect, range and send targets to an MCU")
     p.add_argument("--log-level", default=None, choices=_LEVELS, help="overrides log.level")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -338,7 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL")
     mo.add_argument("url")
-    mo.add_argument("--protocol", choices=["binary", "text"], default="binary")
+    mo.add_argument("--protocol", choices=list(WIRE_FORMATS), default="binary",
+                    help="; ".join(f"{f.name}: {f.help}" for f in WIRE_FORMATS.values()))
     mo.add_argument("--baudrate", type=int, default=115200)
     mo.add_argument("--count", type=int, default=None, help="stop after N packets")
     mo.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")

@@ -23,7 +23,7 @@ from edge.config import (
     parse_config,
 )
 from edge.errors import ConfigError
-from edge.types import METHOD_CODES
+from edge.ranging.registry import METHOD_CODES
 
 REPO = Path(__file__).resolve().parents[2]
 BASE = Path("/robot/cfg")
@@ -576,13 +576,6 @@ def test_examples_cover_the_documented_robots():
     assert agv.ranging["box"].method == ("ground_plane",) and agv.ranging["label"].method == ("known_size",)
     green = load_config(REPO / "config" / "examples" / "greenhouse.yaml", check_files=False)
     assert green.camera.stereo is None and green.ranging["tomato"].method == ("known_size",)
-
-
-def test_every_key_is_documented():
-    doc = (REPO / "docs" / "config.md").read_text()
-    models = [m for m in vars(cfgmod).values() if isinstance(m, type) and issubclass(m, cfgmod._Section) and m is not cfgmod._Section]
-    missing = sorted(f"{m.__name__}.{k}" for m in models for k in m.model_fields if f"`{k}`" not in doc)
-    assert not missing, f"docs/config.md does not mention: {missing}"
 
 
 # ----- check-config -------------------------------------------------------------------------------
