@@ -112,7 +112,12 @@ class YoloDetector:
     ``layout`` ("v5", "v8", "end2end") settles a layout the output shape cannot; ``threads``
     sets onnxruntime's intra-op threads (None: its default); ``providers`` its execution
     providers (default CPU). One instance serves one thread at a time (it reuses its buffers).
+
+    ``detect`` is also three steps (``staged``): :meth:`prepare_input`, :meth:`infer` (the
+    ``session.run`` alone) and :meth:`decode`.
     """
+
+    staged = True
 
     def __init__(
         self,

@@ -20,7 +20,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
-from drivers.source import FrameSource, Pacer, ThreadedSource
+from drivers.source import Pacer, ThreadedSource
 
 log = logging.getLogger(__name__)
 
@@ -188,7 +188,7 @@ class ImageFolderSource(ThreadedSource):
 def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] = None,
                 fps: Optional[float] = None, fourcc: Optional[str] = None,
                 camera: Optional[CameraModel] = None, mount: Optional[MountPose] = None,
-                right_url: Optional[str] = None) -> FrameSource:
+                right_url: Optional[str] = None) -> ThreadedSource:
     """The frame source for ``url`` (not opened yet):
 
     - ``sim://greenhouse``, ``sim://warehouse`` (needs ``camera``; ``mount`` defaults to the

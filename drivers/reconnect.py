@@ -50,12 +50,16 @@ class ReconnectStats:
 
 
 class ReconnectingSource:
-    """A :class:`~drivers.source.FrameSource` over ``factory()`` that reopens it when it is lost.
+    """A frame source (:class:`edge.interfaces.FrameSource`) over ``factory()`` that reopens it
+    when it is lost.
 
     ``initial`` is an already opened source to start with (the one ``build_app`` opened);
     otherwise :meth:`open` makes one. States: ``new``, ``running``, ``reconnecting``, ``closed``.
     ``ended`` is always False: a file source that ends is reopened from the start.
+    ``synchronous`` is False: a read hands over what the inner source delivers.
     """
+
+    synchronous = False
 
     def __init__(
         self,

@@ -1,6 +1,6 @@
-"""The frame-source interface and the newest-frame machinery every capture driver shares.
+"""The newest-frame machinery every capture driver shares.
 
-A :class:`FrameSource` is opened, read with a timeout and closed. Capture drivers run their
+A frame source (:class:`edge.interfaces.FrameSource`) is opened, read with a timeout and closed. Capture drivers run their
 device in a thread of their own (:class:`ThreadedSource`) and hand frames over through a
 :class:`LatestFrameGrabber`: one slot, overwritten by every new frame, so the consumer always gets
 the newest frame and a frame overwritten before it was read is counted as dropped, never queued.
@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional, Protocol, runtime_checkable
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -30,34 +30,6 @@ class SourceStats:
     captured: int = 0
     dropped: int = 0
     delivered: int = 0
-
-
-@runtime_checkable
-class FrameSource(Protocol):
-    """What the pipeline reads frames from."""
-
-    name: str
-
-    def open(self) -> None:
-        """Start capturing; raises :class:`CameraError` naming the URL when it cannot."""
-
-    def read(self, timeout_s: float) -> Optional[Frame]:
-        """The newest frame not read yet, or ``None`` when none arrives within ``timeout_s``
-        (also once the source has ended or failed: see ``state``)."""
-
-    def close(self) -> None:
-        """Stop capturing and release the device; safe to call more than once."""
-
-    @property
-    def stats(self) -> SourceStats: ...
-
-    @property
-    def state(self) -> str:
-        """``new``, ``running``, ``ended`` (end of file / folder), ``failed`` or ``closed``."""
-
-    def __enter__(self) -> "FrameSource": ...
-
-    def __exit__(self, *exc) -> None: ...
 
 
 class LatestFrameGrabber:
@@ -293,6 +265,11 @@ class ThreadedSource:
     @property
     def state(self) -> str:
         return self._state
+
+    @property
+    def ended(self) -> bool:
+        """True once the stream ended (end of a file or folder): no more frames will come."""
+        return self._state == "ended"
 
     def __enter__(self) -> "ThreadedSource":
         self.open()

@@ -42,13 +42,14 @@ import math
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Iterator, NamedTuple, Optional, Protocol, Sequence, TextIO, Union
+from typing import Iterable, Iterator, NamedTuple, Optional, Sequence, TextIO, Union
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
+from edge.interfaces import Detector as _Detector
 from edge.types import (LABEL_MIN_AREA_PX, LABEL_MIN_SEEN_FRACTION, LABEL_MIN_SIDE_PX, Detections,
                         edges_to_centres)
 
@@ -711,12 +712,6 @@ def iter_eval_data(spec: str, names: Sequence[str], *, camera=None, mount=None,
 # --------------------------------------------------------------------------------------------
 # Running a detector over a data set
 # --------------------------------------------------------------------------------------------
-
-class _Detector(Protocol):
-    names: tuple[str, ...]
-
-    def detect(self, image_bgr: np.ndarray) -> Detections: ...
-
 
 def run_eval(
     data_spec: str,

@@ -12,7 +12,8 @@ from typing import Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import ConfigError
-from edge.ranging.base import DEFAULT_SIGMA_PX, Ranger
+from edge.interfaces import Ranger
+from edge.ranging.base import DEFAULT_SIGMA_PX
 from edge.ranging.fusion import FusedRanger, fuse_results
 from edge.ranging.ground_plane import GroundPlaneRanger
 from edge.ranging.known_size import KnownSizeRanger

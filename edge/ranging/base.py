@@ -1,12 +1,13 @@
-"""What every ranger shares: the ``Ranger`` protocol, box checks, a vectorised lens model and a
-batched Gauss-Newton solver.
+"""What every ranger shares: box checks, a vectorised lens model and a batched Gauss-Newton solver
+(the ``Ranger`` protocol itself is in :mod:`edge.interfaces`).
 
 A ranger turns one detection box (xyxy, pixels of the original image) into a ``RangeResult``:
 an XYZ in the OpenCV camera frame and the 1-sigma uncertainty of its range (the distance from the
 optical centre), or ``RangeResult.fail(method, reason)``. The mono rangers also have
 ``estimate_many(boxes_xyxy (N, 4), frame) -> list[RangeResult]``, which ranges all boxes of a
 frame at once (the same results as ``estimate`` box by box, computed in one pass of numpy);
-``estimate_boxes`` calls it where a ranger has it. Reasons used by the mono methods:
+``estimate_boxes`` calls it where a ranger has one (``estimate_many`` not None). Reasons used by
+the mono methods:
 
 - ``box_at_border``: the box is cut by the image border where the method needs that edge;
 - ``above_horizon``: the contact ray does not meet the floor ahead (or only beyond max range);
@@ -18,26 +19,18 @@ frame at once (the same results as ``estimate`` box by box, computed in one pass
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Protocol, runtime_checkable
+from typing import Callable, Optional
 
 import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError
+from edge.interfaces import Ranger
 from edge.types import Frame, RangeResult
 
 BORDER_MARGIN_PX = 1.0
 MIN_BOX_PX = 2.0
 DEFAULT_SIGMA_PX = 2.0
-
-
-@runtime_checkable
-class Ranger(Protocol):
-    """Ranges one box in one frame. Everything else arrives in the constructor."""
-
-    method: str
-
-    def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame]) -> RangeResult: ...
 
 
 class BatchedRanger:
@@ -62,9 +55,8 @@ def estimate_boxes(ranger: Ranger, boxes_xyxy: np.ndarray, frame: Optional[Frame
     """Results for all boxes (N, 4) of a frame: the ranger's ``estimate_many`` where it has one,
     else ``estimate`` box by box."""
     boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
-    many = getattr(ranger, "estimate_many", None)
-    if many is not None:
-        return many(boxes, frame)
+    if ranger.estimate_many is not None:
+        return ranger.estimate_many(boxes, frame)
     return [ranger.estimate(b, frame) for b in boxes]
 
 

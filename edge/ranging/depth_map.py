@@ -148,6 +148,7 @@ class DepthMapRanger:
     the device)."""
 
     method = "depth_map"
+    estimate_many = None  # one box at a time
 
     def __init__(self, camera: CameraModel, *, scale_factor: float = 0.5, lower_mm: int = 100, upper_mm: int = 10000,
                  algorithm: str = "median", step_px: Optional[int] = None, sigma_floor_rel: float = 0.01,

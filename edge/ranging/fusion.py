@@ -20,7 +20,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from edge.ranging.base import Ranger, estimate_boxes
+from edge.interfaces import Ranger
+from edge.ranging.base import estimate_boxes
 from edge.types import Frame, RangeResult
 
 METHOD = "fused"

@@ -42,7 +42,8 @@ import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError, ConfigError
-from edge.ranging.base import Ranger, check_frame, cut_edges, parse_box
+from edge.interfaces import Ranger
+from edge.ranging.base import check_frame, cut_edges, parse_box
 from edge.ranging.disparity import LR_CHECKS, BandMatcher, MatchParams, near_cluster, round_up16, to_gray
 from edge.ranging.outline import ObjectShape
 from edge.types import Frame, RangeResult
@@ -61,6 +62,7 @@ class StereoRanger:
     module docstring. ``camera_left`` is the rectified left camera (no distortion)."""
 
     method = "stereo"
+    estimate_many = None  # one box at a time
 
     def __init__(
         self,

@@ -10,7 +10,8 @@ import pytest
 
 from edge.errors import CameraError
 from edge.types import Frame
-from drivers.source import FrameSource, LatestFrameGrabber, Pacer, SourceStats, ThreadedSource
+from drivers.source import LatestFrameGrabber, Pacer, SourceStats, ThreadedSource
+from edge.interfaces import FrameSource
 
 
 def _frame(seq: int) -> Frame:

@@ -21,6 +21,7 @@ class OracleDetector:
     """Returns the boxes it is handed: the simulator's own truth."""
 
     names = NAMES
+    staged, last_timing = False, None
 
     def __init__(self):
         self.next = Detections.empty(NAMES)
@@ -30,7 +31,7 @@ class OracleDetector:
 
 
 class NullLink:
-    is_connected = True
+    is_connected, stats = True, None
 
     def send(self, packet, kind):
         pass

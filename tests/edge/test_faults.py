@@ -192,6 +192,7 @@ def test_pty_far_end_closed_and_reopened_behind_a_symlink(tmp_path):
 # ----- one bad frame ---------------------------------------------------------------------------
 class FlakyDetector:
     names = NAMES
+    staged, last_timing = False, None
 
     def __init__(self, bad_calls) -> None:
         self.bad_calls, self.calls = set(bad_calls), 0
@@ -208,6 +209,7 @@ class FlakyDetector:
 
 class FlakyRanger:
     method = "known_size"
+    estimate_many = None
 
     def __init__(self) -> None:
         self.calls = 0

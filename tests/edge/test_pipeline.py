@@ -32,6 +32,8 @@ class FakeClock:
 class ListSource:
     """Frames from a list, one per read; `ended` after the last."""
 
+    synchronous, stats = False, None
+
     def __init__(self, frames, clock=None, step_ms=33.0):
         self.frames = list(frames)
         self.clock = clock
@@ -50,6 +52,7 @@ class ListSource:
 
 class ScriptedDetector:
     names = NAMES
+    staged, last_timing = False, None
 
     def __init__(self, per_frame):
         self.per_frame = list(per_frame)
@@ -63,6 +66,7 @@ class ScriptedDetector:
 
 class FixedRanger:
     method = "known_size"
+    estimate_many = None
 
     def __init__(self, xyz_by_x1):
         self.xyz_by_x1 = xyz_by_x1
@@ -75,6 +79,8 @@ class FixedRanger:
 
 
 class RecordingLink:
+    stats = None
+
     def __init__(self):
         self.packets: list[tuple[bytes, str]] = []
         self.is_connected = True

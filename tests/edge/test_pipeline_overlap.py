@@ -25,6 +25,7 @@ class _Endless:
     """A source that always has a new frame, ``delay_s`` after the last read."""
 
     name, ended = "endless://", False
+    synchronous, stats = False, None
 
     def __init__(self, delay_s: float = 0.002):
         self.delay_s = delay_s
@@ -62,6 +63,8 @@ def _script():
 class SplitScriptedDetector(ScriptedDetector):
     """The three-step API (prepare_input, infer, decode) of YoloDetector, scripted: the script's
     exceptions are raised by infer, as session.run would."""
+
+    staged = True
 
     def __init__(self, per_frame):
         super().__init__(per_frame)
@@ -116,6 +119,7 @@ class _HandshakeDetector:
     that detects frame 1 while frame 0 is being ranged gets through without the wait timing out."""
 
     names = NAMES
+    staged, last_timing = False, None
 
     def __init__(self, n):
         self.n, self.calls = n, 0
@@ -130,6 +134,7 @@ class _HandshakeDetector:
 
 class _WaitingRanger:
     method = "known_size"
+    estimate_many = None
 
     def __init__(self, event, timeout_s):
         self.event, self.timeout_s = event, timeout_s
@@ -167,6 +172,7 @@ class _SlowRanger:
     """Ranging that waits until the test lets each frame through: shows how far detection runs ahead."""
 
     method = "known_size"
+    estimate_many = None
 
     def __init__(self, source):
         self.source = source
@@ -233,6 +239,7 @@ def test_stop_and_max_frames_end_both_threads_and_restore_the_switch_interval():
 
     class Empty:
         names = NAMES
+        staged, last_timing = False, None
 
         def detect(self, image):
             return Detections.empty(NAMES)
@@ -278,6 +285,7 @@ def test_heartbeats_go_on_during_a_hung_inference_and_say_the_detector_is_not_ok
 
     class Hanging:
         names = NAMES
+        staged, last_timing = False, None
 
         def __init__(self):
             self.calls = 0
@@ -319,6 +327,7 @@ class _GatedSplitDetector:
     """Three-step detector whose infer blocks on frame ``gate_at`` until ``release`` is set."""
 
     names = NAMES
+    staged, last_timing = True, None
 
     def __init__(self, gate_at):
         self.gate_at = gate_at

@@ -72,6 +72,8 @@ class Rig:
 
 
 class RigSource:
+    synchronous = False
+
     def __init__(self, rig: Rig) -> None:
         self.rig, self.name, self.state, self.seq = rig, "rig://cam", "new", 0
         self.mode = "ok"  # ok | end | silent
@@ -106,11 +108,16 @@ class RigSource:
     def stats(self) -> SourceStats:
         return SourceStats(self.seq, 0, self.seq)
 
+    @property
+    def ended(self) -> bool:
+        return self.state == "ended"
+
 
 class FakeDetector:
     """One 'box' per frame; ``mode`` ``raise`` raises, ``hang`` blocks until ``release``."""
 
     names = NAMES
+    staged, last_timing = False, None
 
     def __init__(self) -> None:
         self.mode = "ok"

@@ -97,6 +97,7 @@ def test_estimate_many_is_estimate_box_by_box(name):
 def test_estimate_boxes_falls_back_to_estimate():
     class OneByOne:
         method = "fake"
+        estimate_many = None
 
         def estimate(self, box_xyxy, frame=None):
             return RangeResult("fake", "ok", (0.0, 0.0, float(box_xyxy[2])), 0.1)
