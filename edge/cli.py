@@ -267,6 +267,7 @@ def _bench_warmup(warmup: Optional[int], url: str) -> int:
 def cmd_bench(args) -> int:
     from edge.app import build_app, make_pipeline
     from edge.bench import format_bench
+    from edge.loop import overlap_switch_interval
 
     config = _load(args.config)
     setup_logging(args.log_level or "WARNING")
@@ -275,11 +276,14 @@ def cmd_bench(args) -> int:
     stop = threading.Event()
     _install_stop_handlers(stop)
     try:
-        pipeline.run(stop, max_frames=_bench_warmup(args.warmup, config.source.url))
-        pipeline.times.clear()
-        t0 = time.monotonic()
-        n = pipeline.run(stop, max_frames=args.frames)
-        wall_s = time.monotonic() - t0
+        # Timed as `edge run` runs it: with the GIL switch interval of the overlapped loop
+        # (process-wide, so set here, where this process starts its loop).
+        with overlap_switch_interval(config.pipeline.overlap):
+            pipeline.run(stop, max_frames=_bench_warmup(args.warmup, config.source.url))
+            pipeline.times.clear()
+            t0 = time.monotonic()
+            n = pipeline.run(stop, max_frames=args.frames)
+            wall_s = time.monotonic() - t0
     finally:
         app.close()
     print(format_bench(pipeline, n, wall_s, config))

@@ -523,11 +523,17 @@ def run_service(
     read (the config's ``log.level`` unless ``log_level`` overrides it). ``builder(config) -> App``
     replaces :func:`edge.app.build_app` (tests, benchmarks).
     """
+    from edge.loop import overlap_switch_interval
+
     service = Service(config_path, notifier=notifier, on_result=on_result, builder=builder)
     service.start(configure_logging, log_level)
     restore = service.install_signal_handlers() if install_signals else None
     try:
-        service.run(max_frames=max_frames)
+        # The overlapped loop's inference thread must get the GIL back soon after session.run:
+        # the process runs its loop with a short switch interval (it is process-wide, so it is
+        # set here, where `edge run` starts the loop, with the mode the config starts in).
+        with overlap_switch_interval(service.config.pipeline.overlap):
+            service.run(max_frames=max_frames)
     finally:
         if restore is not None:
             restore()
