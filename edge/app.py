@@ -10,16 +10,24 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
+from edge.config import Config
 from edge.errors import CalibrationError, ConfigError, ModelError
+from edge.interfaces import Detector, Encoder, FrameSource, Link, Ranger, Tracker
 from edge.protocol import binary, text
+from edge.types import Frame, Target
+
+if TYPE_CHECKING:
+    from edge.pipeline import FrameResult, Pipeline
+    from edge.ranging import StereoContext
+    from edge.ranging.rectify import Rectifier
 
 log = logging.getLogger(__name__)
 
 
-def mount_from_config(config) -> MountPose:
+def mount_from_config(config: Config) -> MountPose:
     m = config.camera.mount
     return MountPose(m.x_m, m.y_m, m.z_m, m.roll_deg, m.pitch_deg, m.yaw_deg)
 
@@ -31,7 +39,7 @@ def _packaged_sim_camera() -> CameraModel:
         return CameraModel.from_yaml(path)
 
 
-def camera_from_config(config) -> Optional[CameraModel]:
+def camera_from_config(config: Config) -> Optional[CameraModel]:
     """The calibrated camera; for a sim:// source without intrinsics the simulator's own camera
     (edge/data/sim_camera.yaml); None when nothing is configured (an OAK brings its own)."""
     path = config.camera.intrinsics
@@ -47,13 +55,13 @@ def camera_from_config(config) -> Optional[CameraModel]:
     return camera
 
 
-def scaled_camera(camera: CameraModel, w: int, h: int, config, what: str) -> CameraModel:
+def scaled_camera(camera: CameraModel, w: int, h: int, config: Config, what: str) -> CameraModel:
     """``camera.scaled_to(w, h)``, a CalibrationError naming the calibration file and the config."""
     try:
         return camera.scaled_to(w, h)
     except CalibrationError as exc:
         raise CalibrationError(
-            f"{getattr(config, 'source_path', 'config')}: camera.intrinsics {config.camera.intrinsics} does not fit "
+            f"{config.source_path}: camera.intrinsics {config.camera.intrinsics} does not fit "
             f"the {what} {w}x{h}: {exc}"
         ) from exc
 
@@ -63,10 +71,10 @@ class StereoSetup:
     """How stereo frames are prepared and ranged: the ranging context (settings, baseline) and
     the rectifier that turns raw pairs into rectified ones (None when they come rectified)."""
 
-    context: object  # edge.ranging.StereoContext
-    rectifier: Optional[object] = None  # edge.ranging.rectify.Rectifier
+    context: StereoContext
+    rectifier: Optional[Rectifier] = None
 
-    def prepare(self, frame):
+    def prepare(self, frame: Frame) -> Frame:
         """The rectified frame (left and right remapped with the cached maps)."""
         if self.rectifier is None or frame.right is None:
             return frame
@@ -86,7 +94,7 @@ def _sim_stereo_baseline_m(url: str) -> Optional[float]:
     return b if b > 0 else None
 
 
-def stereo_from_config(config) -> Optional[StereoSetup]:
+def stereo_from_config(config: Config) -> Optional[StereoSetup]:
     """The stereo set-up of a config: from ``camera.stereo`` (a calibration to rectify with, or
     rectified input with its baseline), or a ``sim://...?stereo=B`` source; None for mono."""
     from edge.config import StereoConfig
@@ -119,17 +127,17 @@ def ranging_camera(camera: Optional[CameraModel], stereo: Optional[StereoSetup])
 class RangerCache:
     """Builds the per-class rangers once per image size, scaling the calibration to it."""
 
-    def __init__(self, config, camera: Optional[CameraModel], mount: MountPose,
+    def __init__(self, config: Config, camera: Optional[CameraModel], mount: MountPose,
                  stereo: Optional[StereoSetup] = None) -> None:
         self._entries = dict(config.ranging)
         self._config = config
         self._camera = camera
         self._mount = mount
         self._stereo = stereo
-        self._cache: dict[tuple[int, int], dict] = {}
+        self._cache: dict[tuple[int, int], dict[str, Ranger]] = {}
 
     @property
-    def prepare(self) -> Optional[Callable]:
+    def prepare(self) -> Optional[Callable[[Frame], Frame]]:
         """The per-frame preparation the rangers need (stereo rectification), or None."""
         if self._stereo is None or self._stereo.rectifier is None:
             return None
@@ -144,14 +152,14 @@ class RangerCache:
     def calibrated(self) -> bool:
         return self._camera is not None
 
-    def __call__(self, shape_hw: tuple[int, int]) -> dict:
+    def __call__(self, shape_hw: tuple[int, int]) -> dict[str, Ranger]:
         rangers = self._cache.get(shape_hw)
         if rangers is None:
             rangers = self._build(shape_hw)
             self._cache[shape_hw] = rangers
         return rangers
 
-    def _build(self, shape_hw: tuple[int, int]) -> dict:
+    def _build(self, shape_hw: tuple[int, int]) -> dict[str, Ranger]:
         from edge.ranging import build_ranger
 
         if not self._entries:
@@ -164,7 +172,7 @@ class RangerCache:
         h, w = shape_hw
         camera = scaled_camera(self._camera, w, h, self._config, "frames")
         context = self._stereo.context if self._stereo is not None else None
-        where = getattr(self._config, "source_path", "config")
+        where = self._config.source_path
         rangers = {}
         for name, entry in self._entries.items():
             try:
@@ -192,7 +200,7 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def detector_threads(config, *, loop: bool) -> Optional[int]:
+def detector_threads(config: Config, *, loop: bool) -> Optional[int]:
     """onnxruntime intra-op threads: ``detector.threads`` when set; for the overlapped loop all
     cores but one (the ranging thread runs on the last: two inference threads on two cores
     stall each other against it, measured); otherwise None (onnxruntime's own choice)."""
@@ -203,7 +211,7 @@ def detector_threads(config, *, loop: bool) -> Optional[int]:
     return None
 
 
-def build_detector(config, *, confidence: Optional[float] = None, loop: bool = False):
+def build_detector(config: Config, *, confidence: Optional[float] = None, loop: bool = False) -> Detector:
     """The detector of ``config``; ``loop``: it will run in the live loop (threads by
     :func:`detector_threads`)."""
     from detectors.yolo import YoloDetector, bundled_model_path
@@ -223,18 +231,18 @@ def build_detector(config, *, confidence: Optional[float] = None, loop: bool = F
     )
 
 
-def check_ranging_names(config, detector) -> None:
+def check_ranging_names(config: Config, detector: Detector) -> None:
     missing = [n for n in config.ranging if n not in detector.names]
     if missing:
         raise ModelError(
-            f"{getattr(config, 'source_path', 'config')}: ranging: classes {missing} are not in the model's classes "
+            f"{config.source_path}: ranging: classes {missing} are not in the model's classes "
             f"{list(detector.names)}; rename the ranging entries or use a model trained for them"
         )
 
 
 class _Encoder:
-    """Turns targets and heartbeats into complete packets of one wire format (see Encoder in
-    edge.pipeline); subclasses name the format's two encode functions."""
+    """Turns targets and heartbeats into complete packets of one wire format (an
+    :class:`edge.interfaces.Encoder`); subclasses name the format's two encode functions."""
 
     _encode_targets: Callable
     _encode_heartbeat: Callable
@@ -242,10 +250,11 @@ class _Encoder:
     def __init__(self, max_targets: int = 8) -> None:
         self.max_targets = max_targets
 
-    def targets(self, seq, t_ms, targets):
+    def targets(self, seq: int, t_ms: int, targets: list[Target]) -> bytes:
         return type(self)._encode_targets(seq, t_ms, targets, max_targets=self.max_targets)
 
-    def heartbeat(self, seq, t_ms, status, fps, latency_ms, dropped_frames):
+    def heartbeat(self, seq: int, t_ms: int, status: int, fps: float, latency_ms: Optional[float],
+                  dropped_frames: int) -> bytes:
         return type(self)._encode_heartbeat(seq, t_ms, status, fps, latency_ms, dropped_frames)
 
 
@@ -259,12 +268,12 @@ class TextEncoder(_Encoder):
     _encode_heartbeat = staticmethod(text.encode_heartbeat_line)
 
 
-def build_encoder(config):
+def build_encoder(config: Config) -> Encoder:
     cls = BinaryEncoder if config.link.protocol == "binary" else TextEncoder
     return cls(max_targets=config.link.max_targets)
 
 
-def build_link(config):
+def build_link(config: Config) -> Link:
     from drivers.serial_link import SerialLink
 
     c = config.link
@@ -276,7 +285,7 @@ def build_link(config):
                       preamble=preamble, discard_input=True)
 
 
-def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None):
+def build_source(config: Config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None) -> FrameSource:
     from drivers.camera import open_source
 
     s = config.source
@@ -290,14 +299,14 @@ def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps
 class App:
     """The assembled stages. ``close()`` releases the drivers (idempotent)."""
 
-    config: object
+    config: Config
     camera: Optional[CameraModel]
     mount: MountPose
-    detector: object
+    detector: Detector
     rangers: RangerCache
-    source: object
-    link: object
-    encoder: object
+    source: FrameSource
+    link: Link
+    encoder: Encoder
 
     def close(self) -> None:
         for part in (self.source, self.link):
@@ -308,7 +317,7 @@ class App:
                 log.debug("close failed", exc_info=True)
 
 
-def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, RangerCache]:
+def prepare_stages(config: Config) -> tuple[MountPose, Optional[CameraModel], Detector, RangerCache]:
     """The stages that need no device: ``(mount, camera, detector, rangers)``. Raises on a bad
     model, calibration or class names (a reload checks a new config with this before it touches
     the camera or the link)."""
@@ -323,7 +332,8 @@ def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, Ra
     return mount, camera, detector, rangers
 
 
-def open_source_for(config, source, rangers: RangerCache, camera: Optional[CameraModel]) -> Optional[CameraModel]:
+def open_source_for(config: Config, source: FrameSource, rangers: RangerCache,
+                    camera: Optional[CameraModel]) -> Optional[CameraModel]:
     """Open ``source``; a source that brings its own calibration (an OAK) gives the camera when
     none is configured. Returns the camera in use."""
     source.open()
@@ -334,7 +344,7 @@ def open_source_for(config, source, rangers: RangerCache, camera: Optional[Camer
     return camera
 
 
-def build_app(config, *, source_fps: Optional[float] = None, link_override: Optional[object] = None) -> App:
+def build_app(config: Config, *, source_fps: Optional[float] = None, link_override: Optional[Link] = None) -> App:
     """Build and open every stage, failing before the loop starts on any bad input."""
     mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)
@@ -350,7 +360,7 @@ def build_app(config, *, source_fps: Optional[float] = None, link_override: Opti
     return App(config, camera, mount, detector, rangers, source, link, build_encoder(config))
 
 
-def make_pipeline(app: App, on_result: Optional[Callable] = None):
+def make_pipeline(app: App, on_result: Optional[Callable[[FrameResult], None]] = None) -> Pipeline:
     from edge.pipeline import Pipeline
 
     return Pipeline(
@@ -365,7 +375,7 @@ def make_pipeline(app: App, on_result: Optional[Callable] = None):
     )
 
 
-def build_tracker(config):
+def build_tracker(config: Config) -> Optional[Tracker]:
     from edge.tracking import Tracker
 
     t = config.pipeline.tracking
