@@ -134,14 +134,14 @@ class FlakyDetector:
 
     def __init__(self, inner) -> None:
         self.inner, self.names, self.fail_next = inner, inner.names, 0
-        self.last_timing = None
+        self.staged, self.last_timing = False, None
 
     def detect(self, image):
         if self.fail_next > 0:
             self.fail_next -= 1
             raise RuntimeError("injected detector fault (soak)")
         dets = self.inner.detect(image)
-        self.last_timing = getattr(self.inner, "last_timing", None)
+        self.last_timing = self.inner.last_timing
         return dets
 
 
@@ -149,6 +149,7 @@ class FakeDetector:
     """Fixed boxes for the default config's classes (when the bundled model is missing)."""
 
     names = ("tomato", "label", "box")
+    staged, last_timing = False, None
 
     def detect(self, image):
         from edge.types import Detections

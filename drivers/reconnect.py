@@ -1,7 +1,7 @@
 """A frame source that reopens itself: unplugged cameras, read errors and ended files survived.
 
 :class:`ReconnectingSource` wraps a *factory* (``() -> FrameSource``, not opened) and behaves as a
-:class:`~drivers.source.FrameSource` that never ends. When the current source fails, ends, raises
+frame source (:class:`edge.interfaces.FrameSource`) that never ends. When the current source fails, ends, raises
 from ``read`` or delivers nothing for ``stall_s`` seconds, it is declared lost: ``read`` returns
 ``None`` at once (so the pipeline keeps sending HEARTBEATs with the camera bit cleared and no
 TARGETS), and a helper thread closes the lost source and opens a new one from the factory with

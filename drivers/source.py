@@ -1,9 +1,10 @@
 """The newest-frame machinery every capture driver shares.
 
-A frame source (:class:`edge.interfaces.FrameSource`) is opened, read with a timeout and closed. Capture drivers run their
-device in a thread of their own (:class:`ThreadedSource`) and hand frames over through a
-:class:`LatestFrameGrabber`: one slot, overwritten by every new frame, so the consumer always gets
-the newest frame and a frame overwritten before it was read is counted as dropped, never queued.
+A frame source (:class:`edge.interfaces.FrameSource`) is opened, read with a timeout and
+closed. Capture drivers run their device in a thread of their own (:class:`ThreadedSource`) and
+hand frames over through a :class:`LatestFrameGrabber`: one slot, overwritten by every new
+frame, so the consumer always gets the newest frame and a frame overwritten before it was read is
+counted as dropped, never queued.
 """
 
 from __future__ import annotations
