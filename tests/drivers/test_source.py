@@ -93,7 +93,7 @@ def test_end_of_stream_is_reported_not_raised():
     src = FakeCamera(3)
     src.open()
     frames = _drain(src, 0.0)
-    assert src.state == "ended" and 1 <= len(frames) <= 3
+    assert src.state == "ended" and src.ended and 1 <= len(frames) <= 3
     assert src.read(0.01) is None
     src.close()
     src.close()  # idempotent

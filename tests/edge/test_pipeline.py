@@ -322,3 +322,31 @@ def test_the_tracker_gives_a_moving_target_one_id_on_the_wire():
     p.run(threading.Event())
     ids = [q.targets[0].track_id for q in link.decoded() if isinstance(q, TargetsPacket)]
     assert len(ids) == 4 and len(set(ids)) == 1 and ids[0] != 0
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_a_capture_driver_that_ends_ends_the_loop(overlap):
+    from drivers.source import ThreadedSource
+
+    class ThreeFrames(ThreadedSource):
+        synchronous = True
+
+        def _open_device(self):
+            self.left = 3
+
+        def _grab(self):
+            self.left -= 1
+            return (np.zeros((48, 64, 3), np.uint8), {}) if self.left >= 0 else None
+
+        def _close_device(self):
+            pass
+
+    src = ThreeFrames("three://")
+    p = Pipeline(src, ScriptedDetector([Detections.empty(NAMES)] * 3), lambda s: {}, MountPose(), BinaryEncoder(8),
+                 RecordingLink(), heartbeat_hz=0, overlap=overlap)
+    result = {}
+    with src:
+        t = threading.Thread(target=lambda: result.setdefault("n", p.run(threading.Event())), daemon=True)
+        t.start()
+        t.join(10.0)
+        assert result.get("n") == 3 and src.ended  # run returned on its own once the stream ended

@@ -435,3 +435,14 @@ def test_after_a_reload_the_first_frame_not_fitting_the_calibration_is_again_a_s
                      MountPose(), BinaryEncoder(8), RecordingLink(), heartbeat_hz=0, calibrated=True)
     with pytest.raises(CalibrationError):
         p.run(threading.Event())
+
+
+def test_the_entry_points_shorten_the_switch_interval_around_an_overlapped_loop_only():
+    from edge.loop import OVERLAP_SWITCH_INTERVAL_S, overlap_switch_interval
+
+    before = sys.getswitchinterval()
+    with overlap_switch_interval(True):
+        assert sys.getswitchinterval() == min(before, OVERLAP_SWITCH_INTERVAL_S) < 0.005
+    assert sys.getswitchinterval() == before
+    with overlap_switch_interval(False):
+        assert sys.getswitchinterval() == before
