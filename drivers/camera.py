@@ -21,7 +21,7 @@ from edge.errors import CameraError
 from edge.urls import parse_url, split_query, url_scheme
 from drivers.capture import VideoCaptureSource
 from drivers.schemes import LOCAL_FORMS, SCHEMES
-from drivers.source import FrameSource, Pacer, ThreadedSource
+from drivers.source import Pacer, ThreadedSource
 
 __all__ = ["ACCEPTED_FORMS", "ImageFolderSource", "VideoCaptureSource", "open_source"]
 
@@ -89,7 +89,7 @@ class ImageFolderSource(ThreadedSource):
 def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] = None,
                 fps: Optional[float] = None, fourcc: Optional[str] = None,
                 camera: Optional[CameraModel] = None, mount: Optional[MountPose] = None,
-                right_url: Optional[str] = None) -> FrameSource:
+                right_url: Optional[str] = None) -> ThreadedSource:
     """The frame source for ``url`` (not opened yet):
 
     - ``scheme://...``: the opener of that scheme in :data:`drivers.schemes.SCHEMES` (the

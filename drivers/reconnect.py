@@ -1,7 +1,7 @@
 """A frame source that reopens itself: unplugged cameras, read errors and ended files survived.
 
 :class:`ReconnectingSource` wraps a *factory* (``() -> FrameSource``, not opened) and behaves as a
-:class:`~drivers.source.FrameSource` that never ends. When the current source fails, ends, raises
+frame source (:class:`edge.interfaces.FrameSource`) that never ends. When the current source fails, ends, raises
 from ``read`` or delivers nothing for ``stall_s`` seconds, it is declared lost: ``read`` returns
 ``None`` at once (so the pipeline keeps sending HEARTBEATs with the camera bit cleared and no
 TARGETS), and a helper thread closes the lost source and opens a new one from the factory with
@@ -50,12 +50,16 @@ class ReconnectStats:
 
 
 class ReconnectingSource:
-    """A :class:`~drivers.source.FrameSource` over ``factory()`` that reopens it when it is lost.
+    """A frame source (:class:`edge.interfaces.FrameSource`) over ``factory()`` that reopens it
+    when it is lost.
 
     ``initial`` is an already opened source to start with (the one ``build_app`` opened);
     otherwise :meth:`open` makes one. States: ``new``, ``running``, ``reconnecting``, ``closed``.
     ``ended`` is always False: a file source that ends is reopened from the start.
+    ``synchronous`` is False: a read hands over what the inner source delivers.
     """
+
+    synchronous = False
 
     def __init__(
         self,

@@ -10,16 +10,24 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
+from edge.config import Config
 from edge.errors import CalibrationError, ConfigError, ModelError
+from edge.interfaces import Detector, Encoder, FrameSource, Link, Ranger, Tracker
 from edge.protocol.registry import WIRE_FORMATS, PacketEncoder
+from edge.types import Frame
+
+if TYPE_CHECKING:
+    from edge.pipeline import FrameResult, Pipeline
+    from edge.ranging import StereoContext
+    from edge.ranging.rectify import Rectifier
 
 log = logging.getLogger(__name__)
 
 
-def mount_from_config(config) -> MountPose:
+def mount_from_config(config: Config) -> MountPose:
     """The camera's mount pose (``camera.mount``) as the geometry code takes it."""
     return config.camera.mount.to_pose()
 
@@ -31,7 +39,7 @@ def _packaged_sim_camera() -> CameraModel:
         return CameraModel.from_yaml(path)
 
 
-def camera_from_config(config) -> Optional[CameraModel]:
+def camera_from_config(config: Config) -> Optional[CameraModel]:
     """The calibrated camera; for a source whose scheme uses the packaged camera (sim://) without
     intrinsics, edge/data/sim_camera.yaml; None when nothing is configured (an OAK brings its own)."""
     path = config.camera.intrinsics
@@ -48,13 +56,13 @@ def camera_from_config(config) -> Optional[CameraModel]:
     return camera
 
 
-def scaled_camera(camera: CameraModel, w: int, h: int, config, what: str) -> CameraModel:
+def scaled_camera(camera: CameraModel, w: int, h: int, config: Config, what: str) -> CameraModel:
     """``camera.scaled_to(w, h)``, a CalibrationError naming the calibration file and the config."""
     try:
         return camera.scaled_to(w, h)
     except CalibrationError as exc:
         raise CalibrationError(
-            f"{getattr(config, 'source_path', 'config')}: camera.intrinsics {config.camera.intrinsics} does not fit "
+            f"{config.source_path}: camera.intrinsics {config.camera.intrinsics} does not fit "
             f"the {what} {w}x{h}: {exc}"
         ) from exc
 
@@ -64,10 +72,10 @@ class StereoSetup:
     """How stereo frames are prepared and ranged: the ranging context (settings, baseline) and
     the rectifier that turns raw pairs into rectified ones (None when they come rectified)."""
 
-    context: object  # edge.ranging.StereoContext
-    rectifier: Optional[object] = None  # edge.ranging.rectify.Rectifier
+    context: StereoContext
+    rectifier: Optional[Rectifier] = None
 
-    def prepare(self, frame):
+    def prepare(self, frame: Frame) -> Frame:
         """The rectified frame (left and right remapped with the cached maps)."""
         if self.rectifier is None or frame.right is None:
             return frame
@@ -84,7 +92,7 @@ def _source_scheme(config):
     return SCHEMES.get(config.source.scheme or "")
 
 
-def stereo_from_config(config) -> Optional[StereoSetup]:
+def stereo_from_config(config: Config) -> Optional[StereoSetup]:
     """The stereo set-up of a config: from ``camera.stereo`` (a calibration to rectify with, or
     rectified input with its baseline), or a source that renders its own pair (``sim://...?stereo=B``);
     None for mono."""
@@ -119,17 +127,17 @@ def ranging_camera(camera: Optional[CameraModel], stereo: Optional[StereoSetup])
 class RangerCache:
     """Builds the per-class rangers once per image size, scaling the calibration to it."""
 
-    def __init__(self, config, camera: Optional[CameraModel], mount: MountPose,
+    def __init__(self, config: Config, camera: Optional[CameraModel], mount: MountPose,
                  stereo: Optional[StereoSetup] = None) -> None:
         self._entries = dict(config.ranging)
         self._config = config
         self._camera = camera
         self._mount = mount
         self._stereo = stereo
-        self._cache: dict[tuple[int, int], dict] = {}
+        self._cache: dict[tuple[int, int], dict[str, Ranger]] = {}
 
     @property
-    def prepare(self) -> Optional[Callable]:
+    def prepare(self) -> Optional[Callable[[Frame], Frame]]:
         """The per-frame preparation the rangers need (stereo rectification), or None."""
         if self._stereo is None or self._stereo.rectifier is None:
             return None
@@ -144,14 +152,14 @@ class RangerCache:
     def calibrated(self) -> bool:
         return self._camera is not None
 
-    def __call__(self, shape_hw: tuple[int, int]) -> dict:
+    def __call__(self, shape_hw: tuple[int, int]) -> dict[str, Ranger]:
         rangers = self._cache.get(shape_hw)
         if rangers is None:
             rangers = self._build(shape_hw)
             self._cache[shape_hw] = rangers
         return rangers
 
-    def _build(self, shape_hw: tuple[int, int]) -> dict:
+    def _build(self, shape_hw: tuple[int, int]) -> dict[str, Ranger]:
         from edge.ranging import build_ranger
 
         if not self._entries:
@@ -164,7 +172,7 @@ class RangerCache:
         h, w = shape_hw
         camera = scaled_camera(self._camera, w, h, self._config, "frames")
         context = self._stereo.context if self._stereo is not None else None
-        where = getattr(self._config, "source_path", "config")
+        where = self._config.source_path
         rangers = {}
         for name, entry in self._entries.items():
             try:
@@ -192,7 +200,7 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def detector_threads(config, *, loop: bool) -> Optional[int]:
+def detector_threads(config: Config, *, loop: bool) -> Optional[int]:
     """onnxruntime intra-op threads: ``detector.threads`` when set; for the overlapped loop all
     cores but one (the ranging thread runs on the last: two inference threads on two cores
     stall each other against it, measured); otherwise None (onnxruntime's own choice)."""
@@ -203,7 +211,7 @@ def detector_threads(config, *, loop: bool) -> Optional[int]:
     return None
 
 
-def build_detector(config, *, confidence: Optional[float] = None, loop: bool = False):
+def build_detector(config: Config, *, confidence: Optional[float] = None, loop: bool = False) -> Detector:
     """The detector of ``config``; ``loop``: it will run in the live loop (threads by
     :func:`detector_threads`)."""
     from detectors.yolo import YoloDetector, bundled_model_path
@@ -223,11 +231,11 @@ def build_detector(config, *, confidence: Optional[float] = None, loop: bool = F
     )
 
 
-def check_ranging_names(config, detector) -> None:
+def check_ranging_names(config: Config, detector: Detector) -> None:
     missing = [n for n in config.ranging if n not in detector.names]
     if missing:
         raise ModelError(
-            f"{getattr(config, 'source_path', 'config')}: ranging: classes {missing} are not in the model's classes "
+            f"{config.source_path}: ranging: classes {missing} are not in the model's classes "
             f"{list(detector.names)}; rename the ranging entries or use a model trained for them"
         )
 
@@ -239,12 +247,12 @@ class BinaryEncoder(PacketEncoder):
         super().__init__(WIRE_FORMATS["binary"], max_targets)
 
 
-def build_encoder(config) -> PacketEncoder:
+def build_encoder(config: Config) -> Encoder:
     """The encoder of ``link.protocol`` (a name of :data:`edge.protocol.registry.WIRE_FORMATS`)."""
     return PacketEncoder(WIRE_FORMATS[config.link.protocol], max_targets=config.link.max_targets)
 
 
-def build_link(config):
+def build_link(config: Config) -> Link:
     from drivers.serial_link import SerialLink
 
     c = config.link
@@ -255,7 +263,7 @@ def build_link(config):
                       preamble=WIRE_FORMATS[c.protocol].preamble, discard_input=True)
 
 
-def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None):
+def build_source(config: Config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None) -> FrameSource:
     from drivers.camera import open_source
 
     s = config.source
@@ -269,14 +277,14 @@ def build_source(config, camera: Optional[CameraModel], mount: MountPose, *, fps
 class App:
     """The assembled stages. ``close()`` releases the drivers (idempotent)."""
 
-    config: object
+    config: Config
     camera: Optional[CameraModel]
     mount: MountPose
-    detector: object
+    detector: Detector
     rangers: RangerCache
-    source: object
-    link: object
-    encoder: object
+    source: FrameSource
+    link: Link
+    encoder: Encoder
 
     def close(self) -> None:
         for part in (self.source, self.link):
@@ -287,7 +295,7 @@ class App:
                 log.debug("close failed", exc_info=True)
 
 
-def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, RangerCache]:
+def prepare_stages(config: Config) -> tuple[MountPose, Optional[CameraModel], Detector, RangerCache]:
     """The stages that need no device: ``(mount, camera, detector, rangers)``. Raises on a bad
     model, calibration or class names (a reload checks a new config with this before it touches
     the camera or the link)."""
@@ -302,7 +310,8 @@ def prepare_stages(config) -> tuple[MountPose, Optional[CameraModel], object, Ra
     return mount, camera, detector, rangers
 
 
-def open_source_for(config, source, rangers: RangerCache, camera: Optional[CameraModel]) -> Optional[CameraModel]:
+def open_source_for(config: Config, source: FrameSource, rangers: RangerCache,
+                    camera: Optional[CameraModel]) -> Optional[CameraModel]:
     """Open ``source``; a source that brings its own calibration (an OAK) gives the camera when
     none is configured. Returns the camera in use."""
     source.open()
@@ -313,7 +322,7 @@ def open_source_for(config, source, rangers: RangerCache, camera: Optional[Camer
     return camera
 
 
-def build_app(config, *, source_fps: Optional[float] = None, link_override: Optional[object] = None) -> App:
+def build_app(config: Config, *, source_fps: Optional[float] = None, link_override: Optional[Link] = None) -> App:
     """Build and open every stage, failing before the loop starts on any bad input."""
     mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)
@@ -329,7 +338,7 @@ def build_app(config, *, source_fps: Optional[float] = None, link_override: Opti
     return App(config, camera, mount, detector, rangers, source, link, build_encoder(config))
 
 
-def make_pipeline(app: App, on_result: Optional[Callable] = None):
+def make_pipeline(app: App, on_result: Optional[Callable[[FrameResult], None]] = None) -> Pipeline:
     from edge.pipeline import Pipeline
 
     return Pipeline(
@@ -344,7 +353,7 @@ def make_pipeline(app: App, on_result: Optional[Callable] = None):
     )
 
 
-def build_tracker(config):
+def build_tracker(config: Config) -> Optional[Tracker]:
     from edge.tracking import Tracker
 
     t = config.pipeline.tracking

@@ -42,12 +42,13 @@ import math
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Iterator, NamedTuple, Optional, Protocol, Sequence, TextIO, Union
+from typing import Iterable, Iterator, NamedTuple, Optional, Sequence, TextIO, Union
 
 import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
+from edge.interfaces import Detector as _Detector
 from edge.types import Detections, edges_to_centres, truth_to_gt
 from edge.urls import parse_url
 
@@ -668,12 +669,6 @@ def iter_eval_data(spec: str, names: Sequence[str], *, camera=None, mount=None,
 # --------------------------------------------------------------------------------------------
 # Running a detector over a data set
 # --------------------------------------------------------------------------------------------
-
-class _Detector(Protocol):
-    names: tuple[str, ...]
-
-    def detect(self, image_bgr: np.ndarray) -> Detections: ...
-
 
 def run_eval(
     data_spec: str,

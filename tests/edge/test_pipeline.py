@@ -32,6 +32,8 @@ class FakeClock:
 class ListSource:
     """Frames from a list, one per read; `ended` after the last."""
 
+    synchronous, stats = False, None
+
     def __init__(self, frames, clock=None, step_ms=33.0):
         self.frames = list(frames)
         self.clock = clock
@@ -50,6 +52,7 @@ class ListSource:
 
 class ScriptedDetector:
     names = NAMES
+    staged, last_timing = False, None
 
     def __init__(self, per_frame):
         self.per_frame = list(per_frame)
@@ -63,6 +66,7 @@ class ScriptedDetector:
 
 class FixedRanger:
     method = "known_size"
+    estimate_many = None
 
     def __init__(self, xyz_by_x1):
         self.xyz_by_x1 = xyz_by_x1
@@ -75,6 +79,8 @@ class FixedRanger:
 
 
 class RecordingLink:
+    stats = None
+
     def __init__(self):
         self.packets: list[tuple[bytes, str]] = []
         self.is_connected = True
@@ -316,3 +322,31 @@ def test_the_tracker_gives_a_moving_target_one_id_on_the_wire():
     p.run(threading.Event())
     ids = [q.targets[0].track_id for q in link.decoded() if isinstance(q, TargetsPacket)]
     assert len(ids) == 4 and len(set(ids)) == 1 and ids[0] != 0
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_a_capture_driver_that_ends_ends_the_loop(overlap):
+    from drivers.source import ThreadedSource
+
+    class ThreeFrames(ThreadedSource):
+        synchronous = True
+
+        def _open_device(self):
+            self.left = 3
+
+        def _grab(self):
+            self.left -= 1
+            return (np.zeros((48, 64, 3), np.uint8), {}) if self.left >= 0 else None
+
+        def _close_device(self):
+            pass
+
+    src = ThreeFrames("three://")
+    p = Pipeline(src, ScriptedDetector([Detections.empty(NAMES)] * 3), lambda s: {}, MountPose(), BinaryEncoder(8),
+                 RecordingLink(), heartbeat_hz=0, overlap=overlap)
+    result = {}
+    with src:
+        t = threading.Thread(target=lambda: result.setdefault("n", p.run(threading.Event())), daemon=True)
+        t.start()
+        t.join(10.0)
+        assert result.get("n") == 3 and src.ended  # run returned on its own once the stream ended
