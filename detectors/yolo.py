@@ -80,10 +80,6 @@ class DetectTiming:
     run_ns: int
     postprocess_ns: int
 
-    @property
-    def total_ns(self) -> int:
-        return self.preprocess_ns + self.run_ns + self.postprocess_ns
-
 
 def _dim(value) -> Optional[int]:
     """An ONNX dim as an int, or None when it is symbolic/unknown."""

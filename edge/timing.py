@@ -40,8 +40,5 @@ class StageTimes:
         a = np.fromiter(q, dtype=np.float64, count=len(q)) / 1e6
         return StageSummary(name, len(a), float(np.median(a)), float(np.percentile(a, 90)), float(a.mean()))
 
-    def summaries(self) -> list[StageSummary]:
-        return [self.summary(n) for n in self._stages]
-
     def clear(self) -> None:
         self._stages.clear()

@@ -139,14 +139,6 @@ def iterate_batches(pool: TrainPool, batch_size: int, rng: np.random.Generator, 
         yield to_tensor_batch([pool.sample(k, rng, mosaic) for k in chunk])
 
 
-def load_synth_folder(folder: Path, limit: int | None = None) -> list[LabelledImage]:
-    """Load pre-rendered synthetic images (YOLO layout written by ``render_synth``)."""
-    from detectors.datasets import load_yolo_folder
-
-    items = load_yolo_folder(folder, num_classes=3, image_sizes_wh=read_sizes_file(folder))
-    return items[:limit] if limit else items
-
-
 def read_sizes_file(folder: Path) -> dict[str, tuple[int, int]] | None:
     p = Path(folder) / "sizes.txt"
     if not p.is_file():

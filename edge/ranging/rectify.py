@@ -74,11 +74,6 @@ class Rectifier:
         except CalibrationError as exc:
             raise CalibrationError(f"{where}: {exc}") from exc
 
-    @classmethod
-    def from_result(cls, result) -> "Rectifier":
-        """From an ``edge.calibration.stereo.StereoResult``."""
-        return cls(result.left, result.right, result.R1, result.R2, result.P1, result.P2)
-
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Both raw images remapped into the rectified pair (new arrays; inputs untouched)."""
         cv2 = _cv2()
