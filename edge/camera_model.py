@@ -18,18 +18,13 @@ from typing import Optional, Sequence
 import numpy as np
 
 from edge.errors import CalibrationError
+from edge.lazy import cv2 as _cv2
 
 # Camera axes expressed in the robot frame for a level, forward-looking camera:
 # camera z (forward) -> robot +x, camera x (right) -> robot -y, camera y (down) -> robot -z.
 _R_ROBOT_FROM_LEVEL_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 _UNDISTORT_CRITERIA = None  # set lazily (needs cv2)
-
-
-def _cv2():
-    import cv2  # local import keeps pure users of the model light
-
-    return cv2
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,18 +29,13 @@ from edge.calibration.chessboard import (
     load_gray,
 )
 from edge.errors import ConfigError
+from edge.lazy import cv2 as _cv2
 
 log = logging.getLogger(__name__)
 
 #: Views with fewer corners than this are rejected: too little to pin a pose down.
 MIN_CHARUCO_CORNERS = 6
 DEFAULT_DICTIONARY = "DICT_4X4_50"
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 def _dictionary_key(name: str) -> str:

@@ -23,16 +23,11 @@ import numpy as np
 from edge.calibration.chessboard import Board, BoardView, RejectedView, detect_board
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError, ConfigError, EdgeError
+from edge.lazy import cv2 as _cv2
 
 log = logging.getLogger(__name__)
 
 _ENTRY_KEYS = ("method", "shape", "width_m", "height_m", "depth_m", "row_curve", "curve_file", "sigma_px", "facing", "size_sigma_rel")
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 def corner_box_xyxy(view: BoardView, board: Board, camera: CameraModel, samples_per_edge: int = 64) -> np.ndarray:

@@ -23,6 +23,7 @@ from typing import Iterable, Optional, Sequence, Union
 import numpy as np
 
 from edge.errors import CalibrationError, ConfigError
+from edge.lazy import cv2 as _cv2
 
 log = logging.getLogger(__name__)
 
@@ -32,12 +33,6 @@ log = logging.getLogger(__name__)
 DEFAULT_MIN_SHARPNESS = 50.0
 
 _SUBPIX_HALF_WIN = 5  # cornerSubPix half size: an 11x11 search window (smaller for tiny squares)
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 @dataclass(frozen=True)

@@ -20,18 +20,13 @@ import numpy as np
 from edge.calibration.chessboard import DEFAULT_MIN_SHARPNESS, Board, BoardView, ImageLike, RejectedView, detect_board
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CalibrationError
+from edge.lazy import cv2 as _cv2
 
 log = logging.getLogger(__name__)
 
 # Robot axes of a level, forward-looking camera (rows: level-camera-in-robot), the same as
 # MountPose's base rotation: cam z -> robot x, cam x -> robot -y, cam y -> robot -z.
 _LEVEL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 def tilt_from_up(up_cam: np.ndarray) -> tuple[float, float]:

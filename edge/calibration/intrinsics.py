@@ -30,6 +30,7 @@ from edge.calibration.chessboard import (
 )
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError
+from edge.lazy import cv2 as _cv2
 
 if TYPE_CHECKING:
     from edge.calibration.charuco import CharucoBoard
@@ -37,12 +38,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 MIN_VIEWS = 3
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,6 +15,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 
 from edge.errors import CalibrationError
+from edge.lazy import cv2 as _cv2
 
 log = logging.getLogger(__name__)
 
@@ -26,12 +27,6 @@ _BLUE = (200, 120, 30)
 _RED = (40, 40, 220)
 _GREEN = (60, 170, 60)
 _ORANGE = (0, 140, 255)
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 def write_png(path: Union[str, Path], image: np.ndarray) -> Path:

@@ -29,17 +29,12 @@ from edge.calibration.chessboard import (
 from edge.calibration.intrinsics import MIN_VIEWS, IntrinsicsResult, calibrate_from_views
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError, ConfigError
+from edge.lazy import cv2 as _cv2
 
 if TYPE_CHECKING:
     from edge.calibration.charuco import CharucoBoard
 
 log = logging.getLogger(__name__)
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 def _mat(a: np.ndarray) -> list:

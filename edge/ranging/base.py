@@ -24,6 +24,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError
+from edge.lazy import cv2 as _cv2
 from edge.types import Frame, RangeResult
 
 BORDER_MARGIN_PX = 1.0
@@ -117,12 +118,6 @@ def fail_all(method: str, n: int, reason: str) -> list[RangeResult]:
 # ----- the lens ------------------------------------------------------------------------------------
 _FOLD_SEARCH_R = 20.0  # normalized radius up to which the lens is searched for a fold (87 deg)
 _OPENCV_CRITERIA = (3, 200, 1e-14)  # cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps
-
-
-def _cv2():
-    import cv2  # local import: only undistortion needs it
-
-    return cv2
 
 
 class Lens:

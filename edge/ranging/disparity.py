@@ -19,16 +19,12 @@ from typing import Optional
 
 import numpy as np
 
+from edge.lazy import cv2 as _cv2
+
 log = logging.getLogger(__name__)
 
 SGBM_MODES = ("sgbm", "sgbm_3way", "hh", "hh4")
 LR_CHECKS = ("cross", "sgbm", "off")
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 def round_up16(n: float) -> int:

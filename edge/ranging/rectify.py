@@ -16,14 +16,9 @@ import numpy as np
 
 from edge.camera_model import CameraModel, read_calibration_yaml
 from edge.errors import CalibrationError
+from edge.lazy import cv2 as _cv2
 
 log = logging.getLogger(__name__)
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 class Rectifier:
