@@ -294,7 +294,7 @@ def cmd_check_config(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from edge.evaluation import eval_main
+    from edge.cli_eval import eval_main
 
     setup_logging(args.log_level or "WARNING")
     return eval_main(args)

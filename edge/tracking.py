@@ -24,52 +24,13 @@ from typing import Optional, Sequence
 import numpy as np
 
 from edge.errors import ConfigError
+from edge.metrics import box_iou_xyxy, greedy_match
 from edge.types import Target
 
 log = logging.getLogger(__name__)
 
 TRACK_ID_MIN = 1
 TRACK_ID_MAX = 0xFFFF
-
-
-def iou_xyxy(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
-    """IoU of every box in ``a_xyxy`` (N, 4) with every box in ``b_xyxy`` (M, 4): (N, M).
-
-    Boxes of zero area (or reversed corners) have IoU 0 with everything."""
-    a = np.asarray(a_xyxy, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b_xyxy, dtype=np.float64).reshape(-1, 4)
-    ix1 = np.maximum(a[:, None, 0], b[None, :, 0])
-    iy1 = np.maximum(a[:, None, 1], b[None, :, 1])
-    ix2 = np.minimum(a[:, None, 2], b[None, :, 2])
-    iy2 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(ix2 - ix1, 0.0, None) * np.clip(iy2 - iy1, 0.0, None)
-    area_a = np.clip(a[:, 2] - a[:, 0], 0.0, None) * np.clip(a[:, 3] - a[:, 1], 0.0, None)
-    area_b = np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None)
-    union = area_a[:, None] + area_b[None, :] - inter
-    out = np.zeros_like(inter)
-    np.divide(inter, union, out=out, where=union > 0)
-    return out
-
-
-def greedy_match(iou: np.ndarray, iou_min: float) -> list[tuple[int, int]]:
-    """Pairs (row, col) of ``iou`` taken highest first, each row and column once, IoU >= iou_min.
-
-    Ties go to the lower row, then the lower column, so the result is deterministic."""
-    rows, cols = np.nonzero(iou >= iou_min)
-    if rows.size == 0:
-        return []
-    order = np.lexsort((cols, rows, -iou[rows, cols]))
-    used_rows: set[int] = set()
-    used_cols: set[int] = set()
-    pairs: list[tuple[int, int]] = []
-    for k in order:
-        r, c = int(rows[k]), int(cols[k])
-        if r in used_rows or c in used_cols:
-            continue
-        used_rows.add(r)
-        used_cols.add(c)
-        pairs.append((r, c))
-    return pairs
 
 
 @dataclass
@@ -146,7 +107,7 @@ class Tracker:
             tracks = tracks_by_class.get(cid)
             if not tracks:
                 continue
-            iou = iou_xyxy(
+            iou = box_iou_xyxy(
                 np.array([trk.box_xyxy for trk in tracks], dtype=np.float64),
                 np.array([targets[i].box_xyxy for i in tgt_idx], dtype=np.float64),
             )

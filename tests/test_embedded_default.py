@@ -14,7 +14,8 @@ import pytest
 from edge.app import build_detector, camera_from_config, mount_from_config
 from edge.config import default_config_path, load_config
 from edge.errors import ModelError
-from edge.evaluation import box_iou_xyxy, truth_to_gt
+from edge.evaluation import truth_to_gt
+from edge.metrics import box_iou_xyxy
 
 FRAMES = 12
 

@@ -14,16 +14,10 @@ import torch
 
 from detectors.training import augment as A
 from detectors.training.model import Detector
+from edge.metrics import IOU_THRESHOLDS_50_95, average_precision_101, match_detections, nms_xyxy, ranked_pr
 
-
-def nms_per_class(xyxy: np.ndarray, conf: np.ndarray, cls: np.ndarray, iou: float = 0.7, max_det: int = 300) -> np.ndarray:
-    """Indices kept by class-aware NMS (OpenCV's batched NMS on xywh)."""
-    if len(conf) == 0:
-        return np.zeros(0, np.int64)
-    xywh = np.concatenate([xyxy[:, :2], xyxy[:, 2:] - xyxy[:, :2]], 1)
-    keep = cv2.dnn.NMSBoxesBatched(xywh.tolist(), conf.tolist(), cls.astype(int).tolist(), 0.0, iou)
-    keep = np.asarray(keep, np.int64).reshape(-1)
-    return keep[np.argsort(-conf[keep])][:max_det]
+# Detections kept per image after NMS.
+MAX_DETECTIONS = 300
 
 
 @torch.no_grad()
@@ -53,64 +47,29 @@ def predict(model: Detector, images_bgr: Sequence[np.ndarray], size: Union[int, 
             hh, ww = im.shape[:2]
             xyxy[:, [0, 2]] = xyxy[:, [0, 2]].clip(0, ww)
             xyxy[:, [1, 3]] = xyxy[:, [1, 3]].clip(0, hh)
-            keep = nms_per_class(xyxy, conf[m], cls[m], iou)
+            keep = nms_xyxy(xyxy, conf[m], cls[m], iou)
+            keep = keep[np.argsort(-conf[m][keep])][:MAX_DETECTIONS]
             out.append((xyxy[keep].astype(np.float32), conf[m][keep].astype(np.float32), cls[m][keep].astype(np.int64)))
     return out
 
 
-def _iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod((rb - lt).clip(0), -1)
-    area_a = np.prod(a[:, 2:] - a[:, :2], -1)
-    area_b = np.prod(b[:, 2:] - b[:, :2], -1)
-    return inter / (area_a[:, None] + area_b[None] - inter + 1e-9)
-
-
 def average_precision(preds, gts, class_id: int, iou_thresholds: Sequence[float] = (0.5,)) -> list[float]:
-    """COCO 101-point AP for one class. ``preds``/``gts`` per image: (xyxy, conf, cls) / (xyxy, cls)."""
+    """COCO 101-point AP for one class, one value per IoU threshold (NaN without ground truth).
+    ``preds``/``gts`` per image: (xyxy, conf, cls) / (xyxy, cls); matching and AP are
+    :mod:`edge.metrics`' (those of ``edge eval``)."""
     n_gt = sum(int((g[1] == class_id).sum()) for g in gts)
     if n_gt == 0:
         return [float("nan")] * len(iou_thresholds)
     confs, tps = [], []
     for (pb, pc, pk), (gb, gk) in zip(preds, gts):
-        pm, gm = pk == class_id, gk == class_id
-        pb, pc, gb = pb[pm], pc[pm], gb[gm]
-        order = np.argsort(-pc)
-        pb, pc = pb[order], pc[order]
-        ious = _iou_matrix(pb, gb) if len(pb) and len(gb) else np.zeros((len(pb), len(gb)))
-        tp = np.zeros((len(pb), len(iou_thresholds)), bool)
-        for t, thr in enumerate(iou_thresholds):
-            taken = np.zeros(len(gb), bool)
-            for i in range(len(pb)):
-                if not len(gb):
-                    break
-                cand = np.where(~taken & (ious[i] >= thr))[0]
-                if len(cand):
-                    j = cand[np.argmax(ious[i, cand])]
-                    taken[j] = True
-                    tp[i, t] = True
-        confs.append(pc)
-        tps.append(tp)
-    conf = np.concatenate(confs) if confs else np.zeros(0)
-    tp = np.concatenate(tps) if tps else np.zeros((0, len(iou_thresholds)), bool)
-    order = np.argsort(-conf, kind="stable")
-    tp = tp[order]
-    aps = []
-    for t in range(len(iou_thresholds)):
-        ctp = np.cumsum(tp[:, t])
-        recall = ctp / n_gt
-        precision = ctp / np.arange(1, len(ctp) + 1)
-        # precision envelope, sampled at 101 recall points
-        env = np.maximum.accumulate(precision[::-1])[::-1] if len(precision) else precision
-        pts = np.linspace(0, 1, 101)
-        idx = np.searchsorted(recall, pts, side="left")
-        vals = np.array([env[i] if i < len(env) else 0.0 for i in idx])
-        aps.append(float(vals.mean()))
-    return aps
-
-
-COCO_IOUS = tuple(np.round(np.arange(0.5, 0.96, 0.05), 2))
+        pm = np.flatnonzero(pk == class_id)
+        pm = pm[np.argsort(-pc[pm])]  # an image's ranking (ties in numpy's default sort order)
+        confs.append(pc[pm])
+        tps.append(match_detections(pb[pm], pc[pm], pk[pm], gb, gk, iou_thresholds).tp)
+    if not tps:
+        return [0.0] * len(iou_thresholds)
+    tp = np.concatenate(tps)[np.argsort(-np.concatenate(confs), kind="stable")]
+    return [average_precision_101(*ranked_pr(tp[:, t], n_gt)) for t in range(len(iou_thresholds))]
 
 
 def evaluate(model: Detector, images_bgr, gts, size: Union[int, Sequence[int]], names: Sequence[str]) -> dict:
@@ -118,7 +77,7 @@ def evaluate(model: Detector, images_bgr, gts, size: Union[int, Sequence[int]], 
     preds = predict(model, images_bgr, size)
     out = {}
     for c, name in enumerate(names):
-        aps = average_precision(preds, gts, c, COCO_IOUS)
+        aps = average_precision(preds, gts, c, IOU_THRESHOLDS_50_95)
         if not np.isnan(aps[0]):
             out[name] = {"ap50": aps[0], "ap50_95": float(np.mean(aps))}
     return out

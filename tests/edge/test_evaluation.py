@@ -1,4 +1,4 @@
-"""Tests for edge.evaluation with hand-computed truth.
+"""Tests for edge.evaluation, edge.eval_report and edge.metrics with hand-computed truth.
 
 101-point AP by hand: recall levels are k/100 for k = 0..100. With 3 GT boxes the ranked recall
 steps are 1/3, 2/3, 1; level k/100 <= 1/3 for k <= 33 (34 levels), in (1/3, 2/3] for k = 34..66
@@ -17,21 +17,10 @@ import numpy as np
 import pytest
 
 from edge.errors import ConfigError
-from edge.evaluation import (
-    IOU_THRESHOLDS_50_95,
-    DetectionEvaluator,
-    EvalReport,
-    average_precision_101,
-    box_iou_xyxy,
-    eval_and_print,
-    eval_main,
-    iter_eval_data,
-    match_detections,
-    parse_seeds,
-    plot_pr,
-    run_eval,
-    truth_to_gt,
-)
+from edge.cli_eval import eval_main
+from edge.eval_report import DetectionEvaluator, EvalReport, plot_pr
+from edge.evaluation import eval_and_print, iter_eval_data, parse_seeds, run_eval, truth_to_gt
+from edge.metrics import IOU_THRESHOLDS_50_95, average_precision_101, box_iou_xyxy, match_detections
 from edge.types import Detections, TruthObject
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"

@@ -14,7 +14,10 @@ import pytest
 
 from detectors.datasets import DatasetError, load_yolo_folder, read_sources_json
 from edge.errors import ConfigError
-from edge.evaluation import DetectionEvaluator, average_precision_voc, eval_main, run_eval
+from edge.cli_eval import eval_main
+from edge.eval_report import DetectionEvaluator
+from edge.evaluation import run_eval
+from edge.metrics import average_precision_voc
 from edge.types import Detections
 
 NAMES = ("tomato", "label", "box")

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from edge.errors import ConfigError
-from edge.tracking import Tracker, greedy_match, iou_xyxy
+from edge.metrics import box_iou_xyxy, greedy_match
+from edge.tracking import Tracker
 from edge.types import FLAG_CLAMPED, Target
 
 FRAME_NS = 33_333_333
@@ -43,15 +44,15 @@ def run(tracker: Tracker, frames: list[list[Target]]) -> list[list[int]]:
     ],
 )
 def test_iou_hand_computed(a, b, expected):
-    got = iou_xyxy([a], [b])
+    got = box_iou_xyxy([a], [b])
     assert got.shape == (1, 1)
     assert got[0, 0] == pytest.approx(expected)
-    assert iou_xyxy([b], [a])[0, 0] == pytest.approx(expected)
+    assert box_iou_xyxy([b], [a])[0, 0] == pytest.approx(expected)
 
 
 def test_iou_shape_of_empty_inputs():
-    assert iou_xyxy([[0, 0, 1, 1]], [[0, 0, 1, 1], [0, 0, 2, 2], [5, 5, 6, 6]]).shape == (1, 3)
-    assert iou_xyxy([], [[0, 0, 1, 1]]).shape == (0, 1)
+    assert box_iou_xyxy([[0, 0, 1, 1]], [[0, 0, 1, 1], [0, 0, 2, 2], [5, 5, 6, 6]]).shape == (1, 3)
+    assert box_iou_xyxy([], [[0, 0, 1, 1]]).shape == (0, 1)
 
 
 @pytest.mark.parametrize(
