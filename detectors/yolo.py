@@ -18,15 +18,14 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from detectors.model_meta import ModelMeta, parse_metadata
 from detectors.yolo_ops import (
     Layout,
     Letterbox,
     LetterboxBlob,
-    ModelMeta,
     check_names,
     class_thresholds,
     detect_layout,
-    parse_metadata,
     postprocess,
 )
 from edge.errors import ModelError

@@ -11,8 +11,7 @@ Nothing here touches onnxruntime, so every step is tested without a model:
 * :func:`decode_v5`, :func:`decode_v8`, :func:`decode_end2end` turn a raw output into
   candidates (xyxy in input pixels, score, class id) above per-class thresholds;
   :func:`nms_xyxy` is class-aware NMS; :func:`postprocess` chains them and maps the boxes back.
-* :func:`parse_metadata` reads an ONNX ``custom_metadata_map`` (Ultralytics style) with
-  :func:`ast.literal_eval`, never ``eval``.
+* :func:`detectors.model_meta.parse_metadata` reads what a model says about itself.
 
 Score thresholds are strict (a candidate is kept when ``score > threshold``), like Ultralytics
 and YOLOv5; NMS suppresses a box whose IoU with a better box of the same class is ``> iou``.
@@ -20,20 +19,16 @@ and YOLOv5; NMS suppresses a box whose IoU with a better box of the same class i
 
 from __future__ import annotations
 
-import ast
 import enum
-import logging
-import types
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterable, Mapping, NamedTuple, Optional, Sequence
 
 import cv2
 import numpy as np
 
+from edge import metrics
 from edge.errors import ModelError
 from edge.types import centres_to_edges, edges_to_centres
-
-log = logging.getLogger(__name__)
 
 #: Strides of the three detection scales of YOLOv5/v8-style heads (used to count anchors).
 HEAD_STRIDES: tuple[int, ...] = (8, 16, 32)
@@ -417,9 +412,10 @@ DECODERS = {Layout.V5: decode_v5, Layout.V8: decode_v8, Layout.END2END: decode_e
 
 
 def nms_xyxy(cand: Candidates, iou: float, max_detections: int) -> np.ndarray:
-    """Class-aware NMS (OpenCV's): indices into ``cand`` of the kept boxes, best score first, at
-    most ``max_detections``. A box is suppressed by a better box of its class with IoU > ``iou``.
-    Only the :data:`MAX_NMS_CANDIDATES` best-scoring candidates take part (NMS is O(n^2))."""
+    """Class-aware NMS (:func:`edge.metrics.nms_xyxy`): indices into ``cand`` of the kept boxes,
+    best score first, at most ``max_detections``. A box is suppressed by a better box of its class
+    with IoU > ``iou``. Only the :data:`MAX_NMS_CANDIDATES` best-scoring candidates take part
+    (NMS is O(n^2))."""
     n = cand.score.shape[0]
     if n == 0 or max_detections <= 0:
         return np.zeros(0, np.int64)
@@ -427,10 +423,7 @@ def nms_xyxy(cand: Candidates, iou: float, max_detections: int) -> np.ndarray:
     if n > MAX_NMS_CANDIDATES:
         order = np.argpartition(-cand.score, MAX_NMS_CANDIDATES)[:MAX_NMS_CANDIDATES]
         cand = cand.take(order)
-    xywh = cand.xyxy.copy()
-    xywh[:, 2:4] -= xywh[:, 0:2]
-    keep = cv2.dnn.NMSBoxesBatched(xywh, cand.score, cand.class_id, 0.0, float(iou))
-    keep = np.asarray(keep, dtype=np.int64).reshape(-1)[:max_detections]
+    keep = metrics.nms_xyxy(cand.xyxy, cand.score, cand.class_id, iou, max_detections)
     return keep if order is None else order[keep]
 
 
@@ -505,115 +498,3 @@ def class_thresholds(
 def _check_unit(value: float, name: str) -> None:
     if not isinstance(value, (int, float, np.floating)) or not 0.0 <= float(value) <= 1.0:
         raise ValueError(f"{name}: {value!r} is not between 0 and 1")
-
-
-# --------------------------------------------------------------------------------------------
-# Metadata
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ModelMeta:
-    """What an ONNX model says about itself (Ultralytics-style ``custom_metadata_map``).
-    Fields a model does not state are ``None``; ``raw`` holds every key as written."""
-
-    names: Optional[tuple[str, ...]] = None
-    imgsz: Optional[tuple[int, int]] = None  # (h, w)
-    stride: Optional[int] = None
-    task: Optional[str] = None
-    version: Optional[str] = None
-    end2end: Optional[bool] = None  # True also for an export with NMS inside (args nms=True)
-    license: Optional[str] = None
-    raw: Mapping[str, str] = field(default_factory=lambda: types.MappingProxyType({}))
-
-
-def _literal(key: str, text: str):
-    try:
-        return ast.literal_eval(text.strip())
-    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError) as exc:
-        raise ModelError(
-            f"metadata {key!r}: cannot parse {text!r} ({exc.__class__.__name__})"
-        ) from None
-
-
-def _parse_names(text: str) -> tuple[str, ...]:
-    value = _literal("names", text)
-    if isinstance(value, (list, tuple)):
-        names = [str(v) for v in value]
-    elif isinstance(value, dict):
-        try:
-            items = sorted((int(k), str(v)) for k, v in value.items())
-        except (TypeError, ValueError):
-            raise ModelError(f"metadata 'names': keys must be class ids, got {text!r}") from None
-        if [k for k, _ in items] != list(range(len(items))):
-            raise ModelError(
-                f"metadata 'names': class ids must be 0..{len(items) - 1} without gaps, "
-                f"got {[k for k, _ in items]}"
-            )
-        names = [v for _, v in items]
-    else:
-        raise ModelError(f"metadata 'names': expected a dict or list of names, got {text!r}")
-    if not names:
-        raise ModelError("metadata 'names': the model lists no classes")
-    return tuple(names)
-
-
-def _positive_int(key: str, value, text: str) -> int:
-    number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not number or value <= 0 or value != int(value):
-        raise ModelError(f"metadata {key!r}: expected positive whole numbers, got {text!r}")
-    return int(value)
-
-
-def _parse_imgsz(text: str) -> tuple[int, int]:
-    value = _literal("imgsz", text)
-    if isinstance(value, (list, tuple)):
-        if len(value) == 1:
-            value = (value[0], value[0])
-        if len(value) != 2:
-            raise ModelError(f"metadata 'imgsz': expected [h, w] or one size, got {text!r}")
-        return _positive_int("imgsz", value[0], text), _positive_int("imgsz", value[1], text)
-    size = _positive_int("imgsz", value, text)
-    return size, size
-
-
-def _parse_stride(text: str) -> int:
-    value = _literal("stride", text)
-    if isinstance(value, (list, tuple)) and value:
-        return max(_positive_int("stride", v, text) for v in value)
-    return _positive_int("stride", value, text)
-
-
-def _parse_bool(text: str) -> Optional[bool]:
-    t = text.strip().lower()
-    if t in ("true", "1", "yes"):
-        return True
-    if t in ("false", "0", "no"):
-        return False
-    return None
-
-
-def parse_metadata(custom_metadata_map: Mapping[str, str]) -> ModelMeta:
-    """Read ``names``, ``imgsz``, ``stride``, ``task``, ``version``, ``end2end``, ``license``.
-    ``names``, ``imgsz`` and ``stride`` that are present but malformed raise
-    :class:`ModelError`; other keys are informative and never fail."""
-    raw = {str(k): str(v) for k, v in dict(custom_metadata_map or {}).items()}
-    end2end = _parse_bool(raw["end2end"]) if "end2end" in raw else None
-    if "args" in raw:
-        try:
-            args = ast.literal_eval(raw["args"])
-        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-            log.debug("metadata 'args' is not a literal: %r", raw["args"])
-            args = None
-        if isinstance(args, dict) and args.get("nms") is True:
-            end2end = True
-    return ModelMeta(
-        names=_parse_names(raw["names"]) if "names" in raw else None,
-        imgsz=_parse_imgsz(raw["imgsz"]) if "imgsz" in raw else None,
-        stride=_parse_stride(raw["stride"]) if "stride" in raw else None,
-        task=raw.get("task"),
-        version=raw.get("version"),
-        end2end=end2end,
-        license=raw.get("license"),
-        raw=types.MappingProxyType(raw),
-    )

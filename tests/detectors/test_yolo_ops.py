@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from detectors.model_meta import parse_metadata
 from detectors.yolo_ops import (
     Candidates,
     Layout,
@@ -20,7 +21,6 @@ from detectors.yolo_ops import (
     letterbox,
     make_blob,
     nms_xyxy,
-    parse_metadata,
     postprocess,
     v5_anchor_count,
     xcycwh_to_xyxy,
