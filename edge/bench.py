@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 import platform
 from pathlib import Path
-from typing import Optional
+
+from edge.sysinfo import read_cpuinfo
 
 _ORDER = ["wait", "prepare", "preprocess", "run", "postprocess", "detect", "range", "encode", "send", "process", "overhead", "loop", "latency"]
 _LABELS = {
@@ -31,27 +32,6 @@ _LABELS = {
 _INT8_DOT = (("avx512_vnni", "AVX512-VNNI"), ("avx_vnni", "AVX-VNNI"), ("amx_int8", "AMX-INT8"),
              ("i8mm", "Arm I8MM"), ("asimddp", "Arm dot product"))
 _SIMD = (("avx512f", "AVX512"), ("avx2", "AVX2"), ("asimd", "NEON"), ("neon", "NEON"))
-
-
-def read_cpuinfo(cpuinfo: Path = Path("/proc/cpuinfo")) -> Optional[tuple[str, int, frozenset[str]]]:
-    """(model name, logical CPUs, feature flags) from a Linux cpuinfo file (x86 ``flags``, Arm
-    ``Features``); None where there is none to read."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return None
-    flags: set[str] = set()
-    model, n = "", 0
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip().lower()
-        if key in ("flags", "features"):
-            flags.update(value.split())
-        elif key in ("model name", "hardware", "cpu model") and not model:
-            model = value.strip()
-        elif key == "processor":
-            n += 1
-    return model, n, frozenset(flags)
 
 
 def cpu_summary(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:

@@ -147,7 +147,7 @@ BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
 
 def cpu_has_native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """Whether the CPU computes bfloat16 natively (see :data:`BF16_FLAGS`); False where unknown."""
-    from edge.bench import read_cpuinfo
+    from edge.sysinfo import read_cpuinfo
 
     info = read_cpuinfo(cpuinfo)
     return info is not None and bool(info[2] & BF16_FLAGS)
