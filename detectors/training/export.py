@@ -1,6 +1,6 @@
 """Export a trained checkpoint to ONNX in the YOLOv8 layout with Ultralytics-style metadata.
 
-    python -m detectors.training.export --weights /work/cache/runs/edgerange-n/last.pt \
+    python -m detectors.training.export --weights $CACHE/runs/edgerange-n/last.pt \
         --out detectors/models/edgerange-n.onnx
 
 The graph takes ``images`` ``[1,3,H,W]`` (RGB, 0..1, letterboxed) and returns ``output0``

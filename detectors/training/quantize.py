@@ -1,8 +1,8 @@
 """Static int8 quantization of an exported detector (onnxruntime's QDQ format).
 
-    python -m detectors.training.quantize --model /work/cache/runs/relu1/edgerange-n_416x544.onnx \
+    python -m detectors.training.quantize --model $CACHE/runs/relu1/edgerange-n_416x544.onnx \
         --out detectors/models/edgerange-n.onnx \
-        --calib /work/cache/synth_v3 ../shared/data/tomato/train
+        --calib $CACHE/synth_v3 ../shared/data/tomato/train
 
 Weights become int8 per output channel, activations uint8 with ranges measured (min/max) on
 calibration images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``).

@@ -1,7 +1,7 @@
 """Pre-render synthetic training images from the simulator to a YOLO folder (outside the repo).
 
-    python -m detectors.training.render_synth --out /work/cache/synth --seeds 0 3000
-    python -m detectors.training.render_synth --out /work/cache/synth_heldout --seeds 1000000 1000300
+    python -m detectors.training.render_synth --out $CACHE/synth --seeds 0 3000
+    python -m detectors.training.render_synth --out $CACHE/synth_heldout --seeds 1000000 1000300
 
 Seeds ``>= 1_000_000`` are reserved for held-out evaluation and never used in training.
 Images are written as JPEG (quality 90) at the simulator's size, boxes as YOLO txt

@@ -2,7 +2,7 @@
 capture run, never by image, into two folders of links (outside the repo).
 
     python -m detectors.training.split_real --src ../shared/data/realobjects/train \
-        --out ~/edgerange-cache/realobjects_split
+        --out $CACHE/realobjects_split
 
 Near-identical frames of one video or camera session on both sides of a split would make the
 validation figure a memory test, so an image goes to validation with its whole capture group

@@ -1,7 +1,9 @@
 """Train edgerange-n from scratch on a CPU, on a wall-clock budget, with resumable checkpoints.
 
-    python -m detectors.training.train --run-dir /work/cache/runs/edgerange-n --time-budget-min 115
-    python -m detectors.training.train --run-dir /work/cache/runs/edgerange-n --resume
+    python -m detectors.training.train --run-dir $CACHE/runs/edgerange-n --time-budget-min 115
+    python -m detectors.training.train --run-dir $CACHE/runs/edgerange-n --resume
+
+(``$CACHE``: any folder outside the repo; relative defaults are relative to the current folder.)
 
 The learning-rate schedule (linear warm-up, cosine decay to ``lrf * lr``) and the closing of
 mosaic run on the fraction of the time budget spent, so a run on shared cores still finishes on
@@ -160,14 +162,20 @@ def _optional_path(text: str) -> Optional[Path]:
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description="train edgerange-n (CPU, time-budgeted)")
-    ap.add_argument("--run-dir", type=Path, default=Path("/work/cache/runs/edgerange-n"))
+    ap.add_argument("--run-dir", type=Path, default=Path("runs/edgerange-n"),
+                    help="where checkpoints, the export and the metrics go (default: runs/edgerange-n, "
+                         "relative to the current folder)")
     ap.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with its saved arguments")
     ap.add_argument("--init-weights", type=Path, default=None,
                     help="fine-tune: start model and EMA from this checkpoint (fresh optimizer and schedule)")
     ap.add_argument("--real", type=Path, default=DATA_ROOT / "tomato" / "train")
     ap.add_argument("--val", type=Path, default=DATA_ROOT / "tomato" / "val", help="measuring only")
-    ap.add_argument("--synth", type=Path, default=Path("/work/cache/synth"))
-    ap.add_argument("--synth-heldout", type=Path, default=Path("/work/cache/synth_heldout"))
+    ap.add_argument("--synth", type=Path, default=Path("synth"),
+                    help="synthetic training images, as render_synth writes them (default: synth, relative "
+                         "to the current folder)")
+    ap.add_argument("--synth-heldout", type=Path, default=Path("synth_heldout"),
+                    help="held-out synthetic images for monitoring (default: synth_heldout, relative to the "
+                         "current folder)")
     ap.add_argument("--synth-per-epoch", type=int, default=300)
     ap.add_argument("--heldout-eval-images", type=int, default=60,
                     help="held-out synthetic images scored at every evaluation (monitoring only)")
