@@ -11,11 +11,11 @@ torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
 
-from detectors.training.distill_head import (calibrate_head_bn, distill, distill_loss, main,  # noqa: E402
-                                             save_checkpoint, student_from)
 from detectors.training.export import export_onnx  # noqa: E402
 from detectors.training.model import ConvBNAct, Detector, ModelConfig  # noqa: E402
 from detectors.training.train import ModelEMA, init_from  # noqa: E402
+from research.distill_head import (calibrate_head_bn, distill, distill_loss, main,  # noqa: E402
+                                   save_checkpoint, student_from)
 
 TINY = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8, p2=True, p2_width=8,
                    p2_bins=4, act="relu")

@@ -12,8 +12,10 @@ the head learns, but the teacher's head runs too: a step costs about what a trai
 instead of the assigned anchors only. The result is a checkpoint that ``train.py --init-weights``
 fine-tunes end to end (same ``--head-sep`` and ``--head-widths``)::
 
-    python -m detectors.training.distill_head --teacher RUN/final.pt --head-sep \\
-        --synth /work/cache/synth_v5 --out /work/cache/runs/sep/distilled.pt --time-budget-min 20
+    python -m research.distill_head --teacher RUN/final.pt --head-sep \\
+        --synth $CACHE/synth_v5 --out $CACHE/runs/sep/distilled.pt --time-budget-min 20
+
+(``$CACHE``: any folder outside the repo; relative defaults are relative to the current folder.)
 """
 from __future__ import annotations
 
@@ -144,14 +146,16 @@ def save_checkpoint(student: Detector, path: Path, info: dict) -> None:
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m detectors.training.distill_head", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m research.distill_head", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--teacher", type=Path, required=True, help="checkpoint (train.py or from_onnx)")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint to write")
     ap.add_argument("--head-sep", action="store_true", help="depthwise 3x3 + 1x1 in place of each 3x3")
     ap.add_argument("--head-widths", type=int, nargs=6, default=None, metavar="W")
     ap.add_argument("--real", type=Path, default=DATA_ROOT / "tomato" / "train")
-    ap.add_argument("--synth", type=Path, default=Path("/work/cache/synth"))
+    ap.add_argument("--synth", type=Path, default=Path("synth"),
+                    help="synthetic training images, as render_synth writes them (default: synth, relative "
+                         "to the current folder)")
     ap.add_argument("--synth-per-epoch", type=int, default=2000)
     ap.add_argument("--imgsz", type=int, default=640)
     ap.add_argument("--scale", type=float, default=AugmentConfig.scale)

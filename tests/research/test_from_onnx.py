@@ -13,10 +13,9 @@ ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
 from detectors.training.export import export_onnx  # noqa: E402
-from detectors.training.from_onnx import (RecoverError, calibrate_batchnorm, main,  # noqa: E402
-                                          recover_weights)
 from detectors.training.model import Detector, ModelConfig  # noqa: E402
 from detectors.training.quantize import quantize_model  # noqa: E402
+from research.from_onnx import RecoverError, calibrate_batchnorm, main, recover_weights  # noqa: E402
 
 from tests.detectors.training.test_quantize import _image_folder  # noqa: E402
 
@@ -103,7 +102,7 @@ def test_int8_file_recovers_close_to_the_float_network(tmp_path):
     quantize_model(fp, q, calibration_images([calib], 12))
     rec, _ = recover_weights(q, CFG)
     # weights: each layer within int8 rounding of the float network's (folded)
-    from detectors.training.from_onnx import _effective, _layers
+    from research.from_onnx import _effective, _layers
 
     want, got = _layers(model), _layers(rec)
     for name, m in want.items():

@@ -1,8 +1,8 @@
 """A trainable checkpoint from one of our ONNX exports (float or int8), for fine-tuning the
 bundled model when its training checkpoint is not at hand.
 
-    python -m detectors.training.from_onnx --onnx detectors/models/edgerange-n.onnx \
-        --calib /work/cache/synth_v5 ../shared/data/tomato/train --out /tmp/recovered.pt
+    python -m research.from_onnx --onnx detectors/models/edgerange-n.onnx \
+        --calib $CACHE/synth_v5 ../shared/data/tomato/train --out /tmp/recovered.pt
 
 The network's configuration comes from the file's ``model_cfg`` metadata (exports since session
 10 carry it) or ``--config`` (JSON of ``ModelConfig`` fields; the rest default), e.g. for the
