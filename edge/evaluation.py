@@ -191,6 +191,8 @@ def iter_eval_data(spec: str, names: Sequence[str], *, camera=None, mount=None,
 # --------------------------------------------------------------------------------------------
 
 class Detector(Protocol):
+    """What evaluation needs of a detector: its class names (id = index) and detect()."""
+
     names: tuple[str, ...]
 
     def detect(self, image_bgr: np.ndarray) -> Detections: ...
