@@ -18,15 +18,14 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from detectors.model_meta import ModelMeta, parse_metadata
 from detectors.yolo_ops import (
     Layout,
     Letterbox,
     LetterboxBlob,
-    ModelMeta,
     check_names,
     class_thresholds,
     detect_layout,
-    parse_metadata,
     postprocess,
 )
 from edge.errors import ModelError
@@ -79,10 +78,6 @@ class DetectTiming:
     preprocess_ns: int
     run_ns: int
     postprocess_ns: int
-
-    @property
-    def total_ns(self) -> int:
-        return self.preprocess_ns + self.run_ns + self.postprocess_ns
 
 
 def _dim(value) -> Optional[int]:

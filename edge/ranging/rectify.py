@@ -16,14 +16,9 @@ import numpy as np
 
 from edge.camera_model import CameraModel, read_calibration_yaml
 from edge.errors import CalibrationError
+from edge.lazy import cv2 as _cv2
 
 log = logging.getLogger(__name__)
-
-
-def _cv2():
-    import cv2
-
-    return cv2
 
 
 class Rectifier:
@@ -73,11 +68,6 @@ class Rectifier:
             raise CalibrationError(f"{where}: R1/R2/P1/P2 must be numeric matrices: {exc}") from exc
         except CalibrationError as exc:
             raise CalibrationError(f"{where}: {exc}") from exc
-
-    @classmethod
-    def from_result(cls, result) -> "Rectifier":
-        """From an ``edge.calibration.stereo.StereoResult``."""
-        return cls(result.left, result.right, result.R1, result.R2, result.P1, result.P2)
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Both raw images remapped into the rectified pair (new arrays; inputs untouched)."""
