@@ -6,75 +6,11 @@ from __future__ import annotations
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from drivers.reconnect import ReconnectingSource
-from drivers.source import SourceStats
 from edge.errors import CameraError
-from edge.types import Frame
-
-
-class Rig:
-    """The physical camera: plugged or not; counts open attempts."""
-
-    def __init__(self) -> None:
-        self.plugged = True
-        self.opens = 0
-        self.open_attempts = 0
-        self.closes = 0
-        self.lock = threading.Lock()
-        self.made: list["RigSource"] = []
-
-    def factory(self) -> "RigSource":
-        src = RigSource(self)
-        self.made.append(src)
-        return src
-
-
-class RigSource:
-    """A FrameSource over the rig: frames while plugged and ``mode == "ok"``; ``mode`` can be
-    ``fail`` (state failed), ``end`` (state ended), ``raise`` (read raises) or ``silent``."""
-
-    def __init__(self, rig: Rig) -> None:
-        self.rig = rig
-        self.name = "rig://cam"
-        self.state = "new"
-        self.mode = "ok"
-        self.seq = 0
-        self.error = None
-
-    def open(self) -> None:
-        with self.rig.lock:
-            self.rig.open_attempts += 1
-            if not self.rig.plugged:
-                raise CameraError("rig://cam: no such device")
-            self.rig.opens += 1
-        self.state = "running"
-
-    def read(self, timeout_s: float):
-        if self.mode == "raise":
-            raise OSError("VIDIOC_DQBUF: No such device")
-        if self.mode == "fail" or not self.rig.plugged:
-            self.state, self.error = "failed", OSError("gone")
-            return None
-        if self.mode == "end":
-            self.state = "ended"
-            return None
-        if self.mode == "silent":
-            time.sleep(min(timeout_s, 0.01))
-            return None
-        time.sleep(0.002)
-        self.seq += 1
-        return Frame(image=np.zeros((4, 4, 3), np.uint8), t_mono_ns=time.monotonic_ns(), seq=self.seq, source=self.name)
-
-    def close(self) -> None:
-        self.rig.closes += 1
-        self.state = "closed"
-
-    @property
-    def stats(self) -> SourceStats:
-        return SourceStats(self.seq, 1, self.seq)
+from tests.fakes import Rig, RigSource, wait_for
 
 
 def read_until(src, cond, timeout_s: float = 3.0):
@@ -237,14 +173,7 @@ def test_close_returns_while_the_inner_source_is_stuck_closing():
     assert "timed_out" not in outcome and rig.closes == 0  # ... and close() did not wait for it
     assert close_s < 1.0 and src.state == "closed"
     unblock.set()
-    assert wait_closed(rig, 1) and outcome == {"timed_out": False}
-
-
-def wait_closed(rig: Rig, n: int, timeout_s: float = 2.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and rig.closes < n:
-        time.sleep(0.01)
-    return rig.closes >= n
+    assert wait_for(lambda: rig.closes >= 1, timeout_s=2.0) and outcome == {"timed_out": False}
 
 
 def test_close_timeout_must_not_be_negative():

@@ -4,25 +4,20 @@ stale) passed in through ``serial_factory``."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import select
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import serial
 
 from drivers.serial_link import LinkStats, SerialLink, parse_link_url
 from edge.errors import LinkError
+from tests.edge.protocol import wire_spec
+from tests.fakes import wait_for
 from tests.tcp_peer import TcpPeer
-
-_SPEC_PATH = Path(__file__).resolve().parents[1] / "edge" / "protocol" / "wire_spec.py"
-_spec = importlib.util.spec_from_file_location("wire_spec_for_link_tests", _SPEC_PATH)
-wire_spec = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(wire_spec)
 
 
 def hb(seq: int) -> bytes:
@@ -37,15 +32,6 @@ def tp(seq: int) -> bytes:
 
 def seqs(stream: bytes) -> list[int]:
     return [wire_spec.decode(f + b"\x00")["seq"] for f in wire_spec.split_frames(stream)]
-
-
-def wait_for(cond, timeout_s: float = 3.0, step_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
 
 
 # ------------------------------------------------------------------------- URLs and settings

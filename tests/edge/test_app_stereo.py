@@ -12,31 +12,9 @@ from edge.app import RangerCache, build_source, camera_from_config, mount_from_c
 from edge.config import parse_config
 from edge.pipeline import Pipeline
 from edge.types import Detections
+from tests.fakes import NAMES, RecordingLink, ScriptedDetector, dets
 
 REPO = Path(__file__).resolve().parents[2]
-NAMES = ("tomato", "label", "box")
-
-
-class OracleDetector:
-    """Returns the boxes it is handed: the simulator's own truth."""
-
-    names = NAMES
-
-    def __init__(self):
-        self.next = Detections.empty(NAMES)
-
-    def detect(self, image):
-        return self.next
-
-
-class NullLink:
-    is_connected = True
-
-    def send(self, packet, kind):
-        pass
-
-    def close(self):
-        pass
 
 
 class NullEncoder:
@@ -67,8 +45,8 @@ def test_sim_stereo_source_is_ranged_by_the_stereo_method_against_truth():
     assert not rcam.has_distortion and np.array_equal(rcam.K, camera.K)  # rectified: no distortion left
     mount = mount_from_config(cfg)
     source = build_source(cfg, camera, mount)
-    det = OracleDetector()
-    pipe = Pipeline(source, det, RangerCache(cfg, rcam, mount, stereo), mount, NullEncoder(), NullLink(), heartbeat_hz=0)
+    det = ScriptedDetector(then=Detections.empty(NAMES))  # handed the simulator's truth below
+    pipe = Pipeline(source, det, RangerCache(cfg, rcam, mount, stereo), mount, NullEncoder(), RecordingLink(), heartbeat_hz=0)
     errors = []
     with source:
         for _ in range(3):
@@ -78,8 +56,7 @@ def test_sim_stereo_source_is_ranged_by_the_stereo_method_against_truth():
                       and t.visible_fraction > 0.9 and 0.3 < t.centre_cam_m[2] < 1.5]
             if not truths:
                 continue
-            det.next = Detections(np.array([t.box_xyxy for t in truths], np.float32), np.ones(len(truths), np.float32),
-                                  np.zeros(len(truths), np.int32), NAMES)
+            det.then = dets([t.box_xyxy for t in truths], [0] * len(truths), conf=1.0)
             res = pipe.process(frame)
             for t in res.targets:
                 if t.method == "stereo" and t.status == "ok":

@@ -32,7 +32,8 @@ from edge.evaluation import (
     run_eval,
     truth_to_gt,
 )
-from edge.types import Detections, TruthObject
+from edge.types import TruthObject
+from tests.fakes import ScriptedDetector
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -344,25 +345,6 @@ def _write_voc(folder: Path, items: dict[str, list[tuple[str, tuple[int, int, in
             f"<height>60</height><depth>3</depth></size>{objs}</annotation>")
 
 
-class _OracleDetector:
-    """A fake detector: returns the given (xyxy, conf, cls) outputs in order, one per call. The
-    boxes are given as the annotation files draw them (pixel edges) and come back as a detector
-    gives them (pixel centres, half a pixel less), so a box equal to a file's is a perfect hit;
-    ``edges=False``: given in pixel centres already (simulator truth), returned as they are."""
-
-    def __init__(self, outputs, names, edges: bool = True):
-        self.names = tuple(names)
-        self._shift = 0.5 if edges else 0.0
-        self._outputs = list(outputs)
-        self.calls = 0
-
-    def detect(self, image_bgr):
-        xyxy, conf, cls = self._outputs[self.calls]
-        self.calls += 1
-        return Detections(np.array(xyxy, np.float32).reshape(-1, 4) - self._shift, np.array(conf, np.float32),
-                          np.array(cls, np.int32), self.names)
-
-
 @pytest.fixture
 def voc_folder(tmp_path):
     folder = tmp_path / "voc"
@@ -403,7 +385,7 @@ def test_run_eval_and_eval_main_on_voc(voc_folder, tmp_path):
         ([[1, 1, 9, 9]], [0.05], [1]),
         ([[5, 5, 25, 35]], [0.7], [0]),
     ]
-    rep = run_eval(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25)
+    rep = run_eval(str(voc_folder), ScriptedDetector.from_outputs(outputs, names, shift=0.5), conf_threshold=0.25)
     assert rep.n_images == 3
     t = rep.by_name("tomato")
     assert t.n_gt == 2 and t.n_pred == 2 and t.ap50 == 1.0  # FP at 0.1 ranks below both TPs
@@ -413,7 +395,7 @@ def test_run_eval_and_eval_main_on_voc(voc_folder, tmp_path):
 
     out, err = io.StringIO(), io.StringIO()
     png = tmp_path / "pr.png"
-    rc = eval_and_print(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25,
+    rc = eval_and_print(str(voc_folder), ScriptedDetector.from_outputs(outputs, names, shift=0.5), conf_threshold=0.25,
                         out_png=png, as_json=True, stdout=out, stderr=err)
     assert rc == 0 and err.getvalue() == ""
     assert json.loads(out.getvalue())["mean"]["ap50"] == pytest.approx(1.0)
@@ -434,7 +416,7 @@ def test_eval_main_reads_the_configured_threshold(voc_folder, tmp_path):
     args = argparse.Namespace(data=str(voc_folder), model=None, config=str(config), json=False,
                               plot=str(tmp_path / "pr.png"), limit=None)
     out = io.StringIO()
-    rc = eval_main(args, detector=_OracleDetector(outputs, names), stdout=out, stderr=io.StringIO())
+    rc = eval_main(args, detector=ScriptedDetector.from_outputs(outputs, names, shift=0.5), stdout=out, stderr=io.StringIO())
     assert rc == 0
     text = out.getvalue()
     assert "confidence >= 0.75" in text and "pr.png" in text
@@ -449,7 +431,7 @@ def test_missing_matplotlib_still_prints_metrics(voc_folder, tmp_path, monkeypat
     names = ("tomato", "label", "box")
     outputs = [([[10, 10, 30, 30]], [0.9], [0]), (np.zeros((0, 4)), [], []), ([[5, 5, 25, 35]], [0.8], [0])]
     out, err = io.StringIO(), io.StringIO()
-    rc = eval_and_print(str(voc_folder), _OracleDetector(outputs, names), conf_threshold=0.25,
+    rc = eval_and_print(str(voc_folder), ScriptedDetector.from_outputs(outputs, names, shift=0.5), conf_threshold=0.25,
                         out_png=tmp_path / "pr.png", stdout=out, stderr=err)
     assert rc == 1
     assert "tomato" in out.getvalue() and "AP50" in out.getvalue()
@@ -517,7 +499,7 @@ def test_run_eval_on_sim_with_oracle_is_perfect(sim_samples):
         xyxy = np.concatenate([s.gt_xyxy, s.ignore_xyxy])
         cls = np.concatenate([s.gt_cls, s.ignore_cls])
         outputs.append((xyxy, np.full(len(cls), 0.9), cls))
-    rep = run_eval(SIM_SPEC, _OracleDetector(outputs, names, edges=False), conf_threshold=0.5, camera=cam)
+    rep = run_eval(SIM_SPEC, ScriptedDetector.from_outputs(outputs, names), conf_threshold=0.5, camera=cam)
     t = rep.by_name("tomato")
     assert t.n_gt == sum(int(np.sum(s.gt_cls == 0)) for s in samples)
     assert t.ap50 == 1.0 and t.ap50_95 == 1.0 and t.precision == 1.0 and t.recall == 1.0
@@ -574,14 +556,14 @@ def test_eval_main_min_size_option(voc_folder, tmp_path):
     args = argparse.Namespace(data=str(voc_folder), model=None, config=None, json=True, plot=None,
                               limit=None, min_size=25.0)
     out = io.StringIO()
-    assert eval_main(args, detector=_OracleDetector(outputs, names), stdout=out, stderr=io.StringIO()) == 0
+    assert eval_main(args, detector=ScriptedDetector.from_outputs(outputs, names, shift=0.5), stdout=out, stderr=io.StringIO()) == 0
     d = json.loads(out.getvalue())
     by = {c["name"]: c for c in d["classes"]}
     assert d["min_size_px"] == 25.0 and by["tomato"]["n_gt"] == 0 and by["tomato"]["ap50"] is None
     assert by["box"]["n_gt"] == 1 and by["box"]["ap50"] == 1.0
     args.min_size = -3.0
     with pytest.raises(ConfigError, match="--min-size"):
-        eval_main(args, detector=_OracleDetector(outputs, names), stdout=io.StringIO(), stderr=io.StringIO())
+        eval_main(args, detector=ScriptedDetector.from_outputs(outputs, names, shift=0.5), stdout=io.StringIO(), stderr=io.StringIO())
 
 
 def test_yolo_folder_ignore_boxes_are_neither_missed_nor_false(tmp_path):
@@ -603,9 +585,9 @@ def test_yolo_folder_ignore_boxes_are_neither_missed_nor_false(tmp_path):
     assert sample.ignore_cls.tolist() == [2, 1]
     # the detector finds the labelled box and the barely seen one (above the labelled one's score)
     outputs = [([[41, 20, 70, 50], [10, 10, 30, 30]], [0.9, 0.8], [2, 2])]
-    box = run_eval(str(folder), _OracleDetector(outputs, names), conf_threshold=0.25).by_name("box")
+    box = run_eval(str(folder), ScriptedDetector.from_outputs(outputs, names, shift=0.5), conf_threshold=0.25).by_name("box")
     assert box.n_gt == 1 and box.ap50 == 1.0 and box.precision == 1.0 and box.recall == 1.0
     # without the ignore file the same detection is a false positive ranked first
     (folder / "ignore" / "s0.txt").unlink()
-    box = run_eval(str(folder), _OracleDetector(outputs, names), conf_threshold=0.25).by_name("box")
+    box = run_eval(str(folder), ScriptedDetector.from_outputs(outputs, names, shift=0.5), conf_threshold=0.25).by_name("box")
     assert box.precision == 0.5 and box.ap50 < 1.0

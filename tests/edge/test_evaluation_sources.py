@@ -15,7 +15,7 @@ import pytest
 from detectors.datasets import DatasetError, load_yolo_folder, read_sources_json
 from edge.errors import ConfigError
 from edge.evaluation import DetectionEvaluator, average_precision_voc, eval_main, run_eval
-from edge.types import Detections
+from tests.fakes import ScriptedDetector
 
 NAMES = ("tomato", "label", "box")
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
@@ -78,22 +78,6 @@ def _yolo_folder(root: Path, sources: dict, files: dict) -> Path:
     return root
 
 
-class _Fixed:
-    """A fake detector (tests only): the same detections, in pixel centres, for each image stem
-    in the order the folder is read."""
-
-    names = NAMES
-
-    def __init__(self, outputs):
-        self.outputs, self.i = outputs, 0
-
-    def detect(self, image_bgr):
-        xyxy, conf, cls = self.outputs[self.i]
-        self.i += 1
-        return Detections(np.array(xyxy, np.float32).reshape(-1, 4) - 0.5, np.array(conf, np.float32),
-                          np.array(cls, np.int32), NAMES)
-
-
 def test_run_eval_honours_sources_json_reports_per_source_and_absent_classes(tmp_path: Path) -> None:
     folder = _yolo_folder(tmp_path / "d", {"bc_": ["label"], "wh_": ["box"]}, {
         "bc_1": [(1, 20, 20, 60, 40)],
@@ -105,14 +89,14 @@ def test_run_eval_honours_sources_json_reports_per_source_and_absent_classes(tmp
         ([[20, 20, 60, 40], [100, 10, 180, 90]], [0.9, 0.8], [1, 2]),   # bc_1: a box nobody annotated
         ([[100, 10, 180, 90], [110, 20, 130, 30], [0, 0, 30, 30]], [0.9, 0.95, 0.5], [2, 1, 0]),
     ]
-    rep = run_eval(str(folder), _Fixed(outputs), conf_threshold=0.25, interpolation="voc")
+    rep = run_eval(str(folder), ScriptedDetector.from_outputs(outputs, NAMES, shift=0.5), conf_threshold=0.25, interpolation="voc")
     assert rep.by_name("label").ap50 == pytest.approx(1.0) and rep.by_name("box").ap50 == pytest.approx(1.0)
     assert [name for name, _ in rep.per_source] == ["bc_", "wh_"]
     per = dict(rep.per_source)
     assert per["bc_"].by_name("label").n_gt == 1 and per["bc_"].by_name("box").n_gt == 0
     assert {e.name: e.n_images for e in rep.empty_fp}["tomato"] == 0  # nobody annotates tomato
     # --absent tomato: the tomato at 0.5 on the warehouse photo is a false positive
-    rep = run_eval(str(folder), _Fixed(outputs), conf_threshold=0.25, interpolation="voc", absent=("tomato",))
+    rep = run_eval(str(folder), ScriptedDetector.from_outputs(outputs, NAMES, shift=0.5), conf_threshold=0.25, interpolation="voc", absent=("tomato",))
     fp = {e.name: e for e in rep.empty_fp}["tomato"]
     assert (fp.n_images, fp.n_det) == (2, 1)
     table = rep.format_table()
@@ -122,9 +106,9 @@ def test_run_eval_honours_sources_json_reports_per_source_and_absent_classes(tmp
     json.dumps(d)
     assert d["per_source"]["bc_"]["classes"]["label"]["ap50"] == pytest.approx(1.0)
     with pytest.raises(ConfigError, match="pear"):
-        run_eval(str(folder), _Fixed(outputs), conf_threshold=0.25, absent=("pear",))
+        run_eval(str(folder), ScriptedDetector.from_outputs(outputs, NAMES, shift=0.5), conf_threshold=0.25, absent=("pear",))
     with pytest.raises(ConfigError, match="source 'bc_' .* annotates 'label'"):
-        run_eval(str(folder), _Fixed(outputs), conf_threshold=0.25, absent=("label",))
+        run_eval(str(folder), ScriptedDetector.from_outputs(outputs, NAMES, shift=0.5), conf_threshold=0.25, absent=("label",))
     assert d["per_source"]["wh_"]["fp_on_empty_images"]["tomato"]["per_image"] == pytest.approx(1.0)
 
 
@@ -157,7 +141,7 @@ def test_eval_main_options_reach_the_evaluation(tmp_path: Path) -> None:
     out = io.StringIO()
     args = argparse.Namespace(data=str(folder), model=None, config=None, json=True, plot=None, limit=None,
                               min_size=None, ap="voc", nms_iou=None, absent=["tomato"])
-    det = _Fixed([([[20, 20, 60, 40], [0, 0, 20, 20]], [0.9, 0.4], [1, 0])])
+    det = ScriptedDetector.from_outputs([([[20, 20, 60, 40], [0, 0, 20, 20]], [0.9, 0.4], [1, 0])], NAMES, shift=0.5)
     assert eval_main(args, detector=det, stdout=out) == 0
     d = json.loads(out.getvalue())
     assert d["interpolation"] == "voc"

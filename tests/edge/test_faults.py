@@ -25,16 +25,12 @@ from drivers.serial_link import SerialLink
 from edge.app import App, BinaryEncoder, RangerCache, mount_from_config
 from edge.cli import main
 from edge.service import Service
+from tests.edge.protocol import wire_spec
+from tests.edge.service_harness import CAMERA_OK, LINK_OK, RecordingNotifier, ServiceThread, Stages, write_config
+from tests.fakes import NAMES, ScriptedDetector, dets, wait_for
 from tests.tcp_peer import TcpPeer
-from tests.edge.test_service import (
-    CAMERA_OK, LINK_OK, NAMES, RecordingNotifier, ServiceThread, Stages, wait_for, wire_spec, write_config,
-)
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def packets(link) -> list[dict]:
-    return link.decoded()
 
 
 # ----- camera ----------------------------------------------------------------------------------
@@ -50,9 +46,9 @@ def test_unplugged_camera_heartbeats_without_targets_then_resumes(tmp_path):
         t_down = time.monotonic()
         time.sleep(1.5)  # past the pipeline's 1 s camera timeout
         t_plug = time.monotonic()
-        down = stages.link.decoded(since_s=t_down + 0.05)
+        down = stages.link.spec_decoded(since_s=t_down + 0.05)
         stages.rig.plugged = True
-        assert wait_for(lambda: any(p["type"] == 1 for p in stages.link.decoded(since_s=t_plug)), timeout_s=2.0)
+        assert wait_for(lambda: any(p["type"] == 1 for p in stages.link.spec_decoded(since_s=t_plug)), timeout_s=2.0)
         back_s = next(t for t, k, _ in stages.link.packets if k == "targets" and t >= t_plug) - t_plug
     assert t_down - t_unplug < 0.5
     assert down and all(p["type"] == 2 for p in down), "TARGETS sent while the camera was down"
@@ -190,22 +186,6 @@ def test_pty_far_end_closed_and_reopened_behind_a_symlink(tmp_path):
 
 
 # ----- one bad frame ---------------------------------------------------------------------------
-class FlakyDetector:
-    names = NAMES
-
-    def __init__(self, bad_calls) -> None:
-        self.bad_calls, self.calls = set(bad_calls), 0
-
-    def detect(self, image):
-        from edge.types import Detections
-
-        self.calls += 1
-        if self.calls in self.bad_calls:
-            raise ValueError(f"bad tensor on call {self.calls}")
-        return Detections(np.array([[10, 10, 30, 30], [40, 10, 60, 30]], np.float32), np.array([0.9, 0.8], np.float32),
-                          np.array([2, 1], np.int32), NAMES)
-
-
 class FlakyRanger:
     method = "known_size"
 
@@ -228,7 +208,8 @@ def test_exceptions_on_single_frames_skip_them_count_and_log_once(tmp_path, capl
 
     stages = Stages()
     ranger = FlakyRanger()
-    det = FlakyDetector({3, 5, 6, 9})
+    det = ScriptedDetector(then=dets([[10, 10, 30, 30], [40, 10, 60, 30]], [2, 1], conf=[0.9, 0.8]),
+                           raise_on={3, 5, 6, 9})
     cfg = write_config(tmp_path / "robot.yaml")
     from edge.config import load_config
 
@@ -242,7 +223,7 @@ def test_exceptions_on_single_frames_skip_them_count_and_log_once(tmp_path, capl
     assert n == 10 and det.calls == 14
     assert p.stats.faults["detector_exception"] == 4
     assert p.stats.faults["ranging_exception"] == ranger.calls // 3
-    targets = [d for d in stages.link.decoded() if d["type"] == 1]
+    targets = [d for d in stages.link.spec_decoded() if d["type"] == 1]
     assert len(targets) == 10  # the 4 bad frames sent nothing
     statuses = [r["range_mm"] for d in targets for r in d["records"]]
     assert statuses.count(0xFFFF) == ranger.calls // 3  # a box that failed goes without a range

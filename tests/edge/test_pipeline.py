@@ -11,96 +11,9 @@ import pytest
 from edge.app import BinaryEncoder
 from edge.camera_model import MountPose
 from edge.pipeline import Pipeline, sort_nearest_first
-from edge.protocol.binary import Packetizer
 from edge.protocol.packets import HeartbeatPacket, TargetsPacket
-from edge.types import Detections, Frame, RangeResult, Target
-
-NAMES = ("tomato", "label", "box")
-
-
-class FakeClock:
-    def __init__(self, t_ns: int = 10_000_000_000) -> None:
-        self.t_ns = t_ns
-
-    def __call__(self) -> int:
-        return self.t_ns
-
-    def advance_ms(self, ms: float) -> None:
-        self.t_ns += int(ms * 1e6)
-
-
-class ListSource:
-    """Frames from a list, one per read; `ended` after the last."""
-
-    def __init__(self, frames, clock=None, step_ms=33.0):
-        self.frames = list(frames)
-        self.clock = clock
-        self.step_ms = step_ms
-        self.ended = False
-        self.name = "list://"
-
-    def read(self, timeout_s):
-        if self.clock is not None:
-            self.clock.advance_ms(self.step_ms)
-        if not self.frames:
-            self.ended = True
-            return None
-        return self.frames.pop(0)
-
-
-class ScriptedDetector:
-    names = NAMES
-
-    def __init__(self, per_frame):
-        self.per_frame = list(per_frame)
-
-    def detect(self, image):
-        item = self.per_frame.pop(0)
-        if isinstance(item, Exception):
-            raise item
-        return item
-
-
-class FixedRanger:
-    method = "known_size"
-
-    def __init__(self, xyz_by_x1):
-        self.xyz_by_x1 = xyz_by_x1
-
-    def estimate(self, box, frame):
-        xyz = self.xyz_by_x1.get(float(box[0]))
-        if xyz is None:
-            raise ZeroDivisionError("boom")
-        return RangeResult("known_size", "ok", xyz, 0.01)
-
-
-class RecordingLink:
-    def __init__(self):
-        self.packets: list[tuple[bytes, str]] = []
-        self.is_connected = True
-
-    def send(self, packet, kind):
-        self.packets.append((packet, kind))
-
-    def close(self):
-        pass
-
-    def decoded(self):
-        pk = Packetizer()
-        out = []
-        for data, _ in self.packets:
-            out.extend(pk.feed(data))
-        assert pk.errors == 0
-        return out
-
-
-def dets(boxes, classes, conf=0.9):
-    return Detections(np.array(boxes, np.float32).reshape(-1, 4), np.full(len(boxes), conf, np.float32),
-                      np.array(classes, np.int32), NAMES)
-
-
-def frame(seq, t_ns):
-    return Frame(np.zeros((48, 64, 3), np.uint8), t_ns, seq, source="list://")
+from edge.types import Detections, Target
+from tests.fakes import NAMES, FakeClock, FixedRanger, ListSource, RecordingLink, ScriptedDetector, dets, frame
 
 
 def make(frames_dets, rangers, clock, mount=MountPose(z_m=1.0), heartbeat_hz=2.0):
@@ -245,14 +158,10 @@ class SizeCheckingRangers:
         return {"box": self.ranger}
 
 
-def _sized_frame(seq, t_ns, hw):
-    return Frame(np.zeros(hw + (3,), np.uint8), t_ns, seq, source="list://")
-
-
 def test_a_frame_size_change_after_start_skips_those_frames():
     clock = FakeClock()
     shapes = [(48, 64), (36, 64), (48, 64)]
-    frames = [_sized_frame(i, clock.t_ns + (i + 1) * 33_000_000, hw) for i, hw in enumerate(shapes)]
+    frames = [frame(i, clock.t_ns + (i + 1) * 33_000_000, hw + (3,)) for i, hw in enumerate(shapes)]
     p = Pipeline(ListSource(frames, clock), ScriptedDetector([dets([[10, 10, 20, 20]], [2])] * 3),
                  SizeCheckingRangers(FixedRanger({10.0: (0, 0, 2.0)})), MountPose(z_m=1.0), BinaryEncoder(8),
                  RecordingLink(), heartbeat_hz=0, clock_ns=clock)
@@ -264,7 +173,7 @@ def test_a_first_frame_that_does_not_fit_the_calibration_is_a_setup_error():
     from edge.errors import CalibrationError
 
     clock = FakeClock()
-    frames = [_sized_frame(0, clock.t_ns + 1, (36, 64))]
+    frames = [frame(0, clock.t_ns + 1, (36, 64, 3))]
     p = Pipeline(ListSource(frames, clock), ScriptedDetector([dets([[10, 10, 20, 20]], [2])]),
                  SizeCheckingRangers(FixedRanger({10.0: (0, 0, 2.0)})), MountPose(z_m=1.0), BinaryEncoder(8),
                  RecordingLink(), heartbeat_hz=0, clock_ns=clock)

@@ -5,8 +5,8 @@ order, really run the two halves at the same time, and stop, fail and hand over 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,8 +17,7 @@ from edge.errors import CalibrationError
 from edge.pipeline import Pipeline
 from edge.protocol.packets import TargetsPacket
 from edge.types import Detections, Frame, RangeResult
-
-from test_pipeline import NAMES, FakeClock, FixedRanger, ListSource, RecordingLink, ScriptedDetector, dets, frame
+from tests.fakes import NAMES, FakeClock, FixedRanger, ListSource, RecordingLink, ScriptedDetector, dets, frame, wait_for
 
 
 class _Endless:
@@ -35,14 +34,6 @@ class _Endless:
         if self.delay_s:
             threading.Event().wait(self.delay_s)
         return Frame(np.zeros((48, 64, 3), np.uint8), self.reads, self.reads, source="endless://")
-
-
-def _wait_until(cond, timeout_s=5.0):
-    for _ in range(int(timeout_s / 0.01)):
-        if cond():
-            return True
-        threading.Event().wait(0.01)
-    return False
 
 
 def _script():
@@ -102,7 +93,7 @@ def test_the_overlapped_loop_sends_exactly_what_the_one_thread_loop_sends(split)
         steps = p_ovl.detector.steps
         assert steps.count("prepare") == steps.count("infer") == 12 and steps.count("decode") == 11
     assert n_seq == n_ovl == 11  # one frame lost to the detector failure
-    assert [d for d, _ in link_ovl.packets] == [d for d, _ in link_seq.packets]
+    assert [s.data for s in link_ovl.packets] == [s.data for s in link_seq.packets]
     pkts = [p for p in link_ovl.decoded() if isinstance(p, TargetsPacket)]
     assert [p.seq for p in pkts] == list(range(11))
     # frame order kept: capture times rise by one frame period (33 ms), skipping frame 4
@@ -231,14 +222,8 @@ def test_a_source_error_in_the_detection_thread_is_raised_by_run():
 def test_stop_and_max_frames_end_both_threads_and_restore_the_switch_interval():
     before = sys.getswitchinterval()
 
-    class Empty:
-        names = NAMES
-
-        def detect(self, image):
-            return Detections.empty(NAMES)
-
     link = RecordingLink()
-    p = Pipeline(_Endless(delay_s=0.0), Empty(), lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=0, overlap=True)
+    p = Pipeline(_Endless(delay_s=0.0), ScriptedDetector(then=Detections.empty(NAMES)), lambda s: {}, MountPose(), BinaryEncoder(8), link, heartbeat_hz=0, overlap=True)
     assert p.run(threading.Event(), max_frames=7) == 7
     assert len(link.packets) == 7
     assert sys.getswitchinterval() == before
@@ -300,14 +285,14 @@ def test_heartbeats_go_on_during_a_hung_inference_and_say_the_detector_is_not_ok
         return [pk for pk in link.decoded() if isinstance(pk, HeartbeatPacket)]
 
     try:
-        assert _wait_until(lambda: det.calls >= 3)
+        assert wait_for(lambda: det.calls >= 3, timeout_s=5.0)
         n0 = len(heartbeats())
         # the loop thread keeps sending heartbeats; once the inference has run past the
         # timeout they clear the detector bit
-        assert _wait_until(lambda: any(not hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n0:]))
+        assert wait_for(lambda: any(not hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n0:]), timeout_s=5.0)
         release.set()
         n1 = len(heartbeats())
-        assert _wait_until(lambda: any(hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n1:]))
+        assert wait_for(lambda: any(hb.status & STATUS_DETECTOR_OK for hb in heartbeats()[n1:]), timeout_s=5.0)
     finally:
         release.set()
         stop.set()
@@ -348,11 +333,11 @@ def test_before_any_inference_is_timed_a_second_frame_is_not_taken_to_wait_in_th
     t = threading.Thread(target=p.run, args=(stop,))
     t.start()
     try:
-        assert _wait_until(lambda: det.inferred == 1)
+        assert wait_for(lambda: det.inferred == 1, timeout_s=5.0)
         threading.Event().wait(0.2)  # the first inference hangs meanwhile
         assert src.reads == 1  # a frame taken now would only grow stale behind it
         det.release.set()
-        assert _wait_until(lambda: p.stats.frames >= 5)
+        assert wait_for(lambda: p.stats.frames >= 5, timeout_s=5.0)
     finally:
         det.release.set()
         stop.set()
@@ -368,7 +353,7 @@ def test_a_run_stopped_during_a_hung_inference_returns_and_the_next_run_waits_fo
     stop = threading.Event()
     t = threading.Thread(target=p.run, args=(stop,))
     t.start()
-    assert _wait_until(lambda: det.inferred == 4)  # stuck in its 4th session.run
+    assert wait_for(lambda: det.inferred == 4, timeout_s=5.0)  # stuck in its 4th session.run
     stop.set()
     t.join(3.0)
     assert not t.is_alive()  # the stop did not wait for the hung inference
@@ -379,11 +364,11 @@ def test_a_run_stopped_during_a_hung_inference_returns_and_the_next_run_waits_fo
     t2 = threading.Thread(target=p.run, args=(stop2,))
     t2.start()
     sent = len(link.packets)
-    assert _wait_until(lambda: len(link.packets) > sent + 2)  # heartbeats while it waits
+    assert wait_for(lambda: len(link.packets) > sent + 2, timeout_s=5.0)  # heartbeats while it waits
     assert det.prepared == prepared
     # ... and goes on once it is back
     det.release.set()
-    assert _wait_until(lambda: det.prepared > prepared + 3)
+    assert wait_for(lambda: det.prepared > prepared + 3, timeout_s=5.0)
     stop2.set()
     t2.join(5.0)
     assert not t2.is_alive()

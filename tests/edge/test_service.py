@@ -7,227 +7,18 @@ detector that can raise or hang, a recording link); the config is a real YAML fi
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import os
 import signal
 import socket
 import threading
 import time
-from pathlib import Path
 
-import numpy as np
 import pytest
 
-from drivers.source import SourceStats
-from edge.app import App, BinaryEncoder, RangerCache, mount_from_config
-from edge.errors import CameraError
 from edge.service import Notifier, Service, run_service, watchdog_interval_s
-from edge.types import Detections, Frame
-
-_SPEC = Path(__file__).resolve().parent / "protocol" / "wire_spec.py"
-_spec = importlib.util.spec_from_file_location("wire_spec_for_service_tests", _SPEC)
-wire_spec = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(wire_spec)
-
-NAMES = ("tomato", "label", "box")
-CAMERA_OK, DETECTOR_OK, LINK_OK = 1, 2, 4
-
-CONFIG = """\
-source: {{url: "sim://warehouse"}}
-ranging: {{}}
-link: {{url: "loop://", heartbeat_hz: {hz}}}
-service: {{status_interval_s: 0.2, stall_s: {stall}, camera_stall_s: 0.3, reconnect_max_s: 0.1}}
-pipeline: {{overlap: {overlap}}}
-"""
-
-
-def write_config(path: Path, hz: float = 20.0, stall: float = 0.4, overlap: bool = True) -> Path:
-    path.write_text(CONFIG.format(hz=hz, stall=stall, overlap=str(overlap).lower()))
-    return path
-
-
-def wait_for(cond, timeout_s: float = 3.0, step_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return bool(cond())
-
-
-# ----- fakes --------------------------------------------------------------------------------------
-class Rig:
-    """The camera hardware: ``plugged``; every source made from it is kept in ``made``."""
-
-    def __init__(self, fps: float = 100.0) -> None:
-        self.plugged = True
-        self.period_s = 1.0 / fps
-        self.made: list[RigSource] = []
-
-    def factory(self):
-        src = RigSource(self)
-        self.made.append(src)
-        return src
-
-
-class RigSource:
-    def __init__(self, rig: Rig) -> None:
-        self.rig, self.name, self.state, self.seq = rig, "rig://cam", "new", 0
-        self.mode = "ok"  # ok | end | silent
-        self._next = 0.0
-
-    def open(self) -> None:
-        if not self.rig.plugged:
-            raise CameraError("rig://cam: no such device")
-        self.state = "running"
-
-    def read(self, timeout_s: float):
-        if not self.rig.plugged:
-            self.state = "failed"
-            return None
-        if self.mode == "end":
-            self.state = "ended"
-            return None
-        wait = self._next - time.monotonic()
-        if self.mode == "silent" or wait > timeout_s:
-            time.sleep(max(0.0, min(timeout_s, 0.02)))
-            return None
-        if wait > 0:
-            time.sleep(wait)
-        self._next = time.monotonic() + self.rig.period_s
-        self.seq += 1
-        return Frame(image=np.zeros((48, 64, 3), np.uint8), t_mono_ns=time.monotonic_ns(), seq=self.seq, source=self.name)
-
-    def close(self) -> None:
-        self.state = "closed"
-
-    @property
-    def stats(self) -> SourceStats:
-        return SourceStats(self.seq, 0, self.seq)
-
-
-class FakeDetector:
-    """One 'box' per frame; ``mode`` ``raise`` raises, ``hang`` blocks until ``release``."""
-
-    names = NAMES
-
-    def __init__(self) -> None:
-        self.mode = "ok"
-        self.release = threading.Event()
-        self.calls = 0
-
-    def detect(self, image):
-        self.calls += 1
-        if self.mode == "raise":
-            raise RuntimeError("inference failed")
-        if self.mode == "hang":
-            self.release.wait(5.0)
-        return Detections(np.array([[10, 10, 30, 30]], np.float32), np.array([0.9], np.float32),
-                          np.array([2], np.int32), NAMES)
-
-
-class RecordingLink:
-    """Keeps every packet with its kind and time; ``drops`` fakes link drop counters."""
-
-    def __init__(self, events: list | None = None) -> None:
-        self.packets: list[tuple[float, str, bytes]] = []
-        self.events = events if events is not None else []
-        self.connected = True
-        self.closed = 0
-        self.drops = 0
-
-    def send(self, packet: bytes, kind: str) -> None:
-        self.packets.append((time.monotonic(), kind, bytes(packet)))
-        self.events.append(("link", kind))
-
-    @property
-    def is_connected(self) -> bool:
-        return self.connected
-
-    @property
-    def stats(self):
-        from drivers.serial_link import LinkStats
-
-        return LinkStats(sent=len(self.packets), dropped_full=self.drops, connected=self.connected)
-
-    def close(self, drain_s: float = 0.5) -> None:
-        self.closed += 1
-
-    def decoded(self, since_s: float = 0.0) -> list[dict]:
-        return [wire_spec.decode(p) for t, _, p in list(self.packets) if t >= since_s]
-
-
-class Stages:
-    """A builder for Service: the same rig, detector and link whatever the config says."""
-
-    def __init__(self, fps: float = 100.0) -> None:
-        self.events: list = []
-        self.rig = Rig(fps)
-        self.detector = FakeDetector()
-        self.link = RecordingLink(self.events)
-        self.configs: list = []
-        self.fail_with: Exception | None = None
-
-    def __call__(self, config) -> App:
-        if self.fail_with is not None:
-            raise self.fail_with
-        self.configs.append(config)
-        mount = mount_from_config(config)
-        source = self.rig.factory()
-        source.open()
-        app = App(config, None, mount, self.detector, RangerCache(config, None, mount), source, self.link, BinaryEncoder())
-        app.source_factory = self.rig.factory
-        return app
-
-
-class RecordingNotifier(Notifier):
-    """A Notifier whose messages land in a list shared with the link (for ordering)."""
-
-    def __init__(self, events: list) -> None:
-        super().__init__("@unused")
-        self.events = events
-        self.messages: list[tuple[float, str]] = []
-
-    def send(self, message: str) -> bool:
-        self.messages.append((time.monotonic(), message))
-        self.events.append(("notify", message))
-        return True
-
-    def count(self, key: str, since_s: float = 0.0) -> int:
-        return sum(1 for t, m in list(self.messages) if t >= since_s and key in m.splitlines())
-
-
-class ServiceThread:
-    """Runs Service.run in a thread (no signals there); ``stop()`` returns the seconds it took."""
-
-    def __init__(self, service: Service, max_frames=None) -> None:
-        self.service = service
-        self.error: BaseException | None = None
-        self.result = None
-        self.thread = threading.Thread(target=self._run, args=(max_frames,), daemon=True)
-
-    def _run(self, max_frames) -> None:
-        try:
-            self.result = self.service.run(max_frames=max_frames)
-        except BaseException as exc:  # noqa: BLE001 - handed to the test
-            self.error = exc
-
-    def __enter__(self) -> "ServiceThread":
-        self.service.start()
-        self.thread.start()
-        return self
-
-    def stop(self) -> float:
-        t0 = time.monotonic()
-        self.service.request_stop()
-        self.thread.join(5.0)
-        return time.monotonic() - t0
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-        if self.error is not None and exc[0] is None:
-            raise self.error
+from tests.edge.service_harness import RecordingNotifier, ServiceThread, Stages, write_config
+from tests.fakes import wait_for
 
 
 @pytest.fixture
@@ -485,7 +276,7 @@ def test_sighup_with_a_good_config_swaps_it_keeping_seq_and_counters(tmp_path, s
     seen = {}
 
     def change_and_hup():
-        seen["frames_before"] = stages.link.decoded()[-1]["seq"]
+        seen["frames_before"] = stages.link.spec_decoded()[-1]["seq"]
         write_config(cfg, hz=50.0)
         os.kill(os.getpid(), signal.SIGHUP)
         if wait_for(lambda: len(stages.configs) == 2 and notifier.count("READY=1") == 2):
@@ -501,7 +292,7 @@ def test_sighup_with_a_good_config_swaps_it_keeping_seq_and_counters(tmp_path, s
     # 50 Hz now: about 50 in the second (2 Hz before would give at most 3); the margin is for a
     # loaded machine, where the sending thread gets the CPU late (8 in 0.4 s was seen)
     assert seen["hb"] >= 12
-    seqs = [d["seq"] for d in stages.link.decoded()]
+    seqs = [d["seq"] for d in stages.link.spec_decoded()]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # one unbroken packet sequence
     assert len(stages.rig.made) >= 2 and stages.rig.made[0].state == "closed"
 

@@ -18,7 +18,7 @@ from detectors.training.from_onnx import (RecoverError, calibrate_batchnorm, mai
 from detectors.training.model import Detector, ModelConfig  # noqa: E402
 from detectors.training.quantize import quantize_model  # noqa: E402
 
-from tests.detectors.training.test_quantize import _image_folder  # noqa: E402
+from tests.detectors.training.calib_images import image_folder  # noqa: E402
 
 # The shipped network's structure (stride-4 level, thin branch, 4 bins, ReLU, cut head) at toy widths
 CFG = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 2, 1, 1), reg_max=8, act="relu",
@@ -96,7 +96,7 @@ def test_batchnorm_calibration_keeps_eval_and_matches_training_mode(tmp_path):
 def test_int8_file_recovers_close_to_the_float_network(tmp_path):
     model = _random_model(4)
     fp = export_onnx(model, tmp_path / "m.onnx", HW)
-    calib = _image_folder(tmp_path / "calib", 12, seed=5)
+    calib = image_folder(tmp_path / "calib", 12, seed=5)
     from detectors.training.quantize import calibration_images
 
     q = tmp_path / "q.onnx"
@@ -129,7 +129,7 @@ def test_cli_writes_a_checkpoint_init_weights_takes(tmp_path, capsys):
 
     model = _random_model(7)
     path = export_onnx(model, tmp_path / "m.onnx", HW, extra_metadata={"epochs": 20, "train_images": "5 real"})
-    calib = _image_folder(tmp_path / "calib", 6, seed=8)
+    calib = image_folder(tmp_path / "calib", 6, seed=8)
     cfg_json = ('{"nc": 3, "widths": [8, 8, 16, 16, 32], "depths": [1, 2, 1, 1], "reg_max": 8, "act": "relu", '
                 '"p2": true, "p2_width": 8, "p2_bins": 4, "head_widths": [16, 8, 16, 16, 16, 16]}')
     out = tmp_path / "rec.pt"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -18,30 +17,9 @@ from detectors.training.quantize import (MAX_SHIFTED_RANGE, QuantizeError,  # no
                                          calibration_images, fold_softmax_shift, main,
                                          quantize_model)
 from detectors.training.train import ModelEMA, init_from  # noqa: E402
+from tests.detectors.training.calib_images import image_folder, scene  # noqa: E402
 
 TINY = ModelConfig(nc=3, widths=(8, 8, 16, 16, 32), depths=(1, 1, 1, 1), reg_max=8, act="relu")
-
-
-def _scene(rng: np.random.Generator, hw=(120, 160)) -> np.ndarray:
-    """Noise with a few filled rectangles and discs: varied activations for calibration."""
-    img = rng.integers(40, 200, (*hw, 3), dtype=np.uint8)
-    for _ in range(6):
-        c = tuple(int(v) for v in rng.integers(0, 256, 3))
-        x, y = int(rng.integers(0, hw[1] - 20)), int(rng.integers(0, hw[0] - 20))
-        if rng.random() < 0.5:
-            cv2.rectangle(img, (x, y), (x + int(rng.integers(8, 40)), y + int(rng.integers(8, 40))), c, -1)
-        else:
-            cv2.circle(img, (x + 10, y + 10), int(rng.integers(4, 16)), c, -1)
-    return img
-
-
-def _image_folder(root: Path, n: int, seed: int, sub: str = "images") -> Path:
-    rng = np.random.default_rng(seed)
-    d = root / sub if sub else root
-    d.mkdir(parents=True)
-    for i in range(n):
-        cv2.imwrite(str(d / f"{i:03d}.png"), _scene(rng))
-    return root
 
 
 def _varied_model(seed: int) -> Detector:
@@ -92,8 +70,8 @@ def test_init_from_silu_checkpoint_restarts_ema(tmp_path: Path) -> None:
 
 
 def test_calibration_images_shares_and_errors(tmp_path: Path) -> None:
-    a = _image_folder(tmp_path / "a", 10, 0)
-    b = _image_folder(tmp_path / "b", 3, 1, sub="")
+    a = image_folder(tmp_path / "a", 10, 0)
+    b = image_folder(tmp_path / "b", 3, 1, sub="")
     picked = calibration_images([a, b], 8, seed=0)
     assert len(picked) == 7  # 4 + 4 asked; b holds only 3
     assert sum(p.parent == a / "images" for p in picked) == 4
@@ -113,7 +91,7 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
     model = _varied_model(0)
     fp = export_onnx(model, tmp_path / "fp.onnx", (64, 96), names=["tomato", "label", "box"],
                      extra_metadata={"epochs": 7})
-    calib = calibration_images([_image_folder(tmp_path / "calib", 24, 2)], 24)
+    calib = calibration_images([image_folder(tmp_path / "calib", 24, 2)], 24)
     q = tmp_path / "int8.onnx"
     meta = quantize_model(fp, q, calib)
 
@@ -158,7 +136,7 @@ def test_quantized_model_matches_float(tmp_path: Path) -> None:
 
     det = YoloDetector(q)
     assert det.input_hw == (64, 96) and det.names == ("tomato", "label", "box")
-    blob, _ = det.prepare_input(_scene(np.random.default_rng(99)))
+    blob, _ = det.prepare_input(scene(np.random.default_rng(99)))
     blob = np.array(blob, dtype=np.float32, copy=True)
     out_fp, out_q = _run(fp, blob)[0], _run(q, blob)[0]
     assert out_q.shape == out_fp.shape
