@@ -1,6 +1,7 @@
 """The shape of the code, checked from its source: no import cycle between modules, drivers/,
-detectors/ and sim/ use only edge's vocabulary modules, only the CLI and the service import
-edge.app, no module grows past its size limit, and no test module imports another.
+detectors/ and sim/ use only edge's vocabulary modules, no package imports research/, only the
+CLI and the service import edge.app, no module grows past its size limit, and no test module
+imports another.
 
 Imports are read with ``ast`` from every module, at any level: module level, inside functions,
 under ``try`` or ``if TYPE_CHECKING``. ``from . import x`` and other relative imports are resolved
@@ -215,10 +216,17 @@ def _is(name: str, patterns) -> bool:
 
 
 def layering_report(tree: Tree) -> list[str]:
-    """Imports from drivers/, detectors/ or sim/ of edge modules outside the vocabulary."""
+    """Imports from drivers/, detectors/ or sim/ of edge modules outside the vocabulary, and
+    imports of research/ (outside the wheel) by the packages."""
     allowed = VOCABULARY + tuple(v + ".*" for v in VOCABULARY)
-    return [f"{imp.where(tree.root)}: {imp.src} imports {imp.dst}" for imp in tree.imports
-            if imp.src.split(".")[0] in LOWER and imp.dst.split(".")[0] == "edge" and not _is(imp.dst, allowed)]
+
+    def wrong(src: str, dst: str) -> bool:
+        top_src, top_dst = src.split(".")[0], dst.split(".")[0]
+        if top_dst == "research":
+            return top_src != "research"
+        return top_src in LOWER and top_dst == "edge" and not _is(dst, allowed)
+
+    return [f"{imp.where(tree.root)}: {imp.src} imports {imp.dst}" for imp in tree.imports if wrong(imp.src, imp.dst)]
 
 
 def app_report(tree: Tree) -> list[str]:
@@ -285,7 +293,7 @@ def test_no_import_cycle_between_modules(tree: Tree) -> None:
 
 def test_drivers_detectors_and_sim_import_only_the_vocabulary_of_edge(tree: Tree) -> None:
     found = layering_report(tree)
-    assert not found, _failure(f"imports into edge/ beyond {', '.join(VOCABULARY)}", found)
+    assert not found, _failure(f"imports into edge/ beyond {', '.join(VOCABULARY)}, or of research/", found)
 
 
 def test_only_the_cli_and_the_service_import_edge_app(tree: Tree) -> None:
@@ -435,7 +443,6 @@ def f():
 
 def test_layering_app_and_size_offenders_are_each_listed(tmp_path: Path) -> None:
     t = clean_tree_with(tmp_path, """
-== edge/bench.py
 == edge/metrics/__init__.py
 == edge/metrics/iou.py
 == edge/commands/run.py
@@ -448,8 +455,12 @@ from edge.app import App
 == research/prune.py
 def f():
     import edge.app
+    from research import long
+== edge/bench.py
+from research.long import x
 """, edge__pipeline=501, drivers__big=601, research__long=900, edge__tracking=600)
-    assert layering_report(t) == ["detectors/training/train.py:1: detectors.training.train imports edge.bench",
+    assert sorted(layering_report(t)) == ["detectors/training/train.py:1: detectors.training.train imports edge.bench",
+                                  "edge/bench.py:1: edge.bench imports research.long",
                                   "sim/render.py:1: sim.render imports edge.app"]
     assert sorted(app_report(t)) == ["research/prune.py:2: research.prune imports edge.app",
                                      "sim/render.py:1: sim.render imports edge.app"]
