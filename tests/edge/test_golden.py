@@ -7,8 +7,8 @@ model, a ranging fix), regenerate the files and review the diff::
     EDGE_REGEN_GOLDEN=1 python -m pytest tests/edge/test_golden.py
 
 The wire bytes are the unstuffed bodies of every TARGETS packet as a TCP peer received them, with
-the 4-byte ``t_ms`` field zeroed (it is wall time) and the CRC checked and dropped; text lines
-lose ``t_ms`` and the checksum over it. Numbers are
+``seq`` and ``t_ms`` zeroed (heartbeats on wall time take sequence numbers between frames) and the CRC checked and dropped; text lines
+lose them and the checksum over them. Numbers are
 compared with the slack that int8 kernels of another CPU may need (a confidence step, a
 millimetre, a hundredth of a pixel); counts, classes, track ids, methods, statuses and flags must
 match exactly.
@@ -72,6 +72,7 @@ def _run(tmp_path: Path, capsys, name: str) -> dict:
     for line in capsys.readouterr().out.splitlines():
         obj = json.loads(line)
         obj.pop("t_ms")
+        obj.pop("seq")  # heartbeats, sent on wall time, take numbers between frames
         lines.append(obj)
     assert len(lines) == frames
     wire = []
@@ -80,13 +81,13 @@ def _run(tmp_path: Path, capsys, name: str) -> dict:
             body = wire_spec.body_of(frame + b"\x00")  # checks the CRC
             if body[1] != 1:
                 continue  # heartbeats carry wall-clock rates
-            wire.append((body[:4] + b"\x00" * 4 + body[8:-2]).hex())
+            wire.append((body[:2] + b"\x00" * 6 + body[8:-2]).hex())
     else:
         for text in peer.received().decode("ascii").splitlines():
             fields = text.split("*")[0].split(",")  # the checksum covers t_ms: dropped with it
             if fields[0] != "$EDGT":
                 continue
-            fields[2] = ""
+            fields[1] = fields[2] = ""
             wire.append(",".join(fields))
     return {"model_sha256_16": _model_sha(), "url": url, "protocol": protocol, "frames": lines, "wire": wire}
 
