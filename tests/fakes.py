@@ -65,6 +65,8 @@ class ScriptedDetector:
     ValueError whatever the script says. ``mode`` switches it while a loop runs: ``"raise"``
     raises RuntimeError, ``"hang"`` blocks the call until ``release`` is set."""
 
+    staged, last_timing = False, None  # one detect() call, no timing split
+
     def __init__(self, script=(), names: Sequence[str] = NAMES, then: Detections | None = None,
                  raise_on: Sequence[int] = ()) -> None:
         self.names = tuple(names)
@@ -104,6 +106,7 @@ class FixedRanger:
     answer for raises ZeroDivisionError (a ranging fault)."""
 
     method = "known_size"
+    estimate_many = None  # one box at a time
 
     def __init__(self, xyz_by_x1: dict) -> None:
         self.xyz_by_x1 = xyz_by_x1
@@ -118,6 +121,8 @@ class FixedRanger:
 class ListSource:
     """Frames from a list, one per read; ``ended`` after the last. With a ``clock`` every read
     advances it by ``step_ms`` (the time a camera takes to deliver the next frame)."""
+
+    synchronous, stats = False, None  # frames made beforehand, no counters
 
     def __init__(self, frames, clock: FakeClock | None = None, step_ms: float = 33.0) -> None:
         self.frames = list(frames)
@@ -161,6 +166,8 @@ class RigSource:
     (read raises) or ``"silent"`` (no frames, no error). Unplugged, open raises CameraError and
     read fails. Its stats count one dropped frame, so sums over reopened sources can be checked."""
 
+    synchronous = False  # frames come paced, as from a capture thread
+
     def __init__(self, rig: Rig) -> None:
         self.rig = rig
         self.name = "rig://cam"
@@ -201,6 +208,10 @@ class RigSource:
     def close(self) -> None:
         self.rig.closes += 1
         self.state = "closed"
+
+    @property
+    def ended(self) -> bool:
+        return self.state == "ended"
 
     @property
     def stats(self) -> SourceStats:
