@@ -72,7 +72,7 @@ class _StatusLine:
         nearest = f"{min(ranged):.2f} m" if ranged else "-"
         self.stream.write(
             f"\r{pipeline.fps():5.1f} fps | {len(result.targets):2d} targets | nearest {nearest:>8s} "
-            f"| latency {pipeline.latency_ms():5.1f} ms "
+            f"| latency {pipeline.latency_ms():5.1f} ms | methods disagree {pipeline.stats.methods_disagree} "
         )
         self.stream.flush()
 

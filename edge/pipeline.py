@@ -33,7 +33,7 @@ from edge.protocol.packets import (
 )
 from edge.results import FrameResult, LoopStats, RateLimitedLog, sort_nearest_first, target_to_json
 from edge.timing import StageTimes
-from edge.types import Detections, Frame, RangeResult, Target
+from edge.types import FLAG_METHODS_DISAGREE, Detections, Frame, RangeResult, Target
 
 __all__ = ["FrameResult", "LoopStats", "Pipeline", "sort_nearest_first", "target_to_json"]
 
@@ -277,7 +277,9 @@ class Pipeline:
                 continue
             sigma = None if res.sigma_m is None or not np.isfinite(res.sigma_m) else float(res.sigma_m)
             out.append(Target(name, cids[i], confs[i], box, xyz_cam_m=g.xyz_cam_m, xyz_robot_m=g.xyz_robot_m,
-                              range_m=g.range_m, sigma_m=sigma, method=res.method, status="ok"))
+                              range_m=g.range_m, sigma_m=sigma, method=res.method, status="ok", flags=res.flags))
+            if res.flags & FLAG_METHODS_DISAGREE:
+                self.stats.methods_disagree += 1
         return out
 
     def process(self, frame: Frame) -> Optional[FrameResult]:

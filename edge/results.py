@@ -82,11 +82,13 @@ class RateLimitedLog:
 
 @dataclass
 class LoopStats:
-    """Counts of the loop: frames sent, TARGETS and HEARTBEAT packets sent, faults by kind."""
+    """Counts of the loop: frames sent, TARGETS and HEARTBEAT packets sent, faults by kind, and
+    targets whose fused methods disagreed (sent with ``FLAG_METHODS_DISAGREE``)."""
 
     frames: int = 0
     targets_sent: int = 0
     heartbeats_sent: int = 0
+    methods_disagree: int = 0
     faults: dict[str, int] = field(default_factory=dict)
 
     def fault(self, kind: str) -> None:

@@ -362,7 +362,7 @@ class Service:
             cam += f" (lost {rs.losses}, reopened {rs.reconnects})"
         faults = ", ".join(f"{k} {v}" for k, v in sorted(p.stats.faults.items())) or "none"
         return (f"{p.fps():.1f} fps, latency {'-' if lat != lat else f'{lat:.1f} ms'}, frames {p.stats.frames}, "
-                f"camera drops {p.dropped_frames()}, {cam}, {link}, faults: {faults}")
+                f"camera drops {p.dropped_frames()}, {cam}, {link}, methods disagree {p.stats.methods_disagree}, faults: {faults}")
 
     def _log_summary(self, final: bool = False) -> None:
         if self.pipeline is None:

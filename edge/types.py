@@ -37,6 +37,7 @@ def centres_to_edges(xyxy: np.ndarray) -> np.ndarray:
 # Target.flags bits (binary protocol v1).
 FLAG_CLAMPED = 0x01  # a coordinate was clamped to int16 millimetres
 FLAG_PREDICTED = 0x02  # predicted by a tracker, no detection in this frame
+FLAG_METHODS_DISAGREE = 0x04  # fused methods disagreed beyond their sigmas; the most reliable kept, sigma widened
 
 
 # The synthetic labelling rule (TruthObject.is_labelled): training labels and evaluation share it.
@@ -212,12 +213,14 @@ class Detections:
 @dataclass(frozen=True)
 class RangeResult:
     """What one ranging method says about one box: an XYZ in the camera frame with the 1-sigma
-    uncertainty of its range, or ``status`` naming why it could not (``xyz_cam_m`` None)."""
+    uncertainty of its range, or ``status`` naming why it could not (``xyz_cam_m`` None).
+    ``flags``: Target.flags bits the result carries to the wire (``FLAG_METHODS_DISAGREE``)."""
 
     method: str
     status: str = "ok"
     xyz_cam_m: Optional[tuple[float, float, float]] = None
     sigma_m: Optional[float] = None
+    flags: int = 0
 
     @property
     def ok(self) -> bool:

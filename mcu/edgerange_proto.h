@@ -31,6 +31,7 @@
 #define ER_METHOD_FUSED 7
 #define ER_FLAG_CLAMPED 0x01
 #define ER_FLAG_PREDICTED 0x02
+#define ER_FLAG_METHODS_DISAGREE 0x04 /* fused methods disagreed: the most reliable kept, sigma widened */
 #define ER_STATUS_CAMERA_OK 0x0001
 #define ER_STATUS_DETECTOR_OK 0x0002
 #define ER_STATUS_LINK_OK 0x0004

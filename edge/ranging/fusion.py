@@ -7,11 +7,16 @@ the methods' errors as independent). All methods report the same reference point
 no result has one. When none is ok, the status lists each method's reason. ``estimate_many``
 hands all boxes of a frame to each member at once (``base.estimate_boxes``).
 
-Before averaging, the results are checked against each other: when two of them lie more than
-``DISAGREE_SIGMAS`` combined sigmas apart (|p_i - p_j| > k·sqrt(s_i² + s_j²)), one of them is
-wrong (a box on a shelf that ``ground_plane`` ranges as if it stood on the floor, a row curve
-used outside the row it was fitted on), and their mean would be wrong too: the box is sent as
-unknown, status ``methods_disagree``, rather than as a confident wrong point.
+Before averaging, the results are checked against each other: two of them disagree when they
+lie more than ``DISAGREE_SIGMAS`` combined sigmas apart (|p_i - p_j| > k·sqrt(s_i² + s_j²)); one
+of them is then wrong (a box on a shelf that ``ground_plane`` ranges as if it stood on the floor,
+a road that is not the flat floor, a row curve used outside the row it was fitted on) and their
+mean would be wrong too. The target is not dropped: the largest group of results that agree with
+each other is kept (among equally large groups the one with the smallest fused sigma: with two
+methods, the more reliable one for this geometry), fused by inverse variance, and its sigma is
+widened to cover the disagreement, s' = sqrt(s² + (D/2)²) with D the distance to the farthest
+result left out (so that, should the left-out one be the right one, it lies at about 2 s'). The
+result carries ``FLAG_METHODS_DISAGREE`` and stays ``ok``.
 """
 
 from __future__ import annotations
@@ -22,10 +27,10 @@ import numpy as np
 
 from edge.interfaces import Ranger
 from edge.ranging.base import estimate_boxes
-from edge.types import Frame, RangeResult
+from edge.types import FLAG_METHODS_DISAGREE, Frame, RangeResult
 
 METHOD = "fused"
-DISAGREE_SIGMAS = 4.0
+DISAGREE_SIGMAS = 3.0
 _MIN_SIGMA_M = 1e-9
 
 
@@ -43,14 +48,38 @@ def fuse_results(results: Sequence[RangeResult], method: str = METHOD) -> RangeR
         return RangeResult(method, "ok", tuple(float(v) for v in xyz), None)
     pts = np.array([r.xyz_cam_m for r in with_sigma], dtype=np.float64)
     sig = np.array([max(float(r.sigma_m), _MIN_SIGMA_M) for r in with_sigma])
-    if len(with_sigma) > 1:
-        dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-        allowed = DISAGREE_SIGMAS * np.sqrt(sig[:, None] ** 2 + sig[None] ** 2)
-        if np.any(dist > allowed):
-            return RangeResult.fail(method, "methods_disagree")
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    agree = dist <= DISAGREE_SIGMAS * np.sqrt(sig[:, None] ** 2 + sig[None] ** 2)
+    if agree.all():
+        xyz, s = _inverse_variance(pts, sig)
+        return RangeResult(method, "ok", tuple(float(v) for v in xyz), s)
+    keep = _best_group(agree, sig)
+    xyz, s = _inverse_variance(pts[keep], sig[keep])
+    left_out = np.setdiff1d(np.arange(len(pts)), keep)
+    spread = float(np.max(np.linalg.norm(pts[left_out] - xyz, axis=1)))
+    return RangeResult(method, "ok", tuple(float(v) for v in xyz), float(np.hypot(s, spread / 2.0)),
+                       flags=FLAG_METHODS_DISAGREE)
+
+
+def _inverse_variance(pts: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, float]:
     w = 1.0 / sig**2
-    xyz = (w[:, None] * pts).sum(axis=0) / w.sum()
-    return RangeResult(method, "ok", tuple(float(v) for v in xyz), float(1.0 / np.sqrt(w.sum())))
+    return (w[:, None] * pts).sum(axis=0) / w.sum(), float(1.0 / np.sqrt(w.sum()))
+
+
+def _best_group(agree: np.ndarray, sig: np.ndarray) -> np.ndarray:
+    """Indices of the largest set of results that all agree pairwise (``agree`` (n, n) bool);
+    among equally large sets the one with the smallest fused sigma. n is the number of methods
+    of one entry (a handful), so every subset is tried."""
+    n = len(sig)
+    best, best_key = np.array([int(np.argmin(sig))]), (1, -float(np.min(sig)))
+    for mask in range(1, 1 << n):
+        idx = np.array([i for i in range(n) if mask >> i & 1])
+        if len(idx) < best_key[0] or not agree[np.ix_(idx, idx)].all():
+            continue
+        key = (len(idx), -float(1.0 / np.sqrt(np.sum(1.0 / sig[idx] ** 2))))
+        if key > best_key:
+            best, best_key = idx, key
+    return best
 
 
 class FusedRanger:

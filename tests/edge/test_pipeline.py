@@ -253,3 +253,20 @@ def test_a_capture_driver_that_ends_ends_the_loop(overlap):
         t.start()
         t.join(10.0)
         assert result.get("n") == 3 and src.ended  # run returned on its own once the stream ended
+
+
+def test_fused_methods_that_disagree_send_a_flagged_range_and_are_counted():
+    from edge.ranging import FusedRanger
+    from edge.types import FLAG_METHODS_DISAGREE
+
+    clock = FakeClock()
+    # two members 2 m apart with 1 cm sigmas: far beyond their sigmas, the first (equal sigma) kept
+    fused = FusedRanger([FixedRanger({10.0: (0.0, 0.0, 2.0)}), FixedRanger({10.0: (0.0, 0.0, 4.0)})])
+    p, link = make([dets([[10, 10, 20, 20]], [2])] * 3, {"box": fused}, clock)
+    p.run(threading.Event())
+    t = p.last_result.targets[0]
+    assert (t.status, t.range_m, t.flags) == ("ok", pytest.approx(2.0), FLAG_METHODS_DISAGREE)
+    assert t.sigma_m == pytest.approx(np.hypot(0.01, 1.0))
+    sent = [q for q in link.decoded() if isinstance(q, TargetsPacket)]
+    assert [q.targets[0].flags for q in sent] == [FLAG_METHODS_DISAGREE] * 3
+    assert p.stats.methods_disagree == 3

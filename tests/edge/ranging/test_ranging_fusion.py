@@ -19,7 +19,7 @@ from edge.ranging import (
     build_ranger,
     fuse_results,
 )
-from edge.types import RangeResult
+from edge.types import FLAG_METHODS_DISAGREE, RangeResult
 
 MOUNT = MountPose(z_m=1.0, pitch_deg=15.0)
 
@@ -138,17 +138,31 @@ def test_every_built_ranger_is_a_ranger(entry):
     assert ranger.method in ("known_size", "ground_plane", "row_curve", "fused")
 
 
-def test_results_that_disagree_beyond_their_sigmas_are_sent_as_unknown():
+def test_results_that_disagree_keep_the_most_reliable_flagged_with_a_wider_sigma():
     # known_size: 2.0 m +- 0.05; ground_plane on a shelf box: 4.0 m +- 0.3 -> 2.0 m apart, the
-    # combined sigma is sqrt(0.05² + 0.3²) = 0.304 m: 6.6 sigmas, more than the 4 allowed
+    # combined sigma is sqrt(0.05² + 0.3²) = 0.304 m: 6.6 sigmas, more than the 3 allowed
     a = RangeResult("known_size", "ok", (0.0, 0.0, 2.0), 0.05)
     b = RangeResult("ground_plane", "ok", (0.0, 0.0, 4.0), 0.3)
     fused = fuse_results([a, b])
-    assert (fused.ok, fused.status, fused.xyz_cam_m) == (False, "methods_disagree", None)
-    # 1.2 m apart with the same sigmas: 3.9 sigmas, still consistent -> averaged
-    c = RangeResult("ground_plane", "ok", (0.0, 0.0, 3.2), 0.3)
+    # kept: the smaller sigma's point; sigma widened so the other lies at 2 sigma: hypot(0.05, 2.0/2)
+    assert (fused.ok, fused.status, fused.xyz_cam_m) == (True, "ok", (0.0, 0.0, 2.0))
+    assert fused.sigma_m == pytest.approx(math.hypot(0.05, 1.0)) and fused.flags == FLAG_METHODS_DISAGREE
+    # 0.9 m apart with the same sigmas: 2.96 sigmas, consistent -> averaged, no flag
+    c = RangeResult("ground_plane", "ok", (0.0, 0.0, 2.9), 0.3)
     w1, w2 = 1 / 0.05**2, 1 / 0.3**2
     got = fuse_results([a, c])
-    assert got.ok and got.xyz_cam_m[2] == pytest.approx((w1 * 2.0 + w2 * 3.2) / (w1 + w2))
-    # one outlier among three is enough to refuse
-    assert fuse_results([a, RangeResult("row_curve", "ok", (0.0, 0.0, 2.01), 0.05), b]).status == "methods_disagree"
+    assert got.ok and got.flags == 0 and got.xyz_cam_m[2] == pytest.approx((w1 * 2.0 + w2 * 2.9) / (w1 + w2))
+    assert got.sigma_m == pytest.approx(1 / math.sqrt(w1 + w2))
+
+
+def test_the_results_that_agree_with_each_other_outvote_a_more_confident_outlier():
+    # two methods at 3.0 and 3.05 m (+-0.1) agree; a third says 2.0 m +- 0.02 (sure, but alone):
+    # the pair is kept (inverse-variance mean 3.025 m, sigma 0.1/sqrt(2)), widened by the outlier
+    a = RangeResult("known_size", "ok", (0.0, 0.0, 3.0), 0.1)
+    b = RangeResult("stereo", "ok", (0.0, 0.0, 3.05), 0.1)
+    odd = RangeResult("ground_plane", "ok", (0.0, 0.0, 2.0), 0.02)
+    got = fuse_results([a, odd, b])
+    assert got.ok and got.flags == FLAG_METHODS_DISAGREE
+    assert got.xyz_cam_m[2] == pytest.approx(3.025)
+    assert got.sigma_m == pytest.approx(math.hypot(0.1 / math.sqrt(2), 1.025 / 2))
+
