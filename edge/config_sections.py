@@ -242,6 +242,8 @@ class StereoConfig(_Section):
     max_disparity_px: Annotated[int, Field(ge=16, le=1024, multiple_of=16)] = 128
     block_size: Annotated[int, Field(ge=1, le=15)] = 5
     mode: Literal["sgbm", "sgbm_3way", "hh", "hh4"] = "sgbm_3way"
+    # the relative 1-sigma of focal x baseline (calibration, mount flex), in the stereo range's sigma
+    calibration_sigma_rel: Annotated[float, Field(ge=0)] = 0.005
 
     @model_validator(mode="after")
     def _consistent(self) -> "StereoConfig":
@@ -346,11 +348,12 @@ class RangingEntry(_Section):
     sigma_px: PositiveFloat = 1.0
     facing: Literal["robot", "camera"] = "robot"
     depth_map: DepthMapSettings = Field(default_factory=DepthMapSettings)
-    # known_size: the relative spread of the real size (real tomatoes vary), added in quadrature
-    size_sigma_rel: Annotated[float, Field(ge=0)] = 0.0
-    # ground_plane: the mount's pitch and height uncertainty, and the farthest floor contact
-    pitch_sigma_deg: Annotated[float, Field(ge=0)] = 0.2
-    height_sigma_m: Annotated[float, Field(ge=0)] = 0.0
+    # known_size: the relative 1-sigma spread of the class's real size (docs/ranging.md, error sources)
+    size_sigma_rel: Annotated[float, Field(ge=0)] = 0.05
+    # ground_plane: the mount's 1-sigma pitch, roll and height spread on a moving robot, the farthest contact
+    pitch_sigma_deg: Annotated[float, Field(ge=0)] = 1.0
+    roll_sigma_deg: Annotated[float, Field(ge=0)] = 1.0
+    height_sigma_m: Annotated[float, Field(ge=0)] = 0.03
     max_range_m: PositiveFloat = 50.0
 
     @property

@@ -21,9 +21,13 @@ the floor at h/tan(atan2(h-r, D) + asin(r/|C|)) instead of D (see docs/ranging.m
 ``estimate_many`` ranges all boxes of a frame in one pass of numpy (undistortion by
 ``base.Lens``, the shape fits batched by ``base.gauss_newton_many``); ``estimate`` is one box of it.
 
-1-sigma of the range: the contact pixel's noise (sigma_px on the bottom edge, sigma_px/sqrt(2)
-on the horizontal centre) through the geometry, plus the pitch uncertainty ``pitch_sigma_deg``
-and the height uncertainty ``height_sigma_m``, in quadrature.
+1-sigma of the range, in quadrature: the contact pixel's noise (sigma_px on the bottom edge,
+sigma_px/sqrt(2) on the horizontal centre) through the Jacobian of the floor intersection, and
+the mount's spread on a moving robot (vibration, floor slope, load): pitch ``pitch_sigma_deg``,
+roll ``roll_sigma_deg`` and height ``height_sigma_m``, each by evaluating the range on the floors
+of the mount moved by +-1 sigma, (R(+s) - R(-s))/2 (the secant over the spread, not the tangent,
+so the term is not understated where the range grows fast towards the horizon). A floor moved so
+far that the ray misses it leaves the term at the distance to ``max_range_m`` (at least the range).
 """
 
 from __future__ import annotations
@@ -52,8 +56,6 @@ from edge.types import Frame, RangeResult
 log = logging.getLogger(__name__)
 
 _MIN_DOWN = 1e-9  # n·r must be below -this for the ray to go down to the floor
-_PITCH_STEP_DEG = 0.05
-_HEIGHT_STEP_M = 1e-3
 
 
 def floor_hit(rays: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
@@ -77,18 +79,20 @@ class GroundPlaneRanger(BatchedRanger):
         mount: MountPose,
         shape: Optional[ObjectShape] = None,
         sigma_px: float = DEFAULT_SIGMA_PX,
-        pitch_sigma_deg: float = 0.2,
-        height_sigma_m: float = 0.0,
+        pitch_sigma_deg: float = 1.0,
+        height_sigma_m: float = 0.03,
         max_range_m: float = 50.0,
+        roll_sigma_deg: float = 1.0,
         border_margin_px: float = BORDER_MARGIN_PX,
         min_box_px: float = MIN_BOX_PX,
     ) -> None:
         if not mount.z_m > 0:
             raise ValueError(f"ground_plane: the camera must be above the floor (mount z_m > 0), got {mount.z_m!r}")
-        if not sigma_px > 0 or not pitch_sigma_deg >= 0 or not height_sigma_m >= 0 or not max_range_m > 0:
+        if (not sigma_px > 0 or not pitch_sigma_deg >= 0 or not roll_sigma_deg >= 0 or not height_sigma_m >= 0
+                or not max_range_m > 0):
             raise ValueError(
-                "ground_plane: sigma_px and max_range_m must be > 0, pitch_sigma_deg and height_sigma_m >= 0; "
-                f"got {sigma_px!r}, {max_range_m!r}, {pitch_sigma_deg!r}, {height_sigma_m!r}"
+                "ground_plane: sigma_px and max_range_m must be > 0, pitch_sigma_deg, roll_sigma_deg and height_sigma_m "
+                f">= 0; got {sigma_px!r}, {max_range_m!r}, {pitch_sigma_deg!r}, {roll_sigma_deg!r}, {height_sigma_m!r}"
             )
         self.camera = camera
         self.mount = mount
@@ -96,6 +100,7 @@ class GroundPlaneRanger(BatchedRanger):
         self.sigma_px = float(sigma_px)
         self.pitch_sigma_deg = float(pitch_sigma_deg)
         self.height_sigma_m = float(height_sigma_m)
+        self.roll_sigma_deg = float(roll_sigma_deg)
         self.max_range_m = float(max_range_m)
         self.border_margin_px = float(border_margin_px)
         self.min_box_px = float(min_box_px)
@@ -106,12 +111,12 @@ class GroundPlaneRanger(BatchedRanger):
         upright = dataclasses.replace(shape, facing="robot") if shape is not None else None
         self._outline = (OutlineModel(camera, upright, mount, self._lens)
                          if upright is not None and upright.fully_known else None)
-        # Floors of slightly different mounts, for the pitch and height terms of sigma.
+        # The floors of the mount moved by +-1 sigma, for the pitch, roll and height terms of sigma.
         self._perturbed = []
-        for name, step, sigma in (("pitch_deg", _PITCH_STEP_DEG, pitch_sigma_deg), ("z_m", _HEIGHT_STEP_M, height_sigma_m)):
+        for name, sigma in (("pitch_deg", pitch_sigma_deg), ("roll_deg", roll_sigma_deg), ("z_m", height_sigma_m)):
             if sigma > 0:
-                planes = [dataclasses.replace(mount, **{name: getattr(mount, name) + s * step}).floor_in_cam() for s in (1, -1)]
-                self._perturbed.append((planes, step, sigma))
+                self._perturbed.append([dataclasses.replace(mount, **{name: getattr(mount, name) + s * sigma}).floor_in_cam()
+                                        for s in (1, -1)])
 
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """Results for all boxes (N, 4) of a frame, the same as ``estimate`` box by box."""
@@ -172,10 +177,11 @@ class GroundPlaneRanger(BatchedRanger):
             range_m = np.sqrt(np.einsum("ij,ij->i", point, point))
             grad_obs = np.einsum("kq,kqo->ko", self._range_gradient(q, point), dq_dobs)
             var = np.sum(grad_obs**2 * obs_var, axis=1)
-            for planes, step, sig in self._perturbed:
+            missed = np.maximum(self.max_range_m - range_m, range_m)
+            for planes in self._perturbed:
                 r_pm = [np.linalg.norm(self._point(q, n, d), axis=1) for n, d in planes]
-                slope = (r_pm[0] - r_pm[1]) / (2.0 * step)
-                var = var + np.where(np.isfinite(slope), (slope * sig) ** 2, range_m**2)
+                term = np.abs(r_pm[0] - r_pm[1]) / 2.0
+                var = var + np.where(np.isfinite(term), term, missed) ** 2
         done = fail == ""
         reason[rows[~done]] = fail[~done]
         xyz[rows[done]] = point[done]

@@ -20,8 +20,18 @@ would move the box by less than 1e-3 px (taking that step): a perfect box gives 
 ~1e-8 relative, the outline sampling's limit.
 
 The range's 1-sigma comes from the box edges' pixel noise through the fit's Jacobian
-(sigma_px, raised to the fit's residual RMS when the box does not match the shape), plus an
-optional relative size uncertainty (real objects vary: ``size_sigma_rel``).
+(sigma_px, raised to the fit's residual RMS when the box does not match the shape), plus the
+class's relative size spread (real objects vary: ``size_sigma_rel``, R·size_sigma_rel, since the
+range scales with the assumed size).
+
+A cuboid of known W x H x D is seen at an unknown yaw: its box's width spans the silhouette of a
+turned box, from min(W, D) to hypot(W, D), so a width taken as W contradicts the height whenever
+the object is turned. The height is yaw-invariant: when it is seen whole it alone gives the scale
+(the width is fitted as a nuisance parameter, the depth kept for the outline), and the fitted width
+is only checked against [min(W, D), hypot(W, D)]: a width outside it (widened by the size spread)
+means the box does not match the object (merged with a neighbour, cut by an occluder) and adds its
+relative excess times the range to the sigma. When only the width can give the scale, its yaw
+spread (uniform over that interval, against the W assumed) is added to the sigma.
 """
 
 from __future__ import annotations
@@ -64,6 +74,8 @@ class _Plan:
     fixed_wh: tuple[Optional[float], Optional[float]]
     use: np.ndarray
     scale_from: str  # "width" or "height"
+    check_width: bool = False  # a yaw-free cuboid's fitted width is checked against its yaw span
+    yaw_rel: float = 0.0  # the relative spread of a yaw-free cuboid's width when it gives the scale
 
 
 class KnownSizeRanger(BatchedRanger):
@@ -77,7 +89,7 @@ class KnownSizeRanger(BatchedRanger):
         shape: ObjectShape,
         mount: Optional[MountPose] = None,
         sigma_px: float = DEFAULT_SIGMA_PX,
-        size_sigma_rel: float = 0.0,
+        size_sigma_rel: float = 0.05,
         border_margin_px: float = BORDER_MARGIN_PX,
         min_box_px: float = MIN_BOX_PX,
     ) -> None:
@@ -120,8 +132,9 @@ class KnownSizeRanger(BatchedRanger):
         for i in np.nonzero(pending)[0]:
             groups.setdefault(self._plans[codes[i]].fixed_wh, []).append(int(i))
         for fixed_wh, sel in groups.items():
-            use = np.array([self._plans[codes[i]].use for i in sel], dtype=bool)
-            for i, res in zip(sel, self._fit(boxes[sel], fixed_wh, use)):
+            plans = [self._plans[codes[i]] for i in sel]
+            use = np.array([pl.use for pl in plans], dtype=bool)
+            for i, res in zip(sel, self._fit(boxes[sel], fixed_wh, use, plans)):
                 results[i] = res
         return results
 
@@ -135,8 +148,15 @@ class KnownSizeRanger(BatchedRanger):
         if not (usable_w or usable_h):
             return None
         use = ~cut
+        yaw_free = self.shape.shape == "cuboid" and bool(self.shape.depth_m) and w is not None and h is not None
+        check_width, yaw_rel = False, 0.0
         if self.shape.shape == "sphere":
             fixed = (w, h)
+        elif yaw_free and usable_h:
+            # the height alone gives the scale; the width is fitted and checked (module docstring)
+            use[[0, 2]] = True
+            fixed = (None, h)
+            check_width = not (cut[0] or cut[2])
         else:
             # A dimension stays fixed if it is known and at least one of its edges is seen;
             # otherwise it is fitted, with its cut edges taken where the border cuts them.
@@ -147,14 +167,22 @@ class KnownSizeRanger(BatchedRanger):
             if fix_h is None:
                 use[[1, 3]] = True
             fixed = (fix_w, fix_h)
+            if yaw_free:
+                lo, hi = self._width_span()
+                yaw_rel = float(np.hypot((lo + hi) / 2.0 - w, (hi - lo) / np.sqrt(12.0)) / w)
         n_params = 3 + sum(v is None for v in fixed)
         if int(use.sum()) < n_params:
             return None
-        return _Plan(fixed, use, "width" if usable_w else "height")
+        return _Plan(fixed, use, "height" if fixed[0] is None or not usable_w else "width", check_width, yaw_rel)
 
-    def _fit(self, boxes: np.ndarray, fixed_wh, use: np.ndarray) -> list[RangeResult]:
-        """Fit boxes (K, 4) whose plans hold the sizes ``fixed_wh`` fixed, box k fitted on its
-        edges ``use[k]`` (K, 4) bool; one result per box."""
+    def _width_span(self) -> tuple[float, float]:
+        """The apparent width of the cuboid over all yaws: [min(W, D), hypot(W, D)]."""
+        w, d = float(self.shape.width_m), float(self.shape.depth_m)
+        return min(w, d), float(np.hypot(w, d))
+
+    def _fit(self, boxes: np.ndarray, fixed_wh, use: np.ndarray, plans: list[_Plan]) -> list[RangeResult]:
+        """Fit boxes (K, 4) whose plans (``plans``) hold the sizes ``fixed_wh`` fixed, box k
+        fitted on its edges ``use[k]`` (K, 4) bool; one result per box."""
         p0 = self._initial(boxes, fixed_wh, use)
         start_ok = np.isfinite(p0).all(axis=1)
         if not np.any(start_ok):
@@ -185,6 +213,7 @@ class KnownSizeRanger(BatchedRanger):
         with np.errstate(invalid="ignore"):
             sigma = range_sigma_from_jacobian(J, sigma_eff, grad)
             sigma = np.hypot(sigma, self.size_sigma_rel * range_m)
+            sigma = np.hypot(sigma, self._yaw_terms(p, [pl for pl, s in zip(plans, start_ok) if s]) * range_m)
         fitted = iter(range(len(p)))
         out = []
         for started in start_ok:
@@ -193,6 +222,21 @@ class KnownSizeRanger(BatchedRanger):
                 out.append(RangeResult.fail(self.method, "degenerate"))
             else:
                 out.append(RangeResult(self.method, "ok", tuple(float(v) for v in centres[k]), float(sigma[k])))
+        return out
+
+    def _yaw_terms(self, p: np.ndarray, plans: list[_Plan]) -> np.ndarray:
+        """Relative sigma terms (K,) of a yaw-free cuboid: the width's yaw spread where the width
+        gives the scale; where the height does, the fitted width's (``p[:, 3]``) relative excess
+        over its yaw span widened by 2 size sigmas (0 inside it)."""
+        out = np.array([pl.yaw_rel for pl in plans], dtype=np.float64)
+        check = np.array([pl.check_width for pl in plans], dtype=bool)
+        if np.any(check) and p.shape[1] > 3:
+            lo, hi = self._width_span()
+            slack = 2.0 * self.size_sigma_rel
+            w_fit = p[:, 3]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                excess = np.maximum.reduce([lo * (1 - slack) - w_fit, w_fit - hi * (1 + slack), np.zeros_like(w_fit)]) / w_fit
+            out = np.where(check, excess, out)
         return out
 
     def _initial(self, boxes: np.ndarray, fixed_wh, use: np.ndarray) -> np.ndarray:

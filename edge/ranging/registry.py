@@ -99,7 +99,7 @@ def _build_ground_plane(entry, camera, mount, shape, **_context):
     if not mount.z_m > 0:
         raise ConfigError(f"ranging: method ground_plane needs the camera's height above the floor (camera.mount.z_m > 0), got {mount.z_m}")
     return GroundPlaneRanger(camera, mount, shape if shape.has_size else None, sigma_px=_sigma_px(entry),
-                             **_knobs(entry, ("pitch_sigma_deg", "height_sigma_m", "max_range_m")))
+                             **_knobs(entry, ("pitch_sigma_deg", "roll_sigma_deg", "height_sigma_m", "max_range_m")))
 
 
 # ----- row_curve ---------------------------------------------------------------------------------

@@ -21,8 +21,9 @@ Per box:
    1/16-px sub-pixel values) is the object's disparity d.
 4. **Geometry.** Z = f·B/(d - doffs) (doffs: the rectified principal-point offset, 0 with
    CALIB_ZERO_DISPARITY), X = Z(u-cx)/fx, Y = Z(v-cy)/fy from the box centre,
-   sigma_Z = Z²·sigma_d/(f·B) with sigma_d = max(floor, 1.4826·MAD·block/sqrt(n)) (n pixels,
-   correlated over a block). For a **sphere of known diameter** (``shape``), every cluster pixel
+   sigma_Z = sqrt((Z²·sigma_d/(f·B))² + (Z·calibration_sigma_rel)²) with sigma_d = max(floor,
+   1.4826·MAD·block/sqrt(n)) (n pixels, correlated over a block); the second term is the
+   calibration's relative spread of f·B, to which Z is proportional. For a **sphere of known diameter** (``shape``), every cluster pixel
    votes for the centre: the point P on the surface and the centre's ray c give the centre range
    t = P·c + sqrt(r² - |P - (P·c)c|²); the median vote is reported, so the stereo ranger reports
    the sphere's CENTRE like ``known_size`` does. Without a known shape it reports the surface.
@@ -86,6 +87,7 @@ class StereoRanger:
         colour: bool = False,
         refine: bool = True,
         disc_fraction: float = 1.0,
+        calibration_sigma_rel: float = 0.0,
     ) -> None:
         if not baseline_m > 0:
             raise ValueError(f"stereo: baseline_m must be > 0, got {baseline_m!r}")
@@ -113,6 +115,9 @@ class StereoRanger:
         self.inner_fraction = float(inner_fraction)
         self.margin_px = int(margin_px)
         self.sigma_floor_px = float(sigma_floor_px)
+        if not calibration_sigma_rel >= 0:
+            raise ValueError(f"stereo: calibration_sigma_rel must be >= 0, got {calibration_sigma_rel!r}")
+        self.calibration_sigma_rel = float(calibration_sigma_rel)  # of f·B: Z = f·B/d scales with it
         self.disparity_offset_px = float(disparity_offset_px)
         self.params = params if params is not None else MatchParams(block_size=int(block_size), mode=mode, colour=bool(colour))
         self._matcher = BandMatcher(self.params)
@@ -166,7 +171,7 @@ class StereoRanger:
                     t = self._align_sphere(frame, px, disp, geo[0], geo[1], t0)
                     if t is not None:
                         z = t / float(np.linalg.norm(ray))
-        sigma_z = z * z * sigma_d / self.fb_px_m
+        sigma_z = math.hypot(z * z * sigma_d / self.fb_px_m, z * self.calibration_sigma_rel)
         xyz = ray * z
         sigma_range = sigma_z * float(np.linalg.norm(ray))
         return RangeResult(self.method, "ok", (float(xyz[0]), float(xyz[1]), float(xyz[2])), float(sigma_range))
@@ -561,6 +566,7 @@ def build_stereo_ranger(entry, camera: CameraModel, mount, stereo_cfg, *, baseli
         return StereoRanger(
             camera, float(b), max_disparity_px=int(stereo_cfg.max_disparity_px), block_size=int(stereo_cfg.block_size),
             mode=str(stereo_cfg.mode), shape=shape, prior=prior, disparity_offset_px=disparity_offset_px,
+            calibration_sigma_rel=float(getattr(stereo_cfg, "calibration_sigma_rel", 0.0)),
         )
     except (ValueError, CalibrationError) as exc:
         raise ConfigError(f"ranging: stereo: {exc}") from exc

@@ -52,10 +52,15 @@ def test_sigma_hand_formula():
     dr_dphi = H_M * math.cos(phi) / math.sin(phi) ** 2
     dr_dv = dr_dphi / rt.F_PX / (1 + (40.0 / rt.F_PX) ** 2)
     box = _box_above(rt.CX, v)
-    only_px = GroundPlaneRanger(rt.pinhole(), MOUNT, sigma_px=1.5, pitch_sigma_deg=0.0).estimate(box)
+    quiet = {"roll_sigma_deg": 0.0, "height_sigma_m": 0.0}
+    only_px = GroundPlaneRanger(rt.pinhole(), MOUNT, sigma_px=1.5, pitch_sigma_deg=0.0, **quiet).estimate(box)
     assert only_px.sigma_m == pytest.approx(dr_dv * 1.5, rel=1e-4)
-    both = GroundPlaneRanger(rt.pinhole(), MOUNT, sigma_px=1.5, pitch_sigma_deg=0.5).estimate(box)
-    assert both.sigma_m == pytest.approx(math.hypot(dr_dv * 1.5, dr_dphi * math.radians(0.5)), rel=1e-3)
+    # the pitch term is the range at pitch +-0.5 deg: (R(phi - s) - R(phi + s))/2, about dR/dphi·s
+    both = GroundPlaneRanger(rt.pinhole(), MOUNT, sigma_px=1.5, pitch_sigma_deg=0.5, **quiet).estimate(box)
+    s = math.radians(0.5)
+    pitch_term = (H_M / math.sin(phi - s) - H_M / math.sin(phi + s)) / 2
+    assert pitch_term == pytest.approx(dr_dphi * s, rel=0.01)
+    assert both.sigma_m == pytest.approx(math.hypot(dr_dv * 1.5, pitch_term), rel=1e-4)
 
 
 def test_sigma_grows_with_distance():

@@ -58,14 +58,14 @@ def test_pinhole_sphere_on_axis_hand_case():
     (0.4, 0.3, 2.0 * math.sqrt(2) * 2.0 / math.hypot(100.0, 75.0)),
 ])
 def test_pinhole_sigma_hand_cases(width_m, height_m, expected_sigma):
-    r = KnownSizeRanger(rt.pinhole(), ObjectShape("plate", width_m, height_m), LEVEL, sigma_px=2.0)
+    r = KnownSizeRanger(rt.pinhole(), ObjectShape("plate", width_m, height_m), LEVEL, sigma_px=2.0, size_sigma_rel=0.0)
     res = r.estimate(np.array([269.5, 202.0, 369.5, 277.0]))
     assert res.sigma_m == pytest.approx(expected_sigma, rel=1e-3)
 
 
 def test_sigma_matches_monte_carlo():
     camera = rt.distorted()
-    ranger = KnownSizeRanger(camera, ObjectShape("sphere", 0.25), sigma_px=1.5)
+    ranger = KnownSizeRanger(camera, ObjectShape("sphere", 0.25), sigma_px=1.5, size_sigma_rel=0.0)
     centre = camera.pixel_to_ray(np.array([[450.0, 150.0]]))[0] * 2.5
     box = rt.box_of(camera, rt.sphere_outline(centre, 0.125, 4000))
     predicted = ranger.estimate(box).sigma_m
@@ -77,7 +77,7 @@ def test_sigma_matches_monte_carlo():
 def test_size_sigma_adds_in_quadrature():
     box = np.array([269.5, 202.0, 369.5, 277.0])
     shape = ObjectShape("plate", 0.4, 0.3)
-    base = KnownSizeRanger(rt.pinhole(), shape, LEVEL).estimate(box)
+    base = KnownSizeRanger(rt.pinhole(), shape, LEVEL, size_sigma_rel=0.0).estimate(box)
     varied = KnownSizeRanger(rt.pinhole(), shape, LEVEL, size_sigma_rel=0.05).estimate(box)
     assert varied.sigma_m == pytest.approx(math.hypot(base.sigma_m, 0.05 * 2.0), rel=1e-9)
 
