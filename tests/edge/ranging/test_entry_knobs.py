@@ -104,3 +104,20 @@ def test_the_defaults_are_a_moving_robots():
 def test_the_settings_are_validated(key, value):
     with pytest.raises(ConfigError, match=f"ranging.box.{key}: "):
         _ranger({"method": "ground_plane", key: value})
+
+
+def test_the_stereo_calibration_spread_is_validated_and_reaches_the_ranger():
+    from edge.ranging.stereo import build_stereo_ranger
+
+    def stereo(cal):
+        return parse_config({"source": {"url": "/dev/video0"},
+                             "camera": {"intrinsics": "/robot/cam.yaml", "mount": {"z_m": H},
+                                        "stereo": {"rectified": True, "baseline_m": 0.06, "calibration_sigma_rel": cal}},
+                             "ranging": {"box": {"method": "stereo"}}}, source="robot.yaml", base_dir=Path("/robot"),
+                            check_files=False)
+
+    cfg = stereo(0.01)
+    ranger = build_stereo_ranger(cfg.ranging["box"], CAMERA, None, cfg.camera.stereo)
+    assert ranger.calibration_sigma_rel == 0.01
+    with pytest.raises(ConfigError, match="camera.stereo.calibration_sigma_rel: "):
+        stereo(-0.01)
