@@ -28,9 +28,10 @@ A cuboid of known W x H x D is seen at an unknown yaw: its box's width spans the
 turned box, from min(W, D) to hypot(W, D), so a width taken as W contradicts the height whenever
 the object is turned. The height is yaw-invariant: when it is seen whole it alone gives the scale
 (the width is fitted as a nuisance parameter, the depth kept for the outline), and the fitted width
-is only checked against [min(W, D), hypot(W, D)]: a width outside it (widened by the size spread)
-means the box does not match the object (merged with a neighbour, cut by an occluder) and adds its
-relative excess times the range to the sigma. When only the width can give the scale, its yaw
+is only checked: the box's horizontal angle must be one the cuboid can subtend at the fitted range at
+some yaw (``_yaw_terms``); an angle outside that span (widened by the size spread) means the box
+does not match the object (merged with neighbours, cut by an occluder) and adds its relative
+excess times the range to the sigma. When only the width can give the scale, its yaw
 spread (uniform over that interval, against the W assumed) is added to the sigma.
 """
 
@@ -213,7 +214,8 @@ class KnownSizeRanger(BatchedRanger):
         with np.errstate(invalid="ignore"):
             sigma = range_sigma_from_jacobian(J, sigma_eff, grad)
             sigma = np.hypot(sigma, self.size_sigma_rel * range_m)
-            sigma = np.hypot(sigma, self._yaw_terms(p, [pl for pl, s in zip(plans, start_ok) if s]) * range_m)
+            yaw = self._yaw_terms(boxes[start_ok], range_m, [pl for pl, s in zip(plans, start_ok) if s])
+            sigma = np.hypot(sigma, yaw * range_m)
         fitted = iter(range(len(p)))
         out = []
         for started in start_ok:
@@ -224,20 +226,29 @@ class KnownSizeRanger(BatchedRanger):
                 out.append(RangeResult(self.method, "ok", tuple(float(v) for v in centres[k]), float(sigma[k])))
         return out
 
-    def _yaw_terms(self, p: np.ndarray, plans: list[_Plan]) -> np.ndarray:
+    def _yaw_terms(self, boxes: np.ndarray, range_m: np.ndarray, plans: list[_Plan]) -> np.ndarray:
         """Relative sigma terms (K,) of a yaw-free cuboid: the width's yaw spread where the width
-        gives the scale; where the height does, the fitted width's (``p[:, 3]``) relative excess
-        over its yaw span widened by 2 size sigmas (0 inside it)."""
+        gives the scale (``yaw_rel``); where the height does, the relative excess of the box's
+        horizontal angle over what the cuboid can subtend at the fitted range at any yaw (0 inside).
+
+        Its footprint, a W x D rectangle, lies inside a circle of diameter hypot(W, D) whose centre
+        is not nearer than the front face: the angle is at most 2·asin(hypot/2 / R). Its width
+        across the line of sight is at least min(W, D), at most hypot(W, D) farther: the angle is
+        at least 2·atan(min/2 / (R + hypot)). Both are widened by 2 size sigmas."""
         out = np.array([pl.yaw_rel for pl in plans], dtype=np.float64)
         check = np.array([pl.check_width for pl in plans], dtype=bool)
-        if np.any(check) and p.shape[1] > 3:
-            lo, hi = self._width_span()
-            slack = 2.0 * self.size_sigma_rel
-            w_fit = p[:, 3]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                excess = np.maximum.reduce([lo * (1 - slack) - w_fit, w_fit - hi * (1 + slack), np.zeros_like(w_fit)]) / w_fit
-            out = np.where(check, excess, out)
-        return out
+        if not np.any(check):
+            return out
+        lo, hi = self._width_span()
+        vc = (boxes[:, 1] + boxes[:, 3]) / 2.0
+        xn, _ = self._lens.undistort(np.column_stack([boxes[:, 0], boxes[:, 2]]), np.column_stack([vc, vc]), tol=1e-10)
+        angle = np.arctan(xn[:, 1]) - np.arctan(xn[:, 0])
+        slack = 2.0 * self.size_sigma_rel
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a_max = 2.0 * np.arcsin(np.minimum(hi / 2.0 / range_m, 1.0)) * (1.0 + slack)
+            a_min = 2.0 * np.arctan(lo / 2.0 / (range_m + hi)) * (1.0 - slack)
+            excess = np.maximum.reduce([angle / a_max - 1.0, 1.0 - angle / a_min, np.zeros_like(angle)])
+        return np.where(check, excess, out)
 
     def _initial(self, boxes: np.ndarray, fixed_wh, use: np.ndarray) -> np.ndarray:
         """The start of the fit, per box (K, 4): the tangent-plane closed form, exact for a

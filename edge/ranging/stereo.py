@@ -21,9 +21,10 @@ Per box:
    1/16-px sub-pixel values) is the object's disparity d.
 4. **Geometry.** Z = f·B/(d - doffs) (doffs: the rectified principal-point offset, 0 with
    CALIB_ZERO_DISPARITY), X = Z(u-cx)/fx, Y = Z(v-cy)/fy from the box centre,
-   sigma_Z = sqrt((Z²·sigma_d/(f·B))² + (Z·calibration_sigma_rel)²) with sigma_d = max(floor,
-   1.4826·MAD·block/sqrt(n)) (n pixels, correlated over a block); the second term is the
-   calibration's relative spread of f·B, to which Z is proportional. For a **sphere of known diameter** (``shape``), every cluster pixel
+   sigma_Z = sqrt((Z²·sigma_d/(f·B))² + (Z·calibration_sigma_rel)²) with sigma_d = max(0.2 px,
+   1.4826·MAD·block/sqrt(n)) (n pixels, correlated over a block; the floor is SGBM's sub-pixel
+   pull towards whole pixels, the same over a box, measured on Middlebury); the second term is
+   the calibration's relative spread of f·B, to which Z is proportional. For a **sphere of known diameter** (``shape``), every cluster pixel
    votes for the centre: the point P on the surface and the centre's ray c give the centre range
    t = P·c + sqrt(r² - |P - (P·c)c|²); the median vote is reported, so the stereo ranger reports
    the sphere's CENTRE like ``known_size`` does. Without a known shape it reports the surface.
@@ -81,7 +82,7 @@ class StereoRanger:
         coarse: bool = True,
         inner_fraction: float = 0.8,
         margin_px: int = 6,
-        sigma_floor_px: float = 0.1,
+        sigma_floor_px: float = 0.2,
         disparity_offset_px: float = 0.0,
         params: Optional[MatchParams] = None,
         colour: bool = False,

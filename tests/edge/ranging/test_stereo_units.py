@@ -110,7 +110,7 @@ def test_object_in_front_gives_its_own_depth(box):
     u, v = (box[0] + box[2] - 1) / 2, (box[1] + box[3] - 1) / 2
     assert res.xyz_cam_m[0] == pytest.approx(res.xyz_cam_m[2] * (u - CAM.cx) / F, rel=1e-6)
     assert res.xyz_cam_m[1] == pytest.approx(res.xyz_cam_m[2] * (v - CAM.cy) / F, rel=1e-6)
-    assert res.sigma_m == pytest.approx(z_true**2 * 0.1 / (F * b), rel=0.5)  # about the floor sigma_d
+    assert res.sigma_m == pytest.approx(z_true**2 * 0.2 / (F * b), rel=0.5)  # about the floor sigma_d (0.2 px)
 
 
 def test_prior_window_gives_the_same_depth():
