@@ -121,7 +121,8 @@ def _build_row_curve(entry, camera, mount, shape, **_context):
             curve = RowCurve.from_yaml(path)
         else:
             raise ConfigError("ranging: method row_curve needs row_curve (model, coeffs, valid_rows, rms_m) or curve_file")
-        return RowCurveRanger(camera, mount, curve, centre_height_m=shape.centre_height_m, sigma_px=_sigma_px(entry))
+        return RowCurveRanger(camera, mount, curve, centre_height_m=shape.centre_height_m, sigma_px=_sigma_px(entry),
+                              **_knobs(entry, ("pitch_sigma_deg", "height_sigma_m")))
     except ValueError as exc:
         raise ConfigError(f"ranging: row_curve: {exc}") from exc
 

@@ -10,8 +10,12 @@ distance on the ray through the box's bottom-centre (exact undistorted ray). Lik
 ``ground_plane`` it reports the object's reference point (contact + centre height · up) when the
 centre height is known, else the contact point.
 
-1-sigma: the curve's residual ``rms_m`` and the bottom edge's pixel noise through the curve's
-slope, in quadrature, carried from forward distance to range along the ray.
+1-sigma: the curve's residual ``rms_m``, the bottom edge's pixel noise and the row shift of the
+camera's pitch spread (``pitch_sigma_deg``: a ray at angle a below the axis is seen at row
+cy + fy·tan(a), so a pitch change moves it by fy·(1 + ((v - cy)/fy)²) px per radian) through the
+curve's slope, and the camera height's spread (``height_sigma_m``: at a fixed row the floor distance
+scales with the height, d·sigma_h/h), in quadrature, carried from forward distance to range along
+the ray.
 
 ``estimate_many`` ranges all boxes of a frame in one pass of numpy; ``estimate`` is one box of it.
 """
@@ -263,9 +267,15 @@ class RowCurveRanger(BatchedRanger):
         centre_height_m: Optional[float] = None,
         sigma_px: float = DEFAULT_SIGMA_PX,
         border_margin_px: float = BORDER_MARGIN_PX,
+        pitch_sigma_deg: float = 0.0,
+        height_sigma_m: float = 0.0,
     ) -> None:
-        if not sigma_px > 0:
-            raise ValueError(f"row_curve: sigma_px must be > 0, got {sigma_px!r}")
+        if not sigma_px > 0 or not pitch_sigma_deg >= 0 or not height_sigma_m >= 0:
+            raise ValueError(f"row_curve: sigma_px must be > 0, pitch_sigma_deg and height_sigma_m >= 0, got "
+                             f"{sigma_px!r}, {pitch_sigma_deg!r}, {height_sigma_m!r}")
+        self.pitch_sigma_rad = float(np.radians(pitch_sigma_deg))
+        # the height term needs the height the curve was measured at: the mount's
+        self.height_sigma_rel = float(height_sigma_m) / mount.z_m if mount.z_m > 0 else 0.0
         self.camera = camera
         self.mount = mount
         self.curve = RowCurve.coerce(curve)
@@ -311,7 +321,10 @@ class RowCurveRanger(BatchedRanger):
             with np.errstate(invalid="ignore"):
                 bad = ~(forward > 1e-6)
                 point = (d / forward)[:, None] * ray + (self.centre_height_m or 0.0) * self._up_cam
-                sigma_d = np.hypot(self.curve.rms_m, self.curve.slope_m_per_px(v) * self._row_scale * self.sigma_px)
+                fy, cy = self.camera.fy, self.camera.cy
+                row_px = np.hypot(self.sigma_px, fy * (1.0 + ((b[:, 3] - cy) / fy) ** 2) * self.pitch_sigma_rad)
+                sigma_d = np.sqrt(self.curve.rms_m**2 + (self.curve.slope_m_per_px(v) * self._row_scale * row_px) ** 2
+                                  + (d * self.height_sigma_rel) ** 2)
                 # the range of the reported point moves with t along the ray
                 dr_dt = np.einsum("ij,ij->i", point, ray) / np.maximum(np.linalg.norm(point, axis=1), 1e-12)
                 sig = np.abs(dr_dt) * sigma_d / forward

@@ -387,3 +387,19 @@ def test_packetizer_garbled_stream_never_accepts_a_wrong_packet():
     assert sorted(p.seq for p in got) == sorted(set(range(400)) - damaged)
     assert pk.errors >= len(damaged) > 100
     assert pk.crc_errors > 0 and pk.cobs_errors > 0
+
+
+def test_every_flag_bit_is_in_the_mcu_header_and_the_protocol_reference():
+    import re
+    from pathlib import Path
+
+    import edge.types as types
+
+    repo = Path(__file__).resolve().parents[3]
+    flags = {name[len("FLAG_"):]: v for name, v in vars(types).items() if name.startswith("FLAG_")}
+    header = (repo / "mcu" / "edgerange_proto.h").read_text()
+    defines = {m.group(1): int(m.group(2), 16) for m in re.finditer(r"#define ER_FLAG_(\w+) 0x([0-9A-Fa-f]+)", header)}
+    assert defines == flags and len(set(flags.values())) == len(flags)
+    doc = (repo / "docs" / "protocol.md").read_text()
+    line = re.search(r"\| flags: (.*) \|", doc).group(1)
+    assert {f"bit{v.bit_length() - 1}" for v in flags.values()} <= set(re.findall(r"bit\d", line))

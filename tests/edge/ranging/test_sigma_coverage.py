@@ -201,3 +201,52 @@ def test_fusion_is_honest_and_no_worse_than_the_best_method_with_an_outlying_met
     assert np.mean(np.abs(err_f)) <= np.mean(np.abs(a - truth))
     c1, c2 = _coverage(err_f, np.array([f.sigma_m for f in fused]))
     assert c1 >= 0.60 and c2 >= 0.90
+
+
+# ----- row_curve ------------------------------------------------------------------------------
+def test_row_curve_sigma_terms_by_hand():
+    """d = 3 - 0.005·v (slope 5 mm/px), a level camera 1 m up, a box on the centre column with its
+    bottom at v = cy + 100: the ray (0, 0.2, 1) has forward share 1/|r| of its length, so sigma of
+    the range = sigma_d·|r|; sigma_d from the residual, the row error (pixel noise and the pitch's
+    row shift fy·(1 + 0.2²)·sigma_pitch) through the slope, and the height term d·sigma_h/h."""
+    from edge.ranging import RowCurve, RowCurveRanger
+
+    curve = RowCurve("poly3", (3.0, -0.005, 0.0, 0.0), (100.0, 470.0), 0.01)
+    mount = MountPose(z_m=1.0)
+    v = rt.CY + 100.0
+    box = np.array([rt.CX - 20, v - 40, rt.CX + 20, v])
+    norm = math.sqrt(1 + 0.2**2)
+    d = 3.0 - 0.005 * v
+    sp = math.radians(0.5)
+    row_px = math.hypot(1.5, rt.F_PX * (1 + 0.2**2) * sp)
+    want = math.sqrt(0.01**2 + (0.005 * row_px) ** 2 + (d * 0.02 / 1.0) ** 2) * norm
+    got = RowCurveRanger(rt.pinhole(), mount, curve, sigma_px=1.5, pitch_sigma_deg=0.5, height_sigma_m=0.02).estimate(box)
+    assert got.ok and got.range_m == pytest.approx(d * norm, rel=1e-9)
+    assert got.sigma_m == pytest.approx(want, rel=1e-6)
+    quiet = RowCurveRanger(rt.pinhole(), mount, curve, sigma_px=1.5).estimate(box)
+    assert quiet.sigma_m == pytest.approx(math.hypot(0.01, 0.005 * 1.5) * norm, rel=1e-6)
+
+
+def test_row_curve_sigma_covers_the_pitch_and_height_spread():
+    """A curve fitted (exp2) to the floor distances d = h·fy/(v - cy) of a level camera 1 m up on
+    rows 330-470 (2 mm RMS), the camera's real pitch and height drawn at the spreads, pixel noise
+    on the bottom edge: coverage of the reported sigma."""
+    from edge.ranging import RowCurveRanger, fit_row_curve
+
+    h = 1.0
+    rows = np.linspace(330.0, 470.0, 60)
+    curve = fit_row_curve(rows, h * rt.F_PX / (rows - rt.CY), "exp2")
+    rng = np.random.default_rng(6)
+    sp_deg, sh = 1.0, 0.02
+    ranger = RowCurveRanger(rt.pinhole(), MountPose(z_m=h), curve, sigma_px=1.0, pitch_sigma_deg=sp_deg, height_sigma_m=sh)
+    boxes, truth = [], []
+    while len(boxes) < N:
+        true = MountPose(z_m=h + sh * rng.standard_normal(), pitch_deg=sp_deg * rng.standard_normal())
+        p = true.robot_to_cam(np.array([rng.uniform(2.2, 4.5), 0.0, 0.0]))
+        v = rt.CY + rt.F_PX * p[1] / p[2] + rng.standard_normal()
+        if 332.0 <= v <= 468.0:
+            boxes.append([rt.CX - 10, v - 20, rt.CX + 10, v])
+            truth.append(np.linalg.norm(p))
+    got = ranger.estimate_many(np.array(boxes))
+    assert all(r.ok for r in got)
+    _assert_honest(np.array([r.range_m for r in got]) - np.array(truth), [r.sigma_m for r in got], "row_curve")
