@@ -27,6 +27,7 @@ N_BOXES = 50  # per scene and kind: 200 flat and 200 object boxes over the four 
 def measured():
     """Per kind: (ROI errors px, full-frame errors px) over all four scenes; plus pixel stats."""
     out = {"flat": ([], []), "object": ([], [])}
+    sigma_d = []  # (error, reported 1-sigma) in disparity pixels, both kinds
     pixel_stats = []
     for name in st.SCENES:
         sc = st.load(name)
@@ -46,6 +47,9 @@ def measured():
                 res = ranger.estimate(np.array(tb.box_xyxy), frame)
                 d = F_PX * B_M / res.xyz_cam_m[2] if res.ok else np.nan
                 out[kind][0].append(d - tb.truth_px)
+                if res.ok:  # the range's sigma back to disparity: sigma_d = sigma_Z·f·B/Z² (|ray| = R/Z)
+                    z = res.xyz_cam_m[2]
+                    sigma_d.append((d - tb.truth_px, res.sigma_m * z / res.range_m * F_PX * B_M / z**2))
                 out[kind][1].append(st.box_median(full, tb.box_xyxy) - tb.truth_px)
                 px = ranger._pixel_box(np.array(tb.box_xyxy))
                 sub, _ = ranger.box_disparity(px, frame)
@@ -56,7 +60,9 @@ def measured():
     print("\nper-pixel |error| (px) where both are known, full frame vs ROI fine pass inside the boxes:")
     for row in pixel_stats:
         print("  %-8s full (%.3f matched): median %.3f  >1px %.3f  >2px %.3f | ROI in boxes: median %.3f  >1px %.3f  >2px %.3f" % row)
-    return {k: (np.array(a), np.array(b)) for k, (a, b) in out.items()}
+    got = {k: (np.array(a), np.array(b)) for k, (a, b) in out.items()}
+    got["sigma"] = np.array(sigma_d)
+    return got
 
 
 def _figures(err: np.ndarray) -> tuple[float, float]:
@@ -85,3 +91,14 @@ def test_object_boxes_beat_the_full_frame_box_median(measured):
     roi, full = measured["object"]
     assert _figures(roi)[0] < _figures(full)[0]
     assert np.mean(np.abs(roi) > 1.0) <= np.mean(np.abs(full) > 1.0)
+
+
+def test_the_reported_sigma_covers_the_disparity_error(measured):
+    """Sigma coverage on real pairs (the calibration term is 0 here: the pairs are exactly
+    rectified): 76 % of the box errors within 1 sigma, 95 % within 2 at the time of writing
+    (a normal error: 68.3 / 95.4 %; with the old 0.1 px floor 49 / 78 %)."""
+    err, sig = measured["sigma"].T
+    z = np.abs(err) / sig
+    c1, c2 = float(np.mean(z <= 1)), float(np.mean(z <= 2))
+    print(f"\nstereo sigma coverage on Middlebury: {len(z)} boxes, {c1:.1%} within 1 sigma, {c2:.1%} within 2")
+    assert 0.60 <= c1 <= 0.80 and 0.90 <= c2 <= 0.98
