@@ -200,7 +200,7 @@ def test_periodic_summary_is_logged_at_info(tmp_path, stages, caplog):
         assert wait_for(lambda: any(r.getMessage().startswith("status: ") for r in caplog.records))
     line = next(r for r in caplog.records if r.getMessage().startswith("status: "))
     assert line.levelno == logging.INFO
-    for word in ("fps", "latency", "frames", "camera drops", "link up", "faults"):
+    for word in ("fps", "latency", "frames", "camera drops", "link up", "methods disagree 0", "faults"):
         assert word in line.getMessage()
 
 
