@@ -61,6 +61,8 @@ class TruthObject:
     cuboid's front face. ``seen_box_xyxy`` is the tight box of the part of the object that is
     seen (not hidden by nearer objects, inside the image): what a detector is trained to find
     and scored against, as photos are annotated; ``None`` when no pixel of it is seen.
+    ``object_id`` is the object's index in its scene (the same object in every frame of a
+    sequence); ``None`` where nobody numbered it.
     """
 
     class_name: str
@@ -75,6 +77,7 @@ class TruthObject:
     normal_cam: Optional[tuple[float, float, float]] = None
     in_frame_fraction: float = 1.0
     seen_box_xyxy: Optional[tuple[float, float, float, float]] = None
+    object_id: Optional[int] = None
 
     @property
     def label_box_xyxy(self) -> Optional[tuple[float, float, float, float]]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable, Optional
 
 import cv2
 import numpy as np
@@ -94,6 +95,9 @@ class SimScene:
         self.vignette = vignette
         self.exposure = exposure
         self._rail_x = rail_x  # greenhouse heating pipes: world x of the first pipe
+        #: ``pose_at(t_s) -> (R_cw, t_cw)``, the world-to-camera transform at time t_s of a camera
+        #: on a path (:mod:`sim.sequences`); None: the straight drive at ``speed_mps``.
+        self.pose_at: Optional[Callable[[float], tuple[np.ndarray, np.ndarray]]] = None
 
     @property
     def n_objects(self) -> int:
@@ -102,6 +106,8 @@ class SimScene:
 
     # ----- frames -------------------------------------------------------------------------------
     def _world_to_cam(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.pose_at is not None:
+            return self.pose_at(t_s)
         R_rc = self.mount.R_robot_cam
         R_cw = R_rc.T
         t_cw = -R_cw @ (self.mount.t_robot_m + np.array([self.speed_mps * t_s, 0.0, 0.0]))
@@ -111,6 +117,13 @@ class SimScene:
         """The BGR uint8 image at time ``t_s`` and the ground truth of the objects in view."""
         img, _, truths = self._render_mono(t_s, noise)
         return img, truths
+
+    def truths_at(self, t_s: float = 0.0) -> tuple[TruthObject, ...]:
+        """The ground truth :meth:`render` gives at ``t_s``, without finishing the image (no blur,
+        noise or JPEG: what truth needs is the raster)."""
+        view = _View(self.camera, np.zeros(3))
+        _, _, ids, own, near = self._raster(view, t_s)
+        return self._truths(view, t_s, ids, own, near)
 
     def render_depth(self, t_s: float = 0.0, noise: bool = True) -> tuple[np.ndarray, np.ndarray, tuple[TruthObject, ...]]:
         """Like :meth:`render`, plus the depth image: Z along the optical axis in metres (float32

@@ -369,6 +369,14 @@ def make_scene(kind: str, seed: int, camera: CameraModel, mount: MountPose, **op
     rng = np.random.default_rng([int(seed), SCENE_KINDS.index(kind)])
     b = _Builder(rng, camera, mount)
     env = _build_greenhouse(b, opts) if kind == "greenhouse" else _build_warehouse(b, opts)
+    return scene_of(kind, seed, b, env, opts)
+
+
+def scene_of(kind: str, seed: int, b: _Builder, env: dict, opts: dict) -> SimScene:
+    """The :class:`SimScene` of what ``b`` laid out (``env``: the builder's floor kind, sky and
+    rail position), its light and camera effects drawn from ``b.rng`` (or taken from ``opts``, as
+    :func:`make_scene` describes)."""
+    rng, camera, mount = b.rng, b.camera, b.mount
     # light: mostly from above and somewhat from behind the camera
     yaw = math.radians(mount.yaw_deg)
     az = yaw + math.pi + rng.uniform(-1.4, 1.4)

@@ -152,6 +152,6 @@ def view_truths(objects: Sequence[SceneObject], mount: MountPose, R_cw: np.ndarr
             centre_cam_m=tuple(float(v) for v in centre - o),
             centre_robot_m=tuple(float(v) for v in mount.cam_to_robot(centre)),
             box_xyxy=box, visible_fraction=min(1.0, vis), contact_cam_m=contact,
-            normal_cam=normal, in_frame_fraction=in_frame, seen_box_xyxy=seen_box,
+            normal_cam=normal, in_frame_fraction=in_frame, seen_box_xyxy=seen_box, object_id=k,
         ))
     return tuple(out)
