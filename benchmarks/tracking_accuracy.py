@@ -2,7 +2,8 @@
 output, a 4-frame moving average, sigma coverage and track id switches, per class and method.
 
     python benchmarks/tracking_accuracy.py [--scenes agv,harvester] [--seeds 0,1,2] [--frames 150]
-        [--jitter-px 1.0] [--cut-p 0.02] [--drop-p 0.05] [--detector oracle|bundled] [--json FILE]
+        [--jitter-px 1.0] [--cut-p 0.02] [--drop-p 0.05] [--max-range-m 12] [--detector oracle|bundled]
+        [--json FILE]
 
 Each scene is a :class:`sim.sequences.Sequence` (``agv``: a warehouse aisle at 0.5-1.5 m/s,
 ``harvester``: a tomato row at 0.2-0.4 m/s; both with chassis vibration and floor slope). The
@@ -11,8 +12,10 @@ oracle detector turns each frame's truth into detections: every labelled object
 each edge moved by Gaussian noise of ``--jitter-px``; an object is missed with probability
 ``--drop-p``; with probability ``--cut-p`` per frame an object starts a half-occlusion of 3-10
 frames in which one side of its box (chosen at random) is cut back by 30-60 % and its confidence
-drops to 0.4. ``--detector bundled`` runs the bundled model on the rendered images instead
-(detections matched to truth by IoU >= 0.5; the rest are not scored).
+drops to 0.4. Objects farther than ``--max-range-m`` are neither detected by the oracle nor
+scored (a detector's reach: a crate 12 m away is 23 x 12 px at 640x480). ``--detector bundled``
+runs the bundled model on the rendered images instead (detections matched to truth by
+IoU >= 0.5; the rest are not scored).
 
 The rangers are built from a config the way ``edge run`` builds them (``edge.config`` validates
 it, ``edge.app.RangerCache`` builds the per-class rangers, ``edge.pipeline.Pipeline`` ranges the
@@ -23,11 +26,12 @@ and tomatoes hang or sit higher). Each method's targets go through its own track
 every target it sends with a range (coasted ones, flagged ``FLAG_PREDICTED``, included).
 
 Figures (errors in metres, range minus the truth object's range): RMS and median |error| of
-the raw ranges, of the tracker's ranges and of ``ma4`` (seed 003's smoothing: the mean of the last
-four raw ranges of the same truth object, from its fourth measurement on); ``1s``/``2s``: share of
-raw and of filtered errors within 1 and 2 sigma of the sigma sent with them; ``sw/100``: track id
-changes per truth object per 100 frames in which it was tracked; ``ok``: share of detections
-ranged; ``n``: raw ranges. Each figure is the median over the seeds.
+the raw ranges (``raw_rel``: median |error| / range), of the tracker's ranges and of ``ma4``
+(seed 003's smoothing: the mean of the last four raw ranges of the same truth object, from its
+fourth measurement on); ``1s``/``2s``: share of raw and of filtered errors within 1 and 2 sigma
+of the sigma sent with them; ``sw_100``: track id changes per truth object per 100 frames in
+which it was tracked; ``ok``: share of detections ranged; ``n``: raw ranges. Each figure is the
+median over the seeds.
 """
 
 from __future__ import annotations
@@ -108,9 +112,10 @@ class OracleDetector:
     """Detections from the truth (see the module docstring); ``detect`` returns them with the
     truth object id of each."""
 
-    def __init__(self, seed: int, jitter_px: float, cut_p: float, drop_p: float, classes) -> None:
+    def __init__(self, seed: int, jitter_px: float, cut_p: float, drop_p: float, classes,
+                 max_range_m: float = math.inf) -> None:
         self.rng = np.random.default_rng([seed, 23, 7])
-        self.jitter_px, self.cut_p, self.drop_p = jitter_px, cut_p, drop_p
+        self.jitter_px, self.cut_p, self.drop_p, self.max_range_m = jitter_px, cut_p, drop_p, max_range_m
         self.classes = set(classes)
         self._cuts: dict[int, list] = {}  # object id -> [frames left, side 0..3, fraction cut]
 
@@ -119,11 +124,13 @@ class OracleDetector:
         boxes, conf, cls, oids = [], [], [], []
         w, h = size_wh
         for t in truths:
-            if t.class_name not in self.classes or not t.is_labelled():
+            if t.class_name not in self.classes or not t.is_labelled() \
+                    or np.linalg.norm(t.centre_cam_m) > self.max_range_m:
                 continue
             cut = self._cuts.get(t.object_id)
             if cut is None and rng.random() < self.cut_p:
-                cut = self._cuts[t.object_id] = [int(rng.integers(3, 11)), int(rng.integers(0, 4)), rng.uniform(0.3, 0.6)]
+                cut = [int(rng.integers(3, 11)), int(rng.integers(0, 4)), rng.uniform(0.3, 0.6)]
+                self._cuts[t.object_id] = cut
             if rng.random() < self.drop_p:
                 self._tick(t.object_id)
                 continue
@@ -181,6 +188,7 @@ class Tally:
     """What one (class, method) collected on one sequence."""
 
     raw: list = field(default_factory=list)  # (error m, sigma or None)
+    rel: list = field(default_factory=list)  # |error| / range
     filtered: list = field(default_factory=list)
     ma4: list = field(default_factory=list)
     detections: int = 0
@@ -225,6 +233,7 @@ class MethodRun:
             tally.ranged += 1
             err = t.range_m - truth_range[oid]
             tally.raw.append((err, t.sigma_m))
+            tally.rel.append(abs(err) / truth_range[oid])
             recent = self._recent[oid]
             recent.append(t.range_m)
             if len(recent) == 4:
@@ -277,7 +286,7 @@ def _cover(errs: list, k: float) -> Optional[float]:
 def figures(t: Tally) -> dict[str, Optional[float]]:
     return {
         "n": float(len(t.raw)),
-        "raw_rms": _rms(t.raw), "raw_med": _med(t.raw),
+        "raw_rms": _rms(t.raw), "raw_med": _med(t.raw), "raw_rel": float(np.median(t.rel)) if t.rel else None,
         "filt_rms": _rms(t.filtered), "filt_med": _med(t.filtered),
         "ma4_rms": _rms(t.ma4), "ma4_med": _med(t.ma4),
         "raw_1s": _cover(t.raw, 1), "raw_2s": _cover(t.raw, 2),
@@ -292,11 +301,12 @@ def run_sequence(scene: str, seed: int, frames: int, args, camera_detector=None)
     runs = {m: MethodRun(scene, m) for m in method_columns(scene)}
     camera = next(iter(runs.values())).camera
     seq = Sequence(scene, seed, frames, camera)
-    oracle = OracleDetector(seed, args.jitter_px, args.cut_p, args.drop_p, NAMES)
+    oracle = OracleDetector(seed, args.jitter_px, args.cut_p, args.drop_p, NAMES, args.max_range_m)
     w, h = camera.image_size_wh
     blank = np.zeros((h, w, 3), np.uint8)
     for sf in seq.frames(image=camera_detector is not None):
         truth_range = {t.object_id: float(np.linalg.norm(t.centre_cam_m)) for t in sf.truths}
+        truth_range = {k: r for k, r in truth_range.items() if r <= args.max_range_m}
         if camera_detector is None:
             dets, oids = oracle.detect(sf.truths, (w, h))
             image = blank
@@ -310,7 +320,8 @@ def run_sequence(scene: str, seed: int, frames: int, args, camera_detector=None)
     return {(cls, m): figures(tally) for m, run in runs.items() for cls, tally in run.tallies.items()}
 
 
-COLUMNS = (("n", "{:6.0f}"), ("raw_rms", "{:8.3f}"), ("raw_med", "{:8.3f}"), ("filt_rms", "{:8.3f}"),
+COLUMNS = (("n", "{:6.0f}"), ("raw_rms", "{:8.3f}"), ("raw_med", "{:8.3f}"), ("raw_rel", "{:7.1%}"),
+           ("filt_rms", "{:8.3f}"),
            ("filt_med", "{:8.3f}"), ("ma4_rms", "{:8.3f}"), ("ma4_med", "{:8.3f}"), ("raw_1s", "{:6.0%}"),
            ("raw_2s", "{:6.0%}"), ("filt_1s", "{:7.0%}"), ("filt_2s", "{:7.0%}"), ("sw_100", "{:7.2f}"),
            ("ok", "{:5.0%}"))
@@ -345,6 +356,7 @@ def main(argv=None) -> int:
     ap.add_argument("--jitter-px", type=float, default=1.0)
     ap.add_argument("--cut-p", type=float, default=0.02)
     ap.add_argument("--drop-p", type=float, default=0.05)
+    ap.add_argument("--max-range-m", type=float, default=12.0)
     ap.add_argument("--detector", choices=("oracle", "bundled"), default="oracle")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures (per seed and medians) here")
     args = ap.parse_args(argv)
@@ -355,7 +367,8 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in args.seeds.split(",") if s]
     t0 = time.perf_counter()
     print(f"tracking_accuracy: seeds {seeds} x {args.frames} frames, detector {args.detector}, jitter "
-          f"{args.jitter_px} px, cut p {args.cut_p}, drop p {args.drop_p}; errors in m, medians over seeds")
+          f"{args.jitter_px} px, cut p {args.cut_p}, drop p {args.drop_p}, objects within {args.max_range_m} m; "
+          "errors in m, medians over seeds")
     dump = {}
     for scene in scenes:
         detector = build_detector(build_config(scene, method_columns(scene)[0])) if args.detector == "bundled" else None

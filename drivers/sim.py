@@ -4,6 +4,7 @@ truth on every frame."""
 from __future__ import annotations
 
 import logging
+import math
 from typing import Optional
 
 import numpy as np
@@ -14,6 +15,7 @@ from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
 from sim.render import SimScene
 from sim.scenes import SCENE_KINDS, default_mount, make_scene
+from sim.sequences import MOTIONS, Sequence
 
 log = logging.getLogger(__name__)
 
@@ -25,8 +27,10 @@ class SimSource(ThreadedSource):
     NaN where nothing is hit; for stereo, the left view's), ``loop`` (1: the drive restarts every ``period`` seconds, 0: the source ends
     after one period), ``period`` (10 s), ``noise`` (1), ``cache`` (0; 1 keeps the frames of the
     first period and replays them on later loops, so a long run costs the CPU no rendering after
-    the first period: about 0.9 MB per 640x480 frame, fps·period frames). Frame time on the
-    scene's clock is seq / fps (seq / 15 when fps = 0)."""
+    the first period: about 0.9 MB per 640x480 frame, fps·period frames), ``motion`` (``agv`` in
+    the warehouse, ``harvester`` in the greenhouse: the robot of :mod:`sim.sequences`, with its
+    speed, vibration and floor slope, through that sequence's scene; its mount is ``mount``, the
+    motion's own when None). Frame time on the scene's clock is seq / fps (seq / 15 when fps = 0)."""
 
     def __init__(self, url: str, camera: CameraModel, mount: Optional[MountPose] = None) -> None:
         super().__init__(url)
@@ -37,15 +41,22 @@ class SimSource(ThreadedSource):
         self.seed, self.fps, self.baseline_m, self.depth = options.seed, options.fps, options.baseline_m, options.depth
         self.loop, self.period_s, self.noise, self.cache = options.loop, options.period_s, options.noise, options.cache
         self.kind = kind
+        self.motion = options.motion
         self.camera = camera
-        self.mount = mount if mount is not None else default_mount(kind)
+        if mount is None:
+            mount = MOTIONS[self.motion].mount if self.motion else default_mount(kind)
+        self.mount = mount
         self.scene: Optional[SimScene] = None
         self._pacer: Optional[Pacer] = None
         self._n = 0
         self._cached: dict[int, tuple[np.ndarray, dict]] = {}
 
     def _open_device(self) -> None:
-        self.scene = make_scene(self.kind, self.seed, self.camera, self.mount)
+        if self.motion:
+            n_frames = max(1, int(math.ceil(self.period_s * (self.fps if self.fps > 0 else 15.0))))
+            self.scene = Sequence(self.motion, self.seed, n_frames, self.camera, mount=self.mount).scene
+        else:
+            self.scene = make_scene(self.kind, self.seed, self.camera, self.mount)
         self._pacer = Pacer(self.fps, self._stop)
         self._n = 0
         self.synchronous = self.fps <= 0  # rendered on demand in read(): nothing dropped

@@ -7,16 +7,19 @@ from dataclasses import dataclass
 
 from edge.urls import parse_url
 
-__all__ = ["SIM_OPTIONS", "SimUrl", "parse_sim_url"]
+__all__ = ["MOTION_SCENES", "SIM_OPTIONS", "SimUrl", "parse_sim_url"]
 
-SIM_OPTIONS = ("seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache")
+SIM_OPTIONS = ("seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache", "motion")
+#: The moving robots of ``?motion=`` (``sim.sequences.MOTIONS``) and the scene each drives through.
+MOTION_SCENES = {"agv": "warehouse", "harvester": "greenhouse"}
 
 
 @dataclass(frozen=True)
 class SimUrl:
     """``kind`` (the scene's name, lower case, not checked here), ``seed``, ``fps`` (0: as fast as
     the consumer reads), ``baseline_m`` (``stereo``; 0: mono), ``depth``, ``loop``, ``period_s``,
-    ``noise``, ``cache``; see :class:`drivers.sim.SimSource`."""
+    ``noise``, ``cache``, ``motion`` (empty: the straight slow drive); see
+    :class:`drivers.sim.SimSource`."""
 
     kind: str
     seed: int = 0
@@ -27,6 +30,7 @@ class SimUrl:
     period_s: float = 10.0
     noise: bool = True
     cache: bool = False
+    motion: str = ""
 
     @property
     def clock_fps(self) -> float:
@@ -51,7 +55,11 @@ def parse_sim_url(url: str, error: type[Exception] = ValueError) -> SimUrl:
         period_s=q.number("period", 10.0),
         noise=q.flag("noise", True),
         cache=q.flag("cache", False),
+        motion=(q.get("motion") or "").lower(),
     )
     if sim.fps < 0 or sim.baseline_m < 0 or sim.period_s <= 0:
         raise error(f"{url}: fps and stereo must be >= 0 and period > 0")
+    if sim.motion and MOTION_SCENES.get(sim.motion) != sim.kind:
+        forms = ", ".join(f"sim://{scene}?motion={m}" for m, scene in MOTION_SCENES.items())
+        raise error(f"{url}: motion {sim.motion!r} is not a motion of this scene; choose from {forms}")
     return sim

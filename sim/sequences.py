@@ -160,13 +160,16 @@ class _Waves:
 
 class Sequence:
     """``n_frames`` frames of ``motion`` (a name of :data:`MOTIONS` or a :class:`Motion`) seen by
-    ``camera``, deterministic per ``seed``. ``vibration_deg``, ``slope_deg`` and ``speed_mps``
-    (a (min, max) pair) override the motion's; ``noise`` is the renderer's sensor noise."""
+    ``camera``, deterministic per ``seed``. ``mount``, ``vibration_deg``, ``slope_deg`` and
+    ``speed_mps`` (a (min, max) pair) override the motion's; ``noise`` is the renderer's sensor
+    noise. The sequence's scene (``scene``) renders any time on the path (``SimScene.pose_at``)."""
 
     def __init__(self, motion: Union[str, Motion], seed: int, n_frames: int, camera: CameraModel, *,
-                 vibration_deg: Optional[float] = None, slope_deg: Optional[float] = None,
+                 mount: Optional[MountPose] = None, vibration_deg: Optional[float] = None, slope_deg: Optional[float] = None,
                  speed_mps: Optional[tuple[float, float]] = None, noise: bool = True) -> None:
         m = MOTIONS[motion] if isinstance(motion, str) else motion
+        if mount is not None:
+            m = replace(m, mount=mount)
         if vibration_deg is not None:
             m = replace(m, vibration_deg=float(vibration_deg))
         if slope_deg is not None:
@@ -177,7 +180,8 @@ class Sequence:
             raise ValueError(f"Sequence: speed {m.speed_mps}, {n_frames} frames, {m.fps} fps")
         self.motion, self.seed, self.n_frames, self.camera, self.noise = m, int(seed), int(n_frames), camera, noise
         self.mount = m.mount
-        rng = np.random.default_rng([self.seed, 23, list(MOTIONS).index(m.name) if m.name in MOTIONS else 99])
+        motion_key = list(MOTIONS).index(m.name) if m.name in MOTIONS else 99
+        rng = np.random.default_rng([self.seed, 23, motion_key])
         lo, hi = m.speed_mps
         self._v0 = float(rng.uniform(lo, hi))
         self._dv = min(self._v0 - lo, hi - self._v0, 0.25 * (hi - lo))
@@ -190,7 +194,7 @@ class Sequence:
         self._slope = _Waves(rng, math.radians(m.slope_deg), k_lo, k_hi)  # dh/ds, the floor height's slope
         self._cross = _Waves(rng, math.radians(m.slope_deg) / 2, k_lo, k_hi)
         self.path_m = self._distance(self.t_of(self.n_frames - 1))
-        layout_rng = np.random.default_rng([self.seed, 23, 1000 + (list(MOTIONS).index(m.name) if m.name in MOTIONS else 99)])
+        layout_rng = np.random.default_rng([self.seed, 23, 1000 + motion_key])
         b = _Builder(layout_rng, camera, self.mount)
         env = _lay_aisle(b, self.path_m) if m.scene == "warehouse" else _lay_row(b, self.path_m)
         self.scene: SimScene = scene_of(m.scene, self.seed, b, env, {})

@@ -160,3 +160,31 @@ def test_benchmark_smoke(capsys):
     rows = {tuple(line.split()[:2]): line.split()[2:] for line in out.splitlines() if line.startswith(("box", "label"))}
     assert set(rows) >= {("box", "known_size"), ("box", "ground_plane"), ("box", "fused"), ("label", "known_size")}
     assert all(float(cells[0]) > 0 for cells in rows.values())  # n raw ranges
+
+
+def test_sim_source_motion_option_drives_the_sequence(cam):
+    from drivers.sim import SimSource
+    from drivers.sim_url import MOTION_SCENES
+
+    assert MOTION_SCENES == {name: m.scene for name, m in MOTIONS.items()}
+    with SimSource("sim://warehouse?motion=agv&seed=3&fps=0&loop=0&period=0.14&noise=0", cam) as src:
+        frames = []
+        while (f := src.read(5.0)) is not None:
+            frames.append(f)
+    assert len(frames) == 3  # t = 0, 1/15, 2/15 s
+    seq = Sequence("agv", 3, 3, cam, noise=False)
+    for f in frames:
+        want = seq.frame(f.seq, image=True)
+        assert f.truth == want.truths
+        assert np.array_equal(f.image, want.image)
+    assert frames[0].truth != frames[2].truth  # the robot moved
+
+
+def test_sim_source_motion_must_fit_the_scene(cam):
+    from drivers.sim import SimSource
+    from edge.errors import CameraError
+
+    with pytest.raises(CameraError, match="motion 'agv' is not a motion of this scene"):
+        SimSource("sim://greenhouse?motion=agv", cam)
+    with pytest.raises(CameraError, match="sim://greenhouse\\?motion=harvester"):
+        SimSource("sim://warehouse?motion=tractor", cam)
