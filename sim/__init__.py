@@ -9,7 +9,9 @@ Modules: :mod:`sim.rays` (pixel rays and projection through the lens distortion)
 (spheres, plates, cuboids, the light), :mod:`sim.render` (:class:`SimScene`: mono, depth and
 stereo renders), :mod:`sim.truth` (analytic ground truth, ``edge.types.TruthObject``),
 :mod:`sim.scenes` (the greenhouse and warehouse builders, :func:`make_scene`),
-:mod:`sim.samples` (training samples), :mod:`sim.chessboard` (calibration targets).
+:mod:`sim.samples` (training samples), :mod:`sim.chessboard` (calibration targets),
+:mod:`sim.sequences` (a moving robot's frames with truth: an AGV in an aisle, a harvester along a
+row; ``Sequence``, ``MOTIONS``).
 
 The public names are importable from the package: :func:`make_scene`, :class:`SimScene`
 (``render``, ``render_depth``, ``render_stereo``), :func:`default_mount`, ``SCENE_KINDS``,
