@@ -389,13 +389,35 @@ class LinkConfig(_Section):
 
 
 class TrackingConfig(_Section):
-    """Track ids: a target keeps its id from frame to frame while its box overlaps its last
-    one (same class, IoU >= ``iou_min``); a track unseen for more than ``max_missed`` frames ends.
-    Ids only: no prediction and no smoothing of what was measured."""
+    """Tracks (:mod:`edge.tracking`): two-stage association (detections of at least
+    ``high_confidence`` first, then those down to ``low_confidence`` against the tracks left; only
+    strong ones start tracks) by class, box overlap (IoU >= ``iou_min``) and predicted 3D
+    position; a track unseen for more than ``max_missed`` frames ends. With ``filter`` each track
+    has a constant-velocity Kalman filter in the robot frame (:mod:`edge.filter3d`): process noise
+    ``accel_sigma_mps2``, velocity prior ``speed_sigma_mps``, lateral measurement sigma
+    ``range * tan(bearing_sigma_deg)``, gate ``gate_chi2``; ``send`` says whether the filtered or
+    the raw values go out; ``predict_to_send`` predicts them to the time of sending."""
 
     enabled: bool = True
     iou_min: Annotated[float, Field(gt=0, le=1)] = 0.3
     max_missed: Annotated[int, Field(ge=0, le=1000)] = 3
+    high_confidence: Fraction = 0.25
+    low_confidence: Fraction = 0.1
+    filter: bool = True
+    send: Literal["filtered", "raw"] = "filtered"
+    accel_sigma_mps2: Annotated[float, Field(gt=0, le=100)] = 1.0
+    speed_sigma_mps: Annotated[float, Field(gt=0, le=100)] = 2.0
+    bearing_sigma_deg: Annotated[float, Field(gt=0, lt=45)] = 0.3
+    gate_chi2: Annotated[float, Field(gt=0, le=1000)] = 11.345
+    predict_to_send: bool = False
+
+    @model_validator(mode="after")
+    def _confidences_ordered(self) -> "TrackingConfig":
+        if self.low_confidence > self.high_confidence:
+            raise PydanticCustomError(
+                "tracking", "low_confidence {low} is above high_confidence {high}",
+                {"low": self.low_confidence, "high": self.high_confidence})
+        return self
 
 
 class PipelineConfig(_Section):

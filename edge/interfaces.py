@@ -127,11 +127,12 @@ class Ranger(Protocol):
 
 
 class Tracker(Protocol):
-    """Gives targets stable track ids across frames."""
+    """Gives targets stable track ids across frames (and may filter their positions)."""
 
     def update(self, targets: Sequence[Target], t_mono_ns: int) -> list[Target]:
-        """This frame's targets with their track ids (same order, nothing else changed);
-        ``t_mono_ns`` is the frame's capture time."""
+        """The targets to send for this frame, nearest first, with their track ids (values
+        filtered or as measured, coasted tracks added, unused weak detections left out: see
+        :mod:`edge.tracking`); ``t_mono_ns`` is the frame's capture time."""
 
     def reset(self) -> None:
         """Forget every track (a new source: earlier boxes mean nothing)."""

@@ -1,14 +1,32 @@
-"""Track IDs: the same object keeps the same ``track_id`` from frame to frame.
+"""Tracks: the same object keeps the same ``track_id`` from frame to frame, and its position is
+filtered over time.
 
-:class:`Tracker` associates each frame's targets with the live tracks of the same class, greedily
-by the IoU of their ``box_xyxy`` (highest first, at least ``iou_min``, each track and each target
-used once). A target left over starts a new track; a track left without a target for more than
-``max_missed`` consecutive frames is dropped.
+:class:`Tracker` associates each frame's targets with the live tracks in two stages, in the
+manner of ByteTrack (Zhang et al., "ByteTrack: Multi-Object Tracking by Associating Every
+Detection Box"): first the detections of at least ``high_confidence`` against every live track,
+then the weaker ones (``low_confidence`` up to ``high_confidence``) against the tracks left. A
+weak detection continues a track but never starts one, and one that continues none is dropped
+(ByteTrack's background); below ``low_confidence`` a detection is not used at all. Only strong
+detections start tracks.
 
-What it deliberately does not do: it never predicts or coasts (a track without a detection in
-this frame sends nothing, so nothing predicted is ever sent as if measured; ``FLAG_PREDICTED``
-stays unused), and it never smooths ranges (an average lags and sends values no frame measured).
-It only sets ``track_id``; every other field of a target passes through as it came.
+A pair is possible when the class is the same and the boxes overlap by at least ``iou_min``.
+Among the possible pairs, taken greedily best first: those where the track's predicted 3D
+position and the measured one agree (squared Mahalanobis distance within ``gate_chi2``) come
+first, nearest first; then the pairs without a 3D test (no filter or no position), by IoU; then
+the pairs whose 3D positions disagree, by IoU. So a box cut by an occluder still continues its
+track when nothing else does (the track counts as seen), but its range is gated and not fused.
+
+Every track with a position has a constant-velocity Kalman filter in the robot frame
+(:mod:`edge.filter3d`), fed with each measurement's own covariance: the target's ``sigma_m``
+along the line of sight from the camera (the mount pose's optical centre) and
+``range * tan(bearing_sigma)`` across it. With ``send: filtered`` the filter's position, its
+range from the camera and the range's 1-sigma are sent; a target without a position this frame
+is sent as measured (unknown), its track goes on by box. A track whose measurements were gated
+for more than ``max_missed`` frames in a row (at least one) restarts its filter from the
+measurement: the prediction had lost the object. A track with a filter that is missed is
+coasted: sent as predicted (``FLAG_PREDICTED``, status ``predicted``) for up to ``max_missed``
+frames, then it ends. With ``predict_to_send`` the sent position is predicted to the time of
+sending (the tracker's clock when it returns) instead of the capture time.
 
 Ids are 1..65535 (the wire's uint16, 0 meaning untracked); they count up, wrap past 65535 back
 to 1, and skip any id that is still alive.
@@ -18,52 +36,102 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
+import time
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from edge.camera_model import MountPose
 from edge.errors import ConfigError
+from edge.filter3d import CHI2_3DOF_99, CVFilter3D, as_point, measurement_covariance, range_sigma_m
 from edge.metrics import box_iou_xyxy, greedy_match
-from edge.types import Target
+from edge.results import sort_nearest_first
+from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, Target
 
 log = logging.getLogger(__name__)
 
 TRACK_ID_MIN = 1
 TRACK_ID_MAX = 0xFFFF
+SEND_MODES = ("filtered", "raw")
+
+# Pair scores for the greedy matcher: tier + a value in [0, 1] (higher is better).
+_TIER_3D_AGREE, _TIER_NO_3D, _TIER_3D_DISAGREE = 4.0, 2.0, 0.0
+_NO_PAIR = -1.0
 
 
 @dataclass
 class _Track:
     track_id: int
     class_id: int
-    box_xyxy: tuple[float, float, float, float]
+    last: Target  # the last detection's target, as measured
     missed: int = 0  # consecutive frames without a detection
+    gated: int = 0  # consecutive measurements outside the gate
+    kf: Optional[CVFilter3D] = None
+
+
+def _check_fraction(name: str, v, lo_open: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+            (0.0 < float(v) if lo_open else 0.0 <= float(v)) and float(v) <= 1.0):
+        raise ConfigError(f"tracking.{name}: {v!r} is not in {'(0' if lo_open else '[0'}, 1]")
+    return float(v)
+
+
+def _check_positive(name: str, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+        raise ConfigError(f"tracking.{name}: {v!r} is not a finite number > 0")
+    return float(v)
 
 
 class Tracker:
-    """Gives targets stable track ids by class-gated greedy IoU association.
+    """Two-stage association, stable ids and a per-track 3D filter (see the module docstring).
 
     ``iou_min`` in (0, 1]: the least IoU between a track's last box and a new box to be the same
-    object. ``max_missed`` >= 0: how many consecutive frames a track may go undetected and keep
-    its id. ``first_track_id`` is the first id handed out (1 unless a test wants to start near
-    the wrap).
+    object. ``max_missed`` >= 0: how many consecutive frames a track may go undetected (coasting)
+    and keep its id. ``mount``: the camera's pose on the robot (its optical centre is where the
+    lines of sight start). ``filter`` False: ids only, every field passed through as measured and
+    nothing coasted. ``send`` ``raw``: the filter runs (for association) but what was measured is
+    sent, and nothing is coasted. ``first_track_id`` is the first id handed out (1 unless a test
+    wants to start near the wrap); ``clock_ns`` is the send-time clock of ``predict_to_send``.
     """
 
-    def __init__(self, iou_min: float = 0.3, max_missed: int = 3, *, first_track_id: int = TRACK_ID_MIN) -> None:
-        if isinstance(iou_min, bool) or not isinstance(iou_min, (int, float)) or not 0.0 < float(iou_min) <= 1.0:
-            raise ConfigError(f"tracking.iou_min: {iou_min!r} is not in (0, 1]")
+    def __init__(self, iou_min: float = 0.3, max_missed: int = 3, *, mount: Optional[MountPose] = None,
+                 filter: bool = True, send: str = "filtered", high_confidence: float = 0.25,
+                 low_confidence: float = 0.1, accel_sigma_mps2: float = 1.0, speed_sigma_mps: float = 2.0,
+                 bearing_sigma_deg: float = 0.3, gate_chi2: float = CHI2_3DOF_99, predict_to_send: bool = False,
+                 first_track_id: int = TRACK_ID_MIN, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.iou_min = _check_fraction("iou_min", iou_min, lo_open=True)
         if isinstance(max_missed, bool) or not isinstance(max_missed, int) or max_missed < 0:
             raise ConfigError(f"tracking.max_missed: {max_missed!r} is not an integer >= 0")
         if isinstance(first_track_id, bool) or not isinstance(first_track_id, int) \
                 or not TRACK_ID_MIN <= first_track_id <= TRACK_ID_MAX:
             raise ConfigError(
                 f"Tracker first_track_id: {first_track_id!r} is not in {TRACK_ID_MIN}..{TRACK_ID_MAX}")
-        self.iou_min = float(iou_min)
+        if send not in SEND_MODES:
+            raise ConfigError(f"tracking.send: {send!r} is not one of {', '.join(SEND_MODES)}")
+        self.high_confidence = _check_fraction("high_confidence", high_confidence)
+        self.low_confidence = _check_fraction("low_confidence", low_confidence)
+        if self.low_confidence > self.high_confidence:
+            raise ConfigError(f"tracking.low_confidence: {low_confidence!r} is above high_confidence "
+                              f"{high_confidence!r}")
+        self.accel_sigma_mps2 = _check_positive("accel_sigma_mps2", accel_sigma_mps2)
+        self.speed_sigma_mps = _check_positive("speed_sigma_mps", speed_sigma_mps)
+        self.bearing_sigma_rad = math.radians(_check_positive("bearing_sigma_deg", bearing_sigma_deg))
+        if not self.bearing_sigma_rad < math.pi / 4:
+            raise ConfigError(f"tracking.bearing_sigma_deg: {bearing_sigma_deg!r} is not below 45")
+        self.gate_chi2 = _check_positive("gate_chi2", gate_chi2)
         self.max_missed = max_missed
+        self.filter = bool(filter)
+        self.send = send
+        self.predict_to_send = bool(predict_to_send)
+        self.mount = mount if mount is not None else MountPose()
+        self._camera_m = self.mount.t_robot_m
+        self._clock_ns = clock_ns
         self._next_id = first_track_id
         self._tracks: dict[int, _Track] = {}  # by track id, oldest first
         self._last_t_ns: Optional[int] = None
+        self.gated_total = 0  # measurements not fused because they fell outside the gate
 
     @property
     def live_track_ids(self) -> frozenset[int]:
@@ -85,54 +153,144 @@ class Tracker:
         self._next_id = TRACK_ID_MIN if tid >= TRACK_ID_MAX else tid + 1
         return tid
 
-    def update(self, targets: Sequence[Target], t_mono_ns: int) -> list[Target]:
-        """Associate this frame's targets with the live tracks; return new Targets (same order,
-        every field but ``track_id`` untouched). A frame older than the last one starts a new
-        timeline: the tracks are forgotten first."""
-        if self._last_t_ns is not None and t_mono_ns < self._last_t_ns:
-            log.info("tracker: frame time went back (%d < %d ns), tracks reset", t_mono_ns, self._last_t_ns)
-            self.reset()
-        self._last_t_ns = int(t_mono_ns)
+    # ----- the measurement model ------------------------------------------------------------
+    def _measurement(self, t: Target) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """A target's robot-frame position and its covariance; None without a position, or
+        without a finite sigma (nothing to weigh it by)."""
+        z = as_point(t.xyz_robot_m)
+        if z is None or t.sigma_m is None or not math.isfinite(t.sigma_m) or t.sigma_m < 0:
+            return None
+        if not np.linalg.norm(z - self._camera_m) > 0:
+            return None
+        sigma = max(float(t.sigma_m), 1e-4)  # a zero sigma would make the covariance singular
+        return z, measurement_covariance(z, self._camera_m, sigma, self.bearing_sigma_rad)
 
-        ids: list[int] = [0] * len(targets)
-        tracks_by_class: dict[int, list[_Track]] = {}
-        for trk in self._tracks.values():
-            tracks_by_class.setdefault(trk.class_id, []).append(trk)
-        targets_by_class: dict[int, list[int]] = {}
-        for i, t in enumerate(targets):
-            targets_by_class.setdefault(int(t.class_id), []).append(i)
-
-        matched: set[int] = set()  # track ids
-        for cid, tgt_idx in targets_by_class.items():
-            tracks = tracks_by_class.get(cid)
-            if not tracks:
+    # ----- association ----------------------------------------------------------------------
+    def _scores(self, tracks: list[_Track], targets: Sequence[Target], idx: list[int],
+                meas: list[Optional[tuple[np.ndarray, np.ndarray]]], t_ns: int) -> np.ndarray:
+        """Pair scores of one class's tracks (rows) and detections (columns); ``_NO_PAIR`` where
+        the boxes overlap less than ``iou_min``."""
+        iou = box_iou_xyxy(np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4),
+                           np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4))
+        score = np.full(iou.shape, _NO_PAIR)
+        preds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for r, c in zip(*np.nonzero(iou >= self.iou_min)):
+            trk, m = tracks[r], meas[idx[c]]
+            if trk.kf is None or m is None:
+                score[r, c] = _TIER_NO_3D + iou[r, c]
                 continue
-            iou = box_iou_xyxy(
-                np.array([trk.box_xyxy for trk in tracks], dtype=np.float64),
-                np.array([targets[i].box_xyxy for i in tgt_idx], dtype=np.float64),
-            )
-            for r, c in greedy_match(iou, self.iou_min):
-                trk, i = tracks[r], tgt_idx[c]
-                trk.box_xyxy = _box_tuple(targets[i].box_xyxy)
-                trk.missed = 0
-                matched.add(trk.track_id)
-                ids[i] = trk.track_id
+            if r not in preds:
+                preds[r] = trk.kf.predicted(t_ns)
+            x, P = preds[r]
+            z, R = m
+            y = z - x[:3]
+            d2 = float(y @ np.linalg.solve(P[:3, :3] + R, y))
+            if d2 <= self.gate_chi2:
+                score[r, c] = _TIER_3D_AGREE + 1.0 - d2 / self.gate_chi2
+            else:
+                score[r, c] = _TIER_3D_DISAGREE + iou[r, c]
+        return score
 
+    def _associate(self, tracks: list[_Track], targets: Sequence[Target], idx: list[int],
+                   meas, t_ns: int) -> list[tuple[_Track, int]]:
+        """Greedy best-first pairs of ``tracks`` and the detections ``idx``, class by class."""
+        by_class: dict[int, list[_Track]] = {}
+        for trk in tracks:
+            by_class.setdefault(trk.class_id, []).append(trk)
+        dets_by_class: dict[int, list[int]] = {}
+        for i in idx:
+            dets_by_class.setdefault(int(targets[i].class_id), []).append(i)
+        pairs = []
+        for cid, det_idx in dets_by_class.items():
+            cls_tracks = by_class.get(cid)
+            if not cls_tracks:
+                continue
+            score = self._scores(cls_tracks, targets, det_idx, meas, t_ns)
+            pairs += [(cls_tracks[r], det_idx[c]) for r, c in greedy_match(score, 0.0)]
+        return pairs
+
+    # ----- one frame ------------------------------------------------------------------------
+    def update(self, targets: Sequence[Target], t_mono_ns: int) -> list[Target]:
+        """Associate this frame's targets with the live tracks; return the targets to send,
+        nearest first: the detections used (with ids, filtered values where filtering), then
+        the coasted tracks. A frame older than the last one starts a new timeline: the tracks
+        are forgotten first."""
+        t_ns = int(t_mono_ns)
+        if self._last_t_ns is not None and t_ns < self._last_t_ns:
+            log.info("tracker: frame time went back (%d < %d ns), tracks reset", t_ns, self._last_t_ns)
+            self.reset()
+        self._last_t_ns = t_ns
+
+        meas = [self._measurement(t) if self.filter else None for t in targets]
+        high = [i for i, t in enumerate(targets) if t.confidence >= self.high_confidence]
+        low = [i for i, t in enumerate(targets) if self.low_confidence <= t.confidence < self.high_confidence]
+        live = list(self._tracks.values())
+        pairs = self._associate(live, targets, high, meas, t_ns)
+        taken = {id(trk) for trk, _ in pairs}
+        pairs += self._associate([trk for trk in live if id(trk) not in taken], targets, low, meas, t_ns)
+
+        out: dict[int, Target] = {}  # by input index
+        matched: set[int] = set()
+        for trk, i in pairs:
+            matched.add(trk.track_id)
+            trk.missed = 0
+            out[i] = self._continue(trk, targets[i], meas[i], t_ns)
+        coasted = []
         for tid in list(self._tracks):
-            if tid not in matched:
-                trk = self._tracks[tid]
-                trk.missed += 1
-                if trk.missed > self.max_missed:
-                    del self._tracks[tid]
-
-        for i, t in enumerate(targets):
-            if ids[i] == 0:
+            if tid in matched:
+                continue
+            trk = self._tracks[tid]
+            trk.missed += 1
+            if trk.missed > self.max_missed:
+                del self._tracks[tid]
+            elif trk.kf is not None and self.send == "filtered":
+                coasted.append(self._coasted(trk, t_ns))
+        used = {i for _, i in pairs}
+        for i in high:
+            if i not in used:
                 tid = self._new_id()
-                self._tracks[tid] = _Track(tid, int(t.class_id), _box_tuple(t.box_xyxy))
-                ids[i] = tid
-        return [dataclasses.replace(t, track_id=tid) for t, tid in zip(targets, ids)]
+                trk = _Track(tid, int(targets[i].class_id), targets[i])
+                self._tracks[tid] = trk
+                out[i] = self._continue(trk, targets[i], meas[i], t_ns)
+        return sort_nearest_first([out[i] for i in sorted(out)] + coasted)
 
+    def _continue(self, trk: _Track, t: Target, m, t_ns: int) -> Target:
+        """Fuse the track's new detection and make the target to send."""
+        trk.last = t
+        if m is not None:
+            z, R = m
+            if trk.kf is None:
+                trk.kf = self._new_filter(z, R, t_ns)
+            elif trk.kf.update(z, R, t_ns):
+                trk.gated = 0
+            else:
+                trk.gated += 1
+                self.gated_total += 1
+                if trk.gated > max(1, self.max_missed):
+                    trk.kf, trk.gated = self._new_filter(z, R, t_ns), 0
+        elif trk.kf is not None:
+            trk.kf.predict(t_ns)
+        if self.send == "filtered" and trk.kf is not None and m is not None:
+            return self._filtered(dataclasses.replace(t, track_id=trk.track_id), trk.kf, t_ns)
+        return dataclasses.replace(t, track_id=trk.track_id)
 
-def _box_tuple(box_xyxy) -> tuple[float, float, float, float]:
-    x1, y1, x2, y2 = (float(v) for v in box_xyxy)
-    return (x1, y1, x2, y2)
+    def _new_filter(self, z: np.ndarray, R: np.ndarray, t_ns: int) -> CVFilter3D:
+        return CVFilter3D(z, R, t_ns, accel_sigma_mps2=self.accel_sigma_mps2,
+                          speed_sigma_mps=self.speed_sigma_mps, gate_chi2=self.gate_chi2)
+
+    def _filtered(self, t: Target, kf: CVFilter3D, t_ns: int) -> Target:
+        """``t`` with the filter's position, range and range sigma (at the send time with
+        ``predict_to_send``)."""
+        x, P = kf.predicted(max(t_ns, self._clock_ns())) if self.predict_to_send else (kf.x, kf.P)
+        p = x[:3]
+        r, sigma = range_sigma_m(p, P[:3, :3], self._camera_m)
+        cam = self.mount.robot_to_cam(p)
+        return dataclasses.replace(t, xyz_robot_m=tuple(float(v) for v in p), xyz_cam_m=tuple(float(v) for v in cam),
+                                   range_m=r, sigma_m=sigma)
+
+    def _coasted(self, trk: _Track, t_ns: int) -> Target:
+        """The target of a missed track: its filter predicted to this frame, flagged."""
+        trk.kf.predict(t_ns)
+        t = dataclasses.replace(trk.last, track_id=trk.track_id, status="predicted",
+                                flags=(int(trk.last.flags) & ~FLAG_CLAMPED) | FLAG_PREDICTED)
+        return self._filtered(t, trk.kf, t_ns)

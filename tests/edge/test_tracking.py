@@ -8,10 +8,13 @@ import math
 import numpy as np
 import pytest
 
+from edge.app import build_tracker
+from edge.config import parse_config
 from edge.errors import ConfigError
+from edge.filter3d import measurement_covariance
 from edge.metrics import box_iou_xyxy, greedy_match
 from edge.tracking import Tracker
-from edge.types import FLAG_CLAMPED, Target
+from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, Target
 
 FRAME_NS = 33_333_333
 
@@ -200,21 +203,27 @@ def test_ids_of_live_tracks_are_unique():
 
 
 # ----- inputs, order, empty frames, reset ----------------------------------------------------------
-def test_inputs_not_mutated_and_other_fields_untouched():
+@pytest.mark.parametrize("filter_on", [True, False])
+def test_inputs_not_mutated_and_other_fields_untouched(filter_on):
+    # The camera at the robot's origin, level: robot (3, -0.1, 0.2) is camera (0.1, -0.2, 3). A new
+    # track's filter starts at its first measurement, so the filtered values are the measured ones.
     frame = [
-        tgt(10, 10, class_id=2, confidence=0.7, xyz_cam_m=(0.1, 0.2, 3.0), xyz_robot_m=(3.0, -0.1, 0.2),
+        tgt(10, 10, class_id=2, confidence=0.7, xyz_cam_m=(0.1, -0.2, 3.0), xyz_robot_m=(3.0, -0.1, 0.2),
             range_m=math.sqrt(0.01 + 0.04 + 9.0), sigma_m=0.05, method="known_size", flags=FLAG_CLAMPED),
         tgt(300, 10, class_id=0, status="no_ranging_configured", track_id=77),
     ]
     before = copy.deepcopy(frame)
-    out = Tracker().update(frame, 5)
+    out = Tracker(filter=filter_on).update(frame, 5)
     assert frame == before
     assert all(o is not f for o, f in zip(out, frame))
     for o, f in zip(out, frame):
         assert o.track_id not in (0, f.track_id)
         for field in ("class_name", "class_id", "confidence", "box_xyxy", "xyz_cam_m", "xyz_robot_m",
                       "range_m", "sigma_m", "method", "status", "flags"):
-            assert getattr(o, field) == getattr(f, field), field
+            want = getattr(f, field)
+            if field in ("xyz_cam_m", "xyz_robot_m", "range_m", "sigma_m") and want is not None:
+                want = pytest.approx(want, abs=1e-9)
+            assert getattr(o, field) == want, field
 
 
 def test_order_kept_as_given():
@@ -280,3 +289,228 @@ def test_all_ids_alive_is_an_error():
 def test_bad_arguments_name_the_key(kwargs, key):
     with pytest.raises(ConfigError, match=key):
         Tracker(**kwargs)
+
+
+# ----- the 3D filter in the tracker: sequences with known truth --------------------------------------
+# The camera at the robot's origin, level (the default mount): robot (x, y, z) is camera (-y, -z, x).
+# Boxes are the projections of a 0.5 m object through a 600 px pinhole centred at (320, 240).
+F_PX, CX, CY, SIZE_M = 600.0, 320.0, 240.0, 0.5
+
+
+def at(p_robot, *, sigma_m: float = 0.1, class_id: int = 0, confidence: float = 0.9, box=None,
+       xyz_robot=None) -> Target:
+    """The target of an object at ``p_robot`` (its box from there) measured at ``xyz_robot``
+    (default: where it is) with range sigma ``sigma_m``."""
+    x, y, z = p_robot
+    u, v, half = CX + F_PX * -y / x, CY + F_PX * -z / x, F_PX * SIZE_M / x / 2
+    box = box if box is not None else (u - half, v - half, u + half, v + half)
+    m = np.asarray(p_robot if xyz_robot is None else xyz_robot, dtype=float)
+    cam = (-m[1], -m[2], m[0])
+    return Target(f"c{class_id}", class_id, confidence, box, xyz_cam_m=cam, xyz_robot_m=tuple(m),
+                  range_m=float(np.linalg.norm(m)), sigma_m=sigma_m, method="known_size")
+
+
+def noisy(rng, p_robot, sigma_m: float, bearing_rad: float, **kw) -> Target:
+    """A measurement of ``p_robot`` with the noise the tracker assumes: sigma_m along the line of
+    sight, range * tan(bearing) across it."""
+    R = measurement_covariance(p_robot, np.zeros(3), sigma_m, bearing_rad)
+    return at(p_robot, sigma_m=sigma_m, xyz_robot=rng.multivariate_normal(p_robot, R), **kw)
+
+
+def test_filtered_ranges_beat_raw_ones_on_a_constant_velocity_target():
+    # An object approaching at 1 m/s from 8 m, 60 frames at 30 fps, range sigma 0.15 m.
+    raw, filt, covered = [], [], []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        tr = Tracker(accel_sigma_mps2=0.5)
+        ids = set()
+        for k in range(60):
+            truth = np.array([8.0 - k / 30, 0.5, 0.2])
+            measured = noisy(rng, truth, 0.15, math.radians(0.3))
+            (out,) = tr.update([measured], (k + 1) * FRAME_NS)
+            ids.add(out.track_id)
+            r_true = float(np.linalg.norm(truth))
+            raw.append(measured.range_m - r_true)
+            filt.append(out.range_m - r_true)
+            covered.append(abs(out.range_m - r_true) <= out.sigma_m)
+        assert len(ids) == 1
+    raw_rms, filt_rms = math.sqrt(np.mean(np.square(raw))), math.sqrt(np.mean(np.square(filt)))
+    assert raw_rms == pytest.approx(0.15, rel=0.1)
+    assert filt_rms < 0.5 * raw_rms
+    assert 0.60 <= np.mean(covered) <= 0.76
+
+
+def test_send_raw_sends_what_was_measured():
+    rng = np.random.default_rng(1)
+    tr = Tracker(send="raw")
+    for k in range(10):
+        t = noisy(rng, np.array([5.0, 0.0, 0.0]), 0.2, math.radians(0.3))
+        (out,) = tr.update([t], (k + 1) * FRAME_NS)
+        assert (out.xyz_robot_m, out.range_m, out.sigma_m) == (t.xyz_robot_m, t.range_m, t.sigma_m)
+        assert out.track_id == 1
+
+
+def test_half_occluded_box_keeps_the_track_and_does_not_move_it():
+    # A still object at 6 m; on frame 20 an occluder cuts its box in half, so known_size ranges
+    # it at 12 m. Same track, sent range still about 6 m, not pulled towards 12.
+    rng = np.random.default_rng(5)
+    truth = np.array([6.0, 0.3, 0.0])
+    tr = Tracker(accel_sigma_mps2=0.5)
+    for k in range(20):
+        (out,) = tr.update([noisy(rng, truth, 0.1, math.radians(0.3))], (k + 1) * FRAME_NS)
+    before = out
+    x1, y1, x2, y2 = at(truth).box_xyxy
+    cut = at(truth, box=(x1, y1, (x1 + x2) / 2, y2), xyz_robot=truth * 2.0, sigma_m=0.2)
+    (got,) = tr.update([cut], 21 * FRAME_NS)
+    assert got.track_id == before.track_id
+    assert tr.gated_total == 1
+    assert abs(got.range_m - before.range_m) < 0.02
+    assert abs(got.range_m - float(np.linalg.norm(truth))) < 0.1
+    assert got.flags == 0 and got.status == "ok"
+    # The next good frame is fused again.
+    (nxt,) = tr.update([noisy(rng, truth, 0.1, math.radians(0.3))], 22 * FRAME_NS)
+    assert nxt.track_id == before.track_id and tr.gated_total == 1
+
+
+def test_repeatedly_gated_track_restarts_its_filter():
+    # The object really jumped (a mismatch the filter cannot explain): after more than max_missed
+    # gated frames the filter starts again from the measurement.
+    tr = Tracker(max_missed=2)
+    truth = np.array([6.0, 0.0, 0.0])
+    for k in range(10):
+        tr.update([at(truth)], (k + 1) * FRAME_NS)
+    far = truth * 1.5
+    outs = [tr.update([at(truth, xyz_robot=far)], (11 + j) * FRAME_NS)[0] for j in range(3)]
+    assert [o.track_id for o in outs] == [1, 1, 1]
+    assert outs[0].range_m == pytest.approx(6.0, abs=0.01) and outs[1].range_m == pytest.approx(6.0, abs=0.01)
+    assert outs[2].range_m == pytest.approx(9.0, abs=1e-6)
+
+
+def test_coasting_sends_predictions_flagged_then_the_track_dies():
+    # An object at 1 m/s along x is seen for 30 frames, then missed: it is sent predicted for
+    # max_missed frames (moving on at its velocity), then the track ends.
+    tr = Tracker(max_missed=3, accel_sigma_mps2=0.2)
+    v = np.array([-1.0, 0.0, 0.0])
+    p = lambda k: np.array([6.0, 0.2, 0.1]) + v * k / 30  # noqa: E731
+    for k in range(30):
+        (last,) = tr.update([at(p(k), sigma_m=0.05)], (k + 1) * FRAME_NS)
+    for j in range(1, 4):
+        (c,) = tr.update([], (30 + j) * FRAME_NS)
+        assert c.track_id == last.track_id
+        assert c.flags & FLAG_PREDICTED and c.status == "predicted"
+        assert c.xyz_robot_m == pytest.approx(tuple(p(29 + j)), abs=0.01)
+        assert c.range_m == pytest.approx(float(np.linalg.norm(p(29 + j))), abs=0.01)
+        assert c.sigma_m > 0
+    assert tr.update([], 34 * FRAME_NS) == []
+    assert tr.live_track_ids == frozenset()
+    (new,) = tr.update([at(p(34), sigma_m=0.05)], 35 * FRAME_NS)
+    assert new.track_id != last.track_id and not new.flags & FLAG_PREDICTED
+
+
+def test_track_without_position_is_not_coasted_and_stays_unknown():
+    tr = Tracker(max_missed=2)
+    (a,) = tr.update([tgt(100, 100, status="above_horizon")], FRAME_NS)
+    assert tr.update([], 2 * FRAME_NS) == []
+    (b,) = tr.update([tgt(101, 100, status="above_horizon")], 3 * FRAME_NS)
+    assert b.track_id == a.track_id and b.range_m is None and b.xyz_robot_m is None and b.status == "above_horizon"
+
+
+def test_two_crossing_objects_keep_their_ids():
+    # Two objects of one class 6 m ahead cross each other laterally at 1.5 m/s each; their
+    # boxes coincide midway. The predicted 3D positions keep them apart.
+    rng = np.random.default_rng(2)
+    tr = Tracker(accel_sigma_mps2=0.5)
+    seen = {"L": set(), "R": set()}
+    for k in range(60):
+        y = 1.5 - 1.5 * k / 30  # from 1.5 m left to 1.5 m right
+        objs = {"L": np.array([6.0, y, 0.0]), "R": np.array([6.0, -y, 0.0])}
+        names = ["L", "R"] if k % 2 else ["R", "L"]
+        out = tr.update([noisy(rng, objs[n], 0.1, math.radians(0.3)) for n in names], (k + 1) * FRAME_NS)
+        assert len(out) == 2
+        for o in out:  # match the outputs back to the truth by their lateral position
+            name = min(objs, key=lambda n: abs(objs[n][1] - o.xyz_robot_m[1]))
+            if abs(objs["L"][1] - objs["R"][1]) > 0.3:
+                seen[name].add(o.track_id)
+    assert len(seen["L"]) == 1 and len(seen["R"]) == 1 and seen["L"] != seen["R"]
+
+
+def test_crossing_by_box_only_would_swap_so_the_3d_position_decides():
+    # The same crossing without the filter (ids by IoU of the last box): the ids swap, which is
+    # what the 3D association above prevents.
+    tr = Tracker(filter=False)
+    first = {}
+    swapped = False
+    for k in range(60):
+        y = 1.5 - 1.5 * k / 30
+        objs = {"L": np.array([6.0, y, 0.0]), "R": np.array([6.0, -y, 0.0])}
+        out = tr.update([at(objs["L"]), at(objs["R"])], (k + 1) * FRAME_NS)
+        for name, o in zip(("L", "R"), sorted(out, key=lambda t: -t.box_xyxy[0])):
+            first.setdefault(name, o.track_id)
+            swapped |= o.track_id != first[name]
+    assert swapped
+
+
+def test_low_confidence_continues_a_track_but_never_starts_one():
+    tr = Tracker(high_confidence=0.5, low_confidence=0.1)
+    assert tr.update([tgt(100, 100, confidence=0.3)], FRAME_NS) == []  # weak: no new track, dropped
+    (a,) = tr.update([tgt(100, 100, confidence=0.8)], 2 * FRAME_NS)
+    (b,) = tr.update([tgt(102, 100, confidence=0.3)], 3 * FRAME_NS)  # weak, continues it
+    assert b.track_id == a.track_id and b.confidence == pytest.approx(0.3)
+    # A weak box elsewhere continues nothing and is dropped; below low_confidence nothing is used.
+    out = tr.update([tgt(103, 100, confidence=0.05), tgt(400, 300, confidence=0.3)], 4 * FRAME_NS)
+    assert out == []
+    assert tr.live_track_ids == {a.track_id}
+
+
+def test_strong_detections_are_associated_before_weak_ones():
+    # A weak box overlaps the track more than the strong one does; the strong one still wins it
+    # (first stage), and the weak one, with no track left, is dropped.
+    tr = Tracker(high_confidence=0.5, low_confidence=0.1, iou_min=0.3)
+    (a,) = tr.update([tgt(100, 100, confidence=0.9)], FRAME_NS)
+    out = tr.update([tgt(100, 100, confidence=0.3), tgt(108, 100, confidence=0.9)], 2 * FRAME_NS)
+    assert len(out) == 1 and out[0].track_id == a.track_id and out[0].confidence == pytest.approx(0.9)
+
+
+def test_predict_to_send_predicts_to_the_tracker_clock():
+    now = {"ns": 0}
+    tr = Tracker(predict_to_send=True, accel_sigma_mps2=0.1, clock_ns=lambda: now["ns"])
+    v = np.array([-2.0, 0.0, 0.0])
+    for k in range(60):
+        t_ns = (k + 1) * FRAME_NS
+        now["ns"] = t_ns + 100_000_000  # sent 100 ms after capture
+        (out,) = tr.update([at(np.array([8.0, 0.0, 0.0]) + v * t_ns / 1e9, sigma_m=0.02)], t_ns)
+    assert out.xyz_robot_m[0] == pytest.approx(8.0 - 2.0 * now["ns"] / 1e9, abs=0.01)
+
+
+def test_tracker_output_is_nearest_first():
+    tr = Tracker()
+    out = tr.update([at(np.array([9.0, 0.0, 0.0])), tgt(400, 400), at(np.array([3.0, 1.0, 0.0]))], FRAME_NS)
+    assert [o.range_m for o in out][:2] == pytest.approx([math.sqrt(10.0), 9.0]) and out[2].range_m is None
+
+
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("low_confidence", 0.6, "low_confidence"),
+        ("send", "smooth", "send"),
+        ("accel_sigma_mps2", 0.0, "accel_sigma_mps2"),
+        ("gate_chi2", -1.0, "gate_chi2"),
+        ("bearing_sigma_deg", 50.0, "bearing_sigma_deg"),
+        ("predict_to_send", "yes", "predict_to_send"),
+        ("high_confidence", 1.5, "high_confidence"),
+    ],
+)
+def test_bad_tracking_config_names_the_key(tmp_path, key, value, match):
+    with pytest.raises(ConfigError, match=match):
+        parse_config({"pipeline": {"tracking": {key: value}}}, base_dir=tmp_path, check_files=False)
+
+
+def test_build_tracker_takes_the_config_and_the_mount(tmp_path):
+    cfg = parse_config({"camera": {"mount": {"x_m": 0.3, "z_m": 1.2}},
+                        "pipeline": {"tracking": {"send": "raw", "gate_chi2": 7.8, "high_confidence": 0.4}}},
+                       base_dir=tmp_path, check_files=False)
+    tr = build_tracker(cfg)
+    assert (tr.send, tr.gate_chi2, tr.high_confidence) == ("raw", 7.8, 0.4)
+    assert tr.mount.t_robot_m == pytest.approx([0.3, 0.0, 1.2])
+    off = parse_config({"pipeline": {"tracking": {"enabled": False}}}, base_dir=tmp_path, check_files=False)
+    assert build_tracker(off) is None
