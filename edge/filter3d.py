@@ -13,7 +13,9 @@ of ``range * tan(bearing_sigma)``, the box centre's pixel error seen as an angle
 
 A measurement whose squared Mahalanobis distance to the prediction exceeds the gate (chi-square,
 3 degrees of freedom) is not fused (:meth:`CVFilter3D.update` returns False): a box cut by an
-occluder gives a range far from the track and must not move it.
+occluder gives a range far from the track and must not move it. The gate applies once the filter
+has fused ``gate_after`` measurements (3 by default): before that its velocity rests on one
+difference of two noisy positions, and gating against it would reject the object itself.
 
 Pure numpy; no state outside the objects.
 """
@@ -93,9 +95,11 @@ class CVFilter3D:
     covariance) with a velocity prior of ``speed_sigma_mps`` per axis around zero."""
 
     def __init__(self, xyz_m: Sequence[float], R: np.ndarray, t_ns: int, *, accel_sigma_mps2: float,
-                 speed_sigma_mps: float, gate_chi2: float = CHI2_3DOF_99) -> None:
+                 speed_sigma_mps: float, gate_chi2: float = CHI2_3DOF_99, gate_after: int = 3) -> None:
         self.accel_sigma_mps2 = float(accel_sigma_mps2)
         self.gate_chi2 = float(gate_chi2)
+        self.gate_after = int(gate_after)
+        self.n_fused = 1  # measurements fused, the first one included
         self.x = np.concatenate([np.asarray(xyz_m, dtype=np.float64), np.zeros(3)])
         self.P = np.zeros((6, 6))
         self.P[:3, :3] = np.asarray(R, dtype=np.float64)
@@ -132,9 +136,10 @@ class CVFilter3D:
         ``R``; returns False (nothing fused) when it falls outside the gate."""
         self.predict(t_ns)
         z = np.asarray(z_m, dtype=np.float64)
-        if self.mahalanobis2(z, R) > self.gate_chi2:
+        if self.n_fused >= self.gate_after and self.mahalanobis2(z, R) > self.gate_chi2:
             return False
         self.x, self.P = kf_update(self.x, self.P, z, _H, np.asarray(R, dtype=np.float64))
+        self.n_fused += 1
         return True
 
 

@@ -151,3 +151,15 @@ def test_the_gate_passes_consistent_measurements_at_its_chi2_rate():
     S = kf.P[:3, :3] + R
     d2 = [kf.mahalanobis2(rng.multivariate_normal(kf.x[:3], S), R) for _ in range(20000)]
     assert np.mean(np.array(d2) > CHI2_3DOF_99) == pytest.approx(0.01, abs=0.003)
+
+
+def test_a_young_filter_fuses_everything_then_gates():
+    # Two measurements 5 cm apart (sigma 1 cm) make a wild velocity; the third, back where the
+    # first was, is fused anyway (the gate waits for 3 fused measurements), and a later outlier
+    # is gated.
+    R = np.eye(3) * 1e-4
+    kf = CVFilter3D([0.54, 0.0, 0.0], R, 0, accel_sigma_mps2=1.0, speed_sigma_mps=2.0)
+    assert kf.update([0.49, 0.0, 0.0], R, 66_666_667)
+    assert kf.mahalanobis2([0.55, 0.0, 0.0], R) > CHI2_3DOF_99  # outside the gate it does not apply yet
+    assert kf.update([0.55, 0.0, 0.0], R, 133_333_333) and kf.n_fused == 3
+    assert kf.update([0.70, 0.0, 0.0], R, 200_000_000) is False

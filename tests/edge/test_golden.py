@@ -1,6 +1,10 @@
 """Golden end-to-end runs: recorded simulator frames through the bundled model, ranging, tracking
 and the encoder, compared with the JSON targets and wire bytes kept in ``tests/golden/``.
 
+The tracker's filter weighs frames by the time between them, so the frames are stamped on the
+scene's clock (seq / 15 s, as the simulator renders them at ``fps=0``) instead of the wall clock of
+their rendering: the outputs are a function of the frames alone.
+
 A refactor that changes any output fails here loudly. When an output changes on purpose (a new
 model, a ranging fix), regenerate the files and review the diff::
 
@@ -16,6 +20,7 @@ match exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -25,6 +30,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from drivers.source import ThreadedSource
 from edge import cli
 from tests.edge.protocol import wire_spec
 from tests.tcp_peer import TcpPeer
@@ -48,8 +54,27 @@ def _model_sha() -> str:
     return hashlib.sha256(MODEL.read_bytes()).hexdigest()[:16]
 
 
-def _run(tmp_path: Path, capsys, name: str) -> dict:
+SCENE_FRAME_NS = round(1e9 / 15)  # the simulator's clock at fps=0
+
+
+def _stamp_on_the_scene_clock(monkeypatch) -> None:
+    """Frames stamped ``seq / 15`` s after a base a second before the first one was grabbed (so
+    that every stamp lies in the past, as a capture time does)."""
+    make_frame = ThreadedSource._make_frame
+    base: list[int] = []
+
+    def stamped(self, image, extras):
+        frame = make_frame(self, image, extras)
+        if not base:
+            base.append(frame.t_mono_ns - 1_000_000_000)
+        return dataclasses.replace(frame, t_mono_ns=base[0] + frame.seq * SCENE_FRAME_NS)
+
+    monkeypatch.setattr(ThreadedSource, "_make_frame", stamped)
+
+
+def _run(tmp_path: Path, capsys, monkeypatch, name: str) -> dict:
     url, ranging, protocol, frames = SCENARIOS[name]
+    _stamp_on_the_scene_clock(monkeypatch)
     cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
     cfg["source"]["url"] = url
     cfg["camera"]["intrinsics"] = str(REPO / "config" / "sim_camera.yaml")
@@ -139,8 +164,8 @@ def _wire_close(got: list[str], want: list[str], protocol: str) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
-def test_outputs_match_the_golden_files(tmp_path, capsys, name):
-    got = _run(tmp_path, capsys, name)
+def test_outputs_match_the_golden_files(tmp_path, capsys, monkeypatch, name):
+    got = _run(tmp_path, capsys, monkeypatch, name)
     path = GOLDEN / f"{name}.json"
     if REGEN:
         GOLDEN.mkdir(exist_ok=True)
