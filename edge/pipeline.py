@@ -50,6 +50,10 @@ class _Geo(NamedTuple):
     range_m: float
 
 
+def _finite(v: Optional[float]) -> bool:
+    return v is not None and bool(np.isfinite(v))
+
+
 def _period_ns(rate_hz: Optional[float]) -> int:
     """The period of a rate in ns; 0 (no schedule) for a missing or non-positive rate."""
     return int(1e9 / rate_hz) if rate_hz and rate_hz > 0 else 0
@@ -276,8 +280,10 @@ class Pipeline:
                 out.append(Target(name, cids[i], confs[i], box, method=res.method, status="non_finite"))
                 continue
             sigma = None if res.sigma_m is None or not np.isfinite(res.sigma_m) else float(res.sigma_m)
+            frame_sigma = res.sigma_frame_m if sigma is not None and _finite(res.sigma_frame_m) else None
             out.append(Target(name, cids[i], confs[i], box, xyz_cam_m=g.xyz_cam_m, xyz_robot_m=g.xyz_robot_m,
-                              range_m=g.range_m, sigma_m=sigma, method=res.method, status="ok"))
+                              range_m=g.range_m, sigma_m=sigma, method=res.method, status="ok",
+                              sigma_frame_m=None if frame_sigma is None else min(float(frame_sigma), sigma)))
         return out
 
     def process(self, frame: Frame) -> Optional[FrameResult]:

@@ -19,7 +19,10 @@ track when nothing else does (the track counts as seen), but its range is gated 
 Every track with a position has a constant-velocity Kalman filter in the robot frame
 (:mod:`edge.filter3d`), fed with each measurement's own covariance: the target's ``sigma_m``
 along the line of sight from the camera (the mount pose's optical centre) and
-``range * tan(bearing_sigma)`` across it. With ``send: filtered`` the filter's position, its
+``range * tan(bearing_sigma)`` across it. Only the per-frame part of the sigma
+(``sigma_frame_m`` where the ranger splits it) is fused; the persistent rest (an object's size
+against its class's, say) is added back to the sent sigma, since no average over frames removes
+it. With ``send: filtered`` the filter's position, its
 range from the camera and the range's 1-sigma are sent; a target without a position this frame
 is sent as measured (unknown), its track goes on by box. A track whose measurements were gated
 for more than ``max_missed`` frames in a row (at least one) restarts its filter from the
@@ -69,6 +72,7 @@ class _Track:
     missed: int = 0  # consecutive frames without a detection
     gated: int = 0  # consecutive measurements outside the gate
     kf: Optional[CVFilter3D] = None
+    persistent_sigma_m: float = 0.0  # of the last measurement fused: what no filter averages away
 
 
 def _check_fraction(name: str, v, lo_open: bool = False) -> float:
@@ -155,15 +159,25 @@ class Tracker:
 
     # ----- the measurement model ------------------------------------------------------------
     def _measurement(self, t: Target) -> Optional[tuple[np.ndarray, np.ndarray]]:
-        """A target's robot-frame position and its covariance; None without a position, or
-        without a finite sigma (nothing to weigh it by)."""
+        """A target's robot-frame position and the covariance of its per-frame error (range
+        sigma ``sigma_frame_m``, else ``sigma_m``); None without a position, or without a finite
+        sigma (nothing to weigh it by)."""
         z = as_point(t.xyz_robot_m)
         if z is None or t.sigma_m is None or not math.isfinite(t.sigma_m) or t.sigma_m < 0:
             return None
         if not np.linalg.norm(z - self._camera_m) > 0:
             return None
-        sigma = max(float(t.sigma_m), 1e-4)  # a zero sigma would make the covariance singular
+        sigma = float(t.sigma_m) if t.sigma_frame_m is None else min(float(t.sigma_frame_m), float(t.sigma_m))
+        sigma = max(sigma, 1e-4)  # a zero sigma would make the covariance singular
         return z, measurement_covariance(z, self._camera_m, sigma, self.bearing_sigma_rad)
+
+    @staticmethod
+    def _persistent_sigma_m(t: Target) -> float:
+        """The part of a measurement's range sigma that stays with the object from frame to
+        frame: ``sqrt(sigma_m^2 - sigma_frame_m^2)`` (0 when not split)."""
+        if t.sigma_frame_m is None or t.sigma_m is None:
+            return 0.0
+        return math.sqrt(max(0.0, float(t.sigma_m) ** 2 - float(t.sigma_frame_m) ** 2))
 
     # ----- association ----------------------------------------------------------------------
     def _scores(self, tracks: list[_Track], targets: Sequence[Target], idx: list[int],
@@ -259,38 +273,45 @@ class Tracker:
         trk.last = t
         if m is not None:
             z, R = m
+            fused = True
             if trk.kf is None:
                 trk.kf = self._new_filter(z, R, t_ns)
             elif trk.kf.update(z, R, t_ns):
                 trk.gated = 0
             else:
+                fused = False
                 trk.gated += 1
                 self.gated_total += 1
                 if trk.gated > max(1, self.max_missed):
-                    trk.kf, trk.gated = self._new_filter(z, R, t_ns), 0
+                    trk.kf, trk.gated, fused = self._new_filter(z, R, t_ns), 0, True
+            if fused:
+                trk.persistent_sigma_m = self._persistent_sigma_m(t)
         elif trk.kf is not None:
             trk.kf.predict(t_ns)
         if self.send == "filtered" and trk.kf is not None and m is not None:
-            return self._filtered(dataclasses.replace(t, track_id=trk.track_id), trk.kf, t_ns)
+            return self._filtered(dataclasses.replace(t, track_id=trk.track_id), trk, t_ns)
         return dataclasses.replace(t, track_id=trk.track_id)
 
     def _new_filter(self, z: np.ndarray, R: np.ndarray, t_ns: int) -> CVFilter3D:
         return CVFilter3D(z, R, t_ns, accel_sigma_mps2=self.accel_sigma_mps2,
                           speed_sigma_mps=self.speed_sigma_mps, gate_chi2=self.gate_chi2)
 
-    def _filtered(self, t: Target, kf: CVFilter3D, t_ns: int) -> Target:
+    def _filtered(self, t: Target, trk: _Track, t_ns: int) -> Target:
         """``t`` with the filter's position, range and range sigma (at the send time with
-        ``predict_to_send``)."""
+        ``predict_to_send``). The sigma is the filter's along the line of sight with the
+        measurements' persistent part added: averaging over frames does not remove that."""
+        kf = trk.kf
         x, P = kf.predicted(max(t_ns, self._clock_ns())) if self.predict_to_send else (kf.x, kf.P)
         p = x[:3]
-        r, sigma = range_sigma_m(p, P[:3, :3], self._camera_m)
+        r, sigma_filter = range_sigma_m(p, P[:3, :3], self._camera_m)
+        sigma = math.hypot(sigma_filter, trk.persistent_sigma_m)
         cam = self.mount.robot_to_cam(p)
         return dataclasses.replace(t, xyz_robot_m=tuple(float(v) for v in p), xyz_cam_m=tuple(float(v) for v in cam),
-                                   range_m=r, sigma_m=sigma)
+                                   range_m=r, sigma_m=sigma, sigma_frame_m=None)
 
     def _coasted(self, trk: _Track, t_ns: int) -> Target:
         """The target of a missed track: its filter predicted to this frame, flagged."""
         trk.kf.predict(t_ns)
         t = dataclasses.replace(trk.last, track_id=trk.track_id, status="predicted",
                                 flags=(int(trk.last.flags) & ~FLAG_CLAMPED) | FLAG_PREDICTED)
-        return self._filtered(t, trk.kf, t_ns)
+        return self._filtered(t, trk, t_ns)

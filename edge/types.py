@@ -212,12 +212,17 @@ class Detections:
 @dataclass(frozen=True)
 class RangeResult:
     """What one ranging method says about one box: an XYZ in the camera frame with the 1-sigma
-    uncertainty of its range, or ``status`` naming why it could not (``xyz_cam_m`` None)."""
+    uncertainty of its range, or ``status`` naming why it could not (``xyz_cam_m`` None).
+    ``sigma_frame_m`` is the part of ``sigma_m`` whose errors are new in every frame (pixel
+    noise, vibration), as opposed to those that stay with an object (its size against the
+    class's, the floor's slope under it), which a filter over frames cannot average away;
+    ``None``: not split (all of ``sigma_m`` is taken as new in every frame)."""
 
     method: str
     status: str = "ok"
     xyz_cam_m: Optional[tuple[float, float, float]] = None
     sigma_m: Optional[float] = None
+    sigma_frame_m: Optional[float] = None
 
     @property
     def ok(self) -> bool:
@@ -237,7 +242,8 @@ class RangeResult:
 @dataclass(frozen=True)
 class Target:
     """One ranged object, ready for the wire. ``range_m`` is measured from the camera's optical
-    centre; ``sigma_m`` is its 1-sigma uncertainty. Unknown values are ``None``."""
+    centre; ``sigma_m`` is its 1-sigma uncertainty (``sigma_frame_m``: its per-frame part, see
+    :class:`RangeResult`). Unknown values are ``None``."""
 
     class_name: str
     class_id: int
@@ -251,3 +257,4 @@ class Target:
     status: str = "ok"
     track_id: int = 0
     flags: int = 0
+    sigma_frame_m: Optional[float] = None

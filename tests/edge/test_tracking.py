@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -514,3 +515,29 @@ def test_build_tracker_takes_the_config_and_the_mount(tmp_path):
     assert tr.mount.t_robot_m == pytest.approx([0.3, 0.0, 1.2])
     off = parse_config({"pipeline": {"tracking": {"enabled": False}}}, base_dir=tmp_path, check_files=False)
     assert build_tracker(off) is None
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_persistent_error_is_not_averaged_away(split):
+    # Each object's range is off by its own constant (its size against the class's: N(0, 0.2^2)
+    # per object) plus per-frame noise N(0, 0.05^2); sigma_m = sqrt(0.2^2 + 0.05^2). With the
+    # split given (sigma_frame_m = 0.05) the sent sigma keeps the 0.2 and covers 60-76 % of the
+    # errors; without it the filter averages as if all were new each frame, and is overconfident.
+    sigma_p, sigma_f = 0.2, 0.05
+    covered = []
+    for seed in range(300):
+        rng = np.random.default_rng(seed)
+        bias = rng.normal(0.0, sigma_p)
+        tr = Tracker(accel_sigma_mps2=0.3)
+        truth = np.array([5.0, 0.5, 0.0])
+        u = truth / np.linalg.norm(truth)
+        for k in range(30):
+            m = truth + u * (bias + rng.normal(0.0, sigma_f))
+            t = dataclasses.replace(at(truth, xyz_robot=m, sigma_m=math.hypot(sigma_p, sigma_f)),
+                                    sigma_frame_m=sigma_f if split else None)
+            (out,) = tr.update([t], (k + 1) * FRAME_NS)
+        covered.append(abs(out.range_m - float(np.linalg.norm(truth))) <= out.sigma_m)
+    if split:
+        assert 0.60 <= np.mean(covered) <= 0.76
+    else:
+        assert np.mean(covered) < 0.45
