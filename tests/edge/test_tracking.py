@@ -1,4 +1,5 @@
-"""Tracker: ids from hand-built box sequences (truth is the object each box was drawn for)."""
+"""Tracker: ids from hand-built box sequences (truth is the object each box was drawn for) and the
+per-track 3D filter on sequences of known truth."""
 
 from __future__ import annotations
 
@@ -10,12 +11,16 @@ import numpy as np
 import pytest
 
 from edge.app import build_tracker
+from edge.camera_model import MountPose
 from edge.config import parse_config
 from edge.errors import ConfigError
 from edge.filter3d import measurement_covariance
 from edge.metrics import box_iou_xyxy, greedy_match
+from edge.pipeline import Pipeline
 from edge.tracking import Tracker
-from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, Target
+from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, RangeResult, Target
+from tests.fakes import dets as fake_dets
+from tests.fakes import frame as fake_frame
 
 FRAME_NS = 33_333_333
 
@@ -541,3 +546,25 @@ def test_persistent_error_is_not_averaged_away(split):
         assert 0.60 <= np.mean(covered) <= 0.76
     else:
         assert np.mean(covered) < 0.45
+
+
+class _SplitRanger:
+    """A ranger whose sigma is split into a per-frame and a persistent part."""
+
+    method = "known_size"
+    estimate_many = None
+
+    def __init__(self, sigma_frame_m):
+        self.sigma_frame_m = sigma_frame_m
+
+    def estimate(self, box, frame):
+        return RangeResult("known_size", "ok", (0.0, 0.0, 2.0), 0.1, sigma_frame_m=self.sigma_frame_m)
+
+
+@pytest.mark.parametrize("given, sent", [(0.04, 0.04), (0.5, 0.1), (None, None), (float("nan"), None)])
+def test_the_pipeline_passes_the_per_frame_sigma_to_the_tracker(given, sent):
+    # At most the whole sigma; unknown (None) where not finite.
+    p = Pipeline(None, None, lambda shape: {"box": _SplitRanger(given)}, MountPose(), None, None)
+    (t,) = p.range_detections(fake_dets([[10, 10, 20, 20]], [2]), fake_frame(0, 1))
+    assert t.sigma_m == pytest.approx(0.1)
+    assert t.sigma_frame_m == (None if sent is None else pytest.approx(sent))
