@@ -22,6 +22,7 @@ Pure numpy; no state outside the objects.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Optional, Sequence
 
@@ -52,6 +53,12 @@ def kf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray,
     """The Kalman update with measurement ``z ~ N(H x, R)`` (new arrays). The covariance uses
     the Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, which stays symmetric and positive."""
     y, S, _ = kf_innovation(x, P, z, H, R)
+    return _fuse(x, P, y, S, H, R)
+
+
+def _fuse(x: np.ndarray, P: np.ndarray, y: np.ndarray, S: np.ndarray, H: np.ndarray,
+          R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The update of :func:`kf_update` from the innovation ``y`` and its covariance ``S``."""
     K = np.linalg.solve(S, H @ P).T  # P H^T S^-1, with S and P symmetric
     I_KH = np.eye(P.shape[0]) - K @ H
     return x + K @ y, I_KH @ P @ I_KH.T + K @ R @ K.T
@@ -59,11 +66,25 @@ def kf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray,
 
 def cv_transition(dt_s: float, accel_sigma_mps2: float, dims: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """``F`` and ``Q`` of the constant-velocity model over ``dt_s`` for state ``[p(dims), v(dims)]``."""
-    eye = np.eye(dims)
-    F = np.block([[eye, dt_s * eye], [np.zeros((dims, dims)), eye]])
+    n = 2 * dims
+    F = np.eye(n)
     q = accel_sigma_mps2 ** 2
     g_p, g_v = dt_s * dt_s / 2.0, dt_s
-    Q = q * np.block([[g_p * g_p * eye, g_p * g_v * eye], [g_p * g_v * eye, g_v * g_v * eye]])
+    Q = np.zeros((n, n))
+    for i in range(dims):
+        F[i, dims + i] = dt_s
+        Q[i, i] = q * g_p * g_p
+        Q[i, dims + i] = Q[dims + i, i] = q * g_p * g_v
+        Q[dims + i, dims + i] = q * g_v * g_v
+    return F, Q
+
+
+@functools.lru_cache(maxsize=64)
+def _cv_transition_ns(dt_ns: int, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`cv_transition` in 3D by the ns interval, cached: the tracks of a frame share it."""
+    F, Q = cv_transition(dt_ns / 1e9, accel_sigma_mps2)
+    F.flags.writeable = False
+    Q.flags.writeable = False
     return F, Q
 
 
@@ -116,10 +137,10 @@ class CVFilter3D:
 
     def predicted(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """State and covariance predicted to ``t_ns`` (the filter itself is not changed)."""
-        dt_s = max(0, int(t_ns) - self.t_ns) / 1e9
-        if dt_s == 0.0:
+        dt_ns = max(0, int(t_ns) - self.t_ns)
+        if dt_ns == 0:
             return self.x.copy(), self.P.copy()
-        F, Q = cv_transition(dt_s, self.accel_sigma_mps2)
+        F, Q = _cv_transition_ns(dt_ns, self.accel_sigma_mps2)
         return kf_predict(self.x, self.P, F, Q)
 
     def predict(self, t_ns: int) -> None:
@@ -135,10 +156,11 @@ class CVFilter3D:
         """Predict to ``t_ns`` and fuse the measurement ``z_m`` (robot frame, m) with covariance
         ``R``; returns False (nothing fused) when it falls outside the gate."""
         self.predict(t_ns)
-        z = np.asarray(z_m, dtype=np.float64)
-        if self.n_fused >= self.gate_after and self.mahalanobis2(z, R) > self.gate_chi2:
+        R = np.asarray(R, dtype=np.float64)
+        y, S, d2 = kf_innovation(self.x, self.P, np.asarray(z_m, dtype=np.float64), _H, R)
+        if self.n_fused >= self.gate_after and d2 > self.gate_chi2:
             return False
-        self.x, self.P = kf_update(self.x, self.P, z, _H, np.asarray(R, dtype=np.float64))
+        self.x, self.P = _fuse(self.x, self.P, y, S, _H, R)
         self.n_fused += 1
         return True
 
