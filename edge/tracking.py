@@ -22,13 +22,13 @@ along the line of sight from the camera (the mount pose's optical centre) and
 ``range * tan(bearing_sigma)`` across it. Only the per-frame part of the sigma
 (``sigma_frame_m`` where the ranger splits it) is fused; the persistent rest (an object's size
 against its class's, say) is added back to the sent sigma, since no average over frames removes
-it. With ``send: filtered`` the filter's position, its
-range from the camera and the range's 1-sigma are sent; a target without a position this frame
+it. With ``send: filtered`` the filter's position, its range from the camera and the range's
+1-sigma are sent; a target without a position this frame
 is sent as measured (unknown), its track goes on by box. A track whose measurements were gated
 for more than ``max_missed`` frames in a row (at least one) restarts its filter from the
 measurement: the prediction had lost the object. A track with a filter that is missed is
-coasted: sent as predicted (``FLAG_PREDICTED``, status ``predicted``) for up to ``max_missed``
-frames, then it ends. With ``predict_to_send`` the sent position is predicted to the time of
+coasted: sent as predicted (``FLAG_PREDICTED``, status ``predicted``, with its last detection's
+box, class, confidence and method) for up to ``max_missed`` frames, then it ends. With ``predict_to_send`` the sent position is predicted to the time of
 sending (the tracker's clock when it returns) instead of the capture time.
 
 Ids are 1..65535 (the wire's uint16, 0 meaning untracked); they count up, wrap past 65535 back
@@ -303,7 +303,11 @@ class Tracker:
         kf = trk.kf
         x, P = kf.predicted(max(t_ns, self._clock_ns())) if self.predict_to_send else (kf.x, kf.P)
         p = x[:3]
-        r, sigma_filter = range_sigma_m(p, P[:3, :3], self._camera_m)
+        try:
+            r, sigma_filter = range_sigma_m(p, P[:3, :3], self._camera_m)
+        except ValueError:  # the estimate is at the camera itself: no line of sight, no range
+            return dataclasses.replace(t, xyz_robot_m=None, xyz_cam_m=None, range_m=None, sigma_m=None,
+                                       sigma_frame_m=None)
         sigma = math.hypot(sigma_filter, trk.persistent_sigma_m)
         cam = self.mount.robot_to_cam(p)
         return dataclasses.replace(t, xyz_robot_m=tuple(float(v) for v in p), xyz_cam_m=tuple(float(v) for v in cam),

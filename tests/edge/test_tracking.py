@@ -568,3 +568,15 @@ def test_the_pipeline_passes_the_per_frame_sigma_to_the_tracker(given, sent):
     (t,) = p.range_detections(fake_dets([[10, 10, 20, 20]], [2]), fake_frame(0, 1))
     assert t.sigma_m == pytest.approx(0.1)
     assert t.sigma_frame_m == (None if sent is None else pytest.approx(sent))
+
+
+def test_a_coasted_track_at_the_camera_is_sent_without_a_position():
+    # A prediction at the camera's optical centre has no line of sight, hence no range: it goes
+    # out unknown, never as a made-up number.
+    tr = Tracker(max_missed=2)
+    (last,) = tr.update([at(np.array([2.0, 0.0, 0.0]))], FRAME_NS)
+    (trk,) = tr._tracks.values()
+    trk.kf.x[:] = 0.0  # the filter now believes the object is at the camera, standing still
+    (c,) = tr.update([], 2 * FRAME_NS)
+    assert c.track_id == last.track_id and c.status == "predicted"
+    assert c.range_m is None and c.xyz_robot_m is None and c.sigma_m is None
