@@ -48,22 +48,35 @@ def fuse_results(results: Sequence[RangeResult], method: str = METHOD) -> RangeR
         return RangeResult(method, "ok", tuple(float(v) for v in xyz), None)
     pts = np.array([r.xyz_cam_m for r in with_sigma], dtype=np.float64)
     sig = np.array([max(float(r.sigma_m), _MIN_SIGMA_M) for r in with_sigma])
+    frame_sig = np.array([min(float(r.sigma_frame_m), s) if r.sigma_frame_m is not None and np.isfinite(r.sigma_frame_m)
+                          else s for r, s in zip(with_sigma, sig)])
     dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
     agree = dist <= DISAGREE_SIGMAS * np.sqrt(sig[:, None] ** 2 + sig[None] ** 2)
     if agree.all():
         xyz, s = _inverse_variance(pts, sig)
-        return RangeResult(method, "ok", tuple(float(v) for v in xyz), s)
+        return RangeResult(method, "ok", tuple(float(v) for v in xyz), s,
+                           sigma_frame_m=_frame_part(sig, frame_sig))
     keep = _best_group(agree, sig)
     xyz, s = _inverse_variance(pts[keep], sig[keep])
     left_out = np.setdiff1d(np.arange(len(pts)), keep)
     spread = float(np.max(np.linalg.norm(pts[left_out] - xyz, axis=1)))
+    # The disagreement is a property of the object and its geometry, not new in every frame.
     return RangeResult(method, "ok", tuple(float(v) for v in xyz), float(np.hypot(s, spread / 2.0)),
-                       flags=FLAG_METHODS_DISAGREE)
+                       flags=FLAG_METHODS_DISAGREE, sigma_frame_m=_frame_part(sig[keep], frame_sig[keep]))
 
 
 def _inverse_variance(pts: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, float]:
     w = 1.0 / sig**2
     return (w[:, None] * pts).sum(axis=0) / w.sum(), float(1.0 / np.sqrt(w.sum()))
+
+
+def _frame_part(sig: np.ndarray, frame_sig: np.ndarray) -> float:
+    """The per-frame part of an inverse-variance mean's sigma: sqrt(sum w_i^2 f_i^2) with the
+    normalised weights w_i = sigma_i^-2 / sum sigma_j^-2 and f_i each input's per-frame sigma
+    (independent per-frame errors)."""
+    w = 1.0 / sig**2
+    w = w / w.sum()
+    return float(np.sqrt(np.sum(w**2 * frame_sig**2)))
 
 
 def _best_group(agree: np.ndarray, sig: np.ndarray) -> np.ndarray:

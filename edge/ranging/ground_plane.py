@@ -131,16 +131,20 @@ class GroundPlaneRanger(BatchedRanger):
         reason[~good] = "degenerate"
         xyz = np.full((len(boxes), 3), np.nan)
         sigma = np.full(len(boxes), np.nan)
+        sigma_frame = np.full(len(boxes), np.nan)
         todo = np.nonzero(reason == "")[0]
         if todo.size:
-            self._range(boxes[todo], cut[todo], reason, xyz, sigma, todo)
-        return [RangeResult(self.method, "ok", tuple(float(v) for v in xyz[i]), float(sigma[i])) if not reason[i]
+            self._range(boxes[todo], cut[todo], reason, xyz, (sigma, sigma_frame), todo)
+        return [RangeResult(self.method, "ok", tuple(float(v) for v in xyz[i]), float(sigma[i]),
+                            sigma_frame_m=float(sigma_frame[i])) if not reason[i]
                 else RangeResult.fail(self.method, reason[i]) for i in range(len(boxes))]
 
     # ----- pieces -------------------------------------------------------------------------
-    def _range(self, boxes, cut, reason, xyz, sigma, rows) -> None:
+    def _range(self, boxes, cut, reason, xyz, sigmas, rows) -> None:
         """Range boxes (K, 4) whose contact is visible; write into the caller's ``reason``,
-        ``xyz`` and ``sigma`` at ``rows``."""
+        ``xyz`` and ``sigmas`` (the full sigma and its per-frame part: the contact pixel's noise;
+        the mount's spread, slow vibration, slope and load, stays over many frames) at ``rows``."""
+        sigma, sigma_frame = sigmas
         x1, _, x2, y2 = boxes.T
         uc = (x1 + x2) / 2.0
         qx, qy = self._lens.undistort(uc, y2)
@@ -177,6 +181,7 @@ class GroundPlaneRanger(BatchedRanger):
             range_m = np.sqrt(np.einsum("ij,ij->i", point, point))
             grad_obs = np.einsum("kq,kqo->ko", self._range_gradient(q, point), dq_dobs)
             var = np.sum(grad_obs**2 * obs_var, axis=1)
+            var_frame = var
             missed = np.maximum(self.max_range_m - range_m, range_m)
             for planes in self._perturbed:
                 r_pm = [np.linalg.norm(self._point(q, n, d), axis=1) for n, d in planes]
@@ -186,6 +191,7 @@ class GroundPlaneRanger(BatchedRanger):
         reason[rows[~done]] = fail[~done]
         xyz[rows[done]] = point[done]
         sigma[rows[done]] = np.sqrt(var[done])
+        sigma_frame[rows[done]] = np.sqrt(var_frame[done])
 
     def _point(self, q: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
         """Reported points (K, 3) for contact rays with normalized coordinates q (K, 2)."""

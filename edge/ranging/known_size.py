@@ -213,6 +213,8 @@ class KnownSizeRanger(BatchedRanger):
         grad[:, 2] = range_m / p[:, 2]
         with np.errstate(invalid="ignore"):
             sigma = range_sigma_from_jacobian(J, sigma_eff, grad)
+            # The box edges' noise is new in every frame; the size and yaw terms stay with the object.
+            sigma_frame = sigma
             sigma = np.hypot(sigma, self.size_sigma_rel * range_m)
             yaw = self._yaw_terms(boxes[start_ok], range_m, [pl for pl, s in zip(plans, start_ok) if s])
             sigma = np.hypot(sigma, yaw * range_m)
@@ -223,7 +225,8 @@ class KnownSizeRanger(BatchedRanger):
             if k is None or not (ok[k] and np.isfinite(sigma[k]) and np.all(np.isfinite(centres[k]))):
                 out.append(RangeResult.fail(self.method, "degenerate"))
             else:
-                out.append(RangeResult(self.method, "ok", tuple(float(v) for v in centres[k]), float(sigma[k])))
+                out.append(RangeResult(self.method, "ok", tuple(float(v) for v in centres[k]), float(sigma[k]),
+                                       sigma_frame_m=float(sigma_frame[k])))
         return out
 
     def _yaw_terms(self, boxes: np.ndarray, range_m: np.ndarray, plans: list[_Plan]) -> np.ndarray:
