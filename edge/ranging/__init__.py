@@ -1,6 +1,6 @@
 """Ranging: from a detection box to an XYZ in the camera frame with a 1-sigma range uncertainty.
 
-One module per method (``known_size``, ``ground_plane``, ``row_curve``, ``stereo``,
+One module per method (``known_size``, ``ground_plane``, ``row_curve``, ``stereo``, ``pnp``,
 ``depth_map``), registered with its wire code, config needs and builder in ``registry``; the
 shared ``Ranger`` protocol and solver in ``base``, object outlines in ``outline``,
 inverse-variance ``fusion``.

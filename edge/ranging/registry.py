@@ -173,6 +173,26 @@ def _build_depth_map(entry, camera, mount, shape, **_context):
     return build_depth_map_ranger(entry, camera)
 
 
+# ----- pnp --------------------------------------------------------------------------------------
+def _pnp_needs(entry) -> list[str]:
+    out = []
+    if entry.width_m is None or entry.height_m is None:
+        out.append("pnp needs width_m and height_m (the printed label's size)")
+    if getattr(entry, "shape", "plate") != "plate":
+        out.append(f"pnp ranges a flat label (shape: plate), not a {entry.shape}")
+    return out
+
+
+def _build_pnp(entry, camera, mount, shape, **_context):
+    from edge.ranging.pnp import PnPRanger
+
+    w, h = shape.size_wh_m
+    if shape.shape != "plate" or w is None or h is None:
+        raise ConfigError("ranging: method pnp needs a plate (the label) with width_m and height_m")
+    return PnPRanger(camera, w, h, mount, sigma_px=_sigma_px(entry), facing=shape.facing,
+                     **_knobs(entry, ("size_sigma_rel",)))
+
+
 METHODS: dict[str, MethodSpec] = {
     m.name: m
     for m in (
@@ -186,12 +206,14 @@ METHODS: dict[str, MethodSpec] = {
                    _build_stereo, check=_stereo_check),
         MethodSpec("depth_map", 5, "the depth image of an OAK or the simulator, sampled inside the box",
                    _build_depth_map, check=_depth_map_check),
+        MethodSpec("pnp", 6, "the pose of a printed label's four corners against its width_m x height_m "
+                   "(known_size when no corners are found)", _build_pnp, needs=_pnp_needs),
     )
 }
 
-#: Wire codes that are not configurable methods: ``none`` (no range), ``pnp`` (reserved for a
-#: pose-from-corners method), ``fused`` (several methods combined by inverse variance).
-WIRE_ONLY_CODES: dict[str, int] = {"none": 0, "pnp": 6, "fused": 7}
+#: Wire codes that are not configurable methods: ``none`` (no range), ``fused`` (several
+#: methods combined by inverse variance).
+WIRE_ONLY_CODES: dict[str, int] = {"none": 0, "fused": 7}
 
 #: Every wire code of the ``method`` field (binary protocol v1), by method name.
 METHOD_CODES: dict[str, int] = dict(sorted({**WIRE_ONLY_CODES, **{m.name: m.code for m in METHODS.values()}}.items(),

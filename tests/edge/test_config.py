@@ -121,7 +121,7 @@ BAD = [
     ({"ranging": ["tomato"]}, "ranging: expected a mapping, got list ['tomato']"),
     ({"ranging.tomato": "known_size"}, "ranging.tomato: expected a mapping, got string 'known_size'"),
     ({"ranging.tomato.method": "knwon_size"}, "ranging.tomato.method: 'knwon_size' is not one of known_size, "
-     "ground_plane, row_curve, stereo, depth_map (did you mean known_size?)"),
+     "ground_plane, row_curve, stereo, depth_map, pnp (did you mean known_size?)"),
     ({"ranging.tomato.method": ["known_size", "stereoo"]}, "ranging.tomato.method[1]: 'stereoo' is not one of"),
     ({"ranging.tomato.method": []}, "ranging.tomato.method: expected at least 1 item, got 0: []"),
     ({"ranging.tomato.method": ["known_size", "known_size"]}, "ranging.tomato.method: lists 'known_size' more than once"),
@@ -525,8 +525,8 @@ def test_mount_becomes_the_geometry_pose():
 
 
 def test_ranging_methods_have_wire_codes():
-    # pnp has a wire code reserved but no ranger yet, so the config does not offer it.
-    assert set(RANGING_METHODS) == set(METHOD_CODES) - {"none", "fused", "pnp"}
+    # every wire code but "none" and "fused" is a method the config offers
+    assert set(RANGING_METHODS) == set(METHOD_CODES) - {"none", "fused"}
 
 
 # ----- shipped configs ----------------------------------------------------------------------------

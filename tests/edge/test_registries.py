@@ -40,6 +40,8 @@ CASES = {
                {**MONO, "ranging": {"box": {"method": "stereo"}}}, "ranging.box.method"),
     "depth_map": ({"source": {"url": "oak://"}, "ranging": {"box": {"method": "depth_map"}}},
                   {**MONO, "ranging": {"box": {"method": "depth_map"}}}, "ranging.box.method"),
+    "pnp": ({**MONO, "ranging": {"box": {"method": "pnp", "width_m": 0.1, "height_m": 0.06}}},
+            {**MONO, "ranging": {"box": {"method": "pnp", "width_m": 0.1}}}, "ranging.box"),
 }
 
 

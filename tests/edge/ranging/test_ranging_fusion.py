@@ -101,7 +101,8 @@ def test_build_ranger_reads_a_curve_file(tmp_path):
     (rt.Entry(method="known_size"), "width_m"),
     (rt.Entry(method="row_curve"), "curve_file"),
     (rt.Entry(method="stereo"), "needs camera.stereo"),
-    (rt.Entry(method="pnp"), "not available"),
+    (rt.Entry(method="pnp", width_m=0.1), "pnp needs a plate"),
+    (rt.Entry(method="planar"), "not available"),
     (rt.Entry(method=(), width_m=0.2), "at least one"),
     (rt.Entry(method="known_size", width_m=-0.2), "positive"),
 ])

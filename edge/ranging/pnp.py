@@ -1,0 +1,436 @@
+"""``pnp``: range a printed label (a barcode or QR code region of known ``width_m`` x
+``height_m``) from the pose of its four corners.
+
+A label seen at an angle has a box wider or narrower than the plate model of ``known_size``
+assumes; its four corners fix the whole pose instead. Per box:
+
+1. **Quad.** The box crop (with a margin) is thresholded between ink and paper (Otsu), the ink
+   inside the box closed into one blob, its convex hull reduced to four vertices
+   (``cv2.approxPolyDP``). Each side is then refined to sub-pixel: intensity profiles across
+   it, every 1 px along it, give the outermost ink edge (the half-depth crossing of the first
+   dark feature met from the paper side); the edge points are undistorted (the lens bends the
+   straight sides) and a line is fitted to each side (total least squares, outliers beyond
+   3 robust sigmas dropped); the corners are the intersections of adjacent lines.
+2. **Pose.** ``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE`` (T. Collins, A. Bartoli,
+   "Infinitesimal Plane-Based Pose Estimation", IJCV 2014) on the undistorted corners against
+   the W x H rectangle. Corner order: clockwise from the top-left of the image quad, matched to
+   the label's top-left, so the quad's top side is the label's width (labels stand upright, as
+   ``width_m`` is defined for plates); the label turned a quarter in its plane is tried when that
+   fits badly. Of IPPE's two solutions the one with the smaller reprojection error is kept.
+   The reported point is the label's centre (the plate's reference point, as for
+   ``known_size``); the range is its distance from the optical centre.
+3. **Sigma.** The corner noise is the largest of: the line fits' own scatter carried to the
+   corners (2.5·s/sqrt(n) per side: the extrapolation of a line fitted on the middle 76 % of a
+   side to its ends), the PnP residual (sqrt(sum r² / 2), its 2 degrees of freedom) and a floor
+   ``CORNER_SIGMA_FLOOR_PX``. That noise goes through the pose's Jacobian
+   (``cv2.projectPoints``): sigma_R² = s²·gᵀ(JᵀJ)⁻¹g, g = dR/d(pose). A relative size spread
+   (``size_sigma_rel``) adds R·size_sigma_rel in quadrature.
+
+**Fallback.** Where no image is given, no quad is found (a blank or low-contrast box, a box too
+small, a quad that does not fill the box) or the fit is bad (reprojection error over
+``MAX_REPROJ_PX``, a degenerate pose), the box is ranged by ``known_size`` as a plate of
+``width_m`` x ``height_m`` (the entry's ``facing``, ``sigma_px`` and ``size_sigma_rel``) and the
+result says so: its ``method`` is ``known_size`` (wire code 1), not ``pnp`` (6).
+:meth:`PnPRanger.solve` gives the full pose, the corners and the reason of a fallback.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from edge.camera_model import CameraModel, MountPose
+from edge.lazy import cv2 as _cv2
+from edge.ranging.base import DEFAULT_SIGMA_PX, BatchedRanger, check_frame, parse_boxes
+from edge.ranging.known_size import KnownSizeRanger
+from edge.ranging.outline import ObjectShape
+from edge.types import Frame, RangeResult
+
+METHOD = "pnp"
+MIN_BOX_PX = 8.0  # a box side below this is too small to find corners in
+MIN_CONTRAST = 25.0  # paper minus ink (8-bit grey levels) below which the box is blank
+MAX_REPROJ_PX = 1.0  # the PnP's RMS reprojection error above which the fit is bad ...
+MAX_REPROJ_REL = 0.01  # ... or this share of the quad's size, whichever is larger
+BOX_MISMATCH_REL = 0.12  # the quad's box may differ from the detection box by this share of its size
+CORNER_SIGMA_FLOOR_PX = 0.15  # corner noise never assumed below this (blur, pixel grid, print)
+_MIN_EDGE_POINTS = 5
+_PROFILE_STEP_PX = 0.25
+_EDGE_DEPTH_REL = 0.12  # a dark feature is ink when at least this share of the contrast deep
+_OUTER_TOL_PX = 0.6  # edge points this near the outer edge line belong to it
+_OUTER_PCT = 90  # the outer edge line starts at this percentile of the outward offsets
+
+# Fallback reasons (``PnPOutcome.fallback``).
+NO_IMAGE, TOO_SMALL, BLANK, NO_QUAD, BOX_MISMATCH, BAD_FIT = (
+    "no_image", "too_small", "blank", "no_quad", "box_mismatch", "bad_fit")
+
+
+@dataclass(frozen=True)
+class LabelPose:
+    """The label's pose in the camera frame: ``rvec`` (Rodrigues) and ``tvec`` (its centre, m)
+    take label coordinates (x along the width to the right, y along the height down, z into the
+    label) to the camera frame; ``corners_px`` the fitted corners (4, 2) in the distorted image,
+    clockwise from the top-left; ``reproj_rms_px`` the PnP's RMS residual; ``corner_sigma_px``
+    the corner noise used; ``sigma_m`` the range's 1-sigma."""
+
+    rvec: tuple[float, float, float]
+    tvec: tuple[float, float, float]
+    corners_px: np.ndarray
+    reproj_rms_px: float
+    corner_sigma_px: float
+    sigma_m: float
+
+    @property
+    def range_m(self) -> float:
+        return float(np.linalg.norm(self.tvec))
+
+    @property
+    def normal_cam(self) -> tuple[float, float, float]:
+        """The label's outward normal (toward the camera side) in the camera frame."""
+        R = _cv2().Rodrigues(np.asarray(self.rvec, np.float64))[0]
+        return tuple(float(v) for v in -R[:, 2])
+
+
+@dataclass(frozen=True)
+class PnPOutcome:
+    """One box: the result sent (``pnp``, or ``known_size`` on a fallback), the pose when PnP
+    succeeded, and why it fell back (None when it did not)."""
+
+    result: RangeResult
+    pose: Optional[LabelPose] = None
+    fallback: Optional[str] = None
+
+
+class PnPRanger(BatchedRanger):
+    """Ranges label boxes of ``width_m`` x ``height_m`` from their corners (module docstring)."""
+
+    method = METHOD
+
+    def __init__(self, camera: CameraModel, width_m: float, height_m: float, mount: Optional[MountPose] = None,
+                 sigma_px: float = DEFAULT_SIGMA_PX, size_sigma_rel: float = 0.0, facing: str = "robot") -> None:
+        if not (width_m > 0 and height_m > 0):
+            raise ValueError(f"pnp: width_m and height_m must be > 0, got {width_m!r}, {height_m!r}")
+        if not size_sigma_rel >= 0:
+            raise ValueError(f"pnp: size_sigma_rel must be >= 0, got {size_sigma_rel!r}")
+        self.camera = camera
+        self.width_m, self.height_m = float(width_m), float(height_m)
+        self.size_sigma_rel = float(size_sigma_rel)
+        self.fallback = KnownSizeRanger(camera, ObjectShape("plate", width_m, height_m, facing=facing), mount,
+                                        sigma_px=sigma_px, size_sigma_rel=size_sigma_rel)
+
+    def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
+        return [o.result for o in self.solve_many(boxes_xyxy, frame)]
+
+    def solve(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> PnPOutcome:
+        """The outcome for one box: result, pose, fallback reason."""
+        return self.solve_many(np.asarray(box_xyxy, np.float64).reshape(1, 4), frame)[0]
+
+    def solve_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[PnPOutcome]:
+        """Outcomes for all boxes (N, 4) of a frame; the fallbacks are ranged together."""
+        check_frame(self.camera, frame)
+        boxes, good = parse_boxes(boxes_xyxy)
+        gray = None if frame is None else _gray(frame.image)
+        poses: list[Optional[LabelPose]] = []
+        reasons: list[Optional[str]] = []
+        for box, ok in zip(boxes, good):
+            pose, why = (None, NO_IMAGE) if gray is None else self._pose(gray, box) if ok else (None, NO_QUAD)
+            poses.append(pose)
+            reasons.append(why)
+        back = [i for i, p in enumerate(poses) if p is None]
+        fallback = dict(zip(back, self.fallback.estimate_many(boxes[back], frame))) if back else {}
+        out = []
+        for i, pose in enumerate(poses):
+            if pose is None:
+                out.append(PnPOutcome(fallback[i], None, reasons[i]))
+            else:
+                out.append(PnPOutcome(RangeResult(METHOD, "ok", pose.tvec, pose.sigma_m), pose, None))
+        return out
+
+    # ----- one box ------------------------------------------------------------------------
+    def _pose(self, gray: np.ndarray, box: np.ndarray) -> tuple[Optional[LabelPose], Optional[str]]:
+        found = find_label_quad(gray, box)
+        if isinstance(found, str):
+            return None, found
+        lines = [_fit_line(self._undistort_px(pts), outward) for pts, outward in found]
+        if any(ln is None for ln in lines):
+            return None, NO_QUAD
+        corners = _intersections([ln[0] for ln in lines])
+        if corners is None:
+            return None, NO_QUAD
+        corners_dist = self.camera.distort_normalized((corners - self.camera.K[:2, 2]) / np.diag(self.camera.K)[:2])
+        if _box_mismatch(corners_dist, box):
+            return None, BOX_MISMATCH
+        line_sigma = max(2.5 * s / math.sqrt(n) for _, s, n in lines)
+        fit = None
+        for w, h, turn in ((self.width_m, self.height_m, 0), (self.height_m, self.width_m, 1)):
+            got = self._solve(corners, w, h)
+            if got is not None and (fit is None or got[2] < fit[2]):
+                fit = (*got, turn)
+            if fit is not None and fit[2] <= self._max_reproj(corners):
+                break
+        if fit is None or fit[2] > self._max_reproj(corners):
+            return None, BAD_FIT
+        rvec, tvec, rms, J, dof_rms, _turn = fit
+        s = max(CORNER_SIGMA_FLOOR_PX, line_sigma, dof_rms)
+        t = np.asarray(tvec)
+        g = np.concatenate([np.zeros(3), t / np.linalg.norm(t)])
+        try:
+            cov = np.linalg.inv(J.T @ J)
+        except np.linalg.LinAlgError:
+            return None, BAD_FIT
+        var = float(g @ cov @ g)
+        if not (var >= 0 and np.isfinite(var)):
+            return None, BAD_FIT
+        r_m = float(np.linalg.norm(t))
+        sigma = math.hypot(s * math.sqrt(var), self.size_sigma_rel * r_m)
+        return LabelPose(tuple(float(v) for v in rvec), tuple(float(v) for v in t), corners_dist, float(rms), float(s),
+                         sigma), None
+
+    def _solve(self, corners: np.ndarray, w: float, h: float):
+        """IPPE on undistorted corners (4, 2) against a w x h rectangle: (rvec, tvec, rms,
+        J (8, 6), residual scale with 2 dof), or None when no pose faces the camera."""
+        cv2 = _cv2()
+        obj = np.array([[-w / 2, -h / 2, 0], [w / 2, -h / 2, 0], [w / 2, h / 2, 0], [-w / 2, h / 2, 0]], np.float64)
+        K = np.asarray(self.camera.K, np.float64)
+        try:
+            n, rvecs, tvecs, _errs = cv2.solvePnPGeneric(obj, corners.reshape(4, 1, 2), K, None, flags=cv2.SOLVEPNP_IPPE)
+        except cv2.error:
+            return None
+        best = None
+        for rv, tv in zip(rvecs[:n], tvecs[:n]):
+            rv, tv = rv.ravel(), tv.ravel()
+            R = cv2.Rodrigues(rv)[0]
+            if not (tv[2] > 0 and R[:, 2] @ tv > 0):  # in front, its face toward the camera
+                continue
+            uv, jac = cv2.projectPoints(obj, rv, tv, K, None)
+            r = (uv.reshape(4, 2) - corners).ravel()
+            rms = float(np.sqrt(np.mean(r**2)))
+            if best is None or rms < best[2]:
+                best = (rv, tv, rms, jac[:, :6], float(np.sqrt(np.sum(r**2) / 2.0)))
+        return best
+
+    def _max_reproj(self, corners: np.ndarray) -> float:
+        size = math.sqrt(abs(_cv2().contourArea(corners.astype(np.float32))))
+        return max(MAX_REPROJ_PX, MAX_REPROJ_REL * size)
+
+    def _undistort_px(self, uv: np.ndarray) -> np.ndarray:
+        """Distorted pixels (N, 2) -> undistorted pixels (the pinhole image of K), finite rows."""
+        xy = self.camera.undistort_normalized(uv)
+        px = xy * np.diag(self.camera.K)[:2] + self.camera.K[:2, 2]
+        return px[np.isfinite(px).all(axis=1)]
+
+
+# ----- finding the quad ------------------------------------------------------------------------
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = _cv2().cvtColor(img, _cv2().COLOR_BGR2GRAY)
+    return img.astype(np.float32)
+
+
+def find_label_quad(gray: np.ndarray, box: np.ndarray):
+    """Edge points (distorted pixels) of the four sides of the printed quad inside ``box``: a
+    list of four ((N_i, 2) points, outward unit normal) pairs, top side first, clockwise; or a
+    fallback reason (str)."""
+    cv2 = _cv2()
+    x1, y1, x2, y2 = (float(v) for v in box)
+    bw, bh = x2 - x1, y2 - y1
+    if min(bw, bh) < MIN_BOX_PX:
+        return TOO_SMALL
+    hgt, wid = gray.shape
+    margin = max(3.0, 0.15 * max(bw, bh))
+    cx0, cy0 = max(0, int(math.floor(x1 - margin))), max(0, int(math.floor(y1 - margin)))
+    cx1, cy1 = min(wid, int(math.ceil(x2 + margin)) + 1), min(hgt, int(math.ceil(y2 + margin)) + 1)
+    crop = gray[cy0:cy1, cx0:cx1]
+    # pixels whose centres lie inside the box
+    ys, xs = np.mgrid[cy0:cy1, cx0:cx1]
+    inside = (xs >= x1) & (xs <= x2) & (ys >= y1) & (ys <= y2)
+    if inside.sum() < 16:
+        return TOO_SMALL
+    vals = crop.ravel()  # the paper around the code region is in the margin
+    thr, _ = cv2.threshold(np.clip(vals, 0, 255).astype(np.uint8).reshape(1, -1), 0, 255,
+                           cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    ink_v, paper_v = vals[vals <= thr], vals[vals > thr]
+    if ink_v.size < 4 or paper_v.size < 4:
+        return BLANK
+    ink, paper = float(np.median(ink_v)), float(np.median(paper_v))
+    if paper - ink < MIN_CONTRAST:
+        return BLANK
+    mask = ((crop <= thr) & inside).astype(np.uint8)
+    if mask.sum() < 0.05 * inside.sum():
+        return BLANK
+    k = max(3, int(round(0.12 * min(bw, bh))) | 1)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+    mask &= inside.astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n < 2:
+        return NO_QUAD
+    blob = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    pts = np.column_stack(np.nonzero(labels == blob)[::-1]).astype(np.float32)
+    if len(pts) < 16:
+        return NO_QUAD
+    hull = cv2.convexHull(pts)
+    peri = cv2.arcLength(hull, True)
+    quad = None
+    for eps in (0.01, 0.02, 0.03, 0.05, 0.07, 0.1):
+        approx = cv2.approxPolyDP(hull, eps * peri, True).reshape(-1, 2)
+        if len(approx) == 4:
+            quad = approx.astype(np.float64)
+            break
+        if len(approx) < 4:
+            break
+    if quad is None or not cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2)):
+        return NO_QUAD
+    quad = _clockwise_from_top_left(quad)
+    radius = 2.5 + 0.05 * max(bw, bh)
+    sides = []
+    for a, b in zip(quad, np.roll(quad, -1, axis=0)):
+        got = _side_edge_points(crop, a, b, radius, thr, paper - ink)
+        if len(got) < _MIN_EDGE_POINTS:
+            return NO_QUAD
+        got = got + (cx0, cy0)
+        # the code region lies inside its box: points outside it are another edge
+        tol = 1.0 + 0.02 * max(bw, bh)
+        inb = (got[:, 0] >= x1 - tol) & (got[:, 0] <= x2 + tol) & (got[:, 1] >= y1 - tol) & (got[:, 1] <= y2 + tol)
+        if inb.sum() < _MIN_EDGE_POINTS:
+            return NO_QUAD
+        normal = np.array([b[1] - a[1], a[0] - b[0]])
+        sides.append((got[inb], normal / np.hypot(*normal)))
+    return sides
+
+
+def _clockwise_from_top_left(quad: np.ndarray) -> np.ndarray:
+    """Quad vertices (4, 2) in image order (y down): clockwise on screen, starting at the left
+    end of the side whose midpoint is highest."""
+    c = quad.mean(axis=0)
+    ang = np.arctan2(quad[:, 1] - c[1], quad[:, 0] - c[0])
+    q = quad[np.argsort(ang)]  # ascending angle with y down: clockwise on screen
+    mid_y = (q[:, 1] + np.roll(q[:, 1], -1)) / 2.0
+    return np.roll(q, -int(np.argmin(mid_y)), axis=0)
+
+
+def _side_edge_points(crop: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float, thr: float,
+                      contrast: float) -> np.ndarray:
+    """Sub-pixel edge points (N, 2, crop pixels) along side a->b of a clockwise quad: on each
+    profile across the side, from the paper outside inward, the half-depth crossing of the
+    first dark feature at least ``_EDGE_DEPTH_REL`` of the contrast deep."""
+    cv2 = _cv2()
+    d = b - a
+    length = float(np.hypot(*d))
+    if length < 4:
+        return np.zeros((0, 2))
+    d /= length
+    normal = np.array([d[1], -d[0]])  # outward for clockwise order, y down
+    n_s = int(np.clip(length * 0.76, 8, 120))
+    s = np.linspace(0.12, 0.88, n_s) * length
+    t = np.arange(radius, -radius - 1e-9, -_PROFILE_STEP_PX)  # outside -> inside
+    base = a[None, :] + s[:, None] * d[None, :]
+    pts = base[:, None, :] + t[None, :, None] * normal[None, None, :]
+    prof = cv2.remap(crop, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    out = []
+    for i in range(n_s):
+        t_edge = _profile_edge(prof[i], t, thr, contrast)
+        if t_edge is not None:
+            out.append(base[i] + t_edge * normal)
+    return np.array(out).reshape(-1, 2)
+
+
+def _profile_edge(p: np.ndarray, t: np.ndarray, thr: float, contrast: float) -> Optional[float]:
+    """Where the outermost ink edge crosses one profile ``p`` sampled at offsets ``t`` (from
+    outside, decreasing), or None. The first dark feature at least ``_EDGE_DEPTH_REL`` of the
+    contrast deep is the edge's: a wide one (nearly ink-dark) by its half-depth crossing, a thin
+    one (a bar or module narrower than the blur, which never gets ink-dark) by its area: blur
+    keeps a bar's darkness integral (width times contrast) and centroid, so its outer edge is
+    the centroid plus half that width."""
+    if p[0] <= thr:
+        return None  # no paper outside this side here
+    need = _EDGE_DEPTH_REL * contrast
+    top = np.maximum.accumulate(p)
+    dark = np.nonzero(top - p >= need)[0]
+    if dark.size == 0:
+        return None
+    j = int(dark[0])
+    m = j
+    while m + 1 < len(p) and p[m + 1] <= p[m]:
+        m += 1
+    k0 = int(np.argmax(p[:j + 1]))
+    paper = float(p[k0])
+    depth = paper - float(p[m])
+    if depth >= 0.75 * contrast:
+        level = (paper + p[m]) / 2.0
+        k = k0
+        while k < m and p[k + 1] > level:
+            k += 1
+        if k >= m:
+            return None
+        frac = (p[k] - level) / (p[k] - p[k + 1]) if p[k] != p[k + 1] else 0.0
+        return float(t[k] - frac * _PROFILE_STEP_PX)
+    e = m
+    while e + 1 < len(p) and p[e + 1] >= p[e] and paper - p[e + 1] > 0.1 * depth:
+        e += 1
+    w = np.clip(paper - p[k0:e + 1], 0.0, None)
+    if e + 1 >= len(p) or w.sum() <= 0:
+        return None  # the feature runs on beyond the profile: not a thin one
+    width = float(w.sum()) * _PROFILE_STEP_PX / contrast
+    centre = float(w @ t[k0:e + 1] / w.sum())
+    return centre + width / 2.0
+
+
+def _fit_line(pts: np.ndarray, outward: np.ndarray):
+    """The outer edge line through points (N, 2): a side's edge points lie on the true edge or
+    inside it (an inner bar or module met where the outer one has a gap), so the line is fitted
+    (total least squares) to the outer cluster: the points within ``_OUTER_TOL_PX`` of the 75th
+    percentile of the outward residual, refitted until the set settles. Returns ((a, b, c) with
+    a·x + b·y = c, a² + b² = 1), the residual RMS of the points used and their number; None if
+    too few."""
+    r = (pts - pts.mean(axis=0)) @ outward
+    keep = np.abs(r - np.percentile(r, _OUTER_PCT)) <= _OUTER_TOL_PX
+    for _ in range(6):
+        if keep.sum() < _MIN_EDGE_POINTS:
+            return None
+        q = pts[keep]
+        c = q.mean(axis=0)
+        _, _, vt = np.linalg.svd(q - c)
+        nrm = vt[1] if vt[1] @ outward >= 0 else -vt[1]
+        r = (pts - c) @ nrm
+        level = np.percentile(r[keep], _OUTER_PCT)
+        new = np.abs(r - level) <= _OUTER_TOL_PX
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    if keep.sum() < _MIN_EDGE_POINTS:
+        return None
+    q = pts[keep]
+    c = q.mean(axis=0)
+    _, _, vt = np.linalg.svd(q - c)
+    nrm = vt[1]
+    r = (q - c) @ nrm
+    dof = max(len(q) - 2, 1)
+    return (np.array([nrm[0], nrm[1], float(nrm @ c)]), float(np.sqrt(np.sum(r**2) / dof)), int(len(q)))
+
+
+def _intersections(lines: list) -> Optional[np.ndarray]:
+    """Corners (4, 2): corner k is where side k-1 meets side k (top side first, clockwise), so
+    corner 0 is the top-left."""
+    out = []
+    for k in range(4):
+        l1, l2 = lines[k - 1], lines[k]
+        A = np.array([l1[:2], l2[:2]])
+        if abs(np.linalg.det(A)) < 1e-6:
+            return None
+        out.append(np.linalg.solve(A, np.array([l1[2], l2[2]])))
+    corners = np.array(out)
+    if not np.isfinite(corners).all() or not _cv2().isContourConvex(corners.astype(np.float32).reshape(-1, 1, 2)):
+        return None
+    return corners
+
+
+def _box_mismatch(corners_px: np.ndarray, box: np.ndarray) -> bool:
+    """True when the fitted corners' box differs from the detection box by more than
+    ``BOX_MISMATCH_REL`` of its size on any side (the quad found is not the label's)."""
+    got = np.array([*corners_px.min(axis=0), *corners_px.max(axis=0)])
+    size = max(box[2] - box[0], box[3] - box[1])
+    return bool(np.any(np.abs(got - box) > max(2.0, BOX_MISMATCH_REL * size)))
