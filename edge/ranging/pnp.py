@@ -7,10 +7,11 @@ assumes; its four corners fix the whole pose instead. Per box:
 1. **Quad.** The box crop (with a margin) is thresholded between ink and paper (Otsu), the ink
    inside the box closed into one blob, its convex hull reduced to four vertices
    (``cv2.approxPolyDP``). Each side is then refined to sub-pixel: intensity profiles across
-   it, every 1 px along it, give the outermost ink edge (the half-depth crossing of the first
-   dark feature met from the paper side); the edge points are undistorted (the lens bends the
-   straight sides) and a line is fitted to each side (total least squares, outliers beyond
-   3 robust sigmas dropped); the corners are the intersections of adjacent lines.
+   it, 1.5 per pixel along it, give the outermost ink edge (``_profile_edge``: the first dark
+   feature met from the paper side, by its half-depth crossing when wide, by its area when thin);
+   points outside the detection box belong to another edge; the rest are undistorted (the lens
+   bends the straight sides) and a line is fitted to the outer cluster of each side
+   (``_fit_line``); the corners are the intersections of adjacent lines.
 2. **Pose.** ``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE`` (T. Collins, A. Bartoli,
    "Infinitesimal Plane-Based Pose Estimation", IJCV 2014) on the undistorted corners against
    the W x H rectangle. Corner order: clockwise from the top-left of the image quad, matched to
@@ -50,17 +51,18 @@ from edge.ranging.outline import ObjectShape
 from edge.types import Frame, RangeResult
 
 METHOD = "pnp"
-MIN_BOX_PX = 8.0  # a box side below this is too small to find corners in
+MIN_BOX_PX = 16.0  # a box side below this is too small to find corners in (a pixel is 6 % of it)
 MIN_CONTRAST = 25.0  # paper minus ink (8-bit grey levels) below which the box is blank
 MAX_REPROJ_PX = 1.0  # the PnP's RMS reprojection error above which the fit is bad ...
 MAX_REPROJ_REL = 0.01  # ... or this share of the quad's size, whichever is larger
-BOX_MISMATCH_REL = 0.12  # the quad's box may differ from the detection box by this share of its size
-CORNER_SIGMA_FLOOR_PX = 0.15  # corner noise never assumed below this (blur, pixel grid, print)
+BOX_MISMATCH_REL = 0.06  # the quad's box may differ from the detection box by this share of its size ...
+BOX_MISMATCH_PX = 1.5  # ... or this many pixels, whichever is larger
+CORNER_SIGMA_FLOOR_PX = 0.3  # corner noise never assumed below this (blur, pixel grid, print)
 _MIN_EDGE_POINTS = 5
 _PROFILE_STEP_PX = 0.25
 _EDGE_DEPTH_REL = 0.12  # a dark feature is ink when at least this share of the contrast deep
 _OUTER_TOL_PX = 0.6  # edge points this near the outer edge line belong to it
-_OUTER_PCT = 90  # the outer edge line starts at this percentile of the outward offsets
+_OUTER_PCT = 80  # the outer edge line starts at this percentile of the outward offsets
 
 # Fallback reasons (``PnPOutcome.fallback``).
 NO_IMAGE, TOO_SMALL, BLANK, NO_QUAD, BOX_MISMATCH, BAD_FIT = (
@@ -153,7 +155,7 @@ class PnPRanger(BatchedRanger):
         found = find_label_quad(gray, box)
         if isinstance(found, str):
             return None, found
-        lines = [_fit_line(self._undistort_px(pts), outward) for pts, outward in found]
+        lines = [_fit_line(self._undistort_px(pts), outward, per_px) for pts, outward, per_px in found]
         if any(ln is None for ln in lines):
             return None, NO_QUAD
         corners = _intersections([ln[0] for ln in lines])
@@ -292,12 +294,14 @@ def find_label_quad(gray: np.ndarray, box: np.ndarray):
             return NO_QUAD
         got = got + (cx0, cy0)
         # the code region lies inside its box: points outside it are another edge
-        tol = 1.0 + 0.02 * max(bw, bh)
+        tol = 0.5 + 0.01 * max(bw, bh)
         inb = (got[:, 0] >= x1 - tol) & (got[:, 0] <= x2 + tol) & (got[:, 1] >= y1 - tol) & (got[:, 1] <= y2 + tol)
         if inb.sum() < _MIN_EDGE_POINTS:
             return NO_QUAD
         normal = np.array([b[1] - a[1], a[0] - b[0]])
-        sides.append((got[inb], normal / np.hypot(*normal)))
+        # profiles closer than 1 px apart see the same pixels: not independent
+        per_px = max(1.0, _n_profiles(float(np.hypot(*normal))) / (0.76 * float(np.hypot(*normal))))
+        sides.append((got[inb], normal / np.hypot(*normal), per_px))
     return sides
 
 
@@ -309,6 +313,11 @@ def _clockwise_from_top_left(quad: np.ndarray) -> np.ndarray:
     q = quad[np.argsort(ang)]  # ascending angle with y down: clockwise on screen
     mid_y = (q[:, 1] + np.roll(q[:, 1], -1)) / 2.0
     return np.roll(q, -int(np.argmin(mid_y)), axis=0)
+
+
+def _n_profiles(length_px: float) -> int:
+    """Profiles across a side of this length: 1.5 per pixel over its middle 76 %, 12 to 160."""
+    return int(np.clip(length_px * 0.76 * 1.5, 12, 160))
 
 
 def _side_edge_points(crop: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float, thr: float,
@@ -323,7 +332,7 @@ def _side_edge_points(crop: np.ndarray, a: np.ndarray, b: np.ndarray, radius: fl
         return np.zeros((0, 2))
     d /= length
     normal = np.array([d[1], -d[0]])  # outward for clockwise order, y down
-    n_s = int(np.clip(length * 0.76, 8, 120))
+    n_s = _n_profiles(length)
     s = np.linspace(0.12, 0.88, n_s) * length
     t = np.arange(radius, -radius - 1e-9, -_PROFILE_STEP_PX)  # outside -> inside
     base = a[None, :] + s[:, None] * d[None, :]
@@ -345,8 +354,10 @@ def _profile_edge(p: np.ndarray, t: np.ndarray, thr: float, contrast: float) -> 
     one (a bar or module narrower than the blur, which never gets ink-dark) by its area: blur
     keeps a bar's darkness integral (width times contrast) and centroid, so its outer edge is
     the centroid plus half that width."""
-    if p[0] <= thr:
+    paper_at = np.nonzero(p > thr)[0]
+    if paper_at.size == 0 or t[paper_at[0]] < 0:
         return None  # no paper outside this side here
+    p, t = p[paper_at[0]:], t[paper_at[0]:]  # from the paper on (a dark background may lie beyond it)
     need = _EDGE_DEPTH_REL * contrast
     top = np.maximum.accumulate(p)
     dark = np.nonzero(top - p >= need)[0]
@@ -357,7 +368,9 @@ def _profile_edge(p: np.ndarray, t: np.ndarray, thr: float, contrast: float) -> 
     while m + 1 < len(p) and p[m + 1] <= p[m]:
         m += 1
     k0 = int(np.argmax(p[:j + 1]))
-    paper = float(p[k0])
+    # the paper level: the median before the edge's blur (a maximum would be biased up by noise
+    # and put the crossing outside the edge)
+    paper = float(np.median(p[:max(1, k0 - int(round(1.0 / _PROFILE_STEP_PX)) + 1)]))
     depth = paper - float(p[m])
     if depth >= 0.75 * contrast:
         level = (paper + p[m]) / 2.0
@@ -379,13 +392,13 @@ def _profile_edge(p: np.ndarray, t: np.ndarray, thr: float, contrast: float) -> 
     return centre + width / 2.0
 
 
-def _fit_line(pts: np.ndarray, outward: np.ndarray):
+def _fit_line(pts: np.ndarray, outward: np.ndarray, per_px: float = 1.0):
     """The outer edge line through points (N, 2): a side's edge points lie on the true edge or
     inside it (an inner bar or module met where the outer one has a gap), so the line is fitted
     (total least squares) to the outer cluster: the points within ``_OUTER_TOL_PX`` of the 75th
     percentile of the outward residual, refitted until the set settles. Returns ((a, b, c) with
-    a·x + b·y = c, a² + b² = 1), the residual RMS of the points used and their number; None if
-    too few."""
+    a·x + b·y = c, a² + b² = 1), the residual RMS of the points used and their independent number
+    (points over ``per_px``, the profiles per pixel of side); None if too few."""
     r = (pts - pts.mean(axis=0)) @ outward
     keep = np.abs(r - np.percentile(r, _OUTER_PCT)) <= _OUTER_TOL_PX
     for _ in range(6):
@@ -409,7 +422,7 @@ def _fit_line(pts: np.ndarray, outward: np.ndarray):
     nrm = vt[1]
     r = (q - c) @ nrm
     dof = max(len(q) - 2, 1)
-    return (np.array([nrm[0], nrm[1], float(nrm @ c)]), float(np.sqrt(np.sum(r**2) / dof)), int(len(q)))
+    return (np.array([nrm[0], nrm[1], float(nrm @ c)]), float(np.sqrt(np.sum(r**2) / dof)), max(len(q) / per_px, 2.0))
 
 
 def _intersections(lines: list) -> Optional[np.ndarray]:
@@ -429,8 +442,10 @@ def _intersections(lines: list) -> Optional[np.ndarray]:
 
 
 def _box_mismatch(corners_px: np.ndarray, box: np.ndarray) -> bool:
-    """True when the fitted corners' box differs from the detection box by more than
-    ``BOX_MISMATCH_REL`` of its size on any side (the quad found is not the label's)."""
+    """True when a side of the fitted corners' box lies farther from the detection box's than
+    ``BOX_MISMATCH_REL`` of the box's extent along that axis (at least ``BOX_MISMATCH_PX``): the
+    quad found is not the whole code region (the bars of a barcode without its digits, one
+    finder pattern of a QR code)."""
     got = np.array([*corners_px.min(axis=0), *corners_px.max(axis=0)])
-    size = max(box[2] - box[0], box[3] - box[1])
-    return bool(np.any(np.abs(got - box) > max(2.0, BOX_MISMATCH_REL * size)))
+    extent = np.array([box[2] - box[0], box[3] - box[1]] * 2)
+    return bool(np.any(np.abs(got - box) > np.maximum(BOX_MISMATCH_PX, BOX_MISMATCH_REL * extent)))

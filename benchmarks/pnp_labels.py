@@ -1,0 +1,106 @@
+"""PnP against known_size on the simulator's warehouse labels (their printed code regions: EAN-13
+barcodes with digits, QR-like symbols), with the truth boxes and each label's true size.
+
+    python benchmarks/pnp_labels.py [--seeds 30] [--width 640] [--min-side-px 0]
+
+For every label in view, whole (at least 95 % seen, not cut by the border), both methods range
+its truth box (``sim.truth``: the tight box of the code region's outline through the lens) with
+the label's own width and height; the truth is the distance to the label's centre. The turn is
+the angle between the label's normal and its line of sight. Printed per method and turn bin:
+the count, the median and 90th percentile of |range error| in per cent, and the share within 1
+and 2 sigma; ``pnp`` is what the method sends (known_size where it falls back), ``pnp corners``
+the boxes where the corners were found, with ``known_size`` on those same boxes beside it, and
+the fallback reasons. ``--width`` renders with the sim camera scaled to that width (more pixels
+per label); ``--min-side-px`` keeps labels whose box is at least that big.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from edge.camera_model import CameraModel  # noqa: E402
+from edge.ranging import KnownSizeRanger, ObjectShape  # noqa: E402
+from edge.ranging.pnp import PnPRanger  # noqa: E402
+from edge.types import Frame  # noqa: E402
+from sim import default_mount, make_scene  # noqa: E402
+
+BINS = ((0, 15), (15, 30), (30, 45), (45, 60), (60, 90))
+
+def collect(seeds: int, width: int, min_side_px: float):
+    base = CameraModel.from_yaml(ROOT / "config" / "sim_camera.yaml")
+    w0, h0 = base.image_size_wh
+    camera = base.scaled_to(width, int(round(h0 * width / w0)))
+    mount = default_mount("warehouse")
+    rows = []
+    fallbacks = Counter()
+    for seed in range(seeds):
+        scene = make_scene("warehouse", seed, camera, mount)
+        image, truths = scene.render(0.0)
+        frame = Frame(image, 0, seed)
+        for t in truths:
+            if t.class_name != "label" or t.box_xyxy is None or t.seen_fraction < 0.95 or t.in_frame_fraction < 1.0:
+                continue
+            box = np.array(t.box_xyxy)
+            if min(box[2] - box[0], box[3] - box[1]) < min_side_px:
+                continue
+            w, h, _ = t.size_m
+            centre = np.array(t.centre_cam_m)
+            truth = float(np.linalg.norm(centre))
+            turn = math.degrees(math.acos(min(1.0, abs(float(np.dot(t.normal_cam, -centre / truth))))))
+            out = PnPRanger(camera, w, h, mount).solve(box, frame)
+            known = KnownSizeRanger(camera, ObjectShape("plate", w, h), mount).estimate(box)
+            fallbacks[out.fallback or "none"] += 1
+            rows.append((turn, out.fallback is None, _err(out.result, truth), _err(known, truth)))
+    return rows, fallbacks
+
+
+def _err(result, truth: float):
+    if not result.ok:
+        return None
+    return 100.0 * (result.range_m - truth) / truth, 100.0 * result.sigma_m / truth
+
+
+def _line(name: str, errs: list) -> str:
+    errs = [e for e in errs if e is not None]
+    if not errs:
+        return f"  {name:12s}    0"
+    e = np.array([abs(v) for v, _ in errs])
+    s = np.array([sg for _, sg in errs])
+    return (f"  {name:12s} {len(e):4d}  median {np.median(e):6.2f} %  p90 {np.percentile(e, 90):6.2f} %  "
+            f"within 1 sigma {100 * np.mean(e <= s):5.1f} %  2 sigma {100 * np.mean(e <= 2 * s):5.1f} %")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=30)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--min-side-px", type=float, default=0.0)
+    args = ap.parse_args(argv)
+    rows, fallbacks = collect(args.seeds, args.width, args.min_side_px)
+    print(f"warehouse seeds 0-{args.seeds - 1}, {args.width} px wide, {len(rows)} labels; "
+          f"fallbacks: {dict(fallbacks)}")
+    for bin_ in BINS + (None,):
+        lo, hi = bin_ if bin_ else (None, None)
+        sel = rows if lo is None else [r for r in rows if lo <= r[0] < hi or (hi == 90 and r[0] >= 90)]
+        if not sel:
+            continue
+        print("all turns" if lo is None else f"turn {lo}-{hi} deg")
+        print(_line("pnp", [r[2] for r in sel]))
+        print(_line("known_size", [r[3] for r in sel]))
+        found = [r for r in sel if r[1]]
+        print(_line("pnp corners", [r[2] for r in found]))
+        print(_line("  known_size", [r[3] for r in found]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
