@@ -14,7 +14,7 @@ from label_images import BACKGROUND, PAPER, render_label
 
 from edge.camera_model import CameraModel, MountPose
 from edge.ranging import KnownSizeRanger, ObjectShape, build_ranger
-from edge.ranging.pnp import BLANK, NO_IMAGE, PnPRanger
+from edge.ranging.pnp import BLANK, BOX_MISMATCH, NO_IMAGE, PnPRanger
 from edge.types import Frame
 
 REPO = Path(__file__).resolve().parents[3]
@@ -117,3 +117,20 @@ def test_the_config_entry_builds_the_ranger():
                        source="robot.yaml", base_dir=Path("/robot"), check_files=False)
     ranger = build_ranger(cfg.ranging["label"], CAMERA, LEVEL)
     assert isinstance(ranger, PnPRanger) and (ranger.width_m, ranger.height_m, ranger.size_sigma_rel) == (0.1, 0.06, 0.01)
+
+
+def test_a_label_turned_a_quarter_in_its_plane_is_still_ranged():
+    # a 0.10 x 0.06 label stuck on sideways: its image is a 0.06 wide, 0.10 tall rectangle
+    scene = render_label(CAMERA, _centre(0.6), 30, 0.06, 0.10, "solid", seed=3)
+    out = PnPRanger(CAMERA, 0.10, 0.06, LEVEL).solve(scene.box_xyxy, scene.frame)
+    assert out.fallback is None
+    assert out.result.range_m == pytest.approx(np.linalg.norm(scene.centre_cam_m), rel=0.005)
+
+
+def test_a_box_much_larger_than_the_printed_quad_falls_back():
+    # a detection box 25 % wider than the code region: the quad found does not fill it
+    scene = render_label(CAMERA, _centre(0.6), 0, 0.10, 0.06, "solid", seed=4)
+    x1, y1, x2, y2 = scene.box_xyxy
+    loose = np.array([x1 - 0.125 * (x2 - x1), y1, x2 + 0.125 * (x2 - x1), y2])
+    out = PnPRanger(CAMERA, 0.10, 0.06, LEVEL).solve(loose, scene.frame)
+    assert out.fallback == BOX_MISMATCH and out.result.method == "known_size"
