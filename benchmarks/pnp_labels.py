@@ -34,6 +34,7 @@ from edge.types import Frame  # noqa: E402
 from sim import default_mount, make_scene  # noqa: E402
 
 BINS = ((0, 15), (15, 30), (30, 45), (45, 60), (60, 90))
+SIGMA_PX = 1.0  # the box-edge noise of known_size (and of pnp's fallback): the config's default
 
 def collect(seeds: int, width: int, min_side_px: float):
     base = CameraModel.from_yaml(ROOT / "config" / "sim_camera.yaml")
@@ -56,8 +57,8 @@ def collect(seeds: int, width: int, min_side_px: float):
             centre = np.array(t.centre_cam_m)
             truth = float(np.linalg.norm(centre))
             turn = math.degrees(math.acos(min(1.0, abs(float(np.dot(t.normal_cam, -centre / truth))))))
-            out = PnPRanger(camera, w, h, mount).solve(box, frame)
-            known = KnownSizeRanger(camera, ObjectShape("plate", w, h), mount).estimate(box)
+            out = PnPRanger(camera, w, h, mount, sigma_px=SIGMA_PX).solve(box, frame)
+            known = KnownSizeRanger(camera, ObjectShape("plate", w, h), mount, sigma_px=SIGMA_PX).estimate(box)
             fallbacks[out.fallback or "none"] += 1
             rows.append((turn, out.fallback is None, _err(out.result, truth), _err(known, truth)))
     return rows, fallbacks
