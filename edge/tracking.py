@@ -10,11 +10,21 @@ weak detection continues a track but never starts one, and one that continues no
 detections start tracks.
 
 A pair is possible when the class is the same and the boxes overlap by at least ``iou_min``.
-Among the possible pairs, taken greedily best first: those where the track's predicted 3D
-position and the measured one agree (squared Mahalanobis distance within ``gate_chi2``) come
-first, nearest first; then the pairs without a 3D test (no filter or no position), by IoU; then
-the pairs whose 3D positions disagree, by IoU. So a box cut by an occluder still continues its
-track when nothing else does (the track counts as seen), but its range is gated and not fused.
+Possible pairs are taken greedily best first, by IoU plus a bonus for 3D agreement (the track's
+predicted position and the measured one: ``0.5 * (1 - d2 / gate_chi2)`` for a squared Mahalanobis
+distance d2 within the gate). Overlap leads: in a stack of like boxes at one range, or a cluster
+of tomatoes, a neighbour's detection agrees in 3D about as well as the track's own one, and
+ranking 3D agreement first hands tracks their neighbours' detections. The bonus decides between
+boxes that overlap a track alike (two objects crossing). A box cut by an occluder still continues
+its track (the track counts as seen), but its range is gated and not fused. After both stages
+the strong detections left are paired with the filtered tracks left by 3D agreement alone,
+nearest first, whatever the overlap: camera shake moves a small box (a shelf label) by more than
+its size from one frame to the next, while its position stays where the track predicts it.
+
+A missed track is a duplicate, and ends at once, when a detection of its class that went to
+another track overlaps its box by ``iou_min`` or agrees with its predicted position: its object
+is continued by that track. Coasted, it would be sent as a second target for one object and
+take the object back (a new id for the receiver) as soon as the other track missed a frame.
 
 Every track with a position has a constant-velocity Kalman filter in the robot frame
 (:mod:`edge.filter3d`), fed with each measurement's own covariance: the target's ``sigma_m``
@@ -23,13 +33,16 @@ along the line of sight from the camera (the mount pose's optical centre) and
 (``sigma_frame_m`` where the ranger splits it) is fused; the persistent rest (an object's size
 against its class's, say) is added back to the sent sigma, since no average over frames removes
 it. With ``send: filtered`` the filter's position, its range from the camera and the range's
-1-sigma are sent; a target without a position this frame
-is sent as measured (unknown), its track goes on by box. A track whose measurements were gated
-for more than ``max_missed`` frames in a row (at least one) restarts its filter from the
-measurement: the prediction had lost the object. A track with a filter that is missed is
-coasted: sent as predicted (``FLAG_PREDICTED``, status ``predicted``, with its last detection's
-box, class, confidence and method) for up to ``max_missed`` frames, then it ends. With ``predict_to_send`` the sent position is predicted to the time of
-sending (the tracker's clock when it returns) instead of the capture time.
+1-sigma are sent; a target without a position this frame is sent as measured (unknown), its
+track goes on by box. A track whose measurements were gated for more than ``max_missed`` frames
+in a row (at least one) restarts its filter from the measurement: the prediction had lost the
+object. A missed track with a filter is coasted: sent as predicted (``FLAG_PREDICTED``, status
+``predicted``, with its last detection's box, class, confidence and method) for up to
+``max_missed`` frames, then it ends; but only once its filter has fused the filter's
+``gate_after`` measurements (before that its velocity rests on one or two noisy differences and
+its prediction is worse than nothing; such a track is kept, unsent, for the same frames). With
+``predict_to_send`` the sent position is predicted to the time of sending (the tracker's clock
+when it returns) instead of the capture time.
 
 Ids are 1..65535 (the wire's uint16, 0 meaning untracked); they count up, wrap past 65535 back
 to 1, and skip any id that is still alive.
@@ -60,7 +73,7 @@ TRACK_ID_MAX = 0xFFFF
 SEND_MODES = ("filtered", "raw")
 
 # Pair scores for the greedy matcher: tier + a value in [0, 1] (higher is better).
-_TIER_3D_AGREE, _TIER_NO_3D, _TIER_3D_DISAGREE = 4.0, 2.0, 0.0
+_TIER_NO_3D, _W_3D = 2.0, 0.5
 _NO_PAIR = -1.0
 
 
@@ -181,17 +194,20 @@ class Tracker:
 
     # ----- association ----------------------------------------------------------------------
     def _scores(self, tracks: list[_Track], targets: Sequence[Target], idx: list[int],
-                meas: list[Optional[tuple[np.ndarray, np.ndarray]]], t_ns: int) -> np.ndarray:
+                meas: list[Optional[tuple[np.ndarray, np.ndarray]]], t_ns: int, by_3d: bool = False) -> np.ndarray:
         """Pair scores of one class's tracks (rows) and detections (columns); ``_NO_PAIR`` where
-        the boxes overlap less than ``iou_min``."""
+        the boxes overlap less than ``iou_min``. With ``by_3d`` the boxes need not overlap: only
+        the pairs whose 3D positions agree are possible, scored by how well."""
         iou = box_iou_xyxy(np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4),
                            np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4))
         score = np.full(iou.shape, _NO_PAIR)
         preds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for r, c in zip(*np.nonzero(iou >= self.iou_min)):
+        candidates = np.ones(iou.shape, dtype=bool) if by_3d else iou >= self.iou_min
+        for r, c in zip(*np.nonzero(candidates)):
             trk, m = tracks[r], meas[idx[c]]
             if trk.kf is None or m is None:
-                score[r, c] = _TIER_NO_3D + iou[r, c]
+                if not by_3d:
+                    score[r, c] = _TIER_NO_3D + iou[r, c]
                 continue
             if r not in preds:
                 preds[r] = trk.kf.predicted(t_ns)
@@ -199,14 +215,15 @@ class Tracker:
             z, R = m
             y = z - x[:3]
             d2 = float(y @ np.linalg.solve(P[:3, :3] + R, y))
-            if d2 <= self.gate_chi2:
-                score[r, c] = _TIER_3D_AGREE + 1.0 - d2 / self.gate_chi2
+            if by_3d:
+                if d2 <= self.gate_chi2:
+                    score[r, c] = 1.0 - d2 / self.gate_chi2
             else:
-                score[r, c] = _TIER_3D_DISAGREE + iou[r, c]
+                score[r, c] = _TIER_NO_3D + iou[r, c] + _W_3D * max(0.0, 1.0 - d2 / self.gate_chi2)
         return score
 
     def _associate(self, tracks: list[_Track], targets: Sequence[Target], idx: list[int],
-                   meas, t_ns: int) -> list[tuple[_Track, int]]:
+                   meas, t_ns: int, by_3d: bool = False) -> list[tuple[_Track, int]]:
         """Greedy best-first pairs of ``tracks`` and the detections ``idx``, class by class."""
         by_class: dict[int, list[_Track]] = {}
         for trk in tracks:
@@ -219,7 +236,7 @@ class Tracker:
             cls_tracks = by_class.get(cid)
             if not cls_tracks:
                 continue
-            score = self._scores(cls_tracks, targets, det_idx, meas, t_ns)
+            score = self._scores(cls_tracks, targets, det_idx, meas, t_ns, by_3d)
             pairs += [(cls_tracks[r], det_idx[c]) for r, c in greedy_match(score, 0.0)]
         return pairs
 
@@ -242,6 +259,13 @@ class Tracker:
         pairs = self._associate(live, targets, high, meas, t_ns)
         taken = {id(trk) for trk, _ in pairs}
         pairs += self._associate([trk for trk in live if id(trk) not in taken], targets, low, meas, t_ns)
+        # Last, the strong detections left against the filtered tracks left, by 3D position alone:
+        # camera shake moves a small box by more than its size between frames, so the boxes no
+        # longer overlap although the object is where its track predicts it.
+        taken = {id(trk) for trk, _ in pairs}
+        used = {i for _, i in pairs}
+        pairs += self._associate([trk for trk in live if id(trk) not in taken and trk.kf is not None], targets,
+                                 [i for i in high if i not in used], meas, t_ns, by_3d=True)
 
         out: dict[int, Target] = {}  # by input index
         matched: set[int] = set()
@@ -255,9 +279,9 @@ class Tracker:
                 continue
             trk = self._tracks[tid]
             trk.missed += 1
-            if trk.missed > self.max_missed:
+            if trk.missed > self.max_missed or self._duplicate(trk, targets, pairs, meas, t_ns):
                 del self._tracks[tid]
-            elif trk.kf is not None and self.send == "filtered":
+            elif trk.kf is not None and self.send == "filtered" and trk.kf.n_fused >= trk.kf.gate_after:
                 coasted.append(self._coasted(trk, t_ns))
         used = {i for _, i in pairs}
         for i in high:
@@ -267,6 +291,17 @@ class Tracker:
                 self._tracks[tid] = trk
                 out[i] = self._continue(trk, targets[i], meas[i], t_ns)
         return sort_nearest_first([out[i] for i in sorted(out)] + coasted)
+
+    def _duplicate(self, trk: _Track, targets: Sequence[Target], pairs, meas, t_ns: int) -> bool:
+        """Whether a missed track's object is continued by another track this frame: a detection
+        of its class given to another track overlaps its box by ``iou_min`` or agrees with its
+        predicted position. Such a track would be coasted as a second target for one object,
+        and take it back as soon as the other track misses a frame; it ends instead."""
+        idx = [i for _, i in pairs if int(targets[i].class_id) == trk.class_id]
+        if not idx:
+            return False
+        return bool(np.any(self._scores([trk], targets, idx, meas, t_ns) >= 0.0)
+                    or np.any(self._scores([trk], targets, idx, meas, t_ns, by_3d=True) >= 0.0))
 
     def _continue(self, trk: _Track, t: Target, m, t_ns: int) -> Target:
         """Fuse the track's new detection and make the target to send."""

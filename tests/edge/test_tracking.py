@@ -413,6 +413,21 @@ def test_coasting_sends_predictions_flagged_then_the_track_dies():
     assert new.track_id != last.track_id and not new.flags & FLAG_PREDICTED
 
 
+def test_a_track_seen_on_too_few_frames_to_know_its_velocity_is_not_coasted():
+    # Seen twice, the filter's velocity is one noisy difference: a miss sends nothing, but the
+    # track lives on and continues with its id. Seen three times (gate_after), it is coasted.
+    tr = Tracker(max_missed=3)
+    truth = np.array([5.0, 0.0, 0.0])
+    (a,) = tr.update([at(truth)], FRAME_NS)
+    tr.update([at(truth)], 2 * FRAME_NS)
+    assert tr.update([], 3 * FRAME_NS) == []
+    assert tr.live_track_ids == {a.track_id}
+    (b,) = tr.update([at(truth)], 4 * FRAME_NS)
+    assert b.track_id == a.track_id and not b.flags & FLAG_PREDICTED
+    (c,) = tr.update([], 5 * FRAME_NS)
+    assert c.track_id == a.track_id and c.flags & FLAG_PREDICTED
+
+
 def test_track_without_position_is_not_coasted_and_stays_unknown():
     tr = Tracker(max_missed=2)
     (a,) = tr.update([tgt(100, 100, status="above_horizon")], FRAME_NS)
@@ -454,6 +469,51 @@ def test_crossing_by_box_only_would_swap_so_the_3d_position_decides():
             first.setdefault(name, o.track_id)
             swapped |= o.track_id != first[name]
     assert swapped
+
+
+def test_small_box_shaken_off_its_last_box_keeps_its_id_by_3d_position():
+    # A label 4 m ahead, 8 px wide: camera shake moves its box by 10 px (more than its size) from
+    # frame to frame, so consecutive boxes do not overlap at all; its 3D position, measured with
+    # the noise the tracker assumes, stays put. By box alone every frame would be a new object.
+    rng = np.random.default_rng(7)
+    truth = np.array([4.0, 0.5, 0.2])
+    cx, cy = at(truth).box_xyxy[0] + at(truth).box_xyxy[2], at(truth).box_xyxy[1] + at(truth).box_xyxy[3]
+    cx, cy = cx / 2, cy / 2
+    tr = Tracker()
+    ids, boxes = [], []
+    for k in range(40):
+        shake = 10.0 if k % 2 else -10.0
+        box = (cx - 4, cy - 3 + shake, cx + 4, cy + 3 + shake)
+        boxes.append(box)
+        (out,) = tr.update([noisy(rng, truth, 0.1, math.radians(0.3), box=box)], (k + 1) * FRAME_NS)
+        ids.append(out.track_id)
+    assert box_iou_xyxy(np.array([boxes[0]]), np.array([boxes[1]]))[0, 0] == 0.0  # no overlap left
+    assert len(set(ids)) == 1
+    # Without a 3D position there is nothing but the box: the id changes on every frame.
+    tr = Tracker(filter=False)
+    ids = [tr.update([tgt(b[0], b[1], w=8, h=6)], (k + 1) * FRAME_NS)[0].track_id for k, b in enumerate(boxes)]
+    assert all(a != b for a, b in zip(ids, ids[1:]))
+
+
+def test_a_duplicate_track_is_not_coasted_beside_the_track_that_continues_its_object():
+    # A detector sends one object twice on the first frame (two tracks), then once per frame,
+    # missing it on frame 6. The second track's object is the first one's: it ends at once
+    # instead of being sent as a predicted second target, which would also hand the object back
+    # and forth between the two ids whenever the other one misses a frame.
+    rng = np.random.default_rng(3)
+    truth = np.array([5.0, -0.4, 0.1])
+    tr = Tracker(max_missed=3)
+    first = tr.update([noisy(rng, truth, 0.1, math.radians(0.3)), noisy(rng, truth, 0.1, math.radians(0.3))],
+                      FRAME_NS)
+    assert len({o.track_id for o in first}) == 2
+    sent = []
+    for k in range(2, 15):
+        dets = [] if k == 6 else [noisy(rng, truth, 0.1, math.radians(0.3))]
+        sent.append(tr.update(dets, k * FRAME_NS))
+    assert all(len(out) == 1 for out in sent)  # one object, one target (coasted on frame 6)
+    assert len({out[0].track_id for out in sent}) == 1
+    assert sent[4][0].flags & FLAG_PREDICTED
+    assert len(tr.live_track_ids) == 1
 
 
 def test_low_confidence_continues_a_track_but_never_starts_one():
@@ -574,9 +634,10 @@ def test_a_coasted_track_at_the_camera_is_sent_without_a_position():
     # A prediction at the camera's optical centre has no line of sight, hence no range: it goes
     # out unknown, never as a made-up number.
     tr = Tracker(max_missed=2)
-    (last,) = tr.update([at(np.array([2.0, 0.0, 0.0]))], FRAME_NS)
+    for k in range(3):  # seen often enough to be coasted
+        (last,) = tr.update([at(np.array([2.0, 0.0, 0.0]))], (k + 1) * FRAME_NS)
     (trk,) = tr._tracks.values()
     trk.kf.x[:] = 0.0  # the filter now believes the object is at the camera, standing still
-    (c,) = tr.update([], 2 * FRAME_NS)
+    (c,) = tr.update([], 4 * FRAME_NS)
     assert c.track_id == last.track_id and c.status == "predicted"
     assert c.range_m is None and c.xyz_robot_m is None and c.sigma_m is None
