@@ -18,13 +18,15 @@ ranking 3D agreement first hands tracks their neighbours' detections. The bonus 
 boxes that overlap a track alike (two objects crossing). A box cut by an occluder still continues
 its track (the track counts as seen), but its range is gated and not fused. After both stages
 the strong detections left are paired with the filtered tracks left by 3D agreement alone,
-nearest first, whatever the overlap: camera shake moves a small box (a shelf label) by more than
-its size from one frame to the next, while its position stays where the track predicts it.
+nearest first, whatever the overlap: camera shake moves a small box (a shelf label) by more
+than its size from one frame to the next, while its position stays where the track predicts it.
 
 A missed track is a duplicate, and ends at once, when a detection of its class that went to
-another track overlaps its box by ``iou_min`` or agrees with its predicted position: its object
-is continued by that track. Coasted, it would be sent as a second target for one object and
-take the object back (a new id for the receiver) as soon as the other track missed a frame.
+another track overlaps its box by ``iou_min``, or agrees with its predicted position where its
+filter gates (has fused ``gate_after`` measurements; a younger one's prediction is too wide to
+tell neighbours apart): its object is continued by that track. Coasted, it would be sent as a
+second target for one object and take the object back (a new id for the receiver) as soon as
+the other track missed a frame.
 
 Every track with a position has a constant-velocity Kalman filter in the robot frame
 (:mod:`edge.filter3d`), fed with each measurement's own covariance: the target's ``sigma_m``
@@ -295,13 +297,16 @@ class Tracker:
     def _duplicate(self, trk: _Track, targets: Sequence[Target], pairs, meas, t_ns: int) -> bool:
         """Whether a missed track's object is continued by another track this frame: a detection
         of its class given to another track overlaps its box by ``iou_min`` or agrees with its
-        predicted position. Such a track would be coasted as a second target for one object,
-        and take it back as soon as the other track misses a frame; it ends instead."""
+        predicted position (where its filter gates). Such a track would be coasted as a second
+        target for one object, and take it back as soon as the other track misses a frame; it
+        ends instead."""
         idx = [i for _, i in pairs if int(targets[i].class_id) == trk.class_id]
         if not idx:
             return False
-        return bool(np.any(self._scores([trk], targets, idx, meas, t_ns) >= 0.0)
-                    or np.any(self._scores([trk], targets, idx, meas, t_ns, by_3d=True) >= 0.0))
+        if np.any(self._scores([trk], targets, idx, meas, t_ns) >= 0.0):
+            return True
+        return trk.kf is not None and trk.kf.n_fused >= trk.kf.gate_after \
+            and bool(np.any(self._scores([trk], targets, idx, meas, t_ns, by_3d=True) >= 0.0))
 
     def _continue(self, trk: _Track, t: Target, m, t_ns: int) -> Target:
         """Fuse the track's new detection and make the target to send."""
