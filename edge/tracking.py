@@ -40,9 +40,9 @@ track goes on by box. A track whose measurements were gated for more than ``max_
 in a row (at least one) restarts its filter from the measurement: the prediction had lost the
 object. A missed track with a filter is coasted: sent as predicted (``FLAG_PREDICTED``, status
 ``predicted``, with its last detection's box, class, confidence and method) for up to
-``max_missed`` frames, then it ends; but only once its filter has fused the filter's
-``gate_after`` measurements (before that its velocity rests on one or two noisy differences and
-its prediction is worse than nothing; such a track is kept, unsent, for the same frames). With
+``max_missed`` frames, then it ends; but only once its filter has fused ``_COAST_AFTER``
+measurements (before that its velocity rests on a few noisy differences and its prediction is
+worse than nothing; such a track is kept, unsent, for the same frames). With
 ``predict_to_send`` the sent position is predicted to the time of sending (the tracker's clock
 when it returns) instead of the capture time.
 
@@ -76,6 +76,10 @@ SEND_MODES = ("filtered", "raw")
 
 # Pair scores for the greedy matcher: tier + a value in [0, 1] (higher is better).
 _TIER_NO_3D, _W_3D = 2.0, 0.5
+# Measurements a track's filter must have fused before a miss is coasted: its velocity rests on
+# the differences of noisy positions, and after a few of them (or a wrong pairing among them) a
+# prediction a few frames on is further off than nothing at all.
+_COAST_AFTER = 6
 _NO_PAIR = -1.0
 
 
@@ -283,7 +287,7 @@ class Tracker:
             trk.missed += 1
             if trk.missed > self.max_missed or self._duplicate(trk, targets, pairs, meas, t_ns):
                 del self._tracks[tid]
-            elif trk.kf is not None and self.send == "filtered" and trk.kf.n_fused >= trk.kf.gate_after:
+            elif trk.kf is not None and self.send == "filtered" and trk.kf.n_fused >= _COAST_AFTER:
                 coasted.append(self._coasted(trk, t_ns))
         used = {i for _, i in pairs}
         for i in high:

@@ -414,17 +414,17 @@ def test_coasting_sends_predictions_flagged_then_the_track_dies():
 
 
 def test_a_track_seen_on_too_few_frames_to_know_its_velocity_is_not_coasted():
-    # Seen twice, the filter's velocity is one noisy difference: a miss sends nothing, but the
-    # track lives on and continues with its id. Seen three times (gate_after), it is coasted.
+    # Seen on five frames, the filter's velocity rests on a few noisy differences: a miss sends
+    # nothing, but the track lives on and continues with its id. Seen on six, it is coasted.
     tr = Tracker(max_missed=3)
     truth = np.array([5.0, 0.0, 0.0])
-    (a,) = tr.update([at(truth)], FRAME_NS)
-    tr.update([at(truth)], 2 * FRAME_NS)
-    assert tr.update([], 3 * FRAME_NS) == []
+    for k in range(5):
+        (a,) = tr.update([at(truth)], (k + 1) * FRAME_NS)
+    assert tr.update([], 6 * FRAME_NS) == []
     assert tr.live_track_ids == {a.track_id}
-    (b,) = tr.update([at(truth)], 4 * FRAME_NS)
+    (b,) = tr.update([at(truth)], 7 * FRAME_NS)
     assert b.track_id == a.track_id and not b.flags & FLAG_PREDICTED
-    (c,) = tr.update([], 5 * FRAME_NS)
+    (c,) = tr.update([], 8 * FRAME_NS)
     assert c.track_id == a.track_id and c.flags & FLAG_PREDICTED
 
 
@@ -497,7 +497,7 @@ def test_small_box_shaken_off_its_last_box_keeps_its_id_by_3d_position():
 
 def test_a_duplicate_track_is_not_coasted_beside_the_track_that_continues_its_object():
     # A detector sends one object twice on the first frame (two tracks), then once per frame,
-    # missing it on frame 6. The second track's object is the first one's: it ends at once
+    # missing it on frame 10. The second track's object is the first one's: it ends at once
     # instead of being sent as a predicted second target, which would also hand the object back
     # and forth between the two ids whenever the other one misses a frame.
     rng = np.random.default_rng(3)
@@ -508,11 +508,11 @@ def test_a_duplicate_track_is_not_coasted_beside_the_track_that_continues_its_ob
     assert len({o.track_id for o in first}) == 2
     sent = []
     for k in range(2, 15):
-        dets = [] if k == 6 else [noisy(rng, truth, 0.1, math.radians(0.3))]
+        dets = [] if k == 10 else [noisy(rng, truth, 0.1, math.radians(0.3))]
         sent.append(tr.update(dets, k * FRAME_NS))
-    assert all(len(out) == 1 for out in sent)  # one object, one target (coasted on frame 6)
+    assert all(len(out) == 1 for out in sent)  # one object, one target (coasted on frame 10)
     assert len({out[0].track_id for out in sent}) == 1
-    assert sent[4][0].flags & FLAG_PREDICTED
+    assert sent[8][0].flags & FLAG_PREDICTED
     assert len(tr.live_track_ids) == 1
 
 
@@ -634,10 +634,10 @@ def test_a_coasted_track_at_the_camera_is_sent_without_a_position():
     # A prediction at the camera's optical centre has no line of sight, hence no range: it goes
     # out unknown, never as a made-up number.
     tr = Tracker(max_missed=2)
-    for k in range(3):  # seen often enough to be coasted
+    for k in range(6):  # seen often enough to be coasted
         (last,) = tr.update([at(np.array([2.0, 0.0, 0.0]))], (k + 1) * FRAME_NS)
     (trk,) = tr._tracks.values()
     trk.kf.x[:] = 0.0  # the filter now believes the object is at the camera, standing still
-    (c,) = tr.update([], 4 * FRAME_NS)
+    (c,) = tr.update([], 7 * FRAME_NS)
     assert c.track_id == last.track_id and c.status == "predicted"
     assert c.range_m is None and c.xyz_robot_m is None and c.sigma_m is None
