@@ -225,19 +225,28 @@ def read_calibration_yaml(path: str | Path, what: str, command: str):
         raise CalibrationError(f"{p}: not valid YAML: {exc}") from exc
 
 
-def _rot_x(a: float) -> np.ndarray:
+def rot_x(a: float) -> np.ndarray:
+    """Rotation by ``a`` radians about x."""
     c, s = math.cos(a), math.sin(a)
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
-def _rot_y(a: float) -> np.ndarray:
+def rot_y(a: float) -> np.ndarray:
+    """Rotation by ``a`` radians about y."""
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
-def _rot_z(a: float) -> np.ndarray:
+def rot_z(a: float) -> np.ndarray:
+    """Rotation by ``a`` radians about z."""
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def ypr_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """R_z(yaw) @ R_y(pitch) @ R_x(roll), angles in degrees: the attitude of a body in REP-103
+    axes (x forward, y left, z up) as yaw, then pitch, then roll."""
+    return rot_z(math.radians(yaw_deg)) @ rot_y(math.radians(pitch_deg)) @ rot_x(math.radians(roll_deg))
 
 
 @dataclass(frozen=True)
@@ -257,12 +266,7 @@ class MountPose:
     @property
     def R_robot_cam(self) -> np.ndarray:
         """Rotation taking camera-frame vectors into the robot frame."""
-        R = (
-            _rot_z(math.radians(self.yaw_deg))
-            @ _rot_y(math.radians(self.pitch_deg))
-            @ _rot_x(math.radians(self.roll_deg))
-        )
-        return R @ _R_ROBOT_FROM_LEVEL_CAM
+        return ypr_rotation(self.yaw_deg, self.pitch_deg, self.roll_deg) @ _R_ROBOT_FROM_LEVEL_CAM
 
     @property
     def t_robot_m(self) -> np.ndarray:

@@ -13,7 +13,7 @@ instead of the assigned anchors only. The result is a checkpoint that ``train.py
 fine-tunes end to end (same ``--head-sep`` and ``--head-widths``)::
 
     python -m research.distill_head --teacher RUN/final.pt --head-sep \\
-        --synth $CACHE/synth_v5 --out $CACHE/runs/sep/distilled.pt --time-budget-min 20
+        --synth $CACHE/synth_code --out $CACHE/runs/sep/distilled.pt --time-budget-min 20
 
 (``$CACHE``: any folder outside the repo; relative defaults are relative to the current folder.)
 """

@@ -2,12 +2,12 @@
 bundled model when its training checkpoint is not at hand.
 
     python -m research.from_onnx --onnx detectors/models/edgerange-n.onnx \
-        --calib $CACHE/synth_v5 ../shared/data/tomato/train --out /tmp/recovered.pt
+        --calib $CACHE/synth_code ../shared/data/tomato/train --out $CACHE/rec/recovered.pt
 
-The network's configuration comes from the file's ``model_cfg`` metadata (exports since session
-10 carry it) or ``--config`` (JSON of ``ModelConfig`` fields; the rest default), e.g. for the
-session-9 file ``'{"p2": true, "p2_width": 16, "p2_bins": 4, "act": "relu", "widths": [16, 32,
-64, 112, 160]}'``.
+(``$CACHE``: any folder outside the repo.) The network's configuration comes from the file's
+``model_cfg`` metadata (``detectors.training.export`` writes it) or ``--config`` (JSON of
+``ModelConfig`` fields; the rest default), e.g. for a file without that metadata
+``'{"p2": true, "p2_width": 16, "p2_bins": 4, "act": "relu", "widths": [16, 32, 64, 112, 160]}'``.
 
 The export folds every BatchNorm into its convolution and rewrites some convolutions (the neck's
 late upsampling splits a C2f's first convolution in two, the C2f's last one becomes one
@@ -299,8 +299,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         where = f"{args.onnx}: model_cfg metadata"
         text = file_model_cfg(args.onnx)
         if text is None:
-            print(f"from_onnx: {args.onnx} has no model_cfg metadata (exported before session 10, or "
-                  f"not a file); give the network with --config")
+            print(f"from_onnx: {args.onnx} has no model_cfg metadata (not written by "
+                  f"detectors.training.export); give the network with --config")
             return 2
     try:
         fields = json.loads(text)

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from edge.camera_model import CameraModel, MountPose
+from edge.camera_model import CameraModel, MountPose, rot_z
 from sim.codes import code_texture
 from sim.primitives import Cuboid, Plate, Prim, Sphere, front_face
 from sim.rays import cross3, normalize, perp_basis
@@ -18,11 +18,6 @@ from sim.textures import Lazy, box_atlas, foliage_texture, sticker_texture, wall
 from sim.truth import SceneObject
 
 SCENE_KINDS = ("greenhouse", "warehouse")
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
 class _Builder:
@@ -209,7 +204,7 @@ def _add_label(b: _Builder, centre: np.ndarray, u: np.ndarray, v: np.ndarray, lw
 def _add_box(b: _Builder, centre: np.ndarray, size: np.ndarray, yaw: float, on_floor: bool,
              label_p: float = 0.35) -> None:
     rng = b.rng
-    R = _rot_z(yaw)
+    R = rot_z(yaw)
     atlas = Lazy(box_atlas, np.random.default_rng(int(rng.integers(2**31))), _box_colour(rng), size,
                   bool(rng.random() < 0.8))
     cub = Cuboid(-1, centre, R, size / 2, np.ones(3, np.float32), atlas)
@@ -249,7 +244,7 @@ def _build_warehouse(b: _Builder, opts: dict) -> dict:
         on_floor = True
         if rng.random() < 0.25:  # pallet
             pal = np.array([1.2, 0.8, 0.14])
-            b.prims.append(Cuboid(-1, pos + np.array([0, 0, pal[2] / 2]), _rot_z(byaw), pal / 2, wood))
+            b.prims.append(Cuboid(-1, pos + np.array([0, 0, pal[2] / 2]), rot_z(byaw), pal / 2, wood))
             z = pal[2]
             on_floor = False
         size = np.array([rng.uniform(0.2, 0.7), rng.uniform(0.2, 0.6), rng.uniform(0.15, 0.6)])
@@ -276,7 +271,7 @@ def _build_warehouse(b: _Builder, opts: dict) -> dict:
         dist = rng.uniform(1.5, 5.0)
         az = yaw + rng.uniform(-b.half_hfov, b.half_hfov)
         c = cam_xy + dist * np.array([math.cos(az), math.sin(az), 0]) + np.array([0, 0, rng.uniform(0.4, 1.8)])
-        pillar = Cuboid(-1, np.array([c[0], c[1], 2.0]) + fwd * 0.11, _rot_z(yaw), np.array([0.1, 0.1, 2.0]),
+        pillar = Cuboid(-1, np.array([c[0], c[1], 2.0]) + fwd * 0.11, rot_z(yaw), np.array([0.1, 0.1, 2.0]),
                          np.array([0.6, 0.6, 0.62], np.float32) * rng.uniform(0.6, 1.1))
         b.prims.append(pillar)
         lw = rng.uniform(0.15, 0.35)
@@ -288,7 +283,7 @@ def _build_warehouse(b: _Builder, opts: dict) -> dict:
 
 def _add_shelf(b: _Builder, front_centre: np.ndarray, along_yaw: float, rng: np.random.Generator) -> None:
     """A pallet-rack bay: two uprights, beams at 2-4 levels with labels, boxes on the levels."""
-    R = _rot_z(along_yaw)
+    R = rot_z(along_yaw)
     ax = R[:, 0]  # along the beams
     depth_dir = R[:, 1]
     # make depth_dir point away from the camera

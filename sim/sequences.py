@@ -38,7 +38,7 @@ from typing import Iterator, Optional, Union
 
 import numpy as np
 
-from edge.camera_model import CameraModel, MountPose
+from edge.camera_model import CameraModel, MountPose, rot_z, ypr_rotation
 from edge.types import TruthObject
 from sim.codes import code_texture
 from sim.primitives import Cuboid, Plate, front_face
@@ -106,8 +106,7 @@ class RobotPose:
     @property
     def R_world_robot(self) -> np.ndarray:
         """Rotation taking robot-frame vectors into the world frame (yaw·pitch·roll)."""
-        return _rot_z(math.radians(self.yaw_deg)) @ _rot_y(math.radians(self.pitch_deg)) \
-            @ _rot_x(math.radians(self.roll_deg))
+        return ypr_rotation(self.yaw_deg, self.pitch_deg, self.roll_deg)
 
     @property
     def t_world_m(self) -> np.ndarray:
@@ -124,21 +123,6 @@ class SequenceFrame:
     pose: RobotPose
     truths: tuple[TruthObject, ...]
     image: Optional[np.ndarray] = None
-
-
-def _rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
 class _Waves:
@@ -259,7 +243,7 @@ def _add_crate(b: _Builder, centre: np.ndarray, yaw: float, on_floor: bool, labe
     rng = b.rng
     w, h, d = (s * (1 + CRATE_SIZE_SPREAD_REL * float(rng.standard_normal())) for s in CRATE_SIZE_M)
     size = np.array([w, d, h])  # local x across the aisle, y along it, z up
-    R = _rot_z(yaw)
+    R = rot_z(yaw)
     atlas = Lazy(box_atlas, np.random.default_rng(int(rng.integers(2**31))), _box_colour(rng), size, True)
     cub = Cuboid(-1, centre + np.array([0, 0, h / 2]), R, size / 2, np.ones(3, np.float32), atlas)
     b.add_object("box", "cuboid", cub, on_floor)

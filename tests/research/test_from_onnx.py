@@ -168,7 +168,7 @@ def test_cli_writes_a_checkpoint_init_weights_takes(tmp_path, capsys):
     meta3 = {p.key: p.value for p in onnx.load(str(again)).metadata_props}
     assert meta3["weights"] == f"recovered by from_onnx from a file of {meta['date']} ({meta['weights']})"
     assert meta3["epochs"] == "20"
-    # a file without it (as exported before session 10), and no file at all
+    # a file without it (not written by our exporter), and no file at all
     import onnx as _onnx
 
     proto = _onnx.load(str(path))
