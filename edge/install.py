@@ -4,13 +4,23 @@
 a virtual environment at ``PREFIX/venv`` with this package installed, ``/etc/edgerange/config.yaml``
 (with the calibration, model and curve files it names by relative path copied alongside), the
 unit ``/etc/systemd/system/edge.service`` and the udev rules ``/etc/udev/rules.d/99-edgerange.rules``.
-Every path is under ``--root`` (default ``/``), so tests and packagers install into a tree.
-Commands (useradd, pip, systemctl) go through an injectable runner; under ``--root`` other than
-``/`` or when not run as root, the user is not created (logged).
+Every path is under ``--root`` (default ``/``), so tests and packagers install into a tree that
+can be copied onto the robot as it is: a venv built below a staging root is relocated to name
+``PREFIX`` (:func:`edge.install_files.relocate_venv`). Commands go through an injectable runner;
+under a ``--root`` other than ``/`` or when not run as root, the user is not created and
+systemctl/udevadm are not run (each logged).
 
-The unit and the rules are rendered here (:func:`render_unit`, :func:`render_udev_rules`);
-``systemd/edge.service`` and ``systemd/99-edgerange.rules`` in the repository are the renders
-for the default prefix (a test keeps them equal).
+Nothing is written before every check passed: the config loads, every file it needs is either
+copied with it or already in the tree (a missing one is a ConfigError naming the key and file),
+the prefix is a plain absolute path, its network peers are IP addresses, and no symbolic link
+lies on the way to a file the install writes (:class:`edge.install_files.Tree`). Files get an
+explicit mode and owner: the config and its files 0640 ``root:edgerange`` in a 0750 folder, the
+unit and rules 0644.
+
+The unit and the rules are rendered by :mod:`edge.unit`; ``systemd/edge.service`` and
+``systemd/99-edgerange.rules`` in the repository are the renders for the default prefix and
+config (a test keeps them equal). ``verify`` runs ``systemd-analyze verify`` and, where systemd
+can, ``systemd-analyze security --offline=yes`` against :data:`edge.unit.MAX_EXPOSURE`.
 """
 
 from __future__ import annotations
@@ -27,100 +37,22 @@ from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 from edge.errors import ConfigError, EdgeError
+from edge.install_files import Owner, Tree, recompile_command, relocate_venv
+from edge.unit import (CONFIG_DIR, DEFAULT_PREFIX, GROUPS, MAX_EXPOSURE, USER, exposure, network_peers,
+                       render_udev_rules, render_unit, unit_path)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["InstallReport", "add_service_parser", "install_service", "render_udev_rules", "render_unit", "verify_unit"]
 
-USER = "edgerange"
-GROUPS = ("dialout", "video", "plugdev")
-DEFAULT_PREFIX = "/opt/edgerange"
-CONFIG_DIR = "/etc/edgerange"
 UNIT_PATH = "/etc/systemd/system/edge.service"
 RULES_PATH = "/etc/udev/rules.d/99-edgerange.rules"
-WATCHDOG_S = 10
+CONFIG_PATH = f"{CONFIG_DIR}/config.yaml"
+#: Folders the unit hides from the service (ProtectHome=yes, PrivateTmp=yes).
+_HIDDEN = {"/home": "ProtectHome=yes", "/root": "ProtectHome=yes", "/run/user": "ProtectHome=yes",
+           "/tmp": "PrivateTmp=yes", "/var/tmp": "PrivateTmp=yes"}
 
 Runner = Callable[[Sequence[str]], int]
-
-
-def render_unit(prefix: str = DEFAULT_PREFIX, config_path: str = f"{CONFIG_DIR}/config.yaml") -> str:
-    """The systemd unit for an install at ``prefix`` reading ``config_path``."""
-    return f"""\
-# edgerange: capture, detect, range and send targets to the robot's MCU.
-# Installed by `edge service install`; see systemd/INSTALL.md.
-[Unit]
-Description=edgerange edge ranging service
-Documentation=file:{prefix}/INSTALL.md
-After=network.target systemd-udev-settle.service
-Wants=network.target
-StartLimitIntervalSec=0
-
-[Service]
-Type=notify
-NotifyAccess=main
-ExecStart={prefix}/venv/bin/edge run --config {config_path}
-ExecReload=/bin/kill -HUP $MAINPID
-# READY=1 comes after the first frame went out; model loading on a small board can take a while.
-TimeoutStartSec=90
-TimeoutStopSec=5
-# WATCHDOG=1 is sent only while frames are processed (or the camera is being reopened).
-WatchdogSec={WATCHDOG_S}s
-Restart=on-failure
-RestartSec=3s
-User={USER}
-Group={USER}
-SupplementaryGroups={' '.join(GROUPS)}
-Environment=PYTHONUNBUFFERED=1
-Environment=HOME=/var/lib/edgerange
-WorkingDirectory=/var/lib/edgerange
-StateDirectory=edgerange
-LogsDirectory=edgerange
-CacheDirectory=edgerange
-# Hardening: read-only system, no home directories, private /tmp, no privilege gain.
-NoNewPrivileges=yes
-ProtectSystem=strict
-ProtectHome=yes
-PrivateTmp=yes
-ProtectKernelTunables=yes
-ProtectKernelModules=yes
-ProtectKernelLogs=yes
-ProtectControlGroups=yes
-ProtectHostname=yes
-ProtectClock=yes
-RestrictSUIDSGID=yes
-RestrictRealtime=yes
-RestrictNamespaces=yes
-LockPersonality=yes
-RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK
-# Devices: serial ports (USB CDC, USB serial, UARTs), V4L2 cameras, raw USB (Luxonis OAK).
-DevicePolicy=closed
-DeviceAllow=char-ttyACM rw
-DeviceAllow=char-ttyUSB rw
-DeviceAllow=char-ttyS rw
-DeviceAllow=char-ttyAMA rw
-DeviceAllow=char-video4linux rw
-DeviceAllow=char-usb_device rw
-DeviceAllow=/dev/bus/usb rw
-
-[Install]
-WantedBy=multi-user.target
-"""
-
-
-def render_udev_rules() -> str:
-    """udev rules: Luxonis OAK devices readable by plugdev, and an example stable MCU symlink."""
-    return """\
-# edgerange udev rules (installed by `edge service install` as /etc/udev/rules.d/99-edgerange.rules).
-# Reload after editing: sudo udevadm control --reload-rules && sudo udevadm trigger
-
-# Luxonis OAK cameras (Movidius MyriadX, USB vendor 03e7; boot-loader and booted states).
-SUBSYSTEM=="usb", ATTRS{idVendor}=="03e7", MODE="0660", GROUP="plugdev"
-
-# Example: a stable name for the MCU's serial port, /dev/edgerange-mcu, whatever ttyACM number
-# it gets. Find your board's ids with `udevadm info -a -n /dev/ttyACM0 | grep -E 'idVendor|idProduct|serial'`,
-# put them here (0483:5740 is an STM32 virtual COM port), uncomment, and set link.url: /dev/edgerange-mcu.
-#SUBSYSTEM=="tty", ATTRS{idVendor}=="0483", ATTRS{idProduct}=="5740", SYMLINK+="edgerange-mcu", GROUP="dialout", MODE="0660"
-"""
 
 
 # ----- installing ------------------------------------------------------------------------------
@@ -138,60 +70,82 @@ def _subprocess_runner(cmd: Sequence[str]) -> int:
     return subprocess.run(list(cmd), check=False).returncode
 
 
-def _under(root: Path, absolute: str) -> Path:
-    return root / absolute.lstrip("/")
-
-
 def _source_tree() -> Optional[Path]:
     """The checkout this package runs from (it has pyproject.toml), or None for an installed wheel."""
     here = Path(__file__).resolve().parents[1]
     return here if (here / "pyproject.toml").is_file() else None
 
 
-def _relative_files(raw: dict) -> list[str]:
-    """Relative paths the config names (calibration, stereo calibration, model, curve files)."""
+def _needed_files(raw: dict) -> list[tuple[str, str]]:
+    """(key path, path as written) of the files the config names: calibration, stereo
+    calibration, model, curve files."""
     def get(*keys):
         node = raw
         for k in keys:
             node = node.get(k) if isinstance(node, dict) else None
         return node
 
-    found = [get("camera", "intrinsics"), get("camera", "stereo", "calibration"), get("detector", "model")]
+    found = [("camera.intrinsics", get("camera", "intrinsics")),
+             ("camera.stereo.calibration", get("camera", "stereo", "calibration")),
+             ("detector.model", get("detector", "model"))]
     ranging = raw.get("ranging") if isinstance(raw.get("ranging"), dict) else {}
-    found += [e.get("curve_file") for e in ranging.values() if isinstance(e, dict)]
-    return [p for p in found if isinstance(p, str) and not os.path.isabs(os.path.expanduser(p))]
+    found += [(f"ranging.{name}.curve_file", e.get("curve_file")) for name, e in ranging.items() if isinstance(e, dict)]
+    return [(key, p) for key, p in found if isinstance(p, str)]
 
 
-def _install_config(src: Path, etc_dir: Path, report: InstallReport, force: bool) -> Path:
-    import yaml
+def _hidden_by(path: str) -> Optional[str]:
+    return next((f"{top} ({setting})" for top, setting in _HIDDEN.items()
+                 if path == top or path.startswith(top + "/")), None)
 
-    from edge.config import load_config
 
-    load_config(src)  # refuse a broken config now (ConfigError, exit 2), not at the first start
-    dest = etc_dir / "config.yaml"
-    if dest.exists() and not force:
-        report.skipped.append(f"{dest} exists (kept; --force replaces it)")
-        return dest
-    raw = yaml.safe_load(src.read_text(encoding="utf-8")) or {}
-    etc_dir.mkdir(parents=True, exist_ok=True)
-    for rel in _relative_files(raw):
-        target = etc_dir / rel
-        if os.path.normpath(rel).startswith(".."):
-            report.skipped.append(f"{rel}: outside the config's folder, not copied; give an absolute path")
+def _plan_config_files(src: Path, raw: dict, tree: Tree, etc_dir: Path) -> list[tuple[Path, Path]]:
+    """(source, destination) of every file the config needs that goes beside it in
+    ``/etc/edgerange``. ConfigError naming the key and the file for one the service could not read
+    there: outside the config's folder, under ``~``, hidden by the unit, or missing from the tree."""
+    copies = []
+    for key, written in _needed_files(raw):
+        where = f"{src}: {key} {written!r}"
+        if written.startswith("~"):
+            raise ConfigError(f"{where}: '~' would be the service's HOME (/var/lib/edgerange), not yours; "
+                              "give a path relative to the config or an absolute one")
+        if os.path.isabs(written):
+            absolute = os.path.normpath(written)
+            hidden = _hidden_by(absolute)
+            if hidden:
+                raise ConfigError(f"{where}: the service cannot read files under {hidden}; "
+                                  "put the file beside the config and name it by a relative path")
+            target = tree.root / absolute.lstrip("/")
+            if not target.is_file():
+                raise ConfigError(f"{where}: not installed: {target} is not a file; install it there first, "
+                                  "or put it beside the config and name it by a relative path")
             continue
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(src.parent / rel, target)
-        report.files.append(target)
-    shutil.copy2(src, dest)
-    report.files.append(dest)
-    return dest
+        rel = os.path.normpath(written)
+        if rel.split(os.sep)[0] == "..":
+            raise ConfigError(f"{where}: outside the config's folder, so it would not be installed with it "
+                              "and the service would not start; put it beside the config (or in a folder below it), "
+                              "or give an absolute path that exists on the robot")
+        copies.append((src.parent / rel, etc_dir / rel))
+    return copies
 
 
-def _write(path: Path, text: str, report: InstallReport, mode: int = 0o644) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
-    path.chmod(mode)
-    report.files.append(path)
+def _config_owner(tree: Tree, report: InstallReport) -> Owner:
+    """root:edgerange for the config files on the live system as root; None (the installer's own)
+    with the command to run on the robot otherwise."""
+    fix = f"chown -R root:{USER} {CONFIG_DIR} (files 0640, folders 0750)"
+    if not tree.live:
+        report.skipped.append(f"owner of {CONFIG_DIR}: not set in a staging tree; on the robot run: {fix}")
+        return None
+    if os.geteuid() != 0:
+        report.skipped.append(f"owner of {CONFIG_DIR}: not set (needs root); run: sudo {fix}")
+        return None
+    import grp
+
+    try:
+        return 0, grp.getgrnam(USER).gr_gid
+    except KeyError:
+        report.skipped.append(f"owner of {CONFIG_DIR}: group {USER} does not exist, so the files stay root:root "
+                              f"and the service cannot read them; create the user (leave out --no-user), then run: {fix}")
+        return 0, 0
 
 
 def _create_user(run: Runner, report: InstallReport) -> None:
@@ -217,16 +171,32 @@ def _create_user(run: Runner, report: InstallReport) -> None:
     run(cmd)
 
 
-def _create_venv(venv: Path, run: Runner, report: InstallReport, wheel: Optional[Path]) -> None:
+def _run_all(cmds: Sequence[Sequence[str]], run: Runner, report: InstallReport) -> None:
+    for cmd in cmds:
+        report.commands.append(list(cmd))
+        if run(cmd) != 0:
+            raise EdgeError(f"`{' '.join(cmd)}` failed; fix the error above (or use --no-venv and install by hand)")
+
+
+def _create_venv(tree: Tree, prefix: str, run: Runner, report: InstallReport, wheel: Optional[Path]) -> None:
+    venv = tree.path(prefix, "--prefix") / "venv"
     what = str(wheel) if wheel is not None else (str(_source_tree()) if _source_tree() else None)
     if what is None:
         from importlib.metadata import version
 
         what = f"edgerange=={version('edgerange')}"
-    for cmd in ([sys.executable, "-m", "venv", str(venv)], [str(venv / "bin" / "python"), "-m", "pip", "install", "--upgrade", what]):
-        report.commands.append(cmd)
-        if run(cmd) != 0:
-            raise EdgeError(f"`{' '.join(cmd)}` failed; fix the error above (or use --no-venv and install by hand)")
+    base = os.path.realpath(getattr(sys, "_base_executable", sys.executable))
+    if _hidden_by(base):
+        report.skipped.append(f"warning: the venv's interpreter {base} is under {_hidden_by(base)}, which the "
+                              "service cannot see; run the install with a system Python (e.g. /usr/bin/python3)")
+    _run_all([[sys.executable, "-m", "venv", str(venv)],
+              [str(venv / "bin" / "python"), "-m", "pip", "install", "--upgrade", what]], run, report)
+    if not tree.live:
+        final = f"{prefix}/venv"
+        moved = relocate_venv(venv, final)
+        _run_all([recompile_command(venv, tree.root)], run, report)
+        report.skipped.append(f"venv {final}: built in the staging tree and relocated to {final} ({len(moved)} "
+                              f"files rewritten); the robot needs the same Python at {base}")
 
 
 def install_service(
@@ -242,50 +212,81 @@ def install_service(
     runner: Optional[Runner] = None,
 ) -> InstallReport:
     """Install the service under ``root``; see the module docstring. Raises EdgeError."""
-    from edge.config import default_config_path
+    import yaml
 
-    if not prefix.startswith("/"):
-        raise ConfigError(f"--prefix {prefix!r}: must be an absolute path (e.g. {DEFAULT_PREFIX})")
+    from edge.config import default_config_path, load_config
+
+    unit_path(prefix, "--prefix")
     run = runner or _subprocess_runner
-    root = Path(root)
-    real = root.resolve() == Path("/")
+    tree = Tree(Path(root))
     report = InstallReport()
     src = Path(config) if config is not None else default_config_path()
     if not src.is_file():
         raise ConfigError(f"--config {src}: file not found")
-    if create_user and not real:
+    load_config(src)  # refuse a broken config now (ConfigError, exit 2), not at the first start
+    raw = yaml.safe_load(src.read_text(encoding="utf-8")) or {}
+    # Every check before the first write: paths in the tree, the files the config needs, the unit.
+    prefix_dir, etc_dir = tree.path(prefix, "--prefix"), tree.path(CONFIG_DIR, "config folder")
+    dest, unit, rules = etc_dir / "config.yaml", tree.path(UNIT_PATH, "unit"), tree.path(RULES_PATH, "rules")
+    for path, owned in ((prefix_dir / "venv", prefix_dir), (dest, etc_dir), (unit, unit), (rules, rules)):
+        tree.check(path, owned)
+    keep = dest.exists() and not force
+    if keep:
+        report.skipped.append(f"{dest} exists (kept; --force replaces it)")
+        kept = yaml.safe_load(dest.read_text(encoding="utf-8")) if dest.is_file() else None
+        raw = kept if isinstance(kept, dict) else raw
+        copies = []
+    else:
+        copies = _plan_config_files(src, raw, tree, etc_dir)
+        for _, target in copies:
+            tree.check(target, etc_dir)
+    unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw))
+
+    if create_user and not tree.live:
         report.skipped.append(f"user {USER}: not created under --root {root} (create it on the robot)")
     elif create_user and os.geteuid() != 0:
         report.skipped.append(f"user {USER}: not created (needs root; run with sudo)")
     elif create_user:
         _create_user(run, report)
-    prefix_dir = _under(root, prefix)
+    root_owner: Owner = (0, 0) if tree.live and os.geteuid() == 0 else None
+    config_owner = _config_owner(tree, report) if not keep else None
+    tree.mkdir(prefix_dir, prefix_dir, 0o755, root_owner)
     if create_venv:
-        _create_venv(prefix_dir / "venv", run, report, wheel)
+        _create_venv(tree, prefix, run, report, wheel)
     else:
         report.skipped.append(f"venv {prefix}/venv: not created (--no-venv)")
-    config_dest = _install_config(src, _under(root, CONFIG_DIR), report, force)
-    _write(_under(root, UNIT_PATH), render_unit(prefix, f"{CONFIG_DIR}/config.yaml"), report)
-    _write(_under(root, RULES_PATH), render_udev_rules(), report)
+    if not keep:
+        tree.mkdir(etc_dir, etc_dir, 0o750, config_owner)
+        for source, target in [*copies, (src, dest)]:
+            tree.mkdir(target.parent, etc_dir, 0o750, config_owner)
+            tree.write(target, source.read_bytes(), etc_dir, mode=0o640, owner=config_owner)
+            report.files.append(target)
+    for path, text in ((unit, unit_text), (rules, render_udev_rules())):
+        tree.mkdir(path.parent, path)
+        tree.write(path, text.encode(), path, mode=0o644, owner=root_owner)
+        report.files.append(path)
     notes = Path(__file__).resolve().parents[1] / "systemd" / "INSTALL.md"
     if notes.is_file():
-        prefix_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(notes, prefix_dir / "INSTALL.md")
+        tree.write(prefix_dir / "INSTALL.md", notes.read_bytes(), prefix_dir, mode=0o644, owner=root_owner)
         report.files.append(prefix_dir / "INSTALL.md")
     follow = [["systemctl", "daemon-reload"], ["udevadm", "control", "--reload-rules"], ["udevadm", "trigger"]]
     if enable:
         follow.append(["systemctl", "enable", "--now", "edge.service"])
-    if real and os.geteuid() == 0:
+    if tree.live and os.geteuid() == 0:
         for cmd in follow:
             report.commands.append(cmd)
             run(cmd)
     else:
         report.skipped += [f"not run here: {' '.join(c)}" for c in follow]
-    log.info("installed: config %s, unit %s", config_dest, _under(root, UNIT_PATH))
+    log.info("installed: config %s, unit %s", dest, unit)
     return report
 
 
 # ----- verifying -----------------------------------------------------------------------------
+def _under(root: Path, absolute: str) -> Path:
+    return root / absolute.lstrip("/")
+
+
 def verify_unit(unit: Path, *, runner: Optional[Callable[..., subprocess.CompletedProcess]] = None) -> tuple[int, str]:
     """``systemd-analyze verify`` of ``unit`` in a scratch root holding the host's unit folders
     and a stand-in for the ExecStart program, so a unit can be checked before it is installed.
@@ -345,6 +346,16 @@ def _cmd_verify(args) -> int:
     if out:
         print(out, file=sys.stderr)
     clean = rc == 0 and not out  # systemd-analyze only warns (exit 0) about unknown keys and bad values
+    if clean and args.max_exposure is not None:
+        try:
+            score, report = exposure(Path(args.unit))
+        except RuntimeError as exc:  # a systemd without --offline: verified, not scored
+            print(f"edge service verify: {exc}; exposure not checked", file=sys.stderr)
+        else:
+            print(f"{args.unit}: exposure {score:.1f} (at most {args.max_exposure:.1f})")
+            if score > args.max_exposure:
+                print(report, file=sys.stderr)
+                clean = False
     print(f"{args.unit}: {'OK' if clean else 'FAILED'}")
     return 0 if clean else 1
 
@@ -366,6 +377,9 @@ def add_service_parser(subparsers) -> argparse.ArgumentParser:
     v = sub.add_parser("verify", help="systemd-analyze verify a unit file (before installing it)")
     v.add_argument("unit", nargs="?", default=str(Path(__file__).resolve().parents[1] / "systemd" / "edge.service"))
     v.add_argument("--skip-missing", action="store_true", help="exit 0 when systemd-analyze is not installed")
+    v.add_argument("--max-exposure", type=float, default=MAX_EXPOSURE,
+                   help="fail when `systemd-analyze security --offline=yes` rates the unit above this "
+                        f"(default {MAX_EXPOSURE})")
     v.set_defaults(func=_cmd_verify)
     return sp
 

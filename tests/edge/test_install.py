@@ -13,6 +13,7 @@ import yaml
 from edge.config import load_config
 from edge.errors import ConfigError
 from edge.install import add_service_parser, install_service, render_udev_rules, render_unit, verify_unit
+from tests.edge.unit_text import unit_values
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -22,15 +23,6 @@ def service_cli(argv: list[str]) -> int:
     add_service_parser(p.add_subparsers(dest="command", required=True))
     args = p.parse_args(argv)
     return args.func(args)
-
-
-def unit_values(text: str) -> dict[str, list[str]]:
-    out: dict[str, list[str]] = {}
-    for line in text.splitlines():
-        if "=" in line and not line.startswith(("#", "[")):
-            k, v = line.split("=", 1)
-            out.setdefault(k, []).append(v)
-    return out
 
 
 def test_install_into_a_root_writes_every_file(tmp_path, capsys):
@@ -49,7 +41,7 @@ def test_install_into_a_root_writes_every_file(tmp_path, capsys):
     # The installed config works where it was put: its relative calibration resolves to the copy.
     assert load_config(cfg).camera.intrinsics == calib
     values = unit_values(unit.read_text())
-    assert values["ExecStart"] == ["/opt/er/venv/bin/edge run --config /etc/edgerange/config.yaml"]
+    assert values["ExecStart"] == ["/opt/er/venv/bin/python -m edge run --config /etc/edgerange/config.yaml"]
     assert unit.read_text() == render_unit("/opt/er")
     assert 'ATTRS{idVendor}=="03e7"' in rules.read_text()
     assert "skipped: user edgerange: not created under --root" in printed
