@@ -71,9 +71,22 @@ def _subprocess_runner(cmd: Sequence[str]) -> int:
 
 
 def _source_tree() -> Optional[Path]:
-    """The checkout this package runs from (it has pyproject.toml), or None for an installed wheel."""
+    """The checkout this package runs from (it has pyproject.toml), else the local folder pip
+    installed it from (its ``direct_url.json``, as ``pip install .`` records it), else None."""
     here = Path(__file__).resolve().parents[1]
-    return here if (here / "pyproject.toml").is_file() else None
+    if (here / "pyproject.toml").is_file():
+        return here
+    import json
+    from importlib.metadata import PackageNotFoundError, distribution
+    from urllib.parse import unquote, urlsplit
+
+    try:
+        origin = json.loads(distribution("edgerange").read_text("direct_url.json") or "{}")
+    except (PackageNotFoundError, ValueError):
+        return None
+    url = urlsplit(origin.get("url", "")) if "dir_info" in origin else None
+    folder = Path(unquote(url.path)) if url is not None and url.scheme == "file" else None
+    return folder if folder is not None and (folder / "pyproject.toml").is_file() else None
 
 
 def _needed_files(raw: dict) -> list[tuple[str, str]]:
@@ -180,7 +193,8 @@ def _run_all(cmds: Sequence[Sequence[str]], run: Runner, report: InstallReport) 
 
 def _create_venv(tree: Tree, prefix: str, run: Runner, report: InstallReport, wheel: Optional[Path]) -> None:
     venv = tree.path(prefix, "--prefix") / "venv"
-    what = str(wheel) if wheel is not None else (str(_source_tree()) if _source_tree() else None)
+    source = _source_tree()
+    what = str(wheel) if wheel is not None else (str(source) if source else None)
     if what is None:
         from importlib.metadata import version
 

@@ -55,3 +55,35 @@ def test_a_staged_venv_names_the_prefix_and_never_the_staging_folder(tmp_path):
     assert (venv / "bin/python").is_symlink()
     base = Path(sys._base_executable if hasattr(sys, "_base_executable") else sys.executable).resolve()
     assert (venv / "bin/python").resolve() == base
+
+
+def test_an_installed_copy_reinstalls_from_the_folder_pip_installed_it_from(tmp_path, monkeypatch):
+    import json
+
+    from edge import install as inst
+
+    src = tmp_path / "checkout"
+    src.mkdir()
+    (src / "pyproject.toml").write_text("[project]\nname = 'edgerange'\n")
+
+    class Dist:
+        def read_text(self, name):
+            return json.dumps({"url": src.as_uri(), "dir_info": {}}) if name == "direct_url.json" else None
+
+    import importlib.metadata
+
+    monkeypatch.setattr(inst, "__file__", str(tmp_path / "site-packages" / "edge" / "install.py"))
+    monkeypatch.setattr(importlib.metadata, "distribution", lambda name: Dist())
+    assert inst._source_tree() == src
+
+
+def test_readme_and_install_notes_give_the_same_install_command():
+    repo = Path(__file__).resolve().parents[2]
+
+    def commands(path: Path) -> set[str]:
+        return {line.split("#")[0].strip() for line in path.read_text().splitlines()
+                if line.startswith("sudo ") and " service install" in line}
+
+    readme, notes = commands(repo / "README.md"), commands(repo / "systemd" / "INSTALL.md")
+    assert len(readme) == 1 and readme == notes
+    assert "nothing is run there" not in (repo / "systemd" / "INSTALL.md").read_text()

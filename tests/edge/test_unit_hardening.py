@@ -124,8 +124,14 @@ def test_the_system_call_filter_allows_what_device_access_needs():
     assert DEVICE_CALLS - allowed_syscalls() == set()
 
 
+def strace_works() -> bool:
+    """strace is installed and may trace here (a container may forbid ptrace)."""
+    return shutil.which("strace") is not None and subprocess.run(
+        ["strace", "-f", "-qq", "-o", "/dev/null", sys.executable, "-c", "pass"], capture_output=True, check=False).returncode == 0
+
+
 @needs_analyze
-@pytest.mark.skipif(shutil.which("strace") is None, reason="strace not installed (apt-get install strace)")
+@pytest.mark.skipif(not strace_works(), reason="strace not installed (apt-get install strace) or not allowed to trace here")
 def test_an_edge_run_makes_only_allowed_system_calls_and_no_writable_executable_memory(tmp_path):
     trace = tmp_path / "trace"
     proc = subprocess.run(["strace", "-f", "-qq", "-o", str(trace), sys.executable, "-m", "edge", "run", "--frames", "5"],
