@@ -91,7 +91,7 @@ def _source_tree() -> Optional[Path]:
 
 def _needed_files(raw: dict) -> list[tuple[str, str]]:
     """(key path, path as written) of the files the config names: calibration, stereo
-    calibration, model, curve files."""
+    calibration, model, curve files, and a video file or image folder as the source."""
     def get(*keys):
         node = raw
         for k in keys:
@@ -103,6 +103,10 @@ def _needed_files(raw: dict) -> list[tuple[str, str]]:
              ("detector.model", get("detector", "model"))]
     ranging = raw.get("ranging") if isinstance(raw.get("ranging"), dict) else {}
     found += [(f"ranging.{name}.curve_file", e.get("curve_file")) for name, e in ranging.items() if isinstance(e, dict)]
+    for key in ("url", "right_url"):  # a device, an index, a pipeline and a URL are not files
+        url = get("source", key)
+        if isinstance(url, str) and not ("://" in url or "!" in url or url.isdigit() or url.startswith("/dev/")):
+            found.append((f"source.{key}", url))
     return [(key, p) for key, p in found if isinstance(p, str)]
 
 
@@ -128,15 +132,20 @@ def _plan_config_files(src: Path, raw: dict, tree: Tree, etc_dir: Path) -> list[
                 raise ConfigError(f"{where}: the service cannot read files under {hidden}; "
                                   "put the file beside the config and name it by a relative path")
             target = tree.root / absolute.lstrip("/")
-            if not target.is_file():
+            if not (target.is_file() or (key.startswith("source.") and target.is_dir())):
                 raise ConfigError(f"{where}: not installed: {target} is not a file; install it there first, "
                                   "or put it beside the config and name it by a relative path")
             continue
+        if key.startswith("source."):
+            raise ConfigError(f"{where}: a video file or image folder is not installed with the config; "
+                              "give its absolute path on the robot")
         rel = os.path.normpath(written)
         if rel.split(os.sep)[0] == "..":
             raise ConfigError(f"{where}: outside the config's folder, so it would not be installed with it "
                               "and the service would not start; put it beside the config (or in a folder below it), "
                               "or give an absolute path that exists on the robot")
+        if not (src.parent / rel).is_file():
+            raise ConfigError(f"{where}: {src.parent / rel} is not a file")
         copies.append((src.parent / rel, etc_dir / rel))
     return copies
 
@@ -254,7 +263,10 @@ def install_service(
         copies = _plan_config_files(src, raw, tree, etc_dir)
         for _, target in copies:
             tree.check(target, etc_dir)
-    unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw))
+    try:
+        unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw))
+    except ConfigError as exc:
+        raise ConfigError(f"{dest if keep else src}: {exc}") from None
 
     if create_user and not tree.live:
         report.skipped.append(f"user {USER}: not created under --root {root} (create it on the robot)")

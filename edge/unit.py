@@ -104,6 +104,7 @@ def network_peers(raw: dict) -> list[str]:
             raise ConfigError(f"{what} {url!r}: {exc}") from None
         if host and host.lower() != "localhost":
             peers.append(_ip(host, f"{what} {url}"))
+    peers = [p for p in peers if not ipaddress.ip_address(p).is_loopback]  # IPAddressAllow=localhost has them
     return sorted(set(peers), key=lambda a: (ipaddress.ip_address(a).version, ipaddress.ip_address(a)))
 
 

@@ -242,3 +242,31 @@ def test_a_socket_link_by_host_name_is_an_error_before_anything_is_written(tmp_p
     assert install(tmp_path / "root", "--config", str(cfg)) == 2
     assert "link.url socket://mcu.example:5760" in capsys.readouterr().err
     assert files_below(tmp_path / "root") == []
+
+
+def test_a_loopback_link_needs_no_address_beyond_localhost(tmp_path):
+    cfg = robot_config(tmp_path / "robot", **{"link.url": "socket://127.0.0.1:5760"})
+    install_service(config=cfg, root=tmp_path / "root", create_venv=False)
+    assert "IPAddressAllow=localhost\n" in (tmp_path / "root/etc/systemd/system/edge.service").read_text()
+
+
+def test_a_network_camera_by_address_is_allowed_and_the_error_for_a_name_names_the_config(tmp_path, capsys):
+    cfg = robot_config(tmp_path / "robot", **{"source.url": "rtsp://user:pw@[fd00::7]:554/stream"})
+    install_service(config=cfg, root=tmp_path / "root", create_venv=False)
+    assert "IPAddressAllow=localhost fd00::7\n" in (tmp_path / "root/etc/systemd/system/edge.service").read_text()
+    cfg = robot_config(tmp_path / "robot2", **{"source.url": "rtsp://camera.local/stream"})
+    assert install(tmp_path / "root2", "--config", str(cfg)) == 2
+    assert f"{cfg}: source.url rtsp://camera.local/stream" in capsys.readouterr().err
+
+
+def test_a_video_file_source_must_be_an_absolute_path_in_the_tree(tmp_path, capsys):
+    clip = tmp_path / "robot" / "clips" / "run.mp4"
+    clip.parent.mkdir(parents=True)
+    clip.write_bytes(b"not really a video")
+    cfg = robot_config(tmp_path / "robot", **{"source.url": "clips/run.mp4"})
+    root = tmp_path / "root"
+    assert install(root, "--config", str(cfg)) == 2
+    assert "source.url 'clips/run.mp4'" in capsys.readouterr().err and files_below(root) == []
+    cfg = robot_config(tmp_path / "robot", **{"source.url": "/srv/clips/"})
+    (root / "srv/clips").mkdir(parents=True)
+    assert install(root, "--config", str(cfg)) == 0

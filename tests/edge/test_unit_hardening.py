@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.install import add_service_parser
+from edge.install import add_service_parser, verify_unit
 from tests.edge.unit_text import unit_values as settings
 
 REPO = Path(__file__).resolve().parents[2]
@@ -50,6 +50,7 @@ def test_a_generated_unit_with_network_peers_scores_ok(tmp_path):
     unit.write_text(render_unit("/srv/robot", "/etc/edgerange/config.yaml", ["192.168.7.20", "fd00::5"]))
     assert score(unit) <= MAX_EXPOSURE
     assert "IPAddressAllow=localhost 192.168.7.20 fd00::5\n" in unit.read_text()
+    assert verify_unit(unit) == (0, "")
 
 
 @needs_analyze
