@@ -150,6 +150,24 @@ def _plan_config_files(src: Path, raw: dict, tree: Tree, etc_dir: Path) -> list[
     return copies
 
 
+def _kept_config(dest: Path, report: InstallReport) -> dict:
+    """The settings of the config an install keeps (the unit's network peers come from it)."""
+    import yaml
+
+    try:
+        raw = yaml.safe_load(dest.read_text(encoding="utf-8")) or {}
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{dest}: the config kept there does not read ({str(exc)[:200]}); "
+                          "fix it, or replace it with --force") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{dest}: the config kept there is not a mapping; fix it, or replace it with --force")
+    mode = dest.stat().st_mode & 0o777
+    if mode & 0o022:
+        report.skipped.append(f"warning: {dest} is writable by others than its owner (mode {mode:04o}): "
+                              f"chmod 0640 {CONFIG_DIR}/config.yaml")
+    return raw
+
+
 def _config_owner(tree: Tree, report: InstallReport) -> Owner:
     """root:edgerange for the config files on the live system as root; None (the installer's own)
     with the command to run on the robot otherwise."""
@@ -256,8 +274,7 @@ def install_service(
     keep = dest.exists() and not force
     if keep:
         report.skipped.append(f"{dest} exists (kept; --force replaces it)")
-        kept = yaml.safe_load(dest.read_text(encoding="utf-8")) if dest.is_file() else None
-        raw = kept if isinstance(kept, dict) else raw
+        raw = _kept_config(dest, report)
         copies = []
     else:
         copies = _plan_config_files(src, raw, tree, etc_dir)

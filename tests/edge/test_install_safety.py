@@ -270,3 +270,15 @@ def test_a_video_file_source_must_be_an_absolute_path_in_the_tree(tmp_path, caps
     cfg = robot_config(tmp_path / "robot", **{"source.url": "/srv/clips/"})
     (root / "srv/clips").mkdir(parents=True)
     assert install(root, "--config", str(cfg)) == 0
+
+
+def test_a_kept_config_that_others_may_write_is_reported_and_one_that_does_not_read_is_an_error(tmp_path, capsys):
+    root = tmp_path / "root"
+    assert install(root) == 0
+    kept = root / "etc/edgerange/config.yaml"
+    kept.chmod(0o666)
+    assert install(root) == 0
+    assert "writable by others than its owner (mode 0666)" in capsys.readouterr().out
+    kept.write_bytes(b"link: {url: [\n\xff")
+    assert install(root) == 2
+    assert f"{kept}: the config kept there does not read" in capsys.readouterr().err
