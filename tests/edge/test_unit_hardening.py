@@ -144,6 +144,10 @@ def test_an_edge_run_makes_only_allowed_system_calls_and_no_writable_executable_
     # Refused calls are answered with EPERM (SystemCallErrorNumber=EPERM); these the run tolerates.
     tolerated = {"fchown"}  # onnxruntime's usage-statistics database in $HOME
     assert made - allowed_syscalls() - tolerated == set()
-    wx = [line for line in text.splitlines() if re.search(r"\b(mmap|mprotect|pkey_mprotect)\(.*PROT_WRITE\|PROT_EXEC", line)
-          or re.search(r"\b(mmap|mprotect|pkey_mprotect)\(.*PROT_EXEC\|PROT_WRITE", line)]
+    # MemoryDenyWriteExecute refuses memory that is writable and executable at once, and (with the
+    # kernel's PR_SET_MDWE) memory that becomes executable later: the run maps code only from files.
+    wx = [line for line in text.splitlines()
+          if re.search(r"\b(mmap|mprotect|pkey_mprotect)\(.*PROT_WRITE\|PROT_EXEC", line)
+          or re.search(r"\b(mprotect|pkey_mprotect)\(.*PROT_EXEC", line)
+          or re.search(r"\bmmap\(.*PROT_EXEC.*MAP_ANONYMOUS", line)]
     assert wx == []
