@@ -172,6 +172,10 @@ class YoloDetector:
 
     @staticmethod
     def _open_session(path: Path, threads: Optional[int], providers) -> ort.InferenceSession:
+        # A robot's detector reports nothing about its use to anyone: onnxruntime's usage events
+        # (on by default in some builds) are switched off before the first session.
+        if hasattr(ort, "disable_telemetry_events"):
+            ort.disable_telemetry_events()
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads is not None:
