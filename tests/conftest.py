@@ -1,4 +1,5 @@
-"""Shared test fixtures: where the real data lives (skipping when it is absent)."""
+"""Shared test fixtures: where the real data lives (skipping when it is absent). The folder is
+``$EDGERANGE_DATA`` when set, else ``../shared/data`` beside the repository (tests/data_paths.py)."""
 
 from __future__ import annotations
 
@@ -6,12 +7,11 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+from tests.data_paths import SHARED_DATA
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"real data folder {SHARED_DATA} is absent")
+        pytest.skip(f"real data folder {SHARED_DATA} is absent (set EDGERANGE_DATA to where it is)")
     return SHARED_DATA

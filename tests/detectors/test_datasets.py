@@ -10,8 +10,9 @@ import pytest
 
 from detectors.datasets import (DatasetError, load_folder, load_voc_folder, load_yolo_folder,
                                 read_voc_xml, read_yolo_txt, write_yolo_txt)
+from tests.data_paths import SHARED_DATA
 
-REAL_TRAIN = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "tomato" / "train"
+REAL_TRAIN = SHARED_DATA / "tomato" / "train"
 
 
 def _voc_xml(objects: list[tuple[str, tuple]], size_wh=(200, 100)) -> str:

@@ -23,8 +23,9 @@ from edge.evaluation import eval_and_print, iter_eval_data, parse_seeds, run_eva
 from edge.metrics import IOU_THRESHOLDS_50_95, average_precision_101, box_iou_xyxy, match_detections
 from edge.types import TruthObject, truth_to_gt
 from tests.fakes import ScriptedDetector
+from tests.data_paths import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA = SHARED_DATA
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 # Three separated GT boxes and boxes far from all of them.

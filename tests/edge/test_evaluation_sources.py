@@ -19,9 +19,10 @@ from edge.eval_report import DetectionEvaluator
 from edge.evaluation import run_eval
 from edge.metrics import average_precision_voc
 from tests.fakes import ScriptedDetector
+from tests.data_paths import SHARED_DATA
 
 NAMES = ("tomato", "label", "box")
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA = SHARED_DATA
 
 
 def test_voc_all_point_ap_by_hand() -> None:

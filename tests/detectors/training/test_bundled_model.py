@@ -10,11 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.data_paths import SHARED_DATA
+
 ort = pytest.importorskip("onnxruntime")
 
 REPO = Path(__file__).resolve().parents[3]
 MODEL = REPO / "detectors" / "models" / "edgerange-n.onnx"
-REAL_VAL = REPO.parent / "shared" / "data" / "tomato" / "val"
+REAL_VAL = SHARED_DATA / "tomato" / "val"
 HELDOUT_SEEDS = range(1_000_000, 1_000_006)  # never used in training (see MODEL.md)
 
 
@@ -107,7 +109,7 @@ def test_recall_on_real_tomato_val(session) -> None:
     assert hit / total >= 0.7, f"tomato recall {hit}/{total} on 20 val images"
 
 
-REAL_OBJECTS = REPO.parent / "shared" / "data" / "realobjects" / "train"
+REAL_OBJECTS = SHARED_DATA / "realobjects" / "train"
 # VOC AP50 floors on the held-out real photos (MODEL.md has the measured figures)
 LABEL_AP50_MIN = 0.84
 BOX_AP50_MIN = 0.50

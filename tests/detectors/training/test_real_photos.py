@@ -14,8 +14,9 @@ from detectors.datasets import LabelledImage
 from detectors.training import augment as A
 from detectors.training.data import cache_images, unannotated_classes
 from detectors.training.split_real import capture_group, is_val, split
+from tests.data_paths import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[4] / "shared" / "data"
+DATA = SHARED_DATA
 REAL = DATA / "realobjects" / "train"
 
 

@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 from edge.calibration.chessboard import Board
+from tests.data_paths import SHARED_DATA
 
-OPENCV_SAMPLE = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "calibration" / "opencv-stereo-9x6"
+OPENCV_SAMPLE = SHARED_DATA / "calibration" / "opencv-stereo-9x6"
 
 
 @pytest.fixture(scope="session")

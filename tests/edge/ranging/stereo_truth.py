@@ -13,12 +13,13 @@ Occlusion (a left pixel hidden in the right view) is found by forward-warping th
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "stereo" / "middlebury-2001-2006"
+from tests.data_paths import SHARED_DATA
+
+DATA = SHARED_DATA / "stereo" / "middlebury-2001-2006"
 # scene -> (ground-truth file, scale s: true disparity = value / s)
 SCENES = {"Tsukuba": ("truedisp.pgm", 16), "Venus": ("disp2.pgm", 8), "Teddy": ("disp2.png", 4), "Cones": ("disp2.png", 4)}
 MAX_DISP_PX = 64
