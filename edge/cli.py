@@ -41,6 +41,9 @@ def setup_logging(level: str = "INFO") -> None:
         handler.setFormatter(_JournalFormatter("%(levelname)s %(name)s: %(message)s"))
     else:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    from edge.progress import ClearLiveLine
+
+    handler.addFilter(ClearLiveLine())  # a log line starts on a line of its own, not after the status line
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper(), logging.INFO))
@@ -57,8 +60,10 @@ class _StatusLine:
     """A one-line live status on a terminal, refreshed a few times a second."""
 
     def __init__(self, stream) -> None:
-        self.stream = stream
-        self.enabled = stream.isatty()
+        from edge.progress import LiveLine
+
+        self.line = LiveLine(stream)
+        self.enabled = self.line.enabled
         self._last = 0.0
 
     def update(self, pipeline, result) -> None:
@@ -70,16 +75,13 @@ class _StatusLine:
         self._last = now
         ranged = [t.range_m for t in result.targets if t.range_m is not None]
         nearest = f"{min(ranged):.2f} m" if ranged else "-"
-        self.stream.write(
-            f"\r{pipeline.fps():5.1f} fps | {len(result.targets):2d} targets | nearest {nearest:>8s} "
+        self.line.show(
+            f"{pipeline.fps():5.1f} fps | {len(result.targets):2d} targets | nearest {nearest:>8s} "
             f"| latency {pipeline.latency_ms():5.1f} ms | methods disagree {pipeline.stats.methods_disagree} "
         )
-        self.stream.flush()
 
     def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+        self.line.end()
 
 
 def _install_stop_handlers(stop: threading.Event) -> None:
@@ -364,7 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", default=None, help="ONNX model (default: the configured or bundled one)")
     e.add_argument("--config", help="config whose detector settings and camera are used (default: the embedded one)")
     e.add_argument("--json", action="store_true", help="print the report as JSON")
-    e.add_argument("--plot", default="pr_curve.png", help="precision-recall plot to write (PNG; default pr_curve.png)")
+    e.add_argument("--plot", nargs="?", const="pr_curve.png", default=None, metavar="PNG",
+                   help="also write the precision-recall plot (PNG; default file pr_curve.png; needs matplotlib)")
     e.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate at most N images")
     e.add_argument("--min-size", type=float, default=None, metavar="PX",
                    help="leave out objects smaller than PX (square root of the box area, image pixels): "
@@ -399,6 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from edge.progress import enable
+
+    enable(sys.stderr)  # long commands report their progress on stderr
     try:
         return int(args.func(args) or 0)
     except EdgeError as exc:
@@ -413,6 +419,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         except OSError:
             pass
         return 0
+    finally:
+        enable(None)
 
 
 if __name__ == "__main__":

@@ -324,6 +324,10 @@ class DetectionEvaluator:
 # Plot
 # --------------------------------------------------------------------------------------------
 
+class MissingPackageError(EdgeError):
+    """An optional package a requested extra (the PR plot) needs is not installed."""
+
+
 def plot_pr(report: Union[EvalReport, Sequence[PRCurve]], path_png: Union[str, Path]) -> Path:
     """Write precision-recall curves per class at IoU 0.50 to a PNG; returns the path.
 
@@ -339,7 +343,7 @@ def plot_pr(report: Union[EvalReport, Sequence[PRCurve]], path_png: Union[str, P
         matplotlib.use("Agg", force=True)
         import matplotlib.pyplot as plt
     except ImportError as exc:
-        raise EdgeError(
+        raise MissingPackageError(
             f"cannot write the PR plot {path_png}: matplotlib is not installed "
             "(pip install 'edgerange[dev]' or matplotlib>=3.7)") from exc
     path = Path(path_png)

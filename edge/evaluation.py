@@ -24,9 +24,10 @@ import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import ConfigError, EdgeError
-from edge.eval_report import DetectionEvaluator, EvalReport, fmt_metric, plot_pr
+from edge.eval_report import DetectionEvaluator, EvalReport, MissingPackageError, fmt_metric, plot_pr
 from edge.interfaces import Detector
 from edge.lazy import cv2 as _cv2
+from edge.progress import track
 from edge.types import Detections, edges_to_centres, truth_to_gt
 from edge.urls import parse_url
 
@@ -177,7 +178,8 @@ def run_eval(
     absent_ids = frozenset(names.index(a) for a in absent)
     ev = DetectionEvaluator(names, min_size_px=min_size_px, interpolation=interpolation)
     per_source: dict[str, DetectionEvaluator] = {}
-    for sample in iter_eval_data(data_spec, names, camera=camera, mount=mount, limit=limit):
+    samples = iter_eval_data(data_spec, names, camera=camera, mount=mount, limit=limit)
+    for sample in track(samples, "edge eval: images", total=limit):
         if sample.annotated is not None and sample.annotated & absent_ids:
             both = names[min(sample.annotated & absent_ids)]
             raise ConfigError(f"--absent {both}: source {sample.group!r} of {data_spec} annotates {both!r}, "
@@ -220,8 +222,9 @@ def eval_and_print(
     stdout: Optional[TextIO] = None,
     stderr: Optional[TextIO] = None,
 ) -> int:
-    """Evaluate, print the table (or JSON), write the plot; returns the exit code. The metrics
-    are printed even when the plot cannot be written (exit 1 then)."""
+    """Evaluate, print the table (or JSON), write the plot when ``out_png`` is given; returns the
+    exit code. The metrics are printed even when the plot cannot be written: a one-line warning
+    and exit 0 without matplotlib, exit 1 when the file cannot be written."""
     out = stdout if stdout is not None else sys.stdout
     err = stderr if stderr is not None else sys.stderr
     report = run_eval(data_spec, detector, names, conf_threshold=conf_threshold, limit=limit,
@@ -233,6 +236,9 @@ def eval_and_print(
         return 0
     try:
         plot_pr(report, out_png)
+    except MissingPackageError as exc:  # the metrics are the answer; the plot is an extra
+        err.write(f"edge eval: warning: {exc}\n")
+        return 0
     except EdgeError as exc:
         err.write(f"edge eval: {exc}\n")
         return 1

@@ -423,10 +423,38 @@ def test_missing_matplotlib_still_prints_metrics(voc_folder, tmp_path, monkeypat
     out, err = io.StringIO(), io.StringIO()
     rc = eval_and_print(str(voc_folder), ScriptedDetector.from_outputs(outputs, names, shift=0.5), conf_threshold=0.25,
                         out_png=tmp_path / "pr.png", stdout=out, stderr=err)
-    assert rc == 1
+    assert rc == 0  # the metrics are the answer; a missing optional package is a warning
     assert "tomato" in out.getvalue() and "AP50" in out.getvalue()
-    assert "matplotlib is not installed" in err.getvalue()
+    (warning,) = err.getvalue().splitlines()
+    assert warning.startswith("edge eval: warning:") and "matplotlib is not installed" in warning
     assert not (tmp_path / "pr.png").exists()
+
+
+def test_the_plot_is_opt_in():
+    from edge.cli import build_parser
+
+    assert build_parser().parse_args(["eval", "data"]).plot is None
+    assert build_parser().parse_args(["eval", "data", "--plot"]).plot == "pr_curve.png"
+    assert build_parser().parse_args(["eval", "data", "--plot", "pr.png"]).plot == "pr.png"
+
+
+def test_eval_reports_progress_on_stderr_and_writes_no_plot_unasked(voc_folder, tmp_path, monkeypatch):
+    from edge import progress
+
+    monkeypatch.chdir(tmp_path)
+    names = ("tomato", "label", "box")
+    outputs = [([[10, 10, 30, 30]], [0.9], [0]), (np.zeros((0, 4)), [], []), ([[5, 5, 25, 35]], [0.8], [0])]
+    args = argparse.Namespace(data=str(voc_folder), model=None, config=None, json=False, plot=None, limit=None)
+    err = io.StringIO()
+    progress.enable(err)
+    try:
+        rc = eval_main(args, detector=ScriptedDetector.from_outputs(outputs, names, shift=0.5),
+                       stdout=io.StringIO(), stderr=io.StringIO())
+    finally:
+        progress.enable(None)
+    assert rc == 0
+    assert err.getvalue().splitlines()[-1] == "edge eval: images: 3"
+    assert list(tmp_path.glob("*.png")) == []
 
 
 def _truth(name, cid, box, visible):
