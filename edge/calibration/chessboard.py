@@ -24,6 +24,7 @@ import numpy as np
 
 from edge.errors import CalibrationError, ConfigError
 from edge.lazy import cv2 as _cv2
+from edge.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -224,6 +225,7 @@ def detect_views(
     views: list[Optional[BoardView]] = []
     rejected: list[RejectedView] = []
     size: Optional[tuple[int, int]] = None
+    progress = Progress("board search", len(images) if hasattr(images, "__len__") else None)
     for i, img in enumerate(images):
         nm = names[i] if names is not None else (Path(img).name if not isinstance(img, np.ndarray) else f"image{i}")
         res = board.detect(img, nm, min_sharpness)
@@ -238,6 +240,8 @@ def detect_views(
             views.append(None)
         else:
             views.append(res)
+        progress.step(f"{nm}: {'found' if views[-1] is not None else 'no board'}")
+    progress.close()
     return views, rejected
 
 

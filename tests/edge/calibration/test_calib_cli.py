@@ -63,6 +63,9 @@ def test_blank_images_exit_2_naming_the_rejections(tmp_path, capsys):
                       "--out", str(tmp_path / "x.yaml")], capsys)
     assert rc == 2 and "v0.png: board not found" in err
     assert not (tmp_path / "x.yaml").exists()
+    # every image searched is reported on stderr as it goes (3 images: a line each)
+    assert [ln for ln in err.splitlines() if ln.startswith("board search:")] == [
+        f"board search: {i + 1}/3 v{i}.png: no board" for i in range(3)]
 
 
 def test_focal_command(tmp_path, capsys):
