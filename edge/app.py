@@ -61,9 +61,12 @@ def scaled_camera(camera: CameraModel, w: int, h: int, config: Config, what: str
     try:
         return camera.scaled_to(w, h)
     except CalibrationError as exc:
+        name = config.camera.intrinsics
+        if name is None:  # the camera the source brings (the simulator's packaged one)
+            name = f"null, so the source's own camera ({camera.image_size_wh[0]}x{camera.image_size_wh[1]}),"
         raise CalibrationError(
-            f"{config.source_path}: camera.intrinsics {config.camera.intrinsics} does not fit "
-            f"the {what} {w}x{h}: {exc}"
+            f"{config.source_path}: camera.intrinsics {name} does not fit the {what} {w}x{h}: {exc} "
+            "(`edge calibrate intrinsics` or `edge calibrate focal`; for photos, `edge measure --hfov-deg DEG`)"
         ) from exc
 
 

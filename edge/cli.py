@@ -113,22 +113,6 @@ def cmd_run(args) -> int:
 
 
 # ----- measure -----------------------------------------------------------------------------
-def _image_paths(items: Sequence[str]) -> list[Path]:
-    exts = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
-    paths: list[Path] = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            paths.extend(sorted(q for q in p.iterdir() if q.suffix.lower() in exts))
-        elif p.is_file():
-            paths.append(p)
-        else:
-            raise ConfigError(f"{item}: no such image file or folder")
-    if not paths:
-        raise ConfigError(f"no images found in {list(items)}")
-    return paths
-
-
 def _load_boxes(path: str, names: Sequence[str]):
     import numpy as np
 
@@ -161,70 +145,10 @@ def _load_boxes(path: str, names: Sequence[str]):
 
 
 def cmd_measure(args) -> int:
-    from edge.app import (
-        RangerCache, build_detector, camera_from_config, check_ranging_names, mount_from_config,
-        ranging_camera, stereo_from_config,
-    )
-    from edge.pipeline import FrameResult, Pipeline
+    from edge.cli_measure import measure_main
 
-    config = _load(args.config)
-    setup_logging(args.log_level or config.log.level)
-    mount = mount_from_config(config)
-    camera = camera_from_config(config)
-    stereo = stereo_from_config(config)
-    rangers = RangerCache(config, ranging_camera(camera, stereo), mount, stereo)
-    detector = None
-    if args.boxes is None:
-        detector = build_detector(config)
-        check_ranging_names(config, detector)
-        names = detector.names
-    else:
-        names = tuple(config.detector.names) if config.detector.names else _model_names(config)
-        boxes = _load_boxes(args.boxes, names)
-    ranger_pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
-    results = []
-    for i, frame in enumerate(_measure_frames(args)):
-        if rangers.prepare is not None:
-            frame = rangers.prepare(frame)  # rectify a raw stereo pair
-        dets = boxes if detector is None else detector.detect(frame.image)
-        targets = ranger_pipe.range_detections(dets, frame)
-        results.append(FrameResult(i, 0, i, frame.source, tuple(targets), 0, 0))
-    for r in results:
-        if args.json:
-            print(json.dumps(r.to_json_dict()))
-        else:
-            print(f"{r.source}: {len(r.targets)} targets")
-            for t in r.targets:
-                rng = "unknown" if t.range_m is None else f"{t.range_m:.3f} m"
-                sig = "" if t.sigma_m is None else f" ± {t.sigma_m:.3f}"
-                xyz = "" if t.xyz_robot_m is None else " robot xyz (%.3f, %.3f, %.3f) m" % t.xyz_robot_m
-                print(f"  {t.class_name:8s} conf {t.confidence:.2f} range {rng}{sig}{xyz} [{t.method}: {t.status}]")
-    return 0
-
-
-def _measure_frames(args):
-    """The frames `edge measure` ranges: each image, or with --right the stereo pair(s)."""
-    from dataclasses import replace
-
-    from edge.types import Frame
-
-    lefts = _image_paths(args.images)
-    if args.right:
-        from drivers.stereo import load_pair
-
-        rights = _image_paths(args.right)
-        if len(rights) != len(lefts):
-            raise ConfigError(f"--right: {len(rights)} right images for {len(lefts)} left images; give one right image per left image")
-        for i, (lp, rp) in enumerate(zip(lefts, rights)):
-            yield replace(load_pair(lp, rp, seq=i), source=f"{lp} + {rp}")
-        return
-    import cv2
-
-    for i, path in enumerate(lefts):
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ConfigError(f"{path}: cannot be read as an image")
-        yield Frame(image=image, t_mono_ns=0, seq=i, source=str(path))
+    setup_logging(args.log_level or "WARNING")
+    return measure_main(args, load_boxes=lambda names: _load_boxes(args.boxes, names), model_names=_model_names)
 
 
 def _model_names(config) -> tuple[str, ...]:
@@ -332,15 +256,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
     r.set_defaults(func=cmd_run)
 
-    m = sub.add_parser("measure", help="range objects in image files")
+    m = sub.add_parser("measure", help="detect and range objects in image files (each image answered on its own)")
     m.add_argument("images", nargs="+", help="image files or folders")
-    m.add_argument("--config")
+    m.add_argument("--config", help="config whose detector, ranging, calibration and mount are used (default: the "
+                   "embedded one's detector and known_size classes, no camera)")
     m.add_argument("--boxes", help='JSON [{"class": "label", "box_xyxy": [x1, y1, x2, y2]}, ...] instead of the detector '
                    '(pixel-centre convention, as `edge run --json` prints them: the pixels x1+0.5 .. x2-0.5; '
                    'from an annotation tool\'s edges subtract 0.5)')
     m.add_argument("--right", nargs="+", default=None, metavar="RIGHT",
                    help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")
     m.add_argument("--json", action="store_true")
+    m.add_argument("--hfov-deg", type=float, default=None, metavar="DEG",
+                   help="range with a nominal camera of this horizontal field of view (no calibration "
+                        "needed; a larger sigma). Without it: the --config calibration where it fits the "
+                        "image, else the focal length in the photo's EXIF, else range unknown (uncalibrated)")
     m.set_defaults(func=cmd_measure)
 
     mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL")

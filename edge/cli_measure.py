@@ -1,0 +1,280 @@
+"""``edge measure``: detect and range the objects in image files, each image answered on its own.
+
+Which camera ranges an image, first match wins:
+
+1. ``--hfov-deg``: a nominal pinhole camera of that horizontal field of view (no distortion);
+2. the calibration of ``--config`` (``camera.intrinsics``, scaled to the image) when it fits;
+3. the focal length in the photo's EXIF (:mod:`edge.exif`), a nominal camera;
+4. none: the detections are reported with range unknown and status ``uncalibrated``, and the
+   line says how to get ranges (``--hfov-deg``, ``edge calibrate focal``, ``edge calibrate
+   intrinsics``).
+
+Without ``--config`` the embedded default's detector and ``known_size`` entries are used, but not
+its camera (the simulator's) nor its mount (a photo's camera height and tilt are unknown, so
+``ground_plane`` and ``row_curve`` classes are reported ``no_ranging_configured``). A nominal
+camera's focal length is known to a few percent only: that relative error times the range is
+added (in quadrature) to each range's sigma, and the image's ``camera`` entry says which camera
+ranged it. An image that cannot be read is reported and the others go on (exit 2 at the end).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable, Iterator, Optional, Sequence, TextIO
+
+from edge.camera_model import CameraModel
+from edge.errors import CalibrationError, ConfigError, EdgeError
+from edge.types import Detections, Frame, Target
+
+IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
+
+# The 1-sigma relative error of a nominal camera's focal length: a field of view from a data
+# sheet, or EXIF's physical focal length with the sensor's pixel pitch (lens-to-lens spread and
+# focus breathing, a few percent); the 35 mm equivalent is rounded to whole millimetres and
+# defined on the diagonal, so a crop to another aspect shifts it further.
+FOCAL_SIGMA_REL_HFOV = 0.05
+FOCAL_SIGMA_REL_EXIF = 0.05
+FOCAL_SIGMA_REL_EXIF_35MM = 0.08
+
+UNCALIBRATED_HINT = ("give --hfov-deg DEG (the camera's horizontal field of view), or calibrate: "
+                     "`edge calibrate focal` (one photo of an object at a known distance) or "
+                     "`edge calibrate intrinsics` (a chessboard), then --config")
+
+
+@dataclass(frozen=True)
+class ImageCamera:
+    """The camera that ranges one image: ``kind`` calibrated, nominal or uncalibrated."""
+
+    kind: str
+    camera: Optional[CameraModel] = None
+    how: str = ""
+    focal_sigma_rel: float = 0.0
+
+    def to_json(self) -> dict:
+        d: dict = {"kind": self.kind, "how": self.how}
+        if self.camera is None:
+            d["hint"] = UNCALIBRATED_HINT
+        else:
+            d["fx_px"] = round(float(self.camera.fx), 2)
+        if self.focal_sigma_rel:
+            d["focal_sigma_rel"] = self.focal_sigma_rel
+        return d
+
+    def describe(self) -> str:
+        if self.camera is None:
+            return f"range unknown, uncalibrated: {self.how}"
+        text = f"camera {self.kind}: {self.how}, fx {self.camera.fx:.1f} px"
+        if self.focal_sigma_rel:
+            text += f"; sigma includes {self.focal_sigma_rel:.0%} of the range for the focal length"
+        return text
+
+
+def nominal_camera(width: int, height: int, fx_px: float) -> CameraModel:
+    """A pinhole camera without distortion, square pixels, the principal point at the centre
+    (pixel-centre convention: ((w-1)/2, (h-1)/2))."""
+    K = [[fx_px, 0.0, (width - 1) / 2.0], [0.0, fx_px, (height - 1) / 2.0], [0.0, 0.0, 1.0]]
+    return CameraModel(K, [], (width, height))
+
+
+def hfov_fx_px(width: int, hfov_deg: float) -> float:
+    """The focal length in pixels of an image ``width`` pixels wide seeing ``hfov_deg`` across."""
+    return width / (2.0 * math.tan(math.radians(hfov_deg) / 2.0))
+
+
+class CameraChooser:
+    """Picks the camera of each image (see the module's docstring for the order)."""
+
+    def __init__(self, configured: Optional[CameraModel], intrinsics_name: str, hfov_deg: Optional[float]) -> None:
+        if hfov_deg is not None and not (math.isfinite(hfov_deg) and 1.0 <= hfov_deg <= 179.0):
+            raise ConfigError(f"--hfov-deg: {hfov_deg} is not a field of view between 1 and 179 degrees")
+        self.configured = configured
+        self.intrinsics_name = intrinsics_name
+        self.hfov_deg = hfov_deg
+
+    def for_image(self, path: Optional[Path], width: int, height: int) -> ImageCamera:
+        from edge.exif import read_exif_focal
+
+        if self.hfov_deg is not None:
+            fx = hfov_fx_px(width, self.hfov_deg)
+            return ImageCamera("nominal", nominal_camera(width, height, fx),
+                               f"--hfov-deg {self.hfov_deg:g}", FOCAL_SIGMA_REL_HFOV)
+        why = "no calibration for these photos"
+        if self.configured is not None:
+            try:
+                return ImageCamera("calibrated", self.configured.scaled_to(width, height),
+                                   f"camera.intrinsics {self.intrinsics_name}")
+            except CalibrationError as exc:
+                why = f"camera.intrinsics {self.intrinsics_name} does not fit this {width}x{height} image: {exc}"
+        exif = read_exif_focal(path) if path is not None and path.suffix.lower() in (".jpg", ".jpeg") else None
+        got = exif.fx_px(width, height) if exif is not None else None
+        if got is not None:
+            fx, how = got
+            rel = FOCAL_SIGMA_REL_EXIF_35MM if "In35mmFilm" in how else FOCAL_SIGMA_REL_EXIF
+            return ImageCamera("nominal", nominal_camera(width, height, fx), how, rel)
+        return ImageCamera("uncalibrated", None, why)
+
+
+def image_paths(items: Sequence[str]) -> list[Path]:
+    """The image files of ``items`` (files, or folders: their images, else those below them,
+    e.g. the ``images/`` of a VOC or YOLO data folder), sorted per folder."""
+    paths: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS)
+            paths.extend(found or sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS))
+        elif p.is_file():
+            paths.append(p)
+        else:
+            raise ConfigError(f"{item}: no such image file or folder")
+    if not paths:
+        raise ConfigError(f"no images found in {list(items)}")
+    return paths
+
+
+def _frames(args) -> Iterator[tuple[Optional[Path], object]]:
+    """``(left path, Frame or the reason it could not be read)`` for each image or stereo pair."""
+    lefts = image_paths(args.images)
+    if args.right:
+        from drivers.stereo import load_pair
+
+        rights = image_paths(args.right)
+        if len(rights) != len(lefts):
+            raise ConfigError(f"--right: {len(rights)} right images for {len(lefts)} left images; give one right image per left image")
+        for i, (lp, rp) in enumerate(zip(lefts, rights)):
+            try:
+                yield lp, replace(load_pair(lp, rp, seq=i), source=f"{lp} + {rp}")
+            except EdgeError as exc:
+                yield lp, str(exc)
+        return
+    import cv2
+
+    for i, path in enumerate(lefts):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            yield path, f"{path}: cannot be read as an image"
+        else:
+            yield path, Frame(image=image, t_mono_ns=0, seq=i, source=str(path))
+
+
+class _Nowhere:
+    """A stream that drops what is written (no progress line for a single image)."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+_NOWHERE = _Nowhere()
+
+
+def _uncalibrated(dets: Detections) -> list[Target]:
+    return [Target(dets.class_name(i), int(dets.class_id[i]), float(dets.confidence[i]),
+                   tuple(float(v) for v in dets.xyxy[i]), method="none", status="uncalibrated")
+            for i in range(len(dets))]
+
+
+def _with_focal_sigma(t: Target, rel: float) -> Target:
+    if t.range_m is None or t.sigma_m is None or not rel:
+        return t
+    return replace(t, sigma_m=math.hypot(t.sigma_m, rel * t.range_m))
+
+
+def _mount_free(config):
+    """``config`` with only the ranging entries that need no mount pose (known_size)."""
+    from edge.config_sections import FrozenMap
+
+    keep = {n: e for n, e in config.ranging.items() if all(m == "known_size" for m in e.method)}
+    return config.model_copy(update={"ranging": FrozenMap(keep)})
+
+
+def _print_text(out: TextIO, source: str, targets: Sequence[Target], cam: ImageCamera) -> None:
+    out.write(f"{source}: {len(targets)} targets ({cam.describe()})\n")
+    for t in targets:
+        rng = "unknown" if t.range_m is None else f"{t.range_m:.3f} m"
+        sig = "" if t.sigma_m is None else f" ± {t.sigma_m:.3f}"
+        xyz = "" if t.xyz_robot_m is None else " robot xyz (%.3f, %.3f, %.3f) m" % t.xyz_robot_m
+        out.write(f"  {t.class_name:8s} conf {t.confidence:.2f} range {rng}{sig}{xyz} [{t.method}: {t.status}]\n")
+
+
+def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
+                 model_names: Callable[[object], Sequence[str]], out: Optional[TextIO] = None,
+                 err: Optional[TextIO] = None) -> int:
+    """Answer every image of ``args.images`` (``args.config``, ``boxes``, ``right``, ``json``,
+    ``hfov_deg``); ``load_boxes(names)`` reads ``--boxes``, ``model_names(config)`` gives the
+    class names for it. Exit 0, or 2 when some image could not be read (the others answered)."""
+    from edge.app import (
+        RangerCache, build_detector, camera_from_config, check_ranging_names, mount_from_config,
+        ranging_camera, stereo_from_config,
+    )
+    from edge.config import default_config_path, load_config
+    from edge.pipeline import FrameResult, Pipeline
+    from edge.progress import Progress
+
+    out = out if out is not None else sys.stdout
+    err = err if err is not None else sys.stderr
+    given = getattr(args, "config", None)
+    config = load_config(Path(given) if given else default_config_path())
+    stereo = stereo_from_config(config)
+    if given:
+        configured = ranging_camera(camera_from_config(config), stereo)
+        name = str(config.camera.intrinsics) if config.camera.intrinsics else "null (the source's own camera)"
+    else:
+        config, configured, name = _mount_free(config), None, ""
+    mount = mount_from_config(config)
+    chooser = CameraChooser(configured, name, getattr(args, "hfov_deg", None))
+    detector, boxes = None, None
+    if args.boxes is None:
+        detector = build_detector(config)
+        check_ranging_names(config, detector)
+    else:
+        boxes = load_boxes(tuple(config.detector.names) if config.detector.names else model_names(config))
+    caches: dict[tuple, RangerCache] = {}
+    n_images = len(image_paths(args.images))
+    progress = Progress("edge measure: images", n_images, stream=None if n_images > 1 else _NOWHERE)
+    unreadable = uncalibrated = 0
+    for i, (path, frame) in enumerate(_frames(args)):
+        if isinstance(frame, str):
+            unreadable += 1
+            err.write(f"edge measure: {frame} (skipped; the other images go on)\n")
+            if args.json:
+                out.write(json.dumps({"source": str(path), "error": frame}) + "\n")
+            progress.step()
+            continue
+        h, w = frame.image.shape[:2]
+        cam = chooser.for_image(path, w, h)
+        dets = boxes if detector is None else detector.detect(frame.image)
+        targets = _uncalibrated(dets)
+        if cam.camera is not None:
+            key = (cam.kind, float(cam.camera.fx), w, h)
+            rangers = caches.get(key)
+            if rangers is None:
+                rangers = caches[key] = RangerCache(config, cam.camera, mount, stereo)
+            if rangers.prepare is not None:
+                frame = rangers.prepare(frame)  # rectify a raw stereo pair
+            pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
+            try:
+                targets = [_with_focal_sigma(t, cam.focal_sigma_rel) for t in pipe.range_detections(dets, frame)]
+                if not given:  # no mount pose: a position in the robot frame would be made up
+                    targets = [replace(t, xyz_robot_m=None) for t in targets]
+            except CalibrationError as exc:
+                cam = ImageCamera("uncalibrated", None, str(exc))
+        uncalibrated += cam.camera is None
+        result = FrameResult(i, 0, i, frame.source, tuple(targets), 0, 0)
+        if args.json:
+            out.write(json.dumps({**result.to_json_dict(), "camera": cam.to_json()}) + "\n")
+        else:
+            _print_text(out, frame.source, result.targets, cam)
+        out.flush()
+        progress.step()
+    progress.close()
+    if uncalibrated:
+        err.write(f"edge measure: {uncalibrated} image(s) without a camera to range with, so range unknown: "
+                  f"{UNCALIBRATED_HINT}\n")
+    return 2 if unreadable else 0
