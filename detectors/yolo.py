@@ -184,7 +184,12 @@ class YoloDetector:
                 str(path), sess_options=opts, providers=list(providers or ["CPUExecutionProvider"])
             )
         except Exception as exc:  # onnxruntime raises several unrelated types here
-            raise ModelError(f"{path}: onnxruntime cannot load the model: {exc}") from exc
+            hint = ""
+            with open(path, "rb") as f:
+                if f.read(2) == b"PK":  # a zip file: what torch.save writes, not an ONNX protobuf
+                    hint = ("; this is not an ONNX model but a PyTorch checkpoint: export it, e.g. "
+                            "`yolo export model=best.pt format=onnx`, and name the .onnx file")
+            raise ModelError(f"{path}: onnxruntime cannot load the model{hint}: {exc}") from exc
 
     def _setup_input(self, path: Path, imgsz) -> None:
         inputs = self._session.get_inputs()

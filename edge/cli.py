@@ -217,9 +217,10 @@ def cmd_bench(args) -> int:
 
 # ----- check-config / eval / calibrate -----------------------------------------------------
 def cmd_check_config(args) -> int:
-    from edge.config import check_config_main
+    from edge.cli_check import check_config_full
 
-    return check_config_main(Path(args.file))
+    setup_logging(args.log_level or "WARNING")
+    return max(check_config_full(f) for f in args.file)
 
 
 def cmd_eval(args) -> int:
@@ -311,8 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "one every class already counts as annotated (put DATA first)")
     e.set_defaults(func=cmd_eval)
 
-    c = sub.add_parser("check-config", help="validate a config file (exit 0, or 2 with the errors)")
-    c.add_argument("file")
+    c = sub.add_parser("check-config", help="check config files as `edge run` would, without opening the camera or "
+                       "the serial port: schema, files, model and its classes, calibration against the source size "
+                       "(exit 0, or 2 with the errors)")
+    c.add_argument("file", nargs="+")
     c.set_defaults(func=cmd_check_config)
 
     try:

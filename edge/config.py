@@ -73,6 +73,7 @@ __all__ = [
     "StereoConfig",
     "TrackingConfig",
     "check_config_main",
+    "config_summary",
     "default_config_path",
     "load_config",
     "load_row_curve",
@@ -389,7 +390,8 @@ def default_config_path() -> Path:
     return checkout if checkout.is_file() else here / "data" / "default.yaml"
 
 
-def _summary(cfg: Config) -> list[str]:
+def config_summary(cfg: Config) -> list[str]:
+    """The lines of ``edge check-config``'s summary of a valid config."""
     src = cfg.source
     size = f" {src.width or '?'}x{src.height or '?'}" if src.width or src.height else ""
     fps = f" @ {src.fps:g} fps" if src.fps else ""
@@ -419,5 +421,5 @@ def check_config_main(path: str | Path) -> int:
         print(exc, file=sys.stderr)
         return exc.exit_code
     print(f"{path}: OK")
-    print("\n".join(_summary(cfg)))
+    print("\n".join(config_summary(cfg)))
     return 0

@@ -1,0 +1,53 @@
+"""``edge check-config FILE``: everything ``edge run`` checks before its loop, without opening the
+camera or the serial port.
+
+After the schema and the cross-section rules (:func:`edge.config.load_config`), the stages that
+need no device are built as ``run`` builds them (:func:`edge.app.prepare_stages`): the model is
+loaded (an ONNX file, its class names against the ranging classes and ``class_confidence``), the
+calibration is scaled to the configured source size (a calibration of another aspect is an
+error), the stereo calibration is read and the rangers are built. A serial device that does not
+exist now is a warning (it may be plugged in later; ``run`` waits for it).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional, TextIO
+
+from edge.errors import EdgeError
+
+def link_warnings(config) -> list[str]:
+    """Warnings about the link that do not stop ``run``: a serial device that is not there now."""
+    url = config.link.url
+    if "://" in url:
+        return []
+    if not Path(url).exists():
+        return [f"link.url: {url} does not exist now (plug in the controller, check its udev rule or "
+                "the port name; `edge run` keeps reopening it)"]
+    return []
+
+
+def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:
+    """Check ``path`` as ``edge run`` would; print ``FILE: OK``, the summary and what the model
+    says (exit 0, warnings on stderr), or every error (exit 2)."""
+    from edge.app import prepare_stages
+    from edge.config import config_summary, load_config
+
+    out = out if out is not None else sys.stdout
+    err = err if err is not None else sys.stderr
+    try:
+        config = load_config(path)
+        _mount, _camera, detector, _rangers = prepare_stages(config)
+    except EdgeError as exc:
+        msg = str(exc)
+        err.write((msg if msg.startswith(str(path)) else f"{path}: {msg}") + "\n")
+        return exc.exit_code
+    out.write(f"{path}: OK\n")
+    out.write("\n".join(config_summary(config)) + "\n")
+    names = list(detector.names)
+    shown = ", ".join(names[:8]) + (f", ... ({len(names)} classes)" if len(names) > 8 else "")
+    out.write(f"  model:    classes {shown}\n")
+    for line in link_warnings(config):
+        err.write(f"{path}: warning: {line}\n")
+    return 0

@@ -1,0 +1,89 @@
+"""`edge check-config` checks what `edge run` checks before its loop (the model and its classes,
+a non-ONNX model file, the calibration against the source size), without opening the camera or
+the serial port, and warns about a serial device that is not there."""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import pytest
+import yaml
+
+from edge import cli
+from tests.detectors.onnx_builders import build_random_conv_yolo
+
+REPO = Path(__file__).resolve().parents[2]
+SIM_CAMERA = REPO / "config" / "sim_camera.yaml"  # 640x480
+
+
+def _config(tmp_path, **sections):
+    cfg = {"source": {"url": "/dev/video0"}, "camera": {"intrinsics": str(SIM_CAMERA)}, "link": {"url": "loop://"}}
+    for key, value in sections.items():
+        cfg.setdefault(key, {}).update(value)
+    p = tmp_path / "robot.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def _check(capsys, path):
+    rc = cli.main(["check-config", str(path)])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_the_default_config_is_ok_and_names_the_model_classes(capsys):
+    rc, out, err = _check(capsys, REPO / "config" / "default.yaml")
+    assert rc == 0, err
+    assert "OK" in out and "classes tomato, label, box" in out
+
+
+def test_model_class_names_that_miss_the_ranging_classes_fail(tmp_path, capsys):
+    # an Ultralytics model built from a yaml carries the names '0'..'79'
+    model = tmp_path / "yolo.onnx"
+    build_random_conv_yolo(model, input_hw=(64, 64), nc=80, names=[str(i) for i in range(80)])
+    rc, out, err = _check(capsys, _config(tmp_path, detector={"model": str(model)},
+                                          ranging={"tomato": {"method": "known_size", "shape": "sphere", "width_m": 0.065}}))
+    assert rc == 2 and "OK" not in out
+    assert "ranging: classes ['tomato'] are not in the model's classes" in err and "'79'" in err
+
+
+def test_a_pytorch_checkpoint_as_model_fails_naming_the_export(tmp_path, capsys):
+    pt = tmp_path / "best.pt"
+    with zipfile.ZipFile(pt, "w") as z:  # torch.save writes a zip archive
+        z.writestr("archive/data.pkl", b"\x80\x02}q\x00.")
+    rc, _, err = _check(capsys, _config(tmp_path, detector={"model": str(pt)}))
+    assert rc == 2 and "PyTorch checkpoint" in err and "format=onnx" in err
+
+
+def test_a_text_file_as_model_fails(tmp_path, capsys):
+    txt = tmp_path / "model.onnx"
+    txt.write_text("not a model\n")
+    rc, _, err = _check(capsys, _config(tmp_path, detector={"model": str(txt)}))
+    assert rc == 2 and "onnxruntime cannot load the model" in err
+
+
+def test_intrinsics_of_another_aspect_than_the_source_size_fail(tmp_path, capsys):
+    rc, _, err = _check(capsys, _config(tmp_path, source={"width": 1280, "height": 720}))
+    assert rc == 2
+    assert "does not fit the source.width/height 1280x720" in err and "not the same aspect ratio" in err
+    # the same aspect scales: fine
+    rc, out, err = _check(capsys, _config(tmp_path, source={"width": 1280, "height": 960}))
+    assert rc == 0, err
+
+
+def test_a_missing_serial_device_is_a_warning(tmp_path, capsys):
+    dev = tmp_path / "ttyACM9"
+    rc, out, err = _check(capsys, _config(tmp_path, link={"url": str(dev)}))
+    assert rc == 0 and "OK" in out
+    assert f"warning: link.url: {dev} does not exist now" in err
+    dev.write_text("")  # now it exists: no warning
+    rc, _, err = _check(capsys, _config(tmp_path, link={"url": str(dev)}))
+    assert rc == 0 and "warning" not in err
+
+
+@pytest.mark.parametrize("example", sorted((REPO / "config" / "examples").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_example_config_checks_as_shipped(example, capsys):
+    rc, out, err = _check(capsys, example)
+    assert rc == 0, err
+    assert "OK" in out
