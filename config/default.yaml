@@ -26,9 +26,10 @@ source:
 
 camera:
   # Calibration YAML (image_size_wh, camera_matrix, dist_coeffs) from `edge calibrate intrinsics`.
-  # sim_camera.yaml describes the simulator's camera. May be null only for sim:// and oak://
-  # sources, which bring their own calibration.
-  intrinsics: sim_camera.yaml
+  # May be null only for sim:// and oak:// sources, which bring their own calibration: here the
+  # simulator's camera, packaged with edgerange (sim_camera.yaml), so a copy of this file works
+  # from any folder. A real camera needs its own file.
+  intrinsics: null
   # Where the camera sits on the robot, in the robot frame (REP-103: x forward, y left, z up,
   # origin on the floor below the robot's reference point).
   mount:

@@ -28,6 +28,25 @@ def link_warnings(config) -> list[str]:
     return []
 
 
+def example_warnings(config) -> list[str]:
+    """A calibration file that says ``example: true`` is a stand-in shipped with the examples."""
+    import yaml
+
+    found = []
+    for key, path in (("camera.intrinsics", config.camera.intrinsics),
+                      ("camera.stereo.calibration", config.camera.stereo.calibration if config.camera.stereo else None)):
+        if path is None:
+            continue
+        try:
+            data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            continue  # loading it already passed; this is only a note
+        if isinstance(data, dict) and data.get("example") is True:
+            found.append(f"{key}: {path} is an EXAMPLE calibration, not your camera's: make yours with "
+                         "`edge calibrate intrinsics` and point the config at it")
+    return found
+
+
 def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:
     """Check ``path`` as ``edge run`` would; print ``FILE: OK``, the summary and what the model
     says (exit 0, warnings on stderr), or every error (exit 2)."""
@@ -48,6 +67,6 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     names = list(detector.names)
     shown = ", ".join(names[:8]) + (f", ... ({len(names)} classes)" if len(names) > 8 else "")
     out.write(f"  model:    classes {shown}\n")
-    for line in link_warnings(config):
+    for line in example_warnings(config) + link_warnings(config):
         err.write(f"{path}: warning: {line}\n")
     return 0

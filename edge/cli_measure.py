@@ -80,11 +80,6 @@ def nominal_camera(width: int, height: int, fx_px: float) -> CameraModel:
     return CameraModel(K, [], (width, height))
 
 
-def hfov_fx_px(width: int, hfov_deg: float) -> float:
-    """The focal length in pixels of an image ``width`` pixels wide seeing ``hfov_deg`` across."""
-    return width / (2.0 * math.tan(math.radians(hfov_deg) / 2.0))
-
-
 class CameraChooser:
     """Picks the camera of each image (see the module's docstring for the order)."""
 
@@ -99,8 +94,7 @@ class CameraChooser:
         from edge.exif import read_exif_focal
 
         if self.hfov_deg is not None:
-            fx = hfov_fx_px(width, self.hfov_deg)
-            return ImageCamera("nominal", nominal_camera(width, height, fx),
+            return ImageCamera("nominal", CameraModel.from_fov(width, height, self.hfov_deg),
                                f"--hfov-deg {self.hfov_deg:g}", FOCAL_SIGMA_REL_HFOV)
         why = "no calibration for these photos"
         if self.configured is not None:

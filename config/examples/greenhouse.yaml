@@ -1,9 +1,12 @@
+# Make greenhouse_camera.yaml here: edge calibrate intrinsics --images 'calib/*.jpg' --square 0.025 --out greenhouse_camera.yaml
+# (until then camera.intrinsics is example-calibration/greenhouse_camera.yaml: an EXAMPLE lens, not your camera).
+#
 # A greenhouse harvesting robot with one (mono) camera on the arm, looking to the right at the
 # plant row, ranging ripe tomatoes by their known size. The arm controller is an Arduino-class
 # board that reads the text protocol (docs/protocol.md) over USB serial.
 #
-# Before use: calibrate the camera (`edge calibrate intrinsics`, which writes greenhouse_camera.yaml
-# next to this file), measure the mount pose, and check with `edge check-config greenhouse.yaml`.
+# Before use: calibrate the camera (above), set camera.intrinsics: greenhouse_camera.yaml,
+# measure the mount pose, and check with `edge check-config greenhouse.yaml`.
 
 source:
   url: /dev/video0
@@ -13,7 +16,7 @@ source:
   fourcc: MJPG
 
 camera:
-  intrinsics: greenhouse_camera.yaml   # relative to this file
+  intrinsics: example-calibration/greenhouse_camera.yaml   # EXAMPLE: yours is greenhouse_camera.yaml (relative to this file)
   mount:
     x_m: 0.20        # on the arm's base, 20 cm ahead of the robot origin
     y_m: -0.15       # 15 cm to the right of the centre line
@@ -22,8 +25,9 @@ camera:
     yaw_deg: -90.0   # looking right, at the row
 
 detector:
-  model: models/tomato_yolo11n.onnx    # a model trained on your tomatoes (relative to this file)
-  names: [tomato]
+  model: null       # the bundled model (tomatoes, labels, boxes); a model trained on your tomatoes:
+  #   model: models/tomato_yolo11n.onnx   (relative to this file)
+  #   names: [tomato]                     (its class names, when the file does not carry them)
   confidence: 0.35
   iou: 0.5
   max_detections: 50

@@ -1,10 +1,13 @@
+# Make agv_camera.yaml here: edge calibrate intrinsics --images 'calib/*.jpg' --square 0.025 --out agv_camera.yaml
+# (until then camera.intrinsics is example-calibration/agv_camera.yaml: an EXAMPLE lens, not your camera).
+#
 # A warehouse AGV with a forward camera on /dev/video0 and its motor controller (an MCU that
 # decodes the binary protocol, see mcu/) on /dev/ttyACM0. Boxes standing on the floor are ranged
 # from their floor contact point (ground_plane); shelf labels of a known size by their size.
 #
-# Before use: calibrate the camera (`edge calibrate intrinsics`, which writes agv_camera.yaml next
-# to this file), measure the mount pose (height and pitch matter most for ground_plane), and check
-# with `edge check-config warehouse_agv.yaml`.
+# Before use: calibrate the camera (above), set camera.intrinsics: agv_camera.yaml, measure the
+# mount pose (height and pitch matter most for ground_plane), and check with
+# `edge check-config warehouse_agv.yaml`.
 
 source:
   url: /dev/video0
@@ -14,7 +17,7 @@ source:
   fourcc: MJPG
 
 camera:
-  intrinsics: agv_camera.yaml          # relative to this file
+  intrinsics: example-calibration/agv_camera.yaml  # EXAMPLE: yours is agv_camera.yaml (relative to this file)
   mount:
     x_m: 0.35        # at the front bumper, 35 cm ahead of the robot origin
     y_m: 0.0
@@ -28,7 +31,7 @@ detector:
   confidence: 0.3
   class_confidence:
     label: 0.45      # labels are small: demand more confidence
-  imgsz: [480, 640]  # a rectangular export for 4:3 frames
+  imgsz: null       # the model's own input size (the bundled model's is 448x608, for 4:3 frames)
 
 ranging:
   box:

@@ -87,3 +87,25 @@ def test_every_example_config_checks_as_shipped(example, capsys):
     rc, out, err = _check(capsys, example)
     assert rc == 0, err
     assert "OK" in out
+
+
+def test_example_calibrations_are_marked_and_named_in_the_first_line(capsys):
+    for example in sorted((REPO / "config" / "examples").glob("*.yaml")):
+        first = example.read_text().splitlines()[0]
+        cfg = yaml.safe_load(example.read_text())
+        # the first line names the file to make and the command that makes it
+        mine = first.split()[2]
+        assert first.startswith(f"# Make {mine} here: edge calibrate intrinsics ") and f"--out {mine}" in first
+        shipped = example.parent / cfg["camera"]["intrinsics"]
+        assert yaml.safe_load(shipped.read_text())["example"] is True
+        rc, _, err = _check(capsys, example)
+        assert rc == 0 and "is an EXAMPLE calibration" in err
+
+
+def test_a_copy_of_the_default_config_elsewhere_still_works(tmp_path, capsys):
+    copy = tmp_path / "somewhere" / "robot.yaml"
+    copy.parent.mkdir()
+    copy.write_text((REPO / "config" / "default.yaml").read_text())
+    rc, out, err = _check(capsys, copy)
+    assert rc == 0, err
+    assert "intrinsics from the source" in out

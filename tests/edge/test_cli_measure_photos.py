@@ -15,7 +15,7 @@ import yaml
 
 from edge import cli
 from edge.camera_model import CameraModel, MountPose
-from edge.cli_measure import FOCAL_SIGMA_REL_EXIF_35MM, FOCAL_SIGMA_REL_HFOV, hfov_fx_px
+from edge.cli_measure import FOCAL_SIGMA_REL_EXIF_35MM, FOCAL_SIGMA_REL_HFOV
 from sim import make_scene
 from tests.edge.exif_builder import SHORT, with_exif
 
@@ -65,7 +65,7 @@ def test_no_config_no_camera_reports_detections_with_range_unknown(tmp_path, cap
 
 def test_hfov_deg_ranges_with_a_nominal_camera_and_a_larger_sigma(tmp_path, capsys):
     w, h, hfov = 640, 480, 70.0
-    image, tomato = _render_tomato(_pinhole(w, h, hfov_fx_px(w, hfov)))
+    image, tomato = _render_tomato(_pinhole(w, h, w / 2 / math.tan(math.radians(hfov / 2))))
     img = tmp_path / "photo.png"
     cv2.imwrite(str(img), image)
     (res,), _ = _json_lines(capsys, ["measure", str(img), "--boxes", str(_boxes(tmp_path, tomato)), "--json",
@@ -80,7 +80,7 @@ def test_hfov_deg_ranges_with_a_nominal_camera_and_a_larger_sigma(tmp_path, caps
     # the same image ranged with the true camera as a calibration: the sigma grows by the
     # nominal focal length's 5 % of the range, in quadrature
     cal = tmp_path / "cam.yaml"
-    cal.write_text(yaml.safe_dump({"image_size_wh": [w, h], "camera_matrix": _pinhole(w, h, hfov_fx_px(w, hfov)).K.tolist(),
+    cal.write_text(yaml.safe_dump({"image_size_wh": [w, h], "camera_matrix": _pinhole(w, h, w / 2 / math.tan(math.radians(hfov / 2))).K.tolist(),
                                    "dist_coeffs": [0, 0, 0, 0, 0]}))
     cfg = tmp_path / "robot.yaml"
     cfg.write_text(yaml.safe_dump({"source": {"url": "/dev/video0"}, "camera": {"intrinsics": str(cal)},

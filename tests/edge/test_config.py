@@ -545,7 +545,7 @@ def test_default_config_validates_and_is_the_documented_embedded_default():
         pytest.skip("config/sim_camera.yaml (the simulator's calibration) is not in this checkout yet")
     cfg = load_config(default_config_path())
     assert cfg.source.scheme == "sim" and cfg.detector.model is None
-    assert cfg.camera.intrinsics == REPO / "config" / "sim_camera.yaml"
+    assert cfg.camera.intrinsics is None  # the simulator brings its packaged camera
     assert cfg.camera.mount.z_m > 0 and cfg.camera.mount.pitch_deg > 0
     assert {"tomato", "label", "box"} <= set(cfg.ranging)
     assert cfg.link.url == "loop://" and cfg.link.protocol == "binary"
