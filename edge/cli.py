@@ -166,12 +166,35 @@ def _model_names(config) -> tuple[str, ...]:
 
 
 # ----- monitor -----------------------------------------------------------------------------
+def _monitor_names(names: Optional[str]) -> tuple[str, ...]:
+    """``--names a,b,c``, else the bundled model's class names (none when it cannot be read)."""
+    if names is not None:
+        return tuple(n.strip() for n in names.split(","))
+    try:
+        from detectors.yolo import YoloDetector, bundled_model_path
+
+        return tuple(YoloDetector(bundled_model_path()).names)
+    except (EdgeError, ImportError):
+        return ()
+
+
 def cmd_monitor(args) -> int:
     from edge.monitor import monitor
 
     setup_logging(args.log_level or "WARNING")
-    return monitor(args.url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate,
-                   max_packets=args.count, timeout_s=args.timeout)
+    if (args.url is None) == (args.listen is None):
+        raise ConfigError("monitor: give a serial URL to read, or --listen HOST:PORT for a socket:// link to connect to")
+    factory, url = None, args.url
+    if args.listen is not None:
+        from drivers.tcp_listen import ListenLink, parse_host_port
+
+        listener = ListenLink(*parse_host_port(args.listen))
+        host, port = listener.address
+        print(f"# listening on {host}:{port} (link.url: socket://{host}:{port})", file=sys.stderr, flush=True)
+        factory, url = (lambda _url, baudrate: listener), f"listen://{host}:{port}"
+    return monitor(url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate,
+                   max_packets=args.count, timeout_s=args.timeout, class_names=_monitor_names(args.names),
+                   link_factory=factory)
 
 
 # ----- bench -------------------------------------------------------------------------------
@@ -273,8 +296,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "image, else the focal length in the photo's EXIF, else range unknown (uncalibrated)")
     m.set_defaults(func=cmd_measure)
 
-    mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL")
-    mo.add_argument("url")
+    mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL, or from a socket:// link that connects (--listen)")
+    mo.add_argument("url", nargs="?", default=None, help="serial port or pyserial URL to read")
+    mo.add_argument("--listen", default=None, metavar="HOST:PORT",
+                    help="wait on this TCP port for `edge run` with link.url socket://HOST:PORT to connect (port 0: any free one)")
+    mo.add_argument("--names", default=None, metavar="A,B,...",
+                    help="class names in class-id order (default: the bundled model's)")
     mo.add_argument("--protocol", choices=list(WIRE_FORMATS), default="binary",
                     help="; ".join(f"{f.name}: {f.help}" for f in WIRE_FORMATS.values()))
     mo.add_argument("--baudrate", type=int, default=115200)
