@@ -82,10 +82,11 @@ def enable(stream: Optional[TextIO]) -> None:
 
 
 class Progress:
-    """``label i/total note`` for a loop over ``total`` items (None: unknown count)."""
+    """``label i/total note`` for a loop over ``total`` items (None: unknown count). Off a
+    terminal a line every ``every`` items (default: a tenth of ``total``, or 10) and at the end."""
 
     def __init__(self, label: str, total: Optional[int] = None, stream: Optional[TextIO] = None,
-                 min_interval_s: float = 0.1) -> None:
+                 min_interval_s: float = 0.1, every: Optional[int] = None) -> None:
         self.label = label
         self.total = total
         self.stream = stream if stream is not None else _sink
@@ -93,8 +94,9 @@ class Progress:
         self._line = LiveLine(self.stream) if self.stream is not None else None
         self._interval_s = min_interval_s
         self._last = 0.0
-        self._every = max(1, (total or 100) // 10)
+        self._every = max(1, every if every is not None else (total or 100) // 10)
         self._printed = 0
+        self._note = ""
 
     def _text(self, note: str) -> str:
         of = f"/{self.total}" if self.total else ""
@@ -103,6 +105,7 @@ class Progress:
     def step(self, note: str = "") -> None:
         """One item done; ``note`` says what became of it."""
         self.count += 1
+        self._note = note
         if self._line is None:
             return
         if self._line.enabled:
@@ -125,7 +128,7 @@ class Progress:
         if self._line.enabled:
             self._line.end()
         elif self.count and self._printed != self.count:
-            self._print()
+            self._print(self._note)
 
 
 def track(items: Iterable[T], label: str, total: Optional[int] = None) -> Iterator[T]:

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("edge", "drivers", "detectors", "sim", "research")  # the ones that exist are read
 LOWER = ("drivers", "detectors", "sim")  # below edge: they may import only its vocabulary
 VOCABULARY = ("edge.types", "edge.errors", "edge.camera_model", "edge.metrics", "edge.lazy", "edge.urls",
-              "edge.sysinfo")
+              "edge.sysinfo", "edge.progress")
 APP = "edge.app"
 APP_USERS = ("edge.cli", "edge.cli_*", "edge.commands", "edge.commands.*", "edge.service")
 SIZED = ("edge", "drivers", "detectors")

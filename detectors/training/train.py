@@ -39,6 +39,7 @@ from detectors.training.evaluate import evaluate
 from detectors.training.export import DEFAULT_NAMES, export_onnx
 from detectors.training.loss import DetectionLoss, LossGains
 from detectors.training.model import Detector, ModelConfig, count_parameters
+from edge.progress import ClearLiveLine, Progress, enable as enable_progress
 
 log = logging.getLogger("edgerange.train")
 
@@ -458,8 +459,10 @@ def train(args: argparse.Namespace) -> dict:
         used_threads: dict[int, int] = {}
         prev_threads = -1
         sums, n_b = torch.zeros(3), 0
+        bar = Progress(f"training epoch {epoch}", every=100)
         for x, targets in iterate_batches(pool, args.batch, rng, mosaic):
             progress = (elapsed_s + time.monotonic() - t0) / budget_s
+            bar.step(f"batches, {100 * min(progress, 1.0):.0f} % of the time budget")
             f = lr_factor(progress, args.lrf) * min(1.0, (it_total + 1) / args.warmup_iters)
             for g in opt.param_groups:
                 g["lr"] = args.lr * f
@@ -483,6 +486,7 @@ def train(args: argparse.Namespace) -> dict:
             it_total += 1
             if args.max_iters and it_total >= args.max_iters:
                 break
+        bar.close()
         last_epoch_s = time.monotonic() - t0
         elapsed_s += last_epoch_s
         mean = (sums / max(n_b, 1)).tolist()
@@ -554,6 +558,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(ClearLiveLine())  # a log line erases the progress line first
+    enable_progress(sys.stderr)
     if args.resume and (args.run_dir / "last.pt").is_file():
         saved = torch.load(str(args.run_dir / "last.pt"), map_location="cpu", weights_only=False)["args"]
         args = _from_saved(saved, args, argv)

@@ -142,7 +142,18 @@ def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
               "--synth", str(tmp_path / "none"), "--synth-heldout", str(tmp_path / "none"),
               "--imgsz", "64", "--batch", "2", "--widths", "8", "8", "16", "16", "32",
               "--depths", "1", "1", "1", "1", "--export-out", "", "--threads", "1", "--no-bf16"]
-    metrics = train(parse_args(common + ["--max-iters", "1"]))
+    import io
+
+    from edge import progress
+
+    err = io.StringIO()
+    progress.enable(err)
+    try:
+        metrics = train(parse_args(common + ["--max-iters", "1"]))
+    finally:
+        progress.enable(None)
+    # the epoch's batches are counted on stderr (off a terminal: every 100 and at the epoch's end)
+    assert err.getvalue().splitlines()[-1].startswith("training epoch 0: 1 batches, ")
     ck = torch.load(str(run / "last.pt"), map_location="cpu", weights_only=False)
     assert ck["iters"] == 1 and ck["epoch"] == 0
     assert all(np.isfinite(v) for k, v in ck["history"][0].items() if k.startswith("loss_"))
