@@ -109,3 +109,12 @@ def test_a_copy_of_the_default_config_elsewhere_still_works(tmp_path, capsys):
     rc, out, err = _check(capsys, copy)
     assert rc == 0, err
     assert "intrinsics from the source" in out
+
+
+def test_the_sources_own_camera_of_another_aspect_is_named_not_none(tmp_path, capsys):
+    # intrinsics null on sim://: the simulator's packaged 640x480 camera, which a 480x640 source cannot use
+    rc, _, err = _check(capsys, _config(tmp_path, source={"url": "sim://greenhouse", "width": 480, "height": 640},
+                                        camera={"intrinsics": None}))
+    assert rc == 2
+    assert "camera.intrinsics null, so the source's own camera (640x480), does not fit the source.width/height 480x640" in err
+    assert "None" not in err and "edge calibrate intrinsics" in err
