@@ -41,13 +41,12 @@ def test_install_into_a_root_writes_every_file(tmp_path, capsys):
     cfg = root / "etc/edgerange/config.yaml"
     unit = root / "etc/systemd/system/edge.service"
     rules = root / "etc/udev/rules.d/99-edgerange.rules"
-    calib = root / "etc/edgerange/sim_camera.yaml"
-    for f in (cfg, unit, rules, calib):
+    for f in (cfg, unit, rules):
         assert f.is_file() and f"wrote {f}" in printed
     assert cfg.read_text() == (REPO / "config" / "default.yaml").read_text()
-    assert calib.read_bytes() == (REPO / "config" / "sim_camera.yaml").read_bytes()
-    # The installed config works where it was put: its relative calibration resolves to the copy.
-    assert load_config(cfg).camera.intrinsics == calib
+    # The installed config works where it was put: the simulator's camera is packaged, no file to copy.
+    assert load_config(cfg).camera.intrinsics is None
+    assert not (root / "etc/edgerange/sim_camera.yaml").exists()
     values = unit_values(unit.read_text())
     assert values["ExecStart"] == ["/opt/er/venv/bin/edge run --config /etc/edgerange/config.yaml"]
     assert unit.read_text() == render_unit("/opt/er")
