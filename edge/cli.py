@@ -147,8 +147,8 @@ def _load_boxes(path: str, names: Sequence[str]):
 def cmd_measure(args) -> int:
     from edge.cli_measure import measure_main
 
-    setup_logging(args.log_level or "WARNING")
-    return measure_main(args, load_boxes=lambda names: _load_boxes(args.boxes, names), model_names=_model_names)
+    return measure_main(args, load_boxes=lambda names: _load_boxes(args.boxes, names), model_names=_model_names,
+                        configure_logging=lambda config: setup_logging(args.log_level or config.log.level))
 
 
 def _model_names(config) -> tuple[str, ...]:

@@ -199,10 +199,11 @@ def _print_text(out: TextIO, source: str, targets: Sequence[Target], cam: ImageC
 
 def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
                  model_names: Callable[[object], Sequence[str]], out: Optional[TextIO] = None,
-                 err: Optional[TextIO] = None) -> int:
+                 err: Optional[TextIO] = None, configure_logging: Optional[Callable[[object], None]] = None) -> int:
     """Answer every image of ``args.images`` (``args.config``, ``boxes``, ``right``, ``json``,
     ``hfov_deg``); ``load_boxes(names)`` reads ``--boxes``, ``model_names(config)`` gives the
-    class names for it. Exit 0, or 2 when some image could not be read (the others answered)."""
+    class names for it; ``configure_logging(config)`` sets up logging once the config is read.
+    Exit 0, or 2 when some image could not be read (the others answered)."""
     from edge.app import (
         RangerCache, build_detector, camera_from_config, check_ranging_names, mount_from_config,
         ranging_camera, stereo_from_config,
@@ -215,6 +216,8 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
     err = err if err is not None else sys.stderr
     given = getattr(args, "config", None)
     config = load_config(Path(given) if given else default_config_path())
+    if configure_logging is not None:
+        configure_logging(config)
     stereo = stereo_from_config(config)
     if given:
         configured = ranging_camera(camera_from_config(config), stereo)
