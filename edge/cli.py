@@ -41,6 +41,9 @@ def setup_logging(level: str = "INFO") -> None:
         handler.setFormatter(_JournalFormatter("%(levelname)s %(name)s: %(message)s"))
     else:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    from edge.progress import ClearLiveLine
+
+    handler.addFilter(ClearLiveLine())  # a log line starts on a line of its own, not after the status line
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper(), logging.INFO))
@@ -57,8 +60,10 @@ class _StatusLine:
     """A one-line live status on a terminal, refreshed a few times a second."""
 
     def __init__(self, stream) -> None:
-        self.stream = stream
-        self.enabled = stream.isatty()
+        from edge.progress import LiveLine
+
+        self.line = LiveLine(stream)
+        self.enabled = self.line.enabled
         self._last = 0.0
 
     def update(self, pipeline, result) -> None:
@@ -70,16 +75,13 @@ class _StatusLine:
         self._last = now
         ranged = [t.range_m for t in result.targets if t.range_m is not None]
         nearest = f"{min(ranged):.2f} m" if ranged else "-"
-        self.stream.write(
-            f"\r{pipeline.fps():5.1f} fps | {len(result.targets):2d} targets | nearest {nearest:>8s} "
+        self.line.show(
+            f"{pipeline.fps():5.1f} fps | {len(result.targets):2d} targets | nearest {nearest:>8s} "
             f"| latency {pipeline.latency_ms():5.1f} ms | methods disagree {pipeline.stats.methods_disagree} "
         )
-        self.stream.flush()
 
     def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+        self.line.end()
 
 
 def _install_stop_handlers(stop: threading.Event) -> None:
@@ -111,22 +113,6 @@ def cmd_run(args) -> int:
 
 
 # ----- measure -----------------------------------------------------------------------------
-def _image_paths(items: Sequence[str]) -> list[Path]:
-    exts = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
-    paths: list[Path] = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            paths.extend(sorted(q for q in p.iterdir() if q.suffix.lower() in exts))
-        elif p.is_file():
-            paths.append(p)
-        else:
-            raise ConfigError(f"{item}: no such image file or folder")
-    if not paths:
-        raise ConfigError(f"no images found in {list(items)}")
-    return paths
-
-
 def _load_boxes(path: str, names: Sequence[str]):
     import numpy as np
 
@@ -159,70 +145,10 @@ def _load_boxes(path: str, names: Sequence[str]):
 
 
 def cmd_measure(args) -> int:
-    from edge.app import (
-        RangerCache, build_detector, camera_from_config, check_ranging_names, mount_from_config,
-        ranging_camera, stereo_from_config,
-    )
-    from edge.pipeline import FrameResult, Pipeline
+    from edge.cli_measure import measure_main
 
-    config = _load(args.config)
-    setup_logging(args.log_level or config.log.level)
-    mount = mount_from_config(config)
-    camera = camera_from_config(config)
-    stereo = stereo_from_config(config)
-    rangers = RangerCache(config, ranging_camera(camera, stereo), mount, stereo)
-    detector = None
-    if args.boxes is None:
-        detector = build_detector(config)
-        check_ranging_names(config, detector)
-        names = detector.names
-    else:
-        names = tuple(config.detector.names) if config.detector.names else _model_names(config)
-        boxes = _load_boxes(args.boxes, names)
-    ranger_pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
-    results = []
-    for i, frame in enumerate(_measure_frames(args)):
-        if rangers.prepare is not None:
-            frame = rangers.prepare(frame)  # rectify a raw stereo pair
-        dets = boxes if detector is None else detector.detect(frame.image)
-        targets = ranger_pipe.range_detections(dets, frame)
-        results.append(FrameResult(i, 0, i, frame.source, tuple(targets), 0, 0))
-    for r in results:
-        if args.json:
-            print(json.dumps(r.to_json_dict()))
-        else:
-            print(f"{r.source}: {len(r.targets)} targets")
-            for t in r.targets:
-                rng = "unknown" if t.range_m is None else f"{t.range_m:.3f} m"
-                sig = "" if t.sigma_m is None else f" ± {t.sigma_m:.3f}"
-                xyz = "" if t.xyz_robot_m is None else " robot xyz (%.3f, %.3f, %.3f) m" % t.xyz_robot_m
-                print(f"  {t.class_name:8s} conf {t.confidence:.2f} range {rng}{sig}{xyz} [{t.method}: {t.status}]")
-    return 0
-
-
-def _measure_frames(args):
-    """The frames `edge measure` ranges: each image, or with --right the stereo pair(s)."""
-    from dataclasses import replace
-
-    from edge.types import Frame
-
-    lefts = _image_paths(args.images)
-    if args.right:
-        from drivers.stereo import load_pair
-
-        rights = _image_paths(args.right)
-        if len(rights) != len(lefts):
-            raise ConfigError(f"--right: {len(rights)} right images for {len(lefts)} left images; give one right image per left image")
-        for i, (lp, rp) in enumerate(zip(lefts, rights)):
-            yield replace(load_pair(lp, rp, seq=i), source=f"{lp} + {rp}")
-        return
-    import cv2
-
-    for i, path in enumerate(lefts):
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ConfigError(f"{path}: cannot be read as an image")
-        yield Frame(image=image, t_mono_ns=0, seq=i, source=str(path))
+    return measure_main(args, load_boxes=lambda names: _load_boxes(args.boxes, names), model_names=_model_names,
+                        configure_logging=lambda config: setup_logging(args.log_level or config.log.level))
 
 
 def _model_names(config) -> tuple[str, ...]:
@@ -240,12 +166,35 @@ def _model_names(config) -> tuple[str, ...]:
 
 
 # ----- monitor -----------------------------------------------------------------------------
+def _monitor_names(names: Optional[str]) -> tuple[str, ...]:
+    """``--names a,b,c``, else the bundled model's class names (none when it cannot be read)."""
+    if names is not None:
+        return tuple(n.strip() for n in names.split(","))
+    try:
+        from detectors.yolo import YoloDetector, bundled_model_path
+
+        return tuple(YoloDetector(bundled_model_path()).names)
+    except (EdgeError, ImportError):
+        return ()
+
+
 def cmd_monitor(args) -> int:
     from edge.monitor import monitor
 
     setup_logging(args.log_level or "WARNING")
-    return monitor(args.url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate,
-                   max_packets=args.count, timeout_s=args.timeout)
+    if (args.url is None) == (args.listen is None):
+        raise ConfigError("monitor: give a serial URL to read, or --listen HOST:PORT for a socket:// link to connect to")
+    factory, url = None, args.url
+    if args.listen is not None:
+        from drivers.tcp_listen import ListenLink, parse_host_port
+
+        listener = ListenLink(*parse_host_port(args.listen))
+        host, port = listener.address
+        print(f"# listening on {host}:{port} (link.url: socket://{host}:{port})", file=sys.stderr, flush=True)
+        factory, url = (lambda _url, baudrate: listener), f"listen://{host}:{port}"
+    return monitor(url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate,
+                   max_packets=args.count, timeout_s=args.timeout, class_names=_monitor_names(args.names),
+                   link_factory=factory)
 
 
 # ----- bench -------------------------------------------------------------------------------
@@ -291,9 +240,10 @@ def cmd_bench(args) -> int:
 
 # ----- check-config / eval / calibrate -----------------------------------------------------
 def cmd_check_config(args) -> int:
-    from edge.config import check_config_main
+    from edge.cli_check import check_config_full
 
-    return check_config_main(Path(args.file))
+    setup_logging(args.log_level or "WARNING")
+    return max(check_config_full(f) for f in args.file)
 
 
 def cmd_eval(args) -> int:
@@ -330,19 +280,28 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
     r.set_defaults(func=cmd_run)
 
-    m = sub.add_parser("measure", help="range objects in image files")
+    m = sub.add_parser("measure", help="detect and range objects in image files (each image answered on its own)")
     m.add_argument("images", nargs="+", help="image files or folders")
-    m.add_argument("--config")
+    m.add_argument("--config", help="config whose detector, ranging, calibration and mount are used (default: the "
+                   "embedded one's detector and known_size classes, no camera)")
     m.add_argument("--boxes", help='JSON [{"class": "label", "box_xyxy": [x1, y1, x2, y2]}, ...] instead of the detector '
                    '(pixel-centre convention, as `edge run --json` prints them: the pixels x1+0.5 .. x2-0.5; '
                    'from an annotation tool\'s edges subtract 0.5)')
     m.add_argument("--right", nargs="+", default=None, metavar="RIGHT",
                    help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")
     m.add_argument("--json", action="store_true")
+    m.add_argument("--hfov-deg", type=float, default=None, metavar="DEG",
+                   help="range with a nominal camera of this horizontal field of view (no calibration "
+                        "needed; a larger sigma). Without it: the --config calibration where it fits the "
+                        "image, else the focal length in the photo's EXIF, else range unknown (uncalibrated)")
     m.set_defaults(func=cmd_measure)
 
-    mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL")
-    mo.add_argument("url")
+    mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL, or from a socket:// link that connects (--listen)")
+    mo.add_argument("url", nargs="?", default=None, help="serial port or pyserial URL to read")
+    mo.add_argument("--listen", default=None, metavar="HOST:PORT",
+                    help="wait on this TCP port for `edge run` with link.url socket://HOST:PORT to connect (port 0: any free one)")
+    mo.add_argument("--names", default=None, metavar="A,B,...",
+                    help="class names in class-id order (default: the bundled model's)")
     mo.add_argument("--protocol", choices=list(WIRE_FORMATS), default="binary",
                     help="; ".join(f"{f.name}: {f.help}" for f in WIRE_FORMATS.values()))
     mo.add_argument("--baudrate", type=int, default=115200)
@@ -364,7 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", default=None, help="ONNX model (default: the configured or bundled one)")
     e.add_argument("--config", help="config whose detector settings and camera are used (default: the embedded one)")
     e.add_argument("--json", action="store_true", help="print the report as JSON")
-    e.add_argument("--plot", default="pr_curve.png", help="precision-recall plot to write (PNG; default pr_curve.png)")
+    e.add_argument("--plot", nargs="?", const="pr_curve.png", default=None, metavar="PNG",
+                   help="also write the precision-recall plot (PNG; default file pr_curve.png; needs matplotlib)")
     e.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate at most N images")
     e.add_argument("--min-size", type=float, default=None, metavar="PX",
                    help="leave out objects smaller than PX (square root of the box area, image pixels): "
@@ -379,8 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "one every class already counts as annotated (put DATA first)")
     e.set_defaults(func=cmd_eval)
 
-    c = sub.add_parser("check-config", help="validate a config file (exit 0, or 2 with the errors)")
-    c.add_argument("file")
+    c = sub.add_parser("check-config", help="check config files as `edge run` would, without opening the camera or "
+                       "the serial port: schema, files, model and its classes, calibration against the source size "
+                       "(exit 0, or 2 with the errors)")
+    c.add_argument("file", nargs="+")
     c.set_defaults(func=cmd_check_config)
 
     try:
@@ -399,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from edge.progress import enable
+
+    enable(sys.stderr)  # long commands report their progress on stderr
     try:
         return int(args.func(args) or 0)
     except EdgeError as exc:
@@ -413,6 +378,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         except OSError:
             pass
         return 0
+    finally:
+        enable(None)
 
 
 if __name__ == "__main__":
