@@ -247,9 +247,10 @@ class BinaryEncoder(PacketEncoder):
         super().__init__(WIRE_FORMATS["binary"], max_targets)
 
 
-def build_encoder(config: Config) -> Encoder:
-    """The encoder of ``link.protocol`` (a name of :data:`edge.protocol.registry.WIRE_FORMATS`)."""
-    return PacketEncoder(WIRE_FORMATS[config.link.protocol], max_targets=config.link.max_targets)
+def build_encoder(config: Config, camera: Optional[CameraModel] = None, mount: Optional[MountPose] = None) -> Encoder:
+    """The encoder of ``link.protocol`` (a name of :data:`edge.protocol.registry.WIRE_FORMATS`);
+    ``camera`` and ``mount`` give a format that needs it the camera's view (MAVLink's sectors)."""
+    return WIRE_FORMATS[config.link.protocol].loop_encoder(config.link, camera, mount or mount_from_config(config))
 
 
 def build_link(config: Config) -> Link:
@@ -259,8 +260,10 @@ def build_link(config: Config) -> Link:
     # The preamble, written after every (re)open, ends any frame the MCU had half-received when
     # the port went away. The loop never reads the link, so incoming bytes are discarded (on
     # loop:// they would otherwise fill pyserial's buffer and stall every write).
-    return SerialLink(c.url, baudrate=c.baudrate, queue_packets=c.queue_packets, max_age_s=c.max_age_s,
-                      preamble=WIRE_FORMATS[c.protocol].preamble, discard_input=True)
+    # A format that reads the far end (MAVLink: the autopilot's heartbeat) wraps the link instead.
+    wire = WIRE_FORMATS[c.protocol]
+    return wire.wrap_link(SerialLink(c.url, baudrate=c.baudrate, queue_packets=c.queue_packets, max_age_s=c.max_age_s,
+                                     preamble=wire.preamble, discard_input=not wire.link_wrapper))
 
 
 def build_source(config: Config, camera: Optional[CameraModel], mount: MountPose, *, fps_override: Optional[float] = None) -> FrameSource:
@@ -335,7 +338,7 @@ def build_app(config: Config, *, source_fps: Optional[float] = None, link_overri
         if source is not None:
             source.close()
         raise
-    return App(config, camera, mount, detector, rangers, source, link, build_encoder(config))
+    return App(config, camera, mount, detector, rangers, source, link, build_encoder(config, camera, mount))
 
 
 def make_pipeline(app: App, on_result: Optional[Callable[[FrameResult], None]] = None) -> Pipeline:

@@ -70,9 +70,11 @@ class _StatusLine:
         self._last = now
         ranged = [t.range_m for t in result.targets if t.range_m is not None]
         nearest = f"{min(ranged):.2f} m" if ranged else "-"
+        autopilot = getattr(pipeline.link, "autopilot", None)  # a link that reads the far end (MAVLink)
         self.stream.write(
             f"\r{pipeline.fps():5.1f} fps | {len(result.targets):2d} targets | nearest {nearest:>8s} "
             f"| latency {pipeline.latency_ms():5.1f} ms | methods disagree {pipeline.stats.methods_disagree} "
+            + (f"| autopilot {autopilot:5s} " if autopilot is not None else "")
         )
         self.stream.flush()
 

@@ -379,8 +379,29 @@ class RangingEntry(_Section):
         return self
 
 
+class MavlinkConfig(_Section):
+    """``link.protocol: mavlink``: our MAVLink system and component ids, the OBSTACLE_DISTANCE
+    sector width (None: the 72 sectors tile the camera's horizontal view) and the distances the
+    autopilot is told the sensor covers (docs/protocol.md, "MAVLink")."""
+
+    system_id: Annotated[int, Field(ge=1, le=255)] = 1
+    component_id: Annotated[int, Field(ge=1, le=255)] = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+    sector_deg: Optional[Annotated[float, Field(gt=0, le=5)]] = None
+    min_distance_m: Annotated[float, Field(ge=0, le=100)] = 0.2
+    max_distance_m: Annotated[float, Field(gt=0, le=655)] = 10.0
+
+    @model_validator(mode="after")
+    def _distances_ordered(self) -> "MavlinkConfig":
+        if self.min_distance_m >= self.max_distance_m:
+            raise PydanticCustomError(
+                "mavlink", "min_distance_m {low} must be below max_distance_m {high}",
+                {"low": self.min_distance_m, "high": self.max_distance_m})
+        return self
+
+
 class LinkConfig(_Section):
-    """The serial link to the robot's controller (a pyserial URL)."""
+    """The serial link to the robot's controller (a pyserial URL). ``heartbeat_hz`` defaults to
+    1 Hz, MAVLink's heartbeat rate, when ``protocol`` is ``mavlink``."""
 
     url: Annotated[str, Field(min_length=1), AfterValidator(_check_link_url)] = "loop://"
     baudrate: PositiveInt = 115200
@@ -389,6 +410,14 @@ class LinkConfig(_Section):
     max_targets: Annotated[int, Field(ge=0, le=255)] = 8
     queue_packets: Annotated[int, Field(ge=1)] = 8
     max_age_s: PositiveFloat = 0.5
+    mavlink: MavlinkConfig = Field(default_factory=MavlinkConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _mavlink_heartbeat(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("protocol") == "mavlink" and data.get("heartbeat_hz") is None:
+            return {**data, "heartbeat_hz": 1.0}
+        return data
 
 
 class TrackingConfig(_Section):

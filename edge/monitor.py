@@ -48,6 +48,10 @@ def format_target(t: WireTarget, class_names: Sequence[str] = ()) -> str:
 
 def format_packet(packet: Union[TargetsPacket, HeartbeatPacket], class_names: Sequence[str] = ()) -> str:
     """One line for one packet (no newline)."""
+    if not isinstance(packet, (TargetsPacket, HeartbeatPacket)):
+        from edge.protocol.mavlink import describe  # the only format with messages of its own
+
+        return describe(packet)
     if isinstance(packet, TargetsPacket):
         head = f"TARGETS seq={packet.seq} t={packet.t_ms}ms n={len(packet.targets)}"
         return " | ".join([head] + [format_target(t, class_names) for t in packet.targets])

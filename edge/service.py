@@ -346,6 +346,9 @@ class Service:
         p = self.pipeline
         n_targets = len(p.last_result.targets) if p.last_result is not None else 0
         link = "up" if p.link.is_connected else "down"
+        autopilot = getattr(p.link, "autopilot", None)  # a link that reads the far end (MAVLink)
+        if autopilot is not None:
+            link += f", autopilot {autopilot}"
         return (f"{p.fps():.1f} fps, {n_targets} targets, camera {'up' if self._camera_up() else 'down'}, "
                 f"link {link}, {p.stats.frames} frames")
 
@@ -356,6 +359,8 @@ class Service:
         link = "link " + ("up" if p.link.is_connected else "down")
         if ls is not None:
             link += f" (sent {ls.sent}, dropped {ls.dropped_full} full + {ls.dropped_stale} stale, reconnects {ls.reconnects})"
+        if getattr(p.link, "autopilot", None) is not None:
+            link += f", autopilot {p.link.autopilot}"
         rs = getattr(p.source, "reconnect_stats", None)
         cam = "camera " + ("up" if self._camera_up() else "down")
         if rs is not None:
@@ -430,7 +435,7 @@ class Service:
         else:
             _close_link(old.link)
             link = build_link(new_cfg)
-        self._swap(new_cfg, App(new_cfg, camera, mount, detector, rangers, new_source, link, build_encoder(new_cfg)))
+        self._swap(new_cfg, App(new_cfg, camera, mount, detector, rangers, new_source, link, build_encoder(new_cfg, camera, mount)))
         return True
 
     def _reopen_old_source(self, old) -> None:

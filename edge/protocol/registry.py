@@ -39,6 +39,12 @@ class WireFormat:
     decoder_class: str
     preamble: bytes
     counters: tuple[tuple[str, str], ...]
+    #: a function of ``module`` that builds the loop's encoder from ``(link config, camera, mount)``
+    #: (for a format that needs the camera's view); empty: a :class:`PacketEncoder`
+    encoder_factory: str = ""
+    #: a class of ``module`` that wraps the link to read what the far end sends; empty: the link
+    #: discards its input
+    link_wrapper: str = ""
 
     def _attr(self, name: str) -> Any:
         return getattr(importlib.import_module(self.module), name)
@@ -55,6 +61,16 @@ class WireFormat:
         """A fresh stream decoder of this format."""
         return self._attr(self.decoder_class)()
 
+    def loop_encoder(self, link: Any, camera: Any = None, mount: Any = None) -> Any:
+        """The loop's encoder for the validated ``link`` config section."""
+        if self.encoder_factory:
+            return self._attr(self.encoder_factory)(link, camera, mount)
+        return PacketEncoder(self, max_targets=link.max_targets)
+
+    def wrap_link(self, link: Any) -> Any:
+        """``link`` as the loop uses it (wrapped to read the far end, where the format does)."""
+        return self._attr(self.link_wrapper)(link) if self.link_wrapper else link
+
 
 WIRE_FORMATS: dict[str, WireFormat] = {
     f.name: f
@@ -68,6 +84,12 @@ WIRE_FORMATS: dict[str, WireFormat] = {
             "text", "text lines, NMEA-style with a *HH checksum (readable in a terminal)",
             "edge.protocol.text", "encode_targets_line", "encode_heartbeat_line", "LineSplitter", b"\r\n",
             (("checksum", "checksum_errors"), ("format", "format_errors"), ("overflow", "overflows")),
+        ),
+        WireFormat(
+            "mavlink", "MAVLink 2 for ArduPilot/PX4: HEARTBEAT, OBSTACLE_DISTANCE, DISTANCE_SENSOR (needs pymavlink)",
+            "edge.protocol.mavlink", "encode_targets", "encode_heartbeat", "MavlinkDecoder", b"",
+            (("crc", "crc_errors"), ("format", "format_errors")),
+            encoder_factory="encoder_from_config", link_wrapper="AutopilotLink",
         ),
     )
 }

@@ -108,7 +108,23 @@ TARGETS = [
 ]
 
 
-@pytest.mark.parametrize("name", sorted(WIRE_FORMATS))
+#: The formats that carry edgerange's own records (MAVLink carries autopilot messages instead).
+RECORD_FORMATS = sorted(n for n in WIRE_FORMATS if not WIRE_FORMATS[n].encoder_factory)
+
+
+def test_mavlink_round_trips_the_same_frame_as_autopilot_messages():
+    pytest.importorskip("pymavlink", reason="pymavlink not installed (pip install 'edgerange[mavlink]')")
+    wire = WIRE_FORMATS["mavlink"]
+    enc = PacketEncoder(wire, max_targets=8)
+    decoder = wire.decoder()
+    msgs = decoder.feed(enc.targets(12, 3400, TARGETS) + enc.heartbeat(13, 3500, 0x000F, 29.8, 31.0, 2))
+    assert decoder.errors == 0
+    assert [m.get_type() for m in msgs] == ["OBSTACLE_DISTANCE", "DISTANCE_SENSOR", "HEARTBEAT"]
+    assert msgs[1].current_distance == 305 and msgs[1].time_boot_ms == 3400
+    assert all(hasattr(decoder, attr) for _, attr in wire.counters) and wire.help
+
+
+@pytest.mark.parametrize("name", RECORD_FORMATS)
 def test_every_wire_format_round_trips_targets_and_heartbeats(name):
     wire = WIRE_FORMATS[name]
     enc = PacketEncoder(wire, max_targets=8)

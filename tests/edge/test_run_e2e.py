@@ -14,6 +14,7 @@ import yaml
 from edge import cli
 from tests.detectors.onnx_builders import build_random_conv_yolo
 from tests.edge.protocol import wire_spec
+from tests.sim_run import sim_run_config, write_config
 from tests.tcp_peer import TcpPeer
 
 REPO = Path(__file__).resolve().parents[2]
@@ -29,14 +30,9 @@ def model(tmp_path_factory):
 
 def test_edge_run_sends_what_it_prints(tmp_path, capsys, model):
     peer = TcpPeer()
-    cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
-    cfg["source"]["url"] = "sim://warehouse?fps=0&seed=4"
-    cfg["camera"]["intrinsics"] = str(REPO / "config" / "sim_camera.yaml")
-    cfg["detector"]["model"] = str(model)
-    cfg["link"]["url"] = f"socket://127.0.0.1:{peer.port}"
+    cfg = sim_run_config("sim://warehouse?fps=0&seed=4", model, f"socket://127.0.0.1:{peer.port}")
     cfg["link"]["heartbeat_hz"] = 20.0
-    path = tmp_path / "robot.yaml"
-    path.write_text(yaml.safe_dump(cfg))
+    path = write_config(tmp_path, cfg)
     try:
         rc = cli.main(["run", "--config", str(path), "--frames", "6", "--json"])
     finally:
