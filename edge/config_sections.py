@@ -381,14 +381,16 @@ class RangingEntry(_Section):
 
 class MavlinkConfig(_Section):
     """``link.protocol: mavlink``: our MAVLink system and component ids, the OBSTACLE_DISTANCE
-    sector width (None: the 72 sectors tile the camera's horizontal view) and the distances the
-    autopilot is told the sensor covers (docs/protocol.md, "MAVLink")."""
+    sector width (None: the 72 sectors tile the camera's horizontal view), the distances the
+    autopilot is told the sensor covers, and whether DISTANCE_SENSOR goes out (docs/protocol.md,
+    "MAVLink")."""
 
     system_id: Annotated[int, Field(ge=1, le=255)] = 1
     component_id: Annotated[int, Field(ge=1, le=255)] = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
     sector_deg: Optional[Annotated[float, Field(gt=0, le=5)]] = None
     min_distance_m: Annotated[float, Field(ge=0, le=100)] = 0.2
     max_distance_m: Annotated[float, Field(gt=0, le=655)] = 10.0
+    distance_sensor: bool = True
 
     @model_validator(mode="after")
     def _distances_ordered(self) -> "MavlinkConfig":

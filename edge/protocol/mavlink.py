@@ -3,7 +3,7 @@
 For an autopilot (ArduPilot, PX4) instead of our own MCU firmware; docs/protocol.md, "MAVLink",
 is the reference. Per processed frame the encoder sends ``OBSTACLE_DISTANCE`` (72 sectors over the
 camera's horizontal view, body frame FRD) and ``DISTANCE_SENSOR`` (the nearest target, facing
-forward); on the heartbeat schedule a ``HEARTBEAT`` (onboard controller, ``MAV_STATE_CRITICAL``
+forward; ``link.mavlink.distance_sensor: false`` leaves it out); on the heartbeat schedule a ``HEARTBEAT`` (onboard controller, ``MAV_STATE_CRITICAL``
 while the camera or the detector is down). Messages carry the encoder's own 8-bit MAVLink
 sequence number; the loop's 16-bit seq is not sent.
 
@@ -18,6 +18,7 @@ MAVLink encoder or decoder is first made.
 
 from __future__ import annotations
 
+import importlib
 import math
 import threading
 import time
@@ -56,7 +57,7 @@ AUTOPILOT_TIMEOUT_S = 3.0  # an autopilot heartbeat older than this: "lost"
 def dialect() -> Any:
     """pymavlink's generated MAVLink 2 ``common`` module; ConfigError (exit 2) when missing."""
     try:
-        from pymavlink.dialects.v20 import common
+        common = importlib.import_module("pymavlink.dialects.v20.common")
     except ImportError as exc:
         raise ConfigError(
             "link.protocol mavlink needs pymavlink: pip install 'edgerange[mavlink]' (or pip install pymavlink)"
@@ -181,7 +182,7 @@ class MavlinkEncoder:
     def __init__(self, system_id: int = 1, component_id: int = DEFAULT_COMPONENT_ID, *,
                  sector_deg: Optional[float] = None, min_distance_m: float = 0.2, max_distance_m: float = 10.0,
                  camera: Optional[CameraModel] = None, mount: Optional[MountPose] = None,
-                 max_targets: int = 8) -> None:
+                 max_targets: int = 8, distance_sensor: bool = True) -> None:
         self.m = dialect()
         self.mav = self.m.MAVLink(None, srcSystem=int(system_id), srcComponent=int(component_id))
         self.mount = mount if mount is not None else MountPose()
@@ -190,6 +191,7 @@ class MavlinkEncoder:
         self.min_cm = _cm(min_distance_m)
         self.max_cm = _cm(max_distance_m)
         self.max_targets = max_targets  # the binary formats' cap; every target counts here
+        self.distance_sensor = bool(distance_sensor)
         fov = self.layout.fov_deg
         self.hfov_rad = math.radians(fov[1] - fov[0]) if fov is not None else 0.0
 
@@ -198,7 +200,8 @@ class MavlinkEncoder:
         """The encoder of a validated ``link`` section (its ``mavlink`` settings)."""
         c = link.mavlink
         return cls(c.system_id, c.component_id, sector_deg=c.sector_deg, min_distance_m=c.min_distance_m,
-                   max_distance_m=c.max_distance_m, camera=camera, mount=mount, max_targets=link.max_targets)
+                   max_distance_m=c.max_distance_m, camera=camera, mount=mount, max_targets=link.max_targets,
+                   distance_sensor=c.distance_sensor)
 
     def _pack(self, msg: Any) -> bytes:
         buf = bytes(msg.pack(self.mav))
@@ -211,6 +214,8 @@ class MavlinkEncoder:
         obstacle = m.MAVLink_obstacle_distance_message(
             int(t_ms) * 1000, m.MAV_DISTANCE_SENSOR_UNKNOWN, distances, 0, self.min_cm, self.max_cm,
             float(self.layout.increment_deg), float(self.layout.angle_offset_deg), m.MAV_FRAME_BODY_FRD)
+        if not self.distance_sensor:
+            return self._pack(obstacle)
         return self._pack(obstacle) + self._pack(self._distance_sensor(t_ms, _nearest(targets)))
 
     def _distance_sensor(self, t_ms: int, t: Optional[Target]) -> Any:

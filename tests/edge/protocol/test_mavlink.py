@@ -177,6 +177,40 @@ def test_monitor_format_names_the_obstacles():
     assert "distance=200cm" in describe(msgs[1])
 
 
+class _Chunks:
+    """A link for the monitor that hands out prepared chunks, then nothing."""
+
+    def __init__(self, chunks):
+        self.chunks = list(chunks)
+
+    def read(self, n, timeout_s):
+        return self.chunks.pop(0) if self.chunks else b""
+
+    def close(self):
+        pass
+
+
+def test_edge_monitor_decodes_mavlink():
+    import io
+
+    from edge.monitor import monitor
+
+    enc = MavlinkEncoder(camera=CAM90, mount=MountPose())
+    stream = enc.targets(0, 10, [ranged(2.0, 0.0)]) + enc.heartbeat(0, 20, 3, 0.0, None, 0)
+    out = io.StringIO()
+    rc = monitor("loop://", out, protocol="mavlink", max_packets=3,
+                 link_factory=lambda url, baudrate: _Chunks([stream[:9], stream[9:]]))
+    lines = out.getvalue().splitlines()
+    assert rc == 0
+    assert [x.split()[0] for x in lines[:3]] == ["OBSTACLE_DISTANCE", "DISTANCE_SENSOR", "HEARTBEAT"]
+    assert lines[-1] == "# 3 packets, 0 bad (crc=0 format=0), 0 bytes discarded"
+
+
+def test_distance_sensor_can_be_left_out():
+    enc = MavlinkEncoder(camera=CAM90, mount=MountPose(), distance_sensor=False)
+    assert [m.get_type() for m in parse(enc.targets(0, 0, [ranged(2.0, 0.0)]))] == ["OBSTACLE_DISTANCE"]
+
+
 def test_autopilot_watch_sees_an_autopilot_heartbeat_and_loses_it():
     now = [100.0]
     watch = AutopilotWatch(timeout_s=3.0, clock=lambda: now[0])
@@ -204,6 +238,7 @@ def test_config_defaults_and_mavlink_heartbeat_rate():
     assert c.link.heartbeat_hz == 1.0
     m = c.link.mavlink
     assert (m.system_id, m.component_id, m.sector_deg, m.min_distance_m, m.max_distance_m) == (1, 191, None, 0.2, 10.0)
+    assert m.distance_sensor is True
     assert _config({"protocol": "mavlink", "heartbeat_hz": 2.0}).link.heartbeat_hz == 2.0
     assert _config({}).link.heartbeat_hz == 2.0
 
@@ -220,3 +255,9 @@ def test_bad_mavlink_settings_name_the_key(mavlink, fragment):
     with pytest.raises(ConfigError) as info:
         _config({"protocol": "mavlink", "mavlink": mavlink})
     assert fragment in str(info.value)
+
+
+def test_without_pymavlink_the_error_says_what_to_install(monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "pymavlink.dialects.v20.common", None)
+    with pytest.raises(ConfigError, match=r"link.protocol mavlink needs pymavlink: pip install 'edgerange\[mavlink\]'"):
+        MavlinkEncoder()
