@@ -83,11 +83,10 @@ def model(tmp_path_factory):
     return path
 
 
-def _sector(bearing_deg: float, offset_deg: float, inc_deg: float) -> tuple[int, float]:
-    """The element whose span holds the bearing, and how far (in degrees) the bearing is from
-    the nearest span boundary."""
-    pos = (bearing_deg - offset_deg) / inc_deg + 0.5
-    return math.floor(pos), abs(pos - round(pos)) * inc_deg
+def _position(bearing_deg: float, offset_deg: float, inc_deg: float) -> float:
+    """Where a bearing falls in OBSTACLE_DISTANCE's array, in elements: element ``i`` spans
+    [i, i + 1), so floor() is the element and the nearest integer the nearest span boundary."""
+    return (bearing_deg - offset_deg) / inc_deg + 0.5
 
 
 def test_edge_run_mavlink_stream_matches_its_json(tmp_path, capsys, model):
@@ -130,7 +129,8 @@ def test_edge_run_mavlink_stream_matches_its_json(tmp_path, capsys, model):
         inc, offset = obs.increment_f, obs.angle_offset
         assert 60.0 < 72 * inc < 90.0  # the simulated camera's ~70° view, tiled by the 72 sectors
         assert offset == pytest.approx(-35.5 * inc, abs=0.2)  # centred on the optical axis
-        expected: dict[int, int] = {}
+        expected: dict[int, float] = {}
+        on_boundary: list[tuple[tuple[int, int], float]] = []  # JSON's rounding cannot tell which side
         unranged = 0
         for t in line["targets"]:
             if t["range_m"] is None:
@@ -140,15 +140,20 @@ def test_edge_run_mavlink_stream_matches_its_json(tmp_path, capsys, model):
             d_cm = math.hypot(x, y) * 100.0
             if d_cm > max_cm:
                 continue
-            i, margin = _sector(-math.degrees(math.atan2(y, x)), offset, inc)
-            assert margin > 0.01, "a bearing on a sector boundary: pick another seed"
-            i = min(max(i, 0), 71)
+            pos = _position(-math.degrees(math.atan2(y, x)), offset, inc)
+            if abs(pos - round(pos)) * inc < 0.01:  # within 0.01° of a boundary
+                on_boundary.append(((min(max(round(pos) - 1, 0), 71), min(max(round(pos), 0), 71)), max(d_cm, 20.0)))
+                continue
+            i = min(max(math.floor(pos), 0), 71)
             expected[i] = min(expected.get(i, 10**9), max(d_cm, 20.0))
         d = list(obs.distances)
         for i, d_cm in expected.items():
             assert abs(d[i] - d_cm) <= 1.0, (i, d[i], d_cm)
             n_placed += 1
-        rest = [v for i, v in enumerate(d) if i not in expected]
+        for (a, b), d_cm in on_boundary:
+            assert min(d[a], d[b]) <= d_cm + 1.0
+        either = {i for pair, _ in on_boundary for i in pair}
+        rest = [v for i, v in enumerate(d) if i not in expected and i not in either]
         if unranged == 0:
             assert rest == [max_cm + 1] * len(rest)  # seen and empty
         else:
