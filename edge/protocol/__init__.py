@@ -1,6 +1,7 @@
 """Wire formats: binary v1 (COBS + CRC-16, :mod:`edge.protocol.binary`) and text lines
 (NMEA-style ``*HH``, :mod:`edge.protocol.text`), registered in :mod:`edge.protocol.registry`.
 Both carry the records of :mod:`edge.protocol.packets`; docs/protocol.md is the reference.
+MAVLink 2 for autopilots (:mod:`edge.protocol.mavlink`, needs pymavlink) is registered beside them.
 
 The package imports its modules when a name is first used (``from edge.protocol import
 Packetizer``), so that listing the formats (``edge --help``) loads none of them."""

@@ -19,6 +19,7 @@ MAVLink encoder or decoder is first made.
 from __future__ import annotations
 
 import importlib
+import logging
 import math
 import threading
 import time
@@ -52,6 +53,8 @@ SECTORS = 72  # OBSTACLE_DISTANCE's fixed array length
 UINT16_MAX = 0xFFFF
 DEFAULT_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 AUTOPILOT_TIMEOUT_S = 3.0  # an autopilot heartbeat older than this: "lost"
+
+log = logging.getLogger(__name__)
 
 
 def dialect() -> Any:
@@ -359,9 +362,13 @@ class AutopilotLink:
 
     def _read(self) -> None:
         while not self._stop.is_set():
-            data = self.link.read(4096, 0.2)
-            if data:
-                self.watch.feed(data)
+            try:
+                data = self.link.read(4096, 0.2)
+                if data:
+                    self.watch.feed(data)
+            except Exception:  # noqa: BLE001 - a dying reader would leave the autopilot "lost" for good
+                log.debug("mavlink input: read failed", exc_info=True)
+                self._stop.wait(0.2)
 
     @property
     def autopilot(self) -> str:
@@ -384,7 +391,9 @@ class AutopilotLink:
     def wait_connected(self, timeout_s: float) -> bool:
         return self.link.wait_connected(timeout_s)
 
-    def close(self) -> None:
+    def close(self, drain_s: float = 0.5) -> None:
+        """Stop reading, then close the wrapped link (after up to ``drain_s`` of writing what is
+        queued). Idempotent."""
         self._stop.set()
-        self.link.close()
+        self.link.close(drain_s=drain_s)
         self._thread.join(1.0)

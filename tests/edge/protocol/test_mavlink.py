@@ -4,6 +4,7 @@ the ``link.mavlink`` config section. Every message is decoded by pymavlink's own
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -261,3 +262,29 @@ def test_without_pymavlink_the_error_says_what_to_install(monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "pymavlink.dialects.v20.common", None)
     with pytest.raises(ConfigError, match=r"link.protocol mavlink needs pymavlink: pip install 'edgerange\[mavlink\]'"):
         MavlinkEncoder()
+
+
+def test_autopilot_link_reads_the_far_end_of_a_real_serial_link():
+    from drivers.serial_link import SerialLink
+
+    from edge.protocol.mavlink import AutopilotLink
+
+    link = AutopilotLink(SerialLink("loop://"))  # loop:// hands every written byte back
+    try:
+        assert link.wait_connected(2.0)
+        link.send(MavlinkEncoder().heartbeat(0, 0, 3, 0.0, None, 0), "heartbeat")  # ours: not an autopilot
+        assert link.flush(2.0)
+        ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        rover = ap.heartbeat_encode(mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                    mavlink2.MAV_STATE_ACTIVE).pack(ap)
+        deadline = time.monotonic() + 5.0
+        while link.watch.decoder.packets < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert link.watch.decoder.packets == 1 and link.autopilot == "never"
+        link.send(rover, "heartbeat")
+        while link.autopilot != "seen" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert link.autopilot == "seen" and link.stats.sent == 2 and link.is_connected
+    finally:
+        link.close(drain_s=0.1)
+    link.close()  # idempotent
