@@ -18,6 +18,7 @@ MAVLink encoder or decoder is first made.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import logging
 import math
@@ -115,10 +116,14 @@ class SectorLayout:
 
     def seen(self) -> list[bool]:
         """Whether each element's centre lies inside the camera's view."""
+        return list(self._seen)
+
+    @functools.cached_property
+    def _seen(self) -> tuple[bool, ...]:
         if self.fov_deg is None:
-            return [False] * SECTORS
+            return (False,) * SECTORS
         left, right = self.fov_deg
-        return [left - 1e-9 <= self.centre_deg(i) <= right + 1e-9 for i in range(SECTORS)]
+        return tuple(left - 1e-9 <= self.centre_deg(i) <= right + 1e-9 for i in range(SECTORS))
 
 
 def camera_view_deg(camera: Optional[CameraModel], mount: MountPose) -> Optional[tuple[float, float]]:
@@ -146,18 +151,19 @@ def obstacle_distances(targets: Sequence[Target], layout: SectorLayout, min_cm: 
     distance in its span (clamped up to ``min_cm``; beyond ``max_cm`` it counts as nothing),
     ``max_cm + 1`` where the camera sees and nothing is there, UINT16_MAX outside the view and
     where a target without a range covers the element (its box, through ``camera``)."""
-    seen = layout.seen()
-    out = [max_cm + 1 if s else UINT16_MAX for s in seen]
+    out = [max_cm + 1 if s else UINT16_MAX for s in layout.seen()]
+    unranged = [t.box_xyxy for t in targets if (t.xyz_robot_m is None or t.range_m is None) and t.box_xyxy is not None]
+    if unranged and camera is not None and mount is not None:
+        # Both ends of each box at its middle row, all boxes in one call.
+        uv = np.array([[(x1, (y1 + y2) / 2.0), (x2, (y1 + y2) / 2.0)] for x1, y1, x2, y2 in unranged]).reshape(-1, 2)
+        ends = _pixel_bearings(camera, mount, uv)
+        for a, b in zip(ends[0::2], ends[1::2]):
+            lo, hi = sorted((layout.index(a), layout.index(b)))
+            for i in range(lo, hi + 1):
+                out[i] = UINT16_MAX  # something is there, its distance unknown: never "empty"
     nearest: dict[int, int] = {}
     for t in targets:
         if t.xyz_robot_m is None or t.range_m is None:
-            if camera is not None and mount is not None and t.box_xyxy is not None:
-                x1, y1, x2, y2 = t.box_xyxy
-                v = (y1 + y2) / 2.0
-                a, b = _pixel_bearings(camera, mount, np.array([[x1, v], [x2, v]]))
-                lo, hi = sorted((layout.index(a), layout.index(b)))
-                for i in range(lo, hi + 1):
-                    out[i] = UINT16_MAX  # something is there, its distance unknown: never "empty"
             continue
         x, y = t.xyz_robot_m[0], t.xyz_robot_m[1]
         if not (math.isfinite(x) and math.isfinite(y)):
