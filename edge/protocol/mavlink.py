@@ -128,12 +128,18 @@ class SectorLayout:
 
 def camera_view_deg(camera: Optional[CameraModel], mount: MountPose) -> Optional[tuple[float, float]]:
     """The FRD bearings (left, right) of the rays through the left and right image edges at the
-    principal point's row, turned into the robot frame by the mount; None without a camera."""
+    principal point's row, turned into the robot frame by the mount; None without a camera.
+    ``left`` is in [-180, 180) and ``right`` = left + the view's width, so a camera looking
+    backwards has, e.g., (135, 225): the view never wraps inside the pair."""
     if camera is None:
         return None
     w, _ = camera.image_size_wh
     a, b = _pixel_bearings(camera, mount, np.array([[-0.5, camera.cy], [w - 0.5, camera.cy]]))
-    return (min(a, b), max(a, b))
+    width = (b - a) % 360.0  # the image's right edge lies clockwise of its left edge ...
+    if width > 180.0:  # ... unless the camera is mounted upside down
+        a, width = b, (a - b) % 360.0
+    left = _wrap180(a)
+    return (left, left + width)
 
 
 def _pixel_bearings(camera: CameraModel, mount: MountPose, uv: np.ndarray) -> list[float]:
@@ -158,6 +164,8 @@ def obstacle_distances(targets: Sequence[Target], layout: SectorLayout, min_cm: 
         uv = np.array([[(x1, (y1 + y2) / 2.0), (x2, (y1 + y2) / 2.0)] for x1, y1, x2, y2 in unranged]).reshape(-1, 2)
         ends = _pixel_bearings(camera, mount, uv)
         for a, b in zip(ends[0::2], ends[1::2]):
+            if not (math.isfinite(a) and math.isfinite(b)):
+                continue  # a box end outside the lens model's valid area
             lo, hi = sorted((layout.index(a), layout.index(b)))
             for i in range(lo, hi + 1):
                 out[i] = UINT16_MAX  # something is there, its distance unknown: never "empty"

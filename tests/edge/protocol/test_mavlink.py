@@ -103,6 +103,25 @@ def test_a_camera_turned_left_puts_a_target_on_the_left_in_the_middle_of_its_sec
     assert d[36] == 200 and d.count(200) == 1
 
 
+def test_a_camera_looking_backwards_has_its_view_across_180_degrees():
+    enc = MavlinkEncoder(camera=CAM90, mount=MountPose(yaw_deg=180.0))
+    # Image left edge -> robot (-1, -1): FRD +135°; right edge -> robot (-1, +1): FRD -135° = 225°.
+    assert enc.layout.fov_deg == pytest.approx((135.0, 225.0))
+    assert enc.layout.angle_offset_deg == pytest.approx(135.625)
+    d = obstacle_distances([ranged(-2.0, 0.0), ranged(-3.0, 1.0)], enc.layout, MIN_CM, MAX_CM)
+    # Straight behind: FRD -180° = 180°: (180 - 135) / 1.25 = 36. Behind and left, (-3, 1):
+    # FRD -atan2(1, -3) = -161.565° = 198.435°: 63.435 / 1.25 = 50.75 -> 50, sqrt(10) m.
+    assert (d[36], d[50]) == (200, 316)
+    assert d.count(MAX_CM + 1) == 70
+
+
+def test_an_upside_down_camera_keeps_left_and_right_apart():
+    enc = MavlinkEncoder(camera=CAM90, mount=MountPose(roll_deg=180.0))
+    assert enc.layout.fov_deg == pytest.approx((-45.0, 45.0))
+    d = obstacle_distances([ranged(3.0, -1.0)], enc.layout, MIN_CM, MAX_CM)
+    assert d[50] == 316  # right of forward: still clockwise
+
+
 def test_a_target_without_a_range_makes_its_sectors_unknown_never_empty():
     lay = SectorLayout.for_view((-45.0, 45.0), None)
     # Box columns 300 .. 340 at the camera's centre row: bearings atan((300 - 319.5) / 320) =
