@@ -3,7 +3,8 @@
 For an autopilot (ArduPilot, PX4) instead of our own MCU firmware; docs/protocol.md, "MAVLink",
 is the reference. Per processed frame the encoder sends ``OBSTACLE_DISTANCE`` (72 sectors over the
 camera's horizontal view, body frame FRD) and ``DISTANCE_SENSOR`` (the nearest target, facing
-forward; ``link.mavlink.distance_sensor: false`` leaves it out); on the heartbeat schedule a ``HEARTBEAT`` (onboard controller, ``MAV_STATE_CRITICAL``
+the camera's way: forward for a camera looking ahead; ``link.mavlink.distance_sensor: false``
+leaves it out); on the heartbeat schedule a ``HEARTBEAT`` (onboard controller, ``MAV_STATE_CRITICAL``
 while the camera or the detector is down). Messages carry the encoder's own 8-bit MAVLink
 sequence number; the loop's 16-bit seq is not sent.
 
@@ -211,6 +212,9 @@ class MavlinkEncoder:
         self.distance_sensor = bool(distance_sensor)
         fov = self.layout.fov_deg
         self.hfov_rad = math.radians(fov[1] - fov[0]) if fov is not None else 0.0
+        # DISTANCE_SENSOR's direction: MAV_SENSOR_ROTATION_YAW_<45 k> (k = 0: NONE, forward) nearest
+        # the view's centre, clockwise like FRD.
+        self.orientation = int(round((fov[0] + fov[1]) / 2.0 / 45.0)) % 8 if fov is not None else 0
 
     @classmethod
     def from_config(cls, link: Any, camera: Optional[CameraModel], mount: Optional[MountPose]) -> "MavlinkEncoder":
@@ -245,7 +249,7 @@ class MavlinkEncoder:
             quality = max(2, min(100, int(round(100.0 * t.confidence))))  # 1 would mean "invalid"
         return m.MAVLink_distance_sensor_message(
             int(t_ms) & 0xFFFFFFFF, self.min_cm, self.max_cm, current, m.MAV_DISTANCE_SENSOR_UNKNOWN, 0,
-            m.MAV_SENSOR_ROTATION_NONE, covariance, self.hfov_rad, 0.0, (0.0, 0.0, 0.0, 0.0), quality)
+            self.orientation, covariance, self.hfov_rad, 0.0, (0.0, 0.0, 0.0, 0.0), quality)
 
     def heartbeat(self, seq: int, t_ms: int, status: int, fps: float, latency_ms: Optional[float],
                   dropped_frames: int) -> bytes:

@@ -113,6 +113,10 @@ def test_a_camera_looking_backwards_has_its_view_across_180_degrees():
     # FRD -atan2(1, -3) = -161.565° = 198.435°: 63.435 / 1.25 = 50.75 -> 50, sqrt(10) m.
     assert (d[36], d[50]) == (200, 316)
     assert d.count(MAX_CM + 1) == 70
+    _, sensor = parse(enc.targets(0, 0, [ranged(-2.0, 0.0)]))
+    assert sensor.orientation == mavlink2.MAV_SENSOR_ROTATION_YAW_180  # it faces backwards
+    left = MavlinkEncoder(camera=CAM90, mount=MountPose(yaw_deg=90.0))
+    assert left.orientation == mavlink2.MAV_SENSOR_ROTATION_YAW_270  # 90° counter-clockwise
 
 
 def test_an_upside_down_camera_keeps_left_and_right_apart():
