@@ -367,7 +367,8 @@ def build_tracker(config: Config) -> Optional[Tracker]:
     t = config.pipeline.tracking
     if not t.enabled:
         return None
-    return Tracker(iou_min=t.iou_min, max_missed=t.max_missed, mount=mount_from_config(config), filter=t.filter,
+    return Tracker(iou_min=t.iou_min, max_missed=t.max_missed, keep_lost_frames=t.keep_lost_frames,
+                   mount=mount_from_config(config), filter=t.filter,
                    send=t.send, high_confidence=t.high_confidence, low_confidence=t.low_confidence,
                    accel_sigma_mps2=t.accel_sigma_mps2, speed_sigma_mps=t.speed_sigma_mps,
                    bearing_sigma_deg=t.bearing_sigma_deg, gate_chi2=t.gate_chi2, predict_to_send=t.predict_to_send)

@@ -426,7 +426,8 @@ class TrackingConfig(_Section):
     """Tracks (:mod:`edge.tracking`): two-stage association (detections of at least
     ``high_confidence`` first, then those down to ``low_confidence`` against the tracks left; only
     strong ones start tracks) by class, box overlap (IoU >= ``iou_min``) and predicted 3D
-    position; a track unseen for more than ``max_missed`` frames ends. With ``filter`` each track
+    position; a track unseen for more than ``max_missed`` frames is lost (unsent) and ends after
+    ``keep_lost_frames`` frames unseen unless its predicted position finds it again. With ``filter`` each track
     has a constant-velocity Kalman filter in the robot frame (:mod:`edge.filter3d`): process noise
     ``accel_sigma_mps2``, velocity prior ``speed_sigma_mps``, lateral measurement sigma
     ``range * tan(bearing_sigma_deg)``, gate ``gate_chi2``; ``send`` says whether the filtered or
@@ -435,6 +436,7 @@ class TrackingConfig(_Section):
     enabled: bool = True
     iou_min: Annotated[float, Field(gt=0, le=1)] = 0.3
     max_missed: Annotated[int, Field(ge=0, le=1000)] = 3
+    keep_lost_frames: Annotated[int, Field(ge=0, le=10000)] = 30
     high_confidence: Fraction = 0.25
     low_confidence: Fraction = 0.1
     filter: bool = True
@@ -451,6 +453,10 @@ class TrackingConfig(_Section):
             raise PydanticCustomError(
                 "tracking", "low_confidence {low} is above high_confidence {high}",
                 {"low": self.low_confidence, "high": self.high_confidence})
+        if self.keep_lost_frames < self.max_missed:
+            raise PydanticCustomError(
+                "tracking", "keep_lost_frames {keep} is below max_missed {missed}",
+                {"keep": self.keep_lost_frames, "missed": self.max_missed})
         return self
 
 

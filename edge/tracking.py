@@ -21,6 +21,14 @@ the strong detections left are paired with the filtered tracks left by 3D agreem
 nearest first, whatever the overlap: camera shake moves a small box (a shelf label) by more
 than its size from one frame to the next, while its position stays where the track predicts it.
 
+A track missed for more than ``max_missed`` frames is lost: no longer sent, but kept for
+``keep_lost_frames`` frames in all (ByteTrack's track buffer), so that an object that was hidden
+or undetected for a while gets its own id back. Only a filtered track can be found again (any
+other ends once it is lost), and only by 3D agreement: after both stages and the 3D stage above, the strong detections still left
+are paired with the lost tracks whose predicted position gates them (the filter has fused
+``gate_after`` measurements), nearest first. Its last box says nothing after several frames of
+robot motion, and a lost track never takes a detection an active track can use.
+
 A missed track is a duplicate, and ends at once, when a detection of its class that went to
 another track overlaps its box by ``iou_min``, or agrees with its predicted position where its
 filter gates (has fused ``gate_after`` measurements; a younger one's prediction is too wide to
@@ -88,7 +96,7 @@ class _Track:
     track_id: int
     class_id: int
     last: Target  # the last detection's target, as measured
-    missed: int = 0  # consecutive frames without a detection
+    missed: int = 0  # consecutive frames without a detection (lost above the tracker's max_missed)
     gated: int = 0  # consecutive measurements outside the gate
     kf: Optional[CVFilter3D] = None
     persistent_sigma_m: float = 0.0  # of the last measurement fused: what no filter averages away
@@ -112,14 +120,16 @@ class Tracker:
 
     ``iou_min`` in (0, 1]: the least IoU between a track's last box and a new box to be the same
     object. ``max_missed`` >= 0: how many consecutive frames a track may go undetected (coasting)
-    and keep its id. ``mount``: the camera's pose on the robot (its optical centre is where the
+    and stay active. ``keep_lost_frames`` >= ``max_missed``: how many it is kept in all, unsent,
+    to be found again by its predicted position. ``mount``: the camera's pose on the robot (its optical centre is where the
     lines of sight start). ``filter`` False: ids only, every field passed through as measured and
     nothing coasted. ``send`` ``raw``: the filter runs (for association) but what was measured is
     sent, and nothing is coasted. ``first_track_id`` is the first id handed out (1 unless a test
     wants to start near the wrap); ``clock_ns`` is the send-time clock of ``predict_to_send``.
     """
 
-    def __init__(self, iou_min: float = 0.3, max_missed: int = 3, *, mount: Optional[MountPose] = None,
+    def __init__(self, iou_min: float = 0.3, max_missed: int = 3, *, keep_lost_frames: int = 30,
+                 mount: Optional[MountPose] = None,
                  filter: bool = True, send: str = "filtered", high_confidence: float = 0.25,
                  low_confidence: float = 0.1, accel_sigma_mps2: float = 1.0, speed_sigma_mps: float = 2.0,
                  bearing_sigma_deg: float = 0.3, gate_chi2: float = CHI2_3DOF_99, predict_to_send: bool = False,
@@ -127,6 +137,9 @@ class Tracker:
         self.iou_min = _check_fraction("iou_min", iou_min, lo_open=True)
         if isinstance(max_missed, bool) or not isinstance(max_missed, int) or max_missed < 0:
             raise ConfigError(f"tracking.max_missed: {max_missed!r} is not an integer >= 0")
+        if isinstance(keep_lost_frames, bool) or not isinstance(keep_lost_frames, int) or keep_lost_frames < max_missed:
+            raise ConfigError(f"tracking.keep_lost_frames: {keep_lost_frames!r} is not an integer >= max_missed "
+                              f"({max_missed})")
         if isinstance(first_track_id, bool) or not isinstance(first_track_id, int) \
                 or not TRACK_ID_MIN <= first_track_id <= TRACK_ID_MAX:
             raise ConfigError(
@@ -145,6 +158,7 @@ class Tracker:
             raise ConfigError(f"tracking.bearing_sigma_deg: {bearing_sigma_deg!r} is not below 45")
         self.gate_chi2 = _check_positive("gate_chi2", gate_chi2)
         self.max_missed = max_missed
+        self.keep_lost_frames = keep_lost_frames
         self.filter = bool(filter)
         self.send = send
         self.predict_to_send = bool(predict_to_send)
@@ -158,7 +172,8 @@ class Tracker:
 
     @property
     def live_track_ids(self) -> frozenset[int]:
-        """Ids of the tracks alive now (matched this frame or missed at most ``max_missed``)."""
+        """Ids of the tracks alive now: matched this frame, missed (coasted) or lost (kept to be
+        found again); none of them is handed out to a new track."""
         return frozenset(self._tracks)
 
     def reset(self) -> None:
@@ -261,7 +276,8 @@ class Tracker:
         meas = [self._measurement(t) if self.filter else None for t in targets]
         high = [i for i, t in enumerate(targets) if t.confidence >= self.high_confidence]
         low = [i for i, t in enumerate(targets) if self.low_confidence <= t.confidence < self.high_confidence]
-        live = list(self._tracks.values())
+        live = [trk for trk in self._tracks.values() if trk.missed <= self.max_missed]
+        lost = [trk for trk in self._tracks.values() if trk.missed > self.max_missed]
         pairs = self._associate(live, targets, high, meas, t_ns)
         taken = {id(trk) for trk, _ in pairs}
         pairs += self._associate([trk for trk in live if id(trk) not in taken], targets, low, meas, t_ns)
@@ -271,6 +287,10 @@ class Tracker:
         taken = {id(trk) for trk, _ in pairs}
         used = {i for _, i in pairs}
         pairs += self._associate([trk for trk in live if id(trk) not in taken and trk.kf is not None], targets,
+                                 [i for i in high if i not in used], meas, t_ns, by_3d=True)
+        # Then the lost tracks, by 3D position alone, where their filters gate.
+        used = {i for _, i in pairs}
+        pairs += self._associate([trk for trk in lost if self._findable(trk)], targets,
                                  [i for i in high if i not in used], meas, t_ns, by_3d=True)
 
         out: dict[int, Target] = {}  # by input index
@@ -285,8 +305,11 @@ class Tracker:
                 continue
             trk = self._tracks[tid]
             trk.missed += 1
-            if trk.missed > self.max_missed or self._duplicate(trk, targets, pairs, meas, t_ns):
+            if trk.missed > self.keep_lost_frames or (trk.missed > self.max_missed and not self._findable(trk)) \
+                    or self._duplicate(trk, targets, pairs, meas, t_ns):
                 del self._tracks[tid]
+            elif trk.missed > self.max_missed:
+                continue  # lost: kept, unsent, to be found again by its predicted position
             elif trk.kf is not None and self.send == "filtered" and trk.kf.n_fused >= _COAST_AFTER:
                 coasted.append(self._coasted(trk, t_ns))
         used = {i for _, i in pairs}
@@ -297,6 +320,12 @@ class Tracker:
                 self._tracks[tid] = trk
                 out[i] = self._continue(trk, targets[i], meas[i], t_ns)
         return sort_nearest_first([out[i] for i in sorted(out)] + coasted)
+
+    @staticmethod
+    def _findable(trk: _Track) -> bool:
+        """Whether a lost track can be found again: only by its predicted position, so only
+        with a filter that gates."""
+        return trk.kf is not None and trk.kf.n_fused >= trk.kf.gate_after
 
     def _duplicate(self, trk: _Track, targets: Sequence[Target], pairs, meas, t_ns: int) -> bool:
         """Whether a missed track's object is continued by another track this frame: a detection

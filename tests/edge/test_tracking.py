@@ -394,8 +394,8 @@ def test_repeatedly_gated_track_restarts_its_filter():
 
 def test_coasting_sends_predictions_flagged_then_the_track_dies():
     # An object at 1 m/s along x is seen for 30 frames, then missed: it is sent predicted for
-    # max_missed frames (moving on at its velocity), then the track ends.
-    tr = Tracker(max_missed=3, accel_sigma_mps2=0.2)
+    # max_missed frames (moving on at its velocity), then the track ends (kept no longer).
+    tr = Tracker(max_missed=3, keep_lost_frames=3, accel_sigma_mps2=0.2)
     v = np.array([-1.0, 0.0, 0.0])
     p = lambda k: np.array([6.0, 0.2, 0.1]) + v * k / 30  # noqa: E731
     for k in range(30):
@@ -411,6 +411,45 @@ def test_coasting_sends_predictions_flagged_then_the_track_dies():
     assert tr.live_track_ids == frozenset()
     (new,) = tr.update([at(p(34), sigma_m=0.05)], 35 * FRAME_NS)
     assert new.track_id != last.track_id and not new.flags & FLAG_PREDICTED
+
+
+@pytest.mark.parametrize("gap, keep, same_id", [(15, 30, True), (29, 30, True), (15, 10, False), (31, 30, False)])
+def test_a_lost_track_takes_its_id_back_where_its_prediction_finds_it(gap, keep, same_id):
+    # An object at 1 m/s along x (the robot driving at it) is seen for 30 frames, hidden for
+    # ``gap`` frames, then seen again where it has moved meanwhile. After max_missed coasted
+    # frames nothing is sent for it; within keep_lost_frames it gets its id back.
+    tr = Tracker(max_missed=3, keep_lost_frames=keep, accel_sigma_mps2=0.2)
+    v = np.array([-1.0, 0.0, 0.0])
+    p = lambda k: np.array([6.0, 0.2, 0.1]) + v * k / 30  # noqa: E731
+    for k in range(30):
+        (first,) = tr.update([at(p(k), sigma_m=0.05)], (k + 1) * FRAME_NS)
+    sent = [tr.update([], (k + 1) * FRAME_NS) for k in range(30, 30 + gap)]
+    assert [len(s) for s in sent] == [1, 1, 1] + [0] * (gap - 3)
+    (back,) = tr.update([at(p(30 + gap), sigma_m=0.05)], (31 + gap) * FRAME_NS)
+    assert (back.track_id == first.track_id) == same_id
+    assert not back.flags & FLAG_PREDICTED
+    if same_id:  # the filter carried the object's motion over the gap
+        assert back.range_m == pytest.approx(float(np.linalg.norm(p(30 + gap))), abs=0.06)
+
+
+def test_a_lost_track_is_not_given_a_new_object_elsewhere_nor_one_an_active_track_takes():
+    # A (lost) and B (seen throughout, 1.5 m beside it) at rest; a new object C appears 2 m
+    # beyond A's place: A's prediction does not gate it, so C gets a new id; B keeps its own.
+    tr = Tracker(max_missed=2, keep_lost_frames=30, accel_sigma_mps2=0.2)
+    pa, pb, pc = np.array([5.0, 0.0, 0.0]), np.array([5.0, 1.5, 0.0]), np.array([7.0, 0.0, 0.0])
+    for k in range(20):
+        a, b = tr.update([at(pa, sigma_m=0.05), at(pb, sigma_m=0.05)], (k + 1) * FRAME_NS)
+    for k in range(20, 30):
+        (b2,) = [t for t in tr.update([at(pb, sigma_m=0.05)], (k + 1) * FRAME_NS) if not t.flags & FLAG_PREDICTED]
+        assert b2.track_id == b.track_id
+    assert a.track_id in tr.live_track_ids  # lost, kept
+    out = tr.update([at(pb, sigma_m=0.05), at(pc, sigma_m=0.05)], 31 * FRAME_NS)
+    ids = {round(t.xyz_robot_m[0]): t.track_id for t in out if t.xyz_robot_m[1] < 1.0}
+    assert ids[7] not in (a.track_id, b.track_id)
+    assert [t.track_id for t in out if t.xyz_robot_m[1] > 1.0] == [b.track_id]
+    (a_back, _b, _c) = sorted(tr.update([at(pa, sigma_m=0.05), at(pb, sigma_m=0.05), at(pc, sigma_m=0.05)],
+                                        32 * FRAME_NS), key=lambda t: (t.xyz_robot_m[0], t.xyz_robot_m[1]))
+    assert a_back.track_id == a.track_id
 
 
 def test_a_track_seen_on_too_few_frames_to_know_its_velocity_is_not_coasted():
@@ -564,6 +603,8 @@ def test_tracker_output_is_nearest_first():
         ("bearing_sigma_deg", 50.0, "bearing_sigma_deg"),
         ("predict_to_send", "yes", "predict_to_send"),
         ("high_confidence", 1.5, "high_confidence"),
+        ("keep_lost_frames", -1, "keep_lost_frames"),
+        ("keep_lost_frames", 2, "keep_lost_frames"),  # below max_missed (3)
     ],
 )
 def test_bad_tracking_config_names_the_key(tmp_path, key, value, match):
