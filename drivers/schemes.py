@@ -117,6 +117,27 @@ def _open_oak(url: str, *, width=None, height=None, fps=None, **_request):
     return open_oak_source(url, width=width, height=height, fps=fps)
 
 
+# ----- replay:// ---------------------------------------------------------------------------------
+def _replay_source_facts(url: str) -> dict:
+    """The ``source`` part of a recording's manifest ({} when it cannot be read)."""
+    from drivers.replay import manifest_of  # reads the manifest only
+
+    manifest = manifest_of(url)
+    return (manifest or {}).get("source") or {}
+
+
+def _open_replay(url: str, **request):
+    from drivers.replay import open_replay
+
+    return open_replay(url, **request)
+
+
+def _replay_check(url: str) -> Optional[str]:
+    from drivers.replay import check_url
+
+    return check_url(url)
+
+
 # ----- streams -----------------------------------------------------------------------------------
 def _open_stream(url: str, *, width=None, height=None, fps=None, fourcc=None, **_request):
     from drivers.capture import VideoCaptureSource
@@ -144,6 +165,14 @@ SCHEMES: dict[str, SourceScheme] = {
             "oak", "oak://[device id]: a Luxonis OAK, depth aligned to the colour image, the device's calibration",
             _open_oak, intrinsics="device", may_provide=frozenset({"depth"}),
             provides=lambda _url: frozenset({"depth"}), pairs_itself=True,
+        ),
+        SourceScheme(
+            "replay", "replay://DIR: a recording of `edge run --record DIR`, every frame with its recorded "
+            "capture time (option speed=recorded, the default, or max)",
+            _open_replay, intrinsics="device", may_provide=frozenset({"depth", "right"}),
+            provides=lambda url: frozenset(_replay_source_facts(url).get("provides", ("depth", "right"))),
+            pairs_itself=True, baseline_m=lambda url: _replay_source_facts(url).get("baseline_m"),
+            check=_replay_check,
         ),
         _stream("rtsp", "an RTSP stream"),
         _stream("rtsps", "an RTSP stream over TLS"),

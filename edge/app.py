@@ -82,7 +82,7 @@ class StereoSetup:
         from dataclasses import replace
 
         left, right = self.rectifier.rectify(frame.image, frame.right)
-        return replace(frame, image=left, right=right)
+        return replace(frame, image=left, right=right, raw=frame)
 
 
 def _source_scheme(config):

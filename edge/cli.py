@@ -105,7 +105,8 @@ def cmd_run(args) -> int:
 
     try:
         return run_service(args.config, max_frames=args.frames, on_result=on_result,
-                           configure_logging=setup_logging, log_level=args.log_level)
+                           configure_logging=setup_logging, log_level=args.log_level,
+                           record_dir=None if args.record is None else os.path.abspath(args.record))
     finally:
         status.close()
 
@@ -181,12 +182,19 @@ def cmd_measure(args) -> int:
         boxes = _load_boxes(args.boxes, names)
     ranger_pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
     results = []
+    renderer = None
+    if args.render:
+        from edge.render import FrameRenderer
+
+        renderer = FrameRenderer(args.render)
     for i, frame in enumerate(_measure_frames(args)):
         if rangers.prepare is not None:
             frame = rangers.prepare(frame)  # rectify a raw stereo pair
         dets = boxes if detector is None else detector.detect(frame.image)
         targets = ranger_pipe.range_detections(dets, frame)
         results.append(FrameResult(i, 0, i, frame.source, tuple(targets), 0, 0))
+        if renderer is not None:
+            renderer.write(frame.image, targets, name=f"{i:04d}_{Path(frame.source.split(' + ')[0]).stem}.png")
     for r in results:
         if args.json:
             print(json.dumps(r.to_json_dict()))
@@ -328,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="YAML config (default: config/default.yaml)")
     r.add_argument("--frames", type=int, default=None, help="stop after N processed frames")
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
+    r.add_argument("--record", metavar="DIR", default=None,
+                   help="record every processed frame and its targets into DIR (a new folder; see docs/recording.md)")
     r.set_defaults(func=cmd_run)
 
     m = sub.add_parser("measure", help="range objects in image files")
@@ -339,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--right", nargs="+", default=None, metavar="RIGHT",
                    help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")
     m.add_argument("--json", action="store_true")
+    m.add_argument("--render", metavar="DIR", default=None, help="write each image annotated with its targets into DIR (PNG)")
     m.set_defaults(func=cmd_measure)
 
     mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL")
@@ -392,6 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
     from edge.install import add_service_parser
 
     add_service_parser(sub)
+    from edge.cli_replay import add_replay_parser
+
+    add_replay_parser(sub, setup_logging)
     _with_log_level(p)
     return p
 

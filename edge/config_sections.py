@@ -443,6 +443,17 @@ class ServiceConfig(_Section):
     reconnect_max_s: PositiveFloat = 5.0
 
 
+class RecordConfig(_Section):
+    """Recording the loop (docs/recording.md): ``dir`` None records nothing; else every run writes
+    a new recording folder under it, the segments under ``dir`` stay below ``max_mb`` (oldest
+    deleted first) and the file system keeps ``min_free_mb`` free."""
+
+    dir: Optional[ConfigPath] = None
+    max_mb: Annotated[float, Field(ge=16)] = 4096.0
+    format: Literal["lossless", "mjpeg"] = "lossless"
+    min_free_mb: Annotated[float, Field(ge=0)] = 1024.0
+
+
 class LogConfig(_Section):
     level: Annotated[
         Literal["DEBUG", "INFO", "WARNING", "ERROR"], BeforeValidator(lambda v: v.upper() if isinstance(v, str) else v)
@@ -461,6 +472,7 @@ class Config(_Section):
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
     service: ServiceConfig = Field(default_factory=ServiceConfig)
     log: LogConfig = Field(default_factory=LogConfig)
+    record: RecordConfig = Field(default_factory=RecordConfig)
 
     _source_path: str = PrivateAttr(default="<config>")
 

@@ -114,6 +114,9 @@ class Pipeline:
         self._faultlog = RateLimitedLog()
         self._link_drops_reported = self.link_drops()
         self.last_result: Optional[FrameResult] = None
+        # Per-frame sinks (the live preview, a recorder): sink(frame, result) on the loop's
+        # thread after each frame is sent; they must return quickly (hand the work to a thread).
+        self.sinks: list[Callable[[Frame, FrameResult], None]] = []
 
     def replace_stages(self, source: FrameSource, detector: Detector, rangers_for: RangersFor,
                        mount: MountPose, encoder: Encoder, link: Link, *, heartbeat_hz: float, calibrated: bool,
@@ -140,6 +143,15 @@ class Pipeline:
         self._link_drops_reported = self.link_drops()
 
     # ----- clock and counters ---------------------------------------------------------------
+    @property
+    def t0_ns(self) -> int:
+        """The loop's time origin: a packet's ``t_ms`` counts from it (a replay sets its recording's)."""
+        return self._t0_ns
+
+    @t0_ns.setter
+    def t0_ns(self, value: int) -> None:
+        self._t0_ns = int(value)
+
     def _t_ms(self, t_ns: int) -> int:
         # A frame stamped before the loop started (a device clock, an early grab) is time 0,
         # never a wrapped-around 4.29e9 ms.
@@ -361,10 +373,16 @@ class Pipeline:
         t_sent = clock()
         self.times.add("send", t_sent - t_enc)
         self._count_sent(got, t_rng0, t_sent)
-        result = FrameResult(seq, t_ms, frame.seq, frame.source, tuple(targets), frame.t_mono_ns, t_sent)
+        result = FrameResult(seq, t_ms, frame.seq, frame.source, tuple(targets), frame.t_mono_ns, t_sent, pkt)
         self.last_result = result
         if self.on_result is not None:
             self.on_result(result)  # its errors end the loop (e.g. `edge run --json | head`: a closed pipe)
+        for sink in self.sinks:
+            try:
+                sink(frame, result)
+            except Exception as exc:  # a sink's fault never stops the loop: the MCU got its packet
+                self.stats.fault("sink_exception")
+                self._faultlog.warn("sink", "frame sink %r failed on frame %d: %r", sink, frame.seq, exc)
         return result
 
     def _ranged_targets(self, dets: Detections, frame: Frame) -> Optional[list[Target]]:

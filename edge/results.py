@@ -23,6 +23,7 @@ class FrameResult:
     targets: tuple[Target, ...]
     t_capture_ns: int
     t_sent_ns: int
+    packet: bytes = b""  # the TARGETS packet sent for it
 
     def to_json_dict(self) -> dict:
         return {

@@ -154,7 +154,9 @@ class Service:
         builder: Optional[Callable] = None,
         on_result: Optional[ResultCallback] = None,
         clock: Callable[[], float] = time.monotonic,
+        record_dir: Union[str, Path, None] = None,
     ) -> None:
+        """``record_dir``: record into that folder (``edge run --record``), whatever ``record.dir`` says."""
         from edge.config import default_config_path
 
         self.config_path = Path(config_path) if config_path is not None else default_config_path()
@@ -176,6 +178,8 @@ class Service:
         self.reloads_rejected = 0
         self.watchdog_pings = 0
         self.exit_reason = ""
+        self.record_dir = record_dir
+        self.recorder = None
 
     # ----- building ------------------------------------------------------------------------------
     def _load(self, path: Path):
@@ -221,6 +225,9 @@ class Service:
         try:
             self._wrap_source(app)
             self.pipeline = make_pipeline(app, on_result=self._on_result)
+            from edge.recorder import start_recorder
+
+            self.recorder = start_recorder(self.config, app.camera, self.pipeline, self.record_dir)
         except BaseException:
             _close_app(app)
             raise
@@ -300,6 +307,9 @@ class Service:
         app, self.app = self.app, None
         if app is not None:
             _close_app(app)
+        recorder, self.recorder = self.recorder, None
+        if recorder is not None:
+            recorder.close()
 
     def _on_result(self, result) -> None:
         self._t.last_frame_s = self._clock()
@@ -514,6 +524,7 @@ def run_service(
     log_level: Optional[str] = None,
     install_signals: bool = True,
     builder: Optional[Callable] = None,
+    record_dir: Union[str, Path, None] = None,
 ) -> int:
     """``edge run``: build, run until SIGTERM/SIGINT (or ``max_frames``), return 0.
 
@@ -525,7 +536,7 @@ def run_service(
     """
     from edge.loop import overlap_switch_interval
 
-    service = Service(config_path, notifier=notifier, on_result=on_result, builder=builder)
+    service = Service(config_path, notifier=notifier, on_result=on_result, builder=builder, record_dir=record_dir)
     service.start(configure_logging, log_level)
     restore = service.install_signal_handlers() if install_signals else None
     try:

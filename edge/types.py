@@ -139,7 +139,8 @@ def truth_to_gt(
 class Frame:
     """One captured frame. ``image`` is BGR uint8 HxWx3; ``right`` the right view of a stereo
     pair; ``depth_m`` float32 HxW aligned to ``image``, NaN where unknown; ``truth`` the
-    simulator's ground truth (``None`` for real cameras)."""
+    simulator's ground truth (``None`` for real cameras); ``raw`` the frame as the source gave
+    it when this one was made from it by the loop's preparation (a rectified stereo pair)."""
 
     image: np.ndarray
     t_mono_ns: int
@@ -148,6 +149,7 @@ class Frame:
     depth_m: Optional[np.ndarray] = None
     truth: Optional[tuple[TruthObject, ...]] = None
     source: str = ""
+    raw: Optional["Frame"] = None
 
     @property
     def shape_hw(self) -> tuple[int, int]:

@@ -127,3 +127,14 @@ service:
 log:
   # DEBUG, INFO, WARNING or ERROR.
   level: INFO
+
+record:
+  # Record every processed frame and its targets (docs/recording.md): null records nothing; a
+  # folder receives one recording folder per run (`edge run --record DIR` records into DIR).
+  dir: null
+  # The recordings under dir stay below this many MiB: the oldest segments are deleted first.
+  max_mb: 4096
+  # lossless (PNG, replays exactly) or mjpeg (JPEG, several times smaller, for long recordings).
+  format: lossless
+  # MiB the disk keeps free: below it the oldest segments go, then frames are not recorded.
+  min_free_mb: 1024

@@ -142,8 +142,9 @@ def _stereo_check(config, name: str, _entry) -> list[Problem]:
         if "right" in scheme.provides(url):
             return []
         # the source renders a right view only when asked for one
-        return [(where, f"stereo on {url} needs a rendered pair: add {scheme.hints['right']} to source.url "
-                         "or configure camera.stereo")]
+        hint = scheme.hints.get("right")
+        return [(where, f"stereo on {url} needs a rendered pair: " + (f"add {hint} to source.url " if hint else "")
+                 + "or configure camera.stereo")]
     return [(where, "stereo needs camera.stereo (and source.right_url for two cameras)")]
 
 
@@ -164,7 +165,9 @@ def _depth_map_check(config, name: str, _entry) -> list[Problem]:
         forms = " or ".join(f"{s.name}://" + (f"...{s.hints['depth']}" if "depth" in s.hints else "") for s in depth)
         return [(where, f"depth_map needs a depth source ({forms}), source.url is {url}")]
     if "depth" not in scheme.provides(url):
-        return [(where, f"depth_map on {url} needs its depth image: add {scheme.hints['depth']} to source.url")]
+        hint = scheme.hints.get("depth")
+        return [(where, f"depth_map on {url} needs its depth image: "
+                 + (f"add {hint} to source.url" if hint else "this source has none"))]
     return []
 
 

@@ -170,7 +170,7 @@ BAD = [
     ({"source.right_url": "sim://warehouse"}, "camera.stereo: source.right_url is set, so camera.stereo is needed"),
     ({**DEV, "ranging.tomato.method": ["known_size", "stereo"]}, "ranging.tomato.method: stereo needs camera.stereo"),
     ({**DEV, "ranging.tomato.method": ["depth_map"]},
-     "ranging.tomato.method: depth_map needs a depth source (oak:// or sim://...?depth=1), source.url is /dev/video0"),
+     "ranging.tomato.method: depth_map needs a depth source (oak:// or replay:// or sim://...?depth=1), source.url is /dev/video0"),
     ({"source.url": "sim://greenhouse?seed=2", "ranging.tomato.method": ["depth_map"]},
      "ranging.tomato.method: depth_map on sim://greenhouse?seed=2 needs its depth image: add ?depth=1 to source.url"),
     ({"source.url": "sim://greenhouse?depth=0", "ranging.tomato.method": ["depth_map"]},
