@@ -100,3 +100,27 @@ def test_measure_right_count_must_match(tmp_path, capsys):
     cfg = _write_config(tmp_path, {}, {"stereo": {"rectified": True, "baseline_m": 0.06}})
     assert cli.main(["measure", str(a), str(b), "--right", str(a), "--boxes", str(boxes), "--config", str(cfg)]) == 2
     assert "one right image per left image" in capsys.readouterr().err
+
+
+def test_measure_render_writes_each_image_annotated_with_its_targets(tmp_path, capsys, camera):
+    from edge.annotate import class_colour
+
+    image, truths = make_scene("greenhouse", 5, camera, MOUNT).render()
+    tomato = _whole_tomatoes(truths)[0]
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(photos / name), image)
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": list(tomato.box_xyxy)}]))
+    cfg = _write_config(tmp_path, {"tomato": {"method": "known_size", "shape": "sphere", "width_m": tomato.size_m[0]}})
+    out = tmp_path / "annotated"
+    (a, b) = _run(["measure", str(photos), "--boxes", str(boxes), "--config", str(cfg), "--json", "--render", str(out)], capsys)
+    assert a["targets"][0]["status"] == "ok"
+    written = sorted(p.name for p in out.iterdir())
+    assert written == ["0000_a.png", "0001_b.png"]
+    drawn = cv2.imread(str(out / "0000_a.png"))
+    assert drawn.shape == image.shape and not np.array_equal(drawn, image)
+    x1, y1, x2, y2 = (int(round(v)) for v in tomato.box_xyxy)
+    column = drawn[(y1 + y2) // 2, max(0, x1 - 1):x1 + 2].astype(int)  # the box's left edge, in the class colour
+    assert (np.abs(column - class_colour(a["targets"][0]["class_id"])).sum(axis=1) < 60).any()
