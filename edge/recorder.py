@@ -43,9 +43,10 @@ log = logging.getLogger(__name__)
 __all__ = ["Recorder", "RecorderStats", "start_recorder"]
 
 SEGMENT_S = 1.0  # capture time a segment spans before it is closed
-QUEUE_FRAMES = 32  # frames waiting for the writer before new ones are dropped
+QUEUE_MB = 64  # image bytes waiting for the writer before new frames are dropped (~70 VGA frames)
 JPEG_QUALITY = 90  # format: mjpeg
-PNG_COMPRESSION = 1  # zlib level of the lossless PNGs: fast, most of the gain
+PNG_COMPRESSION = 1  # zlib level of the lossless PNGs
+WRITER_NICE = 10  # the writer thread's nice value above the process's: the loop comes first
 MB = 1 << 20
 
 
@@ -86,6 +87,21 @@ def _fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def _lower_thread_priority(nice: int) -> None:
+    """Raise the calling thread's nice value by ``nice`` (Linux gives each thread its own), so
+    that on a busy CPU the loop and the detector run first and the recorder drops frames (counted)
+    rather than slowing them; a no-op where threads cannot be reniced."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except (AttributeError, OSError):
+        pass
+
+
+def _image_bytes(frame: Frame) -> int:
+    return sum(a.nbytes for a in (frame.image, frame.right, frame.depth_m) if a is not None)
 
 
 def _jsonable_target(t) -> dict:
@@ -165,7 +181,7 @@ class Recorder:
 
     def __init__(self, folder: Path, manifest: dict, *, root: Optional[Path] = None, max_mb: float = 4096,
                  min_free_mb: float = 1024, image_format: str = "png", segment_s: float = SEGMENT_S,
-                 queue_frames: int = QUEUE_FRAMES) -> None:
+                 queue_mb: float = QUEUE_MB, writer_nice: int = WRITER_NICE) -> None:
         self.folder = Path(folder)
         self.root = Path(root) if root is not None else self.folder
         self.max_bytes = int(max_mb * MB)
@@ -174,8 +190,12 @@ class Recorder:
         self.image_format = image_format
         self.segment_s = float(segment_s)
         self.manifest = manifest
+        self.writer_nice = int(writer_nice)
         self.stats = RecorderStats()
-        self._queue: queue.Queue = queue.Queue(maxsize=max(1, int(queue_frames)))
+        self._queue: queue.Queue = queue.Queue()
+        self.max_queued_bytes = int(queue_mb * MB)
+        self._queued_bytes = 0  # image bytes of the frames in the queue
+        self._queued_lock = threading.Lock()
         self._segment: Optional[_Segment] = None
         self._next_segment = 0
         self._n = 0
@@ -207,12 +227,15 @@ class Recorder:
         """Queue one processed frame (the loop's thread); dropped and counted when the writer is
         behind. The images are not copied: frames are never written to after capture."""
         raw = frame.raw if frame.raw is not None else frame
-        try:
-            self._queue.put_nowait((raw, result))
-        except queue.Full:
-            self.stats.dropped_queue += 1
+        size = _image_bytes(raw)
+        with self._queued_lock:
+            if self._queued_bytes and self._queued_bytes + size > self.max_queued_bytes:
+                self.stats.dropped_queue += 1
+                return
+            self._queued_bytes += size
+        self._queue.put((raw, result, size))
 
-    def close(self, timeout_s: float = 10.0) -> None:
+    def close(self, timeout_s: float = 30.0) -> None:
         """Write what is queued, close the segment being written; idempotent."""
         thread, self._thread = self._thread, None
         if thread is None:
@@ -232,12 +255,16 @@ class Recorder:
 
     # ----- the writer thread ----------------------------------------------------------------
     def _run(self) -> None:
+        _lower_thread_priority(self.writer_nice)
         while True:
             item = self._queue.get()
             if item is None:
                 break
+            frame, result, size = item
+            with self._queued_lock:
+                self._queued_bytes -= size
             try:
-                self._write(*item)
+                self._write(frame, result)
             except Exception as exc:  # noqa: BLE001 - a failed write never reaches the loop
                 self.stats.dropped_error += 1
                 log.error("%s: writing frame failed: %r", self.folder, exc)
@@ -258,7 +285,11 @@ class Recorder:
             ok, data = c.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16))
             return ("depth.png", data.tobytes()) if ok else ("", b"")
         if self.image_format == "png":
-            ok, data = c.imencode(".png", image, [c.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+            # The "up" filter and run-length deflate: half the time of the default settings on
+            # camera and simulator frames, for about 13 % more bytes.
+            ok, data = c.imencode(".png", image, [c.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION,
+                                                  c.IMWRITE_PNG_FILTER, c.IMWRITE_PNG_FILTER_UP,
+                                                  c.IMWRITE_PNG_STRATEGY, c.IMWRITE_PNG_STRATEGY_RLE])
             ext = "png"
         else:
             ok, data = c.imencode(".jpg", image, [c.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])

@@ -99,7 +99,8 @@ def test_below_the_free_space_margin_frames_are_dropped_until_space_comes_back(t
 
 
 def test_a_writer_behind_drops_and_counts_frames_without_blocking_the_caller(tmp_path, monkeypatch):
-    rec = Recorder(tmp_path / "r", dict(MANIFEST), min_free_mb=0, queue_frames=1)
+    frame_mb = _frame(0).image.nbytes / MB
+    rec = Recorder(tmp_path / "r", dict(MANIFEST), min_free_mb=0, queue_mb=1.5 * frame_mb)  # room for one frame
     entered, release = threading.Event(), threading.Event()
     write = rec._write
 
@@ -113,7 +114,7 @@ def test_a_writer_behind_drops_and_counts_frames_without_blocking_the_caller(tmp
     rec(_frame(0), _result(0))
     assert entered.wait(10)  # the writer holds frame 0
     for i in range(1, 5):
-        rec(_frame(i), _result(i))  # frame 1 waits in the queue, 2..4 find it full
+        rec(_frame(i), _result(i))  # frame 1 waits in the queue, 2..4 find no room
     assert rec.stats.dropped_queue == 3
     release.set()
     rec.close()
