@@ -163,3 +163,9 @@ def test_replay_of_a_folder_that_is_no_recording_exits_2_with_the_reason(tmp_pat
     assert "manifest.json is missing" in got.stderr and "Traceback" not in got.stderr
     got = _edge("replay", str(tmp_path / "nowhere"))
     assert got.returncode == 2 and "no such recording folder" in got.stderr
+
+
+def test_recording_into_a_folder_that_holds_a_recording_exits_2(live_run):
+    rec, _ = live_run
+    got = _edge("run", "--frames", "1", "--record", str(rec))
+    assert got.returncode == 2 and "already holds a recording" in got.stderr and "Traceback" not in got.stderr
