@@ -144,8 +144,9 @@ class RangerCache:
         return self._stereo.prepare
 
     def set_camera(self, camera: CameraModel) -> None:
-        """Use a camera known only once the source is open (an OAK's own calibration)."""
-        self._camera = camera
+        """Use a camera known only once the source is open (an OAK's own calibration, a
+        recording's camera), as the rangers see it (:func:`ranging_camera`)."""
+        self._camera = ranging_camera(camera, self._stereo)
         self._cache.clear()
 
     @property

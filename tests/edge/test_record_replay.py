@@ -169,3 +169,30 @@ def test_recording_into_a_folder_that_holds_a_recording_exits_2(live_run):
     rec, _ = live_run
     got = _edge("run", "--frames", "1", "--record", str(rec))
     assert got.returncode == 2 and "already holds a recording" in got.stderr and "Traceback" not in got.stderr
+
+
+@pytest.mark.parametrize("fmt", ["lossless", "mjpeg"])
+def test_a_stereo_and_depth_recording_under_record_dir_replays(tmp_path, capsys, fmt):
+    from edge import cli
+
+    cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
+    cfg["source"]["url"] = "sim://greenhouse?stereo=0.06&depth=1&fps=0&seed=2&period=1"
+    cfg["camera"]["intrinsics"] = str(REPO / "config" / "sim_camera.yaml")
+    cfg["ranging"] = {"tomato": {"method": ["stereo", "depth_map"], "shape": "sphere", "width_m": 0.065}}
+    cfg["record"] = {"dir": str(tmp_path / "recs"), "format": fmt}
+    path = tmp_path / "stereo.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    assert cli.main(["run", "--config", str(path), "--frames", "8", "--json"]) == 0
+    live = [json.loads(s) for s in capsys.readouterr().out.splitlines()]
+    (folder,) = (tmp_path / "recs").iterdir()  # one recording folder per run, named by its UTC start
+    assert len(folder.name) == len("20261221T031500Z") and folder.name.endswith("Z")
+    (record, *_) = _recorded_records(folder)
+    assert set(record["images"]) == {"left", "right", "depth"}
+    assert cli.main(["replay", str(folder), "--json", "--speed", "max"]) == 0
+    replayed = [json.loads(s) for s in capsys.readouterr().out.splitlines()]
+    assert len(replayed) == 8 and [b["t_ms"] for b in replayed] == [a["t_ms"] for a in live]
+    assert any(t["method"] == "fused" for a in live for t in a["targets"])  # both methods ranged
+    if fmt == "lossless":
+        assert [_targets_mm(b) for b in replayed] == [_targets_mm(a) for a in live]
+    else:  # JPEG pixels: close to the live run, not identical
+        assert [len(b["targets"]) for b in replayed] == pytest.approx([len(a["targets"]) for a in live], abs=2)
