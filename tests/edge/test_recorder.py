@@ -190,3 +190,13 @@ def test_record_dir_resolves_against_the_config_folder(tmp_path):
     cfg = parse_config({"record": {"dir": "recordings", "format": "mjpeg"}}, source="robot.yaml", base_dir=tmp_path)
     assert cfg.record.dir == tmp_path / "recordings" and cfg.record.format == "mjpeg"
     assert json.loads(json.dumps(cfg.to_dict()))["record"]["dir"] == str(tmp_path / "recordings")
+
+
+def test_at_recorded_speed_a_frame_is_not_delivered_before_its_time(tmp_path):
+    frames = [Frame(image=_frame(i).image, t_mono_ns=i * 5_000_000_000, seq=i, source="test://") for i in range(2)]
+    _record(tmp_path / "r", frames)  # captured 5 s apart
+    with ReplaySource(f"replay://{tmp_path / 'r'}") as src:
+        assert src.speed == "recorded" and src.read(0.0).seq == 0  # the first frame at once
+        assert src.read(0.05) is None and not src.ended  # the second is due 5 s later
+    with ReplaySource(f"replay://{tmp_path / 'r'}?speed=max") as src:
+        assert [src.read(0.0).seq, src.read(0.0).seq] == [0, 1] and src.ended
