@@ -314,7 +314,7 @@ class Recorder:
             "result": {"seq": result.seq, "t_ms": result.t_ms, "targets": [_jsonable_target(t) for t in result.targets]},
             "packet": bytes(getattr(result, "packet", b"")).hex(),
         }
-        seg = self._segment_for(frame.t_mono_ns)
+        seg = self._open_segment()
         now = time.time()
         seg.add(f"{stem}.json", json.dumps(record).encode("utf-8"), now)
         for name, data in members:
@@ -328,7 +328,8 @@ class Recorder:
         if seg.bytes >= self.segment_bytes or (seg.t_last_ns - seg.t_first_ns) >= self.segment_s * 1e9:
             self._close_segment()
 
-    def _segment_for(self, t_ns: int) -> _Segment:
+    def _open_segment(self) -> _Segment:
+        """The segment being written, a new one when none is."""
         if self._segment is None:
             self._segment = _Segment(self.folder, self._next_segment, self._n)
             self._next_segment += 1
