@@ -141,9 +141,9 @@ class Recording:
             try:
                 entry = json.loads(line)
             except ValueError:
-                if i == len(lines) - 1:
-                    continue  # the torn last line of a killed recorder
-                raise CameraError(f"{self.folder / INDEX}:{i + 1}: not a JSON line") from None
+                if i != len(lines) - 1:  # (a torn last line is what a killed recorder leaves)
+                    log.warning("%s:%d: not a JSON line: skipped", self.folder / INDEX, i + 1)
+                continue
             path = self.folder / str(entry.get("segment", ""))
             try:
                 size = path.stat().st_size
@@ -264,7 +264,7 @@ class ReplaySource:
                 self._wake.wait(wait)
         try:
             self._next = next(self._frames, None)
-        except CameraError as exc:
+        except (CameraError, OSError, ValueError, KeyError, tarfile.TarError) as exc:  # a damaged segment
             log.error("%s: %s; the replay ends here", self.name, exc)
             self._next = None
         if self._next is None:

@@ -200,3 +200,17 @@ def test_at_recorded_speed_a_frame_is_not_delivered_before_its_time(tmp_path):
         assert src.read(0.05) is None and not src.ended  # the second is due 5 s later
     with ReplaySource(f"replay://{tmp_path / 'r'}?speed=max") as src:
         assert [src.read(0.0).seq, src.read(0.0).seq] == [0, 1] and src.ended
+
+
+def test_a_damaged_segment_ends_the_replay_there_without_an_exception(tmp_path):
+    folder = tmp_path / "r"
+    _record(folder, [_frame(i) for i in range(6)], segment_s=0.05)  # segments of frames 0-1, 2-3, 4-5
+    seg = folder / "seg-00000001.tar"
+    data = bytearray(seg.read_bytes())
+    data[600:700] = b"\xff" * 100  # inside the first member's data: its JSON no longer parses
+    seg.write_bytes(bytes(data))
+    with ReplaySource(f"replay://{folder}?speed=max") as src:
+        seqs = []
+        while (f := src.read(0.0)) is not None:
+            seqs.append(f.seq)
+        assert seqs == [10, 11] and src.ended
