@@ -1,6 +1,7 @@
 """The loop's rate with recording off and on, measured in one run: the embedded default config on
-a cached simulated scene read as fast as the loop goes (``fps=0``), the cases alternated round
-after round on one pipeline so that load from elsewhere falls on all of them alike.
+a cached simulated scene read as fast as the loop goes (``fps=0``), the cases taking turns round
+after round (their order rotated) on one pipeline, so that load from elsewhere falls on all of
+them alike. Compare the ratios, not the absolute rates, between machines.
 
     python benchmarks/record_rate.py [--frames 150] [--rounds 5] [--config CFG]
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import statistics
 import sys
 import tempfile
@@ -58,7 +60,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp, overlap_switch_interval(config.pipeline.overlap):
         pipeline.run(stop, max_frames=100)  # warm-up: the scene's cache, the model's first runs
         for r in range(args.rounds):
-            for case in CASES:
+            for case in CASES[r % len(CASES):] + CASES[:r % len(CASES)]:  # the order rotates each round
                 recorder = None
                 if case != "off":
                     fmt = "jpeg" if case == "mjpeg" else "png"
@@ -77,7 +79,7 @@ def main() -> int:
                     dropped[case] += recorder.stats.dropped_queue
     app.close()
     print(f"loop rate with recording off and on: {config.source.url}, {args.frames} frames x {args.rounds} rounds")
-    print(cpu_summary())
+    print(cpu_summary() + f"; load average {os.getloadavg()[0]:.1f}")
     off = statistics.median(rates["off"])
     for case in CASES:
         med = statistics.median(rates[case])
