@@ -85,7 +85,7 @@ class StereoSetup:
         from dataclasses import replace
 
         left, right = self.rectifier.rectify(frame.image, frame.right)
-        return replace(frame, image=left, right=right)
+        return replace(frame, image=left, right=right, raw=frame)
 
 
 def _source_scheme(config):
@@ -147,8 +147,9 @@ class RangerCache:
         return self._stereo.prepare
 
     def set_camera(self, camera: CameraModel) -> None:
-        """Use a camera known only once the source is open (an OAK's own calibration)."""
-        self._camera = camera
+        """Use a camera known only once the source is open (an OAK's own calibration, a
+        recording's camera), as the rangers see it (:func:`ranging_camera`)."""
+        self._camera = ranging_camera(camera, self._stereo)
         self._cache.clear()
 
     @property

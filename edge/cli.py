@@ -109,7 +109,8 @@ def cmd_run(args) -> int:
 
     try:
         return run_service(args.config, max_frames=args.frames, on_result=on_result,
-                           configure_logging=setup_logging, log_level=args.log_level)
+                           configure_logging=setup_logging, log_level=args.log_level,
+                           record_dir=None if args.record is None else os.path.abspath(args.record))
     finally:
         status.close()
 
@@ -280,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="YAML config (default: config/default.yaml)")
     r.add_argument("--frames", type=int, default=None, help="stop after N processed frames")
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
+    r.add_argument("--record", metavar="DIR", default=None,
+                   help="record every processed frame and its targets into DIR (a new folder; see docs/recording.md)")
     r.set_defaults(func=cmd_run)
 
     m = sub.add_parser("measure", help="detect and range objects in image files (each image answered on its own)")
@@ -296,6 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="range with a nominal camera of this horizontal field of view (no calibration "
                         "needed; a larger sigma). Without it: the --config calibration where it fits the "
                         "image, else the focal length in the photo's EXIF, else range unknown (uncalibrated)")
+    m.add_argument("--render", metavar="DIR", default=None, help="write each image annotated with its targets into DIR (PNG)")
     m.set_defaults(func=cmd_measure)
 
     mo = sub.add_parser("monitor", help="print decoded packets read from a serial URL, or from a socket:// link that connects (--listen)")
@@ -356,6 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     from edge.install import add_service_parser
 
     add_service_parser(sub)
+    from edge.cli_replay import add_replay_parser
+
+    add_replay_parser(sub, setup_logging)
     _with_log_level(p)
     return p
 

@@ -236,6 +236,11 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
     n_images = len(image_paths(args.images))
     progress = Progress("edge measure: images", n_images, stream=None if n_images > 1 else _NOWHERE)
     unreadable = uncalibrated = 0
+    renderer = None
+    if getattr(args, "render", None):
+        from edge.render import FrameRenderer
+
+        renderer = FrameRenderer(args.render)
     for i, (path, frame) in enumerate(_frames(args)):
         if isinstance(frame, str):
             unreadable += 1
@@ -264,6 +269,8 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
                 cam = ImageCamera("uncalibrated", None, str(exc))
         uncalibrated += cam.camera is None
         result = FrameResult(i, 0, i, frame.source, tuple(targets), 0, 0)
+        if renderer is not None:
+            renderer.write(frame.image, targets, name=f"{i:04d}_{Path(frame.source.split(' + ')[0]).stem}.png")
         if args.json:
             out.write(json.dumps({**result.to_json_dict(), "camera": cam.to_json()}) + "\n")
         else:
