@@ -3,11 +3,23 @@ inner corners."""
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
 from edge.camera_model import CameraModel
 from sim.rays import camera_rays
+
+
+#: An 800x600 camera with barrel distortion, tangential terms and its principal point off centre:
+#: the truth of the calibration accuracy benchmark (``benchmarks/calibration_accuracy.py``) and
+#: its test.
+CAMERA_800X600 = CameraModel(
+    np.array([[640.0, 0.0, 408.3], [0.0, 636.5, 296.1], [0.0, 0.0, 1.0]]),
+    np.array([-0.24, 0.07, 0.0011, -0.0008, -0.008]),
+    (800, 600),
+)
 
 
 def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[int, int] = (9, 6),
@@ -74,3 +86,68 @@ def render_chessboard(camera: CameraModel, board_pose_cam, inner_corners: tuple[
     ij = np.array([[i, j] for j in range(ny) for i in range(nx)], dtype=np.float64) * square_m
     obj = np.column_stack([ij, np.zeros(len(ij))]) @ R.T + t
     return img, camera.project(obj)
+
+
+def rodrigues(rvec) -> np.ndarray:
+    """Rotation matrix of an axis-angle vector (written out, not OpenCV's)."""
+    r = np.asarray(rvec, dtype=np.float64)
+    a = float(np.linalg.norm(r))
+    if a < 1e-15:
+        return np.eye(3)
+    k = r / a
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
+
+
+def calibration_poses(camera: CameraModel, cols_rows: tuple[int, int], square_m: float, n: int = 15, tilt_rad: float = 0.6, seed: int = 3):
+    """``n`` board poses (R, t) tilted about an axis that turns round the views, with the board
+    centred on points spread over the image and fully inside it."""
+    rng = np.random.default_rng(seed)
+    cols, rows = cols_rows
+    ys, xs = np.mgrid[0:rows, 0:cols]
+    obj = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)]) * square_m
+    centre = np.array([(cols - 1) / 2 * square_m, (rows - 1) / 2 * square_m, 0.0])
+    w, h = camera.image_size_wh
+    grid = [(u, v) for v in (0.3, 0.5, 0.7) for u in (0.3, 0.5, 0.7)]
+    targets = grid + [(0.35, 0.4), (0.65, 0.6), (0.5, 0.35), (0.4, 0.6), (0.6, 0.4), (0.5, 0.5)]
+    extra = np.random.default_rng(seed + 7919)  # more than 15 views: centres drawn at random
+    targets = (targets + [tuple(extra.uniform(0.3, 0.7, 2)) for _ in range(max(0, n - len(targets)))])[:n]
+    span = (cols + 1) * square_m  # the board with its margin
+    z_lo = 1.6 * span * camera.fx / w
+    poses = []
+    for k, (fu, fv) in enumerate(targets):
+        z_range = (z_lo, 1.6 * z_lo)
+        for _ in range(500):
+            phi = 2 * math.pi * k / n + 0.3
+            rvec = [tilt_rad * math.cos(phi) + rng.uniform(-0.1, 0.1), tilt_rad * math.sin(phi) + rng.uniform(-0.1, 0.1), rng.uniform(-0.3, 0.3)]
+            R = rodrigues(rvec)
+            z = rng.uniform(*z_range)
+            ray = np.array([(fu * w - camera.cx) / camera.fx, (fv * h - camera.cy) / camera.fy, 1.0])
+            t = ray * z - R @ centre
+            uv = camera.project(obj @ R.T + t)
+            m = 0.06 * w
+            if np.all((uv[:, 0] > m) & (uv[:, 0] < w - m) & (uv[:, 1] > m) & (uv[:, 1] < h - m)):
+                break
+            z_range = (z_range[0] * 1.01, z_range[1] * 1.01)
+        poses.append((R, t))
+    return poses
+
+
+def calibration_renders(camera: CameraModel, n: int = 20, seed: int = 0, inner_corners: tuple[int, int] = (9, 6),
+                        square_m: float = 0.025, tilt_rad: float = 0.7, blur_sigma_px: tuple[float, float] = (0.8, 2.2),
+                        noise_sigma: tuple[float, float] = (1.0, 7.0)) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """``n`` photos of a chessboard as a user takes them to calibrate a camera: the board tilted up to
+    about ``tilt_rad`` and spread over the image (:func:`calibration_poses`), each view with its
+    own lens blur (Gaussian PSF, sigma drawn from ``blur_sigma_px``) and sensor noise (Gaussian,
+    sigma in grey levels drawn from ``noise_sigma``). Returns (grayscale uint8 images, true inner
+    corner pixels (N, 2) of each); a seed gives the same set every time."""
+    rng = np.random.default_rng(seed)
+    images, corners = [], []
+    for R, t in calibration_poses(camera, inner_corners, square_m, n=n, tilt_rad=tilt_rad, seed=seed):
+        img, c = render_chessboard(camera, (R, t), inner_corners, square_m, supersample=3,
+                                   blur_sigma=float(rng.uniform(*blur_sigma_px)))
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float64)
+        gray += rng.normal(0.0, float(rng.uniform(*noise_sigma)), gray.shape)
+        images.append(np.clip(np.round(gray), 0, 255).astype(np.uint8))
+        corners.append(c)
+    return images, corners

@@ -32,7 +32,18 @@ log = logging.getLogger(__name__)
 #: sigma 1.5 px brings them to 60-90; sigma 2.5 px to about 20.
 DEFAULT_MIN_SHARPNESS = 50.0
 
-_SUBPIX_HALF_WIN = 5  # cornerSubPix half size: an 11x11 search window (smaller for tiny squares)
+#: cornerSubPix half window as a share of the distance from a corner to its nearest neighbouring
+#: corner in the image (:func:`corner_spacing_px`): each corner gets its own window, so a tilted
+#: board's near and far ends both fit. A larger window holds more of the corner's two edges and
+#: averages more noise and blur away, but takes in more of the edges' curvature (lens distortion)
+#: and of the neighbouring squares: on sharp real photos a third of the spacing fits best, on
+#: blurred and noisy ones half of it. So a view carries its corners refined with
+#: ``_SUBPIX_STEP_SHARE`` and, as alternatives for the calibration to choose from by RMS, with
+#: each of ``_SUBPIX_ALT_SHARES``.
+_SUBPIX_STEP_SHARE = 0.3
+_SUBPIX_ALT_SHARES = (0.2, 0.5)
+_SUBPIX_HALF_MIN, _SUBPIX_HALF_MAX = 2, 30
+PRIMARY_REFINEMENT = f"cornerSubPix, window {_SUBPIX_STEP_SHARE:g} of the square"
 
 
 @dataclass(frozen=True)
@@ -82,22 +93,25 @@ class Board:
         return {"inner_corners_cols_rows": [self.cols, self.rows], "square_m": float(self.square_m)}
 
     def detect(
-        self, image: "ImageLike", name: str = "", min_sharpness: float = DEFAULT_MIN_SHARPNESS
+        self, image: "ImageLike", name: str = "", min_sharpness: float = DEFAULT_MIN_SHARPNESS, sb_alternative: bool = False
     ) -> Union["BoardView", "RejectedView"]:
         """:func:`detect_board` on this board."""
-        return detect_board(image, self, name, min_sharpness)
+        return detect_board(image, self, name, min_sharpness, sb_alternative)
 
 
 @dataclass(frozen=True, eq=False)
 class BoardView:
     """One image in which the board was found: refined corners (N, 2) in OpenCV order, or, for a
-    board whose corners carry ids (ChArUco), the corners found and their ``ids`` (N,), ascending."""
+    board whose corners carry ids (ChArUco), the corners found and their ``ids`` (N,), ascending.
+    ``alternatives``: other estimates of the same corners, ``(how, corners (N, 2))``, see
+    :func:`detect_board`; ``corners_px`` is the one named ``PRIMARY_REFINEMENT``."""
 
     name: str
     corners_px: np.ndarray
     image_size_wh: tuple[int, int]
     sharpness: float
     ids: Optional[np.ndarray] = None
+    alternatives: tuple[tuple[str, np.ndarray], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -161,16 +175,56 @@ def board_sharpness(gray: np.ndarray, corners_px: np.ndarray) -> float:
     return float(lap.var() / contrast**2)
 
 
-def _subpix_window(corners_px: np.ndarray, board: Board) -> tuple[int, int]:
-    """cornerSubPix half window: 5 (an 11x11 window), shrunk so that the window stays inside
-    one square's neighbourhood when the squares are small in the image."""
+def corner_spacing_px(corners_px: np.ndarray, board: Board) -> np.ndarray:
+    """(N,) distance in pixels from each corner to its nearest neighbour along the board's rows
+    and columns (the square size in the image, where that corner is)."""
     grid = np.asarray(corners_px, dtype=np.float64).reshape(board.rows, board.cols, 2)
-    step = min(
-        float(np.min(np.linalg.norm(np.diff(grid, axis=1), axis=2))),
-        float(np.min(np.linalg.norm(np.diff(grid, axis=0), axis=2))),
-    )
-    half = int(max(2, min(_SUBPIX_HALF_WIN, np.floor(0.4 * step))))
-    return (half, half)
+    dx = np.linalg.norm(np.diff(grid, axis=1), axis=2)
+    dy = np.linalg.norm(np.diff(grid, axis=0), axis=2)
+    near = np.full((board.rows, board.cols), np.inf)
+    near[:, :-1] = np.minimum(near[:, :-1], dx)
+    near[:, 1:] = np.minimum(near[:, 1:], dx)
+    near[:-1, :] = np.minimum(near[:-1, :], dy)
+    near[1:, :] = np.minimum(near[1:, :], dy)
+    return near.ravel()
+
+
+def refine_corners(gray: np.ndarray, corners_px: np.ndarray, board: Board, share: float = _SUBPIX_STEP_SHARE) -> np.ndarray:
+    """cornerSubPix on each corner with a half window of ``share`` of its spacing
+    (:func:`corner_spacing_px`), corners of one window size refined together."""
+    cv2 = _cv2()
+    corners = np.asarray(corners_px, dtype=np.float32).reshape(-1, 2)
+    half = np.clip(np.floor(share * corner_spacing_px(corners, board)), _SUBPIX_HALF_MIN, _SUBPIX_HALF_MAX).astype(int)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    out = corners.copy()
+    for hw in np.unique(half):
+        sel = np.flatnonzero(half == hw)
+        pts = corners[sel].reshape(-1, 1, 2).copy()
+        out[sel] = cv2.cornerSubPix(gray, pts, (int(hw), int(hw)), (-1, -1), crit).reshape(-1, 2)
+    return out
+
+
+def _accurate_sb_corners(gray: np.ndarray, board: Board, corners_px: np.ndarray) -> Optional[np.ndarray]:
+    """The sector-based detector's own sub-pixel corners (``CALIB_CB_ACCURACY``), put in the order
+    of ``corners_px``; ``None`` where it does not find the board or its corners do not pair one
+    to one with ``corners_px`` (each within a third of the local square size)."""
+    cv2 = _cv2()
+    # Only the board and a margin of two squares round it are searched: the detector's time
+    # grows with the image area, and nothing outside that margin changes its corners.
+    spacing = corner_spacing_px(corners_px, board)
+    pad = 2.0 * float(np.max(spacing))
+    h, w = gray.shape[:2]
+    x0, y0 = (int(max(0, np.floor(v - pad))) for v in corners_px.min(axis=0))
+    x1, y1 = int(min(w, np.ceil(corners_px[:, 0].max() + pad))), int(min(h, np.ceil(corners_px[:, 1].max() + pad)))
+    found, sb = cv2.findChessboardCornersSB(np.ascontiguousarray(gray[y0:y1, x0:x1]), board.pattern_size, flags=cv2.CALIB_CB_ACCURACY)
+    if not found or sb is None or len(sb) != board.n_corners:
+        return None
+    sb = sb.reshape(-1, 2).astype(np.float32) + np.array([x0, y0], np.float32)
+    d = np.linalg.norm(corners_px[:, None, :] - sb[None, :, :], axis=2)
+    nearest = np.argmin(d, axis=1)
+    ok = len(set(nearest.tolist())) == len(nearest)
+    ok = ok and bool(np.all(d[np.arange(len(nearest)), nearest] < spacing / 3.0))
+    return sb[nearest] if ok else None
 
 
 def detect_board(
@@ -178,10 +232,15 @@ def detect_board(
     board: Board,
     name: str = "",
     min_sharpness: float = DEFAULT_MIN_SHARPNESS,
+    sb_alternative: bool = False,
 ) -> Union[BoardView, RejectedView]:
-    """Find the board's inner corners and refine them (cornerSubPix, 11x11 window); a
-    :class:`RejectedView` with the reason when the board is not found, too few corners are
-    found, or the board is blurred."""
+    """Find the board's inner corners and refine them (:func:`refine_corners`: cornerSubPix with
+    a window that follows the square size); a :class:`RejectedView` with the reason when the
+    board is not found, too few corners are found, or the board is blurred. With
+    ``sb_alternative`` the view also carries other estimates of the same corners, in the same
+    order (``alternatives``): cornerSubPix with each of ``_SUBPIX_ALT_SHARES``, and the
+    sector-based detector's accuracy mode where it finds the board; the intrinsic calibration
+    keeps the set of lowest RMS."""
     cv2 = _cv2()
     name = name or (str(image) if not isinstance(image, np.ndarray) else "image")
     gray = load_gray(image, name)
@@ -202,15 +261,20 @@ def detect_board(
     corners = corners.reshape(-1, 2).astype(np.float32)
     if len(corners) != board.n_corners:
         return RejectedView(name, f"too few corners ({len(corners)} of {board.n_corners})")
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
-    refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).copy(), _subpix_window(corners, board), (-1, -1), crit)
-    refined = refined.reshape(-1, 2)
+    refined = refine_corners(gray, corners, board)
     sharp = board_sharpness(gray, refined)
     if sharp < min_sharpness:
         return RejectedView(
             name, f"blurred (variance of Laplacian on the board {sharp:.0f} < {min_sharpness:.0f}): hold still or add light"
         )
-    return BoardView(name, refined, (w, h), sharp)
+    alternatives: list[tuple[str, np.ndarray]] = []
+    if sb_alternative:
+        for share in _SUBPIX_ALT_SHARES:
+            alternatives.append((f"cornerSubPix, window {share:g} of the square", refine_corners(gray, corners, board, share)))
+        sb = _accurate_sb_corners(gray, board, refined)
+        if sb is not None:
+            alternatives.append(("findChessboardCornersSB accuracy mode", sb))
+    return BoardView(name, refined, (w, h), sharp, alternatives=tuple(alternatives))
 
 
 def detect_views(
@@ -218,15 +282,17 @@ def detect_views(
     board: Board,
     names: Optional[Sequence[str]] = None,
     min_sharpness: float = DEFAULT_MIN_SHARPNESS,
+    sb_alternative: bool = False,
 ) -> tuple[list[Optional[BoardView]], list[RejectedView]]:
     """Detect the board in each image. Returns one entry per image (``None`` where rejected) and
-    the rejections; views whose size differs from the first found view's are rejected too."""
+    the rejections; views whose size differs from the first found view's are rejected too.
+    ``sb_alternative``: see :func:`detect_board` (chessboards only)."""
     views: list[Optional[BoardView]] = []
     rejected: list[RejectedView] = []
     size: Optional[tuple[int, int]] = None
     for i, img in enumerate(images):
         nm = names[i] if names is not None else (Path(img).name if not isinstance(img, np.ndarray) else f"image{i}")
-        res = board.detect(img, nm, min_sharpness)
+        res = board.detect(img, nm, min_sharpness, sb_alternative=True) if sb_alternative else board.detect(img, nm, min_sharpness)
         if isinstance(res, BoardView):
             if size is None:
                 size = res.image_size_wh

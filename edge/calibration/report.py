@@ -140,8 +140,8 @@ def _limits(values: Sequence[float], pad: float = 0.05, zero: bool = False) -> t
 
 
 def intrinsics_report(result, background: Optional[np.ndarray] = None) -> np.ndarray:
-    """Corner coverage over the image (every view's corners, empty 3x3 regions in red) beside
-    a bar chart of the per-view reprojection errors."""
+    """Corner coverage over the image (every view's corners, empty 3x3 regions in red) with each
+    corner's residual vector (magnified), beside a bar chart of the per-view reprojection errors."""
     cv2 = _cv2()
     w, h = result.image_size_wh
     scale = min(1.0, 520.0 / w)
@@ -167,18 +167,32 @@ def intrinsics_report(result, background: Optional[np.ndarray] = None) -> np.nda
         cv2.line(left, (i * cw // 3, 0), (i * cw // 3, ch), _GREY, 1)
         cv2.line(left, (0, i * ch // 3), (cw, i * ch // 3), _GREY, 1)
     rng = np.random.default_rng(7)
-    for v in result.views:
+    residuals = list(getattr(result, "residuals_px", ()) or ())
+    # Residual vectors (detected minus reprojected corner), magnified so the largest is 20 px
+    # long; a bad view stands out as long or aligned arrows, drawn red like its bar.
+    rmax = max((float(np.max(np.linalg.norm(r, axis=1))) for r in residuals if len(r)), default=0.0)
+    gain = 20.0 / rmax if rmax > 0 else 0.0
+    med = float(np.median(result.per_view_errors_px)) if result.per_view_errors_px else 0.0
+    for k, v in enumerate(result.views):
         color = tuple(int(c) for c in rng.integers(40, 220, 3))
         pts = v.corners_px * scale
         for p in pts:
             cv2.circle(left, (int(round(p[0])), int(round(p[1]))), 2, color, -1, 16)
         hull = cv2.convexHull(np.round(pts).astype(np.int32).reshape(-1, 1, 2))
         cv2.polylines(left, [hull], True, color, 1, 16)
+        if k < len(residuals) and gain > 0:
+            bad = result.per_view_errors_px[k] > max(3 * med, 1.0)
+            for p, r in zip(pts, residuals[k]):
+                tip = p + np.asarray(r) * gain
+                cv2.arrowedLine(left, (int(round(p[0])), int(round(p[1]))), (int(round(tip[0])), int(round(tip[1]))),
+                                _RED if bad else _BLACK, 1, 16, tipLength=0.25)
     lines = [
         f"{result.model}: fx {result.K[0, 0]:.1f} fy {result.K[1, 1]:.1f} cx {result.K[0, 2]:.1f} cy {result.K[1, 2]:.1f}",
         f"RMS {result.rms_px:.3f} px, {len(result.views)} views, {len(result.rejected)} rejected, "
         f"coverage {result.coverage.fraction:.0%}",
     ]
+    if gain > 0:
+        lines.append(f"arrows: residuals x{gain:.0f} (largest {rmax:.2f} px)")
     if region_names:
         lines.append("no corners in red regions: put the board there")
     _text_box(left, lines, (4, 4), 0.42)

@@ -10,7 +10,7 @@ from edge.calibration.chessboard import Board
 from edge.calibration.ground import calibrate_ground
 from edge.calibration.intrinsics import calibrate_intrinsics
 from edge.camera_model import MountPose
-from tests.edge.calibration.sim_boards import TRUE_CAMERA, calibration_poses, floor_board_pose, render_views
+from tests.edge.calibration.sim_boards import TRUE_CAMERA, calibration_poses, corner_rms_to_truth, floor_board_pose, render_views
 
 BOARD = Board(9, 6, 0.025)
 
@@ -47,10 +47,7 @@ def test_distortion_recovered_where_it_matters(sim_result):
 def test_detected_corners_match_the_rendered_truth(sim_result, sim_views):
     _, truth = sim_views
     for view, c in zip(sim_result.views, truth):
-        d = view.corners_px
-        if np.linalg.norm(d[0] - c[0]) > np.linalg.norm(d[-1] - c[0]):
-            d = d[::-1]  # the detector may start from the opposite corner
-        assert float(np.sqrt(np.mean(np.sum((d - c) ** 2, axis=1)))) < 0.2
+        assert corner_rms_to_truth(view.corners_px, c) < 0.2
 
 
 def test_fisheye_model_runs_and_writes_its_model(sim_views):
