@@ -78,7 +78,7 @@ def main(argv=None) -> int:
         rows = []
         t0 = time.perf_counter()
         res = calibrate_intrinsics(images, BOARD)
-        rows.append((f"ours ({'SB' if res.corner_refinement != 'cornerSubPix' else 'subpix'})", res.K, res.rms_px, len(res.views), time.perf_counter() - t0))
+        rows.append((f"ours ({'SB' if 'SB' in res.corner_refinement else res.corner_refinement.split('window ')[-1].split(' ')[0]})", res.K, res.rms_px, len(res.views), time.perf_counter() - t0))
         for name, sb in (("plain subpix", False), ("plain SB", True)):
             t0 = time.perf_counter()
             K, rms, n = plain(images, sb)

@@ -5,7 +5,8 @@ For 1, 2, 4, 8 and 16 tomato boxes (each under 5 % of the image, from the simula
 the time to range all of them with ``StereoRanger`` (coarse pass, narrowed fine pass with its
 left-right check, cluster statistic, sphere alignment) against one full-frame SGBM (3-way, SGBM's
 own LR check) plus the boxes' median disparity; medians over repeats. Accuracy: the tomato
-centre's range error, ROI vs the full-frame box median (seed 001's method).
+centre's range error, ROI vs the full-frame box median (the method of Buribayev et al.,
+"Calculating Distance to Tomato Using Stereo Vision for Automatic Harvesting").
 
     python benchmarks/stereo_roi.py [--threads 1] [--repeats 7] [--max-disparity 128]
 """

@@ -27,7 +27,8 @@ every target it sends with a range (coasted ones, flagged ``FLAG_PREDICTED``, in
 
 Figures (errors in metres, range minus the truth object's range): RMS and median |error| of
 the raw ranges (``raw_rel``: median |error| / range), of the tracker's ranges and of ``ma4``
-(seed 003's smoothing: the mean of the last four raw ranges of the same truth object, from its
+(the smoothing of "A Real-Time Object Distance Measurement Using a Monocular Camera": the mean
+of the last four raw ranges of the same truth object, from its
 fourth measurement on); ``1s``/``2s``: share of raw and of filtered errors within 1 and 2 sigma
 of the sigma sent with them; ``sw_100``: track id changes per truth object per 100 frames in
 which it was tracked; ``ok``: share of detections ranged; ``n``: raw ranges. Each figure is the

@@ -170,7 +170,7 @@ def fold_softmax_shift(model) -> int:
     for n in drop:
         g.node.remove(n)
     used = {i for n in g.node for i in n.input}
-    for i in [i for i in g.initializer if i.name in unread and i.name not in used]:  # no longer read
+    for i in [i for i in g.initializer if i.name in unread and i.name not in used]:  # read by no node after the fold
         g.initializer.remove(i)
     gone = {o for n in drop for o in n.output}
     for v in [v for v in g.value_info if v.name in gone]:

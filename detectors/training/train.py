@@ -202,7 +202,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--depths", type=int, nargs=4, default=[1, 2, 2, 1])
     ap.add_argument("--no-ignore-boxes", action="store_true",
                     help="treat the synthetic folder's ignore boxes (ignore/*.txt: barely seen or tiny "
-                         "objects) as background, as runs before session 4 did")
+                         "objects) as background instead of ignoring them (for comparison runs)")
     ap.add_argument("--act", choices=("silu", "relu"), default="silu",
                     help="activation; relu folds into int8 convolutions (see detectors.training.quantize); "
                          "with --init-weights from a SiLU model the weights carry over and adapt")

@@ -288,7 +288,7 @@ def add_calibrate_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--report", default=None, help="PNG report: board axes and the floor's horizon")
     g.set_defaults(func=cmd_ground)
 
-    r = sub.add_parser("row-curve", help="fit distance against the contact pixel row (seed 002)")
+    r = sub.add_parser("row-curve", help="fit distance against the contact pixel row (a two-exponential curve, as in Said et al. 2012)")
     r.add_argument("--samples", required=True, help="CSV with columns row_px,distance_m")
     r.add_argument("--model", choices=["exp2", "poly3"], default="exp2", help="exp2: a*e^(b*v)+c*e^(f*v); poly3: cubic")
     r.add_argument("--image-size", default=None, help="WIDTHxHEIGHT the rows were measured at (rows rescale for other sizes)")

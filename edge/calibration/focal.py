@@ -1,4 +1,5 @@
-"""Seed 000's one-shot focal length, for users without a chessboard: photograph an object of
+"""The one-shot focal length of "Distance Estimation System by using Mono Camera for Warehouse
+Mobile Robot", for users without a chessboard: photograph an object of
 known width W at a known distance R (measured along the optical axis, to the object's front
 face) and f = R·w_px/W. It ignores lens distortion and assumes the principal point is at the
 image centre, so it is a stop-gap: calibrate with a chessboard when you can.
@@ -125,7 +126,7 @@ def one_shot_focal(
     height_m: Optional[float] = None,
     class_name: Optional[str] = None,
 ) -> FocalResult:
-    """f = R·w_px/W from one photo (seed 000). Without ``box_xyxy`` the box is the most
+    """f = R·w_px/W from one photo (the known-size pinhole relation). Without ``box_xyxy`` the box is the most
     confident detection of ``detector`` (a callable image -> Detections). With ``height_m``,
     fy comes from the box height the same way; otherwise fy = fx (square pixels)."""
     if not (distance_m > 0 and np.isfinite(distance_m)):

@@ -1,4 +1,5 @@
-"""``edge calibrate row-curve``: read (contact row, distance) samples, fit seed 002's curve with
+"""``edge calibrate row-curve``: read (contact row, distance) samples, fit the curve of Said, Sundaraj
+and Wahab ("Depth Estimation for a Mobile Platform Using Monocular Vision", 2012) with
 :func:`edge.ranging.row_curve.fit_row_curve`, and report residuals and the valid row range.
 
 The samples CSV has two columns, ``row_px,distance_m`` (a header line is optional; ``#`` starts

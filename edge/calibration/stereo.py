@@ -1,5 +1,6 @@
 """Stereo calibration: both intrinsics, the right camera's pose relative to the left, and the
-rectification that makes the rows of the two images line up (seed 001's set-up).
+rectification that makes the rows of the two images line up (the set-up of Buribayev et al.,
+"Calculating Distance to Tomato Using Stereo Vision for Automatic Harvesting").
 
 Pairs are matched by their sorted order (``left01.jpg`` with ``right01.jpg``). Each camera's
 intrinsics are calibrated from every view in which that camera sees the board (or fixed from

@@ -1,4 +1,6 @@
-"""``ground_plane`` (seeds 002, 003): where the ray through the box's floor contact meets the floor.
+"""``ground_plane``: where the ray through the box's floor contact meets the floor (after Said,
+Sundaraj and Wahab, "Depth Estimation for a Mobile Platform Using Monocular Vision", 2012, and
+"A Real-Time Object Distance Measurement Using a Monocular Camera").
 
 The camera sits at the mount's height with its pitch and roll; ``MountPose.floor_in_cam`` gives
 the floor as n·p = d in the camera frame (n up, d = -height). The contact pixel is the box's

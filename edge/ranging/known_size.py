@@ -1,4 +1,5 @@
-"""``known_size`` (seed 000): range an object of known real size from the size of its box.
+"""``known_size``: range an object of known real size from the size of its box (the method of
+"Distance Estimation System by using Mono Camera for Warehouse Mobile Robot").
 
 Pinhole closed form (no distortion, a face parallel to the image): Z = fx·W/w_px (or fy·H/h_px),
 X = Z(u-cx)/fx, Y = Z(v-cy)/fy, sigma_Z = Z·sigma_w/w_px.

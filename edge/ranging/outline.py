@@ -12,7 +12,8 @@ Plate and cuboid orientation (``facing``):
 
 - ``robot`` (the default): the face is vertical and faces the robot's forward axis (outward
   normal = robot -x, width along robot y, height along robot z), taken from the mount. With a
-  level mount this is a face parallel to the image plane, seed 000's fronto-parallel model; with a
+  level mount this is a face parallel to the image plane, the fronto-parallel model of the
+  mono-camera warehouse paper (docs/ranging.md, reference 1); with a
   tilted camera it is what labels on shelves and boxes on the floor actually do (they stand
   upright) where "facing the camera" would tilt them back by the pitch and bias the height.
 - ``camera``: the face is perpendicular to the ray to its centre, its width axis horizontal in

@@ -1,7 +1,8 @@
-"""``row_curve`` (seed 002): the floor distance as a fitted function of the contact row.
+"""``row_curve``: the floor distance as a fitted function of the contact row (after Said,
+Sundaraj and Wahab, "Depth Estimation for a Mobile Platform Using Monocular Vision", 2012).
 
-d(v) = a·e^(b·v) + c·e^(f·v) (``exp2``, seed 002's eq. 7) or a cubic in v (``poly3``), where v is
-the box's bottom edge (the object's base) in pixel rows of the (distorted) image, as the seed
+d(v) = a·e^(b·v) + c·e^(f·v) (``exp2``, the paper's eq. 7) or a cubic in v (``poly3``), where v is
+the box's bottom edge (the object's base) in pixel rows of the (distorted) image, as the paper
 measures it. The curve is fitted from calibration samples (``fit_row_curve``) placed along the
 image's centre line, where the row of a floor point depends only on its forward distance. So d is
 read as the forward distance along the floor, from the point below the optical centre, in the

@@ -1,5 +1,6 @@
-"""``stereo`` (seed 001, done properly): range a box from a rectified stereo pair by matching
-only the band of the image the box needs.
+"""``stereo``: range a box from a rectified stereo pair by matching only the band of the image
+the box needs (the stereo set-up of Buribayev et al., "Calculating Distance to Tomato Using
+Stereo Vision for Automatic Harvesting", with ROI matching instead of a full-frame disparity).
 
 Per box:
 

@@ -99,7 +99,7 @@ def test_fewer_bottlenecks_keep_the_first_ones_and_every_shape_fits():
 @pytest.mark.parametrize("sep", [False, True], ids=["full-head", "separable-head"])
 def test_a_wider_network_is_refused_and_init_from_prunes_a_checkpoint(tmp_path: Path, sep):
     """init_from cuts every narrower space, head branches of either form included (the separable
-    head's narrower branches used to be refused)."""
+    head's narrower branches too)."""
     old_cfg, new_cfg = (ModelConfig(**{**c.to_dict(), "head_sep": sep}) for c in (OLD, NEW))
     old, _ = _old_model_with_dead_channels(3, old_cfg, new_cfg)
     with pytest.raises(ValueError, match="can only be narrower"):

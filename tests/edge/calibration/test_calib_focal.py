@@ -1,4 +1,5 @@
-"""Seed 000's one-shot focal length f = R·w_px/W."""
+"""The one-shot focal length f = R·w_px/W of "Distance Estimation System by using Mono Camera
+for Warehouse Mobile Robot"."""
 
 from __future__ import annotations
 

@@ -12,13 +12,13 @@ from edge.errors import CalibrationError, ConfigError
 
 
 def projection_samples(h_m=0.5, pitch_deg=20.0, f_px=500.0, cy=239.5, dists=np.linspace(0.6, 3.0, 12)):
-    """Seed 002's projection model by hand: a floor point d ahead is seen at angle atan(h/d)
+    """The projection model of Said, Sundaraj and Wahab (2012) by hand: a floor point d ahead is seen at angle atan(h/d)
     below the horizon, pitch_deg of which the tilt takes up."""
     rows = [cy + f_px * math.tan(math.atan2(h_m, d) - math.radians(pitch_deg)) for d in dists]
     return np.array(rows), np.asarray(dists)
 
 
-# Seed 002 reports ±1.56 % for its exp2 fit over 10-155 cm; the cubic fits such curves worse.
+# Said, Sundaraj and Wahab (2012) report ±1.56 % for its exp2 fit over 10-155 cm; the cubic fits such curves worse.
 @pytest.mark.parametrize("model, tol_rel", [("exp2", 0.02), ("poly3", 0.10)])
 def test_fit_follows_the_projection_model(model, tol_rel):
     rows, dist = projection_samples()

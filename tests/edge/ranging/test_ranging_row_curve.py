@@ -1,4 +1,4 @@
-"""row_curve: fitting (exp2 from a known curve, seed 002's projection model, poly3), the curve
+"""row_curve: fitting (exp2 from a known curve, the projection model of Said, Sundaraj and Wahab (2012), poly3), the curve
 file, and the ranger's conversion of a forward floor distance into camera-frame XYZ."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from edge.camera_model import MountPose
 from edge.errors import CalibrationError
 from edge.ranging import RowCurve, RowCurveRanger, fit_row_curve
 
-# Seed 002's fitted curve (eq. 7, cm) in metres: d = 0.7721·e^(-0.02447 v) + 0.7556·e^(-0.003776 v)
+# Said, Sundaraj and Wahab's fitted curve (2012, eq. 7, cm) in metres: d = 0.7721·e^(-0.02447 v) + 0.7556·e^(-0.003776 v)
 SEED_EXP2 = (0.7721, -0.02447, 0.7556, -0.003776)
 
 
@@ -45,13 +45,13 @@ def test_exp2_on_noisy_samples():
 
 
 def test_exp2_fits_seed_projection_model_far_better_than_poly3():
-    # Seed 002 eq. 6: y = h·tan(beta + 2·alpha·(n-1-v)/(n-1)); its set-up: h = 11.5 cm, pitch
+    # Said, Sundaraj and Wahab (2012) eq. 6: y = h·tan(beta + 2·alpha·(n-1-v)/(n-1)); its set-up: h = 11.5 cm, pitch
     # 24 deg, n = 480 rows; with a 40 deg vertical field of view beta = 90 - 24 - 20 = 46 deg.
     n, h = 480, 0.115
     alpha, beta = math.radians(20.0), math.radians(46.0)
     v = np.arange(0.0, n, 10.0)
     y = h * np.tan(beta + 2 * alpha * (n - 1 - v) / (n - 1))
-    keep = y <= 1.55  # the seed's 10-155 cm
+    keep = y <= 1.55  # the paper's 10-155 cm
     v, y = v[keep], y[keep]
     exp2 = fit_row_curve(v, y, "exp2")
     poly3 = fit_row_curve(v, y, "poly3")
