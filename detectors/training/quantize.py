@@ -76,12 +76,14 @@ def calibration_images(folders: Iterable[Path], n: int, seed: int = 0) -> list[P
     return picked
 
 
-def float_nodes(model_path: Path) -> list[str]:
-    """Names of the nodes that stay float: the box decoding after the network and the stem."""
+def float_nodes(model_path: Path, shown: Optional[Path] = None) -> list[str]:
+    """Names of the nodes that stay float: the box decoding after the network and the stem.
+    ``shown`` is the file an error names (the user's model, where ``model_path`` is a
+    pre-processed copy of it)."""
     import onnx
 
     graph = onnx.load(str(model_path)).graph
-    return decode_nodes(graph, model_path) + stem_nodes(graph)
+    return decode_nodes(graph, shown or model_path) + stem_nodes(graph)
 
 
 def decode_nodes(graph, model_path: Path) -> list[str]:
@@ -212,7 +214,7 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model_path), str(pre), skip_symbolic_shape=True)
-        keep_float = float_nodes(pre)
+        keep_float = float_nodes(pre, shown=model_path)
         quantize_static(
             str(pre), str(out_path), Reader(),
             quant_format=QuantFormat.QDQ, per_channel=True,

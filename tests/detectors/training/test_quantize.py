@@ -238,3 +238,19 @@ def test_cli_bad_calibration_folder_exits_2(tmp_path: Path, capsys) -> None:
     assert exc.value.code == 2
     assert "none holds no images" in capsys.readouterr().err
     assert not (tmp_path / "q.onnx").exists()
+
+
+def test_cli_refuses_a_model_not_from_our_exporter_naming_the_file(tmp_path: Path, capsys) -> None:
+    """A model from another exporter (here a hand-built graph without our node names, as an
+    Ultralytics export has) is refused with exit 2, and the message names the user's file (not
+    the pre-processed copy the tool works on)."""
+    from tests.detectors.onnx_builders import build_random_conv_yolo
+
+    fp = build_random_conv_yolo(tmp_path / "theirs.onnx", (64, 64))
+    calib = image_folder(tmp_path / "calib", 2, seed=0)
+    with pytest.raises(SystemExit) as exc:
+        main(["--model", str(fp), "--out", str(tmp_path / "q.onnx"), "--calib", str(calib), "--n", "2"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{fp}: no convolution named /model/" in err and "detectors.training.export" in err
+    assert not (tmp_path / "q.onnx").exists()
