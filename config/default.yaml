@@ -1,7 +1,7 @@
 # edgerange: the embedded default configuration.
 #
 # `edge run` uses this file when no --config is given. It runs the whole loop with no hardware:
-# a simulated greenhouse camera (a tomato row), the bundled detector model, mono ranging, and the link on an
+# a simulated greenhouse camera, the bundled detector model, mono ranging, and the link on an
 # in-memory loopback port. Copy it, change source.url, camera.intrinsics and link.url, and you
 # have a config for a real robot (see config/examples/ and docs/config.md for every key).
 # Check a config with `edge check-config FILE`. Relative paths are relative to this file's folder.
