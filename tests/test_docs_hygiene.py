@@ -28,7 +28,9 @@ HISTORY = [
     re.compile(r"\bused to be\b", re.I),
     re.compile(r"\bformerly\b", re.I),
     re.compile(r"\banymore\b", re.I),
+    re.compile(r"\bat the time of writing\b", re.I),
     re.compile(r"\bwas [\w-]+ before\b", re.I),
+    re.compile(r"\bthe old (?:[\w.+%-]+ ){0,3}(?:floor|bias|model|file|code|version|value|default)\b", re.I),
     # the papers are cited by title and authors (docs/ranging.md, References), not by seed file
     re.compile(r"\bseeds? 0\d\d\b", re.I),
 ]
@@ -102,11 +104,13 @@ def test_the_scanner_finds_what_it_is_for():
     bad = [
         "int8 model of sessions 5 and 6", "as runs before session 4 did", "this was previously done",
         "the key is no longer read", "as in seed 002's eq. 7", "see /work/main/cache", "its window was 5 before",
+        "the old 0.1 px floor gave 49 %",
     ]
     for line in bad:
         assert _scan("docs/x.md", [line]), line
     assert _scan("docs/x.md", ["written to /tmp/x.png"]) and not _scan("tests/x_test.py", ["f = '/tmp/x.txt'"])
-    good = ["session.run of the model", "one camera session of the data set", "--seeds 1000000 1000200", "the seed can be off"]
+    good = ["session.run of the model", "one camera session of the data set", "--seeds 1000000 1000200", "the seed can be off",
+            "a bad one is rejected, the old one keeps running"]
     for line in good:
         assert not _scan("docs/x.md", [line]), line
 

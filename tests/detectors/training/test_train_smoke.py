@@ -239,7 +239,8 @@ def test_thin_stride4_branch_with_fewer_bins_trains_and_exports_what_it_decodes(
 
 def test_a_training_run_leaves_the_bundled_model_alone_unless_told_to_copy(tmp_path: Path) -> None:
     """The run's ONNX goes into its run folder; only ``--export-out`` copies it elsewhere (a
-    fine-tune with the old default silently replaced the shipped int8 file with a float one)."""
+    default that wrote over the bundled file would replace the shipped int8 file with a float one
+    on every fine-tune)."""
     import hashlib
 
     from detectors.training.train import REPO_ROOT

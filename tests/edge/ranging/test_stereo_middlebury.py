@@ -95,8 +95,8 @@ def test_object_boxes_beat_the_full_frame_box_median(measured):
 
 def test_the_reported_sigma_covers_the_disparity_error(measured):
     """Sigma coverage on real pairs (the calibration term is 0 here: the pairs are exactly
-    rectified): 76 % of the box errors within 1 sigma, 95 % within 2 at the time of writing
-    (a normal error: 68.3 / 95.4 %; with the old 0.1 px floor 49 / 78 %)."""
+    rectified): 76 % of the box errors within 1 sigma, 95 % within 2 (measured)
+    (a normal error: 68.3 / 95.4 %; a 0.1 px sigma floor would give 49 / 78 %)."""
     err, sig = measured["sigma"].T
     z = np.abs(err) / sig
     c1, c2 = float(np.mean(z <= 1)), float(np.mean(z <= 2))
