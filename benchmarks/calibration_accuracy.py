@@ -8,7 +8,8 @@ The photos are rendered through ``sim.chessboard.CAMERA_800X600`` (800x600, fx 6
 cx 408.3, cy 296.1, k1 -0.24, k2 0.07, p1 0.0011, p2 -0.0008, k3 -0.008) by
 ``sim.chessboard.calibration_renders``: the board tilted up to about 40 degrees and spread over
 the image, each view with its own lens blur (sigma 0.8-2.2 px) and sensor noise (sigma 1-7 grey
-levels). Seeds from 500 on are not used by the tests. The pipelines:
+levels). The test (tests/edge/calibration/test_calib_accuracy.py) renders seed 600; the
+benchmark starts at 500. The pipelines:
 
 - ``ours``: what ``edge calibrate intrinsics`` runs;
 - ``plain subpix``: findChessboardCorners (adaptive threshold, normalise), cornerSubPix with

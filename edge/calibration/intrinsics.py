@@ -179,7 +179,11 @@ def calibrate_from_views(
         hows = list(dict.fromkeys(how for v in views for how, _ in v.alternatives))
         for how in hows:
             alt_views = [replace(v, corners_px=dict(v.alternatives).get(how, v.corners_px), alternatives=()) for v in views]
-            alt = _solve(cv2, objs, [v.corners_px for v in alt_views], size, fisheye)
+            try:
+                alt = _solve(cv2, objs, [v.corners_px for v in alt_views], size, fisheye)
+            except cv2.error as exc:  # an alternative that does not converge is left out
+                log.info("%s: corners from %s not used: %s", what, how, exc)
+                continue
             log.info("%s: RMS %.4f px with corners from %s", what, alt[0], how)
             if alt[0] < best[0]:
                 best, best_views, refinement = alt, alt_views, how
