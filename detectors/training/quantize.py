@@ -1,8 +1,12 @@
 """Static int8 quantization of an exported detector (onnxruntime's QDQ format).
 
-    python -m detectors.training.quantize --model $CACHE/runs/relu1/edgerange-n_416x544.onnx \
+    python -m detectors.training.quantize --model $CACHE/out/real3_448x608.onnx \
         --out detectors/models/edgerange-n.onnx \
-        --calib $CACHE/synth_v3 ../shared/data/tomato/train
+        --calib $CACHE/synth_code ../shared/data/tomato/train
+
+The model is a float ONNX detector from ``detectors.training.export`` or from another exporter
+(Ultralytics, YOLOv5): in our files the network is the nodes named ``/model/...``; in others it
+is everything up to the head's last learned convolutions (:func:`head_decode_nodes`).
 
 Weights become int8 per output channel, activations uint8 with ranges measured (min/max) on
 calibration images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``).
@@ -87,11 +91,59 @@ def float_nodes(model_path: Path, shown: Optional[Path] = None) -> list[str]:
 
 
 def decode_nodes(graph, model_path: Path) -> list[str]:
-    """Names of the nodes after the network (the box decoding) in ``graph`` (of ``model_path``)."""
-    if not any(n.op_type == "Conv" and n.name.startswith(NETWORK_PREFIX) for n in graph.node):
-        raise QuantizeError(f"{model_path}: no convolution named {NETWORK_PREFIX}...: "
-                            "not a model exported by detectors.training.export")
-    return [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
+    """Names of the nodes after the network (the box decoding) in ``graph`` (of ``model_path``):
+    in a file from ``detectors.training.export`` every node outside ``NETWORK_PREFIX``; in another
+    exporter's file (Ultralytics, YOLOv5) every node downstream of the network's last learned
+    convolutions (:func:`head_decode_nodes`)."""
+    if any(n.op_type == "Conv" and n.name.startswith(NETWORK_PREFIX) for n in graph.node):
+        return [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
+    nodes = head_decode_nodes(graph)
+    if not nodes:
+        raise QuantizeError(f"{model_path}: no box decoding found after the network's last convolutions: "
+                            "not a YOLO detection model")
+    return [n.name for n in nodes]
+
+
+def _is_dfl_conv(node, init) -> bool:
+    """A DFL expectation written as a convolution (as Ultralytics exports it): 1x1, one output
+    channel, the fixed weights 0, 1, ..., k-1."""
+    from onnx import numpy_helper
+
+    if node.op_type != "Conv" or len(node.input) < 2 or node.input[1] not in init:
+        return False
+    w = numpy_helper.to_array(init[node.input[1]])
+    return w.ndim == 4 and w.shape[0] == 1 and w.shape[2:] == (1, 1) and np.array_equal(w.ravel(), np.arange(w.shape[1]))
+
+
+def head_decode_nodes(graph) -> list:
+    """The nodes downstream of the head's last convolutions, in graph order: the head
+    convolutions are the learned ones (not a DFL expectation, :func:`_is_dfl_conv`) from which
+    no other learned convolution can be reached. What follows them (reshapes, concatenations,
+    the DFL softmax and expectation, anchor offsets and strides, sigmoids, an NMS) is decoding."""
+    init = {i.name: i for i in graph.initializer}
+    readers: dict[str, list] = {}
+    for n in graph.node:
+        for i in n.input:
+            readers.setdefault(i, []).append(n)
+
+    def downstream(node) -> dict[int, object]:
+        seen: dict[int, object] = {}
+        stack = list(node.output)
+        while stack:
+            for r in readers.get(stack.pop(), ()):
+                if id(r) not in seen:
+                    seen[id(r)] = r
+                    stack.extend(r.output)
+        return seen
+
+    learned = [n for n in graph.node if n.op_type == "Conv" and not _is_dfl_conv(n, init)]
+    learned_ids = {id(n) for n in learned}
+    after: dict[int, object] = {}
+    for conv in learned:
+        below = downstream(conv)
+        if not learned_ids & below.keys():
+            after.update(below)
+    return [n for n in graph.node if id(n) in after]
 
 
 def stem_nodes(graph) -> list[str]:
@@ -101,8 +153,8 @@ def stem_nodes(graph) -> list[str]:
     first = [n for n in graph.node if n.op_type == "Conv" and n.input[0] in inputs]
     names = [n.name for n in first]
     outs = {o for n in first for o in n.output}
-    names += [n.name for n in graph.node if n.op_type in ("Relu", "Sigmoid", "Mul") and n.input[0] in outs
-              and n.name.startswith(NETWORK_PREFIX)]
+    names += [n.name for n in graph.node if n.op_type in ("Relu", "Sigmoid", "Mul")
+              and any(i in outs for i in n.input)]
     return names
 
 
@@ -180,6 +232,24 @@ def fold_softmax_shift(model) -> int:
     return folded
 
 
+def _name_nodes(path: Path) -> None:
+    """Give every unnamed node of the model at ``path`` a unique name (in place): the nodes that
+    stay float are named to the quantizer, and some exporters leave nodes unnamed."""
+    import onnx
+
+    model = onnx.load(str(path))
+    taken = {n.name for n in model.graph.node if n.name}
+    unnamed = [n for n in model.graph.node if not n.name]
+    for i, n in enumerate(unnamed):
+        name = f"{n.op_type}_{i}"
+        while name in taken:
+            name += "_"
+        n.name = name
+        taken.add(name)
+    if unnamed:
+        onnx.save(model, str(path))
+
+
 def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> dict:
     """Quantize ``model_path`` into ``out_path`` with ``images`` as calibration data. Returns the
     metadata written (the float model's, plus ``quantization``)."""
@@ -214,6 +284,7 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model_path), str(pre), skip_symbolic_shape=True)
+        _name_nodes(pre)
         keep_float = float_nodes(pre, shown=model_path)
         quantize_static(
             str(pre), str(out_path), Reader(),
@@ -247,7 +318,8 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", type=Path, required=True, help="float ONNX from detectors.training.export")
+    ap.add_argument("--model", type=Path, required=True,
+                    help="float ONNX detector (from detectors.training.export, Ultralytics or YOLOv5)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--calib", type=Path, nargs="+", required=True,
                     help="training image folders (never the measuring sets)")

@@ -240,17 +240,90 @@ def test_cli_bad_calibration_folder_exits_2(tmp_path: Path, capsys) -> None:
     assert not (tmp_path / "q.onnx").exists()
 
 
-def test_cli_refuses_a_model_not_from_our_exporter_naming_the_file(tmp_path: Path, capsys) -> None:
-    """A model from another exporter (here a hand-built graph without our node names, as an
-    Ultralytics export has) is refused with exit 2, and the message names the user's file (not
-    the pre-processed copy the tool works on)."""
+
+def test_a_model_from_another_exporter_is_quantized(tmp_path: Path) -> None:
+    """A graph not made by our exporter (unnamed nodes, no /model/ prefix, as other exporters
+    write them): its convolutions become int8, what follows the head convolution stays float,
+    and the outputs agree with the float model's."""
     from tests.detectors.onnx_builders import build_random_conv_yolo
 
-    fp = build_random_conv_yolo(tmp_path / "theirs.onnx", (64, 64))
+    fp = build_random_conv_yolo(tmp_path / "theirs.onnx", (64, 96))
+    q = tmp_path / "int8.onnx"
+    quantize_model(fp, q, calibration_images([image_folder(tmp_path / "calib", 12, 3)], 12))
+    m_q = onnx.load(str(q))
+    producers = {o: n for n in m_q.graph.node for o in n.output}
+    convs = [n for n in m_q.graph.node if n.op_type == "Conv"]
+    assert len(convs) == 4
+    stem = [n for n in convs if n.input[0] == m_q.graph.input[0].name]
+    assert len(stem) == 1 and stem[0].input[1] in {i.name for i in m_q.graph.initializer}  # float
+    for n in (n for n in convs if n is not stem[0]):
+        assert producers[n.input[1]].op_type == "DequantizeLinear", n.name  # int8 weights
+    # after the head: Reshape, Sigmoid, Mul in float (no QuantizeLinear between them)
+    tail = [n.op_type for n in m_q.graph.node][-3:]
+    assert tail == ["Reshape", "Sigmoid", "Mul"]
+    assert not [n for n in m_q.graph.node if n.op_type == "QuantizeLinear" and producers.get(n.input[0]) is not None
+                and producers[n.input[0]].op_type in ("Reshape", "Sigmoid")]
+    blob = np.random.default_rng(4).random((1, 3, 64, 96), dtype=np.float32)
+    out_fp, out_q = _run(fp, blob)[0], _run(q, blob)[0]
+    assert np.corrcoef(out_q[4:].ravel(), out_fp[4:].ravel())[0, 1] > 0.995
+
+
+def test_an_ultralytics_form_export_is_quantized(tmp_path: Path) -> None:
+    """Our network with the decoding in the form an Ultralytics export has (the DFL bins on
+    their own axis, a Softmax over them) and Ultralytics-style node names (``/model.0/...``):
+    the decoding after the head is found and kept float, and the int8 outputs agree with the
+    float ones."""
+    from detectors.training.quantize import head_decode_nodes
+
+    fp = export_onnx(_varied_model(0), tmp_path / "fp.onnx", (64, 96), names=["tomato", "label", "box"],
+                     reference_decode=True)
+    m = onnx.load(str(fp))
+    for n in m.graph.node:
+        n.name = n.name.replace("/model/", "/model.0/")
+    theirs = tmp_path / "theirs.onnx"
+    onnx.save(m, str(theirs))
+    decode_ops = {n.op_type for n in head_decode_nodes(m.graph)}
+    assert {"Softmax", "Sigmoid", "Concat"} <= decode_ops and "Conv" not in decode_ops
+    q = tmp_path / "int8.onnx"
+    quantize_model(theirs, q, calibration_images([image_folder(tmp_path / "calib", 24, 2)], 24))
+    m_q = onnx.load(str(q))
+    producers = {o: n for n in m_q.graph.node for o in n.output}
+    softmax = [n for n in m_q.graph.node if n.op_type == "Softmax"]
+    assert softmax and all(producers[n.input[0]].op_type != "DequantizeLinear" for n in softmax)
+    blob = np.random.default_rng(9).random((1, 3, 64, 96), dtype=np.float32)
+    out_fp, out_q = _run(fp, blob)[0], _run(q, blob)[0]
+    assert out_fp[4:].std() > 0.1
+    assert np.corrcoef(out_q[4:].ravel(), out_fp[4:].ravel())[0, 1] > 0.995
+    assert np.median(np.abs(out_q[:4] - out_fp[:4])) < 0.25
+
+
+def test_the_head_rule_finds_our_exporters_decoding(tmp_path: Path) -> None:
+    """On our own export, the rule for other exporters' files (what follows the last learned
+    convolutions) finds the decoding our node-name prefix marks: every node that computes on the
+    head's output (the rest of the prefix's nodes build constants: anchors, shapes)."""
+    from detectors.training.quantize import NETWORK_PREFIX, head_decode_nodes
+
+    fp = export_onnx(_varied_model(2), tmp_path / "fp.onnx", (64, 64), names=["tomato", "label", "box"])
+    graph = onnx.load(str(fp)).graph
+    by_prefix = {n.name: n.op_type for n in graph.node if not n.name.startswith(NETWORK_PREFIX)}
+    by_head = {n.name: n.op_type for n in head_decode_nodes(graph)}
+    assert by_head and set(by_head) <= set(by_prefix)
+    compute = {k for k, op in by_prefix.items() if op in ("Exp", "MatMul", "Div", "Sigmoid", "ReduceMax", "Sub")}
+    assert compute and compute <= set(by_head)
+    assert not any(n.op_type == "Conv" for n in head_decode_nodes(graph))
+
+
+def test_cli_refuses_a_model_without_a_network_naming_the_file(tmp_path: Path, capsys) -> None:
+    """A file with no convolution (nothing to quantize, no head to find) is refused with exit 2,
+    and the message names the user's file (not the pre-processed copy the tool works on)."""
+    from tests.detectors.onnx_builders import build_constant_yolo
+
+    fp = build_constant_yolo(tmp_path / "theirs.onnx", "v8", np.zeros((1, 7, 84), np.float32), (64, 64),
+                             ["tomato", "label", "box"])
     calib = image_folder(tmp_path / "calib", 2, seed=0)
     with pytest.raises(SystemExit) as exc:
         main(["--model", str(fp), "--out", str(tmp_path / "q.onnx"), "--calib", str(calib), "--n", "2"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert f"{fp}: no convolution named /model/" in err and "detectors.training.export" in err
+    assert f"{fp}: no box decoding found" in err
     assert not (tmp_path / "q.onnx").exists()
