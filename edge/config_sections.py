@@ -436,7 +436,7 @@ class TrackingConfig(_Section):
     enabled: bool = True
     iou_min: Annotated[float, Field(gt=0, le=1)] = 0.3
     max_missed: Annotated[int, Field(ge=0, le=1000)] = 3
-    keep_lost_frames: Annotated[int, Field(ge=0, le=10000)] = 30
+    keep_lost_frames: Optional[Annotated[int, Field(ge=0, le=10000)]] = None
     high_confidence: Fraction = 0.25
     low_confidence: Fraction = 0.1
     filter: bool = True
@@ -453,7 +453,7 @@ class TrackingConfig(_Section):
             raise PydanticCustomError(
                 "tracking", "low_confidence {low} is above high_confidence {high}",
                 {"low": self.low_confidence, "high": self.high_confidence})
-        if self.keep_lost_frames < self.max_missed:
+        if self.keep_lost_frames is not None and self.keep_lost_frames < self.max_missed:
             raise PydanticCustomError(
                 "tracking", "keep_lost_frames {keep} is below max_missed {missed}",
                 {"keep": self.keep_lost_frames, "missed": self.max_missed})

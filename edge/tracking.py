@@ -9,7 +9,22 @@ weak detection continues a track but never starts one, and one that continues no
 (ByteTrack's background); below ``low_confidence`` a detection is not used at all. Only strong
 detections start tracks.
 
-A pair is possible when the class is the same and the boxes overlap by at least ``iou_min``.
+Camera shake moves every box of a frame alike (1 deg of pitch is ~10 px at a 600 px focal
+length), often by more than a small or distant box's height, so that a stacked neighbour's box
+overlaps a track's last box better than its own object's. Before associating, the tracker
+estimates that common image shift from the boxes themselves (camera-motion compensation in the
+manner of BoT-SORT: Aharon, Orfaig and Bobrovsky, "BoT-SORT: Robust Associations Multi-Pedestrian
+Tracking", who register whole images; here the votes are box displacements): every pair of a
+track and a detection of its class close by votes for the displacement between their centres,
+and the displacement that most tracks agree on (at least ``_SHIFT_MIN_TRACKS``, within
+``_SHIFT_TOL_PX``) is taken, refined as the median of its voters. Overlaps are computed with the
+tracks' boxes moved by it.
+
+A pair is possible when the class is the same and the boxes overlap by at least ``iou_min``, or
+when the smaller of the two boxes lies within the larger (at least ``_CONTAIN_MIN`` of its area
+inside): an occluder that cuts one side of a box leaves a smaller box inside the track's last one
+(and the whole box, when the occluder has gone, holds the cut one), which overlaps it by less
+than ``iou_min`` but is the same object (a cut box's range is then gated, below).
 Possible pairs are taken greedily best first, by IoU plus a bonus for 3D agreement (the track's
 predicted position and the measured one: ``0.5 * (1 - d2 / gate_chi2)`` for a squared Mahalanobis
 distance d2 within the gate). Overlap leads: in a stack of like boxes at one range, or a cluster
@@ -22,7 +37,8 @@ nearest first, whatever the overlap: camera shake moves a small box (a shelf lab
 than its size from one frame to the next, while its position stays where the track predicts it.
 
 A track missed for more than ``max_missed`` frames is lost: no longer sent, but kept for
-``keep_lost_frames`` frames in all (ByteTrack's track buffer), so that an object that was hidden
+``keep_lost_frames`` frames in all (ByteTrack's track buffer; off by default: on the simulated
+sequences a lost track's grown prediction takes a neighbour as often as its own object back), so that an object that was hidden
 or undetected for a while gets its own id back. Only a filtered track can be found again (any
 other ends once it is lost), and only by 3D agreement: after both stages and the 3D stage above, the strong detections still left
 are paired with the lost tracks whose predicted position gates them (the filter has fused
@@ -88,7 +104,66 @@ _TIER_NO_3D, _W_3D = 2.0, 0.5
 # the differences of noisy positions, and after a few of them (or a wrong pairing among them) a
 # prediction a few frames on is further off than nothing at all.
 _COAST_AFTER = 6
+# A detection box with at least this share of its area inside a track's box, or the other way
+# round, may continue it (a box cut back by an occluder, or whole again); it ranks below any pair
+# that overlaps by iou_min.
+_CONTAIN_MIN = 0.8
+# The common image shift (camera shake): voted by track/detection pairs of one class whose
+# centres are at most _SHIFT_RADIUS box sizes (of the track's box, at least _SHIFT_RADIUS_MIN_PX)
+# apart; taken when at least _SHIFT_MIN_TRACKS tracks vote for it within _SHIFT_TOL_PX.
+_SHIFT_RADIUS, _SHIFT_RADIUS_MIN_PX = 1.5, 20.0
+_SHIFT_TOL_PX = 5.0
+_SHIFT_MIN_TRACKS = 2
 _NO_PAIR = -1.0
+
+
+def _inside_share(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """(N, M): the share of each box of ``a`` (N, 4) that lies inside each box of ``b`` (M, 4)
+    (0 for a box of no area)."""
+    lt = np.maximum(a_xyxy[:, None, :2], b_xyxy[None, :, :2])
+    rb = np.minimum(a_xyxy[:, None, 2:], b_xyxy[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0.0, None), axis=2)
+    area = np.prod(np.clip(a_xyxy[:, 2:] - a_xyxy[:, :2], 0.0, None), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(area[:, None] > 0, inter / area[:, None], 0.0)
+
+
+def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes: np.ndarray,
+                   det_classes: np.ndarray) -> np.ndarray:
+    """The common shift (dx, dy) in pixels from the tracks' last boxes to this frame's boxes:
+    every track/detection pair of one class whose centres lie within ``_SHIFT_RADIUS`` times the
+    track box's larger side (at least ``_SHIFT_RADIUS_MIN_PX``) votes for the displacement of
+    their centres; the displacement with the most tracks voting within ``_SHIFT_TOL_PX`` wins
+    (ties: the smaller one), refined as the median of those votes (one per track, its nearest).
+    (0, 0) when fewer than ``_SHIFT_MIN_TRACKS`` tracks agree: too little to tell a shake from
+    objects moving on their own."""
+    if len(track_boxes) < _SHIFT_MIN_TRACKS or len(det_boxes) == 0:
+        return np.zeros(2)
+    tc = (track_boxes[:, :2] + track_boxes[:, 2:]) / 2
+    dc = (det_boxes[:, :2] + det_boxes[:, 2:]) / 2
+    d = dc[None, :, :] - tc[:, None, :]  # (tracks, detections, 2)
+    size = np.max(track_boxes[:, 2:] - track_boxes[:, :2], axis=1)
+    radius = np.maximum(_SHIFT_RADIUS * size, _SHIFT_RADIUS_MIN_PX)
+    ok = (track_classes[:, None] == det_classes[None, :]) & (np.hypot(d[..., 0], d[..., 1]) <= radius[:, None])
+    rows, cols = np.nonzero(ok)
+    if len(np.unique(rows)) < _SHIFT_MIN_TRACKS:
+        return np.zeros(2)
+    votes, voter = d[rows, cols], rows
+    # For each candidate shift (each vote), the tracks with a vote within the tolerance.
+    near = np.hypot(*(votes[:, None, :] - votes[None, :, :]).transpose(2, 0, 1)) <= _SHIFT_TOL_PX
+    support = np.array([len(np.unique(voter[near[k]])) for k in range(len(votes))])
+    best = support.max()
+    if best < _SHIFT_MIN_TRACKS:
+        return np.zeros(2)
+    cands = np.nonzero(support == best)[0]
+    k = cands[np.argmin(np.hypot(votes[cands, 0], votes[cands, 1]))]
+    inliers = np.nonzero(near[k])[0]
+    chosen = {}
+    for j in inliers:  # one vote per track: the one nearest the candidate
+        e = float(np.hypot(*(votes[j] - votes[k])))
+        if voter[j] not in chosen or e < chosen[voter[j]][0]:
+            chosen[voter[j]] = (e, j)
+    return np.median(votes[[j for _, j in chosen.values()]], axis=0)
 
 
 @dataclass
@@ -120,15 +195,16 @@ class Tracker:
 
     ``iou_min`` in (0, 1]: the least IoU between a track's last box and a new box to be the same
     object. ``max_missed`` >= 0: how many consecutive frames a track may go undetected (coasting)
-    and stay active. ``keep_lost_frames`` >= ``max_missed``: how many it is kept in all, unsent,
-    to be found again by its predicted position. ``mount``: the camera's pose on the robot (its optical centre is where the
+    and stay active. ``keep_lost_frames`` >= ``max_missed`` (None: ``max_missed``, nothing kept
+    after coasting): how many it is kept in all, unsent, to be found again by its predicted
+    position. ``mount``: the camera's pose on the robot (its optical centre is where the
     lines of sight start). ``filter`` False: ids only, every field passed through as measured and
     nothing coasted. ``send`` ``raw``: the filter runs (for association) but what was measured is
     sent, and nothing is coasted. ``first_track_id`` is the first id handed out (1 unless a test
     wants to start near the wrap); ``clock_ns`` is the send-time clock of ``predict_to_send``.
     """
 
-    def __init__(self, iou_min: float = 0.3, max_missed: int = 3, *, keep_lost_frames: int = 30,
+    def __init__(self, iou_min: float = 0.3, max_missed: int = 3, *, keep_lost_frames: Optional[int] = None,
                  mount: Optional[MountPose] = None,
                  filter: bool = True, send: str = "filtered", high_confidence: float = 0.25,
                  low_confidence: float = 0.1, accel_sigma_mps2: float = 1.0, speed_sigma_mps: float = 2.0,
@@ -137,6 +213,7 @@ class Tracker:
         self.iou_min = _check_fraction("iou_min", iou_min, lo_open=True)
         if isinstance(max_missed, bool) or not isinstance(max_missed, int) or max_missed < 0:
             raise ConfigError(f"tracking.max_missed: {max_missed!r} is not an integer >= 0")
+        keep_lost_frames = max_missed if keep_lost_frames is None else keep_lost_frames
         if isinstance(keep_lost_frames, bool) or not isinstance(keep_lost_frames, int) or keep_lost_frames < max_missed:
             raise ConfigError(f"tracking.keep_lost_frames: {keep_lost_frames!r} is not an integer >= max_missed "
                               f"({max_missed})")
@@ -168,6 +245,7 @@ class Tracker:
         self._next_id = first_track_id
         self._tracks: dict[int, _Track] = {}  # by track id, oldest first
         self._last_t_ns: Optional[int] = None
+        self._shift_px = np.zeros(2)  # this frame's common image shift of the tracks' boxes
         self.gated_total = 0  # measurements not fused because they fell outside the gate
 
     @property
@@ -219,11 +297,19 @@ class Tracker:
         """Pair scores of one class's tracks (rows) and detections (columns); ``_NO_PAIR`` where
         the boxes overlap less than ``iou_min``. With ``by_3d`` the boxes need not overlap: only
         the pairs whose 3D positions agree are possible, scored by how well."""
-        iou = box_iou_xyxy(np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4),
-                           np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4))
+        trk_boxes = np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4) \
+            + np.tile(self._shift_px, 2)
+        det_boxes = np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4)
+        iou = box_iou_xyxy(trk_boxes, det_boxes)
         score = np.full(iou.shape, _NO_PAIR)
         preds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        candidates = np.ones(iou.shape, dtype=bool) if by_3d else iou >= self.iou_min
+        if by_3d:
+            candidates = np.ones(iou.shape, dtype=bool)
+        else:
+            # the smaller box inside the larger: cut back by an occluder, or whole again after one
+            inside = np.maximum(_inside_share(det_boxes, trk_boxes).T, _inside_share(trk_boxes, det_boxes))
+            candidates = (iou >= self.iou_min) | (inside >= _CONTAIN_MIN)
+            iou = np.where(iou >= self.iou_min, iou, iou - 1.0)  # a contained box ranks below every overlap
         for r, c in zip(*np.nonzero(candidates)):
             trk, m = tracks[r], meas[idx[c]]
             if trk.kf is None or m is None:
@@ -278,6 +364,12 @@ class Tracker:
         low = [i for i, t in enumerate(targets) if self.low_confidence <= t.confidence < self.high_confidence]
         live = [trk for trk in self._tracks.values() if trk.missed <= self.max_missed]
         lost = [trk for trk in self._tracks.values() if trk.missed > self.max_missed]
+        seen = [trk for trk in live if trk.missed == 0]  # boxes of the last frame: one shake apart
+        self._shift_px = image_shift_px(
+            np.array([trk.last.box_xyxy for trk in seen], dtype=np.float64).reshape(-1, 4),
+            np.array([trk.class_id for trk in seen], dtype=np.int64),
+            np.array([targets[i].box_xyxy for i in high + low], dtype=np.float64).reshape(-1, 4),
+            np.array([int(targets[i].class_id) for i in high + low], dtype=np.int64))
         pairs = self._associate(live, targets, high, meas, t_ns)
         taken = {id(trk) for trk, _ in pairs}
         pairs += self._associate([trk for trk in live if id(trk) not in taken], targets, low, meas, t_ns)
@@ -336,10 +428,15 @@ class Tracker:
         idx = [i for _, i in pairs if int(targets[i].class_id) == trk.class_id]
         if not idx:
             return False
-        if np.any(self._scores([trk], targets, idx, meas, t_ns) >= 0.0):
-            return True
-        return trk.kf is not None and trk.kf.n_fused >= trk.kf.gate_after \
-            and bool(np.any(self._scores([trk], targets, idx, meas, t_ns, by_3d=True) >= 0.0))
+        overlaps = self._scores([trk], targets, idx, meas, t_ns)[0] >= 0.0
+        if not self._findable(trk):
+            return bool(np.any(overlaps))
+        # A track whose filter gates is a duplicate only where the detection is where it predicts
+        # its object: in a cluster of like objects (tomatoes) a neighbour's box overlaps a briefly
+        # hidden object's, but its position is the neighbour's.
+        agrees = self._scores([trk], targets, idx, meas, t_ns, by_3d=True)[0] >= 0.0
+        unplaced = np.array([meas[i] is None for i in idx])
+        return bool(np.any(agrees | (overlaps & unplaced)))
 
     def _continue(self, trk: _Track, t: Target, m, t_ns: int) -> Target:
         """Fuse the track's new detection and make the target to send."""

@@ -17,7 +17,7 @@ from edge.errors import ConfigError
 from edge.filter3d import measurement_covariance
 from edge.metrics import box_iou_xyxy, greedy_match
 from edge.pipeline import Pipeline
-from edge.tracking import Tracker
+from edge.tracking import Tracker, image_shift_px
 from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, RangeResult, Target
 from tests.fakes import dets as fake_dets
 from tests.fakes import frame as fake_frame
@@ -161,6 +161,41 @@ def test_track_is_matched_once_and_a_duplicate_gets_a_new_id():
     b, c = tr.update([tgt(100, 100), tgt(101, 100)], 2)
     assert b.track_id == a.track_id  # the identical box wins (higher IoU)
     assert c.track_id not in (0, a.track_id)
+
+
+# ----- camera shake and cut boxes --------------------------------------------------------------------
+def test_image_shift_is_the_displacement_most_tracks_agree_on():
+    tracks = np.array([[100, 100, 120, 112], [100, 112, 120, 124], [200, 50, 230, 70], [400, 300, 440, 330]], float)
+    classes = np.zeros(4, np.int64)
+    dets = tracks + np.array([3.0, -7.0, 3.0, -7.0])
+    extra = np.array([[120, 100, 140, 112]], float)  # a new object beside the first
+    d = image_shift_px(tracks, classes, np.vstack([dets, extra]), np.zeros(5, np.int64))
+    assert d == pytest.approx([3.0, -7.0])
+    # another class does not vote; one track alone is not enough to tell shake from motion
+    assert image_shift_px(tracks, classes, dets, np.ones(4, np.int64)) == pytest.approx([0.0, 0.0])
+    assert image_shift_px(tracks[:1], classes[:1], dets[:1], classes[:1]) == pytest.approx([0.0, 0.0])
+
+
+def test_a_shaken_stack_of_like_boxes_keeps_its_ids():
+    # A column of four 20 x 12 px boxes stacked without gaps; camera shake moves the whole image
+    # by 10 px up and down between frames: by box overlap alone each box would be handed its
+    # neighbour's track (IoU with the neighbour 10/14 above the own one's 2/22).
+    stack = [(300, 100 + 12 * k) for k in range(4)]
+    frames = [[tgt(x, y + (10 if j % 2 else 0), w=20, h=12) for x, y in stack] for j in range(12)]
+    ids = run(Tracker(), frames)
+    assert all(f == ids[0] for f in ids)
+    assert len(set(ids[0])) == 4
+
+
+def test_a_box_cut_back_by_an_occluder_continues_its_track_as_one_target():
+    tr = Tracker()
+    (a,) = tr.update([tgt(100, 100, w=40, h=40)], FRAME_NS)
+    (b,) = tr.update([tgt(101, 100, w=40, h=40)], 2 * FRAME_NS)
+    cut = tr.update([tgt(121, 100, w=20, h=40, confidence=0.4)], 3 * FRAME_NS)  # left half hidden: IoU 0.5 -> 0.49
+    cut2 = tr.update([tgt(131, 101, w=10, h=40, confidence=0.4)], 4 * FRAME_NS)  # IoU 0.25, all inside
+    assert [t.track_id for t in cut] == [a.track_id] and [t.track_id for t in cut2] == [a.track_id]
+    (back,) = tr.update([tgt(102, 100, w=40, h=40)], 5 * FRAME_NS)
+    assert back.track_id == a.track_id == b.track_id
 
 
 # ----- ids: never 0, wrapping, never a live one ----------------------------------------------------
@@ -605,6 +640,7 @@ def test_tracker_output_is_nearest_first():
         ("high_confidence", 1.5, "high_confidence"),
         ("keep_lost_frames", -1, "keep_lost_frames"),
         ("keep_lost_frames", 2, "keep_lost_frames"),  # below max_missed (3)
+        ("keep_lost_frames", 1.5, "keep_lost_frames"),
     ],
 )
 def test_bad_tracking_config_names_the_key(tmp_path, key, value, match):
