@@ -118,7 +118,8 @@ def letterbox_geometry(
         raise ValueError(f"input_hw must be positive, got {input_hw}")
     src_h, src_w = int(source_hw[0]), int(source_hw[1])
     ratio = min(in_h / src_h, in_w / src_w)
-    new_w, new_h = int(round(src_w * ratio)), int(round(src_h * ratio))
+    # at least one pixel each way: a very thin image (4x10000) still resizes
+    new_w, new_h = max(1, int(round(src_w * ratio))), max(1, int(round(src_h * ratio)))
     pad_w, pad_h = in_w - new_w, in_h - new_h
     if auto:
         pad_w, pad_h = pad_w % stride, pad_h % stride

@@ -3,15 +3,21 @@ configuration checks them, :class:`drivers.sim.SimSource` runs them)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from edge.urls import parse_url
 
-__all__ = ["MOTION_SCENES", "SIM_OPTIONS", "SimUrl", "parse_sim_url"]
+__all__ = ["MOTION_SCENES", "SIM_OPTIONS", "SIM_SCENES", "SimUrl", "parse_sim_url"]
 
 SIM_OPTIONS = ("seed", "fps", "stereo", "depth", "loop", "period", "noise", "cache", "motion")
 #: The moving robots of ``?motion=`` (``sim.sequences.MOTIONS``) and the scene each drives through.
 MOTION_SCENES = {"agv": "warehouse", "harvester": "greenhouse"}
+#: The scenes ``sim://KIND`` renders (``sim.scenes.SCENE_KINDS``; named here so that checking a
+#: URL imports no simulator).
+SIM_SCENES = ("greenhouse", "warehouse")
+#: Ranges of the numeric options: frame rate (0: as fast as read), stereo baseline, scene period.
+_MAX_FPS, _MAX_BASELINE_M, _MAX_PERIOD_S = 1000.0, 10.0, 86400.0
 
 
 @dataclass(frozen=True)
@@ -57,8 +63,16 @@ def parse_sim_url(url: str, error: type[Exception] = ValueError) -> SimUrl:
         cache=q.flag("cache", False),
         motion=(q.get("motion") or "").lower(),
     )
-    if sim.fps < 0 or sim.baseline_m < 0 or sim.period_s <= 0:
-        raise error(f"{url}: fps and stereo must be >= 0 and period > 0")
+    if sim.kind not in SIM_SCENES:
+        raise error(f"{url}: unknown scene {sim.kind!r}; expected " + " or ".join(f"sim://{k}" for k in SIM_SCENES))
+    numbers = (sim.fps, sim.baseline_m, sim.period_s)
+    if not all(math.isfinite(v) for v in numbers) or not (
+        0 <= sim.fps <= _MAX_FPS and 0 <= sim.baseline_m <= _MAX_BASELINE_M and 0 < sim.period_s <= _MAX_PERIOD_S
+    ):
+        raise error(f"{url}: fps must be in 0..{_MAX_FPS:g}, stereo in 0..{_MAX_BASELINE_M:g} (metres) "
+                    f"and period in (0, {_MAX_PERIOD_S:g}] (seconds)")
+    if not 0 <= sim.seed < 2**32:
+        raise error(f"{url}: seed must be in 0..{2**32 - 1}")
     if sim.motion and MOTION_SCENES.get(sim.motion) != sim.kind:
         forms = ", ".join(f"sim://{scene}?motion={m}" for m, scene in MOTION_SCENES.items())
         raise error(f"{url}: motion {sim.motion!r} is not a motion of this scene; choose from {forms}")

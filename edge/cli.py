@@ -7,7 +7,6 @@ and `--help` are fast. Exit codes: 0 ok, 1 runtime failure, 2 usage or configura
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
@@ -92,6 +91,7 @@ def _install_stop_handlers(stop: threading.Event) -> None:
 
 
 def cmd_run(args) -> int:
+    from edge.results import strict_json
     from edge.service import run_service
 
     status = _StatusLine(sys.stderr)
@@ -99,7 +99,7 @@ def cmd_run(args) -> int:
 
     def on_result(pipeline, result) -> None:
         if args.json:
-            out.write(json.dumps(result.to_json_dict()) + "\n")
+            out.write(strict_json(result.to_json_dict()) + "\n")
             out.flush()
         status.update(pipeline, result)
 
@@ -127,43 +127,14 @@ def _image_paths(items: Sequence[str]) -> list[Path]:
     return paths
 
 
-def _load_boxes(path: str, names: Sequence[str]):
-    import numpy as np
-
-    from edge.types import Detections
-
-    p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{p}: boxes file not found") from exc
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{p}: not valid JSON: {exc}") from exc
-    if not isinstance(data, list):
-        raise ConfigError(f'{p}: expected a list of {{"class": ..., "box_xyxy": [x1, y1, x2, y2]}}')
-    xyxy, cls, conf = [], [], []
-    for i, item in enumerate(data):
-        if not isinstance(item, dict) or "class" not in item or "box_xyxy" not in item:
-            raise ConfigError(f'{p}: [{i}]: expected {{"class": name, "box_xyxy": [x1, y1, x2, y2]}}')
-        name, box = item["class"], item["box_xyxy"]
-        if name not in names:
-            raise ConfigError(f"{p}: [{i}].class: {name!r} is not one of {list(names)}")
-        if not (isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)):
-            raise ConfigError(f"{p}: [{i}].box_xyxy: expected 4 numbers, got {box!r}")
-        if not (box[2] > box[0] and box[3] > box[1]):
-            raise ConfigError(f"{p}: [{i}].box_xyxy: needs x2 > x1 and y2 > y1, got {box}")
-        xyxy.append(box)
-        cls.append(list(names).index(name))
-        conf.append(float(item.get("confidence", 1.0)))
-    return Detections(np.array(xyxy, np.float32).reshape(-1, 4), np.array(conf, np.float32), np.array(cls, np.int32), tuple(names))
-
-
 def cmd_measure(args) -> int:
     from edge.app import (
         RangerCache, build_detector, camera_from_config, check_ranging_names, mount_from_config,
         ranging_camera, stereo_from_config,
     )
+    from edge.measure_input import load_boxes
     from edge.pipeline import FrameResult, Pipeline
+    from edge.results import strict_json
 
     config = _load(args.config)
     setup_logging(args.log_level or config.log.level)
@@ -178,7 +149,7 @@ def cmd_measure(args) -> int:
         names = detector.names
     else:
         names = tuple(config.detector.names) if config.detector.names else _model_names(config)
-        boxes = _load_boxes(args.boxes, names)
+        boxes = load_boxes(args.boxes, names)
     ranger_pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
     results = []
     for i, frame in enumerate(_measure_frames(args)):
@@ -189,7 +160,7 @@ def cmd_measure(args) -> int:
         results.append(FrameResult(i, 0, i, frame.source, tuple(targets), 0, 0))
     for r in results:
         if args.json:
-            print(json.dumps(r.to_json_dict()))
+            print(strict_json(r.to_json_dict()))
         else:
             print(f"{r.source}: {len(r.targets)} targets")
             for t in r.targets:

@@ -21,6 +21,7 @@ The full reference is docs/config.md.
 from __future__ import annotations
 
 import difflib
+import logging
 import os
 import sys
 from collections.abc import Mapping as AbcMapping
@@ -28,7 +29,6 @@ from pathlib import Path
 from typing import Annotated, Any, Iterable, Literal, Optional, Union, get_args, get_origin
 
 import annotated_types
-import yaml
 from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 
@@ -51,6 +51,7 @@ from edge.config_sections import (
     StereoConfig,
     TrackingConfig,
 )
+from edge.config_yaml import brief, parse_yaml, read_text
 from edge.errors import ConfigError
 from edge.ranging.registry import METHODS
 from edge.urls import url_scheme
@@ -79,6 +80,8 @@ __all__ = [
     "parse_config",
     "url_scheme",
 ]
+
+log = logging.getLogger("edge.config")
 
 # ----- checks across sections --------------------------------------------------------------------
 Problem = tuple[tuple[Union[str, int], ...], str]
@@ -121,9 +124,33 @@ def _file_checks(cfg: Config) -> list[Problem]:
         (("ranging", name, "curve_file"), e.curve_file, "fit one with `edge calibrate`")
         for name, e in cfg.ranging.items()
     ]
-    return [
-        (loc, f"{path}: file not found ({hint})") for loc, path, hint in files if path is not None and not path.is_file()
+    problems = [
+        (loc, f"{path}: file not found ({hint})") for loc, path, hint in files if path is not None and not _is_file(path)
     ]
+    if cfg.camera.intrinsics is not None and not problems:
+        problems += _intrinsics_problems(cfg.camera.intrinsics)
+    return problems
+
+
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except (OSError, ValueError):  # a name too long for the file system, a NUL byte
+        return False
+
+
+def _intrinsics_problems(path: Path) -> list[Problem]:
+    """camera.intrinsics must be a calibration `edge run` can read (not merely a file)."""
+    from edge.camera_model import CameraModel
+
+    try:
+        data = parse_yaml(read_text(path, str(path), what="calibration file"), str(path))
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping with image_size_wh, camera_matrix, dist_coeffs")
+        CameraModel.from_dict(data, where=str(path))
+    except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
+        return [(("camera", "intrinsics"), f"not a camera calibration: {exc}")]
+    return []
 
 
 def _load_curve_files(cfg: Config) -> tuple[Config, list[Problem]]:
@@ -214,14 +241,14 @@ def _bounds_message(value: Any, meta: list) -> Optional[str]:
     hi_v = None if hi is None else getattr(hi, "le", getattr(hi, "lt", None))
     if lo is not None and hi is not None:
         if isinstance(lo, annotated_types.Ge) and isinstance(hi, annotated_types.Le):
-            return f"{value!r} is not between {lo_v} and {hi_v}"
+            return f"{brief(value)} is not between {lo_v} and {hi_v}"
         left = "[" if isinstance(lo, annotated_types.Ge) else "("
         right = "]" if isinstance(hi, annotated_types.Le) else ")"
-        return f"{value!r} is not in {left}{lo_v}, {hi_v}{right}"
+        return f"{brief(value)} is not in {left}{lo_v}, {hi_v}{right}"
     if lo is not None:
-        return f"{value!r} is not {'>=' if isinstance(lo, annotated_types.Ge) else '>'} {lo_v}"
+        return f"{brief(value)} is not {'>=' if isinstance(lo, annotated_types.Ge) else '>'} {lo_v}"
     if hi is not None:
-        return f"{value!r} is not {'<=' if isinstance(hi, annotated_types.Le) else '<'} {hi_v}"
+        return f"{brief(value)} is not {'<=' if isinstance(hi, annotated_types.Le) else '<'} {hi_v}"
     return None
 
 
@@ -237,11 +264,11 @@ def _message(err: dict, root: type[BaseModel]) -> str:
     if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
         return _bounds_message(value, _node_at(loc, root)[1]) or err["msg"]
     if kind == "multiple_of":
-        return f"{value!r} is not a multiple of {ctx.get('multiple_of')}"
+        return f"{brief(value)} is not a multiple of {ctx.get('multiple_of')}"
     if kind == "literal_error":
         tp, _ = _node_at(loc, root)
         choices = [str(c) for c in get_args(tp)] if get_origin(tp) is Literal else []
-        return f"{value!r} is not one of {', '.join(choices) or ctx.get('expected')}" + (_suggest(value, choices) if isinstance(value, str) else "")
+        return f"{brief(value)} is not one of {', '.join(choices) or ctx.get('expected')}" + (_suggest(value, choices) if isinstance(value, str) else "")
     if kind in ("too_short", "too_long", "string_too_short", "string_too_long"):
         lo, hi = ctx.get("min_length"), ctx.get("max_length")
         _, meta = _node_at(loc, root)
@@ -251,9 +278,9 @@ def _message(err: dict, root: type[BaseModel]) -> str:
         unit += "" if (hi if hi is not None else lo) == 1 else "s"
         want = f"{lo}" if lo == hi else (f"at least {lo}" if hi is None else f"at most {hi}" if lo in (None, 0) else f"{lo} to {hi}")
         got = len(value) if hasattr(value, "__len__") else ctx.get("actual_length")
-        return f"expected {want} {unit}, got {got}: {value!r}"
+        return f"expected {want} {unit}, got {got}: {brief(value)}"
     if kind in _EXPECTED:
-        return f"expected {_EXPECTED[kind]}, got {_YAML_TYPE.get(type(value), type(value).__name__)} {value!r}"
+        return f"expected {_EXPECTED[kind]}, got {_YAML_TYPE.get(type(value), type(value).__name__)} {brief(value)}"
     msg = err["msg"]
     return msg[len("Value error, "):] if msg.startswith("Value error, ") else msg
 
@@ -274,10 +301,15 @@ def _display_loc(loc: tuple, data: Any) -> str:
     return ".".join(parts)
 
 
+#: The longest reason reported for one key (a huge value is elided, never repeated in full).
+_MAX_MESSAGE = 300
+
+
 def _format(source: str, problems: Iterable[Problem], data: Any) -> ConfigError:
     lines = []
     for loc, msg in problems:
         where = _display_loc(loc, data)
+        msg = msg if len(msg) <= _MAX_MESSAGE else msg[: _MAX_MESSAGE - 3] + "..."
         lines.append(f"{source}: {where}: {msg}" if where else f"{source}: {msg}")
     return ConfigError("\n".join(lines))
 
@@ -315,54 +347,22 @@ def parse_config(data: Any, *, source: str = "<config>", base_dir: Path, check_f
     return cfg
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that rejects a key given twice in one mapping (YAML would keep the last)."""
-
-
-def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
-    seen: dict = {}
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=True)
-        try:
-            hash(key)
-        except TypeError:
-            continue  # the base constructor reports unhashable keys
-        if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r} (first at line {seen[key] + 1})", key_node.start_mark
-            )
-        seen[key] = key_node.start_mark.line
-    return yaml.SafeLoader.construct_mapping(loader, node, deep)
-
-
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
-
-
 def _read_yaml(path: Path, source: str) -> Any:
-    if not path.exists():
-        raise ConfigError(f"{source}: file not found")
-    if path.is_dir():
-        raise ConfigError(f"{source}: is a folder, expected a YAML file")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{source}: cannot read: {exc}") from exc
-    try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        context = getattr(exc, "context", None)
-        detail = f"{problem} ({context})" if context else problem
-        raise ConfigError(f"{source}{where}: YAML syntax error: {detail}") from None
+    return parse_yaml(read_text(path, source, what="YAML file"), source)
 
 
 def load_config(path: str | Path, *, check_files: bool = True) -> Config:
     """Read and validate a YAML config file; see :func:`parse_config`."""
     p = Path(path).expanduser()
     source = str(path)
-    return parse_config(_read_yaml(p, source), source=source, base_dir=p.parent, check_files=check_files)
+    data = _read_yaml(p, source)
+    try:
+        return parse_config(data, source=source, base_dir=p.parent, check_files=check_files)
+    except (ConfigError, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - a value no check foresaw is still a config error, not a crash
+        log.debug("validating %s failed", source, exc_info=True)
+        raise ConfigError(f"{source}: cannot be validated: {type(exc).__name__}: {brief(str(exc))}") from exc
 
 
 def load_row_curve(path: str | Path) -> RowCurve:

@@ -63,12 +63,21 @@ class _Section(BaseModel):
         return data
 
 
+#: Longest path and file name a config may name (Linux PATH_MAX and NAME_MAX).
+_MAX_PATH, _MAX_NAME = 4096, 255
+
+
 def _is_container(field: FieldInfo) -> bool:
     tp = field.annotation
     return (isinstance(tp, type) and issubclass(tp, BaseModel)) or get_origin(tp) in (AbcMapping, dict)
 
 
 def _resolve_path(p: Path, info: ValidationInfo) -> Path:
+    text = str(p)
+    if len(text) > _MAX_PATH or any(len(part) > _MAX_NAME for part in p.parts) or "\0" in text:
+        raise PydanticCustomError(
+            "path", "not a usable path ({n} characters; at most {max_path}, {max_name} per name, no NUL)",
+            {"n": len(text), "max_path": _MAX_PATH, "max_name": _MAX_NAME})
     base = Path((info.context or {}).get("base_dir") or os.getcwd())
     return Path(os.path.normpath(base / p.expanduser()))
 
@@ -95,7 +104,8 @@ class FrozenMap(AbcMapping):
 
 
 def _unique(v: tuple) -> tuple:
-    dups = sorted({repr(x) for x in v if v.count(x) > 1})
+    seen: set = set()
+    dups = sorted({repr(x) for x in v if x in seen or seen.add(x)})
     if dups:
         raise PydanticCustomError("duplicate", "lists {dups} more than once", {"dups": ", ".join(dups)})
     return v
@@ -113,7 +123,17 @@ PositiveFloat = Annotated[float, Field(gt=0)]
 PositiveInt = Annotated[int, Field(gt=0)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
 Angle = Annotated[float, Field(ge=-180, le=180)]
-ClassName = Annotated[str, Field(min_length=1)]
+ClassName = Annotated[str, Field(min_length=1, max_length=100)]
+# Physically sensible ranges, so that a value the check accepts is one the run can use.
+Metres = Annotated[float, Field(ge=-100, le=100)]
+Size_m = Annotated[float, Field(gt=0, le=100)]
+Rate_hz = Annotated[float, Field(ge=0.01, le=1000)]
+Seconds = Annotated[float, Field(gt=0, le=86400)]
+ImageSide = Annotated[int, Field(gt=0, le=16384)]
+#: The network's input side: a multiple of the YOLO stride 32.
+InputSide = Annotated[int, Field(ge=32, le=4096, multiple_of=32)]
+#: The wire carries the class id in one byte.
+MAX_CLASSES = 256
 
 
 def _frozen_mapping(value_type: Any) -> Any:
@@ -194,9 +214,9 @@ class SourceConfig(_Section):
     are the size of ONE view (a side-by-side device is asked for 2·width x height)."""
 
     url: SourceUrl = "sim://warehouse"
-    width: Optional[PositiveInt] = None
-    height: Optional[PositiveInt] = None
-    fps: Optional[PositiveFloat] = None
+    width: Optional[ImageSide] = None
+    height: Optional[ImageSide] = None
+    fps: Optional[Rate_hz] = None
     fourcc: Optional[Annotated[str, Field(min_length=4, max_length=4)]] = None
     right_url: Optional[SourceUrl] = None
 
@@ -220,9 +240,9 @@ class MountConfig(_Section):
     """The camera's pose in the robot frame (REP-103, origin on the floor); pitch_deg > 0 tilts
     the camera down."""
 
-    x_m: float = 0.0
-    y_m: float = 0.0
-    z_m: Annotated[float, Field(ge=0)] = 0.0
+    x_m: Metres = 0.0
+    y_m: Metres = 0.0
+    z_m: Annotated[float, Field(ge=0, le=100)] = 0.0
     roll_deg: Angle = 0.0
     pitch_deg: Angle = 0.0
     yaw_deg: Angle = 0.0
@@ -238,7 +258,7 @@ class StereoConfig(_Section):
 
     calibration: Optional[ConfigPath] = None
     rectified: bool = False
-    baseline_m: Optional[PositiveFloat] = None
+    baseline_m: Optional[Size_m] = None
     max_disparity_px: Annotated[int, Field(ge=16, le=1024, multiple_of=16)] = 128
     block_size: Annotated[int, Field(ge=1, le=15)] = 5
     mode: Literal["sgbm", "sgbm_3way", "hh", "hh4"] = "sgbm_3way"
@@ -276,10 +296,12 @@ class DetectorConfig(_Section):
     class_confidence: _frozen_mapping(Fraction) = Field(default_factory=FrozenMap)
     max_detections: Annotated[int, Field(ge=1, le=1000)] = 100
     imgsz: Optional[
-        Annotated[tuple[PositiveInt, ...], Strict(False), BeforeValidator(_int_square), Field(min_length=2, max_length=2)]
+        Annotated[tuple[InputSide, ...], Strict(False), BeforeValidator(_int_square), Field(min_length=2, max_length=2)]
     ] = None
-    names: Optional[Annotated[tuple[ClassName, ...], Strict(False), Field(min_length=1), AfterValidator(_unique)]] = None
-    threads: Optional[Annotated[int, Field(ge=1)]] = None
+    names: Optional[
+        Annotated[tuple[ClassName, ...], Strict(False), Field(min_length=1, max_length=MAX_CLASSES), AfterValidator(_unique)]
+    ] = None
+    threads: Optional[Annotated[int, Field(ge=1, le=1024)]] = None
     layout: Optional[Literal["v5", "v8", "end2end"]] = None
 
 
@@ -296,7 +318,7 @@ class RowCurve(_Section):
     coeffs: Annotated[tuple[float, ...], Strict(False)]
     valid_rows: Annotated[tuple[Annotated[float, Field(ge=0)], ...], Strict(False), Field(min_length=2, max_length=2), AfterValidator(_pair_ascending)]
     rms_m: Annotated[float, Field(ge=0)]
-    image_size_wh: Optional[Annotated[tuple[PositiveInt, ...], Strict(False), Field(min_length=2, max_length=2)]] = None
+    image_size_wh: Optional[Annotated[tuple[ImageSide, ...], Strict(False), Field(min_length=2, max_length=2)]] = None
 
     @model_validator(mode="after")
     def _coeff_count(self) -> "RowCurve":
@@ -317,8 +339,8 @@ class DepthMapSettings(_Section):
 
     scale_factor: Annotated[float, Field(gt=0, le=1)] = 0.5
     # whole millimetres, as the device's thresholds (and the ranger) take them
-    lower_mm: Annotated[int, Field(ge=0)] = 100
-    upper_mm: PositiveInt = 10000
+    lower_mm: Annotated[int, Field(ge=0, le=100_000)] = 100
+    upper_mm: Annotated[int, Field(gt=0, le=100_000)] = 10000
     algorithm: Literal["median", "average", "mean", "min", "max", "mode"] = "median"
     step_px: Optional[Annotated[int, Field(ge=1)]] = None
     sigma_floor_rel: Annotated[float, Field(ge=0)] = 0.01
@@ -339,13 +361,13 @@ class RangingEntry(_Section):
     method: Annotated[
         tuple[RangingMethod, ...], Strict(False), BeforeValidator(_as_list), Field(min_length=1), AfterValidator(_unique)
     ]
-    width_m: Optional[PositiveFloat] = None
-    height_m: Optional[PositiveFloat] = None
+    width_m: Optional[Size_m] = None
+    height_m: Optional[Size_m] = None
     shape: Literal["sphere", "plate", "cuboid"] = "plate"
-    depth_m: Optional[PositiveFloat] = None
+    depth_m: Optional[Size_m] = None
     row_curve: Optional[RowCurve] = None
     curve_file: Optional[ConfigPath] = None
-    sigma_px: PositiveFloat = 1.0
+    sigma_px: Annotated[float, Field(gt=0, le=1000)] = 1.0
     facing: Literal["robot", "camera"] = "robot"
     depth_map: DepthMapSettings = Field(default_factory=DepthMapSettings)
     # known_size: the relative 1-sigma spread of the class's real size (docs/ranging.md, error sources)
@@ -354,7 +376,7 @@ class RangingEntry(_Section):
     pitch_sigma_deg: Annotated[float, Field(ge=0)] = 1.0
     roll_sigma_deg: Annotated[float, Field(ge=0)] = 1.0
     height_sigma_m: Annotated[float, Field(ge=0)] = 0.03
-    max_range_m: PositiveFloat = 50.0
+    max_range_m: Annotated[float, Field(gt=0, le=1000)] = 50.0
 
     @property
     def fused(self) -> bool:
@@ -383,12 +405,12 @@ class LinkConfig(_Section):
     """The serial link to the robot's controller (a pyserial URL)."""
 
     url: Annotated[str, Field(min_length=1), AfterValidator(_check_link_url)] = "loop://"
-    baudrate: PositiveInt = 115200
+    baudrate: Annotated[int, Field(ge=50, le=20_000_000)] = 115200
     protocol: Literal[tuple(WIRE_FORMATS)] = "binary"  # type: ignore[valid-type]
     heartbeat_hz: Annotated[float, Field(ge=0.1, le=100)] = 2.0
     max_targets: Annotated[int, Field(ge=0, le=255)] = 8
-    queue_packets: Annotated[int, Field(ge=1)] = 8
-    max_age_s: PositiveFloat = 0.5
+    queue_packets: Annotated[int, Field(ge=1, le=10_000)] = 8
+    max_age_s: Annotated[float, Field(gt=0, le=60)] = 0.5
 
 
 class TrackingConfig(_Section):
@@ -428,7 +450,7 @@ class PipelineConfig(_Section):
     ``overlap`` detects the next frame in a second thread while the current one is ranged and
     sent, so the loop runs at the detector's pace (False: one frame at a time, one thread)."""
 
-    max_fps: Optional[PositiveFloat] = None
+    max_fps: Optional[Rate_hz] = None
     overlap: bool = True
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
@@ -437,10 +459,10 @@ class ServiceConfig(_Section):
     """Running under systemd: watchdog pings and the periodic status line."""
 
     watchdog: bool = True
-    status_interval_s: PositiveFloat = 10.0
-    stall_s: PositiveFloat = 5.0
-    camera_stall_s: PositiveFloat = 2.0
-    reconnect_max_s: PositiveFloat = 5.0
+    status_interval_s: Seconds = 10.0
+    stall_s: Seconds = 5.0
+    camera_stall_s: Seconds = 2.0
+    reconnect_max_s: Seconds = 5.0
 
 
 class LogConfig(_Section):

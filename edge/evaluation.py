@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import json as _json
 import logging
 import sys
 from dataclasses import replace
@@ -27,6 +26,7 @@ from edge.errors import ConfigError, EdgeError
 from edge.eval_report import DetectionEvaluator, EvalReport, fmt_metric, plot_pr
 from edge.interfaces import Detector
 from edge.lazy import cv2 as _cv2
+from edge.results import strict_json
 from edge.types import Detections, edges_to_centres, truth_to_gt
 from edge.urls import parse_url
 
@@ -227,7 +227,7 @@ def eval_and_print(
     report = run_eval(data_spec, detector, names, conf_threshold=conf_threshold, limit=limit,
                       camera=camera, mount=mount, min_size_px=min_size_px,
                       interpolation=interpolation, absent=absent)
-    out.write((_json.dumps(report.to_dict(), indent=2) if as_json else report.format_table()) + "\n")
+    out.write((strict_json(report.to_dict(), indent=2) if as_json else report.format_table()) + "\n")
     out.flush()
     if out_png is None:
         return 0

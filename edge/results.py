@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import logging
+import math
 import time
 from dataclasses import dataclass, field
-from typing import Iterable, Optional
+from typing import Any, Iterable, Optional
 
 from edge.types import Target
 
@@ -31,6 +33,22 @@ class FrameResult:
             "source": self.source,
             "targets": [target_to_json(t) for t in self.targets],
         }
+
+
+def _finite_or_null(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
+def strict_json(obj: Any, **kwargs: Any) -> str:
+    """``json.dumps(obj)`` as strict JSON: a NaN or infinite number becomes null (never the
+    ``NaN``/``Infinity`` tokens a JSON parser rejects)."""
+    return json.dumps(_finite_or_null(obj), allow_nan=False, **kwargs)
 
 
 def _rounded(v: Optional[Iterable[float]], nd: int = 4) -> Optional[list[float]]:

@@ -176,6 +176,7 @@ class Service:
         self.reloads_rejected = 0
         self.watchdog_pings = 0
         self.exit_reason = ""
+        self.packets_sent: Optional[int] = None  # the link's count once run() returns (None: unknown)
 
     # ----- building ------------------------------------------------------------------------------
     def _load(self, path: Path):
@@ -292,7 +293,10 @@ class Service:
         finally:
             self.notifier.stopping()
             self._log_summary(final=True)
+            link = self.pipeline.link if self.pipeline is not None else None
             self.close()
+            stats = getattr(link, "stats", None)  # read after the close, which drains the queue
+            self.packets_sent = getattr(stats, "sent", None)
         return processed
 
     def close(self) -> None:
@@ -379,6 +383,9 @@ class Service:
         self.notifier.reloading()
         try:
             ok = self._reload_now()
+        except Exception as exc:  # noqa: BLE001 - a reload, of any file, never ends the service
+            log.error("reload failed unexpectedly", exc_info=True)
+            ok = self._reject(exc)
         finally:
             self.notifier.ready(self.status_text())
         if ok:
@@ -388,7 +395,11 @@ class Service:
         return ok
 
     def _reject(self, exc: BaseException) -> bool:
-        lines = str(exc).splitlines() or [repr(exc)]
+        # Any exception (a config error, a driver's OSError, a bug) rejects the reload alone.
+        text = str(exc) if isinstance(exc, EdgeError) else f"{type(exc).__name__}: {exc}"
+        if not isinstance(exc, EdgeError):
+            log.debug("reload failure", exc_info=exc)
+        lines = text.splitlines()[:50]
         for line in lines:
             log.error("reload rejected: %s", line)
         log.error("reload rejected: keeping the running config")
@@ -399,7 +410,7 @@ class Service:
 
         try:
             new_cfg = self._load(self.config_path)
-        except EdgeError as exc:
+        except Exception as exc:  # noqa: BLE001 - see _reject
             return self._reject(exc)
         if new_cfg == self.config:
             log.info("reload: %s unchanged", self.config_path)
@@ -407,21 +418,21 @@ class Service:
         if self._builder is not None:  # tests: a fake builder does it all
             try:
                 new_app = self._builder(new_cfg)
-            except EdgeError as exc:
+            except Exception as exc:  # noqa: BLE001 - see _reject
                 return self._reject(exc)
             self._swap(new_cfg, new_app)
             return True
         try:
             mount, camera, detector, rangers = prepare_stages(new_cfg)
             new_source = build_source(new_cfg, camera, mount)
-        except EdgeError as exc:
+        except Exception as exc:  # noqa: BLE001 - see _reject
             return self._reject(exc)
         old = self.app
         keep_link = new_cfg.link == self.config.link
         old.source.close()
         try:
             camera = open_source_for(new_cfg, new_source, rangers, camera)
-        except EdgeError as exc:
+        except Exception as exc:  # noqa: BLE001 - see _reject
             log.error("reload: the new source cannot be opened; reopening the old one")
             self._reopen_old_source(old)
             return self._reject(exc)
@@ -442,7 +453,7 @@ class Service:
                                         backoff_max_s=self.config.service.reconnect_max_s, close_timeout_s=0.5)
         try:
             old.source.open()
-        except EdgeError as exc:
+        except Exception as exc:  # noqa: BLE001 - the reconnecting source retries whatever failed
             log.error("the old source cannot be reopened either (%s); it will be retried", exc)
             old.source.start_reconnecting(str(exc))
         self.pipeline.source = old.source
@@ -515,7 +526,8 @@ def run_service(
     install_signals: bool = True,
     builder: Optional[Callable] = None,
 ) -> int:
-    """``edge run``: build, run until SIGTERM/SIGINT (or ``max_frames``), return 0.
+    """``edge run``: build, run until SIGTERM/SIGINT (or ``max_frames``), return 0; 1 when a run
+    bounded by ``max_frames`` sent nothing over the link (it never came up).
 
     Bad input (config, model, calibration, camera, link URL) raises EdgeError before the loop
     starts, and a calibration that does not fit the first frame raises it after; the CLI prints
@@ -533,9 +545,13 @@ def run_service(
         # the process runs its loop with a short switch interval (it is process-wide, so it is
         # set here, where `edge run` starts the loop, with the mode the config starts in).
         with overlap_switch_interval(service.config.pipeline.overlap):
-            service.run(max_frames=max_frames)
+            processed = service.run(max_frames=max_frames)
     finally:
         if restore is not None:
             restore()
         service.notifier.close()
+    if max_frames is not None and service.packets_sent == 0:
+        log.error("the link %s never came up: %d frames processed, no packet sent; exiting with 1",
+                  service.config.link.url, processed)
+        return 1
     return 0

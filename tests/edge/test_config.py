@@ -67,41 +67,41 @@ BAD = [
     ({"detector.max_detections": 2.5}, "detector.max_detections: expected an integer, got number 2.5"),
     ({"detector.class_confidence": {"label": 1.5}}, "detector.class_confidence.label: 1.5 is not between 0 and 1"),
     ({"detector.imgsz": [640]}, "detector.imgsz: expected 2 items, got 1: [640]"),
-    ({"detector.imgsz": [480, 640, 3]}, "detector.imgsz: expected 2 items, got 3: [480, 640, 3]"),
-    ({"detector.imgsz": [0, 320]}, "detector.imgsz[0]: 0 is not > 0"),
+    ({"detector.imgsz": [480, 640, 320]}, "detector.imgsz: expected 2 items, got 3: [480, 640, 320]"),
+    ({"detector.imgsz": [0, 320]}, "detector.imgsz[0]: 0 is not between 32 and 4096"),
     ({"detector.imgsz": "640"}, "detector.imgsz: expected a list, got string '640'"),
-    ({"detector.names": []}, "detector.names: expected at least 1 item, got 0: []"),
+    ({"detector.names": []}, "detector.names: expected 1 to 256 items, got 0: []"),
     ({"detector.names": ["tomato", "tomato"]}, "detector.names: lists 'tomato' more than once"),
-    ({"detector.names": ["tomato", ""]}, "detector.names[1]: expected at least 1 character, got 0: ''"),
-    ({"detector.threads": 0}, "detector.threads: 0 is not >= 1"),
-    ({"source.width": -1}, "source.width: -1 is not > 0"),
+    ({"detector.names": ["tomato", ""]}, "detector.names[1]: expected 1 to 100 characters, got 0: ''"),
+    ({"detector.threads": 0}, "detector.threads: 0 is not between 1 and 1024"),
+    ({"source.width": -1}, "source.width: -1 is not in (0, 16384]"),
     ({"source.fps": "30"}, "source.fps: expected a number, got string '30'"),
     ({"source.fourcc": "MJPEG"}, "source.fourcc: expected 4 characters, got 5: 'MJPEG'"),
     ({"source.url": ""}, "source.url: expected at least 1 character, got 0: ''"),
     ({"source.url": "sin://warehouse"}, "source.url: unknown scheme sin:// (did you mean sim://?)"),
     ({"source": "sim://warehouse"}, "source: expected a mapping, got string 'sim://warehouse'"),
-    ({"camera.mount.z_m": -0.1}, "camera.mount.z_m: -0.1 is not >= 0"),
+    ({"camera.mount.z_m": -0.1}, "camera.mount.z_m: -0.1 is not between 0 and 100"),
     ({"camera.mount.pitch_deg": 190}, "camera.mount.pitch_deg: 190 is not between -180 and 180"),
     ({"camera.mount.roll_deg": -180.5}, "camera.mount.roll_deg: -180.5 is not between -180 and 180"),
     ({"camera.mount.yaw_deg": float("nan")}, "camera.mount.yaw_deg: expected a finite number, got number nan"),
     ({"camera.mount.x_m": "1 m"}, "camera.mount.x_m: expected a number, got string '1 m'"),
     ({"camera.stereo": {"rectified": True}}, "camera.stereo: rectified: true needs baseline_m"),
     ({"camera.stereo": {"rectified": False}}, "camera.stereo: rectified: false needs calibration"),
-    ({"camera.stereo": {"rectified": True, "baseline_m": -0.06}}, "camera.stereo.baseline_m: -0.06 is not > 0"),
+    ({"camera.stereo": {"rectified": True, "baseline_m": -0.06}}, "camera.stereo.baseline_m: -0.06 is not in (0, 100]"),
     (
         {"camera.stereo": {"rectified": True, "baseline_m": 0.06, "max_disparity_px": 100}},
         "camera.stereo.max_disparity_px: 100 is not a multiple of 16",
     ),
     ({"camera.stereo": {"rectified": True, "baseline_m": 0.06, "block_size": 4}}, "camera.stereo: block_size: 4 must be odd"),
-    ({"link.baudrate": 0}, "link.baudrate: 0 is not > 0"),
+    ({"link.baudrate": 0}, "link.baudrate: 0 is not between 50 and 20000000"),
     ({"link.baudrate": True}, "link.baudrate: expected an integer, got boolean True"),
     ({"link.protocol": "mavlnk"}, "link.protocol: 'mavlnk' is not one of binary, text"),
     ({"link.heartbeat_hz": 0}, "link.heartbeat_hz: 0 is not between 0.1 and 100"),
     ({"link.heartbeat_hz": 0.05}, "link.heartbeat_hz: 0.05 is not between 0.1 and 100"),
     ({"link.heartbeat_hz": 101}, "link.heartbeat_hz: 101 is not between 0.1 and 100"),
     ({"link.max_targets": 256}, "link.max_targets: 256 is not between 0 and 255"),
-    ({"link.queue_packets": 0}, "link.queue_packets: 0 is not >= 1"),
-    ({"link.max_age_s": 0}, "link.max_age_s: 0 is not > 0"),
+    ({"link.queue_packets": 0}, "link.queue_packets: 0 is not between 1 and 10000"),
+    ({"link.max_age_s": 0}, "link.max_age_s: 0 is not in (0, 60]"),
     ({"link.url": "lop://"}, "link.url: unknown scheme lop:// (did you mean loop://?)"),
     ({"link.url": "socket://localhost"}, "link.url: link URL 'socket://localhost': socket:// needs HOST:PORT"),
     ({"link.url": "socket://localhost:70000"}, "link.url: link URL 'socket://localhost:70000': bad port"),
@@ -114,9 +114,9 @@ BAD = [
      "ranging.tomato.depth_map.lower_mm: expected an integer, got number 100.5"),
     ({"ranging.tomato.depth_map": {"upper_mm": 5000.0}},
      "ranging.tomato.depth_map.upper_mm: expected an integer, got number 5000.0"),
-    ({"pipeline.max_fps": -5}, "pipeline.max_fps: -5 is not > 0"),
+    ({"pipeline.max_fps": -5}, "pipeline.max_fps: -5 is not between 0.01 and 1000"),
     ({"service.watchdog": "yes"}, "service.watchdog: expected true or false, got string 'yes'"),
-    ({"service.status_interval_s": 0}, "service.status_interval_s: 0 is not > 0"),
+    ({"service.status_interval_s": 0}, "service.status_interval_s: 0 is not in (0, 86400]"),
     ({"log.level": "VERBOSE"}, "log.level: 'VERBOSE' is not one of DEBUG, INFO, WARNING, ERROR"),
     ({"ranging": ["tomato"]}, "ranging: expected a mapping, got list ['tomato']"),
     ({"ranging.tomato": "known_size"}, "ranging.tomato: expected a mapping, got string 'known_size'"),
@@ -127,11 +127,11 @@ BAD = [
     ({"ranging.tomato.method": ["known_size", "known_size"]}, "ranging.tomato.method: lists 'known_size' more than once"),
     ({"ranging.tomato": {"shape": "sphere", "width_m": 0.065}}, "ranging.tomato.method: required key is missing"),
     ({"ranging.tomato": {"method": "known_size"}}, "ranging.tomato: known_size needs width_m and/or height_m"),
-    ({"ranging.tomato.width_m": 0}, "ranging.tomato.width_m: 0 is not > 0"),
+    ({"ranging.tomato.width_m": 0}, "ranging.tomato.width_m: 0 is not in (0, 100]"),
     ({"ranging.tomato.shape": "ball"}, "ranging.tomato.shape: 'ball' is not one of sphere, plate, cuboid"),
     ({"ranging.tomato.height_m": 0.07}, "ranging.tomato: a sphere has one diameter, but width_m 0.065 and height_m 0.07 differ"),
     ({"ranging.tomato.depth_m": 0.05}, "ranging.tomato: depth_m is only used with shape: cuboid (shape is sphere)"),
-    ({"ranging.tomato.sigma_px": 0}, "ranging.tomato.sigma_px: 0 is not > 0"),
+    ({"ranging.tomato.sigma_px": 0}, "ranging.tomato.sigma_px: 0 is not in (0, 1000]"),
     ({"ranging.r": {"method": "row_curve"}}, "ranging.r: row_curve needs row_curve (inline) or curve_file"),
     (
         {"ranging.r": {"method": "row_curve", "row_curve": dict(ROW_CURVE, coeffs=[1.0, 2.0, 3.0])}},
@@ -324,13 +324,14 @@ def write(path: Path, text: str) -> Path:
     return path
 
 
+CAM_TEXT = "image_size_wh: [640, 480]\ncamera_matrix: [[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]]\ndist_coeffs: [0, 0, 0, 0, 0]\n"
 CURVE_TEXT = "model: poly3\ncoeffs: [5.0, -0.02, 3.0e-5, -1.0e-8]\nvalid_rows: [240, 479]\nrms_m: 0.015\nsamples: 12\n"
 
 
 @pytest.fixture
 def robot_dir(tmp_path: Path) -> Path:
     d = tmp_path / "robot"
-    write(d / "cam.yaml", "image_size_wh: [640, 480]\n")
+    write(d / "cam.yaml", CAM_TEXT)
     write(tmp_path / "models" / "m.onnx", "not really a model")
     write(d / "curves" / "box.yaml", CURVE_TEXT)
     write(d / "stereo.yaml", "{}\n")
@@ -414,7 +415,7 @@ def test_missing_files_are_reported_with_their_keys(robot_dir):
 @pytest.mark.parametrize(
     "text, line, fragment",
     [
-        ("source:\n  url: sim://x\n  width: 640: 3\n", 3, "mapping values are not allowed here"),
+        ("source:\n  url: sim://x\n  width: 640: 3\n", 3, "mapping values are not allowed"),
         ("link:\n  url: loop://\ndetector:\n  imgsz: [480, 640\nlog: {}\n", 5, "expected ',' or ']'"),
         ("source:\n\turl: sim://x\n", 2, "cannot start any token"),
         ("link:\n  url: loop://\n  baudrate: 9600\n  url: /dev/ttyACM0\n", 4, "duplicate key 'url' (first at line 2)"),
