@@ -64,7 +64,8 @@ class Letterbox:
     def resized_hw(self) -> tuple[int, int]:
         """Size of the resized image content inside the input, before padding."""
         h, w = self.source_hw
-        return int(round(h * self.ratio)), int(round(w * self.ratio))
+        # at least one pixel each way: a very thin image (4x10000) still resizes
+        return max(1, int(round(h * self.ratio))), max(1, int(round(w * self.ratio)))
 
     @property
     def scale_xy(self) -> tuple[float, float]:
@@ -118,8 +119,7 @@ def letterbox_geometry(
         raise ValueError(f"input_hw must be positive, got {input_hw}")
     src_h, src_w = int(source_hw[0]), int(source_hw[1])
     ratio = min(in_h / src_h, in_w / src_w)
-    # at least one pixel each way: a very thin image (4x10000) still resizes
-    new_w, new_h = max(1, int(round(src_w * ratio))), max(1, int(round(src_h * ratio)))
+    new_w, new_h = max(1, int(round(src_w * ratio))), max(1, int(round(src_h * ratio)))  # as resized_hw
     pad_w, pad_h = in_w - new_w, in_h - new_h
     if auto:
         pad_w, pad_h = pad_w % stride, pad_h % stride

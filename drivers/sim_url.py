@@ -18,6 +18,8 @@ MOTION_SCENES = {"agv": "warehouse", "harvester": "greenhouse"}
 SIM_SCENES = ("greenhouse", "warehouse")
 #: Ranges of the numeric options: frame rate (0: as fast as read), stereo baseline, scene period.
 _MAX_FPS, _MAX_BASELINE_M, _MAX_PERIOD_S = 1000.0, 10.0, 86400.0
+#: Most frames ``cache=1`` may keep (about 0.9 MB each at 640x480).
+_MAX_CACHED_FRAMES = 1000
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,9 @@ def parse_sim_url(url: str, error: type[Exception] = ValueError) -> SimUrl:
                     f"and period in (0, {_MAX_PERIOD_S:g}] (seconds)")
     if not 0 <= sim.seed < 2**32:
         raise error(f"{url}: seed must be in 0..{2**32 - 1}")
+    if sim.cache and sim.period_s * sim.clock_fps > _MAX_CACHED_FRAMES:
+        raise error(f"{url}: cache=1 keeps period x fps = {sim.period_s * sim.clock_fps:g} frames in memory; "
+                    f"at most {_MAX_CACHED_FRAMES} (shorten period or lower fps)")
     if sim.motion and MOTION_SCENES.get(sim.motion) != sim.kind:
         forms = ", ".join(f"sim://{scene}?motion={m}" for m, scene in MOTION_SCENES.items())
         raise error(f"{url}: motion {sim.motion!r} is not a motion of this scene; choose from {forms}")

@@ -52,9 +52,9 @@ from edge.config_sections import (
     TrackingConfig,
 )
 from edge.config_yaml import brief, parse_yaml, read_text
-from edge.errors import ConfigError
+from edge.errors import ConfigError, EdgeError
 from edge.ranging.registry import METHODS
-from edge.urls import url_scheme
+from edge.urls import split_query, url_scheme
 
 __all__ = [
     "CameraConfig",
@@ -127,8 +127,15 @@ def _file_checks(cfg: Config) -> list[Problem]:
     problems = [
         (loc, f"{path}: file not found ({hint})") for loc, path, hint in files if path is not None and not _is_file(path)
     ]
+    for key in ("url", "right_url"):
+        url = getattr(cfg.source, key)
+        if url is None or url_scheme(url) is not None or "!" in url or url.isdigit() or url.startswith("/dev/"):
+            continue  # a scheme, a pipeline, a camera index or a device (it may appear later)
+        path = split_query(url)[0]
+        if not os.path.exists(path):
+            problems.append((("source", key), f"{path}: no such video file or image folder"))
     if cfg.camera.intrinsics is not None and not problems:
-        problems += _intrinsics_problems(cfg.camera.intrinsics)
+        problems += _intrinsics_problems(cfg)
     return problems
 
 
@@ -139,17 +146,25 @@ def _is_file(path: Path) -> bool:
         return False
 
 
-def _intrinsics_problems(path: Path) -> list[Problem]:
-    """camera.intrinsics must be a calibration `edge run` can read (not merely a file)."""
+def _intrinsics_problems(cfg: Config) -> list[Problem]:
+    """camera.intrinsics must be a calibration `edge run` can read (not merely a file), and
+    scale to source.width x height when those are given."""
     from edge.camera_model import CameraModel
 
+    path = cfg.camera.intrinsics
     try:
         data = parse_yaml(read_text(path, str(path), what="calibration file"), str(path))
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping with image_size_wh, camera_matrix, dist_coeffs")
-        CameraModel.from_dict(data, where=str(path))
+        camera = CameraModel.from_dict(data, where=str(path))
     except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
         return [(("camera", "intrinsics"), f"not a camera calibration: {exc}")]
+    w, h = cfg.source.width, cfg.source.height
+    if w and h:
+        try:
+            camera.scaled_to(int(w), int(h))
+        except EdgeError as exc:
+            return [(("source", "width"), f"{w}x{h} does not fit camera.intrinsics {path}: {exc}")]
     return []
 
 

@@ -335,6 +335,8 @@ def robot_dir(tmp_path: Path) -> Path:
     write(tmp_path / "models" / "m.onnx", "not really a model")
     write(d / "curves" / "box.yaml", CURVE_TEXT)
     write(d / "stereo.yaml", "{}\n")
+    write(d / "clips" / "run1.mp4", "")  # the video file and image folder the sources name
+    (d / "frames").mkdir()
     return d
 
 
