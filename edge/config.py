@@ -136,7 +136,27 @@ def _file_checks(cfg: Config) -> list[Problem]:
             problems.append((("source", key), f"{path}: no such video file or image folder"))
     if cfg.camera.intrinsics is not None and not problems:
         problems += _intrinsics_problems(cfg)
+    if cfg.camera.stereo is not None and cfg.camera.stereo.calibration is not None and not problems:
+        problems += _stereo_problems(cfg.camera.stereo.calibration)
     return problems
+
+
+def _read_calibration(path: Path) -> dict:
+    data = parse_yaml(read_text(path, str(path), what="calibration file"), str(path))
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping (the output of `edge calibrate`)")
+    return data
+
+
+def _stereo_problems(path: Path) -> list[Problem]:
+    """camera.stereo.calibration must be a stereo calibration the rectifier can use."""
+    from edge.ranging.rectify import Rectifier
+
+    try:
+        Rectifier.from_dict(_read_calibration(path), where=str(path))
+    except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
+        return [(("camera", "stereo", "calibration"), f"not a stereo calibration: {exc}")]
+    return []
 
 
 def _is_file(path: Path) -> bool:
@@ -153,10 +173,7 @@ def _intrinsics_problems(cfg: Config) -> list[Problem]:
 
     path = cfg.camera.intrinsics
     try:
-        data = parse_yaml(read_text(path, str(path), what="calibration file"), str(path))
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping with image_size_wh, camera_matrix, dist_coeffs")
-        camera = CameraModel.from_dict(data, where=str(path))
+        camera = CameraModel.from_dict(_read_calibration(path), where=str(path))
     except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
         return [(("camera", "intrinsics"), f"not a camera calibration: {exc}")]
     w, h = cfg.source.width, cfg.source.height

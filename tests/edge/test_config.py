@@ -334,7 +334,10 @@ def robot_dir(tmp_path: Path) -> Path:
     write(d / "cam.yaml", CAM_TEXT)
     write(tmp_path / "models" / "m.onnx", "not really a model")
     write(d / "curves" / "box.yaml", CURVE_TEXT)
-    write(d / "stereo.yaml", "{}\n")
+    cam = yaml.safe_load(CAM_TEXT)
+    eye, p1 = [[1, 0, 0], [0, 1, 0], [0, 0, 1]], [[500, 0, 319.5, 0], [0, 500, 239.5, 0], [0, 0, 1, 0]]
+    p2 = [[500, 0, 319.5, -30], [0, 500, 239.5, 0], [0, 0, 1, 0]]  # baseline 30 / 500 = 0.06 m
+    write(d / "stereo.yaml", yaml.safe_dump({"left": cam, "right": cam, "R1": eye, "R2": eye, "P1": p1, "P2": p2}))
     write(d / "clips" / "run1.mp4", "")  # the video file and image folder the sources name
     (d / "frames").mkdir()
     return d

@@ -287,11 +287,24 @@ def test_measure_boxes_file_errors_are_clear(tmp_path, capsys, model, content, f
     ({"source": {"url": "sim://warehouse?period=nan&fps=inf"}}, "source.url: sim://warehouse?period=nan&fps=inf: fps must be in 0..1000"),
     ({"source": {"url": "sim://warehouse?stereo=inf"}}, "source.url: sim://warehouse?stereo=inf: fps must be in 0..1000, stereo in 0..10 (metres)"),
     ({"camera": {"intrinsics": "/etc/passwd"}}, "camera.intrinsics: not a camera calibration: /etc/passwd"),
+    ({"camera": {"stereo": {"calibration": "/etc/passwd"}}}, "camera.stereo.calibration: not a stereo calibration: /etc/passwd"),
+    ({"source": {"url": "sim://warehouse", "width": 641, "height": 480}, "camera": {"intrinsics": str(SIM_CAMERA)}},
+     "source.width: 641x480 does not fit camera.intrinsics"),
+    ({"source": {"url": "clips/missing.mp4"}, "camera": {"intrinsics": str(SIM_CAMERA)}},
+     "source.url: " + str(REPO / "clips" / "missing.mp4") + ": no such video file or image folder"),
+    ({"source": {"url": "sim://warehouse?cache=1&period=3600"}}, "source.url: sim://warehouse?cache=1&period=3600: cache=1 keeps period x fps = 54000 frames"),
 ])
 def test_values_no_run_can_use_are_refused_by_the_check(values, fragment):
     with pytest.raises(ConfigError) as info:
         parse_config(values, source="robot.yaml", base_dir=REPO)
     assert f"robot.yaml: {fragment}" in str(info.value), str(info.value)
+
+
+def test_the_sim_scenes_a_url_may_name_are_the_simulator_s():
+    from drivers.sim_url import SIM_SCENES
+    from sim.scenes import SCENE_KINDS
+
+    assert set(SIM_SCENES) == set(SCENE_KINDS)
 
 
 def test_set_of_names_is_refused_so_class_ids_cannot_change_between_restarts(tmp_path):

@@ -141,7 +141,8 @@ def test_every_source_scheme_has_an_opener_a_help_line_and_is_accepted(name):
     scheme = SCHEMES[name]
     assert callable(scheme.open) and scheme.help.startswith(f"{name}://") and "\n" not in scheme.help
     assert name in SOURCE_SCHEMES
-    data = {"source": {"url": f"{name}://robot/cam"}, "camera": {"intrinsics": "/robot/cam.yaml"}}
+    url = "sim://warehouse" if name == "sim" else f"{name}://robot/cam"  # sim:// names one of its scenes
+    data = {"source": {"url": url}, "camera": {"intrinsics": "/robot/cam.yaml"}}
     assert _parse(data).source.scheme == name
     assert f"`{name}://" in (REPO / "docs" / "config.md").read_text()
 
