@@ -214,15 +214,20 @@ class CameraModel:
 def read_calibration_yaml(path: str | Path, what: str, command: str):
     """The parsed YAML of a calibration-like file; CalibrationError naming the file when it is
     missing (with the ``command`` that makes one) or not valid YAML."""
-    import yaml
+    from edge.config_yaml import parse_yaml, read_text  # the config's reader: bounded, dates stay strings
+    from edge.errors import ConfigError
 
     p = Path(path)
-    if not p.is_file():
+    try:
+        found = p.is_file()
+    except (OSError, ValueError):
+        found = False
+    if not found:
         raise CalibrationError(f"{p}: {what} not found (make one with `{command}`)")
     try:
-        return yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise CalibrationError(f"{p}: not valid YAML: {exc}") from exc
+        return parse_yaml(read_text(p, str(p), what=what), str(p))
+    except ConfigError as exc:
+        raise CalibrationError(str(exc).replace("YAML syntax error", "not valid YAML", 1)) from None
 
 
 def rot_x(a: float) -> np.ndarray:

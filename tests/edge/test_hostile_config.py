@@ -300,6 +300,16 @@ def test_values_no_run_can_use_are_refused_by_the_check(values, fragment):
     assert f"robot.yaml: {fragment}" in str(info.value), str(info.value)
 
 
+def test_a_calibration_with_a_date_in_it_loads_at_check_and_at_run(tmp_path):
+    from edge.camera_model import CameraModel
+
+    cal = tmp_path / "cam.yaml"
+    cal.write_text("created: 2024-02-30\n" + SIM_CAMERA.read_text())  # an impossible date: a string, not an error
+    assert CameraModel.from_yaml(cal).image_size_wh == (640, 480)
+    cfg = parse_config({"source": {"url": "sim://warehouse"}, "camera": {"intrinsics": str(cal)}}, base_dir=tmp_path)
+    assert cfg.camera.intrinsics == cal
+
+
 def test_the_sim_scenes_a_url_may_name_are_the_simulator_s():
     from drivers.sim_url import SIM_SCENES
     from sim.scenes import SCENE_KINDS
