@@ -5,13 +5,15 @@ Seeds: config/default.yaml, config/examples/*.yaml and a runnable variant of the
 uncached sim:// scene, absolute calibration path). Each mutated config (types, values, structure,
 YAML tricks: aliases, tags, dates, deep nesting, non-UTF-8 bytes, ...) is written to a file and
 checked in-process with ``edge check-config`` (a Python exception escaping it is a traceback; a
-check that takes over 2 s is a hang). An accepted config then runs ``edge run --frames 2 --json``
+check that takes over 2 s is a hang). A rejected config is also written over the file of a
+started service and SIGHUP-reloaded: the service must refuse it and keep its config, raising
+nothing. An accepted config then runs ``edge run --frames 2 --json``
 in-process; it must exit 0 and print two strict-JSON lines. Links go to ``loop://`` or to a TCP
 listener this script opens (a port that is absent here, /dev/ttyUSB9, is a property of the
 machine, not of the config: such configs are counted as "needs hardware absent here" and not run).
 
 Usage: python benchmarks/fuzz_config.py [--n 400] [--seed 0] [--max-runs N] [--verbose]
-Prints: configs tried, accepted, tracebacks, hangs over 2 s, runs, accepted-then-failed-at-run.
+Prints: configs tried, accepted, tracebacks, hangs over 2 s, reloads, runs, accepted-then-failed-at-run.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ sys.path.insert(0, str(REPO))
 
 from edge import cli  # noqa: E402
 from edge.config import load_config  # noqa: E402
+from edge.service import Service  # noqa: E402
 
 HANG_S = 2.0
 RUN_TIMEOUT_S = 120
@@ -337,6 +340,36 @@ def _run(path: Path) -> tuple[bool, str]:
     return True, ""
 
 
+class _Reloader:
+    """A service built from the runnable seed (not running its loop): each rejected mutant is
+    written over its config file and SIGHUP-reloaded; the reload must be refused, the old config
+    kept, nothing raised."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.path = tmp / "service.yaml"
+        self.good = _dump(_seeds()[-1][1]).encode()
+        self.path.write_bytes(self.good)
+        self.service = Service(self.path, watchdog_s=None)
+        self.service.start()
+        self.config = self.service.config
+
+    def reload(self, raw: bytes) -> str:
+        self.path.write_bytes(raw)
+        try:
+            with contextlib.redirect_stderr(io.StringIO()):
+                ok = self.service.reload()
+        except BaseException as exc:  # noqa: BLE001 - what this counts
+            return f"raised {type(exc).__name__}: {exc}"
+        finally:
+            self.path.write_bytes(self.good)
+        if ok or self.service.config is not self.config:
+            return "accepted a config check-config rejects"
+        return ""
+
+    def close(self) -> None:
+        self.service.close()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=400, help="mutated configs to try (default 400)")
@@ -353,6 +386,9 @@ def main(argv=None) -> int:
     seen_configs: list = []
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="fuzz-config-") as tmp:
+        logging.getLogger().setLevel(logging.CRITICAL)  # the reloads' rejections are expected
+        reloader = _Reloader(Path(tmp))
+        counts["reloads"] = counts["reload_failed"] = 0
         for i, (name, raw) in enumerate(mutants):
             path = Path(tmp) / f"m{i:04d}.yaml"
             path.write_bytes(raw)
@@ -370,6 +406,11 @@ def main(argv=None) -> int:
             if rc != 0:
                 if args.verbose:
                     print(f"#{i} {name}: rejected: {err.strip().splitlines()[0][:160] if err.strip() else rc}")
+                counts["reloads"] += 1
+                why = reloader.reload(raw)
+                if why:
+                    counts["reload_failed"] += 1
+                    problems.append(f"reload: #{i} {name}: {why}")
                 continue
             counts["accepted"] += 1
             if _needs_absent_hardware(path):
@@ -389,12 +430,14 @@ def main(argv=None) -> int:
             if not ok:
                 counts["run_failed"] += 1
                 problems.append(f"accepted then failed at run: #{i} {name}: {why}")
+        reloader.close()
     check_s.sort()
     print(f"configs tried:                 {counts['tried']}")
     print(f"accepted by check-config:      {counts['accepted']} "
           f"({counts['hardware']} need hardware absent here, {counts['duplicates']} repeat an earlier config)")
     print(f"tracebacks:                    {counts['tracebacks']}")
     print(f"hangs over {HANG_S:g} s:              {counts['hangs']}")
+    print(f"SIGHUP reloads of rejected:    {counts['reloads']}, not refused cleanly: {counts['reload_failed']}")
     print(f"edge run --frames 2:           {counts['runs']} distinct accepted configs run")
     print(f"accepted-then-failed-at-run:   {counts['run_failed']}")
     print(f"check-config time:             median {check_s[len(check_s) // 2] * 1000:.0f} ms, "

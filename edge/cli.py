@@ -306,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--config")
     m.add_argument("--boxes", help='JSON [{"class": "label", "box_xyxy": [x1, y1, x2, y2]}, ...] instead of the detector '
                    '(pixel-centre convention, as `edge run --json` prints them: the pixels x1+0.5 .. x2-0.5; '
-                   'from an annotation tool\'s edges subtract 0.5)')
+                   'from an annotation tool\'s edges subtract 0.5); an optional "confidence" is a number in 0..1 (default 1)')
     m.add_argument("--right", nargs="+", default=None, metavar="RIGHT",
                    help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")
     m.add_argument("--json", action="store_true")

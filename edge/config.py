@@ -51,10 +51,11 @@ from edge.config_sections import (
     StereoConfig,
     TrackingConfig,
 )
+from edge.config_files import file_problems, is_file
 from edge.config_yaml import brief, parse_yaml, read_text
-from edge.errors import ConfigError, EdgeError
+from edge.errors import ConfigError
 from edge.ranging.registry import METHODS
-from edge.urls import split_query, url_scheme
+from edge.urls import url_scheme
 
 __all__ = [
     "CameraConfig",
@@ -125,64 +126,9 @@ def _file_checks(cfg: Config) -> list[Problem]:
         for name, e in cfg.ranging.items()
     ]
     problems = [
-        (loc, f"{path}: file not found ({hint})") for loc, path, hint in files if path is not None and not _is_file(path)
+        (loc, f"{path}: file not found ({hint})") for loc, path, hint in files if path is not None and not is_file(path)
     ]
-    for key in ("url", "right_url"):
-        url = getattr(cfg.source, key)
-        if url is None or url_scheme(url) is not None or "!" in url or url.isdigit() or url.startswith("/dev/"):
-            continue  # a scheme, a pipeline, a camera index or a device (it may appear later)
-        path = split_query(url)[0]
-        if not os.path.exists(path):
-            problems.append((("source", key), f"{path}: no such video file or image folder"))
-    if cfg.camera.intrinsics is not None and not problems:
-        problems += _intrinsics_problems(cfg)
-    if cfg.camera.stereo is not None and cfg.camera.stereo.calibration is not None and not problems:
-        problems += _stereo_problems(cfg.camera.stereo.calibration)
-    return problems
-
-
-def _read_calibration(path: Path) -> dict:
-    data = parse_yaml(read_text(path, str(path), what="calibration file"), str(path))
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping (the output of `edge calibrate`)")
-    return data
-
-
-def _stereo_problems(path: Path) -> list[Problem]:
-    """camera.stereo.calibration must be a stereo calibration the rectifier can use."""
-    from edge.ranging.rectify import Rectifier
-
-    try:
-        Rectifier.from_dict(_read_calibration(path), where=str(path))
-    except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
-        return [(("camera", "stereo", "calibration"), f"not a stereo calibration: {exc}")]
-    return []
-
-
-def _is_file(path: Path) -> bool:
-    try:
-        return path.is_file()
-    except (OSError, ValueError):  # a name too long for the file system, a NUL byte
-        return False
-
-
-def _intrinsics_problems(cfg: Config) -> list[Problem]:
-    """camera.intrinsics must be a calibration `edge run` can read (not merely a file), and
-    scale to source.width x height when those are given."""
-    from edge.camera_model import CameraModel
-
-    path = cfg.camera.intrinsics
-    try:
-        camera = CameraModel.from_dict(_read_calibration(path), where=str(path))
-    except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
-        return [(("camera", "intrinsics"), f"not a camera calibration: {exc}")]
-    w, h = cfg.source.width, cfg.source.height
-    if w and h:
-        try:
-            camera.scaled_to(int(w), int(h))
-        except EdgeError as exc:
-            return [(("source", "width"), f"{w}x{h} does not fit camera.intrinsics {path}: {exc}")]
-    return []
+    return problems + file_problems(cfg)
 
 
 def _load_curve_files(cfg: Config) -> tuple[Config, list[Problem]]:
@@ -390,7 +336,7 @@ def load_config(path: str | Path, *, check_files: bool = True) -> Config:
     data = _read_yaml(p, source)
     try:
         return parse_config(data, source=source, base_dir=p.parent, check_files=check_files)
-    except (ConfigError, KeyboardInterrupt):
+    except ConfigError:
         raise
     except Exception as exc:  # noqa: BLE001 - a value no check foresaw is still a config error, not a crash
         log.debug("validating %s failed", source, exc_info=True)

@@ -1,0 +1,83 @@
+"""The checks of a config that read the files it names (run by :func:`edge.config.parse_config`
+with ``check_files``): a video file or image folder named as the source exists, and the camera
+and stereo calibrations load the way ``edge run`` loads them, so a config the check accepts is
+one the run can start with."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Union
+
+from edge.config_sections import Config
+from edge.config_yaml import parse_yaml, read_text
+from edge.errors import ConfigError, EdgeError
+from edge.urls import split_query, url_scheme
+
+__all__ = ["file_problems", "is_file"]
+
+Problem = tuple[tuple[Union[str, int], ...], str]
+
+
+def is_file(path: Path) -> bool:
+    """``path.is_file()``, False for a name the file system cannot hold (too long, a NUL byte)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def file_problems(cfg: Config) -> list[Problem]:
+    """(key path, reason) of every file the config names that the run could not use."""
+    problems: list[Problem] = []
+    for key in ("url", "right_url"):
+        url = getattr(cfg.source, key)
+        if url is None or url_scheme(url) is not None or "!" in url or url.isdigit() or url.startswith("/dev/"):
+            continue  # a scheme, a pipeline, a camera index or a device (it may appear later)
+        path = split_query(url)[0]
+        if not os.path.exists(path):
+            problems.append((("source", key), f"{path}: no such video file or image folder"))
+    # a missing calibration is reported with the other missing files
+    if cfg.camera.intrinsics is not None and is_file(cfg.camera.intrinsics):
+        problems += _intrinsics_problems(cfg)
+    stereo = cfg.camera.stereo.calibration if cfg.camera.stereo is not None else None
+    if stereo is not None and is_file(stereo):
+        problems += _stereo_problems(stereo)
+    return problems
+
+
+def _read_calibration(path: Path) -> dict:
+    data = parse_yaml(read_text(path, str(path), what="calibration file"), str(path))
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping (the output of `edge calibrate`)")
+    return data
+
+
+def _intrinsics_problems(cfg: Config) -> list[Problem]:
+    """camera.intrinsics must be a calibration `edge run` can read (not merely a file), and
+    scale to source.width x height when those are given."""
+    from edge.camera_model import CameraModel
+
+    path = cfg.camera.intrinsics
+    try:
+        camera = CameraModel.from_dict(_read_calibration(path), where=str(path))
+    except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
+        return [(("camera", "intrinsics"), f"not a camera calibration: {exc}")]
+    w, h = cfg.source.width, cfg.source.height
+    if w and h:
+        try:
+            camera.scaled_to(int(w), int(h))
+        except EdgeError as exc:
+            return [(("source", "width"), f"{w}x{h} does not fit camera.intrinsics {path}: {exc}")]
+    return []
+
+
+def _stereo_problems(path: Path) -> list[Problem]:
+    """camera.stereo.calibration must be a stereo calibration the rectifier can use."""
+    from edge.ranging.rectify import Rectifier
+
+    try:
+        Rectifier.from_dict(_read_calibration(path), where=str(path))
+    except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
+        return [(("camera", "stereo", "calibration"), f"not a stereo calibration: {exc}")]
+    return []
