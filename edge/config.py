@@ -279,6 +279,14 @@ def _display_loc(loc: tuple, data: Any) -> str:
     return ".".join(parts)
 
 
+def _own_errors(exc: ValidationError) -> list[dict]:
+    """The errors, less a list's "too short" that only echoes the failure of one of its items
+    (pydantic counts the items that validated)."""
+    errors = exc.errors()
+    failed_items = {tuple(e["loc"][:-1]) for e in errors if e["loc"] and isinstance(e["loc"][-1], int)}
+    return [e for e in errors if not (e["type"] == "too_short" and tuple(e["loc"]) in failed_items)]
+
+
 #: The longest reason reported for one key (a huge value is elided, never repeated in full).
 _MAX_MESSAGE = 300
 
@@ -287,6 +295,7 @@ def _format(source: str, problems: Iterable[Problem], data: Any) -> ConfigError:
     lines = []
     for loc, msg in problems:
         where = _display_loc(loc, data)
+        where = where if len(where) <= _MAX_MESSAGE // 2 else where[: _MAX_MESSAGE // 2 - 3] + "..."
         msg = msg if len(msg) <= _MAX_MESSAGE else msg[: _MAX_MESSAGE - 3] + "..."
         lines.append(f"{source}: {where}: {msg}" if where else f"{source}: {msg}")
     return ConfigError("\n".join(lines))
@@ -311,7 +320,7 @@ def parse_config(data: Any, *, source: str = "<config>", base_dir: Path, check_f
     try:
         cfg = Config.model_validate(data, context={"base_dir": base})
     except ValidationError as exc:
-        raise _format(source, [(tuple(e["loc"]), _message(e, Config)) for e in exc.errors()], data) from None
+        raise _format(source, [(tuple(e["loc"]), _message(e, Config)) for e in _own_errors(exc)], data) from None
     problems = _cross_checks(cfg)
     if check_files:
         problems += _file_checks(cfg)

@@ -63,8 +63,8 @@ class _Section(BaseModel):
         return data
 
 
-#: Longest path and file name a config may name (Linux PATH_MAX and NAME_MAX).
-_MAX_PATH, _MAX_NAME = 4096, 255
+#: Longest path and file name a config may name (Linux PATH_MAX and NAME_MAX), and longest URL.
+_MAX_PATH, _MAX_NAME, _MAX_URL = 4096, 255, 2048
 
 
 def _is_container(field: FieldInfo) -> bool:
@@ -140,6 +140,7 @@ def _frozen_mapping(value_type: Any) -> Any:
     """A read-only ``{class_name: value}`` mapping, serialised as a plain dict."""
     return Annotated[
         Mapping[ClassName, value_type],
+        Field(max_length=MAX_CLASSES),
         AfterValidator(FrozenMap),
         WrapSerializer(lambda v, nxt: nxt(dict(v))),
     ]
@@ -204,7 +205,7 @@ def _check_link_url(url: str) -> str:
     return url
 
 
-SourceUrl = Annotated[str, BeforeValidator(_index_to_str), Field(min_length=1), AfterValidator(_check_source_url)]
+SourceUrl = Annotated[str, BeforeValidator(_index_to_str), Field(min_length=1, max_length=_MAX_URL), AfterValidator(_check_source_url)]
 
 
 # ----- sections ----------------------------------------------------------------------------------
@@ -404,7 +405,7 @@ class RangingEntry(_Section):
 class LinkConfig(_Section):
     """The serial link to the robot's controller (a pyserial URL)."""
 
-    url: Annotated[str, Field(min_length=1), AfterValidator(_check_link_url)] = "loop://"
+    url: Annotated[str, Field(min_length=1, max_length=_MAX_URL), AfterValidator(_check_link_url)] = "loop://"
     baudrate: Annotated[int, Field(ge=50, le=20_000_000)] = 115200
     protocol: Literal[tuple(WIRE_FORMATS)] = "binary"  # type: ignore[valid-type]
     heartbeat_hz: Annotated[float, Field(ge=0.1, le=100)] = 2.0

@@ -77,7 +77,7 @@ BAD = [
     ({"source.width": -1}, "source.width: -1 is not in (0, 16384]"),
     ({"source.fps": "30"}, "source.fps: expected a number, got string '30'"),
     ({"source.fourcc": "MJPEG"}, "source.fourcc: expected 4 characters, got 5: 'MJPEG'"),
-    ({"source.url": ""}, "source.url: expected at least 1 character, got 0: ''"),
+    ({"source.url": ""}, "source.url: expected 1 to 2048 characters, got 0: ''"),
     ({"source.url": "sin://warehouse"}, "source.url: unknown scheme sin:// (did you mean sim://?)"),
     ({"source": "sim://warehouse"}, "source: expected a mapping, got string 'sim://warehouse'"),
     ({"camera.mount.z_m": -0.1}, "camera.mount.z_m: -0.1 is not between 0 and 100"),

@@ -160,11 +160,14 @@ def test_config_that_would_hang_or_exhaust_memory_is_refused(tmp_path, kind):
 
 
 def test_every_error_line_is_short_whatever_the_value():
-    data = {"detector": {"confidence": ["x" * 1000] * 1000, "names": ["a" * 5000]}, "link": {"url": "/dev/" + "y" * 3000}}
+    data = {"detector": {"confidence": ["x" * 1000] * 1000, "names": ["a" * 5000]}, "link": {"url": "/dev/" + "y" * 3000},
+            "k" * 100_000: 1, "ranging": {f"c{i}": {"method": "known_size", "width_m": 0.1} for i in range(300)}}
     with pytest.raises(ConfigError) as info:
         parse_config(data, base_dir=REPO)
     lines = str(info.value).splitlines()
-    assert len(lines) >= 3 and all(len(line) < 400 for line in lines), [len(line) for line in lines]
+    assert len(lines) == 5 and all(len(line) < 500 for line in lines), [len(line) for line in lines]
+    assert any("link.url: expected 1 to 2048 characters, got 3005" in line for line in lines)
+    assert any("ranging: expected at most 256 items, got 300" in line for line in lines)
 
 
 def test_many_class_names_are_refused_without_a_quadratic_duplicate_check():
