@@ -15,6 +15,9 @@ and source schemes they accept come from the registries :mod:`edge.ranging.regis
 :mod:`edge.protocol.registry` and :mod:`drivers.schemes`); rules that span sections (a camera calibration is needed for real cameras,
 ``ground_plane`` needs the camera height, files must exist, ...) run after the sections
 validate. Relative paths resolve against the config file's folder and are absolute in the result.
+The file is read by :mod:`edge.config_yaml` (a bounded read, a YAML loader that builds no dates,
+sets or other surprises); the checks that read the files a config names are in
+:mod:`edge.config_files`.
 The full reference is docs/config.md.
 """
 

@@ -104,7 +104,10 @@ def test_reload_of_any_hostile_file_is_rejected_and_the_old_config_kept(tmp_path
     try:
         hostile = _hostile(tmp_path, kind)
         cfg_path.unlink()
-        hostile.rename(cfg_path) if not hostile.is_symlink() else cfg_path.symlink_to(os.readlink(hostile))
+        if hostile.is_symlink():
+            cfg_path.symlink_to(os.readlink(hostile))
+        else:
+            hostile.rename(cfg_path)
         with caplog.at_level(logging.ERROR, logger="edge.service"):
             done, result = _finishes(svc.reload)
         assert done, f"reload of {kind} did not return"
