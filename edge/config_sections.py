@@ -105,7 +105,10 @@ class FrozenMap(AbcMapping):
 
 def _unique(v: tuple) -> tuple:
     seen: set = set()
-    dups = sorted({repr(x) for x in v if x in seen or seen.add(x)})
+    repeated: set = set()
+    for x in v:  # one pass: a list of many names is checked in linear time
+        (repeated if x in seen else seen).add(x)
+    dups = sorted(repr(x) for x in repeated)
     if dups:
         raise PydanticCustomError("duplicate", "lists {dups} more than once", {"dups": ", ".join(dups)})
     return v
