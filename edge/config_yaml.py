@@ -6,11 +6,11 @@ thread, so nothing in it may hang the process, exhaust its memory or end it with
 * :func:`read_text` reads only a regular file of at most :data:`MAX_FILE_BYTES`, opened without
   blocking (a FIFO, a device such as ``/dev/zero``, a folder are refused before a byte is read) and
   within a time limit; the bytes must be UTF-8.
-* :func:`parse_yaml` uses :class:`ConfigLoader`, a ``yaml.SafeLoader`` (on libyaml's parser when installed) that keeps dates and times
-  as strings (no timestamp constructor), refuses ``!!set``, ``!!timestamp`` and other tags a
-  config has no use for, rejects a key given twice, limits nesting depth and the size an alias
-  expands to (a "billion laughs" document), and turns a bad ``!!int``/``!!float`` scalar or an
-  oversized integer into a YAML error with its line.
+* :func:`parse_yaml` uses :class:`ConfigLoader`, a ``yaml.SafeLoader`` (on libyaml's parser when
+  installed) that keeps dates and times as strings (no timestamp constructor), refuses ``!!set``,
+  ``!!timestamp`` and other tags a config has no use for, rejects a key given twice, limits
+  nesting depth and the size an alias expands to (a "billion laughs" document), and turns a bad
+  ``!!int``/``!!float`` scalar or a number of over 100 characters into a YAML error with its line.
 
 Every failure is a :class:`~edge.errors.ConfigError` naming the file (and the line where known).
 """
@@ -168,13 +168,21 @@ def _construct_mapping(loader: ConfigLoader, node: yaml.MappingNode, deep: bool 
     return yaml.constructor.SafeConstructor.construct_mapping(loader, node, deep)
 
 
+#: Longest number written in a config (no setting needs more than a few tens of digits).
+MAX_NUMBER_CHARS = 100
+
+
 def _checked(construct: Any, what: str) -> Any:
     def build(loader: ConfigLoader, node: yaml.Node) -> Any:
+        text = str(node.value)
+        if len(text) > MAX_NUMBER_CHARS:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"not {what}: {len(text)} characters, more than the {MAX_NUMBER_CHARS} a number may have",
+                node.start_mark)
         try:
             return construct(loader, node)
-        except ValueError as exc:  # `!!int abc`, `!!float abc`, an integer of over 4300 digits
-            detail = str(exc).split(";")[0] if "digits" in str(exc) else brief(node.value)
-            raise yaml.constructor.ConstructorError(None, None, f"not {what}: {detail}", node.start_mark) from None
+        except ValueError:  # `!!int abc`, `!!float abc`
+            raise yaml.constructor.ConstructorError(None, None, f"not {what}: {brief(text)}", node.start_mark) from None
     return build
 
 

@@ -188,7 +188,7 @@ def test_many_class_names_are_refused_without_a_quadratic_duplicate_check():
     ("timestamp_url", "camera.intrinsics: required for source"),  # the date stayed a string: a path
     ("bad_float", ":2:15: YAML syntax error: not a number: 'abc'"),
     ("bad_int", ":2:19: YAML syntax error: not an integer: 'abc'"),
-    ("huge_int", "YAML syntax error: not an integer: Exceeds the limit (4300 digits)"),
+    ("huge_int", "YAML syntax error: not an integer: 4301 characters, more than the 100 a number may have"),
     ("nested_lists", "YAML syntax error"),
     ("nested_maps", "YAML syntax error: nested deeper than 32 levels"),
     ("long_model", "detector.model: not a usable path (100000 characters"),
