@@ -112,16 +112,21 @@ def cmd_run(args) -> int:
 
 # ----- measure -----------------------------------------------------------------------------
 def _image_paths(items: Sequence[str]) -> list[Path]:
+    from edge.config_yaml import brief
+
     exts = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
     paths: list[Path] = []
     for item in items:
         p = Path(item)
-        if p.is_dir():
-            paths.extend(sorted(q for q in p.iterdir() if q.suffix.lower() in exts))
-        elif p.is_file():
-            paths.append(p)
-        else:
-            raise ConfigError(f"{item}: no such image file or folder")
+        try:
+            if p.is_dir():
+                paths.extend(sorted(q for q in p.iterdir() if q.suffix.lower() in exts))
+            elif p.is_file():
+                paths.append(p)
+            else:
+                raise ConfigError(f"{brief(item)}: no such image file or folder")
+        except OSError as exc:  # a name too long, a folder that cannot be listed
+            raise ConfigError(f"{brief(item)}: cannot be read: {exc.strerror or exc}") from None
     if not paths:
         raise ConfigError(f"no images found in {list(items)}")
     return paths

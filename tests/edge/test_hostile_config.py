@@ -249,6 +249,14 @@ def test_measure_a_very_thin_image_is_detected_not_a_cv2_error(tmp_path, capsys,
     assert rc == 2 and "does not fit the frames 10000x4" in err and "Traceback" not in err, err
 
 
+def test_measure_an_image_path_too_long_for_the_file_system_is_a_clear_error(tmp_path, capsys, model):
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": [100, 100, 140, 140]}]))
+    rc = cli.main(["measure", "p" * 5000, "--boxes", str(boxes), "--config", str(_measure_config(tmp_path, model))])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot be read: File name too long" in err and len(err) < 300, err[:500]
+
+
 BOX = [100, 100, 140, 140]
 
 
