@@ -7,7 +7,6 @@ and `--help` are fast. Exit codes: 0 ok, 1 runtime failure, 2 usage or configura
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
@@ -96,6 +95,7 @@ def _install_stop_handlers(stop: threading.Event) -> None:
 
 
 def cmd_run(args) -> int:
+    from edge.results import strict_json
     from edge.service import run_service
 
     status = _StatusLine(sys.stderr)
@@ -103,7 +103,7 @@ def cmd_run(args) -> int:
 
     def on_result(pipeline, result) -> None:
         if args.json:
-            out.write(json.dumps(result.to_json_dict()) + "\n")
+            out.write(strict_json(result.to_json_dict()) + "\n")
             out.flush()
         status.update(pipeline, result)
 
@@ -116,41 +116,11 @@ def cmd_run(args) -> int:
 
 
 # ----- measure -----------------------------------------------------------------------------
-def _load_boxes(path: str, names: Sequence[str]):
-    import numpy as np
-
-    from edge.types import Detections
-
-    p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{p}: boxes file not found") from exc
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{p}: not valid JSON: {exc}") from exc
-    if not isinstance(data, list):
-        raise ConfigError(f'{p}: expected a list of {{"class": ..., "box_xyxy": [x1, y1, x2, y2]}}')
-    xyxy, cls, conf = [], [], []
-    for i, item in enumerate(data):
-        if not isinstance(item, dict) or "class" not in item or "box_xyxy" not in item:
-            raise ConfigError(f'{p}: [{i}]: expected {{"class": name, "box_xyxy": [x1, y1, x2, y2]}}')
-        name, box = item["class"], item["box_xyxy"]
-        if name not in names:
-            raise ConfigError(f"{p}: [{i}].class: {name!r} is not one of {list(names)}")
-        if not (isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)):
-            raise ConfigError(f"{p}: [{i}].box_xyxy: expected 4 numbers, got {box!r}")
-        if not (box[2] > box[0] and box[3] > box[1]):
-            raise ConfigError(f"{p}: [{i}].box_xyxy: needs x2 > x1 and y2 > y1, got {box}")
-        xyxy.append(box)
-        cls.append(list(names).index(name))
-        conf.append(float(item.get("confidence", 1.0)))
-    return Detections(np.array(xyxy, np.float32).reshape(-1, 4), np.array(conf, np.float32), np.array(cls, np.int32), tuple(names))
-
-
 def cmd_measure(args) -> int:
     from edge.cli_measure import measure_main
+    from edge.measure_input import load_boxes
 
-    return measure_main(args, load_boxes=lambda names: _load_boxes(args.boxes, names), model_names=_model_names,
+    return measure_main(args, load_boxes=lambda names: load_boxes(args.boxes, names), model_names=_model_names,
                         configure_logging=lambda config: setup_logging(args.log_level or config.log.level))
 
 
@@ -291,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "embedded one's detector and known_size classes, no camera)")
     m.add_argument("--boxes", help='JSON [{"class": "label", "box_xyxy": [x1, y1, x2, y2]}, ...] instead of the detector '
                    '(pixel-centre convention, as `edge run --json` prints them: the pixels x1+0.5 .. x2-0.5; '
-                   'from an annotation tool\'s edges subtract 0.5)')
+                   'from an annotation tool\'s edges subtract 0.5); an optional "confidence" is a number in 0..1 (default 1)')
     m.add_argument("--right", nargs="+", default=None, metavar="RIGHT",
                    help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")
     m.add_argument("--json", action="store_true")

@@ -19,7 +19,6 @@ ranged it. An image that cannot be read is reported and the others go on (exit 2
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from dataclasses import dataclass, replace
@@ -28,6 +27,7 @@ from typing import Callable, Iterator, Optional, Sequence, TextIO
 
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError, ConfigError, EdgeError
+from edge.results import strict_json
 from edge.types import Detections, Frame, Target
 
 IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
@@ -115,16 +115,22 @@ class CameraChooser:
 def image_paths(items: Sequence[str]) -> list[Path]:
     """The image files of ``items`` (files, or folders: their images, else those below them,
     e.g. the ``images/`` of a VOC or YOLO data folder), sorted per folder."""
+    from edge.config_yaml import brief
+
     paths: list[Path] = []
     for item in items:
         p = Path(item)
-        if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS)
-            paths.extend(found or sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS))
-        elif p.is_file():
-            paths.append(p)
-        else:
-            raise ConfigError(f"{item}: no such image file or folder")
+        try:
+            if p.is_dir():
+                found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS)
+                paths.extend(found or sorted(q for q in p.rglob("*")
+                                             if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS))
+            elif p.is_file():
+                paths.append(p)
+            else:
+                raise ConfigError(f"{brief(item)}: no such image file or folder")
+        except OSError as exc:  # a name too long, a folder that cannot be listed
+            raise ConfigError(f"{brief(item)}: cannot be read: {exc.strerror or exc}") from None
     if not paths:
         raise ConfigError(f"no images found in {list(items)}")
     return paths
@@ -246,7 +252,7 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
             unreadable += 1
             err.write(f"edge measure: {frame} (skipped; the other images go on)\n")
             if args.json:
-                out.write(json.dumps({"source": str(path), "error": frame}) + "\n")
+                out.write(strict_json({"source": str(path), "error": frame}) + "\n")
             progress.step()
             continue
         h, w = frame.image.shape[:2]
@@ -272,7 +278,7 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
         if renderer is not None:
             renderer.write(frame.image, targets, name=f"{i:04d}_{Path(frame.source.split(' + ')[0]).stem}.png")
         if args.json:
-            out.write(json.dumps({**result.to_json_dict(), "camera": cam.to_json()}) + "\n")
+            out.write(strict_json({**result.to_json_dict(), "camera": cam.to_json()}) + "\n")
         else:
             _print_text(out, frame.source, result.targets, cam)
         out.flush()

@@ -15,12 +15,16 @@ and source schemes they accept come from the registries :mod:`edge.ranging.regis
 :mod:`edge.protocol.registry` and :mod:`drivers.schemes`); rules that span sections (a camera calibration is needed for real cameras,
 ``ground_plane`` needs the camera height, files must exist, ...) run after the sections
 validate. Relative paths resolve against the config file's folder and are absolute in the result.
+The file is read by :mod:`edge.config_yaml` (a bounded read, a YAML loader that builds no dates,
+sets or other surprises); the checks that read the files a config names are in
+:mod:`edge.config_files`.
 The full reference is docs/config.md.
 """
 
 from __future__ import annotations
 
 import difflib
+import logging
 import os
 import sys
 from collections.abc import Mapping as AbcMapping
@@ -28,7 +32,6 @@ from pathlib import Path
 from typing import Annotated, Any, Iterable, Literal, Optional, Union, get_args, get_origin
 
 import annotated_types
-import yaml
 from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 
@@ -52,6 +55,8 @@ from edge.config_sections import (
     StereoConfig,
     TrackingConfig,
 )
+from edge.config_files import file_problems, is_file
+from edge.config_yaml import brief, parse_yaml, read_text
 from edge.errors import ConfigError
 from edge.ranging.registry import METHODS
 from edge.urls import url_scheme
@@ -82,6 +87,8 @@ __all__ = [
     "parse_config",
     "url_scheme",
 ]
+
+log = logging.getLogger("edge.config")
 
 # ----- checks across sections --------------------------------------------------------------------
 Problem = tuple[tuple[Union[str, int], ...], str]
@@ -124,9 +131,10 @@ def _file_checks(cfg: Config) -> list[Problem]:
         (("ranging", name, "curve_file"), e.curve_file, "fit one with `edge calibrate`")
         for name, e in cfg.ranging.items()
     ]
-    return [
-        (loc, f"{path}: file not found ({hint})") for loc, path, hint in files if path is not None and not path.is_file()
+    problems = [
+        (loc, f"{path}: file not found ({hint})") for loc, path, hint in files if path is not None and not is_file(path)
     ]
+    return problems + file_problems(cfg)
 
 
 def _load_curve_files(cfg: Config) -> tuple[Config, list[Problem]]:
@@ -217,14 +225,14 @@ def _bounds_message(value: Any, meta: list) -> Optional[str]:
     hi_v = None if hi is None else getattr(hi, "le", getattr(hi, "lt", None))
     if lo is not None and hi is not None:
         if isinstance(lo, annotated_types.Ge) and isinstance(hi, annotated_types.Le):
-            return f"{value!r} is not between {lo_v} and {hi_v}"
+            return f"{brief(value)} is not between {lo_v} and {hi_v}"
         left = "[" if isinstance(lo, annotated_types.Ge) else "("
         right = "]" if isinstance(hi, annotated_types.Le) else ")"
-        return f"{value!r} is not in {left}{lo_v}, {hi_v}{right}"
+        return f"{brief(value)} is not in {left}{lo_v}, {hi_v}{right}"
     if lo is not None:
-        return f"{value!r} is not {'>=' if isinstance(lo, annotated_types.Ge) else '>'} {lo_v}"
+        return f"{brief(value)} is not {'>=' if isinstance(lo, annotated_types.Ge) else '>'} {lo_v}"
     if hi is not None:
-        return f"{value!r} is not {'<=' if isinstance(hi, annotated_types.Le) else '<'} {hi_v}"
+        return f"{brief(value)} is not {'<=' if isinstance(hi, annotated_types.Le) else '<'} {hi_v}"
     return None
 
 
@@ -240,11 +248,11 @@ def _message(err: dict, root: type[BaseModel]) -> str:
     if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
         return _bounds_message(value, _node_at(loc, root)[1]) or err["msg"]
     if kind == "multiple_of":
-        return f"{value!r} is not a multiple of {ctx.get('multiple_of')}"
+        return f"{brief(value)} is not a multiple of {ctx.get('multiple_of')}"
     if kind == "literal_error":
         tp, _ = _node_at(loc, root)
         choices = [str(c) for c in get_args(tp)] if get_origin(tp) is Literal else []
-        return f"{value!r} is not one of {', '.join(choices) or ctx.get('expected')}" + (_suggest(value, choices) if isinstance(value, str) else "")
+        return f"{brief(value)} is not one of {', '.join(choices) or ctx.get('expected')}" + (_suggest(value, choices) if isinstance(value, str) else "")
     if kind in ("too_short", "too_long", "string_too_short", "string_too_long"):
         lo, hi = ctx.get("min_length"), ctx.get("max_length")
         _, meta = _node_at(loc, root)
@@ -254,9 +262,9 @@ def _message(err: dict, root: type[BaseModel]) -> str:
         unit += "" if (hi if hi is not None else lo) == 1 else "s"
         want = f"{lo}" if lo == hi else (f"at least {lo}" if hi is None else f"at most {hi}" if lo in (None, 0) else f"{lo} to {hi}")
         got = len(value) if hasattr(value, "__len__") else ctx.get("actual_length")
-        return f"expected {want} {unit}, got {got}: {value!r}"
+        return f"expected {want} {unit}, got {got}: {brief(value)}"
     if kind in _EXPECTED:
-        return f"expected {_EXPECTED[kind]}, got {_YAML_TYPE.get(type(value), type(value).__name__)} {value!r}"
+        return f"expected {_EXPECTED[kind]}, got {_YAML_TYPE.get(type(value), type(value).__name__)} {brief(value)}"
     msg = err["msg"]
     return msg[len("Value error, "):] if msg.startswith("Value error, ") else msg
 
@@ -277,10 +285,24 @@ def _display_loc(loc: tuple, data: Any) -> str:
     return ".".join(parts)
 
 
+def _own_errors(exc: ValidationError) -> list[dict]:
+    """The errors, less a list's "too short" that only echoes the failure of one of its items
+    (pydantic counts the items that validated)."""
+    errors = exc.errors()
+    failed_items = {tuple(e["loc"][:-1]) for e in errors if e["loc"] and isinstance(e["loc"][-1], int)}
+    return [e for e in errors if not (e["type"] == "too_short" and tuple(e["loc"]) in failed_items)]
+
+
+#: The longest reason reported for one key (a huge value is elided, never repeated in full).
+_MAX_MESSAGE = 300
+
+
 def _format(source: str, problems: Iterable[Problem], data: Any) -> ConfigError:
     lines = []
     for loc, msg in problems:
         where = _display_loc(loc, data)
+        where = where if len(where) <= _MAX_MESSAGE // 2 else where[: _MAX_MESSAGE // 2 - 3] + "..."
+        msg = msg if len(msg) <= _MAX_MESSAGE else msg[: _MAX_MESSAGE - 3] + "..."
         lines.append(f"{source}: {where}: {msg}" if where else f"{source}: {msg}")
     return ConfigError("\n".join(lines))
 
@@ -304,7 +326,7 @@ def parse_config(data: Any, *, source: str = "<config>", base_dir: Path, check_f
     try:
         cfg = Config.model_validate(data, context={"base_dir": base})
     except ValidationError as exc:
-        raise _format(source, [(tuple(e["loc"]), _message(e, Config)) for e in exc.errors()], data) from None
+        raise _format(source, [(tuple(e["loc"]), _message(e, Config)) for e in _own_errors(exc)], data) from None
     problems = _cross_checks(cfg)
     if check_files:
         problems += _file_checks(cfg)
@@ -318,54 +340,22 @@ def parse_config(data: Any, *, source: str = "<config>", base_dir: Path, check_f
     return cfg
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that rejects a key given twice in one mapping (YAML would keep the last)."""
-
-
-def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
-    seen: dict = {}
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=True)
-        try:
-            hash(key)
-        except TypeError:
-            continue  # the base constructor reports unhashable keys
-        if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r} (first at line {seen[key] + 1})", key_node.start_mark
-            )
-        seen[key] = key_node.start_mark.line
-    return yaml.SafeLoader.construct_mapping(loader, node, deep)
-
-
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
-
-
 def _read_yaml(path: Path, source: str) -> Any:
-    if not path.exists():
-        raise ConfigError(f"{source}: file not found")
-    if path.is_dir():
-        raise ConfigError(f"{source}: is a folder, expected a YAML file")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{source}: cannot read: {exc}") from exc
-    try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        context = getattr(exc, "context", None)
-        detail = f"{problem} ({context})" if context else problem
-        raise ConfigError(f"{source}{where}: YAML syntax error: {detail}") from None
+    return parse_yaml(read_text(path, source, what="YAML file"), source)
 
 
 def load_config(path: str | Path, *, check_files: bool = True) -> Config:
     """Read and validate a YAML config file; see :func:`parse_config`."""
     p = Path(path).expanduser()
     source = str(path)
-    return parse_config(_read_yaml(p, source), source=source, base_dir=p.parent, check_files=check_files)
+    data = _read_yaml(p, source)
+    try:
+        return parse_config(data, source=source, base_dir=p.parent, check_files=check_files)
+    except ConfigError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a value no check foresaw is still a config error, not a crash
+        log.debug("validating %s failed", source, exc_info=True)
+        raise ConfigError(f"{source}: cannot be validated: {type(exc).__name__}: {brief(str(exc))}") from exc
 
 
 def load_row_curve(path: str | Path) -> RowCurve:
