@@ -241,7 +241,7 @@ def check_ranging_names(config: Config, detector: Detector) -> None:
 
 
 class BinaryEncoder(PacketEncoder):
-    """The binary v1 encoder (the default wire format)."""
+    """The binary encoder (the default wire format, in its default version)."""
 
     def __init__(self, max_targets: int = 8) -> None:
         super().__init__(WIRE_FORMATS["binary"], max_targets)
@@ -249,7 +249,8 @@ class BinaryEncoder(PacketEncoder):
 
 def build_encoder(config: Config) -> Encoder:
     """The encoder of ``link.protocol`` (a name of :data:`edge.protocol.registry.WIRE_FORMATS`)."""
-    return PacketEncoder(WIRE_FORMATS[config.link.protocol], max_targets=config.link.max_targets)
+    return PacketEncoder(WIRE_FORMATS[config.link.protocol], max_targets=config.link.max_targets,
+                         version=config.link.wire_version)
 
 
 def build_link(config: Config) -> Link:

@@ -385,6 +385,7 @@ class LinkConfig(_Section):
     url: Annotated[str, Field(min_length=1), AfterValidator(_check_link_url)] = "loop://"
     baudrate: PositiveInt = 115200
     protocol: Literal[tuple(WIRE_FORMATS)] = "binary"  # type: ignore[valid-type]
+    wire_version: Annotated[int, Field(ge=1, le=2)] = 2  # binary: the version sent (both are decoded)
     heartbeat_hz: Annotated[float, Field(ge=0.1, le=100)] = 2.0
     max_targets: Annotated[int, Field(ge=0, le=255)] = 8
     queue_packets: Annotated[int, Field(ge=1)] = 8

@@ -1,4 +1,4 @@
-"""Consistent Overhead Byte Stuffing (Cheshire & Baker, 1999) and the CRC of binary protocol v1.
+"""Consistent Overhead Byte Stuffing (Cheshire & Baker, 1999).
 
 COBS rewrites a byte string so that it contains no ``0x00``; a ``0x00`` can then delimit packets
 on a byte stream. The encoding is a series of blocks ``code, data[code-1]``: each block stands for
@@ -9,10 +9,10 @@ Overhead: at most one byte per 254 bytes, plus one.
 
 from __future__ import annotations
 
-import binascii
-
 from edge.errors import ProtocolError
+from edge.protocol.crc import crc16_ccitt_false
 
+# crc16_ccitt_false is re-exported: binary v1 code has always imported it from here.
 __all__ = ["CobsError", "cobs_encode", "cobs_decode", "crc16_ccitt_false"]
 
 _MAX_RUN = 254  # data bytes in a full block (code 0xFF)
@@ -20,14 +20,6 @@ _MAX_RUN = 254  # data bytes in a full block (code 0xFF)
 
 class CobsError(ProtocolError):
     """A frame is not valid COBS (a zero byte inside it, or a block running past its end)."""
-
-
-def crc16_ccitt_false(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor.
-
-    Check value: ``crc16_ccitt_false(b"123456789") == 0x29B1``.
-    """
-    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def cobs_encode(data: bytes) -> bytes:

@@ -11,9 +11,10 @@ counters for the monitor's summary line. Adding a format is one module in edge/p
 
 from __future__ import annotations
 
+import functools
 import importlib
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence
 
 if TYPE_CHECKING:
     from edge.types import Target
@@ -29,7 +30,8 @@ class WireFormat:
     and :attr:`encode_heartbeat` ``(seq, t_ms, status, fps, latency_ms, dropped_frames)``
     return complete packets; :meth:`decoder` makes a fresh stream decoder (``feed(bytes) ->
     packets``, ``errors``, ``packets``, ``bytes_discarded``); ``counters`` pairs each error
-    kind's label with the decoder's attribute that counts it."""
+    kind's label with the decoder's attribute that counts it. ``versions`` are the wire versions
+    its encoders take as ``version=`` (``link.wire_version``); empty for a format with one."""
 
     name: str
     help: str
@@ -39,6 +41,7 @@ class WireFormat:
     decoder_class: str
     preamble: bytes
     counters: tuple[tuple[str, str], ...]
+    versions: tuple[int, ...] = ()
 
     def _attr(self, name: str) -> Any:
         return getattr(importlib.import_module(self.module), name)
@@ -60,12 +63,13 @@ WIRE_FORMATS: dict[str, WireFormat] = {
     f.name: f
     for f in (
         WireFormat(
-            "binary", "binary v1: COBS frames with a CRC-16 (compact; for MCUs, see mcu/)",
+            "binary", "binary v2 (or v1): COBS frames with a CRC-32C (compact; for MCUs, see mcu/)",
             "edge.protocol.binary", "encode_targets", "encode_heartbeat", "Packetizer", b"\x00",
             (("cobs", "cobs_errors"), ("crc", "crc_errors"), ("format", "format_errors"), ("overflow", "overflows")),
+            versions=(1, 2),
         ),
         WireFormat(
-            "text", "text lines, NMEA-style with a *HH checksum (readable in a terminal)",
+            "text", "text lines, NMEA-style with a *XXXX CRC-16 (readable in a terminal)",
             "edge.protocol.text", "encode_targets_line", "encode_heartbeat_line", "LineSplitter", b"\r\n",
             (("checksum", "checksum_errors"), ("format", "format_errors"), ("overflow", "overflows")),
         ),
@@ -83,13 +87,19 @@ def wire_format(name: str) -> WireFormat:
 
 class PacketEncoder:
     """Turns targets and heartbeats into complete packets of one wire format (the loop's
-    Encoder), at most ``max_targets`` targets per TARGETS packet."""
+    Encoder), at most ``max_targets`` targets per TARGETS packet, in wire ``version`` where the
+    format has versions (ignored by a format with one)."""
 
-    def __init__(self, wire: WireFormat, max_targets: int = 8) -> None:
+    def __init__(self, wire: WireFormat, max_targets: int = 8, version: Optional[int] = None) -> None:
         self.wire = wire
         self.max_targets = max_targets
         self._targets = wire.encode_targets
         self._heartbeat = wire.encode_heartbeat
+        if version is not None and wire.versions:
+            if version not in wire.versions:
+                raise ValueError(f"wire format {wire.name!r} has versions {wire.versions}, not {version!r}")
+            self._targets = functools.partial(self._targets, version=version)
+            self._heartbeat = functools.partial(self._heartbeat, version=version)
 
     def targets(self, seq: int, t_ms: int, targets: Sequence["Target"]) -> bytes:
         return self._targets(seq, t_ms, targets, max_targets=self.max_targets)

@@ -2,13 +2,14 @@
 
 ::
 
-    $EDGT,<seq>,<t_ms>,<count>{,<track_id>,<class_id>,<conf>,<x_mm>,<y_mm>,<z_mm>,<range_mm>,<sigma_mm>,<method>,<flags>}*HH\\r\\n
-    $EDGH,<seq>,<t_ms>,<status>,<fps_x10>,<latency_ms>,<dropped>*HH\\r\\n
+    $EDGT,<seq>,<t_ms>,<count>{,<track_id>,<class_id>,<conf>,<x_mm>,<y_mm>,<z_mm>,<range_mm>,<sigma_mm>,<method>,<flags>}*XXXX\\r\\n
+    $EDGH,<seq>,<t_ms>,<status>,<fps_x10>,<latency_ms>,<dropped>*XXXX\\r\\n
 
 Every field is a decimal integer (only x/y/z may carry a ``-``), with the same meaning and range as
-in binary v1; ``conf`` is 0..255 (confidence = conf/255). An empty field means unknown: a target
-without a position has x, y, z, range and sigma all empty. ``HH`` is the XOR of every byte between
-``$`` and ``*``, as two uppercase hex digits. See docs/protocol.md.
+in the binary format; ``conf`` is 0..255 (confidence = conf/255). An empty field means unknown: a
+target without a position has x, y, z, range and sigma all empty. ``XXXX`` is the CRC-16/CCITT-FALSE
+of every byte between ``$`` and ``*``, as four uppercase hex digits (a CRC, unlike an XOR, catches
+swapped characters). See docs/protocol.md.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 from typing import Optional, Sequence, Union
 
 from edge.errors import ProtocolError
+from edge.protocol.crc import crc16_ccitt_false
 from edge.protocol.framing import StreamDecoder
 from edge.protocol.packets import (
     HeartbeatPacket,
@@ -43,24 +45,22 @@ TALKER_HEARTBEAT = "EDGH"
 _RECORD_FIELDS = 10
 _HEARTBEAT_FIELDS = 6
 MAX_LINE_BYTES = 16384
+_HEX_DIGITS = frozenset("0123456789abcdefABCDEF")
 
 Packet = Union[TargetsPacket, HeartbeatPacket]
 
 
 class ChecksumError(ProtocolError):
-    """A line's ``*HH`` checksum does not match its content."""
+    """A line's ``*XXXX`` checksum does not match its content."""
 
 
 def checksum(content: str) -> int:
-    """XOR of the bytes of ``content`` (the text between ``$`` and ``*``)."""
-    value = 0
-    for b in content.encode("ascii"):
-        value ^= b
-    return value
+    """CRC-16/CCITT-FALSE of the bytes of ``content`` (the text between ``$`` and ``*``)."""
+    return crc16_ccitt_false(content.encode("ascii"))
 
 
 def _sentence(content: str) -> bytes:
-    return f"${content}*{checksum(content):02X}\r\n".encode("ascii")
+    return f"${content}*{checksum(content):04X}\r\n".encode("ascii")
 
 
 def _opt(value: Optional[int]) -> str:
@@ -82,7 +82,7 @@ def encode_wire_targets_line(seq: int, t_ms: int, records: Sequence[WireTarget])
 
 
 def encode_targets_line(seq: int, t_ms: int, targets: Sequence[Target], max_targets: int = 8) -> bytes:
-    """One ``$EDGT`` line: same ordering, rounding and clamping rules as binary v1."""
+    """One ``$EDGT`` line: same ordering, rounding and clamping rules as the binary format."""
     return encode_wire_targets_line(seq, t_ms, wire_targets(targets, max_targets))
 
 
@@ -148,18 +148,17 @@ def parse_line(line: Union[str, bytes]) -> Packet:
     if not text.startswith("$"):
         raise ProtocolError(f"line does not start with '$': {text[:40]!r}")
     star = text.rfind("*")
-    if star < 0 or len(text) - star != 3:
-        raise ProtocolError(f"line has no '*HH' checksum at its end: {text[-10:]!r}")
+    if star < 0 or len(text) - star != 5:
+        raise ProtocolError(f"line has no '*XXXX' CRC-16 at its end: {text[-10:]!r}")
     content, hh = text[1:star], text[star + 1:]
-    try:
-        want = int(hh, 16)
-    except ValueError as exc:
-        raise ProtocolError(f"checksum {hh!r} is not two hex digits") from exc
     if not content.isascii() or not hh.isascii():
         raise ProtocolError("line is not ASCII")
+    if not all(c in _HEX_DIGITS for c in hh):
+        raise ProtocolError(f"checksum {hh!r} is not four hex digits")
+    want = int(hh, 16)
     got = checksum(content)
     if got != want:
-        raise ChecksumError(f"checksum mismatch: line says {hh}, content gives {got:02X}")
+        raise ChecksumError(f"checksum mismatch: line says {hh}, content gives {got:04X}")
     fields = content.split(",")
     talker = fields[0]
     if talker == TALKER_TARGETS:

@@ -11,7 +11,8 @@ model, a ranging fix), regenerate the files and review the diff::
     EDGE_REGEN_GOLDEN=1 python -m pytest tests/edge/test_golden.py
 
 The wire bytes are the unstuffed bodies of every TARGETS packet as a TCP peer received them, with
-``seq`` and ``t_ms`` zeroed (heartbeats on wall time take sequence numbers between frames) and the CRC checked and dropped; text lines
+``seq`` and ``t_ms`` zeroed (heartbeats on wall time take sequence numbers between frames) and the CRC checked and dropped
+(the header keeps its version byte and, in v2, the body length); text lines
 lose them and the checksum over them. Numbers are
 compared with the slack that int8 kernels of another CPU may need (a confidence step, a
 millimetre, a hundredth of a pixel); counts, classes, track ids, methods, statuses and flags must
@@ -106,7 +107,8 @@ def _run(tmp_path: Path, capsys, monkeypatch, name: str) -> dict:
             body = wire_spec.body_of(frame + b"\x00")  # checks the CRC
             if body[1] != 1:
                 continue  # heartbeats carry wall-clock rates
-            wire.append((body[:2] + b"\x00" * 6 + body[8:-2]).hex())
+            crc_len = wire_spec.LAYOUT[body[0]][1]
+            wire.append((body[:2] + b"\x00" * 6 + body[8:-crc_len]).hex())
     else:
         for text in peer.received().decode("ascii").splitlines():
             fields = text.split("*")[0].split(",")  # the checksum covers t_ms: dropped with it
@@ -135,9 +137,10 @@ def _close(a, b, path: str) -> None:
 
 def _records(hex_body: str) -> tuple[tuple, list[tuple]]:
     body = bytes.fromhex(hex_body)
-    header = struct.unpack_from(wire_spec.HEADER_FMT, body, 0)
-    count = body[8]
-    recs = [struct.unpack_from(wire_spec.RECORD_FMT, body, 9 + 16 * i) for i in range(count)]
+    head_len = wire_spec.LAYOUT[body[0]][0]
+    header = struct.unpack_from(wire_spec.HEADER_FMT, body, 0) + (body[8:head_len].hex(),)
+    count = body[head_len]
+    recs = [struct.unpack_from(wire_spec.RECORD_FMT, body, head_len + 1 + 16 * i) for i in range(count)]
     return header, recs
 
 

@@ -1,6 +1,6 @@
-"""Binary wire format v1: the encoder's bytes read by an independent decoder (wire_spec, written
-from the issue's table), the product decoder fed packets built from the table, and the Packetizer
-on split, joined and garbled streams."""
+"""Binary wire formats v1 and v2: the encoder's bytes read by an independent decoder (wire_spec,
+written from the tables), the product decoder fed packets built from the tables, and the
+Packetizer on split, joined and garbled streams."""
 
 from __future__ import annotations
 
@@ -40,10 +40,11 @@ def tgt(xyz=(1.0, 0.0, 0.0), range_m=1.0, sigma_m=0.01, *, conf=0.9, cls=0, meth
                   method=method, track_id=track_id, flags=flags)
 
 
-def records_of(packet: bytes) -> list[tuple]:
+def records_of(packet: bytes, version: int = 2) -> list[tuple]:
     d = wire_spec.decode(packet)
-    assert d["version"] == 1 and d["type"] == 1
-    assert d["body_len"] == 8 + 1 + 16 * d["count"] + 2
+    assert d["version"] == version and d["type"] == 1
+    head, crc = {1: (8, 2), 2: (10, 4)}[version]
+    assert d["body_len"] == head + 1 + 16 * d["count"] + crc
     return [tuple(r[k] for k in wire_spec.RECORD_KEYS) for r in d["records"]]
 
 
@@ -85,6 +86,8 @@ RECORD_CASES = [
 def test_record_fields(name, target, expected):
     (record,) = records_of(encode_targets(5, 1000, [target]))
     assert record == expected
+    (record,) = records_of(encode_targets(5, 1000, [target], version=1), version=1)
+    assert record == expected
 
 
 @pytest.mark.parametrize(
@@ -108,8 +111,9 @@ def test_method_codes_follow_the_table(method, code):
      (70000, 2**32 + 1234, 70000 - 65536, 1234), (131073, 3 * 2**32 + 7, 1, 7)],
 )
 def test_seq_and_t_ms_wrap(seq, t_ms, seq_wire, t_wire):
-    for packet in (encode_targets(seq, t_ms, []),
-                   encode_heartbeat(seq, t_ms, 0, 30.0, 10.0, 0)):
+    for packet in (encode_targets(seq, t_ms, []), encode_targets(seq, t_ms, [], version=1),
+                   encode_heartbeat(seq, t_ms, 0, 30.0, 10.0, 0),
+                   encode_heartbeat(seq, t_ms, 0, 30.0, 10.0, 0, version=1)):
         d = wire_spec.decode(packet)
         assert (d["seq"], d["t_ms"]) == (seq_wire, t_wire)
 
@@ -117,8 +121,18 @@ def test_seq_and_t_ms_wrap(seq, t_ms, seq_wire, t_wire):
 def test_empty_targets_packet():
     packet = encode_targets(3, 99, [])
     d = wire_spec.decode(packet)
-    assert (d["type"], d["count"], d["records"], d["body_len"]) == (1, 0, [], 11)
+    assert (d["version"], d["type"], d["count"], d["records"], d["body_len"]) == (2, 1, 0, [], 15)
     assert packet.count(0) == 1 and packet.endswith(b"\x00")
+    d = wire_spec.decode(encode_targets(3, 99, [], version=1))
+    assert (d["version"], d["type"], d["count"], d["records"], d["body_len"]) == (1, 1, 0, [], 11)
+
+
+@pytest.mark.parametrize("version", [0, 3, "2", None])
+def test_unknown_version_is_refused_by_the_encoders(version):
+    with pytest.raises(ValueError, match="version"):
+        encode_targets(0, 0, [], version=version)
+    with pytest.raises(ValueError, match="version"):
+        encode_heartbeat(0, 0, 0, 1.0, 1.0, 0, version=version)
 
 
 ORDER_RANGES = [3.0, None, 1.0, 2.0, None, 1.0, 0.5]
@@ -173,6 +187,9 @@ def test_encoder_does_not_touch_the_input_list():
 )
 def test_heartbeat_fields(status, fps, latency, dropped, expected):
     d = wire_spec.decode(encode_heartbeat(9, 1234, status, fps, latency, dropped))
+    assert (d["version"], d["type"], d["body_len"]) == (2, 2, 22)
+    assert (d["status"], d["fps_x10"], d["latency_ms"], d["dropped"]) == expected
+    d = wire_spec.decode(encode_heartbeat(9, 1234, status, fps, latency, dropped, version=1))
     assert (d["version"], d["type"], d["body_len"]) == (1, 2, 18)
     assert (d["status"], d["fps_x10"], d["latency_ms"], d["dropped"]) == expected
 
@@ -185,23 +202,45 @@ def test_status_bits_follow_the_table():
 
 
 # The worked examples of docs/protocol.md, checked field by field with the independent decoder.
-DOC_HEARTBEAT = bytes.fromhex("04 01 02 0d 03 f4 01 01 02 0f 04 2a 01 1f 01 01 03 04 16 00")
-DOC_TARGETS = bytes.fromhex(
-    "04 01 01 0c 03 90 01 01 03 02 07 08 02 e8 b0 04 d4 fe 96 04 d8 04 1e 02 02 01 01 01 02 80"
-    "01 01 01 01 01 06 ff ff ff ff 01 03 53 1c 00")
+DOC_HEARTBEAT = {
+    1: bytes.fromhex("04 01 02 0d 03 f4 01 01 02 0f 04 2a 01 1f 01 01 03 04 16 00"),
+    2: bytes.fromhex("04 02 02 0d 03 f4 01 01 02 16 02 0f 04 2a 01 1f 01 01 05 70 d3 ec 14 00"),
+}
+DOC_TARGETS = {
+    1: bytes.fromhex(
+        "04 01 01 0c 03 90 01 01 03 02 07 08 02 e8 b0 04 d4 fe 96 04 d8 04 1e 02 02 01 01 01 02 80"
+        "01 01 01 01 01 06 ff ff ff ff 01 03 53 1c 00"),
+    2: bytes.fromhex(
+        "04 02 01 0c 03 90 01 01 02 2f 03 02 07 08 02 e8 b0 04 d4 fe 96 04 d8 04 1e 02 02 01 01 01"
+        "02 80 01 01 01 01 01 06 ff ff ff ff 01 05 e1 c3 01 26 00"),
+}
 
 
-def test_docs_worked_examples():
-    d = wire_spec.decode(DOC_HEARTBEAT)
-    assert (d["seq"], d["t_ms"], d["status"], d["fps_x10"], d["latency_ms"], d["dropped"]) == (
-        13, 500, 15, 298, 31, 0)
-    assert encode_heartbeat(13, 500, 15, 29.8, 31, 0) == DOC_HEARTBEAT
-    assert records_of(DOC_TARGETS) == [(7, 2, 232, 1200, -300, 150, 1240, 30, 2, 0),
-                                       (0, 0, 128, 0, 0, 0, U, U, 1, 0)]
+@pytest.mark.parametrize("version", [1, 2])
+def test_docs_worked_examples(version):
+    d = wire_spec.decode(DOC_HEARTBEAT[version])
+    assert (d["version"], d["seq"], d["t_ms"], d["status"], d["fps_x10"], d["latency_ms"], d["dropped"]) == (
+        version, 13, 500, 15, 298, 31, 0)
+    assert encode_heartbeat(13, 500, 15, 29.8, 31, 0, version=version) == DOC_HEARTBEAT[version]
+    assert records_of(DOC_TARGETS[version], version) == [(7, 2, 232, 1200, -300, 150, 1240, 30, 2, 0),
+                                                         (0, 0, 128, 0, 0, 0, U, U, 1, 0)]
     targets = [tgt(None, None, None, conf=0.5, cls=0, method="known_size"),
                tgt((1.2, -0.3, 0.15), 1.24, 0.03, conf=0.91, cls=2, method="ground_plane",
                    track_id=7)]
-    assert encode_targets(12, 400, targets) == DOC_TARGETS
+    assert encode_targets(12, 400, targets, version=version) == DOC_TARGETS[version]
+
+
+def test_crc_check_values():
+    from edge.protocol.crc import crc16_ccitt_false, crc32c
+
+    assert crc32c(b"123456789") == 0xE3069283 == wire_spec.crc32c_bitwise(b"123456789")
+    assert crc32c(b"") == 0 and crc32c(bytes(32)) == 0x8A9136AA  # RFC 3720 B.4: 32 bytes of zeros
+    assert crc32c(bytes(range(32))) == 0x46DD794E  # RFC 3720 B.4: 32 bytes ascending
+    assert crc16_ccitt_false(b"123456789") == 0x29B1
+    rng = random.Random(4)
+    for n in range(0, 300, 7):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        assert crc32c(data) == wire_spec.crc32c_bitwise(data)
 
 
 # ---------------------------------------------------------------- the product decoder
@@ -210,6 +249,7 @@ def test_decode_packet_reads_table_built_packets():
                                          (0, 1, 10, -5, 6, -7, U, U, 0, FLAG_CLAMPED)])
     p = decode_packet(wire_spec.build(1, 65535, 2**32 - 1, payload)[:-1])
     assert isinstance(p, TargetsPacket) and (p.seq, p.t_ms) == (65535, 2**32 - 1)
+    assert decode_packet(wire_spec.build(1, 65535, 2**32 - 1, payload, version=2)[:-1]) == p
     a, b = p.targets
     assert (a.track_id, a.class_id, a.confidence_u8, a.x_mm, a.y_mm, a.z_mm) == (7, 2, 232, 1200, -300, 150)
     assert (a.range_mm, a.sigma_mm, a.method, a.flags) == (1240, 30, "ground_plane", 0)
@@ -222,6 +262,7 @@ def test_decode_packet_reads_table_built_packets():
 
     h = decode_packet(wire_spec.build(2, 4, 5, struct.pack("<HHHH", 5, 299, 40, 2))[:-1])
     assert h == HeartbeatPacket(4, 5, 5, 299, 40, 2)
+    assert decode_packet(wire_spec.build(2, 4, 5, struct.pack("<HHHH", 5, 299, 40, 2), version=2)[:-1]) == h
     assert h.fps == pytest.approx(29.9) and h.status_names == ("camera", "link")
 
 
@@ -238,7 +279,16 @@ def _bad_cobs_packet() -> bytes:
         (b"\x03\x01\x00\x05", CobsError, "zero"),
         (b"", CobsError, "empty"),
         (wire_spec.build(2, 1, 1, bytes(8), crc_xor=0x0100)[:-1], CrcError, "CRC"),
-        (wire_spec.build(2, 1, 1, bytes(8), version=2)[:-1], ProtocolError, "version 2"),
+        (wire_spec.build(2, 1, 1, bytes(8), version=3)[:-1], ProtocolError, "version 3"),
+        (wire_spec.build(2, 1, 1, bytes(8), version=2, crc_xor=0x0100)[:-1], CrcError, "v2 CRC"),
+        (wire_spec.build(2, 1, 1, bytes(8), version=2, length_delta=1)[:-1], ProtocolError, "23 bytes, got 22"),
+        (wire_spec.build(2, 1, 1, bytes(8), version=2, length_delta=-1)[:-1], ProtocolError, "21 bytes, got 22"),
+        (wire_spec.build(2, 1, 1, bytes(8), version=2, layout=1)[:-1], ProtocolError, "says its body"),
+        (wire_spec.build(2, 1, 1, bytes(8), version=1, layout=2)[:-1], CrcError, "v1 CRC"),
+        (wire_spec.build(3, 1, 1, bytes(8), version=2)[:-1], ProtocolError, "unknown packet type 3"),
+        (wire_spec.build(2, 1, 1, bytes(7), version=2)[:-1], ProtocolError, "HEARTBEAT payload"),
+        (wire_spec.build(1, 1, 1, bytes([2]) + bytes(16), version=2)[:-1], ProtocolError, "count 2"),
+        (wire_spec.cobs_stuff(b"\x02\x01\x02\x03\x04\x05\x06\x07\x08\x09\x0a\x0b\x0c"), ProtocolError, "shorter"),
         (wire_spec.build(3, 1, 1, bytes(8))[:-1], ProtocolError, "unknown packet type 3"),
         (wire_spec.build(2, 1, 1, bytes(7))[:-1], ProtocolError, "HEARTBEAT payload"),
         (wire_spec.build(1, 1, 1, bytes([2]) + bytes(16))[:-1], ProtocolError, "count 2"),
@@ -246,7 +296,9 @@ def _bad_cobs_packet() -> bytes:
         (wire_spec.build(1, 1, 1, b"")[:-1], ProtocolError, "count byte"),
         (wire_spec.cobs_stuff(b"\x01\x02\x03"), ProtocolError, "shorter"),
     ],
-    ids=["cobs-overrun", "cobs-zero", "empty", "crc", "version", "type", "hb-length",
+    ids=["cobs-overrun", "cobs-zero", "empty", "crc", "version", "v2-crc", "v2-length-over",
+         "v2-length-under", "v2-as-v1-layout", "v1-as-v2-layout", "v2-type", "v2-hb-length",
+         "v2-targets-length", "v2-short", "type", "hb-length",
          "targets-length", "targets-extra", "no-count", "short"],
 )
 def test_decode_packet_rejects(frame, error, match):
@@ -254,8 +306,9 @@ def test_decode_packet_rejects(frame, error, match):
         decode_packet(frame)
 
 
-def test_every_single_bit_flip_is_caught():
-    packet = encode_targets(77, 123456, [tgt((1.2, -0.3, 0.15), 1.24, 0.03, track_id=9)])
+@pytest.mark.parametrize("version", [1, 2])
+def test_every_single_bit_flip_is_caught(version):
+    packet = encode_targets(77, 123456, [tgt((1.2, -0.3, 0.15), 1.24, 0.03, track_id=9)], version=version)
     frame = packet[:-1]
     for i in range(len(frame)):
         for bit in range(8):
@@ -279,12 +332,13 @@ def _random_targets(rng: random.Random, n: int) -> list[Target]:
     return out
 
 
-def test_round_trip_through_product_decoder_agrees_with_spec_decoder():
+@pytest.mark.parametrize("version", [1, 2])
+def test_round_trip_through_product_decoder_agrees_with_spec_decoder(version):
     rng = random.Random(11)
     for seq in range(60):
-        packet = encode_targets(seq * 1000, seq * 33, _random_targets(rng, rng.randrange(10)))
+        packet = encode_targets(seq * 1000, seq * 33, _random_targets(rng, rng.randrange(10)), version=version)
         decoded = decode_packet(packet[:-1])
-        spec = records_of(packet)
+        spec = records_of(packet, version)
         assert (decoded.seq, decoded.t_ms) == ((seq * 1000) & 0xFFFF, seq * 33)
         assert [(t.track_id, t.class_id, t.confidence_u8, t.x_mm, t.y_mm, t.z_mm,
                  U if t.range_mm is None else t.range_mm, U if t.sigma_mm is None else t.sigma_mm,
@@ -303,6 +357,18 @@ def _stream(n: int, seed: int = 5) -> tuple[list[bytes], list]:
         packets.append(p)
         decoded.append(decode_packet(p[:-1]))
     return packets, decoded
+
+
+def test_packetizer_reads_both_versions_or_only_those_it_is_told():
+    v1 = encode_heartbeat(1, 10, 7, 30.0, 12.0, 0, version=1)
+    v2 = encode_heartbeat(2, 20, 7, 30.0, 12.0, 0, version=2)
+    pk = Packetizer()
+    assert [p.seq for p in pk.feed(v1 + v2)] == [1, 2]
+    strict = Packetizer(versions=(2,))
+    assert [p.seq for p in strict.feed(v1 + v2)] == [2]
+    assert strict.format_errors == 1
+    with pytest.raises(ValueError, match="version"):
+        Packetizer(versions=(3,))
 
 
 def test_packetizer_joined_stream():

@@ -1,14 +1,14 @@
-"""Text lines: exact strings with checksums computed from the definition, the parser's checks,
-agreement with binary v1, and the LineSplitter on split, joined and garbled streams."""
+"""Text lines: exact strings with CRC-16 checksums computed from the definition (the bitwise
+CRC of wire_spec), the parser's checks, agreement with the binary format, and the LineSplitter on
+split, joined and garbled streams."""
 
 from __future__ import annotations
 
-import functools
 import math
-import operator
 import random
 
 import pytest
+import wire_spec
 
 from edge.errors import ProtocolError
 from edge.protocol.binary import decode_packet, encode_heartbeat, encode_targets
@@ -24,13 +24,14 @@ from edge.protocol.text import (
 from edge.types import FLAG_PREDICTED, Target
 
 
-def xor_hh(content: str) -> str:
-    """The checksum from its definition: XOR of the bytes between '$' and '*', uppercase hex."""
-    return format(functools.reduce(operator.xor, content.encode("ascii"), 0), "02X")
+def crc_hex(content: str) -> str:
+    """The checksum from its definition: CRC-16/CCITT-FALSE of the bytes between '$' and '*',
+    four uppercase hex digits."""
+    return format(wire_spec.crc_bitwise(content.encode("ascii")), "04X")
 
 
 def line(content: str) -> bytes:
-    return f"${content}*{xor_hh(content)}\r\n".encode()
+    return f"${content}*{crc_hex(content)}\r\n".encode()
 
 
 def tgt(xyz, range_m, sigma_m, *, conf=0.91, cls=2, method="ground_plane", track_id=0, flags=0):
@@ -39,19 +40,38 @@ def tgt(xyz, range_m, sigma_m, *, conf=0.91, cls=2, method="ground_plane", track
 
 
 @pytest.mark.parametrize(
-    "content,hh",
+    "content,crc",
     [
-        # Published NMEA examples with their checksums.
-        ("GPGLL,4916.45,N,12311.12,W,225444,A,", 0x1D),
-        ("GPRMC,081836,A,3751.65,S,14507.36,E,000.0,360.0,130998,011.3,E", 0x62),
-        # Worked by hand in docs/protocol.md, byte by byte.
-        ("EDGH,13,500,15,298,31,0", 0x3C),
-        ("A", 0x41),
-        ("AA", 0x00),
+        ("123456789", 0x29B1),  # the CRC's published check value
+        ("", 0xFFFF),
+        ("A", 0xB915),  # CRC-16/CCITT-FALSE of b"A", a published test vector
+        # The examples of docs/protocol.md.
+        ("EDGH,13,500,15,298,31,0", 0x83AE),
+        ("EDGT,12,400,2,7,2,232,1200,-300,150,1240,30,2,0,0,0,128,,,,,,1,0", 0x5E8F),
     ],
 )
-def test_checksum_values(content, hh):
-    assert checksum(content) == hh
+def test_checksum_values(content, crc):
+    assert checksum(content) == crc == wire_spec.crc_bitwise(content.encode())
+
+
+def test_swapped_characters_are_rejected():
+    # The XOR checksum of the docs' TARGETS line (0x18) is the same with '1240' read as '4210'; the
+    # CRC-16 is not: range 4210 mm must never come out of the line that said 1240.
+    good = "EDGT,12,400,2,7,2,232,1200,-300,150,1240,30,2,0,0,0,128,,,,,,1,0"
+    assert parse_line(line(good)).targets[0].range_mm == 1240
+    swapped = good.replace(",1240,", ",4210,")
+    with pytest.raises(ChecksumError):
+        parse_line(f"${swapped}*{crc_hex(good)}\r\n")
+    with pytest.raises(ProtocolError, match="XXXX"):
+        parse_line(f"${swapped}*18\r\n")  # the old two-digit XOR form is refused outright
+    # Every swap of two different characters anywhere in the line is caught.
+    for i in range(len(good)):
+        for j in range(i + 1, len(good)):
+            if good[i] != good[j]:
+                chars = list(good)
+                chars[i], chars[j] = chars[j], chars[i]
+                with pytest.raises(ProtocolError):
+                    parse_line(f"${''.join(chars)}*{crc_hex(good)}")
 
 
 TARGET_LINES = [
@@ -92,8 +112,8 @@ def test_lines_are_short_ascii_and_end_in_crlf():
     full = [tgt((-32.0, -32.0, -32.0), 60.0, 60.0, conf=1.0, cls=255, flags=3, track_id=65535)] * 8
     raw = encode_targets_line(65535, 2**32 - 1, full)
     assert raw.isascii() and raw.endswith(b"\r\n") and raw.count(b"\n") == 1
-    assert len(raw) <= 31 + 53 * 8
-    assert len(encode_heartbeat_line(65535, 2**32 - 1, 0xFFFF, 1e9, 1e9, 65535)) <= 51
+    assert len(raw) <= 33 + 53 * 8
+    assert len(encode_heartbeat_line(65535, 2**32 - 1, 0xFFFF, 1e9, 1e9, 65535)) <= 53
 
 
 def _random_targets(rng: random.Random, n: int) -> list[Target]:
@@ -121,7 +141,7 @@ def test_text_and_binary_carry_the_same_records():
 
 def test_parse_accepts_lowercase_hex_and_no_line_end():
     content = "EDGH,1,2,3,4,5,6"
-    text = f"${content}*{xor_hh(content).lower()}"
+    text = f"${content}*{crc_hex(content).lower()}"
     assert parse_line(text) == HeartbeatPacket(1, 2, 3, 4, 5, 6)
     p = parse_line(line("EDGT,1,2,1,3,4,5,,,,,,0,0").decode())
     assert isinstance(p, TargetsPacket)
@@ -130,16 +150,19 @@ def test_parse_accepts_lowercase_hex_and_no_line_end():
 
 
 def _with_bad_checksum(content: str) -> bytes:
-    good = int(xor_hh(content), 16)
-    return f"${content}*{good ^ 0x01:02X}\r\n".encode()
+    good = int(crc_hex(content), 16)
+    return f"${content}*{good ^ 0x01:04X}\r\n".encode()
 
 
 @pytest.mark.parametrize(
     "raw,match",
     [
-        (b"EDGH,1,2,3,4,5,6*00\r\n", "start with"),
-        (b"$EDGH,1,2,3,4,5,6\r\n", "checksum"),
-        (b"$EDGH,1,2,3,4,5,6*G1\r\n", "hex"),
+        (b"EDGH,1,2,3,4,5,6*0000\r\n", "start with"),
+        (b"$EDGH,1,2,3,4,5,6\r\n", "CRC-16"),
+        (b"$EDGH,1,2,3,4,5,6*G1A2\r\n", "hex"),
+        (b"$EDGH,1,2,3,4,5,6* 1A2\r\n", "hex"),
+        (b"$EDGH,1,2,3,4,5,6*1_A2\r\n", "hex"),
+        (b"$EDGH,1,2,3,4,5,6*13\r\n", "XXXX"),
         (line("EDGH,1,2,3,4,5"), "fields"),
         (line("EDGH,1,2,3,4,5,x"), "decimal"),
         (line("EDGH,1,2,3,4,5,"), "empty"),
@@ -153,7 +176,7 @@ def _with_bad_checksum(content: str) -> bytes:
         (line("EDGT,1,2,1,0,0,0,0,0,0,65535,5,0,0"), "range_mm"),
         (line("EDGT,1,2,1,0,256,0,,,,,,0,0"), "class_id"),
         (line("EDGT,1,2"), "at least 4"),
-        ("$EDGH,1,2,3,4,5,\u00b2*00".encode("utf-8"), "ASCII"),
+        ("$EDGH,1,2,3,4,5,\u00b2*0000".encode("utf-8"), "ASCII"),
     ],
 )
 def test_parse_rejects(raw, match):

@@ -1,6 +1,7 @@
-"""An independent reading of binary wire format v1, written from the table in issue 2 only.
+"""An independent reading of binary wire formats v1 and v2, written from the tables in issue 2
+(v1) and docs/protocol.md (v2) only.
 
-Nothing here imports edgerange: COBS, the CRC and the field layout are coded from their
+Nothing here imports edgerange: COBS, the CRCs and the field layout are coded from their
 definitions, so tests can check the product's encoder and decoder against it.
 """
 
@@ -27,6 +28,17 @@ def crc_bitwise(data: bytes) -> int:
             if top ^ ((byte >> bit) & 1):
                 crc ^= 0x1021
     return crc
+
+
+def crc32c_bitwise(data: bytes) -> int:
+    """CRC-32C (Castagnoli), one bit at a time: reflected poly 0x82F63B78, init and xorout
+    0xFFFFFFFF, LSB first."""
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0x82F63B78 if crc & 1 else 0)
+    return crc ^ 0xFFFFFFFF
 
 
 def cobs_stuff(data: bytes) -> bytes:
@@ -80,23 +92,43 @@ def split_frames(stream: bytes) -> list[bytes]:
     return [p for p in parts[:-1] if p]
 
 
+# version -> (header bytes, CRC bytes)
+LAYOUT = {1: (8, 2), 2: (10, 4)}
+
+
 def body_of(packet: bytes) -> bytes:
-    """The body of one full packet (COBS + one trailing 0x00), its CRC checked."""
+    """The body of one full packet (COBS + one trailing 0x00), its length (v2) and CRC checked."""
     if not packet.endswith(b"\x00") or b"\x00" in packet[:-1]:
         raise ValueError("a packet is COBS bytes followed by exactly one 0x00")
     body = cobs_unstuff(packet[:-1])
-    (crc,) = struct.unpack("<H", body[-2:])
-    if crc != crc_bitwise(body[:-2]):
-        raise ValueError("CRC mismatch")
+    if body[0] == 1:
+        (crc,) = struct.unpack("<H", body[-2:])
+        if crc != crc_bitwise(body[:-2]):
+            raise ValueError("CRC-16 mismatch")
+    elif body[0] == 2:
+        (length,) = struct.unpack_from("<H", body, 8)
+        (crc,) = struct.unpack("<I", body[-4:])
+        if length != len(body):
+            raise ValueError("v2 length mismatch")
+        if crc != crc32c_bitwise(body[:-4]):
+            raise ValueError("CRC-32C mismatch")
+    else:
+        raise ValueError(f"unknown version {body[0]}")
     return body
 
 
+def payload_of(body: bytes) -> bytes:
+    """The payload of a checked body (between the header and the CRC of its version)."""
+    head, crc = LAYOUT[body[0]]
+    return body[head:-crc]
+
+
 def decode(packet: bytes) -> dict:
-    """Decode a full packet into a plain dict following the issue's table."""
+    """Decode a full packet into a plain dict following the tables."""
     body = body_of(packet)
     version, ptype, seq, t_ms = struct.unpack_from(HEADER_FMT, body, 0)
     out = {"version": version, "type": ptype, "seq": seq, "t_ms": t_ms, "body_len": len(body)}
-    payload = body[8:-2]
+    payload = payload_of(body)
     if ptype == 1:
         count = payload[0]
         if len(payload) != 1 + 16 * count:
@@ -117,10 +149,18 @@ def decode(packet: bytes) -> dict:
 
 
 def build(ptype: int, seq: int, t_ms: int, payload: bytes, *, version: int = 1,
-          crc_xor: int = 0) -> bytes:
-    """A full packet built from the table; ``crc_xor`` spoils the CRC on purpose."""
-    body = struct.pack(HEADER_FMT, version, ptype, seq, t_ms) + payload
-    body += struct.pack("<H", crc_bitwise(body) ^ crc_xor)
+          crc_xor: int = 0, layout: int = 0, length_delta: int = 0) -> bytes:
+    """A full packet built from the tables; ``crc_xor`` spoils the CRC on purpose,
+    ``length_delta`` the v2 length field. ``layout`` (1 or 2) is the version whose layout is
+    used, ``version`` by default (layout 1 for a version byte that is neither)."""
+    layout = layout or (2 if version == 2 else 1)
+    body = struct.pack(HEADER_FMT, version, ptype, seq, t_ms)
+    if layout == 1:
+        body += payload
+        body += struct.pack("<H", crc_bitwise(body) ^ crc_xor)
+    else:
+        body += struct.pack("<H", 10 + len(payload) + 4 + length_delta) + payload
+        body += struct.pack("<I", crc32c_bitwise(body) ^ crc_xor)
     return cobs_stuff(body) + b"\x00"
 
 
