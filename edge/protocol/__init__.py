@@ -1,5 +1,5 @@
-"""Wire formats: binary v1 (COBS + CRC-16, :mod:`edge.protocol.binary`) and text lines
-(NMEA-style ``*HH``, :mod:`edge.protocol.text`), registered in :mod:`edge.protocol.registry`.
+"""Wire formats: binary v2 and v1 (COBS + CRC-32C or CRC-16, :mod:`edge.protocol.binary`) and
+text lines (NMEA-style with a CRC-16 ``*XXXX``, :mod:`edge.protocol.text`), registered in :mod:`edge.protocol.registry`.
 Both carry the records of :mod:`edge.protocol.packets`; docs/protocol.md is the reference.
 
 The package imports its modules when a name is first used (``from edge.protocol import

@@ -12,7 +12,7 @@ from __future__ import annotations
 from edge.errors import ProtocolError
 from edge.protocol.crc import crc16_ccitt_false
 
-# crc16_ccitt_false is re-exported: binary v1 code has always imported it from here.
+# crc16_ccitt_false is re-exported for callers that take it from here with the COBS functions.
 __all__ = ["CobsError", "cobs_encode", "cobs_decode", "crc16_ccitt_false"]
 
 _MAX_RUN = 254  # data bytes in a full block (code 0xFF)

@@ -1,6 +1,6 @@
 """Decoded packets and the rules that turn a :class:`~edge.types.Target` into wire fields.
 
-Both wire formats (binary v1 and the text lines) carry the same numbers, so both share these
+Both wire formats (binary, in either version, and the text lines) carry the same numbers, so both share these
 classes: the encoders build :class:`WireTarget` records with :func:`wire_targets`, the decoders
 return :class:`TargetsPacket` / :class:`HeartbeatPacket`. Wire fields are integers in mm;
 properties give SI values.

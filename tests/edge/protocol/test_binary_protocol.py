@@ -469,3 +469,13 @@ def test_every_flag_bit_is_in_the_mcu_header_and_the_protocol_reference():
     doc = (repo / "docs" / "protocol.md").read_text()
     line = re.search(r"\| flags: (.*) \|", doc).group(1)
     assert {f"bit{v.bit_length() - 1}" for v in flags.values()} <= set(re.findall(r"bit\d", line))
+
+
+def test_the_worked_examples_in_the_docs_are_these_bytes():
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[3] / "docs" / "protocol.md").read_text()
+    shown = [bytes.fromhex(m.group(1).replace("\n", " "))
+             for m in re.finditer(r"^on the wire[^:]*:\s*((?:[0-9a-f]{2}(?: |\n))+)", doc, re.M)]
+    assert shown == [DOC_HEARTBEAT[2], DOC_TARGETS[2], DOC_HEARTBEAT[1], DOC_TARGETS[1]]
