@@ -118,6 +118,24 @@ def test_monitor_text_protocol():
     assert lines[-1].startswith("# 2 packets, 1 bad (checksum=0 format=1 overflow=0)")
 
 
+def test_monitor_text_refuses_swapped_characters_and_xor_checksums():
+    good = encode_targets_line(12, 400, _targets())
+    assert b",1240," in good
+    swapped = good.replace(b",1240,", b",4210,")  # CRC-16 of the line as sent, content swapped
+    xor_line = b"$EDGT,12,400,2,7,2,232,1200,-300,150,4210,30,2,0,0,0,128,,,,,,1,0*18\r\n"
+    rc, lines = _run([swapped + xor_line + good], protocol="text", timeout_s=0.3)
+    assert rc == 1
+    assert [x for x in lines if x.startswith("TARGETS")] == [lines[0]] and "range=1.24m" in lines[0]
+    assert lines[-1].startswith("# 1 packets, 2 bad (checksum=1 format=1 overflow=0)")
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_monitor_binary_reads_both_versions(version):
+    stream = encode_heartbeat(13, 500, 7, 29.8, 31, 0, version=version)
+    rc, lines = _run([stream], max_packets=1)
+    assert rc == 0 and lines[0].startswith("HEARTBEAT seq=13 t=500ms")
+
+
 def test_monitor_nothing_arrived_is_1():
     rc, lines = _run([], timeout_s=0.1)
     assert rc == 1 and lines == ["# 0 packets, 0 bad (cobs=0 crc=0 format=0 overflow=0), 0 bytes discarded"]
