@@ -1,7 +1,7 @@
 """Corrupt frames against both binary decoders: how many damaged frames are accepted with
 changed contents (the MCU would act on wrong data), for wire versions 1 and 2.
 
-    python benchmarks/fuzz_wire.py [--frames 4] [--edits 10000000] [--versions 1,2] [--seed 1]
+    python benchmarks/fuzz_wire.py [--frames 4] [--edits 10000000] [--versions 1,2] [--decoders python,c] [--seed 1]
 
 Frames: real TARGETS packets recorded by the golden runs (tests/golden/*.json: the bundled model
 on simulator scenes), re-encoded in each wire version. Inputs, the same for both decoders:
@@ -121,17 +121,21 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=4, help="recorded frames whose every 1- and 2-bit flip is tried")
     ap.add_argument("--edits", type=int, default=10_000_000, help="random edits, spread over all recorded frames")
     ap.add_argument("--versions", default="1,2")
+    ap.add_argument("--decoders", default="python,c", help="python, c or both")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     versions = [int(v) for v in args.versions.split(",")]
+    decoders = set(args.decoders.split(","))
+    if not decoders or decoders - {"python", "c"}:
+        ap.error(f"--decoders: python, c or python,c, not {args.decoders!r}")
 
     records = recorded_records()
     # The flip sets use frames of several sizes: the --frames records spread over the recording.
     step = max(1, len(records) // max(1, args.frames))
     flip_records = sorted(records, key=len)[::step][: args.frames]
     with tempfile.TemporaryDirectory() as tmp:
-        host = mcu_host.build(Path(tmp))
-        if host is None:
+        host = mcu_host.build(Path(tmp)) if "c" in decoders else None
+        if host is None and "c" in decoders:
             print("C decoder: no C compiler (gcc/cc): only the Python decoder is fuzzed")
         print(f"recorded frames: {len(records)} TARGETS packets from tests/golden "
               f"({min(map(len, records))}..{max(map(len, records))} targets); "
@@ -157,11 +161,12 @@ def main() -> int:
                         chunk = list(itertools.islice(gen, CHUNK))
                         if not chunk:
                             break
-                        python_chunk(chunk, ref, py)
+                        if "python" in decoders:
+                            python_chunk(chunk, ref, py)
                         if host is not None:
                             c_chunk(host, chunk, frame, c)
                 for name, t in (("python", py), ("c", c)):
-                    if name == "c" and host is None:
+                    if (name == "c" and host is None) or name not in decoders:
                         continue
                     print(f"{'v%d' % version:>7} {kind:>12} {name:>7} {t.inputs:>10} {t.changed:>8} "
                           f"{t.same:>9} {t.crashes:>7} {t.seconds:>8.1f}", flush=True)

@@ -146,8 +146,10 @@ static int frame_end(er_rx_t *rx, er_packet_t *out)
             return ER_ERR_LENGTH;
         if (payload != 1u + 16u * p[0])
             return ER_ERR_LENGTH;
+#if ER_MAX_TARGETS < 255
         if (p[0] > ER_MAX_TARGETS)
             return ER_ERR_TOO_MANY;
+#endif
     } else if (b[1] == ER_TYPE_HEARTBEAT) {
         if (payload != 8)
             return ER_ERR_LENGTH;

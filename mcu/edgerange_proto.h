@@ -22,6 +22,9 @@
 #ifndef ER_MAX_TARGETS
 #define ER_MAX_TARGETS 8 /* records kept per packet; larger packets are rejected (ER_ERR_TOO_MANY) */
 #endif
+#if ER_MAX_TARGETS < 0 || ER_MAX_TARGETS > 255
+#error "ER_MAX_TARGETS must be 0..255 (a packet holds at most 255 records)"
+#endif
 #ifndef ER_ACCEPT_V1
 #define ER_ACCEPT_V1 1
 #endif

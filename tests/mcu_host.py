@@ -82,9 +82,11 @@ def build(out_dir: Path, *, defines: Sequence[str] = ()) -> Optional[HostDecoder
     if cc is None:
         return None
     lib = Path(out_dir) / "er_host.so"
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-shared", "-fPIC",
-                    *[f"-D{d}" for d in defines], "-o", str(lib), *map(str, SOURCES)],
-                   check=True, capture_output=True, timeout=120)
+    run = subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-shared", "-fPIC",
+                          *[f"-D{d}" for d in defines], "-o", str(lib), *map(str, SOURCES)],
+                         capture_output=True, text=True, timeout=120)
+    if run.returncode:
+        raise RuntimeError(f"building the host receiver failed:\n{run.stderr}")
     return HostDecoder(lib)
 
 
