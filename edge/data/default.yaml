@@ -86,8 +86,10 @@ link:
   url: loop://
   # Serial speed; ignored by loop:// and socket://.
   baudrate: 115200
-  # binary (COBS + CRC-16, docs/protocol.md) or text (one line per frame, for humans and sketches).
+  # binary (COBS + CRC-32C, docs/protocol.md) or text (one line per frame, for humans and sketches).
   protocol: binary
+  # Binary version sent: 2, or 1 for an MCU whose decoder reads only v1 (CRC-16, weaker).
+  wire_version: 2
   # HEARTBEAT packets per second, 0.1 to 100.
   heartbeat_hz: 2.0
   # At most this many targets per TARGETS packet, nearest first (0..255).

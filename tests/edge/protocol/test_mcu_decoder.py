@@ -200,3 +200,28 @@ def test_c_and_python_decoders_agree_on_every_fuzzed_input(host):
     py_packets, py_errors = _python_events(stream)
     assert [e[2:] for e in events if e[0] == mcu_host.ER_PACKET] == py_packets
     assert (packets, errors) == (len(py_packets), py_errors) and packets > 100 and errors > 100
+
+
+def test_c_decoder_is_clean_under_address_and_undefined_behaviour_sanitizers(tmp_path):
+    cc = mcu_host.compiler()
+    if cc is None:
+        pytest.skip("no C compiler (gcc or cc) on this machine")
+    exe = tmp_path / "test_decoder_san"
+    build = subprocess.run([cc, "-std=c99", "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
+                            "-o", str(exe), str(MCU / "edgerange_proto.c"), str(MCU / "test_decoder.c")],
+                           capture_output=True, text=True, timeout=120)
+    if build.returncode:
+        pytest.skip(f"this compiler cannot build with sanitizers: {build.stderr[-300:]}")
+    rng = random.Random(77)
+    stream = bytearray()
+    for seq in range(400):
+        version = 1 + seq % 2
+        packet = encode_targets(seq, seq, [_random_target(rng) for _ in range(rng.randrange(12))], version=version)
+        stream += packet if rng.random() < 0.5 else _mutations(rng, packet[:-1]) + b"\x00"
+        if rng.random() < 0.1:
+            stream += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 5000)))  # overflows too
+    run = subprocess.run([str(exe)], input=stream.hex().encode(), capture_output=True, timeout=120)
+    assert run.returncode == 0 and b"runtime error" not in run.stderr and b"Sanitizer" not in run.stderr, run.stderr[-2000:]
+    py = Packetizer()
+    packets = py.feed(bytes(stream))
+    assert run.stdout.decode().splitlines()[-1] == f"# packets={len(packets)} errors={py.errors}"
