@@ -225,3 +225,49 @@ def test_c_decoder_is_clean_under_address_and_undefined_behaviour_sanitizers(tmp
     py = Packetizer()
     packets = py.feed(bytes(stream))
     assert run.stdout.decode().splitlines()[-1] == f"# packets={len(packets)} errors={py.errors}"
+
+
+def test_c_decoder_on_a_16_bit_int_cpu_matches_the_host(decoder, tmp_path):
+    """The receiver built for the ATmega328P (int is 16 bits there) with the undefined-behaviour
+    checks trapping (a shift out of int's range, a signed overflow: the program stops) and run in
+    simavr decodes the shared vectors and a damaged stream exactly as the host build does."""
+    import re
+
+    if shutil.which("avr-gcc") is None or shutil.which("simavr") is None:
+        pytest.skip("avr-gcc or simavr not installed (apt-get install gcc-avr avr-libc simavr)")
+    from tests.vectors import generate
+
+    rng = random.Random(5)
+    stream = bytearray()
+    for path in sorted(generate.HERE.glob("*.bin")):
+        if "max_targets" not in path.name:  # 4 kB each; the receiver drops them as too many anyway
+            stream += path.read_bytes()
+    for seq in range(60):
+        packet = encode_targets(seq * 999, 2**32 - 40 + seq, [_random_target(rng) for _ in range(rng.randrange(9))],
+                                version=1 + seq % 2)
+        stream += packet if seq % 3 else _mutations(rng, packet[:-1]) + b"\x00"
+    (tmp_path / "stream.h").write_text(
+        "#include <avr/pgmspace.h>\nconst uint8_t er_stream[] PROGMEM = {" + ",".join(map(str, stream)) + "};\n"
+        f"const uint16_t er_stream_len = {len(stream)};\n")
+    elf = tmp_path / "avr_sim_decoder.elf"
+    subprocess.run(["avr-gcc", "-mmcu=atmega328p", "-std=c99", "-Os", "-Wall", "-Wextra", "-Werror", f"-I{tmp_path}",
+                    "-fsanitize=undefined", "-fsanitize-undefined-trap-on-error",
+                    "-o", str(elf), str(MCU / "host" / "avr_sim_decoder.c"), str(MCU / "edgerange_proto.c")],
+                   check=True, capture_output=True, timeout=120)
+    try:
+        sim = subprocess.run(["simavr", "-m", "atmega328p", "-f", "16000000", str(elf)], capture_output=True,
+                             text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the AVR build never finished: an undefined-behaviour check trapped (or it hung)")
+    # simavr prints the UART output on stderr, coloured, in pieces of at most 255 characters, each
+    # newline of the program shown as '.' (the program prints no other '.').
+    avr_lines, piece = [], ""
+    for x in re.sub(r"\x1b\[[0-9;]*m", "", sim.stderr).splitlines():
+        piece += x
+        if piece.endswith("."):
+            avr_lines.append(piece[:-1])
+            piece = ""
+    host = subprocess.run([str(decoder)], input=stream.hex().encode(), capture_output=True, check=True, timeout=30)
+    host_lines = host.stdout.decode().splitlines()
+    assert avr_lines == host_lines
+    assert len([x for x in host_lines if x[0] in "TH"]) > 30 and any(x.startswith("E ") for x in host_lines)
