@@ -245,7 +245,7 @@ def check_ranging_names(config: Config, detector: Detector) -> None:
 
 
 class BinaryEncoder(PacketEncoder):
-    """The binary v1 encoder (the default wire format)."""
+    """The binary encoder (the default wire format, in its default version)."""
 
     def __init__(self, max_targets: int = 8) -> None:
         super().__init__(WIRE_FORMATS["binary"], max_targets)

@@ -434,6 +434,7 @@ class LinkConfig(_Section):
     url: Annotated[str, Field(min_length=1, max_length=_MAX_URL), AfterValidator(_check_link_url)] = "loop://"
     baudrate: Annotated[int, Field(ge=50, le=20_000_000)] = 115200
     protocol: Literal[tuple(WIRE_FORMATS)] = "binary"  # type: ignore[valid-type]
+    wire_version: Annotated[int, Field(ge=1, le=2)] = 2  # binary: the version sent (both are decoded)
     heartbeat_hz: Annotated[float, Field(ge=0.1, le=100)] = 2.0
     max_targets: Annotated[int, Field(ge=0, le=255)] = 8
     queue_packets: Annotated[int, Field(ge=1, le=10_000)] = 8
