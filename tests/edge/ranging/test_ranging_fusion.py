@@ -47,6 +47,18 @@ def test_inverse_variance_weights():
     assert fused.sigma_m == pytest.approx(1 / math.sqrt(125))
 
 
+def test_a_fallback_to_another_members_method_counts_once():
+    # pnp found no quad and ranged by known_size: the same estimate as the known_size member's,
+    # so the fused sigma is that one sigma, not 1/sqrt(2) of it.
+    ks = RangeResult("known_size", "ok", (0.1, 0.0, 2.0), 0.1)
+    fallback = RangeResult("known_size", "ok", (0.1, 0.0, 2.0), 0.1)
+    gp = RangeResult("ground_plane", "ok", (0.1, 0.0, 2.3), 0.2)
+    assert fuse_results([ks, fallback]).sigma_m == pytest.approx(0.1)
+    both = fuse_results([ks, fallback, gp])  # weights 100 and 25, as above
+    assert both.sigma_m == pytest.approx(1 / math.sqrt(125))
+    assert both.xyz_cam_m[2] == pytest.approx(2.06)
+
+
 def test_failed_members_are_left_out():
     ok = RangeResult("row_curve", "ok", (0.0, 0.3, 1.7), 0.05)
     fused = fuse_results([RangeResult.fail("known_size", "box_at_border"), ok])
