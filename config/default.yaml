@@ -124,6 +124,15 @@ service:
   camera_stall_s: 2.0
   reconnect_max_s: 5.0
 
+preview:
+  # The live preview page (http://HOST:PORT/; `edge run --preview HOST:PORT` also sets it): null
+  # is off; "8080" listens on 127.0.0.1 only; "0.0.0.0:8080" on every interface, for anyone on
+  # the robot's network.
+  listen: null
+  # Annotated JPEG frames per second at most, and their quality (10..100).
+  max_fps: 10.0
+  jpeg_quality: 80
+
 log:
   # DEBUG, INFO, WARNING or ERROR.
   level: INFO

@@ -60,7 +60,7 @@ def label_text(target: Target) -> str:
 def _scale(shape_hw: tuple[int, int]) -> tuple[float, int]:
     """Font scale and line thickness for an image of ``shape_hw``: legible from 320 to 4K rows."""
     h = shape_hw[0]
-    scale = float(np.clip(h / 900.0, 0.4, 1.6))
+    scale = float(np.clip(h / 1100.0, 0.35, 1.6))
     return scale, max(1, int(round(h / 360.0)))
 
 

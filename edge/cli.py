@@ -105,7 +105,7 @@ def cmd_run(args) -> int:
 
     try:
         return run_service(args.config, max_frames=args.frames, on_result=on_result,
-                           configure_logging=setup_logging, log_level=args.log_level)
+                           configure_logging=setup_logging, log_level=args.log_level, preview=args.preview)
     finally:
         status.close()
 
@@ -328,6 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="YAML config (default: config/default.yaml)")
     r.add_argument("--frames", type=int, default=None, help="stop after N processed frames")
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
+    r.add_argument("--preview", metavar="HOST:PORT", default=None,
+                   help="serve the live preview page there (PORT alone: 127.0.0.1:PORT); overrides preview.listen")
     r.set_defaults(func=cmd_run)
 
     m = sub.add_parser("measure", help="range objects in image files")

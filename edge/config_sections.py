@@ -30,6 +30,7 @@ from pydantic_core import PydanticCustomError
 
 from drivers.schemes import LOCAL_FORMS, SCHEMES
 from edge.camera_model import MountPose
+from edge.preview.address import parse_listen
 from edge.protocol.registry import WIRE_FORMATS
 from edge.ranging.registry import METHODS
 from edge.urls import url_scheme
@@ -443,6 +444,24 @@ class ServiceConfig(_Section):
     reconnect_max_s: PositiveFloat = 5.0
 
 
+def _check_listen(v: Optional[str]) -> Optional[str]:
+    if v is not None:
+        try:
+            parse_listen(v)
+        except ValueError as exc:
+            raise PydanticCustomError("listen", "{msg}", {"msg": str(exc)}) from None
+    return v
+
+
+class PreviewConfig(_Section):
+    """The live preview page (:mod:`edge.preview`): off while ``listen`` is null; ``PORT`` alone
+    binds to 127.0.0.1. JPEGs at most ``max_fps`` a second, of ``jpeg_quality``."""
+
+    listen: Annotated[Optional[str], AfterValidator(_check_listen)] = None
+    max_fps: Annotated[float, Field(gt=0, le=60)] = 10.0
+    jpeg_quality: Annotated[int, Field(ge=10, le=100)] = 80
+
+
 class LogConfig(_Section):
     level: Annotated[
         Literal["DEBUG", "INFO", "WARNING", "ERROR"], BeforeValidator(lambda v: v.upper() if isinstance(v, str) else v)
@@ -460,6 +479,7 @@ class Config(_Section):
     link: LinkConfig = Field(default_factory=LinkConfig)
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
     service: ServiceConfig = Field(default_factory=ServiceConfig)
+    preview: PreviewConfig = Field(default_factory=PreviewConfig)
     log: LogConfig = Field(default_factory=LogConfig)
 
     _source_path: str = PrivateAttr(default="<config>")

@@ -114,6 +114,9 @@ class Pipeline:
         self._faultlog = RateLimitedLog()
         self._link_drops_reported = self.link_drops()
         self.last_result: Optional[FrameResult] = None
+        # Per-frame sinks (the live preview, a recorder): sink(frame, result) on the loop's
+        # thread after each frame is sent; they must return quickly (hand the work to a thread).
+        self.sinks: list[Callable[[Frame, FrameResult], None]] = []
 
     def replace_stages(self, source: FrameSource, detector: Detector, rangers_for: RangersFor,
                        mount: MountPose, encoder: Encoder, link: Link, *, heartbeat_hz: float, calibrated: bool,
@@ -365,6 +368,12 @@ class Pipeline:
         self.last_result = result
         if self.on_result is not None:
             self.on_result(result)  # its errors end the loop (e.g. `edge run --json | head`: a closed pipe)
+        for sink in self.sinks:
+            try:
+                sink(frame, result)
+            except Exception as exc:  # a sink's fault never stops the loop: the MCU got its packet
+                self.stats.fault("sink_exception")
+                self._faultlog.warn("sink", "frame sink %r failed on frame %d: %r", sink, frame.seq, exc)
         return result
 
     def _ranged_targets(self, dets: Detections, frame: Frame) -> Optional[list[Target]]:

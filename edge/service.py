@@ -154,6 +154,7 @@ class Service:
         builder: Optional[Callable] = None,
         on_result: Optional[ResultCallback] = None,
         clock: Callable[[], float] = time.monotonic,
+        preview: Optional[str] = None,
     ) -> None:
         from edge.config import default_config_path
 
@@ -164,6 +165,8 @@ class Service:
         self._builder = builder
         self.on_result = on_result
         self._clock = clock
+        self._preview_listen = preview  # `edge run --preview HOST:PORT`; None: the config's preview.listen
+        self.preview = None
         self._stop = threading.Event()
         self._reload = threading.Event()
         self._interrupt = threading.Event()  # set by either: makes Pipeline.run return
@@ -221,10 +224,18 @@ class Service:
         try:
             self._wrap_source(app)
             self.pipeline = make_pipeline(app, on_result=self._on_result)
+            self._start_preview()
         except BaseException:
             _close_app(app)
             raise
         self.app = app
+
+    def _start_preview(self) -> None:
+        if self._preview_listen is None and self.config.preview.listen is None:
+            return
+        from edge.preview.server import start_preview
+
+        self.preview = start_preview(self.config, self.pipeline, self._preview_listen)
 
     @property
     def watchdog_s(self) -> Optional[float]:
@@ -298,6 +309,9 @@ class Service:
     def close(self) -> None:
         """Release the camera and the link quickly (the link drains for at most 0.2 s)."""
         app, self.app = self.app, None
+        preview, self.preview = self.preview, None
+        if preview is not None:
+            preview.close()
         if app is not None:
             _close_app(app)
 
@@ -514,6 +528,7 @@ def run_service(
     log_level: Optional[str] = None,
     install_signals: bool = True,
     builder: Optional[Callable] = None,
+    preview: Optional[str] = None,
 ) -> int:
     """``edge run``: build, run until SIGTERM/SIGINT (or ``max_frames``), return 0.
 
@@ -521,11 +536,12 @@ def run_service(
     starts, and a calibration that does not fit the first frame raises it after; the CLI prints
     it and exits with its code (2). ``configure_logging(level)`` is called once the config is
     read (the config's ``log.level`` unless ``log_level`` overrides it). ``builder(config) -> App``
-    replaces :func:`edge.app.build_app` (tests, benchmarks).
+    replaces :func:`edge.app.build_app` (tests, benchmarks); ``preview`` (``HOST:PORT``) serves
+    the live preview there whatever ``preview.listen`` says.
     """
     from edge.loop import overlap_switch_interval
 
-    service = Service(config_path, notifier=notifier, on_result=on_result, builder=builder)
+    service = Service(config_path, notifier=notifier, on_result=on_result, builder=builder, preview=preview)
     service.start(configure_logging, log_level)
     restore = service.install_signal_handlers() if install_signals else None
     try:
