@@ -91,6 +91,17 @@ def _install_stop_handlers(stop: threading.Event) -> None:
         signal.signal(sig, handler)
 
 
+def _listen_arg(text: str) -> str:
+    """``--preview HOST:PORT``, checked before anything is built (a usage error, exit 2)."""
+    from edge.preview.address import parse_listen
+
+    try:
+        parse_listen(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def cmd_run(args) -> int:
     from edge.service import run_service
 
@@ -328,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="YAML config (default: config/default.yaml)")
     r.add_argument("--frames", type=int, default=None, help="stop after N processed frames")
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
-    r.add_argument("--preview", metavar="HOST:PORT", default=None,
+    r.add_argument("--preview", metavar="HOST:PORT", default=None, type=_listen_arg,
                    help="serve the live preview page there (PORT alone: 127.0.0.1:PORT); overrides preview.listen")
     r.set_defaults(func=cmd_run)
 
