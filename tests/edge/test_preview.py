@@ -22,6 +22,7 @@ from edge.pipeline import Pipeline
 from edge.preview.address import parse_listen
 from edge.preview.server import BOUNDARY, PreviewServer, strict_json
 from edge.types import Frame
+from tests.edge.preview_client import jpeg_image, no_nan, read_parts
 from tests.fakes import FixedRanger, RecordingLink, ScriptedDetector, dets, wait_for
 
 cv2 = pytest.importorskip("cv2")
@@ -95,37 +96,6 @@ def _get(url, timeout=10.0):
         return r.status, r.headers, r.read()
 
 
-def _no_nan(name):
-    raise ValueError(f"not strict JSON: {name}")
-
-
-def read_parts(resp, n):
-    """``n`` parts of a multipart/x-mixed-replace response: (headers, body) each."""
-    parts = []
-    for _ in range(n):
-        line = resp.readline()
-        while line in (b"\r\n", b"\n"):
-            line = resp.readline()
-        assert line == f"--{BOUNDARY}\r\n".encode(), line
-        headers = {}
-        while True:
-            line = resp.readline()
-            if line in (b"\r\n", b"\n"):
-                break
-            k, _, v = line.decode().partition(":")
-            headers[k.strip().lower()] = v.strip()
-        body = resp.read(int(headers["content-length"]))
-        parts.append((headers, body))
-    return parts
-
-
-def _jpeg(body):
-    assert body[:2] == b"\xff\xd8" and body[-2:] == b"\xff\xd9"  # SOI ... EOI
-    img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
-    assert img is not None
-    return img
-
-
 def test_parse_listen():
     assert parse_listen("8080") == ("127.0.0.1", 8080)
     assert parse_listen(":8080") == ("127.0.0.1", 8080)
@@ -167,7 +137,7 @@ def test_page_status_frame_and_stream():
 
         status, headers, body = _get(run.base + "status.json")
         assert headers["Content-Type"] == "application/json"
-        s = json.loads(body, parse_constant=_no_nan)
+        s = json.loads(body, parse_constant=no_nan)
         assert s["status"] == {"camera": True, "detector": True, "link": True, "calibrated": True}
         assert s["status_bits"] == 0x0F
         assert 1 <= s["frames"] <= run.pipeline.stats.frames
@@ -181,7 +151,7 @@ def test_page_status_frame_and_stream():
 
         _, headers, body = _get(run.base + "frame.jpg")
         assert headers["Content-Type"] == "image/jpeg"
-        img = _jpeg(body)
+        img = jpeg_image(body)
         assert img.shape == (H, W, 3)
         c = np.array(class_colour(2), int)
         assert np.abs(img[120, 40].astype(int) - c).max() < 40  # the box's left edge, mid-height
@@ -191,7 +161,7 @@ def test_page_status_frame_and_stream():
             assert r.headers["Content-Type"] == f"multipart/x-mixed-replace; boundary={BOUNDARY}"
             for headers, body in read_parts(r, 3):
                 assert headers["content-type"] == "image/jpeg"
-                assert _jpeg(body).shape == (H, W, 3)
+                assert jpeg_image(body).shape == (H, W, 3)
 
         with pytest.raises(urllib.error.HTTPError) as e:
             _get(run.base + "nothing")
@@ -206,7 +176,7 @@ def test_many_viewers_at_once():
 
         def view(i):
             with urllib.request.urlopen(run.base + "stream.mjpg", timeout=10) as r:
-                got[i] = [_jpeg(b).shape for _, b in read_parts(r, 4)]
+                got[i] = [jpeg_image(b).shape for _, b in read_parts(r, 4)]
 
         threads = [threading.Thread(target=view, args=(i,)) for i in range(5)]
         for t in threads:
@@ -249,7 +219,7 @@ def test_stalled_viewer_does_not_stop_the_loop():
         assert not run.thread.is_alive() and run.processed == n_frames  # every frame sent
         reader.join(15.0)
         encoded = run.preview.hub.jpegs_encoded
-        assert len(reader_parts) >= 3 and all(_jpeg(b).shape == (480, 640, 3) for b in reader_parts[-3:])
+        assert len(reader_parts) >= 3 and all(jpeg_image(b).shape == (480, 640, 3) for b in reader_parts[-3:])
         stalled.settimeout(2.0)
         data = bytearray()
         try:
