@@ -410,7 +410,7 @@ def _summary(cfg: Config) -> list[str]:
         f"  detector: {det.model or 'bundled model'}, confidence {det.confidence:g}, iou {det.iou:g}",
         f"  ranging:  {ranging}",
         f"  link:     {ln.url} @ {ln.baudrate} baud, {ln.protocol}, heartbeat {ln.heartbeat_hz:g} Hz, max {ln.max_targets} targets",
-    ]
+    ] + ([f"  preview:  {cfg.preview.listen}, up to {cfg.preview.max_fps:g} JPEGs/s"] if cfg.preview.listen else [])
 
 
 def check_config_main(path: str | Path) -> int:

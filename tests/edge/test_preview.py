@@ -5,6 +5,7 @@ hold up the loop or the other viewers, and misses frames instead."""
 from __future__ import annotations
 
 import json
+import re
 import socket
 import threading
 import time
@@ -231,3 +232,26 @@ def test_stalled_viewer_does_not_stop_the_loop():
         delivered = data.count(f"--{BOUNDARY}\r\n".encode())
         assert encoded >= 10
         assert delivered < encoded  # the stalled viewer missed frames; nobody waited for it
+
+
+def test_preview_config_keys_checked_with_their_path(tmp_path):
+    from edge.config import parse_config
+
+    assert parse_config({}, base_dir=tmp_path).preview.listen is None  # off by default
+    p = parse_config({"preview": {"listen": "8080", "max_fps": 5, "jpeg_quality": 60}}, base_dir=tmp_path).preview
+    assert (p.listen, p.max_fps, p.jpeg_quality) == ("8080", 5.0, 60)
+    for bad, says in [({"listen": "host:port"}, "preview.listen: 'host:port': the port must be a number"),
+                      ({"listen": 8080}, "preview.listen: "), ({"max_fps": 0}, "preview.max_fps: "),
+                      ({"max_fps": 61}, "preview.max_fps: "), ({"jpeg_quality": 101}, "preview.jpeg_quality: "),
+                      ({"jpeg_quality": 80.5}, "preview.jpeg_quality: "), ({"fps": 5}, "preview.fps: unknown key")]:
+        with pytest.raises(ConfigError, match="^robot.yaml: " + re.escape(says)):
+            parse_config({"preview": bad}, source="robot.yaml", base_dir=tmp_path)
+
+
+def test_edge_run_preview_flag_checked_before_anything_runs(capsys):
+    from edge import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["run", "--preview", "robot:http"])
+    assert e.value.code == 2
+    assert "--preview: 'robot:http': the port must be a number" in capsys.readouterr().err
