@@ -255,3 +255,36 @@ def test_edge_run_preview_flag_checked_before_anything_runs(capsys):
         cli.main(["run", "--preview", "robot:http"])
     assert e.value.code == 2
     assert "--preview: 'robot:http': the port must be a number" in capsys.readouterr().err
+
+
+def test_sinks_get_every_sent_frame_and_a_failing_sink_stops_nothing():
+    p = _pipeline(PacedSource([_gradient()], n=12, period_s=0.0))
+    seen = []
+
+    def broken(frame, result):
+        raise OSError("disk full")
+
+    p.sinks += [broken, lambda frame, result: seen.append((frame.seq, result.frame_seq, len(result.targets)))]
+    assert p.run(threading.Event()) == 12
+    assert seen == [(i, i, 1) for i in range(1, 13)]  # after the failing one, every frame, its own result
+    assert p.stats.faults == {"sink_exception": 12}
+    assert sum(1 for s in p.link.packets if s.kind == "targets") == 12  # the MCU got every frame
+
+
+def test_service_serves_the_preview_while_it_runs(tmp_path):
+    from edge.service import Service
+    from tests.edge.service_harness import RecordingNotifier, ServiceThread, Stages, write_config
+
+    stages = Stages()
+    service = Service(write_config(tmp_path / "robot.yaml"), notifier=RecordingNotifier(stages.events),
+                      watchdog_s=None, builder=stages, preview="127.0.0.1:0")
+    with ServiceThread(service):
+        preview = service.preview
+        assert preview is not None and preview.hub.sink in service.pipeline.sinks
+        assert wait_for(lambda: preview.hub.frames_handed >= 2, 10.0)
+        _, _, body = _get(preview.url + "status.json")
+        (t,) = json.loads(body, parse_constant=no_nan)["last_frame"]["targets"]
+        assert t["class"] == "box" and t["box_xyxy"] == [10.0, 10.0, 30.0, 30.0] and t["status"] == "no_ranging_configured"
+    assert service.preview is None  # closed with the service: the port is free again
+    with socket.create_server((preview.host, preview.port)):
+        pass
