@@ -7,9 +7,11 @@ the bundled model, the overlapped loop) with the source as fast as the loop read
 
 The modes take turns, round after round (their order rotated each round), so a change in the
 machine's load falls on all of them alike; each round runs ``--frames`` frames per mode. Printed
-per mode: the median loop rate over the rounds and its ratio to the rate with the preview off,
-and the JPEGs a second the viewers got. The load average is printed because the figures depend
-on it; compare ratios, not absolute rates, between machines.
+per mode: the median loop rate over the rounds (frames over the round's wall time, and one over
+its median loop period) and its ratio to the rate with the preview off; the JPEGs encoded a
+second and the encoder thread's CPU time per JPEG; the CPU time the process got. The viewers
+are processes of their own, as browsers are. The load average is printed because the figures
+depend on it; compare ratios, not absolute rates, between machines.
 """
 
 from __future__ import annotations
@@ -18,9 +20,9 @@ import argparse
 import logging
 import os
 import sys
+import subprocess
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -33,36 +35,39 @@ from edge.preview.server import BOUNDARY, PreviewServer  # noqa: E402
 MODES = ("off", "on, no viewer", "on, viewers")
 
 
+# A viewer in a process of its own, as a browser is: it reads /stream.mjpg and counts the parts.
+_VIEWER = """
+import sys, urllib.request
+marker, tail, parts = sys.argv[2].encode(), b"", 0
+with urllib.request.urlopen(sys.argv[1], timeout=30) as r:
+    print("connected", flush=True)
+    while True:
+        chunk = r.read1(1 << 20)
+        if not chunk:
+            break
+        data = tail + chunk
+        parts += data.count(marker)
+        tail = data[-(len(marker) - 1):]
+"""
+
+
 class Viewer:
-    """Reads /stream.mjpg in a thread, counting the JPEGs (boundaries) it gets."""
+    """A viewer process reading /stream.mjpg (its own GIL and, on a robot, its own machine)."""
 
     def __init__(self, url: str) -> None:
-        self.url = url
-        self.parts = 0
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._read, daemon=True)
-        self.thread.start()
-
-    def _read(self) -> None:
-        marker = f"--{BOUNDARY}\r\n".encode()
-        with urllib.request.urlopen(self.url + "stream.mjpg", timeout=30) as r:
-            tail = b""
-            while not self.stop.is_set():
-                chunk = r.read1(1 << 16)
-                if not chunk:
-                    return
-                data = tail + chunk
-                self.parts += data.count(marker)
-                tail = data[-(len(marker) - 1):]
+        self.proc = subprocess.Popen([sys.executable, "-c", _VIEWER, url + "stream.mjpg", f"--{BOUNDARY}\r\n"],
+                                     stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout.readline().strip() == "connected"
 
     def close(self) -> None:
-        self.stop.set()
-        self.thread.join(5.0)
+        self.proc.terminate()
+        self.proc.wait(10)
+        self.proc.stdout.close()
 
 
 def run_mode(pipeline, mode: str, frames: int, n_viewers: int, settings) -> tuple[float, float, float]:
     """One round of one mode: (loop rate in frames/s over the round, the rate of its median loop
-    period, JPEGs/s per viewer)."""
+    period, JPEGs encoded per second, the encoder's CPU ms per JPEG)."""
     server = None if mode == "off" else PreviewServer(pipeline, "127.0.0.1:0", max_fps=settings.max_fps,
                                                       jpeg_quality=settings.jpeg_quality)
     viewers = []
@@ -71,20 +76,22 @@ def run_mode(pipeline, mode: str, frames: int, n_viewers: int, settings) -> tupl
             viewers = [Viewer(server.url) for _ in range(n_viewers)]
             while server.hub.viewers < n_viewers:  # connected before the timing starts
                 time.sleep(0.01)
-        counted = [v.parts for v in viewers]
+        encoded = server.hub.jpegs_encoded if server is not None else 0
+        cpu_s = server.hub.encode_cpu_s if server is not None else 0.0
         stop = threading.Event()
         pipeline.times.clear()
         t0 = time.monotonic()
         n = pipeline.run(stop, max_frames=frames)
         wall_s = time.monotonic() - t0
-        got = [v.parts - c for v, c in zip(viewers, counted)]
+        encoded = server.hub.jpegs_encoded - encoded if server is not None else 0
+        cpu_s = server.hub.encode_cpu_s - cpu_s if server is not None else 0.0
     finally:
         for v in viewers:
             v.close()
         if server is not None:
             server.close()
-    jpeg_rate = float(np.mean(got)) / wall_s if got else float("nan")
-    return n / wall_s, 1e3 / pipeline.times.summary("loop").median_ms, jpeg_rate
+    cpu_ms = 1e3 * cpu_s / encoded if encoded else float("nan")
+    return n / wall_s, 1e3 / pipeline.times.summary("loop").median_ms, encoded / wall_s, cpu_ms
 
 
 def main() -> int:
@@ -97,11 +104,12 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
 
     from drivers.schemes import SCHEMES
-    from edge.app import build_app, make_pipeline
+    from edge.app import build_app, make_pipeline, usable_cores
     from edge.bench import cpu_summary
     from edge.config import default_config_path, load_config
     from edge.loop import overlap_switch_interval
 
+    t_start = time.monotonic()
     config = load_config(args.config or default_config_path())
     scheme = SCHEMES.get(config.source.scheme or "")
     renders = scheme is not None and scheme.renders
@@ -112,17 +120,19 @@ def main() -> int:
     rates: dict[str, list[float]] = {m: [] for m in MODES}
     period_rates: dict[str, list[float]] = {m: [] for m in MODES}
     jpegs: list[float] = []
+    cpu_ms: list[float] = []
     try:
         with overlap_switch_interval(config.pipeline.overlap):
             pipeline.run(threading.Event(), max_frames=warmup)
             for r in range(args.rounds):
                 order = MODES[r % len(MODES):] + MODES[: r % len(MODES)]
                 for mode in order:
-                    rate, period_rate, jpeg_rate = run_mode(pipeline, mode, args.frames, args.viewers, config.preview)
+                    rate, period_rate, jpeg_rate, cpu = run_mode(pipeline, mode, args.frames, args.viewers, config.preview)
                     rates[mode].append(rate)
                     period_rates[mode].append(period_rate)
                     if mode == "on, viewers":
                         jpegs.append(jpeg_rate)
+                        cpu_ms.append(cpu)
     finally:
         app.close()
 
@@ -139,7 +149,13 @@ def main() -> int:
             med = float(np.median(table[mode]))
             label = f"on, {args.viewers} viewer{'s' if args.viewers != 1 else ''}" if mode == "on, viewers" else mode
             print(f"  {label:20s} {med:16.2f} {med / base:13.3f}   {' '.join(f'{x:.2f}' for x in table[mode])}")
-    print(f"JPEGs per second per viewer: median {float(np.median(jpegs)):.2f}")
+    cpu = float(np.median(cpu_ms))
+    print(f"JPEGs encoded per second with viewers: median {float(np.median(jpegs)):.2f}; the encoder thread's CPU "
+          f"per JPEG (annotate + imencode): median {cpu:.2f} ms, {cpu * config.preview.max_fps / 10:.1f} % of one "
+          f"core at max_fps")
+    got = time.process_time() / (time.monotonic() - t_start)
+    print(f"CPU this process got: {got:.2f} cores on average of {usable_cores()} usable (well below that: the "
+          f"machine is busy with other work, and the preview's CPU comes out of the loop's share)")
     return 0
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import sys
 import threading
 import time
 from typing import Callable, Optional
@@ -81,6 +83,23 @@ def status_line(snapshot: dict) -> str:
     return "  ".join(f"{name} {'ok' if state.get(name) else 'down'}" for name in ("camera", "link"))
 
 
+#: How much nicer than the loop the encoder thread runs (Linux gives each thread its own nice
+#: value): when the CPUs are busy the preview's frames wait, the loop does not.
+ENCODER_NICE = 10
+
+
+def _lower_priority() -> None:
+    """Lower the calling thread's scheduling priority by :data:`ENCODER_NICE` where the system
+    has per-thread priorities (Linux); elsewhere it runs at the process's priority."""
+    if not (sys.platform.startswith("linux") and hasattr(os, "setpriority")):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + ENCODER_NICE))
+    except OSError as exc:
+        log.debug("preview encoder keeps the loop's priority: %r", exc)
+
+
 class PreviewHub:
     """Takes the loop's frames (:meth:`sink`, a :attr:`edge.pipeline.Pipeline.sinks` entry) and
     makes the JPEGs and the status the server hands out. :meth:`start` starts the encoder
@@ -106,6 +125,7 @@ class PreviewHub:
         self.frames_handed = 0
         self.jpegs_encoded = 0
         self.encode_errors = 0
+        self.encode_cpu_s = 0.0  # CPU time the encoder thread spent drawing and encoding
 
     # ----- the loop's side -----------------------------------------------------------------------
     def sink(self, frame: Frame, result: FrameResult) -> None:
@@ -138,6 +158,7 @@ class PreviewHub:
         return self._closed.is_set()
 
     def _encode_loop(self) -> None:
+        _lower_priority()
         next_s = 0.0
         while not self._closed.is_set():
             if not self._new.wait(0.5):
@@ -150,12 +171,15 @@ class PreviewHub:
             if latest is None or not self._viewers:
                 continue
             next_s = time.monotonic() + self.period_s
+            cpu0 = time.thread_time()
             try:
                 jpeg = self.encode(latest[0], latest[1])
             except Exception as exc:  # one bad frame never ends the preview
                 self.encode_errors += 1
                 self._faultlog.warn("preview", "preview: frame %d not encoded: %r", latest[1].frame_seq, exc)
                 continue
+            finally:
+                self.encode_cpu_s += time.thread_time() - cpu0
             with self._cond:
                 self._jpeg = jpeg
                 self._jpeg_seq += 1
@@ -165,7 +189,7 @@ class PreviewHub:
     def encode(self, image: np.ndarray, result: FrameResult) -> bytes:
         """The annotated JPEG of one frame."""
         cv2 = _cv2()
-        snap = self.snapshot
+        snap = self._live(self.snapshot)
         drawn = annotate(image, result.targets, fps=snap.get("fps"), status=status_line(snap) or None)
         ok, buf = cv2.imencode(".jpg", drawn, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
@@ -186,6 +210,12 @@ class PreviewHub:
     def viewers(self) -> int:
         return self._viewers
 
+    @property
+    def jpeg_seq(self) -> int:
+        """The number of the newest JPEG (0: none yet); :meth:`next_jpeg` after it waits for a
+        new one."""
+        return self._jpeg_seq
+
     def next_jpeg(self, after: int, timeout_s: float) -> tuple[Optional[bytes], int]:
         """The newest JPEG once its number is above ``after`` (``(None, after)`` after
         ``timeout_s``, or when the hub closes): ``(jpeg, number)``."""
@@ -200,15 +230,21 @@ class PreviewHub:
                 return None, after
             return self._jpeg, self._jpeg_seq
 
-    def status(self) -> dict:
-        """The status the server sends as JSON: the loop's snapshot, the last frame and its
-        targets, and the preview's own counters (strict-JSON values only)."""
-        out = dict(self.snapshot)
-        try:  # the heartbeat's bits as of now (read-only), not of the last frame: a lost camera shows
+    def _live(self, snapshot: dict) -> dict:
+        """A copy of ``snapshot`` with the heartbeat's status bits as of now (they are only read),
+        not as of the last frame: a camera lost since then shows as down."""
+        out = dict(snapshot)
+        try:
             bits = int(self.pipeline.status_bits(self._clock()))
             out["status_bits"], out["status"] = bits, status_names(bits)
         except Exception:  # noqa: BLE001 - the snapshot's bits stand
             log.debug("live status bits unavailable", exc_info=True)
+        return out
+
+    def status(self) -> dict:
+        """The status the server sends as JSON: the loop's snapshot, the last frame and its
+        targets, and the preview's own counters (strict-JSON values only)."""
+        out = self._live(self.snapshot)
         latest = self._latest
         if latest is not None:
             _, result, handed_ns = latest
@@ -221,5 +257,7 @@ class PreviewHub:
             out["last_frame"] = None
         out["preview"] = {"viewers": self._viewers, "frames_handed": self.frames_handed,
                           "jpegs_encoded": self.jpegs_encoded, "encode_errors": self.encode_errors,
+                          "encode_cpu_ms_per_jpeg": _num(1e3 * self.encode_cpu_s / self.jpegs_encoded, 2)
+                          if self.jpegs_encoded else None,
                           "max_fps": _num(1.0 / self.period_s, 2), "jpeg_quality": self.jpeg_quality}
         return out

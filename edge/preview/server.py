@@ -86,9 +86,10 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _frame(self) -> None:
         hub = self.server.hub
-        hub.add_viewer()
+        seq = hub.jpeg_seq
+        hub.add_viewer()  # the encoder draws the newest frame for it at once
         try:
-            jpeg, _ = hub.next_jpeg(0, FRAME_WAIT_S)
+            jpeg, _ = hub.next_jpeg(seq, FRAME_WAIT_S)
         finally:
             hub.remove_viewer()
         if jpeg is None:
@@ -101,13 +102,13 @@ class _Handler(BaseHTTPRequestHandler):
         if not self.server.take_stream():
             self.send_error(HTTPStatus.SERVICE_UNAVAILABLE, f"{MAX_STREAMS} streams already open")
             return
+        seq = hub.jpeg_seq  # from the next JPEG on (made at once for a new viewer): never an old one
         hub.add_viewer()
         try:
             self.send_response(HTTPStatus.OK)
             self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
             self.send_header("Cache-Control", "no-store")
             self.end_headers()
-            seq = 0
             while not hub.closed:
                 jpeg, seq = hub.next_jpeg(seq, 1.0)
                 if jpeg is None:

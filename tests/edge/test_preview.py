@@ -288,3 +288,17 @@ def test_service_serves_the_preview_while_it_runs(tmp_path):
     assert service.preview is None  # closed with the service: the port is free again
     with socket.create_server((preview.host, preview.port)):
         pass
+
+
+def test_after_the_last_frame_a_new_viewer_gets_it_fresh_never_an_old_jpeg():
+    with Running(PacedSource([_gradient()], n=5, period_s=0.0), max_frames=5, max_fps=30) as run:
+        run.thread.join(10.0)
+        assert run.processed == 5 and run.preview.hub.jpegs_encoded == 0  # nobody watched
+        for n in (1, 2):  # each request has the last frame drawn and encoded for it
+            _, headers, body = _get(run.base + "frame.jpg")
+            assert jpeg_image(body).shape == (H, W, 3) and run.preview.hub.jpegs_encoded == n
+        with urllib.request.urlopen(run.base + "stream.mjpg", timeout=10) as r:
+            ((_, body),) = read_parts(r, 1)
+        assert jpeg_image(body).shape == (H, W, 3) and run.preview.hub.jpegs_encoded == 3
+        s = json.loads(_get(run.base + "status.json")[2], parse_constant=no_nan)
+        assert s["last_frame"]["frame_seq"] == 5 and s["preview"]["jpegs_encoded"] == 3
