@@ -115,7 +115,8 @@ class Pipeline:
         self._link_drops_reported = self.link_drops()
         self.last_result: Optional[FrameResult] = None
         # Per-frame sinks (the live preview, a recorder): sink(frame, result) on the loop's
-        # thread after each frame is sent; they must return quickly (hand the work to a thread).
+        # thread after each frame is sent, with the frame as ranged (after ``prepare``, so the
+        # boxes fit it); they must return quickly (hand the work to a thread).
         self.sinks: list[Callable[[Frame, FrameResult], None]] = []
 
     def replace_stages(self, source: FrameSource, detector: Detector, rangers_for: RangersFor,

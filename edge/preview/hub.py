@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import sys
 import threading
 import time
 from typing import Callable, Optional
@@ -83,23 +81,6 @@ def status_line(snapshot: dict) -> str:
     return "  ".join(f"{name} {'ok' if state.get(name) else 'down'}" for name in ("camera", "link"))
 
 
-#: How much nicer than the loop the encoder thread runs (Linux gives each thread its own nice
-#: value): when the CPUs are busy the preview's frames wait, the loop does not.
-ENCODER_NICE = 10
-
-
-def _lower_priority() -> None:
-    """Lower the calling thread's scheduling priority by :data:`ENCODER_NICE` where the system
-    has per-thread priorities (Linux); elsewhere it runs at the process's priority."""
-    if not (sys.platform.startswith("linux") and hasattr(os, "setpriority")):
-        return
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + ENCODER_NICE))
-    except OSError as exc:
-        log.debug("preview encoder keeps the loop's priority: %r", exc)
-
-
 class PreviewHub:
     """Takes the loop's frames (:meth:`sink`, a :attr:`edge.pipeline.Pipeline.sinks` entry) and
     makes the JPEGs and the status the server hands out. :meth:`start` starts the encoder
@@ -158,7 +139,6 @@ class PreviewHub:
         return self._closed.is_set()
 
     def _encode_loop(self) -> None:
-        _lower_priority()
         next_s = 0.0
         while not self._closed.is_set():
             if not self._new.wait(0.5):
