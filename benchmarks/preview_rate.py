@@ -9,7 +9,8 @@ The modes take turns, round after round (their order rotated each round), so a c
 machine's load falls on all of them alike; each round runs ``--frames`` frames per mode. Printed
 per mode: the median loop rate over the rounds (frames over the round's wall time, and one over
 its median loop period) and its ratio to the rate with the preview off; the JPEGs encoded a
-second and the encoder thread's CPU time per JPEG; the CPU time the process got. The viewers
+second and the encoder thread's CPU time per JPEG; the CPU time the process got; and, without
+the loop, how much a GIL-bound thread slows down beside the encoder thread. The viewers
 are processes of their own, as browsers are. The load average is printed because the figures
 depend on it; compare ratios, not absolute rates, between machines.
 """
@@ -94,6 +95,54 @@ def run_mode(pipeline, mode: str, frames: int, n_viewers: int, settings) -> tupl
     return n / wall_s, 1e3 / pipeline.times.summary("loop").median_ms, encoded / wall_s, cpu_ms
 
 
+def gil_interference(rounds: int, switch_interval_s: float) -> tuple[float, float]:
+    """How much slower a thread of many short numpy calls (as the loop's ranging is) runs while
+    the encoder draws and encodes 10 frames a second beside it in a thread, against alone:
+    (median seconds alone, median seconds beside the encoder). A synthetic 640x480 frame with
+    twenty targets; the GIL switch interval of the overlapped loop."""
+    import cv2
+
+    from edge.annotate import annotate
+    from edge.types import Target
+
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), (9, 9), 3)
+    targets = [Target("box", 2, 0.9, (float(x), float(y), float(x) + 40.0, float(y) + 40.0), range_m=2.0,
+                      sigma_m=0.1, method="ground_plane", track_id=i + 1)
+               for i, (x, y) in enumerate(rng.uniform(0, 590, (20, 2)))]
+    a = rng.random((64, 3))
+
+    def work() -> float:
+        t0 = time.perf_counter()
+        for _ in range(20000):
+            np.dot(a.T, a)
+            a.sum()
+        return time.perf_counter() - t0
+
+    def encoder(stop: threading.Event) -> None:
+        while not stop.is_set():
+            t0 = time.monotonic()
+            drawn = annotate(image, targets, fps=10.0, status="camera ok  link ok")
+            cv2.imencode(".jpg", drawn, [cv2.IMWRITE_JPEG_QUALITY, 80])
+            stop.wait(max(0.0, 0.1 - (time.monotonic() - t0)))
+
+    alone, beside = [], []
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(switch_interval_s)
+    try:
+        for _ in range(rounds):
+            alone.append(work())
+            stop = threading.Event()
+            t = threading.Thread(target=encoder, args=(stop,), daemon=True)
+            t.start()
+            beside.append(work())
+            stop.set()
+            t.join()
+    finally:
+        sys.setswitchinterval(before)
+    return float(np.median(alone)), float(np.median(beside))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=None, help="YAML config (default: the embedded default)")
@@ -154,6 +203,11 @@ def main() -> int:
           f"per JPEG (annotate + imencode): median {cpu:.2f} ms, {cpu * config.preview.max_fps / 10:.1f} % of one "
           f"core at max_fps")
     got = time.process_time() / (time.monotonic() - t_start)
+    from edge.loop import OVERLAP_SWITCH_INTERVAL_S
+
+    alone_s, beside_s = gil_interference(2 * args.rounds + 1, OVERLAP_SWITCH_INTERVAL_S)
+    print(f"a GIL-bound thread (short numpy calls) beside the encoder thread: median {beside_s * 1e3:.1f} ms "
+          f"against {alone_s * 1e3:.1f} ms alone (ratio {alone_s / beside_s:.3f})")
     print(f"CPU this process got: {got:.2f} cores on average of {usable_cores()} usable (well below that: the "
           f"machine is busy with other work, and the preview's CPU comes out of the loop's share)")
     return 0

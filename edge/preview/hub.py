@@ -27,8 +27,10 @@ from edge.types import Frame
 
 log = logging.getLogger(__name__)
 
-#: Seconds between two snapshots of the loop's state (taken on the loop's thread).
+#: Seconds between two snapshots of the loop's state (taken on the loop's thread), and between
+#: two summaries of its stage timings in them (a millisecond's work: medians of the windows).
 STATUS_INTERVAL_S = 0.25
+STAGES_INTERVAL_S = 1.0
 
 
 def _num(v: Optional[float], nd: int = 2) -> Optional[float]:
@@ -44,15 +46,23 @@ def status_names(bits: int) -> dict[str, bool]:
     return {name: bool(bits & bit) for bit, name in STATUS_NAMES}
 
 
-def loop_snapshot(pipeline, now_ns: int) -> dict:
-    """The loop's state as the heartbeat reports it, and its counters and stage timings. Call
-    it on the loop's thread (it reads the pipeline's rolling windows)."""
-    bits = pipeline.status_bits(now_ns)
-    stats = pipeline.stats
+def stage_summary(pipeline) -> dict:
+    """Median and p90 of every stage's timing window, in ms."""
     stages = {}
     for name in pipeline.times.names():
         s = pipeline.times.summary(name)
         stages[name] = {"median_ms": _num(s.median_ms, 3), "p90_ms": _num(s.p90_ms, 3)}
+    return stages
+
+
+def loop_snapshot(pipeline, now_ns: int, stages: Optional[dict] = None) -> dict:
+    """The loop's state as the heartbeat reports it, and its counters and stage timings
+    (``stages``: a :func:`stage_summary` made before, None: made now). Call it on the loop's
+    thread (it reads the pipeline's rolling windows)."""
+    bits = pipeline.status_bits(now_ns)
+    stats = pipeline.stats
+    if stages is None:
+        stages = stage_summary(pipeline)
     link_stats = getattr(pipeline.link, "stats", None)
     link = {"connected": bool(pipeline.link.is_connected)}
     if link_stats is not None:
@@ -101,6 +111,7 @@ class PreviewHub:
         self._closed = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self._next_status_ns = 0
+        self._next_stages_ns = 0
         self._faultlog = RateLimitedLog()
         self.snapshot: dict = {}
         self.frames_handed = 0
@@ -117,7 +128,12 @@ class PreviewHub:
         self.frames_handed += 1
         if now >= self._next_status_ns:
             self._next_status_ns = now + int(STATUS_INTERVAL_S * 1e9)
-            self.snapshot = loop_snapshot(self.pipeline, now)
+            stages = None
+            if now < self._next_stages_ns:
+                stages = self.snapshot.get("stages")
+            else:
+                self._next_stages_ns = now + int(STAGES_INTERVAL_S * 1e9)
+            self.snapshot = loop_snapshot(self.pipeline, now, stages)
         if self._viewers:
             self._new.set()
 
