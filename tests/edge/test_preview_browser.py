@@ -84,7 +84,8 @@ class EdgeRun:
         while time.monotonic() < deadline:
             assert self.proc.poll() is None, "edge run ended:\n" + "".join(self.log)
             s = self.status()
-            if s.get("last_frame") and s["frames"] >= 2 and any(t["range_m"] for t in s["last_frame"]["targets"]):
+            frame = s.get("last_frame")
+            if frame and "loop" in s["stages"] and any(t["range_m"] for t in frame["targets"]):  # two frames sent
                 return s
             time.sleep(0.5)
         raise AssertionError("no ranged frame within the time:\n" + "".join(self.log))
