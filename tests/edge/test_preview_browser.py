@@ -172,9 +172,12 @@ def test_browser_shows_the_frame_with_boxes_and_range_text(edge_run, tmp_path):
     for t in ranged:
         x1, y1, x2, y2 = (min(max(v, 0.0), lim - 1.0) for v, lim in zip(t["box_xyxy"], (640, 480, 640, 480)))
         colour = class_colour(t["class_id"])
-        ym, xm = (y1 + y2) / 2, (x1 + x2) / 2
-        # the left edge at mid-height and the bottom edge at mid-width, in the class's colour
-        edges_seen += _near(shot, *at(x1, ym), colour) + _near(shot, *at(xm, y2), colour)
+        # the left, right and bottom edges in the class's colour, each at one of three points
+        # at least (other targets' label bands may cover a part of an edge)
+        fractions = (0.25, 0.5, 0.75)
+        edges_seen += any(_near(shot, *at(x1, y1 + f * (y2 - y1)), colour) for f in fractions)
+        edges_seen += any(_near(shot, *at(x2, y1 + f * (y2 - y1)), colour) for f in fractions)
+        edges_seen += any(_near(shot, *at(x1 + f * (x2 - x1), y2), colour) for f in fractions)
         bx, by = at(x1, y1)
         band = shot[max(0, int(by - 14 * scale)): int(by), int(bx): int(bx + 40 * scale)].astype(int)
         if band.size:
@@ -182,7 +185,7 @@ def test_browser_shows_the_frame_with_boxes_and_range_text(edge_run, tmp_path):
             ink = (band.max(axis=2) < 90).mean()  # dark text on the light band
             bands_with_text += fill > 0.2 and ink > 0.03
     # Boxes and labels overlap in a busy frame: most edges show, and many labels
-    assert edges_seen >= 0.8 * 2 * len(ranged), (edges_seen, len(ranged))
+    assert edges_seen >= 0.8 * 3 * len(ranged), (edges_seen, len(ranged))
     assert bands_with_text >= max(1, len(ranged) // 3), (bands_with_text, len(ranged))
     # the header, above the image, has its text (fps, camera, link) on the header's colour
     header = shot[:top]
