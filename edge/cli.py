@@ -94,6 +94,17 @@ def _install_stop_handlers(stop: threading.Event) -> None:
         signal.signal(sig, handler)
 
 
+def _listen_arg(text: str) -> str:
+    """``--preview HOST:PORT``, checked before anything is built (a usage error, exit 2)."""
+    from edge.preview.address import parse_listen
+
+    try:
+        parse_listen(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def cmd_run(args) -> int:
     from edge.results import strict_json
     from edge.service import run_service
@@ -109,7 +120,7 @@ def cmd_run(args) -> int:
 
     try:
         return run_service(args.config, max_frames=args.frames, on_result=on_result,
-                           configure_logging=setup_logging, log_level=args.log_level,
+                           configure_logging=setup_logging, log_level=args.log_level, preview=args.preview,
                            record_dir=None if args.record is None else os.path.abspath(args.record))
     finally:
         status.close()
@@ -253,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
     r.add_argument("--record", metavar="DIR", default=None,
                    help="record every processed frame and its targets into DIR (a new folder; see docs/recording.md)")
+    r.add_argument("--preview", metavar="HOST:PORT", default=None, type=_listen_arg,
+                   help="serve the live preview page there (PORT alone: 127.0.0.1:PORT); overrides preview.listen")
     r.set_defaults(func=cmd_run)
 
     m = sub.add_parser("measure", help="detect and range objects in image files (each image answered on its own)")
