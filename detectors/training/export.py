@@ -27,7 +27,8 @@ from detectors.training.model import Detector, ExportWrapper, ModelConfig, Refer
 log = logging.getLogger(__name__)
 
 DEFAULT_NAMES = ("tomato", "label", "box")
-LICENSE = "Apache-2.0 (weights trained by edgerange from scratch; data: Tomato Detection CC0 1.0 + edgerange simulator)"
+LICENSE = ("Apache-2.0 (weights trained by edgerange; data: Tomato Detection CC0 1.0, real label and box photos "
+           "under their own licences (MODEL.md), edgerange simulator)")
 DESCRIPTION = "edgerange-n: compact anchor-free YOLO-style detector for tomato, label, box"
 
 
