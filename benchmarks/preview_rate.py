@@ -1,5 +1,5 @@
-"""The loop's rate with the live preview off, on with no viewer, and on with viewers reading
-/stream.mjpg, in one run: the config's loop (the embedded default: the simulated greenhouse,
+"""The loop's rate with the live preview off, on with no viewer, on with viewers reading
+/stream.mjpg, and with recording on (``edge run --record``, lossless, no preview), in one run: the config's loop (the embedded default: the simulated greenhouse,
 the bundled model, the overlapped loop) with the source as fast as the loop reads it, as
 `edge bench` runs it.
 
@@ -22,6 +22,7 @@ import logging
 import os
 import sys
 import subprocess
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -33,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from edge.preview.server import BOUNDARY, PreviewServer  # noqa: E402
 
-MODES = ("off", "on, no viewer", "on, viewers")
+MODES = ("off", "on, no viewer", "on, viewers", "recording")
 
 
 # A viewer in a process of its own, as a browser is: it reads /stream.mjpg and counts the parts.
@@ -66,12 +67,15 @@ class Viewer:
         self.proc.stdout.close()
 
 
-def run_mode(pipeline, mode: str, frames: int, n_viewers: int, settings) -> tuple[float, float, float]:
+def run_mode(pipeline, mode: str, frames: int, n_viewers: int, settings, recorder=None) -> tuple[float, float, float]:
     """One round of one mode: (loop rate in frames/s over the round, the rate of its median loop
-    period, JPEGs encoded per second, the encoder's CPU ms per JPEG)."""
-    server = None if mode == "off" else PreviewServer(pipeline, "127.0.0.1:0", max_fps=settings.max_fps,
-                                                      jpeg_quality=settings.jpeg_quality)
+    period, JPEGs encoded per second, the encoder's CPU ms per JPEG). ``recorder``: an opened
+    :class:`edge.recorder.Recorder` for the ``recording`` mode (closed here)."""
+    server = None if mode in ("off", "recording") else PreviewServer(
+        pipeline, "127.0.0.1:0", max_fps=settings.max_fps, jpeg_quality=settings.jpeg_quality)
     viewers = []
+    if recorder is not None:
+        pipeline.sinks.append(recorder)
     try:
         if mode == "on, viewers":
             viewers = [Viewer(server.url) for _ in range(n_viewers)]
@@ -91,6 +95,9 @@ def run_mode(pipeline, mode: str, frames: int, n_viewers: int, settings) -> tupl
             v.close()
         if server is not None:
             server.close()
+        if recorder is not None:
+            pipeline.sinks.remove(recorder)
+            recorder.close()
     cpu_ms = 1e3 * cpu_s / encoded if encoded else float("nan")
     return n / wall_s, 1e3 / pipeline.times.summary("loop").median_ms, encoded / wall_s, cpu_ms
 
@@ -170,13 +177,21 @@ def main() -> int:
     period_rates: dict[str, list[float]] = {m: [] for m in MODES}
     jpegs: list[float] = []
     cpu_ms: list[float] = []
+    from edge.recorder import Recorder, make_manifest
+
     try:
-        with overlap_switch_interval(config.pipeline.overlap):
+        with overlap_switch_interval(config.pipeline.overlap), tempfile.TemporaryDirectory() as tmp:
             pipeline.run(threading.Event(), max_frames=warmup)
             for r in range(args.rounds):
                 order = MODES[r % len(MODES):] + MODES[: r % len(MODES)]
                 for mode in order:
-                    rate, period_rate, jpeg_rate, cpu = run_mode(pipeline, mode, args.frames, args.viewers, config.preview)
+                    recorder = None
+                    if mode == "recording":
+                        recorder = Recorder(Path(tmp) / f"round-{r}", make_manifest(config, app.camera, pipeline.t0_ns, "png"),
+                                            max_mb=2048, min_free_mb=512, image_format="png")
+                        recorder.open()
+                    rate, period_rate, jpeg_rate, cpu = run_mode(pipeline, mode, args.frames, args.viewers, config.preview,
+                                                                  recorder)
                     rates[mode].append(rate)
                     period_rates[mode].append(period_rate)
                     if mode == "on, viewers":
@@ -193,7 +208,7 @@ def main() -> int:
                         ("1 / median loop period of the round (robust to stalls from other processes)", period_rates)):
         base = float(np.median(table["off"]))
         print(f"loop rate as {what}:")
-        print(f"  {'preview':20s} {'median frames/s':>16s} {'ratio to off':>13s}   per round")
+        print(f"  {'mode':20s} {'median frames/s':>16s} {'ratio to off':>13s}   per round")
         for mode in MODES:
             med = float(np.median(table[mode]))
             label = f"on, {args.viewers} viewer{'s' if args.viewers != 1 else ''}" if mode == "on, viewers" else mode
