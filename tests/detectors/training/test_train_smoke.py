@@ -195,6 +195,21 @@ def test_one_step_training_checkpoint_and_resume(tmp_path: Path) -> None:
         init_from(other, ModelEMA(other), run / "last.pt")
 
 
+def test_the_time_budget_ends_a_run_inside_an_epoch(tmp_path: Path) -> None:
+    # 2 photos x 50 repeats = 50 batches in an epoch; a budget spent after the first batch stops
+    # the run there (a slow or busy CPU must not overrun the budget by most of an epoch).
+    _tiny_voc(tmp_path / "data")
+    run = tmp_path / "run"
+    train(parse_args(["--run-dir", str(run), "--real", str(tmp_path / "data"), "--val", str(tmp_path / "data"),
+                      "--synth", str(tmp_path / "none"), "--synth-heldout", str(tmp_path / "none"),
+                      "--real-repeat", "50", "--imgsz", "64", "--batch", "2", "--widths", "8", "8", "16", "16", "32",
+                      "--depths", "1", "1", "1", "1", "--export-out", "", "--threads", "1", "--no-bf16",
+                      "--time-budget-min", "0.00001"]))
+    ck = torch.load(str(run / "last.pt"), map_location="cpu", weights_only=False)
+    assert ck["epoch"] == 0 and ck["iters"] == 1
+    assert (run / "final_metrics.json").is_file()
+
+
 def test_thin_stride4_branch_with_fewer_bins_trains_and_exports_what_it_decodes(tmp_path: Path) -> None:
     """``--p2 --p2-width 8 --p2-bins 4``: a fine-tune from a model without the branch starts only
     the branch fresh; the ONNX export decodes the 4-bin level on its own and gives the torch
