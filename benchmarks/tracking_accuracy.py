@@ -29,7 +29,9 @@ Figures (errors in metres, range minus the truth object's range): RMS and median
 the raw ranges (``raw_rel``: median |error| / range), of the tracker's ranges and of ``ma4``
 (the smoothing of "A Real-Time Object Distance Measurement Using a Monocular Camera": the mean
 of the last four raw ranges of the same truth object, from its
-fourth measurement on); ``1s``/``2s``: share of raw and of filtered errors within 1 and 2 sigma
+fourth measurement on); ``filt4_rms``: the tracker's RMS on the same detections as ``ma4``
+(the frames where the object has four raw ranges, coasted predictions and the first frames of a
+track left out, as ma4 leaves them out); ``1s``/``2s``: share of raw and of filtered errors within 1 and 2 sigma
 of the sigma sent with them; ``sw_100``: track id changes per truth object per 100 frames in
 which it was tracked; ``ok``: share of detections ranged; ``n``: raw ranges. Each figure is the
 median over the seeds.
@@ -192,6 +194,7 @@ class Tally:
     rel: list = field(default_factory=list)  # |error| / range
     filtered: list = field(default_factory=list)
     ma4: list = field(default_factory=list)
+    filtered4: list = field(default_factory=list)  # the tracker's error where ma4 has one (same object, frame)
     detections: int = 0
     ranged: int = 0
     switches: int = 0
@@ -223,6 +226,7 @@ class MethodRun:
         oids = [oids[i] for i in keep]
         by_box = {_box_key(b): o for b, o in zip(np.asarray(dets.xyxy, np.float64).tolist(), oids)}
         targets = self.pipe.range_detections(dets, frame)
+        with_ma4 = set()
         for t in targets:
             oid = by_box.get(_box_key(t.box_xyxy))
             if oid is None or oid not in truth_range:
@@ -239,6 +243,7 @@ class MethodRun:
             recent.append(t.range_m)
             if len(recent) == 4:
                 tally.ma4.append((float(np.mean(recent)) - truth_range[oid], None))
+                with_ma4.add(oid)
         out = self.tracker.update(targets, frame.t_mono_ns) if self.tracker is not None else targets
         for t in out:
             oid = self._truth_of(t, by_box, targets)
@@ -254,6 +259,8 @@ class MethodRun:
                 tally.tracked_frames += 1
             if t.range_m is not None:
                 tally.filtered.append((t.range_m - truth_range[oid], t.sigma_m))
+                if oid in with_ma4 and not t.flags & FLAG_PREDICTED:
+                    tally.filtered4.append((t.range_m - truth_range[oid], t.sigma_m))
 
     def _truth_of(self, t: Target, by_box: dict, targets: list[Target]) -> Optional[int]:
         """The truth object of a tracker output: a coasted target's track's, else its box's
@@ -289,7 +296,7 @@ def figures(t: Tally) -> dict[str, Optional[float]]:
         "n": float(len(t.raw)),
         "raw_rms": _rms(t.raw), "raw_med": _med(t.raw), "raw_rel": float(np.median(t.rel)) if t.rel else None,
         "filt_rms": _rms(t.filtered), "filt_med": _med(t.filtered),
-        "ma4_rms": _rms(t.ma4), "ma4_med": _med(t.ma4),
+        "ma4_rms": _rms(t.ma4), "ma4_med": _med(t.ma4), "filt4_rms": _rms(t.filtered4),
         "raw_1s": _cover(t.raw, 1), "raw_2s": _cover(t.raw, 2),
         "filt_1s": _cover(t.filtered, 1), "filt_2s": _cover(t.filtered, 2),
         "sw_100": 100.0 * t.switches / t.tracked_frames if t.tracked_frames else None,
@@ -323,7 +330,7 @@ def run_sequence(scene: str, seed: int, frames: int, args, camera_detector=None)
 
 COLUMNS = (("n", "{:6.0f}"), ("raw_rms", "{:8.3f}"), ("raw_med", "{:8.3f}"), ("raw_rel", "{:7.1%}"),
            ("filt_rms", "{:8.3f}"),
-           ("filt_med", "{:8.3f}"), ("ma4_rms", "{:8.3f}"), ("ma4_med", "{:8.3f}"), ("raw_1s", "{:6.0%}"),
+           ("filt_med", "{:8.3f}"), ("ma4_rms", "{:8.3f}"), ("ma4_med", "{:8.3f}"), ("filt4_rms", "{:9.3f}"), ("raw_1s", "{:6.0%}"),
            ("raw_2s", "{:6.0%}"), ("filt_1s", "{:7.0%}"), ("filt_2s", "{:7.0%}"), ("sw_100", "{:7.2f}"),
            ("ok", "{:5.0%}"))
 

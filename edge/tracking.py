@@ -18,7 +18,10 @@ Tracking", who register whole images; here the votes are box displacements): eve
 track and a detection of its class close by votes for the displacement between their centres,
 and the displacement that most tracks agree on (at least ``_SHIFT_MIN_TRACKS``, within
 ``_SHIFT_TOL_PX``) is taken, refined as the median of its voters. Overlaps are computed with the
-tracks' boxes moved by it.
+tracks' boxes moved by it. Where too few tracks are in view to measure the shake, a track and a
+detection of its class left over by every stage below, whose centres lie within
+``_LONE_RADIUS_PX`` and each of which is the other's only candidate there, are paired (a lone
+small label shaken off its last box, its range too noisy to gate).
 
 A pair is possible when the class is the same and the boxes overlap by at least ``iou_min``, or
 when the smaller of the two boxes lies within the larger (at least ``_CONTAIN_MIN`` of its area
@@ -113,6 +116,10 @@ _CONTAIN_MIN = 0.8
 # apart; taken when at least _SHIFT_MIN_TRACKS tracks vote for it within _SHIFT_TOL_PX.
 _SHIFT_RADIUS, _SHIFT_RADIUS_MIN_PX = 1.5, 20.0
 _SHIFT_TOL_PX = 5.0
+# A track and a detection of its class whose centres are this close, each the other's only
+# candidate, are paired when nothing else paired them and the frame's shake could not be measured:
+# about what 1-2 deg of camera shake moves a box at a 600 px focal length.
+_LONE_RADIUS_PX = 20.0
 _SHIFT_MIN_TRACKS = 2
 _NO_PAIR = -1.0
 
@@ -129,16 +136,16 @@ def _inside_share(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
 
 
 def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes: np.ndarray,
-                   det_classes: np.ndarray) -> np.ndarray:
+                   det_classes: np.ndarray) -> tuple[np.ndarray, bool]:
     """The common shift (dx, dy) in pixels from the tracks' last boxes to this frame's boxes:
     every track/detection pair of one class whose centres lie within ``_SHIFT_RADIUS`` times the
     track box's larger side (at least ``_SHIFT_RADIUS_MIN_PX``) votes for the displacement of
     their centres; the displacement with the most tracks voting within ``_SHIFT_TOL_PX`` wins
     (ties: the smaller one), refined as the median of those votes (one per track, its nearest).
-    (0, 0) when fewer than ``_SHIFT_MIN_TRACKS`` tracks agree: too little to tell a shake from
-    objects moving on their own."""
+    ((0, 0), False) when fewer than ``_SHIFT_MIN_TRACKS`` tracks agree: too little to tell a
+    shake from objects moving on their own; else (the shift, True)."""
     if len(track_boxes) < _SHIFT_MIN_TRACKS or len(det_boxes) == 0:
-        return np.zeros(2)
+        return np.zeros(2), False
     tc = (track_boxes[:, :2] + track_boxes[:, 2:]) / 2
     dc = (det_boxes[:, :2] + det_boxes[:, 2:]) / 2
     d = dc[None, :, :] - tc[:, None, :]  # (tracks, detections, 2)
@@ -147,14 +154,14 @@ def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes
     ok = (track_classes[:, None] == det_classes[None, :]) & (np.hypot(d[..., 0], d[..., 1]) <= radius[:, None])
     rows, cols = np.nonzero(ok)
     if len(np.unique(rows)) < _SHIFT_MIN_TRACKS:
-        return np.zeros(2)
+        return np.zeros(2), False
     votes, voter = d[rows, cols], rows
     # For each candidate shift (each vote), the tracks with a vote within the tolerance.
     near = np.hypot(*(votes[:, None, :] - votes[None, :, :]).transpose(2, 0, 1)) <= _SHIFT_TOL_PX
     support = np.array([len(np.unique(voter[near[k]])) for k in range(len(votes))])
     best = support.max()
     if best < _SHIFT_MIN_TRACKS:
-        return np.zeros(2)
+        return np.zeros(2), False
     cands = np.nonzero(support == best)[0]
     k = cands[np.argmin(np.hypot(votes[cands, 0], votes[cands, 1]))]
     inliers = np.nonzero(near[k])[0]
@@ -163,7 +170,7 @@ def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes
         e = float(np.hypot(*(votes[j] - votes[k])))
         if voter[j] not in chosen or e < chosen[voter[j]][0]:
             chosen[voter[j]] = (e, j)
-    return np.median(votes[[j for _, j in chosen.values()]], axis=0)
+    return np.median(votes[[j for _, j in chosen.values()]], axis=0), True
 
 
 @dataclass
@@ -246,6 +253,7 @@ class Tracker:
         self._tracks: dict[int, _Track] = {}  # by track id, oldest first
         self._last_t_ns: Optional[int] = None
         self._shift_px = np.zeros(2)  # this frame's common image shift of the tracks' boxes
+        self._shift_measured = False  # whether enough tracks agreed on it
         self.gated_total = 0  # measurements not fused because they fell outside the gate
 
     @property
@@ -365,7 +373,7 @@ class Tracker:
         live = [trk for trk in self._tracks.values() if trk.missed <= self.max_missed]
         lost = [trk for trk in self._tracks.values() if trk.missed > self.max_missed]
         seen = [trk for trk in live if trk.missed == 0]  # boxes of the last frame: one shake apart
-        self._shift_px = image_shift_px(
+        self._shift_px, self._shift_measured = image_shift_px(
             np.array([trk.last.box_xyxy for trk in seen], dtype=np.float64).reshape(-1, 4),
             np.array([trk.class_id for trk in seen], dtype=np.int64),
             np.array([targets[i].box_xyxy for i in high + low], dtype=np.float64).reshape(-1, 4),
@@ -380,6 +388,14 @@ class Tracker:
         used = {i for _, i in pairs}
         pairs += self._associate([trk for trk in live if id(trk) not in taken and trk.kf is not None], targets,
                                  [i for i in high if i not in used], meas, t_ns, by_3d=True)
+        # Then a track and a detection left alone near each other: each the other's only candidate
+        # of its class within the shake radius (a small box shaken off its last box, where too few
+        # tracks are in view to measure the shake and its range is too noisy to gate).
+        taken = {id(trk) for trk, _ in pairs}
+        used = {i for _, i in pairs}
+        if not self._shift_measured:
+            pairs += self._lone_pairs([trk for trk in live if id(trk) not in taken and trk.missed == 0], targets,
+                                      [i for i in high if i not in used])
         # Then the lost tracks, by 3D position alone, where their filters gate.
         used = {i for _, i in pairs}
         pairs += self._associate([trk for trk in lost if self._findable(trk)], targets,
@@ -412,6 +428,21 @@ class Tracker:
                 self._tracks[tid] = trk
                 out[i] = self._continue(trk, targets[i], meas[i], t_ns)
         return sort_nearest_first([out[i] for i in sorted(out)] + coasted)
+
+    def _lone_pairs(self, tracks: list[_Track], targets: Sequence[Target], idx: list[int]) -> list[tuple[_Track, int]]:
+        """Pairs of a track and a detection of its class whose centres lie within
+        ``_LONE_RADIUS_PX`` of each other, where each is the other's only candidate."""
+        if not tracks or not idx:
+            return []
+        tb = np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4) + np.tile(self._shift_px, 2)
+        db = np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4)
+        d = np.hypot(*(((db[None, :, :2] + db[None, :, 2:]) - (tb[:, None, :2] + tb[:, None, 2:])) / 2).transpose(2, 0, 1))
+        same = np.array([[trk.class_id == int(targets[i].class_id) for i in idx] for trk in tracks])
+        near = same & (d <= _LONE_RADIUS_PX)
+        # each must be alone: no other track of the class near the detection, no other detection near the track
+        rows = np.nonzero((near.sum(axis=1) == 1))[0]
+        return [(tracks[r], idx[int(np.nonzero(near[r])[0][0])]) for r in rows
+                if near[:, int(np.nonzero(near[r])[0][0])].sum() == 1]
 
     @staticmethod
     def _findable(trk: _Track) -> bool:

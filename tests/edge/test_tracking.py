@@ -169,11 +169,29 @@ def test_image_shift_is_the_displacement_most_tracks_agree_on():
     classes = np.zeros(4, np.int64)
     dets = tracks + np.array([3.0, -7.0, 3.0, -7.0])
     extra = np.array([[120, 100, 140, 112]], float)  # a new object beside the first
-    d = image_shift_px(tracks, classes, np.vstack([dets, extra]), np.zeros(5, np.int64))
-    assert d == pytest.approx([3.0, -7.0])
+    d, measured = image_shift_px(tracks, classes, np.vstack([dets, extra]), np.zeros(5, np.int64))
+    assert measured and d == pytest.approx([3.0, -7.0])
     # another class does not vote; one track alone is not enough to tell shake from motion
-    assert image_shift_px(tracks, classes, dets, np.ones(4, np.int64)) == pytest.approx([0.0, 0.0])
-    assert image_shift_px(tracks[:1], classes[:1], dets[:1], classes[:1]) == pytest.approx([0.0, 0.0])
+    for args in ((tracks, classes, dets, np.ones(4, np.int64)), (tracks[:1], classes[:1], dets[:1], classes[:1])):
+        d, measured = image_shift_px(*args)
+        assert not measured and d == pytest.approx([0.0, 0.0])
+
+
+def test_a_lone_small_box_shaken_off_its_last_box_keeps_its_id():
+    # One 10 x 5 px label, shaken 12 px up and down: no overlap from frame to frame, no other
+    # track to measure the shake by; it is the only candidate near its track, so it continues it.
+    frames = [[tgt(300, 200 + (12 if j % 2 else 0), w=10, h=5)] for j in range(10)]
+    ids = run(Tracker(), frames)
+    assert all(f == ids[0] for f in ids)
+
+
+def test_two_tracks_near_one_detection_are_not_lone_pairs():
+    # Two like labels 14 px apart; next frame one detection between them, overlapping neither:
+    # ambiguous, so it starts a new track instead of taking either one's id.
+    tr = Tracker()
+    a, b = tr.update([tgt(300, 200, w=10, h=5), tgt(314, 200, w=10, h=5)], FRAME_NS)
+    (c,) = tr.update([tgt(307, 210, w=10, h=5)], 2 * FRAME_NS)
+    assert c.track_id not in (a.track_id, b.track_id)
 
 
 def test_a_shaken_stack_of_like_boxes_keeps_its_ids():
@@ -563,10 +581,16 @@ def test_small_box_shaken_off_its_last_box_keeps_its_id_by_3d_position():
         ids.append(out.track_id)
     assert box_iou_xyxy(np.array([boxes[0]]), np.array([boxes[1]]))[0, 0] == 0.0  # no overlap left
     assert len(set(ids)) == 1
-    # Without a 3D position there is nothing but the box: the id changes on every frame.
+    # Without a 3D position only the box is left: alone in view, it is its track's only candidate
+    # within the shake radius and keeps the id; with a second label shaken alike, the shake is
+    # measured from the two and both keep theirs.
     tr = Tracker(filter=False)
     ids = [tr.update([tgt(b[0], b[1], w=8, h=6)], (k + 1) * FRAME_NS)[0].track_id for k, b in enumerate(boxes)]
-    assert all(a != b for a, b in zip(ids, ids[1:]))
+    assert len(set(ids)) == 1
+    tr = Tracker(filter=False)
+    outs = [tr.update([tgt(b[0], b[1], w=8, h=6), tgt(b[0] + 12, b[1] + 20, w=8, h=6)], (k + 1) * FRAME_NS)
+            for k, b in enumerate(boxes)]
+    assert {tuple(sorted(t.track_id for t in out)) for out in outs} == {(1, 2)}
 
 
 def test_a_duplicate_track_is_not_coasted_beside_the_track_that_continues_its_object():
