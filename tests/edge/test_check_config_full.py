@@ -66,7 +66,8 @@ def test_a_text_file_as_model_fails(tmp_path, capsys):
 def test_intrinsics_of_another_aspect_than_the_source_size_fail(tmp_path, capsys):
     rc, _, err = _check(capsys, _config(tmp_path, source={"width": 1280, "height": 720}))
     assert rc == 2
-    assert "does not fit the source.width/height 1280x720" in err and "not the same aspect ratio" in err
+    # reported by the config loader, under the key that disagrees with the calibration
+    assert "source.width: 1280x720 does not fit camera.intrinsics" in err and "not the same aspect ratio" in err
     # the same aspect scales: fine
     rc, out, err = _check(capsys, _config(tmp_path, source={"width": 1280, "height": 960}))
     assert rc == 0, err
