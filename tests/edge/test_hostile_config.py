@@ -243,10 +243,16 @@ def test_measure_a_very_thin_image_is_detected_not_a_cv2_error(tmp_path, capsys,
 
     out, box = letterbox(np.zeros((4, 10000, 3), np.uint8), (320, 320))
     assert out.shape == (320, 320, 3) and box.resized_hw == (1, 320)
-    # detected without a cv2.error; the 640x480 calibration cannot describe it, and says so
+    # detected without a cv2.error; the 640x480 calibration cannot describe it: the image is
+    # answered unranged (uncalibrated) with the reason, and stderr names the way out
     rc = cli.main(["measure", str(_image(tmp_path, 4, 10000)), "--config", str(_measure_config(tmp_path, model)), "--json"])
-    err = capsys.readouterr().err
-    assert rc == 2 and "does not fit the frames 10000x4" in err and "Traceback" not in err, err
+    out, err = capsys.readouterr()
+    assert rc == 0 and "Traceback" not in err, err
+    answer = json.loads(out.strip())
+    assert answer["camera"]["kind"] == "uncalibrated"
+    assert "does not fit this 10000x4 image" in answer["camera"]["how"]
+    assert all(t["range_m"] is None and t["status"] == "uncalibrated" for t in answer["targets"])
+    assert "--hfov-deg" in err
 
 
 def test_measure_an_image_path_too_long_for_the_file_system_is_a_clear_error(tmp_path, capsys, model):
