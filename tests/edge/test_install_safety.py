@@ -25,10 +25,12 @@ def files_below(path: Path) -> list[str]:
 
 def robot_config(folder: Path, **changes) -> Path:
     """The default config with ``changes`` (dotted key -> value) written to ``folder/robot.yaml``;
-    its calibration is copied beside it."""
+    its camera.intrinsics is ``sim_camera.yaml``, copied beside it (the default names none: the
+    simulator brings its own, a real camera needs one)."""
     folder.mkdir(parents=True, exist_ok=True)
     data = yaml.safe_load(DEFAULT.read_text())
     (folder / "sim_camera.yaml").write_bytes((REPO / "config" / "sim_camera.yaml").read_bytes())
+    data["camera"]["intrinsics"] = "sim_camera.yaml"
     for dotted, value in changes.items():
         node = data
         *parents, last = dotted.split(".")
