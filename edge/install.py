@@ -264,7 +264,10 @@ def install_service(
     src = Path(config) if config is not None else default_config_path()
     if not src.is_file():
         raise ConfigError(f"--config {src}: file not found")
-    load_config(src)  # refuse a broken config now (ConfigError, exit 2), not at the first start
+    # Refuse a broken config now (ConfigError, exit 2), not at the first start. In a staging tree
+    # (--root) the files the config names by absolute path are the robot's, not this machine's:
+    # the plan below checks them in the tree.
+    load_config(src, check_files=tree.live)
     raw = yaml.safe_load(src.read_text(encoding="utf-8")) or {}
     # Every check before the first write: paths in the tree, the files the config needs, the unit.
     prefix_dir, etc_dir = tree.path(prefix, "--prefix"), tree.path(CONFIG_DIR, "config folder")
