@@ -28,7 +28,9 @@ def tty(monkeypatch):
 
 
 def _fake_pipeline():
-    return SimpleNamespace(fps=lambda: 42.0, latency_ms=lambda: 12.5, stats=SimpleNamespace(methods_disagree=0))
+    # the attributes the status line reads; the link is one that reads nothing from the far end
+    return SimpleNamespace(fps=lambda: 42.0, latency_ms=lambda: 12.5, stats=SimpleNamespace(methods_disagree=0),
+                           link=SimpleNamespace())
 
 
 def test_a_log_line_erases_the_status_line_before_it_is_written(tty, monkeypatch):
