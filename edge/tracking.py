@@ -36,7 +36,7 @@ the strong detections left are paired with the filtered tracks left by 3D agreem
 nearest first, whatever the overlap: camera shake moves a small box (a shelf label) by more
 than its size from one frame to the next, while its position stays where the track predicts it.
 
-A track missed for more than ``max_missed`` frames is lost: no longer sent, but kept for
+A track missed for more than ``max_missed`` frames is lost: not sent, but kept for
 ``keep_lost_frames`` frames in all (ByteTrack's track buffer; off by default: on the simulated
 sequences a lost track's grown prediction takes a neighbour as often as its own object back), so that an object that was hidden
 or undetected for a while gets its own id back. Only a filtered track can be found again (any

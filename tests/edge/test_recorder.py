@@ -207,7 +207,7 @@ def test_a_damaged_segment_ends_the_replay_there_without_an_exception(tmp_path):
     _record(folder, [_frame(i) for i in range(6)], segment_s=0.05)  # segments of frames 0-1, 2-3, 4-5
     seg = folder / "seg-00000001.tar"
     data = bytearray(seg.read_bytes())
-    data[600:700] = b"\xff" * 100  # inside the first member's data: its JSON no longer parses
+    data[600:700] = b"\xff" * 100  # inside the first member's data: its JSON does not parse
     seg.write_bytes(bytes(data))
     with ReplaySource(f"replay://{folder}?speed=max") as src:
         seqs = []

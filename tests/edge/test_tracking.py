@@ -429,7 +429,7 @@ def test_repeatedly_gated_track_restarts_its_filter():
 
 def test_coasting_sends_predictions_flagged_then_the_track_dies():
     # An object at 1 m/s along x is seen for 30 frames, then missed: it is sent predicted for
-    # max_missed frames (moving on at its velocity), then the track ends (kept no longer).
+    # max_missed frames (moving on at its velocity), then the track ends (keep_lost_frames is max_missed).
     tr = Tracker(max_missed=3, keep_lost_frames=3, accel_sigma_mps2=0.2)
     v = np.array([-1.0, 0.0, 0.0])
     p = lambda k: np.array([6.0, 0.2, 0.1]) + v * k / 30  # noqa: E731

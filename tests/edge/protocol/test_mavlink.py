@@ -185,7 +185,7 @@ def test_decoder_counts_crc_errors_and_skips_garbage():
     enc = MavlinkEncoder()
     good = enc.heartbeat(0, 0, 3, 0.0, None, 0)
     bad = bytearray(enc.heartbeat(0, 0, 3, 0.0, None, 0))
-    bad[12] ^= 0x01  # a payload bit: the CRC no longer matches
+    bad[12] ^= 0x01  # a payload bit: the CRC does not match
     dec = MavlinkDecoder()
     msgs = dec.feed(good + bytes(bad) + b"junk" + good)
     assert [m.get_type() for m in msgs] == ["HEARTBEAT", "HEARTBEAT"]
