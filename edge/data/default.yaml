@@ -87,11 +87,12 @@ link:
   url: loop://
   # Serial speed; ignored by loop:// and socket://.
   baudrate: 115200
-  # binary (COBS + CRC-32C, docs/protocol.md) or text (one line per frame, for humans and sketches).
+  # binary (COBS + CRC-32C, docs/protocol.md), text (one line per frame, for humans and sketches)
+  # or mavlink (MAVLink 2 for an ArduPilot/PX4 autopilot; pip install 'edgerange[mavlink]').
   protocol: binary
   # Binary version sent: 2, or 1 for an MCU whose decoder reads only v1 (CRC-16, weaker).
   wire_version: 2
-  # HEARTBEAT packets per second, 0.1 to 100.
+  # HEARTBEAT packets per second, 0.1 to 100 (with mavlink, 1 is what autopilots expect).
   heartbeat_hz: 2.0
   # At most this many targets per TARGETS packet, nearest first (0..255).
   max_targets: 8
@@ -107,8 +108,10 @@ pipeline:
   # one frame at a time (false).
   overlap: true
   # Track ids on the wire: a target keeps its id while its box overlaps its last one (same
-  # class, IoU >= iou_min); a track unseen for more than max_missed frames ends. Ids only:
-  # nothing is predicted or smoothed. enabled: false sends track_id 0 (untracked).
+  # class, IoU >= iou_min) or its 3D position agrees with the track's prediction; what is sent
+  # is the track's 3D filter (position, range, sigma), a missed track predicted for up to
+  # max_missed frames. enabled: false sends track_id 0 (untracked), every value as measured.
+  # Every key: docs/config.md, pipeline.tracking.
   tracking:
     enabled: true
     iou_min: 0.3
