@@ -200,7 +200,9 @@ def _print_text(out: TextIO, source: str, targets: Sequence[Target], cam: ImageC
         rng = "unknown" if t.range_m is None else f"{t.range_m:.3f} m"
         sig = "" if t.sigma_m is None else f" ± {t.sigma_m:.3f}"
         xyz = "" if t.xyz_robot_m is None else " robot xyz (%.3f, %.3f, %.3f) m" % t.xyz_robot_m
-        out.write(f"  {t.class_name:8s} conf {t.confidence:.2f} range {rng}{sig}{xyz} [{t.method}: {t.status}]\n")
+        # the box in whole pixels tells which object of the image a line is about
+        box = "" if t.box_xyxy is None else " box (%d, %d, %d, %d)" % tuple(round(v) for v in t.box_xyxy)
+        out.write(f"  {t.class_name:8s} conf {t.confidence:.2f}{box} range {rng}{sig}{xyz} [{t.method}: {t.status}]\n")
 
 
 def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],

@@ -61,6 +61,21 @@ def test_measure_known_size_with_given_boxes_matches_the_truth(tmp_path, capsys,
     np.testing.assert_allclose(t["xyz_robot_m"], tomato.centre_robot_m, atol=2e-3)
 
 
+def test_measure_text_lines_name_each_targets_box(tmp_path, capsys):
+    # two boxes of one class in one photo: each line says which object it is (whole pixels)
+    img = tmp_path / "photo.png"
+    cv2.imwrite(str(img), np.full((480, 640, 3), 90, np.uint8))
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": [100.4, 120.6, 140.2, 160.0]},
+                                 {"class": "tomato", "box_xyxy": [300, 200, 360, 259.5]}]))
+    cfg = _write_config(tmp_path, {"tomato": {"method": "known_size", "shape": "sphere", "width_m": 0.065}})
+    assert cli.main(["measure", str(img), "--boxes", str(boxes), "--config", str(cfg)]) == 0
+    lines = capsys.readouterr().out.splitlines()[1:]
+    assert len(lines) == 2
+    assert sorted(line.split(" box ")[1].split(" range ")[0] for line in lines) == \
+        ["(100, 121, 140, 160)", "(300, 200, 360, 260)"]
+
+
 def test_measure_stereo_pair_with_right(tmp_path, capsys, camera):
     left, right, _disp, truths = make_scene("greenhouse", 6, camera, MOUNT).render_stereo(0.06)
     tomatoes = _whole_tomatoes(truths)[:4]
