@@ -304,8 +304,8 @@ class App:
 
 def prepare_stages(config: Config) -> tuple[MountPose, Optional[CameraModel], Detector, RangerCache]:
     """The stages that need no device: ``(mount, camera, detector, rangers)``. Raises on a bad
-    model, calibration or class names (a reload checks a new config with this before it touches
-    the camera or the link)."""
+    model, calibration or class names, or a wire format that cannot be built (a reload checks a
+    new config with this before it touches the camera or the link)."""
     mount = mount_from_config(config)
     camera = camera_from_config(config)
     detector = build_detector(config, loop=True)
@@ -314,6 +314,7 @@ def prepare_stages(config: Config) -> tuple[MountPose, Optional[CameraModel], De
     rangers = RangerCache(config, ranging_camera(camera, stereo), mount, stereo)
     size = (config.source.width, config.source.height)
     rangers.build_now(size if all(size) else None)  # fail now, not on the first frame
+    build_encoder(config, camera, mount)  # a wire format that cannot be built (its package missing) fails now too
     return mount, camera, detector, rangers
 
 

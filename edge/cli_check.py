@@ -5,7 +5,8 @@ After the schema and the cross-section rules (:func:`edge.config.load_config`), 
 need no device are built as ``run`` builds them (:func:`edge.app.prepare_stages`): the model is
 loaded (an ONNX file, its class names against the ranging classes and ``class_confidence``), the
 calibration is scaled to the configured source size (a calibration of another aspect is an
-error), the stereo calibration is read and the rangers are built. A serial device that does not
+error), the stereo calibration is read, the rangers and the wire format's encoder are built (a
+format whose package is missing is an error). A serial device that does not
 exist now is a warning (it may be plugged in later; ``run`` waits for it).
 """
 

@@ -370,3 +370,36 @@ def test_reload_through_the_real_builder_swaps_or_rejects(tmp_path, caplog):
         assert wait_for(lambda: svc.pipeline.stats.frames > n + 3, timeout_s=5.0)  # the old one runs on
     assert any("gone.onnx" in r.getMessage() for r in caplog.records)
     assert svc.config.link.heartbeat_hz == 25.0
+
+
+def _without_pymavlink(monkeypatch) -> None:
+    """Imports of pymavlink fail, as in an install without the ``mavlink`` extra."""
+    for name in [m for m in sys.modules if m == "pymavlink" or m.startswith("pymavlink.")] + ["pymavlink"]:
+        monkeypatch.setitem(sys.modules, name, None)
+
+
+def test_a_wire_format_whose_package_is_missing_fails_check_config_as_run_does(tmp_path, capsys, monkeypatch):
+    _without_pymavlink(monkeypatch)
+    cfg = _config(tmp_path)
+    cfg.write_text(cfg.read_text().replace("link: {url: 'loop://'}", "link: {url: 'loop://', protocol: mavlink}"))
+    for argv in (["check-config", str(cfg)], ["run", "--config", str(cfg), "--frames", "2"]):
+        assert main(argv) == 2, argv
+        assert "needs pymavlink" in capsys.readouterr().err, argv
+
+
+def test_a_reload_to_a_wire_format_whose_package_is_missing_keeps_the_old_config_running(tmp_path, caplog, monkeypatch):
+    import logging
+
+    cfg = _config(tmp_path)
+    svc = Service(cfg, notifier=RecordingNotifier([]), watchdog_s=None)
+    with ServiceThread(svc):
+        assert wait_for(lambda: svc.pipeline.stats.frames >= 3, timeout_s=5.0)
+        _without_pymavlink(monkeypatch)
+        cfg.write_text(cfg.read_text().replace("link: {url: 'loop://'}", "link: {url: 'loop://', protocol: mavlink}"))
+        with caplog.at_level(logging.ERROR, logger="edge.service"):
+            svc.request_reload()
+            assert wait_for(lambda: svc.reloads_rejected == 1, timeout_s=5.0)
+        n = svc.pipeline.stats.frames
+        assert wait_for(lambda: svc.pipeline.stats.frames > n + 3, timeout_s=5.0)  # the old source and link run on
+    assert svc.config.link.protocol == "binary"
+    assert any("needs pymavlink" in r.getMessage() for r in caplog.records)
