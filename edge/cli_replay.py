@@ -92,6 +92,7 @@ def replay_main(args, setup_logging) -> int:
         app.close()
         if renderer is not None:
             renderer.close()
+            sys.stderr.write(f"edge replay: rendered {renderer.frames} frames to {renderer.path}\n")
     faults = ", ".join(f"{k} {v}" for k, v in sorted(pipeline.stats.faults.items())) or "none"
     log.info("replayed %d frames of %s; faults: %s", n, folder, faults)
     return 0

@@ -93,8 +93,9 @@ def test_replay_renders_a_video_and_a_png_folder(live_run, tmp_path):
 
     rec, live = live_run
     video, folder = tmp_path / "out.mp4", tmp_path / "frames"
-    assert _edge("replay", str(rec), "--speed", "max", "--render", str(video)).returncode == 0
-    assert _edge("replay", str(rec), "--speed", "max", "--render", str(folder)).returncode == 0
+    for out in (video, folder):
+        done = _edge("replay", str(rec), "--speed", "max", "--render", str(out))
+        assert done.returncode == 0 and f"rendered 60 frames to {out}" in done.stderr, done.stderr
     cap = cv2.VideoCapture(str(video))
     n = 0
     while cap.read()[0]:
