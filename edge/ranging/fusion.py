@@ -2,8 +2,8 @@
 
 Each ok result i with range sigma s_i gets the weight w_i = 1/s_i^2; the fused point is
 sum(w_i·xyz_i)/sum(w_i) and its sigma 1/sqrt(sum(w_i)) (the sigmas are treated as isotropic, and
-the methods' errors as independent; a result whose method another result already gave, a member's
-fallback to another member's method, counts once). All methods report the same reference point of an object
+the methods' errors as independent; a result identical to another's, method, point and sigma, as
+a member's fallback to another member's method gives, counts once). All methods report the same reference point of an object
 (see each method), so their points can be averaged. Results without a sigma take part only when
 no result has one. When none is ok, the status lists each method's reason. ``estimate_many``
 hands all boxes of a frame to each member at once (``base.estimate_boxes``).
@@ -37,14 +37,15 @@ _MIN_SIGMA_M = 1e-9
 
 def fuse_results(results: Sequence[RangeResult], method: str = METHOD) -> RangeResult:
     """One RangeResult from several: inverse-variance mean of the ok ones (module docstring)."""
-    # One result per method: a member that falls back to another member's method (pnp without a
-    # quad ranges by known_size) repeats that estimate, and counting it twice would halve its
-    # variance for nothing.
+    # A member that falls back to another member's method (pnp without a quad ranges by
+    # known_size) repeats that member's estimate exactly: it counts once, since counting it twice
+    # would halve its variance for nothing.
     ok, seen = [], set()
     for r in results:
-        if r.ok and r.method not in seen:
+        key = (r.method, r.xyz_cam_m, r.sigma_m)
+        if r.ok and key not in seen:
             ok.append(r)
-            seen.add(r.method)
+            seen.add(key)
     if not ok:
         reasons = {r.status for r in results}
         if len(reasons) == 1:

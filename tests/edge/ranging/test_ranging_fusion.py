@@ -57,6 +57,9 @@ def test_a_fallback_to_another_members_method_counts_once():
     both = fuse_results([ks, fallback, gp])  # weights 100 and 25, as above
     assert both.sigma_m == pytest.approx(1 / math.sqrt(125))
     assert both.xyz_cam_m[2] == pytest.approx(2.06)
+    # two members of one method with different estimates are two estimates
+    other = RangeResult("known_size", "ok", (0.1, 0.0, 2.1), 0.1)
+    assert fuse_results([ks, other]).sigma_m == pytest.approx(0.1 / math.sqrt(2))
 
 
 def test_failed_members_are_left_out():
