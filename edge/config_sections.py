@@ -429,8 +429,9 @@ class MavlinkConfig(_Section):
 
 
 class LinkConfig(_Section):
-    """The serial link to the robot's controller (a pyserial URL). ``heartbeat_hz`` defaults to
-    1 Hz, MAVLink's heartbeat rate, when ``protocol`` is ``mavlink``."""
+    """The serial link to the robot's controller (a pyserial URL). ``heartbeat_hz`` left out or
+    null is the protocol's rate: 1 Hz, MAVLink's heartbeat rate, when ``protocol`` is ``mavlink``,
+    else 2 Hz."""
 
     url: Annotated[str, Field(min_length=1, max_length=_MAX_URL), AfterValidator(_check_link_url)] = "loop://"
     baudrate: Annotated[int, Field(ge=50, le=20_000_000)] = 115200
@@ -445,8 +446,8 @@ class LinkConfig(_Section):
     @model_validator(mode="before")
     @classmethod
     def _mavlink_heartbeat(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("protocol") == "mavlink" and data.get("heartbeat_hz") is None:
-            return {**data, "heartbeat_hz": 1.0}
+        if isinstance(data, dict) and data.get("heartbeat_hz") is None:
+            return {**data, "heartbeat_hz": 1.0 if data.get("protocol") == "mavlink" else 2.0}
         return data
 
 

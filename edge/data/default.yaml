@@ -92,8 +92,9 @@ link:
   protocol: binary
   # Binary version sent: 2, or 1 for an MCU whose decoder reads only v1 (CRC-16, weaker).
   wire_version: 2
-  # HEARTBEAT packets per second, 0.1 to 100 (with mavlink, 1 is what autopilots expect).
-  heartbeat_hz: 2.0
+  # HEARTBEAT packets per second, 0.1 to 100; null: the protocol's rate (2, or 1 with mavlink:
+  # what autopilots expect).
+  heartbeat_hz: null
   # At most this many targets per TARGETS packet, nearest first (0..255).
   max_targets: 8
   # Packets queued for a slow link before the oldest TARGETS packet is dropped.

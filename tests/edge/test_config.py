@@ -203,6 +203,9 @@ GOOD = [
     ({"detector.names": ["tomato", "box"]}, lambda c: c.detector.names == ("tomato", "box")),
     ({"link.heartbeat_hz": 100}, lambda c: c.link.heartbeat_hz == 100.0),
     ({"link.heartbeat_hz": 0.1}, lambda c: c.link.heartbeat_hz == 0.1),
+    ({"link.heartbeat_hz": None}, lambda c: c.link.heartbeat_hz == 2.0),  # the protocol's rate
+    ({"link.heartbeat_hz": None, "link.protocol": "mavlink"}, lambda c: c.link.heartbeat_hz == 1.0),
+    ({"link.heartbeat_hz": 2, "link.protocol": "mavlink"}, lambda c: c.link.heartbeat_hz == 2.0),
     ({"link.url": "/dev/serial/by-id/usb-MCU-if00"}, lambda c: c.link.url == "/dev/serial/by-id/usb-MCU-if00"),
     ({"link.url": "COM3"}, lambda c: c.link.url == "COM3"),
     ({"source.width": 640, "source.height": 480}, lambda c: (c.source.width, c.source.height) == (640, 480)),
