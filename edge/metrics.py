@@ -66,10 +66,9 @@ def box_size(xyxy: np.ndarray) -> np.ndarray:
     return np.sqrt(wh[:, 0] * wh[:, 1])
 
 
-def box_iou_xyxy(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
-    """IoU of every box in ``a`` (N, 4) with every box in ``b`` (M, 4): (N, M) float64.
-
-    Boxes of zero area (or reversed corners) have IoU 0 with everything."""
+def box_overlap_xyxy(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The intersection areas of every box in ``a`` (N, 4) with every box in ``b`` (M, 4), (N, M),
+    and the boxes' own areas, (N,) and (M,) (0 for reversed corners)."""
     a = as_boxes(a_xyxy, "a_xyxy")
     b = as_boxes(b_xyxy, "b_xyxy")
     lt = np.maximum(a[:, None, :2], b[None, :, :2])
@@ -77,10 +76,21 @@ def box_iou_xyxy(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
     inter = np.prod(np.clip(rb - lt, 0.0, None), axis=2)
     area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0.0, None), axis=1)
     area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0.0, None), axis=1)
+    return inter, area_a, area_b
+
+
+def box_iou_xyxy(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """IoU of every box in ``a`` (N, 4) with every box in ``b`` (M, 4): (N, M) float64.
+
+    Boxes of zero area (or reversed corners) have IoU 0 with everything."""
+    return iou_of_overlap(*box_overlap_xyxy(a_xyxy, b_xyxy))
+
+
+def iou_of_overlap(inter: np.ndarray, area_a: np.ndarray, area_b: np.ndarray) -> np.ndarray:
+    """IoU from :func:`box_overlap_xyxy`'s intersections and areas (0 where the union is empty)."""
     union = area_a[:, None] + area_b[None, :] - inter
     with np.errstate(divide="ignore", invalid="ignore"):
-        iou = np.where(union > 0, inter / union, 0.0)
-    return iou
+        return np.where(union > 0, inter / union, 0.0)
 
 
 # --------------------------------------------------------------------------------------------

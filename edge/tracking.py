@@ -41,12 +41,13 @@ than its size from one frame to the next, while its position stays where the tra
 
 A track missed for more than ``max_missed`` frames is lost: not sent, but kept for
 ``keep_lost_frames`` frames in all (ByteTrack's track buffer; off by default: on the simulated
-sequences a lost track's grown prediction takes a neighbour as often as its own object back), so that an object that was hidden
-or undetected for a while gets its own id back. Only a filtered track can be found again (any
-other ends once it is lost), and only by 3D agreement: after both stages and the 3D stage above, the strong detections still left
-are paired with the lost tracks whose predicted position gates them (the filter has fused
-``gate_after`` measurements), nearest first. Its last box says nothing after several frames of
-robot motion, and a lost track never takes a detection an active track can use.
+sequences a lost track's grown prediction takes a neighbour as often as its own object back), so
+that an object that was hidden or undetected for a while gets its own id back. Only a filtered
+track can be found again (any other ends once it is lost), and only by 3D agreement: after both
+stages and the 3D stage above, the strong detections still left are paired with the lost tracks
+whose predicted position gates them (the filter has fused ``gate_after`` measurements), nearest
+first. Its last box says nothing after several frames of robot motion, and a lost track never
+takes a detection an active track can use.
 
 A missed track is a duplicate, and ends at once, when a detection of its class that went to
 another track overlaps its box by ``iou_min``, or agrees with its predicted position where its
@@ -91,7 +92,7 @@ import numpy as np
 from edge.camera_model import MountPose
 from edge.errors import ConfigError
 from edge.filter3d import CHI2_3DOF_99, CVFilter3D, as_point, measurement_covariance, range_sigma_m
-from edge.metrics import box_iou_xyxy, greedy_match
+from edge.metrics import box_overlap_xyxy, greedy_match, iou_of_overlap
 from edge.results import sort_nearest_first
 from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, Target
 
@@ -124,17 +125,6 @@ _SHIFT_MIN_TRACKS = 2
 _NO_PAIR = -1.0
 
 
-def _inside_share(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
-    """(N, M): the share of each box of ``a`` (N, 4) that lies inside each box of ``b`` (M, 4)
-    (0 for a box of no area)."""
-    lt = np.maximum(a_xyxy[:, None, :2], b_xyxy[None, :, :2])
-    rb = np.minimum(a_xyxy[:, None, 2:], b_xyxy[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0.0, None), axis=2)
-    area = np.prod(np.clip(a_xyxy[:, 2:] - a_xyxy[:, :2], 0.0, None), axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(area[:, None] > 0, inter / area[:, None], 0.0)
-
-
 def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes: np.ndarray,
                    det_classes: np.ndarray) -> tuple[np.ndarray, bool]:
     """The common shift (dx, dy) in pixels from the tracks' last boxes to this frame's boxes:
@@ -156,9 +146,9 @@ def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes
     if len(np.unique(rows)) < _SHIFT_MIN_TRACKS:
         return np.zeros(2), False
     votes, voter = d[rows, cols], rows
-    # For each candidate shift (each vote), the tracks with a vote within the tolerance.
+    # For each candidate shift (each vote), how many tracks have a vote within the tolerance.
     near = np.hypot(*(votes[:, None, :] - votes[None, :, :]).transpose(2, 0, 1)) <= _SHIFT_TOL_PX
-    support = np.array([len(np.unique(voter[near[k]])) for k in range(len(votes))])
+    support = ((near.astype(np.int64) @ (voter[:, None] == np.arange(len(track_boxes)))) > 0).sum(axis=1)
     best = support.max()
     if best < _SHIFT_MIN_TRACKS:
         return np.zeros(2), False
@@ -308,14 +298,17 @@ class Tracker:
         trk_boxes = np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4) \
             + np.tile(self._shift_px, 2)
         det_boxes = np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4)
-        iou = box_iou_xyxy(trk_boxes, det_boxes)
+        inter, area_t, area_d = box_overlap_xyxy(trk_boxes, det_boxes)
+        iou = iou_of_overlap(inter, area_t, area_d)
         score = np.full(iou.shape, _NO_PAIR)
         preds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         if by_3d:
             candidates = np.ones(iou.shape, dtype=bool)
         else:
-            # the smaller box inside the larger: cut back by an occluder, or whole again after one
-            inside = np.maximum(_inside_share(det_boxes, trk_boxes).T, _inside_share(trk_boxes, det_boxes))
+            # the smaller box's share inside the larger: cut back by an occluder, or whole again
+            smaller = np.minimum(area_t[:, None], area_d[None, :])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inside = np.where(smaller > 0, inter / smaller, 0.0)
             candidates = (iou >= self.iou_min) | (inside >= _CONTAIN_MIN)
             iou = np.where(iou >= self.iou_min, iou, iou - 1.0)  # a contained box ranks below every overlap
         for r, c in zip(*np.nonzero(candidates)):
@@ -434,15 +427,16 @@ class Tracker:
         ``_LONE_RADIUS_PX`` of each other, where each is the other's only candidate."""
         if not tracks or not idx:
             return []
-        tb = np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4) + np.tile(self._shift_px, 2)
+        tb = np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4)
         db = np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4)
-        d = np.hypot(*(((db[None, :, :2] + db[None, :, 2:]) - (tb[:, None, :2] + tb[:, None, 2:])) / 2).transpose(2, 0, 1))
-        same = np.array([[trk.class_id == int(targets[i].class_id) for i in idx] for trk in tracks])
+        dxy = ((db[None, :, :2] + db[None, :, 2:]) - (tb[:, None, :2] + tb[:, None, 2:])) / 2
+        d = np.hypot(dxy[..., 0], dxy[..., 1])
+        same = np.array([trk.class_id for trk in tracks])[:, None] == np.array([int(targets[i].class_id)
+                                                                                 for i in idx])[None, :]
         near = same & (d <= _LONE_RADIUS_PX)
         # each must be alone: no other track of the class near the detection, no other detection near the track
-        rows = np.nonzero((near.sum(axis=1) == 1))[0]
-        return [(tracks[r], idx[int(np.nonzero(near[r])[0][0])]) for r in rows
-                if near[:, int(np.nonzero(near[r])[0][0])].sum() == 1]
+        alone = near & (near.sum(axis=1, keepdims=True) == 1) & (near.sum(axis=0, keepdims=True) == 1)
+        return [(tracks[r], idx[c]) for r, c in zip(*np.nonzero(alone))]
 
     @staticmethod
     def _findable(trk: _Track) -> bool:

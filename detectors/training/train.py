@@ -497,8 +497,7 @@ def train(args: argparse.Namespace) -> dict:
                "loss_box": round(mean[0], 4), "loss_cls": round(mean[1], 4), "loss_dfl": round(mean[2], 4),
                "n_synth": len(synth.items), "threads": used_threads,
                "s_per_iter": {k: round(v, 3) for k, v in threads.s_per_iter.items()}}
-        done = (args.max_iters and it_total >= args.max_iters) or elapsed_s >= budget_s \
-            or elapsed_s + 0.5 * last_epoch_s > budget_s
+        done = (args.max_iters and it_total >= args.max_iters) or elapsed_s + 0.5 * last_epoch_s > budget_s
         if val_images and ((epoch + 1) % args.eval_every == 0 or done):
             t1 = time.monotonic()
             m = evaluate(ema.ema, val_images, val_gts, args.imgsz, names)
