@@ -106,7 +106,11 @@ def _exif_segment(data: bytes) -> Optional[bytes]:
 def read_exif_focal(source: Union[str, Path, bytes]) -> Optional[ExifFocal]:
     """The focal-length tags of a JPEG file (or its bytes); None when it has no usable EXIF."""
     try:
-        data = source if isinstance(source, bytes) else Path(source).read_bytes()[:1 << 20]
+        if isinstance(source, bytes):
+            data = source
+        else:
+            with open(source, "rb") as f:  # the EXIF segment sits in the first 64 KiB after SOI
+                data = f.read(1 << 20)
         tiff = _exif_segment(data)
         if tiff is None or tiff[:2] not in (b"II", b"MM"):
             return None
