@@ -54,7 +54,12 @@ another track overlaps its box by ``iou_min``, or agrees with its predicted posi
 filter gates (has fused ``gate_after`` measurements; a younger one's prediction is too wide to
 tell neighbours apart): its object is continued by that track. Coasted, it would be sent as a
 second target for one object and take the object back (a new id for the receiver) as soon as
-the other track missed a frame.
+the other track missed a frame. Only a track that cannot be another object is such a
+duplicate: one started after the missed track was last seen (it took over the object while the
+track was missed), or one of two tracks never seen apart (a detector's double box). Two tracks
+that were both seen in a frame after both had started are two objects: in a cluster of
+tomatoes one hidden behind its neighbour lies within the neighbour's gate along the line of
+sight, and keeps its track through the occlusion.
 
 Every track with a position has a constant-velocity Kalman filter in the robot frame
 (:mod:`edge.filter3d`), fed with each measurement's own covariance: the target's ``sigma_m``
@@ -172,6 +177,8 @@ class _Track:
     gated: int = 0  # consecutive measurements outside the gate
     kf: Optional[CVFilter3D] = None
     persistent_sigma_m: float = 0.0  # of the last measurement fused: what no filter averages away
+    born_frame: int = 0  # the tracker's frame count when the track started
+    seen_frame: int = 0  # ... and when a detection last continued it
 
 
 def _check_fraction(name: str, v, lo_open: bool = False) -> float:
@@ -242,6 +249,7 @@ class Tracker:
         self._next_id = first_track_id
         self._tracks: dict[int, _Track] = {}  # by track id, oldest first
         self._last_t_ns: Optional[int] = None
+        self._frame = 0  # frames seen: when each track started and was last continued
         self._shift_px = np.zeros(2)  # this frame's common image shift of the tracks' boxes
         self._shift_measured = False  # whether enough tracks agreed on it
         self.gated_total = 0  # measurements not fused because they fell outside the gate
@@ -359,6 +367,7 @@ class Tracker:
             log.info("tracker: frame time went back (%d < %d ns), tracks reset", t_ns, self._last_t_ns)
             self.reset()
         self._last_t_ns = t_ns
+        self._frame += 1
 
         meas = [self._measurement(t) if self.filter else None for t in targets]
         high = [i for i, t in enumerate(targets) if t.confidence >= self.high_confidence]
@@ -399,6 +408,7 @@ class Tracker:
         for trk, i in pairs:
             matched.add(trk.track_id)
             trk.missed = 0
+            trk.seen_frame = self._frame
             out[i] = self._continue(trk, targets[i], meas[i], t_ns)
         coasted = []
         for tid in list(self._tracks):
@@ -417,7 +427,8 @@ class Tracker:
         for i in high:
             if i not in used:
                 tid = self._new_id()
-                trk = _Track(tid, int(targets[i].class_id), targets[i])
+                trk = _Track(tid, int(targets[i].class_id), targets[i], born_frame=self._frame,
+                             seen_frame=self._frame)
                 self._tracks[tid] = trk
                 out[i] = self._continue(trk, targets[i], meas[i], t_ns)
         return sort_nearest_first([out[i] for i in sorted(out)] + coasted)
@@ -449,8 +460,10 @@ class Tracker:
         of its class given to another track overlaps its box by ``iou_min`` or agrees with its
         predicted position (where its filter gates). Such a track would be coasted as a second
         target for one object, and take it back as soon as the other track misses a frame; it
-        ends instead."""
-        idx = [i for _, i in pairs if int(targets[i].class_id) == trk.class_id]
+        ends instead. Only other tracks that may be its object count: started after it was last
+        seen, or when neither was seen after both had started."""
+        idx = [i for other, i in pairs if int(targets[i].class_id) == trk.class_id
+               and trk.seen_frame <= max(trk.born_frame, other.born_frame)]
         if not idx:
             return False
         overlaps = self._scores([trk], targets, idx, meas, t_ns)[0] >= 0.0

@@ -614,6 +614,31 @@ def test_a_duplicate_track_is_not_coasted_beside_the_track_that_continues_its_ob
     assert len(tr.live_track_ids) == 1
 
 
+def test_an_object_hidden_behind_a_tracked_neighbour_keeps_its_track():
+    # Two tomatoes on nearly one line of sight, 0.1 m apart in depth: the far one's box half
+    # behind the near one's. Both are tracked for 12 frames; then the far one is hidden for two
+    # frames while the near one is seen. The near one's detection lies within the far track's
+    # gate along the line of sight (its range sigma is 0.1 m), but the two tracks were seen side
+    # by side, so the near one is no duplicate of the far one: the far track coasts and gets its
+    # object back with its own id.
+    rng = np.random.default_rng(5)
+    near, far = np.array([1.5, 0.0, 0.0]), np.array([1.6, -0.03, 0.0])
+    tr = Tracker(max_missed=3)
+    ids = {"near": [], "far": []}
+    for k in range(18):
+        dets = [noisy(rng, near, 0.1, math.radians(0.3))]
+        if not 12 <= k < 14:
+            dets.append(noisy(rng, far, 0.1, math.radians(0.3)))
+        out = tr.update(dets, (k + 1) * FRAME_NS)
+        for o in out:
+            key = "near" if abs(o.box_xyxy[0] - dets[0].box_xyxy[0]) < 1e-6 else "far"
+            ids[key].append(o.track_id)
+        if 12 <= k < 14:
+            assert len(out) == 2 and sum(bool(o.flags & FLAG_PREDICTED) for o in out) == 1
+    assert len(set(ids["near"])) == 1 and len(set(ids["far"])) == 1
+    assert set(ids["near"]) != set(ids["far"])
+
+
 def test_low_confidence_continues_a_track_but_never_starts_one():
     tr = Tracker(high_confidence=0.5, low_confidence=0.1)
     assert tr.update([tgt(100, 100, confidence=0.3)], FRAME_NS) == []  # weak: no new track, dropped
