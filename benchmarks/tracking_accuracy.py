@@ -3,7 +3,7 @@ output, a 4-frame moving average, sigma coverage and track id switches, per clas
 
     python benchmarks/tracking_accuracy.py [--scenes agv,harvester] [--seeds 0,1,2] [--frames 150]
         [--jitter-px 1.0] [--cut-p 0.02] [--drop-p 0.05] [--max-range-m 12] [--detector oracle|bundled]
-        [--json FILE]
+        [--spreads robot|default] [--json FILE]
 
 Each scene is a :class:`sim.sequences.Sequence` (``agv``: a warehouse aisle at 0.5-1.5 m/s,
 ``harvester``: a tomato row at 0.2-0.4 m/s; both with chassis vibration and floor slope). The
@@ -15,7 +15,11 @@ frames in which one side of its box (chosen at random) is cut back by 30-60 % an
 drops to 0.4. Objects farther than ``--max-range-m`` are neither detected by the oracle nor
 scored (a detector's reach: a crate 12 m away is 23 x 12 px at 640x480). ``--detector bundled``
 runs the bundled model on the rendered images instead (detections matched to truth by
-IoU >= 0.5; the rest are not scored).
+IoU >= 0.5; the rest are not scored). The configs' camera attitude spreads (each class's
+``pitch_sigma_deg`` and ``roll_sigma_deg``, the tracker's ``bearing_sigma_deg``) are the simulated
+robot's (its vibration and floor slope, ``attitude_spread_deg``), as a user sets them to what their
+robot measures; ``--spreads default`` keeps the config's 1-degree defaults instead, whose sigmas
+then cover more than their share on this robot.
 
 The rangers are built from a config the way ``edge run`` builds them (``edge.config`` validates
 it, ``edge.app.RangerCache`` builds the per-class rangers, ``edge.pipeline.Pipeline`` ranges the
@@ -97,8 +101,19 @@ def method_columns(scene: str) -> list[str]:
     return list(seen)
 
 
-def build_config(scene: str, method: str):
-    """The validated config that ranges ``scene``'s classes with ``method`` (where it applies)."""
+def attitude_spread_deg(scene: str) -> tuple[float, float]:
+    """The simulated robot's camera pitch and roll 1-sigma (deg) against the floor it drives on:
+    its vibration plus the floor's slope (the cross slope is half the slope, ``sim.sequences``)."""
+    m = MOTIONS[scene]
+    return math.hypot(m.vibration_deg, m.slope_deg), math.hypot(m.vibration_deg, m.slope_deg / 2)
+
+
+def build_config(scene: str, method: str, spreads: str = "robot"):
+    """The validated config that ranges ``scene``'s classes with ``method`` (where it applies).
+    ``spreads="robot"`` sets the camera's attitude spreads (``pitch_sigma_deg``,
+    ``roll_sigma_deg`` of every class and the tracker's ``bearing_sigma_deg``) to the simulated
+    robot's, as a user sets them to their robot's; ``"default"`` keeps the config's defaults
+    (1 deg each, for a robot whose shake was never measured)."""
     data = yaml.safe_load((ROOT / "config" / "default.yaml").read_text())
     mount = MOTIONS[scene].mount
     data["source"]["url"] = f"sim://{MOTIONS[scene].scene}"
@@ -106,6 +121,11 @@ def build_config(scene: str, method: str):
     data["camera"]["mount"] = dict(x_m=mount.x_m, y_m=mount.y_m, z_m=mount.z_m, roll_deg=mount.roll_deg,
                                    pitch_deg=mount.pitch_deg, yaw_deg=mount.yaw_deg)
     data["ranging"] = {cls: dict(per[method]) for cls, per in ENTRIES[scene].items() if method in per}
+    if spreads == "robot":
+        pitch_deg, roll_deg = attitude_spread_deg(scene)
+        for entry in data["ranging"].values():
+            entry.update(pitch_sigma_deg=round(pitch_deg, 3), roll_sigma_deg=round(roll_deg, 3))
+        data["pipeline"]["tracking"]["bearing_sigma_deg"] = round(max(pitch_deg, roll_deg), 3)
     data["pipeline"]["overlap"] = False
     data["pipeline"]["tracking"]["enabled"] = True
     return parse_config(data, source=f"<tracking_accuracy {scene} {method}>", base_dir=ROOT / "config")
@@ -208,8 +228,8 @@ def _box_key(box) -> tuple:
 class MethodRun:
     """One method's rangers and tracker over one sequence."""
 
-    def __init__(self, scene: str, method: str) -> None:
-        self.config = build_config(scene, method)
+    def __init__(self, scene: str, method: str, spreads: str = "robot") -> None:
+        self.config = build_config(scene, method, spreads)
         self.camera = camera_from_config(self.config)
         mount = MOTIONS[scene].mount
         self.classes = set(self.config.ranging)
@@ -306,7 +326,7 @@ def figures(t: Tally) -> dict[str, Optional[float]]:
 
 def run_sequence(scene: str, seed: int, frames: int, args, camera_detector=None) -> dict:
     """Figures by (class, method) of one sequence."""
-    runs = {m: MethodRun(scene, m) for m in method_columns(scene)}
+    runs = {m: MethodRun(scene, m, args.spreads) for m in method_columns(scene)}
     camera = next(iter(runs.values())).camera
     seq = Sequence(scene, seed, frames, camera)
     oracle = OracleDetector(seed, args.jitter_px, args.cut_p, args.drop_p, NAMES, args.max_range_m)
@@ -366,6 +386,8 @@ def main(argv=None) -> int:
     ap.add_argument("--drop-p", type=float, default=0.05)
     ap.add_argument("--max-range-m", type=float, default=12.0)
     ap.add_argument("--detector", choices=("oracle", "bundled"), default="oracle")
+    ap.add_argument("--spreads", choices=("robot", "default"), default="robot",
+                    help="camera attitude spreads in the configs: the simulated robot's, or the config defaults")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures (per seed and medians) here")
     args = ap.parse_args(argv)
     scenes = [s for s in args.scenes.split(",") if s]
@@ -377,6 +399,10 @@ def main(argv=None) -> int:
     print(f"tracking_accuracy: seeds {seeds} x {args.frames} frames, detector {args.detector}, jitter "
           f"{args.jitter_px} px, cut p {args.cut_p}, drop p {args.drop_p}, objects within {args.max_range_m} m; "
           "errors in m, medians over seeds")
+    for scene in scenes:
+        p, r = attitude_spread_deg(scene)
+        print(f"{scene}: camera pitch / roll spread {p:.2f} / {r:.2f} deg; configs use "
+              + ("these (--spreads robot)" if args.spreads == "robot" else "the defaults (--spreads default)"))
     dump = {}
     for scene in scenes:
         detector = build_detector(build_config(scene, method_columns(scene)[0])) if args.detector == "bundled" else None

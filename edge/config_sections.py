@@ -463,7 +463,7 @@ class TrackingConfig(_Section):
     the raw values go out; ``predict_to_send`` predicts them to the time of sending."""
 
     enabled: bool = True
-    iou_min: Annotated[float, Field(gt=0, le=1)] = 0.3
+    iou_min: Annotated[float, Field(gt=0, le=1)] = 0.2
     max_missed: Annotated[int, Field(ge=0, le=1000)] = 3
     keep_lost_frames: Optional[Annotated[int, Field(ge=0, le=10000)]] = None
     high_confidence: Fraction = 0.25
@@ -472,7 +472,7 @@ class TrackingConfig(_Section):
     send: Literal["filtered", "raw"] = "filtered"
     accel_sigma_mps2: Annotated[float, Field(gt=0, le=100)] = 1.0
     speed_sigma_mps: Annotated[float, Field(gt=0, le=100)] = 2.0
-    bearing_sigma_deg: Annotated[float, Field(gt=0, lt=45)] = 0.3
+    bearing_sigma_deg: Annotated[float, Field(gt=0, lt=45)] = 1.0
     gate_chi2: Annotated[float, Field(gt=0, le=1000)] = 11.345
     predict_to_send: bool = False
 

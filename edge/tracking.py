@@ -208,11 +208,11 @@ class Tracker:
     wants to start near the wrap); ``clock_ns`` is the send-time clock of ``predict_to_send``.
     """
 
-    def __init__(self, iou_min: float = 0.3, max_missed: int = 3, *, keep_lost_frames: Optional[int] = None,
+    def __init__(self, iou_min: float = 0.2, max_missed: int = 3, *, keep_lost_frames: Optional[int] = None,
                  mount: Optional[MountPose] = None,
                  filter: bool = True, send: str = "filtered", high_confidence: float = 0.25,
                  low_confidence: float = 0.1, accel_sigma_mps2: float = 1.0, speed_sigma_mps: float = 2.0,
-                 bearing_sigma_deg: float = 0.3, gate_chi2: float = CHI2_3DOF_99, predict_to_send: bool = False,
+                 bearing_sigma_deg: float = 1.0, gate_chi2: float = CHI2_3DOF_99, predict_to_send: bool = False,
                  first_track_id: int = TRACK_ID_MIN, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         self.iou_min = _check_fraction("iou_min", iou_min, lo_open=True)
         if isinstance(max_missed, bool) or not isinstance(max_missed, int) or max_missed < 0:

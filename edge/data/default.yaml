@@ -115,7 +115,7 @@ pipeline:
   # Every key: docs/config.md, pipeline.tracking.
   tracking:
     enabled: true
-    iou_min: 0.3
+    iou_min: 0.2
     max_missed: 3
 
 service:

@@ -10,7 +10,10 @@ its tight box is fitted to the observed box edges by Gauss-Newton over the refer
 C = Z·(x_n, y_n, 1) (the undistorted ray of the centre and the depth), starting from the closed
 form. So a perfect box gives the true centre whatever the distortion and the position in the
 image. A dimension that is not configured (or whose two edges are both cut by the border) is
-fitted as a nuisance parameter; edges cut by the border are left out of the fit.
+fitted as a nuisance parameter; edges cut by the border are left out of the fit. A sphere's
+box that an occluder cut back (narrower than its silhouette's aspect by more than the edges'
+noise: a leaf across a tomato) is made whole about its centre from its long side before the fit,
+so the range comes from the side seen whole (``_square_cut_spheres``).
 
 ``estimate_many`` ranges all boxes of a frame at once: boxes whose plans hold the same sizes
 fixed (for a sphere: all of them) share one batched Gauss-Newton fit (``base.gauss_newton_many``),
@@ -38,6 +41,7 @@ spread (uniform over that interval, against the W assumed) is added to the sigma
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from typing import Optional
@@ -65,6 +69,9 @@ log = logging.getLogger(__name__)
 
 _FD_REL = 1e-6
 _EDGE_BITS = np.array([1, 2, 4, 8])  # x1, y1, x2, y2 -> a code of the cut edges
+# A sphere's box whose aspect is off its silhouette's by more than this share (and more than its
+# edges' noise explains) was cut by an occluder (``_square_cut_spheres``).
+_SQUARE_MIN_REL = 0.05
 
 
 @dataclass(frozen=True)
@@ -129,6 +136,9 @@ class KnownSizeRanger(BatchedRanger):
             elif self._plans[codes[i]] is None:
                 results[i] = RangeResult.fail(self.method, "box_at_border")
         pending = np.array([r is None for r in results], dtype=bool)
+        squared = np.zeros(n, dtype=bool)
+        if self.shape.shape == "sphere":
+            boxes, squared = self._square_cut_spheres(boxes, pending & (codes == 0))
         # Boxes whose plans hold the same sizes fixed share one fit, each with its own edges.
         groups: dict[tuple, list[int]] = {}
         for i in np.nonzero(pending)[0]:
@@ -138,7 +148,58 @@ class KnownSizeRanger(BatchedRanger):
             use = np.array([pl.use for pl in plans], dtype=bool)
             for i, res in zip(sel, self._fit(boxes[sel], fixed_wh, use, plans)):
                 results[i] = res
+        for i in np.nonzero(squared)[0]:
+            res = results[i]
+            if res is not None and res.ok and res.sigma_frame_m is not None:
+                # Two of the four edges were made from the other two: the scale rests on one
+                # dimension's pair of edges, sqrt(2) times the noise of four.
+                frame_m = res.sigma_frame_m * np.sqrt(2.0)
+                results[i] = dataclasses.replace(res, sigma_m=float(np.hypot(res.sigma_m, res.sigma_frame_m)),
+                                                 sigma_frame_m=float(frame_m))
         return results
+
+    def _square_cut_spheres(self, boxes: np.ndarray, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (N, 4) with each selected sphere box that an occluder cut back (a leaf across a
+        tomato) made whole again, and which were (N,) bool.
+
+        A sphere's box has the aspect of its silhouette (about 1; the lens's distortion and the
+        viewing angle change it, so the expected aspect is the outline's at the closed-form
+        position). An occluder only ever shrinks a box, so a box narrower than that by more
+        than its edges' noise allows (3 sigma) was cut across its short side: fitting all four
+        edges then averages the true diameter with the cut one and ranges the object too far
+        (by up to the cut share). The short side is widened, about its centre, to the length
+        the long side implies; the scale then comes from the long side alone (the centre across
+        the cut side is off by up to half the cut, a small bearing error)."""
+        out, squared = boxes.copy(), np.zeros(len(boxes), dtype=bool)
+        idx = np.nonzero(sel)[0]
+        if len(idx) == 0:
+            return out, squared
+        d = self.shape.size_wh_m[0]
+        b = boxes[idx]
+        p0 = self._initial(b, (d, d), np.ones((len(b), 4), dtype=bool))
+        fine = np.isfinite(p0).all(axis=1)
+        if not np.any(fine):
+            return out, squared
+        idx, b, p0 = idx[fine], b[fine], p0[fine]
+        centres = p0[:, 2:3] * np.column_stack([p0[:, 0], p0[:, 1], np.ones(len(p0))])
+        pred = self._outline.boxes(centres, d, d)
+        ow, oh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+        pw, ph = pred[:, 2] - pred[:, 0], pred[:, 3] - pred[:, 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            aspect_exp = pw / ph
+            ratio = (ow / oh) / aspect_exp
+            # the relative 1-sigma of the ratio from the edges' noise: sqrt(2)·sigma_px per side
+            tol = np.maximum(_SQUARE_MIN_REL, 3.0 * np.sqrt(2.0) * self.sigma_px * np.hypot(1.0 / ow, 1.0 / oh))
+        narrow = np.isfinite(ratio) & (ratio < 1.0 - tol)  # the width was cut
+        flat = np.isfinite(ratio) & (ratio > 1.0 / (1.0 - tol))  # the height was cut
+        uc, vc = (b[:, 0] + b[:, 2]) / 2.0, (b[:, 1] + b[:, 3]) / 2.0
+        half_w, half_h = oh * aspect_exp / 2.0, ow / aspect_exp / 2.0
+        rows = idx[narrow]
+        out[rows, 0], out[rows, 2] = uc[narrow] - half_w[narrow], uc[narrow] + half_w[narrow]
+        rows = idx[flat]
+        out[rows, 1], out[rows, 3] = vc[flat] - half_h[flat], vc[flat] + half_h[flat]
+        squared[idx[narrow | flat]] = True
+        return out, squared
 
     # ----- pieces -------------------------------------------------------------------------
     def _plan(self, cut: np.ndarray) -> Optional[_Plan]:

@@ -51,6 +51,28 @@ def test_pinhole_sphere_on_axis_hand_case():
     np.testing.assert_allclose(res.xyz_cam_m, (0.0, 0.0, 2.0), atol=1e-9)
 
 
+@pytest.mark.parametrize("side", ["x1", "x2", "y1", "y2"])
+@pytest.mark.parametrize("cut", [0.2, 0.45])
+def test_a_sphere_cut_by_an_occluder_ranges_from_its_whole_side(side, cut):
+    # The 0.2 m ball 2 m ahead (50.06 px across) with one side cut back by a leaf: fitting the
+    # four edges as one sphere would range it by about a quarter of the cut share too far; its
+    # whole side gives the range (to 0.1 %: the widened box is centred on the cut one's centre,
+    # a little off the ball's, where its silhouette is a little longer).
+    half = 500.0 * math.tan(math.asin(0.05))
+    box = np.array([rt.CX - half, rt.CY - half, rt.CX + half, rt.CY + half])
+    k = ["x1", "y1", "x2", "y2"].index(side)
+    box[k] += (1 if k < 2 else -1) * cut * 2 * half
+    r = KnownSizeRanger(rt.pinhole(), ObjectShape("sphere", 0.2), sigma_px=1.0, size_sigma_rel=0.0)
+    res = r.estimate(box)
+    assert res.ok
+    assert res.range_m == pytest.approx(2.0, rel=1e-3)
+    # the scale rests on two edges: sigma_Z = Z·sqrt(2)·sigma_px/d = 2·sqrt(2)/50.06
+    assert res.sigma_frame_m == pytest.approx(2.0 * math.sqrt(2) / (2 * half), rel=0.02)
+    # an uncut ball with the edges' noise is not widened: a 1 px narrower box (within 3 sigma)
+    noisy = np.array([rt.CX - half + 1.0, rt.CY - half, rt.CX + half, rt.CY + half])
+    assert r.estimate(noisy).range_m == pytest.approx(2.0 * 2 * half / (2 * half - 0.5), rel=0.01)
+
+
 @pytest.mark.parametrize("width_m, height_m, expected_sigma", [
     # width only: sigma_Z = Z·sigma_w/w with sigma_w = sqrt(2)·sigma_px (two edges): 2·sqrt(2)·2/100
     (0.4, None, 2.0 * math.sqrt(2) * 2.0 / 100.0),
