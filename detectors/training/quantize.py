@@ -8,8 +8,14 @@ The model is a float ONNX detector from ``detectors.training.export`` or from an
 (Ultralytics, YOLOv5): in our files the network is the nodes named ``/model/...``; in others it
 is everything up to the head's last learned convolutions (:func:`head_decode_nodes`).
 
-Weights become int8 per output channel, activations uint8 with ranges measured (min/max) on
-calibration images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``).
+Weights become int8 per output channel, activations uint8 with ranges measured on calibration
+images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``). The range of an
+activation is by default the 0.001 and 99.999 percentiles of its values over those images
+(``--calibrate percentile``), not their minimum and maximum (``--calibrate minmax``): a handful of
+extreme values would otherwise stretch the uint8 steps for all the others. Checked by
+``detectors.training.quant_fidelity``, which compares a quantized file's detections with the float
+model's on training images: of the bundled model's float detections, the percentile file keeps
+97.9 % (F1), min/max 97.8 %; a 99.99 percentile clips too much (94.7 %).
 Only the network is quantized: the box decoding after the head (DFL expectation, anchor offsets,
 concatenating pixel coordinates with 0..1 scores) stays float, as one shared uint8 scale would
 crush the scores. The first convolution (the stem, 3 input channels, reading the image) stays
@@ -250,9 +256,14 @@ def _name_nodes(path: Path) -> None:
         onnx.save(model, str(path))
 
 
-def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> dict:
-    """Quantize ``model_path`` into ``out_path`` with ``images`` as calibration data. Returns the
-    metadata written (the float model's, plus ``quantization``)."""
+CALIBRATE = ("percentile", "minmax")
+PERCENTILE = 99.999
+
+
+def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path], calibrate: str = "percentile") -> dict:
+    """Quantize ``model_path`` into ``out_path`` with ``images`` as calibration data, activation
+    ranges by ``calibrate`` (``CALIBRATE``). Returns the metadata written (the float model's, plus
+    ``quantization``)."""
     import onnx
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
                                           QuantType, quantize_static)
@@ -263,6 +274,8 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
     model_path, out_path = Path(model_path), Path(out_path)
     if not images:
         raise QuantizeError("calibration: no images")
+    if calibrate not in CALIBRATE:
+        raise QuantizeError(f"calibrate: {calibrate!r} is not one of {', '.join(CALIBRATE)}")
     det = YoloDetector(model_path, threads=1)
     src = onnx.load(str(model_path))
     input_name = src.graph.input[0].name
@@ -290,11 +303,14 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path]) -> 
             str(pre), str(out_path), Reader(),
             quant_format=QuantFormat.QDQ, per_channel=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_float,
+            calibrate_method=CalibrationMethod.Percentile if calibrate == "percentile" else CalibrationMethod.MinMax,
+            extra_options={"CalibPercentile": PERCENTILE} if calibrate == "percentile" else {},
+            nodes_to_exclude=keep_float,
         )
     meta = {p.key: p.value for p in src.metadata_props}
+    ranges = (f"the {100 - PERCENTILE:g} and {PERCENTILE:g} percentiles" if calibrate == "percentile" else "min/max")
     meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
-                            f"min/max over {len(images)} calibration images; stem convolution and box decoding float")
+                            f"{ranges} over {len(images)} calibration images; stem convolution and box decoding float")
     out = onnx.load(str(out_path))
     folded = fold_softmax_shift(out)
     if folded:
@@ -325,11 +341,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     help="training image folders (never the measuring sets)")
     ap.add_argument("--n", type=int, default=64, help="calibration images, shared among the folders")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calibrate", choices=CALIBRATE, default="percentile",
+                    help=f"activation ranges: the {100 - PERCENTILE:g}-{PERCENTILE:g} percentiles (default) or min/max")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         images = calibration_images(args.calib, args.n, args.seed)
-        quantize_model(args.model, args.out, images)
+        quantize_model(args.model, args.out, images, args.calibrate)
     except QuantizeError as exc:
         ap.exit(2, f"quantize: {exc}\n")
     print(args.out)

@@ -327,3 +327,30 @@ def test_cli_refuses_a_model_without_a_network_naming_the_file(tmp_path: Path, c
     err = capsys.readouterr().err
     assert f"{fp}: no box decoding found" in err
     assert not (tmp_path / "q.onnx").exists()
+
+
+def test_both_calibrations_reproduce_the_float_model_and_fidelity_tells_models_apart(tmp_path: Path) -> None:
+    from detectors.training.quant_fidelity import compare, draw_images
+
+    model = _varied_model(0)
+    fp = export_onnx(model, tmp_path / "fp.onnx", (64, 96), names=["tomato", "label", "box"])
+    other = export_onnx(_varied_model(5), tmp_path / "other.onnx", (64, 96), names=["tomato", "label", "box"])
+    folder = image_folder(tmp_path / "calib", 24, 2)
+    calib = calibration_images([folder], 24)
+    metas = {}
+    for how in ("percentile", "minmax"):
+        metas[how] = quantize_model(fp, tmp_path / f"{how}.onnx", calib, how)["quantization"]
+    assert "0.001 and 99.999 percentiles over 24 calibration images" in metas["percentile"]
+    assert "min/max over 24 calibration images" in metas["minmax"]
+    images = draw_images([image_folder(tmp_path / "unseen", 12, 9)], 12)
+    same = compare(fp, fp, images)
+    assert same.n_float > 20 and same.matched == same.n_float and same.f1 == 1.0
+    assert same.mean_abs_confidence_change == 0.0
+    # another network (random weights detect everywhere, so boxes overlap by chance) differs
+    # far more in confidence than the float model's quantized files do
+    apart = compare(fp, other, images)
+    for how in ("percentile", "minmax"):
+        f = compare(fp, tmp_path / f"{how}.onnx", images)
+        assert f.f1 > apart.f1 and f.mean_abs_confidence_change < apart.mean_abs_confidence_change / 4, how
+    with pytest.raises(QuantizeError, match="calibrate: 'entropy' is not one of percentile, minmax"):
+        quantize_model(fp, tmp_path / "x.onnx", calib, "entropy")

@@ -1,0 +1,105 @@
+"""How faithfully a quantized detector reproduces its float model, on training images.
+
+    python -m detectors.training.quant_fidelity --float $CACHE/out/real3_448x608.onnx \
+        --quantized detectors/models/edgerange-n.onnx [more.onnx ...] \
+        --images ../shared/data/tomato/train $CACHE/realobjects_split/train $CACHE/synth_code [--n 40]
+
+For ``--n`` images drawn from each folder (the same draw for every file), both models detect at
+the operating threshold (confidence 0.25, NMS IoU 0.6); a quantized detection matches a float one
+of its class at IoU >= 0.5 (greedy, best first). Printed per quantized file: F1 of its detections
+against the float ones (1.0: the same detections), the counts, and the mean |confidence change| of
+the matched ones. The float model is the reference, not the truth: this picks a quantization
+without looking at the data figures are measured on (use training folders only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+
+from detectors.training.quantize import IMAGE_SUFFIXES
+
+CONFIDENCE, NMS_IOU, MATCH_IOU = 0.25, 0.6, 0.5
+
+
+@dataclass(frozen=True)
+class Fidelity:
+    n_float: int  # float detections
+    n_quantized: int
+    matched: int
+    mean_abs_confidence_change: float  # over the matched pairs (nan without any)
+
+    @property
+    def f1(self) -> float:
+        total = self.n_float + self.n_quantized
+        return 2.0 * self.matched / total if total else 1.0
+
+
+def draw_images(folders: Sequence[Path], n: int, seed: int = 7) -> list[Path]:
+    """Up to ``n`` images of each folder (its ``images/`` subfolder where it has one), drawn with
+    ``seed``."""
+    out: list[Path] = []
+    for folder in folders:
+        folder = Path(folder)
+        root = folder / "images" if (folder / "images").is_dir() else folder
+        if not root.is_dir():
+            raise SystemExit(f"quant_fidelity: {folder} is not a folder")
+        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise SystemExit(f"quant_fidelity: {root} holds no images")
+        random.Random(seed).shuffle(files)
+        out += files[:n]
+    return out
+
+
+def compare(float_model: Path, quantized: Path, images: Sequence[Path]) -> Fidelity:
+    """The quantized model's detections against the float model's on ``images``."""
+    from detectors.yolo import YoloDetector
+    from edge.metrics import box_iou_xyxy, greedy_match
+
+    ref = YoloDetector(float_model, confidence=CONFIDENCE, iou=NMS_IOU, max_detections=300)
+    det = YoloDetector(quantized, confidence=CONFIDENCE, iou=NMS_IOU, max_detections=300)
+    n_f = n_q = matched = 0
+    changes: list[float] = []
+    for path in images:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SystemExit(f"quant_fidelity: {path} cannot be read as an image")
+        a, b = ref.detect(img), det.detect(img)
+        n_f, n_q = n_f + len(a.xyxy), n_q + len(b.xyxy)
+        for c in set(a.class_id.tolist()) & set(b.class_id.tolist()):
+            ia, ib = np.nonzero(a.class_id == c)[0], np.nonzero(b.class_id == c)[0]
+            pairs = greedy_match(box_iou_xyxy(a.xyxy[ia], b.xyxy[ib]), MATCH_IOU)
+            matched += len(pairs)
+            changes += [abs(float(a.confidence[ia[r]]) - float(b.confidence[ib[k]])) for r, k in pairs]
+    return Fidelity(n_f, n_q, matched, float(np.mean(changes)) if changes else float("nan"))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--float", dest="float_model", type=Path, required=True, help="the float ONNX model")
+    ap.add_argument("--quantized", type=Path, nargs="+", required=True, help="quantized files of it")
+    ap.add_argument("--images", type=Path, nargs="+", required=True, help="training image folders")
+    ap.add_argument("--n", type=int, default=40, help="images per folder")
+    args = ap.parse_args(argv)
+    for p in [args.float_model, *args.quantized]:
+        if not p.is_file():
+            ap.exit(2, f"quant_fidelity: {p} does not exist\n")
+    images = draw_images(args.images, args.n)
+    print(f"{len(images)} images; detections at confidence >= {CONFIDENCE}, matched at IoU >= {MATCH_IOU}")
+    for q in args.quantized:
+        f = compare(args.float_model, q, images)
+        print(f"{q}: F1 against the float model {f.f1:.4f} (float {f.n_float}, quantized {f.n_quantized}, "
+              f"matched {f.matched}; mean |confidence change| {f.mean_abs_confidence_change:.4f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
