@@ -4,7 +4,8 @@
         --quantized detectors/models/edgerange-n.onnx [more.onnx ...] \
         --images ../shared/data/tomato/train $CACHE/realobjects_split/train $CACHE/synth_code [--n 40]
 
-For ``--n`` images drawn from each folder (the same draw for every file), both models detect at
+For ``--n`` images drawn from each folder (``quantize.calibration_images`` with its own seed, the
+same draw for every file), both models detect at
 the operating threshold (confidence 0.25, NMS IoU 0.6); a quantized detection matches a float one
 of its class at IoU >= 0.5 (greedy, best first). Printed per quantized file: F1 of its detections
 against the float ones (1.0: the same detections), the counts, and the mean |confidence change| of
@@ -15,7 +16,6 @@ without looking at the data figures are measured on (use training folders only).
 from __future__ import annotations
 
 import argparse
-import random
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
-from detectors.training.quantize import IMAGE_SUFFIXES
+from detectors.training.quantize import QuantizeError, calibration_images
 
 CONFIDENCE, NMS_IOU, MATCH_IOU = 0.25, 0.6, 0.5
 
@@ -40,23 +40,6 @@ class Fidelity:
     def f1(self) -> float:
         total = self.n_float + self.n_quantized
         return 2.0 * self.matched / total if total else 1.0
-
-
-def draw_images(folders: Sequence[Path], n: int, seed: int = 7) -> list[Path]:
-    """Up to ``n`` images of each folder (its ``images/`` subfolder where it has one), drawn with
-    ``seed``."""
-    out: list[Path] = []
-    for folder in folders:
-        folder = Path(folder)
-        root = folder / "images" if (folder / "images").is_dir() else folder
-        if not root.is_dir():
-            raise SystemExit(f"quant_fidelity: {folder} is not a folder")
-        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise SystemExit(f"quant_fidelity: {root} holds no images")
-        random.Random(seed).shuffle(files)
-        out += files[:n]
-    return out
 
 
 def compare(float_model: Path, quantized: Path, images: Sequence[Path]) -> Fidelity:
@@ -92,7 +75,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for p in [args.float_model, *args.quantized]:
         if not p.is_file():
             ap.exit(2, f"quant_fidelity: {p} does not exist\n")
-    images = draw_images(args.images, args.n)
+    try:
+        images = calibration_images(args.images, args.n * len(args.images), seed=7)
+    except QuantizeError as exc:
+        ap.exit(2, f"quant_fidelity: {exc}\n")
     print(f"{len(images)} images; detections at confidence >= {CONFIDENCE}, matched at IoU >= {MATCH_IOU}")
     for q in args.quantized:
         f = compare(args.float_model, q, images)

@@ -330,7 +330,7 @@ def test_cli_refuses_a_model_without_a_network_naming_the_file(tmp_path: Path, c
 
 
 def test_both_calibrations_reproduce_the_float_model_and_fidelity_tells_models_apart(tmp_path: Path) -> None:
-    from detectors.training.quant_fidelity import compare, draw_images
+    from detectors.training.quant_fidelity import compare
 
     model = _varied_model(0)
     fp = export_onnx(model, tmp_path / "fp.onnx", (64, 96), names=["tomato", "label", "box"])
@@ -342,7 +342,7 @@ def test_both_calibrations_reproduce_the_float_model_and_fidelity_tells_models_a
         metas[how] = quantize_model(fp, tmp_path / f"{how}.onnx", calib, how)["quantization"]
     assert "0.001 and 99.999 percentiles over 24 calibration images" in metas["percentile"]
     assert "min/max over 24 calibration images" in metas["minmax"]
-    images = draw_images([image_folder(tmp_path / "unseen", 12, 9)], 12)
+    images = calibration_images([image_folder(tmp_path / "unseen", 12, 9)], 12, seed=7)
     same = compare(fp, fp, images)
     assert same.n_float > 20 and same.matched == same.n_float and same.f1 == 1.0
     assert same.mean_abs_confidence_change == 0.0
