@@ -72,7 +72,8 @@ NAMES = tuple(sorted(CLASS_IDS, key=CLASS_IDS.get))  # the class ids of the simu
 # the simulated tomatoes' diameters are uniform in 6-9 cm: mean 7.5 cm, spread 0.03 / sqrt(12)
 TOMATO_D_M, TOMATO_SPREAD_REL = 0.075, 0.03 / math.sqrt(12) / 0.075
 _CRATE = dict(shape="cuboid", width_m=CRATE_SIZE_M[0], height_m=CRATE_SIZE_M[1], depth_m=CRATE_SIZE_M[2])
-_LABEL = dict(shape="plate", width_m=LABEL_CODE_SIZE_M[0], height_m=LABEL_CODE_SIZE_M[1])
+# every simulated label's code region has the one size: no spread of the class's size
+_LABEL = dict(shape="plate", width_m=LABEL_CODE_SIZE_M[0], height_m=LABEL_CODE_SIZE_M[1], size_sigma_rel=0.0)
 
 #: scene -> class -> method column -> ranging entry (a config's ranging.<class>)
 ENTRIES: dict[str, dict[str, dict[str, dict]]] = {
