@@ -54,12 +54,13 @@ another track overlaps its box by ``iou_min``, or agrees with its predicted posi
 filter gates (has fused ``gate_after`` measurements; a younger one's prediction is too wide to
 tell neighbours apart): its object is continued by that track. Coasted, it would be sent as a
 second target for one object and take the object back (a new id for the receiver) as soon as
-the other track missed a frame. Only a track that cannot be another object is such a
-duplicate: one started after the missed track was last seen (it took over the object while the
-track was missed), or one of two tracks never seen apart (a detector's double box). Two tracks
-that were both seen in a frame after both had started are two objects: in a cluster of
-tomatoes one hidden behind its neighbour lies within the neighbour's gate along the line of
-sight, and keeps its track through the occlusion.
+the other track missed a frame. Only a track never seen apart from the missed one counts:
+two tracks are seen apart, as two objects, when both are continued or started in one frame and
+their filters (both gating) put them farther apart than the gate, or, without that, their boxes
+are no possible pair (below). A detector's double box of one object is never seen apart (both
+tracks fuse the same object), nor is a track that took the object over while it was missed; in
+a cluster of tomatoes, one hidden behind its neighbour lies within the neighbour's gate along
+the line of sight, but the two were seen apart, and it keeps its track through the occlusion.
 
 Every track with a position has a constant-velocity Kalman filter in the robot frame
 (:mod:`edge.filter3d`), fed with each measurement's own covariance: the target's ``sigma_m``
@@ -177,8 +178,7 @@ class _Track:
     gated: int = 0  # consecutive measurements outside the gate
     kf: Optional[CVFilter3D] = None
     persistent_sigma_m: float = 0.0  # of the last measurement fused: what no filter averages away
-    born_frame: int = 0  # the tracker's frame count when the track started
-    seen_frame: int = 0  # ... and when a detection last continued it
+    apart: set = dataclasses.field(default_factory=set)  # ids of the tracks seen apart from it: other objects
 
 
 def _check_fraction(name: str, v, lo_open: bool = False) -> float:
@@ -249,7 +249,6 @@ class Tracker:
         self._next_id = first_track_id
         self._tracks: dict[int, _Track] = {}  # by track id, oldest first
         self._last_t_ns: Optional[int] = None
-        self._frame = 0  # frames seen: when each track started and was last continued
         self._shift_px = np.zeros(2)  # this frame's common image shift of the tracks' boxes
         self._shift_measured = False  # whether enough tracks agreed on it
         self.gated_total = 0  # measurements not fused because they fell outside the gate
@@ -367,7 +366,6 @@ class Tracker:
             log.info("tracker: frame time went back (%d < %d ns), tracks reset", t_ns, self._last_t_ns)
             self.reset()
         self._last_t_ns = t_ns
-        self._frame += 1
 
         meas = [self._measurement(t) if self.filter else None for t in targets]
         high = [i for i, t in enumerate(targets) if t.confidence >= self.high_confidence]
@@ -408,7 +406,6 @@ class Tracker:
         for trk, i in pairs:
             matched.add(trk.track_id)
             trk.missed = 0
-            trk.seen_frame = self._frame
             out[i] = self._continue(trk, targets[i], meas[i], t_ns)
         coasted = []
         for tid in list(self._tracks):
@@ -418,7 +415,7 @@ class Tracker:
             trk.missed += 1
             if trk.missed > self.keep_lost_frames or (trk.missed > self.max_missed and not self._findable(trk)) \
                     or self._duplicate(trk, targets, pairs, meas, t_ns):
-                del self._tracks[tid]
+                self._end(tid)
             elif trk.missed > self.max_missed:
                 continue  # lost: kept, unsent, to be found again by its predicted position
             elif trk.kf is not None and self.send == "filtered" and trk.kf.n_fused >= _COAST_AFTER:
@@ -427,10 +424,11 @@ class Tracker:
         for i in high:
             if i not in used:
                 tid = self._new_id()
-                trk = _Track(tid, int(targets[i].class_id), targets[i], born_frame=self._frame,
-                             seen_frame=self._frame)
+                trk = _Track(tid, int(targets[i].class_id), targets[i])
                 self._tracks[tid] = trk
                 out[i] = self._continue(trk, targets[i], meas[i], t_ns)
+                matched.add(tid)
+        self._mark_apart([self._tracks[tid] for tid in matched])
         return sort_nearest_first([out[i] for i in sorted(out)] + coasted)
 
     def _lone_pairs(self, tracks: list[_Track], targets: Sequence[Target], idx: list[int]) -> list[tuple[_Track, int]]:
@@ -449,6 +447,45 @@ class Tracker:
         alone = near & (near.sum(axis=1, keepdims=True) == 1) & (near.sum(axis=0, keepdims=True) == 1)
         return [(tracks[r], idx[c]) for r, c in zip(*np.nonzero(alone))]
 
+    def _end(self, tid: int) -> None:
+        """Forget track ``tid`` (and that others were seen apart from it: its id may return)."""
+        del self._tracks[tid]
+        for trk in self._tracks.values():
+            trk.apart.discard(tid)
+
+    def _mark_apart(self, tracks: list[_Track]) -> None:
+        """Note which of this frame's continued or new tracks of a class are other objects: two
+        whose filters both gate with positions farther apart than the gate (squared Mahalanobis
+        distance of the difference over the sum of both covariances above ``gate_chi2``), or,
+        without that, whose boxes are no possible pair (IoU below ``iou_min``, neither box inside
+        the other). A detector's double box of one object is neither: its tracks' filters fuse
+        the same object and agree."""
+        by_class: dict[int, list[_Track]] = {}
+        for trk in tracks:
+            by_class.setdefault(trk.class_id, []).append(trk)
+        for group in by_class.values():
+            if len(group) < 2:
+                continue
+            boxes = np.array([trk.last.box_xyxy for trk in group], dtype=np.float64)
+            inter, area, _ = box_overlap_xyxy(boxes, boxes)
+            iou = iou_of_overlap(inter, area, area)
+            smaller = np.minimum(area[:, None], area[None, :])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inside = np.where(smaller > 0, inter / smaller, 0.0)
+            apart = (iou < self.iou_min) & (inside < _CONTAIN_MIN)
+            gating = np.array([trk.kf is not None and trk.kf.n_fused >= trk.kf.gate_after for trk in group])
+            if gating.sum() >= 2:
+                g = np.nonzero(gating)[0]
+                x = np.array([group[k].kf.position_m for k in g])
+                P = np.array([group[k].kf.position_cov for k in g])
+                d = x[:, None, :] - x[None, :, :]
+                S = P[:, None] + P[None, :] + np.eye(3) * 1e-12
+                d2 = np.einsum("ijk,ijk->ij", d, np.linalg.solve(S, d[..., None])[..., 0])
+                apart[np.ix_(g, g)] = d2 > self.gate_chi2
+            for a, b in zip(*np.nonzero(np.triu(apart, 1))):
+                group[a].apart.add(group[b].track_id)
+                group[b].apart.add(group[a].track_id)
+
     @staticmethod
     def _findable(trk: _Track) -> bool:
         """Whether a lost track can be found again: only by its predicted position, so only
@@ -460,10 +497,9 @@ class Tracker:
         of its class given to another track overlaps its box by ``iou_min`` or agrees with its
         predicted position (where its filter gates). Such a track would be coasted as a second
         target for one object, and take it back as soon as the other track misses a frame; it
-        ends instead. Only other tracks that may be its object count: started after it was last
-        seen, or when neither was seen after both had started."""
+        ends instead. Only other tracks never seen apart from it count (``_mark_apart``)."""
         idx = [i for other, i in pairs if int(targets[i].class_id) == trk.class_id
-               and trk.seen_frame <= max(trk.born_frame, other.born_frame)]
+               and other.track_id not in trk.apart]
         if not idx:
             return False
         overlaps = self._scores([trk], targets, idx, meas, t_ns)[0] >= 0.0

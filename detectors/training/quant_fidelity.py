@@ -5,7 +5,8 @@
         --images ../shared/data/tomato/train $CACHE/realobjects_split/train $CACHE/synth_code [--n 40]
 
 For ``--n`` images drawn from each folder (``quantize.calibration_images`` with its own seed, the
-same draw for every file), both models detect at
+same draw for every file; the images quantize's default draw from the same folders calibrated
+on are left out), both models detect at
 the operating threshold (confidence 0.25, NMS IoU 0.6); a quantized detection matches a float one
 of its class at IoU >= 0.5 (greedy, best first). Printed per quantized file: F1 of its detections
 against the float ones (1.0: the same detections), the counts, and the mean |confidence change| of
@@ -27,6 +28,7 @@ import numpy as np
 from detectors.training.quantize import QuantizeError, calibration_images
 
 CONFIDENCE, NMS_IOU, MATCH_IOU = 0.25, 0.6, 0.5
+DEFAULT_CALIBRATION_N = 64  # quantize's --n
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if not p.is_file():
             ap.exit(2, f"quant_fidelity: {p} does not exist\n")
     try:
-        images = calibration_images(args.images, args.n * len(args.images), seed=7)
+        # the images quantize's default draw from these folders calibrates on are left out
+        calibrated = set(calibration_images(args.images, DEFAULT_CALIBRATION_N))
+        drawn = calibration_images(args.images, (args.n + DEFAULT_CALIBRATION_N) * len(args.images), seed=7)
+        images = [p for p in drawn if p not in calibrated][: args.n * len(args.images)]
     except QuantizeError as exc:
         ap.exit(2, f"quant_fidelity: {exc}\n")
     print(f"{len(images)} images; detections at confidence >= {CONFIDENCE}, matched at IoU >= {MATCH_IOU}")

@@ -9,13 +9,15 @@ The model is a float ONNX detector from ``detectors.training.export`` or from an
 is everything up to the head's last learned convolutions (:func:`head_decode_nodes`).
 
 Weights become int8 per output channel, activations uint8 with ranges measured on calibration
-images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``). The range of an
-activation is by default the 0.001 and 99.999 percentiles of its values over those images
-(``--calibrate percentile``), not their minimum and maximum (``--calibrate minmax``): a handful of
-extreme values would otherwise stretch the uint8 steps for all the others. Checked by
-``detectors.training.quant_fidelity``, which compares a quantized file's detections with the float
-model's on training images: of the bundled model's float detections, the percentile file keeps
-97.9 % (F1), min/max 97.8 %; a 99.99 percentile clips too much (94.7 %).
+images letterboxed exactly as the runtime does (``YoloDetector.prepare_input``). By default
+(``--calibrate percentile``, onnxruntime's percentile calibration in its symmetric form) the range
+of an activation is ±the 99.999th percentile of its absolute values over those images, clipped to
+the values' minimum and maximum: after a ReLU, from 0 to that percentile. ``--calibrate minmax``
+takes the minimum and maximum themselves, so that a handful of extreme values stretches the
+uint8 steps for all the others. Checked with ``detectors.training.quant_fidelity``, which compares
+a quantized file's detections with the float model's on training images: F1 0.979 for the
+percentile file of the bundled weights, 0.978 for min/max, 0.947 at the 99.99th percentile (too
+much clipped).
 Only the network is quantized: the box decoding after the head (DFL expectation, anchor offsets,
 concatenating pixel coordinates with 0..1 scores) stays float, as one shared uint8 scale would
 crush the scores. The first convolution (the stem, 3 input channels, reading the image) stays
@@ -304,11 +306,12 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path], cal
             quant_format=QuantFormat.QDQ, per_channel=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.Percentile if calibrate == "percentile" else CalibrationMethod.MinMax,
-            extra_options={"CalibPercentile": PERCENTILE} if calibrate == "percentile" else {},
+            extra_options={"CalibPercentile": PERCENTILE, "CalibTensorRangeSymmetric": True}
+            if calibrate == "percentile" else {},
             nodes_to_exclude=keep_float,
         )
     meta = {p.key: p.value for p in src.metadata_props}
-    ranges = (f"the {100 - PERCENTILE:g} and {PERCENTILE:g} percentiles" if calibrate == "percentile" else "min/max")
+    ranges = (f"the {PERCENTILE:g}th percentile of |x| (within min/max)" if calibrate == "percentile" else "min/max")
     meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
                             f"{ranges} over {len(images)} calibration images; stem convolution and box decoding float")
     out = onnx.load(str(out_path))
@@ -342,7 +345,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--n", type=int, default=64, help="calibration images, shared among the folders")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--calibrate", choices=CALIBRATE, default="percentile",
-                    help=f"activation ranges: the {100 - PERCENTILE:g}-{PERCENTILE:g} percentiles (default) or min/max")
+                    help=f"activation ranges: +-the {PERCENTILE:g}th percentile of |x| within min/max (default), "
+                         "or min/max")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:

@@ -137,9 +137,32 @@ class KnownSizeRanger(BatchedRanger):
                 results[i] = RangeResult.fail(self.method, "box_at_border")
         pending = np.array([r is None for r in results], dtype=bool)
         squared = np.zeros(n, dtype=bool)
+        whole = boxes
         if self.shape.shape == "sphere":
-            boxes, squared = self._square_cut_spheres(boxes, pending & (codes == 0))
-        # Boxes whose plans hold the same sizes fixed share one fit, each with its own edges.
+            whole, squared = self._square_cut_spheres(boxes, pending & (codes == 0))
+        self._fit_pending(whole, pending, codes, results)
+        if np.any(squared):
+            # The same boxes as seen, to tell how much the widening moved the range.
+            as_seen: list[Optional[RangeResult]] = [None] * n
+            self._fit_pending(boxes, squared, codes, as_seen)
+            for i in np.nonzero(squared)[0]:
+                res, seen = results[i], as_seen[i]
+                if res is None or not res.ok or res.sigma_frame_m is None:
+                    continue
+                # Two of the four edges were made from the other two: the scale rests on one
+                # dimension's pair of edges, sqrt(2) times the noise of four. And a box too
+                # wide for a sphere may be two fruit in one box rather than one cut back: half
+                # the range the widening moved stays in the sigma.
+                moved = abs(res.range_m - seen.range_m) / 2.0 if seen is not None and seen.ok else 0.0
+                frame_m = float(np.hypot(res.sigma_frame_m * np.sqrt(2.0), moved))
+                total = float(np.sqrt(max(res.sigma_m ** 2 - res.sigma_frame_m ** 2, 0.0) + frame_m ** 2))
+                results[i] = dataclasses.replace(res, sigma_m=total, sigma_frame_m=frame_m)
+        return results
+
+    def _fit_pending(self, boxes: np.ndarray, pending: np.ndarray, codes: np.ndarray,
+                     results: list) -> None:
+        """Fit the ``pending`` boxes into ``results``: boxes whose plans hold the same sizes fixed
+        share one fit, each with its own edges."""
         groups: dict[tuple, list[int]] = {}
         for i in np.nonzero(pending)[0]:
             groups.setdefault(self._plans[codes[i]].fixed_wh, []).append(int(i))
@@ -148,15 +171,6 @@ class KnownSizeRanger(BatchedRanger):
             use = np.array([pl.use for pl in plans], dtype=bool)
             for i, res in zip(sel, self._fit(boxes[sel], fixed_wh, use, plans)):
                 results[i] = res
-        for i in np.nonzero(squared)[0]:
-            res = results[i]
-            if res is not None and res.ok and res.sigma_frame_m is not None:
-                # Two of the four edges were made from the other two: the scale rests on one
-                # dimension's pair of edges, sqrt(2) times the noise of four.
-                frame_m = res.sigma_frame_m * np.sqrt(2.0)
-                results[i] = dataclasses.replace(res, sigma_m=float(np.hypot(res.sigma_m, res.sigma_frame_m)),
-                                                 sigma_frame_m=float(frame_m))
-        return results
 
     def _square_cut_spheres(self, boxes: np.ndarray, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (N, 4) with each selected sphere box that an occluder cut back (a leaf across a
@@ -165,11 +179,14 @@ class KnownSizeRanger(BatchedRanger):
         A sphere's box has the aspect of its silhouette (about 1; the lens's distortion and the
         viewing angle change it, so the expected aspect is the outline's at the closed-form
         position). An occluder only ever shrinks a box, so a box narrower than that by more
-        than its edges' noise allows (3 sigma) was cut across its short side: fitting all four
-        edges then averages the true diameter with the cut one and ranges the object too far
-        (by up to the cut share). The short side is widened, about its centre, to the length
-        the long side implies; the scale then comes from the long side alone (the centre across
-        the cut side is off by up to half the cut, a small bearing error)."""
+        than its edges' noise allows (3 sigma, at least ``_SQUARE_MIN_REL``) was cut across its
+        short side: fitting all four edges then averages the true diameter with the cut one and
+        ranges the object too far (by about half the cut share). The short side is widened,
+        about its centre, to the length the long side implies; the scale then comes from the
+        long side alone (the centre across the cut side is off by up to half the cut, a small
+        bearing error). Boxes with an edge at the image border are not selected (the border's
+        cut is handled by the fit plans). A box too wide may also be two fruit in one box:
+        ``estimate_many`` keeps half of what the widening moved the range in its sigma."""
         out, squared = boxes.copy(), np.zeros(len(boxes), dtype=bool)
         idx = np.nonzero(sel)[0]
         if len(idx) == 0:

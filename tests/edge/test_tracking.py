@@ -614,6 +614,26 @@ def test_a_duplicate_track_is_not_coasted_beside_the_track_that_continues_its_ob
     assert len(tr.live_track_ids) == 1
 
 
+@pytest.mark.parametrize("double_frames", [1, 3, 5])
+def test_a_double_box_lasting_several_frames_leaves_one_track(double_frames):
+    # The detector boxes one object twice for the first frames (two tracks, seen side by side),
+    # then once per frame, missing it on frame 10. The two tracks' filters fuse the same object
+    # and agree, so they were never seen apart: the one left without a detection is the other's
+    # duplicate and ends; one target per frame under one id from the first single frame on.
+    rng = np.random.default_rng(3)
+    truth = np.array([5.0, -0.4, 0.1])
+    tr = Tracker(max_missed=3)
+    sent = []
+    for k in range(1, 21):
+        n = 2 if k <= double_frames else (0 if k == 10 else 1)
+        sent.append(tr.update([noisy(rng, truth, 0.1, math.radians(0.3)) for _ in range(n)], k * FRAME_NS))
+    single = sent[double_frames:]
+    assert all(len(out) == 1 for out in single)
+    assert len({out[0].track_id for out in single}) == 1
+    assert single[9 - double_frames][0].flags & FLAG_PREDICTED  # frame 10, coasted
+    assert len(tr.live_track_ids) == 1
+
+
 def test_an_object_hidden_behind_a_tracked_neighbour_keeps_its_track():
     # Two tomatoes on nearly one line of sight, 0.1 m apart in depth: the far one's box half
     # behind the near one's. Both are tracked for 12 frames; then the far one is hidden for two

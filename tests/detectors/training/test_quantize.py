@@ -340,8 +340,19 @@ def test_both_calibrations_reproduce_the_float_model_and_fidelity_tells_models_a
     metas = {}
     for how in ("percentile", "minmax"):
         metas[how] = quantize_model(fp, tmp_path / f"{how}.onnx", calib, how)["quantization"]
-    assert "0.001 and 99.999 percentiles over 24 calibration images" in metas["percentile"]
+    assert "the 99.999th percentile of |x| (within min/max) over 24 calibration images" in metas["percentile"]
     assert "min/max over 24 calibration images" in metas["minmax"]
+    # the percentile ranges lie within the min/max ones (every activation's step is as fine or
+    # finer), and some are clipped
+    def act_scales(path):
+        m = onnx.load(str(path))
+        init = {i.name: onnx.numpy_helper.to_array(i) for i in m.graph.initializer}
+        return {n.input[1]: float(init[n.input[1]]) for n in m.graph.node
+                if n.op_type == "QuantizeLinear" and n.input[1] in init and init[n.input[1]].size == 1}
+    pct, mm = act_scales(tmp_path / "percentile.onnx"), act_scales(tmp_path / "minmax.onnx")
+    assert pct.keys() == mm.keys() and len(pct) > 10
+    assert all(pct[k] <= mm[k] * (1 + 1e-6) for k in pct)
+    assert any(pct[k] < mm[k] * 0.99 for k in pct)
     images = calibration_images([image_folder(tmp_path / "unseen", 12, 9)], 12, seed=7)
     same = compare(fp, fp, images)
     assert same.n_float > 20 and same.matched == same.n_float and same.f1 == 1.0

@@ -55,7 +55,7 @@ def test_pinhole_sphere_on_axis_hand_case():
 @pytest.mark.parametrize("cut", [0.2, 0.45])
 def test_a_sphere_cut_by_an_occluder_ranges_from_its_whole_side(side, cut):
     # The 0.2 m ball 2 m ahead (50.06 px across) with one side cut back by a leaf: fitting the
-    # four edges as one sphere would range it by about a quarter of the cut share too far; its
+    # four edges as one sphere would range it by about half the cut share too far; its
     # whole side gives the range (to 0.1 %: the widened box is centred on the cut one's centre,
     # a little off the ball's, where its silhouette is a little longer).
     half = 500.0 * math.tan(math.asin(0.05))
@@ -66,8 +66,16 @@ def test_a_sphere_cut_by_an_occluder_ranges_from_its_whole_side(side, cut):
     res = r.estimate(box)
     assert res.ok
     assert res.range_m == pytest.approx(2.0, rel=1e-3)
-    # the scale rests on two edges: sigma_Z = Z·sqrt(2)·sigma_px/d = 2·sqrt(2)/50.06
-    assert res.sigma_frame_m == pytest.approx(2.0 * math.sqrt(2) / (2 * half), rel=0.02)
+    # The scale rests on two edges, sigma_Z = Z·sqrt(2)·sigma_px/d = 2·sqrt(2)/50.06, and half of
+    # what the widening moved the range stays in the sigma (the box might be two balls in one):
+    # the four-edge fit of the box as seen ranges it about half the cut share too far.
+    seen = KnownSizeRanger(rt.pinhole(), ObjectShape("sphere", 0.2), sigma_px=1.0, size_sigma_rel=0.0)
+    seen._square_cut_spheres = lambda b, sel: (b, np.zeros(len(b), dtype=bool))
+    r_seen = seen.estimate(box).range_m
+    assert r_seen == pytest.approx(2.0 * (1 + cut / 2), rel=0.25 * cut)
+    assert res.sigma_frame_m == pytest.approx(math.hypot(2.0 * math.sqrt(2) / (2 * half), (r_seen - res.range_m) / 2),
+                                              rel=0.02)
+    assert res.sigma_m == pytest.approx(res.sigma_frame_m, rel=1e-9)  # no size spread here
     # an uncut ball with the edges' noise is not widened: a 1 px narrower box (within 3 sigma)
     noisy = np.array([rt.CX - half + 1.0, rt.CY - half, rt.CX + half, rt.CY + half])
     assert r.estimate(noisy).range_m == pytest.approx(2.0 * 2 * half / (2 * half - 0.5), rel=0.01)
