@@ -190,6 +190,8 @@ class LineSplitter(StreamDecoder):
     """A pure stream splitter for the text format: bytes in, decoded packets out.
 
     Bytes before a ``$`` are discarded (counted in ``bytes_discarded``); a line ends at ``\\n``.
+    An empty line (nothing, or only ``\\r``, spaces and tabs: the ``\\r\\n`` the sender writes
+    after every opening of the link) is no data and is not counted.
     Bad lines are counted (``checksum_errors``, ``format_errors``) and dropped; a line longer than
     ``max_line_bytes`` is dropped up to the next ``\\n`` and counted as an overflow.
     """
@@ -209,6 +211,8 @@ class LineSplitter(StreamDecoder):
         return super().feed(data)
 
     def _decode_frame(self, frame: bytes) -> Optional[Packet]:
+        if not frame.strip(b"\r \t"):
+            return None  # an empty line: the link's preamble, or a blank line between packets
         dollar = frame.find(b"$")
         if dollar < 0:
             self._bad_bytes += len(frame)

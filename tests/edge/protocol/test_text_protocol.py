@@ -223,6 +223,16 @@ def test_splitter_skips_garbage_and_counts_bad_lines():
     assert sp.bytes_discarded > len(b"\x00\xffboot banner\r\nxx")
 
 
+def test_empty_lines_are_no_garbage():
+    # The sender writes "\r\n" after every opening of the link (ending any half-received line);
+    # blank lines carry nothing and are not counted as discarded bytes, a stray byte is.
+    lines, packets = _stream(2)
+    sp = LineSplitter()
+    assert sp.feed(b"\r\n" + lines[0] + b"\n \t\r\n" + lines[1]) == packets
+    assert (sp.bytes_discarded, sp.errors) == (0, 0)
+    assert sp.feed(b"x\r\n") == [] and sp.bytes_discarded == 2
+
+
 def test_splitter_overflow():
     lines, packets = _stream(2)
     sp = LineSplitter(max_line_bytes=300)
