@@ -33,18 +33,21 @@ def example_warnings(config) -> list[str]:
     """A calibration file that says ``example: true`` is a stand-in shipped with the examples."""
     import yaml
 
-    found = []
-    for key, path in (("camera.intrinsics", config.camera.intrinsics),
-                      ("camera.stereo.calibration", config.camera.stereo.calibration if config.camera.stereo else None)):
-        if path is None:
+    found, seen = [], set()
+    # a stereo calibration also holds the left camera's intrinsics: one note, naming the stereo tool
+    for key, path, tool in (("camera.stereo.calibration",
+                             config.camera.stereo.calibration if config.camera.stereo else None, "stereo"),
+                            ("camera.intrinsics", config.camera.intrinsics, "intrinsics")):
+        if path is None or Path(path) in seen:
             continue
+        seen.add(Path(path))
         try:
             data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, yaml.YAMLError):
             continue  # loading it already passed; this is only a note
         if isinstance(data, dict) and data.get("example") is True:
             found.append(f"{key}: {path} is an EXAMPLE calibration, not your camera's: make yours with "
-                         "`edge calibrate intrinsics` and point the config at it")
+                         f"`edge calibrate {tool}` and point the config at it")
     return found
 
 

@@ -96,11 +96,12 @@ def test_example_calibrations_are_marked_and_named_in_the_first_line(capsys):
         cfg = yaml.safe_load(example.read_text())
         # the first line names the file to make and the command that makes it
         mine = first.split()[2]
-        assert first.startswith(f"# Make {mine} here: edge calibrate intrinsics ") and f"--out {mine}" in first
+        tool = "stereo" if cfg["camera"].get("stereo") else "intrinsics"
+        assert first.startswith(f"# Make {mine} here: edge calibrate {tool} ") and f"--out {mine}" in first
         shipped = example.parent / cfg["camera"]["intrinsics"]
         assert yaml.safe_load(shipped.read_text())["example"] is True
         rc, _, err = _check(capsys, example)
-        assert rc == 0 and "is an EXAMPLE calibration" in err
+        assert rc == 0 and err.count("is an EXAMPLE calibration") == 1 and f"`edge calibrate {tool}`" in err
 
 
 def test_a_copy_of_the_default_config_elsewhere_still_works(tmp_path, capsys):

@@ -585,6 +585,9 @@ def test_examples_cover_the_documented_robots():
     assert agv.ranging["box"].method == ("ground_plane",) and agv.ranging["label"].method == ("known_size",)
     green = load_config(REPO / "config" / "examples" / "greenhouse.yaml", check_files=False)
     assert green.camera.stereo is None and green.ranging["tomato"].method == ("known_size",)
+    stereo = load_config(REPO / "config" / "examples" / "greenhouse_stereo.yaml")
+    assert stereo.camera.stereo is not None and not stereo.camera.stereo.rectified
+    assert stereo.source.url == "/dev/video0?sbs=1" and stereo.ranging["tomato"].method == ("stereo", "known_size")
 
 
 # ----- check-config -------------------------------------------------------------------------------
