@@ -90,6 +90,12 @@ class CameraChooser:
         self.intrinsics_name = intrinsics_name
         self.hfov_deg = hfov_deg
 
+    def _named(self) -> str:
+        """The configured camera as the output names it: ``camera.intrinsics FILE``, or the
+        stereo calibration's rectified view (a name that starts with ``camera.``)."""
+        name = self.intrinsics_name
+        return name if name.startswith("camera.") else f"camera.intrinsics {name}"
+
     def for_image(self, path: Optional[Path], width: int, height: int) -> ImageCamera:
         from edge.exif import read_exif_focal
 
@@ -100,9 +106,9 @@ class CameraChooser:
         if self.configured is not None:
             try:
                 return ImageCamera("calibrated", self.configured.scaled_to(width, height),
-                                   f"camera.intrinsics {self.intrinsics_name}")
+                                   self._named())
             except CalibrationError as exc:
-                why = f"camera.intrinsics {self.intrinsics_name} does not fit this {width}x{height} image: {exc}"
+                why = f"{self._named()} does not fit this {width}x{height} image: {exc}"
         exif = read_exif_focal(path) if path is not None and path.suffix.lower() in (".jpg", ".jpeg") else None
         got = exif.fx_px(width, height) if exif is not None else None
         if got is not None:
@@ -142,7 +148,10 @@ def _frames(args) -> Iterator[tuple[Optional[Path], object]]:
     if args.right:
         from drivers.stereo import load_pair
 
-        rights = image_paths(args.right)
+        try:
+            rights = image_paths(args.right)
+        except ConfigError as exc:
+            raise ConfigError(f"--right: {exc}") from None
         if len(rights) != len(lefts):
             raise ConfigError(f"--right: {len(rights)} right images for {len(lefts)} left images; give one right image per left image")
         for i, (lp, rp) in enumerate(zip(lefts, rights)):
@@ -195,7 +204,7 @@ def _mount_free(config):
 
 
 def _print_text(out: TextIO, source: str, targets: Sequence[Target], cam: ImageCamera) -> None:
-    out.write(f"{source}: {len(targets)} targets ({cam.describe()})\n")
+    out.write(f"{source}: {len(targets)} target{'' if len(targets) == 1 else 's'} ({cam.describe()})\n")
     for t in targets:
         rng = "unknown" if t.range_m is None else f"{t.range_m:.3f} m"
         sig = "" if t.sigma_m is None else f" ± {t.sigma_m:.3f}"
@@ -227,9 +236,16 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
     if configure_logging is not None:
         configure_logging(config)
     stereo = stereo_from_config(config)
+    if getattr(args, "right", None) and stereo is None:
+        raise ConfigError("--right: the config has no camera.stereo, so a right image would not be used; "
+                          "give a config with camera.stereo (config/examples/greenhouse_stereo.yaml) or leave "
+                          "out --right")
     if given:
         configured = ranging_camera(camera_from_config(config), stereo)
-        name = str(config.camera.intrinsics) if config.camera.intrinsics else "null (the source's own camera)"
+        if stereo is not None:
+            name = f"camera.stereo {config.camera.stereo.calibration or 'rectified'}, rectified left view"
+        else:
+            name = str(config.camera.intrinsics) if config.camera.intrinsics else "null (the source's own camera)"
     else:
         config, configured, name = _mount_free(config), None, ""
     mount = mount_from_config(config)

@@ -1,4 +1,4 @@
-# Make greenhouse_camera.yaml here: edge calibrate intrinsics --images 'calib/*.jpg' --square 0.025 --out greenhouse_camera.yaml
+# Make greenhouse_camera.yaml next to this file: edge calibrate intrinsics --images 'calib/*.jpg' --square 0.025 --out greenhouse_camera.yaml
 # (until then camera.intrinsics is example-calibration/greenhouse_camera.yaml: an EXAMPLE lens, not your camera).
 #
 # A greenhouse harvesting robot with one (mono) camera on the arm, looking to the right at the

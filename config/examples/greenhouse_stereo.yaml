@@ -1,6 +1,6 @@
-# Make stereo_camera.yaml here: edge calibrate stereo --left 'calib/left*.jpg' --right 'calib/right*.jpg' --square 0.025 --out stereo_camera.yaml
-# (until then camera.intrinsics and camera.stereo.calibration are example-calibration/stereo_camera.yaml:
-# an EXAMPLE rig, not yours).
+# Make stereo_camera.yaml next to this file: edge calibrate stereo --left 'calib/left*.jpg' --right 'calib/right*.jpg' --board 9x6 --square 0.025 --out stereo_camera.yaml
+# (until then camera.intrinsics and camera.stereo.calibration are both
+# example-calibration/stereo_camera.yaml: an EXAMPLE rig, not yours).
 #
 # A greenhouse harvesting robot with a side-by-side stereo USB camera (two 640x480 views in one
 # 1280x480 frame) on the arm, looking to the right at the plant row. Tomatoes are ranged from the
@@ -8,9 +8,11 @@
 # method: fused where both agree, the known size alone where the disparity is unusable (a leaf
 # in front, too little texture). The arm controller reads the text protocol over USB serial.
 #
-# Before use: calibrate the rig (above: print a 9x6 chessboard, capture 15-25 pairs at different
-# positions and angles with `edge capture`), set camera.intrinsics and
-# camera.stereo.calibration: stereo_camera.yaml,
+# Before use: calibrate the rig (above; docs/calibration.md): print a 9x6 chessboard, photograph
+# it 15-25 times at different positions and angles with any capture tool, and save the left and
+# right halves of each side-by-side frame as calib/leftNN.jpg and calib/rightNN.jpg. Then set
+# both camera.intrinsics and camera.stereo.calibration to stereo_camera.yaml (relative paths
+# resolve against this file's folder: a copy of this file elsewhere needs its paths set too),
 # measure the mount pose, and check with `edge check-config greenhouse_stereo.yaml`.
 
 source:

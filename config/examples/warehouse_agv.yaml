@@ -1,4 +1,4 @@
-# Make agv_camera.yaml here: edge calibrate intrinsics --images 'calib/*.jpg' --square 0.025 --out agv_camera.yaml
+# Make agv_camera.yaml next to this file: edge calibrate intrinsics --images 'calib/*.jpg' --square 0.025 --out agv_camera.yaml
 # (until then camera.intrinsics is example-calibration/agv_camera.yaml: an EXAMPLE lens, not your camera).
 #
 # A warehouse AGV with a forward camera on /dev/video0 and its motor controller (an MCU that

@@ -97,7 +97,7 @@ def test_example_calibrations_are_marked_and_named_in_the_first_line(capsys):
         # the first line names the file to make and the command that makes it
         mine = first.split()[2]
         tool = "stereo" if cfg["camera"].get("stereo") else "intrinsics"
-        assert first.startswith(f"# Make {mine} here: edge calibrate {tool} ") and f"--out {mine}" in first
+        assert first.startswith(f"# Make {mine} next to this file: edge calibrate {tool} ") and f"--out {mine}" in first
         shipped = example.parent / cfg["camera"]["intrinsics"]
         assert yaml.safe_load(shipped.read_text())["example"] is True
         rc, _, err = _check(capsys, example)

@@ -117,6 +117,21 @@ def test_measure_right_count_must_match(tmp_path, capsys):
     assert "one right image per left image" in capsys.readouterr().err
 
 
+def test_measure_refuses_a_right_image_it_would_not_use(tmp_path, capsys):
+    # Without camera.stereo the right image would be ignored while the output names the pair.
+    a = tmp_path / "a.png"
+    cv2.imwrite(str(a), np.zeros((480, 640, 3), np.uint8))
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text("[]")
+    cfg = _write_config(tmp_path, {}, {})
+    assert cli.main(["measure", str(a), "--right", str(a), "--boxes", str(boxes), "--config", str(cfg)]) == 2
+    assert "--right: the config has no camera.stereo" in capsys.readouterr().err
+    stereo = _write_config(tmp_path, {}, {"stereo": {"rectified": True, "baseline_m": 0.06}})
+    assert cli.main(["measure", str(a), "--right", str(tmp_path / "nope.png"), "--boxes", str(boxes),
+                     "--config", str(stereo)]) == 2
+    assert "--right: " in capsys.readouterr().err
+
+
 def test_measure_render_writes_each_image_annotated_with_its_targets(tmp_path, capsys, camera):
     from edge.annotate import class_colour
 
