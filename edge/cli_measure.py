@@ -83,18 +83,12 @@ def nominal_camera(width: int, height: int, fx_px: float) -> CameraModel:
 class CameraChooser:
     """Picks the camera of each image (see the module's docstring for the order)."""
 
-    def __init__(self, configured: Optional[CameraModel], intrinsics_name: str, hfov_deg: Optional[float]) -> None:
+    def __init__(self, configured: Optional[CameraModel], configured_name: str, hfov_deg: Optional[float]) -> None:
         if hfov_deg is not None and not (math.isfinite(hfov_deg) and 1.0 <= hfov_deg <= 179.0):
             raise ConfigError(f"--hfov-deg: {hfov_deg} is not a field of view between 1 and 179 degrees")
         self.configured = configured
-        self.intrinsics_name = intrinsics_name
+        self.configured_name = configured_name  # how the output names it: "camera.intrinsics FILE", ...
         self.hfov_deg = hfov_deg
-
-    def _named(self) -> str:
-        """The configured camera as the output names it: ``camera.intrinsics FILE``, or the
-        stereo calibration's rectified view (a name that starts with ``camera.``)."""
-        name = self.intrinsics_name
-        return name if name.startswith("camera.") else f"camera.intrinsics {name}"
 
     def for_image(self, path: Optional[Path], width: int, height: int) -> ImageCamera:
         from edge.exif import read_exif_focal
@@ -106,9 +100,9 @@ class CameraChooser:
         if self.configured is not None:
             try:
                 return ImageCamera("calibrated", self.configured.scaled_to(width, height),
-                                   self._named())
+                                   self.configured_name)
             except CalibrationError as exc:
-                why = f"{self._named()} does not fit this {width}x{height} image: {exc}"
+                why = f"{self.configured_name} does not fit this {width}x{height} image: {exc}"
         exif = read_exif_focal(path) if path is not None and path.suffix.lower() in (".jpg", ".jpeg") else None
         got = exif.fx_px(width, height) if exif is not None else None
         if got is not None:
@@ -245,7 +239,8 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
         if stereo is not None:
             name = f"camera.stereo {config.camera.stereo.calibration or 'rectified'}, rectified left view"
         else:
-            name = str(config.camera.intrinsics) if config.camera.intrinsics else "null (the source's own camera)"
+            name = "camera.intrinsics " + (str(config.camera.intrinsics) if config.camera.intrinsics
+                                           else "null (the source's own camera)")
     else:
         config, configured, name = _mount_free(config), None, ""
     mount = mount_from_config(config)

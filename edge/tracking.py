@@ -131,6 +131,16 @@ _SHIFT_MIN_TRACKS = 2
 _NO_PAIR = -1.0
 
 
+def _iou_and_inside(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, M) IoU of the boxes ``a`` (N, 4) and ``b`` (M, 4), and the share of the smaller box
+    of each pair that lies inside the larger (0 where one has no area)."""
+    inter, area_a, area_b = box_overlap_xyxy(a_xyxy, b_xyxy)
+    smaller = np.minimum(area_a[:, None], area_b[None, :])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inside = np.where(smaller > 0, inter / smaller, 0.0)
+    return iou_of_overlap(inter, area_a, area_b), inside
+
+
 def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes: np.ndarray,
                    det_classes: np.ndarray) -> tuple[np.ndarray, bool]:
     """The common shift (dx, dy) in pixels from the tracks' last boxes to this frame's boxes:
@@ -305,17 +315,13 @@ class Tracker:
         trk_boxes = np.array([trk.last.box_xyxy for trk in tracks], dtype=np.float64).reshape(-1, 4) \
             + np.tile(self._shift_px, 2)
         det_boxes = np.array([targets[i].box_xyxy for i in idx], dtype=np.float64).reshape(-1, 4)
-        inter, area_t, area_d = box_overlap_xyxy(trk_boxes, det_boxes)
-        iou = iou_of_overlap(inter, area_t, area_d)
+        # the smaller box's share inside the larger: cut back by an occluder, or whole again
+        iou, inside = _iou_and_inside(trk_boxes, det_boxes)
         score = np.full(iou.shape, _NO_PAIR)
         preds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         if by_3d:
             candidates = np.ones(iou.shape, dtype=bool)
         else:
-            # the smaller box's share inside the larger: cut back by an occluder, or whole again
-            smaller = np.minimum(area_t[:, None], area_d[None, :])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inside = np.where(smaller > 0, inter / smaller, 0.0)
             candidates = (iou >= self.iou_min) | (inside >= _CONTAIN_MIN)
             iou = np.where(iou >= self.iou_min, iou, iou - 1.0)  # a contained box ranks below every overlap
         for r, c in zip(*np.nonzero(candidates)):
@@ -467,13 +473,9 @@ class Tracker:
             if len(group) < 2:
                 continue
             boxes = np.array([trk.last.box_xyxy for trk in group], dtype=np.float64)
-            inter, area, _ = box_overlap_xyxy(boxes, boxes)
-            iou = iou_of_overlap(inter, area, area)
-            smaller = np.minimum(area[:, None], area[None, :])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inside = np.where(smaller > 0, inter / smaller, 0.0)
+            iou, inside = _iou_and_inside(boxes, boxes)
             apart = (iou < self.iou_min) & (inside < _CONTAIN_MIN)
-            gating = np.array([trk.kf is not None and trk.kf.n_fused >= trk.kf.gate_after for trk in group])
+            gating = np.array([self._findable(trk) for trk in group])
             if gating.sum() >= 2:
                 g = np.nonzero(gating)[0]
                 x = np.array([group[k].kf.position_m for k in g])

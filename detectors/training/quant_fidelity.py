@@ -25,10 +25,9 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
-from detectors.training.quantize import QuantizeError, calibration_images
+from detectors.training.quantize import CALIBRATION_N, QuantizeError, calibration_images
 
 CONFIDENCE, NMS_IOU, MATCH_IOU = 0.25, 0.6, 0.5
-DEFAULT_CALIBRATION_N = 64  # quantize's --n
 
 
 @dataclass(frozen=True)
@@ -44,27 +43,34 @@ class Fidelity:
         return 2.0 * self.matched / total if total else 1.0
 
 
-def compare(float_model: Path, quantized: Path, images: Sequence[Path]) -> Fidelity:
-    """The quantized model's detections against the float model's on ``images``."""
+def compare(float_model: Path, quantized: Sequence[Path], images: Sequence[Path]) -> list[Fidelity]:
+    """Each quantized model's detections against the float model's on ``images`` (each image
+    read, and run through the float model, once)."""
     from detectors.yolo import YoloDetector
     from edge.metrics import box_iou_xyxy, greedy_match
 
-    ref = YoloDetector(float_model, confidence=CONFIDENCE, iou=NMS_IOU, max_detections=300)
-    det = YoloDetector(quantized, confidence=CONFIDENCE, iou=NMS_IOU, max_detections=300)
-    n_f = n_q = matched = 0
-    changes: list[float] = []
+    def detector(path: Path) -> YoloDetector:
+        return YoloDetector(path, confidence=CONFIDENCE, iou=NMS_IOU, max_detections=300)
+
+    ref, dets = detector(float_model), [detector(q) for q in quantized]
+    n_f, n_q, matched = 0, [0] * len(dets), [0] * len(dets)
+    changes: list[list[float]] = [[] for _ in dets]
     for path in images:
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if img is None:
             raise SystemExit(f"quant_fidelity: {path} cannot be read as an image")
-        a, b = ref.detect(img), det.detect(img)
-        n_f, n_q = n_f + len(a.xyxy), n_q + len(b.xyxy)
-        for c in set(a.class_id.tolist()) & set(b.class_id.tolist()):
-            ia, ib = np.nonzero(a.class_id == c)[0], np.nonzero(b.class_id == c)[0]
-            pairs = greedy_match(box_iou_xyxy(a.xyxy[ia], b.xyxy[ib]), MATCH_IOU)
-            matched += len(pairs)
-            changes += [abs(float(a.confidence[ia[r]]) - float(b.confidence[ib[k]])) for r, k in pairs]
-    return Fidelity(n_f, n_q, matched, float(np.mean(changes)) if changes else float("nan"))
+        a = ref.detect(img)
+        n_f += len(a.xyxy)
+        for k, det in enumerate(dets):
+            b = det.detect(img)
+            n_q[k] += len(b.xyxy)
+            for c in set(a.class_id.tolist()) & set(b.class_id.tolist()):
+                ia, ib = np.nonzero(a.class_id == c)[0], np.nonzero(b.class_id == c)[0]
+                pairs = greedy_match(box_iou_xyxy(a.xyxy[ia], b.xyxy[ib]), MATCH_IOU)
+                matched[k] += len(pairs)
+                changes[k] += [abs(float(a.confidence[ia[r]]) - float(b.confidence[ib[j]])) for r, j in pairs]
+    return [Fidelity(n_f, n_q[k], matched[k], float(np.mean(changes[k])) if changes[k] else float("nan"))
+            for k in range(len(dets))]
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -79,14 +85,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             ap.exit(2, f"quant_fidelity: {p} does not exist\n")
     try:
         # the images quantize's default draw from these folders calibrates on are left out
-        calibrated = set(calibration_images(args.images, DEFAULT_CALIBRATION_N))
-        drawn = calibration_images(args.images, (args.n + DEFAULT_CALIBRATION_N) * len(args.images), seed=7)
+        calibrated = set(calibration_images(args.images, CALIBRATION_N))
+        drawn = calibration_images(args.images, (args.n + CALIBRATION_N) * len(args.images), seed=7)
         images = [p for p in drawn if p not in calibrated][: args.n * len(args.images)]
     except QuantizeError as exc:
         ap.exit(2, f"quant_fidelity: {exc}\n")
     print(f"{len(images)} images; detections at confidence >= {CONFIDENCE}, matched at IoU >= {MATCH_IOU}")
-    for q in args.quantized:
-        f = compare(args.float_model, q, images)
+    for q, f in zip(args.quantized, compare(args.float_model, args.quantized, images)):
         print(f"{q}: F1 against the float model {f.f1:.4f} (float {f.n_float}, quantized {f.n_quantized}, "
               f"matched {f.matched}; mean |confidence change| {f.mean_abs_confidence_change:.4f})")
     return 0

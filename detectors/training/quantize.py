@@ -260,6 +260,7 @@ def _name_nodes(path: Path) -> None:
 
 CALIBRATE = ("percentile", "minmax")
 PERCENTILE = 99.999
+CALIBRATION_N = 64  # calibration images by default
 
 
 def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path], calibrate: str = "percentile") -> dict:
@@ -342,7 +343,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--calib", type=Path, nargs="+", required=True,
                     help="training image folders (never the measuring sets)")
-    ap.add_argument("--n", type=int, default=64, help="calibration images, shared among the folders")
+    ap.add_argument("--n", type=int, default=CALIBRATION_N, help="calibration images, shared among the folders")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--calibrate", choices=CALIBRATE, default="percentile",
                     help=f"activation ranges: +-the {PERCENTILE:g}th percentile of |x| within min/max (default), "

@@ -198,8 +198,7 @@ class KnownSizeRanger(BatchedRanger):
         if not np.any(fine):
             return out, squared
         idx, b, p0 = idx[fine], b[fine], p0[fine]
-        centres = p0[:, 2:3] * np.column_stack([p0[:, 0], p0[:, 1], np.ones(len(p0))])
-        pred = self._outline.boxes(centres, d, d)
+        pred = self._predict(p0, (d, d))
         ow, oh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
         pw, ph = pred[:, 2] - pred[:, 0], pred[:, 3] - pred[:, 1]
         with np.errstate(invalid="ignore", divide="ignore"):

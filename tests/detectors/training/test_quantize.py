@@ -354,14 +354,13 @@ def test_both_calibrations_reproduce_the_float_model_and_fidelity_tells_models_a
     assert all(pct[k] <= mm[k] * (1 + 1e-6) for k in pct)
     assert any(pct[k] < mm[k] * 0.99 for k in pct)
     images = calibration_images([image_folder(tmp_path / "unseen", 12, 9)], 12, seed=7)
-    same = compare(fp, fp, images)
+    same, = compare(fp, [fp], images)
     assert same.n_float > 20 and same.matched == same.n_float and same.f1 == 1.0
     assert same.mean_abs_confidence_change == 0.0
     # another network (random weights detect everywhere, so boxes overlap by chance) differs
     # far more in confidence than the float model's quantized files do
-    apart = compare(fp, other, images)
-    for how in ("percentile", "minmax"):
-        f = compare(fp, tmp_path / f"{how}.onnx", images)
+    apart, *quantized = compare(fp, [other, tmp_path / "percentile.onnx", tmp_path / "minmax.onnx"], images)
+    for how, f in zip(("percentile", "minmax"), quantized):
         assert f.f1 > apart.f1 and f.mean_abs_confidence_change < apart.mean_abs_confidence_change / 4, how
     with pytest.raises(QuantizeError, match="calibrate: 'entropy' is not one of percentile, minmax"):
         quantize_model(fp, tmp_path / "x.onnx", calib, "entropy")
