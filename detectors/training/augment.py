@@ -219,3 +219,90 @@ def fliplr(image: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     b = xyxy.copy()
     b[:, 0], b[:, 2] = w - xyxy[:, 2], w - xyxy[:, 0]
     return out, b
+
+
+def object_crops(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, class_id: int,
+                 min_side_px: float = 16.0) -> list[np.ndarray]:
+    """The pixels of each labelled ``class_id`` box of one image that is at least
+    ``min_side_px`` on both sides and clear of the image border by 2 px (a carton cut by the
+    frame is not a whole carton face), as views into ``image``."""
+    h, w = image.shape[:2]
+    out = []
+    for (x1, y1, x2, y2), c in zip(np.asarray(xyxy, np.float64), np.asarray(cls)):
+        if c != class_id or x2 - x1 < min_side_px or y2 - y1 < min_side_px:
+            continue
+        if x1 < 2 or y1 < 2 or x2 > w - 2 or y2 > h - 2:
+            continue
+        out.append(image[int(round(y1)):int(round(y2)), int(round(x1)):int(round(x2))])
+    return out
+
+
+def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequence[np.ndarray],
+               class_id: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Paste a stack of real object faces onto ``image``: 1-4 rows of 1-7 crops drawn from
+    ``crops``, side by side with gaps of 0-3 px, rows one on top of the other, each row of one
+    height (18 px up to 40 % of the image, log-uniform) with each crop at its own aspect, under
+    one light (gain 0.45-1.3, a colour cast) with small changes from crop to crop. This is a
+    warehouse stack's look the photos' few capture runs do not vary: many similar cartons edge to
+    edge, which a detector must split at their seams instead of merging.
+
+    Each pasted face is a ``class_id`` box where at least 40 % of it is inside the image, an
+    ignore box where less is. An earlier box more than 60 % covered by the paste is dropped (its
+    object is hidden), one 15-60 % covered becomes an ignore box of its class (its tight box is
+    no longer known); ignore boxes stay. Pixel edges in and out, like every box here."""
+    if not crops:
+        return image, xyxy, cls
+    s_h, s_w = image.shape[:2]
+    out = image.copy()
+    covered = np.zeros((s_h, s_w), bool)
+    row_h = float(np.exp(rng.uniform(np.log(18.0), np.log(0.4 * min(s_h, s_w)))))
+    n_rows, n_cols = int(rng.integers(1, 5)), int(rng.integers(1, 8))
+    x0 = rng.uniform(-0.2 * s_w, 0.9 * s_w)
+    y = rng.uniform(-0.2 * s_h, 0.9 * s_h)
+    light = rng.uniform(0.45, 1.3) * rng.uniform(0.85, 1.15, 3)
+    new_b, new_c = [], []
+    for _ in range(n_rows):
+        hh = row_h * rng.uniform(0.85, 1.15)
+        x = x0 + rng.uniform(-0.3, 0.3) * row_h
+        for _ in range(n_cols):
+            crop = crops[int(rng.integers(len(crops)))]
+            ww = hh * crop.shape[1] / crop.shape[0] * rng.uniform(0.85, 1.15)
+            full = np.array([x, y, x + ww, y + hh])
+            x += ww + float(rng.integers(0, 4))
+            ix1, iy1 = int(round(max(full[0], 0))), int(round(max(full[1], 0)))
+            ix2, iy2 = int(round(min(full[2], s_w))), int(round(min(full[3], s_h)))
+            pw, ph = int(round(full[2])) - int(round(full[0])), int(round(full[3])) - int(round(full[1]))
+            if ix2 - ix1 < 2 or iy2 - iy1 < 2 or pw < 2 or ph < 2:
+                continue
+            face = cv2.resize(crop, (pw, ph), interpolation=cv2.INTER_AREA if ph < crop.shape[0] else cv2.INTER_LINEAR)
+            gain = (light * rng.uniform(0.9, 1.1)).astype(np.float32)
+            face = np.clip(face.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+            ox, oy = int(round(full[0])), int(round(full[1]))
+            out[iy1:iy2, ix1:ix2] = face[iy1 - oy:iy2 - oy, ix1 - ox:ix2 - ox]
+            covered[iy1:iy2, ix1:ix2] = True
+            seen = np.array([ix1, iy1, ix2, iy2], np.float32)
+            inside = (ix2 - ix1) * (iy2 - iy1) / float(pw * ph)
+            new_b.append(seen)
+            new_c.append(class_id if inside >= 0.4 else -1 - class_id)
+        y += hh + float(rng.integers(0, 4))
+    if not new_b:
+        return image, xyxy, cls
+    keep_b, keep_c = [], []
+    integral = cv2.integral(covered.astype(np.uint8))
+    for b, c in zip(np.asarray(xyxy, np.float32).reshape(-1, 4), np.asarray(cls)):
+        x1, y1 = int(np.clip(np.floor(b[0]), 0, s_w)), int(np.clip(np.floor(b[1]), 0, s_h))
+        x2, y2 = int(np.clip(np.ceil(b[2]), 0, s_w)), int(np.clip(np.ceil(b[3]), 0, s_h))
+        area = (x2 - x1) * (y2 - y1)
+        frac = 0.0 if area <= 0 else float(integral[y2, x2] - integral[y1, x2] - integral[y2, x1] + integral[y1, x1]) / area
+        if c < 0:
+            keep_b.append(b)
+            keep_c.append(c)
+        elif frac <= 0.15:
+            keep_b.append(b)
+            keep_c.append(c)
+        elif frac <= 0.6:
+            keep_b.append(b)
+            keep_c.append(-1 - c)
+    all_b = np.array(keep_b + new_b, np.float32).reshape(-1, 4)
+    all_c = np.array(keep_c + new_c, np.int64)
+    return out, all_b, all_c

@@ -2,7 +2,9 @@
 
 Every image is decoded once and stored with its longest side equal to the training size, so
 epochs cost only augmentation. A sample is a 4-image mosaic (with probability ``mosaic_p``) or
-one letterboxed image, then random scale/translate, HSV and a horizontal flip.
+one letterboxed image, optionally with a stack of real carton faces pasted on
+(:func:`augment.paste_wall`), then random scale/translate, HSV, camera effects and a horizontal
+flip.
 """
 
 from __future__ import annotations
@@ -74,7 +76,8 @@ class TrainPool:
     primary images; mosaic partners are drawn with the same real/synthetic mix."""
 
     def __init__(self, real: Sequence[CachedImage], synth: Sequence[CachedImage], size: int,
-                 real_repeat: int = 1, synth_per_epoch: int = 0, aug: A.AugmentConfig = A.AugmentConfig()):
+                 real_repeat: int = 1, synth_per_epoch: int = 0, aug: A.AugmentConfig = A.AugmentConfig(),
+                 paste_crops: Sequence[np.ndarray] = (), paste_class: int = 2, paste_p: float = 0.0):
         if not real and not synth:
             raise DatasetError("training pool is empty: no real and no synthetic images")
         self.real, self.synth = list(real), list(synth)
@@ -82,6 +85,7 @@ class TrainPool:
         self.real_repeat = real_repeat
         self.synth_per_epoch = min(synth_per_epoch, len(self.synth)) if self.synth else 0
         self.aug = aug
+        self.paste_crops, self.paste_class, self.paste_p = list(paste_crops), paste_class, paste_p
 
     def epoch_indices(self, rng: np.random.Generator) -> list[tuple[str, int]]:
         idx = [("real", i) for _ in range(self.real_repeat) for i in range(len(self.real))]
@@ -111,12 +115,26 @@ class TrainPool:
             img, r, (px, py) = A.letterbox(first.image, (s, s))
             b = first.xyxy * r + np.array([px, py, px, py], np.float32)
             c = first.cls
+        if self.paste_crops and rng.random() < self.paste_p:
+            img, b, c = A.paste_wall(img, b, c, self.paste_crops, self.paste_class, rng)
         img, b, c = A.random_affine(img, b, c, s, cfg, rng)
         img = A.augment_hsv(img, cfg, rng)
         img = A.camera_effects(img, cfg.camera_p, rng)
         if rng.random() < cfg.fliplr:
             img, b = A.fliplr(img, b)
         return img, b, c
+
+
+def paste_crops_of(images: Sequence[CachedImage], class_id: int, min_side_px: float = 16.0) -> list[np.ndarray]:
+    """Every labelled ``class_id`` face of the cached images (each image once, however often it
+    is listed) that :func:`augment.object_crops` takes, for :func:`augment.paste_wall`."""
+    seen, out = set(), []
+    for im in images:
+        if id(im) in seen:
+            continue
+        seen.add(id(im))
+        out += A.object_crops(im.image, im.xyxy, im.cls, class_id, min_side_px)
+    return out
 
 
 def to_tensor_batch(samples: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:

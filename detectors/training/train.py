@@ -34,7 +34,7 @@ from torch import nn
 
 from detectors.datasets import load_folder, load_yolo_folder
 from detectors.training.augment import AugmentConfig
-from detectors.training.data import TrainPool, read_sizes_file, cache_images, iterate_batches
+from detectors.training.data import TrainPool, read_sizes_file, cache_images, iterate_batches, paste_crops_of
 from detectors.training.evaluate import evaluate
 from detectors.training.export import DEFAULT_NAMES, export_onnx
 from detectors.training.loss import DetectionLoss, LossGains
@@ -198,6 +198,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     ap.add_argument("--camera-p", type=float, default=AugmentConfig.camera_p,
                     help="probability of each camera effect (white balance, low light, blur, noise, "
                          "JPEG; detectors.training.augment.camera_effects); 0: off")
+    ap.add_argument("--paste-p", type=float, default=0.0,
+                    help="probability that a sample gets a stack of real carton faces pasted on "
+                         "(cut from the --real-objects photos of sources that annotate boxes)")
     ap.add_argument("--imgsz", type=int, default=320)
     ap.add_argument("--widths", type=int, nargs=5, default=[16, 32, 64, 112, 160])
     ap.add_argument("--depths", type=int, nargs=4, default=[1, 2, 2, 1])
@@ -252,6 +255,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     if not 0.0 <= args.scale < 1.0:
         ap.error(f"--scale {args.scale} is not in [0, 1)")
+    if not 0.0 <= args.paste_p <= 1.0:
+        ap.error(f"--paste-p {args.paste_p} is not in [0, 1]")
+    if args.paste_p > 0 and args.real_objects is None:
+        ap.error("--paste-p needs --real-objects: the carton faces are cut from those photos")
     if not 0.0 <= args.camera_p <= 1.0:
         ap.error(f"--camera-p {args.camera_p} is not in [0, 1]")
     if min(args.objects_repeat) < 0:
@@ -432,6 +439,11 @@ def train(args: argparse.Namespace) -> dict:
     if args.real_objects is not None:
         real += real_object_images(Path(args.real_objects), names, args.imgsz, args.objects_repeat,
                                    absent=args.objects_absent)
+    box_id = names.index("box")
+    crops = paste_crops_of(real[n_tomato_photos:], box_id) if args.paste_p > 0 else []
+    if args.paste_p > 0:
+        log.info("pasting carton stacks into %.0f %% of the samples: %d real carton faces",
+                 100 * args.paste_p, len(crops))
     synth = SynthCache(Path(args.synth), args.imgsz, with_ignore=not args.no_ignore_boxes)
     synth.refresh()
     val_images, val_gts = load_val(args.val, names)
@@ -451,7 +463,8 @@ def train(args: argparse.Namespace) -> dict:
         n_new = synth.refresh()
         if n_new:
             log.info("added %d synthetic images (now %d)", n_new, len(synth.items))
-        pool = TrainPool(real, synth.items, args.imgsz, args.real_repeat, args.synth_per_epoch, aug)
+        pool = TrainPool(real, synth.items, args.imgsz, args.real_repeat, args.synth_per_epoch, aug,
+                         paste_crops=crops, paste_class=box_id, paste_p=args.paste_p)
         progress0 = elapsed_s / budget_s
         mosaic = progress0 < 1 - args.close_mosaic_frac
         model.train()
