@@ -458,7 +458,8 @@ class TrackingConfig(_Section):
     position; a track unseen for more than ``max_missed`` frames is lost (unsent) and ends after
     ``keep_lost_frames`` frames unseen unless its predicted position finds it again. With ``filter`` each track
     has a constant-velocity Kalman filter in the robot frame (:mod:`edge.filter3d`): process noise
-    ``accel_sigma_mps2``, velocity prior ``speed_sigma_mps``, lateral measurement sigma
+    ``accel_sigma_mps2``, velocity prior ``velocity_prior`` (the other tracks' velocity, or zero
+    with ``speed_sigma_mps``), lateral measurement sigma
     ``range * tan(bearing_sigma_deg)``, gate ``gate_chi2``; ``send`` says whether the filtered or
     the raw values go out; ``predict_to_send`` predicts them to the time of sending."""
 
@@ -472,6 +473,7 @@ class TrackingConfig(_Section):
     send: Literal["filtered", "raw"] = "filtered"
     accel_sigma_mps2: Annotated[float, Field(gt=0, le=100)] = 1.0
     speed_sigma_mps: Annotated[float, Field(gt=0, le=100)] = 2.0
+    velocity_prior: Literal["tracks", "zero"] = "tracks"
     bearing_sigma_deg: Annotated[float, Field(gt=0, lt=45)] = 1.0
     gate_chi2: Annotated[float, Field(gt=0, le=1000)] = 11.345
     predict_to_send: bool = False

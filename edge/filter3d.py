@@ -113,10 +113,13 @@ _H = np.hstack([np.eye(3), np.zeros((3, 3))])
 
 class CVFilter3D:
     """The filter of one track. Make it from the first measurement (position and its 3x3
-    covariance) with a velocity prior of ``speed_sigma_mps`` per axis around zero."""
+    covariance) with a velocity prior of ``speed_sigma_mps`` per axis around zero, or around
+    ``velocity_mps`` with the per-axis variances ``velocity_var`` where both are given."""
 
     def __init__(self, xyz_m: Sequence[float], R: np.ndarray, t_ns: int, *, accel_sigma_mps2: float,
-                 speed_sigma_mps: float, gate_chi2: float = CHI2_3DOF_99, gate_after: int = 3) -> None:
+                 speed_sigma_mps: float, gate_chi2: float = CHI2_3DOF_99, gate_after: int = 3,
+                 velocity_mps: Optional[Sequence[float]] = None,
+                 velocity_var: Optional[Sequence[float]] = None) -> None:
         self.accel_sigma_mps2 = float(accel_sigma_mps2)
         self.gate_chi2 = float(gate_chi2)
         self.gate_after = int(gate_after)
@@ -125,6 +128,9 @@ class CVFilter3D:
         self.P = np.zeros((6, 6))
         self.P[:3, :3] = np.asarray(R, dtype=np.float64)
         self.P[3:, 3:] = np.eye(3) * float(speed_sigma_mps) ** 2
+        if velocity_mps is not None and velocity_var is not None:
+            self.x[3:] = np.asarray(velocity_mps, dtype=np.float64)
+            self.P[3:, 3:] = np.diag(np.asarray(velocity_var, dtype=np.float64))
         self.t_ns = int(t_ns)
 
     @property

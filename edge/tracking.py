@@ -68,7 +68,20 @@ along the line of sight from the camera (the mount pose's optical centre) and
 ``range * tan(bearing_sigma)`` across it. Only the per-frame part of the sigma
 (``sigma_frame_m`` where the ranger splits it) is fused; the persistent rest (an object's size
 against its class's, say) is added back to the sent sigma, since no average over frames removes
-it. With ``send: filtered`` the filter's position, its range from the camera and the range's
+it. A new filter's velocity prior (``velocity_prior``): ``tracks`` (the default) starts it at the
+per-axis median velocity of the other filtered tracks of its class in view (at least
+``_SHARED_MIN_TRACKS``, each with ``_SHARED_MIN_FUSED`` measurements fused), with a variance of their spread (1.4826 times
+the median absolute deviation) squared plus their median own variance plus
+``_SHARED_FLOOR_MPS`` squared; with fewer such tracks, or ``zero``, it starts at zero with
+``speed_sigma_mps``. In the robot frame everything that stands still moves with the robot's own
+velocity, the same for all of it: a crate or a tomato coming into view moves as the crates and
+tomatoes already tracked do, and its filter averages from its second frame on instead of first
+learning that velocity from a few noisy differences. The class's own tracks, not all: a class
+of things that move (people) shares nothing with the shelves, and on the simulated AGV the
+labels' filtered sigma covered too little when their tiny codes took the crates' velocity. Something that moves on
+its own (a person, another robot) differs from that prior by its own speed; the floor keeps it
+within reach of the gate for a walker, and a track whose measurements stay gated restarts
+anyway (below). With ``send: filtered`` the filter's position, its range from the camera and the range's
 1-sigma are sent; a target without a position this frame is sent as measured (unknown), its
 track goes on by box. A track whose measurements were gated for more than ``max_missed`` frames
 in a row (at least one) restarts its filter from the measurement: the prediction had lost the
@@ -107,6 +120,10 @@ log = logging.getLogger(__name__)
 TRACK_ID_MIN = 1
 TRACK_ID_MAX = 0xFFFF
 SEND_MODES = ("filtered", "raw")
+VELOCITY_PRIORS = ("tracks", "zero")
+_SHARED_MIN_TRACKS = 2  # filtered tracks needed for a shared velocity prior
+_SHARED_MIN_FUSED = 5  # measurements a track's filter has fused before its velocity is shared
+_SHARED_FLOOR_MPS = 0.3  # the least 1-sigma of a shared velocity prior, per axis
 
 # Pair scores for the greedy matcher: tier + a value in [0, 1] (higher is better).
 _TIER_NO_3D, _W_3D = 2.0, 0.5
@@ -223,7 +240,7 @@ class Tracker:
                  filter: bool = True, send: str = "filtered", high_confidence: float = 0.25,
                  low_confidence: float = 0.1, accel_sigma_mps2: float = 1.0, speed_sigma_mps: float = 2.0,
                  bearing_sigma_deg: float = 1.0, gate_chi2: float = CHI2_3DOF_99, predict_to_send: bool = False,
-                 first_track_id: int = TRACK_ID_MIN, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 velocity_prior: str = "tracks", first_track_id: int = TRACK_ID_MIN, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         self.iou_min = _check_fraction("iou_min", iou_min, lo_open=True)
         if isinstance(max_missed, bool) or not isinstance(max_missed, int) or max_missed < 0:
             raise ConfigError(f"tracking.max_missed: {max_missed!r} is not an integer >= 0")
@@ -237,6 +254,9 @@ class Tracker:
                 f"Tracker first_track_id: {first_track_id!r} is not in {TRACK_ID_MIN}..{TRACK_ID_MAX}")
         if send not in SEND_MODES:
             raise ConfigError(f"tracking.send: {send!r} is not one of {', '.join(SEND_MODES)}")
+        if velocity_prior not in VELOCITY_PRIORS:
+            raise ConfigError(f"tracking.velocity_prior: {velocity_prior!r} is not one of {', '.join(VELOCITY_PRIORS)}")
+        self.velocity_prior = velocity_prior
         self.high_confidence = _check_fraction("high_confidence", high_confidence)
         self.low_confidence = _check_fraction("low_confidence", low_confidence)
         if self.low_confidence > self.high_confidence:
@@ -521,7 +541,7 @@ class Tracker:
             z, R = m
             fused = True
             if trk.kf is None:
-                trk.kf = self._new_filter(z, R, t_ns)
+                trk.kf = self._new_filter(z, R, t_ns, trk)
             elif trk.kf.update(z, R, t_ns):
                 trk.gated = 0
             else:
@@ -529,7 +549,7 @@ class Tracker:
                 trk.gated += 1
                 self.gated_total += 1
                 if trk.gated > max(1, self.max_missed):
-                    trk.kf, trk.gated, fused = self._new_filter(z, R, t_ns), 0, True
+                    trk.kf, trk.gated, fused = self._new_filter(z, R, t_ns, trk), 0, True
             if fused:
                 trk.persistent_sigma_m = self._persistent_sigma_m(t)
         elif trk.kf is not None:
@@ -538,9 +558,31 @@ class Tracker:
             return self._filtered(dataclasses.replace(t, track_id=trk.track_id), trk, t_ns)
         return dataclasses.replace(t, track_id=trk.track_id)
 
-    def _new_filter(self, z: np.ndarray, R: np.ndarray, t_ns: int) -> CVFilter3D:
+    def _new_filter(self, z: np.ndarray, R: np.ndarray, t_ns: int, trk: _Track) -> CVFilter3D:
+        v, var = self._shared_velocity(t_ns, trk) if self.velocity_prior == "tracks" else (None, None)
         return CVFilter3D(z, R, t_ns, accel_sigma_mps2=self.accel_sigma_mps2,
-                          speed_sigma_mps=self.speed_sigma_mps, gate_chi2=self.gate_chi2)
+                          speed_sigma_mps=self.speed_sigma_mps, gate_chi2=self.gate_chi2,
+                          velocity_mps=v, velocity_var=var)
+
+    def _shared_velocity(self, t_ns: int, trk: _Track) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
+        """The velocity prior of a new filter for ``trk`` from the other active filtered tracks of
+        its class (see the module docstring): ``(median velocity, variance)`` per axis, or ``(None,
+        None)`` where fewer than ``_SHARED_MIN_TRACKS`` have fused ``_SHARED_MIN_FUSED``."""
+        vs, vars_ = [], []
+        for other in self._tracks.values():
+            kf = other.kf
+            if other is trk or other.class_id != trk.class_id or kf is None or kf.n_fused < _SHARED_MIN_FUSED \
+                    or other.missed > self.max_missed:
+                continue
+            x, P = kf.predicted(t_ns)
+            vs.append(x[3:])
+            vars_.append(np.diag(P)[3:])
+        if len(vs) < _SHARED_MIN_TRACKS:
+            return None, None
+        vs_a, var_a = np.asarray(vs), np.asarray(vars_)
+        v = np.median(vs_a, axis=0)
+        spread = 1.4826 * np.median(np.abs(vs_a - v), axis=0)
+        return v, spread ** 2 + np.median(var_a, axis=0) + _SHARED_FLOOR_MPS ** 2
 
     def _filtered(self, t: Target, trk: _Track, t_ns: int) -> Target:
         """``t`` with the filter's position, range and range sigma (at the send time with

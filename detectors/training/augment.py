@@ -249,7 +249,7 @@ def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequ
     Each pasted face is a ``class_id`` box where at least 40 % of it is inside the image, an
     ignore box where less is. An earlier box more than 60 % covered by the paste is dropped (its
     object is hidden), one 15-60 % covered becomes an ignore box of its class (its tight box is
-    no longer known); ignore boxes stay. Pixel edges in and out, like every box here."""
+    unknown); ignore boxes stay. Pixel edges in and out, like every box here."""
     if not crops:
         return image, xyxy, cls
     s_h, s_w = image.shape[:2]

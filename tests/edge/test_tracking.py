@@ -343,6 +343,7 @@ def test_all_ids_alive_is_an_error():
         ({"max_missed": True}, "max_missed"),
         ({"first_track_id": 0}, "first_track_id"),
         ({"first_track_id": 65536}, "first_track_id"),
+        ({"velocity_prior": "odometry"}, "velocity_prior"),
     ],
 )
 def test_bad_arguments_name_the_key(kwargs, key):
@@ -787,3 +788,74 @@ def test_a_coasted_track_at_the_camera_is_sent_without_a_position():
     (c,) = tr.update([], 7 * FRAME_NS)
     assert c.track_id == last.track_id and c.status == "predicted"
     assert c.range_m is None and c.xyz_robot_m is None and c.sigma_m is None
+
+
+def _static_scene_frames(rng, k: int, objects, v_robot: float, sigma_m: float = 0.15):
+    """Measurements at frame ``k`` of objects standing still while the robot drives forward at
+    ``v_robot`` (each object's robot-frame x falls by v_robot per second)."""
+    return [noisy(rng, np.array([x0 - v_robot * k / 30, y, z]), sigma_m, math.radians(0.3))
+            for x0, y, z in objects]
+
+
+@pytest.mark.parametrize("prior, new_class", [("tracks", 0), ("zero", 0), ("tracks", 1)])
+def test_a_new_track_starts_at_the_velocity_its_class_shares(prior, new_class):
+    # Two crates tracked for 20 frames while the robot drives at 1 m/s; a third object appears,
+    # a crate or something of another class.
+    rng = np.random.default_rng(3)
+    tr = Tracker(accel_sigma_mps2=0.5, velocity_prior=prior)
+    shelf = [(6.0, 1.0, 0.5), (7.0, -1.0, 0.8)]
+    for k in range(20):
+        tr.update(_static_scene_frames(rng, k, shelf, 1.0), (k + 1) * FRAME_NS)
+    k = 20
+    new = at(np.array([5.0, 0.3, 0.2]), class_id=new_class)
+    tr.update(_static_scene_frames(rng, k, shelf, 1.0) + [new], (k + 1) * FRAME_NS)
+    newest = max(tr._tracks.values(), key=lambda t: t.track_id)
+    v, P = newest.kf.x[3:], newest.kf.P[3:, 3:]
+    if prior == "zero" or new_class != 0:
+        assert np.allclose(v, 0.0) and np.allclose(np.diag(P), tr.speed_sigma_mps ** 2)
+        return
+    olds = [t.kf.predicted((k + 1) * FRAME_NS)[0][3:] for t in tr._tracks.values() if t is not newest]
+    assert np.allclose(v, np.median(olds, axis=0))
+    assert v[0] == pytest.approx(-1.0, abs=0.25)            # the robot's speed, seen from the robot
+    assert 0.3 ** 2 <= P[0, 0] < 1.0                          # its spread plus the floor, far below 2 m/s
+
+
+def test_a_shared_velocity_prior_ranges_a_new_static_object_better_in_its_first_frames():
+    # The error of a new object's filtered range over its first 8 frames, in 40 noisy runs.
+    errs = {"tracks": [], "zero": []}
+    for prior in errs:
+        for seed in range(40):
+            rng = np.random.default_rng(seed)
+            tr = Tracker(accel_sigma_mps2=0.5, velocity_prior=prior)
+            shelf = [(6.0, 1.0, 0.5), (7.0, -1.0, 0.8), (8.0, 0.0, 1.2)]
+            for k in range(15):
+                tr.update(_static_scene_frames(rng, k, shelf, 1.0), (k + 1) * FRAME_NS)
+            for k in range(15, 23):
+                truth = np.array([5.5 - (k - 15) / 30, 0.3, 0.2])
+                out = tr.update(_static_scene_frames(rng, k, shelf, 1.0)
+                                + [noisy(rng, truth, 0.15, math.radians(0.3))], (k + 1) * FRAME_NS)
+                got = max(out, key=lambda t: t.track_id)  # the newest track
+                errs[prior].append(got.range_m - float(np.linalg.norm(truth)))
+    rms = {p: math.sqrt(np.mean(np.square(e))) for p, e in errs.items()}
+    assert rms["tracks"] < 0.85 * rms["zero"]
+
+
+def test_an_object_moving_on_its_own_keeps_its_track_against_the_shared_prior():
+    # A crate on a forklift crosses at 1.5 m/s while the robot drives at 1 m/s past static ones.
+    rng = np.random.default_rng(5)
+    tr = Tracker(accel_sigma_mps2=0.5)
+    shelf = [(6.0, 1.0, 0.5), (7.0, -1.0, 0.8)]
+    for k in range(15):
+        tr.update(_static_scene_frames(rng, k, shelf, 1.0), (k + 1) * FRAME_NS)
+    ids, est = set(), None
+    for k in range(15, 45):
+        t = (k - 15) / 30
+        person = np.array([4.0 - 1.0 * t, -1.0 + 1.5 * t, 0.0])
+        out = tr.update(_static_scene_frames(rng, k, shelf, 1.0)
+                        + [noisy(rng, person, 0.1, math.radians(0.3))], (k + 1) * FRAME_NS)
+        est = min(out, key=lambda t: abs(t.range_m - float(np.linalg.norm(person))))
+        ids.add(est.track_id)
+    assert len(ids) == 1
+    walker = tr._tracks[est.track_id]
+    assert walker.kf.x[3:5] == pytest.approx([-1.0, 1.5], abs=0.3)
+    assert abs(est.range_m - float(np.linalg.norm(person))) < 0.15
