@@ -69,8 +69,8 @@ along the line of sight from the camera (the mount pose's optical centre) and
 (``sigma_frame_m`` where the ranger splits it) is fused; the persistent rest (an object's size
 against its class's, say) is added back to the sent sigma, since no average over frames removes
 it. A new filter's velocity prior (``velocity_prior``): ``tracks`` (the default) starts it at the
-per-axis median velocity of the other filtered tracks of its class in view (at least
-``_SHARED_MIN_TRACKS``, each with ``_SHARED_MIN_FUSED`` measurements fused), with a variance of their spread (1.4826 times
+per-axis median velocity (predicted to the frame) of the other active tracks of its class, seen or
+coasting (at least ``_SHARED_MIN_TRACKS``, each with ``_SHARED_MIN_FUSED`` measurements fused), with a variance of their spread (1.4826 times
 the median absolute deviation) squared plus their median own variance plus
 ``_SHARED_FLOOR_MPS`` squared; with fewer such tracks, or ``zero``, it starts at zero with
 ``speed_sigma_mps``. In the robot frame everything that stands still moves with the robot's own
@@ -80,12 +80,14 @@ learning that velocity from a few noisy differences. The class's own tracks, not
 of things that move (people) shares nothing with the shelves, and on the simulated AGV the
 labels' filtered sigma covered too little when their tiny codes took the crates' velocity. Something that moves on
 its own (a person, another robot) differs from that prior by its own speed; the floor keeps it
-within reach of the gate for a walker, and a track whose measurements stay gated restarts
-anyway (below). With ``send: filtered`` the filter's position, its range from the camera and the range's
+within reach of the gate for a walker, and a track whose measurements stay gated restarts with
+the broad zero prior (below), never the shared one that lost it. On a turning robot a static
+point's velocity also depends on where it is (the turn's rate times its distance, across); the
+tracks' spread carries that into the variance. With ``send: filtered`` the filter's position, its range from the camera and the range's
 1-sigma are sent; a target without a position this frame is sent as measured (unknown), its
 track goes on by box. A track whose measurements were gated for more than ``max_missed`` frames
-in a row (at least one) restarts its filter from the measurement: the prediction had lost the
-object. A missed track with a filter is coasted: sent as predicted (``FLAG_PREDICTED``, status
+in a row (at least one) restarts its filter from the measurement, its velocity at zero with
+``speed_sigma_mps``: the prediction had lost the object. A missed track with a filter is coasted: sent as predicted (``FLAG_PREDICTED``, status
 ``predicted``, with its last detection's box, class, confidence and method) for up to
 ``max_missed`` frames, then it ends; but only once its filter has fused ``_COAST_AFTER``
 measurements (before that its velocity rests on a few noisy differences and its prediction is
@@ -549,7 +551,8 @@ class Tracker:
                 trk.gated += 1
                 self.gated_total += 1
                 if trk.gated > max(1, self.max_missed):
-                    trk.kf, trk.gated, fused = self._new_filter(z, R, t_ns, trk), 0, True
+                    # the prediction lost the object: start again without assuming how it moves
+                    trk.kf, trk.gated, fused = self._new_filter(z, R, t_ns, trk, shared=False), 0, True
             if fused:
                 trk.persistent_sigma_m = self._persistent_sigma_m(t)
         elif trk.kf is not None:
@@ -558,8 +561,9 @@ class Tracker:
             return self._filtered(dataclasses.replace(t, track_id=trk.track_id), trk, t_ns)
         return dataclasses.replace(t, track_id=trk.track_id)
 
-    def _new_filter(self, z: np.ndarray, R: np.ndarray, t_ns: int, trk: _Track) -> CVFilter3D:
-        v, var = self._shared_velocity(t_ns, trk) if self.velocity_prior == "tracks" else (None, None)
+    def _new_filter(self, z: np.ndarray, R: np.ndarray, t_ns: int, trk: _Track, shared: bool = True) -> CVFilter3D:
+        v, var = (self._shared_velocity(t_ns, trk) if shared and self.velocity_prior == "tracks"
+                  else (None, None))
         return CVFilter3D(z, R, t_ns, accel_sigma_mps2=self.accel_sigma_mps2,
                           speed_sigma_mps=self.speed_sigma_mps, gate_chi2=self.gate_chi2,
                           velocity_mps=v, velocity_var=var)

@@ -221,23 +221,51 @@ def fliplr(image: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return out, b
 
 
+@dataclass(frozen=True, eq=False)
+class Crop:
+    """One object's face cut from a training image: its pixels (a view into the image) and the
+    ignore regions it carries along (``ignore_rel``: (K, 4) boxes as fractions of the crop,
+    ``ignore_cls``: their negative ids ``-1 - class``): every other box of the image that reaches
+    into it, and the whole-image ignore box of each class its source does not annotate (a
+    carton photo's shipping label, there but unlabelled, must stay unlabelled where it goes)."""
+
+    pixels: np.ndarray
+    ignore_rel: np.ndarray
+    ignore_cls: np.ndarray
+
+
 def object_crops(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, class_id: int,
-                 min_side_px: float = 16.0) -> list[np.ndarray]:
-    """The pixels of each labelled ``class_id`` box of one image that is at least
+                 min_side_px: float = 16.0) -> list[Crop]:
+    """The face of each labelled ``class_id`` box of one image that is at least
     ``min_side_px`` on both sides and clear of the image border by 2 px (a carton cut by the
-    frame is not a whole carton face), as views into ``image``."""
+    frame is not a whole carton face), with the ignore regions it carries (:class:`Crop`)."""
     h, w = image.shape[:2]
+    boxes = np.asarray(xyxy, np.float64).reshape(-1, 4)
+    classes = np.asarray(cls)
     out = []
-    for (x1, y1, x2, y2), c in zip(np.asarray(xyxy, np.float64), np.asarray(cls)):
+    for i, ((x1, y1, x2, y2), c) in enumerate(zip(boxes, classes)):
         if c != class_id or x2 - x1 < min_side_px or y2 - y1 < min_side_px:
             continue
         if x1 < 2 or y1 < 2 or x2 > w - 2 or y2 > h - 2:
             continue
-        out.append(image[int(round(y1)):int(round(y2)), int(round(x1)):int(round(x2))])
+        ix1, iy1, ix2, iy2 = int(round(x1)), int(round(y1)), int(round(x2)), int(round(y2))
+        rel, rel_cls = [], []
+        for j, (b, cj) in enumerate(zip(boxes, classes)):
+            if j == i or cj == class_id:
+                continue
+            ox1, oy1 = max(b[0], ix1), max(b[1], iy1)
+            ox2, oy2 = min(b[2], ix2), min(b[3], iy2)
+            if ox2 <= ox1 or oy2 <= oy1:
+                continue
+            cw, ch = float(ix2 - ix1), float(iy2 - iy1)
+            rel.append(((ox1 - ix1) / cw, (oy1 - iy1) / ch, (ox2 - ix1) / cw, (oy2 - iy1) / ch))
+            rel_cls.append(cj if cj < 0 else -1 - cj)
+        out.append(Crop(image[iy1:iy2, ix1:ix2], np.asarray(rel, np.float64).reshape(-1, 4),
+                        np.asarray(rel_cls, np.int64)))
     return out
 
 
-def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequence[np.ndarray],
+def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequence[Crop],
                class_id: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Paste a stack of real object faces onto ``image``: 1-4 rows of 1-7 crops drawn from
     ``crops``, side by side with gaps of 0-3 px, rows one on top of the other, each row of one
@@ -247,7 +275,7 @@ def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequ
     edge, which a detector must split at their seams instead of merging.
 
     Each pasted face is a ``class_id`` box where at least 40 % of it is inside the image, an
-    ignore box where less is. An earlier box more than 60 % covered by the paste is dropped (its
+    ignore box where less is; the ignore regions its crop carries go along, scaled with it. An earlier box more than 60 % covered by the paste is dropped (its
     object is hidden), one 15-60 % covered becomes an ignore box of its class (its tight box is
     unknown); ignore boxes stay. Pixel edges in and out, like every box here."""
     if not crops:
@@ -255,17 +283,18 @@ def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequ
     s_h, s_w = image.shape[:2]
     out = image.copy()
     covered = np.zeros((s_h, s_w), bool)
-    row_h = float(np.exp(rng.uniform(np.log(18.0), np.log(0.4 * min(s_h, s_w)))))
+    row_h = float(np.exp(rng.uniform(np.log(18.0), np.log(max(18.0, 0.4 * min(s_h, s_w))))))
     n_rows, n_cols = int(rng.integers(1, 5)), int(rng.integers(1, 8))
     x0 = rng.uniform(-0.2 * s_w, 0.9 * s_w)
     y = rng.uniform(-0.2 * s_h, 0.9 * s_h)
     light = rng.uniform(0.45, 1.3) * rng.uniform(0.85, 1.15, 3)
-    new_b, new_c = [], []
+    new_b, new_c, carried_b, carried_c = [], [], [], []
     for _ in range(n_rows):
         hh = row_h * rng.uniform(0.85, 1.15)
         x = x0 + rng.uniform(-0.3, 0.3) * row_h
         for _ in range(n_cols):
-            crop = crops[int(rng.integers(len(crops)))]
+            piece = crops[int(rng.integers(len(crops)))]
+            crop = piece.pixels
             ww = hh * crop.shape[1] / crop.shape[0] * rng.uniform(0.85, 1.15)
             full = np.array([x, y, x + ww, y + hh])
             x += ww + float(rng.integers(0, 4))
@@ -284,6 +313,13 @@ def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequ
             inside = (ix2 - ix1) * (iy2 - iy1) / float(pw * ph)
             new_b.append(seen)
             new_c.append(class_id if inside >= 0.4 else -1 - class_id)
+            for rel, rc in zip(piece.ignore_rel, piece.ignore_cls):
+                ig = np.array([ox + rel[0] * pw, oy + rel[1] * ph, ox + rel[2] * pw, oy + rel[3] * ph])
+                ig[[0, 2]] = ig[[0, 2]].clip(ix1, ix2)
+                ig[[1, 3]] = ig[[1, 3]].clip(iy1, iy2)
+                if ig[2] > ig[0] and ig[3] > ig[1]:
+                    carried_b.append(ig.astype(np.float32))
+                    carried_c.append(int(rc))
         y += hh + float(rng.integers(0, 4))
     if not new_b:
         return image, xyxy, cls
@@ -303,6 +339,6 @@ def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequ
         elif frac <= 0.6:
             keep_b.append(b)
             keep_c.append(-1 - c)
-    all_b = np.array(keep_b + new_b, np.float32).reshape(-1, 4)
-    all_c = np.array(keep_c + new_c, np.int64)
+    all_b = np.array(keep_b + new_b + carried_b, np.float32).reshape(-1, 4)
+    all_c = np.array(keep_c + new_c + carried_c, np.int64)
     return out, all_b, all_c

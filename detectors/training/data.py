@@ -77,7 +77,7 @@ class TrainPool:
 
     def __init__(self, real: Sequence[CachedImage], synth: Sequence[CachedImage], size: int,
                  real_repeat: int = 1, synth_per_epoch: int = 0, aug: A.AugmentConfig = A.AugmentConfig(),
-                 paste_crops: Sequence[np.ndarray] = (), paste_class: int = 2, paste_p: float = 0.0):
+                 paste_crops: Sequence[A.Crop] = (), paste_class: int = 2, paste_p: float = 0.0):
         if not real and not synth:
             raise DatasetError("training pool is empty: no real and no synthetic images")
         self.real, self.synth = list(real), list(synth)
@@ -125,9 +125,10 @@ class TrainPool:
         return img, b, c
 
 
-def paste_crops_of(images: Sequence[CachedImage], class_id: int, min_side_px: float = 16.0) -> list[np.ndarray]:
+def paste_crops_of(images: Sequence[CachedImage], class_id: int, min_side_px: float = 16.0) -> list[A.Crop]:
     """Every labelled ``class_id`` face of the cached images (each image once, however often it
-    is listed) that :func:`augment.object_crops` takes, for :func:`augment.paste_wall`."""
+    is listed) that :func:`augment.object_crops` takes, with the ignore regions it carries, for
+    :func:`augment.paste_wall`."""
     seen, out = set(), []
     for im in images:
         if id(im) in seen:

@@ -859,3 +859,75 @@ def test_an_object_moving_on_its_own_keeps_its_track_against_the_shared_prior():
     walker = tr._tracks[est.track_id]
     assert walker.kf.x[3:5] == pytest.approx([-1.0, 1.5], abs=0.3)
     assert abs(est.range_m - float(np.linalg.norm(person))) < 0.15
+
+
+def _track_of(tr: Tracker, out, near) -> "object":
+    est = min(out, key=lambda t: abs(t.range_m - float(np.linalg.norm(near))))
+    return tr._tracks[est.track_id]
+
+
+def test_the_shared_velocity_is_the_median_of_seasoned_tracks_and_its_variance_their_spread():
+    # Three crates standing still and one carried past at 2 m/s across, all tracked for 20
+    # frames, and three more carried ones seen for 3 frames only (too young to share). A fourth
+    # crate comes into view: its prior is the median of the four seasoned tracks, which the one
+    # carried crate does not move (a mean would: 0.5 m/s across), and the young ones do not count
+    # (with them the carried ones would be the majority).
+    rng = np.random.default_rng(7)
+    tr = Tracker(accel_sigma_mps2=0.5)
+    static = [(6.0, 1.0, 0.5), (7.0, -1.0, 0.8), (8.0, 0.0, 1.2)]
+    def carried(k, y0, x0=5.0):
+        return np.array([x0 - k / 30, y0 + 2.0 * k / 30, 0.3])
+    for k in range(20):
+        meas = _static_scene_frames(rng, k, static, 1.0) + [noisy(rng, carried(k, -2.0), 0.1, math.radians(0.3))]
+        if k >= 17:
+            meas += [noisy(rng, carried(k - 17, y0, 4.0), 0.1, math.radians(0.3)) for y0 in (-1.5, 0.0, 1.5)]
+        tr.update(meas, (k + 1) * FRAME_NS)
+    t_ns = 21 * FRAME_NS
+    seasoned = [t for t in tr._tracks.values() if t.kf is not None and t.kf.n_fused >= 5]
+    assert len(seasoned) == 4
+    newcomer = dataclasses.replace(next(iter(tr._tracks.values())), track_id=0, kf=None)
+    v, var = tr._shared_velocity(t_ns, newcomer)
+    assert v == pytest.approx([-1.0, 0.0, 0.0], abs=0.25)
+    vs = np.array([t.kf.predicted(t_ns)[0][3:] for t in seasoned])
+    own = np.array([np.diag(t.kf.predicted(t_ns)[1])[3:] for t in seasoned])
+    spread = 1.4826 * np.median(np.abs(vs - np.median(vs, 0)), 0)
+    assert var == pytest.approx(spread ** 2 + np.median(own, 0) + 0.3 ** 2, rel=1e-9)
+
+
+def test_a_lost_track_shares_no_velocity():
+    rng = np.random.default_rng(8)
+    tr = Tracker(accel_sigma_mps2=0.5, max_missed=2, keep_lost_frames=10)
+    static = [(6.0, 1.0, 0.5), (7.0, -1.0, 0.8)]
+    for k in range(20):
+        tr.update(_static_scene_frames(rng, k, static, 1.0), (k + 1) * FRAME_NS)
+    newcomer = dataclasses.replace(next(iter(tr._tracks.values())), track_id=0, kf=None)
+    assert tr._shared_velocity(21 * FRAME_NS, newcomer)[0] is not None
+    for k in range(20, 24):  # both unseen for 4 frames: lost, kept to be found again
+        tr.update([], (k + 1) * FRAME_NS)
+    assert len(tr._tracks) == 2
+    assert tr._shared_velocity(25 * FRAME_NS, newcomer) == (None, None)
+
+
+def test_a_crate_rushing_past_keeps_its_track_and_its_filter_restarts_broad():
+    # A crate on a forklift crosses at 5 m/s while the robot drives at 1 m/s past static crates:
+    # the shared prior is far off for it; when its measurements stay gated its filter restarts
+    # with the broad prior, which follows it, instead of the shared one again.
+    ids, gated = set(), 0
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        tr = Tracker(accel_sigma_mps2=0.5)
+        static = [(6.0, 1.0, 0.5), (7.0, -1.0, 0.8)]
+        for k in range(15):
+            tr.update(_static_scene_frames(rng, k, static, 1.0), (k + 1) * FRAME_NS)
+        before = tr.gated_total
+        seed_ids = set()
+        for k in range(15, 45):
+            t = (k - 15) / 30
+            crate = np.array([4.0 - 1.0 * t, -2.5 + 5.0 * t, 0.0])
+            out = tr.update(_static_scene_frames(rng, k, static, 1.0)
+                            + [noisy(rng, crate, 0.1, math.radians(0.3))], (k + 1) * FRAME_NS)
+            seed_ids.add(_track_of(tr, out, crate).track_id)
+        ids |= {(seed, i) for i in seed_ids}
+        gated += tr.gated_total - before
+        assert len(seed_ids) == 1
+    assert gated <= 10 * 6
