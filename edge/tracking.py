@@ -68,23 +68,11 @@ along the line of sight from the camera (the mount pose's optical centre) and
 ``range * tan(bearing_sigma)`` across it. Only the per-frame part of the sigma
 (``sigma_frame_m`` where the ranger splits it) is fused; the persistent rest (an object's size
 against its class's, say) is added back to the sent sigma, since no average over frames removes
-it. A new filter's velocity prior (``velocity_prior``): ``tracks`` (the default) starts it at the
-per-axis median velocity (predicted to the frame) of the other active tracks of its class, seen or
-coasting (at least ``_SHARED_MIN_TRACKS``, each with ``_SHARED_MIN_FUSED`` measurements fused), with a variance of their spread (1.4826 times
-the median absolute deviation) squared plus their median own variance plus
-``_SHARED_FLOOR_MPS`` squared; with fewer such tracks, or ``zero``, it starts at zero with
-``speed_sigma_mps``. In the robot frame everything that stands still moves with the robot's own
-velocity, the same for all of it: a crate or a tomato coming into view moves as the crates and
-tomatoes already tracked do, and its filter averages from its second frame on instead of first
-learning that velocity from a few noisy differences. The class's own tracks, not all: a class
-of things that move (people) shares nothing with the shelves, and on the simulated AGV the
-labels' filtered sigma covered too little when their tiny codes took the crates' velocity. Something that moves on
-its own (a person, another robot) differs from that prior by its own speed; the floor keeps it
-within reach of the gate for a walker, and a track whose measurements stay gated restarts with
-the broad zero prior (below), never the shared one that lost it. On a turning robot a static
-point's velocity also depends on where it is (the turn's rate times its distance, across); the
-tracks' spread carries that into the variance. With ``send: filtered`` the filter's position, its range from the camera and the range's
-1-sigma are sent; a target without a position this frame is sent as measured (unknown), its
+it. A new filter's velocity prior (``velocity_prior``): ``tracks`` starts it at the median
+velocity of its class's other active tracks (:meth:`Tracker._shared_velocity`), since in the
+robot frame whatever stands still moves with the robot, alike; ``zero`` (also where too few such
+tracks are in view, and on a restart after gating) at zero with ``speed_sigma_mps``. With
+``send: filtered`` the filter's position, its range from the camera and the range's 1-sigma are sent; a target without a position this frame is sent as measured (unknown), its
 track goes on by box. A track whose measurements were gated for more than ``max_missed`` frames
 in a row (at least one) restarts its filter from the measurement, its velocity at zero with
 ``speed_sigma_mps``: the prediction had lost the object. A missed track with a filter is coasted: sent as predicted (``FLAG_PREDICTED``, status
@@ -123,9 +111,8 @@ TRACK_ID_MIN = 1
 TRACK_ID_MAX = 0xFFFF
 SEND_MODES = ("filtered", "raw")
 VELOCITY_PRIORS = ("tracks", "zero")
-_SHARED_MIN_TRACKS = 2  # filtered tracks needed for a shared velocity prior
-_SHARED_MIN_FUSED = 5  # measurements a track's filter has fused before its velocity is shared
-_SHARED_FLOOR_MPS = 0.3  # the least 1-sigma of a shared velocity prior, per axis
+# a shared velocity prior needs this many tracks, each with this many measurements fused; its
+_SHARED_MIN_TRACKS, _SHARED_MIN_FUSED, _SHARED_FLOOR_MPS = 2, 5, 0.3  # 1-sigma is at least this
 
 # Pair scores for the greedy matcher: tier + a value in [0, 1] (higher is better).
 _TIER_NO_3D, _W_3D = 2.0, 0.5
@@ -551,7 +538,6 @@ class Tracker:
                 trk.gated += 1
                 self.gated_total += 1
                 if trk.gated > max(1, self.max_missed):
-                    # the prediction lost the object: start again without assuming how it moves
                     trk.kf, trk.gated, fused = self._new_filter(z, R, t_ns, trk, shared=False), 0, True
             if fused:
                 trk.persistent_sigma_m = self._persistent_sigma_m(t)
@@ -569,9 +555,10 @@ class Tracker:
                           velocity_mps=v, velocity_var=var)
 
     def _shared_velocity(self, t_ns: int, trk: _Track) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
-        """The velocity prior of a new filter for ``trk`` from the other active filtered tracks of
-        its class (see the module docstring): ``(median velocity, variance)`` per axis, or ``(None,
-        None)`` where fewer than ``_SHARED_MIN_TRACKS`` have fused ``_SHARED_MIN_FUSED``."""
+        """``trk``'s velocity prior: the per-axis median velocity at ``t_ns`` of its class's other
+        active tracks (seen or coasting, ``_SHARED_MIN_FUSED`` fused); variance: their spread
+        (1.4826 MAD; a turn's spread too) squared + their median own variance + the floor squared
+        (a walker stays in the gate). ``(None, None)`` under ``_SHARED_MIN_TRACKS`` of them."""
         vs, vars_ = [], []
         for other in self._tracks.values():
             kf = other.kf
