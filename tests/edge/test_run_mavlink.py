@@ -141,14 +141,20 @@ def test_edge_run_mavlink_stream_matches_its_json(tmp_path, capsys, model):
             if d_cm > max_cm:
                 continue
             pos = _position(-math.degrees(math.atan2(y, x)), offset, inc)
-            if abs(pos - round(pos)) * inc < 0.01:  # within 0.01° of a boundary
+            # JSON rounds x and y to 0.1 mm: near the camera that moves the bearing by up to
+            # 1e-4 m / distance (a target 0.4 m away: 0.014°), so closer to a boundary than that
+            # it may lie on either side
+            if abs(pos - round(pos)) * inc < max(0.01, math.degrees(1e-4 / max(math.hypot(x, y), 1e-3))):
                 on_boundary.append(((min(max(round(pos) - 1, 0), 71), min(max(round(pos), 0), 71)), max(d_cm, 20.0)))
                 continue
             i = min(max(math.floor(pos), 0), 71)
             expected[i] = min(expected.get(i, 10**9), max(d_cm, 20.0))
         d = list(obs.distances)
         for i, d_cm in expected.items():
-            assert abs(d[i] - d_cm) <= 1.0, (i, d[i], d_cm)
+            # a target on a boundary may be the nearer one in either of its two sectors
+            near_boundary = [bd for pair, bd in on_boundary if i in pair]
+            assert abs(d[i] - d_cm) <= 1.0 or (near_boundary and abs(d[i] - min(near_boundary)) <= 1.0), \
+                (i, d[i], d_cm)
             n_placed += 1
         for (a, b), d_cm in on_boundary:
             assert min(d[a], d[b]) <= d_cm + 1.0
