@@ -111,8 +111,8 @@ TRACK_ID_MIN = 1
 TRACK_ID_MAX = 0xFFFF
 SEND_MODES = ("filtered", "raw")
 VELOCITY_PRIORS = ("tracks", "zero")
-# a shared velocity prior needs this many tracks, each with this many measurements fused; its
-_SHARED_MIN_TRACKS, _SHARED_MIN_FUSED, _SHARED_FLOOR_MPS = 2, 5, 0.3  # 1-sigma is at least this
+# shared velocity prior: tracks it needs, measurements each has fused, least 1-sigma (m/s)
+_SHARED_MIN_TRACKS, _SHARED_MIN_FUSED, _SHARED_FLOOR_MPS = 2, 5, 0.3
 
 # Pair scores for the greedy matcher: tier + a value in [0, 1] (higher is better).
 _TIER_NO_3D, _W_3D = 2.0, 0.5

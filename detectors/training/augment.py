@@ -249,6 +249,7 @@ def object_crops(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, class_id:
         if x1 < 2 or y1 < 2 or x2 > w - 2 or y2 > h - 2:
             continue
         ix1, iy1, ix2, iy2 = int(round(x1)), int(round(y1)), int(round(x2)), int(round(y2))
+        cw, ch = float(ix2 - ix1), float(iy2 - iy1)
         rel, rel_cls = [], []
         for j, (b, cj) in enumerate(zip(boxes, classes)):
             if j == i or cj == class_id:
@@ -257,7 +258,6 @@ def object_crops(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, class_id:
             ox2, oy2 = min(b[2], ix2), min(b[3], iy2)
             if ox2 <= ox1 or oy2 <= oy1:
                 continue
-            cw, ch = float(ix2 - ix1), float(iy2 - iy1)
             rel.append(((ox1 - ix1) / cw, (oy1 - iy1) / ch, (ox2 - ix1) / cw, (oy2 - iy1) / ch))
             rel_cls.append(cj if cj < 0 else -1 - cj)
         out.append(Crop(image[iy1:iy2, ix1:ix2], np.asarray(rel, np.float64).reshape(-1, 4),
@@ -275,9 +275,9 @@ def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequ
     edge, which a detector must split at their seams instead of merging.
 
     Each pasted face is a ``class_id`` box where at least 40 % of it is inside the image, an
-    ignore box where less is; the ignore regions its crop carries go along, scaled with it. An earlier box more than 60 % covered by the paste is dropped (its
-    object is hidden), one 15-60 % covered becomes an ignore box of its class (its tight box is
-    unknown); ignore boxes stay. Pixel edges in and out, like every box here."""
+    ignore box where less is; the ignore regions its crop carries go along, scaled with it. An
+    earlier box more than 60 % covered by the paste is dropped (its object is hidden), one 15-60 %
+    covered becomes an ignore box of its class (its tight box is unknown); ignore boxes stay. Pixel edges in and out, like every box here."""
     if not crops:
         return image, xyxy, cls
     s_h, s_w = image.shape[:2]
@@ -324,16 +324,11 @@ def paste_wall(image: np.ndarray, xyxy: np.ndarray, cls: np.ndarray, crops: Sequ
     if not new_b:
         return image, xyxy, cls
     keep_b, keep_c = [], []
-    integral = cv2.integral(covered.astype(np.uint8))
     for b, c in zip(np.asarray(xyxy, np.float32).reshape(-1, 4), np.asarray(cls)):
         x1, y1 = int(np.clip(np.floor(b[0]), 0, s_w)), int(np.clip(np.floor(b[1]), 0, s_h))
         x2, y2 = int(np.clip(np.ceil(b[2]), 0, s_w)), int(np.clip(np.ceil(b[3]), 0, s_h))
-        area = (x2 - x1) * (y2 - y1)
-        frac = 0.0 if area <= 0 else float(integral[y2, x2] - integral[y1, x2] - integral[y2, x1] + integral[y1, x1]) / area
-        if c < 0:
-            keep_b.append(b)
-            keep_c.append(c)
-        elif frac <= 0.15:
+        frac = float(covered[y1:y2, x1:x2].mean()) if x2 > x1 and y2 > y1 else 0.0
+        if c < 0 or frac <= 0.15:
             keep_b.append(b)
             keep_c.append(c)
         elif frac <= 0.6:

@@ -440,8 +440,9 @@ def train(args: argparse.Namespace) -> dict:
         real += real_object_images(Path(args.real_objects), names, args.imgsz, args.objects_repeat,
                                    absent=args.objects_absent)
     box_id = names.index("box")
-    crops = paste_crops_of(real[n_tomato_photos:], box_id) if args.paste_p > 0 else []
+    crops = []
     if args.paste_p > 0:
+        crops = paste_crops_of(real[n_tomato_photos:], box_id)
         log.info("pasting carton stacks into %.0f %% of the samples: %d real carton faces",
                  100 * args.paste_p, len(crops))
     synth = SynthCache(Path(args.synth), args.imgsz, with_ignore=not args.no_ignore_boxes)
