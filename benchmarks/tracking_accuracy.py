@@ -35,8 +35,14 @@ the raw ranges (``raw_rel``: median |error| / range), of the tracker's ranges an
 of the last four raw ranges of the same truth object, from its
 fourth measurement on); ``filt4_rms``: the tracker's RMS on the same detections as ``ma4``
 (the frames where the object has four raw ranges, coasted predictions and the first frames of a
-track left out, as ma4 leaves them out); ``1s``/``2s``: share of raw and of filtered errors within 1 and 2 sigma
-of the sigma sent with them; ``sw_100``: track id changes per truth object per 100 frames in
+track left out, as ma4 leaves them out); ``pers_rms``: the persistent part of the raw error, the
+RMS over the raw ranges of each truth object's mean raw error: what would remain if each
+object's ranges were averaged over all its frames. The error sources that stay with an object
+from frame to frame (its own size against the class's, a yaw its box cannot show, the floor's
+slope under it) make it; a filter of one object's ranges does not remove them, so
+``pers_rms / raw_rms`` is about the lowest filtered-to-raw ratio any such filter reaches;
+``1s``/``2s``: share of raw and of filtered errors within 1 and 2 sigma of the sigma sent with
+them; ``sw_100``: track id changes per truth object per 100 frames in
 which it was tracked; ``ok``: share of detections ranged; ``n``: raw ranges. Each figure is the
 median over the seeds.
 """
@@ -216,6 +222,7 @@ class Tally:
     filtered: list = field(default_factory=list)
     ma4: list = field(default_factory=list)
     filtered4: list = field(default_factory=list)  # the tracker's error where ma4 has one (same object, frame)
+    by_object: dict = field(default_factory=lambda: defaultdict(list))  # truth object id -> its raw errors
     detections: int = 0
     ranged: int = 0
     switches: int = 0
@@ -259,6 +266,7 @@ class MethodRun:
             tally.ranged += 1
             err = t.range_m - truth_range[oid]
             tally.raw.append((err, t.sigma_m))
+            tally.by_object[oid].append(err)
             tally.rel.append(abs(err) / truth_range[oid])
             recent = self._recent[oid]
             recent.append(t.range_m)
@@ -312,10 +320,19 @@ def _cover(errs: list, k: float) -> Optional[float]:
     return float(np.mean([abs(e) <= k * s for e, s in with_sigma])) if with_sigma else None
 
 
+def _persistent_rms(by_object: dict) -> Optional[float]:
+    """RMS over all raw ranges of each one's object's mean raw error."""
+    errs = [e for e in by_object.values() if e]
+    if not errs:
+        return None
+    return float(np.sqrt(sum(len(e) * np.mean(e) ** 2 for e in errs) / sum(len(e) for e in errs)))
+
+
 def figures(t: Tally) -> dict[str, Optional[float]]:
     return {
         "n": float(len(t.raw)),
         "raw_rms": _rms(t.raw), "raw_med": _med(t.raw), "raw_rel": float(np.median(t.rel)) if t.rel else None,
+        "pers_rms": _persistent_rms(t.by_object),
         "filt_rms": _rms(t.filtered), "filt_med": _med(t.filtered),
         "ma4_rms": _rms(t.ma4), "ma4_med": _med(t.ma4), "filt4_rms": _rms(t.filtered4),
         "raw_1s": _cover(t.raw, 1), "raw_2s": _cover(t.raw, 2),
@@ -350,7 +367,7 @@ def run_sequence(scene: str, seed: int, frames: int, args, camera_detector=None)
 
 
 COLUMNS = (("n", "{:6.0f}"), ("raw_rms", "{:8.3f}"), ("raw_med", "{:8.3f}"), ("raw_rel", "{:7.1%}"),
-           ("filt_rms", "{:8.3f}"),
+           ("pers_rms", "{:8.3f}"), ("filt_rms", "{:8.3f}"),
            ("filt_med", "{:8.3f}"), ("ma4_rms", "{:8.3f}"), ("ma4_med", "{:8.3f}"), ("filt4_rms", "{:9.3f}"), ("raw_1s", "{:6.0%}"),
            ("raw_2s", "{:6.0%}"), ("filt_1s", "{:7.0%}"), ("filt_2s", "{:7.0%}"), ("sw_100", "{:7.2f}"),
            ("ok", "{:5.0%}"))

@@ -153,6 +153,18 @@ def test_oracle_detector_jitters_cuts_and_drops(cam):
     assert len(none) == 0
 
 
+def test_persistent_rms_is_the_rms_of_each_objects_mean_error():
+    bench = _benchmark()
+    # object 1 is always 1 m off (persistent), object 2 alternates +-2 m (averages out)
+    assert bench._persistent_rms({1: [1.0, 1.0, 1.0], 2: [2.0, -2.0]}) == pytest.approx(np.sqrt(3 / 5))
+    rng = np.random.default_rng(0)
+    noise = {k: list(rng.normal(0.0, 1.0, 400)) for k in range(5)}
+    assert bench._persistent_rms(noise) < 0.1  # frame-to-frame noise leaves about 1/sqrt(400)
+    biased = {k: [b] * 7 for k, b in enumerate((0.3, -0.5, 0.2))}
+    assert bench._persistent_rms(biased) == pytest.approx(np.sqrt(np.mean(np.square([0.3, -0.5, 0.2]))))
+    assert bench._persistent_rms({}) is None
+
+
 def test_benchmark_smoke(capsys):
     bench = _benchmark()
     assert bench.main(["--scenes", "agv", "--seeds", "0", "--frames", "4"]) == 0
