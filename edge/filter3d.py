@@ -31,6 +31,7 @@ import numpy as np
 #: chi-square 3 dof quantiles: P(d2 <= q) for a consistent measurement
 CHI2_3DOF_99 = 11.345
 CHI2_3DOF_999 = 16.266
+RESTART_SIGMA_RATIO = 3.0  # see CVFilter3D.could_replace
 
 
 def kf_predict(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -127,6 +128,7 @@ class CVFilter3D:
         self.x = np.concatenate([np.asarray(xyz_m, dtype=np.float64), np.zeros(3)])
         self.P = np.zeros((6, 6))
         self.P[:3, :3] = np.asarray(R, dtype=np.float64)
+        self.last_R = self.P[:3, :3].copy()  # the last fused measurement's covariance
         self.P[3:, 3:] = np.eye(3) * float(speed_sigma_mps) ** 2
         if velocity_mps is not None and velocity_var is not None:
             self.x[3:] = np.asarray(velocity_mps, dtype=np.float64)
@@ -168,7 +170,18 @@ class CVFilter3D:
             return False
         self.x, self.P = _fuse(self.x, self.P, y, S, _H, R)
         self.n_fused += 1
+        self.last_R = R
         return True
+
+    def could_replace(self, z_m: Sequence[float], R: np.ndarray, camera_robot_m: Sequence[float]) -> bool:
+        """Whether a measurement is sure enough to start over from: its sigma along its line of
+        sight at most ``RESTART_SIGMA_RATIO`` times the larger of the state's and the last fused
+        measurement's there. A gated measurement far less sure than those the track was built on
+        (a half-hidden box, whose range the ranger knows to be poor) shows nothing about whether
+        the prediction lost the object."""
+        u, _ = line_of_sight(z_m, camera_robot_m)
+        ref = max(float(u @ self.P[:3, :3] @ u), float(u @ self.last_R @ u))
+        return float(u @ np.asarray(R, dtype=np.float64) @ u) <= RESTART_SIGMA_RATIO ** 2 * ref
 
 
 def range_sigma_m(position_m: np.ndarray, position_cov: np.ndarray, camera_robot_m: Sequence[float]) -> tuple[float, float]:

@@ -75,7 +75,9 @@ tracks are in view, and on a restart after gating) at zero with ``speed_sigma_mp
 ``send: filtered`` the filter's position, its range from the camera and the range's 1-sigma are sent; a target without a position this frame is sent as measured (unknown), its
 track goes on by box. A track whose measurements were gated for more than ``max_missed`` frames
 in a row (at least one) restarts its filter from the measurement, its velocity at zero with
-``speed_sigma_mps``: the prediction had lost the object. A missed track with a filter is coasted: sent as predicted (``FLAG_PREDICTED``, status
+``speed_sigma_mps``: the prediction had lost the object; but a measurement far less sure than the
+track's own (:meth:`CVFilter3D.could_replace`: a half-hidden box) does so only after three times
+as many. A missed track with a filter is coasted: sent as predicted (``FLAG_PREDICTED``, status
 ``predicted``, with its last detection's box, class, confidence and method) for up to
 ``max_missed`` frames, then it ends; but only once its filter has fused ``_COAST_AFTER``
 measurements (before that its velocity rests on a few noisy differences and its prediction is
@@ -239,8 +241,7 @@ class Tracker:
                               f"({max_missed})")
         if isinstance(first_track_id, bool) or not isinstance(first_track_id, int) \
                 or not TRACK_ID_MIN <= first_track_id <= TRACK_ID_MAX:
-            raise ConfigError(
-                f"Tracker first_track_id: {first_track_id!r} is not in {TRACK_ID_MIN}..{TRACK_ID_MAX}")
+            raise ConfigError(f"Tracker first_track_id: {first_track_id!r} is not in {TRACK_ID_MIN}..{TRACK_ID_MAX}")
         if send not in SEND_MODES:
             raise ConfigError(f"tracking.send: {send!r} is not one of {', '.join(SEND_MODES)}")
         if velocity_prior not in VELOCITY_PRIORS:
@@ -259,9 +260,7 @@ class Tracker:
         self.gate_chi2 = _check_positive("gate_chi2", gate_chi2)
         self.max_missed = max_missed
         self.keep_lost_frames = keep_lost_frames
-        self.filter = bool(filter)
-        self.send = send
-        self.predict_to_send = bool(predict_to_send)
+        self.filter, self.send, self.predict_to_send = bool(filter), send, bool(predict_to_send)
         self.mount = mount if mount is not None else MountPose()
         self._camera_m = self.mount.t_robot_m
         self._clock_ns = clock_ns
@@ -537,7 +536,8 @@ class Tracker:
                 fused = False
                 trk.gated += 1
                 self.gated_total += 1
-                if trk.gated > max(1, self.max_missed):
+                n = max(1, self.max_missed)
+                if trk.gated > n and (trk.kf.could_replace(z, R, self._camera_m) or trk.gated > 3 * n):
                     trk.kf, trk.gated, fused = self._new_filter(z, R, t_ns, trk, shared=False), 0, True
             if fused:
                 trk.persistent_sigma_m = self._persistent_sigma_m(t)

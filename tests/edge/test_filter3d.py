@@ -163,3 +163,28 @@ def test_a_young_filter_fuses_everything_then_gates():
     assert kf.mahalanobis2([0.55, 0.0, 0.0], R) > CHI2_3DOF_99  # outside the gate it does not apply yet
     assert kf.update([0.55, 0.0, 0.0], R, 133_333_333) and kf.n_fused == 3
     assert kf.update([0.70, 0.0, 0.0], R, 200_000_000) is False
+
+
+def test_could_replace_compares_the_line_of_sight_sigma_with_the_tracks_own():
+    # A filter started from one measurement: state and last measurement both have a 0.5 m range
+    # sigma along x (the line of sight from CAMERA_M) and 0.05 m across it.
+    z0 = CAMERA_M + np.array([8.0, 0.0, 0.0])
+    R0 = measurement_covariance(z0, CAMERA_M, 0.5, math.radians(0.36))
+    kf = CVFilter3D(z0, R0, 0, accel_sigma_mps2=0.5, speed_sigma_mps=1.0)
+    # up to 3 x 0.5 = 1.5 m along the line of sight may replace it, whatever its width across
+    assert kf.could_replace(z0, measurement_covariance(z0, CAMERA_M, 1.49, math.radians(5.0)), CAMERA_M)
+    assert not kf.could_replace(z0, measurement_covariance(z0, CAMERA_M, 1.51, math.radians(0.1)), CAMERA_M)
+    # the line of sight is the new measurement's: 0.5 m along y is 0.5 m across x
+    side = CAMERA_M + np.array([0.0, 8.0, 0.0])
+    R_side = measurement_covariance(side, CAMERA_M, 1.0, math.radians(0.36))
+    assert not kf.could_replace(side, R_side, CAMERA_M)  # 1.0 > 3 x 0.05
+    # after many precise measurements the state is far surer than one of them; the last fused
+    # measurement's own sigma is then the reference, so an object that really jumped can restart
+    rng = np.random.default_rng(5)
+    R = measurement_covariance(z0, CAMERA_M, 0.1, math.radians(0.3))
+    for k in range(1, 60):
+        kf.update(rng.multivariate_normal(z0, R), R, round(k * FRAME_S * 1e9))
+    u, _ = line_of_sight(z0, CAMERA_M)
+    assert math.sqrt(u @ kf.position_cov @ u) < 0.05
+    assert kf.could_replace(z0 * 1.5, measurement_covariance(z0 * 1.5, CAMERA_M, 0.29, math.radians(0.3)), CAMERA_M)
+    assert not kf.could_replace(z0, measurement_covariance(z0, CAMERA_M, 0.31, math.radians(0.3)), CAMERA_M)

@@ -446,6 +446,34 @@ def test_repeatedly_gated_track_restarts_its_filter():
     assert outs[2].range_m == pytest.approx(9.0, abs=1e-6)
 
 
+def test_a_half_hidden_box_does_not_restart_the_filter_until_three_times_max_missed():
+    # A converged track at 6 m; an occluder then cuts its box for a while: the ranger gives far
+    # too long ranges with a sigma to match (20 m) and the cut moves the box centre aside,
+    # outside the gate. Such measurements are far less sure than the track's (0.1 m): the filter
+    # keeps predicting the object where it is, for up to 3 x max_missed gated frames; then, the
+    # object still not back, it starts over from the measurement.
+    tr = Tracker(max_missed=2)
+    truth = np.array([6.0, 0.0, 0.0])
+    for k in range(10):
+        tr.update([at(truth)], (k + 1) * FRAME_NS)
+    cut = np.array([10.0, 3.0, 0.0])
+    outs = [tr.update([at(truth, xyz_robot=cut, sigma_m=20.0)], (11 + j) * FRAME_NS)[0] for j in range(7)]
+    assert [o.track_id for o in outs] == [1] * 7
+    assert tr.gated_total == 7
+    for o in outs[:6]:
+        assert o.range_m == pytest.approx(6.0, abs=0.05) and o.sigma_m < 0.2
+    assert outs[6].range_m == pytest.approx(float(np.linalg.norm(cut)), abs=1e-6)
+    # Back in full view before that, the object is fused again by the same filter.
+    tr = Tracker(max_missed=2)
+    for k in range(10):
+        tr.update([at(truth)], (k + 1) * FRAME_NS)
+    for j in range(5):
+        tr.update([at(truth, xyz_robot=cut, sigma_m=20.0)], (11 + j) * FRAME_NS)
+    (back,) = tr.update([at(truth)], 16 * FRAME_NS)
+    assert tr.gated_total == 5 and back.track_id == 1
+    assert back.range_m == pytest.approx(6.0, abs=0.02) and back.sigma_m < 0.1
+
+
 def test_coasting_sends_predictions_flagged_then_the_track_dies():
     # An object at 1 m/s along x is seen for 30 frames, then missed: it is sent predicted for
     # max_missed frames (moving on at its velocity), then the track ends (keep_lost_frames is max_missed).
