@@ -1,13 +1,17 @@
-"""PnP against known_size on the simulator's warehouse labels (their printed code regions: EAN-13
+"""PnP against known_size on the simulator's labels (their printed code regions: EAN-13
 barcodes with digits, QR-like symbols), with the truth boxes and each label's true size.
 
-    python benchmarks/pnp_labels.py [--seeds 30] [--width 640] [--min-side-px 0]
+    python benchmarks/pnp_labels.py [--layout warehouse|turned] [--seeds 30] [--width 640] [--min-side-px 0]
+
+``--layout warehouse``: the warehouse scenes (labels on shelf beams, boxes and pillars, 1-16 m);
+``turned``: :func:`sim.turned_labels_scene`, six labels 0.5-1.6 m from a level camera 1 m up,
+each turned by up to 60 degrees from facing it (shelf labels seen from an aisle).
 
 For every label in view, whole (at least 95 % seen, not cut by the border), both methods range
 its truth box (``sim.truth``: the tight box of the code region's outline through the lens) with
 the label's own width and height; the truth is the distance to the label's centre. The turn is
 the angle between the label's normal and its line of sight. Printed per method and turn bin:
-the count, the median and 90th percentile of |range error| in per cent, and the share within 1
+the count, the mean, median and 90th percentile of |range error| in per cent, and the share within 1
 and 2 sigma; ``pnp`` is what the method sends (known_size where it falls back), ``pnp corners``
 the boxes where the corners were found, with ``known_size`` on those same boxes beside it, and
 the fallback reasons. ``--width`` renders with the sim camera scaled to that width (more pixels
@@ -31,20 +35,25 @@ from edge.camera_model import CameraModel  # noqa: E402
 from edge.ranging import KnownSizeRanger, ObjectShape  # noqa: E402
 from edge.ranging.pnp import PnPRanger  # noqa: E402
 from edge.types import Frame  # noqa: E402
-from sim import default_mount, make_scene  # noqa: E402
+from edge.camera_model import MountPose  # noqa: E402
+from sim import default_mount, make_scene, turned_labels_scene  # noqa: E402
 
 BINS = ((0, 15), (15, 30), (30, 45), (45, 60), (60, 90))
 SIGMA_PX = 1.0  # the box-edge noise of known_size (and of pnp's fallback): the config's default
 
-def collect(seeds: int, width: int, min_side_px: float):
+TURNED_MOUNT = MountPose(z_m=1.0, pitch_deg=0.0)
+
+
+def collect(seeds: int, width: int, min_side_px: float, layout: str = "warehouse"):
     base = CameraModel.from_yaml(ROOT / "config" / "sim_camera.yaml")
     w0, h0 = base.image_size_wh
     camera = base.scaled_to(width, int(round(h0 * width / w0)))
-    mount = default_mount("warehouse")
+    mount = default_mount("warehouse") if layout == "warehouse" else TURNED_MOUNT
     rows = []
     fallbacks = Counter()
     for seed in range(seeds):
-        scene = make_scene("warehouse", seed, camera, mount)
+        scene = (make_scene("warehouse", seed, camera, mount) if layout == "warehouse"
+                 else turned_labels_scene(seed, camera, mount))
         image, truths = scene.render(0.0)
         frame = Frame(image, 0, seed)
         for t in truths:
@@ -76,7 +85,8 @@ def _line(name: str, errs: list) -> str:
         return f"  {name:12s}    0"
     e = np.array([abs(v) for v, _ in errs])
     s = np.array([sg for _, sg in errs])
-    return (f"  {name:12s} {len(e):4d}  median {np.median(e):6.2f} %  p90 {np.percentile(e, 90):6.2f} %  "
+    return (f"  {name:12s} {len(e):4d}  mean {np.mean(e):6.2f} %  median {np.median(e):6.2f} %  "
+            f"p90 {np.percentile(e, 90):6.2f} %  "
             f"within 1 sigma {100 * np.mean(e <= s):5.1f} %  2 sigma {100 * np.mean(e <= 2 * s):5.1f} %")
 
 
@@ -85,9 +95,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--min-side-px", type=float, default=0.0)
+    ap.add_argument("--layout", choices=("warehouse", "turned"), default="warehouse")
     args = ap.parse_args(argv)
-    rows, fallbacks = collect(args.seeds, args.width, args.min_side_px)
-    print(f"warehouse seeds 0-{args.seeds - 1}, {args.width} px wide, {len(rows)} labels; "
+    rows, fallbacks = collect(args.seeds, args.width, args.min_side_px, args.layout)
+    print(f"{args.layout} seeds 0-{args.seeds - 1}, {args.width} px wide, {len(rows)} labels; "
           f"fallbacks: {dict(fallbacks)}")
     for bin_ in BINS + (None,):
         lo, hi = bin_ if bin_ else (None, None)

@@ -351,6 +351,38 @@ def default_mount(kind: str) -> MountPose:
     return _DEFAULT_MOUNTS[kind]
 
 
+def turned_labels_scene(seed: int, camera: CameraModel, mount: MountPose, *, turn_max_deg: float = 60.0,
+                        dist_m: tuple[float, float] = (0.5, 1.6), **opts) -> SimScene:
+    """Six labels (code region on a sticker on a grey board, upright) in a 3 x 2 grid in front of
+    the camera at ``dist_m`` from it, each turned about the vertical by a random angle up to
+    ``turn_max_deg`` either way from facing the camera; a wall behind. The shelf-label view
+    that PnP is for (``benchmarks/pnp_labels.py --layout turned``). ``opts`` as
+    :func:`make_scene`'s camera effects."""
+    rng = np.random.default_rng([int(seed), 77])
+    b = _Builder(rng, camera, mount)
+    cam = mount.t_robot_m
+    yaw = math.radians(mount.yaw_deg)
+    for col in (-1, 0, 1):
+        for row in (-1, 1):
+            dist = rng.uniform(*dist_m)
+            az = yaw + col * 0.3 * b.half_hfov
+            c = cam + dist * np.array([math.cos(az), math.sin(az), 0.0]) + np.array([0.0, 0.0, row * 0.18 * dist])
+            turn = math.radians(rng.uniform(0.0, turn_max_deg)) * rng.choice([-1.0, 1.0])
+            n = rot_z(turn) @ normalize((cam - c) * np.array([1.0, 1.0, 0.0]))
+            v = np.array([0.0, 0.0, -1.0])
+            u = normalize(cross3(v, n))
+            lw = rng.uniform(0.07, 0.12)
+            lh = lw * rng.uniform(0.5, 0.9)
+            b.prims.append(Plate(-1, c - n * 0.002, u, v, lw * 0.8, lh * 0.8, "rect",
+                                 np.array([0.5, 0.55, 0.6], np.float32) * rng.uniform(0.6, 1.2), None, 0.0))
+            _add_label(b, c, u, v, lw, lh, code_p=1.0)
+    fwd = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    side = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+    b.prims.append(Plate(-1, cam * np.array([1, 1, 0]) + fwd * 6.0 + np.array([0, 0, 2.0]), -side,
+                         np.array([0, 0, -1.0]), 20.0, 4.0, "rect", np.ones(3, np.float32) * 0.8, wall_texture(), 20.0))
+    return scene_of("warehouse", seed, b, {"floor_kind": "warehouse", "sky": (0.55, 0.55, 0.55), "rail_x": 0.0}, opts)
+
+
 def make_scene(kind: str, seed: int, camera: CameraModel, mount: MountPose, **opts) -> SimScene:
     """Build a scene of ``kind`` (``greenhouse`` or ``warehouse``) deterministically from ``seed``.
 

@@ -540,3 +540,29 @@ def test_warehouse_labels_are_the_printed_code_region(cam) -> None:
             assert 0.2 < dark < 0.8, f"seed {seed}: ink share {dark:.2f} is not a code's"
             checked += 1
     assert checked >= 3
+
+
+def test_turned_labels_scene_places_six_upright_labels_turned_within_the_limit(cam):
+    mount = MountPose(z_m=1.0, pitch_deg=0.0)
+    turns, seen = [], 0
+    for seed in range(6):
+        scene = sim.turned_labels_scene(seed, cam, mount, turn_max_deg=50.0, dist_m=(0.6, 1.2))
+        image, truths = scene.render(0.0)
+        labels = [t for t in truths if t.class_name == "label"]
+        assert len(labels) == 6 and image.shape[:2] == (cam.image_size_wh[1], cam.image_size_wh[0])
+        for t in labels:
+            centre = np.array(t.centre_cam_m)
+            r = float(np.linalg.norm(centre))
+            # the camera is 1 m up and the rows 0.18 r above and below it, so the range is the
+            # horizontal distance times up to sqrt(1 + 0.18^2); the code sits up to 3 cm off its
+            # sticker's centre
+            assert 0.6 - 0.03 <= r <= 1.2 * math.hypot(1.0, 0.18) + 0.03
+            normal = np.array(t.normal_cam)
+            assert abs(normal[1]) < 1e-9  # upright: the normal is level (camera y is down, camera level)
+            # the turn from facing the camera, measured in the level plane
+            flat = np.array([centre[0], 0.0, centre[2]])
+            turns.append(math.degrees(math.acos(min(1.0, float(-normal @ flat) / np.linalg.norm(flat)))))
+            seen += t.box_xyxy is not None and t.seen_fraction > 0.95
+    # (seen from the code's centre rather than the sticker's: within a degree or two of the draw)
+    assert max(turns) <= 52.0 and max(turns) > 35.0 and min(turns) < 15.0
+    assert seen >= 30  # nearly all of the 36 in view and whole
