@@ -2,6 +2,7 @@
 barcodes with digits, QR-like symbols), with the truth boxes and each label's true size.
 
     python benchmarks/pnp_labels.py [--layout warehouse|turned] [--seeds 30] [--width 640] [--min-side-px 0]
+        [--box-noise-px 0]
 
 ``--layout warehouse``: the warehouse scenes (labels on shelf beams, boxes and pillars, 1-16 m);
 ``turned``: :func:`sim.turned_labels_scene`, six labels 0.5-1.6 m from a level camera 1 m up,
@@ -15,7 +16,9 @@ the count, the mean, median and 90th percentile of |range error| in per cent, an
 and 2 sigma; ``pnp`` is what the method sends (known_size where it falls back), ``pnp corners``
 the boxes where the corners were found, with ``known_size`` on those same boxes beside it, and
 the fallback reasons. ``--width`` renders with the sim camera scaled to that width (more pixels
-per label); ``--min-side-px`` keeps labels whose box is at least that big.
+per label); ``--min-side-px`` keeps labels whose box is at least that big; ``--box-noise-px``
+adds Gaussian noise of that 1-sigma to each box edge (a detector's boxes are not the truth), and
+both methods then take it as their ``sigma_px`` (at least 1 px).
 """
 
 from __future__ import annotations
@@ -44,13 +47,14 @@ SIGMA_PX = 1.0  # the box-edge noise of known_size (and of pnp's fallback): the 
 TURNED_MOUNT = MountPose(z_m=1.0, pitch_deg=0.0)
 
 
-def collect(seeds: int, width: int, min_side_px: float, layout: str = "warehouse"):
+def collect(seeds: int, width: int, min_side_px: float, layout: str = "warehouse", box_noise_px: float = 0.0):
     base = CameraModel.from_yaml(ROOT / "config" / "sim_camera.yaml")
     w0, h0 = base.image_size_wh
     camera = base.scaled_to(width, int(round(h0 * width / w0)))
     mount = default_mount("warehouse") if layout == "warehouse" else TURNED_MOUNT
     rows = []
     fallbacks = Counter()
+    noise = np.random.default_rng(12345)
     for seed in range(seeds):
         scene = (make_scene("warehouse", seed, camera, mount) if layout == "warehouse"
                  else turned_labels_scene(seed, camera, mount))
@@ -62,12 +66,14 @@ def collect(seeds: int, width: int, min_side_px: float, layout: str = "warehouse
             box = np.array(t.box_xyxy)
             if min(box[2] - box[0], box[3] - box[1]) < min_side_px:
                 continue
+            box = box + noise.normal(0.0, box_noise_px, 4) if box_noise_px > 0 else box
             w, h, _ = t.size_m
             centre = np.array(t.centre_cam_m)
             truth = float(np.linalg.norm(centre))
             turn = math.degrees(math.acos(min(1.0, abs(float(np.dot(t.normal_cam, -centre / truth))))))
-            out = PnPRanger(camera, w, h, mount, sigma_px=SIGMA_PX).solve(box, frame)
-            known = KnownSizeRanger(camera, ObjectShape("plate", w, h), mount, sigma_px=SIGMA_PX).estimate(box)
+            sigma_px = max(SIGMA_PX, box_noise_px)
+            out = PnPRanger(camera, w, h, mount, sigma_px=sigma_px).solve(box, frame)
+            known = KnownSizeRanger(camera, ObjectShape("plate", w, h), mount, sigma_px=sigma_px).estimate(box)
             fallbacks[out.fallback or "none"] += 1
             rows.append((turn, out.fallback is None, _err(out.result, truth), _err(known, truth)))
     return rows, fallbacks
@@ -96,9 +102,12 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--min-side-px", type=float, default=0.0)
     ap.add_argument("--layout", choices=("warehouse", "turned"), default="warehouse")
+    ap.add_argument("--box-noise-px", type=float, default=0.0,
+                    help="add this Gaussian noise (px, 1 sigma) to each truth box edge; sigma_px follows it")
     args = ap.parse_args(argv)
-    rows, fallbacks = collect(args.seeds, args.width, args.min_side_px, args.layout)
-    print(f"{args.layout} seeds 0-{args.seeds - 1}, {args.width} px wide, {len(rows)} labels; "
+    rows, fallbacks = collect(args.seeds, args.width, args.min_side_px, args.layout, args.box_noise_px)
+    print(f"{args.layout} seeds 0-{args.seeds - 1}, {args.width} px wide, box noise {args.box_noise_px:g} px, "
+          f"{len(rows)} labels; "
           f"fallbacks: {dict(fallbacks)}")
     for bin_ in BINS + (None,):
         lo, hi = bin_ if bin_ else (None, None)

@@ -127,6 +127,16 @@ def face_axes_camera(centres: np.ndarray) -> np.ndarray:
     return np.stack([e_w, e_h, -a], axis=1)
 
 
+def turned_axes(axes: np.ndarray, yaw_rad, m: int) -> np.ndarray:
+    """(M, 3, 3) face axes ``axes`` ((3, 3) or (M, 3, 3)) turned by ``yaw_rad`` (M,) about their
+    height axis e_h: e_w' = cos·e_w + sin·e_n, e_n' = cos·e_n - sin·e_w."""
+    ax = np.broadcast_to(np.asarray(axes, dtype=np.float64), (m, 3, 3))
+    c = np.cos(np.asarray(yaw_rad, dtype=np.float64)).reshape(m, 1)
+    s = np.sin(np.asarray(yaw_rad, dtype=np.float64)).reshape(m, 1)
+    e_w, e_h, e_n = ax[:, 0], ax[:, 1], ax[:, 2]
+    return np.stack([c * e_w + s * e_n, e_h, c * e_n - s * e_w], axis=1)
+
+
 class SphereRings:
     """The silhouettes of spheres of centres C (M, 3) and radii r (M,) seen from the optical
     centre: the circles of tangent points of the tangent cones, in the planes normal to the lines
@@ -310,15 +320,18 @@ class OutlineModel:
             return np.broadcast_to(self._robot_axes, (len(c), 3, 3))
         return face_axes_camera(c)
 
-    def curves(self, centres: np.ndarray, width_m, height_m):
-        """The outline's curves: ``SphereRings`` or ``EdgeSets`` for M candidates."""
+    def curves(self, centres: np.ndarray, width_m, height_m, yaw_rad=None):
+        """The outline's curves: ``SphereRings`` or ``EdgeSets`` for M candidates; ``yaw_rad``
+        (M,) turns each plate or cuboid face about its height axis (from e_w towards e_n)."""
         c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
         if self.shape.shape == "sphere":
             return SphereRings(c, np.asarray(width_m, dtype=np.float64) / 2.0)
         axes = self._robot_axes if self.shape.facing == "robot" else face_axes_camera(c)
+        if yaw_rad is not None:
+            axes = turned_axes(axes, yaw_rad, len(c))
         return EdgeSets(box_corners(c, axes, width_m, height_m, self._depth), self._edges)
 
-    def boxes(self, centres: np.ndarray, width_m, height_m) -> np.ndarray:
+    def boxes(self, centres: np.ndarray, width_m, height_m, yaw_rad=None) -> np.ndarray:
         if self.shape.shape == "sphere":
             return box_of_curves(self.lens, self.curves(centres, width_m, height_m), self._cos_sin, self._phi)
-        return box_of_curves(self.lens, self.curves(centres, width_m, height_m), self._t, self._t)
+        return box_of_curves(self.lens, self.curves(centres, width_m, height_m, yaw_rad), self._t, self._t)

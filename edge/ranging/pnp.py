@@ -31,7 +31,14 @@ assumes; its four corners fix the whole pose instead. Per box:
 small, a quad that does not fill the box) or the fit is bad (reprojection error over
 ``MAX_REPROJ_PX``, a degenerate pose), the box is ranged by ``known_size`` as a plate of
 ``width_m`` x ``height_m`` (the entry's ``facing``, ``sigma_px`` and ``size_sigma_rel``) and the
-result says so: its ``method`` is ``known_size`` (wire code 1), not ``pnp`` (6).
+result says so: its ``method`` is ``known_size`` (wire code 1), not ``pnp`` (6). A label box
+narrower than that facing plate's (its aspect below the plate's by more than ``TURN_TOL_SIGMAS``
+of the noise ``sigma_px`` puts on it) is a label turned about its vertical: the plate is then
+refitted with an unknown yaw, its outline's box through the lens matched to the four box edges
+by Gauss-Newton over (x_n, y_n, Z, yaw) from both turns (+-acos of the aspect ratio). Four edges,
+four unknowns: the box tells how far it is turned, barely which way, so the range is the mean of
+the fits that match the box, half their difference part of its sigma (the Jacobian's, with
+``sigma_px``, plus ``size_sigma_rel``).
 :meth:`PnPRanger.solve` gives the full pose, the corners and the reason of a fallback.
 """
 
@@ -45,9 +52,10 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.lazy import cv2 as _cv2
-from edge.ranging.base import DEFAULT_SIGMA_PX, BatchedRanger, check_frame, parse_boxes
+from edge.ranging.base import (DEFAULT_SIGMA_PX, BatchedRanger, check_frame, gauss_newton_many, parse_boxes,
+                               range_sigma_from_jacobian)
 from edge.ranging.known_size import KnownSizeRanger
-from edge.ranging.outline import ObjectShape
+from edge.ranging.outline import ObjectShape, OutlineModel
 from edge.types import Frame, RangeResult
 
 METHOD = "pnp"
@@ -58,6 +66,8 @@ MAX_REPROJ_REL = 0.01  # ... or this share of the quad's size, whichever is larg
 BOX_MISMATCH_REL = 0.06  # the quad's box may differ from the detection box by this share of its size ...
 BOX_MISMATCH_PX = 1.5  # ... or this many pixels, whichever is larger
 CORNER_SIGMA_FLOOR_PX = 0.5  # corner noise never assumed below this (blur, JPEG, ink spread; see docs/ranging.md)
+TURN_TOL_SIGMAS = 2.0  # a fallback box this many noise sigmas narrower than the facing plate's is fitted turned
+FIT_PX = 0.05  # a turned plate's fit must match the box to this (4 edges, 4 unknowns: exactly)
 _MIN_EDGE_POINTS = 5
 _PROFILE_STEP_PX = 0.25
 _EDGE_DEPTH_REL = 0.12  # a dark feature is ink when at least this share of the contrast deep
@@ -121,8 +131,9 @@ class PnPRanger(BatchedRanger):
         self.camera = camera
         self.width_m, self.height_m = float(width_m), float(height_m)
         self.size_sigma_rel = float(size_sigma_rel)
-        self.fallback = KnownSizeRanger(camera, ObjectShape("plate", width_m, height_m, facing=facing), mount,
-                                        sigma_px=sigma_px, size_sigma_rel=size_sigma_rel)
+        plate = ObjectShape("plate", width_m, height_m, facing=facing)
+        self.fallback = KnownSizeRanger(camera, plate, mount, sigma_px=sigma_px, size_sigma_rel=size_sigma_rel)
+        self._outline = OutlineModel(camera, plate, mount)
 
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         return [o.result for o in self.solve_many(boxes_xyxy, frame)]
@@ -143,13 +154,69 @@ class PnPRanger(BatchedRanger):
             poses.append(pose)
             reasons.append(why)
         back = [i for i, p in enumerate(poses) if p is None]
-        fallback = dict(zip(back, self.fallback.estimate_many(boxes[back], frame))) if back else {}
+        fallback = dict(zip(back, self._turned(boxes[back], self.fallback.estimate_many(boxes[back], frame)))) if back else {}
         out = []
         for i, pose in enumerate(poses):
             if pose is None:
                 out.append(PnPOutcome(fallback[i], None, reasons[i]))
             else:
                 out.append(PnPOutcome(RangeResult(METHOD, "ok", pose.tvec, pose.sigma_m, sigma_frame_m=pose.sigma_frame_m), pose, None))
+        return out
+
+    def _turned(self, boxes: np.ndarray, results: list[RangeResult]) -> list[RangeResult]:
+        """The fallback's results for boxes (K, 4), each box narrower than the facing plate's
+        (its aspect below the plate's by more than ``TURN_TOL_SIGMAS`` of the edges' noise)
+        refitted as the plate turned about its height axis by an unknown yaw (module docstring)."""
+        idx = [i for i, r in enumerate(results) if r.ok]
+        if not idx:
+            return results
+        b = boxes[idx]
+        c0 = np.array([results[i].xyz_cam_m for i in idx], np.float64)
+        w, h = self.width_m, self.height_m
+        facing = self._outline.boxes(c0, w, h)
+        bw, bh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+        fw, fh = facing[:, 2] - facing[:, 0], facing[:, 3] - facing[:, 1]
+        ratio = (bw / bh) / (fw / fh)
+        tol = TURN_TOL_SIGMAS * math.sqrt(2.0) * self.fallback.sigma_px * np.hypot(1.0 / bw, 1.0 / bh)
+        sel = np.nonzero(np.isfinite(ratio) & (ratio < 1.0 - tol))[0]
+        if len(sel) == 0:
+            return results
+        yaw0 = np.arccos(np.clip(ratio[sel], 0.05, 1.0))
+        z0 = c0[sel, 2] * fh[sel] / bh[sel]  # the depth whose facing plate has the box's height
+        start = np.column_stack([c0[sel, 0] / c0[sel, 2], c0[sel, 1] / c0[sel, 2], z0, yaw0])
+        start = np.concatenate([start, start * np.array([1.0, 1.0, 1.0, -1.0])])  # either way round
+        obs = np.concatenate([b[sel], b[sel]])
+
+        def predict(P):
+            centres = P[:, 2:3] * np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
+            return self._outline.boxes(centres, w, h, P[:, 3])
+
+        p, J, r, ok = gauss_newton_many(
+            predict, start, obs,
+            steps=lambda P: 1e-6 * np.column_stack([np.ones(len(P)), np.ones(len(P)), P[:, 2], np.ones(len(P))]),
+            valid=lambda P: (P[:, 2] > 0) & (np.abs(P[:, 3]) < math.pi / 2 - 1e-3))
+        centres = p[:, 2:3] * np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
+        rng = np.linalg.norm(centres, axis=1)
+        grad = np.column_stack([p[:, 2] ** 2 * p[:, 0] / rng, p[:, 2] ** 2 * p[:, 1] / rng, rng / p[:, 2],
+                                np.zeros(len(p))])
+        with np.errstate(invalid="ignore"):
+            sig = range_sigma_from_jacobian(J, self.fallback.sigma_px, grad)
+        cost = np.where(ok, np.einsum("ij,ij->i", r, r), np.inf)
+        out = list(results)
+        n = len(sel)
+        for k, j in enumerate(sel):
+            a, c = k, k + n  # the two turns
+            fits = [m for m in (a, c) if np.isfinite(cost[m]) and cost[m] <= FIT_PX ** 2 and np.isfinite(sig[m])]
+            if not fits:
+                continue
+            # a box tells the turn's size, barely its sign: both fits that match it stay possible,
+            # their mean is the range and half their difference part of its sigma
+            xyz = centres[fits].mean(axis=0)
+            spread = (float(np.ptp(rng[fits])) / 2.0) if len(fits) == 2 else 0.0
+            frame_m = float(math.hypot(max(sig[m] for m in fits), spread))
+            sigma = math.hypot(frame_m, self.size_sigma_rel * float(np.linalg.norm(xyz)))
+            out[idx[j]] = RangeResult(results[idx[j]].method, "ok", tuple(float(v) for v in xyz), sigma,
+                                      sigma_frame_m=frame_m)
         return out
 
     # ----- one box ------------------------------------------------------------------------

@@ -94,6 +94,39 @@ def test_a_blank_box_falls_back_to_known_size_and_says_so():
     assert ranger.solve(box).fallback == NO_IMAGE and ranger.estimate(box).method == "known_size"
 
 
+@pytest.mark.parametrize("yaw", [30, 45, 60, -50])
+def test_without_corners_a_turned_label_is_ranged_as_a_turned_plate(yaw):
+    # No image, so no corners: the box alone is narrower than the facing plate's, so the fallback
+    # fits the plate turned about its vertical (4 box edges, 4 unknowns); known_size's facing
+    # plate takes the narrow box for a far label. The box comes from the densely sampled outline
+    # through the lens (label_images), not from the ranger's model.
+    w, h = SIZES["solid"]
+    for z_m in (0.6, 1.2):
+        scene = render_label(CAMERA, _centre(z_m), yaw, w, h, "solid", noise=0.0)
+        truth = float(np.linalg.norm(scene.centre_cam_m))
+        out = PnPRanger(CAMERA, w, h, LEVEL, sigma_px=0.5).solve(scene.box_xyxy)
+        known = KnownSizeRanger(CAMERA, ObjectShape("plate", w, h), LEVEL, sigma_px=0.5).estimate(scene.box_xyxy)
+        assert out.fallback == NO_IMAGE and out.result.method == "known_size" and out.result.ok
+        err = out.result.range_m - truth
+        assert abs(err) <= 0.01 * truth, (yaw, z_m, err)
+        assert abs(known.range_m - truth) >= 0.03 * truth, (yaw, z_m, known.range_m - truth)
+        assert abs(err) <= 2 * out.result.sigma_m
+        assert out.result.sigma_frame_m <= out.result.sigma_m
+
+
+def test_a_box_narrower_than_the_facing_plate_only_by_noise_keeps_the_facing_fit():
+    # 30 deg at 1.2 m: the box is 9 % narrower than the facing plate's, within 2 sigma of edges
+    # 2 px noisy on a 35 x 24 px box, so the facing plate's range stands; 0.5 px edges tell the turn
+    w, h = SIZES["solid"]
+    scene = render_label(CAMERA, _centre(1.2), 30, w, h, "solid", noise=0.0)
+    truth = float(np.linalg.norm(scene.centre_cam_m))
+    for sigma_px, turned in ((2.0, False), (0.5, True)):
+        out = PnPRanger(CAMERA, w, h, LEVEL, sigma_px=sigma_px).solve(scene.box_xyxy).result
+        known = KnownSizeRanger(CAMERA, ObjectShape("plate", w, h), LEVEL, sigma_px=sigma_px).estimate(scene.box_xyxy)
+        assert (out != known) == turned
+        assert (abs(out.range_m - truth) <= 0.01 * truth) == turned, (sigma_px, out.range_m, truth)
+
+
 def test_estimate_many_is_estimate_box_by_box():
     w, h = SIZES["solid"]
     a = render_label(CAMERA, (-0.3, 0.0, 1.0), 30, w, h, "solid", noise=0.0)
