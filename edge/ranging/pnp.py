@@ -33,12 +33,16 @@ small, a quad that does not fill the box) or the fit is bad (reprojection error 
 ``width_m`` x ``height_m`` (the entry's ``facing``, ``sigma_px`` and ``size_sigma_rel``) and the
 result says so: its ``method`` is ``known_size`` (wire code 1), not ``pnp`` (6). A label box
 narrower than that facing plate's (its aspect below the plate's by more than ``TURN_TOL_SIGMAS``
-of the noise ``sigma_px`` puts on it) is a label turned about its vertical: the plate is then
-refitted with an unknown yaw, its outline's box through the lens matched to the four box edges
-by Gauss-Newton over (x_n, y_n, Z, yaw) from both turns (+-acos of the aspect ratio). Four edges,
-four unknowns: the box tells how far it is turned, barely which way, so the range is the mean of
-the fits that match the box, half their difference part of its sigma (the Jacobian's, with
-``sigma_px``, plus ``size_sigma_rel``).
+of the noise ``sigma_px`` puts on it) is a label turned about its height axis (the vertical, for ``facing: robot``): the plate is
+then refitted with an unknown yaw, its outline's box through the lens matched to the four box
+edges by Gauss-Newton over (x_n, y_n, Z, yaw), started from both turns (+-acos of the aspect
+ratio) and a grid of turns. Four edges, four unknowns: the box tells how far the label is
+turned, barely which way (off the optical axis two turns that are not mirror images can match
+it), so the range is the mean of the distinct poses that match the box; half their spread is
+part of its sigma and stays with the label (not in ``sigma_frame_m``, which is the Jacobian's
+with ``sigma_px``), as does ``size_sigma_rel``. A box cut by the image border keeps the facing
+fit (its plan leaves the cut edge out), and so does a box wider than the facing plate's (a label
+off the axis turned towards the camera: not told from the box).
 :meth:`PnPRanger.solve` gives the full pose, the corners and the reason of a fallback.
 """
 
@@ -52,8 +56,8 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.lazy import cv2 as _cv2
-from edge.ranging.base import (DEFAULT_SIGMA_PX, BatchedRanger, check_frame, gauss_newton_many, parse_boxes,
-                               range_sigma_from_jacobian)
+from edge.ranging.base import (DEFAULT_SIGMA_PX, BatchedRanger, check_frame, cut_edges, gauss_newton_many,
+                               parse_boxes, range_sigma_from_jacobian)
 from edge.ranging.known_size import KnownSizeRanger
 from edge.ranging.outline import ObjectShape, OutlineModel
 from edge.types import Frame, RangeResult
@@ -68,6 +72,8 @@ BOX_MISMATCH_PX = 1.5  # ... or this many pixels, whichever is larger
 CORNER_SIGMA_FLOOR_PX = 0.5  # corner noise never assumed below this (blur, JPEG, ink spread; see docs/ranging.md)
 TURN_TOL_SIGMAS = 2.0  # a fallback box this many noise sigmas narrower than the facing plate's is fitted turned
 FIT_PX = 0.05  # a turned plate's fit must match the box to this (4 edges, 4 unknowns: exactly)
+_YAW_GRID = np.radians(np.arange(-80.0, 81.0, 10.0))  # the turned fit's other starts
+_SAME_POSE_REL = 1e-5  # turned fits whose ranges differ by less than this share are one pose
 _MIN_EDGE_POINTS = 5
 _PROFILE_STEP_PX = 0.25
 _EDGE_DEPTH_REL = 0.12  # a dark feature is ink when at least this share of the contrast deep
@@ -178,14 +184,21 @@ class PnPRanger(BatchedRanger):
         fw, fh = facing[:, 2] - facing[:, 0], facing[:, 3] - facing[:, 1]
         ratio = (bw / bh) / (fw / fh)
         tol = TURN_TOL_SIGMAS * math.sqrt(2.0) * self.fallback.sigma_px * np.hypot(1.0 / bw, 1.0 / bh)
-        sel = np.nonzero(np.isfinite(ratio) & (ratio < 1.0 - tol))[0]
+        # four unknowns need four edges: a box cut by the image border keeps the fallback's plan
+        whole = ~cut_edges(b, self.camera.image_size_wh, self.fallback.border_margin_px).any(axis=1)
+        sel = np.nonzero(np.isfinite(ratio) & (ratio < 1.0 - tol) & whole)[0]
         if len(sel) == 0:
             return results
+        # starts: both turns the aspect suggests, and a grid of turns (away from the optical
+        # axis a box may match a plate at two turns that are not each other's mirror)
         yaw0 = np.arccos(np.clip(ratio[sel], 0.05, 1.0))
+        yaws = np.concatenate([yaw0[:, None], -yaw0[:, None], np.broadcast_to(_YAW_GRID, (len(sel), len(_YAW_GRID)))],
+                              axis=1)
+        n_start = yaws.shape[1]
         z0 = c0[sel, 2] * fh[sel] / bh[sel]  # the depth whose facing plate has the box's height
-        start = np.column_stack([c0[sel, 0] / c0[sel, 2], c0[sel, 1] / c0[sel, 2], z0, yaw0])
-        start = np.concatenate([start, start * np.array([1.0, 1.0, 1.0, -1.0])])  # either way round
-        obs = np.concatenate([b[sel], b[sel]])
+        start = np.repeat(np.column_stack([c0[sel, 0] / c0[sel, 2], c0[sel, 1] / c0[sel, 2], z0]), n_start, axis=0)
+        start = np.column_stack([start, yaws.ravel()])
+        obs = np.repeat(b[sel], n_start, axis=0)
 
         def predict(P):
             centres = P[:, 2:3] * np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
@@ -201,20 +214,20 @@ class PnPRanger(BatchedRanger):
                                 np.zeros(len(p))])
         with np.errstate(invalid="ignore"):
             sig = range_sigma_from_jacobian(J, self.fallback.sigma_px, grad)
-        cost = np.where(ok, np.einsum("ij,ij->i", r, r), np.inf)
+        match = ok & (np.einsum("ij,ij->i", r, r) <= FIT_PX ** 2) & np.isfinite(sig)
         out = list(results)
-        n = len(sel)
         for k, j in enumerate(sel):
-            a, c = k, k + n  # the two turns
-            fits = [m for m in (a, c) if np.isfinite(cost[m]) and cost[m] <= FIT_PX ** 2 and np.isfinite(sig[m])]
-            if not fits:
+            rows = k * n_start + np.nonzero(match[k * n_start:(k + 1) * n_start])[0]
+            if len(rows) == 0:
                 continue
-            # a box tells the turn's size, barely its sign: both fits that match it stay possible,
-            # their mean is the range and half their difference part of its sigma
-            xyz = centres[fits].mean(axis=0)
-            spread = (float(np.ptp(rng[fits])) / 2.0) if len(fits) == 2 else 0.0
-            frame_m = float(math.hypot(max(sig[m] for m in fits), spread))
-            sigma = math.hypot(frame_m, self.size_sigma_rel * float(np.linalg.norm(xyz)))
+            # the distinct poses that match the box (starts that met at one pose count once):
+            # the range is their mean, half their spread stays with the label (not per frame)
+            _, first = np.unique(np.round(rng[rows] / (_SAME_POSE_REL * rng[rows[0]])), return_index=True)
+            rows = rows[first]
+            xyz = centres[rows].mean(axis=0)
+            spread = float(np.ptp(rng[rows])) / 2.0
+            frame_m = float(np.max(sig[rows]))
+            sigma = float(np.sqrt(frame_m ** 2 + spread ** 2 + (self.size_sigma_rel * float(np.linalg.norm(xyz))) ** 2))
             out[idx[j]] = RangeResult(results[idx[j]].method, "ok", tuple(float(v) for v in xyz), sigma,
                                       sigma_frame_m=frame_m)
         return out

@@ -104,14 +104,41 @@ def test_without_corners_a_turned_label_is_ranged_as_a_turned_plate(yaw):
     for z_m in (0.6, 1.2):
         scene = render_label(CAMERA, _centre(z_m), yaw, w, h, "solid", noise=0.0)
         truth = float(np.linalg.norm(scene.centre_cam_m))
-        out = PnPRanger(CAMERA, w, h, LEVEL, sigma_px=0.5).solve(scene.box_xyxy)
+        out = PnPRanger(CAMERA, w, h, LEVEL, sigma_px=0.5, size_sigma_rel=0.0).solve(scene.box_xyxy)
         known = KnownSizeRanger(CAMERA, ObjectShape("plate", w, h), LEVEL, sigma_px=0.5).estimate(scene.box_xyxy)
         assert out.fallback == NO_IMAGE and out.result.method == "known_size" and out.result.ok
         err = out.result.range_m - truth
         assert abs(err) <= 0.01 * truth, (yaw, z_m, err)
         assert abs(known.range_m - truth) >= 0.03 * truth, (yaw, z_m, known.range_m - truth)
-        assert abs(err) <= 2 * out.result.sigma_m
+        assert abs(err) <= 2 * out.result.sigma_m, (yaw, z_m, err, out.result.sigma_m)
         assert out.result.sigma_frame_m <= out.result.sigma_m
+
+
+@pytest.mark.parametrize("centre, yaw", [((-0.30, 0.15, 0.5), 45), ((-0.20, 0.0, 0.5), -45), ((0.25, -0.1, 0.7), 60)])
+def test_a_turned_label_off_the_axis_keeps_each_pose_its_box_allows_in_its_sigma(centre, yaw):
+    # Far from the optical axis one box fits the plate at two turns that are not mirror images:
+    # the range is their mean and the sigma (with no size spread) covers the true one
+    w, h = SIZES["solid"]
+    scene = render_label(CAMERA, centre, yaw, w, h, "solid", noise=0.0)
+    truth = float(np.linalg.norm(scene.centre_cam_m))
+    out = PnPRanger(CAMERA, w, h, LEVEL, sigma_px=0.5, size_sigma_rel=0.0).solve(scene.box_xyxy).result
+    assert out.ok and abs(out.range_m - truth) <= 0.05 * truth
+    assert abs(out.range_m - truth) <= 1.2 * out.sigma_m, (out.range_m, truth, out.sigma_m)
+
+
+def test_a_label_cut_by_the_image_border_is_not_fitted_turned():
+    # a facing label a third outside the left border: its box is narrow because it is cut, not
+    # turned; four unknowns need four edges, so the fallback's own plan (the cut edge left out)
+    # stands, and it ranges the label exactly
+    w, h = SIZES["solid"]
+    scene = render_label(CAMERA, (-0.21, 0.0, 0.3), 0.0, w, h, "solid", noise=0.0)
+    box = np.array(scene.box_xyxy)
+    assert box[0] < -10.0  # a third of it lies outside the image
+    box[0] = -0.5  # the border cuts it
+    truth = float(np.linalg.norm(scene.centre_cam_m))
+    out = PnPRanger(CAMERA, w, h, LEVEL, sigma_px=0.5).solve(box).result
+    known = KnownSizeRanger(CAMERA, ObjectShape("plate", w, h), LEVEL, sigma_px=0.5).estimate(box)
+    assert out == known and abs(out.range_m - truth) <= 0.002 * truth
 
 
 def test_a_box_narrower_than_the_facing_plate_only_by_noise_keeps_the_facing_fit():
