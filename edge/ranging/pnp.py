@@ -27,7 +27,7 @@ assumes; its four corners fix the whole pose instead. Per box:
    (``cv2.projectPoints``): sigma_R² = s²·gᵀ(JᵀJ)⁻¹g, g = dR/d(pose). A relative size spread
    (``size_sigma_rel``) adds R·size_sigma_rel in quadrature.
 
-**Fallback.** Where no image is given, no quad is found (a blank or low-contrast box, a box too
+**Fallback.** Where no image is given, no quad is found (a box outside the image, a blank or low-contrast box, a box too
 small, a quad that does not fill the box) or the fit is bad (reprojection error over
 ``MAX_REPROJ_PX``, a degenerate pose), the box is ranged by ``known_size`` as a plate of
 ``width_m`` x ``height_m`` (the entry's ``facing``, ``sigma_px`` and ``size_sigma_rel``) and the
@@ -81,8 +81,8 @@ _OUTER_TOL_PX = 0.6  # edge points this near the outer edge line belong to it
 _OUTER_PCT = 80  # the outer edge line starts at this percentile of the outward offsets
 
 # Fallback reasons (``PnPOutcome.fallback``).
-NO_IMAGE, TOO_SMALL, BLANK, NO_QUAD, BOX_MISMATCH, BAD_FIT = (
-    "no_image", "too_small", "blank", "no_quad", "box_mismatch", "bad_fit")
+NO_IMAGE, OUTSIDE, TOO_SMALL, BLANK, NO_QUAD, BOX_MISMATCH, BAD_FIT = (
+    "no_image", "outside", "too_small", "blank", "no_quad", "box_mismatch", "bad_fit")
 
 
 @dataclass(frozen=True)
@@ -328,6 +328,8 @@ def find_label_quad(gray: np.ndarray, box: np.ndarray):
     margin = max(3.0, 0.15 * max(bw, bh))
     cx0, cy0 = max(0, int(math.floor(x1 - margin))), max(0, int(math.floor(y1 - margin)))
     cx1, cy1 = min(wid, int(math.ceil(x2 + margin)) + 1), min(hgt, int(math.ceil(y2 + margin)) + 1)
+    if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+        return OUTSIDE  # the box and its margin lie outside the image
     crop = gray[cy0:cy1, cx0:cx1]
     # pixels whose centres lie inside the box
     ys, xs = np.mgrid[cy0:cy1, cx0:cx1]

@@ -14,7 +14,7 @@ from label_images import BACKGROUND, PAPER, render_label
 
 from edge.camera_model import CameraModel, MountPose
 from edge.ranging import KnownSizeRanger, ObjectShape, build_ranger
-from edge.ranging.pnp import BLANK, BOX_MISMATCH, NO_IMAGE, PnPRanger
+from edge.ranging.pnp import BLANK, BOX_MISMATCH, NO_IMAGE, OUTSIDE, PnPRanger
 from edge.types import Frame
 
 REPO = Path(__file__).resolve().parents[3]
@@ -152,6 +152,16 @@ def test_a_box_narrower_than_the_facing_plate_only_by_noise_keeps_the_facing_fit
         known = KnownSizeRanger(CAMERA, ObjectShape("plate", w, h), LEVEL, sigma_px=sigma_px).estimate(scene.box_xyxy)
         assert (out != known) == turned
         assert (abs(out.range_m - truth) <= 0.01 * truth) == turned, (sigma_px, out.range_m, truth)
+
+
+def test_a_box_outside_the_image_falls_back_without_an_error():
+    frame = Frame(np.full((480, 640, 3), PAPER, np.uint8), 0, 0)
+    ranger = PnPRanger(CAMERA, 0.10, 0.06, LEVEL)
+    boxes = np.array([[700.0, 100.0, 760.0, 140.0], [-100.0, -80.0, -40.0, -40.0], [100.0, 500.0, 160.0, 560.0]])
+    for box in boxes:
+        out = ranger.solve(box, frame)
+        assert out.fallback == OUTSIDE and out.result.method == "known_size"
+    assert [r.method for r in ranger.estimate_many(boxes, frame)] == ["known_size"] * 3
 
 
 def test_estimate_many_is_estimate_box_by_box():
