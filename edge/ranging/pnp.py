@@ -27,8 +27,8 @@ assumes; its four corners fix the whole pose instead. Per box:
    (``cv2.projectPoints``): sigma_R² = s²·gᵀ(JᵀJ)⁻¹g, g = dR/d(pose). A relative size spread
    (``size_sigma_rel``) adds R·size_sigma_rel in quadrature.
 
-**Fallback.** Where no image is given, no quad is found (a box outside the image, a blank or low-contrast box, a box too
-small, a quad that does not fill the box) or the fit is bad (reprojection error over
+**Fallback.** Where no image is given, no quad is found (a box outside the image, a blank or
+low-contrast box, a box too small, a quad that does not fill the box) or the fit is bad (reprojection error over
 ``MAX_REPROJ_PX``, a degenerate pose), the box is ranged by ``known_size`` as a plate of
 ``width_m`` x ``height_m`` (the entry's ``facing``, ``sigma_px`` and ``size_sigma_rel``) and the
 result says so: its ``method`` is ``known_size`` (wire code 1), not ``pnp`` (6). A label box
