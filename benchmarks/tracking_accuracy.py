@@ -3,7 +3,7 @@ output, a 4-frame moving average, sigma coverage and track id switches, per clas
 
     python benchmarks/tracking_accuracy.py [--scenes agv,harvester] [--seeds 0,1,2] [--frames 150]
         [--jitter-px 1.0] [--cut-p 0.02] [--drop-p 0.05] [--max-range-m 12] [--detector oracle|bundled]
-        [--spreads robot|default] [--scale-from-motion SCENES] [--json FILE]
+        [--spreads robot|default] [--json FILE]
 
 Each scene is a :class:`sim.sequences.Sequence` (``agv``: a warehouse aisle at 0.5-1.5 m/s,
 ``harvester``: a tomato row at 0.2-0.4 m/s; both with chassis vibration and floor slope). The
@@ -19,9 +19,7 @@ IoU >= 0.5; the rest are not scored). The configs' camera attitude spreads (each
 ``pitch_sigma_deg`` and ``roll_sigma_deg``, the tracker's ``bearing_sigma_deg``) are the simulated
 robot's (its vibration and floor slope, ``attitude_spread_deg``), as a user sets them to what their
 robot measures; ``--spreads default`` keeps the config's 1-degree defaults instead, whose sigmas
-then cover more than their share on this robot. ``--scale-from-motion harvester`` runs that
-scene's tracker with ``tracking.scale_from_motion`` (each still object's size error measured from
-its motion, :mod:`edge.motion_scale`).
+then cover more than their share on this robot.
 
 The rangers are built from a config the way ``edge run`` builds them (``edge.config`` validates
 it, ``edge.app.RangerCache`` builds the per-class rangers, ``edge.pipeline.Pipeline`` ranges the
@@ -117,13 +115,12 @@ def attitude_spread_deg(scene: str) -> tuple[float, float]:
     return math.hypot(m.vibration_deg, m.slope_deg), math.hypot(m.vibration_deg, m.slope_deg / 2)
 
 
-def build_config(scene: str, method: str, spreads: str = "robot", scale_from_motion: bool = False):
+def build_config(scene: str, method: str, spreads: str = "robot"):
     """The validated config that ranges ``scene``'s classes with ``method`` (where it applies).
     ``spreads="robot"`` sets the camera's attitude spreads (``pitch_sigma_deg``,
     ``roll_sigma_deg`` of every class and the tracker's ``bearing_sigma_deg``) to the simulated
     robot's, as a user sets them to their robot's; ``"default"`` keeps the config's defaults
-    (1 deg each, for a robot whose shake was never measured). ``scale_from_motion`` turns the
-    tracker's ``scale_from_motion`` on."""
+    (1 deg each, for a robot whose shake was never measured)."""
     data = yaml.safe_load((ROOT / "config" / "default.yaml").read_text())
     mount = MOTIONS[scene].mount
     data["source"]["url"] = f"sim://{MOTIONS[scene].scene}"
@@ -138,7 +135,6 @@ def build_config(scene: str, method: str, spreads: str = "robot", scale_from_mot
         data["pipeline"]["tracking"]["bearing_sigma_deg"] = round(max(pitch_deg, roll_deg), 3)
     data["pipeline"]["overlap"] = False
     data["pipeline"]["tracking"]["enabled"] = True
-    data["pipeline"]["tracking"]["scale_from_motion"] = bool(scale_from_motion)
     return parse_config(data, source=f"<tracking_accuracy {scene} {method}>", base_dir=ROOT / "config")
 
 
@@ -240,8 +236,8 @@ def _box_key(box) -> tuple:
 class MethodRun:
     """One method's rangers and tracker over one sequence."""
 
-    def __init__(self, scene: str, method: str, spreads: str = "robot", scale_from_motion: bool = False) -> None:
-        self.config = build_config(scene, method, spreads, scale_from_motion)
+    def __init__(self, scene: str, method: str, spreads: str = "robot") -> None:
+        self.config = build_config(scene, method, spreads)
         self.camera = camera_from_config(self.config)
         mount = MOTIONS[scene].mount
         self.classes = set(self.config.ranging)
@@ -348,8 +344,7 @@ def figures(t: Tally) -> dict[str, Optional[float]]:
 
 def run_sequence(scene: str, seed: int, frames: int, args, camera_detector=None) -> dict:
     """Figures by (class, method) of one sequence."""
-    scaled = scene in {s for s in args.scale_from_motion.split(",") if s}
-    runs = {m: MethodRun(scene, m, args.spreads, scaled) for m in method_columns(scene)}
+    runs = {m: MethodRun(scene, m, args.spreads) for m in method_columns(scene)}
     camera = next(iter(runs.values())).camera
     seq = Sequence(scene, seed, frames, camera)
     oracle = OracleDetector(seed, args.jitter_px, args.cut_p, args.drop_p, NAMES, args.max_range_m)
@@ -411,9 +406,6 @@ def main(argv=None) -> int:
     ap.add_argument("--detector", choices=("oracle", "bundled"), default="oracle")
     ap.add_argument("--spreads", choices=("robot", "default"), default="robot",
                     help="camera attitude spreads in the configs: the simulated robot's, or the config defaults")
-    ap.add_argument("--scale-from-motion", default="", metavar="SCENES",
-                    help="comma-separated scenes whose tracker measures each object's scale from its motion "
-                         "(tracking.scale_from_motion), e.g. harvester")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures (per seed and medians) here")
     args = ap.parse_args(argv)
     scenes = [s for s in args.scenes.split(",") if s]

@@ -374,4 +374,4 @@ def build_tracker(config: Config) -> Optional[Tracker]:
                    send=t.send, high_confidence=t.high_confidence, low_confidence=t.low_confidence,
                    accel_sigma_mps2=t.accel_sigma_mps2, speed_sigma_mps=t.speed_sigma_mps,
                    bearing_sigma_deg=t.bearing_sigma_deg, gate_chi2=t.gate_chi2, predict_to_send=t.predict_to_send,
-                   velocity_prior=t.velocity_prior, scale_from_motion=t.scale_from_motion)
+                   velocity_prior=t.velocity_prior)

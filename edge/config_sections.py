@@ -461,9 +461,7 @@ class TrackingConfig(_Section):
     ``accel_sigma_mps2``, velocity prior ``velocity_prior`` (the other tracks' velocity, or zero
     with ``speed_sigma_mps``), lateral measurement sigma
     ``range * tan(bearing_sigma_deg)``, gate ``gate_chi2``; ``send`` says whether the filtered or
-    the raw values go out; ``predict_to_send`` predicts them to the time of sending;
-    ``scale_from_motion`` measures each still object's scale error from its track's motion
-    (:mod:`edge.motion_scale`)."""
+    the raw values go out; ``predict_to_send`` predicts them to the time of sending."""
 
     enabled: bool = True
     iou_min: Annotated[float, Field(gt=0, le=1)] = 0.2
@@ -479,7 +477,6 @@ class TrackingConfig(_Section):
     bearing_sigma_deg: Annotated[float, Field(gt=0, lt=45)] = 1.0
     gate_chi2: Annotated[float, Field(gt=0, le=1000)] = 11.345
     predict_to_send: bool = False
-    scale_from_motion: bool = False
 
     @model_validator(mode="after")
     def _confidences_ordered(self) -> "TrackingConfig":
