@@ -3,7 +3,8 @@
 Each ok result i with range sigma s_i gets the weight w_i = 1/s_i^2; the fused point is
 sum(w_i·xyz_i)/sum(w_i) and its sigma 1/sqrt(sum(w_i)) (the sigmas are treated as isotropic, and
 the methods' errors as independent; a result identical to another's, method, point and sigma, as
-a member's fallback to another member's method gives, counts once). All methods report the same reference point of an object
+a member's fallback to another member's method gives, counts once, and in a ``FusedRanger`` a
+member's fallback to another member's method supersedes that member's result for the box). All methods report the same reference point of an object
 (see each method), so their points can be averaged. Results without a sigma take part only when
 no result has one. When none is ok, the status lists each method's reason. ``estimate_many``
 hands all boxes of a frame to each member at once (``base.estimate_boxes``).
@@ -115,7 +116,16 @@ class FusedRanger:
         self.rangers = tuple(rangers)
 
     def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
-        return fuse_results([r.estimate(box_xyxy, frame) for r in self.rangers])
+        return fuse_results(self._superseded_out([r.estimate(box_xyxy, frame) for r in self.rangers]))
+
+    def _superseded_out(self, results: list[RangeResult]) -> list[RangeResult]:
+        """The members' results for one box without those a fallback supersedes: a member that
+        fell back to another member's method (pnp without corners ranges by known_size, from the
+        box, as a turned plate where the box says so) measured the same box edges by that
+        method, having seen more; the other member's result is not a second measurement."""
+        own = [getattr(r, "method", None) for r in self.rangers]
+        fell_back = {res.method for res, m in zip(results, own) if res.ok and res.method != m}
+        return [res for res, m in zip(results, own) if not (m in fell_back and res.method == m)]
 
     def estimate_each(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """The members' own results (for logging and evaluation)."""
@@ -124,4 +134,4 @@ class FusedRanger:
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """Fused results for all boxes (N, 4) of a frame; each member ranges them all at once."""
         each = [estimate_boxes(r, boxes_xyxy, frame) for r in self.rangers]
-        return [fuse_results(list(results)) for results in zip(*each)]
+        return [fuse_results(self._superseded_out(list(results))) for results in zip(*each)]

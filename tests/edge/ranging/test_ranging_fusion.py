@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -45,6 +46,36 @@ def test_inverse_variance_weights():
     assert (fused.method, fused.status) == ("fused", "ok")
     np.testing.assert_allclose(fused.xyz_cam_m, (0.12, 0.1, 2.06), atol=1e-12)
     assert fused.sigma_m == pytest.approx(1 / math.sqrt(125))
+
+
+class _Const:
+    def __init__(self, method, result):
+        self.method, self.result = method, result
+
+    def estimate(self, box_xyxy, frame=None):
+        return self.result
+
+    def estimate_many(self, boxes_xyxy, frame=None):
+        return [self.result for _ in boxes_xyxy]
+
+
+def test_a_members_fallback_supersedes_the_other_members_estimate_of_the_same_box():
+    # pnp found no corners and ranged the box as a turned plate, by known_size's geometry: the
+    # same four box edges as the known_size member's facing plate, not a second measurement
+    facing = RangeResult("known_size", "ok", (0.0, 0.0, 2.4), 0.1)
+    turned = RangeResult("known_size", "ok", (0.0, 0.0, 2.0), 0.15)
+    gp = RangeResult("ground_plane", "ok", (0.0, 0.0, 2.1), 0.2)
+    box = np.array([0.0, 0, 10, 10])
+    fused = FusedRanger([_Const("known_size", facing), _Const("pnp", turned)])
+    assert fused.estimate(box) == fuse_results([turned]) == dataclasses.replace(turned, method="fused", sigma_frame_m=0.15)
+    assert fused.estimate_many(box[None]) == [fused.estimate(box)]
+    # with corners, pnp's own result is a second measurement and both count
+    corners = RangeResult("pnp", "ok", (0.0, 0.0, 2.0), 0.1)
+    both = FusedRanger([_Const("known_size", facing), _Const("pnp", corners)]).estimate(box)
+    assert both.sigma_m == pytest.approx(0.1 / math.sqrt(2)) and both.xyz_cam_m[2] == pytest.approx(2.2)
+    # a third method is fused with what is left
+    three = FusedRanger([_Const("known_size", facing), _Const("pnp", turned), _Const("ground_plane", gp)]).estimate(box)
+    assert three == fuse_results([turned, gp])
 
 
 def test_a_fallback_to_another_members_method_counts_once():
