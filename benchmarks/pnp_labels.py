@@ -34,11 +34,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from edge.camera_model import CameraModel  # noqa: E402
+from edge.camera_model import CameraModel, MountPose  # noqa: E402
 from edge.ranging import KnownSizeRanger, ObjectShape  # noqa: E402
 from edge.ranging.pnp import PnPRanger  # noqa: E402
 from edge.types import Frame  # noqa: E402
-from edge.camera_model import MountPose  # noqa: E402
 from sim import default_mount, make_scene, turned_labels_scene  # noqa: E402
 
 BINS = ((0, 15), (15, 30), (30, 45), (45, 60), (60, 90))

@@ -246,6 +246,19 @@ class Lens:
 
 
 # ----- least squares -------------------------------------------------------------------------------
+def ray_points(P: np.ndarray) -> np.ndarray:
+    """Camera-frame points (M, 3) of fit parameter rows (M, >= 3) that start with the undistorted
+    ray and depth of a reference point, (x_n, y_n, Z): Z·(x_n, y_n, 1)."""
+    return P[:, 2:3] * np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
+
+
+def range_gradient(P: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+    """d range / d (x_n, y_n, Z) (M, 3) at parameter rows ``P`` as in :func:`ray_points`, their
+    ranges ``range_m`` (M,): range = Z·sqrt(x_n² + y_n² + 1)."""
+    z2 = P[:, 2] ** 2
+    return np.column_stack([z2 * P[:, 0] / range_m, z2 * P[:, 1] / range_m, range_m / P[:, 2]])
+
+
 def range_sigma_from_jacobian(J: np.ndarray, sigma_px, grad_range: np.ndarray):
     """1-sigma of the range for least-squares fits with residual Jacobians ``J`` (N, R, P) in
     pixels and i.i.d. pixel noise ``sigma_px`` (scalar or (N,)): sqrt(g^T (J^T J)^-1 g)·sigma_px

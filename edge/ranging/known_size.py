@@ -60,7 +60,9 @@ from edge.ranging.base import (
     fail_all,
     gauss_newton_many,
     parse_boxes,
+    range_gradient,
     range_sigma_from_jacobian,
+    ray_points,
 )
 from edge.ranging.outline import ObjectShape, OutlineModel
 from edge.types import Frame, RangeResult
@@ -113,7 +115,7 @@ class KnownSizeRanger(BatchedRanger):
         self.border_margin_px = float(border_margin_px)
         self.min_box_px = float(min_box_px)
         self._lens = Lens(camera)
-        self._outline = OutlineModel(camera, shape, mount, self._lens)
+        self.outline = OutlineModel(camera, shape, mount, self._lens)
         # the fit plan for each of the 16 combinations of cut edges (None: box_at_border)
         self._plans = [self._plan(((code & _EDGE_BITS) > 0)) for code in range(16)]
 
@@ -275,7 +277,7 @@ class KnownSizeRanger(BatchedRanger):
             valid=lambda P: (P[:, 2:] > 0).all(axis=1),
             weights=use_ok,
         )
-        centres = p[:, 2:3] * np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
+        centres = ray_points(p)
         range_m = np.sqrt(np.einsum("ij,ij->i", centres, centres))
         n_par = J.shape[2]
         n_res = use_ok.sum(axis=1)
@@ -284,11 +286,9 @@ class KnownSizeRanger(BatchedRanger):
         if np.any(dof):
             rms = np.sqrt(np.einsum("ij,ij->i", r, r) / np.maximum(n_res - n_par, 1))
             sigma_eff = np.where(dof, np.maximum(sigma_eff, rms), sigma_eff)
-        # d range / d (x_n, y_n, Z): range = Z·sqrt(x_n² + y_n² + 1); nuisance sizes do not enter
+        # d range / d (x_n, y_n, Z); nuisance sizes do not enter
         grad = np.zeros((len(p), n_par))
-        grad[:, 0] = p[:, 2] ** 2 * p[:, 0] / range_m
-        grad[:, 1] = p[:, 2] ** 2 * p[:, 1] / range_m
-        grad[:, 2] = range_m / p[:, 2]
+        grad[:, :3] = range_gradient(p, range_m)
         with np.errstate(invalid="ignore"):
             sigma = range_sigma_from_jacobian(J, sigma_eff, grad)
             # The box edges' noise is new in every frame; the size and yaw terms stay with the object.
@@ -358,7 +358,7 @@ class KnownSizeRanger(BatchedRanger):
             if self.shape.shape == "sphere":
                 cols, rhs = [n], np.full(n.shape[:2], fw / 2.0)
             else:
-                axes = self._outline.face_axes(rays[:, 4])  # (K, 3, 3) rows e_w, e_h, e_n
+                axes = self.outline.face_axes(rays[:, 4])  # (K, 3, 3) rows e_w, e_h, e_n
                 a, b = (np.abs(np.einsum("kri,ki->kr", n, axes[:, i])) for i in range(2))
                 c = np.einsum("kri,ki->kr", n, axes[:, 2])
                 rhs = float(self.shape.depth_m or 0.0) * np.maximum(c, 0.0) if self.shape.shape == "cuboid" else np.zeros_like(a)
@@ -387,7 +387,7 @@ class KnownSizeRanger(BatchedRanger):
 
     def _predict(self, P: np.ndarray, fixed_wh) -> np.ndarray:
         """Boxes (K, 4) for parameter rows (K, 3 + nuisance)."""
-        centres = P[:, 2:3] * np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
+        centres = ray_points(P)
         k = 3
         fw, fh = fixed_wh
         if fw is None:
@@ -395,4 +395,4 @@ class KnownSizeRanger(BatchedRanger):
         else:
             wv = np.full(len(P), fw)
         hv = P[:, k] if fh is None else np.full(len(P), fh)
-        return self._outline.boxes(centres, wv, hv)
+        return self.outline.boxes(centres, wv, hv)

@@ -57,9 +57,9 @@ import numpy as np
 from edge.camera_model import CameraModel, MountPose
 from edge.lazy import cv2 as _cv2
 from edge.ranging.base import (DEFAULT_SIGMA_PX, BatchedRanger, check_frame, cut_edges, gauss_newton_many,
-                               parse_boxes, range_sigma_from_jacobian)
+                               parse_boxes, range_gradient, range_sigma_from_jacobian, ray_points)
 from edge.ranging.known_size import KnownSizeRanger
-from edge.ranging.outline import ObjectShape, OutlineModel
+from edge.ranging.outline import ObjectShape
 from edge.types import Frame, RangeResult
 
 METHOD = "pnp"
@@ -137,9 +137,8 @@ class PnPRanger(BatchedRanger):
         self.camera = camera
         self.width_m, self.height_m = float(width_m), float(height_m)
         self.size_sigma_rel = float(size_sigma_rel)
-        plate = ObjectShape("plate", width_m, height_m, facing=facing)
-        self.fallback = KnownSizeRanger(camera, plate, mount, sigma_px=sigma_px, size_sigma_rel=size_sigma_rel)
-        self._outline = OutlineModel(camera, plate, mount)
+        self.fallback = KnownSizeRanger(camera, ObjectShape("plate", width_m, height_m, facing=facing), mount,
+                                        sigma_px=sigma_px, size_sigma_rel=size_sigma_rel)
 
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         return [o.result for o in self.solve_many(boxes_xyxy, frame)]
@@ -179,7 +178,7 @@ class PnPRanger(BatchedRanger):
         b = boxes[idx]
         c0 = np.array([results[i].xyz_cam_m for i in idx], np.float64)
         w, h = self.width_m, self.height_m
-        facing = self._outline.boxes(c0, w, h)
+        facing = self.fallback.outline.boxes(c0, w, h)
         bw, bh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
         fw, fh = facing[:, 2] - facing[:, 0], facing[:, 3] - facing[:, 1]
         ratio = (bw / bh) / (fw / fh)
@@ -200,18 +199,13 @@ class PnPRanger(BatchedRanger):
         start = np.column_stack([start, yaws.ravel()])
         obs = np.repeat(b[sel], n_start, axis=0)
 
-        def predict(P):
-            centres = P[:, 2:3] * np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
-            return self._outline.boxes(centres, w, h, P[:, 3])
-
         p, J, r, ok = gauss_newton_many(
-            predict, start, obs,
+            lambda P: self.fallback.outline.boxes(ray_points(P), w, h, P[:, 3]), start, obs,
             steps=lambda P: 1e-6 * np.column_stack([np.ones(len(P)), np.ones(len(P)), P[:, 2], np.ones(len(P))]),
             valid=lambda P: (P[:, 2] > 0) & (np.abs(P[:, 3]) < math.pi / 2 - 1e-3))
-        centres = p[:, 2:3] * np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
+        centres = ray_points(p)
         rng = np.linalg.norm(centres, axis=1)
-        grad = np.column_stack([p[:, 2] ** 2 * p[:, 0] / rng, p[:, 2] ** 2 * p[:, 1] / rng, rng / p[:, 2],
-                                np.zeros(len(p))])
+        grad = np.column_stack([range_gradient(p, rng), np.zeros(len(p))])  # the yaw does not move the range
         with np.errstate(invalid="ignore"):
             sig = range_sigma_from_jacobian(J, self.fallback.sigma_px, grad)
         match = ok & (np.einsum("ij,ij->i", r, r) <= FIT_PX ** 2) & np.isfinite(sig)
