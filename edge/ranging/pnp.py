@@ -11,7 +11,11 @@ assumes; its four corners fix the whole pose instead. Per box:
    feature met from the paper side, by its half-depth crossing when wide, by its area when thin);
    points outside the detection box belong to another edge; the rest are undistorted (the lens
    bends the straight sides) and a line is fitted to the outer cluster of each side
-   (``_fit_line``); the corners are the intersections of adjacent lines.
+   (``_fit_line``); the corners are the intersections of adjacent lines. Where that quad gives
+   no pose, a QR code's own quad (OpenCV's ``QRCodeDetector``: three finder patterns and the
+   fourth corner) is refined the same way: a code turned in the image with print or background
+   in the box's corners, which the blob takes in. That quad is a whole symbol, so a detection box
+   padded around it (its quiet zone) does not reject it (``_box_mismatch``).
 2. **Pose.** ``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE`` (T. Collins, A. Bartoli,
    "Infinitesimal Plane-Based Pose Estimation", IJCV 2014) on the undistorted corners against
    the W x H rectangle. Corner order: clockwise from the top-left of the image quad, matched to
@@ -69,6 +73,7 @@ MAX_REPROJ_PX = 1.0  # the PnP's RMS reprojection error above which the fit is b
 MAX_REPROJ_REL = 0.01  # ... or this share of the quad's size, whichever is larger
 BOX_MISMATCH_REL = 0.06  # the quad's box may differ from the detection box by this share of its size ...
 BOX_MISMATCH_PX = 1.5  # ... or this many pixels, whichever is larger
+WHOLE_MIN_FILL = 0.5  # a whole QR symbol's quad spans at least this share of the box (its quiet zone may pad the box)
 CORNER_SIGMA_FLOOR_PX = 0.5  # corner noise never assumed below this (blur, JPEG, ink spread; see docs/ranging.md)
 TURN_TOL_SIGMAS = 2.0  # a fallback box this many noise sigmas narrower than the facing plate's is fitted turned
 FIT_PX = 0.05  # a turned plate's fit must match the box to this (4 edges, 4 unknowns: exactly)
@@ -231,6 +236,18 @@ class PnPRanger(BatchedRanger):
         found = find_label_quad(gray, box)
         if isinstance(found, str):
             return None, found
+        first = None
+        for sides, whole in found:
+            pose, why = (None, sides) if isinstance(sides, str) else self._pose_of(sides, box, whole)
+            if pose is not None:
+                return pose, None
+            first = first or why
+        return None, first
+
+    def _pose_of(self, found: list, box: np.ndarray, whole: bool) -> tuple[Optional[LabelPose], Optional[str]]:
+        """The pose from one candidate quad's sides; ``whole``: the quad is a whole symbol by its
+        structure (a QR code's three finder patterns), so a detection box larger than it is a
+        loose box (its quiet zone), not a sign of a part of the code."""
         lines = [_fit_line(self._undistort_px(pts), outward, per_px) for pts, outward, per_px in found]
         if any(ln is None for ln in lines):
             return None, NO_QUAD
@@ -238,7 +255,7 @@ class PnPRanger(BatchedRanger):
         if corners is None:
             return None, NO_QUAD
         corners_dist = self.camera.distort_normalized((corners - self.camera.K[:2, 2]) / np.diag(self.camera.K)[:2])
-        if _box_mismatch(corners_dist, box):
+        if _box_mismatch(corners_dist, box, whole):
             return None, BOX_MISMATCH
         line_sigma = max(2.5 * s / math.sqrt(n) for _, s, n in lines)
         fit = None
@@ -342,6 +359,20 @@ def find_label_quad(gray: np.ndarray, box: np.ndarray):
     mask = ((crop <= thr) & inside).astype(np.uint8)
     if mask.sum() < 0.05 * inside.sum():
         return BLANK
+
+    def candidates():  # lazily: the QR detector runs only where the blob's quad gives no pose
+        for seed, whole in ((lambda: _blob_quad(crop, mask, inside, bw, bh), False),
+                            (lambda: _qr_quad(np.clip(crop, 0, 255).astype(np.uint8)), True)):
+            quad = seed()
+            yield (quad if isinstance(quad, str) else _sides_of(quad, crop, (cx0, cy0), box, thr, paper - ink)), whole
+
+    return candidates()
+
+
+def _blob_quad(crop: np.ndarray, mask: np.ndarray, inside: np.ndarray, bw: float, bh: float):
+    """The ink inside the box closed into one blob, its convex hull reduced to four vertices
+    (4, 2, crop pixels, clockwise from the top-left), or NO_QUAD."""
+    cv2 = _cv2()
     k = max(3, int(round(0.12 * min(bw, bh))) | 1)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
     mask &= inside.astype(np.uint8)
@@ -364,14 +395,40 @@ def find_label_quad(gray: np.ndarray, box: np.ndarray):
             break
     if quad is None or not cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2)):
         return NO_QUAD
-    quad = _clockwise_from_top_left(quad)
+    return _clockwise_from_top_left(quad)
+
+
+def _qr_quad(crop_u8: np.ndarray):
+    """The four corners of a QR code in the crop (OpenCV's ``QRCodeDetector``: its three finder
+    patterns and the fourth corner), clockwise from the top-left, or NO_QUAD: a seed where the
+    ink blob gives no quad (a code turned in the image with print or a background in the box's
+    corners, a warped or blurred symbol)."""
+    cv2 = _cv2()
+    try:
+        ok, pts = cv2.QRCodeDetector().detect(crop_u8)
+    except cv2.error:
+        return NO_QUAD
+    if not ok or pts is None or np.asarray(pts).size != 8:
+        return NO_QUAD
+    quad = np.asarray(pts, np.float64).reshape(4, 2)
+    if not (np.isfinite(quad).all() and cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2))):
+        return NO_QUAD
+    return _clockwise_from_top_left(quad)
+
+
+def _sides_of(quad: np.ndarray, crop: np.ndarray, origin: tuple[int, int], box: np.ndarray, thr: float,
+              contrast: float):
+    """Edge points (image pixels) of the four sides of a quad (crop pixels), as
+    :func:`find_label_quad` gives them, or NO_QUAD."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    bw, bh = x2 - x1, y2 - y1
     radius = 2.5 + 0.05 * max(bw, bh)
     sides = []
     for a, b in zip(quad, np.roll(quad, -1, axis=0)):
-        got = _side_edge_points(crop, a, b, radius, thr, paper - ink)
+        got = _side_edge_points(crop, a, b, radius, thr, contrast)
         if len(got) < _MIN_EDGE_POINTS:
             return NO_QUAD
-        got = got + (cx0, cy0)
+        got = got + origin
         # the code region lies inside its box: points outside it are another edge
         tol = 0.5 + 0.01 * max(bw, bh)
         inb = (got[:, 0] >= x1 - tol) & (got[:, 0] <= x2 + tol) & (got[:, 1] >= y1 - tol) & (got[:, 1] <= y2 + tol)
@@ -520,11 +577,17 @@ def _intersections(lines: list) -> Optional[np.ndarray]:
     return corners
 
 
-def _box_mismatch(corners_px: np.ndarray, box: np.ndarray) -> bool:
+def _box_mismatch(corners_px: np.ndarray, box: np.ndarray, whole: bool = False) -> bool:
     """True when a side of the fitted corners' box lies farther from the detection box's than
     ``BOX_MISMATCH_REL`` of the box's extent along that axis (at least ``BOX_MISMATCH_PX``): the
     quad found is not the whole code region (the bars of a barcode without its digits, one
-    finder pattern of a QR code)."""
+    finder pattern of a QR code). For a ``whole`` symbol only a side outside the box counts, and
+    a quad under ``WHOLE_MIN_FILL`` of the box's extent on either axis (another symbol)."""
     got = np.array([*corners_px.min(axis=0), *corners_px.max(axis=0)])
     extent = np.array([box[2] - box[0], box[3] - box[1]] * 2)
-    return bool(np.any(np.abs(got - box) > np.maximum(BOX_MISMATCH_PX, BOX_MISMATCH_REL * extent)))
+    tol = np.maximum(BOX_MISMATCH_PX, BOX_MISMATCH_REL * extent)
+    if not whole:
+        return bool(np.any(np.abs(got - box) > tol))
+    outside = np.array([-1.0, -1.0, 1.0, 1.0]) * (got - box)
+    fill = (got[2:] - got[:2]) / extent[:2]
+    return bool(np.any(outside > tol) or np.any(fill < WHOLE_MIN_FILL))

@@ -26,23 +26,40 @@ class LabelScene:
     normal_cam: np.ndarray  # outward, toward the camera
 
 
-def plate_axes(yaw_deg: float, pitch_deg: float = 0.0) -> np.ndarray:
+def plate_axes(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
     """Rows e_w (width, to the right), e_h (height, down), e_n (into the plate): a plate facing
-    the camera turned by ``yaw_deg`` about the camera's y axis, then by ``pitch_deg`` about x."""
-    a, p = math.radians(yaw_deg), math.radians(pitch_deg)
+    the camera rolled by ``roll_deg`` in its own plane (about the optical axis, clockwise on
+    screen), turned by ``yaw_deg`` about the camera's y axis, then by ``pitch_deg`` about x."""
+    a, p, q = math.radians(yaw_deg), math.radians(pitch_deg), math.radians(roll_deg)
     Ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
     Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
-    R = Rx @ Ry
+    Rz = np.array([[math.cos(q), -math.sin(q), 0], [math.sin(q), math.cos(q), 0], [0, 0, 1]])
+    R = Rx @ Ry @ Rz
     return R.T  # rows: R·(1,0,0), R·(0,1,0), R·(0,0,1)
 
 
-def _pattern(kind: str, a: np.ndarray, b: np.ndarray, w: float, h: float, sticker: float) -> np.ndarray:
+def qr_modules(text: str = "edgerange shelf 07-3") -> np.ndarray:
+    """A real QR code's modules (True: dark), OpenCV's encoder, without its quiet zone."""
+    import cv2
+
+    img = cv2.QRCodeEncoder.create().encode(text)
+    dark = img == 0
+    rows, cols = np.nonzero(dark.any(axis=1))[0], np.nonzero(dark.any(axis=0))[0]
+    return dark[rows.min():rows.max() + 1, cols.min():cols.max() + 1]
+
+
+def _pattern(kind: str, a: np.ndarray, b: np.ndarray, w: float, h: float, sticker: float,
+             background: float = BACKGROUND) -> np.ndarray:
     """Grey level at plate coordinates (a right, b down, metres from the code's centre)."""
     u, v = a / w + 0.5, b / h + 0.5  # 0..1 across the code region
     in_code = (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
     in_sticker = (np.abs(a) <= w / 2 + sticker * w) & (np.abs(b) <= h / 2 + sticker * h)
-    out = np.where(in_sticker, PAPER, BACKGROUND)
-    if kind == "solid":
+    out = np.where(in_sticker, PAPER, background)
+    if kind == "qr_code":  # a real, decodable symbol
+        mods = qr_modules()
+        n = mods.shape[0]
+        ink = in_code & mods[np.clip((v * n).astype(int), 0, n - 1), np.clip((u * n).astype(int), 0, n - 1)]
+    elif kind == "solid":
         ink = in_code
     elif kind == "bars":
         mods = "101" + "0001101" * 3 + "0110001" * 3 + "01010" + "1110010" * 6 + "101"  # 95 modules
@@ -78,9 +95,10 @@ def code_outline(centre: np.ndarray, axes: np.ndarray, w: float, h: float, n: in
 
 def render_label(camera: CameraModel, centre_cam_m, yaw_deg: float, width_m: float, height_m: float,
                  kind: str = "solid", pitch_deg: float = 0.0, sticker: float = 0.3, noise: float = 1.5,
-                 seed: int = 0) -> LabelScene:
+                 seed: int = 0, roll_deg: float = 0.0, background: float = BACKGROUND) -> LabelScene:
+    """``background``: the grey level around the sticker, over the whole image."""
     centre = np.asarray(centre_cam_m, np.float64)
-    axes = plate_axes(yaw_deg, pitch_deg)
+    axes = plate_axes(yaw_deg, pitch_deg, roll_deg)
     outline = code_outline(centre, axes, width_m, height_m)
     uv = camera.project(outline)
     box = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
@@ -88,7 +106,7 @@ def render_label(camera: CameraModel, centre_cam_m, yaw_deg: float, width_m: flo
     wid, hgt = camera.image_size_wh
     x0, y0 = max(0, int(sticker_uv[:, 0].min()) - 4), max(0, int(sticker_uv[:, 1].min()) - 4)
     x1, y1 = min(wid, int(sticker_uv[:, 0].max()) + 5), min(hgt, int(sticker_uv[:, 1].max()) + 5)
-    img = np.full((hgt, wid), BACKGROUND)
+    img = np.full((hgt, wid), float(background))
     offs = (np.arange(_SUB) + 0.5) / _SUB - 0.5
     ys, xs = np.mgrid[y0:y1, x0:x1]
     px = (xs[..., None, None] + offs[None, None, None, :]).repeat(_SUB, axis=2)
@@ -99,8 +117,8 @@ def render_label(camera: CameraModel, centre_cam_m, yaw_deg: float, width_m: flo
     e_n = axes[2]
     s = (e_n @ centre) / (rays @ e_n)
     hit = rays * s[:, None] - centre
-    vals = _pattern(kind, hit @ axes[0], hit @ axes[1], width_m, height_m, sticker)
-    vals = np.where(np.isfinite(vals), vals, BACKGROUND)
+    vals = _pattern(kind, hit @ axes[0], hit @ axes[1], width_m, height_m, sticker, background)
+    vals = np.where(np.isfinite(vals), vals, background)
     img[y0:y1, x0:x1] = vals.reshape(y1 - y0, x1 - x0, -1).mean(axis=2)
     if noise > 0:
         img = img + np.random.default_rng(seed).normal(0, noise, img.shape)

@@ -203,4 +203,41 @@ def test_a_box_much_larger_than_the_printed_quad_falls_back():
     x1, y1, x2, y2 = scene.box_xyxy
     loose = np.array([x1 - 0.125 * (x2 - x1), y1, x2 + 0.125 * (x2 - x1), y2])
     out = PnPRanger(CAMERA, 0.10, 0.06, LEVEL).solve(loose, scene.frame)
-    assert out.fallback == BOX_MISMATCH and out.result.method == "known_size"
+    assert out.pose is None and out.result.method == "known_size"
+
+
+def _qr_scene(roll: float, yaw: float, z_m: float = 0.6):
+    # a real QR symbol (OpenCV's encoder) with a narrow quiet zone, over a dark background: turned
+    # in the image, the corners of its upright box hold the background, which the ink blob joins
+    return render_label(CAMERA, _centre(z_m), yaw, 0.08, 0.08, "qr_code", sticker=0.12, roll_deg=roll,
+                        background=45.0, seed=int(roll + yaw))
+
+
+@pytest.mark.parametrize("roll", [15, 30, 45])
+def test_a_qr_code_turned_in_the_image_over_a_dark_background_is_found_by_its_symbol(roll):
+    for yaw in (0, 30, 50):
+        scene = _qr_scene(roll, yaw)
+        truth = float(np.linalg.norm(scene.centre_cam_m))
+        out = PnPRanger(CAMERA, 0.08, 0.08, LEVEL).solve(scene.box_xyxy, scene.frame)
+        known = KnownSizeRanger(CAMERA, ObjectShape("plate", 0.08, 0.08), LEVEL).estimate(scene.box_xyxy)
+        assert out.fallback is None and out.result.method == "pnp", (roll, yaw, out.fallback)
+        err = out.result.range_m - truth
+        assert abs(err) <= 0.006 * truth, (roll, yaw, err)
+        assert abs(err) <= 2 * out.result.sigma_m
+        if yaw == 0:  # the rolled plate's upright box is larger than the facing plate's: known_size ranges it short
+            assert known.range_m < 0.9 * truth, (roll, known.range_m, truth)
+
+
+def test_a_qr_code_in_a_box_padded_by_its_quiet_zone_is_still_ranged_by_its_corners():
+    # a detector trained on boxes drawn around the quiet zone gives a box larger than the symbol;
+    # the symbol's three finder patterns make its quad whole, so the padding is not a missing part
+    scene = _qr_scene(0, 30)
+    truth = float(np.linalg.norm(scene.centre_cam_m))
+    x1, y1, x2, y2 = scene.box_xyxy
+    pad = 0.12 * np.array([-(x2 - x1), -(y2 - y1), x2 - x1, y2 - y1])
+    out = PnPRanger(CAMERA, 0.08, 0.08, LEVEL).solve(scene.box_xyxy + pad, scene.frame)
+    assert out.fallback is None and out.result.range_m == pytest.approx(truth, rel=0.006)
+    # a box two and a half times the symbol's is another object's: the corners are not taken
+    far = 0.75 * np.array([-(x2 - x1), -(y2 - y1), x2 - x1, y2 - y1])
+    out = PnPRanger(CAMERA, 0.08, 0.08, LEVEL).solve(scene.box_xyxy + far, scene.frame)
+    assert out.pose is None and out.result.method == "known_size"
