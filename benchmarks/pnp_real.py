@@ -8,12 +8,15 @@ code is a square; a barcode (``off_``) an EAN-13 of its nominal shape, upright o
 
     python benchmarks/pnp_real.py [--data ../shared/data/realobjects/train] [--blob-only]
 
+The time is PnPRanger.solve's per code, with the photos' codes hundreds of pixels wide.
+
 ``--blob-only`` leaves out the QR symbol's own quad (OpenCV's ``QRCodeDetector``), for comparison.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections import Counter, defaultdict
@@ -24,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import edge.ranging.label_quad as label_quad  # noqa: E402
 import edge.ranging.pnp as pnp  # noqa: E402
 from detectors.datasets import load_yolo_folder  # noqa: E402
 from edge.camera_model import CameraModel  # noqa: E402
@@ -52,14 +56,16 @@ def reads(gray: np.ndarray, corners: np.ndarray) -> bool:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "realobjects" / "train")
+    data = Path(os.environ.get("EDGERANGE_DATA") or ROOT.parent / "shared" / "data")
+    ap.add_argument("--data", type=Path, default=data / "realobjects" / "train",
+                    help="the real label photos (default: $EDGERANGE_DATA or ../shared/data, realobjects/train)")
     ap.add_argument("--blob-only", action="store_true", help="without the QR symbol's own quad")
     args = ap.parse_args(argv)
     if not (args.data / "sources.json").is_file():
         print(f"pnp_real: {args.data} has no sources.json (a YOLO folder of the real label photos)", file=sys.stderr)
         return 2
     if args.blob_only:
-        pnp._qr_quad = lambda crop: pnp.NO_QUAD
+        label_quad._qr_quad = lambda crop: label_quad.NO_QUAD
     cv2 = _cv2()
     reasons: dict[str, Counter] = defaultdict(Counter)
     read: Counter = Counter()
@@ -80,7 +86,8 @@ def main(argv=None) -> int:
             if out.pose is not None and "qr" in it.source:
                 read[it.source] += reads(gray, out.pose.corners_px)
     print(f"pnp_real: {args.data}{', blob quad only' if args.blob_only else ''}; "
-          f"median {1e3 * np.median(times):.1f} ms per code")
+          f"{1e3 * np.median(times):.1f} ms per code (median), p90 {1e3 * np.percentile(times, 90):.1f} ms, "
+          f"max {1e3 * max(times):.0f} ms")
     for src, c in sorted(reasons.items()):
         n, found = sum(c.values()), c["found"]
         line = f"  {src:10s} {n:4d} codes  corners found {100 * found / n:5.1f} %"

@@ -4,9 +4,9 @@
 A label seen at an angle has a box wider or narrower than the plate model of ``known_size``
 assumes; its four corners fix the whole pose instead. Per box:
 
-1. **Quad.** The box crop (with a margin) is thresholded between ink and paper (Otsu), the ink
-   inside the box closed into one blob, its convex hull reduced to four vertices
-   (``cv2.approxPolyDP``). Each side is then refined to sub-pixel: intensity profiles across
+1. **Quad** (edge/ranging/label_quad.py). The box crop (with a margin) is thresholded between
+   ink and paper (Otsu), the ink inside the box closed into one blob, its convex hull reduced to
+   four vertices (``cv2.approxPolyDP``). Each side is then refined to sub-pixel: intensity profiles across
    it, 1.5 per pixel along it, give the outermost ink edge (``_profile_edge``: the first dark
    feature met from the paper side, by its half-depth crossing when wide, by its area when thin);
    points outside the detection box belong to another edge; the rest are undistorted (the lens
@@ -32,7 +32,8 @@ assumes; its four corners fix the whole pose instead. Per box:
    (``size_sigma_rel``) adds R·size_sigma_rel in quadrature.
 
 **Fallback.** Where no image is given, no quad is found (a box outside the image, a blank or
-low-contrast box, a box too small, a quad that does not fill the box) or the fit is bad (reprojection error over
+low-contrast box, a box too small, a quad that does not fill the box: for a QR symbol's own quad, a side
+outside the box or a quad under half of it) or the fit is bad (reprojection error over
 ``MAX_REPROJ_PX``, a degenerate pose), the box is ranged by ``known_size`` as a plate of
 ``width_m`` x ``height_m`` (the entry's ``facing``, ``sigma_px`` and ``size_sigma_rel``) and the
 result says so: its ``method`` is ``known_size`` (wire code 1), not ``pnp`` (6). A label box
@@ -63,31 +64,30 @@ from edge.lazy import cv2 as _cv2
 from edge.ranging.base import (DEFAULT_SIGMA_PX, BatchedRanger, check_frame, cut_edges, gauss_newton_many,
                                parse_boxes, range_gradient, range_sigma_from_jacobian, ray_points)
 from edge.ranging.known_size import KnownSizeRanger
+from edge.ranging.label_quad import (_MIN_EDGE_POINTS, BLANK, NO_QUAD, OUTSIDE, TOO_SMALL, _gray,  # noqa: F401 (reasons)
+                                     find_label_quad)
 from edge.ranging.outline import ObjectShape
 from edge.types import Frame, RangeResult
 
 METHOD = "pnp"
-MIN_BOX_PX = 16.0  # a box side below this is too small to find corners in (a pixel is 6 % of it)
-MIN_CONTRAST = 25.0  # paper minus ink (8-bit grey levels) below which the box is blank
 MAX_REPROJ_PX = 1.0  # the PnP's RMS reprojection error above which the fit is bad ...
 MAX_REPROJ_REL = 0.01  # ... or this share of the quad's size, whichever is larger
 BOX_MISMATCH_REL = 0.06  # the quad's box may differ from the detection box by this share of its size ...
 BOX_MISMATCH_PX = 1.5  # ... or this many pixels, whichever is larger
+SEED_DRIFT_REL = 0.05  # a symbol's refined corners may lie this share of the box from its detector's
 WHOLE_MIN_FILL = 0.5  # a whole QR symbol's quad spans at least this share of the box (its quiet zone may pad the box)
 CORNER_SIGMA_FLOOR_PX = 0.5  # corner noise never assumed below this (blur, JPEG, ink spread; see docs/ranging.md)
 TURN_TOL_SIGMAS = 2.0  # a fallback box this many noise sigmas narrower than the facing plate's is fitted turned
 FIT_PX = 0.05  # a turned plate's fit must match the box to this (4 edges, 4 unknowns: exactly)
 _YAW_GRID = np.radians(np.arange(-80.0, 81.0, 10.0))  # the turned fit's other starts
 _SAME_POSE_REL = 1e-5  # turned fits whose ranges differ by less than this share are one pose
-_MIN_EDGE_POINTS = 5
-_PROFILE_STEP_PX = 0.25
-_EDGE_DEPTH_REL = 0.12  # a dark feature is ink when at least this share of the contrast deep
+_SQUARE_TOL = 0.15  # a label this close to square may be a QR code: its symbol's own quad is tried
 _OUTER_TOL_PX = 0.6  # edge points this near the outer edge line belong to it
 _OUTER_PCT = 80  # the outer edge line starts at this percentile of the outward offsets
 
 # Fallback reasons (``PnPOutcome.fallback``).
-NO_IMAGE, OUTSIDE, TOO_SMALL, BLANK, NO_QUAD, BOX_MISMATCH, BAD_FIT = (
-    "no_image", "outside", "too_small", "blank", "no_quad", "box_mismatch", "bad_fit")
+NO_IMAGE, BOX_MISMATCH, BAD_FIT = "no_image", "box_mismatch", "bad_fit"
+_REASON_RANK = {NO_QUAD: 0, BOX_MISMATCH: 1, BAD_FIT: 2}  # how far a candidate quad got
 
 
 @dataclass(frozen=True)
@@ -233,21 +233,24 @@ class PnPRanger(BatchedRanger):
 
     # ----- one box ------------------------------------------------------------------------
     def _pose(self, gray: np.ndarray, box: np.ndarray) -> tuple[Optional[LabelPose], Optional[str]]:
-        found = find_label_quad(gray, box)
+        square = abs(self.width_m / self.height_m - 1.0) <= _SQUARE_TOL
+        found = find_label_quad(gray, box, qr=square)
         if isinstance(found, str):
             return None, found
-        first = None
-        for sides, whole in found:
-            pose, why = (None, sides) if isinstance(sides, str) else self._pose_of(sides, box, whole)
+        why = NO_QUAD
+        for sides, seed in found:
+            pose, got = (None, sides) if isinstance(sides, str) else self._pose_of(sides, box, seed)
             if pose is not None:
                 return pose, None
-            first = first or why
-        return None, first
+            why = max(why, got, key=lambda r: _REASON_RANK.get(r, 0))  # the candidate that got furthest says why
+        return None, why
 
-    def _pose_of(self, found: list, box: np.ndarray, whole: bool) -> tuple[Optional[LabelPose], Optional[str]]:
-        """The pose from one candidate quad's sides; ``whole``: the quad is a whole symbol by its
-        structure (a QR code's three finder patterns), so a detection box larger than it is a
-        loose box (its quiet zone), not a sign of a part of the code."""
+    def _pose_of(self, found: list, box: np.ndarray, seed: Optional[np.ndarray]) -> tuple[Optional[LabelPose], Optional[str]]:
+        """The pose from one candidate quad's sides. ``seed``: the corners (distorted pixels) of a
+        quad that is a whole symbol by its structure (a QR code's three finder patterns), so that
+        a detection box larger than it is a loose box (its quiet zone), not a sign of a part of
+        the code; the refined corners must stay near them (the refinement has not run onto print
+        or background beside a small or blurred symbol)."""
         lines = [_fit_line(self._undistort_px(pts), outward, per_px) for pts, outward, per_px in found]
         if any(ln is None for ln in lines):
             return None, NO_QUAD
@@ -255,7 +258,11 @@ class PnPRanger(BatchedRanger):
         if corners is None:
             return None, NO_QUAD
         corners_dist = self.camera.distort_normalized((corners - self.camera.K[:2, 2]) / np.diag(self.camera.K)[:2])
-        if _box_mismatch(corners_dist, box, whole):
+        if seed is not None:
+            drift = np.linalg.norm(corners_dist[:, None, :] - seed[None, :, :], axis=2).min(axis=1).max()
+            if drift > SEED_DRIFT_REL * max(box[2] - box[0], box[3] - box[1]):
+                return None, NO_QUAD
+        if _box_mismatch(corners_dist, box, seed is not None):
             return None, BOX_MISMATCH
         line_sigma = max(2.5 * s / math.sqrt(n) for _, s, n in lines)
         fit = None
@@ -316,216 +323,6 @@ class PnPRanger(BatchedRanger):
         xy = self.camera.undistort_normalized(uv)
         px = xy * np.diag(self.camera.K)[:2] + self.camera.K[:2, 2]
         return px[np.isfinite(px).all(axis=1)]
-
-
-# ----- finding the quad ------------------------------------------------------------------------
-def _gray(image: np.ndarray) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = _cv2().cvtColor(img, _cv2().COLOR_BGR2GRAY)
-    return img.astype(np.float32)
-
-
-def find_label_quad(gray: np.ndarray, box: np.ndarray):
-    """Edge points (distorted pixels) of the four sides of the printed quad inside ``box``: a
-    list of four ((N_i, 2) points, outward unit normal) pairs, top side first, clockwise; or a
-    fallback reason (str)."""
-    cv2 = _cv2()
-    x1, y1, x2, y2 = (float(v) for v in box)
-    bw, bh = x2 - x1, y2 - y1
-    if min(bw, bh) < MIN_BOX_PX:
-        return TOO_SMALL
-    hgt, wid = gray.shape
-    margin = max(3.0, 0.15 * max(bw, bh))
-    cx0, cy0 = max(0, int(math.floor(x1 - margin))), max(0, int(math.floor(y1 - margin)))
-    cx1, cy1 = min(wid, int(math.ceil(x2 + margin)) + 1), min(hgt, int(math.ceil(y2 + margin)) + 1)
-    if cx1 - cx0 < 2 or cy1 - cy0 < 2:
-        return OUTSIDE  # the box and its margin lie outside the image
-    crop = gray[cy0:cy1, cx0:cx1]
-    # pixels whose centres lie inside the box
-    ys, xs = np.mgrid[cy0:cy1, cx0:cx1]
-    inside = (xs >= x1) & (xs <= x2) & (ys >= y1) & (ys <= y2)
-    if inside.sum() < 16:
-        return TOO_SMALL
-    vals = crop.ravel()  # the paper around the code region is in the margin
-    thr, _ = cv2.threshold(np.clip(vals, 0, 255).astype(np.uint8).reshape(1, -1), 0, 255,
-                           cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    ink_v, paper_v = vals[vals <= thr], vals[vals > thr]
-    if ink_v.size < 4 or paper_v.size < 4:
-        return BLANK
-    ink, paper = float(np.median(ink_v)), float(np.median(paper_v))
-    if paper - ink < MIN_CONTRAST:
-        return BLANK
-    mask = ((crop <= thr) & inside).astype(np.uint8)
-    if mask.sum() < 0.05 * inside.sum():
-        return BLANK
-
-    def candidates():  # lazily: the QR detector runs only where the blob's quad gives no pose
-        for seed, whole in ((lambda: _blob_quad(crop, mask, inside, bw, bh), False),
-                            (lambda: _qr_quad(np.clip(crop, 0, 255).astype(np.uint8)), True)):
-            quad = seed()
-            yield (quad if isinstance(quad, str) else _sides_of(quad, crop, (cx0, cy0), box, thr, paper - ink)), whole
-
-    return candidates()
-
-
-def _blob_quad(crop: np.ndarray, mask: np.ndarray, inside: np.ndarray, bw: float, bh: float):
-    """The ink inside the box closed into one blob, its convex hull reduced to four vertices
-    (4, 2, crop pixels, clockwise from the top-left), or NO_QUAD."""
-    cv2 = _cv2()
-    k = max(3, int(round(0.12 * min(bw, bh))) | 1)
-    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
-    mask &= inside.astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    if n < 2:
-        return NO_QUAD
-    blob = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    pts = np.column_stack(np.nonzero(labels == blob)[::-1]).astype(np.float32)
-    if len(pts) < 16:
-        return NO_QUAD
-    hull = cv2.convexHull(pts)
-    peri = cv2.arcLength(hull, True)
-    quad = None
-    for eps in (0.01, 0.02, 0.03, 0.05, 0.07, 0.1):
-        approx = cv2.approxPolyDP(hull, eps * peri, True).reshape(-1, 2)
-        if len(approx) == 4:
-            quad = approx.astype(np.float64)
-            break
-        if len(approx) < 4:
-            break
-    if quad is None or not cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2)):
-        return NO_QUAD
-    return _clockwise_from_top_left(quad)
-
-
-def _qr_quad(crop_u8: np.ndarray):
-    """The four corners of a QR code in the crop (OpenCV's ``QRCodeDetector``: its three finder
-    patterns and the fourth corner), clockwise from the top-left, or NO_QUAD: a seed where the
-    ink blob gives no quad (a code turned in the image with print or a background in the box's
-    corners, a warped or blurred symbol)."""
-    cv2 = _cv2()
-    try:
-        ok, pts = cv2.QRCodeDetector().detect(crop_u8)
-    except cv2.error:
-        return NO_QUAD
-    if not ok or pts is None or np.asarray(pts).size != 8:
-        return NO_QUAD
-    quad = np.asarray(pts, np.float64).reshape(4, 2)
-    if not (np.isfinite(quad).all() and cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2))):
-        return NO_QUAD
-    return _clockwise_from_top_left(quad)
-
-
-def _sides_of(quad: np.ndarray, crop: np.ndarray, origin: tuple[int, int], box: np.ndarray, thr: float,
-              contrast: float):
-    """Edge points (image pixels) of the four sides of a quad (crop pixels), as
-    :func:`find_label_quad` gives them, or NO_QUAD."""
-    x1, y1, x2, y2 = (float(v) for v in box)
-    bw, bh = x2 - x1, y2 - y1
-    radius = 2.5 + 0.05 * max(bw, bh)
-    sides = []
-    for a, b in zip(quad, np.roll(quad, -1, axis=0)):
-        got = _side_edge_points(crop, a, b, radius, thr, contrast)
-        if len(got) < _MIN_EDGE_POINTS:
-            return NO_QUAD
-        got = got + origin
-        # the code region lies inside its box: points outside it are another edge
-        tol = 0.5 + 0.01 * max(bw, bh)
-        inb = (got[:, 0] >= x1 - tol) & (got[:, 0] <= x2 + tol) & (got[:, 1] >= y1 - tol) & (got[:, 1] <= y2 + tol)
-        if inb.sum() < _MIN_EDGE_POINTS:
-            return NO_QUAD
-        normal = np.array([b[1] - a[1], a[0] - b[0]])
-        # profiles closer than 1 px apart see the same pixels: not independent
-        per_px = max(1.0, _n_profiles(float(np.hypot(*normal))) / (0.76 * float(np.hypot(*normal))))
-        sides.append((got[inb], normal / np.hypot(*normal), per_px))
-    return sides
-
-
-def _clockwise_from_top_left(quad: np.ndarray) -> np.ndarray:
-    """Quad vertices (4, 2) in image order (y down): clockwise on screen, starting at the left
-    end of the side whose midpoint is highest."""
-    c = quad.mean(axis=0)
-    ang = np.arctan2(quad[:, 1] - c[1], quad[:, 0] - c[0])
-    q = quad[np.argsort(ang)]  # ascending angle with y down: clockwise on screen
-    mid_y = (q[:, 1] + np.roll(q[:, 1], -1)) / 2.0
-    return np.roll(q, -int(np.argmin(mid_y)), axis=0)
-
-
-def _n_profiles(length_px: float) -> int:
-    """Profiles across a side of this length: 1.5 per pixel over its middle 76 %, 12 to 160."""
-    return int(np.clip(length_px * 0.76 * 1.5, 12, 160))
-
-
-def _side_edge_points(crop: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float, thr: float,
-                      contrast: float) -> np.ndarray:
-    """Sub-pixel edge points (N, 2, crop pixels) along side a->b of a clockwise quad: on each
-    profile across the side, from the paper outside inward, the half-depth crossing of the
-    first dark feature at least ``_EDGE_DEPTH_REL`` of the contrast deep."""
-    cv2 = _cv2()
-    d = b - a
-    length = float(np.hypot(*d))
-    if length < 4:
-        return np.zeros((0, 2))
-    d /= length
-    normal = np.array([d[1], -d[0]])  # outward for clockwise order, y down
-    n_s = _n_profiles(length)
-    s = np.linspace(0.12, 0.88, n_s) * length
-    t = np.arange(radius, -radius - 1e-9, -_PROFILE_STEP_PX)  # outside -> inside
-    base = a[None, :] + s[:, None] * d[None, :]
-    pts = base[:, None, :] + t[None, :, None] * normal[None, None, :]
-    prof = cv2.remap(crop, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
-    out = []
-    for i in range(n_s):
-        t_edge = _profile_edge(prof[i], t, thr, contrast)
-        if t_edge is not None:
-            out.append(base[i] + t_edge * normal)
-    return np.array(out).reshape(-1, 2)
-
-
-def _profile_edge(p: np.ndarray, t: np.ndarray, thr: float, contrast: float) -> Optional[float]:
-    """Where the outermost ink edge crosses one profile ``p`` sampled at offsets ``t`` (from
-    outside, decreasing), or None. The first dark feature at least ``_EDGE_DEPTH_REL`` of the
-    contrast deep is the edge's: a wide one (nearly ink-dark) by its half-depth crossing, a thin
-    one (a bar or module narrower than the blur, which never gets ink-dark) by its area: blur
-    keeps a bar's darkness integral (width times contrast) and centroid, so its outer edge is
-    the centroid plus half that width."""
-    paper_at = np.nonzero(p > thr)[0]
-    if paper_at.size == 0 or t[paper_at[0]] < 0:
-        return None  # no paper outside this side here
-    p, t = p[paper_at[0]:], t[paper_at[0]:]  # from the paper on (a dark background may lie beyond it)
-    need = _EDGE_DEPTH_REL * contrast
-    top = np.maximum.accumulate(p)
-    dark = np.nonzero(top - p >= need)[0]
-    if dark.size == 0:
-        return None
-    j = int(dark[0])
-    m = j
-    while m + 1 < len(p) and p[m + 1] <= p[m]:
-        m += 1
-    k0 = int(np.argmax(p[:j + 1]))
-    # the paper level: the median before the edge's blur (a maximum would be biased up by noise
-    # and put the crossing outside the edge)
-    paper = float(np.median(p[:max(1, k0 - int(round(1.0 / _PROFILE_STEP_PX)) + 1)]))
-    depth = paper - float(p[m])
-    if depth >= 0.75 * contrast:
-        level = (paper + p[m]) / 2.0
-        k = k0
-        while k < m and p[k + 1] > level:
-            k += 1
-        if k >= m:
-            return None
-        frac = (p[k] - level) / (p[k] - p[k + 1]) if p[k] != p[k + 1] else 0.0
-        return float(t[k] - frac * _PROFILE_STEP_PX)
-    e = m
-    while e + 1 < len(p) and p[e + 1] >= p[e] and paper - p[e + 1] > 0.1 * depth:
-        e += 1
-    w = np.clip(paper - p[k0:e + 1], 0.0, None)
-    if e + 1 >= len(p) or w.sum() <= 0:
-        return None  # the feature runs on beyond the profile: not a thin one
-    width = float(w.sum()) * _PROFILE_STEP_PX / contrast
-    centre = float(w @ t[k0:e + 1] / w.sum())
-    return centre + width / 2.0
 
 
 def _fit_line(pts: np.ndarray, outward: np.ndarray, per_px: float = 1.0):

@@ -86,6 +86,9 @@ def _run(tmp_path: Path, capsys, monkeypatch, name: str) -> dict:
     cfg["link"]["url"] = f"socket://127.0.0.1:{peer.port}"
     cfg["link"]["protocol"] = protocol
     cfg["link"]["heartbeat_hz"] = 0.5
+    # on a loaded CPU a packet can wait for the connection or the writer longer than the default
+    # 0.5 s and be dropped as stale (tests/drivers test that); here every frame's packet counts
+    cfg["link"]["max_age_s"] = 60.0
     path = tmp_path / f"{name}.yaml"
     path.write_text(yaml.safe_dump(cfg))
     try:

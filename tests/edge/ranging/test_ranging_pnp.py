@@ -203,7 +203,7 @@ def test_a_box_much_larger_than_the_printed_quad_falls_back():
     x1, y1, x2, y2 = scene.box_xyxy
     loose = np.array([x1 - 0.125 * (x2 - x1), y1, x2 + 0.125 * (x2 - x1), y2])
     out = PnPRanger(CAMERA, 0.10, 0.06, LEVEL).solve(loose, scene.frame)
-    assert out.pose is None and out.result.method == "known_size"
+    assert out.fallback == BOX_MISMATCH and out.result.method == "known_size"
 
 
 def _qr_scene(roll: float, yaw: float, z_m: float = 0.6):
@@ -213,7 +213,7 @@ def _qr_scene(roll: float, yaw: float, z_m: float = 0.6):
                         background=45.0, seed=int(roll + yaw))
 
 
-@pytest.mark.parametrize("roll", [15, 30, 45])
+@pytest.mark.parametrize("roll", [30, 40, 45])  # from 25 deg on the ink blob's quad gives no pose here
 def test_a_qr_code_turned_in_the_image_over_a_dark_background_is_found_by_its_symbol(roll):
     for yaw in (0, 30, 50):
         scene = _qr_scene(roll, yaw)
@@ -240,4 +240,4 @@ def test_a_qr_code_in_a_box_padded_by_its_quiet_zone_is_still_ranged_by_its_corn
     # a box two and a half times the symbol's is another object's: the corners are not taken
     far = 0.75 * np.array([-(x2 - x1), -(y2 - y1), x2 - x1, y2 - y1])
     out = PnPRanger(CAMERA, 0.08, 0.08, LEVEL).solve(scene.box_xyxy + far, scene.frame)
-    assert out.pose is None and out.result.method == "known_size"
+    assert out.fallback == BOX_MISMATCH and out.result.method == "known_size"
