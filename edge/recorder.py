@@ -40,7 +40,7 @@ from edge.types import Frame
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Recorder", "RecorderStats", "start_recorder"]
+__all__ = ["Recorder", "RecorderStats", "check_record_folder", "start_recorder"]
 
 SEGMENT_S = 1.0  # capture time a segment spans before it is closed
 QUEUE_MB = 64  # image bytes waiting for the writer before new frames are dropped (~70 VGA frames)
@@ -420,6 +420,17 @@ class Recorder:
             else:
                 log.info("%s: disk space is back: recording again", self.folder)
         return ok
+
+
+def check_record_folder(folder: Path) -> None:
+    """ConfigError naming ``folder`` when it already holds a recording or is not a folder: checked
+    before the camera and the model are opened, so that the run stops before any of their threads
+    start (:meth:`Recorder.open` checks again when it creates the folder)."""
+    folder = Path(folder)
+    if (folder / MANIFEST).exists():
+        raise ConfigError(f"{folder}: already holds a recording; record into a new folder")
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{folder}: cannot record there: not a folder")
 
 
 def start_recorder(config, camera, pipeline, folder: Optional[Path] = None) -> Optional[Recorder]:

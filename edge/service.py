@@ -225,6 +225,10 @@ class Service:
         finally:
             if configure_logging is not None:
                 configure_logging(log_level or (self.config.log.level if self.config is not None else "INFO"))
+        if self.record_dir is not None:
+            from edge.recorder import check_record_folder
+
+            check_record_folder(Path(self.record_dir))
         app = self._build(self.config)
         try:
             self._wrap_source(app)

@@ -170,6 +170,12 @@ def test_recording_into_a_folder_that_holds_a_recording_exits_2(live_run):
     rec, _ = live_run
     got = _edge("run", "--frames", "1", "--record", str(rec))
     assert got.returncode == 2 and "already holds a recording" in got.stderr and "Traceback" not in got.stderr
+    # found before the model and the camera are opened: no threads of theirs to outlive the exit
+    assert "loaded" not in got.stderr and "capture" not in got.stderr, got.stderr
+    a_file = rec.parent / "a_file"
+    a_file.write_text("not a folder\n")
+    got = _edge("run", "--frames", "1", "--record", str(a_file))
+    assert got.returncode == 2 and "not a folder" in got.stderr and "loaded" not in got.stderr, got.stderr
 
 
 @pytest.mark.parametrize("fmt", ["lossless", "mjpeg"])
