@@ -350,6 +350,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Threads that may still be inside a camera driver or the model's runtime after a run stops
+# (a camera whose close took longer than the service waits for finishes in the background).
+_NATIVE_THREADS = ("capture:", "edge-close-source", "edge-detect")
+
+
+def await_native_threads(timeout_s: float = 3.0) -> bool:
+    """Join the threads of :data:`_NATIVE_THREADS` still alive, for at most ``timeout_s`` in all;
+    True when none is left. A process that exits while such a daemon thread is inside native
+    code (OpenCV, a camera driver, onnxruntime) can abort at interpreter shutdown ("terminate
+    called without an active exception") instead of returning its exit code; a stuck camera
+    still lets it exit after the timeout."""
+    deadline = time.monotonic() + timeout_s
+    for t in threading.enumerate():
+        if t is threading.current_thread() or not t.name.startswith(_NATIVE_THREADS):
+            continue
+        t.join(max(0.0, deadline - time.monotonic()))
+    return not any(t.is_alive() and t.name.startswith(_NATIVE_THREADS) for t in threading.enumerate())
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -372,6 +391,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0
     finally:
         enable(None)
+        await_native_threads()
 
 
 if __name__ == "__main__":

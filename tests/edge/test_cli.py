@@ -85,3 +85,29 @@ def test_log_level_may_follow_the_command():
     assert args.log_level == "DEBUG" and args.frames == 3
     assert cli.build_parser().parse_args(["--log-level", "ERROR", "run"]).log_level == "ERROR"
     assert cli.build_parser().parse_args(["run"]).log_level is None
+
+
+def test_the_cli_waits_for_a_camera_thread_that_is_still_closing_but_not_for_a_stuck_one():
+    import threading
+    import time
+
+    done = threading.Event()
+
+    def closing(seconds: float) -> None:
+        time.sleep(seconds)
+        done.set()
+
+    t = threading.Thread(target=closing, args=(0.4,), name="capture:slow", daemon=True)
+    t.start()
+    t0 = time.monotonic()
+    assert cli.await_native_threads(3.0) and done.is_set() and not t.is_alive()
+    assert time.monotonic() - t0 < 2.0
+    other = threading.Thread(target=time.sleep, args=(5.0,), name="someone-else", daemon=True)
+    other.start()
+    t0 = time.monotonic()
+    assert cli.await_native_threads(3.0) and time.monotonic() - t0 < 0.5  # not a camera's: not waited for
+    stuck = threading.Thread(target=time.sleep, args=(5.0,), name="capture:stuck", daemon=True)
+    stuck.start()
+    t0 = time.monotonic()
+    assert not cli.await_native_threads(0.3)  # gives up on a stuck camera after the timeout
+    assert 0.25 < time.monotonic() - t0 < 1.0
