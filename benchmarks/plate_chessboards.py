@@ -58,6 +58,7 @@ def main(argv=None) -> int:
     cv2 = _cv2()
     obj = np.array([[i, j, 0.0] for j in range(ROWS) for i in range(COLS)], np.float32)
     outline = _outline()
+    rows = []
     print("photo        range  turn  roll  box (px)     known_size err  sigma   pnp err   sigma  pnp fallback")
     for side in ("left", "right"):
         files = sorted(glob.glob(str(args.data / f"{side}*.jpg")))
@@ -89,6 +90,20 @@ def main(argv=None) -> int:
             out = PnPRanger(cam, W, H, sigma_px=1.0).solve(box, Frame(img, 0, 0))
             print(f"{Path(f).name:11s} {truth:6.1f} {turn:5.1f} {roll:+6.1f}  {box[2] - box[0]:4.0f} x {box[3] - box[1]:4.0f}  "
                   f"{_pct(known, truth)} {_pct(out.result, truth)}  {out.fallback or 'none'}")
+            folded = abs(roll) % 180.0  # a board upside down is upright: its corners come in reverse order
+            rows.append((min(folded, 180.0 - folded), known, out.result, truth))
+    print("summary (boards ranged; |error| range; within 2 sigma):")
+    for name, lo, hi in (("upright, rolled under 10 deg", 0, 10), ("rolled 10-45 deg", 10, 45),
+                         ("sideways, rolled 45-90 deg", 45, 91)):
+        sel = [r for r in rows if lo <= r[0] < hi]
+        for method, k in (("known_size", 1), ("pnp", 2)):
+            ok = [r for r in sel if r[k].ok]
+            if not ok:
+                continue
+            err = [abs(r[k].range_m - r[3]) / r[3] for r in ok]
+            within = sum(abs(r[k].range_m - r[3]) <= 2 * r[k].sigma_m for r in ok)
+            print(f"  {name:30s} {method:10s} {len(ok):2d} boards  {100 * min(err):.1f}-{100 * max(err):.1f} %  "
+                  f"{within} of {len(ok)} within 2 sigma")
     return 0
 
 

@@ -350,23 +350,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# Threads that may still be inside a camera driver or the model's runtime after a run stops
-# (a camera whose close took longer than the service waits for finishes in the background).
-_NATIVE_THREADS = ("capture:", "edge-close-source", "edge-detect")
+# Threads that may still be inside a camera driver or the model's runtime after a run stops (a
+# camera whose close took longer than the service waits for finishes in the background): the
+# capture loop, the camera's close and reopen, the service's close, the detection worker.
+_NATIVE_THREADS = ("capture:", "close:", "reconnect:", "edge-close-source", "edge-detect")
 
 
-def await_native_threads(timeout_s: float = 3.0) -> bool:
-    """Join the threads of :data:`_NATIVE_THREADS` still alive, for at most ``timeout_s`` in all;
-    True when none is left. A process that exits while such a daemon thread is inside native
-    code (OpenCV, a camera driver, onnxruntime) can abort at interpreter shutdown ("terminate
-    called without an active exception") instead of returning its exit code; a stuck camera
-    still lets it exit after the timeout."""
+def await_native_threads(timeout_s: float = 3.0, before: frozenset = frozenset()) -> bool:
+    """Join the threads of :data:`_NATIVE_THREADS` still alive (but those in ``before``: threads
+    that were running when the command started), for at most ``timeout_s`` in all; True when none
+    is left. A process that exits while such a daemon thread is inside native code (OpenCV, a
+    camera driver, onnxruntime) can abort at interpreter shutdown ("terminate called without an
+    active exception") instead of returning its exit code; a stuck camera still lets it exit
+    after the timeout."""
+    def waiting() -> list:
+        return [t for t in threading.enumerate() if t is not threading.current_thread() and t not in before
+                and t.is_alive() and t.name.startswith(_NATIVE_THREADS)]
+
     deadline = time.monotonic() + timeout_s
-    for t in threading.enumerate():
-        if t is threading.current_thread() or not t.name.startswith(_NATIVE_THREADS):
-            continue
+    for t in waiting():
         t.join(max(0.0, deadline - time.monotonic()))
-    return not any(t.is_alive() and t.name.startswith(_NATIVE_THREADS) for t in threading.enumerate())
+    return not waiting()
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -375,6 +379,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from edge.progress import enable
 
     enable(sys.stderr)  # long commands report their progress on stderr
+    running = frozenset(threading.enumerate())
     try:
         return int(args.func(args) or 0)
     except EdgeError as exc:
@@ -391,7 +396,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0
     finally:
         enable(None)
-        await_native_threads()
+        try:
+            await_native_threads(before=running)
+        except KeyboardInterrupt:  # a second Ctrl-C: stop waiting
+            pass
 
 
 if __name__ == "__main__":

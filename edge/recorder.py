@@ -422,15 +422,21 @@ class Recorder:
         return ok
 
 
-def check_record_folder(folder: Path) -> None:
-    """ConfigError naming ``folder`` when it already holds a recording or is not a folder: checked
-    before the camera and the model are opened, so that the run stops before any of their threads
-    start (:meth:`Recorder.open` checks again when it creates the folder)."""
+def check_record_folder(folder: Path, new: bool = True) -> None:
+    """ConfigError naming ``folder`` when it cannot hold a recording: it (or the nearest of its
+    parents that exists) is not a folder, or (``new``: ``edge run --record``) it already holds
+    one. Checked before the camera and the model are opened, so that the run stops before any of
+    their threads start (:meth:`Recorder.open` checks again when it creates the folder)."""
     folder = Path(folder)
-    if (folder / MANIFEST).exists():
+    if new and (folder / MANIFEST).exists():
         raise ConfigError(f"{folder}: already holds a recording; record into a new folder")
-    if folder.exists() and not folder.is_dir():
-        raise ConfigError(f"{folder}: cannot record there: not a folder")
+    near = folder
+    while not near.exists() and near.parent != near:
+        if near.is_symlink():
+            raise ConfigError(f"{folder}: cannot record there: {near} is a broken link")
+        near = near.parent
+    if not near.is_dir():
+        raise ConfigError(f"{folder}: cannot record there: {near} is not a folder")
 
 
 def start_recorder(config, camera, pipeline, folder: Optional[Path] = None) -> Optional[Recorder]:

@@ -102,12 +102,17 @@ def test_the_cli_waits_for_a_camera_thread_that_is_still_closing_but_not_for_a_s
     t0 = time.monotonic()
     assert cli.await_native_threads(3.0) and done.is_set() and not t.is_alive()
     assert time.monotonic() - t0 < 2.0
-    other = threading.Thread(target=time.sleep, args=(5.0,), name="someone-else", daemon=True)
+    release = threading.Event()
+    other = threading.Thread(target=release.wait, args=(5.0,), name="someone-else", daemon=True)
     other.start()
     t0 = time.monotonic()
     assert cli.await_native_threads(3.0) and time.monotonic() - t0 < 0.5  # not a camera's: not waited for
-    stuck = threading.Thread(target=time.sleep, args=(5.0,), name="capture:stuck", daemon=True)
+    stuck = threading.Thread(target=release.wait, args=(5.0,), name="close:stuck", daemon=True)
     stuck.start()
-    t0 = time.monotonic()
-    assert not cli.await_native_threads(0.3)  # gives up on a stuck camera after the timeout
-    assert 0.25 < time.monotonic() - t0 < 1.0
+    try:
+        assert cli.await_native_threads(3.0, before=frozenset({stuck}))  # running before the command: not its own
+        t0 = time.monotonic()
+        assert not cli.await_native_threads(0.3)  # gives up on a stuck camera after the timeout
+        assert 0.25 < time.monotonic() - t0 < 1.0
+    finally:
+        release.set()

@@ -174,8 +174,21 @@ def test_recording_into_a_folder_that_holds_a_recording_exits_2(live_run):
     assert "loaded" not in got.stderr and "capture" not in got.stderr, got.stderr
     a_file = rec.parent / "a_file"
     a_file.write_text("not a folder\n")
-    got = _edge("run", "--frames", "1", "--record", str(a_file))
-    assert got.returncode == 2 and "not a folder" in got.stderr and "loaded" not in got.stderr, got.stderr
+    for where in (a_file, a_file / "sub"):
+        got = _edge("run", "--frames", "1", "--record", str(where))
+        assert got.returncode == 2 and "is not a folder" in got.stderr and "loaded" not in got.stderr, got.stderr
+
+
+def test_a_record_dir_that_is_a_file_exits_2_before_the_camera_opens(tmp_path):
+    a_file = tmp_path / "recs"
+    a_file.write_text("not a folder\n")
+    cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
+    cfg["record"] = {"dir": str(a_file)}
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    got = _edge("run", "--config", str(path), "--frames", "1")
+    assert got.returncode == 2 and "is not a folder" in got.stderr and "Traceback" not in got.stderr
+    assert "loaded" not in got.stderr, got.stderr
 
 
 @pytest.mark.parametrize("fmt", ["lossless", "mjpeg"])
