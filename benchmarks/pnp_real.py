@@ -6,7 +6,12 @@ the module grid right to a fraction of a module, the check these photos allow wi
 The camera is a nominal pinhole (f = the image width); the corners do not depend on it. A QR
 code is a square; a barcode (``off_``) an EAN-13 of its nominal shape, upright or turned a quarter.
 
-    python benchmarks/pnp_real.py [--data ../shared/data/realobjects/train] [--blob-only]
+    python benchmarks/pnp_real.py [--data ../shared/data/realobjects/train] [--blob-only] [--detector [MODEL]]
+
+``--detector`` ranges the detector's label boxes instead of the annotated ones (a detector
+trained on boxes drawn around a QR code's quiet zone draws them so too); every line then also
+says how much larger than the quad found the boxes are (square root of the areas): what
+known_size, which ranges the box, would be off by with the symbol's size.
 
 The time is PnPRanger.solve's per code, with the photos' codes hundreds of pixels wide.
 
@@ -16,6 +21,7 @@ The time is PnPRanger.solve's per code, with the photos' codes hundreds of pixel
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -60,6 +66,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=data / "realobjects" / "train",
                     help="the real label photos (default: $EDGERANGE_DATA or ../shared/data, realobjects/train)")
     ap.add_argument("--blob-only", action="store_true", help="without the QR symbol's own quad")
+    ap.add_argument("--detector", metavar="MODEL", nargs="?", const="bundled", default=None,
+                    help="range the detector's label boxes (confidence 0.25; default model: the bundled one) "
+                         "instead of the annotated ones, and print how much larger than the quad found they are")
     args = ap.parse_args(argv)
     if not (args.data / "sources.json").is_file():
         print(f"pnp_real: {args.data} has no sources.json (a YOLO folder of the real label photos)", file=sys.stderr)
@@ -67,8 +76,14 @@ def main(argv=None) -> int:
     if args.blob_only:
         label_quad._qr_quad = lambda crop: label_quad.NO_QUAD
     cv2 = _cv2()
+    detector = None
+    if args.detector is not None:
+        from detectors.yolo import YoloDetector, bundled_model_path
+
+        detector = YoloDetector(bundled_model_path() if args.detector == "bundled" else args.detector, confidence=0.25)
     reasons: dict[str, Counter] = defaultdict(Counter)
     read: Counter = Counter()
+    looseness: dict[str, list] = defaultdict(list)  # detection box / quad box, square root of the areas
     times = []
     for it in load_yolo_folder(args.data, num_classes=3):
         if not (it.class_id == LABEL).any():
@@ -78,14 +93,24 @@ def main(argv=None) -> int:
         cam = CameraModel(np.array([[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), (w, h))
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         frame = Frame(img, 0, 0)
-        for box in it.xyxy[it.class_id == LABEL]:
+        if detector is None:
+            boxes = it.xyxy[it.class_id == LABEL]
+        else:
+            det = detector.detect(img)
+            boxes = det.xyxy[det.class_id == LABEL]
+        for box in boxes:
             t0 = time.perf_counter()
             out = pnp.PnPRanger(cam, *(QR_M if "qr" in it.source else EAN_M)).solve(box, frame)
             times.append(time.perf_counter() - t0)
             reasons[it.source][out.fallback or "found"] += 1
             if out.pose is not None and "qr" in it.source:
                 read[it.source] += reads(gray, out.pose.corners_px)
-    print(f"pnp_real: {args.data}{', blob quad only' if args.blob_only else ''}; "
+            if out.pose is not None:
+                q = out.pose.corners_px
+                quad_area = float(np.prod(q.max(axis=0) - q.min(axis=0)))
+                looseness[it.source].append(math.sqrt(float((box[2] - box[0]) * (box[3] - box[1])) / quad_area))
+    boxes_of = "annotated boxes" if detector is None else f"detector boxes ({args.detector})"
+    print(f"pnp_real: {args.data}, {boxes_of}{', blob quad only' if args.blob_only else ''}; "
           f"{1e3 * np.median(times):.1f} ms per code (median), p90 {1e3 * np.percentile(times, 90):.1f} ms, "
           f"max {1e3 * max(times):.0f} ms")
     for src, c in sorted(reasons.items()):
@@ -94,6 +119,9 @@ def main(argv=None) -> int:
         if "qr" in src:
             line += f"  read from them {100 * read[src] / max(found, 1):5.1f} %"
         others = ", ".join(f"{k} {v}" for k, v in c.most_common() if k != "found")
+        if looseness[src]:
+            p10, p50, p90 = np.percentile(looseness[src], [10, 50, 90])
+            others += f"; box {p50:.2f}x the quad's (p10-p90 {p10:.2f}-{p90:.2f})"
         print(f"{line}  ({others})")
     return 0
 
