@@ -207,11 +207,10 @@ class Recorder:
     # ----- start and stop (loop thread) -----------------------------------------------------
     def open(self) -> None:
         """Create the folder and write the manifest; ConfigError naming the folder when it
-        cannot be, or when it already holds a recording."""
+        cannot be, or when it already holds a recording (:func:`check_record_folder`)."""
+        check_record_folder(self.folder)
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            if (self.folder / MANIFEST).exists():
-                raise ConfigError(f"{self.folder}: already holds a recording; record into a new folder")
             _atomic_write(self.folder / MANIFEST, json.dumps(self.manifest, indent=1) + "\n")
             self._index_fd = os.open(self.folder / INDEX, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         except OSError as exc:
@@ -425,8 +424,9 @@ class Recorder:
 def check_record_folder(folder: Path, new: bool = True) -> None:
     """ConfigError naming ``folder`` when it cannot hold a recording: it (or the nearest of its
     parents that exists) is not a folder, or (``new``: ``edge run --record``) it already holds
-    one. Checked before the camera and the model are opened, so that the run stops before any of
-    their threads start (:meth:`Recorder.open` checks again when it creates the folder)."""
+    one. The service checks it before the camera and the model are opened, so that the run stops
+    before any of their threads start; :meth:`Recorder.open` checks again when it creates the
+    folder."""
     folder = Path(folder)
     if new and (folder / MANIFEST).exists():
         raise ConfigError(f"{folder}: already holds a recording; record into a new folder")

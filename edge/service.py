@@ -225,13 +225,12 @@ class Service:
         finally:
             if configure_logging is not None:
                 configure_logging(log_level or (self.config.log.level if self.config is not None else "INFO"))
-        if self.record_dir is not None or self.config.record.dir is not None:
-            from edge.recorder import check_record_folder
+        from edge.recorder import check_record_folder
 
-            if self.record_dir is not None:
-                check_record_folder(Path(self.record_dir))
-            else:  # a new folder per run under it
-                check_record_folder(Path(self.config.record.dir), new=False)
+        if self.record_dir is not None:
+            check_record_folder(Path(self.record_dir))
+        elif self.config.record.dir is not None:  # a new folder per run under it
+            check_record_folder(Path(self.config.record.dir), new=False)
         app = self._build(self.config)
         try:
             self._wrap_source(app)

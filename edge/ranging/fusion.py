@@ -114,6 +114,7 @@ class FusedRanger:
         if not rangers:
             raise ValueError("FusedRanger: needs at least one ranger")
         self.rangers = tuple(rangers)
+        self._methods = tuple(getattr(r, "method", None) for r in self.rangers)
 
     def estimate(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> RangeResult:
         return fuse_results(self._superseded_out([r.estimate(box_xyxy, frame) for r in self.rangers]))
@@ -123,9 +124,8 @@ class FusedRanger:
         fell back to another member's method (pnp without corners ranges by known_size, from the
         box, as a turned plate where the box says so) measured the same box edges by that
         method, having seen more; the other member's result is not a second measurement."""
-        own = [getattr(r, "method", None) for r in self.rangers]
-        fell_back = {res.method for res, m in zip(results, own) if res.ok and res.method != m}
-        return [res for res, m in zip(results, own) if not (m in fell_back and res.method == m)]
+        fell_back = {res.method for res, m in zip(results, self._methods) if res.ok and res.method != m}
+        return [res for res, m in zip(results, self._methods) if not (m in fell_back and res.method == m)]
 
     def estimate_each(self, box_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         """The members' own results (for logging and evaluation)."""

@@ -67,15 +67,14 @@ def find_label_quad(gray: np.ndarray, box: np.ndarray, qr: bool = True):
     if mask.sum() < 0.05 * inside.sum():
         return BLANK
 
+    def sides(quad):
+        return quad if isinstance(quad, str) else _sides_of(quad, crop, (cx0, cy0), box, thr, paper - ink)
+
     def candidates():  # lazily: the QR detector runs only where the blob's quad gives no pose
-        quad = _blob_quad(crop, mask, inside, bw, bh)
-        yield (quad if isinstance(quad, str) else _sides_of(quad, crop, (cx0, cy0), box, thr, paper - ink)), None
+        yield sides(_blob_quad(crop, mask, inside, bw, bh)), None
         if qr:
             quad = _qr_quad(crop)
-            if isinstance(quad, str):
-                yield quad, None
-            else:
-                yield _sides_of(quad, crop, (cx0, cy0), box, thr, paper - ink), quad + (cx0, cy0)
+            yield sides(quad), None if isinstance(quad, str) else quad + (cx0, cy0)
 
     return candidates()
 

@@ -144,6 +144,7 @@ class PnPRanger(BatchedRanger):
         self.size_sigma_rel = float(size_sigma_rel)
         self.fallback = KnownSizeRanger(camera, ObjectShape("plate", width_m, height_m, facing=facing), mount,
                                         sigma_px=sigma_px, size_sigma_rel=size_sigma_rel)
+        self._square = abs(self.width_m / self.height_m - 1.0) <= _SQUARE_TOL  # may be a QR code
 
     def estimate_many(self, boxes_xyxy: np.ndarray, frame: Optional[Frame] = None) -> list[RangeResult]:
         return [o.result for o in self.solve_many(boxes_xyxy, frame)]
@@ -233,8 +234,7 @@ class PnPRanger(BatchedRanger):
 
     # ----- one box ------------------------------------------------------------------------
     def _pose(self, gray: np.ndarray, box: np.ndarray) -> tuple[Optional[LabelPose], Optional[str]]:
-        square = abs(self.width_m / self.height_m - 1.0) <= _SQUARE_TOL
-        found = find_label_quad(gray, box, qr=square)
+        found = find_label_quad(gray, box, qr=self._square)
         if isinstance(found, str):
             return None, found
         why = NO_QUAD
