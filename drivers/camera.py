@@ -49,16 +49,30 @@ class ImageFolderSource(ThreadedSource):
         self._i = 0
         self._pacer: Optional[Pacer] = None
 
-    def _open_device(self) -> None:
+    def list_files(self) -> list[Path]:
+        """The folder's image files; :class:`CameraError` when there is none that OpenCV can
+        decode (the first bytes are checked, nothing is decoded)."""
         if not self.folder.is_dir():
             raise CameraError(f"{self.folder}: not a folder")
-        self.files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
-        if not self.files:
+        files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        if not files:
             raise CameraError(f"{self.folder}: no image files ({', '.join(IMAGE_SUFFIXES)})")
+        # a folder of files that only carry an image suffix fails here, not frame after frame
+        if not any(cv2.haveImageReader(str(f)) for f in files):
+            raise CameraError(f"{self.folder}: none of its {len(files)} image files is an image OpenCV "
+                              f"can decode (e.g. {files[0].name})")
+        return files
+
+    def _open_device(self) -> None:
+        self.files = self.list_files()
         self._i = 0
         self._pacer = Pacer(self.fps, self._stop)
         self.synchronous = self.fps <= 0  # as fast as the consumer reads: nothing dropped
         log.info("%s: %d images, fps=%s, loop=%s", self.folder, len(self.files), self.fps or "max", self.loop)
+
+    @property
+    def finite(self) -> bool:
+        return not self.loop
 
     def _next_image(self) -> Optional[np.ndarray]:
         for _ in range(len(self.files)):  # at most one pass over the folder per frame
@@ -137,3 +151,20 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
                               "(or use `edge measure` for single images)")
         return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
     raise CameraError(f"{url}: no such file, folder or device; accepted: {ACCEPTED_FORMS}")
+
+
+def probe_source(source: object) -> None:
+    """Check, without starting it, what a source built by :func:`open_source` will find when it
+    opens: an image folder's files (:meth:`ImageFolderSource.list_files`), a video file's first
+    frame. Devices and streams are left alone (they may come up later). Raises
+    :class:`CameraError` naming the file."""
+    if isinstance(source, ImageFolderSource):
+        source.list_files()
+    elif isinstance(source, VideoCaptureSource) and source.probe_kind() == "file":
+        cap = cv2.VideoCapture(source.url)
+        try:
+            ok = cap.isOpened() and cap.read()[0]
+        finally:
+            cap.release()
+        if not ok:
+            raise CameraError(f"{source.url}: not a video file OpenCV can read (no frame could be decoded)")

@@ -53,6 +53,10 @@ class VideoCaptureSource(ThreadedSource):
             return url, cv2.CAP_FFMPEG, "stream"
         return url, cv2.CAP_ANY, "file"
 
+    def probe_kind(self) -> str:
+        """What the URL names: ``device``, ``stream``, ``gstreamer`` or ``file``."""
+        return self._target()[2]
+
     def _open_device(self) -> None:
         target, api, self.kind = self._target()
         if self.kind == "file" and not Path(self.url).is_file():
@@ -97,6 +101,10 @@ class VideoCaptureSource(ThreadedSource):
             pace = float(self.fps or (self.actual["fps"] if self.pace_files else 0.0) or 0.0)
         self._pacer = Pacer(pace, self._stop)
         self._cap = cap
+
+    @property
+    def finite(self) -> bool:
+        return getattr(self, "kind", None) == "file"
 
     def _grab(self):
         self._pacer.wait()

@@ -1,7 +1,8 @@
 """A frame source that reopens itself: unplugged cameras, read errors and ended files survived.
 
 :class:`ReconnectingSource` wraps a *factory* (``() -> FrameSource``, not opened) and behaves as a
-frame source (:class:`edge.interfaces.FrameSource`) that never ends. When the current source fails, ends, raises
+frame source (:class:`edge.interfaces.FrameSource`) that ends only with a finite source (a video
+file, an image folder played once). When the current source fails, ends, raises
 from ``read`` or delivers nothing for ``stall_s`` seconds, it is declared lost: ``read`` returns
 ``None`` at once (so the pipeline keeps sending HEARTBEATs with the camera bit cleared and no
 TARGETS), and a helper thread closes the lost source and opens a new one from the factory with
@@ -55,7 +56,8 @@ class ReconnectingSource:
 
     ``initial`` is an already opened source to start with (the one ``build_app`` opened);
     otherwise :meth:`open` makes one. States: ``new``, ``running``, ``reconnecting``, ``closed``.
-    ``ended`` is always False: a file source that ends is reopened from the start.
+    A source that ends (``state`` "ended") is reopened from the start, unless it is ``finite``
+    (a video file, a folder played once): then this one ends too (``ended``).
     ``synchronous`` is False: a read hands over what the inner source delivers.
     """
 
@@ -102,6 +104,7 @@ class ReconnectingSource:
         self._open_failures = 0
         self._down_s = 0.0
         self._last_down_s = 0.0
+        self._empty_losses = 0  # sources lost in a row without delivering a frame
         self.last_error: Optional[str] = None
 
     # ----- FrameSource ----------------------------------------------------------------------
@@ -135,7 +138,8 @@ class ReconnectingSource:
             inner = self._inner if self._state == "running" else None
             if inner is None:
                 # Down: wait for the helper to bring a new source (or the timeout), then report no frame.
-                self._lock.wait(max(0.0, timeout_s))
+                if self._state != "ended":
+                    self._lock.wait(max(0.0, timeout_s))
                 return None
         try:
             frame = inner.read(timeout_s)
@@ -148,7 +152,9 @@ class ReconnectingSource:
             self._had_frame = True
             return frame
         state = getattr(inner, "state", "running")
-        if state == "ended":
+        if state == "ended" and getattr(inner, "finite", False):
+            self._finish(inner)
+        elif state == "ended":
             self._lose(inner, "ended", "end of stream")
         elif state == "failed":
             err = getattr(inner, "error", None)
@@ -182,7 +188,8 @@ class ReconnectingSource:
 
     @property
     def ended(self) -> bool:
-        return False
+        """True once a finite source (a video file, a folder played once) reached its end."""
+        return self._state == "ended"
 
     @property
     def state(self) -> str:
@@ -222,17 +229,33 @@ class ReconnectingSource:
         self.close()
 
     # ----- losing and reopening -------------------------------------------------------------
+    def _finish(self, inner: object) -> None:
+        """A finite source ended: so does this one (``close`` closes it)."""
+        with self._lock:
+            if self._inner is not inner or self._state != "running":
+                return
+            self._state = "ended"
+            self._lock.notify_all()
+        log.info("%s: end of stream", self.name)
+
     def _lose(self, inner: object, kind: str, why: str) -> None:
         with self._lock:
             if self._inner is not inner or self._state != "running":
                 return
+            # A source that opens but is lost before its first frame (a folder of files that do
+            # not decode, a device that opens and fails at once) is reopened after a growing
+            # back-off, not at once: no busy loop of opening it.
+            self._empty_losses = 0 if self._had_frame else self._empty_losses + 1
+            delay_s = 0.0 if self._empty_losses <= 1 else min(
+                self.backoff_min_s * 2.0 ** (self._empty_losses - 2), self.backoff_max_s)
             self._state = "reconnecting"
             self._inner = None
             self._lost_at_s = time.monotonic()
             self._losses[kind] = self._losses.get(kind, 0) + 1
             self.last_error = why
             self._retire(inner)
-            self._worker = threading.Thread(target=self._reconnect, args=(inner,), name=f"reconnect:{self.name}", daemon=True)
+            self._worker = threading.Thread(target=self._reconnect, args=(inner, delay_s),
+                                            name=f"reconnect:{self.name}", daemon=True)
             self._worker.start()
         log.warning("%s: camera lost (%s); reopening with back-off %.1f-%.1f s", self.name, why,
                     self.backoff_min_s, self.backoff_max_s)
@@ -243,8 +266,10 @@ class ReconnectingSource:
             r = self._retired
             self._retired = SourceStats(r.captured + st.captured, r.dropped + st.dropped, r.delivered + st.delivered)
 
-    def _reconnect(self, lost: object) -> None:
+    def _reconnect(self, lost: object, delay_s: float = 0.0) -> None:
         _close_quietly(lost, self.name)
+        if delay_s > 0 and self._closing.wait(delay_s):
+            return
         backoff = self.backoff_min_s
         attempt = 0
         while not self._closing.is_set():

@@ -94,6 +94,10 @@ class SimSource(ThreadedSource):
             self._cached[index] = out
         return out
 
+    @property
+    def finite(self) -> bool:
+        return not self.loop
+
     def _grab(self) -> Optional[tuple[np.ndarray, dict]]:
         self._pacer.wait()
         if self._stop.is_set():

@@ -272,6 +272,13 @@ class ThreadedSource:
         """True once the stream ended (end of a file or folder): no more frames will come."""
         return self._state == "ended"
 
+    @property
+    def finite(self) -> bool:
+        """Whether the stream has an end (a video file, a folder played once): a
+        :class:`~drivers.reconnect.ReconnectingSource` ends with it instead of reopening it.
+        A camera that stops delivering is lost, not finished: False here."""
+        return False
+
     def __enter__(self) -> "ThreadedSource":
         self.open()
         return self

@@ -145,6 +145,10 @@ class ImagePairSource(ThreadedSource):
         self.synchronous = self.fps <= 0
         log.info("%s: %d stereo pairs, fps=%s, loop=%s", self.name, len(self.pairs), self.fps or "max", self.loop)
 
+    @property
+    def finite(self) -> bool:
+        return not self.loop
+
     def _grab(self):
         self._pacer.wait()
         for _ in range(len(self.pairs)):  # at most one pass per frame
@@ -325,6 +329,10 @@ class StereoPairSource(StampedSource):
         self.synchronous = self._files and not self.fps  # unpaced files: nothing dropped
         log.info("%s: stereo pair opened (%s)", self.name, "files" if self._files else "devices")
 
+    @property
+    def finite(self) -> bool:
+        return bool(getattr(self, "_files", False))
+
     def _grab(self):
         left, right = self._caps
         while True:
@@ -440,6 +448,10 @@ class SideBySideSource(StampedSource):
         self._failures = 0
         self._pacer = Pacer(float(self.fps or 0.0) if self._file else 0.0, self._stop)
         self.synchronous = self._file and not self.fps
+
+    @property
+    def finite(self) -> bool:
+        return self._file
 
     def _grab(self):
         while True:

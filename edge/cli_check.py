@@ -6,8 +6,10 @@ need no device are built as ``run`` builds them (:func:`edge.app.prepare_stages`
 loaded (an ONNX file, its class names against the ranging classes and ``class_confidence``), the
 calibration is scaled to the configured source size (a calibration of another aspect is an
 error), the stereo calibration is read, the rangers and the wire format's encoder are built (a
-format whose package is missing is an error). A serial device that does not
-exist now is a warning (it may be plugged in later; ``run`` waits for it).
+format whose package is missing is an error). The source is built from its URL without opening
+it: an image folder's files and a video file are checked, a device is not opened. The record
+folder is checked as ``run`` checks it. A serial device that does not exist now is a warning (it
+may be plugged in later; ``run`` waits for it).
 """
 
 from __future__ import annotations
@@ -26,6 +28,28 @@ def link_warnings(config) -> list[str]:
     if not Path(url).exists():
         return [f"link.url: {url} does not exist now (plug in the controller, check its udev rule or "
                 "the port name; `edge run` keeps reopening it)"]
+    return []
+
+
+def check_source(config, camera, mount) -> list[str]:
+    """The source as ``run`` builds it, not opened: its URL and options parsed, a folder's image
+    files and a video file's first frame checked (``drivers.camera.probe_source``); raises
+    :class:`~edge.errors.CameraError`. A device is not opened (it may be busy); a V4L2 device that
+    does not exist now is a warning (this may not be the robot), returned."""
+    import re
+
+    from drivers.camera import probe_source
+    from edge.app import build_source
+    from edge.errors import CameraError
+
+    url = str(config.source.url).strip()
+    try:
+        probe_source(build_source(config, camera, mount))
+    except CameraError:
+        if re.fullmatch(r"/dev/video\d+", url) and not Path(url).exists():
+            return [f"source.url: {url} does not exist now (plug in the camera and check its udev rule; "
+                    "`edge run` stops with an error while it is missing)"]
+        raise
     return []
 
 
@@ -61,7 +85,12 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     err = err if err is not None else sys.stderr
     try:
         config = load_config(path)
-        _mount, _camera, detector, _rangers = prepare_stages(config)
+        mount, camera, detector, _rangers = prepare_stages(config)
+        warnings = check_source(config, camera, mount)
+        if config.record.dir is not None:
+            from edge.recorder import check_record_folder
+
+            check_record_folder(Path(config.record.dir), new=False)
     except EdgeError as exc:
         msg = str(exc)
         err.write((msg if msg.startswith(str(path)) else f"{path}: {msg}") + "\n")
@@ -71,6 +100,6 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     names = list(detector.names)
     shown = ", ".join(names[:8]) + (f", ... ({len(names)} classes)" if len(names) > 8 else "")
     out.write(f"  model:    classes {shown}\n")
-    for line in example_warnings(config) + link_warnings(config):
+    for line in example_warnings(config) + warnings + link_warnings(config):
         err.write(f"{path}: warning: {line}\n")
     return 0

@@ -437,6 +437,8 @@ def check_record_folder(folder: Path, new: bool = True) -> None:
         near = near.parent
     if not near.is_dir():
         raise ConfigError(f"{folder}: cannot record there: {near} is not a folder")
+    if not os.access(near, os.W_OK | os.X_OK):
+        raise ConfigError(f"{folder}: cannot record there: {near} is not writable by this user")
 
 
 def start_recorder(config, camera, pipeline, folder: Optional[Path] = None) -> Optional[Recorder]:

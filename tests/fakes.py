@@ -153,9 +153,12 @@ class Rig:
         self.closes = 0
         self.lock = threading.Lock()
         self.made: list[RigSource] = []
+        self.finite = False  # the sources made say they are finite (a video file)
+        self.new_mode = "ok"  # the mode every source made from now on starts in
 
     def factory(self) -> "RigSource":
         src = RigSource(self)
+        src.finite, src.mode = self.finite, self.new_mode
         self.made.append(src)
         return src
 

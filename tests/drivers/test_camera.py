@@ -8,7 +8,7 @@ import pytest
 
 from edge.camera_model import CameraModel
 from edge.errors import CameraError
-from drivers.camera import ImageFolderSource, VideoCaptureSource, open_source
+from drivers.camera import ImageFolderSource, VideoCaptureSource, open_source, probe_source
 from drivers.sim import SimSource
 
 
@@ -258,11 +258,24 @@ def test_looping_folder_skips_bad_files_every_pass(folder_with_bad_files):
     assert got == [0, 2, 4, 0, 2, 4, 0] and src.skipped == 4
 
 
-def test_a_folder_of_only_undecodable_images_fails_instead_of_spinning(tmp_path):
+def test_a_folder_of_files_that_are_not_images_fails_at_open(tmp_path):
     d = tmp_path / "bad"
     d.mkdir()
     for name in ("a.png", "b.jpg"):
         (d / name).write_bytes(b"junk")
+    src = ImageFolderSource(d, loop=True)
+    with pytest.raises(CameraError, match="none of its 2 image files is an image OpenCV can decode"):
+        src.open()
+    with pytest.raises(CameraError, match="none of its 2 image files"):
+        probe_source(src)  # what check-config runs, without opening
+
+
+def test_a_folder_of_only_undecodable_images_fails_instead_of_spinning(tmp_path):
+    # the files start like images (OpenCV's signature check passes) but do not decode
+    d = tmp_path / "bad"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"junk" * 10)
+    (d / "b.jpg").write_bytes(b"\xff\xd8\xff\xe0" + b"junk" * 10)
     src = ImageFolderSource(d, loop=True)
     src.open()
     try:

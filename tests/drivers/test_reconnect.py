@@ -45,6 +45,50 @@ def test_each_kind_of_loss_is_detected_and_the_source_reopened(mode, kind):
         src.close()
 
 
+def test_a_finite_source_that_ends_ends_the_wrapper_instead_of_being_reopened():
+    rig = Rig()
+    rig.finite = True
+    src = ReconnectingSource(rig.factory, stall_s=0.2, backoff_min_s=0.02, backoff_max_s=0.05)
+    src.open()
+    try:
+        assert src.read(0.1) is not None and not src.ended
+        rig.made[0].mode = "end"
+        assert src.read(0.1) is None
+        assert src.ended and src.state == "ended" and not src.is_up
+        t0 = time.monotonic()
+        assert src.read(1.0) is None and time.monotonic() - t0 < 0.5  # no wait for a source that will not come
+        time.sleep(0.2)
+        assert rig.opens == 1 and src.reconnect_stats.losses == 0
+    finally:
+        src.close()
+    assert rig.made[0].state == "closed" and src.state == "closed"
+
+
+def test_a_source_that_opens_but_fails_before_its_first_frame_is_reopened_with_backoff():
+    # a folder whose images do not decode, a device that opens and fails at once: no busy loop
+    rig = Rig()
+    src = ReconnectingSource(rig.factory, stall_s=5.0, backoff_min_s=0.05, backoff_max_s=0.2)
+    src.open()
+    try:
+        assert src.read(0.1) is not None
+        rig.new_mode = "fail"
+        rig.made[0].mode = "fail"
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:
+            src.read(0.01)
+        # delays 0, 0.05, 0.1, 0.2, 0.2, ...: about 7 opens in a second, not hundreds
+        assert 3 <= rig.opens <= 12, rig.opens
+        rig.new_mode = "ok"
+        frames, _ = read_until(src, lambda f: f is not None, 2.0)
+        assert frames[-1] is not None
+        rig.made[-1].mode = "fail"  # lost after a frame: reopened at once again
+        n = rig.opens
+        read_until(src, lambda f: rig.opens > n, 1.0)
+        assert rig.opens == n + 1
+    finally:
+        src.close()
+
+
 def test_unplugged_camera_is_retried_with_backoff_and_resumes_when_plugged():
     rig = Rig()
     src = ReconnectingSource(rig.factory, stall_s=0.5, backoff_min_s=0.02, backoff_max_s=0.08)

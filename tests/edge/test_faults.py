@@ -66,14 +66,15 @@ def _image_folder(path: Path, n: int, size_wh=(64, 48)) -> Path:
     return path
 
 
-def test_a_file_source_that_ends_is_reopened_from_the_start(tmp_path):
+@pytest.mark.parametrize("loop", [False, True])
+def test_a_folder_played_once_ends_the_service_and_a_looped_one_plays_on(tmp_path, loop):
     from drivers.camera import ImageFolderSource
 
     folder = _image_folder(tmp_path / "frames", 5)
     stages = Stages()
 
     def factory():
-        return ImageFolderSource(folder, fps=100.0)
+        return ImageFolderSource(folder, loop=loop)  # unpaced: every image is processed
 
     def build(config):
         app = stages(config)
@@ -85,9 +86,14 @@ def test_a_file_source_that_ends_is_reopened_from_the_start(tmp_path):
 
     svc = Service(write_config(tmp_path / "robot.yaml"), notifier=RecordingNotifier(stages.events),
                   watchdog_s=None, builder=build)
-    with ServiceThread(svc):
-        assert wait_for(lambda: svc.pipeline.stats.frames >= 12, timeout_s=5.0)
-    assert dict(svc.pipeline.source.reconnect_stats.loss_kinds).get("ended", 0) >= 2
+    with ServiceThread(svc) as th:
+        if loop:
+            assert wait_for(lambda: svc.pipeline.stats.frames >= 12, timeout_s=5.0)
+        else:
+            th.thread.join(5.0)
+            assert not th.thread.is_alive() and svc.exit_reason == "source ended"
+            assert svc.pipeline.stats.frames == 5
+    assert svc.pipeline.source.reconnect_stats.losses == 0
 
 
 # ----- serial peer gone and back ------------------------------------------------------------
@@ -297,7 +303,7 @@ def _config(tmp_path: Path, **overrides) -> Path:
     if not folder.exists():
         _image_folder(folder, 3, size_wh=overrides.pop("frame_wh", (64, 48)))
     body = {
-        "source": overrides.pop("source", f"{{url: '{folder}/', width: {overrides.pop('width', 'null')}, height: {overrides.pop('height', 'null')}}}"),
+        "source": overrides.pop("source", f"{{url: '{folder}?loop=1', width: {overrides.pop('width', 'null')}, height: {overrides.pop('height', 'null')}}}"),
         "camera": f"{{intrinsics: {overrides.pop('intrinsics', str(calib))}}}",
         "detector": f"{{model: '{model}'}}",
         "ranging": overrides.pop("ranging", "{box: {method: known_size, width_m: 0.3}}"),
