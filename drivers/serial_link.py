@@ -53,6 +53,38 @@ _PORT_ERRORS = (serial.SerialException, OSError)
 
 SerialFactory = Callable[..., Any]
 
+_LEVELS = ("debug", "info", "warning", "error")
+# The query options pyserial's URL handlers take (serial/urlhandler/protocol_*.py): option ->
+# what its value must be (None: no value). Checked here, because pyserial only parses them when
+# the port opens, in the link's thread, and some of its messages about them are garbled.
+_URL_OPTIONS: dict[str, dict[str, Optional[str]]] = {
+    "loop": {"logging": "level"},
+    "socket": {"logging": "level"},
+    "rfc2217": {"logging": "level", "ign_set_control": None, "poll_modem": None, "timeout": "number"},
+    "spy": {"file": "text", "color": None, "raw": None, "all": None},
+    "alt": {"class": "class"},
+}
+
+
+def _check_options(url: str, scheme: str, query: str) -> None:
+    allowed = _URL_OPTIONS.get(scheme, {})
+    for option, values in urllib.parse.parse_qs(query, keep_blank_values=True).items():
+        if option not in allowed:
+            known = ", ".join(allowed) or "none"
+            raise LinkError(f"link URL {url!r}: {scheme}:// has no option {option!r} (its options: {known})")
+        kind, value = allowed[option], values[-1]
+        if kind == "level" and value not in _LEVELS:
+            raise LinkError(f"link URL {url!r}: {option}={value!r}: expected one of {', '.join(_LEVELS)}")
+        if kind == "number":
+            try:
+                float(value)
+            except ValueError:
+                raise LinkError(f"link URL {url!r}: {option}={value!r}: expected a number of seconds") from None
+        if kind == "class" and not (isinstance(getattr(serial, value, None), type)
+                                    and issubclass(getattr(serial, value), serial.SerialBase)):
+            raise LinkError(f"link URL {url!r}: class={value!r} is not a pyserial port class "
+                            "(e.g. PosixPollSerial, VTIMESerial)")
+
 
 @dataclass(frozen=True)
 class LinkUrl:
@@ -67,7 +99,8 @@ class LinkUrl:
 def _bad(url: str, why: str) -> LinkError:
     return LinkError(
         f"link URL {url!r}: {why}; expected a device path (/dev/ttyACM0, COM3) or one of "
-        "loop://, socket://HOST:PORT, rfc2217://HOST:PORT, spy:///dev/DEVICE, alt:///dev/DEVICE, hwgrep://REGEX"
+        "loop://, socket://HOST:PORT, rfc2217://HOST:PORT, spy:///dev/DEVICE, alt:///dev/DEVICE, hwgrep://REGEX, "
+        "cp2110:///dev/hidrawN"
     )
 
 
@@ -89,16 +122,20 @@ def parse_link_url(url: str) -> LinkUrl:
             raise _bad(url, f"bad port ({exc})") from exc
         if not parts.hostname or port is None or not 1 <= port <= 65535:
             raise _bad(url, f"{scheme}:// needs HOST:PORT with a port in 1..65535, e.g. {scheme}://127.0.0.1:5760")
+        _check_options(url, scheme, parts.query)
         return LinkUrl(url, scheme, f"{parts.hostname}:{port}")
     if scheme in _WRAPPER_SCHEMES:
         parts = urllib.parse.urlsplit(url)
         inner = parts.netloc + parts.path
         if not inner or parse_link_url(inner).scheme != "device":
             raise _bad(url, f"{scheme}:// wraps a device path (e.g. {scheme}:///dev/ttyACM0), got {inner!r}")
+        _check_options(url, scheme, parts.query)
         return LinkUrl(url, scheme, inner)
     if scheme in _OTHER_SCHEMES:
         if scheme != "loop" and not rest:
             raise _bad(url, f"{scheme}:// needs an argument")
+        if scheme == "loop":
+            _check_options(url, scheme, urllib.parse.urlsplit(url).query)
         return LinkUrl(url, scheme, rest)
     raise _bad(url, f"unknown scheme {scheme!r}")
 
@@ -326,7 +363,7 @@ class SerialLink:
                 port.write(self.preamble)
             self._need_resync = False  # a new port starts clean; the preamble ended any fragment
             return port
-        except (*_PORT_ERRORS, LinkError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever pyserial raises, the writer thread lives and retries
             if port is not None:
                 self._close_port(port)
             with self._cond:

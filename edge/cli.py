@@ -105,6 +105,17 @@ def _listen_arg(text: str) -> str:
     return text
 
 
+def _count_arg(text: str) -> int:
+    """A count option (``--frames``, ``--count``, ``--limit``): a whole number of at least 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n} is not at least 1")
+    return n
+
+
 def cmd_run(args) -> int:
     from edge.results import strict_json
     from edge.service import run_service
@@ -166,7 +177,9 @@ def cmd_monitor(args) -> int:
     from edge.monitor import monitor
 
     setup_logging(args.log_level or "WARNING")
-    if (args.url is None) == (args.listen is None):
+    if args.url is not None and args.listen is not None:
+        raise ConfigError(f"monitor: give a serial URL ({args.url}) or --listen ({args.listen}), not both")
+    if args.url is None and args.listen is None:
         raise ConfigError("monitor: give a serial URL to read, or --listen HOST:PORT for a socket:// link to connect to")
     factory, url = None, args.url
     if args.listen is not None:
@@ -210,8 +223,10 @@ def cmd_bench(args) -> int:
     try:
         # Timed as `edge run` runs it: with the GIL switch interval of the overlapped loop
         # (process-wide, so set here, where this process starts its loop).
+        warmup = _bench_warmup(args.warmup, config.source.url)
         with overlap_switch_interval(config.pipeline.overlap):
-            pipeline.run(stop, max_frames=_bench_warmup(args.warmup, config.source.url))
+            if warmup:
+                pipeline.run(stop, max_frames=warmup)
             pipeline.times.clear()
             t0 = time.monotonic()
             n = pipeline.run(stop, max_frames=args.frames)
@@ -219,6 +234,11 @@ def cmd_bench(args) -> int:
     finally:
         app.close()
     print(format_bench(pipeline, n, wall_s, config))
+    if n == 0 and not stop.is_set():
+        print(f"edge bench: no frame was measured: the source {config.source.url} ended "
+              f"{f'within the {warmup} warm-up frames (--warmup 0 measures from the first)' if warmup else 'at once'}",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -260,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run the loop (default: the embedded default config)")
     r.add_argument("--config", help="YAML config (default: config/default.yaml)")
-    r.add_argument("--frames", type=int, default=None, help="stop after N processed frames")
+    r.add_argument("--frames", type=_count_arg, default=None, help="stop after N processed frames")
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
     r.add_argument("--record", metavar="DIR", default=None,
                    help="record every processed frame and its targets into DIR (a new folder; see docs/recording.md)")
@@ -294,13 +314,13 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--protocol", choices=list(WIRE_FORMATS), default="binary",
                     help="; ".join(f"{f.name}: {f.help}" for f in WIRE_FORMATS.values()))
     mo.add_argument("--baudrate", type=int, default=115200)
-    mo.add_argument("--count", type=int, default=None, help="stop after N packets")
+    mo.add_argument("--count", type=_count_arg, default=None, help="stop after N packets")
     mo.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
     mo.set_defaults(func=cmd_monitor)
 
     b = sub.add_parser("bench", help="time each stage of the loop on the configured source")
     b.add_argument("--config")
-    b.add_argument("--frames", type=int, default=200)
+    b.add_argument("--frames", type=_count_arg, default=200)
     b.add_argument("--warmup", type=int, default=None,
                    help="frames run before timing starts (default 10; for a cached sim:// scene, its whole "
                         "first period, which is rendered while later ones are replayed)")
@@ -314,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print the report as JSON")
     e.add_argument("--plot", nargs="?", const="pr_curve.png", default=None, metavar="PNG",
                    help="also write the precision-recall plot (PNG; default file pr_curve.png; needs matplotlib)")
-    e.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate at most N images")
+    e.add_argument("--limit", type=_count_arg, default=None, metavar="N", help="evaluate at most N images")
     e.add_argument("--min-size", type=float, default=None, metavar="PX",
                    help="leave out objects smaller than PX (square root of the box area, image pixels): "
                         "such ground truth is ignored, and so are unmatched detections that small")

@@ -310,6 +310,21 @@ def _format(source: str, problems: Iterable[Problem], data: Any) -> ConfigError:
 
 
 # ----- public API --------------------------------------------------------------------------------
+def _calibration_kind(data: dict) -> Optional[str]:
+    """What an ``edge calibrate`` output given where a config belongs is, and where it goes
+    (None for anything else): no config has a top-level ``camera_matrix``, nor a ``source``
+    that is a string."""
+    if "camera_matrix" in data and "R1" in data:
+        return "a stereo calibration (edge calibrate stereo); name it in a config as camera.stereo.calibration: FILE"
+    if "camera_matrix" in data:
+        return "a camera calibration (edge calibrate); name it in a config as camera.intrinsics: FILE"
+    if data.get("source") == "chessboard_on_floor":
+        return "a ground calibration (edge calibrate ground); copy its camera.mount section into your config"
+    if data.get("source") == "row_curve_fit":
+        return "a row curve (edge calibrate row-curve); name it in a ranging entry as curve_file: FILE"
+    return None
+
+
 def parse_config(data: Any, *, source: str = "<config>", base_dir: Path, check_files: bool = True) -> Config:
     """Validate ``data`` (the parsed YAML) into a :class:`Config`.
 
@@ -324,6 +339,9 @@ def parse_config(data: Any, *, source: str = "<config>", base_dir: Path, check_f
             f"{source}: the top level must be a mapping of sections ({', '.join(Config.model_fields)}), "
             f"got {_YAML_TYPE.get(type(data), type(data).__name__)}"
         )
+    not_a_config = _calibration_kind(data)
+    if not_a_config:
+        raise ConfigError(f"{source}: not a config but {not_a_config}")
     base = Path(os.path.abspath(base_dir))
     try:
         cfg = Config.model_validate(data, context={"base_dir": base})

@@ -120,9 +120,10 @@ class IntrinsicsResult:
 
 def _check_enough(views: Sequence[BoardView], rejected: Sequence[RejectedView], what: str) -> None:
     if len(views) < MIN_VIEWS:
-        why = "; ".join(f"{r.name}: {r.reason}" for r in rejected[:8]) or "no images"
+        why = "; ".join(f"{r.name}: {r.reason}" for r in rejected[:8])
         raise CalibrationError(
-            f"{what}: the board was usable in {len(views)} image(s), at least {MIN_VIEWS} are needed ({why})"
+            f"{what}: the board was usable in {len(views)} image(s), at least {MIN_VIEWS} are needed"
+            + (f" ({why})" if why else "")
         )
 
 
@@ -203,7 +204,8 @@ def calibrate_from_views(
         if e > max(3.0 * med, 1.0):
             warnings.append(f"{v.name}: reprojection error {e:.2f} px is far above the median {med:.2f} px; consider dropping it")
     if rms > 1.0:
-        warnings.append(f"RMS {rms:.2f} px is high (expect under 0.5 px): check the board is flat and the square size")
+        warnings.append(f"RMS {rms:.2f} px is high (expect under 0.5 px): check the board is flat and that --board "
+                        "counts its inner corners (a 10 x 7-square board is 9x6)")
     if len(views) < 10:
         warnings.append(f"only {len(views)} views used: 10-20 views at varied tilts give a steadier result")
     K.flags.writeable = False

@@ -183,6 +183,8 @@ def calibrate_stereo(
     ``left_camera``/``right_camera`` fix the intrinsics (from files) instead of calibrating
     them. ``alpha`` is stereoRectify's free scaling (0: only valid pixels, 1: all pixels)."""
     cv2 = _cv2()
+    if not 0.0 <= alpha <= 1.0:
+        raise ConfigError(f"--alpha: must be in 0..1 (0: only valid pixels, 1: all pixels), got {alpha}")
     if len(left_images) != len(right_images):
         raise ConfigError(
             f"--left/--right: {len(left_images)} left images but {len(right_images)} right images; pairs must match"
@@ -235,6 +237,11 @@ def calibrate_stereo(
     except cv2.error as exc:
         raise CalibrationError(f"stereo: OpenCV could not calibrate from {len(pairs)} pairs: {exc}") from exc
     T = np.asarray(T, dtype=np.float64).ravel()
+    square = getattr(board, "square_m", None)
+    if square and float(np.linalg.norm(T)) < 0.05 * float(square):
+        raise CalibrationError(
+            f"stereo: the baseline comes out {float(np.linalg.norm(T)):.4g}, under 5 % of a square ({square:g}): "
+            "the left and right images see the board from one place (the same images on both sides?)")
     errs = epipolar_errors(left, right, R1, R2, P1, P2, [(pl, pr) for _, pl, pr in matches])
     warnings: list[str] = []
     for res in (lres, rres):

@@ -80,7 +80,44 @@ def test_a_missing_serial_device_is_a_warning(tmp_path, capsys):
     assert f"warning: link.url: {dev} does not exist now" in err
     dev.write_text("")  # now it exists: no warning
     rc, _, err = _check(capsys, _config(tmp_path, link={"url": str(dev)}))
-    assert rc == 0 and "warning" not in err
+    assert rc == 0 and "warning: link.url" not in err
+
+
+def test_a_missing_video_device_is_a_warning_and_a_source_that_cannot_work_an_error(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    rc, out, err = _check(capsys, _config(tmp_path, source={"url": "/dev/video97"}))
+    assert rc == 0 and "OK" in out and "warning: source.url: /dev/video97 does not exist now" in err
+    good = tmp_path / "good"
+    good.mkdir()
+    cv2.imwrite(str(good / "a.png"), np.full((480, 640, 3), 90, np.uint8))
+    rc, out, err = _check(capsys, _config(tmp_path, source={"url": str(good)}))
+    assert rc == 0 and "warning" not in err, err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    (fake / "a.jpg").write_text("hello")
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"not a video at all" * 50)
+    for url, says in ((str(empty), "no image files"),
+                      (str(fake), "none of its 1 image files is an image OpenCV can decode"),
+                      (str(good / "a.png"), "a single image is not a frame source"),
+                      (f"{good}?loop=yes", "bad option value loop='yes'"),
+                      (str(video), "not a video file OpenCV can read")):
+        rc, out, err = _check(capsys, _config(tmp_path, source={"url": url}))
+        assert rc == 2 and says in err and "OK" not in out, (url, err)
+
+
+def test_a_link_url_option_pyserial_does_not_know_is_an_error(tmp_path, capsys):
+    for url, says in (("loop://?foo=1", "loop:// has no option 'foo' (its options: logging)"),
+                      ("socket://127.0.0.1:5760?logging=loud", "logging='loud': expected one of debug"),
+                      ("alt:///dev/ttyS0?class=Nope", "class='Nope' is not a pyserial port class")):
+        rc, _, err = _check(capsys, _config(tmp_path, link={"url": url}))
+        assert rc == 2 and says in err, (url, err)
+    rc, _, err = _check(capsys, _config(tmp_path, link={"url": "loop://?logging=warning"}))
+    assert rc == 0, err
 
 
 @pytest.mark.parametrize("example", sorted((REPO / "config" / "examples").glob("*.yaml")), ids=lambda p: p.name)
@@ -120,3 +157,15 @@ def test_the_sources_own_camera_of_another_aspect_is_named_not_none(tmp_path, ca
     assert rc == 2
     assert "camera.intrinsics null, so the source's own camera (640x480), does not fit the source.width/height 480x640" in err
     assert "None" not in err and "edge calibrate intrinsics" in err
+
+
+def test_a_calibration_file_given_as_the_config_says_what_it_is_and_where_it_goes(tmp_path, capsys):
+    cases = [(REPO / "config" / "sim_camera.yaml", "not a config but a camera calibration", "camera.intrinsics: FILE"),
+             (REPO / "config" / "examples" / "example-calibration" / "stereo_camera.yaml",
+              "not a config but a stereo calibration", "camera.stereo.calibration: FILE")]
+    ground = tmp_path / "mount.yaml"
+    ground.write_text("camera: {mount: {z_m: 0.5, pitch_deg: 10.0}}\nsource: chessboard_on_floor\n")
+    cases.append((ground, "not a config but a ground calibration", "copy its camera.mount section"))
+    for path, what, where in cases:
+        rc, out, err = _check(capsys, path)
+        assert rc == 2 and what in err and where in err and err.count("\n") == 1, err

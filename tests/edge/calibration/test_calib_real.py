@@ -70,3 +70,21 @@ def test_yaml_dicts_load_as_camera_models(real_stereo):
     d = real_stereo.to_dict()
     assert np.array(d["P2"]).shape == (3, 4) and np.array(d["Q"]).shape == (4, 4)
     assert d["baseline_m"] == pytest.approx(np.linalg.norm(d["T"]), rel=1e-5)
+
+
+def test_one_cameras_images_on_both_sides_are_refused_not_a_zero_baseline(sample_files, sample_board):
+    from edge.calibration.stereo import calibrate_stereo
+    from edge.errors import CalibrationError
+
+    left, _ = sample_files
+    with pytest.raises(CalibrationError, match="baseline comes out .*the same images on both sides"):
+        calibrate_stereo(left[:5], left[:5], sample_board)
+
+
+@pytest.mark.parametrize("alpha", [-0.1, 2.0])
+def test_stereo_alpha_outside_0_1_is_refused_before_any_work(alpha, sample_board):
+    from edge.calibration.stereo import calibrate_stereo
+    from edge.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--alpha: must be in 0..1"):
+        calibrate_stereo(["/nonexistent.png"], ["/nonexistent.png"], sample_board, alpha=alpha)
