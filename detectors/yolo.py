@@ -214,7 +214,7 @@ class YoloDetector:
             if wanted is not None and wanted != hw:
                 raise ModelError(
                     f"{path}: the model's input is fixed at {hw[0]}x{hw[1]} (h x w); "
-                    f"imgsz {wanted[0]}x{wanted[1]} cannot be used"
+                    f"imgsz {wanted[0]}x{wanted[1]} cannot be used (detector.imgsz: leave it out, or give [{hw[0]}, {hw[1]}])"
                 )
             if self._meta.imgsz is not None and self._meta.imgsz != hw:
                 log.warning("%s: metadata imgsz %s differs from the input %s; using the input",

@@ -263,7 +263,7 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
     for i, (path, frame) in enumerate(_frames(args)):
         if isinstance(frame, str):
             unreadable += 1
-            err.write(f"edge measure: {frame} (skipped; the other images go on)\n")
+            err.write(f"edge measure: {frame}" + (" (skipped; the other images go on)\n" if n_images > 1 else "\n"))
             if args.json:
                 out.write(strict_json({"source": str(path), "error": frame}) + "\n")
             progress.step()

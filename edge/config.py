@@ -306,7 +306,8 @@ def _format(source: str, problems: Iterable[Problem], data: Any) -> ConfigError:
         where = where if len(where) <= _MAX_MESSAGE // 2 else where[: _MAX_MESSAGE // 2 - 3] + "..."
         msg = msg if len(msg) <= _MAX_MESSAGE else msg[: _MAX_MESSAGE - 3] + "..."
         lines.append(f"{source}: {where}: {msg}" if where else f"{source}: {msg}")
-    return ConfigError("\n".join(lines))
+    # a value that fails each member of a union the same way is one problem, said once
+    return ConfigError("\n".join(dict.fromkeys(lines)))
 
 
 # ----- public API --------------------------------------------------------------------------------

@@ -395,6 +395,9 @@ class RangingEntry(_Section):
             problems += METHODS[name].needs(self)
         if self.row_curve is not None and self.curve_file is not None:
             problems.append("give row_curve or curve_file, not both")
+        curve = "row_curve" if self.row_curve is not None else "curve_file" if self.curve_file is not None else None
+        if curve is not None and "row_curve" not in self.method:
+            problems.append(f"{curve} is only used by method row_curve (method is {', '.join(self.method)})")
         if self.shape == "sphere" and None not in (self.width_m, self.height_m) and self.width_m != self.height_m:
             problems.append(
                 f"a sphere has one diameter, but width_m {self.width_m} and height_m {self.height_m} differ"

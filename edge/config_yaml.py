@@ -18,6 +18,7 @@ Every failure is a :class:`~edge.errors.ConfigError` naming the file (and the li
 from __future__ import annotations
 
 import os
+import re
 import reprlib
 import stat
 import time
@@ -152,6 +153,12 @@ ConfigLoader.yaml_implicit_resolvers = {
 }
 
 
+# Exponents without a point (1e-3, 5E+2) are numbers, as in YAML 1.2 (PyYAML's YAML 1.1 reads them
+# as strings).
+ConfigLoader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+$"),
+                                   list("-+0123456789"))
+
+
 def _construct_mapping(loader: ConfigLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
     seen: dict = {}
     for key_node, _ in node.value:
@@ -214,6 +221,9 @@ def parse_yaml(text: str, source: str) -> Any:
         problem = getattr(exc, "problem", None) or str(exc)
         context = getattr(exc, "context", None)
         detail = f"{problem} ({context})" if context else problem
+        lines = text.splitlines()
+        if mark is not None and mark.line < len(lines) and "\t" in lines[mark.line]:
+            detail += " (the line holds a tab: YAML indents with spaces only)"
         raise ConfigError(f"{source}{where}: YAML syntax error: {detail[:300]}") from None
     except (RecursionError, MemoryError, ValueError, TypeError) as exc:  # defence in depth
         raise ConfigError(f"{source}: cannot be parsed as YAML: {type(exc).__name__}: {str(exc)[:200]}") from None

@@ -19,6 +19,7 @@ from edge.errors import ConfigError
 __all__ = ["load_boxes"]
 
 _FORM = '{"class": name, "box_xyxy": [x1, y1, x2, y2], "confidence": c}'
+_KEYS = ("class", "box_xyxy", "confidence")
 
 
 def _number(v: Any) -> bool:
@@ -48,8 +49,14 @@ def load_boxes(path: str, names: Sequence[str]):
     names = list(names)
     xyxy, cls, conf = [], [], []
     for i, item in enumerate(data):
-        if not isinstance(item, dict) or "class" not in item or "box_xyxy" not in item:
-            raise ConfigError(f"{p}: [{i}]: expected {_FORM}")
+        if not isinstance(item, dict):
+            raise ConfigError(f"{p}: [{i}]: expected {_FORM}, got {brief(item)}")
+        unknown = [k for k in item if k not in _KEYS]
+        if unknown:
+            raise ConfigError(f"{p}: [{i}]: unknown key {brief(unknown[0])} (the keys are {', '.join(_KEYS)})")
+        missing = [k for k in ("class", "box_xyxy") if k not in item]
+        if missing:
+            raise ConfigError(f"{p}: [{i}]: no {missing[0]!r} (expected {_FORM})")
         name, box = item["class"], item["box_xyxy"]
         if not isinstance(name, str) or name not in names:
             raise ConfigError(f"{p}: [{i}].class: {brief(name)} is not one of {brief(names)}")

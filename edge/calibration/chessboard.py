@@ -294,7 +294,12 @@ def detect_views(
     progress = Progress("board search", len(images) if hasattr(images, "__len__") else None)
     for i, img in enumerate(images):
         nm = names[i] if names is not None else (Path(img).name if not isinstance(img, np.ndarray) else f"image{i}")
-        res = board.detect(img, nm, min_sharpness, sb_alternative=True) if sb_alternative else board.detect(img, nm, min_sharpness)
+        try:
+            res = board.detect(img, nm, min_sharpness, sb_alternative=True) if sb_alternative else board.detect(img, nm, min_sharpness)
+        except CalibrationError as exc:  # a file that does not decode is rejected, as one without a board is
+            if isinstance(img, np.ndarray):
+                raise
+            res = RejectedView(nm, str(exc).removeprefix(f"{img}: "))
         if isinstance(res, BoardView):
             if size is None:
                 size = res.image_size_wh

@@ -389,6 +389,16 @@ def test_curve_file_is_loaded_into_row_curve(robot_dir):
     assert entry.row_curve.rms_m == expected["rms_m"]
 
 
+def test_a_curve_for_a_method_that_does_not_read_it_is_an_error(robot_dir):
+    path = robot_yaml(robot_dir)
+    path.write_text(path.read_text().replace("method: row_curve", "method: known_size\n    width_m: 0.3"))
+    with pytest.raises(ConfigError, match="ranging.box: curve_file is only used by method row_curve "
+                                          r"\(method is known_size\)"):
+        load_config(path)
+    path.write_text(path.read_text().replace("method: known_size", "method: [known_size, row_curve]"))
+    assert load_config(path).ranging["box"].row_curve is not None
+
+
 def test_bad_curve_file_is_reported_with_the_key_and_the_file(robot_dir):
     write(robot_dir / "curves" / "box.yaml", "model: exp2\ncoeffs: [1, 2]\nvalid_rows: [240, 479]\nrms_m: 0.01\n")
     with pytest.raises(ConfigError) as info:
@@ -425,7 +435,8 @@ def test_missing_files_are_reported_with_their_keys(robot_dir):
     [
         ("source:\n  url: sim://x\n  width: 640: 3\n", 3, "mapping values are not allowed"),
         ("link:\n  url: loop://\ndetector:\n  imgsz: [480, 640\nlog: {}\n", 5, "expected ',' or ']'"),
-        ("source:\n\turl: sim://x\n", 2, "cannot start any token"),
+        ("source:\n\turl: sim://x\n", 2, "cannot start any token (while scanning for the next token) "
+                                          "(the line holds a tab: YAML indents with spaces only)"),
         ("link:\n  url: loop://\n  baudrate: 9600\n  url: /dev/ttyACM0\n", 4, "duplicate key 'url' (first at line 2)"),
     ],
 )
@@ -630,3 +641,11 @@ def test_check_config_accepts_exactly_the_link_urls_edge_run_opens(url):
     else:
         lines = errors_of(data)
         assert len(lines) == 1 and lines[0].startswith("robot.yaml: link.url: "), lines
+
+
+def test_exponents_without_a_point_are_numbers_as_in_yaml_1_2():
+    from edge.config_yaml import parse_yaml
+
+    data = parse_yaml("a: 1e-1\nb: -2E+3\nc: 5e3\nd: 1e\ne: '1e3'\nf: 1.5e-3\ng: 12\n", "x.yaml")
+    assert data == {"a": 0.1, "b": -2000.0, "c": 5000.0, "d": "1e", "e": "1e3", "f": 0.0015, "g": 12}
+    assert isinstance(data["c"], float) and isinstance(data["g"], int)

@@ -68,6 +68,25 @@ def test_blank_images_exit_2_naming_the_rejections(tmp_path, capsys):
         f"board search: {i + 1}/3 v{i}.png: no board" for i in range(3)]
 
 
+def test_an_unreadable_file_among_the_views_is_rejected_and_the_rest_calibrate(opencv_sample, tmp_path, capsys):
+    import shutil
+
+    for f in sorted(opencv_sample.glob("left0*.jpg")):
+        shutil.copy(f, tmp_path / f.name)
+    (tmp_path / "zz.jpg").write_text("not an image")
+    out = tmp_path / "left.yaml"
+    rc, text, err = run(["calibrate", "intrinsics", "--images", str(tmp_path / "*.jpg"), "--square", "1",
+                         "--out", str(out)], capsys)
+    assert rc == 0 and out.exists(), err
+    assert "rejected zz.jpg: cannot read the image file" in text
+
+
+def test_out_naming_a_folder_is_refused_before_any_work(tmp_path, capsys):
+    rc, _, err = run(["calibrate", "intrinsics", "--images", "/nonexistent/*.png", "--square", "1",
+                      "--out", str(tmp_path)], capsys)
+    assert rc == 2 and f"--out {tmp_path}: is a folder" in err and "no image files" not in err
+
+
 def test_focal_command(tmp_path, capsys):
     img = tmp_path / "shot.png"
     cv2.imwrite(str(img), np.zeros((480, 640, 3), np.uint8))
