@@ -239,8 +239,9 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
         if stereo is not None:
             name = f"camera.stereo {config.camera.stereo.calibration or 'rectified'}, rectified left view"
         else:
-            name = "camera.intrinsics " + (str(config.camera.intrinsics) if config.camera.intrinsics
-                                           else "null (the source's own camera)")
+            own = ("the simulator's camera: right for its renders, not for photos"
+                   if config.source.scheme == "sim" else "the source's own camera")
+            name = "camera.intrinsics " + (str(config.camera.intrinsics) if config.camera.intrinsics else f"null ({own})")
     else:
         config, configured, name = _mount_free(config), None, ""
     mount = mount_from_config(config)
