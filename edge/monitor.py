@@ -99,14 +99,16 @@ def monitor(
     wire = WIRE_FORMATS[protocol]
     splitter = wire.decoder()
     deadline = None if timeout_s is None else time.monotonic() + float(timeout_s)
-    printed = 0
+    printed = received = 0
     link = link_factory(url, baudrate=baudrate)
     try:
         while max_packets is None or printed < max_packets:
             wait_s = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
             if wait_s <= 0:
                 break
-            for packet in splitter.feed(link.read(4096, wait_s)):
+            data = link.read(4096, wait_s)
+            received += len(data)
+            for packet in splitter.feed(data):
                 out.write(format_packet(packet, class_names) + "\n")
                 printed += 1
                 if max_packets is not None and printed >= max_packets:
@@ -117,6 +119,10 @@ def monitor(
     finally:
         link.close()
     out.write(_summary(wire, splitter) + "\n")
+    if received and not splitter.packets:
+        others = ", ".join(p for p in PROTOCOLS if p != protocol)
+        out.write(f"# {received} bytes arrived but no {protocol} packet: does the sender use another protocol "
+                  f"(--protocol {others.replace(', ', ' or ')})?\n")
     out.flush()
     if splitter.errors:
         return 1

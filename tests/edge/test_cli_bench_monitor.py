@@ -99,3 +99,32 @@ def test_cpu_summary_names_the_simd_and_int8_dot_product_support(tmp_path):
     pi5.write_text("processor\t: 0\nFeatures\t: fp asimd asimddp\nprocessor\t: 1\nFeatures\t: fp asimd asimddp\n")
     assert cpu_summary(pi5).endswith("2 logical CPUs, NEON; int8 dot product: Arm dot product")
     assert "no " in cpu_summary(tmp_path / "missing")
+
+
+def test_monitor_on_the_wrong_protocol_says_bytes_came_but_no_packet():
+    import io
+
+    from edge.monitor import monitor
+
+    class Feed:
+        def __init__(self, url, baudrate):
+            self.chunks = [b"$HB,8,1500,15,14.9,42,3*1A2B\r\n" * 3]
+
+        def read(self, n, timeout_s):
+            return self.chunks.pop() if self.chunks else b""
+
+        def close(self):
+            pass
+
+    out = io.StringIO()
+    assert monitor("loop://", out, protocol="binary", timeout_s=0.5, link_factory=Feed) == 1
+    last = out.getvalue().splitlines()[-1]
+    assert last.startswith("# 90 bytes arrived but no binary packet: does the sender use another protocol") and "text" in last
+
+    class Good(Feed):
+        def __init__(self, url, baudrate):
+            self.chunks = [encode_heartbeat(8, 1500, 0b1111, 14.9, 42, 3)]
+
+    out = io.StringIO()
+    assert monitor("loop://", out, protocol="binary", max_packets=1, timeout_s=2.0, link_factory=Good) == 0
+    assert "arrived but no" not in out.getvalue()
