@@ -82,6 +82,10 @@ def _plate_entry(entry, methods: Sequence[str], board: Board) -> SimpleNamespace
     return SimpleNamespace(**attrs)
 
 
+# methods that range from more than the one photo check takes
+_NEEDS_MORE_THAN_ONE_IMAGE = {"stereo": "a left/right pair", "depth_map": "a depth image"}
+
+
 def check_board(
     ranging: dict,
     camera: CameraModel,
@@ -114,6 +118,12 @@ def check_board(
         variants = [(m,) for m in methods] + ([methods] if len(methods) > 1 else [])
         for ms in variants:
             label = "+".join(ms) if len(ms) > 1 else ms[0]
+            paired = [m for m in ms if m in _NEEDS_MORE_THAN_ONE_IMAGE]
+            if paired:
+                rows.append(CheckRow(name, label, None, None, None,
+                                     f"not checked: {paired[0]} needs {_NEEDS_MORE_THAN_ONE_IMAGE[paired[0]]}, "
+                                     "check ranges one image"))
+                continue
             try:
                 res = build_ranger(_plate_entry(entry, ms, board), cam, mount).estimate(box, frame)
             except EdgeError as exc:

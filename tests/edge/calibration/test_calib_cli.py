@@ -165,3 +165,20 @@ def test_check_command_ranges_the_board(tmp_path, capsys):
     assert len(known) == 2 and all(abs(r.error_m) < 0.01 * true_range for r in known)
     assert {r.method for r in rows} == {"known_size", "ground_plane", "known_size+ground_plane"}
     assert text.count("known_size") >= 3
+
+
+def test_check_says_a_stereo_method_is_not_checked_from_one_image():
+    from types import SimpleNamespace
+
+    from edge.calibration.check import check_board
+    from edge.calibration.chessboard import Board
+
+    board = Board(9, 6, 0.04)
+    w, h = board.corner_box_m
+    centre = np.array([0.0, 0.0, 1.0])
+    imgs, _ = render_views(TRUE_CAMERA, [(np.eye(3), centre - np.array([w / 2, h / 2, 0.0]))], board.pattern_size, board.square_m)
+    entry = SimpleNamespace(method=("stereo", "known_size"), width_m=0.1, height_m=0.05)
+    rows, _, _ = check_board({"label": entry}, TRUE_CAMERA, MountPose(), imgs[0], board, 1.0)
+    by_method = {r.method: r for r in rows}
+    for m in ("stereo", "stereo+known_size"):
+        assert by_method[m].range_m is None and by_method[m].status.startswith("not checked: stereo needs a left/right pair")
