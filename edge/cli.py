@@ -253,6 +253,12 @@ def cmd_check_config(args) -> int:
 def cmd_eval(args) -> int:
     from edge.cli_eval import eval_main
 
+    if args.data is None:
+        # `edge eval --plot DATA`: the optional PNG name took the data set
+        if args.plot is None or args.plot.lower().endswith(".png"):
+            raise ConfigError("eval: give the data set to evaluate (a folder or sim://KIND?seeds=A-B)")
+        args.data, args.plot = args.plot, "pr_curve.png"
+
     setup_logging(args.log_level or "WARNING")
     return eval_main(args)
 
@@ -327,7 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     e = sub.add_parser("eval", help="per-class AP of a model on a VOC folder, a YOLO folder or sim:// scenes")
-    e.add_argument("data", help="a VOC folder (images/, annotations/), a YOLO folder (images/, labels/, "
+    e.add_argument("data", nargs="?", default=None,
+                   help="a VOC folder (images/, annotations/), a YOLO folder (images/, labels/, "
                    "optional ignore/ and sources.json) or sim://KIND?seeds=A-B")
     e.add_argument("--model", default=None, help="ONNX model (default: the configured or bundled one)")
     e.add_argument("--config", help="config whose detector settings and camera are used (default: the embedded one)")

@@ -128,3 +128,17 @@ def test_monitor_on_the_wrong_protocol_says_bytes_came_but_no_packet():
     out = io.StringIO()
     assert monitor("loop://", out, protocol="binary", max_packets=1, timeout_s=2.0, link_factory=Good) == 0
     assert "arrived but no" not in out.getvalue()
+
+
+def test_eval_plot_given_before_the_data_set_leaves_the_data_set_to_eval(monkeypatch, capsys):
+    import edge.cli_eval
+
+    seen = {}
+    monkeypatch.setattr(edge.cli_eval, "eval_main", lambda args: seen.update(data=args.data, plot=args.plot) or 0)
+    assert cli.main(["eval", "--plot", "tomato/val", "--limit", "2"]) == 0
+    assert seen == {"data": "tomato/val", "plot": "pr_curve.png"}
+    assert cli.main(["eval", "tomato/val", "--plot", "curve.png"]) == 0
+    assert seen == {"data": "tomato/val", "plot": "curve.png"}
+    for argv in (["eval"], ["eval", "--plot", "curve.png"]):
+        assert cli.main(argv) == 2
+        assert "eval: give the data set to evaluate" in capsys.readouterr().err
