@@ -54,7 +54,9 @@ def check_source(config, camera, mount) -> list[str]:
 
 
 def example_warnings(config) -> list[str]:
-    """A calibration file that says ``example: true`` is a stand-in shipped with the examples."""
+    """Notes on the calibration files: one that says ``example: true`` is a stand-in shipped with
+    the examples; a stereo calibration made with a square of 0.5 or more gives its ranges in
+    that unit (squares), not metres."""
     import yaml
 
     found, seen = [], set()
@@ -72,6 +74,11 @@ def example_warnings(config) -> list[str]:
         if isinstance(data, dict) and data.get("example") is True:
             found.append(f"{key}: {path} is an EXAMPLE calibration, not your camera's: make yours with "
                          f"`edge calibrate {tool}` and point the config at it")
+        square = (data.get("board") or {}).get("square_m") if isinstance(data, dict) and tool == "stereo" else None
+        if isinstance(square, (int, float)) and square >= 0.5:
+            # T (the baseline) is in the unit of --square: a square of 1 means squares, not metres
+            found.append(f"{key}: {path} was calibrated with --square {square:g}: its baseline, and so every stereo "
+                         "range, is in that unit, not metres; calibrate again with the square's side in metres")
     return found
 
 

@@ -169,3 +169,18 @@ def test_a_calibration_file_given_as_the_config_says_what_it_is_and_where_it_goe
     for path, what, where in cases:
         rc, out, err = _check(capsys, path)
         assert rc == 2 and what in err and where in err and err.count("\n") == 1, err
+
+
+def test_a_stereo_calibration_in_squares_is_a_warning_that_ranges_are_not_in_metres(tmp_path, capsys):
+    example = REPO / "config" / "examples"
+    (tmp_path / "example-calibration").mkdir()
+    stereo = yaml.safe_load((example / "example-calibration" / "stereo_camera.yaml").read_text())
+    stereo["board"]["square_m"] = 1.0
+    (tmp_path / "example-calibration" / "stereo_camera.yaml").write_text(yaml.safe_dump(stereo))
+    cfg = tmp_path / "greenhouse_stereo.yaml"
+    cfg.write_text((example / "greenhouse_stereo.yaml").read_text())
+    rc, out, err = _check(capsys, cfg)
+    assert rc == 0 and "OK" in out
+    assert "was calibrated with --square 1: its baseline, and so every stereo range, is in that unit" in err
+    rc, _, err = _check(capsys, example / "greenhouse_stereo.yaml")  # 0.025 m squares: no such warning
+    assert rc == 0 and "--square" not in err
