@@ -46,6 +46,7 @@ class ImageFolderSource(ThreadedSource):
         self.loop = loop
         self.files: list[Path] = []
         self.skipped = 0
+        self.decoded = 0
         self._i = 0
         self._pacer: Optional[Pacer] = None
 
@@ -54,7 +55,10 @@ class ImageFolderSource(ThreadedSource):
         decode (the first bytes are checked, nothing is decoded)."""
         if not self.folder.is_dir():
             raise CameraError(f"{self.folder}: not a folder")
-        files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        try:
+            files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        except OSError as exc:
+            raise CameraError(f"{self.folder}: cannot list the folder: {exc.strerror or exc}") from None
         if not files:
             raise CameraError(f"{self.folder}: no image files ({', '.join(IMAGE_SUFFIXES)})")
         # a folder of files that only carry an image suffix fails here, not frame after frame
@@ -78,18 +82,26 @@ class ImageFolderSource(ThreadedSource):
         for _ in range(len(self.files)):  # at most one pass over the folder per frame
             if self._i >= len(self.files):
                 if not self.loop:
-                    return None
+                    return self._end()
                 self._i = 0
             path = self.files[self._i]
             self._i += 1
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is not None:
+                self.decoded += 1
                 return image
             self.skipped += 1
             log.warning("%s: cannot decode the image; skipped (%d skipped so far)", path, self.skipped)
         if self._i >= len(self.files) and not self.loop:
-            return None
+            return self._end()
         raise CameraError(f"{self.folder}: none of its {len(self.files)} image files can be decoded")
+
+    def _end(self) -> None:
+        """The end of a folder played once: the end of the stream, or a failure when not one of
+        its files decoded (a run must not end "successfully" without a frame)."""
+        if self.decoded == 0:
+            raise CameraError(f"{self.folder}: none of its {len(self.files)} image files can be decoded")
+        return None
 
     def _grab(self):
         self._pacer.wait()

@@ -1,4 +1,4 @@
-"""A frame source that reopens itself: unplugged cameras, read errors and ended files survived.
+"""A frame source that reopens itself: unplugged cameras, read errors and stalled streams survived.
 
 :class:`ReconnectingSource` wraps a *factory* (``() -> FrameSource``, not opened) and behaves as a
 frame source (:class:`edge.interfaces.FrameSource`) that ends only with a finite source (a video
@@ -57,7 +57,8 @@ class ReconnectingSource:
     ``initial`` is an already opened source to start with (the one ``build_app`` opened);
     otherwise :meth:`open` makes one. States: ``new``, ``running``, ``reconnecting``, ``closed``.
     A source that ends (``state`` "ended") is reopened from the start, unless it is ``finite``
-    (a video file, a folder played once): then this one ends too (``ended``).
+    (a video file, a folder played once, a recording) and delivered a frame: then this one ends
+    too (``ended``).
     ``synchronous`` is False: a read hands over what the inner source delivers.
     """
 
@@ -152,8 +153,10 @@ class ReconnectingSource:
             self._had_frame = True
             return frame
         state = getattr(inner, "state", "running")
-        if state == "ended" and getattr(inner, "finite", False):
+        if state == "ended" and getattr(inner, "finite", False) and self._had_frame:
             self._finish(inner)
+        elif state == "ended" and getattr(inner, "finite", False):  # a file that opens but gives no frame
+            self._lose(inner, "ended", "end of stream before its first frame")
         elif state == "ended":
             self._lose(inner, "ended", "end of stream")
         elif state == "failed":

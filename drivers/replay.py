@@ -224,6 +224,7 @@ class ReplaySource:
     is the camera model the recording was made with."""
 
     synchronous = True  # read() decodes the frame itself
+    finite = True  # a recording ends: a run on it ends with it
 
     def __init__(self, url: str) -> None:
         self.name = url

@@ -72,18 +72,23 @@ def _check_options(url: str, scheme: str, query: str) -> None:
         if option not in allowed:
             known = ", ".join(allowed) or "none"
             raise LinkError(f"link URL {url!r}: {scheme}:// has no option {option!r} (its options: {known})")
-        kind, value = allowed[option], values[-1]
-        if kind == "level" and value not in _LEVELS:
-            raise LinkError(f"link URL {url!r}: {option}={value!r}: expected one of {', '.join(_LEVELS)}")
-        if kind == "number":
-            try:
-                float(value)
-            except ValueError:
-                raise LinkError(f"link URL {url!r}: {option}={value!r}: expected a number of seconds") from None
-        if kind == "class" and not (isinstance(getattr(serial, value, None), type)
-                                    and issubclass(getattr(serial, value), serial.SerialBase)):
-            raise LinkError(f"link URL {url!r}: class={value!r} is not a pyserial port class "
-                            "(e.g. PosixPollSerial, VTIMESerial)")
+        kind = allowed[option]
+        for value in values:
+            _check_value(url, option, kind, value)
+
+
+def _check_value(url: str, option: str, kind: Optional[str], value: str) -> None:
+    if kind == "level" and value not in _LEVELS:
+        raise LinkError(f"link URL {url!r}: {option}={value!r}: expected one of {', '.join(_LEVELS)}")
+    if kind == "number":
+        try:
+            float(value)
+        except ValueError:
+            raise LinkError(f"link URL {url!r}: {option}={value!r}: expected a number of seconds") from None
+    if kind == "class" and not (isinstance(getattr(serial, value, None), type)
+                                and issubclass(getattr(serial, value), serial.Serial)):
+        raise LinkError(f"link URL {url!r}: class={value!r} is not a pyserial port class "
+                        "(e.g. PosixPollSerial, VTIMESerial)")
 
 
 @dataclass(frozen=True)

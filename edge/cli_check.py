@@ -14,6 +14,7 @@ may be plugged in later; ``run`` waits for it).
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Optional, TextIO
@@ -31,6 +32,15 @@ def link_warnings(config) -> list[str]:
     return []
 
 
+def _user() -> str:
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return str(os.getuid())
+
+
 def check_source(config, camera, mount) -> list[str]:
     """The source as ``run`` builds it, not opened: its URL and options parsed, a folder's image
     files and a video file's first frame checked (``drivers.camera.probe_source``); raises
@@ -40,16 +50,13 @@ def check_source(config, camera, mount) -> list[str]:
 
     from drivers.camera import probe_source
     from edge.app import build_source
-    from edge.errors import CameraError
 
-    url = str(config.source.url).strip()
-    try:
-        probe_source(build_source(config, camera, mount))
-    except CameraError:
-        if re.fullmatch(r"/dev/video\d+", url) and not Path(url).exists():
-            return [f"source.url: {url} does not exist now (plug in the camera and check its udev rule; "
-                    "`edge run` stops with an error while it is missing)"]
-        raise
+    devices = [str(u).strip().split("?", 1)[0] for u in (config.source.url, config.source.right_url) if u]
+    missing = [d for d in devices if re.fullmatch(r"/dev/video\d+", d) and not Path(d).exists()]
+    if missing:
+        return [f"source: {d} does not exist now (plug in the camera and check its udev rule; "
+                "`edge run` stops with an error while it is missing)" for d in missing]
+    probe_source(build_source(config, camera, mount))
     return []
 
 
@@ -95,9 +102,12 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
         mount, camera, detector, _rangers = prepare_stages(config)
         warnings = check_source(config, camera, mount)
         if config.record.dir is not None:
-            from edge.recorder import check_record_folder
+            from edge.recorder import RecordAccessError, check_record_folder
 
-            check_record_folder(Path(config.record.dir), new=False)
+            try:
+                check_record_folder(Path(config.record.dir), new=False)
+            except RecordAccessError as exc:  # only the service's user may enter or write it: a note here
+                warnings.append(f"record.dir: {exc} (as user {_user()}; the service's user may differ)")
     except EdgeError as exc:
         msg = str(exc)
         err.write((msg if msg.startswith(str(path)) else f"{path}: {msg}") + "\n")

@@ -50,7 +50,7 @@ class FrameSource(Protocol):
     @property
     def ended(self) -> bool:
         """True once the source will deliver no more frames (end of a file or folder): the loop
-        stops. A source that reopens itself never ends."""
+        stops. A source that reopens itself ends only with a finite source it wraps."""
 
     @property
     def stats(self) -> Optional[SourceStats]:

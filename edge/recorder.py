@@ -421,24 +421,33 @@ class Recorder:
         return ok
 
 
-def check_record_folder(folder: Path, new: bool = True) -> None:
+class RecordAccessError(ConfigError):
+    """A record folder this process's user may not enter or write (another user may)."""
+
+
+def check_record_folder(folder: Path, new: bool = True, access: bool = True) -> None:
     """ConfigError naming ``folder`` when it cannot hold a recording: it (or the nearest of its
     parents that exists) is not a folder, or (``new``: ``edge run --record``) it already holds
     one. The service checks it before the camera and the model are opened, so that the run stops
     before any of their threads start; :meth:`Recorder.open` checks again when it creates the
-    folder."""
+    folder. ``access``: the nearest existing folder must also be writable by this process's
+    user (off for ``check-config``, which may run as another user than the service)."""
     folder = Path(folder)
-    if new and (folder / MANIFEST).exists():
-        raise ConfigError(f"{folder}: already holds a recording; record into a new folder")
-    near = folder
-    while not near.exists() and near.parent != near:
-        if near.is_symlink():
-            raise ConfigError(f"{folder}: cannot record there: {near} is a broken link")
-        near = near.parent
-    if not near.is_dir():
+    try:
+        if new and (folder / MANIFEST).exists():
+            raise ConfigError(f"{folder}: already holds a recording; record into a new folder")
+        near = folder
+        while not near.exists() and near.parent != near:
+            if near.is_symlink():
+                raise ConfigError(f"{folder}: cannot record there: {near} is a broken link")
+            near = near.parent
+        is_dir = near.is_dir()
+    except OSError as exc:  # a parent this user may not enter
+        raise RecordAccessError(f"{folder}: cannot record there: {exc.strerror or exc}") from None
+    if not is_dir:
         raise ConfigError(f"{folder}: cannot record there: {near} is not a folder")
-    if not os.access(near, os.W_OK | os.X_OK):
-        raise ConfigError(f"{folder}: cannot record there: {near} is not writable by this user")
+    if access and not os.access(near, os.W_OK | os.X_OK):
+        raise RecordAccessError(f"{folder}: cannot record there: {near} is not writable by this user")
 
 
 def start_recorder(config, camera, pipeline, folder: Optional[Path] = None) -> Optional[Recorder]:

@@ -3,7 +3,8 @@
 :func:`run_service` is what ``edge run`` does. It loads the config, builds the app (every bad
 input raises an :class:`~edge.errors.EdgeError` before the loop starts, so the CLI exits 2),
 wraps the camera in a :class:`~drivers.reconnect.ReconnectingSource` and runs the loop until
-SIGTERM/SIGINT, reloading the config on SIGHUP.
+SIGTERM/SIGINT (or the end of a finite source: a video file, a folder played once), reloading
+the config on SIGHUP.
 
 systemd protocol (``Type=notify``, no dependency: one datagram per message to
 ``$NOTIFY_SOCKET``, ``@`` meaning the abstract namespace):
@@ -396,7 +397,8 @@ class Service:
         if getattr(p.link, "autopilot", None) is not None:
             link += f", autopilot {p.link.autopilot}"
         rs = getattr(p.source, "reconnect_stats", None)
-        cam = "camera " + ("up" if self._camera_up() else "down")
+        ended = bool(getattr(p.source, "ended", False))
+        cam = "camera " + ("ended" if ended else "up" if self._camera_up() else "down")
         if rs is not None:
             cam += f" (lost {rs.losses}, reopened {rs.reconnects})"
         faults = ", ".join(f"{k} {v}" for k, v in sorted(p.stats.faults.items())) or "none"
@@ -484,8 +486,9 @@ class Service:
 
         rs = old.source
         factory = rs._factory if isinstance(rs, ReconnectingSource) else _config_source_factory(old)
-        old.source = ReconnectingSource(factory, stall_s=self.config.service.camera_stall_s,
-                                        backoff_max_s=self.config.service.reconnect_max_s, close_timeout_s=0.5)
+        svc = self.config.service
+        old.source = ReconnectingSource(factory, stall_s=svc.camera_stall_s, backoff_min_s=min(0.2, svc.reconnect_max_s),
+                                        backoff_max_s=svc.reconnect_max_s, close_timeout_s=0.5)
         try:
             old.source.open()
         except Exception as exc:  # noqa: BLE001 - the reconnecting source retries whatever failed

@@ -44,11 +44,11 @@ def write_yaml(path: str | Path, data: dict, header: str = "") -> Path:
     return p
 
 
-def check_out(path: str | Path) -> None:
+def check_out(path: str | Path, name: str) -> None:
     """``--out`` before any work: not a folder, and in a folder that exists or can be made."""
     p = Path(path)
     if p.is_dir():
-        raise ConfigError(f"--out {p}: is a folder; give a file name, e.g. {p / 'camera.yaml'}")
+        raise ConfigError(f"--out {p}: is a folder; give a file name, e.g. {p / name}")
     near = p.parent
     while not near.exists() and near.parent != near:
         near = near.parent
@@ -100,7 +100,7 @@ def _report(path: Optional[str], image) -> None:
 
 
 def cmd_intrinsics(args) -> int:
-    check_out(args.out)
+    check_out(args.out, "intrinsics.yaml")
     from edge.calibration.chessboard import expand_images, load_gray
     from edge.calibration.intrinsics import calibrate_intrinsics
 
@@ -130,7 +130,7 @@ def _fixed_camera(path: Optional[str]):
 
 
 def cmd_stereo(args) -> int:
-    check_out(args.out)
+    check_out(args.out, "stereo.yaml")
     from edge.calibration.chessboard import expand_images, load_gray
     from edge.calibration.stereo import calibrate_stereo
 
@@ -165,7 +165,7 @@ def _bundled_detector(model: Optional[str]):
 
 
 def cmd_focal(args) -> int:
-    check_out(args.out)
+    check_out(args.out, "intrinsics.yaml")
     import cv2
 
     from edge.calibration.focal import one_shot_focal, parse_box
@@ -187,7 +187,7 @@ def cmd_focal(args) -> int:
 
 
 def cmd_ground(args) -> int:
-    check_out(args.out)
+    check_out(args.out, "mount.yaml")
     from edge.calibration.chessboard import load_gray
     from edge.calibration.ground import calibrate_ground
     from edge.camera_model import CameraModel
@@ -209,7 +209,7 @@ def cmd_ground(args) -> int:
 
 
 def cmd_row_curve(args) -> int:
-    check_out(args.out)
+    check_out(args.out, "row_curve.yaml")
     from edge.calibration.rowcurve import fit_samples, read_samples
 
     rows, dist = read_samples(args.samples)

@@ -270,16 +270,32 @@ def test_a_folder_of_files_that_are_not_images_fails_at_open(tmp_path):
         probe_source(src)  # what check-config runs, without opening
 
 
-def test_a_folder_of_only_undecodable_images_fails_instead_of_spinning(tmp_path):
-    # the files start like images (OpenCV's signature check passes) but do not decode
+@pytest.mark.parametrize("loop", [True, False])
+def test_a_folder_of_only_undecodable_images_fails_instead_of_spinning(tmp_path, loop):
+    # the files start like images (OpenCV's signature check passes) but do not decode; played
+    # once, such a folder fails too: it must not end as if it had been played
     d = tmp_path / "bad"
     d.mkdir()
     (d / "a.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"junk" * 10)
     (d / "b.jpg").write_bytes(b"\xff\xd8\xff\xe0" + b"junk" * 10)
-    src = ImageFolderSource(d, loop=True)
+    src = ImageFolderSource(d, loop=loop)
     src.open()
     try:
         assert src.read(1.0) is None
         assert src.state == "failed" and "none of its 2 image files" in str(src.error)
     finally:
         src.close()
+
+
+def test_a_folder_that_cannot_be_listed_is_a_camera_error(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    d = tmp_path / "locked"
+    d.mkdir()
+
+    def refuse(self):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "iterdir", refuse)
+    with pytest.raises(CameraError, match="locked: cannot list the folder: Permission denied"):
+        probe_source(ImageFolderSource(d))

@@ -64,6 +64,21 @@ def test_a_finite_source_that_ends_ends_the_wrapper_instead_of_being_reopened():
     assert rig.made[0].state == "closed" and src.state == "closed"
 
 
+def test_a_finite_source_that_ends_before_its_first_frame_is_lost_not_finished():
+    # a video file that opens but decodes nothing must not end a run as if it had been played
+    rig = Rig()
+    rig.finite, rig.new_mode = True, "end"
+    src = ReconnectingSource(rig.factory, stall_s=5.0, backoff_min_s=0.02, backoff_max_s=0.05)
+    src.open()
+    try:
+        read_until(src, lambda f: rig.opens >= 3, 2.0)
+        assert not src.ended and rig.opens >= 3
+        assert dict(src.reconnect_stats.loss_kinds).get("ended", 0) >= 2
+        assert "before its first frame" in src.last_error
+    finally:
+        src.close()
+
+
 def test_a_source_that_opens_but_fails_before_its_first_frame_is_reopened_with_backoff():
     # a folder whose images do not decode, a device that opens and fails at once: no busy loop
     rig = Rig()

@@ -88,7 +88,9 @@ def test_a_missing_video_device_is_a_warning_and_a_source_that_cannot_work_an_er
     import numpy as np
 
     rc, out, err = _check(capsys, _config(tmp_path, source={"url": "/dev/video97"}))
-    assert rc == 0 and "OK" in out and "warning: source.url: /dev/video97 does not exist now" in err
+    assert rc == 0 and "OK" in out and "warning: source: /dev/video97 does not exist now" in err
+    rc, out, err = _check(capsys, _config(tmp_path, source={"url": "/dev/video97?sbs=1"}))
+    assert rc == 0 and "warning: source: /dev/video97 does not exist now" in err
     good = tmp_path / "good"
     good.mkdir()
     cv2.imwrite(str(good / "a.png"), np.full((480, 640, 3), 90, np.uint8))
@@ -113,7 +115,9 @@ def test_a_missing_video_device_is_a_warning_and_a_source_that_cannot_work_an_er
 def test_a_link_url_option_pyserial_does_not_know_is_an_error(tmp_path, capsys):
     for url, says in (("loop://?foo=1", "loop:// has no option 'foo' (its options: logging)"),
                       ("socket://127.0.0.1:5760?logging=loud", "logging='loud': expected one of debug"),
-                      ("alt:///dev/ttyS0?class=Nope", "class='Nope' is not a pyserial port class")):
+                      ("alt:///dev/ttyS0?class=Nope", "class='Nope' is not a pyserial port class"),
+                      ("alt:///dev/ttyS0?class=SerialBase", "class='SerialBase' is not a pyserial port class"),
+                      ("loop://?logging=debug&logging=bogus", "logging='bogus': expected one of")):
         rc, _, err = _check(capsys, _config(tmp_path, link={"url": url}))
         assert rc == 2 and says in err, (url, err)
     rc, _, err = _check(capsys, _config(tmp_path, link={"url": "loop://?logging=warning"}))
@@ -184,3 +188,21 @@ def test_a_stereo_calibration_in_squares_is_a_warning_that_ranges_are_not_in_met
     assert "was calibrated with --square 1: its baseline, and so every stereo range, is in that unit" in err
     rc, _, err = _check(capsys, example / "greenhouse_stereo.yaml")  # 0.025 m squares: no such warning
     assert rc == 0 and "--square" not in err
+
+
+def test_a_record_folder_this_user_may_not_enter_is_a_warning_not_a_traceback(tmp_path, capsys, monkeypatch):
+    from pathlib import Path
+
+    locked = tmp_path / "state"
+    real_exists = Path.exists
+
+    def exists(self, *a, **k):
+        if locked in (self, *self.parents) and self != locked:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_exists(self, *a, **k)
+
+    cfg = _config(tmp_path, record={"dir": str(locked / "rec")})
+    monkeypatch.setattr(Path, "exists", exists)
+    rc, out, err = _check(capsys, cfg)
+    assert rc == 0 and "OK" in out and "Traceback" not in err, err
+    assert f"warning: record.dir: {locked / 'rec'}: cannot record there: Permission denied (as user" in err

@@ -129,6 +129,16 @@ def test_replay_with_another_config_runs_it_on_the_same_frames(live_run, tmp_pat
     assert sum(len(s["targets"]) for s in strict) < sum(len(a["targets"]) for a in live)
 
 
+def test_edge_run_on_a_replay_source_ends_with_the_recording(live_run, tmp_path):
+    rec, lines = live_run
+    cfg = tmp_path / "replay.yaml"
+    cfg.write_text(f"source: {{url: 'replay://{rec}?speed=max'}}\n")
+    got = _edge("run", "--config", str(cfg), "--json", timeout=300)
+    assert got.returncode == 0, got.stderr
+    assert len(got.stdout.splitlines()) == len(lines)  # once through: no replay of it as a lost camera
+    assert "camera lost" not in got.stderr and "camera ended" in got.stderr
+
+
 def test_a_recorder_killed_with_sigkill_leaves_a_recording_replayed_to_its_last_closed_segment(tmp_path):
     rec = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(REPO))

@@ -84,7 +84,7 @@ def test_an_unreadable_file_among_the_views_is_rejected_and_the_rest_calibrate(o
 def test_out_naming_a_folder_is_refused_before_any_work(tmp_path, capsys):
     rc, _, err = run(["calibrate", "intrinsics", "--images", "/nonexistent/*.png", "--square", "1",
                       "--out", str(tmp_path)], capsys)
-    assert rc == 2 and f"--out {tmp_path}: is a folder" in err and "no image files" not in err
+    assert rc == 2 and f"--out {tmp_path}: is a folder; give a file name, e.g. {tmp_path / 'intrinsics.yaml'}" in err and "no image files" not in err
 
 
 def test_focal_command(tmp_path, capsys):
