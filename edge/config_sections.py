@@ -576,5 +576,11 @@ class Config(_Section):
         return isinstance(other, Config) and self.__dict__ == other.__dict__
 
     def to_dict(self) -> dict:
-        """Plain, JSON-ready data (paths as strings, tuples as lists)."""
-        return self.model_dump(mode="json")
+        """Plain, JSON-ready data (paths as strings, tuples as lists) that parses back to an equal
+        config: a row curve read from its ``curve_file`` is written inline, without the file (the
+        data does not depend on the file being there)."""
+        data = self.model_dump(mode="json")
+        for entry in data.get("ranging", {}).values():
+            if entry.get("row_curve") is not None:
+                entry["curve_file"] = None
+        return data

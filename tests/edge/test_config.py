@@ -389,6 +389,15 @@ def test_curve_file_is_loaded_into_row_curve(robot_dir):
     assert entry.row_curve.rms_m == expected["rms_m"]
 
 
+def test_a_config_with_a_curve_file_parses_back_from_its_dict_with_the_curve_inline(robot_dir, tmp_path):
+    # what a recording stores and `edge replay --config` re-reads: the file need not be there
+    cfg = load_config(robot_yaml(robot_dir))
+    data = cfg.to_dict()
+    assert data["ranging"]["box"]["curve_file"] is None and data["ranging"]["box"]["row_curve"] is not None
+    back = parse_config(data, base_dir=tmp_path, check_files=False)
+    assert back.ranging["box"].row_curve == cfg.ranging["box"].row_curve
+
+
 def test_a_curve_for_a_method_that_does_not_read_it_is_an_error(robot_dir):
     path = robot_yaml(robot_dir)
     path.write_text(path.read_text().replace("method: row_curve", "method: known_size\n    width_m: 0.3"))
