@@ -284,36 +284,50 @@ def load_yolo_folder(
 
     Image sizes are read from the images (or given per file stem in ``image_sizes_wh``).
     """
-    out = []
+    out, problems = [], []
     folder = Path(folder)
     ignore_dir = folder / "ignore"
     ignore_dir = ignore_dir if ignore_dir.is_dir() else None
     sources = read_sources_json(folder / SOURCES_FILE, class_names) if (folder / SOURCES_FILE).exists() else None
     for img, txt in _paired_files(folder, "labels", ".txt", "YOLO txt"):
-        annotated, source = None, ""
-        if sources is not None:
-            source = source_of(img.stem, sources)
-            if source is None:
-                raise DatasetError(f"{img}: its name starts with none of the prefixes in "
-                                   f"{folder / SOURCES_FILE} ({', '.join(sorted(sources))})")
-            annotated = sources[source]
-        ign_txt = ignore_dir / f"{img.stem}.txt" if ignore_dir is not None else None
-        has_ignore = ign_txt is not None and ign_txt.is_file()
-        if not txt.is_file() and not has_ignore:
-            out.append(LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64),
-                                     annotated=annotated, source=source))
-            continue
-        size = image_sizes_wh[img.stem] if image_sizes_wh and img.stem in image_sizes_wh else _image_size_wh(img)
-        empty = (np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
-        boxes = read_yolo_txt(txt, size, num_classes) if txt.is_file() else empty
-        ignored = read_yolo_txt(ign_txt, size, num_classes) if has_ignore else empty
-        if annotated is not None:
-            stray = sorted(set(boxes[1].tolist()) - annotated)
-            if stray:
-                raise DatasetError(f"{txt}: class id {stray[0]} is not one that source {source!r} "
-                                   f"annotates in {folder / SOURCES_FILE}")
-        out.append(LabelledImage(img, *boxes, *ignored, annotated=annotated, source=source))
+        try:
+            out.append(_yolo_image(folder, img, txt, ignore_dir, sources, num_classes, image_sizes_wh))
+        except DatasetError as exc:  # every bad file of the folder in one report, not one a run
+            problems.append(str(exc))
+    if problems:
+        more = len(problems) - _MAX_PROBLEMS
+        raise DatasetError("\n".join(problems[:_MAX_PROBLEMS]) + (f"\n... and {more} more" if more > 0 else ""))
     return out
+
+
+_MAX_PROBLEMS = 20  # bad label files listed at most in one report
+
+
+def _yolo_image(folder: Path, img: Path, txt: Path, ignore_dir: Optional[Path], sources, num_classes,
+                image_sizes_wh) -> LabelledImage:
+    """One image of :func:`load_yolo_folder` with its labels, ignore boxes and source."""
+    annotated, source = None, ""
+    if sources is not None:
+        source = source_of(img.stem, sources)
+        if source is None:
+            raise DatasetError(f"{img}: its name starts with none of the prefixes in "
+                               f"{folder / SOURCES_FILE} ({', '.join(sorted(sources))})")
+        annotated = sources[source]
+    ign_txt = ignore_dir / f"{img.stem}.txt" if ignore_dir is not None else None
+    has_ignore = ign_txt is not None and ign_txt.is_file()
+    if not txt.is_file() and not has_ignore:
+        return LabelledImage(img, np.zeros((0, 4), np.float32), np.zeros(0, np.int64),
+                             annotated=annotated, source=source)
+    size = image_sizes_wh[img.stem] if image_sizes_wh and img.stem in image_sizes_wh else _image_size_wh(img)
+    empty = (np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
+    boxes = read_yolo_txt(txt, size, num_classes) if txt.is_file() else empty
+    ignored = read_yolo_txt(ign_txt, size, num_classes) if has_ignore else empty
+    if annotated is not None:
+        stray = sorted(set(boxes[1].tolist()) - annotated)
+        if stray:
+            raise DatasetError(f"{txt}: class id {stray[0]} is not one that source {source!r} "
+                               f"annotates in {folder / SOURCES_FILE}")
+    return LabelledImage(img, *boxes, *ignored, annotated=annotated, source=source)
 
 
 def load_folder(

@@ -130,6 +130,22 @@ def test_yolo_errors_name_file_and_line(tmp_path: Path, lines: str, line_no: int
     assert f"{p}:{line_no}:" in str(err.value) and message in str(err.value)
 
 
+def test_every_bad_label_file_of_a_yolo_folder_is_reported_at_once(tmp_path: Path) -> None:
+    (tmp_path / "labels").mkdir()
+    for i in range(25):
+        _image(tmp_path / "images" / f"im{i:02d}.jpg", (64, 48))
+        (tmp_path / "labels" / f"im{i:02d}.txt").write_text("1 0.5 0.5 0.2 0.2\n" if i % 5 else "7 0.5 0.5 0.1 0.1\n")
+    with pytest.raises(DatasetError) as err:
+        load_yolo_folder(tmp_path, num_classes=3)
+    lines = str(err.value).splitlines()
+    assert [ln.split(":")[0].rsplit("/", 1)[-1] for ln in lines] == [f"im{i:02d}.txt" for i in range(0, 25, 5)]
+    assert all("class id 7 outside 0..2" in ln for ln in lines)
+    for i in range(25):  # more than 20: the first 20, then a count
+        (tmp_path / "labels" / f"im{i:02d}.txt").write_text("0 0.5 0.5 0.1\n")
+    lines = str(pytest.raises(DatasetError, load_yolo_folder, tmp_path, num_classes=3).value).splitlines()
+    assert len(lines) == 21 and lines[-1] == "... and 5 more"
+
+
 def test_yolo_write_read_round_trip(tmp_path: Path) -> None:
     xyxy = np.array([[10.5, 20.25, 110.0, 70.0], [0, 0, 640, 480]], np.float32)
     before = xyxy.copy()
