@@ -18,6 +18,7 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
+from edge.exif import jpeg_truncated
 from edge.urls import parse_url, split_query, url_scheme
 from drivers.capture import VideoCaptureSource
 from drivers.schemes import LOCAL_FORMS, SCHEMES
@@ -86,12 +87,13 @@ class ImageFolderSource(ThreadedSource):
                 self._i = 0
             path = self.files[self._i]
             self._i += 1
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            image = None if jpeg_truncated(path) else cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is not None:
                 self.decoded += 1
                 return image
             self.skipped += 1
-            log.warning("%s: cannot decode the image; skipped (%d skipped so far)", path, self.skipped)
+            log.warning("%s: cannot decode the image (or the file is truncated); skipped (%d skipped so far)",
+                        path, self.skipped)
         if self._i >= len(self.files) and not self.loop:
             return self._end()
         raise CameraError(f"{self.folder}: none of its {len(self.files)} image files can be decoded")

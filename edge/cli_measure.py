@@ -156,7 +156,12 @@ def _frames(args) -> Iterator[tuple[Optional[Path], object]]:
         return
     import cv2
 
+    from edge.exif import jpeg_truncated
+
     for i, path in enumerate(lefts):
+        if jpeg_truncated(path):
+            yield path, f"{path}: the JPEG data ends before the image does (a truncated file)"
+            continue
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             yield path, f"{path}: cannot be read as an image"
