@@ -157,6 +157,10 @@ def _solve(cv2, objs, corner_sets, size, fisheye: bool):
     return float(rms), np.asarray(K, dtype=np.float64), np.asarray(dist, dtype=np.float64).ravel(), rvecs, tvecs, errs, res
 
 
+#: Reprojection RMS above which a calibration is refused rather than written with a warning.
+MAX_RMS_PX = 5.0
+
+
 def calibrate_from_views(
     views: Sequence[BoardView],
     board: "Board | CharucoBoard",
@@ -203,6 +207,12 @@ def calibrate_from_views(
     for v, e in zip(views, errs):
         if e > max(3.0 * med, 1.0):
             warnings.append(f"{v.name}: reprojection error {e:.2f} px is far above the median {med:.2f} px; consider dropping it")
+    if rms > MAX_RMS_PX:
+        # corners that do not fit one camera: a wrong --board (a part of the board found, in
+        # another order in each view), or views of more than one camera
+        raise CalibrationError(
+            f"{what}: RMS {rms:.2f} px, over {MAX_RMS_PX:g} px: the corners fit no one camera. Does --board count "
+            "the board's inner corners (a 10 x 7-square board is 9x6), and are all images from this camera?")
     if rms > 1.0:
         warnings.append(f"RMS {rms:.2f} px is high (expect under 0.5 px): check the board is flat and that --board "
                         "counts its inner corners (a 10 x 7-square board is 9x6)")

@@ -182,3 +182,12 @@ def test_check_says_a_stereo_method_is_not_checked_from_one_image():
     by_method = {r.method: r for r in rows}
     for m in ("stereo", "stereo+known_size"):
         assert by_method[m].range_m is None and by_method[m].status.startswith("not checked: stereo needs a left/right pair")
+
+
+def test_a_wrong_board_size_is_refused_not_written(opencv_sample, tmp_path, capsys):
+    # 7x5 inner corners on the sample's 9x6 board: a part of it is found, in another place each view
+    out = tmp_path / "wrong.yaml"
+    rc, _, err = run(["calibrate", "intrinsics", "--images", str(opencv_sample / "left*.jpg"), "--square", "1",
+                      "--board", "7x5", "--out", str(out)], capsys)
+    assert rc == 2 and "the corners fit no one camera. Does --board count the board's inner corners" in err
+    assert not out.exists()
