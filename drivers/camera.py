@@ -18,7 +18,6 @@ import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
 from edge.errors import CameraError
-from edge.exif import jpeg_truncated
 from edge.urls import parse_url, split_query, url_scheme
 from drivers.capture import VideoCaptureSource
 from drivers.schemes import LOCAL_FORMS, SCHEMES
@@ -32,6 +31,28 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mjpg", ".mjpeg", ".h264", ".ts")
 
 ACCEPTED_FORMS = ", ".join(f"{name}://" for name in SCHEMES) + ", " + LOCAL_FORMS
+
+
+#: How much of a JPEG's end is searched for its end-of-image marker.
+_JPEG_TAIL_BYTES = 65536
+
+
+def jpeg_truncated(path: str | Path) -> bool:
+    """Whether a JPEG file ends before its image does: no end-of-image marker (FF D9) in its
+    last 64 KB. Inside the compressed data every FF byte is followed by 00, so the marker cannot
+    appear there by chance; data some cameras append after the marker stays within that tail.
+    OpenCV decodes such a file with the missing rows grey (and only a libjpeg warning on
+    stderr that names no file). False for anything that is not a JPEG, or cannot be read."""
+    try:
+        with open(path, "rb") as f:
+            if f.read(2) != b"\xff\xd8":
+                return False
+            size = f.seek(0, 2)
+            f.seek(max(2, size - _JPEG_TAIL_BYTES))
+            tail = f.read()
+    except OSError:
+        return False
+    return b"\xff\xd9" not in tail
 
 
 class ImageFolderSource(ThreadedSource):

@@ -156,7 +156,7 @@ def _frames(args) -> Iterator[tuple[Optional[Path], object]]:
         return
     import cv2
 
-    from edge.exif import jpeg_truncated
+    from drivers.camera import jpeg_truncated
 
     for i, path in enumerate(lefts):
         if jpeg_truncated(path):

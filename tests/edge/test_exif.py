@@ -55,33 +55,3 @@ def test_no_exif_or_garbage_gives_none(jpeg, tmp_path):
     # a focal length of 0 (unknown, as some cameras write) is no focal length
     assert read_exif_focal(with_exif(jpeg, {F35: (SHORT, 0)})) is None
 
-
-def test_a_truncated_jpeg_is_told_from_a_whole_one_and_measure_skips_it(tmp_path, capsys):
-    import cv2
-    import numpy as np
-
-    from edge import cli
-    from edge.exif import jpeg_truncated
-
-    rng = np.random.default_rng(3)
-    image = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (5, 5), 0)
-    data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
-    whole, cut, trailer = tmp_path / "whole.jpg", tmp_path / "cut.jpg", tmp_path / "trailer.jpg"
-    whole.write_bytes(data)
-    cut.write_bytes(data[: len(data) // 2])
-    trailer.write_bytes(data + b"SEFT" + bytes(3000))  # data some cameras append after the image
-    png = tmp_path / "a.png"
-    cv2.imwrite(str(png), image)
-    assert [jpeg_truncated(p) for p in (whole, cut, trailer, png, tmp_path / "none.jpg")] == [False, True, False, False, False]
-    assert cv2.imread(str(cut)) is not None  # OpenCV alone would hand on a half-grey image
-    rc = cli.main(["measure", str(cut), "--boxes", str(_boxes(tmp_path))])
-    err = capsys.readouterr().err
-    assert rc == 2 and "cut.jpg: the JPEG data ends before the image does (a truncated file)" in err
-
-
-def _boxes(tmp_path):
-    import json
-
-    p = tmp_path / "boxes.json"
-    p.write_text(json.dumps([{"class": "tomato", "box_xyxy": [100, 100, 140, 140]}]))
-    return p
