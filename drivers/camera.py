@@ -104,7 +104,7 @@ class ImageFolderSource(ThreadedSource):
         for _ in range(len(self.files)):  # at most one pass over the folder per frame
             if self._i >= len(self.files):
                 if not self.loop:
-                    return self._end()
+                    break
                 self._i = 0
             path = self.files[self._i]
             self._i += 1
@@ -115,16 +115,11 @@ class ImageFolderSource(ThreadedSource):
             self.skipped += 1
             log.warning("%s: cannot decode the image (or the file is truncated); skipped (%d skipped so far)",
                         path, self.skipped)
-        if self._i >= len(self.files) and not self.loop:
-            return self._end()
+        if not self.loop and self.decoded:
+            return None  # the end of a folder played once
+        # a whole pass without a decodable file; played once, a folder that never gave a frame
+        # fails too: a run must not end "successfully" without one
         raise CameraError(f"{self.folder}: none of its {len(self.files)} image files can be decoded")
-
-    def _end(self) -> None:
-        """The end of a folder played once: the end of the stream, or a failure when not one of
-        its files decoded (a run must not end "successfully" without a frame)."""
-        if self.decoded == 0:
-            raise CameraError(f"{self.folder}: none of its {len(self.files)} image files can be decoded")
-        return None
 
     def _grab(self):
         self._pacer.wait()

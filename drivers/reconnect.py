@@ -153,12 +153,11 @@ class ReconnectingSource:
             self._had_frame = True
             return frame
         state = getattr(inner, "state", "running")
-        if state == "ended" and getattr(inner, "finite", False) and self._had_frame:
-            self._finish(inner)
-        elif state == "ended" and getattr(inner, "finite", False):  # a file that opens but gives no frame
-            self._lose(inner, "ended", "end of stream before its first frame")
-        elif state == "ended":
-            self._lose(inner, "ended", "end of stream")
+        if state == "ended":
+            if self._had_frame and getattr(inner, "finite", False):
+                self._finish(inner)
+            else:  # a camera's stream, or a file that opens but gives no frame: lost
+                self._lose(inner, "ended", "end of stream" if self._had_frame else "end of stream before its first frame")
         elif state == "failed":
             err = getattr(inner, "error", None)
             self._lose(inner, "failed", f"capture failed: {err!r}" if err is not None else "capture failed")

@@ -138,4 +138,3 @@ def read_exif_focal(source: Union[str, Path, bytes]) -> Optional[ExifFocal]:
         pixel_wh=(int(pw), int(ph)) if pw and ph else None,
     )
     return found if found.focal_mm or found.focal_35mm else None
-

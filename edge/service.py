@@ -207,13 +207,8 @@ class Service:
 
         if isinstance(app.source, ReconnectingSource):
             return
-        cfg = app.config
         factory = getattr(app, "source_factory", None) or _config_source_factory(app)
-        svc = cfg.service
-        app.source = ReconnectingSource(
-            factory, initial=app.source, stall_s=svc.camera_stall_s,
-            backoff_min_s=min(0.2, svc.reconnect_max_s), backoff_max_s=svc.reconnect_max_s, close_timeout_s=0.5,
-        )
+        app.source = _reconnecting(factory, app.config.service, initial=app.source)
 
     def start(self, configure_logging: Optional[Callable[[str], None]] = None, log_level: Optional[str] = None) -> None:
         """Load the config and build everything; raises EdgeError on bad input.
@@ -486,9 +481,7 @@ class Service:
 
         rs = old.source
         factory = rs._factory if isinstance(rs, ReconnectingSource) else _config_source_factory(old)
-        svc = self.config.service
-        old.source = ReconnectingSource(factory, stall_s=svc.camera_stall_s, backoff_min_s=min(0.2, svc.reconnect_max_s),
-                                        backoff_max_s=svc.reconnect_max_s, close_timeout_s=0.5)
+        old.source = _reconnecting(factory, self.config.service)
         try:
             old.source.open()
         except Exception as exc:  # noqa: BLE001 - the reconnecting source retries whatever failed
@@ -517,6 +510,14 @@ class Service:
         self._t.last_frame_s = None
         self._t.loop_start_s = self._clock()
         log.info("reload: now running %s -> %s", new_cfg.source.url, new_cfg.link.url)
+
+
+def _reconnecting(factory: Callable[[], object], svc, initial=None):
+    """The service's camera: ``factory``'s source, reopened as the ``service`` section ``svc`` says."""
+    from drivers.reconnect import ReconnectingSource
+
+    return ReconnectingSource(factory, initial=initial, stall_s=svc.camera_stall_s, close_timeout_s=0.5,
+                              backoff_min_s=min(0.2, svc.reconnect_max_s), backoff_max_s=svc.reconnect_max_s)
 
 
 def _config_source_factory(app) -> Callable[[], object]:
