@@ -276,7 +276,10 @@ def load_yolo_folder(
     folder: PathLike, num_classes: Optional[int] = None, image_sizes_wh: Optional[Mapping[str, tuple[int, int]]] = None,
     class_names: Optional[Sequence[str]] = None,
 ) -> list[LabelledImage]:
-    """Read ``folder/images`` + ``folder/labels/*.txt``; a missing txt means no objects.
+    """Read ``folder/images`` + ``folder/labels/*.txt``; a missing txt means no objects (the
+    YOLO convention for background images), and how many images have none is logged as a
+    warning, naming the first (a label folder written under other names than its images' would
+    otherwise evaluate as a data set without objects).
     When ``folder/ignore/`` exists, its ``*.txt`` (same format; missing: none) are the images'
     ignore boxes. When ``folder/sources.json`` exists (:func:`read_sources_json`), every image
     gets the classes its source annotates (``annotated``; an image whose name matches no prefix
@@ -289,7 +292,10 @@ def load_yolo_folder(
     ignore_dir = folder / "ignore"
     ignore_dir = ignore_dir if ignore_dir.is_dir() else None
     sources = read_sources_json(folder / SOURCES_FILE, class_names) if (folder / SOURCES_FILE).exists() else None
+    unlabelled = []
     for img, txt in _paired_files(folder, "labels", ".txt", "YOLO txt"):
+        if not txt.is_file():
+            unlabelled.append(txt)
         try:
             out.append(_yolo_image(folder, img, txt, ignore_dir, sources, num_classes, image_sizes_wh))
         except DatasetError as exc:  # every bad file of the folder in one report, not one a run
@@ -297,6 +303,12 @@ def load_yolo_folder(
     if problems:
         more = len(problems) - _MAX_PROBLEMS
         raise DatasetError("\n".join(problems[:_MAX_PROBLEMS]) + (f"\n... and {more} more" if more > 0 else ""))
+    if unlabelled and len(unlabelled) == len(out):
+        log.warning("%s: none of its %d images has a label file (%s missing, for one): all are read as images "
+                    "without objects", folder, len(out), unlabelled[0])
+    elif unlabelled:
+        log.warning("%s: %d of %d images have no label file (%s missing, for one), read as images without "
+                    "objects", folder, len(unlabelled), len(out), unlabelled[0])
     return out
 
 

@@ -176,3 +176,32 @@ def test_real_tomato_train_folder() -> None:
         assert (it.class_id == 0).all()
         n_boxes += len(it.xyxy)
     assert n_boxes > 627
+
+
+def test_yolo_images_without_a_label_file_are_counted_and_named(tmp_path: Path, caplog) -> None:
+    for stem in ("a", "b", "c"):
+        _image(tmp_path / "images" / f"{stem}.jpg")
+    (tmp_path / "labels").mkdir()
+    (tmp_path / "labels" / "b.txt").write_text("2 0.5 0.5 0.2 0.2\n")
+    with caplog.at_level("WARNING", logger="detectors.datasets"):
+        items = load_yolo_folder(tmp_path, 3)
+    assert [len(it.class_id) for it in items] == [0, 1, 0]  # missing: no objects, the YOLO convention
+    (msg,) = [r.getMessage() for r in caplog.records]
+    assert "2 of 3 images have no label file" in msg and str(tmp_path / "labels" / "a.txt") in msg
+
+
+def test_a_yolo_folder_whose_label_files_match_no_image_says_so(tmp_path: Path, caplog) -> None:
+    _image(tmp_path / "images" / "a.jpg")
+    _image(tmp_path / "images" / "b.jpg")
+    (tmp_path / "labels").mkdir()
+    (tmp_path / "labels" / "img_a.txt").write_text("2 0.5 0.5 0.2 0.2\n")  # named after something else
+    with caplog.at_level("WARNING", logger="detectors.datasets"):
+        load_yolo_folder(tmp_path, 3)
+    (msg,) = [r.getMessage() for r in caplog.records]
+    assert "none of its 2 images has a label file" in msg
+    caplog.clear()
+    (tmp_path / "labels" / "a.txt").write_text("")  # an empty file: an image without objects, said so
+    (tmp_path / "labels" / "b.txt").write_text("0 0.5 0.5 0.2 0.2\n")
+    with caplog.at_level("WARNING", logger="detectors.datasets"):
+        load_yolo_folder(tmp_path, 3)
+    assert caplog.records == []
