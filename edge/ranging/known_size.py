@@ -35,7 +35,8 @@ the object is turned. The height is yaw-invariant: when it is seen whole it alon
 is only checked: the box's horizontal angle must be one the cuboid can subtend at the fitted range at
 some yaw (``_yaw_terms``); an angle outside that span (widened by the size spread) means the box
 does not match the object (merged with neighbours, cut by an occluder) and adds its relative
-excess times the range to the sigma. When only the width can give the scale, its yaw
+excess times the range to the sigma, as per-frame error (``sigma_frame_m``): it belongs to that
+box, not to the object, and the next frame's box may match. When only the width can give the scale, its yaw
 spread (uniform over that interval, against the W assumed) is added to the sigma.
 """
 
@@ -291,11 +292,12 @@ class KnownSizeRanger(BatchedRanger):
         grad[:, :3] = range_gradient(p, range_m)
         with np.errstate(invalid="ignore"):
             sigma = range_sigma_from_jacobian(J, sigma_eff, grad)
-            # The box edges' noise is new in every frame; the size and yaw terms stay with the object.
-            sigma_frame = sigma
-            sigma = np.hypot(sigma, self.size_sigma_rel * range_m)
-            yaw = self._yaw_terms(boxes[start_ok], range_m, [pl for pl, s in zip(plans, start_ok) if s])
-            sigma = np.hypot(sigma, yaw * range_m)
+            # The box edges' noise is new in every frame, and so is a box that does not match the
+            # object (merged with a neighbour, cut by an occluder: the next frame's may match);
+            # the size and the yaw spread stay with the object.
+            yaw, mismatch = self._yaw_terms(boxes[start_ok], range_m, [pl for pl, s in zip(plans, start_ok) if s])
+            sigma_frame = np.hypot(sigma, mismatch * range_m)
+            sigma = np.hypot(np.hypot(sigma_frame, self.size_sigma_rel * range_m), yaw * range_m)
         fitted = iter(range(len(p)))
         out = []
         for started in start_ok:
@@ -307,10 +309,11 @@ class KnownSizeRanger(BatchedRanger):
                                        sigma_frame_m=float(sigma_frame[k])))
         return out
 
-    def _yaw_terms(self, boxes: np.ndarray, range_m: np.ndarray, plans: list[_Plan]) -> np.ndarray:
-        """Relative sigma terms (K,) of a yaw-free cuboid: the width's yaw spread where the width
-        gives the scale (``yaw_rel``); where the height does, the relative excess of the box's
-        horizontal angle over what the cuboid can subtend at the fitted range at any yaw (0 inside).
+    def _yaw_terms(self, boxes: np.ndarray, range_m: np.ndarray, plans: list[_Plan]) -> tuple[np.ndarray, np.ndarray]:
+        """Relative sigma terms of a yaw-free cuboid, two arrays (K,): the width's yaw spread
+        where the width gives the scale (``yaw_rel``, 0 elsewhere), and where the height does,
+        the relative excess of the box's horizontal angle over what the cuboid can subtend at the
+        fitted range at any yaw (0 inside, and 0 elsewhere).
 
         Its footprint, a W x D rectangle, lies inside a circle of diameter hypot(W, D) whose centre
         is not nearer than the front face: the angle is at most 2·asin(hypot/2 / R). Its width
@@ -319,7 +322,7 @@ class KnownSizeRanger(BatchedRanger):
         out = np.array([pl.yaw_rel for pl in plans], dtype=np.float64)
         check = np.array([pl.check_width for pl in plans], dtype=bool)
         if not np.any(check):
-            return out
+            return out, np.zeros_like(out)
         lo, hi = self._width_span()
         vc = (boxes[:, 1] + boxes[:, 3]) / 2.0
         xn, _ = self._lens.undistort(np.column_stack([boxes[:, 0], boxes[:, 2]]), np.column_stack([vc, vc]), tol=1e-10)
@@ -329,7 +332,7 @@ class KnownSizeRanger(BatchedRanger):
             a_max = 2.0 * np.arcsin(np.minimum(hi / 2.0 / range_m, 1.0)) * (1.0 + slack)
             a_min = 2.0 * np.arctan(lo / 2.0 / (range_m + hi)) * (1.0 - slack)
             excess = np.maximum.reduce([angle / a_max - 1.0, 1.0 - angle / a_min, np.zeros_like(angle)])
-        return np.where(check, excess, out)
+        return np.where(check, 0.0, out), np.where(check, excess, 0.0)
 
     def _initial(self, boxes: np.ndarray, fixed_wh, use: np.ndarray) -> np.ndarray:
         """The start of the fit, per box (K, 4): the tangent-plane closed form, exact for a

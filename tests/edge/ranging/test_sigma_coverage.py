@@ -107,6 +107,11 @@ def test_a_cuboid_box_wider_than_any_yaw_allows_widens_the_sigma():
     wide[2] += 2.5 * (box[2] - box[0])
     merged = ranger.estimate(wide)
     assert merged.ok and merged.sigma_m > 3 * ok.sigma_m
+    # the mismatch belongs to this box, not to the car (the next frame's box may match): it is
+    # per-frame error, and all that stays with the object is its size spread
+    persistent = math.sqrt(merged.sigma_m ** 2 - merged.sigma_frame_m ** 2)
+    assert merged.sigma_frame_m > 3 * ok.sigma_frame_m
+    assert persistent == pytest.approx(0.05 * merged.range_m, rel=1e-6)
 
 
 def test_a_cuboid_ranged_by_its_width_carries_the_yaw_spread():
@@ -122,6 +127,8 @@ def test_a_cuboid_ranged_by_its_width_carries_the_yaw_spread():
     lo, hi = min(CAR[0], CAR[2]), math.hypot(CAR[0], CAR[2])
     rel = math.hypot((lo + hi) / 2 - CAR[0], (hi - lo) / math.sqrt(12)) / CAR[0]
     assert res.ok and res.sigma_m >= rel * res.range_m and res.sigma_m < 1.01 * math.hypot(rel * res.range_m, 0.1)
+    # the car's yaw stays with it from frame to frame: persistent, not per-frame
+    assert math.sqrt(res.sigma_m ** 2 - res.sigma_frame_m ** 2) == pytest.approx(rel * res.range_m, rel=1e-6)
 
 
 # ----- ground_plane ---------------------------------------------------------------------------
