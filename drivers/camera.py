@@ -183,18 +183,40 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
     raise CameraError(f"{url}: no such file, folder or device; accepted: {ACCEPTED_FORMS}")
 
 
-def probe_source(source: object) -> None:
+def probe_source(source: object) -> Optional[tuple[int, int]]:
     """Check, without starting it, what a source built by :func:`open_source` will find when it
-    opens: an image folder's files (:meth:`ImageFolderSource.list_files`), a video file's first
-    frame. Devices and streams are left alone (they may come up later). Raises
-    :class:`CameraError` naming the file."""
+    opens: an image folder's files (:meth:`ImageFolderSource.list_files`) and its first image, a
+    video file's first frame, a stereo file source's first pairs. Devices and streams are left
+    alone (they may come up later). Returns the first frame's size (width, height) where one was
+    read, else None; raises :class:`CameraError` naming the file."""
+    from drivers.stereo import ImagePairSource, load_pair, pair_image_files
+
     if isinstance(source, ImageFolderSource):
-        source.list_files()
-    elif isinstance(source, VideoCaptureSource) and source.probe_kind() == "file":
+        files = source.list_files()
+        first = cv2.imread(str(files[0]), cv2.IMREAD_UNCHANGED)
+        return None if first is None else (int(first.shape[1]), int(first.shape[0]))
+    if isinstance(source, ImagePairSource):
+        pairs = pair_image_files(source.left_spec, source.right_spec)
+        if not pairs:
+            return None
+        errors = []
+        for lp, rp in pairs[:_PROBE_PAIRS]:
+            try:
+                h, w = load_pair(lp, rp).image.shape[:2]
+                return int(w), int(h)
+            except CameraError as exc:
+                errors.append(str(exc))
+        raise CameraError(f"{source.name}: none of its first {len(errors)} stereo pairs can be loaded: {errors[0]}")
+    if isinstance(source, VideoCaptureSource) and source.probe_kind() == "file":
         cap = cv2.VideoCapture(source.url)
         try:
-            ok = cap.isOpened() and cap.read()[0]
+            ok, image = cap.read() if cap.isOpened() else (False, None)
         finally:
             cap.release()
-        if not ok:
+        if not ok or image is None:
             raise CameraError(f"{source.url}: not a video file OpenCV can read (no frame could be decoded)")
+        return int(image.shape[1]), int(image.shape[0])
+    return None
+
+
+_PROBE_PAIRS = 5  # stereo pairs check-config tries before it calls a file source unloadable

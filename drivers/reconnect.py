@@ -57,8 +57,8 @@ class ReconnectingSource:
     ``initial`` is an already opened source to start with (the one ``build_app`` opened);
     otherwise :meth:`open` makes one. States: ``new``, ``running``, ``reconnecting``, ``closed``.
     A source that ends (``state`` "ended") is reopened from the start, unless it is ``finite``
-    (a video file, a folder played once, a recording) and delivered a frame: then this one ends
-    too (``ended``).
+    (a video file, a folder played once, a recording): then this one ends too (``ended``), and
+    where it gave no frame at all (every file skipped), :attr:`failure` says so.
     ``synchronous`` is False: a read hands over what the inner source delivers.
     """
 
@@ -106,6 +106,7 @@ class ReconnectingSource:
         self._down_s = 0.0
         self._last_down_s = 0.0
         self._empty_losses = 0  # sources lost in a row without delivering a frame
+        self.failure: Optional[str] = None  # why a finite source's end is an error (no frame at all)
         self.last_error: Optional[str] = None
 
     # ----- FrameSource ----------------------------------------------------------------------
@@ -154,9 +155,11 @@ class ReconnectingSource:
             return frame
         state = getattr(inner, "state", "running")
         if state == "ended":
-            if self._had_frame and getattr(inner, "finite", False):
-                self._finish(inner)
-            else:  # a camera's stream, or a file that opens but gives no frame: lost
+            if getattr(inner, "finite", False):
+                # a file, folder or recording that ended without one frame will not give one
+                # when reopened (every file skipped): that ends the run as a failure
+                self._finish(inner, None if self._had_frame else "it ended without giving a single frame")
+            else:  # a camera's stream: lost
                 self._lose(inner, "ended", "end of stream" if self._had_frame else "end of stream before its first frame")
         elif state == "failed":
             err = getattr(inner, "error", None)
@@ -231,14 +234,17 @@ class ReconnectingSource:
         self.close()
 
     # ----- losing and reopening -------------------------------------------------------------
-    def _finish(self, inner: object) -> None:
-        """A finite source ended: so does this one (``close`` closes it)."""
+    def _finish(self, inner: object, failure: Optional[str] = None) -> None:
+        """A finite source ended: so does this one (``close`` closes it); ``failure`` says why
+        that is an error (kept in :attr:`failure`)."""
         with self._lock:
             if self._inner is not inner or self._state != "running":
                 return
             self._state = "ended"
+            self.failure = failure
             self._lock.notify_all()
-        log.info("%s: end of stream", self.name)
+        if failure is None:
+            log.info("%s: end of stream", self.name)
 
     def _lose(self, inner: object, kind: str, why: str) -> None:
         with self._lock:

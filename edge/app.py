@@ -77,14 +77,20 @@ class StereoSetup:
 
     context: StereoContext
     rectifier: Optional[Rectifier] = None
+    where: str = ""  # the config and key of the calibration, for errors
 
     def prepare(self, frame: Frame) -> Frame:
-        """The rectified frame (left and right remapped with the cached maps)."""
+        """The rectified frame (left and right remapped with the cached maps); a
+        CalibrationError naming the calibration when the pair is not the size it was made for."""
         if self.rectifier is None or frame.right is None:
             return frame
         from dataclasses import replace
 
-        left, right = self.rectifier.rectify(frame.image, frame.right)
+        try:
+            left, right = self.rectifier.rectify(frame.image, frame.right)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{self.where}: {exc} (a stereo calibration serves the image size it was made "
+                                   "at: calibrate the pair at the size the source delivers)") from exc
         return replace(frame, image=left, right=right, raw=frame)
 
 
@@ -114,7 +120,8 @@ def stereo_from_config(config: Config) -> Optional[StereoSetup]:
     from edge.ranging.rectify import Rectifier
 
     rect = Rectifier.from_calibration_yaml(st.calibration)
-    return StereoSetup(StereoContext(st, rect.baseline_m, rect.disparity_offset_px), rect)
+    return StereoSetup(StereoContext(st, rect.baseline_m, rect.disparity_offset_px), rect,
+                       f"{config.source_path}: camera.stereo.calibration {st.calibration}")
 
 
 def ranging_camera(camera: Optional[CameraModel], stereo: Optional[StereoSetup]) -> Optional[CameraModel]:

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Optional, TextIO
 
-from edge.errors import EdgeError
+from edge.errors import CalibrationError, EdgeError
 
 def link_warnings(config) -> list[str]:
     """Warnings about the link that do not stop ``run``: a serial device that is not there now."""
@@ -56,8 +56,25 @@ def check_source(config, camera, mount) -> list[str]:
     if missing:
         return [f"source: {d} does not exist now (plug in the camera and check its udev rule; "
                 "`edge run` stops with an error while it is missing)" for d in missing]
-    probe_source(build_source(config, camera, mount))
+    size = probe_source(build_source(config, camera, mount))
+    if size is not None:
+        _check_first_frame(config, camera, size)
     return []
+
+
+def _check_first_frame(config, camera, size_wh: tuple[int, int]) -> None:
+    """The calibrations must fit the source's first frame as ``run`` will check them on it:
+    the intrinsics scale to its size, a stereo calibration was made at it."""
+    from edge.app import scaled_camera, stereo_from_config
+
+    w, h = size_wh
+    if camera is not None:
+        scaled_camera(camera, w, h, config, "first frame of the source, which is")
+    stereo = stereo_from_config(config) if config.camera.stereo is not None else None
+    if stereo is not None and stereo.rectifier is not None and tuple(stereo.rectifier.image_size_wh) != (w, h):
+        cw, ch = stereo.rectifier.image_size_wh
+        raise CalibrationError(f"{stereo.where}: made at {cw}x{ch}, but the source's first frame is {w}x{h}; "
+                               "a stereo calibration serves the size it was made at")
 
 
 def example_warnings(config) -> list[str]:

@@ -42,7 +42,7 @@ def file_problems(cfg: Config) -> list[Problem]:
         problems += _intrinsics_problems(cfg)
     stereo = cfg.camera.stereo.calibration if cfg.camera.stereo is not None else None
     if stereo is not None and is_file(stereo):
-        problems += _stereo_problems(stereo)
+        problems += _stereo_problems(stereo, cfg)
     return problems
 
 
@@ -72,12 +72,18 @@ def _intrinsics_problems(cfg: Config) -> list[Problem]:
     return []
 
 
-def _stereo_problems(path: Path) -> list[Problem]:
-    """camera.stereo.calibration must be a stereo calibration the rectifier can use."""
+def _stereo_problems(path: Path, cfg: Config) -> list[Problem]:
+    """camera.stereo.calibration must be a stereo calibration the rectifier can use, made at
+    source.width x height when those are given (a stereo calibration is not rescaled)."""
     from edge.ranging.rectify import Rectifier
 
     try:
-        Rectifier.from_dict(_read_calibration(path), where=str(path))
+        rect = Rectifier.from_dict(_read_calibration(path), where=str(path))
     except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
         return [(("camera", "stereo", "calibration"), f"not a stereo calibration: {exc}")]
+    w, h = cfg.source.width, cfg.source.height
+    if w and h and (int(w), int(h)) != tuple(rect.image_size_wh):
+        cw, ch = rect.image_size_wh
+        return [(("source", "width"), f"{w}x{h} is not the size camera.stereo.calibration {path} was made at "
+                                      f"({cw}x{ch}); a stereo calibration serves that size only")]
     return []

@@ -332,6 +332,12 @@ class Pipeline:
             return frame
         try:
             frame = self.prepare(frame)
+        except CalibrationError as exc:
+            if self._frames_since_setup == 0:
+                raise  # the first frame does not fit the calibration: a set-up error (exit 2)
+            self.stats.fault("frame_size")
+            self._faultlog.warn("frame_size", "frame %d skipped: %s", frame.seq, exc)
+            return None
         except Exception as exc:
             self.stats.fault("prepare_exception")
             self._faultlog.warn("prepare", "preparing frame %d failed, frame skipped: %r", frame.seq, exc)

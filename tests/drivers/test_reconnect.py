@@ -54,7 +54,7 @@ def test_a_finite_source_that_ends_ends_the_wrapper_instead_of_being_reopened():
         assert src.read(0.1) is not None and not src.ended
         rig.made[0].mode = "end"
         assert src.read(0.1) is None
-        assert src.ended and src.state == "ended" and not src.is_up
+        assert src.ended and src.state == "ended" and not src.is_up and src.failure is None
         t0 = time.monotonic()
         assert src.read(1.0) is None and time.monotonic() - t0 < 0.5  # no wait for a source that will not come
         time.sleep(0.2)
@@ -64,17 +64,18 @@ def test_a_finite_source_that_ends_ends_the_wrapper_instead_of_being_reopened():
     assert rig.made[0].state == "closed" and src.state == "closed"
 
 
-def test_a_finite_source_that_ends_before_its_first_frame_is_lost_not_finished():
-    # a video file that opens but decodes nothing must not end a run as if it had been played
+def test_a_finite_source_that_ends_before_its_first_frame_fails_instead_of_finishing():
+    # a video file that opens but decodes nothing, a folder of pairs all skipped: reopening it
+    # gives the same nothing, and ending as if it had been played would hide it
     rig = Rig()
     rig.finite, rig.new_mode = True, "end"
     src = ReconnectingSource(rig.factory, stall_s=5.0, backoff_min_s=0.02, backoff_max_s=0.05)
     src.open()
     try:
-        read_until(src, lambda f: rig.opens >= 3, 2.0)
-        assert not src.ended and rig.opens >= 3
-        assert dict(src.reconnect_stats.loss_kinds).get("ended", 0) >= 2
-        assert "before its first frame" in src.last_error
+        read_until(src, lambda f: src.ended, 2.0)
+        assert src.ended and "without giving a single frame" in src.failure
+        time.sleep(0.1)
+        assert rig.opens == 1 and src.reconnect_stats.losses == 0
     finally:
         src.close()
 

@@ -206,3 +206,57 @@ def test_a_record_folder_this_user_may_not_enter_is_a_warning_not_a_traceback(tm
     rc, out, err = _check(capsys, cfg)
     assert rc == 0 and "OK" in out and "Traceback" not in err, err
     assert f"warning: record.dir: {locked / 'rec'}: cannot record there: Permission denied (as user" in err
+
+
+def _stereo_rig(tmp_path, left_wh, right_wh, source_wh=None):
+    """Two folders of three gray images each (left at ``left_wh``, right at ``right_wh``) and a
+    config ranging them by stereo with the example stereo calibration (made at 640x480)."""
+    import cv2
+    import numpy as np
+
+    tmp_path.mkdir(exist_ok=True)
+    for side, (w, h) in (("L", left_wh), ("R", right_wh)):
+        (tmp_path / side).mkdir()
+        for i in range(3):
+            cv2.imwrite(str(tmp_path / side / f"{i}.png"), np.full((h, w, 3), 90 + 10 * i, np.uint8))
+    stereo = REPO / "config" / "examples" / "example-calibration" / "stereo_camera.yaml"
+    source = {"url": str(tmp_path / "L"), "right_url": str(tmp_path / "R")}
+    if source_wh is not None:
+        source.update(width=source_wh[0], height=source_wh[1])
+    cfg = {"source": source, "camera": {"intrinsics": str(stereo), "stereo": {"calibration": str(stereo)}},
+           "ranging": {"box": {"method": "stereo"}}, "link": {"url": "loop://"}}
+    p = tmp_path / "rig.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def test_a_stereo_calibration_made_at_another_size_fails_check_and_run(tmp_path, capsys):
+    # the pairs are 800x600, the calibration 640x480: same aspect, but a stereo calibration is not rescaled
+    cfg = _stereo_rig(tmp_path, (800, 600), (800, 600), source_wh=(800, 600))
+    rc, _, err = _check(capsys, cfg)
+    assert rc == 2 and "source.width: 800x600 is not the size camera.stereo.calibration" in err
+    cfg = _stereo_rig(tmp_path / "nosize", (800, 600), (800, 600))  # no size given: the first pair's is read
+    rc, _, err = _check(capsys, cfg)
+    assert rc == 2 and "made at 640x480, but the source's first frame is 800x600" in err, err
+    rc = cli.main(["run", "--config", str(cfg), "--frames", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "camera.stereo.calibration" in err and "800x600 but the calibration is for 640x480" in err
+
+
+def test_stereo_folders_whose_pairs_never_load_fail_check_and_run_instead_of_retrying(tmp_path, capsys):
+    cfg = _stereo_rig(tmp_path, (640, 480), (800, 600))
+    rc, _, err = _check(capsys, cfg)
+    assert rc == 2 and "none of its first 3 stereo pairs can be loaded" in err and "is 640x480 but" in err
+    rc = cli.main(["run", "--config", str(cfg), "--frames", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "it ended without giving a single frame" in err
+
+
+def test_check_config_reads_an_image_folders_first_image_against_the_intrinsics(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    (tmp_path / "imgs").mkdir()
+    cv2.imwrite(str(tmp_path / "imgs" / "a.png"), np.zeros((500, 400, 3), np.uint8))  # portrait; camera 640x480
+    rc, _, err = _check(capsys, _config(tmp_path, source={"url": str(tmp_path / "imgs")}))
+    assert rc == 2 and "does not fit the first frame of the source, which is 400x500" in err
