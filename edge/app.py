@@ -339,6 +339,10 @@ def open_source_for(config: Config, source: FrameSource, rangers: RangerCache,
 
 def build_app(config: Config, *, source_fps: Optional[float] = None, link_override: Optional[Link] = None) -> App:
     """Build and open every stage, failing before the loop starts on any bad input."""
+    from edge.config_files import calibration_notes
+
+    for note in calibration_notes(config):
+        log.warning("%s", note)
     mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)
     source = None

@@ -77,40 +77,12 @@ def _check_first_frame(config, camera, size_wh: tuple[int, int]) -> None:
                                "a stereo calibration serves the size it was made at")
 
 
-def example_warnings(config) -> list[str]:
-    """Notes on the calibration files: one that says ``example: true`` is a stand-in shipped with
-    the examples; a stereo calibration made with a square of 0.5 or more gives its ranges in
-    that unit (squares), not metres."""
-    import yaml
-
-    found, seen = [], set()
-    # a stereo calibration also holds the left camera's intrinsics: one note, naming the stereo tool
-    for key, path, tool in (("camera.stereo.calibration",
-                             config.camera.stereo.calibration if config.camera.stereo else None, "stereo"),
-                            ("camera.intrinsics", config.camera.intrinsics, "intrinsics")):
-        if path is None or Path(path) in seen:
-            continue
-        seen.add(Path(path))
-        try:
-            data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, yaml.YAMLError):
-            continue  # loading it already passed; this is only a note
-        if isinstance(data, dict) and data.get("example") is True:
-            found.append(f"{key}: {path} is an EXAMPLE calibration, not your camera's: make yours with "
-                         f"`edge calibrate {tool}` and point the config at it")
-        square = (data.get("board") or {}).get("square_m") if isinstance(data, dict) and tool == "stereo" else None
-        if isinstance(square, (int, float)) and square >= 0.5:
-            # T (the baseline) is in the unit of --square: a square of 1 means squares, not metres
-            found.append(f"{key}: {path} was calibrated with --square {square:g}: its baseline, and so every stereo "
-                         "range, is in that unit, not metres; calibrate again with the square's side in metres")
-    return found
-
-
 def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:
     """Check ``path`` as ``edge run`` would; print ``FILE: OK``, the summary and what the model
     says (exit 0, warnings on stderr), or every error (exit 2)."""
     from edge.app import prepare_stages
     from edge.config import config_summary, load_config
+    from edge.config_files import calibration_notes
 
     out = out if out is not None else sys.stdout
     err = err if err is not None else sys.stderr
@@ -134,6 +106,6 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     names = list(detector.names)
     shown = ", ".join(names[:8]) + (f", ... ({len(names)} classes)" if len(names) > 8 else "")
     out.write(f"  model:    classes {shown}\n")
-    for line in example_warnings(config) + warnings + link_warnings(config):
+    for line in calibration_notes(config) + warnings + link_warnings(config):
         err.write(f"{path}: warning: {line}\n")
     return 0

@@ -234,6 +234,10 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
     config = load_config(Path(given) if given else default_config_path())
     if configure_logging is not None:
         configure_logging(config)
+    from edge.config_files import calibration_notes
+
+    for note in calibration_notes(config):
+        err.write(f"warning: {note}\n")
     stereo = stereo_from_config(config)
     if getattr(args, "right", None) and stereo is None:
         raise ConfigError("--right: the config has no camera.stereo, so a right image would not be used; "

@@ -87,3 +87,33 @@ def _stereo_problems(path: Path, cfg: Config) -> list[Problem]:
         return [(("source", "width"), f"{w}x{h} is not the size camera.stereo.calibration {path} was made at "
                                       f"({cw}x{ch}); a stereo calibration serves that size only")]
     return []
+
+
+def calibration_notes(config: Config) -> list[str]:
+    """Warnings about the calibration files a config names (``check-config`` prints them,
+    ``run`` and ``measure`` log them): one that says ``example: true`` is a stand-in shipped
+    with the examples; a stereo calibration made with a square of 0.5 or more gives its ranges
+    in that unit (squares), not metres."""
+    import yaml
+
+    found, seen = [], set()
+    # a stereo calibration also holds the left camera's intrinsics: one note, naming the stereo tool
+    for key, path, tool in (("camera.stereo.calibration",
+                             config.camera.stereo.calibration if config.camera.stereo else None, "stereo"),
+                            ("camera.intrinsics", config.camera.intrinsics, "intrinsics")):
+        if path is None or Path(path) in seen:
+            continue
+        seen.add(Path(path))
+        try:
+            data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            continue  # loading it already passed; this is only a note
+        if isinstance(data, dict) and data.get("example") is True:
+            found.append(f"{key}: {path} is an EXAMPLE calibration, not your camera's: make yours with "
+                         f"`edge calibrate {tool}` and point the config at it")
+        square = (data.get("board") or {}).get("square_m") if isinstance(data, dict) and tool == "stereo" else None
+        if isinstance(square, (int, float)) and square >= 0.5:
+            # T (the baseline) is in the unit of --square: a square of 1 means squares, not metres
+            found.append(f"{key}: {path} was calibrated with --square {square:g}: its baseline, and so every stereo "
+                         "range, is in that unit, not metres; calibrate again with the square's side in metres")
+    return found

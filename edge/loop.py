@@ -28,9 +28,19 @@ from typing import Callable, Iterator, NamedTuple, Optional, Union
 
 import numpy as np
 
+from edge.errors import CameraError
 from edge.types import Detections, Frame
 
 log = logging.getLogger("edge.pipeline")  # what it logs is the pipeline's
+
+
+def source_ended(source) -> None:
+    """Log the end of ``source``; a CameraError where it ended as a failure (a file source
+    that gave no frame at all: a set-up error, exit 2)."""
+    failure = getattr(source, "failure", None)
+    if failure:
+        raise CameraError(f"{source.name}: {failure} (the warnings above say why)")
+    log.info("source %s ended", source.name)
 
 OVERLAP_SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval the overlapped loop is measured with
 _END = object()  # end marker on the overlapped loop's queues
@@ -260,7 +270,7 @@ class OverlappedLoop:
         frame = p.source.read(timeout_s)
         if frame is None:
             if not self.ended and p.source.ended:
-                log.info("source %s ended", p.source.name)
+                source_ended(p.source)
                 self.ended = True
             return False
         t1 = clock()

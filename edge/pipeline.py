@@ -24,7 +24,7 @@ import numpy as np
 from edge.camera_model import MountPose
 from edge.errors import CalibrationError
 from edge.interfaces import Detector, Encoder, FrameSource, Link, Ranger, Tracker
-from edge.loop import Detected, InferenceWatch, OverlappedLoop
+from edge.loop import Detected, InferenceWatch, OverlappedLoop, source_ended
 from edge.protocol.packets import (
     STATUS_CAMERA_OK,
     STATUS_DETECTOR_OK,
@@ -473,7 +473,7 @@ class Pipeline:
             frame = self.source.read(wait_s)
             if frame is None:
                 if self.source.ended:
-                    log.info("source %s ended", self.source.name)
+                    source_ended(self.source)
                     break
                 continue
             self.times.add("wait", self._clock() - t0)

@@ -188,6 +188,23 @@ def test_a_stereo_calibration_in_squares_is_a_warning_that_ranges_are_not_in_met
     assert "was calibrated with --square 1: its baseline, and so every stereo range, is in that unit" in err
     rc, _, err = _check(capsys, example / "greenhouse_stereo.yaml")  # 0.025 m squares: no such warning
     assert rc == 0 and "--square" not in err
+    # measure and run say it too: they print the ranges in squares
+    import cv2
+    import numpy as np
+
+    for side in ("l", "r"):
+        cv2.imwrite(str(tmp_path / f"{side}.png"), np.full((480, 640, 3), 100, np.uint8))
+    (tmp_path / "boxes.json").write_text('[{"class": "tomato", "box_xyxy": [100, 100, 200, 200]}]')
+    rc = cli.main(["measure", str(tmp_path / "l.png"), "--right", str(tmp_path / "r.png"), "--config", str(cfg),
+                   "--boxes", str(tmp_path / "boxes.json")])
+    assert rc == 0 and "was calibrated with --square 1" in capsys.readouterr().err
+    from edge.app import build_app
+    from edge.config import load_config
+    from edge.errors import CameraError
+
+    with pytest.raises(CameraError):  # no /dev/video0 here: it stops after the note
+        build_app(load_config(cfg))
+    assert "was calibrated with --square 1" in capsys.readouterr().err  # logged (the CLI's handler, on stderr)
 
 
 def test_a_record_folder_this_user_may_not_enter_is_a_warning_not_a_traceback(tmp_path, capsys, monkeypatch):
@@ -247,9 +264,13 @@ def test_stereo_folders_whose_pairs_never_load_fail_check_and_run_instead_of_ret
     cfg = _stereo_rig(tmp_path, (640, 480), (800, 600))
     rc, _, err = _check(capsys, cfg)
     assert rc == 2 and "none of its first 3 stereo pairs can be loaded" in err and "is 640x480 but" in err
-    rc = cli.main(["run", "--config", str(cfg), "--frames", "2"])
-    err = capsys.readouterr().err
-    assert rc == 2 and "it ended without giving a single frame" in err
+    for overlap in (True, False):  # the overlapped loop and the one-thread loop alike
+        data = yaml.safe_load(cfg.read_text())
+        data["pipeline"] = {"overlap": overlap}
+        cfg.write_text(yaml.safe_dump(data))
+        rc = cli.main(["run", "--config", str(cfg), "--frames", "2"])
+        err = capsys.readouterr().err
+        assert rc == 2 and "it ended without giving a single frame" in err, overlap
 
 
 def test_check_config_reads_an_image_folders_first_image_against_the_intrinsics(tmp_path, capsys):
