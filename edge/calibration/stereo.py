@@ -8,6 +8,8 @@ files), then ``cv2.stereoCalibrate`` with ``CALIB_FIX_INTRINSIC`` uses the pairs
 see it. With a ChArUco board a pair counts when both views share at least ``min_corners``
 corner ids, and only the shared corners are used. The epipolar error is the mean
 ``|y_left - y_right|`` of matched corners after rectification: it should be well under 1 px.
+A result over ``MAX_RMS_PX`` or ``MAX_EPIPOLAR_PX`` (pairs mismatched or not taken at one
+moment), or with the right camera to the left of the left one (images swapped), is refused.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from edge.calibration.chessboard import (
     detect_views,
     matched_corners,
 )
-from edge.calibration.intrinsics import MIN_VIEWS, IntrinsicsResult, calibrate_from_views
+from edge.calibration.intrinsics import MAX_RMS_PX, MIN_VIEWS, IntrinsicsResult, calibrate_from_views
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError, ConfigError
 from edge.lazy import cv2 as _cv2
@@ -158,6 +160,40 @@ def epipolar_errors(
     return np.concatenate(errs) if errs else np.zeros(0)
 
 
+#: Mean epipolar error above which a stereo calibration is refused rather than written with a
+#: warning. The block matcher compares blocks of ``camera.stereo.block_size`` rows (5 by
+#: default) along one rectified row: with the rows of the two images this far apart the blocks
+#: it compares share no image row at all, and every disparity is noise.
+MAX_EPIPOLAR_PX = 5.0
+
+
+def _check_fit(rms: float, epipolar_px: float, pairs: Sequence[tuple[BoardView, BoardView]]) -> None:
+    """Refuse a stereo result whose corners fit no one rig (``MAX_RMS_PX``, ``MAX_EPIPOLAR_PX``)."""
+    if rms <= MAX_RMS_PX and epipolar_px <= MAX_EPIPOLAR_PX:  # NaN fails both and is refused
+        return
+    shown = ", ".join(f"{a.name} with {b.name}" for a, b in pairs[:2])
+    raise CalibrationError(
+        f"stereo: RMS {rms:.2f} px (limit {MAX_RMS_PX:g}) and epipolar error mean {epipolar_px:.2f} px "
+        f"(limit {MAX_EPIPOLAR_PX:g}): the left and right corners fit no one rig. Most likely "
+        f"the pairs are mismatched (images are paired in sorted order: {shown}, ...; a missing or extra "
+        "image on one side shifts every pair after it) or the two images of a pair were not taken at the "
+        "same moment while the board moved; else --board does not count the board's inner corners "
+        "(a 10 x 7-square board is 9x6)")
+
+
+def _check_left_right(T: np.ndarray) -> None:
+    """Refuse a horizontal rig whose right camera lies to the left of its left camera: ``T`` (the
+    left camera's origin in the right camera's frame) has T_x = -baseline for a correctly named
+    pair. The disparity search runs over x_left - x_right >= 0 only, so such a file can range
+    nothing. A vertical rig (|T_y| >= |T_x|) is left alone."""
+    tx, ty = float(T[0]), float(T[1])
+    if tx > 0 and abs(tx) > abs(ty):
+        raise CalibrationError(
+            f"stereo: the left and right images look swapped: T_x is {tx:+.4g} (> 0), so the camera given as "
+            "--right lies to the left of the one given as --left (a correctly named horizontal rig has "
+            "T_x < 0, minus the baseline). Swap --left and --right (and --left-intrinsics/--right-intrinsics)")
+
+
 def _intrinsics_for(
     fixed: Optional[CameraModel], views: Sequence[Optional[BoardView]], board: Board, rejected, side: str
 ) -> tuple[CameraModel, Optional[IntrinsicsResult]]:
@@ -243,6 +279,8 @@ def calibrate_stereo(
             f"stereo: the baseline comes out {float(np.linalg.norm(T)):.4g}, under 5 % of a square ({square:g}): "
             "the left and right images see the board from one place (the same images on both sides?)")
     errs = epipolar_errors(left, right, R1, R2, P1, P2, [(pl, pr) for _, pl, pr in matches])
+    _check_fit(float(rms), float(np.mean(errs)), pairs)
+    _check_left_right(T)
     warnings: list[str] = []
     for res in (lres, rres):
         if res is not None:

@@ -191,3 +191,26 @@ def test_a_wrong_board_size_is_refused_not_written(opencv_sample, tmp_path, caps
                       "--board", "7x5", "--out", str(out)], capsys)
     assert rc == 2 and "the corners fit no one camera. Does --board count the board's inner corners" in err
     assert not out.exists()
+
+
+def test_stereo_with_mismatched_pairs_is_refused_not_written(sample_files, tmp_path, capsys):
+    # left[i] paired with right[i + 1]: every pair shows the board from two moments
+    left, right = sample_files
+    for i, (lf, rf) in enumerate(zip(left[:-1], right[1:])):
+        (tmp_path / f"left{i + 1:02d}.jpg").symlink_to(lf)
+        (tmp_path / f"right{i + 1:02d}.jpg").symlink_to(rf)
+    out = tmp_path / "stereo.yaml"
+    rc, _, err = run(["calibrate", "stereo", "--left", str(tmp_path / "left*.jpg"), "--right", str(tmp_path / "right*.jpg"),
+                      "--square", "1", "--out", str(out)], capsys)
+    assert rc == 2 and not out.exists()
+    assert "the left and right corners fit no one rig. Most likely the pairs are mismatched" in err
+    assert "left01.jpg with right01.jpg" in err and "not taken at the same moment" in err and "--board" in err
+
+
+def test_stereo_with_left_and_right_swapped_is_refused_not_written(opencv_sample, tmp_path, capsys):
+    out = tmp_path / "stereo.yaml"
+    rc, _, err = run(["calibrate", "stereo", "--left", str(opencv_sample / "right*.jpg"), "--right", str(opencv_sample / "left*.jpg"),
+                      "--square", "1", "--out", str(out)], capsys)
+    assert rc == 2 and not out.exists()
+    assert "the left and right images look swapped: T_x is +3.3" in err and "Swap --left and --right" in err
+

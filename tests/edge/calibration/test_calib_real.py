@@ -3,6 +3,8 @@ the reference figures in ../shared/data/README.md."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -88,3 +90,42 @@ def test_stereo_alpha_outside_0_1_is_refused_before_any_work(alpha, sample_board
 
     with pytest.raises(ConfigError, match="--alpha: must be in 0..1"):
         calibrate_stereo(["/nonexistent.png"], ["/nonexistent.png"], sample_board, alpha=alpha)
+
+
+@pytest.mark.parametrize(
+    "T, swapped",
+    [
+        ((-3.33, 0.04, 0.01), False),  # the sample's rig: right camera to the right
+        ((3.33, -0.03, 0.01), True),  # the same rig with --left and --right swapped
+        ((0.4, -3.3, 0.0), False),  # a vertical rig leaning a little: |T_y| > |T_x|, not flagged
+        ((0.4, 3.3, 0.0), False),
+    ],
+)
+def test_swapped_left_right_is_refused_on_a_horizontal_rig_only(T, swapped):
+    from edge.calibration.stereo import _check_left_right
+    from edge.errors import CalibrationError
+
+    if swapped:
+        with pytest.raises(CalibrationError, match="the left and right images look swapped: T_x is \\+3.33"):
+            _check_left_right(np.array(T))
+    else:
+        _check_left_right(np.array(T))
+
+
+@pytest.mark.parametrize(
+    "rms, epipolar, refused",
+    [(0.2, 0.1, False), (2.0, 3.0, False), (5.0, 5.0, False), (5.5, 0.3, True), (0.3, 6.0, True), (0.3, float("nan"), True)],
+)
+def test_stereo_fit_over_the_limits_is_refused(rms, epipolar, refused):
+    """Moderate values pass here (and are warned about); over 5 px RMS or 5 px mean epipolar error, refused."""
+    from edge.calibration.stereo import MAX_EPIPOLAR_PX, MAX_RMS_PX, _check_fit
+    from edge.errors import CalibrationError
+
+    assert MAX_RMS_PX == MAX_EPIPOLAR_PX == 5.0
+    pairs = [(SimpleNamespace(name="left01.jpg"), SimpleNamespace(name="right01.jpg"))]
+    if refused:
+        with pytest.raises(CalibrationError, match="fit no one rig. Most likely the pairs are mismatched"):
+            _check_fit(rms, epipolar, pairs)
+    else:
+        _check_fit(rms, epipolar, pairs)
+
