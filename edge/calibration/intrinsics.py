@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
@@ -241,6 +242,18 @@ def calibrate_from_views(
     )
 
 
+def mixed_cameras_warning(names: Sequence[str]) -> Optional[str]:
+    """A warning when the image names mix ``left*`` and ``right*`` files (case-insensitive):
+    a stereo rig's two cameras given to one intrinsic calibration."""
+    low = [n.lower() for n in names]
+    lefts = [n for n, lo in zip(names, low) if lo.startswith("left")]
+    rights = [n for n, lo in zip(names, low) if lo.startswith("right")]
+    if not (lefts and rights):
+        return None
+    return (f"the images mix left* and right* files ({len(lefts)} like {lefts[0]}, {len(rights)} like {rights[0]}): "
+            "one calibration needs one camera's images; calibrate each camera on its own, or use `edge calibrate stereo`")
+
+
 def calibrate_intrinsics(
     images: Sequence[ImageLike],
     board: "Board | CharucoBoard",
@@ -252,4 +265,12 @@ def calibrate_intrinsics(
     arrays) and calibrate the camera."""
     found, rejected = detect_views(images, board, names=names, min_sharpness=min_sharpness, sb_alternative=isinstance(board, Board))
     views = [v for v in found if v is not None]
-    return calibrate_from_views(views, board, rejected, fisheye=fisheye)
+    given = list(names) if names is not None else [str(i) for i in images if not isinstance(i, np.ndarray)]
+    mixed = mixed_cameras_warning([Path(n).name for n in given])
+    try:
+        res = calibrate_from_views(views, board, rejected, fisheye=fisheye)
+    except CalibrationError as exc:
+        if mixed:
+            raise CalibrationError(f"{exc}; {mixed}") from exc
+        raise
+    return replace(res, warnings=(mixed,) + res.warnings) if mixed else res

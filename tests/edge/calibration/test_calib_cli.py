@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -214,3 +216,14 @@ def test_stereo_with_left_and_right_swapped_is_refused_not_written(opencv_sample
     assert rc == 2 and not out.exists()
     assert "the left and right images look swapped: T_x is +3.3" in err and "Swap --left and --right" in err
 
+
+def test_intrinsics_of_both_cameras_images_warns_that_they_mix(sample_files, tmp_path, capsys):
+    left, right = sample_files
+    for f in left[:4] + right[:4]:
+        (tmp_path / Path(f).name.replace("left", "Left")).symlink_to(f)  # the test is case-insensitive
+    out = tmp_path / "one.yaml"
+    rc, text, _ = run(["calibrate", "intrinsics", "--images", str(tmp_path), "--square", "1", "--out", str(out)], capsys)
+    assert rc == 0 and out.exists()
+    msg = "the images mix left* and right* files (4 like Left01.jpg, 4 like right01.jpg): one calibration needs one camera's images"
+    assert f"warning: {msg}" in text
+    assert any(w.startswith(msg) for w in yaml.safe_load(out.read_text())["warnings"])

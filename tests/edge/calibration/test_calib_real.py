@@ -129,3 +129,21 @@ def test_stereo_fit_over_the_limits_is_refused(rms, epipolar, refused):
     else:
         _check_fit(rms, epipolar, pairs)
 
+
+@pytest.mark.parametrize(
+    "names, mixed",
+    [
+        (["left01.jpg", "left02.jpg"], False),
+        (["img1.png", "img2.png"], False),
+        (["LEFT_1.png", "Right_1.png"], True),
+        (["cam/left01.jpg", "right01.jpg", "x.jpg"], True),
+    ],
+)
+def test_mixed_left_right_names_are_warned_about(names, mixed):
+    from edge.calibration.intrinsics import mixed_cameras_warning
+
+    w = mixed_cameras_warning([n.rsplit("/", 1)[-1] for n in names])
+    assert (w is not None) == mixed
+    if mixed:
+        assert w.startswith("the images mix left* and right* files") and "one calibration needs one camera's images" in w
+
