@@ -169,6 +169,15 @@ def _frames(args) -> Iterator[tuple[Optional[Path], object]]:
             yield path, Frame(image=image, t_mono_ns=0, seq=i, source=str(path))
 
 
+def _boxes_outside(boxes: Detections, w: int, h: int) -> Optional[str]:
+    """The first box (as ``#k [x1, y1, x2, y2]``) that does not overlap a ``w`` x ``h`` image at
+    all, else None."""
+    for k, (x1, y1, x2, y2) in enumerate(boxes.xyxy.tolist()):
+        if x1 >= w or y1 >= h or x2 <= 0 or y2 <= 0:
+            return f"#{k + 1} [{x1:g}, {y1:g}, {x2:g}, {y2:g}]"
+    return None
+
+
 class _Nowhere:
     """A stream that drops what is written (no progress line for a single image)."""
 
@@ -279,6 +288,15 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
             progress.step()
             continue
         h, w = frame.image.shape[:2]
+        outside = _boxes_outside(boxes, w, h) if detector is None else None
+        if outside:  # boxes written for another image (or another size of it)
+            frame = f"{path}: --boxes {outside} lies outside this {w}x{h} image"
+            unreadable += 1
+            err.write(f"edge measure: {frame}" + (" (skipped; the other images go on)\n" if n_images > 1 else "\n"))
+            if args.json:
+                out.write(strict_json({"source": str(path), "error": frame}) + "\n")
+            progress.step()
+            continue
         cam = chooser.for_image(path, w, h)
         dets = boxes if detector is None else detector.detect(frame.image)
         targets = _uncalibrated(dets)

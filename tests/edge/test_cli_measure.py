@@ -154,3 +154,18 @@ def test_measure_render_writes_each_image_annotated_with_its_targets(tmp_path, c
     x1, y1, x2, y2 = (int(round(v)) for v in tomato.box_xyxy)
     column = drawn[(y1 + y2) // 2, max(0, x1 - 1):x1 + 2].astype(int)  # the box's left edge, in the class colour
     assert (np.abs(column - class_colour(a["targets"][0]["class_id"])).sum(axis=1) < 60).any()
+
+
+def test_measure_a_box_outside_an_image_is_that_images_error_and_the_others_go_on(tmp_path, capsys):
+    # boxes written for a bigger image: a box past the right edge of the small photo, inside the big one
+    small, big = tmp_path / "a_small.png", tmp_path / "b_big.png"
+    cv2.imwrite(str(small), np.full((240, 320, 3), 90, np.uint8))
+    cv2.imwrite(str(big), np.full((480, 640, 3), 90, np.uint8))
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": [400, 100, 440, 140]}]))
+    cfg = _write_config(tmp_path, {"tomato": {"method": "known_size", "shape": "sphere", "width_m": 0.065}})
+    rc = cli.main(["measure", str(small), str(big), "--boxes", str(boxes), "--config", str(cfg), "--json"])
+    cap = capsys.readouterr()
+    first, second = (json.loads(line) for line in cap.out.splitlines())
+    assert rc == 2 and "--boxes #1 [400, 100, 440, 140] lies outside this 320x240 image" in first["error"]
+    assert second["targets"][0]["range_m"] is not None
