@@ -280,6 +280,11 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
 
         renderer = FrameRenderer(args.render)
     for i, (path, frame) in enumerate(_frames(args)):
+        if not isinstance(frame, str) and detector is None:
+            h, w = frame.image.shape[:2]
+            outside = _boxes_outside(boxes, w, h)
+            if outside:  # boxes written for another image (or another size of it)
+                frame = f"{path}: --boxes {outside} lies outside this {w}x{h} image"
         if isinstance(frame, str):
             unreadable += 1
             err.write(f"edge measure: {frame}" + (" (skipped; the other images go on)\n" if n_images > 1 else "\n"))
@@ -288,15 +293,6 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
             progress.step()
             continue
         h, w = frame.image.shape[:2]
-        outside = _boxes_outside(boxes, w, h) if detector is None else None
-        if outside:  # boxes written for another image (or another size of it)
-            frame = f"{path}: --boxes {outside} lies outside this {w}x{h} image"
-            unreadable += 1
-            err.write(f"edge measure: {frame}" + (" (skipped; the other images go on)\n" if n_images > 1 else "\n"))
-            if args.json:
-                out.write(strict_json({"source": str(path), "error": frame}) + "\n")
-            progress.step()
-            continue
         cam = chooser.for_image(path, w, h)
         dets = boxes if detector is None else detector.detect(frame.image)
         targets = _uncalibrated(dets)

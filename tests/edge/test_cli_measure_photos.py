@@ -110,8 +110,7 @@ def test_exif_35mm_focal_length_ranges_a_jpeg(tmp_path, capsys):
 
 def test_a_folder_of_landscape_portrait_and_broken_images_answers_each(tmp_path, capsys):
     # The config's calibration is the simulator's 640x480 camera: the landscape render is ranged
-    # with it, the portrait one (480x640) cannot be and says why, the broken file is reported,
-    # and every readable image is answered.
+    # with it, the portrait one (480x640) and the broken file are reported, and every image is answered.
     sim_cam = CameraModel.from_yaml(REPO / "config" / "sim_camera.yaml")
     image, tomato = _render_tomato(sim_cam)
     folder = tmp_path / "photos"
@@ -131,9 +130,9 @@ def test_a_folder_of_landscape_portrait_and_broken_images_answers_each(tmp_path,
         (t,) = r["targets"]
         assert r["camera"]["kind"] == "calibrated" and t["status"] == "ok"
         np.testing.assert_allclose(t["xyz_cam_m"], tomato.centre_cam_m, atol=2e-3)
-    (t,) = b["targets"]
-    assert t["status"] == "uncalibrated" and t["range_m"] is None
-    assert "does not fit this 480x640 image" in b["camera"]["how"] and "None" not in b["camera"]["how"]
+    # the landscape render's box lies past the portrait image's right edge: an error of that image
+    # (an image the calibration does not fit is answered uncalibrated: test_hostile_config)
+    assert "lies outside this 480x640 image" in b["error"]
     assert "cannot be read" in c["error"] and "c_broken.png" in err
     assert "edge measure: images: 4/4" in err  # progress on stderr
 
