@@ -186,27 +186,27 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
 def probe_source(source: object) -> Optional[tuple[int, int]]:
     """Check, without starting it, what a source built by :func:`open_source` will find when it
     opens: an image folder's files (:meth:`ImageFolderSource.list_files`) and its first image, a
-    video file's first frame, a stereo file source's first pairs. Devices and streams are left
+    video file's first frame, a stereo file source's first pair that loads. Devices and streams are left
     alone (they may come up later). Returns the first frame's size (width, height) where one was
     read, else None; raises :class:`CameraError` naming the file."""
     from drivers.stereo import ImagePairSource, load_pair, pair_image_files
 
     if isinstance(source, ImageFolderSource):
         files = source.list_files()
-        first = cv2.imread(str(files[0]), cv2.IMREAD_UNCHANGED)
+        first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)  # as the folder reads it (EXIF rotation applied)
         return None if first is None else (int(first.shape[1]), int(first.shape[0]))
     if isinstance(source, ImagePairSource):
         pairs = pair_image_files(source.left_spec, source.right_spec)
         if not pairs:
             return None
-        errors = []
-        for lp, rp in pairs[:_PROBE_PAIRS]:
+        first_error = None
+        for lp, rp in pairs:  # until one loads (all of them only where none does, as run would find)
             try:
                 h, w = load_pair(lp, rp).image.shape[:2]
                 return int(w), int(h)
             except CameraError as exc:
-                errors.append(str(exc))
-        raise CameraError(f"{source.name}: none of its first {len(errors)} stereo pairs can be loaded: {errors[0]}")
+                first_error = first_error or str(exc)
+        raise CameraError(f"{source.name}: none of its {len(pairs)} stereo pairs can be loaded: {first_error}")
     if isinstance(source, VideoCaptureSource) and source.probe_kind() == "file":
         cap = cv2.VideoCapture(source.url)
         try:
@@ -218,5 +218,3 @@ def probe_source(source: object) -> Optional[tuple[int, int]]:
         return int(image.shape[1]), int(image.shape[0])
     return None
 
-
-_PROBE_PAIRS = 5  # stereo pairs check-config tries before it calls a file source unloadable

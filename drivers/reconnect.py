@@ -163,7 +163,12 @@ class ReconnectingSource:
                 self._lose(inner, "ended", "end of stream" if self._had_frame else "end of stream before its first frame")
         elif state == "failed":
             err = getattr(inner, "error", None)
-            self._lose(inner, "failed", f"capture failed: {err!r}" if err is not None else "capture failed")
+            if getattr(inner, "finite", False) and not self._had_frame:
+                # a file source that fails before its first frame (no file decodes) fails the same when reopened
+                self._finish(inner, f"it failed before giving a single frame: {err}" if err is not None
+                             else "it failed before giving a single frame")
+            else:
+                self._lose(inner, "failed", f"capture failed: {err!r}" if err is not None else "capture failed")
         elif now - self._last_frame_s > (self.stall_s if self._had_frame else self.first_frame_s):
             self._lose(inner, "stalled", f"no frame for {now - self._last_frame_s:.1f} s")
         return None

@@ -43,8 +43,9 @@ def _user() -> str:
 
 def check_source(config, camera, mount) -> list[str]:
     """The source as ``run`` builds it, not opened: its URL and options parsed, a folder's image
-    files and a video file's first frame checked (``drivers.camera.probe_source``); raises
-    :class:`~edge.errors.CameraError`. A device is not opened (it may be busy); a V4L2 device that
+    files, its first image, a video file's first frame and a stereo file source's first pair
+    that loads read (``drivers.camera.probe_source``) and the calibration checked against that
+    first frame (``_check_first_frame``); raises :class:`~edge.errors.EdgeError`. A device is not opened (it may be busy); a V4L2 device that
     does not exist now is a warning (this may not be the robot), returned."""
     import re
 
@@ -63,18 +64,22 @@ def check_source(config, camera, mount) -> list[str]:
 
 
 def _check_first_frame(config, camera, size_wh: tuple[int, int]) -> None:
-    """The calibrations must fit the source's first frame as ``run`` will check them on it:
-    the intrinsics scale to its size, a stereo calibration was made at it."""
+    """The calibration must fit the source's first frame as ``run`` will check it there, when
+    there is something to range (a run without ``ranging`` entries does not use it): a stereo
+    calibration was made at its size, the intrinsics otherwise scale to it."""
     from edge.app import scaled_camera, stereo_from_config
 
+    if not config.ranging:
+        return
     w, h = size_wh
-    if camera is not None:
-        scaled_camera(camera, w, h, config, "first frame of the source, which is")
     stereo = stereo_from_config(config) if config.camera.stereo is not None else None
-    if stereo is not None and stereo.rectifier is not None and tuple(stereo.rectifier.image_size_wh) != (w, h):
-        cw, ch = stereo.rectifier.image_size_wh
-        raise CalibrationError(f"{stereo.where}: made at {cw}x{ch}, but the source's first frame is {w}x{h}; "
-                               "a stereo calibration serves the size it was made at")
+    if stereo is not None and stereo.rectifier is not None:
+        if tuple(stereo.rectifier.image_size_wh) != (w, h):
+            cw, ch = stereo.rectifier.image_size_wh
+            raise CalibrationError(f"{stereo.where}: made at {cw}x{ch}, but the source's first frame is {w}x{h}; "
+                                   "a stereo calibration serves the size it was made at")
+    elif camera is not None:
+        scaled_camera(camera, w, h, config, "first frame of the source, which is")
 
 
 def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:

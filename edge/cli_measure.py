@@ -285,6 +285,11 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
             outside = _boxes_outside(boxes, w, h)
             if outside:  # boxes written for another image (or another size of it)
                 frame = f"{path}: --boxes {outside} lies outside this {w}x{h} image"
+        if not isinstance(frame, str) and stereo is not None:
+            try:
+                frame = stereo.prepare(frame)  # rectify a raw stereo pair
+            except CalibrationError as exc:  # a pair of another size than the calibration's
+                frame = str(exc)
         if isinstance(frame, str):
             unreadable += 1
             err.write(f"edge measure: {frame}" + (" (skipped; the other images go on)\n" if n_images > 1 else "\n"))
@@ -301,8 +306,6 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
             rangers = caches.get(key)
             if rangers is None:
                 rangers = caches[key] = RangerCache(config, cam.camera, mount, stereo)
-            if rangers.prepare is not None:
-                frame = rangers.prepare(frame)  # rectify a raw stereo pair
             pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
             try:
                 targets = [_with_focal_sigma(t, cam.focal_sigma_rel) for t in pipe.range_detections(dets, frame)]

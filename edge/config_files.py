@@ -82,7 +82,8 @@ def _stereo_problems(path: Path, cfg: Config) -> list[Problem]:
     except Exception as exc:  # noqa: BLE001 - every way the file is unusable is reported, none raised
         return [(("camera", "stereo", "calibration"), f"not a stereo calibration: {exc}")]
     w, h = cfg.source.width, cfg.source.height
-    if w and h and (int(w), int(h)) != tuple(rect.image_size_wh):
+    # beside rectified: true the calibration does not rectify (the pairs come rectified): any size
+    if w and h and not cfg.camera.stereo.rectified and (int(w), int(h)) != tuple(rect.image_size_wh):
         cw, ch = rect.image_size_wh
         return [(("source", "width"), f"{w}x{h} is not the size camera.stereo.calibration {path} was made at "
                                       f"({cw}x{ch}); a stereo calibration serves that size only")]

@@ -39,7 +39,7 @@ def source_ended(source) -> None:
     that gave no frame at all: a set-up error, exit 2)."""
     failure = getattr(source, "failure", None)
     if failure:
-        raise CameraError(f"{source.name}: {failure} (the warnings above say why)")
+        raise CameraError(f"{source.name}: {failure} (each file or pair it skipped is logged above)")
     log.info("source %s ended", source.name)
 
 OVERLAP_SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval the overlapped loop is measured with

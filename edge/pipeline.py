@@ -110,6 +110,7 @@ class Pipeline:
         self._detector_ok = True
         self._inference = InferenceWatch()  # the overlapped loop's inference threads
         self._frames_since_setup = 0  # frames sent since the stages were (re)placed
+        self._prepared = False  # a frame was prepared since then (the overlapped loop prepares ahead)
         self._recent: deque[tuple[int, int]] = deque()  # (t_sent_ns, latency_ns) of the last second
         self._faultlog = RateLimitedLog()
         self._link_drops_reported = self.link_drops()
@@ -141,6 +142,7 @@ class Pipeline:
         self.calibrated = calibrated
         self._detector_ok = True
         self._frames_since_setup = 0
+        self._prepared = False
         self._link_drops_reported = self.link_drops()
 
     # ----- clock and counters ---------------------------------------------------------------
@@ -332,8 +334,9 @@ class Pipeline:
             return frame
         try:
             frame = self.prepare(frame)
+            self._prepared = True
         except CalibrationError as exc:
-            if self._frames_since_setup == 0:
+            if not self._prepared:
                 raise  # the first frame does not fit the calibration: a set-up error (exit 2)
             self.stats.fault("frame_size")
             self._faultlog.warn("frame_size", "frame %d skipped: %s", frame.seq, exc)

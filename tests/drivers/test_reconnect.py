@@ -64,7 +64,7 @@ def test_a_finite_source_that_ends_ends_the_wrapper_instead_of_being_reopened():
     assert rig.made[0].state == "closed" and src.state == "closed"
 
 
-def test_a_finite_source_that_ends_before_its_first_frame_fails_instead_of_finishing():
+def test_a_finite_source_that_ends_before_its_first_frame_fails():
     # a video file that opens but decodes nothing, a folder of pairs all skipped: reopening it
     # gives the same nothing, and ending as if it had been played would hide it
     rig = Rig()

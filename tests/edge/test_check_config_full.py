@@ -260,10 +260,10 @@ def test_a_stereo_calibration_made_at_another_size_fails_check_and_run(tmp_path,
     assert rc == 2 and "camera.stereo.calibration" in err and "800x600 but the calibration is for 640x480" in err
 
 
-def test_stereo_folders_whose_pairs_never_load_fail_check_and_run_instead_of_retrying(tmp_path, capsys):
+def test_stereo_folders_whose_pairs_never_load_fail_check_and_run(tmp_path, capsys):
     cfg = _stereo_rig(tmp_path, (640, 480), (800, 600))
     rc, _, err = _check(capsys, cfg)
-    assert rc == 2 and "none of its first 3 stereo pairs can be loaded" in err and "is 640x480 but" in err
+    assert rc == 2 and "none of its 3 stereo pairs can be loaded" in err and "is 640x480 but" in err
     for overlap in (True, False):  # the overlapped loop and the one-thread loop alike
         data = yaml.safe_load(cfg.read_text())
         data["pipeline"] = {"overlap": overlap}
@@ -279,5 +279,42 @@ def test_check_config_reads_an_image_folders_first_image_against_the_intrinsics(
 
     (tmp_path / "imgs").mkdir()
     cv2.imwrite(str(tmp_path / "imgs" / "a.png"), np.zeros((500, 400, 3), np.uint8))  # portrait; camera 640x480
-    rc, _, err = _check(capsys, _config(tmp_path, source={"url": str(tmp_path / "imgs")}))
+    box = {"box": {"method": "known_size", "shape": "cuboid", "width_m": 0.4, "height_m": 0.3, "depth_m": 0.3}}
+    rc, _, err = _check(capsys, _config(tmp_path, source={"url": str(tmp_path / "imgs")}, ranging=box))
     assert rc == 2 and "does not fit the first frame of the source, which is 400x500" in err
+    # nothing to range: run does not use the calibration, and neither does the check
+    rc, _, err = _check(capsys, _config(tmp_path, source={"url": str(tmp_path / "imgs")}))
+    assert rc == 0, err
+
+
+def test_one_stereo_pair_of_another_size_after_the_first_is_skipped_by_either_loop(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    cfg = _stereo_rig(tmp_path, (640, 480), (640, 480))
+    for side in ("L", "R"):  # the second of three pairs at 800x600 on both sides
+        cv2.imwrite(str(tmp_path / side / "1.png"), np.full((600, 800, 3), 100, np.uint8))
+    for overlap in (True, False):
+        data = yaml.safe_load(cfg.read_text())
+        data["pipeline"] = {"overlap": overlap}
+        cfg.write_text(yaml.safe_dump(data))
+        rc = cli.main(["run", "--config", str(cfg), "--frames", "2"])
+        err = capsys.readouterr().err
+        assert rc == 0 and "frame_size 1" in err, (overlap, err[-500:])
+
+
+def test_a_folder_played_once_whose_files_never_decode_fails_the_run(tmp_path, capsys):
+    (tmp_path / "imgs").mkdir()
+    (tmp_path / "imgs" / "a.jpg").write_bytes(b"\xff\xd8\xff\xe0" + b"\x00" * 64)  # a JPEG's start, nothing after
+    rc = cli.main(["run", "--config", str(_config(tmp_path, source={"url": str(tmp_path / "imgs")})), "--frames", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "it failed before giving a single frame" in err and "can be decoded" in err
+
+
+def test_a_calibration_beside_rectified_input_is_not_held_to_the_source_size(tmp_path, capsys):
+    stereo = REPO / "config" / "examples" / "example-calibration" / "stereo_camera.yaml"  # 640x480
+    cfg = _config(tmp_path, source={"url": "/dev/video0?sbs=1", "width": 1280, "height": 960},
+                  camera={"intrinsics": None, "stereo": {"rectified": True, "baseline_m": 0.06,
+                                                         "calibration": str(stereo)}})
+    rc, _, err = _check(capsys, cfg)
+    assert "is not the size camera.stereo.calibration" not in err, err

@@ -169,3 +169,21 @@ def test_measure_a_box_outside_an_image_is_that_images_error_and_the_others_go_o
     first, second = (json.loads(line) for line in cap.out.splitlines())
     assert rc == 2 and "--boxes #1 [400, 100, 440, 140] lies outside this 320x240 image" in first["error"]
     assert second["targets"][0]["range_m"] is not None
+
+
+def test_measure_a_stereo_pair_of_another_size_than_the_calibration_is_that_pairs_error(tmp_path, capsys):
+    stereo = REPO / "config" / "examples" / "example-calibration" / "stereo_camera.yaml"  # made at 640x480
+    for name, (w, h) in (("a", (800, 600)), ("b", (640, 480))):
+        for side in ("l", "r"):
+            cv2.imwrite(str(tmp_path / f"{name}_{side}.png"), np.full((h, w, 3), 90, np.uint8))
+    cfg = tmp_path / "robot.yaml"
+    cfg.write_text(yaml.safe_dump({"camera": {"intrinsics": str(stereo), "stereo": {"calibration": str(stereo)}},
+                                   "detector": {"names": ["tomato", "label", "box"]},
+                                   "ranging": {"tomato": {"method": "stereo"}}}))
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": [300, 200, 360, 260]}]))
+    rc = cli.main(["measure", str(tmp_path / "a_l.png"), str(tmp_path / "b_l.png"), "--right", str(tmp_path / "a_r.png"),
+                   str(tmp_path / "b_r.png"), "--boxes", str(boxes), "--config", str(cfg), "--json"])
+    first, second = (json.loads(line) for line in capsys.readouterr().out.splitlines())
+    assert rc == 2 and "800x600 but the calibration is for 640x480" in first["error"]
+    assert "camera.stereo.calibration" in first["error"] and len(second["targets"]) == 1
