@@ -117,7 +117,8 @@ def _cross_checks(cfg: Config) -> list[Problem]:
             for key in keys:
                 if key not in names:
                     problems.append(
-                        (tuple(section.split(".")) + (key,), "not a class of detector.names" + _suggest(key, names))
+                        (tuple(section.split(".")) + (key,), "not a class of detector.names"
+                         + (_suggest(key, names) or f" ({', '.join(map(str, names[:12]))}{', ...' if len(names) > 12 else ''})"))
                     )
     return problems
 

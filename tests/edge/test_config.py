@@ -181,6 +181,7 @@ BAD = [
     ({"source.url": "sim://greenhouse?stereo=0", "ranging.tomato.method": "stereo"},
      "ranging.tomato.method: stereo on sim://greenhouse?stereo=0 needs a rendered pair: add ?stereo=0.06"),
     ({"detector.names": ["tomatoe"]}, "ranging.tomato: not a class of detector.names (did you mean tomatoe?)"),
+    ({"detector.names": ["pear", "apple"]}, "ranging.tomato: not a class of detector.names (pear, apple)"),
     (
         {"detector.names": ["tomato", "label"], "detector.class_confidence": {"lable": 0.4}},
         "detector.class_confidence.lable: not a class of detector.names (did you mean label?)",
