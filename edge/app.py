@@ -147,6 +147,11 @@ class RangerCache:
         self._cache: dict[tuple[int, int], dict[str, Ranger]] = {}
 
     @property
+    def stereo(self) -> Optional[StereoSetup]:
+        """The stereo set-up the rangers were built with (None for mono)."""
+        return self._stereo
+
+    @property
     def prepare(self) -> Optional[Callable[[Frame], Frame]]:
         """The per-frame preparation the rangers need (stereo rectification), or None."""
         if self._stereo is None or self._stereo.rectifier is None:

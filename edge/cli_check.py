@@ -41,12 +41,14 @@ def _user() -> str:
         return str(os.getuid())
 
 
-def check_source(config, camera, mount) -> list[str]:
+def check_source(config, camera, mount, stereo=None) -> list[str]:
     """The source as ``run`` builds it, not opened: its URL and options parsed, a folder's image
     files, its first image, a video file's first frame and a stereo file source's first pair
-    that loads read (``drivers.camera.probe_source``) and the calibration checked against that
-    first frame (``_check_first_frame``); raises :class:`~edge.errors.EdgeError`. A device is not opened (it may be busy); a V4L2 device that
-    does not exist now is a warning (this may not be the robot), returned."""
+    that loads read (``drivers.camera.probe_source``) and the calibration (``camera``, and
+    ``stereo``, the rangers' stereo set-up) checked against that first frame
+    (``_check_first_frame``); raises :class:`~edge.errors.EdgeError`. A device is not opened (it
+    may be busy); a V4L2 device that does not exist now is a warning (this may not be the
+    robot), returned."""
     import re
 
     from drivers.camera import probe_source
@@ -59,20 +61,20 @@ def check_source(config, camera, mount) -> list[str]:
                 "`edge run` stops with an error while it is missing)" for d in missing]
     size = probe_source(build_source(config, camera, mount))
     if size is not None:
-        _check_first_frame(config, camera, size)
+        _check_first_frame(config, camera, stereo, size)
     return []
 
 
-def _check_first_frame(config, camera, size_wh: tuple[int, int]) -> None:
+def _check_first_frame(config, camera, stereo, size_wh: tuple[int, int]) -> None:
     """The calibration must fit the source's first frame as ``run`` will check it there, when
     there is something to range (a run without ``ranging`` entries does not use it): a stereo
-    calibration was made at its size, the intrinsics otherwise scale to it."""
-    from edge.app import scaled_camera, stereo_from_config
+    calibration (``stereo``, the rangers' set-up) was made at its size, the intrinsics
+    otherwise scale to it."""
+    from edge.app import scaled_camera
 
     if not config.ranging:
         return
     w, h = size_wh
-    stereo = stereo_from_config(config) if config.camera.stereo is not None else None
     if stereo is not None and stereo.rectifier is not None:
         if tuple(stereo.rectifier.image_size_wh) != (w, h):
             cw, ch = stereo.rectifier.image_size_wh
@@ -93,8 +95,8 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     err = err if err is not None else sys.stderr
     try:
         config = load_config(path)
-        mount, camera, detector, _rangers = prepare_stages(config)
-        warnings = check_source(config, camera, mount)
+        mount, camera, detector, rangers = prepare_stages(config)
+        warnings = check_source(config, camera, mount, rangers.stereo)
         if config.record.dir is not None:
             from edge.recorder import RecordAccessError, check_record_folder
 
