@@ -183,6 +183,25 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
     raise CameraError(f"{url}: no such file, folder or device; accepted: {ACCEPTED_FORMS}")
 
 
+def is_live_url(url: str, right_url: Optional[str] = None) -> bool:
+    """True when ``url`` (and ``right_url``, for a pair) names a camera device or a stream: a V4L2
+    device, a GStreamer pipeline, a scheme that is ``live`` (an OAK, a network stream). Such a
+    source may come up after the service starts (a USB camera still enumerating at boot), unlike a
+    file, a folder, a recording or the simulator."""
+    return all(_is_live(u) for u in (url, right_url) if u is not None)
+
+
+def _is_live(url: str) -> bool:
+    url = url.strip()
+    scheme = url_scheme(url)
+    if scheme is not None:
+        return bool(getattr(SCHEMES.get(scheme), "live", False))
+    if "!" in url:
+        return True
+    base, _query = split_query(url)
+    return base.isdigit() or re.fullmatch(r"/dev/video\d+", base) is not None
+
+
 def probe_source(source: object) -> Optional[tuple[int, int]]:
     """Check, without starting it, what a source built by :func:`open_source` will find when it
     opens: an image folder's files (:meth:`ImageFolderSource.list_files`) and its first image, a

@@ -46,7 +46,10 @@ class SourceScheme:
     demand (``edge bench`` reads them unpaced). ``baseline_m(url)``: the baseline of a pair the
     source renders, or None. ``warmup_frames(url)``: frames ``edge bench`` runs before timing
     beyond its usual 10 (a source that fills a cache first), or None. ``check(url)``: what is
-    wrong with the URL, found without opening it (the configuration reports it), or None."""
+    wrong with the URL, found without opening it (the configuration reports it), or None.
+    ``live``: a device or stream that may come up after the service starts (a camera still
+    enumerating, a network camera still booting): one that cannot be opened at start is waited
+    for (``service.wait_for_camera``) instead of ending the run."""
 
     name: str
     help: str
@@ -60,6 +63,7 @@ class SourceScheme:
     baseline_m: Callable[[str], Optional[float]] = lambda _url: None
     warmup_frames: Callable[[str], Optional[int]] = lambda _url: None
     check: Callable[[str], Optional[str]] = lambda _url: None
+    live: bool = False
 
 
 # ----- sim:// ------------------------------------------------------------------------------------
@@ -146,7 +150,7 @@ def _open_stream(url: str, *, width=None, height=None, fps=None, fourcc=None, **
 
 
 def _stream(name: str, what: str) -> SourceScheme:
-    return SourceScheme(name, f"{name}://...: {what} (OpenCV's FFmpeg back end)", _open_stream)
+    return SourceScheme(name, f"{name}://...: {what} (OpenCV's FFmpeg back end)", _open_stream, live=True)
 
 
 SCHEMES: dict[str, SourceScheme] = {
@@ -164,7 +168,7 @@ SCHEMES: dict[str, SourceScheme] = {
         SourceScheme(
             "oak", "oak://[device id]: a Luxonis OAK, depth aligned to the colour image, the device's calibration",
             _open_oak, intrinsics="device", may_provide=frozenset({"depth"}),
-            provides=lambda _url: frozenset({"depth"}), pairs_itself=True,
+            provides=lambda _url: frozenset({"depth"}), pairs_itself=True, live=True,
         ),
         SourceScheme(
             "replay", "replay://DIR: a recording of `edge run --record DIR`, every frame with its recorded "

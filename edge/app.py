@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.config import Config
-from edge.errors import CalibrationError, ConfigError, ModelError
+from edge.errors import CalibrationError, CameraError, ConfigError, ModelError
 from edge.interfaces import Detector, Encoder, FrameSource, Link, Ranger, Tracker
 from edge.protocol.registry import WIRE_FORMATS, PacketEncoder
 from edge.types import Frame
@@ -301,9 +301,11 @@ class App:
     mount: MountPose
     detector: Detector
     rangers: RangerCache
-    source: FrameSource
+    source: Optional[FrameSource]
     link: Link
     encoder: Encoder
+    # why the camera could not be opened at start, where it is waited for (``source`` is None)
+    camera_wait: Optional[str] = None
 
     def close(self) -> None:
         for part in (self.source, self.link):
@@ -342,24 +344,41 @@ def open_source_for(config: Config, source: FrameSource, rangers: RangerCache,
     return camera
 
 
-def build_app(config: Config, *, source_fps: Optional[float] = None, link_override: Optional[Link] = None) -> App:
-    """Build and open every stage, failing before the loop starts on any bad input."""
+def build_app(config: Config, *, source_fps: Optional[float] = None, link_override: Optional[Link] = None,
+              wait_for_camera: bool = False) -> App:
+    """Build and open every stage, failing before the loop starts on any bad input. With
+    ``wait_for_camera``, a camera device or stream (:func:`drivers.camera.is_live_url`) that
+    cannot be opened is not an error: the app comes without a source, ``camera_wait`` saying
+    why, for the caller to keep trying (unless the camera model must come from the device)."""
     from edge.config_files import calibration_notes
 
     for note in calibration_notes(config):
         log.warning("%s", note)
     mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)
-    source = None
+    source, why = None, None
     try:
         source = build_source(config, camera, mount, fps_override=source_fps)
         camera = open_source_for(config, source, rangers, camera)
+    except CameraError as exc:
+        if source is not None:
+            source.close()
+        if not (wait_for_camera and camera is not None and _is_live(config)):
+            link.close()
+            raise
+        source, why = None, str(exc)
     except BaseException:
         link.close()
         if source is not None:
             source.close()
         raise
-    return App(config, camera, mount, detector, rangers, source, link, build_encoder(config, camera, mount))
+    return App(config, camera, mount, detector, rangers, source, link, build_encoder(config, camera, mount), why)
+
+
+def _is_live(config: Config) -> bool:
+    from drivers.camera import is_live_url
+
+    return is_live_url(config.source.url, config.source.right_url)
 
 
 def make_pipeline(app: App, on_result: Optional[Callable[[FrameResult], None]] = None) -> Pipeline:

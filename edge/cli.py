@@ -247,7 +247,10 @@ def cmd_check_config(args) -> int:
     from edge.cli_check import check_config_full
 
     setup_logging(args.log_level or "WARNING")
-    return max(check_config_full(f) for f in args.file)
+    files = list(args.file) + list(args.config)
+    if not files:
+        args.parser.error("give the config file to check (edge check-config robot.yaml)")
+    return max(check_config_full(f) for f in files)
 
 
 def cmd_eval(args) -> int:
@@ -358,8 +361,10 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="check config files as `edge run` would, without opening the camera or "
                        "the serial port: schema, files, model and its classes, calibration against the source size "
                        "(exit 0, or 2 with the errors)")
-    c.add_argument("file", nargs="+")
-    c.set_defaults(func=cmd_check_config)
+    c.add_argument("file", nargs="*")
+    c.add_argument("--config", action="append", default=[], metavar="FILE",
+                   help="a config file, as `edge run --config` takes it (the same as giving it plainly)")
+    c.set_defaults(func=cmd_check_config, parser=c)
 
     try:
         from edge.calibration.cli import add_calibrate_parser

@@ -505,13 +505,16 @@ class PipelineConfig(_Section):
 
 
 class ServiceConfig(_Section):
-    """Running under systemd: watchdog pings and the periodic status line."""
+    """Running under systemd: watchdog pings, the periodic status line, a lost camera.
+    ``wait_for_camera``: a camera device or stream that cannot be opened at start is waited for
+    as a lost one is (False: ``edge run`` exits 2)."""
 
     watchdog: bool = True
     status_interval_s: Seconds = 10.0
     stall_s: Seconds = 5.0
     camera_stall_s: Seconds = 2.0
     reconnect_max_s: Seconds = 5.0
+    wait_for_camera: bool = True
 
 
 class RecordConfig(_Section):

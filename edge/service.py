@@ -6,10 +6,10 @@ wraps the camera in a :class:`~drivers.reconnect.ReconnectingSource` and runs th
 SIGTERM/SIGINT (or the end of a finite source: a video file, a folder played once), reloading
 the config on SIGHUP.
 
-systemd protocol (``Type=notify``, no dependency: one datagram per message to
-``$NOTIFY_SOCKET``, ``@`` meaning the abstract namespace):
+systemd protocol (``Type=notify``; the messages go out through :class:`edge.sdnotify.Notifier`):
 
-* ``READY=1`` once the first frame has been processed end to end (and again after a reload);
+* ``READY=1`` once the first frame has been processed end to end (and again after a reload), or
+  when the loop starts without its camera (``service.wait_for_camera``: it is waited for);
 * ``WATCHDOG=1`` from the loop thread, at most every ``WATCHDOG_USEC/2``, and only while the
   loop makes progress: a frame was processed in the last ``service.stall_s`` seconds, or the
   camera is known to be down and being reopened (HEARTBEATs still flow). A hung inference (in
@@ -24,102 +24,19 @@ systemd protocol (``Type=notify``, no dependency: one datagram per message to
 from __future__ import annotations
 
 import logging
-import os
 import signal
-import socket
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Optional, Union
+from typing import Callable, Optional, Union
 
 from edge.errors import EdgeError
+from edge.sdnotify import Notifier, watchdog_interval_s
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Notifier", "Service", "run_service", "watchdog_interval_s"]
-
-
-# ----- sd_notify ---------------------------------------------------------------------------------
-def _socket_address(address: str) -> str:
-    """``@name`` is a socket in the abstract namespace (a leading NUL byte on the wire)."""
-    return "\0" + address[1:] if address.startswith("@") else address
-
-
-class Notifier:
-    """Sends sd_notify messages to ``address`` (``$NOTIFY_SOCKET``); a no-op without one.
-
-    Send errors are logged once and never raised: the service must keep running when the
-    manager's socket goes away.
-    """
-
-    def __init__(self, address: Optional[str] = None) -> None:
-        self.address = address or None
-        self._sock: Optional[socket.socket] = None
-        self._warned = False
-        self._lock = threading.Lock()
-
-    @classmethod
-    def from_env(cls, env: Mapping[str, str] = os.environ) -> "Notifier":
-        return cls(env.get("NOTIFY_SOCKET"))
-
-    @property
-    def enabled(self) -> bool:
-        return self.address is not None
-
-    def send(self, message: str) -> bool:
-        """Send one message (``KEY=value`` lines); True when it went out."""
-        if self.address is None:
-            return False
-        with self._lock:
-            try:
-                if self._sock is None:
-                    self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-                self._sock.sendto(message.encode("utf-8"), _socket_address(self.address))
-                return True
-            except OSError as exc:
-                if not self._warned:
-                    self._warned = True
-                    log.warning("sd_notify to %s failed: %s", self.address, exc)
-                return False
-
-    def ready(self, status: Optional[str] = None) -> bool:
-        return self.send("READY=1" + (f"\nSTATUS={status}" if status else ""))
-
-    def watchdog(self) -> bool:
-        return self.send("WATCHDOG=1")
-
-    def status(self, text: str) -> bool:
-        return self.send(f"STATUS={text}")
-
-    def reloading(self) -> bool:
-        return self.send(f"RELOADING=1\nMONOTONIC_USEC={time.monotonic_ns() // 1000}")
-
-    def stopping(self) -> bool:
-        return self.send("STOPPING=1")
-
-    def close(self) -> None:
-        with self._lock:
-            if self._sock is not None:
-                self._sock.close()
-                self._sock = None
-
-
-def watchdog_interval_s(env: Mapping[str, str] = os.environ, pid: Optional[int] = None) -> Optional[float]:
-    """Half of ``$WATCHDOG_USEC`` in seconds (systemd's advice), or None when the watchdog is off
-    or meant for another process (``$WATCHDOG_PID``)."""
-    usec = env.get("WATCHDOG_USEC")
-    if not usec:
-        return None
-    wpid = env.get("WATCHDOG_PID")
-    if wpid and wpid.strip() != str(os.getpid() if pid is None else pid):
-        return None
-    try:
-        value = int(usec)
-    except ValueError:
-        log.warning("WATCHDOG_USEC=%r is not an integer; no watchdog pings", usec)
-        return None
-    return value / 2e6 if value > 0 else None
 
 
 # ----- the service -------------------------------------------------------------------------------
@@ -199,7 +116,7 @@ class Service:
             return self._builder(config)
         from edge.app import build_app
 
-        return build_app(config)
+        return build_app(config, wait_for_camera=config.service.wait_for_camera)
 
     def _wrap_source(self, app) -> None:
         """Put the opened source inside a ReconnectingSource that rebuilds it from the config."""
@@ -209,6 +126,11 @@ class Service:
             return
         factory = getattr(app, "source_factory", None) or _config_source_factory(app)
         app.source = _reconnecting(factory, app.config.service, initial=app.source)
+        why = getattr(app, "camera_wait", None)
+        if why is not None:  # not there at start: waited for as a lost camera is
+            log.warning("%s: the camera cannot be opened (%s); waiting for it, HEARTBEATs go out with the camera "
+                        "bit cleared meanwhile (service.wait_for_camera: false exits instead)", app.config.source.url, why)
+            app.source.start_reconnecting(why)
 
     def start(self, configure_logging: Optional[Callable[[str], None]] = None, log_level: Optional[str] = None) -> None:
         """Load the config and build everything; raises EdgeError on bad input.
@@ -291,6 +213,10 @@ class Service:
         self._t = _Ticker(loop_start_s=self._clock(), last_status_s=self._clock())
         log.info("running %s -> %s (%s)%s", self.config.source.url, self.config.link.url, self.config.link.protocol,
                  f", watchdog every {self.watchdog_s:.2f} s" if self.watchdog_s else "")
+        if getattr(self.app, "camera_wait", None) is not None and not self.ready:
+            # up without its camera: ready (the link and HEARTBEATs work), the status says so
+            self.ready = True
+            self.notifier.ready(self.status_text())
         try:
             while not self._stop.is_set():
                 left = None if max_frames is None else max_frames - processed
@@ -393,9 +319,11 @@ class Service:
             link += f", autopilot {p.link.autopilot}"
         rs = getattr(p.source, "reconnect_stats", None)
         ended = bool(getattr(p.source, "ended", False))
-        cam = "camera " + ("ended" if ended else "up" if self._camera_up() else "down")
+        up = self._camera_up()
+        cam = "camera " + ("ended" if ended else "up" if up else "down")
         if rs is not None:
-            cam += f" (lost {rs.losses}, reopened {rs.reconnects})"
+            why = getattr(p.source, "last_error", None)
+            cam += f" (lost {rs.losses}, reopened {rs.reconnects}{'' if up or ended or not why else f'; {why}'})"
         faults = ", ".join(f"{k} {v}" for k, v in sorted(p.stats.faults.items())) or "none"
         return (f"{p.fps():.1f} fps, latency {'-' if lat != lat else f'{lat:.1f} ms'}, frames {p.stats.frames}, "
                 f"camera drops {p.dropped_frames()}, {cam}, {link}, methods disagree {p.stats.methods_disagree}, faults: {faults}")

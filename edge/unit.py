@@ -131,7 +131,8 @@ Type=notify
 NotifyAccess=main
 ExecStart={prefix}/venv/bin/python -m edge run --config {config_path}
 ExecReload=/bin/kill -HUP $MAINPID
-# READY=1 comes after the first frame went out; model loading on a small board can take a while.
+# READY=1 comes after the first frame went out (or once the loop runs while a missing camera is
+# waited for); model loading on a small board can take a while.
 TimeoutStartSec=90
 TimeoutStopSec=5
 # WATCHDOG=1 is sent only while frames are processed (or the camera is being reopened).

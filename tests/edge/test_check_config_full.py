@@ -32,6 +32,19 @@ def _check(capsys, path):
     return rc, cap.out, cap.err
 
 
+def test_the_config_may_be_given_with_config_as_edge_run_takes_it(tmp_path, capsys):
+    good = REPO / "config" / "default.yaml"
+    bad = _config(tmp_path, ranging={"box": {"method": "known_size", "size_wh": [0.4, 0.3]}})
+    assert cli.main(["check-config", "--config", str(good)]) == 0
+    assert "config/default.yaml: OK" in capsys.readouterr().out
+    assert cli.main(["check-config", str(good), "--config", str(bad)]) == 2
+    cap = capsys.readouterr()
+    assert "config/default.yaml: OK" in cap.out and "ranging.box.size_wh: unknown key" in cap.err
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["check-config"])
+    assert exc.value.code == 2 and "give the config file to check" in capsys.readouterr().err
+
+
 def test_the_default_config_is_ok_and_names_the_model_classes(capsys):
     rc, out, err = _check(capsys, REPO / "config" / "default.yaml")
     assert rc == 0, err

@@ -1,0 +1,116 @@
+"""A camera that is not there when `edge run` starts (a USB camera still enumerating at boot):
+the service comes up without it, tells the MCU so in its HEARTBEATs, and takes the camera when
+it appears; files, folders and `service.wait_for_camera: false` still end the run with exit 2."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+
+import edge.app
+from drivers.camera import is_live_url, open_source
+from edge import cli
+from edge.errors import CameraError
+from edge.service import run_service
+from tests.detectors.onnx_builders import build_random_conv_yolo
+from tests.edge.protocol import wire_spec
+from tests.edge.service_harness import RecordingNotifier
+from tests.sim_run import sim_run_config, write_config
+from tests.tcp_peer import TcpPeer
+
+CAMERA_OK = 1  # HEARTBEAT status bit 0 (docs/protocol.md)
+MISSING = "/dev/video63"
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    path = tmp_path_factory.mktemp("model") / "random.onnx"
+    build_random_conv_yolo(path, input_hw=(320, 320), nc=3, seed=1, names=["tomato", "label", "box"], score_bias=0.0)
+    return path
+
+
+@pytest.fixture
+def missing_device():
+    if Path(MISSING).exists():
+        pytest.skip(f"{MISSING} exists on this machine")
+    return MISSING
+
+
+class LateCamera:
+    """``edge.app.build_source`` for a device that appears once ``plug()`` is called: until then it
+    fails as the real one does for a device node that is not there; then the simulator stands in."""
+
+    def __init__(self) -> None:
+        self.plugged = threading.Event()
+        self.attempts = 0
+
+    def __call__(self, config, camera, mount, *, fps_override=None):
+        self.attempts += 1
+        if not self.plugged.is_set():
+            raise CameraError(f"{config.source.url}: no such video device")
+        return open_source("sim://warehouse?fps=20&seed=4", camera=camera, mount=mount)
+
+
+def test_a_camera_missing_at_start_is_waited_for_with_heartbeats_saying_so(tmp_path, model, missing_device, monkeypatch):
+    late = LateCamera()
+    monkeypatch.setattr(edge.app, "build_source", late)
+    peer = TcpPeer()
+    cfg = sim_run_config(missing_device, model, f"socket://127.0.0.1:{peer.port}")
+    cfg["link"]["heartbeat_hz"] = 20.0
+    cfg["service"] = {"reconnect_max_s": 0.2}
+    events: list = []
+    notifier = RecordingNotifier(events)
+    timer = threading.Timer(1.5, late.plugged.set)
+    timer.start()
+    try:
+        run_service(write_config(tmp_path, cfg), notifier=notifier, max_frames=5, install_signals=False)
+    finally:
+        timer.cancel()
+        peer.wait_closed(5.0)
+        peer.stop()
+    assert late.attempts >= 3  # at start, then reopened with back-off until it came
+    packets = [wire_spec.decode(f + b"\x00") for f in wire_spec.split_frames(peer.received())]
+    kinds = [p["type"] for p in packets]
+    first_targets = kinds.index(1)
+    before = [p for p in packets[:first_targets] if p["type"] == 2]
+    # about 1.5 s of HEARTBEATs at 20 Hz, every one with the camera bit cleared, and no TARGETS
+    assert len(before) >= 10 and all(not p["status"] & CAMERA_OK for p in before)
+    after = [p for p in packets[first_targets:] if p["type"] == 2]
+    assert after and after[-1]["status"] & CAMERA_OK
+    assert kinds.count(1) >= 5
+    # systemd hears READY when the loop starts, with a status that names the missing camera
+    ready = [m for _, m in notifier.messages if "READY=1" in m.splitlines()]
+    assert ready and "camera down" in ready[0]
+
+
+def _run(tmp_path, capsys, model, url, service=None):
+    cfg = sim_run_config(url, model, "loop://")
+    if service is not None:
+        cfg["service"] = service
+    rc = cli.main(["run", "--config", str(write_config(tmp_path, cfg)), "--frames", "3"])
+    return rc, capsys.readouterr().err
+
+
+def test_wait_for_camera_false_exits_2_naming_the_device(tmp_path, capsys, model, missing_device):
+    rc, err = _run(tmp_path, capsys, model, missing_device, {"wait_for_camera": False})
+    assert rc == 2 and f"{missing_device}: no such video device" in err and "Traceback" not in err
+
+
+def test_a_video_file_that_does_not_open_is_not_waited_for(tmp_path, capsys, model):
+    bad = tmp_path / "clip.mp4"
+    bad.write_bytes(b"not a video")
+    rc, err = _run(tmp_path, capsys, model, str(bad))
+    assert rc == 2 and "clip.mp4" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("url, right, live", [
+    ("/dev/video0", None, True), ("2", None, True), ("/dev/video0?sbs=1", None, True),
+    ("/dev/video0", "/dev/video1", True), ("oak://", None, True), ("rtsp://10.0.0.5/stream", None, True),
+    ("v4l2src device=/dev/video0 ! videoconvert ! appsink", None, True),
+    ("sim://warehouse", None, False), ("replay:///var/rec/run1", None, False), ("clip.mp4", None, False),
+    ("frames/", None, False), ("/dev/video0", "right/", False), ("/dev/vdeo0", None, False),
+])
+def test_which_sources_are_cameras_that_may_come_up_later(url, right, live):
+    assert is_live_url(url, right) is live
