@@ -301,8 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("images", nargs="+", help="image files or folders")
     m.add_argument("--config", help="config whose detector, ranging, calibration and mount are used (default: the "
                    "embedded one's detector and known_size classes, no camera)")
-    m.add_argument("--boxes", help='JSON [{"class": "label", "box_xyxy": [x1, y1, x2, y2]}, ...] instead of the detector '
-                   '(pixel-centre convention, as `edge run --json` prints them: the pixels x1+0.5 .. x2-0.5; '
+    m.add_argument("--boxes", metavar="JSON|FILE",
+                   help='boxes instead of the detector, for every image: a JSON list [{"class": "label", '
+                   '"box_xyxy": [x1, y1, x2, y2]}, ...] given inline or in a file (pixel-centre convention, as `edge run --json` prints them: the pixels x1+0.5 .. x2-0.5; '
                    'from an annotation tool\'s edges subtract 0.5); an optional "confidence" is a number in 0..1 (default 1)')
     m.add_argument("--right", nargs="+", default=None, metavar="RIGHT",
                    help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")

@@ -1,9 +1,10 @@
-"""The boxes file of ``edge measure --boxes``: a JSON list of ``{"class": name, "box_xyxy": [x1, y1,
-x2, y2], "confidence": c}`` (confidence optional, default 1), read and checked entry by entry.
+"""The boxes of ``edge measure --boxes``: a JSON list of ``{"class": name, "box_xyxy": [x1, y1,
+x2, y2], "confidence": c}`` (confidence optional, default 1), given inline (an argument that starts
+with ``[``) or in a file, and checked entry by entry.
 
-The file is read as a config file is (a regular file of at most 1 MiB, UTF-8, read within a time
-limit); every problem is a :class:`~edge.errors.ConfigError` naming the file and the entry
-(``boxes.json: [2].confidence: nan is not a number in 0..1``).
+A file is read as a config file is (a regular file of at most 1 MiB, UTF-8, read within a time
+limit); every problem is a :class:`~edge.errors.ConfigError` naming the file (``--boxes`` for the
+inline form) and the entry (``boxes.json: [2].confidence: nan is not a number in 0..1``).
 """
 
 from __future__ import annotations
@@ -31,13 +32,17 @@ def _refuse_constant(name: str) -> float:
 
 
 def load_boxes(path: str, names: Sequence[str]):
-    """The :class:`~edge.types.Detections` the file lists; class ids are indices into ``names``."""
+    """The :class:`~edge.types.Detections` that ``path`` lists (a file, or the JSON itself when it
+    starts with ``[``); class ids are indices into ``names``."""
     import numpy as np
 
     from edge.types import Detections
 
-    p = Path(path)
-    text = read_text(p, str(p), what="boxes file")
+    if path.lstrip().startswith("["):
+        p, text = "--boxes", path
+    else:
+        p = Path(path)
+        text = read_text(p, str(p), what="boxes file")
     try:
         data = json.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as exc:

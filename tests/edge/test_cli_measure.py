@@ -46,15 +46,18 @@ def _run(argv, capsys):
     return [json.loads(line) for line in out.splitlines()]
 
 
-def test_measure_known_size_with_given_boxes_matches_the_truth(tmp_path, capsys, camera):
+@pytest.mark.parametrize("inline", [False, True])
+def test_measure_known_size_with_given_boxes_matches_the_truth(tmp_path, capsys, camera, inline):
     image, truths = make_scene("greenhouse", 5, camera, MOUNT).render()
     tomato = _whole_tomatoes(truths)[0]
     img = tmp_path / "photo.png"
     cv2.imwrite(str(img), image)
+    listed = json.dumps([{"class": "tomato", "box_xyxy": list(tomato.box_xyxy)}])
     boxes = tmp_path / "boxes.json"
-    boxes.write_text(json.dumps([{"class": "tomato", "box_xyxy": list(tomato.box_xyxy)}]))
+    boxes.write_text(listed)
     cfg = _write_config(tmp_path, {"tomato": {"method": "known_size", "shape": "sphere", "width_m": tomato.size_m[0]}})
-    (result,) = _run(["measure", str(img), "--boxes", str(boxes), "--config", str(cfg), "--json"], capsys)
+    given = " " + listed if inline else str(boxes)  # the JSON itself (leading space and all), or its file
+    (result,) = _run(["measure", str(img), "--boxes", given, "--config", str(cfg), "--json"], capsys)
     (t,) = result["targets"]
     assert t["status"] == "ok" and t["method"] == "known_size"
     np.testing.assert_allclose(t["xyz_cam_m"], tomato.centre_cam_m, atol=2e-3)
@@ -104,6 +107,17 @@ def test_measure_rejects_a_box_of_an_unknown_class(tmp_path, capsys):
     cfg = _write_config(tmp_path, {})
     assert cli.main(["measure", str(img), "--boxes", str(boxes), "--config", str(cfg)]) == 2
     assert "'pallet' is not one of" in capsys.readouterr().err
+
+
+def test_measure_inline_boxes_are_checked_and_named_as_the_option(tmp_path, capsys):
+    img = tmp_path / "photo.png"
+    cv2.imwrite(str(img), np.zeros((480, 640, 3), np.uint8))
+    cfg = _write_config(tmp_path, {})
+    assert cli.main(["measure", str(img), "--boxes", '[{"class": "pallet", "box_xyxy": [1, 2, 30, 40]}]',
+                     "--config", str(cfg)]) == 2
+    assert "--boxes: [0].class: 'pallet' is not one of" in capsys.readouterr().err
+    assert cli.main(["measure", str(img), "--boxes", '[{"class": "box", "box_xyxy": [1, 2, 30]', "--config", str(cfg)]) == 2
+    assert "--boxes: not valid JSON" in capsys.readouterr().err
 
 
 def test_measure_right_count_must_match(tmp_path, capsys):
