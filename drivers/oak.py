@@ -52,7 +52,7 @@ import cv2
 import numpy as np
 
 from edge.camera_model import CameraModel
-from edge.errors import CameraError
+from edge.errors import CameraError, CameraSetupError
 from edge.urls import parse_url
 from drivers.source import SourceStats
 from drivers.stereo import StampedSource
@@ -68,17 +68,17 @@ _MAX_CLOCK_GAP_NS = 5_000_000_000
 
 
 def import_depthai(importer: Callable[[str], Any] = importlib.import_module):
-    """The depthai module (v3 or later); CameraError with the install command when it is missing
-    or older."""
+    """The depthai module (v3 or later); CameraSetupError with the install command when it is
+    missing or older (no OAK plugged in later would help)."""
     try:
         dai = importer("depthai")
     except ImportError as exc:
-        raise CameraError(f"oak://: the depthai package is not installed; {INSTALL_HINT}") from exc
+        raise CameraSetupError(f"oak://: the depthai package is not installed; {INSTALL_HINT}") from exc
     version = str(getattr(dai, "__version__", ""))
     m = re.match(r"(\d+)\.", version)
     if m and int(m.group(1)) < 3:
-        raise CameraError(f"oak://: depthai {version} is installed but this driver needs depthai 3 or later; "
-                          f"{INSTALL_HINT} (or pip install -U depthai)")
+        raise CameraSetupError(f"oak://: depthai {version} is installed but this driver needs depthai 3 or later; "
+                               f"{INSTALL_HINT} (or pip install -U depthai)")
     return dai
 
 

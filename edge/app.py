@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.config import Config
-from edge.errors import CalibrationError, CameraError, ConfigError, ModelError
+from edge.errors import CalibrationError, CameraError, CameraSetupError, ConfigError, ModelError
 from edge.interfaces import Detector, Encoder, FrameSource, Link, Ranger, Tracker
 from edge.protocol.registry import WIRE_FORMATS, PacketEncoder
 from edge.types import Frame
@@ -363,7 +363,7 @@ def build_app(config: Config, *, source_fps: Optional[float] = None, link_overri
     except CameraError as exc:
         if source is not None:
             source.close()
-        if not (wait_for_camera and camera is not None and _is_live(config)):
+        if isinstance(exc, CameraSetupError) or not (wait_for_camera and camera is not None and _is_live(config)):
             link.close()
             raise
         source, why = None, str(exc)

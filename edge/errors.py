@@ -36,6 +36,11 @@ class CameraError(EdgeError):
     exit_code = 2
 
 
+class CameraSetupError(CameraError):
+    """A frame source that cannot work on this machine whatever is plugged in (its driver's
+    package missing or too old): waiting for the camera would not help."""
+
+
 class ModelError(EdgeError):
     """A detector model is missing, unreadable, or inconsistent with the configuration."""
 

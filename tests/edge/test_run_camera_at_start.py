@@ -4,15 +4,18 @@ it appears; files, folders and `service.wait_for_camera: false` still end the ru
 
 from __future__ import annotations
 
+import sys
 import threading
 from pathlib import Path
 
 import pytest
+import yaml
 
 import edge.app
 from drivers.camera import is_live_url, open_source
 from edge import cli
-from edge.errors import CameraError
+from edge.config import load_config
+from edge.errors import CameraError, CameraSetupError
 from edge.service import run_service
 from tests.detectors.onnx_builders import build_random_conv_yolo
 from tests.edge.protocol import wire_spec
@@ -20,6 +23,7 @@ from tests.edge.service_harness import RecordingNotifier
 from tests.sim_run import sim_run_config, write_config
 from tests.tcp_peer import TcpPeer
 
+REPO = Path(__file__).resolve().parents[2]
 CAMERA_OK = 1  # HEARTBEAT status bit 0 (docs/protocol.md)
 MISSING = "/dev/video63"
 
@@ -56,27 +60,33 @@ class LateCamera:
 def test_a_camera_missing_at_start_is_waited_for_with_heartbeats_saying_so(tmp_path, model, missing_device, monkeypatch):
     late = LateCamera()
     monkeypatch.setattr(edge.app, "build_source", late)
-    peer = TcpPeer()
+    seen = []
+
+    def on_frame(_t, frame):  # the camera is plugged in once the MCU has had 10 HEARTBEATs without it
+        packet = wire_spec.decode(frame + b"\x00")
+        if packet["type"] == 2 and not packet["status"] & CAMERA_OK:
+            seen.append(packet)
+            if len(seen) == 10:
+                late.plugged.set()
+
+    peer = TcpPeer(on_frame=on_frame)
     cfg = sim_run_config(missing_device, model, f"socket://127.0.0.1:{peer.port}")
     cfg["link"]["heartbeat_hz"] = 20.0
     cfg["service"] = {"reconnect_max_s": 0.2}
-    events: list = []
-    notifier = RecordingNotifier(events)
-    timer = threading.Timer(1.5, late.plugged.set)
-    timer.start()
+    notifier = RecordingNotifier([])
     try:
         run_service(write_config(tmp_path, cfg), notifier=notifier, max_frames=5, install_signals=False)
     finally:
-        timer.cancel()
         peer.wait_closed(5.0)
         peer.stop()
     assert late.attempts >= 3  # at start, then reopened with back-off until it came
     packets = [wire_spec.decode(f + b"\x00") for f in wire_spec.split_frames(peer.received())]
     kinds = [p["type"] for p in packets]
     first_targets = kinds.index(1)
-    before = [p for p in packets[:first_targets] if p["type"] == 2]
-    # about 1.5 s of HEARTBEATs at 20 Hz, every one with the camera bit cleared, and no TARGETS
-    assert len(before) >= 10 and all(not p["status"] & CAMERA_OK for p in before)
+    # HEARTBEATs with the camera bit cleared and no TARGETS until the camera came; then the bit is
+    # set (the first TARGETS may take a few more HEARTBEATs: the first detection)
+    camera_bits = [bool(p["status"] & CAMERA_OK) for p in packets[:first_targets] if p["type"] == 2]
+    assert len(camera_bits) >= 10 and not any(camera_bits[:10]) and camera_bits == sorted(camera_bits)
     after = [p for p in packets[first_targets:] if p["type"] == 2]
     assert after and after[-1]["status"] & CAMERA_OK
     assert kinds.count(1) >= 5
@@ -114,3 +124,28 @@ def test_a_video_file_that_does_not_open_is_not_waited_for(tmp_path, capsys, mod
 ])
 def test_which_sources_are_cameras_that_may_come_up_later(url, right, live):
     assert is_live_url(url, right) is live
+
+
+def test_an_oak_without_its_package_is_not_waited_for(tmp_path, monkeypatch):
+    # no OAK plugged in later makes a missing depthai importable: bad input, exit 2 at start
+    monkeypatch.setitem(sys.modules, "depthai", None)  # `import depthai` raises ImportError
+    cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
+    cfg["source"] = {"url": "oak://"}
+    cfg["camera"]["intrinsics"] = str(REPO / "config" / "sim_camera.yaml")
+    config = load_config(write_config(tmp_path, cfg))
+    with pytest.raises(CameraSetupError, match="depthai package is not installed"):
+        edge.app.build_app(config, wait_for_camera=True)
+
+
+def test_a_camera_device_missing_at_start_comes_back_without_a_source_to_wait_for(tmp_path, missing_device):
+    cfg = yaml.safe_load((REPO / "config" / "default.yaml").read_text())
+    cfg["source"] = {"url": missing_device}
+    cfg["camera"]["intrinsics"] = str(REPO / "config" / "sim_camera.yaml")
+    config = load_config(write_config(tmp_path, cfg))
+    app = edge.app.build_app(config, wait_for_camera=True)
+    try:
+        assert app.source is None and app.camera_wait == f"{missing_device}: no such video device"
+    finally:
+        app.close()
+    with pytest.raises(CameraError, match="no such video device"):
+        edge.app.build_app(config)  # not asked to wait: the error as before
