@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from edge.camera_model import CameraModel, MountPose
-from edge.errors import CameraError
+from edge.errors import CameraError, CameraUnavailableError
 from edge.urls import parse_url, split_query, url_scheme
 from drivers.capture import VideoCaptureSource
 from drivers.schemes import LOCAL_FORMS, SCHEMES
@@ -163,7 +163,7 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
         return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
     if url.isdigit() or re.fullmatch(r"/dev/video\d+", url):
         if url.startswith("/dev/") and not Path(url).exists():
-            raise CameraError(f"{url}: no such video device")
+            raise CameraUnavailableError(f"{url}: no such video device")
         return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
     if "://" in url:
         raise CameraError(f"{url}: unknown scheme {url.split('://', 1)[0]!r}; accepted: {ACCEPTED_FORMS}")

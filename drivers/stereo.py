@@ -41,7 +41,7 @@ from typing import Callable, Optional, Protocol, Sequence, Union
 import cv2
 import numpy as np
 
-from edge.errors import CameraError
+from edge.errors import CameraError, CameraUnavailableError
 from edge.types import Frame
 from edge.urls import parse_url, split_query
 from drivers.source import Pacer, SourceStats, ThreadedSource
@@ -217,7 +217,7 @@ def open_capture(url: str, factory: CaptureFactory, *, width: Optional[int] = No
     """Open one capture and apply the requested format (fourcc first: two USB cameras on one bus
     usually need MJPG). CameraError naming the URL when it does not open."""
     if not _is_file(url) and url.startswith("/dev/") and not Path(url).exists():
-        raise CameraError(f"{url}: no such video device")
+        raise CameraUnavailableError(f"{url}: no such video device")
     try:
         cap = factory(url)
     except cv2.error as exc:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable, Optional
 
 from edge.camera_model import CameraModel, MountPose
 from edge.config import Config
-from edge.errors import CalibrationError, CameraError, CameraSetupError, ConfigError, ModelError
+from edge.errors import CalibrationError, CameraError, CameraSetupError, CameraUnavailableError, ConfigError, ModelError
 from edge.interfaces import Detector, Encoder, FrameSource, Link, Ranger, Tracker
 from edge.protocol.registry import WIRE_FORMATS, PacketEncoder
 from edge.types import Frame
@@ -347,37 +347,56 @@ def open_source_for(config: Config, source: FrameSource, rangers: RangerCache,
 def build_app(config: Config, *, source_fps: Optional[float] = None, link_override: Optional[Link] = None,
               wait_for_camera: bool = False) -> App:
     """Build and open every stage, failing before the loop starts on any bad input. With
-    ``wait_for_camera``, a camera device or stream (:func:`drivers.camera.is_live_url`) that
-    cannot be opened is not an error: the app comes without a source, ``camera_wait`` saying
-    why, for the caller to keep trying (unless the camera model must come from the device)."""
+    ``wait_for_camera``, a camera that is not there yet (:func:`camera_may_come`) is not an
+    error: the app comes without a source, ``camera_wait`` saying why, for the caller to keep
+    trying."""
     from edge.config_files import calibration_notes
 
     for note in calibration_notes(config):
         log.warning("%s", note)
     mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)
-    source, why = None, None
     try:
-        source = build_source(config, camera, mount, fps_override=source_fps)
-        camera = open_source_for(config, source, rangers, camera)
-    except CameraError as exc:
-        if source is not None:
-            source.close()
-        if isinstance(exc, CameraSetupError) or not (wait_for_camera and camera is not None and _is_live(config)):
-            link.close()
-            raise
-        source, why = None, str(exc)
+        source, camera, why = open_or_wait(config, camera, mount, rangers, wait_for_camera, source_fps)
     except BaseException:
         link.close()
-        if source is not None:
-            source.close()
         raise
     return App(config, camera, mount, detector, rangers, source, link, build_encoder(config, camera, mount), why)
 
 
-def _is_live(config: Config) -> bool:
+def open_or_wait(config: Config, camera: Optional[CameraModel], mount: MountPose, rangers: "RangerCache",
+                 wait_for_camera: bool, source_fps: Optional[float] = None):
+    """``(source, camera, None)``: the config's source opened and the camera in use (see
+    :func:`open_source_for`); or, where ``wait_for_camera`` and the camera may come later,
+    ``(None, camera, why)``; raises otherwise."""
+    source = None
+    try:
+        source = build_source(config, camera, mount, fps_override=source_fps)
+        return source, open_source_for(config, source, rangers, camera), None
+    except CameraError as exc:
+        if source is not None:
+            source.close()
+        if not (wait_for_camera and camera_may_come(config, camera, exc, opened=source is not None)):
+            raise
+        return None, camera, str(exc)
+    except BaseException:
+        if source is not None:
+            source.close()
+        raise
+
+
+def camera_may_come(config: Config, camera: Optional[CameraModel], exc: CameraError, *, opened: bool) -> bool:
+    """Whether the camera that failed with ``exc`` may come up later, so that it is worth waiting
+    for: a camera device or stream (:func:`drivers.camera.is_live_url`) whose device node is
+    absent (:class:`CameraUnavailableError`) or that was built and failed to open (``opened``);
+    not a URL the driver refused to build (a bad option), not a driver whose package is missing
+    (:class:`CameraSetupError`), not a camera whose model must come from the device itself."""
     from drivers.camera import is_live_url
 
+    if isinstance(exc, CameraSetupError) or camera is None:
+        return False
+    if not (opened or isinstance(exc, CameraUnavailableError)):
+        return False
     return is_live_url(config.source.url, config.source.right_url)
 
 

@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run the loop (default: the embedded default config)")
     r.add_argument("--config", help="YAML config (default: config/default.yaml)")
-    r.add_argument("--frames", type=_count_arg, default=None, help="stop after N processed frames")
+    r.add_argument("--frames", type=_count_arg, default=None, help="stop after N processed frames (a camera missing at start is then an error, not waited for)")
     r.add_argument("--json", action="store_true", help="print one JSON object per processed frame to stdout")
     r.add_argument("--record", metavar="DIR", default=None,
                    help="record every processed frame and its targets into DIR (a new folder; see docs/recording.md)")

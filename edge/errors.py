@@ -36,6 +36,11 @@ class CameraError(EdgeError):
     exit_code = 2
 
 
+class CameraUnavailableError(CameraError):
+    """A camera device that is not there (yet): its device node is absent. A camera that may come
+    up later (``service.wait_for_camera``) is waited for."""
+
+
 class CameraSetupError(CameraError):
     """A frame source that cannot work on this machine whatever is plugged in (its driver's
     package missing or too old): waiting for the camera would not help."""

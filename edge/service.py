@@ -52,6 +52,8 @@ class _Ticker:
     last_ping_s: Optional[float] = None
     last_status_s: float = 0.0
     stalled: bool = False
+    camera_was_up: bool = True
+    camera_up_s: Optional[float] = None  # when the camera last came up (opened late or reopened)
 
 
 class Service:
@@ -74,8 +76,11 @@ class Service:
         clock: Callable[[], float] = time.monotonic,
         record_dir: Union[str, Path, None] = None,
         preview: Optional[str] = None,
+        wait_for_camera: Optional[bool] = None,
     ) -> None:
-        """``record_dir``: record into that folder (``edge run --record``), whatever ``record.dir`` says."""
+        """``record_dir``: record into that folder (``edge run --record``), whatever ``record.dir`` says.
+        ``wait_for_camera``: False exits on a camera missing at start whatever
+        ``service.wait_for_camera`` says (a run of a fixed number of frames)."""
         from edge.config import default_config_path
 
         self.config_path = Path(config_path) if config_path is not None else default_config_path()
@@ -86,6 +91,7 @@ class Service:
         self.on_result = on_result
         self._clock = clock
         self._preview_listen = preview  # `edge run --preview HOST:PORT`; None: the config's preview.listen
+        self._wait_for_camera = wait_for_camera
         self.preview = None
         self._stop = threading.Event()
         self._reload = threading.Event()
@@ -116,7 +122,10 @@ class Service:
             return self._builder(config)
         from edge.app import build_app
 
-        return build_app(config, wait_for_camera=config.service.wait_for_camera)
+        return build_app(config, wait_for_camera=self._waits_for_camera(config))
+
+    def _waits_for_camera(self, config) -> bool:
+        return config.service.wait_for_camera and self._wait_for_camera is not False
 
     def _wrap_source(self, app) -> None:
         """Put the opened source inside a ReconnectingSource that rebuilds it from the config."""
@@ -130,6 +139,7 @@ class Service:
         if why is not None:  # not there at start: waited for as a lost camera is
             log.warning("%s: the camera cannot be opened (%s); waiting for it, HEARTBEATs go out with the camera "
                         "bit cleared meanwhile (service.wait_for_camera: false exits instead)", app.config.source.url, why)
+            app.source.name = app.config.source.url
             app.source.start_reconnecting(why)
 
     def start(self, configure_logging: Optional[Callable[[str], None]] = None, log_level: Optional[str] = None) -> None:
@@ -269,17 +279,34 @@ class Service:
         if self.on_result is not None:
             self.on_result(self.pipeline, result)
 
+    def _since_progress_s(self, now_s: float) -> float:
+        """Seconds since the last frame processed, or since the loop started or the camera came
+        up (late, or reopened) where that was later."""
+        t = self._t
+        return now_s - max(v for v in (t.loop_start_s, t.last_frame_s, t.camera_up_s) if v is not None)
+
+    def _stall_limit_s(self) -> float:
+        """``stall_s``; for the first frame of a camera that came up, at least the time the camera
+        source gives a new camera for it (``first_frame_s``: it declares the camera lost after that)."""
+        t, limit = self._t, self.config.service.stall_s
+        if t.camera_up_s is not None and (t.last_frame_s is None or t.last_frame_s < t.camera_up_s):
+            limit = max(limit, float(getattr(self.pipeline.source, "first_frame_s", 0.0)))
+        return limit
+
     def healthy(self, now_s: float) -> bool:
-        """Progress: a frame processed within ``stall_s`` (counted from the loop's start before
-        the first one), or a camera known to be down and being reopened."""
-        last = self._t.last_frame_s if self._t.last_frame_s is not None else self._t.loop_start_s
-        if now_s - last <= self.config.service.stall_s:
+        """Progress: a frame processed within ``stall_s`` (counted from the loop's start, or from
+        the camera coming up, before the first one), or a camera known to be down and being reopened."""
+        if self._since_progress_s(now_s) <= self._stall_limit_s():
             return True
         source = self.pipeline.source
         return getattr(source, "is_up", True) is False
 
     def _tick(self, _now_ns: int) -> None:
         now = self._clock()
+        up = self._camera_up()
+        if up and not self._t.camera_was_up:
+            self._t.camera_up_s = now
+        self._t.camera_was_up = up
         wd = self.watchdog_s
         if wd is not None and (self._t.last_ping_s is None or now - self._t.last_ping_s >= wd):
             if self.healthy(now):
@@ -289,7 +316,7 @@ class Service:
             elif not self._t.stalled:
                 self._t.stalled = True
                 log.error("no frame processed for %.1f s while the camera is up: watchdog pings stop (systemd will restart)",
-                          now - (self._t.last_frame_s or self._t.loop_start_s))
+                          self._since_progress_s(now))
         if now - self._t.last_status_s >= self.config.service.status_interval_s:
             self._t.last_status_s = now
             self._log_summary()
@@ -305,8 +332,15 @@ class Service:
         autopilot = getattr(p.link, "autopilot", None)  # a link that reads the far end (MAVLink)
         if autopilot is not None:
             link += f", autopilot {autopilot}"
-        return (f"{p.fps():.1f} fps, {n_targets} targets, camera {'up' if self._camera_up() else 'down'}, "
+        return (f"{p.fps():.1f} fps, {n_targets} targets, camera {self._camera_state()}, "
                 f"link {link}, {p.stats.frames} frames")
+
+    def _camera_state(self) -> str:
+        """``up``, or ``down`` with the last error where the source knows it."""
+        if self._camera_up():
+            return "up"
+        why = getattr(self.pipeline.source, "last_error", None)
+        return f"down ({why})" if why else "down"
 
     def summary(self) -> str:
         p = self.pipeline
@@ -366,7 +400,8 @@ class Service:
         return False
 
     def _reload_now(self) -> bool:
-        from edge.app import App, build_encoder, build_link, build_source, open_source_for, prepare_stages
+        from edge.app import App, build_encoder, build_link, build_source, camera_may_come, open_source_for, prepare_stages
+        from edge.errors import CameraError
 
         try:
             new_cfg = self._load(self.config_path)
@@ -382,26 +417,37 @@ class Service:
                 return self._reject(exc)
             self._swap(new_cfg, new_app)
             return True
+        waits = self._waits_for_camera(new_cfg)
+        why = None  # the new camera is not there yet and is waited for
         try:
             mount, camera, detector, rangers = prepare_stages(new_cfg)
             new_source = build_source(new_cfg, camera, mount)
+        except CameraError as exc:
+            if not (waits and camera_may_come(new_cfg, camera, exc, opened=False)):
+                return self._reject(exc)
+            new_source, why = None, str(exc)
         except Exception as exc:  # noqa: BLE001 - see _reject
             return self._reject(exc)
         old = self.app
         keep_link = new_cfg.link == self.config.link
         old.source.close()
-        try:
-            camera = open_source_for(new_cfg, new_source, rangers, camera)
-        except Exception as exc:  # noqa: BLE001 - see _reject
-            log.error("reload: the new source cannot be opened; reopening the old one")
-            self._reopen_old_source(old)
-            return self._reject(exc)
+        if new_source is not None:
+            try:
+                camera = open_source_for(new_cfg, new_source, rangers, camera)
+            except Exception as exc:  # noqa: BLE001 - see _reject
+                new_source.close()
+                if not (waits and isinstance(exc, CameraError) and camera_may_come(new_cfg, camera, exc, opened=True)):
+                    log.error("reload: the new source cannot be opened; reopening the old one")
+                    self._reopen_old_source(old)
+                    return self._reject(exc)
+                new_source, why = None, str(exc)
         if keep_link:
             link = old.link
         else:
             _close_link(old.link)
             link = build_link(new_cfg)
-        self._swap(new_cfg, App(new_cfg, camera, mount, detector, rangers, new_source, link, build_encoder(new_cfg, camera, mount)))
+        self._swap(new_cfg, App(new_cfg, camera, mount, detector, rangers, new_source, link,
+                                build_encoder(new_cfg, camera, mount), why))
         return True
 
     def _reopen_old_source(self, old) -> None:
@@ -508,7 +554,7 @@ def run_service(
     from edge.loop import overlap_switch_interval
 
     service = Service(config_path, notifier=notifier, on_result=on_result, builder=builder, record_dir=record_dir,
-                      preview=preview)
+                      preview=preview, wait_for_camera=False if max_frames is not None else None)
     service.start(configure_logging, log_level)
     restore = service.install_signal_handlers() if install_signals else None
     try:
