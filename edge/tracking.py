@@ -16,8 +16,8 @@ estimates that common image shift from the boxes themselves (camera-motion compe
 manner of BoT-SORT: Aharon, Orfaig and Bobrovsky, "BoT-SORT: Robust Associations Multi-Pedestrian
 Tracking", who register whole images; here the votes are box displacements): every pair of a
 track and a detection of its class close by votes for the displacement between their centres,
-and the displacement that most tracks agree on (at least ``_SHIFT_MIN_TRACKS``, within
-``_SHIFT_TOL_PX``) is taken, refined as the median of its voters. Overlaps are computed with the
+and the displacement that most tracks agree on is taken, refined as the median of its voters
+(:func:`edge.image_shift.image_shift_px`). Overlaps are computed with the
 tracks' boxes moved by it. Where too few tracks are in view to measure the shake, a track and a
 detection of its class left over by every stage below, whose centres lie within
 ``_LONE_RADIUS_PX`` and each of which is the other's only candidate there, are paired (a lone
@@ -103,6 +103,7 @@ import numpy as np
 from edge.camera_model import MountPose
 from edge.errors import ConfigError
 from edge.filter3d import CHI2_3DOF_99, CVFilter3D, as_point, measurement_covariance, range_sigma_m
+from edge.image_shift import image_shift_px
 from edge.metrics import box_overlap_xyxy, greedy_match, iou_of_overlap
 from edge.results import sort_nearest_first
 from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, Target
@@ -126,16 +127,10 @@ _COAST_AFTER = 6
 # round, may continue it (a box cut back by an occluder, or whole again); it ranks below any pair
 # that overlaps by iou_min.
 _CONTAIN_MIN = 0.8
-# The common image shift (camera shake): voted by track/detection pairs of one class whose
-# centres are at most _SHIFT_RADIUS box sizes (of the track's box, at least _SHIFT_RADIUS_MIN_PX)
-# apart; taken when at least _SHIFT_MIN_TRACKS tracks vote for it within _SHIFT_TOL_PX.
-_SHIFT_RADIUS, _SHIFT_RADIUS_MIN_PX = 1.5, 20.0
-_SHIFT_TOL_PX = 5.0
 # A track and a detection of its class whose centres are this close, each the other's only
 # candidate, are paired when nothing else paired them and the frame's shake could not be measured:
 # about what 1-2 deg of camera shake moves a box at a 600 px focal length.
 _LONE_RADIUS_PX = 20.0
-_SHIFT_MIN_TRACKS = 2
 _NO_PAIR = -1.0
 
 
@@ -147,44 +142,6 @@ def _iou_and_inside(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> tuple[np.ndarray,
     with np.errstate(divide="ignore", invalid="ignore"):
         inside = np.where(smaller > 0, inter / smaller, 0.0)
     return iou_of_overlap(inter, area_a, area_b), inside
-
-
-def image_shift_px(track_boxes: np.ndarray, track_classes: np.ndarray, det_boxes: np.ndarray,
-                   det_classes: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The common shift (dx, dy) in pixels from the tracks' last boxes to this frame's boxes:
-    every track/detection pair of one class whose centres lie within ``_SHIFT_RADIUS`` times the
-    track box's larger side (at least ``_SHIFT_RADIUS_MIN_PX``) votes for the displacement of
-    their centres; the displacement with the most tracks voting within ``_SHIFT_TOL_PX`` wins
-    (ties: the smaller one), refined as the median of those votes (one per track, its nearest).
-    ((0, 0), False) when fewer than ``_SHIFT_MIN_TRACKS`` tracks agree: too little to tell a
-    shake from objects moving on their own; else (the shift, True)."""
-    if len(track_boxes) < _SHIFT_MIN_TRACKS or len(det_boxes) == 0:
-        return np.zeros(2), False
-    tc = (track_boxes[:, :2] + track_boxes[:, 2:]) / 2
-    dc = (det_boxes[:, :2] + det_boxes[:, 2:]) / 2
-    d = dc[None, :, :] - tc[:, None, :]  # (tracks, detections, 2)
-    size = np.max(track_boxes[:, 2:] - track_boxes[:, :2], axis=1)
-    radius = np.maximum(_SHIFT_RADIUS * size, _SHIFT_RADIUS_MIN_PX)
-    ok = (track_classes[:, None] == det_classes[None, :]) & (np.hypot(d[..., 0], d[..., 1]) <= radius[:, None])
-    rows, cols = np.nonzero(ok)
-    if len(np.unique(rows)) < _SHIFT_MIN_TRACKS:
-        return np.zeros(2), False
-    votes, voter = d[rows, cols], rows
-    # For each candidate shift (each vote), how many tracks have a vote within the tolerance.
-    near = np.hypot(*(votes[:, None, :] - votes[None, :, :]).transpose(2, 0, 1)) <= _SHIFT_TOL_PX
-    support = ((near.astype(np.int64) @ (voter[:, None] == np.arange(len(track_boxes)))) > 0).sum(axis=1)
-    best = support.max()
-    if best < _SHIFT_MIN_TRACKS:
-        return np.zeros(2), False
-    cands = np.nonzero(support == best)[0]
-    k = cands[np.argmin(np.hypot(votes[cands, 0], votes[cands, 1]))]
-    inliers = np.nonzero(near[k])[0]
-    chosen = {}
-    for j in inliers:  # one vote per track: the one nearest the candidate
-        e = float(np.hypot(*(votes[j] - votes[k])))
-        if voter[j] not in chosen or e < chosen[voter[j]][0]:
-            chosen[voter[j]] = (e, j)
-    return np.median(votes[[j for _, j in chosen.values()]], axis=0), True
 
 
 @dataclass

@@ -17,7 +17,7 @@ from edge.errors import ConfigError
 from edge.filter3d import measurement_covariance
 from edge.metrics import box_iou_xyxy, greedy_match
 from edge.pipeline import Pipeline
-from edge.tracking import Tracker, image_shift_px
+from edge.tracking import Tracker
 from edge.types import FLAG_CLAMPED, FLAG_PREDICTED, RangeResult, Target
 from tests.fakes import dets as fake_dets
 from tests.fakes import frame as fake_frame
@@ -164,19 +164,6 @@ def test_track_is_matched_once_and_a_duplicate_gets_a_new_id():
 
 
 # ----- camera shake and cut boxes --------------------------------------------------------------------
-def test_image_shift_is_the_displacement_most_tracks_agree_on():
-    tracks = np.array([[100, 100, 120, 112], [100, 112, 120, 124], [200, 50, 230, 70], [400, 300, 440, 330]], float)
-    classes = np.zeros(4, np.int64)
-    dets = tracks + np.array([3.0, -7.0, 3.0, -7.0])
-    extra = np.array([[120, 100, 140, 112]], float)  # a new object beside the first
-    d, measured = image_shift_px(tracks, classes, np.vstack([dets, extra]), np.zeros(5, np.int64))
-    assert measured and d == pytest.approx([3.0, -7.0])
-    # another class does not vote; one track alone is not enough to tell shake from motion
-    for args in ((tracks, classes, dets, np.ones(4, np.int64)), (tracks[:1], classes[:1], dets[:1], classes[:1])):
-        d, measured = image_shift_px(*args)
-        assert not measured and d == pytest.approx([0.0, 0.0])
-
-
 def test_a_lone_small_box_shaken_off_its_last_box_keeps_its_id():
     # One 10 x 5 px label, shaken 12 px up and down: no overlap from frame to frame, no other
     # track to measure the shake by; it is the only candidate near its track, so it continues it.
