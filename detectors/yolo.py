@@ -256,6 +256,15 @@ class YoloDetector:
             )
         except ModelError as exc:
             raise ModelError(f"{path}: output {out.name!r}: {exc}") from exc
+        meta_names = self._meta.names
+        if self._layout is Layout.END2END and meta_names and len(meta_names) != len(self._names):
+            # [1, K, 6] carries class ids, not one score per class: only the metadata can tell
+            # that the names are too few (detections of the classes past them would be dropped)
+            raise ModelError(
+                f"{path}: detector.names gives {len(self._names)} class name(s), the model has "
+                f"{len(meta_names)} classes ({', '.join(repr(n) for n in meta_names)} in its "
+                "metadata); give one name per class, in the model's class order"
+            )
 
     def _blank_blob(self) -> np.ndarray:
         h, w = self._input_hw

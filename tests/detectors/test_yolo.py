@@ -135,6 +135,20 @@ def test_names_override_and_missing_names(tmp_path):
     assert YoloDetector(bare, names=NAMES).names == NAMES
 
 
+def test_end2end_names_must_be_as_many_as_the_metadata_lists(tmp_path):
+    # An export with NMS inside ([1, 300, 6]) carries class ids, so its shape says nothing about
+    # the number of classes: too few names dropped every detection of the classes past them.
+    raw = encode("end2end", [(0, 0.9, (50, 70, 150, 170)), (2, 0.8, (200, 190, 300, 270))])
+    path = build_constant_yolo(tmp_path / "m.onnx", "end2end", raw, (320, 320), NAMES)
+    with pytest.raises(ModelError, match=r"m\.onnx: detector\.names gives 2 class name\(s\), the model "
+                                          r"has 3 classes \('tomato', 'label', 'box'"):
+        YoloDetector(path, names=["tomato", "label"])
+    det = YoloDetector(path, names=["t", "l", "b"])
+    assert det.detect(blank((320, 320))).class_id.tolist() == [0, 2]
+    bare = build_constant_yolo(tmp_path / "bare.onnx", "end2end", raw, (320, 320), NAMES, {"names": None})
+    assert YoloDetector(bare, names=["tomato", "label", "box"]).names == NAMES
+
+
 def test_dynamic_input_uses_imgsz_from_metadata_or_argument(tmp_path):
     objects = [(0, 0.9, (50, 38, 150, 138))]
     raw = encode("v8", objects)
