@@ -84,6 +84,13 @@ def _check_first_frame(config, camera, stereo, size_wh: tuple[int, int]) -> None
         scaled_camera(camera, w, h, config, "first frame of the source, which is")
 
 
+# What each output layout of detectors.yolo_ops is, for the model line of check-config.
+_LAYOUTS = {
+    "v8": "v8, [1, 4+nc, N]: NMS in edge",
+    "v5": "v5, [1, N, 5+nc]: NMS in edge",
+    "end2end": "end2end, [1, K, 6]: chosen inside the model, no NMS in edge",
+}
+
 def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:
     """Check ``path`` as ``edge run`` would; print ``FILE: OK``, the summary and what the model
     says (exit 0, warnings on stderr), or every error (exit 2)."""
@@ -113,6 +120,10 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     names = list(detector.names)
     shown = ", ".join(names[:8]) + (f", ... ({len(names)} classes)" if len(names) > 8 else "")
     out.write(f"  model:    classes {shown}\n")
+    input_hw, layout = getattr(detector, "input_hw", None), getattr(detector, "layout", None)
+    if input_hw is not None and layout is not None:
+        out.write(f"  network:  input {input_hw[0]}x{input_hw[1]} (h x w); output layout "
+                  f"{_LAYOUTS.get(layout.value, layout.value)}\n")
     for line in calibration_notes(config) + warnings + link_warnings(config):
         err.write(f"{path}: warning: {line}\n")
     return 0

@@ -7,11 +7,12 @@ from __future__ import annotations
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
 from edge import cli
-from tests.detectors.onnx_builders import build_random_conv_yolo
+from tests.detectors.onnx_builders import build_constant_yolo, build_random_conv_yolo
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_CAMERA = REPO / "config" / "sim_camera.yaml"  # 640x480
@@ -49,6 +50,17 @@ def test_the_default_config_is_ok_and_names_the_model_classes(capsys):
     rc, out, err = _check(capsys, REPO / "config" / "default.yaml")
     assert rc == 0, err
     assert "OK" in out and "classes tomato, label, box" in out
+    assert "network:  input 448x608 (h x w); output layout v8, [1, 4+nc, N]: NMS in edge" in out
+
+
+def test_the_model_line_says_input_size_and_output_layout(tmp_path, capsys):
+    # an export with NMS inside ([1, 300, 6]) at a non-square input
+    model = build_constant_yolo(tmp_path / "nms.onnx", "end2end", np.zeros((1, 300, 6), np.float32), (384, 640),
+                                ["carton", "barcode"], {"end2end": None, "args": "{'nms': True}"})
+    rc, out, err = _check(capsys, _config(tmp_path, detector={"model": str(model)}))
+    assert rc == 0, err
+    assert "classes carton, barcode" in out
+    assert "network:  input 384x640 (h x w); output layout end2end, [1, K, 6]: chosen inside the model" in out
 
 
 def test_model_class_names_that_miss_the_ranging_classes_fail(tmp_path, capsys):
