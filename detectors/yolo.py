@@ -146,7 +146,10 @@ class YoloDetector:
         except ModelError as exc:
             raise ModelError(f"{path}: {exc}") from exc
         if self._meta.task not in (None, "detect"):
-            raise ModelError(f"{path}: task {self._meta.task!r} is not supported (only 'detect')")
+            raise ModelError(
+                f"{path}: task {self._meta.task!r} is not supported (only 'detect'): export a detection "
+                "model (yolo11n.pt, not yolo11n-seg.pt, -pose or -obb)"
+            )
 
         self._names = tuple(str(n) for n in names) if names is not None else self._meta.names
         if not self._names:
@@ -243,7 +246,8 @@ class YoloDetector:
         self._pool_next = 0
 
     def _setup_output(self, path: Path, layout) -> None:
-        out = self._session.get_outputs()[0]
+        outputs = self._session.get_outputs()
+        out = outputs[0]
         self._output_name = out.name
         shape = [_dim(d) for d in out.shape]
         if len(shape) == 3 and (shape[1] is None or shape[2] is None):
@@ -255,7 +259,12 @@ class YoloDetector:
                 input_hw=self._input_hw,
             )
         except ModelError as exc:
-            raise ModelError(f"{path}: output {out.name!r}: {exc}") from exc
+            more = ""
+            if len(outputs) > 1:
+                shapes = ", ".join(str(list(o.shape)) for o in outputs)
+                more = (f"; the model has {len(outputs)} outputs ({shapes}) where a detection model has "
+                        "one (a segmentation model's second output holds its mask prototypes)")
+            raise ModelError(f"{path}: output {out.name!r}: {exc}{more}") from exc
         meta_names = self._meta.names
         if self._layout is Layout.END2END and meta_names and len(meta_names) != len(self._names):
             # [1, K, 6] carries class ids, not one score per class: only the metadata can tell

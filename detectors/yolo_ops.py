@@ -290,18 +290,26 @@ def detect_layout(
     )
 
 
+# Rows after the box and the nc class scores of a [1, 4+nc+k, N] output of another YOLO task.
+_OTHER_TASK_ROWS = {1: "an oriented-box (OBB) model's ({nc} classes and an angle)",
+                    32: "a segmentation model's ({nc} classes and 32 mask coefficients)",
+                    51: "a pose model's ({nc} classes and 17 keypoints x 3)"}
+
+
 def _no_fit_message(dims: list[Optional[int]], nc: int) -> str:
     _, a, b = dims
     guess = ""
     if a is not None and b is not None:
         if a < b and a > 4:
             guess = f"; it looks like a YOLOv8 output with {a - 4} classes"
+            if a - 4 - nc in _OTHER_TASK_ROWS:
+                guess += ", or " + _OTHER_TASK_ROWS[a - 4 - nc].format(nc=nc) + ", which edge does not read"
         elif b > 5 and a > b:
             guess = f"; it looks like a YOLOv5 output with {b - 5} classes"
     return (
         f"output shape {_shape_text(dims)} fits no YOLO layout for {nc} classes "
         f"(v8 [1, {4 + nc}, N], v5 [1, N, {5 + nc}], end2end [1, K, 6]){guess}; "
-        "check the class names (metadata or detector.names)"
+        "check the class names (metadata or detector.names) and that it is a detection model"
     )
 
 

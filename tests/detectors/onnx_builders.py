@@ -80,6 +80,7 @@ def build_constant_yolo(
     dynamic_input: bool = False,
     dynamic_output: bool = False,
     half: bool = False,
+    second_output: Optional[np.ndarray] = None,
 ) -> Path:
     """Write an ONNX model whose single output ``output0`` always equals ``raw_output``.
 
@@ -87,7 +88,8 @@ def build_constant_yolo(
     find the layout from the shape). ``extra_meta`` adds or replaces metadata keys; a value of
     ``None`` removes the key. ``dynamic_input`` makes H and W symbolic, ``dynamic_output`` the
     output's last two dims; ``half`` makes the input and output float16 (a ``half=True``
-    export). The input is consumed (0 * max(image) is added) so onnxruntime keeps it.
+    export); ``second_output`` adds a constant ``output1`` (a segmentation model's mask
+    prototypes). The input is consumed (0 * max(image) is added) so onnxruntime keeps it.
     """
     dtype = np.float16 if half else np.float32
     elem = TensorProto.FLOAT16 if half else TensorProto.FLOAT
@@ -102,11 +104,13 @@ def build_constant_yolo(
         helper.make_node("Add", ["raw", "nothing"], ["output0"]),
     ]
     out_shape = [1, "a", "b"] if dynamic_output else list(raw.shape)
+    outputs = [helper.make_tensor_value_info("output0", elem, out_shape)]
+    if second_output is not None:
+        extra = np.ascontiguousarray(second_output, dtype=dtype)
+        nodes.append(helper.make_node("Constant", [], ["output1"], value=_array(extra, "output1_value")))
+        outputs.append(helper.make_tensor_value_info("output1", elem, list(extra.shape)))
     graph = helper.make_graph(
-        nodes,
-        "constant_yolo",
-        [_input_info(input_hw, dynamic_input, elem=elem)],
-        [helper.make_tensor_value_info("output0", elem, out_shape)],
+        nodes, "constant_yolo", [_input_info(input_hw, dynamic_input, elem=elem)], outputs
     )
     meta: dict[str, Optional[str]] = default_meta(names, input_hw, end2end=(layout == "end2end"))
     meta.update(extra_meta or {})

@@ -201,6 +201,27 @@ def test_unsupported_task_and_layout_errors(tmp_path):
         YoloDetector(build_constant_yolo(tmp_path / "v.onnx", "v8", raw, (320, 320), NAMES), layout="v5")
 
 
+
+def test_a_segmentation_pose_or_obb_export_without_task_metadata_is_named(tmp_path):
+    # [1, 4+nc+k, N]: k = 32 mask coefficients (and a second output, the mask prototypes), 51
+    # keypoint values, or 1 angle after the class scores
+    seg = build_constant_yolo(tmp_path / "seg.onnx", "v8", np.zeros((1, 4 + 3 + 32, 40), np.float32), (320, 320),
+                              NAMES, {"task": None}, second_output=np.zeros((1, 32, 80, 80), np.float32))
+    with pytest.raises(ModelError, match=r"seg\.onnx: .*or a segmentation model's \(3 classes and 32 mask "
+                                          r"coefficients\), which edge does not read.*the model has 2 outputs "
+                                          r"\(\[1, 39, 40\], \[1, 32, 80, 80\]\) where a detection model has one"):
+        YoloDetector(seg)
+    for rows, what in ((51, "a pose model's"), (1, r"an oriented-box \(OBB\) model's")):
+        path = build_constant_yolo(tmp_path / f"m{rows}.onnx", "v8", np.zeros((1, 4 + 3 + rows, 2100), np.float32),
+                                   (320, 320), NAMES, {"task": None})
+        with pytest.raises(ModelError, match=f"YOLOv8 output with {3 + rows} classes, or {what}"):
+            YoloDetector(path)
+    pose = build_constant_yolo(tmp_path / "p.onnx", "v8", np.zeros((1, 56, 2100), np.float32), (320, 320),
+                               ("person",), {"task": "pose"})
+    with pytest.raises(ModelError, match=r"task 'pose' is not supported \(only 'detect'\): export a detection model"):
+        YoloDetector(pose)
+
+
 def test_bad_metadata_names_the_file(tmp_path):
     path = build_constant_yolo(tmp_path / "m.onnx", "v8", encode("v8", []), (320, 320), NAMES,
                                {"names": "{0: tomato}"})
