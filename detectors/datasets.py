@@ -297,7 +297,7 @@ def load_yolo_folder(
         if not txt.is_file():
             unlabelled.append(txt)
         try:
-            out.append(_yolo_image(folder, img, txt, ignore_dir, sources, num_classes, image_sizes_wh))
+            out.append(_yolo_image(folder, img, txt, ignore_dir, sources, num_classes, image_sizes_wh, class_names))
         except DatasetError as exc:  # every bad file of the folder in one report, not one a run
             problems.append(str(exc))
     if problems:
@@ -316,7 +316,7 @@ _MAX_PROBLEMS = 20  # bad label files listed at most in one report
 
 
 def _yolo_image(folder: Path, img: Path, txt: Path, ignore_dir: Optional[Path], sources, num_classes,
-                image_sizes_wh) -> LabelledImage:
+                image_sizes_wh, class_names: Optional[Sequence[str]] = None) -> LabelledImage:
     """One image of :func:`load_yolo_folder` with its labels, ignore boxes and source."""
     annotated, source = None, ""
     if sources is not None:
@@ -337,9 +337,20 @@ def _yolo_image(folder: Path, img: Path, txt: Path, ignore_dir: Optional[Path], 
     if annotated is not None:
         stray = sorted(set(boxes[1].tolist()) - annotated)
         if stray:
-            raise DatasetError(f"{txt}: class id {stray[0]} is not one that source {source!r} "
-                               f"annotates in {folder / SOURCES_FILE}")
+            raise DatasetError(f"{txt}: class id {stray[0]} is not one that source {source!r} annotates in "
+                               f"{folder / SOURCES_FILE}{_named(stray[0], annotated, class_names)}")
     return LabelledImage(img, *boxes, *ignored, annotated=annotated, source=source)
+
+
+def _named(class_id: int, annotated, class_names: Optional[Sequence[str]]) -> str:
+    """What the stray class id of a label file stands for: the ids must follow the class order the
+    folder is read with (a model's, for evaluation), not another data set's."""
+    names = list(class_names if class_names is not None else DEFAULT_CLASS_NAMES)
+    if not 0 <= class_id < len(names):
+        return ""
+    wanted = ", ".join(f"{names[i]!r} ({i})" for i in sorted(annotated) if i < len(names))
+    return (f": in the class order {', '.join(names)} it is {names[class_id]!r}, and the source annotates "
+            f"{wanted}; the label files' class ids must follow that order")
 
 
 def load_folder(

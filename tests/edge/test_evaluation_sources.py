@@ -134,6 +134,12 @@ def test_sources_json_errors_name_the_file_and_the_entry(tmp_path: Path) -> None
     folder = _yolo_folder(tmp_path / "e", {"bc_": ["label"]}, {"bc_1": [(2, 20, 20, 60, 40)]})
     with pytest.raises(DatasetError, match="class id 2 is not one that source 'bc_' annotates"):
         load_yolo_folder(folder, 3)
+    # read in another class order (a model's: box, tomato, label), the ids are said by name
+    with pytest.raises(DatasetError, match=r"class id 1 is not one that source 'bc_' annotates in .*sources\.json: "
+                                           r"in the class order box, tomato, label it is 'tomato', and the source "
+                                           r"annotates 'label' \(2\)"):
+        load_yolo_folder(_yolo_folder(tmp_path / "o", {"bc_": ["label"]}, {"bc_1": [(1, 20, 20, 60, 40)]}), 3,
+                         class_names=["box", "tomato", "label"])
     (folder / "sources.json").unlink()
     (folder / "sources.json").mkdir()  # a folder where the file should be: said, not skipped
     with pytest.raises(DatasetError, match="cannot read as JSON"):
