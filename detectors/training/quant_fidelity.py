@@ -90,6 +90,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         images = [p for p in drawn if p not in calibrated][: args.n * len(args.images)]
     except QuantizeError as exc:
         ap.exit(2, f"quant_fidelity: {exc}\n")
+    if not images:
+        ap.exit(2, f"quant_fidelity: no images to compare on: every image of {', '.join(map(str, args.images))} "
+                   f"is among the {CALIBRATION_N} that quantize calibrates on by default, and those are left out; "
+                   "give more training images or another training folder\n")
     print(f"{len(images)} images; detections at confidence >= {CONFIDENCE}, matched at IoU >= {MATCH_IOU}")
     for q, f in zip(args.quantized, compare(args.float_model, args.quantized, images)):
         print(f"{q}: F1 against the float model {f.f1:.4f} (float {f.n_float}, quantized {f.n_quantized}, "
