@@ -102,10 +102,13 @@ def decode_nodes(graph, model_path: Path) -> list[str]:
     """Names of the nodes after the network (the box decoding) in ``graph`` (of ``model_path``):
     in a file from ``detectors.training.export`` every node outside ``NETWORK_PREFIX``; in another
     exporter's file (Ultralytics, YOLOv5) every node downstream of the network's last learned
-    convolutions (:func:`head_decode_nodes`)."""
-    if any(n.op_type == "Conv" and n.name.startswith(NETWORK_PREFIX) for n in graph.node):
-        return [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
+    convolutions (:func:`head_decode_nodes`). An Ultralytics export with NMS inside names its whole
+    model ``/model/model.N/...``, decoding included: the prefix tells only where the decoding
+    found by structure lies outside it."""
     nodes = head_decode_nodes(graph)
+    if any(n.op_type == "Conv" and n.name.startswith(NETWORK_PREFIX) for n in graph.node) and not any(
+            n.name.startswith(NETWORK_PREFIX) for n in nodes):
+        return [n.name for n in graph.node if not n.name.startswith(NETWORK_PREFIX)]
     if not nodes:
         raise QuantizeError(f"{model_path}: no box decoding found after the network's last convolutions: "
                             "not a YOLO detection model")
