@@ -135,6 +135,20 @@ def test_names_override_and_missing_names(tmp_path):
     assert YoloDetector(bare, names=NAMES).names == NAMES
 
 
+def test_end2end_names_must_be_as_many_as_the_metadata_lists(tmp_path):
+    # An export with NMS inside ([1, 300, 6]) carries class ids, so its shape says nothing about
+    # the number of classes: too few names dropped every detection of the classes past them.
+    raw = encode("end2end", [(0, 0.9, (50, 70, 150, 170)), (2, 0.8, (200, 190, 300, 270))])
+    path = build_constant_yolo(tmp_path / "m.onnx", "end2end", raw, (320, 320), NAMES)
+    with pytest.raises(ModelError, match=r"m\.onnx: detector\.names gives 2 class name\(s\), the model "
+                                          r"has 3 classes \('tomato', 'label', 'box'"):
+        YoloDetector(path, names=["tomato", "label"])
+    det = YoloDetector(path, names=["t", "l", "b"])
+    assert det.detect(blank((320, 320))).class_id.tolist() == [0, 2]
+    bare = build_constant_yolo(tmp_path / "bare.onnx", "end2end", raw, (320, 320), NAMES, {"names": None})
+    assert YoloDetector(bare, names=["tomato", "label", "box"]).names == NAMES
+
+
 def test_dynamic_input_uses_imgsz_from_metadata_or_argument(tmp_path):
     objects = [(0, 0.9, (50, 38, 150, 138))]
     raw = encode("v8", objects)
@@ -185,6 +199,27 @@ def test_unsupported_task_and_layout_errors(tmp_path):
         YoloDetector(odd)
     with pytest.raises(ModelError, match="does not fit the configured layout 'v5'"):
         YoloDetector(build_constant_yolo(tmp_path / "v.onnx", "v8", raw, (320, 320), NAMES), layout="v5")
+
+
+
+def test_a_segmentation_pose_or_obb_export_without_task_metadata_is_named(tmp_path):
+    # [1, 4+nc+k, N]: k = 32 mask coefficients (and a second output, the mask prototypes), 51
+    # keypoint values, or 1 angle after the class scores
+    seg = build_constant_yolo(tmp_path / "seg.onnx", "v8", np.zeros((1, 4 + 3 + 32, 40), np.float32), (320, 320),
+                              NAMES, {"task": None}, second_output=np.zeros((1, 32, 80, 80), np.float32))
+    with pytest.raises(ModelError, match=r"seg\.onnx: .*or a segmentation model's \(3 classes and 32 mask "
+                                          r"coefficients\), which edge does not read.*the model has 2 outputs "
+                                          r"\(\[1, 39, 40\], \[1, 32, 80, 80\]\) where a detection model has one"):
+        YoloDetector(seg)
+    for rows, what in ((51, "a pose model's"), (1, r"an oriented-box \(OBB\) model's")):
+        path = build_constant_yolo(tmp_path / f"m{rows}.onnx", "v8", np.zeros((1, 4 + 3 + rows, 2100), np.float32),
+                                   (320, 320), NAMES, {"task": None})
+        with pytest.raises(ModelError, match=f"YOLOv8 output with {3 + rows} classes, or {what}"):
+            YoloDetector(path)
+    pose = build_constant_yolo(tmp_path / "p.onnx", "v8", np.zeros((1, 56, 2100), np.float32), (320, 320),
+                               ("person",), {"task": "pose"})
+    with pytest.raises(ModelError, match=r"task 'pose' is not supported \(only 'detect'\): export a detection model"):
+        YoloDetector(pose)
 
 
 def test_bad_metadata_names_the_file(tmp_path):
