@@ -305,15 +305,25 @@ def quantize_model(model_path: Path, out_path: Path, images: Sequence[Path], cal
         quant_pre_process(str(model_path), str(pre), skip_symbolic_shape=True)
         _name_nodes(pre)
         keep_float = float_nodes(pre, shown=model_path)
-        quantize_static(
-            str(pre), str(out_path), Reader(),
-            quant_format=QuantFormat.QDQ, per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-            calibrate_method=CalibrationMethod.Percentile if calibrate == "percentile" else CalibrationMethod.MinMax,
-            extra_options={"CalibPercentile": PERCENTILE, "CalibTensorRangeSymmetric": True}
-            if calibrate == "percentile" else {},
-            nodes_to_exclude=keep_float,
-        )
+        try:
+            quantize_static(
+                str(pre), str(out_path), Reader(),
+                quant_format=QuantFormat.QDQ, per_channel=True,
+                activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                calibrate_method=CalibrationMethod.Percentile if calibrate == "percentile" else CalibrationMethod.MinMax,
+                extra_options={"CalibPercentile": PERCENTILE, "CalibTensorRangeSymmetric": True}
+                if calibrate == "percentile" else {},
+                nodes_to_exclude=keep_float,
+            )
+        except ValueError as exc:
+            # onnxruntime's calibrator stacks each tensor over the calibration images; the tensors
+            # after an NMS inside the model change size from image to image
+            nms = any(n.op_type == "NonMaxSuppression" for n in src.graph.node)
+            hint = ("it holds an NMS (an export with nms=True), whose outputs change size from image to "
+                    "image: quantize an export without it (edge runs the NMS), or run this one in float"
+                    if nms else "onnxruntime's calibration could not combine a tensor over the images")
+            raise QuantizeError(f"{model_path}: cannot be quantized: {hint} ({type(exc).__name__}: "
+                                f"{str(exc)[:160]})") from None
     meta = {p.key: p.value for p in src.metadata_props}
     ranges = (f"the {PERCENTILE:g}th percentile of |x| (within min/max)" if calibrate == "percentile" else "min/max")
     meta["quantization"] = (f"int8 static (onnxruntime QDQ): weights int8 per channel, activations uint8, "
