@@ -58,7 +58,7 @@ def check_source(config, camera, mount, stereo=None) -> list[str]:
     missing = [d for d in devices if re.fullmatch(r"/dev/video\d+", d) and not Path(d).exists()]
     if missing:
         return [f"source: {d} does not exist now (plug in the camera and check its udev rule; "
-                "`edge run` waits for it, unless service.wait_for_camera is false)" for d in missing]
+                "`edge run` waits for it, unless service.wait_for_camera is false or --frames is given)" for d in missing]
     size = probe_source(build_source(config, camera, mount))
     if size is not None:
         _check_first_frame(config, camera, stereo, size)

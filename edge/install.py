@@ -375,8 +375,11 @@ def _cmd_install(args) -> int:
     )
     for f in report.files:
         print(f"wrote {f}")
-    for s in report.skipped:
-        print(f"skipped: {s}")
+    for s in report.skipped:  # a warning is a problem to fix, not a step left out: it goes to stderr
+        if s.startswith("warning: "):
+            print(f"edge service install: {s}", file=sys.stderr)
+        else:
+            print(f"skipped: {s}")
     if not args.enable:
         print("next: sudo systemctl daemon-reload && sudo systemctl enable --now edge.service; "
               "logs: journalctl -u edge -f")

@@ -48,9 +48,11 @@ ALLOWED = {
 
 
 def _files() -> list[str]:
+    """The repository's files (git's index: what is committed or staged, not a user's scratch
+    files in the checkout), or every file under it outside git."""
     try:
         out = subprocess.run(
-            ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+            ["git", "ls-files", "--cached"],
             cwd=ROOT, capture_output=True, text=True, check=True,
         ).stdout.split("\n")
         files = [f for f in out if f and (ROOT / f).is_file()]

@@ -12,14 +12,16 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import TYPE_CHECKING, Iterator, Sequence
 
 import cv2
 import numpy as np
-import torch
 
 from detectors.datasets import DatasetError, LabelledImage
 from detectors.training import augment as A
+
+if TYPE_CHECKING:  # torch is imported where a batch is made: the rest serves without it (tests, tools)
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +142,8 @@ def paste_crops_of(images: Sequence[CachedImage], class_id: int, min_side_px: fl
 
 def to_tensor_batch(samples: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:
     """BGR uint8 images -> float RGB 0..1 ``[B,3,H,W]``; targets ``[T,6]`` (img, cls, x1, y1, x2, y2)."""
+    import torch
+
     imgs = np.stack([s[0][:, :, ::-1] for s in samples]).transpose(0, 3, 1, 2)
     x = torch.from_numpy(np.ascontiguousarray(imgs)).float().div_(255.0)
     rows = [np.concatenate([np.full((len(c), 1), i, np.float32), c[:, None].astype(np.float32), b], 1)

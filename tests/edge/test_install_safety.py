@@ -280,7 +280,9 @@ def test_a_kept_config_that_others_may_write_is_reported_and_one_that_does_not_r
     kept = root / "etc/edgerange/config.yaml"
     kept.chmod(0o666)
     assert install(root) == 0
-    assert "writable by others than its owner (mode 0666)" in capsys.readouterr().out
+    cap = capsys.readouterr()  # a warning goes to stderr, not among the steps skipped
+    assert "edge service install: warning:" in cap.err and "writable by others than its owner (mode 0666)" in cap.err
+    assert "writable by others" not in cap.out
     kept.write_bytes(b"link: {url: [\n\xff")
     assert install(root) == 2
     assert f"{kept}: the config kept there does not read" in capsys.readouterr().err
