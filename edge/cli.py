@@ -309,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the right image(s) of stereo pairs, one per left image (needs camera.stereo)")
     m.add_argument("--json", action="store_true")
     m.add_argument("--hfov-deg", type=float, default=None, metavar="DEG",
-                   help="range with a nominal camera of this horizontal field of view (no calibration "
+                   help="range with a nominal camera of this field of view across the image's long side (a data sheet's horizontal figure; no calibration "
                         "needed; a larger sigma). Without it: the --config calibration where it fits the "
                         "image, else the focal length in the photo's EXIF, else range unknown (uncalibrated)")
     m.add_argument("--render", metavar="DIR", default=None, help="write each image annotated with its targets into DIR (PNG)")

@@ -2,7 +2,8 @@
 
 Which camera ranges an image, first match wins:
 
-1. ``--hfov-deg``: a nominal pinhole camera of that horizontal field of view (no distortion);
+1. ``--hfov-deg``: a nominal pinhole camera of that field of view across the image's long side (a
+   data sheet's horizontal figure, also for a portrait photo; no distortion);
 2. the calibration of ``--config`` (``camera.intrinsics``, scaled to the image) when it fits;
 3. the focal length in the photo's EXIF (:mod:`edge.exif`), a nominal camera;
 4. none: the detections are reported with range unknown and status ``uncalibrated``, and the
@@ -24,6 +25,8 @@ import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence, TextIO
+
+import numpy as np
 
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError, ConfigError, EdgeError
@@ -94,8 +97,12 @@ class CameraChooser:
         from edge.exif import read_exif_focal
 
         if self.hfov_deg is not None:
-            return ImageCamera("nominal", CameraModel.from_fov(width, height, self.hfov_deg),
-                               f"--hfov-deg {self.hfov_deg:g}", FOCAL_SIGMA_REL_HFOV)
+            # a data sheet's field of view is across the sensor's long side: a portrait photo's
+            # camera was held turned, its horizontal field is the short side's
+            fx = (max(width, height) / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+            K = np.array([[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+            return ImageCamera("nominal", CameraModel(K, np.zeros(0), (width, height)),
+                               f"--hfov-deg {self.hfov_deg:g} across the long side", FOCAL_SIGMA_REL_HFOV)
         why = "no calibration for these photos"
         if self.configured is not None:
             try:

@@ -63,6 +63,24 @@ def test_no_config_no_camera_reports_detections_with_range_unknown(tmp_path, cap
     assert "--hfov-deg" in err and "edge calibrate focal" in err
 
 
+def test_hfov_deg_is_the_field_of_view_across_the_long_side_also_for_a_portrait_photo(tmp_path, capsys):
+    # a data sheet's 70 deg is across the sensor's long side; a portrait photo (the camera held
+    # turned) is ranged with the same focal length as the landscape one, not 4/3 times shorter
+    hfov = 70.0
+    fx = 320 / math.tan(math.radians(hfov / 2))
+    image, tomato = _render_tomato(_pinhole(640, 480, fx))
+    land, port = tmp_path / "land.png", tmp_path / "port.png"
+    cv2.imwrite(str(land), image)
+    cv2.imwrite(str(port), cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE))
+    x1, y1, x2, y2 = tomato.box_xyxy
+    turned = [{"class": "tomato", "box_xyxy": [480 - y2, x1, 480 - y1, x2]}]  # the same box, rotated
+    (a,), _ = _json_lines(capsys, ["measure", str(land), "--boxes", str(_boxes(tmp_path, tomato)), "--json",
+                                   "--hfov-deg", str(hfov)])
+    (b,), _ = _json_lines(capsys, ["measure", str(port), "--boxes", json.dumps(turned), "--json", "--hfov-deg", str(hfov)])
+    assert a["camera"]["fx_px"] == pytest.approx(fx, abs=0.01) and b["camera"]["fx_px"] == pytest.approx(fx, abs=0.01)
+    assert b["targets"][0]["range_m"] == pytest.approx(a["targets"][0]["range_m"], rel=0.01)
+
+
 def test_hfov_deg_ranges_with_a_nominal_camera_and_a_larger_sigma(tmp_path, capsys):
     w, h, hfov = 640, 480, 70.0
     image, tomato = _render_tomato(_pinhole(w, h, w / 2 / math.tan(math.radians(hfov / 2))))
