@@ -308,15 +308,21 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
         cam = chooser.for_image(path, w, h)
         dets = boxes if detector is None else detector.detect(frame.image)
         targets = _uncalibrated(dets)
+        # a photo turned against the calibration (portrait against landscape) was taken with the
+        # camera turned: the config's mount pose is not its camera's
+        turned = given and configured is not None and cam.kind != "calibrated" and \
+            (w > h) != (configured.image_size_wh[0] > configured.image_size_wh[1])
+        if turned:
+            cam = replace(cam, how=cam.how + "; turned against the calibration, so without the config's mount pose")
         if cam.camera is not None:
-            key = (cam.kind, float(cam.camera.fx), w, h)
+            key = (cam.kind, float(cam.camera.fx), w, h, turned)
             rangers = caches.get(key)
             if rangers is None:
-                rangers = caches[key] = RangerCache(config, cam.camera, mount, stereo)
+                rangers = caches[key] = RangerCache(_mount_free(config) if turned else config, cam.camera, mount, stereo)
             pipe = Pipeline(None, detector, rangers, mount, None, None, heartbeat_hz=0)
             try:
                 targets = [_with_focal_sigma(t, cam.focal_sigma_rel) for t in pipe.range_detections(dets, frame)]
-                if not given:  # no mount pose: a position in the robot frame would be made up
+                if not given or turned:  # no mount pose: a position in the robot frame would be made up
                     targets = [replace(t, xyz_robot_m=None) for t in targets]
             except CalibrationError as exc:
                 cam = ImageCamera("uncalibrated", None, str(exc))

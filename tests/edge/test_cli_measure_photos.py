@@ -196,3 +196,36 @@ def _one_box(tmp_path):
     p = tmp_path / "boxes.json"
     p.write_text(json.dumps([{"class": "tomato", "box_xyxy": [100, 100, 140, 140]}]))
     return p
+
+
+def test_a_photo_turned_against_the_calibration_is_ranged_without_the_config_mount(tmp_path, capsys):
+    # a portrait photo beside a landscape calibration was taken with the camera held turned (90 deg
+    # of roll): the config's mount pose is not its camera's, so ground_plane (which rests on it) gives
+    # no range and no robot-frame position is made up; known_size needs no mount and still ranges
+    sim_cam = CameraModel.from_yaml(REPO / "config" / "sim_camera.yaml")
+    image, tomato = _render_tomato(sim_cam)
+    land, port = tmp_path / "land.png", tmp_path / "port.png"
+    cv2.imwrite(str(land), image)
+    cv2.imwrite(str(port), cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE))
+    x1, y1, x2, y2 = tomato.box_xyxy
+    cfg = tmp_path / "robot.yaml"
+    cfg.write_text(yaml.safe_dump({
+        "source": {"url": "/dev/video0"}, "camera": {"intrinsics": str(REPO / "config" / "sim_camera.yaml"),
+                                                     "mount": {"z_m": MOUNT.z_m, "pitch_deg": MOUNT.pitch_deg}},
+        "detector": {"names": ["tomato", "label", "box"]},
+        "ranging": {"tomato": {"method": "known_size", "shape": "sphere", "width_m": DEFAULT_TOMATO_M},
+                    "box": {"method": "ground_plane"}}}))
+    floor = {"class": "box", "box_xyxy": [300, 380, 340, 420]}  # a box standing on the floor, low in the image
+    args = ["--json", "--hfov-deg", "70", "--config", str(cfg)]
+    (a,), _ = _json_lines(capsys, ["measure", str(land), "--boxes", json.dumps(
+        [{"class": "tomato", "box_xyxy": [x1, y1, x2, y2]}, floor]), *args])
+    turned_floor = {"class": "box", "box_xyxy": [480 - 420, 300, 480 - 380, 340]}
+    (b,), _ = _json_lines(capsys, ["measure", str(port), "--boxes", json.dumps(
+        [{"class": "tomato", "box_xyxy": [480 - y2, x1, 480 - y1, x2]}, turned_floor]), *args])
+    by_class = lambda res: {t["class"]: t for t in res["targets"]}  # noqa: E731
+    la, pb = by_class(a), by_class(b)
+    assert la["box"]["status"] == "ok" and la["box"]["xyz_robot_m"] is not None  # landscape: the mount applies
+    assert pb["box"]["range_m"] is None and pb["box"]["status"] == "no_ranging_configured"
+    assert pb["tomato"]["status"] == "ok" and pb["tomato"]["xyz_robot_m"] is None
+    assert pb["tomato"]["range_m"] == pytest.approx(la["tomato"]["range_m"], rel=0.02)
+    assert "turned against the calibration" in b["camera"]["how"]
