@@ -37,6 +37,8 @@ ranging:
   box:
     method: ground_plane
     sigma_px: 2.0    # the bottom edge of a box on a shiny floor is blurred by reflections
+    max_range_m: 20  # an aisle's length: a contact point farther than this is no floor box (a box
+                     # on a shelf seen as if it stood on the floor) and gets no range (above_horizon)
   label:
     method: known_size
     shape: plate
