@@ -350,9 +350,9 @@ def build_app(config: Config, *, source_fps: Optional[float] = None, link_overri
     ``wait_for_camera``, a camera that is not there yet (:func:`camera_may_come`) is not an
     error: the app comes without a source, ``camera_wait`` saying why, for the caller to keep
     trying."""
-    from edge.config_files import calibration_notes
+    from edge.config_files import calibration_notes, simulated_source_note
 
-    for note in calibration_notes(config):
+    for note in calibration_notes(config) + [n for n in (simulated_source_note(config),) if n]:
         log.warning("%s", note)
     mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)

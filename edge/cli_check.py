@@ -96,7 +96,7 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     says (exit 0, warnings on stderr), or every error (exit 2)."""
     from edge.app import prepare_stages
     from edge.config import config_summary, load_config
-    from edge.config_files import calibration_notes
+    from edge.config_files import calibration_notes, simulated_source_note
 
     out = out if out is not None else sys.stdout
     err = err if err is not None else sys.stderr
@@ -124,6 +124,7 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     if input_hw is not None and layout is not None:
         out.write(f"  network:  input {input_hw[0]}x{input_hw[1]} (h x w); output layout "
                   f"{_LAYOUTS.get(layout.value, layout.value)}\n")
-    for line in calibration_notes(config) + warnings + link_warnings(config):
+    sim = [n for n in (simulated_source_note(config),) if n]
+    for line in calibration_notes(config) + sim + warnings + link_warnings(config):
         err.write(f"{path}: warning: {line}\n")
     return 0

@@ -343,3 +343,15 @@ def test_a_calibration_beside_rectified_input_is_not_held_to_the_source_size(tmp
                                                          "calibration": str(stereo)}})
     rc, _, err = _check(capsys, cfg)
     assert "is not the size camera.stereo.calibration" not in err, err
+
+
+def test_the_simulator_feeding_a_real_controller_is_a_warning(tmp_path, capsys):
+    # a robot config that lost its source section runs the simulator: its controller would steer
+    # on simulated targets; fine on a bench (it is a warning), never silent
+    p = tmp_path / "robot.yaml"
+    p.write_text(yaml.safe_dump({"link": {"url": "socket://127.0.0.1:5760"}}))
+    rc, _out, err = _check(capsys, p)
+    assert rc == 0 and "is the simulator and link.url is socket://127.0.0.1:5760" in err
+    p.write_text(yaml.safe_dump({"link": {"url": "loop://"}}))  # the in-memory port: nothing is steered
+    rc, _out, err = _check(capsys, p)
+    assert rc == 0 and "is the simulator" not in err
