@@ -91,6 +91,26 @@ _LAYOUTS = {
     "end2end": "end2end, [1, K, 6]: chosen inside the model, no NMS in edge",
 }
 
+# Sizes and heights past these are almost surely written in millimetres or centimetres (25 for a
+# 25 mm label, 45 for a camera 45 cm up): the config's lengths are metres.
+_SLIP_SIZE_M, _SLIP_HEIGHT_M = 20.0, 10.0
+
+
+def unit_slips(config) -> list[str]:
+    """Warnings for lengths no robot's object or camera has in metres: an object larger than
+    ``_SLIP_SIZE_M`` on a side, a camera higher than ``_SLIP_HEIGHT_M`` above the floor."""
+    found = []
+    for name, entry in config.ranging.items():
+        for key in ("width_m", "height_m", "depth_m"):
+            v = getattr(entry, key, None)
+            if v is not None and v > _SLIP_SIZE_M:
+                found.append(f"ranging.{name}.{key}: {v:g} m; lengths are in metres (0.025 for 25 mm)")
+    z = config.camera.mount.z_m
+    if z > _SLIP_HEIGHT_M:
+        found.append(f"camera.mount.z_m: the camera {z:g} m above the floor; lengths are in metres (0.45 for 45 cm)")
+    return found
+
+
 def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:
     """Check ``path`` as ``edge run`` would; print ``FILE: OK``, the summary and what the model
     says (exit 0, warnings on stderr), or every error (exit 2)."""
@@ -125,6 +145,6 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
         out.write(f"  network:  input {input_hw[0]}x{input_hw[1]} (h x w); output layout "
                   f"{_LAYOUTS.get(layout.value, layout.value)}\n")
     sim = [n for n in (simulated_source_note(config),) if n]
-    for line in calibration_notes(config) + sim + warnings + link_warnings(config):
+    for line in calibration_notes(config) + sim + unit_slips(config) + warnings + link_warnings(config):
         err.write(f"{path}: warning: {line}\n")
     return 0
