@@ -358,10 +358,10 @@ def test_the_simulator_feeding_a_real_controller_is_a_warning(tmp_path, capsys):
 
 
 def test_lengths_written_in_millimetres_or_centimetres_are_warned_about(tmp_path, capsys):
-    p = _config(tmp_path, ranging={"box": {"method": "known_size", "width_m": 400, "height_m": 0.3}},
+    p = _config(tmp_path, ranging={"box": {"method": "known_size", "width_m": 90, "height_m": 0.3}},
                 camera={"mount": {"z_m": 45}})
     rc, _out, err = _check(capsys, p)
-    assert rc == 0 and "ranging.box.width_m: 400 m; lengths are in metres" in err
+    assert rc == 0 and "ranging.box.width_m: 90 m; lengths are in metres" in err
     assert "camera.mount.z_m: the camera 45 m above the floor" in err and "height_m" not in err
     p = _config(tmp_path, ranging={"box": {"method": "known_size", "width_m": 0.4, "height_m": 0.3}},
                 camera={"mount": {"z_m": 0.45}})
