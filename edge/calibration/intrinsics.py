@@ -15,6 +15,7 @@ with the diagnostics beside it.
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional, Sequence
@@ -122,9 +123,17 @@ class IntrinsicsResult:
 def _check_enough(views: Sequence[BoardView], rejected: Sequence[RejectedView], what: str) -> None:
     if len(views) < MIN_VIEWS:
         why = "; ".join(f"{r.name}: {r.reason}" for r in rejected[:8])
+        hint = ""
+        sizes = {m.groups() for m in (re.fullmatch(r"board not found \((\d+)x(\d+) inner corners\)", r.reason)
+                                      for r in rejected) if m}
+        if not views and len(sizes) == 1 and all(r.reason.startswith("board not found (") for r in rejected):
+            # the usual slip: the squares counted instead of the inner corners between them
+            c, r = (int(v) for v in sizes.pop())
+            hint = (f". --board counts the inner corners, where four squares meet: a board of {c}x{r} squares "
+                    f"is --board {c - 1}x{r - 1}")
         raise CalibrationError(
             f"{what}: the board was usable in {len(views)} image(s), at least {MIN_VIEWS} are needed"
-            + (f" ({why})" if why else "")
+            + (f" ({why})" if why else "") + hint
         )
 
 

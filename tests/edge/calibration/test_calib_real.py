@@ -147,3 +147,18 @@ def test_mixed_left_right_names_are_warned_about(names, mixed):
     if mixed:
         assert w.startswith("the images mix left* and right* files") and "one calibration needs one camera's images" in w
 
+
+
+def test_squares_counted_instead_of_inner_corners_are_named_with_the_board_to_give(sample_files):
+    # the shared board has 10 x 7 squares, 9 x 6 inner corners: --board 10x7 finds it nowhere,
+    # and the error says what --board counts and what to give
+    from edge.calibration.chessboard import Board
+    from edge.calibration.intrinsics import calibrate_intrinsics
+    from edge.errors import CalibrationError
+
+    with pytest.raises(CalibrationError) as exc:
+        calibrate_intrinsics(sample_files[0][:4], Board(10, 7, 0.025))
+    assert "--board counts the inner corners" in str(exc.value) and "is --board 9x6" in str(exc.value)
+    with pytest.raises(CalibrationError) as exc:  # too few images of the right board: no such hint
+        calibrate_intrinsics(sample_files[0][:2], Board(9, 6, 0.025))
+    assert "inner corners, where" not in str(exc.value)
