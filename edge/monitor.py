@@ -64,6 +64,17 @@ def format_packet(packet: Union[TargetsPacket, HeartbeatPacket], class_names: Se
             f"latency={latency} dropped={packet.dropped_frames}")
 
 
+# Bytes without a single packet after which the protocol is named as the likely cause (a few
+# packets' worth of any of the formats).
+_HINT_AFTER_BYTES = 1024
+
+
+def _protocol_hint(received: int, protocol: str) -> str:
+    others = ", ".join(p for p in PROTOCOLS if p != protocol)
+    return (f"# {received} bytes arrived but no {protocol} packet: does the sender use another protocol "
+            f"(--protocol {others.replace(', ', ' or ')})?\n")
+
+
 def _summary(wire: WireFormat, splitter: StreamDecoder) -> str:
     detail = " ".join(f"{label}={getattr(splitter, attr)}" for label, attr in wire.counters)
     return (f"# {splitter.packets} packets, {splitter.errors} bad ({detail}), "
@@ -100,6 +111,7 @@ def monitor(
     splitter = wire.decoder()
     deadline = None if timeout_s is None else time.monotonic() + float(timeout_s)
     printed = received = 0
+    hinted = False
     link = link_factory(url, baudrate=baudrate)
     try:
         while max_packets is None or printed < max_packets:
@@ -113,16 +125,18 @@ def monitor(
                 printed += 1
                 if max_packets is not None and printed >= max_packets:
                     break
+            if not hinted and received >= _HINT_AFTER_BYTES and not splitter.packets:
+                # said while it runs: a monitor left running without a timeout would never say it
+                out.write(_protocol_hint(received, protocol))
+                hinted = True
             out.flush()
     except KeyboardInterrupt:
         pass
     finally:
         link.close()
     out.write(_summary(wire, splitter) + "\n")
-    if received and not splitter.packets:
-        others = ", ".join(p for p in PROTOCOLS if p != protocol)
-        out.write(f"# {received} bytes arrived but no {protocol} packet: does the sender use another protocol "
-                  f"(--protocol {others.replace(', ', ' or ')})?\n")
+    if received and not splitter.packets and not hinted:
+        out.write(_protocol_hint(received, protocol))
     out.flush()
     if splitter.errors:
         return 1

@@ -121,6 +121,25 @@ def test_monitor_on_the_wrong_protocol_says_bytes_came_but_no_packet():
     last = out.getvalue().splitlines()[-1]
     assert last.startswith("# 90 bytes arrived but no binary packet: does the sender use another protocol") and "text" in last
 
+    # a monitor left running (no timeout, no packet limit) says it as soon as a few packets' worth
+    # of bytes came without one, not only when it stops
+    class Endless(Feed):
+        def __init__(self, url, baudrate):
+            self.lines = 0
+
+        def read(self, n, timeout_s):
+            self.lines += 1
+            if self.lines > 200:
+                raise KeyboardInterrupt  # the user's Ctrl-C, long after the hint
+            return b"$HB,8,1500,15,14.9,42,3*1A2B\r\n"
+
+    out = io.StringIO()
+    monitor("loop://", out, protocol="binary", link_factory=Endless)
+    lines = out.getvalue().splitlines()
+    hint = next(i for i, line in enumerate(lines) if "no binary packet" in line)
+    assert hint < len(lines) - 1 and sum("no binary packet" in line for line in lines) == 1
+    assert "1050 bytes arrived" in lines[hint]  # said after 35 lines (1 KiB), not at the 200th
+
     class Good(Feed):
         def __init__(self, url, baudrate):
             self.chunks = [encode_heartbeat(8, 1500, 0b1111, 14.9, 42, 3)]
