@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Optional, TextIO
 
-from edge.errors import CalibrationError, EdgeError
+from edge.errors import CalibrationError, ConfigError, EdgeError
 
 def link_warnings(config) -> list[str]:
     """Warnings about the link that do not stop ``run``: a serial device that is not there now."""
@@ -111,6 +111,28 @@ def unit_slips(config) -> list[str]:
     return found
 
 
+def _class_problems_beside(path) -> list[str]:
+    """For a config that fails its schema: its ``ranging`` classes that the model it names (or
+    the bundled one) does not have, where ``detector.names`` does not give them (the schema checks
+    those). Anything unreadable gives nothing: the schema errors already say it."""
+    import yaml
+
+    from detectors.yolo import YoloDetector, bundled_model_path
+
+    try:
+        raw = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+        ranging, det = raw.get("ranging") or {}, raw.get("detector") or {}
+        if not isinstance(ranging, dict) or not isinstance(det, dict) or det.get("names") is not None or not ranging:
+            return []
+        model = det.get("model")
+        model_path = bundled_model_path() if model is None else Path(path).parent / Path(str(model)).expanduser()
+        names = list(YoloDetector(model_path, threads=1).names)
+    except Exception:  # noqa: BLE001 - only extra detail for a config already refused
+        return []
+    missing = [str(n) for n in ranging if str(n) not in names]
+    return [f"ranging: classes {missing} are not in the model's classes {names}"] if missing else []
+
+
 def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:
     """Check ``path`` as ``edge run`` would; print ``FILE: OK``, the summary and what the model
     says (exit 0, warnings on stderr), or every error (exit 2)."""
@@ -121,7 +143,11 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     out = out if out is not None else sys.stdout
     err = err if err is not None else sys.stderr
     try:
-        config = load_config(path)
+        try:
+            config = load_config(path)
+        except ConfigError as exc:  # add what the model's classes say, so that one round shows it all
+            more = _class_problems_beside(path)
+            raise (ConfigError(f"{exc}\n" + "\n".join(f"{path}: {m}" for m in more)) if more else exc) from None
         mount, camera, detector, rangers = prepare_stages(config)
         warnings = check_source(config, camera, mount, rangers.stereo)
         if config.record.dir is not None:

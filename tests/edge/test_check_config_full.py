@@ -367,3 +367,19 @@ def test_lengths_written_in_millimetres_or_centimetres_are_warned_about(tmp_path
                 camera={"mount": {"z_m": 0.45}})
     rc, _out, err = _check(capsys, p)
     assert rc == 0 and "lengths are in metres" not in err
+
+
+def test_a_schema_error_and_a_class_the_model_lacks_are_reported_in_one_round(tmp_path, capsys):
+    # the schema's errors and the model's class names used to come in two rounds: a user fixed the
+    # key, ran it again, and only then heard that `lable` is no class of the bundled model
+    p = tmp_path / "robot.yaml"
+    p.write_text(yaml.safe_dump({"link": {"url": "loop://", "baudrat": 9600},
+                                 "ranging": {"lable": {"method": "known_size", "width_m": 0.1, "height_m": 0.05},
+                                             "box": {"method": "known_size", "width_m": 0.4, "height_m": 0.3}}}))
+    rc, _out, err = _check(capsys, p)
+    assert rc == 2 and "link.baudrat: unknown key" in err
+    assert "ranging: classes ['lable'] are not in the model's classes ['tomato', 'label', 'box']" in err
+    p.write_text(yaml.safe_dump({"link": {"url": "loop://", "baudrat": 9600},
+                                 "ranging": {"box": {"method": "known_size", "width_m": 0.4, "height_m": 0.3}}}))
+    rc, _out, err = _check(capsys, p)
+    assert rc == 2 and "baudrat" in err and "not in the model's classes" not in err
