@@ -161,7 +161,7 @@ def open_source(url: str, *, width: Optional[int] = None, height: Optional[int] 
         return scheme.open(url, **request)
     if "!" in url:
         return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
-    if url.isdigit() or re.fullmatch(r"/dev/video\d+", url):
+    if _is_v4l2(url):
         if url.startswith("/dev/") and not Path(url).exists():
             raise CameraUnavailableError(f"{url}: no such video device")
         return VideoCaptureSource(url, width=width, height=height, fps=fps, fourcc=fourcc)
@@ -198,8 +198,12 @@ def _is_live(url: str) -> bool:
         return bool(getattr(SCHEMES.get(scheme), "live", False))
     if "!" in url:
         return True
-    base, _query = split_query(url)
-    return base.isdigit() or re.fullmatch(r"/dev/video\d+", base) is not None
+    return _is_v4l2(split_query(url)[0])
+
+
+def _is_v4l2(url: str) -> bool:
+    """A V4L2 device: a camera index or ``/dev/videoN``."""
+    return url.isdigit() or re.fullmatch(r"/dev/video\d+", url) is not None
 
 
 def probe_source(source: object) -> Optional[tuple[int, int]]:

@@ -270,9 +270,9 @@ class ReconnectingSource:
             self._worker = threading.Thread(target=self._reconnect, args=(inner, delay_s),
                                             name=f"reconnect:{self.name}", daemon=True)
             self._worker.start()
-        log.warning("%s: camera %s (%s); %s with back-off %.1f-%.1f s", self.name,
-                    "not there" if inner is _NEVER_OPENED else "lost", why,
-                    "opening it" if inner is _NEVER_OPENED else "reopening", self.backoff_min_s, self.backoff_max_s)
+        never = inner is _NEVER_OPENED
+        log.warning("%s: camera %s (%s); %s with back-off %.1f-%.1f s", self.name, "not there" if never else "lost",
+                    why, "opening it" if never else "reopening", self.backoff_min_s, self.backoff_max_s)
 
     def _retire(self, inner: object) -> None:
         st = getattr(inner, "stats", None)

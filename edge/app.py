@@ -352,7 +352,7 @@ def build_app(config: Config, *, source_fps: Optional[float] = None, link_overri
     trying."""
     from edge.config_files import calibration_notes, simulated_source_note
 
-    for note in calibration_notes(config) + [n for n in (simulated_source_note(config),) if n]:
+    for note in calibration_notes(config) + simulated_source_note(config):
         log.warning("%s", note)
     mount, camera, detector, rangers = prepare_stages(config)
     link = link_override if link_override is not None else build_link(config)
@@ -365,13 +365,17 @@ def build_app(config: Config, *, source_fps: Optional[float] = None, link_overri
 
 
 def open_or_wait(config: Config, camera: Optional[CameraModel], mount: MountPose, rangers: "RangerCache",
-                 wait_for_camera: bool, source_fps: Optional[float] = None):
+                 wait_for_camera: bool, source_fps: Optional[float] = None,
+                 before_open: Optional[Callable[[], None]] = None):
     """``(source, camera, None)``: the config's source opened and the camera in use (see
     :func:`open_source_for`); or, where ``wait_for_camera`` and the camera may come later,
-    ``(None, camera, why)``; raises otherwise."""
+    ``(None, camera, why)``; raises otherwise. ``before_open()`` runs between building the source
+    and opening it (a reload closes the old camera there: it may be the same device)."""
     source = None
     try:
         source = build_source(config, camera, mount, fps_override=source_fps)
+        if before_open is not None:
+            before_open()
         return source, open_source_for(config, source, rangers, camera), None
     except CameraError as exc:
         if source is not None:

@@ -92,9 +92,11 @@ class CameraModel:
         return cls.from_dict(data, where=str(path))
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float, dist: Sequence[float] = ()) -> "CameraModel":
-        """An ideal camera with square pixels and the principal point at the image centre."""
-        fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    def from_fov(cls, width: int, height: int, hfov_deg: float, dist: Sequence[float] = (),
+                 across_px: Optional[float] = None) -> "CameraModel":
+        """An ideal camera with square pixels and the principal point at the image centre, whose
+        field of view ``hfov_deg`` spans ``across_px`` pixels (default: the width)."""
+        fx = ((width if across_px is None else across_px) / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         K = np.array([[fx, 0, (width - 1) / 2.0], [0, fx, (height - 1) / 2.0], [0, 0, 1]])
         return cls(K, np.array(dist, dtype=np.float64), (width, height))
 

@@ -170,7 +170,6 @@ def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[
     if input_hw is not None and layout is not None:
         out.write(f"  network:  input {input_hw[0]}x{input_hw[1]} (h x w); output layout "
                   f"{_LAYOUTS.get(layout.value, layout.value)}\n")
-    sim = [n for n in (simulated_source_note(config),) if n]
-    for line in calibration_notes(config) + sim + unit_slips(config) + warnings + link_warnings(config):
+    for line in calibration_notes(config) + simulated_source_note(config) + unit_slips(config) + warnings + link_warnings(config):
         err.write(f"{path}: warning: {line}\n")
     return 0

@@ -26,8 +26,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence, TextIO
 
-import numpy as np
-
 from edge.camera_model import CameraModel
 from edge.errors import CalibrationError, ConfigError, EdgeError
 from edge.results import strict_json
@@ -99,9 +97,8 @@ class CameraChooser:
         if self.hfov_deg is not None:
             # a data sheet's field of view is across the sensor's long side: a portrait photo's
             # camera was held turned, its horizontal field is the short side's
-            fx = (max(width, height) / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
-            K = np.array([[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-            return ImageCamera("nominal", CameraModel(K, np.zeros(0), (width, height)),
+            camera = CameraModel.from_fov(width, height, self.hfov_deg, across_px=max(width, height))
+            return ImageCamera("nominal", camera,
                                f"--hfov-deg {self.hfov_deg:g} across the long side", FOCAL_SIGMA_REL_HFOV)
         why = "no calibration for these photos"
         if self.configured is not None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional, Union
+from typing import Union
 
 from edge.config_sections import Config
 from edge.config_yaml import parse_yaml, read_text
@@ -90,14 +90,14 @@ def _stereo_problems(path: Path, cfg: Config) -> list[Problem]:
     return []
 
 
-def simulated_source_note(config: Config) -> Optional[str]:
+def simulated_source_note(config: Config) -> list[str]:
     """A warning where the simulator feeds a real controller: ``source`` is ``sim://`` (also when
     a config leaves ``source`` out) while ``link.url`` is not the in-memory ``loop://``. Right for
     bench-testing a controller; wrong on a robot, whose controller would steer on simulated targets."""
     if config.source.scheme != "sim" or config.link.url.strip().startswith("loop://"):
-        return None
-    return (f"source.url: {config.source.url} is the simulator and link.url is {config.link.url}: that controller "
-            "gets simulated targets (right on a bench; on a robot set source.url to its camera)")
+        return []
+    return [f"source.url: {config.source.url} is the simulator and link.url is {config.link.url}: that controller "
+            "gets simulated targets (right on a bench; on a robot set source.url to its camera)"]
 
 
 def calibration_notes(config: Config) -> list[str]:

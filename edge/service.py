@@ -400,8 +400,7 @@ class Service:
         return False
 
     def _reload_now(self) -> bool:
-        from edge.app import App, build_encoder, build_link, build_source, camera_may_come, open_source_for, prepare_stages
-        from edge.errors import CameraError
+        from edge.app import App, build_encoder, build_link, open_or_wait, prepare_stages
 
         try:
             new_cfg = self._load(self.config_path)
@@ -417,30 +416,29 @@ class Service:
                 return self._reject(exc)
             self._swap(new_cfg, new_app)
             return True
-        waits = self._waits_for_camera(new_cfg)
-        why = None  # the new camera is not there yet and is waited for
         try:
             mount, camera, detector, rangers = prepare_stages(new_cfg)
-            new_source = build_source(new_cfg, camera, mount)
-        except CameraError as exc:
-            if not (waits and camera_may_come(new_cfg, camera, exc, opened=False)):
-                return self._reject(exc)
-            new_source, why = None, str(exc)
         except Exception as exc:  # noqa: BLE001 - see _reject
             return self._reject(exc)
         old = self.app
         keep_link = new_cfg.link == self.config.link
-        old.source.close()
-        if new_source is not None:
-            try:
-                camera = open_source_for(new_cfg, new_source, rangers, camera)
-            except Exception as exc:  # noqa: BLE001 - see _reject
-                new_source.close()
-                if not (waits and isinstance(exc, CameraError) and camera_may_come(new_cfg, camera, exc, opened=True)):
-                    log.error("reload: the new source cannot be opened; reopening the old one")
-                    self._reopen_old_source(old)
-                    return self._reject(exc)
-                new_source, why = None, str(exc)
+        old_closed = []  # the old camera is closed once the new source is built, before it opens
+
+        def close_old() -> None:
+            old.source.close()
+            old_closed.append(True)
+
+        try:
+            # why: the new camera is not there yet and is waited for (new_source None)
+            new_source, camera, why = open_or_wait(new_cfg, camera, mount, rangers, self._waits_for_camera(new_cfg),
+                                                   before_open=close_old)
+        except Exception as exc:  # noqa: BLE001 - see _reject
+            if old_closed:
+                log.error("reload: the new source cannot be opened; reopening the old one")
+                self._reopen_old_source(old)
+            return self._reject(exc)
+        if not old_closed:  # waited for without being built: the old camera goes now
+            old.source.close()
         if keep_link:
             link = old.link
         else:
