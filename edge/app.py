@@ -248,12 +248,18 @@ def build_detector(config: Config, *, confidence: Optional[float] = None, loop: 
 
 
 def check_ranging_names(config: Config, detector: Detector) -> None:
-    missing = [n for n in config.ranging if n not in detector.names]
-    if missing:
-        raise ModelError(
-            f"{config.source_path}: ranging: classes {missing} are not in the model's classes "
-            f"{list(detector.names)}; rename the ranging entries or use a model trained for them"
-        )
+    problem = ranging_names_problem(config.ranging, detector.names)
+    if problem:
+        raise ModelError(f"{config.source_path}: {problem}")
+
+
+def ranging_names_problem(classes, names) -> Optional[str]:
+    """What is wrong where ``ranging`` names ``classes`` that the model's ``names`` lack, or None."""
+    missing = [str(n) for n in classes if str(n) not in names]
+    if not missing:
+        return None
+    return (f"ranging: classes {missing} are not in the model's classes {list(names)}; rename the ranging entries "
+            "or use a model trained for them")
 
 
 class BinaryEncoder(PacketEncoder):

@@ -118,6 +118,7 @@ def _class_problems_beside(path) -> list[str]:
     import yaml
 
     from detectors.yolo import YoloDetector, bundled_model_path
+    from edge.app import ranging_names_problem
 
     try:
         raw = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
@@ -129,8 +130,8 @@ def _class_problems_beside(path) -> list[str]:
         names = list(YoloDetector(model_path, threads=1).names)
     except Exception:  # noqa: BLE001 - only extra detail for a config already refused
         return []
-    missing = [str(n) for n in ranging if str(n) not in names]
-    return [f"ranging: classes {missing} are not in the model's classes {names}"] if missing else []
+    problem = ranging_names_problem(ranging, names)
+    return [problem] if problem else []
 
 
 def check_config_full(path: str, *, out: Optional[TextIO] = None, err: Optional[TextIO] = None) -> int:
