@@ -41,6 +41,9 @@ object's ranges were averaged over all its frames. The error sources that stay w
 from frame to frame (its own size against the class's, a yaw its box cannot show, the floor's
 slope under it) make it; a filter of one object's ranges does not remove them, so
 ``pers_rms / raw_rms`` is about the lowest filtered-to-raw ratio any such filter reaches;
+``cmean_rms``: the RMS of the running mean of each truth object's raw errors (at each of its
+frames, the mean of its raw errors so far): what a filter that knew the object stands still and
+averaged its own ranges, equally weighted, would send, the first frames of a track included;
 ``1s``/``2s``: share of raw and of filtered errors within 1 and 2 sigma of the sigma sent with
 them; ``sw_100``: track id changes per truth object per 100 frames in
 which it was tracked; ``ok``: share of detections ranged; ``n``: raw ranges. Each figure is the
@@ -328,11 +331,18 @@ def _persistent_rms(by_object: dict) -> Optional[float]:
     return float(np.sqrt(sum(len(e) * np.mean(e) ** 2 for e in errs) / sum(len(e) for e in errs)))
 
 
+def _running_mean_rms(by_object: dict) -> Optional[float]:
+    """RMS over all raw ranges of the mean of the object's raw errors up to and including that
+    one: what averaging each object's own ranges so far, with equal weights, would have sent."""
+    errs = [np.cumsum(e) / np.arange(1, len(e) + 1) for e in by_object.values() if e]
+    return float(np.sqrt(np.mean(np.square(np.concatenate(errs))))) if errs else None
+
+
 def figures(t: Tally) -> dict[str, Optional[float]]:
     return {
         "n": float(len(t.raw)),
         "raw_rms": _rms(t.raw), "raw_med": _med(t.raw), "raw_rel": float(np.median(t.rel)) if t.rel else None,
-        "pers_rms": _persistent_rms(t.by_object),
+        "pers_rms": _persistent_rms(t.by_object), "cmean_rms": _running_mean_rms(t.by_object),
         "filt_rms": _rms(t.filtered), "filt_med": _med(t.filtered),
         "ma4_rms": _rms(t.ma4), "ma4_med": _med(t.ma4), "filt4_rms": _rms(t.filtered4),
         "raw_1s": _cover(t.raw, 1), "raw_2s": _cover(t.raw, 2),
@@ -367,7 +377,7 @@ def run_sequence(scene: str, seed: int, frames: int, args, camera_detector=None)
 
 
 COLUMNS = (("n", "{:6.0f}"), ("raw_rms", "{:8.3f}"), ("raw_med", "{:8.3f}"), ("raw_rel", "{:7.1%}"),
-           ("pers_rms", "{:8.3f}"), ("filt_rms", "{:8.3f}"),
+           ("pers_rms", "{:8.3f}"), ("cmean_rms", "{:9.3f}"), ("filt_rms", "{:8.3f}"),
            ("filt_med", "{:8.3f}"), ("ma4_rms", "{:8.3f}"), ("ma4_med", "{:8.3f}"), ("filt4_rms", "{:9.3f}"), ("raw_1s", "{:6.0%}"),
            ("raw_2s", "{:6.0%}"), ("filt_1s", "{:7.0%}"), ("filt_2s", "{:7.0%}"), ("sw_100", "{:7.2f}"),
            ("ok", "{:5.0%}"))

@@ -165,6 +165,19 @@ def test_persistent_rms_is_the_rms_of_each_objects_mean_error():
     assert bench._persistent_rms({}) is None
 
 
+def test_running_mean_rms_averages_each_objects_errors_so_far():
+    bench = _benchmark()
+    # object 1: errors 2, 0, 1 -> running means 2, 1, 1; object 2: -3 -> -3
+    assert bench._running_mean_rms({1: [2.0, 0.0, 1.0], 2: [-3.0]}) == pytest.approx(np.sqrt((4 + 1 + 1 + 9) / 4))
+    # a persistent error stays whole; noise shrinks as 1 / sqrt(frames so far), not to zero
+    assert bench._running_mean_rms({1: [0.5] * 10}) == pytest.approx(0.5)
+    rng = np.random.default_rng(0)
+    noise = {k: list(rng.normal(0.0, 1.0, 100)) for k in range(1000)}
+    expected = np.sqrt(np.mean(1.0 / np.arange(1, 101)))  # E[mean of n]^2 = 1 / n
+    assert bench._running_mean_rms(noise) == pytest.approx(expected, rel=0.1)
+    assert bench._running_mean_rms({}) is None
+
+
 def test_benchmark_smoke(capsys):
     bench = _benchmark()
     assert bench.main(["--scenes", "agv", "--seeds", "0", "--frames", "4"]) == 0
