@@ -207,6 +207,11 @@ def _with_focal_sigma(t: Target, rel: float) -> Target:
     return replace(t, sigma_m=math.hypot(t.sigma_m, rel * t.range_m))
 
 
+def _orientation(w: int, h: int) -> int:
+    """1 for a landscape image, -1 for a portrait one, 0 for a square one."""
+    return (w > h) - (h > w)
+
+
 def _mount_free(config):
     """``config`` with only the ranging entries that need no mount pose (known_size)."""
     from edge.config_sections import FrozenMap
@@ -306,9 +311,10 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
         dets = boxes if detector is None else detector.detect(frame.image)
         targets = _uncalibrated(dets)
         # a photo turned against the calibration (portrait against landscape) was taken with the
-        # camera turned: the config's mount pose is not its camera's
+        # camera turned: the config's mount pose is not its camera's; a square photo (a crop)
+        # is turned against neither
         turned = given and configured is not None and cam.kind != "calibrated" and \
-            (w > h) != (configured.image_size_wh[0] > configured.image_size_wh[1])
+            _orientation(w, h) * _orientation(*configured.image_size_wh) < 0
         if turned:
             cam = replace(cam, how=cam.how + "; turned against the calibration, so without the config's mount pose")
         if cam.camera is not None:

@@ -229,3 +229,16 @@ def test_a_photo_turned_against_the_calibration_is_ranged_without_the_config_mou
     assert pb["tomato"]["status"] == "ok" and pb["tomato"]["xyz_robot_m"] is None
     assert pb["tomato"]["range_m"] == pytest.approx(la["tomato"]["range_m"], rel=0.02)
     assert "turned against the calibration" in b["camera"]["how"]
+    # a square photo (the landscape one's centre crop) is turned against neither: the mount applies
+    # and the floor box ranges as in the full photo (the crop's field of view given across its 480 px)
+    square = tmp_path / "square.png"
+    cv2.imwrite(str(square), image[:, 80:560])
+    f_px = 320 / math.tan(math.radians(35))
+    hfov_sq = math.degrees(2 * math.atan(240 / f_px))
+    (c,), _ = _json_lines(capsys, ["measure", str(square), "--boxes", json.dumps(
+        [{"class": "box", "box_xyxy": [300 - 80, 380, 340 - 80, 420]}]), "--json", "--hfov-deg", str(hfov_sq),
+        "--config", str(cfg)])
+    (sq,) = c["targets"]
+    assert "turned" not in c["camera"]["how"]
+    assert sq["status"] == "ok" and sq["xyz_robot_m"] is not None
+    assert sq["range_m"] == pytest.approx(la["box"]["range_m"], rel=0.01)
