@@ -29,7 +29,9 @@ from __future__ import annotations
 import collections
 import io
 import logging
+import os
 import re
+import stat
 import threading
 import time
 import urllib.parse
@@ -109,12 +111,35 @@ def _bad(url: str, why: str) -> LinkError:
     )
 
 
+# Linux's character-device major of the memory devices (/dev/null, /dev/zero, /dev/random...)
+_MEMORY_MAJOR = 1
+
+
+def _check_device_node(path: str) -> None:
+    """A device path that exists must be a character device other than a memory device (a
+    regular file, a folder or /dev/null never becomes a serial port: opening it fails forever).
+    One that does not exist yet passes (a USB adapter that is plugged in later)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return
+    if stat.S_ISCHR(st.st_mode):
+        if os.name == "posix" and os.major(st.st_rdev) == _MEMORY_MAJOR and os.uname().sysname == "Linux":
+            raise _bad(path, "a memory device (like /dev/null), not a serial port")
+        return
+    kind = ("a folder" if stat.S_ISDIR(st.st_mode) else "a regular file" if stat.S_ISREG(st.st_mode)
+            else "a block device" if stat.S_ISBLK(st.st_mode) else "not a character device")
+    raise _bad(path, f"{kind}, not a serial port")
+
+
 def parse_link_url(url: str) -> LinkUrl:
     """Check a link URL up-front; raise :class:`LinkError` naming the URL when it cannot work."""
     if not isinstance(url, str) or not url.strip():
         raise _bad(str(url), "empty")
     if "://" not in url:
         if url.startswith("/") or _COM_RE.match(url):
+            if url.startswith("/"):
+                _check_device_node(url)
             return LinkUrl(url, "device", url)
         raise _bad(url, "not an absolute device path and no scheme")
     scheme, rest = url.split("://", 1)

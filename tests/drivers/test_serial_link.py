@@ -66,6 +66,29 @@ def test_parse_link_url_rejects_naming_the_url(url, why):
     assert repr(url) in str(info.value)
 
 
+def test_a_device_path_that_can_never_be_a_serial_port_is_rejected(tmp_path):
+    # a regular file, a folder and /dev/null exist but opening them as a port fails for ever
+    f = tmp_path / "ttyUSB0"
+    f.write_text("")
+    for path, why in ((str(f), "a regular file"), (str(tmp_path), "a folder")):
+        with pytest.raises(LinkError, match=why) as info:
+            parse_link_url(path)
+        assert repr(path) in str(info.value)
+        with pytest.raises(LinkError, match=why):
+            parse_link_url(f"spy://{path}")
+    if sys.platform.startswith("linux"):
+        with pytest.raises(LinkError, match="memory device"):
+            parse_link_url("/dev/null")
+    # a pseudo-terminal is a character device that works as a port; a node not there yet passes
+    master, slave = os.openpty()
+    try:
+        assert parse_link_url(os.ttyname(slave)).scheme == "device"
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert parse_link_url(str(tmp_path / "ttyACM9")).scheme == "device"
+
+
 @pytest.mark.parametrize(
     "kw,why",
     [({"baudrate": 0}, "baudrate"), ({"queue_packets": 0}, "queue_packets"),
