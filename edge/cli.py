@@ -117,6 +117,10 @@ def _count_arg(text: str) -> int:
 
 
 def cmd_run(args) -> int:
+    # A SIGHUP (a reload) that comes while the service starts would end the process (its default
+    # action): it is held from here and done once the loop runs.
+    hup_while_starting = threading.Event()
+    old_hup = signal.signal(signal.SIGHUP, lambda _signum, _frame: hup_while_starting.set())
     from edge.results import strict_json
     from edge.service import run_service
 
@@ -132,9 +136,11 @@ def cmd_run(args) -> int:
     try:
         return run_service(args.config, max_frames=args.frames, on_result=on_result,
                            configure_logging=setup_logging, log_level=args.log_level, preview=args.preview,
-                           record_dir=None if args.record is None else os.path.abspath(args.record))
+                           record_dir=None if args.record is None else os.path.abspath(args.record),
+                           reload_requested=hup_while_starting)
     finally:
         status.close()
+        signal.signal(signal.SIGHUP, old_hup)
 
 
 # ----- measure -----------------------------------------------------------------------------

@@ -481,7 +481,7 @@ class Service:
         self.app, self.config = new_app, new_cfg
         self._t.last_frame_s = None
         self._t.loop_start_s = self._clock()
-        log.info("reload: now running %s -> %s", new_cfg.source.url, new_cfg.link.url)
+        log.info("reload: now running %s -> %s (%s)", new_cfg.source.url, new_cfg.link.url, new_cfg.link.protocol)
 
 
 def _reconnecting(factory: Callable[[], object], svc, initial=None):
@@ -538,9 +538,13 @@ def run_service(
     builder: Optional[Callable] = None,
     record_dir: Union[str, Path, None] = None,
     preview: Optional[str] = None,
+    reload_requested: Optional[threading.Event] = None,
 ) -> int:
     """``edge run``: build, run until SIGTERM/SIGINT (or ``max_frames``), return 0; 1 when a run
     bounded by ``max_frames`` sent nothing over the link (it never came up).
+    ``reload_requested``: set by a SIGHUP that came while the process started, before the
+    service's own handlers (the CLI holds SIGHUP from its first step, whose default action
+    would end the process): the config is reloaded once the loop runs.
 
     Bad input (config, model, calibration, camera, link URL) raises EdgeError before the loop
     starts, and a calibration that does not fit the first frame raises it after; the CLI prints
@@ -555,6 +559,9 @@ def run_service(
                       preview=preview, wait_for_camera=False if max_frames is not None else None)
     service.start(configure_logging, log_level)
     restore = service.install_signal_handlers() if install_signals else None
+    if reload_requested is not None and reload_requested.is_set():
+        log.info("signal SIGHUP while starting: reloading %s", service.config_path)
+        service.request_reload()
     try:
         # The overlapped loop's inference thread must get the GIL back soon after session.run:
         # the process runs its loop with a short switch interval (it is process-wide, so it is

@@ -316,3 +316,42 @@ def test_reload_rejected_when_the_new_app_cannot_be_built(tmp_path, stages, capl
     assert svc.config.link.heartbeat_hz == 20.0 and svc.reloads_rejected == 1
     assert any("/models/new.onnx" in r.getMessage() for r in caplog.records)
     svc.close()
+
+
+def test_a_sighup_while_edge_run_starts_is_a_reload_once_it_runs(tmp_path, stages, monkeypatch):
+    # `edge run` holds SIGHUP from its first step: one that comes while the app is being built
+    # (the model loading, the camera opening) would otherwise end the process, its default action
+    import edge.service
+    from edge import cli
+
+    notifier = RecordingNotifier(stages.events)
+    cfg = write_config(tmp_path / "robot.yaml", hz=20.0)
+
+    def build(config):
+        if not stages.configs:  # the user edits the config and reloads while the service starts
+            write_config(cfg, hz=50.0)
+            os.kill(os.getpid(), signal.SIGHUP)
+        return stages(config)
+
+    real = edge.service.run_service
+    monkeypatch.setattr(edge.service, "run_service",
+                        lambda *a, **kw: real(*a, builder=build, notifier=notifier, **kw))
+    got = []
+    # without the CLI's own handler the signal lands here and nothing reloads (the test fails, the
+    # test process lives)
+    previous = signal.signal(signal.SIGHUP, lambda *_: got.append("test"))
+    try:
+        helper = _in_thread_after(lambda: len(stages.configs) == 2 and notifier.count("READY=1") == 2,
+                                  lambda: os.kill(os.getpid(), signal.SIGTERM), timeout_s=10.0)
+        killer = threading.Timer(12.0, lambda: os.kill(os.getpid(), signal.SIGTERM))
+        killer.start()
+        try:
+            assert cli.main(["run", "--config", str(cfg)]) == 0
+        finally:
+            killer.cancel()
+        helper.join(2.0)
+        assert got == [] and len(stages.configs) == 2  # built, then reloaded with the edit
+        assert stages.configs[0].link.heartbeat_hz == 20.0 and stages.configs[1].link.heartbeat_hz == 50.0
+        assert notifier.count("RELOADING=1") == 1
+    finally:
+        signal.signal(signal.SIGHUP, previous)
