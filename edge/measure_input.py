@@ -33,12 +33,12 @@ def _refuse_constant(name: str) -> float:
 
 def load_boxes(path: str, names: Sequence[str]):
     """The :class:`~edge.types.Detections` that ``path`` lists (a file, or the JSON itself when it
-    starts with ``[``); class ids are indices into ``names``."""
+    starts with ``[`` or ``{``); class ids are indices into ``names``."""
     import numpy as np
 
     from edge.types import Detections
 
-    if path.lstrip().startswith("["):
+    if path.lstrip()[:1] in ("[", "{"):  # inline JSON (an object is one box not in its list)
         p, text = "--boxes", path
     else:
         p = Path(path)
@@ -50,7 +50,8 @@ def load_boxes(path: str, names: Sequence[str]):
     except (ValueError, RecursionError) as exc:  # NaN/Infinity tokens, nesting too deep for the parser
         raise ConfigError(f"{p}: not usable JSON: {type(exc).__name__}: {brief(str(exc))}") from None
     if not isinstance(data, list):
-        raise ConfigError(f"{p}: expected a list of {_FORM}")
+        hint = " (one box too: [{...}])" if isinstance(data, dict) else ""
+        raise ConfigError(f"{p}: expected a list of {_FORM}{hint}")
     names = list(names)
     xyxy, cls, conf = [], [], []
     for i, item in enumerate(data):

@@ -84,8 +84,12 @@ def test_a_pytorch_checkpoint_as_model_fails_naming_the_export(tmp_path, capsys)
 def test_a_text_file_as_model_fails(tmp_path, capsys):
     txt = tmp_path / "model.onnx"
     txt.write_text("not a model\n")
-    rc, _, err = _check(capsys, _config(tmp_path, detector={"model": str(txt)}))
+    cfg = _config(tmp_path, detector={"model": str(txt)})
+    rc, _, err = _check(capsys, cfg)
     assert rc == 2 and "onnxruntime cannot load the model" in err
+    assert f"{cfg}: detector.model: {txt}:" in err  # the config file and the key, as edge run says it
+    assert cli.main(["run", "--config", str(cfg), "--frames", "1"]) == 2
+    assert f"{cfg}: detector.model: {txt}:" in capsys.readouterr().err
 
 
 def test_intrinsics_of_another_aspect_than_the_source_size_fail(tmp_path, capsys):

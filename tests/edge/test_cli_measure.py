@@ -118,6 +118,11 @@ def test_measure_inline_boxes_are_checked_and_named_as_the_option(tmp_path, caps
     assert "--boxes: [0].class: 'pallet' is not one of" in capsys.readouterr().err
     assert cli.main(["measure", str(img), "--boxes", '[{"class": "box", "box_xyxy": [1, 2, 30]', "--config", str(cfg)]) == 2
     assert "--boxes: not valid JSON" in capsys.readouterr().err
+    # one box without its list is inline JSON too, not a file name
+    assert cli.main(["measure", str(img), "--boxes", '{"class": "box", "box_xyxy": [1, 2, 30, 40]}',
+                     "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "--boxes: expected a list of" in err and "[{...}]" in err and "file not found" not in err
 
 
 def test_measure_right_count_must_match(tmp_path, capsys):
