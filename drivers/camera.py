@@ -57,7 +57,8 @@ def jpeg_truncated(path: str | Path) -> bool:
 
 class ImageFolderSource(ThreadedSource):
     """The image files of a folder (jpg, jpeg, png, bmp; sorted by name), at ``fps`` (0 = as fast
-    as the consumer reads: nothing is dropped), once or in a ``loop``. A file that cannot be
+    as the consumer reads: nothing is dropped), once or in a ``loop``; each frame's ``source`` is
+    its file's path. A file that cannot be
     decoded is skipped with a warning and counted in ``skipped`` (the folder goes on with the next
     file); only a whole pass without one decodable image fails the source."""
 
@@ -100,7 +101,7 @@ class ImageFolderSource(ThreadedSource):
     def finite(self) -> bool:
         return not self.loop
 
-    def _next_image(self) -> Optional[np.ndarray]:
+    def _next_image(self) -> Optional[tuple[np.ndarray, Path]]:
         for _ in range(len(self.files)):  # at most one pass over the folder per frame
             if self._i >= len(self.files):
                 if not self.loop:
@@ -111,7 +112,7 @@ class ImageFolderSource(ThreadedSource):
             image = None if jpeg_truncated(path) else cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is not None:
                 self.decoded += 1
-                return image
+                return image, path
             self.skipped += 1
             log.warning("%s: cannot decode the image (or the file is truncated); skipped (%d skipped so far)",
                         path, self.skipped)
@@ -123,8 +124,8 @@ class ImageFolderSource(ThreadedSource):
 
     def _grab(self):
         self._pacer.wait()
-        image = self._next_image()
-        return None if image is None else (image, {})
+        got = self._next_image()
+        return None if got is None else (got[0], {"source": str(got[1])})  # each frame names its file
 
     def _close_device(self) -> None:
         pass

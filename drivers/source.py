@@ -207,7 +207,8 @@ class ThreadedSource:
             log.warning("%s: error while closing: %s", self.name, exc)
 
     def _make_frame(self, image: np.ndarray, extras: dict) -> Frame:
-        frame = Frame(image=image, t_mono_ns=time.monotonic_ns(), seq=self._seq, source=self.name, **extras)
+        # ``extras`` may name the frame's own source (an image folder: the file)
+        frame = Frame(image=image, t_mono_ns=time.monotonic_ns(), seq=self._seq, **{"source": self.name, **extras})
         self._seq += 1
         return frame
 

@@ -47,6 +47,7 @@ def test_image_folder_in_order_then_ended(folder):
     assert [f.seq for f in frames] == [0, 1, 2]
     for i, f in enumerate(frames):
         assert np.array_equal(f.image, _pattern(i))  # PNG is lossless
+        assert f.source == str(folder / f"frame_{i:03d}.png")  # each frame names its file
     assert src.stats.dropped == 0
 
 
