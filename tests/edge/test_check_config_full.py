@@ -4,6 +4,7 @@ the serial port, and warns about a serial device that is not there."""
 
 from __future__ import annotations
 
+import os
 import zipfile
 from pathlib import Path
 
@@ -107,8 +108,13 @@ def test_a_missing_serial_device_is_a_warning(tmp_path, capsys):
     rc, out, err = _check(capsys, _config(tmp_path, link={"url": str(dev)}))
     assert rc == 0 and "OK" in out
     assert f"warning: link.url: {dev} does not exist now" in err
-    dev.write_text("")  # now it exists: no warning
-    rc, _, err = _check(capsys, _config(tmp_path, link={"url": str(dev)}))
+    master, slave = os.openpty()  # now it exists (a link to a terminal, as udev makes): no warning
+    try:
+        dev.symlink_to(os.ttyname(slave))
+        rc, _, err = _check(capsys, _config(tmp_path, link={"url": str(dev)}))
+    finally:
+        os.close(master)
+        os.close(slave)
     assert rc == 0 and "warning: link.url" not in err
 
 
