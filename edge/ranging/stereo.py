@@ -30,9 +30,16 @@ Per box:
    t = P·c + sqrt(r² - |P - (P·c)c|²); the median vote is reported, so the stereo ranger reports
    the sphere's CENTRE like ``known_size`` does. Without a known shape it reports the surface.
 
+An object nearer than the search reaches (disparity beyond ``max_disparity_px``: the minimum
+range f·B / max_disparity_px) has no true match in the window, and a textured or repeating
+surface then matches somewhere inside it with a confident, wrong disparity. The coarse pass
+therefore looks ``NEAR_GUARD`` times as far: an object whose disparities all lie beyond the
+window is ``too_near`` (as is one whose known-size prior puts it there), not ranged.
+
 Reasons for failing: ``no_stereo_pair`` (the frame has no right image), ``degenerate`` (no box
 inside the image), ``box_at_border`` (the object's match would lie outside the right image),
-``no_valid_disparity`` (too few pixels passed the checks).
+``too_near`` (nearer than the minimum range), ``no_valid_disparity`` (too few pixels passed the
+checks).
 """
 
 from __future__ import annotations
@@ -58,6 +65,11 @@ ALIGN_MAX_PX = 600  # pixels of a sphere's disc used to align the two views
 RIM_MARGIN_PX = 2.0  # interior samples of a sphere lie at least this far inside both views' outlines
 SPAN_MOVES = 2  # times the alignment's search span may move on when its best step is at an end
 EDGE_HALF_PX = 3  # silhouette profiles of a sphere reach this far either side of the outline
+NEAR_GUARD = 2  # the coarse pass searches this many times max_disparity_px (objects too near)
+
+
+class _TooNear(Exception):
+    """The object's disparity lies beyond the search window: nearer than the minimum range."""
 
 
 class StereoRanger:
@@ -143,7 +155,10 @@ class StereoRanger:
         px = self._pixel_box(box)
         if px is None:
             return RangeResult.fail(self.method, "degenerate")
-        disp, window = self.box_disparity(px, frame)
+        try:
+            disp, window = self.box_disparity(px, frame)
+        except _TooNear:
+            return RangeResult.fail(self.method, "too_near")
         inner = self._inner(px)
         vals = disp[inner[1] - px[1]:inner[3] - px[1], inner[0] - px[0]:inner[2] - px[0]]
         area = vals.size
@@ -180,7 +195,8 @@ class StereoRanger:
 
     def box_disparity(self, px: tuple[int, int, int, int], frame: Frame) -> tuple[np.ndarray, tuple[int, int]]:
         """Disparities (float32 px, NaN unknown) of the pixel box ``px`` = (x0, y0, x1, y1)
-        (half-open) and the search window (d_lo, n) it was matched over."""
+        (half-open) and the search window (d_lo, n) it was matched over; raises :class:`_TooNear`
+        where the object lies beyond the window."""
         d_lo, n = self._window(px, frame)
         lr = self.lr_check
         if lr == "auto":  # the full cross check where the search runs off the right image's left edge
@@ -204,12 +220,16 @@ class StereoRanger:
         if span is None:
             return full
         lo, hi = span
+        if lo > self.max_disparity_px:
+            raise _TooNear
         lo = max(0, int(math.floor(lo)))
-        hi = min(self.max_disparity_px + 16, int(math.ceil(hi)))
+        hi = min(NEAR_GUARD * self.max_disparity_px, int(math.ceil(hi)))
         if hi <= lo:
             return full
         n = round_up16(hi - lo + 1)
         if n >= self.max_disparity_px:
+            if hi > self.max_disparity_px:  # too wide to search, and reaching past the window
+                raise _TooNear
             return full
         return lo, n
 
@@ -231,7 +251,7 @@ class StereoRanger:
         if not scale:
             return None
         cd = self._matcher.match_coarse(
-            frame.image, frame.right, (px[1], px[3]), (px[0], px[2]), self.max_disparity_px, scale,
+            frame.image, frame.right, (px[1], px[3]), (px[0], px[2]), NEAR_GUARD * self.max_disparity_px, scale,
             context_px=self.margin_px * scale,
         )
         inner = self._inner(px)
