@@ -49,8 +49,8 @@ UNIT_PATH = "/etc/systemd/system/edge.service"
 RULES_PATH = "/etc/udev/rules.d/99-edgerange.rules"
 CONFIG_PATH = f"{CONFIG_DIR}/config.yaml"
 #: Folders the unit hides from the service (ProtectHome=yes, PrivateTmp=yes).
-_HIDDEN = {"/home": "ProtectHome=yes", "/root": "ProtectHome=yes", "/run/user": "ProtectHome=yes",
-           "/tmp": "PrivateTmp=yes", "/var/tmp": "PrivateTmp=yes"}
+_HOMES = ("/home", "/root", "/run/user")
+_HIDDEN = {**{home: "ProtectHome=yes" for home in _HOMES}, "/tmp": "PrivateTmp=yes", "/var/tmp": "PrivateTmp=yes"}
 
 Runner = Callable[[Sequence[str]], int]
 
@@ -58,11 +58,15 @@ Runner = Callable[[Sequence[str]], int]
 # ----- installing ------------------------------------------------------------------------------
 @dataclass
 class InstallReport:
-    """What an install did: files written, commands run, steps skipped and why."""
+    """What an install did: files written, commands run, steps skipped and why, notes on steps
+    done, warnings (problems to fix) and what to do next."""
 
     files: list[Path] = field(default_factory=list)
     commands: list[list[str]] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    next: str = ""
 
 
 def _subprocess_runner(cmd: Sequence[str]) -> int:
@@ -163,8 +167,8 @@ def _kept_config(dest: Path, report: InstallReport) -> dict:
         raise ConfigError(f"{dest}: the config kept there is not a mapping; fix it, or replace it with --force")
     mode = dest.stat().st_mode & 0o777
     if mode & 0o022:
-        report.skipped.append(f"warning: {dest} is writable by others than its owner (mode {mode:04o}): "
-                              f"chmod 0640 {CONFIG_DIR}/config.yaml")
+        report.warnings.append(f"{dest} is writable by others than its owner (mode {mode:04o}): "
+                               f"chmod 0640 {CONFIG_DIR}/config.yaml")
     return raw
 
 
@@ -218,6 +222,50 @@ def _run_all(cmds: Sequence[Sequence[str]], run: Runner, report: InstallReport) 
             raise EdgeError(f"`{' '.join(cmd)}` failed; fix the error above (or use --no-venv and install by hand)")
 
 
+def _base_interpreter() -> str:
+    """The interpreter a venv made by this Python links to: the program the service runs."""
+    return os.path.realpath(getattr(sys, "_base_executable", sys.executable))
+
+
+def _closed_to_others(path: str) -> Optional[str]:
+    """The first folder on the way to ``path``, or ``path`` itself, that users other than its owner
+    and group may not enter or run ("FOLDER (mode 0700)"); None when all may, or where the path
+    stops existing."""
+    node = Path("/")
+    for part in (None, *Path(path).parts[1:]):
+        node = node / part if part else node
+        try:
+            mode = node.stat().st_mode & 0o7777
+        except OSError:
+            return None
+        if not mode & 0o001:
+            return f"{node} (mode {mode:04o})"
+    return None
+
+
+def _protect_home(base: str, report: InstallReport) -> str:
+    """ProtectHome= for a service whose venv links to the interpreter ``base``: "yes", or
+    "read-only" (with a warning) where ProtectHome=yes would hide it. ConfigError where the
+    service could not run it at all: a folder on the way closed to others, or a private /tmp."""
+    closed = _closed_to_others(base)
+    fix = ("make the venv you install from with a Python every user may run, such as the system's "
+           "(/usr/bin/python3 -m venv .venv && .venv/bin/pip install .), and install with that venv's edge")
+    if closed:
+        raise ConfigError(f"the venv's interpreter {base}: the service's user {USER} may not reach it, "
+                          f"{closed} is closed to other users, so the service could not start; {fix}")
+    hidden = _hidden_by(base)
+    if hidden and not hidden.endswith("(ProtectHome=yes)"):
+        raise ConfigError(f"the venv's interpreter {base} is under {hidden}: the service has its own, "
+                          f"empty one, so it could not start; {fix}")
+    if hidden:
+        report.warnings.append(
+            f"the venv's interpreter {base} is under {hidden.split()[0]}, which ProtectHome=yes hides from the service: "
+            "the unit has ProtectHome=read-only instead (the service may read home folders, not write them); "
+            "to keep ProtectHome=yes, install from a venv made with a system Python such as /usr/bin/python3")
+        return "read-only"
+    return "yes"
+
+
 def _create_venv(tree: Tree, prefix: str, run: Runner, report: InstallReport, wheel: Optional[Path]) -> None:
     venv = tree.path(prefix, "--prefix") / "venv"
     source = _source_tree()
@@ -226,18 +274,27 @@ def _create_venv(tree: Tree, prefix: str, run: Runner, report: InstallReport, wh
         from importlib.metadata import version
 
         what = f"edgerange=={version('edgerange')}"
-    base = os.path.realpath(getattr(sys, "_base_executable", sys.executable))
-    if _hidden_by(base):
-        report.skipped.append(f"warning: the venv's interpreter {base} is under {_hidden_by(base)}, which the "
-                              "service cannot see; run the install with a system Python (e.g. /usr/bin/python3)")
     _run_all([[sys.executable, "-m", "venv", str(venv)],
               [str(venv / "bin" / "python"), "-m", "pip", "install", "--upgrade", what]], run, report)
     if not tree.live:
         final = f"{prefix}/venv"
         moved = relocate_venv(venv, final)
         _run_all([recompile_command(venv, tree.root)], run, report)
-        report.skipped.append(f"venv {final}: built in the staging tree and relocated to {final} ({len(moved)} "
-                              f"files rewritten); the robot needs the same Python at {base}")
+        report.notes.append(f"venv {final}: built in the staging tree and relocated to {final} ({len(moved)} "
+                            f"files rewritten); the robot needs the same Python at {_base_interpreter()}")
+
+
+def _next_steps(tree: Tree, enable: bool) -> str:
+    """What is left to do after an install: the commands it could not run, and starting the service."""
+    logs = "logs: journalctl -u edge -f"
+    start = "sudo systemctl enable --now edge.service"
+    if tree.live and os.geteuid() == 0:
+        return f"systemctl status edge; {logs}" if enable else f"{start}; {logs}"
+    reload = "sudo systemctl daemon-reload && sudo udevadm control --reload-rules && sudo udevadm trigger"
+    if tree.live:
+        return f"{reload} && {start}; {logs}"
+    return (f"on the robot: sudo cp -a {tree.root}/. / (or unpack a tarball of it), create the user {USER} and set "
+            f"the owners (the skipped steps above), then {reload} && {start}")
 
 
 def install_service(
@@ -283,8 +340,9 @@ def install_service(
         copies = _plan_config_files(src, raw, tree, etc_dir)
         for _, target in copies:
             tree.check(target, etc_dir)
+    protect_home = _protect_home(_base_interpreter(), report) if create_venv else "yes"
     try:
-        unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw))
+        unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw), protect_home=protect_home)
     except ConfigError as exc:
         raise ConfigError(f"{dest if keep else src}: {exc}") from None
 
@@ -324,6 +382,7 @@ def install_service(
             run(cmd)
     else:
         report.skipped += [f"not run here: {' '.join(c)}" for c in follow]
+    report.next = _next_steps(tree, enable)
     log.info("installed: config %s, unit %s", dest, unit)
     return report
 
@@ -375,14 +434,13 @@ def _cmd_install(args) -> int:
     )
     for f in report.files:
         print(f"wrote {f}")
-    for s in report.skipped:  # a warning is a problem to fix, not a step left out: it goes to stderr
-        if s.startswith("warning: "):
-            print(f"edge service install: {s}", file=sys.stderr)
-        else:
-            print(f"skipped: {s}")
-    if not args.enable:
-        print("next: sudo systemctl daemon-reload && sudo systemctl enable --now edge.service; "
-              "logs: journalctl -u edge -f")
+    for note in report.notes:  # about a step that was done
+        print(f"note: {note}")
+    for s in report.skipped:
+        print(f"skipped: {s}")
+    for w in report.warnings:  # a problem to fix, not a step left out: it goes to stderr
+        print(f"edge service install: warning: {w}", file=sys.stderr)
+    print(f"next: {report.next}")
     return 0
 
 

@@ -39,6 +39,8 @@ _MAX_PATH = 200
 # Source schemes that reach a host over IP, and link schemes (pyserial) that do.
 _NETWORK_SOURCES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt")
 _NETWORK_LINKS = ("socket", "rfc2217")
+# ProtectHome= values a unit may have, and what the unit's comment says of each.
+_HOME_WORDS = {"yes": "no home directories", "read-only": "home directories read-only (the venv's Python is there)"}
 
 
 def unit_path(value: object, what: str) -> str:
@@ -109,12 +111,15 @@ def network_peers(raw: dict) -> list[str]:
 
 
 def render_unit(prefix: str = DEFAULT_PREFIX, config_path: str = f"{CONFIG_DIR}/config.yaml",
-                peers: Iterable[str] = ()) -> str:
+                peers: Iterable[str] = (), *, protect_home: str = "yes") -> str:
     """The systemd unit for an install at ``prefix`` reading ``config_path``, allowed to reach
-    ``localhost`` and the IP addresses ``peers`` (see :func:`network_peers`). ConfigError on a
-    value that may not go into a unit."""
+    ``localhost`` and the IP addresses ``peers`` (see :func:`network_peers`), with
+    ``ProtectHome=protect_home`` ("yes": home folders hidden; "read-only", for an interpreter that
+    lies under one). ConfigError on a value that may not go into a unit."""
     prefix = unit_path(prefix, "--prefix")
     config_path = unit_path(config_path, "config path")
+    if protect_home not in _HOME_WORDS:
+        raise ConfigError(f"ProtectHome={protect_home!r}: expected one of {', '.join(_HOME_WORDS)}")
     allow = " ".join(["localhost", *(_ip(p, "IPAddressAllow") for p in peers)])
     return f"""\
 # edgerange: capture, detect, range and send targets to the robot's MCU.
@@ -150,10 +155,10 @@ LogsDirectory=edgerange
 CacheDirectory=edgerange
 UMask=0077
 # Hardening (systemd/INSTALL.md, 'Devices and hardening', says what each allows and how to loosen it).
-# Files: read-only system, no home directories, private /tmp, own mount table.
+# Files: read-only system, {_HOME_WORDS[protect_home]}, private /tmp, own mount table.
 NoNewPrivileges=yes
 ProtectSystem=strict
-ProtectHome=yes
+ProtectHome={protect_home}
 PrivateTmp=yes
 PrivateMounts=yes
 ProtectKernelTunables=yes

@@ -73,7 +73,10 @@ def test_existing_config_is_kept_unless_forced(tmp_path):
     assert not cfg.read_text().endswith("# local edit\n")
 
 
-def test_venv_is_made_with_the_injected_runner(tmp_path):
+def test_venv_is_made_with_the_injected_runner(tmp_path, monkeypatch):
+    from edge import install as inst
+
+    monkeypatch.setattr(inst, "_closed_to_others", lambda path: None)  # whatever folder this Python is in
     calls = []
     report = install_service(root=tmp_path / "root", prefix="/opt/x", runner=lambda cmd: calls.append(list(cmd)) or 0)
     venv = str(tmp_path / "root/opt/x/venv")

@@ -33,7 +33,10 @@ def staging_runner(calls: list):
     return run
 
 
-def test_a_staged_venv_names_the_prefix_and_never_the_staging_folder(tmp_path):
+def test_a_staged_venv_names_the_prefix_and_never_the_staging_folder(tmp_path, monkeypatch):
+    from edge import install as inst
+
+    monkeypatch.setattr(inst, "_closed_to_others", lambda path: None)  # whatever folder this Python is in
     root = tmp_path / "stage"
     calls: list = []
     report = install_service(root=root, prefix="/opt/er", runner=staging_runner(calls))
@@ -48,7 +51,7 @@ def test_a_staged_venv_names_the_prefix_and_never_the_staging_folder(tmp_path):
     code = marshal.loads(pyc.read_bytes()[16:])
     assert code.co_filename.startswith("/opt/er/venv/lib/") and code.co_filename.endswith("/edge_probe.py")
     assert any(c[1:3] == ["-m", "compileall"] for c in calls)
-    assert any("relocated to /opt/er/venv" in s for s in report.skipped)
+    assert any("relocated to /opt/er/venv" in s for s in report.notes)
     # The service runs the venv's interpreter, which a copied tree keeps (a link to the system Python).
     unit = (root / "etc/systemd/system/edge.service").read_text()
     assert "ExecStart=/opt/er/venv/bin/python -m edge run --config /etc/edgerange/config.yaml\n" in unit
