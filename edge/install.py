@@ -20,7 +20,8 @@ unit and rules 0644.
 The unit and the rules are rendered by :mod:`edge.unit`; ``systemd/edge.service`` and
 ``systemd/99-edgerange.rules`` in the repository are the renders for the default prefix and
 config (a test keeps them equal). ``verify`` runs ``systemd-analyze verify`` and, where systemd
-can, ``systemd-analyze security --offline=yes`` against :data:`edge.unit.MAX_EXPOSURE`.
+can, ``systemd-analyze security --offline=yes`` against :data:`edge.unit.MAX_EXPOSURE`, on a unit
+file or, given none, on the installed unit or else the one ``install`` writes by default.
 """
 
 from __future__ import annotations
@@ -388,6 +389,19 @@ def install_service(
 
 
 # ----- verifying -----------------------------------------------------------------------------
+def _read_unit(unit: Path) -> str:
+    if not unit.exists():
+        raise ConfigError(f"{unit}: no such file (give the path of a unit file, or no path to verify the installed unit)")
+    if not unit.is_file():
+        raise ConfigError(f"{unit}: not a file (give the path of a unit file, or no path to verify the installed unit)")
+    try:
+        return unit.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{unit}: cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{unit}: not a unit file (not UTF-8 text)") from None
+
+
 def _under(root: Path, absolute: str) -> Path:
     return root / absolute.lstrip("/")
 
@@ -396,11 +410,12 @@ def verify_unit(unit: Path, *, runner: Optional[Callable[..., subprocess.Complet
     """``systemd-analyze verify`` of ``unit`` in a scratch root holding the host's unit folders
     and a stand-in for the ExecStart program, so a unit can be checked before it is installed.
     Returns (exit code, output): a clean unit gives ``(0, "")``; unknown keys and bad values are
-    only warnings (exit 0 with output). Raises FileNotFoundError when systemd-analyze is missing."""
+    only warnings (exit 0 with output). ConfigError naming ``unit`` when it is not a readable text
+    file; FileNotFoundError when systemd-analyze is missing."""
+    text = _read_unit(Path(unit))
     tool = shutil.which("systemd-analyze")
     if tool is None:
         raise FileNotFoundError("systemd-analyze not found (apt-get install systemd)")
-    text = Path(unit).read_text(encoding="utf-8")
     exes = [line.split("=", 1)[1].lstrip("-@:+!").split()[0] for line in text.splitlines()
             if line.startswith("Exec") and "=" in line and line.split("=", 1)[1].strip()]
     run = runner or subprocess.run
@@ -445,8 +460,24 @@ def _cmd_install(args) -> int:
 
 
 def _cmd_verify(args) -> int:
+    with tempfile.TemporaryDirectory(prefix="edge-unit-") as tmp:
+        if args.unit is not None:
+            unit = Path(args.unit)
+            _read_unit(unit)
+        elif Path(UNIT_PATH).is_file():
+            unit = Path(UNIT_PATH)
+            print(f"verifying the installed unit {unit}")
+        else:
+            unit = Path(tmp) / "edge.service"
+            unit.write_text(render_unit(), encoding="utf-8")
+            print(f"verifying the unit `edge service install` writes for {DEFAULT_PREFIX} "
+                  f"(none is installed at {UNIT_PATH})")
+        return _verify(unit, "edge.service (generated)" if unit.parent == Path(tmp) else str(unit), args)
+
+
+def _verify(unit: Path, name: str, args) -> int:
     try:
-        rc, out = verify_unit(Path(args.unit))
+        rc, out = verify_unit(unit)
     except FileNotFoundError as exc:
         print(f"edge service verify: {exc}; skipped", file=sys.stderr)
         return 0 if args.skip_missing else 1
@@ -455,15 +486,15 @@ def _cmd_verify(args) -> int:
     clean = rc == 0 and not out  # systemd-analyze only warns (exit 0) about unknown keys and bad values
     if clean and args.max_exposure is not None:
         try:
-            score, report = exposure(Path(args.unit))
+            score, report = exposure(unit)
         except RuntimeError as exc:  # a systemd without --offline: verified, not scored
             print(f"edge service verify: {exc}; exposure not checked", file=sys.stderr)
         else:
-            print(f"{args.unit}: exposure {score:.1f} (at most {args.max_exposure:.1f})")
+            print(f"{name}: exposure {score:.1f} (at most {args.max_exposure:.1f})")
             if score > args.max_exposure:
                 print(report, file=sys.stderr)
                 clean = False
-    print(f"{args.unit}: {'OK' if clean else 'FAILED'}")
+    print(f"{name}: {'OK' if clean else 'FAILED'}")
     return 0 if clean else 1
 
 
@@ -481,8 +512,9 @@ def add_service_parser(subparsers) -> argparse.ArgumentParser:
     i.add_argument("--enable", action="store_true", help="systemctl enable --now edge.service afterwards")
     i.add_argument("--force", action="store_true", help="replace an existing /etc/edgerange/config.yaml")
     i.set_defaults(func=_cmd_install)
-    v = sub.add_parser("verify", help="systemd-analyze verify a unit file (before installing it)")
-    v.add_argument("unit", nargs="?", default=str(Path(__file__).resolve().parents[1] / "systemd" / "edge.service"))
+    v = sub.add_parser("verify", help="systemd-analyze verify a unit file, or the installed unit")
+    v.add_argument("unit", nargs="?", help=f"the unit file (default: {UNIT_PATH} where it is installed, "
+                                           "else the unit `edge service install` writes)")
     v.add_argument("--skip-missing", action="store_true", help="exit 0 when systemd-analyze is not installed")
     v.add_argument("--max-exposure", type=float, default=MAX_EXPOSURE,
                    help="fail when `systemd-analyze security --offline=yes` rates the unit above this "
