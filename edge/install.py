@@ -94,6 +94,13 @@ def _source_tree() -> Optional[Path]:
     return folder if folder is not None and (folder / "pyproject.toml").is_file() else None
 
 
+def _manual() -> Optional[Path]:
+    """This manual (systemd/INSTALL.md, package data as edge/data/INSTALL.md), which the install
+    puts at PREFIX/INSTALL.md for the unit's Documentation=; None where it is missing."""
+    manual = Path(__file__).resolve().parent / "data" / "INSTALL.md"
+    return manual if manual.is_file() else None
+
+
 def _needed_files(raw: dict) -> list[tuple[str, str]]:
     """(key path, path as written) of the files the config names: calibration, stereo
     calibration, model, curve files, and a video file or image folder as the source."""
@@ -342,8 +349,10 @@ def install_service(
         for _, target in copies:
             tree.check(target, etc_dir)
     protect_home = _protect_home(_base_interpreter(), report) if create_venv else "yes"
+    manual = _manual()
     try:
-        unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw), protect_home=protect_home)
+        unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw), protect_home=protect_home,
+                                manual=manual is not None)
     except ConfigError as exc:
         raise ConfigError(f"{dest if keep else src}: {exc}") from None
 
@@ -370,9 +379,8 @@ def install_service(
         tree.mkdir(path.parent, path)
         tree.write(path, text.encode(), path, mode=0o644, owner=root_owner)
         report.files.append(path)
-    notes = Path(__file__).resolve().parents[1] / "systemd" / "INSTALL.md"
-    if notes.is_file():
-        tree.write(prefix_dir / "INSTALL.md", notes.read_bytes(), prefix_dir, mode=0o644, owner=root_owner)
+    if manual is not None:
+        tree.write(prefix_dir / "INSTALL.md", manual.read_bytes(), prefix_dir, mode=0o644, owner=root_owner)
         report.files.append(prefix_dir / "INSTALL.md")
     follow = [["systemctl", "daemon-reload"], ["udevadm", "control", "--reload-rules"], ["udevadm", "trigger"]]
     if enable:

@@ -111,23 +111,26 @@ def network_peers(raw: dict) -> list[str]:
 
 
 def render_unit(prefix: str = DEFAULT_PREFIX, config_path: str = f"{CONFIG_DIR}/config.yaml",
-                peers: Iterable[str] = (), *, protect_home: str = "yes") -> str:
+                peers: Iterable[str] = (), *, protect_home: str = "yes", manual: bool = True) -> str:
     """The systemd unit for an install at ``prefix`` reading ``config_path``, allowed to reach
     ``localhost`` and the IP addresses ``peers`` (see :func:`network_peers`), with
     ``ProtectHome=protect_home`` ("yes": home folders hidden; "read-only", for an interpreter that
-    lies under one). ConfigError on a value that may not go into a unit."""
+    lies under one). With ``manual`` its ``Documentation=`` and comments name ``prefix/INSTALL.md``
+    (the install puts the manual there); without, it has no ``Documentation=``. ConfigError on a
+    value that may not go into a unit."""
     prefix = unit_path(prefix, "--prefix")
     config_path = unit_path(config_path, "config path")
     if protect_home not in _HOME_WORDS:
         raise ConfigError(f"ProtectHome={protect_home!r}: expected one of {', '.join(_HOME_WORDS)}")
     allow = " ".join(["localhost", *(_ip(p, "IPAddressAllow") for p in peers)])
+    where = f"{prefix}/INSTALL.md" if manual else "systemd/INSTALL.md in edgerange's source"
+    docs = f"Documentation=file:{prefix}/INSTALL.md\n" if manual else ""
     return f"""\
 # edgerange: capture, detect, range and send targets to the robot's MCU.
-# Installed by `edge service install`; see systemd/INSTALL.md.
+# Installed by `edge service install`; see {where}.
 [Unit]
 Description=edgerange edge ranging service
-Documentation=file:{prefix}/INSTALL.md
-After=network.target systemd-udev-settle.service
+{docs}After=network.target systemd-udev-settle.service
 Wants=network.target
 StartLimitIntervalSec=0
 
@@ -154,7 +157,7 @@ StateDirectory=edgerange
 LogsDirectory=edgerange
 CacheDirectory=edgerange
 UMask=0077
-# Hardening (systemd/INSTALL.md, 'Devices and hardening', says what each allows and how to loosen it).
+# Hardening ({where}, 'Devices and hardening', says what each allows and how to loosen it).
 # Files: read-only system, {_HOME_WORDS[protect_home]}, private /tmp, own mount table.
 NoNewPrivileges=yes
 ProtectSystem=strict

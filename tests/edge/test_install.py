@@ -132,3 +132,29 @@ def test_verify_catches_a_broken_unit(tmp_path, capsys, old, new, word):
     assert word in out
     assert service_cli(["service", "verify", str(bad)]) == 1
     assert "FAILED" in capsys.readouterr().out
+
+
+def test_the_units_documentation_is_the_manual_the_install_puts_there(tmp_path, monkeypatch):
+    from edge import install as inst
+
+    root = tmp_path / "root"
+    install_service(root=root, prefix="/opt/er", create_venv=False)
+    assert unit_values((root / "etc/systemd/system/edge.service").read_text())["Documentation"] == ["file:/opt/er/INSTALL.md"]
+    assert (root / "opt/er/INSTALL.md").read_text() == (REPO / "systemd" / "INSTALL.md").read_text()
+    # A copy of the package without its manual writes no Documentation= that names a missing file.
+    monkeypatch.setattr(inst, "__file__", str(tmp_path / "site-packages" / "edge" / "install.py"))
+    install_service(root=tmp_path / "bare", prefix="/opt/er", create_venv=False)
+    assert "Documentation" not in unit_values((tmp_path / "bare/etc/systemd/system/edge.service").read_text())
+    assert not (tmp_path / "bare/opt/er/INSTALL.md").exists()
+
+
+def test_the_manual_is_package_data(tmp_path):
+    """What a wheel holds: setuptools' build_py (which bdist_wheel runs) puts the manual into the package."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "-q", "build_py", "-d", str(tmp_path)],
+                          cwd=REPO, capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    built = tmp_path / "edge" / "data" / "INSTALL.md"
+    assert not built.is_symlink() and built.read_text() == (REPO / "systemd" / "INSTALL.md").read_text()
