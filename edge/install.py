@@ -20,7 +20,8 @@ unit and rules 0644.
 The unit and the rules are rendered by :mod:`edge.unit`; ``systemd/edge.service`` and
 ``systemd/99-edgerange.rules`` in the repository are the renders for the default prefix and
 config (a test keeps them equal). ``verify`` runs ``systemd-analyze verify`` and, where systemd
-can, ``systemd-analyze security --offline=yes`` against :data:`edge.unit.MAX_EXPOSURE`.
+can, ``systemd-analyze security --offline=yes`` against :data:`edge.unit.MAX_EXPOSURE`, on a unit
+file or, given none, on the installed unit or else the one ``install`` writes by default.
 """
 
 from __future__ import annotations
@@ -49,8 +50,8 @@ UNIT_PATH = "/etc/systemd/system/edge.service"
 RULES_PATH = "/etc/udev/rules.d/99-edgerange.rules"
 CONFIG_PATH = f"{CONFIG_DIR}/config.yaml"
 #: Folders the unit hides from the service (ProtectHome=yes, PrivateTmp=yes).
-_HIDDEN = {"/home": "ProtectHome=yes", "/root": "ProtectHome=yes", "/run/user": "ProtectHome=yes",
-           "/tmp": "PrivateTmp=yes", "/var/tmp": "PrivateTmp=yes"}
+_HOMES = ("/home", "/root", "/run/user")
+_HIDDEN = {**{home: "ProtectHome=yes" for home in _HOMES}, "/tmp": "PrivateTmp=yes", "/var/tmp": "PrivateTmp=yes"}
 
 Runner = Callable[[Sequence[str]], int]
 
@@ -58,11 +59,15 @@ Runner = Callable[[Sequence[str]], int]
 # ----- installing ------------------------------------------------------------------------------
 @dataclass
 class InstallReport:
-    """What an install did: files written, commands run, steps skipped and why."""
+    """What an install did: files written, commands run, steps skipped and why, notes on steps
+    done, warnings (problems to fix) and what to do next."""
 
     files: list[Path] = field(default_factory=list)
     commands: list[list[str]] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    next: str = ""
 
 
 def _subprocess_runner(cmd: Sequence[str]) -> int:
@@ -87,6 +92,13 @@ def _source_tree() -> Optional[Path]:
     url = urlsplit(origin.get("url", "")) if "dir_info" in origin else None
     folder = Path(unquote(url.path)) if url is not None and url.scheme == "file" else None
     return folder if folder is not None and (folder / "pyproject.toml").is_file() else None
+
+
+def _manual() -> Optional[Path]:
+    """This manual (systemd/INSTALL.md, package data as edge/data/INSTALL.md), which the install
+    puts at PREFIX/INSTALL.md for the unit's Documentation=; None where it is missing."""
+    manual = Path(__file__).resolve().parent / "data" / "INSTALL.md"
+    return manual if manual.is_file() else None
 
 
 def _needed_files(raw: dict) -> list[tuple[str, str]]:
@@ -163,8 +175,8 @@ def _kept_config(dest: Path, report: InstallReport) -> dict:
         raise ConfigError(f"{dest}: the config kept there is not a mapping; fix it, or replace it with --force")
     mode = dest.stat().st_mode & 0o777
     if mode & 0o022:
-        report.skipped.append(f"warning: {dest} is writable by others than its owner (mode {mode:04o}): "
-                              f"chmod 0640 {CONFIG_DIR}/config.yaml")
+        report.warnings.append(f"{dest} is writable by others than its owner (mode {mode:04o}): "
+                               f"chmod 0640 {CONFIG_DIR}/config.yaml")
     return raw
 
 
@@ -218,6 +230,50 @@ def _run_all(cmds: Sequence[Sequence[str]], run: Runner, report: InstallReport) 
             raise EdgeError(f"`{' '.join(cmd)}` failed; fix the error above (or use --no-venv and install by hand)")
 
 
+def _base_interpreter() -> str:
+    """The interpreter a venv made by this Python links to: the program the service runs."""
+    return os.path.realpath(getattr(sys, "_base_executable", sys.executable))
+
+
+def _closed_to_others(path: str) -> Optional[str]:
+    """The first folder on the way to ``path``, or ``path`` itself, that users other than its owner
+    and group may not enter or run ("FOLDER (mode 0700)"); None when all may, or where the path
+    stops existing."""
+    node = Path("/")
+    for part in (None, *Path(path).parts[1:]):
+        node = node / part if part else node
+        try:
+            mode = node.stat().st_mode & 0o7777
+        except OSError:
+            return None
+        if not mode & 0o001:
+            return f"{node} (mode {mode:04o})"
+    return None
+
+
+def _protect_home(base: str, report: InstallReport) -> str:
+    """ProtectHome= for a service whose venv links to the interpreter ``base``: "yes", or
+    "read-only" (with a warning) where ProtectHome=yes would hide it. ConfigError where the
+    service could not run it at all: a folder on the way closed to others, or a private /tmp."""
+    closed = _closed_to_others(base)
+    fix = ("make the venv you install from with a Python every user may run, such as the system's "
+           "(/usr/bin/python3 -m venv .venv && .venv/bin/pip install .), and install with that venv's edge")
+    if closed:
+        raise ConfigError(f"the venv's interpreter {base}: the service's user {USER} may not reach it, "
+                          f"{closed} is closed to other users, so the service could not start; {fix}")
+    hidden = _hidden_by(base)
+    if hidden and not hidden.endswith("(ProtectHome=yes)"):
+        raise ConfigError(f"the venv's interpreter {base} is under {hidden}: the service has its own, "
+                          f"empty one, so it could not start; {fix}")
+    if hidden:
+        report.warnings.append(
+            f"the venv's interpreter {base} is under {hidden.split()[0]}, which ProtectHome=yes hides from the service: "
+            "the unit has ProtectHome=read-only instead (the service may read home folders, not write them); "
+            "to keep ProtectHome=yes, install from a venv made with a system Python such as /usr/bin/python3")
+        return "read-only"
+    return "yes"
+
+
 def _create_venv(tree: Tree, prefix: str, run: Runner, report: InstallReport, wheel: Optional[Path]) -> None:
     venv = tree.path(prefix, "--prefix") / "venv"
     source = _source_tree()
@@ -226,18 +282,27 @@ def _create_venv(tree: Tree, prefix: str, run: Runner, report: InstallReport, wh
         from importlib.metadata import version
 
         what = f"edgerange=={version('edgerange')}"
-    base = os.path.realpath(getattr(sys, "_base_executable", sys.executable))
-    if _hidden_by(base):
-        report.skipped.append(f"warning: the venv's interpreter {base} is under {_hidden_by(base)}, which the "
-                              "service cannot see; run the install with a system Python (e.g. /usr/bin/python3)")
     _run_all([[sys.executable, "-m", "venv", str(venv)],
               [str(venv / "bin" / "python"), "-m", "pip", "install", "--upgrade", what]], run, report)
     if not tree.live:
         final = f"{prefix}/venv"
         moved = relocate_venv(venv, final)
         _run_all([recompile_command(venv, tree.root)], run, report)
-        report.skipped.append(f"venv {final}: built in the staging tree and relocated to {final} ({len(moved)} "
-                              f"files rewritten); the robot needs the same Python at {base}")
+        report.notes.append(f"venv {final}: built in the staging tree and relocated to {final} ({len(moved)} "
+                            f"files rewritten); the robot needs the same Python at {_base_interpreter()}")
+
+
+def _next_steps(tree: Tree, enable: bool) -> str:
+    """What is left to do after an install: the commands it could not run, and starting the service."""
+    logs = "logs: journalctl -u edge -f"
+    start = "sudo systemctl enable --now edge.service"
+    if tree.live and os.geteuid() == 0:
+        return f"systemctl status edge; {logs}" if enable else f"{start}; {logs}"
+    reload = "sudo systemctl daemon-reload && sudo udevadm control --reload-rules && sudo udevadm trigger"
+    if tree.live:
+        return f"{reload} && {start}; {logs}"
+    return (f"on the robot: sudo cp -a {tree.root}/. / (or unpack a tarball of it), create the user {USER} and set "
+            f"the owners (the skipped steps above), then {reload} && {start}")
 
 
 def install_service(
@@ -283,8 +348,11 @@ def install_service(
         copies = _plan_config_files(src, raw, tree, etc_dir)
         for _, target in copies:
             tree.check(target, etc_dir)
+    protect_home = _protect_home(_base_interpreter(), report) if create_venv else "yes"
+    manual = _manual()
     try:
-        unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw))
+        unit_text = render_unit(prefix, CONFIG_PATH, network_peers(raw), protect_home=protect_home,
+                                manual=manual is not None)
     except ConfigError as exc:
         raise ConfigError(f"{dest if keep else src}: {exc}") from None
 
@@ -311,9 +379,8 @@ def install_service(
         tree.mkdir(path.parent, path)
         tree.write(path, text.encode(), path, mode=0o644, owner=root_owner)
         report.files.append(path)
-    notes = Path(__file__).resolve().parents[1] / "systemd" / "INSTALL.md"
-    if notes.is_file():
-        tree.write(prefix_dir / "INSTALL.md", notes.read_bytes(), prefix_dir, mode=0o644, owner=root_owner)
+    if manual is not None:
+        tree.write(prefix_dir / "INSTALL.md", manual.read_bytes(), prefix_dir, mode=0o644, owner=root_owner)
         report.files.append(prefix_dir / "INSTALL.md")
     follow = [["systemctl", "daemon-reload"], ["udevadm", "control", "--reload-rules"], ["udevadm", "trigger"]]
     if enable:
@@ -324,11 +391,25 @@ def install_service(
             run(cmd)
     else:
         report.skipped += [f"not run here: {' '.join(c)}" for c in follow]
+    report.next = _next_steps(tree, enable)
     log.info("installed: config %s, unit %s", dest, unit)
     return report
 
 
 # ----- verifying -----------------------------------------------------------------------------
+def _read_unit(unit: Path) -> str:
+    if not unit.exists():
+        raise ConfigError(f"{unit}: no such file (give the path of a unit file, or no path to verify the installed unit)")
+    if not unit.is_file():
+        raise ConfigError(f"{unit}: not a file (give the path of a unit file, or no path to verify the installed unit)")
+    try:
+        return unit.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{unit}: cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{unit}: not a unit file (not UTF-8 text)") from None
+
+
 def _under(root: Path, absolute: str) -> Path:
     return root / absolute.lstrip("/")
 
@@ -337,11 +418,12 @@ def verify_unit(unit: Path, *, runner: Optional[Callable[..., subprocess.Complet
     """``systemd-analyze verify`` of ``unit`` in a scratch root holding the host's unit folders
     and a stand-in for the ExecStart program, so a unit can be checked before it is installed.
     Returns (exit code, output): a clean unit gives ``(0, "")``; unknown keys and bad values are
-    only warnings (exit 0 with output). Raises FileNotFoundError when systemd-analyze is missing."""
+    only warnings (exit 0 with output). ConfigError naming ``unit`` when it is not a readable text
+    file; FileNotFoundError when systemd-analyze is missing."""
+    text = _read_unit(Path(unit))
     tool = shutil.which("systemd-analyze")
     if tool is None:
         raise FileNotFoundError("systemd-analyze not found (apt-get install systemd)")
-    text = Path(unit).read_text(encoding="utf-8")
     exes = [line.split("=", 1)[1].lstrip("-@:+!").split()[0] for line in text.splitlines()
             if line.startswith("Exec") and "=" in line and line.split("=", 1)[1].strip()]
     run = runner or subprocess.run
@@ -375,20 +457,35 @@ def _cmd_install(args) -> int:
     )
     for f in report.files:
         print(f"wrote {f}")
-    for s in report.skipped:  # a warning is a problem to fix, not a step left out: it goes to stderr
-        if s.startswith("warning: "):
-            print(f"edge service install: {s}", file=sys.stderr)
-        else:
-            print(f"skipped: {s}")
-    if not args.enable:
-        print("next: sudo systemctl daemon-reload && sudo systemctl enable --now edge.service; "
-              "logs: journalctl -u edge -f")
+    for note in report.notes:  # about a step that was done
+        print(f"note: {note}")
+    for s in report.skipped:
+        print(f"skipped: {s}")
+    for w in report.warnings:  # a problem to fix, not a step left out: it goes to stderr
+        print(f"edge service install: warning: {w}", file=sys.stderr)
+    print(f"next: {report.next}")
     return 0
 
 
 def _cmd_verify(args) -> int:
+    with tempfile.TemporaryDirectory(prefix="edge-unit-") as tmp:
+        if args.unit is not None:
+            unit = Path(args.unit)
+            _read_unit(unit)
+        elif Path(UNIT_PATH).is_file():
+            unit = Path(UNIT_PATH)
+            print(f"verifying the installed unit {unit}")
+        else:
+            unit = Path(tmp) / "edge.service"
+            unit.write_text(render_unit(), encoding="utf-8")
+            print(f"verifying the unit `edge service install` writes for {DEFAULT_PREFIX} "
+                  f"(none is installed at {UNIT_PATH})")
+        return _verify(unit, "edge.service (generated)" if unit.parent == Path(tmp) else str(unit), args)
+
+
+def _verify(unit: Path, name: str, args) -> int:
     try:
-        rc, out = verify_unit(Path(args.unit))
+        rc, out = verify_unit(unit)
     except FileNotFoundError as exc:
         print(f"edge service verify: {exc}; skipped", file=sys.stderr)
         return 0 if args.skip_missing else 1
@@ -397,15 +494,15 @@ def _cmd_verify(args) -> int:
     clean = rc == 0 and not out  # systemd-analyze only warns (exit 0) about unknown keys and bad values
     if clean and args.max_exposure is not None:
         try:
-            score, report = exposure(Path(args.unit))
+            score, report = exposure(unit)
         except RuntimeError as exc:  # a systemd without --offline: verified, not scored
             print(f"edge service verify: {exc}; exposure not checked", file=sys.stderr)
         else:
-            print(f"{args.unit}: exposure {score:.1f} (at most {args.max_exposure:.1f})")
+            print(f"{name}: exposure {score:.1f} (at most {args.max_exposure:.1f})")
             if score > args.max_exposure:
                 print(report, file=sys.stderr)
                 clean = False
-    print(f"{args.unit}: {'OK' if clean else 'FAILED'}")
+    print(f"{name}: {'OK' if clean else 'FAILED'}")
     return 0 if clean else 1
 
 
@@ -423,8 +520,9 @@ def add_service_parser(subparsers) -> argparse.ArgumentParser:
     i.add_argument("--enable", action="store_true", help="systemctl enable --now edge.service afterwards")
     i.add_argument("--force", action="store_true", help="replace an existing /etc/edgerange/config.yaml")
     i.set_defaults(func=_cmd_install)
-    v = sub.add_parser("verify", help="systemd-analyze verify a unit file (before installing it)")
-    v.add_argument("unit", nargs="?", default=str(Path(__file__).resolve().parents[1] / "systemd" / "edge.service"))
+    v = sub.add_parser("verify", help="systemd-analyze verify a unit file, or the installed unit")
+    v.add_argument("unit", nargs="?", help=f"the unit file (default: {UNIT_PATH} where it is installed, "
+                                           "else the unit `edge service install` writes)")
     v.add_argument("--skip-missing", action="store_true", help="exit 0 when systemd-analyze is not installed")
     v.add_argument("--max-exposure", type=float, default=MAX_EXPOSURE,
                    help="fail when `systemd-analyze security --offline=yes` rates the unit above this "
