@@ -93,6 +93,25 @@ class StereoSetup:
                                    "at: calibrate the pair at the size the source delivers)") from exc
         return replace(frame, image=left, right=right, raw=frame)
 
+    def order_problem(self, frame: Frame) -> Optional[str]:
+        """What is wrong with the order of a raw pair's views (``edge.ranging.pair_check``), as a
+        sentence naming the fix; None when it looks right or cannot be told."""
+        if frame.right is None:
+            return None
+        from edge.ranging.pair_check import pair_order_problem
+
+        rectify = None if self.rectifier is None else self.rectifier.rectify
+        try:
+            problem = pair_order_problem(frame.image, frame.right, rectify)
+        except CalibrationError:  # a pair of another size: prepare() says so
+            return None
+        if problem == "swapped":
+            return ("the stereo views look swapped: the right view's points lie right of the left view's "
+                    "(exchange the left and right cameras, files or source.url and source.right_url)")
+        if problem == "same_image":
+            return "the two stereo views are the same image (source.right_url names the left view again?)"
+        return None
+
 
 def _source_scheme(config):
     """The registry entry of the config's source URL scheme (None for devices, files, folders)."""
@@ -134,6 +153,10 @@ def ranging_camera(camera: Optional[CameraModel], stereo: Optional[StereoSetup])
     return CameraModel(camera.K, [], camera.image_size_wh, camera.rms_px)
 
 
+#: the first stereo pairs of a run checked for swapped or repeated views (each a few tens of ms)
+ORDER_CHECKS = 5
+
+
 class RangerCache:
     """Builds the per-class rangers once per image size, scaling the calibration to it."""
 
@@ -145,6 +168,8 @@ class RangerCache:
         self._mount = mount
         self._stereo = stereo
         self._cache: dict[tuple[int, int], dict[str, Ranger]] = {}
+        self._order_checks = 0  # stereo pairs checked for the order of their views
+        self._order_problem: Optional[str] = None
 
     @property
     def stereo(self) -> Optional[StereoSetup]:
@@ -153,10 +178,26 @@ class RangerCache:
 
     @property
     def prepare(self) -> Optional[Callable[[Frame], Frame]]:
-        """The per-frame preparation the rangers need (stereo rectification), or None."""
-        if self._stereo is None or self._stereo.rectifier is None:
+        """The per-frame preparation the rangers need (a stereo pair checked for the order of its
+        views, rectified), or None."""
+        if self._stereo is None:
             return None
-        return self._stereo.prepare
+        return self._prepare_pair
+
+    def _prepare_pair(self, frame: Frame) -> Frame:
+        """A stereo frame as the rangers need it. The first ``ORDER_CHECKS`` pairs are checked for
+        swapped or repeated views (:meth:`StereoSetup.order_problem`); once one is found every
+        pair is refused (CalibrationError: at the first frame the run stops with exit 2, later
+        the frame is skipped), since each of its ranges would be wrong."""
+        if self._order_problem is None and self._order_checks < ORDER_CHECKS and frame.right is not None:
+            self._order_checks += 1
+            problem = self._stereo.order_problem(frame)
+            if problem:
+                self._order_problem = problem
+                log.error("%s", problem)
+        if self._order_problem is not None:
+            raise CalibrationError(f"{frame.source}: {self._order_problem}")
+        return self._stereo.prepare(frame)
 
     def set_camera(self, camera: CameraModel) -> None:
         """Use a camera known only once the source is open (an OAK's own calibration, a
