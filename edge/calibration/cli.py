@@ -34,8 +34,8 @@ def write_yaml(path: str | Path, data: dict, header: str = "") -> Path:
     _Dumper.add_representer(list, _list)
     text = yaml.dump(data, Dumper=_Dumper, sort_keys=False, width=200)
     p = Path(path)
-    if p.parent and not p.parent.exists():
-        p.parent.mkdir(parents=True, exist_ok=True)
+    if not p.parent.is_dir():
+        raise ConfigError(f"--out {p}: the folder {p.parent} does not exist (create it first)")
     body = "".join(f"# {line}\n" for line in header.splitlines()) + text
     try:
         p.write_text(body)
@@ -44,16 +44,23 @@ def write_yaml(path: str | Path, data: dict, header: str = "") -> Path:
     return p
 
 
-def check_out(path: str | Path, name: str) -> None:
-    """``--out`` before any work: not a folder, and in a folder that exists or can be made."""
+def check_out(path: Optional[str | Path], name: str, flag: str = "--out") -> None:
+    """``--out`` (or ``--report``) before any work: a file name, in a folder that exists."""
+    if path is None:
+        return
     p = Path(path)
     if p.is_dir():
-        raise ConfigError(f"--out {p}: is a folder; give a file name, e.g. {p / name}")
-    near = p.parent
-    while not near.exists() and near.parent != near:
-        near = near.parent
-    if not near.is_dir():
-        raise ConfigError(f"--out {p}: cannot write there: {near} is not a folder")
+        raise ConfigError(f"{flag} {p}: is a folder; give a file name, e.g. {p / name}")
+    folder = p.parent
+    if not folder.exists():
+        raise ConfigError(f"{flag} {p}: the folder {folder} does not exist (create it first)")
+    if not folder.is_dir():
+        raise ConfigError(f"{flag} {p}: cannot write there: {folder} is not a folder")
+
+
+def _check_outputs(args, name: str, report: str) -> None:
+    check_out(args.out, name)
+    check_out(args.report, report, "--report")
 
 
 def _board(args):
@@ -100,7 +107,7 @@ def _report(path: Optional[str], image) -> None:
 
 
 def cmd_intrinsics(args) -> int:
-    check_out(args.out, "intrinsics.yaml")
+    _check_outputs(args, "intrinsics.yaml", "intrinsics.png")
     from edge.calibration.chessboard import expand_images, load_gray
     from edge.calibration.intrinsics import calibrate_intrinsics
 
@@ -130,7 +137,7 @@ def _fixed_camera(path: Optional[str]):
 
 
 def cmd_stereo(args) -> int:
-    check_out(args.out, "stereo.yaml")
+    _check_outputs(args, "stereo.yaml", "stereo.png")
     from edge.calibration.chessboard import expand_images, load_gray
     from edge.calibration.stereo import calibrate_stereo
 
@@ -165,7 +172,7 @@ def _bundled_detector(model: Optional[str]):
 
 
 def cmd_focal(args) -> int:
-    check_out(args.out, "intrinsics.yaml")
+    _check_outputs(args, "intrinsics.yaml", "focal.png")
     import cv2
 
     from edge.calibration.focal import one_shot_focal, parse_box
@@ -187,7 +194,7 @@ def cmd_focal(args) -> int:
 
 
 def cmd_ground(args) -> int:
-    check_out(args.out, "mount.yaml")
+    _check_outputs(args, "mount.yaml", "ground.png")
     from edge.calibration.chessboard import load_gray
     from edge.calibration.ground import calibrate_ground
     from edge.camera_model import CameraModel
@@ -209,7 +216,7 @@ def cmd_ground(args) -> int:
 
 
 def cmd_row_curve(args) -> int:
-    check_out(args.out, "row_curve.yaml")
+    _check_outputs(args, "row_curve.yaml", "row_curve.png")
     from edge.calibration.rowcurve import fit_samples, read_samples
 
     rows, dist = read_samples(args.samples)

@@ -15,7 +15,10 @@ from tests.edge.calibration.sim_boards import TRUE_CAMERA, floor_board_pose, ren
 
 
 def run(argv, capsys):
-    rc = main(argv)
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's usage errors
+        rc = exc.code
     out = capsys.readouterr()
     return rc, out.out, out.err
 
@@ -87,6 +90,26 @@ def test_out_naming_a_folder_is_refused_before_any_work(tmp_path, capsys):
     rc, _, err = run(["calibrate", "intrinsics", "--images", "/nonexistent/*.png", "--square", "1",
                       "--out", str(tmp_path)], capsys)
     assert rc == 2 and f"--out {tmp_path}: is a folder; give a file name, e.g. {tmp_path / 'intrinsics.yaml'}" in err and "no image files" not in err
+
+
+# every sub-command that writes files, with the least it takes to reach the output check
+WRITERS = [
+    ["calibrate", "intrinsics", "--images", "/nonexistent/*.png", "--square", "0.025"],
+    ["calibrate", "stereo", "--left", "/nonexistent/l*.png", "--right", "/nonexistent/r*.png", "--square", "0.025"],
+    ["calibrate", "focal", "--image", "/nonexistent.png", "--distance-m", "1", "--width-m", "0.2", "--box", "1,2,3,4"],
+    ["calibrate", "ground", "--image", "/nonexistent.png", "--square", "0.05", "--intrinsics", "/nonexistent.yaml"],
+    ["calibrate", "row-curve", "--samples", "/nonexistent.csv"],
+]
+
+
+@pytest.mark.parametrize("argv", WRITERS, ids=lambda a: a[1])
+@pytest.mark.parametrize("flag", ["--out", "--report"])
+def test_an_output_in_a_missing_folder_is_refused_not_created(argv, flag, tmp_path, capsys):
+    missing = tmp_path / "no" / "such"
+    target = missing / ("f.png" if flag == "--report" else "f.yaml")
+    rc, _, err = run(argv + [flag, str(target)], capsys)
+    assert rc == 2 and f"{flag} {target}: the folder {missing} does not exist" in err
+    assert not (tmp_path / "no").exists()
 
 
 def test_focal_command(tmp_path, capsys):
