@@ -95,6 +95,18 @@ def _positive(name: str):
     return conv
 
 
+#: The largest ``--square`` taken: a side over a metre is a side given in millimetres.
+MAX_SQUARE_M = 1.0
+
+
+def _square(text: str) -> float:
+    """``--square``: the side of one square in metres, over 0 and at most :data:`MAX_SQUARE_M`."""
+    v = _positive("--square")(text)
+    if v > MAX_SQUARE_M:
+        raise argparse.ArgumentTypeError(f"--square is in metres (25 mm is 0.025): {text} is over {MAX_SQUARE_M:g} m")
+    return v
+
+
 def _report(path: Optional[str], image) -> None:
     if path:
         from edge.calibration.report import write_png
@@ -249,7 +261,8 @@ def cmd_check(args) -> int:
 
 def _board_args(p: argparse.ArgumentParser, charuco: bool = False) -> None:
     p.add_argument("--board", default=None if charuco else "9x6", help="chessboard inner corners COLSxROWS (default 9x6)")
-    p.add_argument("--square", type=_positive("--square"), required=True, help="side of one square in metres (or any unit)")
+    p.add_argument("--square", type=_square, required=True,
+                   help=f"side of one square in metres (25 mm is 0.025; at most {MAX_SQUARE_M:g})")
     if charuco:
         p.add_argument("--charuco", default=None, metavar="SQUARES_XxSQUARES_Y",
                        help="a ChArUco board instead of a chessboard: its squares (not inner corners), e.g. 10x7")

@@ -112,6 +112,22 @@ def test_an_output_in_a_missing_folder_is_refused_not_created(argv, flag, tmp_pa
     assert not (tmp_path / "no").exists()
 
 
+@pytest.mark.parametrize("square", ["25", "1.5"])
+@pytest.mark.parametrize("argv", [a for a in WRITERS if "--square" in a], ids=lambda a: a[1])
+def test_a_square_over_a_metre_is_refused_as_millimetres(argv, square, tmp_path, capsys):
+    argv = list(argv)
+    argv[argv.index("--square") + 1] = square
+    rc, _, err = run(argv + ["--out", str(tmp_path / "f.yaml")], capsys)
+    assert rc == 2 and f"--square is in metres (25 mm is 0.025): {square} is over 1 m" in err
+    assert not (tmp_path / "f.yaml").exists()
+
+
+@pytest.mark.parametrize("square", ["0", "-0.025", "nan"])
+def test_a_square_not_over_zero_is_refused(square, capsys):
+    rc, _, err = run(["calibrate", "ground", "--image", "x.png", "--square", square, "--intrinsics", "x.yaml"], capsys)
+    assert rc == 2 and f"--square: must be positive, got {square!r}" in err
+
+
 def test_focal_command(tmp_path, capsys):
     img = tmp_path / "shot.png"
     cv2.imwrite(str(img), np.zeros((480, 640, 3), np.uint8))
