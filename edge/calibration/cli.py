@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -219,6 +220,8 @@ def cmd_ground(args) -> int:
     )
     write_yaml(args.out, res.to_dict(), "edge calibrate ground: copy camera.mount into your config")
     print(res.summary())
+    for doubt in res.doubts:  # written too, but said where a redirected stdout does not hide it
+        print(f"edge calibrate ground: warning: {doubt}", file=sys.stderr)
     print(f"wrote {args.out}")
     if args.report:
         from edge.calibration.report import ground_report

@@ -7,6 +7,9 @@ the camera down, roll > 0 turns the image clockwise as seen from behind). Height
 are what the ``ground_plane`` ranging method needs; x, y and yaw cannot be seen from the floor
 and are kept from the caller (0 by default). The board's yaw relative to the camera's heading is
 reported for information.
+
+A mount beyond :data:`MAX_ROLL_DEG`, :data:`MAX_PITCH_DEG` or :data:`MAX_HEIGHT_M` is still
+returned, with the reason it is most likely wrong in :attr:`GroundResult.doubts`.
 """
 
 from __future__ import annotations
@@ -27,6 +30,16 @@ log = logging.getLogger(__name__)
 # Robot axes of a level, forward-looking camera (rows: level-camera-in-robot), the same as
 # MountPose's base rotation: cam z -> robot x, cam x -> robot -y, cam y -> robot -z.
 _LEVEL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+#: Beyond these a mount is most likely wrong: a camera this far over on its side, looking this
+#: steeply down or up, or this high above the floor is rare on a robot, and a board that was not
+#: lying flat on the floor (held up, leaning on a wall) gives such figures.
+MAX_ROLL_DEG = 45.0
+MAX_PITCH_DEG = 60.0
+MAX_HEIGHT_M = 5.0
+
+_NOT_FLAT = ("most likely the board was not lying flat on the floor (held up, or leaning on something): "
+             "lay it flat and take the photo again")
 
 
 def tilt_from_up(up_cam: np.ndarray) -> tuple[float, float]:
@@ -54,6 +67,8 @@ class GroundResult:
     view: BoardView
     board: Board
     warnings: tuple[str, ...]
+    #: why the mount is most likely wrong (:func:`doubts_about`); empty when it is plausible
+    doubts: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         m = self.mount
@@ -74,10 +89,11 @@ class GroundResult:
             "board_yaw_deg": round(float(self.board_yaw_deg), 3),
             "board_distance_m": round(float(self.board_distance_m), 5),
             "reprojection_rms_px": round(float(self.rms_px), 4),
-            "warnings": list(self.warnings),
+            "warnings": list(self.doubts + self.warnings),
         }
 
     def summary(self) -> str:
+        """The mount and the advisory warnings (the :attr:`doubts` are the caller's to show)."""
         m = self.mount
         lines = [
             f"camera above the floor: height {m.z_m:.4f}  pitch {m.pitch_deg:+.3f} deg (down > 0)  "
@@ -89,6 +105,27 @@ class GroundResult:
         ]
         lines += [f"  warning: {w}" for w in self.warnings]
         return "\n".join(lines)
+
+
+def doubts_about(mount: MountPose) -> list[str]:
+    """Why ``mount`` (height, pitch and roll in :class:`MountPose`'s convention) is most likely
+    not a camera above a floor board: the figures beyond their limits, and the likely cause."""
+    roll, pitch, height = float(mount.roll_deg), float(mount.pitch_deg), float(mount.z_m)
+    tilt = []
+    if abs(roll) > MAX_ROLL_DEG:
+        tilt.append(f"roll {roll:+.1f} deg is beyond +-{MAX_ROLL_DEG:g} deg (> 0 turns the image clockwise; "
+                    "90 is a camera on its side, 180 upside down)")
+    if pitch > MAX_PITCH_DEG:
+        tilt.append(f"pitch {pitch:+.1f} deg is beyond +{MAX_PITCH_DEG:g} deg (> 0 is down: the camera would look "
+                    "almost straight down)")
+    elif pitch < -MAX_PITCH_DEG:
+        tilt.append(f"pitch {pitch:+.1f} deg is beyond -{MAX_PITCH_DEG:g} deg (< 0 is up: the camera would look "
+                    "steeply up, away from the floor)")
+    doubts = [f"{'; '.join(tilt)}: {_NOT_FLAT}"] if tilt else []
+    if height > MAX_HEIGHT_M:
+        doubts.append(f"height {height:.2f} m is above {MAX_HEIGHT_M:g} m: is --square the side of one square in "
+                      "metres (25 mm is 0.025), and are the intrinsics this camera's?")
+    return doubts
 
 
 def mount_from_board_pose(
@@ -165,4 +202,5 @@ def calibrate_ground(
         view=view,
         board=board,
         warnings=tuple(warnings),
+        doubts=tuple(doubts_about(mount)),
     )
