@@ -75,10 +75,17 @@ def _protocol_hint(received: int, protocol: str) -> str:
             f"(--protocol {others.replace(', ', ' or ')})?\n")
 
 
-def _summary(wire: WireFormat, splitter: StreamDecoder) -> str:
+def _summary(wire: WireFormat, splitter: StreamDecoder, received: int) -> str:
+    """``# P packets, B bad (...); N bytes arrived: D decoded, X discarded[, I idle][, U in an
+    unfinished frame]``: the bytes that arrived, each counted once."""
     detail = " ".join(f"{label}={getattr(splitter, attr)}" for label, attr in wire.counters)
-    return (f"# {splitter.packets} packets, {splitter.errors} bad ({detail}), "
-            f"{splitter.bytes_discarded} bytes discarded")
+    parts = [f"{splitter.bytes_decoded} decoded", f"{splitter.bytes_discarded} discarded"]
+    if splitter.bytes_idle:
+        parts.append(f"{splitter.bytes_idle} idle (empty frames)")
+    if splitter.bytes_pending:
+        parts.append(f"{splitter.bytes_pending} in an unfinished frame")
+    return (f"# {splitter.packets} packets, {splitter.errors} bad ({detail}); "
+            f"{received} bytes arrived: {', '.join(parts)}")
 
 
 def monitor(
@@ -134,7 +141,7 @@ def monitor(
         pass
     finally:
         link.close()
-    out.write(_summary(wire, splitter) + "\n")
+    out.write(_summary(wire, splitter, received) + "\n")
     if received and not splitter.packets and not hinted:
         out.write(_protocol_hint(received, protocol))
     out.flush()

@@ -53,6 +53,11 @@ class DelimitedSplitter:
                 continue
             frames.append(frame)
 
+    @property
+    def pending(self) -> int:
+        """Bytes held for a frame whose delimiter has not come yet."""
+        return len(self._buf)
+
     def _keep(self, chunk: bytes) -> None:
         if self._overflowing:
             self.bytes_discarded += len(chunk)
@@ -67,7 +72,13 @@ class DelimitedSplitter:
 
 class StreamDecoder:
     """Base of the stream decoders: frames from a :class:`DelimitedSplitter`, each handed to
-    :meth:`_decode_frame`, which returns a packet or ``None`` (and counts why)."""
+    :meth:`_decode_frame`, which returns a packet or ``None`` (and counts why, adding the bytes it
+    threw away to ``_bad_bytes``).
+
+    Every byte fed is counted once: ``bytes_decoded`` (the packets, delimiters included),
+    ``bytes_discarded`` (frames that did not decode, with their delimiters; what overflowed; junk
+    a decoder skips), ``bytes_idle`` (empty frames: a preamble, blank lines) or ``bytes_pending``
+    (a frame not ended yet)."""
 
     delimiter: int = 0
 
@@ -75,6 +86,8 @@ class StreamDecoder:
         self._splitter = DelimitedSplitter(self.delimiter, max_frame_bytes)
         self.packets = 0
         self._bad_bytes = 0
+        self.bytes_decoded = 0
+        self.bytes_idle = 0
 
     @property
     def overflows(self) -> int:
@@ -84,14 +97,26 @@ class StreamDecoder:
     def bytes_discarded(self) -> int:
         return self._splitter.bytes_discarded + self._bad_bytes
 
+    @property
+    def bytes_pending(self) -> int:
+        return self._splitter.pending
+
     def feed(self, data: bytes) -> list:
         """Bytes in (any split), decoded packets out, in stream order."""
         out = []
         for frame in self._splitter.split(data):
+            bad = self._bad_bytes
             packet = self._decode_frame(frame)
+            bad = self._bad_bytes - bad
+            rest = len(frame) + 1 - bad  # what the decoder did not throw away, and the delimiter
             if packet is not None:
                 self.packets += 1
+                self.bytes_decoded += rest
                 out.append(packet)
+            elif bad:
+                self._bad_bytes += rest
+            else:
+                self.bytes_idle += rest
         return out
 
     def _decode_frame(self, frame: bytes):

@@ -291,7 +291,10 @@ def encode_heartbeat(seq: int, t_ms: int, status_bits: int, fps: Optional[float]
 class MavlinkDecoder:
     """A stream decoder for MAVLink 1 and 2: bytes in, pymavlink messages out. Bad CRCs
     (``crc_errors``) and other undecodable frames (``format_errors``) are counted and dropped;
-    bytes before a frame start are skipped (``bytes_discarded``)."""
+    bytes before a frame start are skipped. Every byte fed is counted once, as in
+    :class:`~edge.protocol.framing.StreamDecoder`: ``bytes_decoded`` (the messages),
+    ``bytes_discarded`` (skipped bytes and dropped frames), ``bytes_pending`` (a frame not
+    complete yet); ``bytes_idle`` is always 0 (MAVLink has no empty frames)."""
 
     def __init__(self) -> None:
         self.m = dialect()
@@ -300,25 +303,33 @@ class MavlinkDecoder:
         self.packets = 0
         self.crc_errors = 0
         self.format_errors = 0
+        self.bytes_decoded = 0
         self.bytes_discarded = 0
+        self.bytes_idle = 0
 
     @property
     def errors(self) -> int:
         return self.crc_errors + self.format_errors
+
+    @property
+    def bytes_pending(self) -> int:
+        return self.mav.buf_len()
 
     def feed(self, data: bytes) -> list[Any]:
         out = []
         for msg in self.mav.parse_buffer(bytes(data)) or []:
             if msg.get_type() == "BAD_DATA":
                 reason = str(getattr(msg, "reason", "")).lower()
+                self.bytes_discarded += len(msg.get_msgbuf())
                 if "prefix" in reason:
-                    self.bytes_discarded += len(msg.get_msgbuf())
+                    pass
                 elif "crc" in reason:
                     self.crc_errors += 1
                 else:
                     self.format_errors += 1
                 continue
             self.packets += 1
+            self.bytes_decoded += len(msg.get_msgbuf())
             out.append(msg)
         return out
 

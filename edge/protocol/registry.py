@@ -29,7 +29,8 @@ class WireFormat:
     formats without loading them). :attr:`encode_targets` ``(seq, t_ms, targets, max_targets=)``
     and :attr:`encode_heartbeat` ``(seq, t_ms, status, fps, latency_ms, dropped_frames)``
     return complete packets; :meth:`decoder` makes a fresh stream decoder (``feed(bytes) ->
-    packets``, ``errors``, ``packets``, ``bytes_discarded``); ``counters`` pairs each error
+    packets``, ``errors``, ``packets``, and ``bytes_decoded``, ``bytes_discarded``, ``bytes_idle``,
+    ``bytes_pending``, which add up to the bytes fed); ``counters`` pairs each error
     kind's label with the decoder's attribute that counts it. ``versions`` are the wire versions
     its encoders take as ``version=`` (``link.wire_version``); empty for a format with one."""
 

@@ -191,7 +191,7 @@ class LineSplitter(StreamDecoder):
 
     Bytes before a ``$`` are discarded (counted in ``bytes_discarded``); a line ends at ``\\n``.
     An empty line (nothing, or only ``\\r``, spaces and tabs: the ``\\r\\n`` the sender writes
-    after every opening of the link) is no data and is not counted.
+    after every opening of the link) is no data: counted in ``bytes_idle``, not as discarded.
     Bad lines are counted (``checksum_errors``, ``format_errors``) and dropped; a line longer than
     ``max_line_bytes`` is dropped up to the next ``\\n`` and counted as an overflow.
     """

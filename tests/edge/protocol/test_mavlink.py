@@ -189,7 +189,9 @@ def test_decoder_counts_crc_errors_and_skips_garbage():
     dec = MavlinkDecoder()
     msgs = dec.feed(good + bytes(bad) + b"junk" + good)
     assert [m.get_type() for m in msgs] == ["HEARTBEAT", "HEARTBEAT"]
-    assert (dec.packets, dec.crc_errors, dec.format_errors, dec.bytes_discarded) == (2, 1, 0, 4)
+    # the bad frame and the junk are discarded, the rest decoded: every byte counted once
+    assert (dec.packets, dec.crc_errors, dec.format_errors, dec.bytes_discarded) == (2, 1, 0, len(bad) + 4)
+    assert (dec.bytes_decoded, dec.bytes_idle, dec.bytes_pending) == (2 * len(good), 0, 0)
     assert "HEARTBEAT sys=1 comp=191" in describe(msgs[0])
 
 
@@ -227,7 +229,8 @@ def test_edge_monitor_decodes_mavlink():
     lines = out.getvalue().splitlines()
     assert rc == 0
     assert [x.split()[0] for x in lines[:3]] == ["OBSTACLE_DISTANCE", "DISTANCE_SENSOR", "HEARTBEAT"]
-    assert lines[-1] == "# 3 packets, 0 bad (crc=0 format=0), 0 bytes discarded"
+    assert lines[-1] == (f"# 3 packets, 0 bad (crc=0 format=0); {len(stream)} bytes arrived: "
+                         f"{len(stream)} decoded, 0 discarded")
 
 
 def test_distance_sensor_can_be_left_out():

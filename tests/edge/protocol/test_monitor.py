@@ -94,7 +94,8 @@ def test_monitor_binary_prints_one_line_per_packet():
     assert rc == 0
     assert lines[0].startswith("TARGETS seq=12 t=400ms n=2 | #0 box conf=0.91 xyz=(1200,-300,150)mm")
     assert lines[1] == "HEARTBEAT seq=13 t=500ms status=camera,detector,link fps=29.8 latency=31ms dropped=0"
-    assert lines[2] == "# 2 packets, 0 bad (cobs=0 crc=0 format=0 overflow=0), 0 bytes discarded"
+    assert lines[2] == (f"# 2 packets, 0 bad (cobs=0 crc=0 format=0 overflow=0); {len(stream)} bytes arrived: "
+                        f"{len(stream)} decoded, 0 discarded")
 
 
 def test_monitor_counts_bad_frames_and_returns_1():
@@ -138,7 +139,7 @@ def test_monitor_binary_reads_both_versions(version):
 
 def test_monitor_nothing_arrived_is_1():
     rc, lines = _run([], timeout_s=0.1)
-    assert rc == 1 and lines == ["# 0 packets, 0 bad (cobs=0 crc=0 format=0 overflow=0), 0 bytes discarded"]
+    assert rc == 1 and lines == ["# 0 packets, 0 bad (cobs=0 crc=0 format=0 overflow=0); 0 bytes arrived: 0 decoded, 0 discarded"]
 
 
 @pytest.mark.parametrize("kw,err", [({"protocol": "json"}, ConfigError), ({"max_packets": 0}, ConfigError)])

@@ -225,12 +225,13 @@ def test_splitter_skips_garbage_and_counts_bad_lines():
 
 def test_empty_lines_are_no_garbage():
     # The sender writes "\r\n" after every opening of the link (ending any half-received line);
-    # blank lines carry nothing and are not counted as discarded bytes, a stray byte is.
+    # blank lines carry nothing and are counted as idle, not discarded; a stray byte is discarded
+    # with the end of its line.
     lines, packets = _stream(2)
     sp = LineSplitter()
     assert sp.feed(b"\r\n" + lines[0] + b"\n \t\r\n" + lines[1]) == packets
-    assert (sp.bytes_discarded, sp.errors) == (0, 0)
-    assert sp.feed(b"x\r\n") == [] and sp.bytes_discarded == 2
+    assert (sp.bytes_discarded, sp.errors, sp.bytes_idle) == (0, 0, len(b"\r\n\n \t\r\n"))
+    assert sp.feed(b"x\r\n") == [] and sp.bytes_discarded == 3
 
 
 def test_splitter_overflow():

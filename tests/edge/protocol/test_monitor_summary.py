@@ -1,0 +1,74 @@
+"""`edge monitor`: the summary counts every byte that arrived once (decoded, discarded, idle or in
+an unfinished frame), whatever the protocols."""
+
+from __future__ import annotations
+
+import io
+import re
+import time
+
+import pytest
+
+from edge.monitor import monitor
+from edge.protocol.registry import WIRE_FORMATS
+from edge.types import Target
+
+TARGETS = [Target("box", 2, 0.91, (0, 0, 1, 1), None, (1.2, -0.3, 0.15), 1.24, 0.03, "ground_plane", track_id=0)]
+SUMMARY = re.compile(r"# (\d+) packets, (\d+) bad \(.*\); (\d+) bytes arrived: (\d+) decoded, (\d+) discarded"
+                     r"(?:, (\d+) idle \(empty frames\))?(?:, (\d+) in an unfinished frame)?$")
+
+
+def _stream(name: str, n: int = 3) -> bytes:
+    w = WIRE_FORMATS[name]
+    return w.preamble + b"".join(w.encode_targets(i, 100 * i, TARGETS) + w.encode_heartbeat(i, 100 * i, 7, 29.8, 31, 0)
+                                 for i in range(n))
+
+
+class Chunks:
+    """Hands out ``data`` in pieces of ``size`` bytes, then nothing; or raises ``then`` when done."""
+
+    def __init__(self, data: bytes, size: int, then=None):
+        self.chunks = [data[i:i + size] for i in range(0, len(data), size)]
+        self.then = then
+
+    def read(self, n, timeout_s):
+        if self.chunks:
+            return self.chunks.pop(0)
+        if self.then is not None:
+            raise self.then
+        time.sleep(min(timeout_s, 0.01))
+        return b""
+
+    def close(self):
+        pass
+
+
+def _monitor(data: bytes, protocol: str, size: int = 37, then=None, **kw):
+    out = io.StringIO()
+    rc = monitor("loop://", out, protocol=protocol, link_factory=lambda url, baudrate: Chunks(data, size, then), **kw)
+    return rc, out.getvalue().splitlines()
+
+
+@pytest.mark.parametrize("reader", list(WIRE_FORMATS))
+@pytest.mark.parametrize("sender", list(WIRE_FORMATS))
+@pytest.mark.parametrize("size", [1, 37, 4096])
+def test_every_byte_that_arrived_is_counted_once(sender, reader, size):
+    data = b"\x00\xffjunk\r\n" + _stream(sender) + b"tail"
+    rc, lines = _monitor(data, reader, size, timeout_s=0.2)
+    summary = next(line for line in lines if line.startswith("# ") and "bytes arrived:" in line)
+    packets, _bad, arrived, decoded, discarded, idle, pending = (int(g or 0) for g in SUMMARY.match(summary).groups())
+    assert arrived == len(data)
+    assert decoded + discarded + idle + pending == arrived, summary
+    if sender == reader:
+        assert packets >= 6 and decoded == len(_stream(sender)) - len(WIRE_FORMATS[sender].preamble)
+    else:
+        assert packets == 0 and decoded == 0 and rc == 1
+        assert any(f"{len(data)} bytes arrived but no {reader} packet" in line for line in lines)
+
+
+def test_text_read_as_binary_says_the_bytes_wait_in_an_unfinished_frame():
+    data = _stream("text")  # no 0x00 in it: nothing ends a binary frame
+    rc, lines = _monitor(data, "binary", timeout_s=0.2)
+    assert rc == 1
+    assert lines[0] == (f"# 0 packets, 0 bad (cobs=0 crc=0 format=0 overflow=0); {len(data)} bytes arrived: "
+                        f"0 decoded, 0 discarded, {len(data)} in an unfinished frame")
