@@ -105,6 +105,17 @@ def _listen_arg(text: str) -> str:
     return text
 
 
+def _seconds_arg(text: str) -> float:
+    """A duration option (``--timeout``): a number of seconds over 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (v > 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"{text} is not a positive number of seconds")
+    return v
+
+
 def _count_arg(text: str) -> int:
     """A count option (``--frames``, ``--count``, ``--limit``): a whole number of at least 1."""
     try:
@@ -189,9 +200,18 @@ def cmd_monitor(args) -> int:
         host, port = listener.address
         print(f"# listening on {host}:{port} (link.url: socket://{host}:{port})", file=sys.stderr, flush=True)
         factory, url = (lambda _url, baudrate: listener), f"listen://{host}:{port}"
-    return monitor(url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate,
-                   max_packets=args.count, timeout_s=args.timeout, class_names=_monitor_names(args.names),
-                   link_factory=factory)
+    names = _monitor_names(args.names)
+    stop = threading.Event()  # SIGINT and SIGTERM end the monitor as --timeout does: summary, exit 0 or 1
+    previous = {}
+    if threading.current_thread() is threading.main_thread():  # (signals reach the main thread only)
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        _install_stop_handlers(stop)
+    try:
+        return monitor(url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate, max_packets=args.count,
+                       timeout_s=args.timeout, class_names=names, link_factory=factory, stop=stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 # ----- bench -------------------------------------------------------------------------------
@@ -325,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="; ".join(f"{f.name}: {f.help}" for f in WIRE_FORMATS.values()))
     mo.add_argument("--baudrate", type=int, default=115200)
     mo.add_argument("--count", type=_count_arg, default=None, help="stop after N packets")
-    mo.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
+    mo.add_argument("--timeout", type=_seconds_arg, default=None, help="stop after this many seconds (over 0)")
     mo.set_defaults(func=cmd_monitor)
 
     b = sub.add_parser("bench", help="time each stage of the loop on the configured source")

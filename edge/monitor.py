@@ -7,7 +7,9 @@ format (:data:`edge.protocol.registry.WIRE_FORMATS`), and counts what does not d
 
 from __future__ import annotations
 
+import math
 import sys
+import threading
 import time
 from typing import Callable, Optional, Sequence, TextIO, Union
 
@@ -98,18 +100,22 @@ def monitor(
     timeout_s: Optional[float] = None,
     class_names: Sequence[str] = (),
     link_factory: Optional[Callable[..., object]] = None,
+    stop: Optional[threading.Event] = None,
 ) -> int:
     """Print every packet read from ``url`` until ``max_packets`` were printed, ``timeout_s``
-    passed, or Ctrl-C; then a ``# ...`` summary line with the error counts.
+    passed, ``stop`` was set (the CLI sets it on SIGINT and SIGTERM) or KeyboardInterrupt; then a
+    ``# ...`` summary line with the packet and byte counts.
 
-    Returns 0 when every frame decoded and (with a limit) at least one packet arrived, 1 when bad
-    frames were seen or nothing arrived. Raises :class:`~edge.errors.LinkError` for a bad URL.
-    ``link_factory(url, baudrate=)`` replaces :class:`~drivers.serial_link.SerialLink` (tests).
+    Returns 0 when at least one packet decoded and no frame was bad, else 1, however it stopped.
+    Raises :class:`~edge.errors.LinkError` for a bad URL. ``link_factory(url, baudrate=)``
+    replaces :class:`~drivers.serial_link.SerialLink` (tests).
     """
     if protocol not in PROTOCOLS:
         raise ConfigError(f"monitor: protocol must be one of {PROTOCOLS}, got {protocol!r}")
     if max_packets is not None and max_packets < 1:
         raise ConfigError(f"monitor: max_packets must be at least 1, got {max_packets}")
+    if timeout_s is not None and not (timeout_s > 0 and math.isfinite(timeout_s)):
+        raise ConfigError(f"monitor: --timeout must be a positive number of seconds, got {timeout_s}")
     if link_factory is None:
         from drivers.serial_link import SerialLink
 
@@ -121,7 +127,7 @@ def monitor(
     hinted = False
     link = link_factory(url, baudrate=baudrate)
     try:
-        while max_packets is None or printed < max_packets:
+        while (max_packets is None or printed < max_packets) and not (stop is not None and stop.is_set()):
             wait_s = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
             if wait_s <= 0:
                 break
@@ -145,8 +151,4 @@ def monitor(
     if received and not splitter.packets and not hinted:
         out.write(_protocol_hint(received, protocol))
     out.flush()
-    if splitter.errors:
-        return 1
-    if printed == 0 and (deadline is not None or max_packets is not None):
-        return 1
-    return 0
+    return 1 if splitter.errors or not splitter.packets else 0

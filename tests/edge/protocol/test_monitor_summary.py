@@ -1,18 +1,29 @@
 """`edge monitor`: the summary counts every byte that arrived once (decoded, discarded, idle or in
-an unfinished frame), whatever the protocols."""
+an unfinished frame), whatever the protocols; it stops the same way on --timeout, --count, Ctrl-C
+and SIGTERM (the summary, exit 1 when nothing decoded); a --timeout not over 0 is refused."""
 
 from __future__ import annotations
 
 import io
+import os
 import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
 import time
+from pathlib import Path
 
 import pytest
 
+from edge.cli import main
+from edge.errors import ConfigError
 from edge.monitor import monitor
 from edge.protocol.registry import WIRE_FORMATS
 from edge.types import Target
 
+REPO = Path(__file__).resolve().parents[3]
 TARGETS = [Target("box", 2, 0.91, (0, 0, 1, 1), None, (1.2, -0.3, 0.15), 1.24, 0.03, "ground_plane", track_id=0)]
 SUMMARY = re.compile(r"# (\d+) packets, (\d+) bad \(.*\); (\d+) bytes arrived: (\d+) decoded, (\d+) discarded"
                      r"(?:, (\d+) idle \(empty frames\))?(?:, (\d+) in an unfinished frame)?$")
@@ -72,3 +83,60 @@ def test_text_read_as_binary_says_the_bytes_wait_in_an_unfinished_frame():
     assert rc == 1
     assert lines[0] == (f"# 0 packets, 0 bad (cobs=0 crc=0 format=0 overflow=0); {len(data)} bytes arrived: "
                         f"0 decoded, 0 discarded, {len(data)} in an unfinished frame")
+
+
+@pytest.mark.parametrize("how", ["KeyboardInterrupt", "stop", "count", "timeout"])
+@pytest.mark.parametrize("decoded", [True, False])
+def test_the_exit_code_is_the_same_however_it_stops(how, decoded):
+    data = _stream("binary", 1) if decoded else b""
+    kw = {"count": {"max_packets": 1, "timeout_s": 0.3}, "timeout": {"timeout_s": 0.2}}.get(how, {})
+    then = KeyboardInterrupt() if how == "KeyboardInterrupt" else None
+    if how == "stop":  # what the CLI's SIGINT and SIGTERM handlers set
+        kw["stop"] = threading.Event()
+        threading.Timer(0.2, kw["stop"].set).start()
+    rc, lines = _monitor(data, "binary", then=then, **kw)
+    assert lines[-1].startswith("# ") and SUMMARY.match(lines[-1])
+    assert rc == (0 if decoded else 1)
+
+
+@pytest.mark.parametrize("timeout", [0.0, -3.0, float("nan"), float("inf")])
+def test_monitor_refuses_a_timeout_not_over_zero(timeout):
+    with pytest.raises(ConfigError, match="--timeout"):
+        monitor("loop://", io.StringIO(), timeout_s=timeout, link_factory=lambda url, baudrate: Chunks(b"", 1))
+
+
+@pytest.mark.parametrize("timeout", ["-3", "0", "nan", "soon"])
+def test_cli_refuses_a_timeout_not_over_zero(timeout, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["monitor", "loop://", "--timeout", timeout])
+    assert exc.value.code == 2 and "argument --timeout:" in capsys.readouterr().err
+
+
+def _listening_monitor():
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, "-m", "edge", "monitor", "--listen", "127.0.0.1:0", "--names", "a,b,c"],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stderr.readline()
+    port = int(re.search(r"listening on 127\.0\.0\.1:(\d+)", line).group(1))
+    return proc, socket.create_connection(("127.0.0.1", port))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize("protocol", ["binary", "text"])
+def test_a_signal_prints_the_summary_and_exits_as_a_timeout_would(sig, protocol):
+    proc, conn = _listening_monitor()
+    try:
+        # text lines to a binary monitor: nothing decodes; it says so once a few packets' worth came
+        conn.sendall(_stream(protocol, 20))
+        first = proc.stdout.readline()  # the monitor is in its loop: the signal stops the loop
+        assert first.startswith("TARGETS" if protocol == "binary" else "# ")
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        conn.close()
+        if proc.poll() is None:
+            proc.kill()
+    summary = out.splitlines()[-1]
+    assert SUMMARY.match(summary), (out, err)
+    assert proc.returncode == (0 if protocol == "binary" else 1), err
+    assert "Traceback" not in err
