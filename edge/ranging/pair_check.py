@@ -2,7 +2,7 @@
 lies further left in the right view than in the left one (disparity ``x_left - x_right > 0``), on
 the same row. Swapped cables or views give negative disparities, which the matcher (searching
 ``[0, max_disparity_px)`` only) turns into confident wrong matches, or, through a calibration's
-rectification made for the other order, rows that no longer line up; one image given as both
+rectification made for the other order, rows that do not line up; one image given as both
 views gives zero shift everywhere.
 
 ORB features of both views, matched both ways (Hamming distance, cross-checked); a match counts
