@@ -134,6 +134,27 @@ class InferenceWatch:
                 self.busy = None
 
 
+class CaptureWatch:
+    """Whether a source's own capture thread took a frame recently (its ``stats.captured`` rose):
+    a loop slower than the camera timeout (a frame taking 1.5 s to range) leaves the camera
+    delivering between the frames it processes. A count that restarts (a reopened camera) counts
+    from that source's first frame."""
+
+    def __init__(self) -> None:
+        self._seen = -1
+        self._rose_ns: Optional[int] = None
+
+    def rose_within(self, source, now_ns: int, window_ns: int) -> bool:
+        stats = getattr(source, "stats", None)
+        captured = None if stats is None else stats.captured
+        if captured is None:
+            return False
+        if captured > self._seen:
+            self._rose_ns = now_ns if self._seen >= 0 else None  # the first look sets the count only
+        self._seen = captured
+        return self._rose_ns is not None and now_ns - self._rose_ns <= window_ns
+
+
 class _Go(enum.Enum):
     """What the loop does after a step: go round again, or stop."""
 

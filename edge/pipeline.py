@@ -24,7 +24,7 @@ import numpy as np
 from edge.camera_model import MountPose
 from edge.errors import CalibrationError
 from edge.interfaces import Detector, Encoder, FrameSource, Link, Ranger, Tracker
-from edge.loop import Detected, InferenceWatch, OverlappedLoop, source_ended
+from edge.loop import CaptureWatch, Detected, InferenceWatch, OverlappedLoop, source_ended
 from edge.protocol.packets import (
     STATUS_CAMERA_OK,
     STATUS_DETECTOR_OK,
@@ -108,6 +108,7 @@ class Pipeline:
         self._next_heartbeat_ns = self._t0_ns
         self._last_frame_ns: Optional[int] = None
         self._detector_ok = True
+        self._captures = CaptureWatch()  # the camera delivering while the loop is busy
         self._inference = InferenceWatch()  # the overlapped loop's inference threads
         self._frames_since_setup = 0  # frames sent since the stages were (re)placed
         self._prepared = False  # a frame was prepared since then (the overlapped loop prepares ahead)
@@ -168,7 +169,8 @@ class Pipeline:
     # ----- heartbeat --------------------------------------------------------------------------
     def status_bits(self, now_ns: int) -> int:
         bits = 0
-        if self._last_frame_ns is not None and now_ns - self._last_frame_ns <= self.camera_timeout_ns:
+        delivering = self._captures.rose_within(self.source, now_ns, self.camera_timeout_ns)  # every call
+        if delivering or self._last_frame_ns is not None and now_ns - self._last_frame_ns <= self.camera_timeout_ns:
             bits |= STATUS_CAMERA_OK
         busy = self._inference.busy  # the overlapped loop's running inference
         hung = busy is not None and now_ns - busy.start_ns > self.camera_timeout_ns
@@ -220,8 +222,10 @@ class Pipeline:
         self._link_drops_reported = self.link_drops()
         self.link.send(pkt, "heartbeat")
         self.stats.heartbeats_sent += 1
-        # Keep the schedule without bursts after a stall.
-        self._next_heartbeat_ns = max(self._next_heartbeat_ns + self.heartbeat_period_ns, now_ns)
+        # Keep the schedule's phase when a little late; after a stall longer than a period, the
+        # next one is a period from now (not at once: two HEARTBEATs back to back say nothing).
+        nxt = self._next_heartbeat_ns + self.heartbeat_period_ns
+        self._next_heartbeat_ns = nxt if nxt > now_ns else now_ns + self.heartbeat_period_ns
         return True
 
     # ----- one frame ----------------------------------------------------------------------

@@ -105,6 +105,63 @@ def test_heartbeats_keep_flowing_without_frames_and_clear_the_camera_bit():
     assert all(b.status & 0x4 for b in beats)
 
 
+def test_a_heartbeat_after_a_stall_is_not_followed_by_another_at_once():
+    # 2 Hz: after a frame that took 1.3 s the late heartbeat goes, and the next is 500 ms later,
+    # not on the first call after it (the schedule's old phase lies in the past)
+    clock = FakeClock()
+    p, link = make([], {}, clock)
+    assert p.maybe_heartbeat()
+    clock.advance_ms(1300)
+    assert p.maybe_heartbeat()
+    clock.advance_ms(19)
+    assert not p.maybe_heartbeat()
+    clock.advance_ms(481)
+    assert p.maybe_heartbeat()
+    clock.advance_ms(520)  # a little late: the phase is kept, the next is due 480 ms on
+    assert p.maybe_heartbeat()
+    clock.advance_ms(470)
+    assert not p.maybe_heartbeat()
+    clock.advance_ms(15)
+    assert p.maybe_heartbeat()
+
+
+class _Capturing:
+    """A camera whose capture thread counts frames (``stats.captured``) that the loop has not read."""
+
+    synchronous = False
+
+    def __init__(self) -> None:
+        self.captured = 0
+
+    @property
+    def stats(self):
+        from drivers.source import SourceStats
+
+        return SourceStats(captured=self.captured)
+
+
+def test_the_camera_bit_holds_while_the_camera_delivers_and_the_loop_is_slow():
+    clock = FakeClock()
+    p, link = make([], {}, clock, heartbeat_hz=1.0)
+    cam = _Capturing()
+    p.source = cam
+    p._last_frame_ns = clock()  # a frame processed now; the next takes 3 s to range
+    for _ in range(3):
+        clock.advance_ms(1000)
+        cam.captured += 30  # 30 fps, all dropped as stale while the loop is busy
+        assert p.maybe_heartbeat()
+    clock.advance_ms(1000)  # the camera stops: no new capture
+    assert p.maybe_heartbeat()
+    clock.advance_ms(1000)
+    assert p.maybe_heartbeat()
+    beats = [q for q in link.decoded() if isinstance(q, HeartbeatPacket)]
+    assert [bool(b.status & 0x1) for b in beats] == [True, True, True, True, False]
+    cam.captured = 2  # reopened: its count starts again; no frame since is no frame yet
+    clock.advance_ms(1000)
+    assert p.maybe_heartbeat()
+    assert not [q for q in link.decoded() if isinstance(q, HeartbeatPacket)][-1].status & 0x1
+
+
 def test_sort_nearest_first_puts_unknown_last():
     mk = lambda r: Target("box", 2, 0.5, (0, 0, 1, 1), range_m=r)
     out = sort_nearest_first([mk(None), mk(3.0), mk(1.0), mk(None), mk(2.0)])
