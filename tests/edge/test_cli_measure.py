@@ -206,3 +206,18 @@ def test_measure_a_stereo_pair_of_another_size_than_the_calibration_is_that_pair
     first, second = (json.loads(line) for line in capsys.readouterr().out.splitlines())
     assert rc == 2 and "800x600 but the calibration is for 640x480" in first["error"]
     assert "camera.stereo.calibration" in first["error"] and len(second["targets"]) == 1
+
+
+def test_a_stereo_pair_its_rig_calibration_does_not_fit_is_refused_not_ranged_by_guess(tmp_path, capsys):
+    # a rectified rig calibrated at 640x480 and a 434x383 pair: no focal length of its own, so no
+    # range from a guessed one (EXIF, a field of view) either: the pair is skipped, exit 2
+    cfg = _write_config(tmp_path, {"box": {"method": "stereo"}}, {"stereo": {"rectified": True, "baseline_m": 0.1}})
+    rng = np.random.default_rng(0)
+    left, right = tmp_path / "l.png", tmp_path / "r.png"
+    for p in (left, right):
+        cv2.imwrite(str(p), rng.integers(0, 255, (383, 434, 3), dtype=np.uint8))
+    boxes = json.dumps([{"class": "box", "box_xyxy": [100, 100, 150, 150]}])
+    assert cli.main(["measure", str(left), "--right", str(right), "--config", str(cfg), "--boxes", boxes]) == 2
+    err = capsys.readouterr().err
+    assert f"{left} + {right}:" in err and "does not fit this 434x383 image" in err
+    assert "ranged with its rig's calibration only" in err
