@@ -164,7 +164,7 @@ class ImagePairSource(ThreadedSource):
                 self.skipped += 1
                 log.warning("%s; pair skipped (%d skipped so far)", exc, self.skipped)
                 continue
-            return frame.image, {"right": frame.right}
+            return frame.image, {"right": frame.right, "source": frame.source}  # each frame names its files
         if self._i >= len(self.pairs) and not self.loop:
             return None
         raise CameraError(f"{self.name}: none of its {len(self.pairs)} stereo pairs can be loaded")

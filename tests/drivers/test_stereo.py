@@ -337,6 +337,8 @@ def test_image_pair_source_reads_every_pair_then_ends(tmp_path):
     assert [int(f.image[0, 0, 0]) for f in frames] == [0, 10, 20, 30]
     assert [int(f.right[0, 0, 0]) for f in frames] == [5, 15, 25, 35]
     assert [f.seq for f in frames] == [0, 1, 2, 3]
+    assert [f.source for f in frames] == [f"{tmp_path / 'left' / f'{i:03d}.png'}|{tmp_path / 'right' / f'{i:03d}.png'}"
+                                          for i in range(4)]  # each frame names its pair
 
 
 def test_video_file_pair_through_opencv(tmp_path):
