@@ -187,16 +187,16 @@ class Pipeline:
             self._recent.popleft()
 
     def fps(self, now_ns: Optional[int] = None) -> float:
+        """Frames sent per second over the last second, from the intervals between them."""
         now_ns = self._clock() if now_ns is None else now_ns
         self._window(now_ns)
-        return float(len(self._recent))
+        n, span_ns = len(self._recent), (self._recent[-1][0] - self._recent[0][0]) if self._recent else 0
+        return (n - 1) * 1e9 / span_ns if span_ns > 0 else float(n)
 
     def latency_ms(self, now_ns: Optional[int] = None) -> float:
         now_ns = self._clock() if now_ns is None else now_ns
         self._window(now_ns)
-        if not self._recent:
-            return float("nan")
-        return float(np.median([lat for _, lat in self._recent])) / 1e6
+        return float(np.median([lat for _, lat in self._recent])) / 1e6 if self._recent else float("nan")
 
     def link_drops(self) -> int:
         """Packets the link lost (queue full, stale, or lost in a failed or timed-out write)

@@ -162,6 +162,20 @@ def test_the_camera_bit_holds_while_the_camera_delivers_and_the_loop_is_slow():
     assert not [q for q in link.decoded() if isinstance(q, HeartbeatPacket)][-1].status & 0x1
 
 
+def test_fps_is_the_rate_of_the_last_seconds_frames():
+    # 15 fps for 2 s: a 1 s window holds 16 frames, both ends included, and the rate is 15
+    clock = FakeClock()
+    p, _ = make([], {}, clock)
+    for _ in range(30):
+        clock.advance_ms(1000 / 15)
+        p._recent.append((clock(), 5_000_000))
+    assert p.fps(clock()) == pytest.approx(15.0)
+    clock.advance_ms(990)
+    assert p.fps(clock()) == 1.0  # one frame left in the window: no interval to tell by
+    clock.advance_ms(20)
+    assert p.fps(clock()) == 0.0
+
+
 def test_sort_nearest_first_puts_unknown_last():
     mk = lambda r: Target("box", 2, 0.5, (0, 0, 1, 1), range_m=r)
     out = sort_nearest_first([mk(None), mk(3.0), mk(1.0), mk(None), mk(2.0)])
