@@ -25,11 +25,11 @@ PROTOCOLS = tuple(WIRE_FORMATS)
 
 
 def _fmt_m(mm: int) -> str:
-    return f"{mm / 1000.0:.2f}"
+    return f"{mm / 1000.0:.3f}"  # the wire carries millimetres
 
 
 def format_target(t: WireTarget, class_names: Sequence[str] = ()) -> str:
-    """``#7 box conf=0.91 xyz=(1200,-300,150)mm range=1.24m±0.03 ground_plane``."""
+    """``#7 box conf=0.91 xyz=(1200,-300,150)mm range=1.240m±0.030 ground_plane``."""
     name = class_names[t.class_id] if 0 <= t.class_id < len(class_names) else f"class{t.class_id}"
     parts = [f"#{t.track_id}", name, f"conf={t.confidence:.2f}"]
     if t.has_position:

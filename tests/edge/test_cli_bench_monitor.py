@@ -71,7 +71,7 @@ def test_monitor_prints_decoded_packets_from_a_socket_peer(capsys):
         srv.close()
     out = capsys.readouterr().out.splitlines()
     assert rc == 0
-    assert out[0].startswith("TARGETS seq=7 t=1234ms n=1") and "xyz=(2000,-250,300)mm" in out[0] and "range=2.00m" in out[0]
+    assert out[0].startswith("TARGETS seq=7 t=1234ms n=1") and "xyz=(2000,-250,300)mm" in out[0] and "range=2.000m" in out[0]
     assert out[1] == "HEARTBEAT seq=8 t=1500ms status=camera,detector,link,calibrated fps=14.9 latency=42ms dropped=3"
 
 

@@ -36,9 +36,9 @@ def test_format_targets_line():
     ))
     assert format_packet(packet, NAMES) == (
         "TARGETS seq=12 t=400ms n=3"
-        " | #0 box conf=0.91 xyz=(1200,-300,150)mm range=1.24m±0.03 ground_plane"
+        " | #0 box conf=0.91 xyz=(1200,-300,150)mm range=1.240m±0.030 ground_plane"
         " | #3 tomato conf=0.50 xyz=? range=? known_size predicted"
-        " | #5 class9 conf=1.00 xyz=(32767,0,0)mm range=65.53m fused CLAMPED"
+        " | #5 class9 conf=1.00 xyz=(32767,0,0)mm range=65.534m fused CLAMPED"
     )
     assert format_packet(TargetsPacket(1, 2, ())) == "TARGETS seq=1 t=2ms n=0"
 
@@ -126,7 +126,7 @@ def test_monitor_text_refuses_swapped_characters_and_xor_checksums():
     xor_line = b"$EDGT,12,400,2,7,2,232,1200,-300,150,4210,30,2,0,0,0,128,,,,,,1,0*18\r\n"
     rc, lines = _run([swapped + xor_line + good], protocol="text", timeout_s=0.3)
     assert rc == 1
-    assert [x for x in lines if x.startswith("TARGETS")] == [lines[0]] and "range=1.24m" in lines[0]
+    assert [x for x in lines if x.startswith("TARGETS")] == [lines[0]] and "range=1.240m" in lines[0]
     assert lines[-1].startswith("# 1 packets, 2 bad (checksum=1 format=1 overflow=0)")
 
 
