@@ -85,4 +85,9 @@ def build_ranger(entry, camera: CameraModel, mount: MountPose, *, stereo: Option
         if spec is None:
             raise ConfigError(f"ranging: method {name!r} is not available; choose from {sorted(METHODS)}")
         rangers.append(spec.build(entry, camera, mount, shape, stereo=stereo))
+    # fused with known_size, stereo searches the disparities of known_size's range +-3 sigma: a
+    # leaf or stem in front of a far tomato is then outside the search, not the match
+    by_method = {r.method: r for r in rangers}
+    if "stereo" in by_method and "known_size" in by_method and getattr(by_method["stereo"], "prior", 0) is None:
+        by_method["stereo"].prior = by_method["known_size"]
     return rangers[0] if len(rangers) == 1 else FusedRanger(rangers)

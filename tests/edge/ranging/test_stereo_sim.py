@@ -148,3 +148,36 @@ def test_sphere_centre_unpulled_by_its_outline(blur_sigma_px):
     print(f"\nblur {blur_sigma_px} px: centre range errors {np.round(rel * 100, 2)} %")
     assert abs(float(np.median(rel))) <= 0.003
     assert np.max(np.abs(rel)) <= 0.0075
+
+
+def test_fused_with_known_size_stereo_searches_its_window_and_misses_the_leaves_in_front():
+    # tomatoes at 0.3-2.5 m at least 30 % visible, many behind leaves and stems: the nearest
+    # cluster in the box is often the occluder; known_size's range +-3 sigma keeps it out of the
+    # search (8 cm baseline, as the example rig)
+    from edge.config import parse_config
+    from edge.ranging import StereoContext, build_ranger
+
+    b = 0.083
+    cam = CameraModel.from_fov(640, 480, 70.0)
+    cfg = parse_config({"camera": {"stereo": {"rectified": True, "baseline_m": b}},
+                        "ranging": {"tomato": {"method": ["stereo", "known_size"], "shape": "sphere", "width_m": 0.075,
+                                               "size_sigma_rel": 0.115}}}, base_dir=".")
+    fused = build_ranger(cfg.ranging["tomato"], cam, default_mount("greenhouse"), stereo=StereoContext(cfg.camera.stereo, b))
+    (stereo,) = [r for r in fused.rangers if r.method == "stereo"]
+    alone = StereoRanger(cam, b, shape=ObjectShape("sphere", width_m=0.075))
+    gross = {"fused's stereo": [], "stereo alone": []}
+    for seed in range(8):
+        scene = make_scene("greenhouse", seed, cam, default_mount("greenhouse"))
+        left, right, _, truths = scene.render_stereo(b)
+        frame = Frame(left, 0, seed, right=right)
+        for t in truths:
+            r = float(np.linalg.norm(t.centre_cam_m))
+            if t.class_name != "tomato" or t.box_xyxy is None or t.visible_fraction < 0.3 or not 0.3 <= r <= 2.5:
+                continue
+            for name, ranger in (("fused's stereo", stereo), ("stereo alone", alone)):
+                res = ranger.estimate(np.array(t.box_xyxy), frame)
+                if res.ok:
+                    gross[name].append(abs(res.range_m / r - 1) > 0.2)
+    share = {k: float(np.mean(v)) for k, v in gross.items()}
+    assert len(gross["fused's stereo"]) >= 150
+    assert share["fused's stereo"] <= 0.04 and share["fused's stereo"] <= 0.5 * share["stereo alone"], share
