@@ -213,25 +213,28 @@ class StereoRanger:
 
     # ----- search window --------------------------------------------------------------------------
     def _window(self, px, frame: Frame) -> tuple[int, int]:
-        full = (0, self.max_disparity_px)
-        span = self._prior_span(px, frame)
-        if span is None and self.coarse:
-            span = self._coarse_span(px, frame)
-        if span is None:
-            return full
-        lo, hi = span
-        if lo > self.max_disparity_px:
-            raise _TooNear
-        lo = max(0, int(math.floor(lo)))
-        hi = min(NEAR_GUARD * self.max_disparity_px, int(math.ceil(hi)))
-        if hi <= lo:
-            return full
-        n = round_up16(hi - lo + 1)
-        if n >= self.max_disparity_px:
-            if hi > self.max_disparity_px:  # too wide to search, and reaching past the window
+        """The search window (d_lo, n): from the prior's span, else (or where the prior's is too
+        wide to search) the coarse pass's, else the full range. An object whose span lies wholly
+        beyond ``max_disparity_px``, or whose coarse span is too wide to search and reaches
+        past it, is :class:`_TooNear`."""
+        spans = ((self._prior_span, "prior"), (self._coarse_span if self.coarse else None, "coarse"))
+        for find, kind in spans:
+            span = None if find is None else find(px, frame)
+            if span is None:
+                continue
+            lo, hi = span
+            if lo > self.max_disparity_px:
                 raise _TooNear
-            return full
-        return lo, n
+            lo = max(0, int(math.floor(lo)))
+            hi = min(NEAR_GUARD * self.max_disparity_px, int(math.ceil(hi)))
+            if hi <= lo:
+                break
+            n = round_up16(hi - lo + 1)
+            if n < self.max_disparity_px:
+                return lo, n
+            if kind == "coarse" and hi > self.max_disparity_px:  # too wide to search, reaching past the window
+                raise _TooNear
+        return 0, self.max_disparity_px
 
     def _prior_span(self, px, frame: Frame) -> Optional[tuple[float, float]]:
         if self.prior is None:

@@ -181,3 +181,27 @@ def test_fused_with_known_size_stereo_searches_its_window_and_misses_the_leaves_
     share = {k: float(np.mean(v)) for k, v in gross.items()}
     assert len(gross["fused's stereo"]) >= 150
     assert share["fused's stereo"] <= 0.04 and share["fused's stereo"] <= 0.5 * share["stereo alone"], share
+
+
+@pytest.mark.parametrize("prior_sigma_rel", [0.05, 0.2, 0.4])
+def test_a_wide_prior_leaves_the_window_to_the_coarse_pass_not_too_near(prior_sigma_rel):
+    # A known-size prior as unsure as 20 % or 40 % (a cut box, a class of varied sizes) spans more
+    # disparities than the search: the coarse pass finds the object, nothing is `too_near`
+    from edge.types import RangeResult
+
+    class Prior:
+        method = "known_size"
+
+        def estimate(self, box, frame):
+            z = float(np.linalg.norm(centre_m))
+            return RangeResult("known_size", "ok", tuple(np.asarray(centre_m) * 1.0), prior_sigma_rel * z)
+
+    cam = CameraModel.from_fov(640, 480, 70.0)
+    centre_m, radius_m = (0.05, 0.02, 0.40), 0.04  # disparity about 69 px of the 128 searched
+    box = _sphere_box(cam, centre_m, radius_m)
+    left = _render_sphere_view(cam, 0.0, centre_m, radius_m, 2.5, 0.0, box)
+    right = _render_sphere_view(cam, BASELINE_M, centre_m, radius_m, 2.5, 0.0, box)
+    ranger = StereoRanger(cam, BASELINE_M, shape=ObjectShape("sphere", width_m=2 * radius_m), prior=Prior())
+    res = ranger.estimate(box, Frame(left, 0, 0, right=right))
+    assert res.ok, res.status
+    assert res.range_m == pytest.approx(float(np.linalg.norm(centre_m)), rel=0.01)
