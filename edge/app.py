@@ -93,24 +93,25 @@ class StereoSetup:
                                    "at: calibrate the pair at the size the source delivers)") from exc
         return replace(frame, image=left, right=right, raw=frame)
 
-    def order_problem(self, frame: Frame) -> Optional[str]:
-        """What is wrong with the order of a raw pair's views (``edge.ranging.pair_check``), as a
-        sentence naming the fix; None when it looks right or cannot be told."""
+    def order_problem(self, frame: Frame) -> tuple[Optional[str], Optional[str]]:
+        """``(verdict, problem)`` of a raw pair's views (``edge.ranging.pair_check``): the
+        verdict ``ok``, ``swapped``, ``same_image`` or None (cannot be told), and for a wrong
+        pair a sentence naming the fix."""
         if frame.right is None:
-            return None
+            return None, None
         from edge.ranging.pair_check import pair_order_problem
 
         rectify = None if self.rectifier is None else self.rectifier.rectify
         try:
-            problem = pair_order_problem(frame.image, frame.right, rectify)
+            verdict = pair_order_problem(frame.image, frame.right, rectify)
         except CalibrationError:  # a pair of another size: prepare() says so
-            return None
-        if problem == "swapped":
-            return ("the stereo views look swapped: the right view's points lie right of the left view's "
-                    "(exchange the left and right cameras, files or source.url and source.right_url)")
-        if problem == "same_image":
-            return "the two stereo views are the same image (source.right_url names the left view again?)"
-        return None
+            return None, None
+        if verdict == "swapped":
+            return verdict, ("the stereo views look swapped: the right view's points lie right of the left "
+                             "view's (exchange the left and right cameras, files or source.url and source.right_url)")
+        if verdict == "same_image":
+            return verdict, "the two stereo views are the same image (source.right_url names the left view again?)"
+        return verdict, None
 
 
 def _source_scheme(config):
@@ -153,8 +154,15 @@ def ranging_camera(camera: Optional[CameraModel], stereo: Optional[StereoSetup])
     return CameraModel(camera.K, [], camera.image_size_wh, camera.rms_px)
 
 
-#: the first stereo pairs of a run checked for swapped or repeated views (each a few tens of ms)
-ORDER_CHECKS = 5
+#: stereo pairs of a run checked at most for swapped or repeated views, until one tells (each a
+#: few tens of ms)
+ORDER_CHECKS = 30
+
+
+class StereoOrderError(CalibrationError):
+    """A stereo source whose views are swapped or one image twice."""
+
+    fault = "stereo_views"
 
 
 class RangerCache:
@@ -169,7 +177,7 @@ class RangerCache:
         self._stereo = stereo
         self._cache: dict[tuple[int, int], dict[str, Ranger]] = {}
         self._order_checks = 0  # stereo pairs checked for the order of their views
-        self._order_problem: Optional[str] = None
+        self._order = "unchecked"  # "ok", or the problem found
 
     @property
     def stereo(self) -> Optional[StereoSetup]:
@@ -185,18 +193,20 @@ class RangerCache:
         return self._prepare_pair
 
     def _prepare_pair(self, frame: Frame) -> Frame:
-        """A stereo frame as the rangers need it. The first ``ORDER_CHECKS`` pairs are checked for
-        swapped or repeated views (:meth:`StereoSetup.order_problem`); once one is found every
-        pair is refused (CalibrationError: at the first frame the run stops with exit 2, later
-        the frame is skipped), since each of its ranges would be wrong."""
-        if self._order_problem is None and self._order_checks < ORDER_CHECKS and frame.right is not None:
+        """A stereo frame as the rangers need it. Pairs are checked for swapped or repeated
+        views (:meth:`StereoSetup.order_problem`) until one tells (``ORDER_CHECKS`` at most: dark
+        or blank pairs tell nothing); a pair found right ends the checks, one found wrong makes
+        every pair refused (:class:`StereoOrderError`: at the first frame the run stops with
+        exit 2, later each frame is skipped and counted), since each of its ranges would be wrong."""
+        if self._order == "unchecked" and self._order_checks < ORDER_CHECKS and frame.right is not None:
             self._order_checks += 1
-            problem = self._stereo.order_problem(frame)
-            if problem:
-                self._order_problem = problem
-                log.error("%s", problem)
-        if self._order_problem is not None:
-            raise CalibrationError(f"{frame.source}: {self._order_problem}")
+            verdict, problem = self._stereo.order_problem(frame)
+            if verdict is not None:
+                self._order = problem or "ok"
+                if problem:
+                    log.error("%s", problem)
+        if self._order not in ("unchecked", "ok"):
+            raise StereoOrderError(f"{frame.source}: {self._order}")
         return self._stereo.prepare(frame)
 
     def set_camera(self, camera: CameraModel) -> None:

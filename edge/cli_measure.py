@@ -295,7 +295,7 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
             if outside:  # boxes written for another image (or another size of it)
                 frame = f"{path}: --boxes {outside} lies outside this {w}x{h} image"
         if not isinstance(frame, str) and stereo is not None:
-            problem = stereo.order_problem(frame)
+            problem = stereo.order_problem(frame)[1]
             if problem:
                 frame = f"{frame.source}: {problem}"
         if not isinstance(frame, str) and stereo is not None:

@@ -9,8 +9,8 @@ ORB features of both views, matched both ways (Hamming distance, cross-checked);
 where both ends lie on the same row within ``ROW_TOL_PX`` and the left end lies right of the
 right end. The pair is counted as given and with its views exchanged (each rectified, when a
 rectifier is given): a pair that holds far more such matches exchanged than as given is
-swapped. Too few matches either way (a blank wall, a dark frame, a repeating pattern) decide
-nothing.
+swapped, one with far more as given is right. Too few matches either way (a blank wall, a dark
+frame, a repeating pattern) decide nothing. One image given as both views is told by its pixels.
 
 Pure OpenCV and numpy; a few tens of milliseconds for a 640x480 pair.
 """
@@ -25,8 +25,8 @@ ROW_TOL_PX = 1.5
 MIN_MATCHES = 10  # row-consistent matches of positive shift needed to call a pair swapped
 EXCHANGED_RATIO = 3.0  # times as many with the views exchanged as given: swapped
 NEG_PX = 0.5  # a shift beyond this counts as positive
-SAME_SHARE = 0.9  # of the row-consistent matches shifted by less than SAME_PX: one image twice
-SAME_PX = 0.25
+SAME_MAX_DIFF = 0.5  # mean absolute difference (grey levels) under which two views are one image
+SAME_MIN_STD = 4.0  # ... of a view with something in it (two dark frames are alike, not one image)
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -65,15 +65,18 @@ def pair_order_problem(left: np.ndarray, right: np.ndarray,
                        rectify: Optional[Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = None,
                        ) -> Optional[str]:
     """``"swapped"`` when the views are the wrong way round, ``"same_image"`` when both are one
-    image, None when the pair looks right or too few matches tell. ``rectify(left, right)``
-    turns a raw pair into a rectified one (None: the pair comes rectified)."""
-    as_taken = pair_shifts_px(left, right)  # one image twice is one before any rectification
-    if len(as_taken) >= MIN_MATCHES and np.mean(np.abs(as_taken) < SAME_PX) >= SAME_SHARE:
+    image, ``"ok"`` when the pair is clearly right, None when too few matches tell (a dark or
+    blank view, a repeating pattern). ``rectify(left, right)`` turns a raw pair into a rectified
+    one (None: the pair comes rectified). One image twice is told by its pixels: two cameras never
+    give the same ones (sensor noise), however far the scene."""
+    if left.shape == right.shape and float(np.std(_grey(left))) > SAME_MIN_STD and \
+            float(np.mean(np.abs(left.astype(np.int16) - right.astype(np.int16)))) < SAME_MAX_DIFF:
         return "same_image"
     rect = rectify or (lambda a, b: (a, b))
-    given = as_taken if rectify is None else pair_shifts_px(*rect(left, right))
-    exchanged = pair_shifts_px(*rect(right, left))
-    n_given, n_exchanged = int(np.sum(given > NEG_PX)), int(np.sum(exchanged > NEG_PX))
+    n_given = int(np.sum(pair_shifts_px(*rect(left, right)) > NEG_PX))
+    n_exchanged = int(np.sum(pair_shifts_px(*rect(right, left)) > NEG_PX))
     if n_exchanged >= MIN_MATCHES and n_exchanged >= EXCHANGED_RATIO * max(n_given, 1):
         return "swapped"
+    if n_given >= MIN_MATCHES and n_given >= EXCHANGED_RATIO * max(n_exchanged, 1):
+        return "ok"
     return None

@@ -37,7 +37,7 @@ def _middlebury_pairs():
 
 def test_rectified_real_pairs_as_given_swapped_and_doubled():
     for name, left, right in _middlebury_pairs():
-        assert pair_order_problem(left, right) is None, name
+        assert pair_order_problem(left, right) == "ok", name
         assert pair_order_problem(right, left) == "swapped", name
         assert pair_order_problem(left, left.copy()) == "same_image", name
 
@@ -52,7 +52,7 @@ def test_raw_real_pairs_through_their_calibration():
     assert len(lefts) == 13
     for path in lefts:
         left, right = cv2.imread(str(path)), cv2.imread(str(path).replace("left", "right"))
-        assert pair_order_problem(left, right, rect.rectify) is None, path.name
+        assert pair_order_problem(left, right, rect.rectify) == "ok", path.name
         assert pair_order_problem(right, left, rect.rectify) == "swapped", path.name
         assert pair_order_problem(left, left, rect.rectify) == "same_image", path.name
 
@@ -66,12 +66,41 @@ def test_rendered_pairs_and_a_blank_pair_are_not_refused():
         for _ in range(3):
             frame = src.read(10.0)
             assert frame is not None and frame.right is not None
-            assert pair_order_problem(frame.image, frame.right) is None
+            assert pair_order_problem(frame.image, frame.right) == "ok"
             assert pair_order_problem(frame.right, frame.image) == "swapped"
     blank = np.full((480, 640, 3), 90, np.uint8)
     assert pair_order_problem(blank, blank + 1) is None  # nothing to tell by
     dark = np.zeros((480, 640, 3), np.uint8)  # both cameras in the dark at start: not one image twice
     assert pair_order_problem(dark, dark.copy()) is None
+
+
+def test_the_run_checks_pairs_until_one_tells_then_keeps_the_verdict():
+    # dark pairs at start (a lens cap, exposure still ramping) tell nothing and do not use up the
+    # checks; the first pair that tells decides: a swapped rig is refused from then on, with its
+    # own fault name; a rig found right is not checked again
+    from edge.app import RangerCache, StereoOrderError, StereoSetup
+    from edge.camera_model import CameraModel, MountPose
+    from edge.config import StereoConfig, parse_config
+    from edge.ranging import StereoContext
+    from edge.types import Frame
+
+    (_, left, right), *_ = _middlebury_pairs()
+    h, w = left.shape[:2]
+    cfg = parse_config({"ranging": {}}, base_dir=".")
+    setup = StereoSetup(StereoContext(StereoConfig(rectified=True, baseline_m=0.16), 0.16))
+    cam = CameraModel.from_fov(w, h, 60.0)
+    dark = np.zeros_like(left)
+    swapped = RangerCache(cfg, cam, MountPose(), setup)
+    for i in range(3):
+        assert swapped.prepare(Frame(dark, i, i, right=dark)).image is dark
+    with pytest.raises(StereoOrderError, match="look swapped") as info:
+        swapped.prepare(Frame(right, 3, 3, right=left))
+    assert info.value.fault == "stereo_views"
+    with pytest.raises(StereoOrderError):  # every pair from then on, the right way round or not
+        swapped.prepare(Frame(left, 4, 4, right=right))
+    fine = RangerCache(cfg, cam, MountPose(), setup)
+    assert fine.prepare(Frame(left, 0, 0, right=right)).image is left
+    assert fine.prepare(Frame(right, 1, 1, right=left)).image is right  # decided: not checked again
 
 
 def _rig(tmp_path, **source):
