@@ -135,24 +135,29 @@ class InferenceWatch:
 
 
 class CaptureWatch:
-    """Whether a source's own capture thread took a frame recently (its ``stats.captured`` rose):
-    a loop slower than the camera timeout (a frame taking 1.5 s to range) leaves the camera
-    delivering between the frames it processes. A count that restarts (a reopened camera) counts
-    from that source's first frame."""
+    """Whether a source's own capture thread took a frame within a time window (its
+    ``stats.captured`` rose): a loop slower than the camera timeout (a frame taking 1.5 s to
+    range) leaves the camera delivering between the frames it processes. A rise seen at a look is
+    dated at the look before it (the capture came after that), so the answer never claims a
+    frame more recent than it was. A count that restarts (a reopened camera) counts from that
+    source's first frame. Safe from several threads (the heartbeat, the status page)."""
 
     def __init__(self) -> None:
         self._seen = -1
+        self._last_look_ns: Optional[int] = None
         self._rose_ns: Optional[int] = None
+        self._lock = threading.Lock()
 
     def rose_within(self, source, now_ns: int, window_ns: int) -> bool:
         stats = getattr(source, "stats", None)
         captured = None if stats is None else stats.captured
         if captured is None:
             return False
-        if captured > self._seen:
-            self._rose_ns = now_ns if self._seen >= 0 else None  # the first look sets the count only
-        self._seen = captured
-        return self._rose_ns is not None and now_ns - self._rose_ns <= window_ns
+        with self._lock:
+            if captured > self._seen >= 0 and self._last_look_ns is not None:
+                self._rose_ns = self._last_look_ns
+            self._seen, self._last_look_ns = captured, now_ns
+            return self._rose_ns is not None and now_ns - self._rose_ns <= window_ns
 
 
 class _Go(enum.Enum):

@@ -222,10 +222,10 @@ class Pipeline:
         self._link_drops_reported = self.link_drops()
         self.link.send(pkt, "heartbeat")
         self.stats.heartbeats_sent += 1
-        # Keep the schedule's phase when a little late; after a stall longer than a period, the
-        # next one is a period from now (not at once: two HEARTBEATs back to back say nothing).
+        # Keep the schedule's phase when a little late; later than half a period, the next one
+        # is a period from now (not at once: two HEARTBEATs back to back say nothing).
         nxt = self._next_heartbeat_ns + self.heartbeat_period_ns
-        self._next_heartbeat_ns = nxt if nxt > now_ns else now_ns + self.heartbeat_period_ns
+        self._next_heartbeat_ns = nxt if nxt - now_ns >= self.heartbeat_period_ns // 2 else now_ns + self.heartbeat_period_ns
         return True
 
     # ----- one frame ----------------------------------------------------------------------
@@ -342,7 +342,7 @@ class Pipeline:
         except CalibrationError as exc:
             if not self._prepared:
                 raise  # the first frame does not fit the calibration: a set-up error (exit 2)
-            self.stats.fault("frame_size")
+            self.stats.fault(getattr(exc, "fault", "frame_size"))
             self._faultlog.warn("frame_size", "frame %d skipped: %s", frame.seq, exc)
             return None
         except Exception as exc:
@@ -409,7 +409,7 @@ class Pipeline:
                 # (exit 2, at start and after a reload alike)
                 raise
             # The camera came back in another mode (or a folder holds an odd image): skip it.
-            self.stats.fault("frame_size")
+            self.stats.fault(getattr(exc, "fault", "frame_size"))
             self._faultlog.warn("frame_size", "frame %d skipped: %s", frame.seq, exc)
             return None
         except Exception as exc:

@@ -227,8 +227,9 @@ class PreviewHub:
             return self._jpeg, self._jpeg_seq
 
     def _live(self, snapshot: dict) -> dict:
-        """A copy of ``snapshot`` with the heartbeat's status bits as of now (they are only read),
-        not as of the last frame: a camera lost since then shows as down."""
+        """A copy of ``snapshot`` with the heartbeat's status bits as of now (safe from this
+        thread: the capture watch they read locks), not as of the last frame: a camera lost since
+        then shows as down."""
         out = dict(snapshot)
         try:
             bits = int(self.pipeline.status_bits(self._clock()))

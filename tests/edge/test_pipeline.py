@@ -110,19 +110,12 @@ def test_a_heartbeat_after_a_stall_is_not_followed_by_another_at_once():
     # not on the first call after it (the schedule's old phase lies in the past)
     clock = FakeClock()
     p, link = make([], {}, clock)
-    assert p.maybe_heartbeat()
-    clock.advance_ms(1300)
-    assert p.maybe_heartbeat()
-    clock.advance_ms(19)
-    assert not p.maybe_heartbeat()
-    clock.advance_ms(481)
-    assert p.maybe_heartbeat()
-    clock.advance_ms(520)  # a little late: the phase is kept, the next is due 480 ms on
-    assert p.maybe_heartbeat()
-    clock.advance_ms(470)
-    assert not p.maybe_heartbeat()
-    clock.advance_ms(15)
-    assert p.maybe_heartbeat()
+    steps = [(0, True), (1300, True), (19, False), (481, True),
+             (520, True), (470, False), (15, True),  # late by 20 ms: the phase is kept
+             (780, True), (20, False), (480, True)]  # late by 285 ms, over half a period: a period on
+    for ms, sent in steps:
+        clock.advance_ms(ms)
+        assert p.maybe_heartbeat() is sent, (ms, sent)
 
 
 class _Capturing:
@@ -155,7 +148,9 @@ def test_the_camera_bit_holds_while_the_camera_delivers_and_the_loop_is_slow():
     clock.advance_ms(1000)
     assert p.maybe_heartbeat()
     beats = [q for q in link.decoded() if isinstance(q, HeartbeatPacket)]
-    assert [bool(b.status & 0x1) for b in beats] == [True, True, True, True, False]
+    # beat 1: the frame processed 1 s ago; 2 and 3: the captures since the beat before; 4: the
+    # last capture came 1-2 s ago, not within the second
+    assert [bool(b.status & 0x1) for b in beats] == [True, True, True, False, False]
     cam.captured = 2  # reopened: its count starts again; no frame since is no frame yet
     clock.advance_ms(1000)
     assert p.maybe_heartbeat()
