@@ -229,7 +229,10 @@ def read_calibration_yaml(path: str | Path, what: str, command: str):
     try:
         return parse_yaml(read_text(p, str(p), what=what), str(p))
     except ConfigError as exc:
-        raise CalibrationError(str(exc).replace("YAML syntax error", "not valid YAML", 1)) from None
+        msg = str(exc).replace("YAML syntax error", "not valid YAML", 1)
+        if "not UTF-8 text" in msg:  # an image or other binary file given for the YAML
+            msg += f" (a {what} is the YAML file `{command}` writes)"
+        raise CalibrationError(msg) from None
 
 
 def rot_x(a: float) -> np.ndarray:

@@ -104,3 +104,13 @@ def test_undistort_says_unknown_where_the_lens_model_folds_over():
     xy = cam.undistort_normalized(np.array([[0.0, 0.0], [320.0, 240.0]]))
     assert np.all(np.isnan(xy[0]))
     np.testing.assert_allclose(cam.distort_normalized(xy[1:]), [[320.0, 240.0]], atol=1e-8)
+
+
+def test_an_image_given_as_the_calibration_says_what_is_expected(tmp_path):
+    import cv2
+
+    photo = tmp_path / "left01.jpg"
+    cv2.imwrite(str(photo), np.zeros((48, 64, 3), np.uint8))
+    with pytest.raises(CalibrationError, match="not UTF-8 text") as info:
+        CameraModel.from_yaml(photo)
+    assert str(photo) in str(info.value) and "the YAML file `edge calibrate intrinsics` writes" in str(info.value)
