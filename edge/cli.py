@@ -191,6 +191,21 @@ def _monitor_names(names: Optional[str]) -> tuple[str, ...]:
 
 
 def cmd_monitor(args) -> int:
+    # SIGINT and SIGTERM end the monitor as --timeout does (summary, exit 0 or 1), also while it
+    # still loads the model's class names or opens the port (signals reach the main thread only)
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        _install_stop_handlers(stop)
+    try:
+        return _monitor(args, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _monitor(args, stop: threading.Event) -> int:
     from edge.monitor import monitor
 
     setup_logging(args.log_level or "WARNING")
@@ -207,17 +222,8 @@ def cmd_monitor(args) -> int:
         print(f"# listening on {host}:{port} (link.url: socket://{host}:{port})", file=sys.stderr, flush=True)
         factory, url = (lambda _url, baudrate: listener), f"listen://{host}:{port}"
     names = _monitor_names(args.names)
-    stop = threading.Event()  # SIGINT and SIGTERM end the monitor as --timeout does: summary, exit 0 or 1
-    previous = {}
-    if threading.current_thread() is threading.main_thread():  # (signals reach the main thread only)
-        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-        _install_stop_handlers(stop)
-    try:
-        return monitor(url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate, max_packets=args.count,
-                       timeout_s=args.timeout, class_names=names, link_factory=factory, stop=stop)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    return monitor(url, sys.stdout, protocol=args.protocol, baudrate=args.baudrate, max_packets=args.count,
+                   timeout_s=args.timeout, class_names=names, link_factory=factory, stop=stop)
 
 
 # ----- bench -------------------------------------------------------------------------------

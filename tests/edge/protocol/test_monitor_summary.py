@@ -140,3 +140,18 @@ def test_a_signal_prints_the_summary_and_exits_as_a_timeout_would(sig, protocol)
     assert SUMMARY.match(summary), (out, err)
     assert proc.returncode == (0 if protocol == "binary" else 1), err
     assert "Traceback" not in err
+
+
+def test_a_sigterm_while_the_monitor_still_starts_ends_it_with_its_summary(monkeypatch, capsys):
+    # the signal comes while the class names load (the model): the monitor's own handler takes it
+    from edge import cli
+
+    monkeypatch.setattr(cli, "_monitor_names", lambda names: os.kill(os.getpid(), signal.SIGTERM) or ())
+    got = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: got.append("test"))  # without the fix it lands here
+    try:
+        assert cli.main(["monitor", "loop://", "--timeout", "5"]) == 1  # nothing decoded
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert got == []
+    assert "0 packets" in capsys.readouterr().out
