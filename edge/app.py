@@ -192,6 +192,12 @@ class RangerCache:
             return None
         return self._prepare_pair
 
+    @property
+    def views_refused(self) -> bool:
+        """A stereo rig whose views were found swapped or one image twice: its ranges mean
+        nothing (the HEARTBEAT's calibrated bit goes)."""
+        return self._order not in ("unchecked", "ok")
+
     def _prepare_pair(self, frame: Frame) -> Frame:
         """A stereo frame as the rangers need it. Pairs are checked for swapped or repeated
         views (:meth:`StereoSetup.order_problem`) until one tells (``ORDER_CHECKS`` at most: dark
@@ -205,7 +211,7 @@ class RangerCache:
                 self._order = problem or "ok"
                 if problem:
                     log.error("%s", problem)
-        if self._order not in ("unchecked", "ok"):
+        if self.views_refused:
             raise StereoOrderError(f"{frame.source}: {self._order}")
         return self._stereo.prepare(frame)
 

@@ -178,7 +178,7 @@ class Pipeline:
             bits |= STATUS_DETECTOR_OK
         if self.link.is_connected and self.link_drops() == self._link_drops_reported:
             bits |= STATUS_LINK_OK  # connected and keeping up: nothing dropped since the last heartbeat
-        if self.calibrated:
+        if self.calibrated and not getattr(self._rangers_for, "views_refused", False):  # a swapped stereo rig
             bits |= STATUS_RANGING_CALIBRATED
         return bits
 

@@ -98,9 +98,17 @@ def test_the_run_checks_pairs_until_one_tells_then_keeps_the_verdict():
     assert info.value.fault == "stereo_views"
     with pytest.raises(StereoOrderError):  # every pair from then on, the right way round or not
         swapped.prepare(Frame(left, 4, 4, right=right))
+    # and its HEARTBEAT says the ranging is not calibrated
+    from edge.pipeline import Pipeline
+    from edge.protocol.packets import STATUS_RANGING_CALIBRATED
+    from tests.fakes import RecordingLink
+
+    beat = lambda rangers: Pipeline(None, None, rangers, MountPose(), None, RecordingLink(), calibrated=True)  # noqa: E731
+    assert not beat(swapped).status_bits(0) & STATUS_RANGING_CALIBRATED
     fine = RangerCache(cfg, cam, MountPose(), setup)
     assert fine.prepare(Frame(left, 0, 0, right=right)).image is left
     assert fine.prepare(Frame(right, 1, 1, right=left)).image is right  # decided: not checked again
+    assert beat(fine).status_bits(0) & STATUS_RANGING_CALIBRATED
 
 
 def _rig(tmp_path, **source):
