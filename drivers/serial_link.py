@@ -32,6 +32,7 @@ import logging
 import os
 import re
 import stat
+import sys
 import threading
 import time
 import urllib.parse
@@ -124,7 +125,7 @@ def _check_device_node(path: str) -> None:
     except OSError:
         return
     if stat.S_ISCHR(st.st_mode):
-        if os.name == "posix" and os.major(st.st_rdev) == _MEMORY_MAJOR and os.uname().sysname == "Linux":
+        if sys.platform.startswith("linux") and os.major(st.st_rdev) == _MEMORY_MAJOR:
             raise _bad(path, "a memory device (like /dev/null), not a serial port")
         return
     kind = ("a folder" if stat.S_ISDIR(st.st_mode) else "a regular file" if stat.S_ISREG(st.st_mode)

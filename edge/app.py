@@ -292,27 +292,22 @@ def build_detector(config: Config, *, confidence: Optional[float] = None, loop: 
     d = config.detector
     path = Path(d.model) if d.model is not None else bundled_model_path()
     try:
-        return _yolo(YoloDetector, path, config, confidence, loop)
+        return YoloDetector(
+            path,
+            confidence=d.confidence if confidence is None else confidence,
+            iou=d.iou,
+            class_confidence=dict(d.class_confidence) or None,
+            max_detections=d.max_detections,
+            imgsz=d.imgsz,
+            names=list(d.names) if d.names else None,
+            threads=detector_threads(config, loop=loop),
+            layout=d.layout,
+        )
     except ModelError as exc:
         if d.model is None:
             raise
         where = f"{config.source_path}: " if config.source_path else ""
         raise ModelError(f"{where}detector.model: {exc}") from exc
-
-
-def _yolo(cls, path: Path, config: Config, confidence: Optional[float], loop: bool) -> Detector:
-    d = config.detector
-    return cls(
-        path,
-        confidence=d.confidence if confidence is None else confidence,
-        iou=d.iou,
-        class_confidence=dict(d.class_confidence) or None,
-        max_detections=d.max_detections,
-        imgsz=d.imgsz,
-        names=list(d.names) if d.names else None,
-        threads=detector_threads(config, loop=loop),
-        layout=d.layout,
-    )
 
 
 def check_ranging_names(config: Config, detector: Detector) -> None:

@@ -303,10 +303,12 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
                 frame = stereo.prepare(frame)  # rectify a raw stereo pair
             except CalibrationError as exc:  # a pair of another size than the calibration's
                 frame = str(exc)
-        if not isinstance(frame, str) and stereo is not None and frame.right is not None and configured is not None:
-            pair_cam = chooser.for_image(path, frame.image.shape[1], frame.image.shape[0])
-            if pair_cam.camera is None:  # a disparity is a range only through its rig's focal length
-                frame = f"{frame.source}: {pair_cam.how} (a stereo pair is ranged with its rig's calibration only)"
+        if not isinstance(frame, str):
+            h, w = frame.image.shape[:2]
+            cam = chooser.for_image(path, w, h)
+            if stereo is not None and frame.right is not None and configured is not None and cam.camera is None:
+                # a disparity is a range only through its rig's focal length
+                frame = f"{frame.source}: {cam.how} (a stereo pair is ranged with its rig's calibration only)"
         if isinstance(frame, str):
             unreadable += 1
             err.write(f"edge measure: {frame}" + (" (skipped; the other images go on)\n" if n_images > 1 else "\n"))
@@ -314,8 +316,6 @@ def measure_main(args, *, load_boxes: Callable[[Sequence[str]], Detections],
                 out.write(strict_json({"source": str(path), "error": frame}) + "\n")
             progress.step()
             continue
-        h, w = frame.image.shape[:2]
-        cam = chooser.for_image(path, w, h)
         dets = boxes if detector is None else detector.detect(frame.image)
         targets = _uncalibrated(dets)
         # a photo turned against the calibration (portrait against landscape) was taken with the

@@ -88,6 +88,7 @@ def build_ranger(entry, camera: CameraModel, mount: MountPose, *, stereo: Option
     # fused with known_size, stereo searches the disparities of known_size's range +-3 sigma: a
     # leaf or stem in front of a far tomato is then outside the search, not the match
     by_method = {r.method: r for r in rangers}
-    if "stereo" in by_method and "known_size" in by_method and getattr(by_method["stereo"], "prior", 0) is None:
-        by_method["stereo"].prior = by_method["known_size"]
+    stereo_ranger, known = by_method.get("stereo"), by_method.get("known_size")
+    if stereo_ranger is not None and known is not None and stereo_ranger.prior is None:
+        stereo_ranger.prior = known
     return rangers[0] if len(rangers) == 1 else FusedRanger(rangers)

@@ -72,9 +72,12 @@ def pair_order_problem(left: np.ndarray, right: np.ndarray,
     if left.shape == right.shape and float(np.std(_grey(left))) > SAME_MIN_STD and \
             float(np.mean(np.abs(left.astype(np.int16) - right.astype(np.int16)))) < SAME_MAX_DIFF:
         return "same_image"
-    rect = rectify or (lambda a, b: (a, b))
-    n_given = int(np.sum(pair_shifts_px(*rect(left, right)) > NEG_PX))
-    n_exchanged = int(np.sum(pair_shifts_px(*rect(right, left)) > NEG_PX))
+    if rectify is None:  # cross-checked matches are mutual: exchanged, the same ones mirrored
+        shifts = pair_shifts_px(left, right)
+        n_given, n_exchanged = int(np.sum(shifts > NEG_PX)), int(np.sum(-shifts > NEG_PX))
+    else:  # each order through its own rectification
+        n_given = int(np.sum(pair_shifts_px(*rectify(left, right)) > NEG_PX))
+        n_exchanged = int(np.sum(pair_shifts_px(*rectify(right, left)) > NEG_PX))
     if n_exchanged >= MIN_MATCHES and n_exchanged >= EXCHANGED_RATIO * max(n_given, 1):
         return "swapped"
     if n_given >= MIN_MATCHES and n_given >= EXCHANGED_RATIO * max(n_exchanged, 1):
